@@ -1,0 +1,143 @@
+"""``erg-jax``: run a scenario, benchmark the control law.
+
+    erg-jax run CONFIG [--out DIR] [--set key=value ...] [--force]
+    erg-jax bench [--out results/bench] [--quick]
+
+Configs are validated before anything is compiled; a bad value exits with
+status 2 and a message naming the key, the value and what is allowed, and
+no results folder is written. Results are written to a temporary folder
+that is renamed into place only when complete.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import shutil
+import sys
+import tempfile
+import time
+
+from erg_jax.errors import ConfigError, ErgJaxError
+
+__all__ = ["main", "run_experiment"]
+
+
+def _write_json(path: pathlib.Path, obj) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2, allow_nan=False) + "\n")
+    os.replace(tmp, path)
+
+
+def run_experiment(cfg, out: pathlib.Path, *, overrides=(), force: bool = False, quiet: bool = False) -> dict:
+    """Simulate ``cfg`` once and write the results folder ``out``. Returns metrics."""
+    import jax
+
+    from erg_jax import config as config_lib, metrics, provenance, report, simulate
+
+    out = pathlib.Path(out)
+    if out.exists() and not force:
+        raise ErgJaxError(f"results folder {str(out)!r} exists: choose another --out or pass --force to replace it")
+    ex = config_lib.build(cfg)
+    say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
+    say(f"erg-jax run {cfg.name}: {cfg.scenario['duration']} s, backend {ex.backend}, {cfg.plant['dtype']}, "
+        f"device {jax.devices()[0].device_kind}")
+
+    fn = jax.jit(simulate.rollout, static_argnums=3)
+    t0 = time.perf_counter()
+    compiled = fn.lower(ex.params, ex.scenario, jax.random.key(0), ex.setup).compile()
+    t_compile = time.perf_counter() - t0
+    say(f"  compiled in {t_compile:.1f} s")
+    t0 = time.perf_counter()
+    record = jax.block_until_ready(compiled(ex.params, ex.scenario, jax.random.key(0)))
+    t_run = time.perf_counter() - t0
+    say(f"  simulated in {t_run:.2f} s ({cfg.scenario['duration'] / t_run:.1f}x real time)")
+    m = metrics.to_json(metrics.summarize(record, ex.ref_start, cfg.metrics["target_tolerance"], ex.t_erg))
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        report.write_timeseries(record, tmp)
+        report.plot_rollout(record, tmp / "plot.png", title=f"{cfg.name}: {cfg.description}")
+        _write_json(tmp / "metrics.json", m)
+        manifest = {
+            "command": "erg-jax run",
+            "config_file": cfg.source,
+            "overrides": list(overrides),
+            "config": cfg.as_dict(),
+            "backend": ex.backend,
+            "dtype": cfg.plant["dtype"],
+            "versions": provenance.versions(),
+            "git": provenance.git_commit(),
+            "device": provenance.device_info(),
+            "date": provenance.now_utc(),
+            "wall_time_s": {"compile": t_compile, "run": t_run},
+            "units": metrics.METRIC_UNITS,
+            "files": ["metrics.json", "timeseries.npz", "timeseries.csv", "plot.png"],
+        }
+        _write_json(tmp / "manifest.json", manifest)
+        if out.exists():
+            shutil.rmtree(out)
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    say(f"  wrote {out}/ (metrics.json, manifest.json, timeseries.npz/.csv, plot.png)")
+    return m
+
+
+def _print_metrics(m: dict) -> None:
+    width = max(len(k) for k in m)
+    for k, v in m.items():
+        print(f"  {k:<{width}}  {v}")
+
+
+def _cmd_run(args) -> int:
+    from erg_jax import config as config_lib
+
+    cfg = config_lib.load(args.config, args.set or [])
+    out = pathlib.Path(args.out) if args.out else pathlib.Path("results") / "runs" / (
+        f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    )
+    m = run_experiment(cfg, out, overrides=args.set or [], force=args.force)
+    _print_metrics(m)
+    return 0
+
+
+def _cmd_bench(args) -> int:
+    from erg_jax import bench
+
+    bench.main(out_dir=pathlib.Path(args.out), quick=args.quick, batches=args.batch)
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="erg-jax", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="cmd", required=True)
+    p = sub.add_parser("run", help="simulate one scenario and write a results folder")
+    p.add_argument("config", help="scenario TOML file, e.g. configs/exp1.toml")
+    p.add_argument("--out", help="results folder (default: results/runs/<name>-<time>)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config value, e.g. erg.kappa_q=100")
+    p.add_argument("--force", action="store_true", help="replace an existing results folder")
+    p.set_defaults(fn=_cmd_run)
+    b = sub.add_parser("bench", help="measure the ERG update and batched rollouts; write results/bench/")
+    b.add_argument("--out", default="results/bench")
+    b.add_argument("--quick", action="store_true", help="fewer repetitions and batch sizes")
+    b.add_argument("--batch", type=lambda s: [int(x) for x in s.split(",")], default=None,
+                   help="comma-separated batch sizes for the batched figures")
+    b.set_defaults(fn=_cmd_bench)
+    args = parser.parse_args(argv)
+    try:
+        return args.fn(args)
+    except ConfigError as e:
+        print(f"erg-jax: configuration error: {e}", file=sys.stderr)
+        return 2
+    except ErgJaxError as e:
+        print(f"erg-jax: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

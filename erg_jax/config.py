@@ -1,0 +1,533 @@
+"""Scenario/controller configuration: TOML in, validated, frozen pytrees out.
+
+Everything is checked before anything is compiled: unknown keys, wrong
+types and vector lengths, negative gains, ζ ≤ δ, q_min ≥ q_max, non-finite
+numbers, unknown constraint names, references outside the joint range.
+Each error is a :class:`~erg_jax.errors.ConfigError` naming the key, the
+value and what is allowed.
+
+Layout (every key optional except where noted; defaults are the paper's)::
+
+    name = "exp1"                      # used for the results folder
+    description = "..."
+    [scenario]
+    duration = 10.0                    # s
+    q0 = [7 floats]                    # rad, at rest
+    references = [{time = 0.5, q = [7 floats]}, ...]   # joint step references
+    walls = [{azimuth_deg = 310.0, offset = 0.55}]    # or normal = [3 floats]
+    spheres = [{center = [3], radius = 0.1}]
+    capsules = [{start = [3], end = [3], radius = 0.05}]
+    [robot]                            # the robot the controller models
+    payload_mass, payload_com, payload_inertia, armature, damping, friction_scale
+    [pd]
+    kp = [7], kd = [7]
+    [erg]
+    dsm = ["torque", "joint", ...]     # DSM terms in Δ (params.DSM_TERMS)
+    nf = ["joint", "wall", ...]        # repulsion terms (params.NF_TERMS)
+    n_pred, t_erg, dt_pred, update_dt, eta, eta_w/s/c, zeta_q/w/s/c,
+    delta_q/w/s/c, kappa_tau/q/qd/x/w/s/c/e, e_term, pinv_damping,
+    link_radii, tau_max, q_min, q_max, qd_max, v_max, w_max
+    [plant]
+    backend = "auto" | "jax" | "mjx"   # auto: mjx on a GPU, jax otherwise
+    dt = 0.001
+    dtype = "float64" | "float32"
+    [plant.robot]                      # the true robot, if it differs from [robot]
+    [metrics]
+    target_tolerance = 0.05            # rad, for time_to_target
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import pathlib
+import tomllib
+from typing import Any
+
+import numpy as np
+
+from erg_jax import robot as robot_lib
+from erg_jax.errors import ConfigError
+from erg_jax.params import DSM_TERMS, NF_TERMS
+
+__all__ = ["load", "loads", "validate", "apply_overrides", "Config", "build", "Experiment", "DEFAULT_ERG"]
+
+N = robot_lib.N_JOINTS
+
+DEFAULT_ERG = {
+    "dsm": list(DSM_TERMS),
+    "nf": list(NF_TERMS),
+    "n_pred": 100,
+    "t_erg": 0.01,
+    "dt_pred": 0.002,
+    "update_dt": 0.001,
+    "eta": 0.05,
+    "eta_w": 1e-3,
+    "eta_s": 1e-3,
+    "eta_c": 1e-3,
+    "zeta_q": 0.15,
+    "delta_q": 0.1,
+    "zeta_w": 0.25,
+    "delta_w": 0.01,
+    "zeta_s": 0.40,
+    "delta_s": 0.01,
+    "zeta_c": 0.40,
+    "delta_c": 0.01,
+    "kappa_tau": 9.0,
+    "kappa_q": 115.0,
+    "kappa_qd": 70.0,
+    "kappa_x": 70.0,
+    "kappa_w": 100.0,
+    "kappa_s": 150.0,
+    "kappa_c": 150.0,
+    "kappa_e": 7.5,
+    "e_term": 12.0,
+    "pinv_damping": 1e-3,
+    "link_radii": [0.0] * N,
+    "tau_max": robot_lib.TAU_MAX.tolist(),
+    "q_min": robot_lib.Q_MIN.tolist(),
+    "q_max": robot_lib.Q_MAX.tolist(),
+    "qd_max": robot_lib.QD_MAX.tolist(),
+    "v_max": robot_lib.V_MAX,
+    "w_max": robot_lib.W_MAX,
+}
+DEFAULT_PD = {
+    "kp": [120.0, 120.0, 120.0, 100.0, 50.0, 45.0, 15.0],
+    "kd": [8.0, 8.0, 8.0, 5.0, 2.0, 2.0, 1.0],
+}
+DEFAULT_ROBOT = {
+    "payload_mass": 2.5,
+    "payload_com": [0.0, 0.0, 0.0],
+    "payload_inertia": [0.0] * 6,
+    "armature": [0.0] * N,
+    "damping": [0.0] * N,
+    "friction_scale": 0.0,
+}
+DEFAULT_PLANT = {"backend": "auto", "dt": 0.001, "dtype": "float64"}
+DEFAULT_METRICS = {"target_tolerance": 0.05}
+DEFAULT_SCENARIO = {
+    "duration": 10.0,
+    "q0": robot_lib.Q0.tolist(),
+    "references": [],
+    "walls": [],
+    "spheres": [],
+    "capsules": [],
+}
+
+TOP_KEYS = ("name", "description", "scenario", "robot", "pd", "erg", "plant", "metrics")
+
+# --------------------------------------------------------------------------- checks
+
+
+class _Checker:
+    def __init__(self, source: str | None):
+        self.source = source
+
+    def fail(self, key, value, allowed):
+        raise ConfigError(key, value, allowed, self.source)
+
+    def number(self, key, value, *, gt=None, ge=None, le=None, lt=None) -> float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            self.fail(key, value, "must be a number")
+        v = float(value)
+        if not math.isfinite(v):
+            self.fail(key, value, "must be a finite number")
+        if gt is not None and not v > gt:
+            self.fail(key, value, f"must be > {gt}")
+        if ge is not None and not v >= ge:
+            self.fail(key, value, f"must be >= {ge}")
+        if le is not None and not v <= le:
+            self.fail(key, value, f"must be <= {le}")
+        if lt is not None and not v < lt:
+            self.fail(key, value, f"must be < {lt}")
+        return v
+
+    def integer(self, key, value, *, ge=None) -> int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            self.fail(key, value, "must be an integer")
+        if ge is not None and value < ge:
+            self.fail(key, value, f"must be an integer >= {ge}")
+        return int(value)
+
+    def vector(self, key, value, n, **bounds) -> list[float]:
+        if not isinstance(value, (list, tuple)):
+            self.fail(key, value, f"must be a list of {n} numbers")
+        if len(value) != n:
+            self.fail(key, value, f"must have exactly {n} entries, got {len(value)}")
+        return [self.number(f"{key}[{i}]", x, **bounds) for i, x in enumerate(value)]
+
+    def string(self, key, value, choices) -> str:
+        if not isinstance(value, str) or value not in choices:
+            self.fail(key, value, f"must be one of {list(choices)}")
+        return value
+
+    def table(self, key, value, allowed) -> dict:
+        if not isinstance(value, dict):
+            self.fail(key, value, "must be a table")
+        for k in value:
+            if k not in allowed:
+                self.fail(f"{key}.{k}" if key else k, value[k], f"unknown key; allowed keys: {sorted(allowed)}")
+        return value
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """A validated configuration: every section filled with its defaults."""
+
+    name: str
+    description: str
+    scenario: dict
+    robot: dict
+    pd: dict
+    erg: dict
+    plant: dict
+    metrics: dict
+    source: str | None = None
+
+    def as_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d.pop("source")
+        return d
+
+
+def _merged(defaults: dict, given: dict) -> dict:
+    out = copy.deepcopy(defaults)
+    out.update(copy.deepcopy(given))
+    return out
+
+
+def _robot_section(c: _Checker, prefix: str, raw: dict, defaults: dict) -> dict:
+    c.table(prefix, raw, DEFAULT_ROBOT)
+    r = _merged(defaults, raw)
+    r["payload_mass"] = c.number(f"{prefix}.payload_mass", r["payload_mass"], ge=0.0)
+    r["payload_com"] = c.vector(f"{prefix}.payload_com", r["payload_com"], 3)
+    r["payload_inertia"] = c.vector(f"{prefix}.payload_inertia", r["payload_inertia"], 6)
+    xx, yy, zz, xy, xz, yz = r["payload_inertia"]
+    eig = np.linalg.eigvalsh(np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]]))
+    if eig.min() < -1e-12 or eig.sum() - 2 * eig.max() < -1e-12:
+        c.fail(
+            f"{prefix}.payload_inertia",
+            raw.get("payload_inertia", r["payload_inertia"]),
+            "must be a physical inertia (xx, yy, zz, xy, xz, yz): positive semi-definite, "
+            "principal moments obeying the triangle inequality",
+        )
+    r["armature"] = c.vector(f"{prefix}.armature", r["armature"], N, ge=0.0)
+    r["damping"] = c.vector(f"{prefix}.damping", r["damping"], N, ge=0.0)
+    r["friction_scale"] = c.number(f"{prefix}.friction_scale", r["friction_scale"], ge=0.0)
+    return r
+
+
+def validate(raw: dict, source: str | None = None) -> Config:
+    """Check a raw configuration dict; return it completed with defaults."""
+    c = _Checker(source)
+    c.table("", raw, TOP_KEYS)
+    name = raw.get("name", pathlib.Path(source).stem if source else "run")
+    if not isinstance(name, str) or not name or any(ch in name for ch in "/\\"):
+        c.fail("name", name, "must be a non-empty string without path separators")
+    description = raw.get("description", "")
+    if not isinstance(description, str):
+        c.fail("description", description, "must be a string")
+
+    # ---- pd
+    pd = _merged(DEFAULT_PD, c.table("pd", raw.get("pd", {}), DEFAULT_PD))
+    pd["kp"] = c.vector("pd.kp", pd["kp"], N, gt=0.0)
+    pd["kd"] = c.vector("pd.kd", pd["kd"], N, gt=0.0)
+
+    # ---- erg
+    erg = _merged(DEFAULT_ERG, c.table("erg", raw.get("erg", {}), DEFAULT_ERG))
+    for key, allowed in (("dsm", DSM_TERMS), ("nf", NF_TERMS)):
+        terms = erg[key]
+        if not isinstance(terms, list) or not all(isinstance(t, str) for t in terms):
+            c.fail(f"erg.{key}", terms, f"must be a list of names from {list(allowed)}")
+        for t in terms:
+            if t not in allowed:
+                c.fail(f"erg.{key}", terms, f"unknown constraint name {t!r}; allowed: {list(allowed)}")
+        if len(set(terms)) != len(terms):
+            c.fail(f"erg.{key}", terms, "names must not repeat")
+        erg[key] = [t for t in allowed if t in terms]  # canonical order
+    if not erg["dsm"]:
+        c.fail("erg.dsm", erg["dsm"], "must name at least one DSM term (an empty Δ would be unbounded)")
+    erg["n_pred"] = c.integer("erg.n_pred", erg["n_pred"], ge=1)
+    for key in ("t_erg", "dt_pred", "update_dt", "eta", "eta_w", "eta_s", "eta_c", "e_term", "v_max", "w_max"):
+        erg[key] = c.number(f"erg.{key}", erg[key], gt=0.0)
+    erg["pinv_damping"] = c.number("erg.pinv_damping", erg["pinv_damping"], gt=0.0)
+    for key in ("kappa_tau", "kappa_q", "kappa_qd", "kappa_x", "kappa_w", "kappa_s", "kappa_c", "kappa_e"):
+        erg[key] = c.number(f"erg.{key}", erg[key], gt=0.0)
+    for cls in ("q", "w", "s", "c"):
+        delta = c.number(f"erg.delta_{cls}", erg[f"delta_{cls}"], gt=0.0)
+        zeta = c.number(f"erg.zeta_{cls}", erg[f"zeta_{cls}"], gt=0.0)
+        if not zeta > delta:
+            c.fail(f"erg.zeta_{cls}", zeta, f"must be > erg.delta_{cls} = {delta} (influence margin beyond the safety margin)")
+        erg[f"delta_{cls}"], erg[f"zeta_{cls}"] = delta, zeta
+    erg["link_radii"] = c.vector("erg.link_radii", erg["link_radii"], N, ge=0.0)
+    erg["tau_max"] = c.vector("erg.tau_max", erg["tau_max"], N, gt=0.0)
+    erg["qd_max"] = c.vector("erg.qd_max", erg["qd_max"], N, gt=0.0)
+    erg["q_min"] = c.vector("erg.q_min", erg["q_min"], N)
+    erg["q_max"] = c.vector("erg.q_max", erg["q_max"], N)
+    for i in range(N):
+        if not erg["q_min"][i] < erg["q_max"][i]:
+            c.fail(f"erg.q_min[{i}]", erg["q_min"][i], f"must be < erg.q_max[{i}] = {erg['q_max'][i]}")
+
+    # ---- plant
+    plant_raw = dict(c.table("plant", raw.get("plant", {}), {**DEFAULT_PLANT, "robot": None}))
+    plant_robot_raw = plant_raw.pop("robot", None)
+    plant = _merged(DEFAULT_PLANT, plant_raw)
+    plant["backend"] = c.string("plant.backend", plant["backend"], ("auto", "jax", "mjx"))
+    plant["dtype"] = c.string("plant.dtype", plant["dtype"], ("float64", "float32"))
+    plant["dt"] = c.number("plant.dt", plant["dt"], gt=0.0, le=0.01)
+    ratio = erg["t_erg"] / plant["dt"]
+    if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+        c.fail("erg.t_erg", erg["t_erg"], f"must be a whole multiple of plant.dt = {plant['dt']}")
+
+    # ---- robot (controller's model) and the plant's true robot
+    robot = _robot_section(c, "robot", raw.get("robot", {}), DEFAULT_ROBOT)
+    plant["robot"] = _robot_section(c, "plant.robot", plant_robot_raw or {}, robot)
+
+    # ---- metrics
+    metrics = _merged(DEFAULT_METRICS, c.table("metrics", raw.get("metrics", {}), DEFAULT_METRICS))
+    metrics["target_tolerance"] = c.number("metrics.target_tolerance", metrics["target_tolerance"], gt=0.0)
+
+    # ---- scenario
+    sc = _merged(DEFAULT_SCENARIO, c.table("scenario", raw.get("scenario", {}), DEFAULT_SCENARIO))
+    sc["duration"] = c.number("scenario.duration", sc["duration"], gt=0.0)
+    q_lo, q_hi = np.asarray(erg["q_min"]), np.asarray(erg["q_max"])
+
+    def in_range(key, q):
+        for i, v in enumerate(q):
+            if not q_lo[i] <= v <= q_hi[i]:
+                c.fail(f"{key}[{i}]", v, f"must be inside the joint range [{q_lo[i]}, {q_hi[i]}] rad")
+
+    sc["q0"] = c.vector("scenario.q0", sc["q0"], N)
+    in_range("scenario.q0", sc["q0"])
+    if not isinstance(sc["references"], list):
+        c.fail("scenario.references", sc["references"], "must be a list of {time, q} tables")
+    refs, last_t = [], -math.inf
+    for i, ref in enumerate(sc["references"]):
+        key = f"scenario.references[{i}]"
+        c.table(key, ref, ("time", "q"))
+        if "time" not in ref or "q" not in ref:
+            c.fail(key, ref, "needs both 'time' (s) and 'q' (7 rad)")
+        t = c.number(f"{key}.time", ref["time"], ge=0.0, lt=sc["duration"])
+        if not t > last_t:
+            c.fail(f"{key}.time", t, f"must be later than the previous reference's time {last_t}")
+        q = c.vector(f"{key}.q", ref["q"], N)
+        in_range(f"{key}.q", q)
+        refs.append({"time": t, "q": q})
+        last_t = t
+    sc["references"] = refs
+
+    walls = []
+    for i, w in enumerate(_list(c, "scenario.walls", sc["walls"])):
+        key = f"scenario.walls[{i}]"
+        c.table(key, w, ("normal", "azimuth_deg", "offset"))
+        if ("normal" in w) == ("azimuth_deg" in w):
+            c.fail(key, w, "needs exactly one of 'normal' (3 floats) or 'azimuth_deg' (rotation about z)")
+        if "offset" not in w:
+            c.fail(key, w, "needs 'offset' (m): the wall is normal·p <= offset")
+        if "normal" in w:
+            n = np.asarray(c.vector(f"{key}.normal", w["normal"], 3))
+            norm = float(np.linalg.norm(n))
+            if norm < 1e-9:
+                c.fail(f"{key}.normal", w["normal"], "must be a non-zero vector")
+            n = n / norm
+        else:
+            a = math.radians(c.number(f"{key}.azimuth_deg", w["azimuth_deg"]))
+            n = np.array([math.cos(a), math.sin(a), 0.0])
+        walls.append({"normal": n.tolist(), "offset": c.number(f"{key}.offset", w["offset"])})
+    sc["walls"] = walls
+
+    spheres = []
+    for i, s in enumerate(_list(c, "scenario.spheres", sc["spheres"])):
+        key = f"scenario.spheres[{i}]"
+        c.table(key, s, ("center", "radius"))
+        spheres.append(
+            {
+                "center": c.vector(f"{key}.center", s.get("center"), 3),
+                "radius": c.number(f"{key}.radius", s.get("radius"), ge=0.0),
+            }
+        )
+    sc["spheres"] = spheres
+
+    capsules = []
+    for i, s in enumerate(_list(c, "scenario.capsules", sc["capsules"])):
+        key = f"scenario.capsules[{i}]"
+        c.table(key, s, ("start", "end", "radius"))
+        capsules.append(
+            {
+                "start": c.vector(f"{key}.start", s.get("start"), 3),
+                "end": c.vector(f"{key}.end", s.get("end"), 3),
+                "radius": c.number(f"{key}.radius", s.get("radius"), ge=0.0),
+            }
+        )
+    sc["capsules"] = capsules
+
+    return Config(
+        name=name,
+        description=description,
+        scenario=sc,
+        robot=robot,
+        pd=pd,
+        erg=erg,
+        plant=plant,
+        metrics=metrics,
+        source=source,
+    )
+
+
+def _list(c: _Checker, key, value) -> list:
+    if not isinstance(value, list):
+        c.fail(key, value, "must be a list of tables")
+    return value
+
+
+def apply_overrides(raw: dict, overrides: list[str] | tuple[str, ...], source: str | None = None) -> dict:
+    """Apply ``--set key=value`` overrides (value in TOML syntax) to a raw dict."""
+    out = copy.deepcopy(raw)
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError("--set", item, "must look like section.key=value (value in TOML syntax)", source)
+        key, text = item.split("=", 1)
+        key = key.strip()
+        try:
+            value = tomllib.loads(f"v = {text.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = text.strip()  # a bare word: treat as a string
+        parts = key.split(".")
+        if not all(parts):
+            raise ConfigError("--set", item, "key must be dotted names, e.g. erg.kappa_q=100", source)
+        node = out
+        for p in parts[:-1]:
+            nxt = node.setdefault(p, {})
+            if not isinstance(nxt, dict):
+                raise ConfigError(key, value, f"{p!r} is not a table, so it has no keys", source)
+            node = nxt
+        node[parts[-1]] = value
+    return out
+
+
+def loads(text: str, overrides=(), source: str | None = None) -> Config:
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError("<file>", source, f"is not valid TOML: {e}", source) from None
+    return validate(apply_overrides(raw, list(overrides), source), source)
+
+
+def load(path: str | pathlib.Path, overrides=()) -> Config:
+    """Read, override and validate a TOML config file."""
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise ConfigError("CONFIG", str(path), "must be an existing TOML file")
+    return loads(path.read_text(), overrides, str(path))
+
+
+# --------------------------------------------------------------------------- build
+
+
+@dataclasses.dataclass(frozen=True)
+class Experiment:
+    """What a run needs: traced pytrees, static setup, and the config they came from."""
+
+    config: Config
+    params: Any
+    scenario: Any
+    setup: Any
+    backend: str
+    dtype: Any
+    ref_start: np.ndarray
+
+    @property
+    def t_erg(self) -> float:
+        return self.config.erg["t_erg"]
+
+
+def robot_config(section: dict) -> robot_lib.RobotConfig:
+    return robot_lib.RobotConfig(
+        payload_mass=section["payload_mass"],
+        payload_com=tuple(section["payload_com"]),
+        payload_inertia=tuple(section["payload_inertia"]),
+        armature=tuple(section["armature"]),
+        damping=tuple(section["damping"]),
+        friction_scale=section["friction_scale"],
+    )
+
+
+def resolve_backend(name: str) -> str:
+    if name != "auto":
+        return name
+    import jax
+
+    return "mjx" if jax.default_backend() in ("gpu", "cuda", "rocm", "tpu") else "jax"
+
+
+def build(cfg: Config, backend: str | None = None):
+    """Turn a validated config into an :class:`Experiment` (arrays in its dtype).
+
+    float64 needs ``jax_enable_x64``; it is switched on here if asked for.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from erg_jax import dynamics, plant as plant_lib, simulate
+    from erg_jax.params import Obstacles, Params, Structure
+
+    if cfg.plant["dtype"] == "float64" and not jax.config.jax_enable_x64:
+        jax.config.update("jax_enable_x64", True)
+    dtype = jnp.float64 if cfg.plant["dtype"] == "float64" else jnp.float32
+    f = lambda x: jnp.asarray(np.asarray(x, dtype=np.float64), dtype)  # noqa: E731
+    erg, pd, sc = cfg.erg, cfg.pd, cfg.scenario
+
+    params = Params(
+        kp=f(pd["kp"]),
+        kd=f(pd["kd"]),
+        **{k: f(erg[k]) for k in (
+            "eta", "eta_w", "eta_s", "eta_c", "zeta_q", "delta_q", "zeta_w", "delta_w", "zeta_s", "delta_s",
+            "zeta_c", "delta_c", "pinv_damping", "kappa_tau", "kappa_q", "kappa_qd", "kappa_x", "kappa_w",
+            "kappa_s", "kappa_c", "kappa_e", "e_term", "dt_pred", "update_dt", "tau_max", "q_min", "q_max",
+            "qd_max", "v_max", "w_max", "link_radii",
+        )},
+        model=dynamics.arm_model(robot_config(cfg.robot), dtype),
+    )
+    structure = Structure(dsm=tuple(erg["dsm"]), nf=tuple(erg["nf"]), n_pred=erg["n_pred"], t_erg=erg["t_erg"])
+
+    def arr(rows, key, width):
+        data = np.asarray([r[key] for r in rows], dtype=np.float64).reshape((len(rows),) + width)
+        return f(data)
+
+    obstacles = Obstacles(
+        wall_normal=arr(sc["walls"], "normal", (3,)),
+        wall_offset=arr(sc["walls"], "offset", ()),
+        sphere_center=arr(sc["spheres"], "center", (3,)),
+        sphere_radius=arr(sc["spheres"], "radius", ()),
+        capsule_start=arr(sc["capsules"], "start", (3,)),
+        capsule_end=arr(sc["capsules"], "end", (3,)),
+        capsule_radius=arr(sc["capsules"], "radius", ()),
+    )
+    refs = sc["references"]
+    if refs:
+        ref_q = np.asarray([r["q"] for r in refs])
+        ref_start = simulate.ref_starts_from_times([r["time"] for r in refs], erg["t_erg"])
+    else:  # hold q0
+        ref_q = np.asarray([sc["q0"]])
+        ref_start = np.zeros(1, np.int32)
+    backend = resolve_backend(backend or cfg.plant["backend"])
+    true_robot = robot_config(cfg.plant["robot"])
+    if backend == "mjx":
+        the_plant = plant_lib.mjx_plant(true_robot, dtype, cfg.plant["dt"])
+    else:
+        the_plant = plant_lib.jax_plant(true_robot, dtype, cfg.plant["dt"])
+    scenario = simulate.Scenario(
+        q0=f(sc["q0"]),
+        ref_q=f(ref_q),
+        ref_start=jnp.asarray(ref_start),
+        obstacles=obstacles,
+        plant=the_plant,
+    )
+    n_updates = int(round(sc["duration"] / erg["t_erg"]))
+    setup = simulate.Setup(
+        structure=structure, n_updates=n_updates, substeps=int(round(erg["t_erg"] / cfg.plant["dt"]))
+    )
+    return Experiment(
+        config=cfg, params=params, scenario=scenario, setup=setup, backend=backend, dtype=dtype, ref_start=ref_start
+    )

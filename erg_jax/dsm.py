@@ -1,0 +1,143 @@
+"""Trajectory-based dynamic safety margin Δ(q, q̇, q_v) (Sec. 4.2.2, eqs. 31–43).
+
+With the corrections of errata 1–7: the prediction starts at (q, q̇); the
+closed loop is integrated with symplectic Euler (velocity first, position
+with the new velocity), as MuJoCo's Euler integrator; the terminal energy is
+the Lyapunov function (11) at the last sample; the wall margin is signed and
+covers every joint point and the flange; the Cartesian speed margins are on
+the norms of the flange's linear and angular velocity. Each margin is a
+minimum over the whole window, first sample included. Obstacles are static
+over the horizon (the paper's assumption).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from erg_jax import dynamics, geometry
+from erg_jax.navigation import point_radii
+from erg_jax.params import DSM_TERMS, Obstacles, Params, Structure
+
+__all__ = ["Margin", "margin", "constraint_margins", "predict"]
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Margin:
+    """Result of one DSM evaluation.
+
+    delta: Δ = max(min(Δ_T, Δ_V), 0) (eq. 43), what scales the update.
+    raw: min(Δ_T, Δ_V) before clipping; negative = a predicted violation.
+    terms: (8,) κ-scaled terms in the order of :data:`DSM_TERMS`; +inf for a
+      term that is switched off or has nothing to act on.
+    energy: J, V at the end of the horizon.
+    """
+
+    delta: jax.Array
+    raw: jax.Array
+    terms: jax.Array
+    energy: jax.Array
+
+
+def constraint_margins(
+    params: Params,
+    structure: Structure,
+    q: jax.Array,
+    qd: jax.Array,
+    tau: jax.Array,
+    obstacles: Obstacles,
+    kin: dynamics.Kinematics,
+) -> jax.Array:
+    """(7,) unscaled margins (torque, joint, joint speed, ee speed, wall, sphere,
+    cylinder) of one state; +inf where switched off or empty. Positive = inside.
+    """
+    inf = jnp.asarray(jnp.inf, q.dtype)
+    out = [inf] * 7
+    if structure.has("torque"):
+        out[0] = jnp.min(params.tau_max - jnp.abs(tau))
+    if structure.has("joint"):
+        out[1] = jnp.minimum(jnp.min(q - params.q_min), jnp.min(params.q_max - q))
+    if structure.has("joint_speed"):
+        out[2] = jnp.min(params.qd_max - jnp.abs(qd))
+    if structure.has("ee_speed"):
+        twist = dynamics.ee_jacobian(params.model, q, kin) @ qd
+        out[3] = jnp.minimum(params.v_max - jnp.linalg.norm(twist[:3]), params.w_max - jnp.linalg.norm(twist[3:]))
+    n_wall, n_sphere, n_capsule = obstacles.counts
+    pts = kin.points
+    if structure.has("wall") and n_wall:
+        dist = obstacles.wall_offset[:, None] - obstacles.wall_normal @ pts.T  # (Nw, 8)
+        out[4] = jnp.min(dist - point_radii(params.link_radii)[None, :])
+    if structure.has("sphere") and n_sphere:
+
+        def sphere_dist(center, radius):
+            d = jax.vmap(lambda a, b: geometry.point_segment_distance(center, a, b)[0])(pts[:-1], pts[1:])
+            return jnp.min(d - params.link_radii) - radius
+
+        out[5] = jnp.min(jax.vmap(sphere_dist)(obstacles.sphere_center, obstacles.sphere_radius))
+    if structure.has("cylinder") and n_capsule:
+
+        def capsule_dist(start, end, radius):
+            d = jax.vmap(lambda a, b: geometry.segment_segment_distance(a, b, start, end)[0])(pts[:-1], pts[1:])
+            return jnp.min(d - params.link_radii) - radius
+
+        out[6] = jnp.min(
+            jax.vmap(capsule_dist)(obstacles.capsule_start, obstacles.capsule_end, obstacles.capsule_radius)
+        )
+    return jnp.stack([jnp.asarray(x, q.dtype) for x in out])
+
+
+def _closed_loop(params, q, qd, q_v):
+    """τ̂, q̈ and kinematics of the PD+g closed loop at (q, q̇), internal model."""
+    mass, coriolis, grav, kin = dynamics.dynamics_terms(params.model, q, qd)
+    tau = params.kp * (q_v - q) - params.kd * qd + grav
+    qdd = jnp.linalg.solve(mass, tau - coriolis - grav)
+    return tau, qdd, mass, kin
+
+
+def predict(params: Params, structure: Structure, q, qd, q_v, obstacles: Obstacles):
+    """Run the prediction; return (running-min margins (7,), V at t + T, last (q̂, q̂̇))."""
+    dt = params.dt_pred
+
+    def body(carry, _):
+        q_h, qd_h, worst = carry
+        tau, qdd, _, kin = _closed_loop(params, q_h, qd_h, q_v)
+        worst = jnp.minimum(worst, constraint_margins(params, structure, q_h, qd_h, tau, obstacles, kin))
+        qd_n = qd_h + dt * qdd
+        return (q_h + dt * qd_n, qd_n, worst), None
+
+    worst0 = jnp.full((7,), jnp.inf, q.dtype)
+    (q_e, qd_e, worst), _ = jax.lax.scan(body, (q, qd, worst0), None, length=structure.n_pred)
+    # the last sample t' = t + T
+    mass, _, grav, kin = dynamics.dynamics_terms(params.model, q_e, qd_e)
+    tau_e = params.kp * (q_v - q_e) - params.kd * qd_e + grav
+    worst = jnp.minimum(worst, constraint_margins(params, structure, q_e, qd_e, tau_e, obstacles, kin))
+    err = q_v - q_e
+    energy = 0.5 * qd_e @ (mass @ qd_e) + 0.5 * jnp.sum(params.kp * err * err)
+    return worst, energy, (q_e, qd_e)
+
+
+def margin(params: Params, structure: Structure, q, qd, q_v, obstacles: Obstacles) -> Margin:
+    """Δ(q, q̇, q_v) for one arm (eqs. 31–43 with errata 1–7)."""
+    worst, energy, _ = predict(params, structure, q, qd, q_v, obstacles)
+    kappas = jnp.stack(
+        [
+            params.kappa_tau,
+            params.kappa_q,
+            params.kappa_qd,
+            params.kappa_x,
+            params.kappa_w,
+            params.kappa_s,
+            params.kappa_c,
+        ]
+    )
+    inf = jnp.asarray(jnp.inf, q.dtype)
+    # κ·(+inf) stays +inf for terms that are off
+    scaled = jnp.where(jnp.isinf(worst) & (worst > 0), inf, kappas * worst)
+    e_term = params.kappa_e * (params.e_term - energy) if structure.has("energy") else inf
+    terms = jnp.concatenate([scaled, jnp.reshape(e_term, (1,))])
+    raw = jnp.min(terms)
+    assert len(DSM_TERMS) == terms.shape[0]
+    return Margin(delta=jnp.maximum(raw, 0.0), raw=raw, terms=terms, energy=energy)

@@ -1,0 +1,50 @@
+"""The two layers of the controller: PD+g (1 kHz) and the ERG update (100 Hz).
+
+``pd_torque`` is eq. (9) with the controller's internal gravity model;
+``update`` is the discrete ERG step of errata 17,
+``q_v ← q_v + h · ρ(q_v, q_r) · Δ(q, q̇, q_v)``, once per ERG period T_erg,
+with the integration step h = ``Params.update_dt`` (see its docstring).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from erg_jax import dsm, dynamics, navigation
+from erg_jax.params import Obstacles, Params, Structure
+
+__all__ = ["pd_torque", "update", "ErgStep"]
+
+
+def pd_torque(params: Params, q: jax.Array, qd: jax.Array, q_v: jax.Array) -> jax.Array:
+    """(7,) N·m: τ = K_P (q_v − q) − K_D q̇ + g(q), before actuator saturation."""
+    return params.kp * (q_v - q) - params.kd * qd + dynamics.gravity(params.model, q)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class ErgStep:
+    """One ERG update: the new applied reference and why it moved as it did."""
+
+    q_v: jax.Array
+    nf: navigation.NavigationField
+    margin: dsm.Margin
+
+
+def update(
+    params: Params,
+    structure: Structure,
+    q: jax.Array,
+    qd: jax.Array,
+    q_v: jax.Array,
+    q_r: jax.Array,
+    obstacles: Obstacles,
+) -> ErgStep:
+    """One trajectory-based ERG step for one arm."""
+    nf = navigation.field(params, structure, q_v, q_r, obstacles)
+    m = dsm.margin(params, structure, q, qd, q_v, obstacles)
+    q_v_new = q_v + params.update_dt * nf.rho * m.delta
+    return ErgStep(q_v=q_v_new, nf=nf, margin=m)

@@ -1,0 +1,186 @@
+"""The pytrees the control law runs on: traced parameters, obstacles, static structure.
+
+What is traced and what is static is decided by type (as in MJX): fields of
+:class:`Params` and :class:`Obstacles` are arrays, so a batch of parameter
+sets or obstacle placements is a ``vmap``; :class:`Structure` is a frozen,
+hashable dataclass of Python values (which constraint classes exist, the
+horizon length) and selects what is compiled.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from erg_jax import dynamics, robot
+
+__all__ = ["Params", "Obstacles", "Structure", "DSM_TERMS", "NF_TERMS", "default_params", "no_obstacles"]
+
+#: Order of the DSM components everywhere they are stacked (records, plots).
+DSM_TERMS = ("torque", "joint", "joint_speed", "ee_speed", "wall", "sphere", "cylinder", "energy")
+#: Repulsion terms of the navigation field that can be switched.
+NF_TERMS = ("joint", "wall", "sphere", "cylinder")
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Params:
+    """Gains, margins and limits of PD+g and the trajectory-based ERG.
+
+    PD+g (eq. 9):
+      kp: (7,) N·m/rad, kd: (7,) N·m·s/rad. Stiffer = faster, less compliant.
+    Navigation field (eqs. 13–30):
+      eta: rad, attraction smoothing (eq. 14). Larger = slower final approach.
+      eta_w, eta_s, eta_c: repulsion-direction smoothing (eqs. 20, 24, 28).
+      zeta_*: influence margins (rad for joints, m otherwise): where repulsion starts.
+      delta_*: static safety margins; repulsion reaches full strength there.
+        zeta > delta > 0 is required.
+      pinv_damping: m·rad, damping of the link-point pseudo-inverse J^T(J J^T + λ²I)^-1.
+    Dynamic safety margin (eqs. 31–43):
+      kappa_*: scale of each DSM term (dimensionless per its units). Larger =
+        the governor lets q_v move faster near that constraint: less safe margin
+        against the 100 Hz discretisation, faster motion.
+      e_term: J, terminal energy bound on V at the end of the horizon (eq. 41).
+      dt_pred: s, prediction sampling time (paper: 2 ms; 100 samples = 200 ms).
+      update_dt: s, integration step of the discrete update
+        q_v ← q_v + update_dt · ρ · Δ, applied once per ERG period. Errata 17
+        writes it as T_erg = 0.01 s; the paper's κ values only keep the arm
+        inside its limits with 0.001 s (the 1 kHz control period, as in a
+        public reimplementation with the same gains). Only the product
+        update_dt · κ matters: Δ is linear in every κ.
+    Limits the DSM enforces (symmetric where the robot's are):
+      tau_max (7,) N·m, q_min/q_max (7,) rad, qd_max (7,) rad/s,
+      v_max m/s, w_max rad/s (flange linear / angular speed norms).
+    Geometry:
+      link_radii: (7,) m, robot link capsule radii (0 = the paper's segments).
+    Internal model:
+      model: :class:`dynamics.ArmModel` the controller believes in.
+    """
+
+    kp: jax.Array
+    kd: jax.Array
+    eta: jax.Array
+    eta_w: jax.Array
+    eta_s: jax.Array
+    eta_c: jax.Array
+    zeta_q: jax.Array
+    delta_q: jax.Array
+    zeta_w: jax.Array
+    delta_w: jax.Array
+    zeta_s: jax.Array
+    delta_s: jax.Array
+    zeta_c: jax.Array
+    delta_c: jax.Array
+    pinv_damping: jax.Array
+    kappa_tau: jax.Array
+    kappa_q: jax.Array
+    kappa_qd: jax.Array
+    kappa_x: jax.Array
+    kappa_w: jax.Array
+    kappa_s: jax.Array
+    kappa_c: jax.Array
+    kappa_e: jax.Array
+    e_term: jax.Array
+    dt_pred: jax.Array
+    update_dt: jax.Array
+    tau_max: jax.Array
+    q_min: jax.Array
+    q_max: jax.Array
+    qd_max: jax.Array
+    v_max: jax.Array
+    w_max: jax.Array
+    link_radii: jax.Array
+    model: dynamics.ArmModel
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Obstacles:
+    """What the robot must avoid, in the base frame (m).
+
+    wall_normal: (Nw, 3) unit normals c_j, pointing into the forbidden side;
+    wall_offset: (Nw,) d_j, so that c_j·p ≤ d_j is admissible (eq. 6).
+    sphere_center: (Ns, 3), sphere_radius: (Ns,).
+    capsule_start, capsule_end: (Nc, 3), capsule_radius: (Nc,) (the paper's cylinders).
+    """
+
+    wall_normal: jax.Array
+    wall_offset: jax.Array
+    sphere_center: jax.Array
+    sphere_radius: jax.Array
+    capsule_start: jax.Array
+    capsule_end: jax.Array
+    capsule_radius: jax.Array
+
+    @property
+    def counts(self) -> tuple[int, int, int]:
+        return self.wall_offset.shape[-1], self.sphere_radius.shape[-1], self.capsule_radius.shape[-1]
+
+
+def no_obstacles(dtype=jnp.float32) -> Obstacles:
+    z3 = jnp.zeros((0, 3), dtype)
+    z = jnp.zeros((0,), dtype)
+    return Obstacles(z3, z, z3, z, z3, z3, z)
+
+
+@dataclasses.dataclass(frozen=True)
+class Structure:
+    """Static structure of the control law (selects what is compiled).
+
+    dsm: the DSM terms that enter Δ (a subset of :data:`DSM_TERMS`).
+    nf: the repulsion terms of the navigation field (subset of :data:`NF_TERMS`).
+    n_pred: prediction samples (paper: 100).
+    t_erg: s, ERG period (paper: 0.01); the applied reference is held between updates.
+    """
+
+    dsm: tuple[str, ...] = DSM_TERMS
+    nf: tuple[str, ...] = NF_TERMS
+    n_pred: int = 100
+    t_erg: float = 0.01
+
+    def has(self, term: str) -> bool:
+        return term in self.dsm
+
+
+def default_params(cfg: robot.RobotConfig = robot.RobotConfig(), dtype=jnp.float32) -> Params:
+    """The paper's Exp 1 values (Sec. 5.2–5.3), with the Sec. 5.4–5.5 margins."""
+    f = lambda x: jnp.asarray(np.asarray(x, np.float64), dtype)  # noqa: E731
+    return Params(
+        kp=f([120.0, 120.0, 120.0, 100.0, 50.0, 45.0, 15.0]),
+        kd=f([8.0, 8.0, 8.0, 5.0, 2.0, 2.0, 1.0]),
+        eta=f(0.05),
+        eta_w=f(1e-3),
+        eta_s=f(1e-3),
+        eta_c=f(1e-3),
+        zeta_q=f(0.15),
+        delta_q=f(0.1),
+        zeta_w=f(0.25),
+        delta_w=f(0.01),
+        zeta_s=f(0.40),
+        delta_s=f(0.01),
+        zeta_c=f(0.40),
+        delta_c=f(0.01),
+        pinv_damping=f(1e-3),
+        kappa_tau=f(9.0),
+        kappa_q=f(115.0),
+        kappa_qd=f(70.0),
+        kappa_x=f(70.0),
+        kappa_w=f(100.0),
+        kappa_s=f(150.0),
+        kappa_c=f(150.0),
+        kappa_e=f(7.5),
+        e_term=f(12.0),
+        dt_pred=f(0.002),
+        update_dt=f(0.001),
+        tau_max=f(robot.TAU_MAX),
+        q_min=f(robot.Q_MIN),
+        q_max=f(robot.Q_MAX),
+        qd_max=f(robot.QD_MAX),
+        v_max=f(robot.V_MAX),
+        w_max=f(robot.W_MAX),
+        link_radii=f(np.zeros(robot.N_JOINTS)),
+        model=dynamics.arm_model(cfg, dtype),
+    )

@@ -1,0 +1,161 @@
+"""The simulated robot the controller drives: MuJoCo physics, two backends.
+
+``MjxPlant`` steps MuJoCo MJX (``mjx.step``) on the model of
+:func:`erg_jax.robot.load_mjmodel`: the product's plant, built for wide
+batches on accelerators. ``JaxPlant`` reproduces MuJoCo's ``Euler`` step for
+this contact-free arm in plain JAX, which compiles in seconds and runs fast
+on a CPU (measured: one MJX step of this arm ~12 ms on this project's CPU,
+and a ``lax.scan`` over 100 of them did not finish compiling in 15 min):
+
+  τ_a = clip(τ_cmd, −τ_max, τ_max)                    (actuator saturation)
+  f   = τ_a + τ_friction(q̇) − c(q, q̇) − D q̇           (qfrc_smooth, c = C q̇ + g)
+  q̈   = (M(q) + h D)⁻¹ f                                (implicit damping, eulerdamp)
+  q̇  ← q̇ + h q̈,  q ← q + h q̇                          (semi-implicit Euler)
+
+Both are tested against MuJoCo C's ``mj_step``. Gaz et al.'s joint friction,
+if enabled, enters both as ``qfrc_applied`` computed from q̇ at the start of
+the step: the controller's model does not know it.
+
+A plant is a pytree (its arrays are traced, so plant parameters can be
+swept); ``init``/``step`` are pure functions.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from erg_jax import dynamics, robot
+
+__all__ = ["PlantState", "JaxPlant", "MjxPlant", "jax_plant", "mjx_plant", "gaz_friction", "BACKENDS"]
+
+BACKENDS = ("jax", "mjx")
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class PlantState:
+    """q, q̇: (7,); ``data``: the backend's own state (mjx.Data or None)."""
+
+    q: jax.Array
+    qd: jax.Array
+    data: Any = None
+
+
+def gaz_friction(qd: jax.Array, phi: jax.Array, scale: jax.Array) -> jax.Array:
+    """(7,) N·m friction torque acting on the joints (opposing motion).
+
+    Gaz et al.: τ_f(q̇) = φ1/(1+exp(−φ2(q̇+φ3))) − φ1/(1+exp(−φ2 φ3)) is the
+    torque the motor spends on friction; the joint feels −τ_f.
+    """
+    phi1, phi2, phi3 = phi[0], phi[1], phi[2]
+    tau_f = phi1 * jax.nn.sigmoid(phi2 * (qd + phi3)) - phi1 * jax.nn.sigmoid(phi2 * phi3)
+    return -scale * tau_f
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class JaxPlant:
+    """MuJoCo's Euler step of the contact-free arm, in JAX.
+
+    model: the plant's true rigid-body parameters (armature included).
+    damping: (7,) N·m·s/rad. tau_max: (7,) N·m actuator saturation.
+    friction_phi: (3, 7) Gaz parameters; friction_scale: scalar (0 = off).
+    dt: s, the physics step (1 ms).
+    """
+
+    model: dynamics.ArmModel
+    damping: jax.Array
+    tau_max: jax.Array
+    friction_phi: jax.Array
+    friction_scale: jax.Array
+    dt: jax.Array
+
+    @property
+    def arm(self) -> dynamics.ArmModel:
+        """The plant's true rigid-body model (for recorded kinematics)."""
+        return self.model
+
+    def init(self, q0: jax.Array, qd0: jax.Array | None = None) -> PlantState:
+        return PlantState(q=q0, qd=jnp.zeros_like(q0) if qd0 is None else qd0)
+
+    def step(self, state: PlantState, tau_cmd: jax.Array) -> tuple[PlantState, jax.Array, dynamics.Kinematics]:
+        """One physics step. Returns (next state, applied τ, kinematics at the start)."""
+        q, qd = state.q, state.qd
+        mass, coriolis, grav, kin = dynamics.dynamics_terms(self.model, q, qd)
+        tau = jnp.clip(tau_cmd, -self.tau_max, self.tau_max)
+        force = tau + gaz_friction(qd, self.friction_phi, self.friction_scale) - coriolis - grav - self.damping * qd
+        qdd = jnp.linalg.solve(mass + jnp.diag(self.dt * self.damping), force)
+        qd_n = qd + self.dt * qdd
+        return PlantState(q=q + self.dt * qd_n, qd=qd_n), tau, kin
+
+
+def jax_plant(cfg: robot.RobotConfig = robot.RobotConfig(), dtype=jnp.float32, dt: float = 0.001) -> JaxPlant:
+    f = lambda x: jnp.asarray(np.asarray(x, np.float64), dtype)  # noqa: E731
+    return JaxPlant(
+        model=dynamics.arm_model(cfg, dtype),
+        damping=f(cfg.damping),
+        tau_max=f(robot.TAU_MAX),
+        friction_phi=f(robot.FRICTION_PHI),
+        friction_scale=f(cfg.friction_scale),
+        dt=f(dt),
+    )
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class MjxPlant:
+    """MuJoCo MJX stepping the model of :func:`robot.load_mjmodel`.
+
+    mjx_model: ``mjx.Model``. kin_model: the same arm as an ArmModel, for the
+    kinematics that the rollout records (identical to MuJoCo's body frames).
+    """
+
+    mjx_model: Any
+    kin_model: dynamics.ArmModel
+    tau_max: jax.Array
+    friction_phi: jax.Array
+    friction_scale: jax.Array
+
+    @property
+    def arm(self) -> dynamics.ArmModel:
+        return self.kin_model
+
+    def init(self, q0: jax.Array, qd0: jax.Array | None = None) -> PlantState:
+        from mujoco import mjx
+
+        qd0 = jnp.zeros_like(q0) if qd0 is None else qd0
+        data = mjx.make_data(self.mjx_model)
+        data = data.replace(qpos=q0.astype(data.qpos.dtype), qvel=qd0.astype(data.qvel.dtype))
+        return PlantState(q=q0, qd=qd0, data=data)
+
+    def step(self, state: PlantState, tau_cmd: jax.Array):
+        from mujoco import mjx
+
+        data = state.data
+        kin = dynamics.kinematics(self.kin_model, state.q)
+        tau = jnp.clip(tau_cmd, -self.tau_max, self.tau_max)
+        applied = gaz_friction(state.qd, self.friction_phi, self.friction_scale)
+        data = data.replace(ctrl=tau_cmd.astype(data.ctrl.dtype), qfrc_applied=applied.astype(data.qfrc_applied.dtype))
+        data = mjx.step(self.mjx_model, data)
+        q = data.qpos.astype(state.q.dtype)
+        qd = data.qvel.astype(state.qd.dtype)
+        return PlantState(q=q, qd=qd, data=data), tau, kin
+
+
+def mjx_plant(cfg: robot.RobotConfig = robot.RobotConfig(), dtype=jnp.float32, dt: float = 0.001) -> MjxPlant:
+    from mujoco import mjx
+
+    mj_model = robot.load_mjmodel(cfg, timestep=dt)
+    f = lambda x: jnp.asarray(np.asarray(x, np.float64), dtype)  # noqa: E731
+    return MjxPlant(
+        mjx_model=mjx.put_model(mj_model),
+        kin_model=dynamics.arm_model(cfg, dtype),
+        tau_max=f(robot.TAU_MAX),
+        friction_phi=f(robot.FRICTION_PHI),
+        friction_scale=f(cfg.friction_scale),
+    )

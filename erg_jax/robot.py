@@ -1,0 +1,215 @@
+"""The Franka Panda: published numbers, configuration, and the MuJoCo model.
+
+Numbers are those of ``shared/panda/facts.md`` (Franka's modified DH table and
+limits; Gaz et al. 2019 inertials and friction). Everything a user may change
+(payload, rotor inertia, damping, friction, link radii) is a field of
+:class:`RobotConfig`; the MJCF file ``assets/panda.xml`` holds only the bare
+arm and is completed from the configuration by :func:`load_mjmodel`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import pathlib
+import xml.etree.ElementTree as ET
+
+import numpy as np
+
+__all__ = [
+    "N_JOINTS",
+    "N_POINTS",
+    "DH_A",
+    "DH_D",
+    "DH_ALPHA",
+    "FLANGE_D",
+    "Q_MIN",
+    "Q_MAX",
+    "QD_MAX",
+    "TAU_MAX",
+    "V_MAX",
+    "W_MAX",
+    "Q0",
+    "LINK_MASS",
+    "LINK_COM",
+    "LINK_INERTIA",
+    "FRICTION_PHI",
+    "SAFETY_SHIELD_RADII",
+    "RobotConfig",
+    "ASSET_PATH",
+    "load_mjmodel",
+    "fixed_transforms",
+    "merged_link_inertials",
+]
+
+N_JOINTS = 7
+#: Joint points p_1 ... p_7 and the flange p_8 (the paper's p_{n+1}).
+N_POINTS = N_JOINTS + 1
+
+# Modified (Craig) DH: T_{i-1,i} = RotX(alpha_i) TransX(a_i) RotZ(q_i) TransZ(d_i).
+DH_A = np.array([0.0, 0.0, 0.0, 0.0825, -0.0825, 0.0, 0.088])
+DH_D = np.array([0.333, 0.0, 0.316, 0.0, 0.384, 0.0, 0.0])
+DH_ALPHA = np.array([0.0, -math.pi / 2, math.pi / 2, math.pi / 2, -math.pi / 2, math.pi / 2, math.pi / 2])
+FLANGE_D = 0.107
+
+Q_MIN = np.array([-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973])
+Q_MAX = np.array([2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973])
+QD_MAX = np.array([2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61])
+TAU_MAX = np.array([87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0])
+V_MAX = 1.7  # m/s, norm of the flange's linear velocity
+W_MAX = 2.5  # rad/s, norm of the flange's angular velocity
+Q0 = np.array([0.0, -math.pi / 4, 0.0, -3 * math.pi / 4, 0.0, math.pi / 2, math.pi / 4])
+
+# Gaz et al. 2019, links 1..7: mass (kg), CoM (m, link frame), inertia about the
+# CoM in link axes (xx, yy, zz, xy, xz, yz).
+LINK_MASS = np.array([4.970684, 0.646926, 3.228604, 3.587895, 1.225946, 1.666555, 0.735522])
+LINK_COM = np.array(
+    [
+        [0.003875, 0.002081, -0.04762],
+        [-0.003141, -0.02872, 0.003495],
+        [0.027518, 0.039252, -0.066502],
+        [-0.05317, 0.104419, 0.027454],
+        [-0.011953, 0.041065, -0.038437],
+        [0.060149, -0.014117, -0.010517],
+        [0.010517, -0.004252, 0.061597],
+    ]
+)
+LINK_INERTIA = np.array(
+    [
+        [0.70337, 0.70661, 0.009117, -0.000139, 0.006772, 0.019169],
+        [0.007962, 0.02811, 0.025995, -0.003925, 0.010254, 0.000704],
+        [0.037242, 0.036155, 0.01083, -0.004761, -0.011396, -0.012805],
+        [0.025853, 0.019552, 0.028323, 0.007796, -0.001332, 0.008641],
+        [0.035549, 0.029474, 0.008627, -0.002117, -0.004037, 0.000229],
+        [0.001964, 0.004354, 0.005433, 0.000109, -0.001158, 0.000341],
+        [0.012516, 0.010027, 0.004815, -0.000428, -0.001196, -0.000741],
+    ]
+)
+#: Gaz et al. Table I friction, rows phi1 (Nm), phi2 (s/rad), phi3 (rad/s).
+FRICTION_PHI = np.array(
+    [
+        [0.54615, 0.87224, 0.64068, 1.2794, 0.83904, 0.30301, 0.56489],
+        [5.1181, 9.0657, 10.136, 5.5903, 8.3469, 17.133, 10.336],
+        [0.039533, 0.025882, -0.04607, 0.036194, 0.026226, -0.021047, 0.0035526],
+    ]
+)
+#: Generous bounding-capsule radii of links 1..7 used by a published safety shield (m).
+SAFETY_SHIELD_RADII = np.array([0.135, 0.110, 0.110, 0.086, 0.086, 0.085, 0.112])
+
+ASSET_PATH = pathlib.Path(__file__).parent / "assets" / "panda.xml"
+
+
+def _inertia_matrix(six) -> np.ndarray:
+    xx, yy, zz, xy, xz, yz = six
+    return np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]], dtype=float)
+
+
+@dataclasses.dataclass(frozen=True)
+class RobotConfig:
+    """What distinguishes one physical Panda set-up from another.
+
+    Attributes:
+      payload_mass: kg, rigidly tied to the flange (paper: 2.5 kg). 0 = none.
+      payload_com: (3,) m, payload CoM in flange axes, from the flange origin.
+      payload_inertia: (6,) kg·m², about the payload CoM, flange axes,
+        (xx, yy, zz, xy, xz, yz). Zeros make it a point mass.
+      armature: (7,) kg·m², rotor inertia reflected to each joint, added to
+        the diagonal of M. 0 by default: not a published Franka number.
+      damping: (7,) N·m·s/rad viscous joint damping (integrated implicitly by
+        MuJoCo's Euler integrator, and so by the JAX plant).
+      friction_scale: multiplies Gaz et al.'s identified sigmoid friction,
+        applied in the plant only (model mismatch). 0 = frictionless.
+    """
+
+    payload_mass: float = 2.5
+    payload_com: tuple = (0.0, 0.0, 0.0)
+    payload_inertia: tuple = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    armature: tuple = (0.0,) * N_JOINTS
+    damping: tuple = (0.0,) * N_JOINTS
+    friction_scale: float = 0.0
+
+
+def fixed_transforms() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The constant part of each DH step.
+
+    Returns:
+      pos: (7, 3) origin of frame i in frame i-1 (m).
+      rot: (7, 3, 3) rotation RotX(alpha_i) of frame i (before q_i) in frame i-1.
+      flange: (3,) flange origin in frame 7 (m); the flange axes are frame 7's.
+    """
+    ca, sa = np.cos(DH_ALPHA), np.sin(DH_ALPHA)
+    pos = np.stack([DH_A, -DH_D * sa, DH_D * ca], axis=-1)
+    rot = np.zeros((N_JOINTS, 3, 3))
+    rot[:, 0, 0] = 1.0
+    rot[:, 1, 1] = ca
+    rot[:, 1, 2] = -sa
+    rot[:, 2, 1] = sa
+    rot[:, 2, 2] = ca
+    return pos, rot, np.array([0.0, 0.0, FLANGE_D])
+
+
+def merged_link_inertials(cfg: RobotConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Link masses, CoMs and CoM inertias with the payload merged into link 7.
+
+    Returns (mass (7,), com (7, 3), inertia (7, 3, 3)), all in link frames.
+    """
+    mass = LINK_MASS.copy()
+    com = LINK_COM.copy()
+    inertia = np.stack([_inertia_matrix(r) for r in LINK_INERTIA])
+    mp = float(cfg.payload_mass)
+    if mp > 0.0:
+        cp = np.array([0.0, 0.0, FLANGE_D]) + np.asarray(cfg.payload_com, dtype=float)
+        m7, c7, i7 = mass[6], com[6], inertia[6]
+        mt = m7 + mp
+        ct = (m7 * c7 + mp * cp) / mt
+
+        def shifted(i_c, m, c):  # parallel-axis theorem, about ct
+            r = c - ct
+            return i_c + m * (np.dot(r, r) * np.eye(3) - np.outer(r, r))
+
+        inertia[6] = shifted(i7, m7, c7) + shifted(_inertia_matrix(cfg.payload_inertia), mp, cp)
+        mass[6], com[6] = mt, ct
+    return mass, com, inertia
+
+
+def load_mjmodel(cfg: RobotConfig = RobotConfig(), timestep: float = 0.001):
+    """The MuJoCo model of the arm, completed from ``cfg``.
+
+    The payload's inertia is merged into link 7 (it is welded to the flange)
+    and a massless body ``payload`` shows it; armature and damping are set
+    per joint. Gaz friction is not a MuJoCo passive force:
+    the plant applies it through ``qfrc_applied``.
+    """
+    import mujoco  # deferred: the JAX-only paths need no MuJoCo
+
+    root = ET.parse(ASSET_PATH).getroot()
+    root.find("option").set("timestep", repr(float(timestep)))
+    for i in range(N_JOINTS):
+        joint = root.find(f".//joint[@name='joint{i + 1}']")
+        joint.set("armature", repr(float(cfg.armature[i])))
+        joint.set("damping", repr(float(cfg.damping[i])))
+    if cfg.payload_mass > 0.0:
+        # The payload is welded to link 7: MuJoCo would merge the two bodies'
+        # inertia anyway, and a point-mass payload (zero inertia) is not a
+        # valid MuJoCo body. So link 7 carries the merged inertial, and the
+        # payload body is a massless picture of it.
+        mass, com, inertia = merged_link_inertials(cfg)
+        link7 = root.find(".//body[@name='link7']")
+        i7 = inertia[6]
+        six = (i7[0, 0], i7[1, 1], i7[2, 2], i7[0, 1], i7[0, 2], i7[1, 2])
+        inertial = link7.find("inertial")
+        inertial.set("pos", " ".join(repr(float(x)) for x in com[6]))
+        inertial.set("mass", repr(float(mass[6])))
+        inertial.set("fullinertia", " ".join(repr(float(x)) for x in six))
+        body = ET.SubElement(link7, "body", name="payload", pos=f"0 0 {FLANGE_D!r}")
+        ET.SubElement(
+            body,
+            "geom",
+            name="payload_geom",
+            type="box",
+            size="0.04 0.04 0.03",
+            pos=" ".join(repr(float(x)) for x in cfg.payload_com),
+            mass="0",
+            rgba="0.8 0.4 0.1 1",
+        )
+    return mujoco.MjModel.from_xml_string(ET.tostring(root, encoding="unicode"))

@@ -1,0 +1,225 @@
+"""Closed-loop rollout: ERG at 100 Hz, PD+g and the plant at 1 kHz.
+
+``rollout(params, scenario, key, setup)`` is a pure function of one parameter
+set and one scenario; a batch of parameter sets is ``jax.vmap`` over
+``params`` (``in_axes`` a pytree that is ``None`` except for swept fields
+works too). Nothing raises inside: non-finite values and constraint
+violations are reported in the returned :class:`Record`.
+
+Timing (errata 16–17): at t_k = k·T_erg the ERG reads the plant state and
+q_r(t_k) and computes q_v(t_k); PD+g then runs every plant step with that
+q_v held until t_{k+1}. The record has one row per ERG update (100 Hz);
+the violation columns are the worst excess over the 1 kHz plant states of
+that period, so no violation between samples is missed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from erg_jax import dynamics, geometry, governor, robot
+from erg_jax.navigation import point_radii
+from erg_jax.params import Obstacles, Params, Structure
+
+__all__ = ["Scenario", "Setup", "Record", "rollout", "reference_at", "VIOLATIONS", "plant_violations"]
+
+#: Columns of ``Record.violation``, in the units of metrics.json.
+VIOLATIONS = (
+    "violation_torque",
+    "violation_joint",
+    "violation_joint_speed",
+    "violation_ee_linear_speed",
+    "violation_ee_angular_speed",
+    "violation_wall",
+    "violation_obstacle",
+)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Scenario:
+    """The world of one rollout.
+
+    q0: (7,) rad, initial configuration (at rest); also q_r before the first step.
+    ref_q: (K, 7) rad, joint references; ref_start: (K,) int, the ERG update
+      index from which each is the target (ascending).
+    obstacles: :class:`Obstacles`, static over the rollout.
+    plant: a plant pytree (:mod:`erg_jax.plant`).
+    """
+
+    q0: jax.Array
+    ref_q: jax.Array
+    ref_start: jax.Array
+    obstacles: Obstacles
+    plant: Any
+
+
+@dataclasses.dataclass(frozen=True)
+class Setup:
+    """Static shape of a rollout: control-law structure, length, rates."""
+
+    structure: Structure
+    n_updates: int
+    substeps: int = 10
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Record:
+    """Per ERG update (T rows). Angles rad, torques N·m, lengths m, time s.
+
+    t, q, qd, q_v (applied during the period), q_r, tau_cmd / tau_applied (first
+    plant step of the period), delta (Δ), delta_raw (min(Δ_T, Δ_V) before
+    clipping), dsm_terms (T, 8) κ-scaled, energy (V at the horizon's end),
+    ee_pos (T, 3), ee_rot (T, 3, 3), ee_twist (T, 6), wall_dist (T, Nw),
+    sphere_dist (T, Ns), capsule_dist (T, Nc) (signed, robot link radii
+    subtracted), violation (T, 7) worst excess over the period's plant steps
+    (columns :data:`VIOLATIONS`), nonfinite (T,) bool.
+    """
+
+    t: jax.Array
+    q: jax.Array
+    qd: jax.Array
+    q_v: jax.Array
+    q_r: jax.Array
+    tau_cmd: jax.Array
+    tau_applied: jax.Array
+    delta: jax.Array
+    delta_raw: jax.Array
+    dsm_terms: jax.Array
+    energy: jax.Array
+    ee_pos: jax.Array
+    ee_rot: jax.Array
+    ee_twist: jax.Array
+    wall_dist: jax.Array
+    sphere_dist: jax.Array
+    capsule_dist: jax.Array
+    violation: jax.Array
+    nonfinite: jax.Array
+
+
+def reference_at(scenario: Scenario, k: jax.Array) -> jax.Array:
+    """q_r at ERG update k: the latest reference whose start is ≤ k, else q0."""
+    idx = jnp.sum(scenario.ref_start <= k) - 1
+    ref = scenario.ref_q[jnp.clip(idx, 0, scenario.ref_q.shape[0] - 1)]
+    return jnp.where(idx >= 0, ref, scenario.q0)
+
+
+def obstacle_distances(link_radii, pts, obstacles: Obstacles):
+    """Signed surface distances: walls (Nw,), spheres (Ns,), capsules (Nc,)."""
+    r_pt = point_radii(link_radii)
+    wall = jnp.min(
+        obstacles.wall_offset[:, None] - obstacles.wall_normal @ pts.T - r_pt[None, :], axis=1, initial=jnp.inf
+    )
+
+    def sphere(center, radius):
+        d = jax.vmap(lambda a, b: geometry.point_segment_distance(center, a, b)[0])(pts[:-1], pts[1:])
+        return jnp.min(d - link_radii) - radius
+
+    def capsule(start, end, radius):
+        d = jax.vmap(lambda a, b: geometry.segment_segment_distance(a, b, start, end)[0])(pts[:-1], pts[1:])
+        return jnp.min(d - link_radii) - radius
+
+    sph = jax.vmap(sphere)(obstacles.sphere_center, obstacles.sphere_radius)
+    cap = jax.vmap(capsule)(obstacles.capsule_start, obstacles.capsule_end, obstacles.capsule_radius)
+    return wall, sph, cap
+
+
+def plant_violations(link_radii, q, qd, tau_cmd, twist, pts, obstacles: Obstacles) -> jax.Array:
+    """(7,) excess of one plant state over the Panda's published limits (≥ 0)."""
+    dt = q.dtype
+    pos = lambda x: jnp.maximum(x, 0.0)  # noqa: E731
+    wall, sph, cap = obstacle_distances(link_radii, pts, obstacles)
+    return jnp.stack(
+        [
+            pos(jnp.max(jnp.abs(tau_cmd) - jnp.asarray(robot.TAU_MAX, dt))),
+            pos(jnp.max(jnp.maximum(jnp.asarray(robot.Q_MIN, dt) - q, q - jnp.asarray(robot.Q_MAX, dt)))),
+            pos(jnp.max(jnp.abs(qd) - jnp.asarray(robot.QD_MAX, dt))),
+            pos(jnp.linalg.norm(twist[:3]) - robot.V_MAX),
+            pos(jnp.linalg.norm(twist[3:]) - robot.W_MAX),
+            pos(-jnp.min(wall, initial=jnp.inf)),
+            pos(-jnp.minimum(jnp.min(sph, initial=jnp.inf), jnp.min(cap, initial=jnp.inf))),
+        ]
+    )
+
+
+def _twist(arm: dynamics.ArmModel, q, qd, kin):
+    return dynamics.ee_jacobian(arm, q, kin) @ qd
+
+
+def rollout(params: Params, scenario: Scenario, key: jax.Array, setup: Setup) -> Record:
+    """Simulate one closed loop for ``setup.n_updates`` ERG periods.
+
+    ``key`` seeds the rollout's randomness (sensing noise and sampled
+    disturbances of later scenarios); the paper's Exp 1–3 use none.
+    """
+    del key  # Exp 1–3 are deterministic
+    plant = scenario.plant
+    arm = plant.arm
+    obstacles = scenario.obstacles
+    structure = setup.structure
+    dtype = scenario.q0.dtype
+    t_erg = structure.t_erg
+
+    def period(carry, k):
+        state, q_v = carry
+        q_r = reference_at(scenario, k)
+        erg = governor.update(params, structure, state.q, state.qd, q_v, q_r, obstacles)
+        q_v_new = erg.q_v
+        kin0 = dynamics.kinematics(arm, state.q)
+        twist0 = _twist(arm, state.q, state.qd, kin0)
+
+        def physics(c, _):
+            st, worst = c
+            tau_cmd = governor.pd_torque(params, st.q, st.qd, q_v_new)
+            st_next, tau_app, kin = plant.step(st, tau_cmd)
+            viol = plant_violations(
+                params.link_radii, st.q, st.qd, tau_cmd, _twist(arm, st.q, st.qd, kin), kin.points, obstacles
+            )
+            return (st_next, jnp.maximum(worst, viol)), (tau_cmd, tau_app)
+
+        worst0 = jnp.zeros((len(VIOLATIONS),), dtype)
+        (state_next, worst), (tau_c, tau_a) = jax.lax.scan(physics, (state, worst0), None, length=setup.substeps)
+        wall, sph, cap = obstacle_distances(params.link_radii, kin0.points, obstacles)
+        finite = (
+            jnp.all(jnp.isfinite(state.q))
+            & jnp.all(jnp.isfinite(state.qd))
+            & jnp.all(jnp.isfinite(q_v_new))
+            & jnp.isfinite(erg.margin.delta)
+        )
+        rec = Record(
+            t=k.astype(dtype) * t_erg,
+            q=state.q,
+            qd=state.qd,
+            q_v=q_v_new,
+            q_r=q_r,
+            tau_cmd=tau_c[0],
+            tau_applied=tau_a[0],
+            delta=erg.margin.delta,
+            delta_raw=erg.margin.raw,
+            dsm_terms=erg.margin.terms,
+            energy=erg.margin.energy,
+            ee_pos=kin0.flange,
+            ee_rot=kin0.rot[-1],
+            ee_twist=twist0,
+            wall_dist=wall,
+            sphere_dist=sph,
+            capsule_dist=cap,
+            violation=worst,
+            nonfinite=~finite,
+        )
+        return (state_next, q_v_new), rec
+
+    state0 = plant.init(scenario.q0)
+    _, record = jax.lax.scan(period, (state0, scenario.q0), jnp.arange(setup.n_updates))
+    return record
+
+
+def ref_starts_from_times(times, t_erg: float) -> np.ndarray:
+    """ERG update indices at which references given at ``times`` (s) start."""
+    return np.rint(np.asarray(times, dtype=np.float64) / t_erg).astype(np.int32)
