@@ -21,7 +21,7 @@ from erg_jax import dynamics, geometry
 from erg_jax.navigation import point_radii
 from erg_jax.params import DSM_TERMS, Obstacles, Params, Structure
 
-__all__ = ["Margin", "margin", "constraint_margins", "predict"]
+__all__ = ["Margin", "margin", "constraint_margins", "predict", "predicted_trajectory"]
 
 
 @jax.tree_util.register_dataclass
@@ -95,6 +95,25 @@ def _closed_loop(params, q, qd, q_v):
     tau = params.kp * (q_v - q) - params.kd * qd + grav
     qdd = jnp.linalg.solve(mass, tau - coriolis - grav)
     return tau, qdd, mass, kin
+
+
+def predicted_trajectory(params: Params, n_pred: int, q, qd, q_v):
+    """The predicted samples k = 0..n_pred: (q̂ (n+1, 7), q̂̇ (n+1, 7), τ̂ (n+1, 7)).
+
+    The same integrator as :func:`predict`, kept for inspection and tests.
+    """
+    dt = params.dt_pred
+
+    def body(carry, _):
+        q_h, qd_h = carry
+        tau, qdd, _, _ = _closed_loop(params, q_h, qd_h, q_v)
+        qd_n = qd_h + dt * qdd
+        return (q_h + dt * qd_n, qd_n), (q_h, qd_h, tau)
+
+    (q_e, qd_e), (qs, qds, taus) = jax.lax.scan(body, (q, qd), None, length=n_pred)
+    tau_e, _, _, _ = _closed_loop(params, q_e, qd_e, q_v)
+    cat = lambda a, b: jnp.concatenate([a, b[None]], axis=0)  # noqa: E731
+    return cat(qs, q_e), cat(qds, qd_e), cat(taus, tau_e)
 
 
 def predict(params: Params, structure: Structure, q, qd, q_v, obstacles: Obstacles):

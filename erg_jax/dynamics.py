@@ -198,13 +198,13 @@ def _velocity_product(model, kin, com_w, jv, jw, inertia_w, mask, qd):
     alpha = jnp.cumsum(zdot * qd[:, None], axis=0)  # angular acceleration at q̈ = 0
     # origin velocities: o_j moves with joints < j
     j_orig = _jac_columns(axes, origin, origin, jnp.asarray(_POINT_MASK[:-1], qd.dtype))  # (7,3,7)
-    v_orig = jnp.sum(j_orig * qd, axis=-1)  # (7, 3)
-    v_com = jnp.sum(jv * qd, axis=-1)  # (7, 3)
+    v_orig = jnp.sum(j_orig * qd[None, None, :], axis=-1)  # (7, 3)
+    v_com = jnp.sum(jv * qd[None, None, :], axis=-1)  # (7, 3)
     lever = com_w[:, None, :] - origin[None, :, :]  # (body, joint, 3)
     rel_v = v_com[:, None, :] - v_orig[None, :, :]
     z_b = jnp.broadcast_to(axes[None], lever.shape)
     terms = jnp.cross(jnp.broadcast_to(zdot[None], lever.shape), lever) + jnp.cross(z_b, rel_v)
-    acc = jnp.sum(terms * (mask * qd)[:, :, None], axis=1)  # (7, 3) CoM acceleration at q̈ = 0
+    acc = jnp.sum(terms * (mask * qd[None, :])[:, :, None], axis=1)  # (7, 3) CoM acceleration at q̈ = 0
     force = model.mass[:, None] * acc
     torque = _mv(inertia_w, alpha) + jnp.cross(omega, _mv(inertia_w, omega))
     return jnp.einsum("bki,bk->i", jv, force) + jnp.einsum("bki,bk->i", jw, torque)

@@ -129,7 +129,8 @@ class MjxPlant:
         from mujoco import mjx
 
         qd0 = jnp.zeros_like(q0) if qd0 is None else qd0
-        data = mjx.make_data(self.mjx_model)
+        with jax.numpy_rank_promotion("allow"):  # MJX's own code broadcasts implicitly
+            data = mjx.make_data(self.mjx_model)
         data = data.replace(qpos=q0.astype(data.qpos.dtype), qvel=qd0.astype(data.qvel.dtype))
         return PlantState(q=q0, qd=qd0, data=data)
 
@@ -141,7 +142,8 @@ class MjxPlant:
         tau = jnp.clip(tau_cmd, -self.tau_max, self.tau_max)
         applied = gaz_friction(state.qd, self.friction_phi, self.friction_scale)
         data = data.replace(ctrl=tau_cmd.astype(data.ctrl.dtype), qfrc_applied=applied.astype(data.qfrc_applied.dtype))
-        data = mjx.step(self.mjx_model, data)
+        with jax.numpy_rank_promotion("allow"):
+            data = mjx.step(self.mjx_model, data)
         q = data.qpos.astype(state.q.dtype)
         qd = data.qvel.astype(state.qd.dtype)
         return PlantState(q=q, qd=qd, data=data), tau, kin

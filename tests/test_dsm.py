@@ -1,0 +1,136 @@
+"""The DSM's prediction against MuJoCo C, and its margins against brute force on that trajectory."""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from erg_jax import dsm, robot
+from erg_jax.params import DSM_TERMS, Obstacles, Structure, default_params
+
+from mj_reference import gravity
+
+CFG = robot.RobotConfig()
+P = default_params(CFG, jnp.float64)
+N_PRED = 100
+
+
+def _mujoco_prediction(q, qd, q_v):
+    """Symplectic Euler at dt_pred with PD+g, MuJoCo's own M, C q̇, g (errata 2).
+
+    Returns q̂, q̂̇, τ̂ at samples 0..N and the flange twist per sample."""
+    m = robot.load_mjmodel(CFG, timestep=float(P.dt_pred))
+    m.actuator_ctrllimited[:] = 0  # the prediction does not saturate
+    d, scratch = mujoco.MjData(m), mujoco.MjData(m)
+    d.qpos[:], d.qvel[:] = q, qd
+    kp, kd = np.asarray(P.kp), np.asarray(P.kd)
+    qs, qds, taus, twists, pts = [], [], [], [], []
+    link_ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"link{i + 1}") for i in range(7)]
+    for k in range(N_PRED + 1):
+        tau = kp * (q_v - d.qpos) - kd * d.qvel + gravity(m, scratch, d.qpos)
+        mujoco.mj_forward(m, d)
+        jacp, jacr = np.zeros((3, 7)), np.zeros((3, 7))
+        mujoco.mj_jacSite(m, d, jacp, jacr, 0)
+        qs.append(d.qpos.copy())
+        qds.append(d.qvel.copy())
+        taus.append(tau)
+        twists.append(np.concatenate([jacp @ d.qvel, jacr @ d.qvel]))
+        pts.append(np.vstack([d.xpos[link_ids], d.site_xpos[0]]))
+        if k < N_PRED:
+            d.ctrl[:] = tau
+            mujoco.mj_step(m, d)
+    return tuple(np.array(x) for x in (qs, qds, taus, twists, pts))
+
+
+def _state():
+    rng = np.random.default_rng(3)
+    q = robot.Q0 + rng.normal(scale=0.2, size=7)
+    qd = rng.normal(scale=0.5, size=7)
+    q_v = q + rng.normal(scale=0.15, size=7)
+    return q, qd, q_v
+
+
+def test_prediction_matches_mujoco_euler():
+    q, qd, q_v = _state()
+    ref_q, ref_qd, ref_tau, _, _ = _mujoco_prediction(q, qd, q_v)
+    ours = jax.jit(dsm.predicted_trajectory, static_argnums=1)(P, N_PRED, jnp.asarray(q), jnp.asarray(qd), jnp.asarray(q_v))
+    np.testing.assert_allclose(ours[0], ref_q, atol=1e-9, err_msg="q̂")
+    np.testing.assert_allclose(ours[1], ref_qd, atol=1e-8, err_msg="q̂̇")
+    np.testing.assert_allclose(ours[2], ref_tau, atol=1e-7, err_msg="τ̂")
+    assert np.abs(ref_q[-1] - ref_q[0]).max() > 0.01, "the prediction must move"
+
+
+def test_margins_match_brute_force_over_the_window():
+    q, qd, q_v = _state()
+    ref_q, ref_qd, ref_tau, twist, pts = _mujoco_prediction(q, qd, q_v)
+    flange = pts[0, -1]
+    normal = np.array([np.cos(0.3), np.sin(0.3), 0.0])
+    offset = float(normal @ flange + 0.12)
+    center = flange + np.array([0.0, 0.25, 0.05])
+    cap = (flange + np.array([-0.2, -0.3, 0.1]), flange + np.array([0.2, -0.3, 0.1]))
+    radii = np.array([0.0, 0.02, 0.03, 0.0, 0.01, 0.02, 0.04])
+    params = P.__class__(**{**vars(P), "link_radii": jnp.asarray(radii)})
+    obs = Obstacles(
+        wall_normal=jnp.asarray([normal]),
+        wall_offset=jnp.asarray([offset]),
+        sphere_center=jnp.asarray([center]),
+        sphere_radius=jnp.asarray([0.1]),
+        capsule_start=jnp.asarray([cap[0]]),
+        capsule_end=jnp.asarray([cap[1]]),
+        capsule_radius=jnp.asarray([0.05]),
+    )
+    m = dsm.margin(params, Structure(n_pred=N_PRED), jnp.asarray(q), jnp.asarray(qd), jnp.asarray(q_v), obs)
+
+    # brute force on MuJoCo's trajectory; obstacle distances by dense sampling of each link
+    s = np.linspace(0, 1, 2001)
+    tau_m = (P.tau_max[None] - np.abs(ref_tau)).min()
+    q_m = min((ref_q - np.asarray(P.q_min)).min(), (np.asarray(P.q_max) - ref_q).min())
+    qd_m = (np.asarray(P.qd_max)[None] - np.abs(ref_qd)).min()
+    x_m = min(1.7 - np.linalg.norm(twist[:, :3], axis=1).max(), 2.5 - np.linalg.norm(twist[:, 3:], axis=1).max())
+    r_pt = np.concatenate([radii[:1], np.maximum(radii[:-1], radii[1:]), radii[-1:]])
+    w_m = (offset - pts @ normal - r_pt[None]).min()
+    sph, cyl = np.inf, np.inf
+    cs = cap[0][None] + s[:, None] * (cap[1] - cap[0])[None]
+    for k in range(N_PRED + 1):
+        for i in range(7):
+            seg = pts[k, i][None] + s[:, None] * (pts[k, i + 1] - pts[k, i])[None]
+            sph = min(sph, np.linalg.norm(seg - center, axis=1).min() - 0.1 - radii[i])
+            dmin = np.sqrt(((seg[::4, None, :] - cs[None, ::4, :]) ** 2).sum(-1).min())
+            cyl = min(cyl, dmin - 0.05 - radii[i])
+    kp = np.asarray(P.kp)
+    e = q_v - ref_q[-1]
+    mm = robot.load_mjmodel(CFG)
+    dd = mujoco.MjData(mm)
+    dd.qpos[:] = ref_q[-1]
+    mujoco.mj_forward(mm, dd)
+    mass = np.zeros((7, 7))
+    mujoco.mj_fullM(mm, dd, mass)
+    energy = 0.5 * ref_qd[-1] @ mass @ ref_qd[-1] + 0.5 * e @ (kp * e)
+    kap = [P.kappa_tau, P.kappa_q, P.kappa_qd, P.kappa_x, P.kappa_w, P.kappa_s, P.kappa_c]
+    expect = [float(k) * v for k, v in zip(kap, (tau_m, q_m, qd_m, x_m, w_m, sph, cyl))]
+    expect.append(float(P.kappa_e) * (float(P.e_term) - energy))
+    got = np.asarray(m.terms)
+    for i, name in enumerate(DSM_TERMS):
+        tol = 1e-6 * abs(expect[i]) + 1e-6
+        if name in ("sphere", "cylinder"):  # sampling error of the brute force (spacing ≤ 1 mm)
+            tol = float(kap[i]) * 2e-3
+        np.testing.assert_allclose(got[i], expect[i], atol=tol, err_msg=f"DSM term {name}")
+    np.testing.assert_allclose(float(m.energy), energy, rtol=1e-9)
+    np.testing.assert_allclose(float(m.delta), max(min(expect), 0.0), atol=float(P.kappa_s) * 2e-3, err_msg="Δ")
+
+
+def test_switched_off_terms_are_inf_and_delta_is_clipped():
+    q, qd, q_v = _state()
+    m = dsm.margin(P, Structure(dsm=("torque", "energy")), jnp.asarray(q), jnp.asarray(qd), jnp.asarray(q_v), Obstacles(
+        *(jnp.zeros((0, 3)), jnp.zeros((0,)), jnp.zeros((0, 3)), jnp.zeros((0,)), jnp.zeros((0, 3)), jnp.zeros((0, 3)), jnp.zeros((0,)))
+    ))
+    terms = np.asarray(m.terms)
+    on = [DSM_TERMS.index("torque"), DSM_TERMS.index("energy")]
+    assert all(np.isfinite(terms[i]) for i in on)
+    assert all(np.isinf(terms[i]) and terms[i] > 0 for i in range(8) if i not in on)
+    assert float(m.raw) == terms[on].min()
+    # a far-away q_v makes the first predicted torque exceed its limit: Δ clips to 0
+    far = dsm.margin(P, Structure(dsm=("torque",)), jnp.asarray(q), jnp.asarray(qd), jnp.asarray(q) + 1.0, Obstacles(
+        *(jnp.zeros((0, 3)), jnp.zeros((0,)), jnp.zeros((0, 3)), jnp.zeros((0,)), jnp.zeros((0, 3)), jnp.zeros((0, 3)), jnp.zeros((0,)))
+    ))
+    assert float(far.raw) < 0.0 and float(far.delta) == 0.0

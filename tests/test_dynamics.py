@@ -1,0 +1,124 @@
+"""The controller's internal model against MuJoCo C and finite differences."""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from erg_jax import dynamics, robot
+
+from mj_reference import full_mass, separate_payload_model
+
+CONFIGS = {
+    "paper_point_payload": robot.RobotConfig(),
+    "bare_arm": robot.RobotConfig(payload_mass=0.0),
+    "payload_with_inertia_and_armature": robot.RobotConfig(
+        payload_mass=1.7,
+        payload_com=(0.01, -0.02, 0.04),
+        payload_inertia=(0.012, 0.018, 0.009, 0.001, -0.002, 0.0015),
+        armature=(0.1, 0.05, 0.1, 0.05, 0.02, 0.02, 0.01),
+    ),
+}
+
+
+def _random_states(rng, n):
+    q = rng.uniform(robot.Q_MIN, robot.Q_MAX, size=(n, 7))
+    qd = rng.normal(scale=1.5, size=(n, 7))
+    return q, qd
+
+
+def _mj_model(cfg):
+    # Payloads with inertia: MuJoCo combines the separate body itself.
+    if cfg.payload_mass > 0 and any(cfg.payload_inertia):
+        return separate_payload_model(cfg)
+    return robot.load_mjmodel(cfg)
+
+
+@pytest.mark.parametrize("name", sorted(CONFIGS))
+def test_mass_bias_gravity_match_mujoco_float64(name):
+    cfg = CONFIGS[name]
+    m = _mj_model(cfg)
+    d = mujoco.MjData(m)
+    model = dynamics.arm_model(cfg, jnp.float64)
+    terms = jax.jit(dynamics.dynamics_terms)
+    rng = np.random.default_rng(0)
+    for q, qd in zip(*_random_states(rng, 20)):
+        d.qpos[:], d.qvel[:] = q, qd
+        mujoco.mj_forward(m, d)
+        mass, cor, grav, kin = terms(model, jnp.asarray(q), jnp.asarray(qd))
+        ref_m = full_mass(m, d)
+        np.testing.assert_allclose(mass, ref_m, rtol=0, atol=1e-9 * np.abs(ref_m).max(), err_msg="M(q)")
+        np.testing.assert_allclose(
+            cor + grav, d.qfrc_bias, rtol=0, atol=1e-9 * np.abs(d.qfrc_bias).max(), err_msg="C q̇ + g"
+        )
+        d2 = mujoco.MjData(m)
+        d2.qpos[:] = q
+        mujoco.mj_forward(m, d2)
+        np.testing.assert_allclose(grav, d2.qfrc_bias, rtol=0, atol=1e-9 * np.abs(d2.qfrc_bias).max(), err_msg="g")
+        # joint points = origins of bodies link1..link7, flange = the site
+        link_ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"link{i + 1}") for i in range(7)]
+        np.testing.assert_allclose(kin.origin, d.xpos[link_ids], atol=1e-12, err_msg="joint points")
+        np.testing.assert_allclose(kin.rot, d.xmat[link_ids].reshape(7, 3, 3), atol=1e-12, err_msg="link frames")
+        np.testing.assert_allclose(kin.flange, d.site_xpos[0], atol=1e-12, err_msg="flange")
+
+
+def test_sanity_figures_from_facts():
+    """facts.md: g(q0) with and without the 2.5 kg point payload, and the flange at q0."""
+    q0 = jnp.asarray(robot.Q0)
+    bare = dynamics.arm_model(robot.RobotConfig(payload_mass=0.0), jnp.float64)
+    loaded = dynamics.arm_model(robot.RobotConfig(), jnp.float64)
+    np.testing.assert_allclose(
+        dynamics.gravity(bare, q0), [0, -1.771, -0.644, 18.574, 0.634, 1.694, 0], atol=1e-3
+    )
+    np.testing.assert_allclose(
+        dynamics.gravity(loaded, q0), [0, -9.298, -0.644, 30.149, 0.634, 3.852, 0], atol=1e-3
+    )
+    np.testing.assert_allclose(dynamics.points(bare, q0)[-1], [0.307, 0.0, 0.590], atol=1e-3)
+    np.testing.assert_allclose(
+        np.diag(dynamics.mass_matrix(bare, q0)), [0.461, 1.445, 0.879, 0.789, 0.028, 0.033, 0.005], atol=1e-3
+    )
+
+
+def test_jacobians_match_finite_differences_and_mujoco():
+    cfg = robot.RobotConfig()
+    model = dynamics.arm_model(cfg, jnp.float64)
+    m = robot.load_mjmodel(cfg)
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(1)
+    eps = 1e-6
+    for q in rng.uniform(robot.Q_MIN, robot.Q_MAX, size=(5, 7)):
+        qj = jnp.asarray(q)
+        jac = dynamics.point_jacobians(model, qj)  # (8, 3, 7)
+        fd = np.stack(
+            [
+                (np.asarray(dynamics.points(model, qj.at[j].add(eps))) - np.asarray(dynamics.points(model, qj.at[j].add(-eps))))
+                / (2 * eps)
+                for j in range(7)
+            ],
+            axis=-1,
+        )
+        np.testing.assert_allclose(jac, fd, atol=1e-8, err_msg="point Jacobians vs central differences")
+        d.qpos[:] = q
+        mujoco.mj_forward(m, d)
+        jacp, jacr = np.zeros((3, 7)), np.zeros((3, 7))
+        mujoco.mj_jacSite(m, d, jacp, jacr, 0)
+        ee = dynamics.ee_jacobian(model, qj)
+        np.testing.assert_allclose(ee[:3], jacp, atol=1e-12, err_msg="flange linear Jacobian")
+        np.testing.assert_allclose(ee[3:], jacr, atol=1e-12, err_msg="flange angular Jacobian")
+        # padding (errata 9): J_i has no column for joints that do not move p_i
+        for i in range(7):
+            assert np.all(np.asarray(jac[i][:, i:]) == 0.0), f"J_{i + 1} must be zero from column {i + 1} on"
+
+
+def test_float32_agrees_with_float64():
+    cfg = robot.RobotConfig()
+    m64 = dynamics.arm_model(cfg, jnp.float64)
+    m32 = dynamics.arm_model(cfg, jnp.float32)
+    rng = np.random.default_rng(2)
+    for q, qd in zip(*_random_states(rng, 5)):
+        a = dynamics.dynamics_terms(m64, jnp.asarray(q), jnp.asarray(qd))
+        b = dynamics.dynamics_terms(m32, jnp.asarray(q, jnp.float32), jnp.asarray(qd, jnp.float32))
+        assert b[0].dtype == jnp.float32
+        for x, y, name in zip(a[:3], b[:3], ("M", "C q̇", "g")):
+            np.testing.assert_allclose(y, x, atol=2e-5 * float(np.abs(x).max()) + 1e-6, err_msg=name)
