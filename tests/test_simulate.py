@@ -1,0 +1,144 @@
+"""Closed-loop rollouts: batch equals loop, the paper's Exp 1–3, static safety beyond them."""
+
+import functools
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from erg_jax import config, dynamics, metrics, simulate
+
+CONFIGS = pathlib.Path(__file__).resolve().parent.parent / "configs"
+
+
+@functools.lru_cache(maxsize=None)
+def _run(name: str, overrides: tuple = ()):
+    cfg = config.load(CONFIGS / f"{name}.toml", list(overrides))
+    ex = config.build(cfg, backend="jax")
+    rec = jax.jit(simulate.rollout, static_argnums=3)(ex.params, ex.scenario, jax.random.key(0), ex.setup)
+    m = metrics.to_json(metrics.summarize(rec, ex.ref_start, cfg.metrics["target_tolerance"], ex.t_erg))
+    return ex, rec, m
+
+
+VIOLATION_KEYS = [k for k in simulate.VIOLATIONS]
+
+
+def test_exp1_reaches_every_reference_safely():
+    _, rec, m = _run("exp1")
+    assert m["final_error"] < 0.01, m
+    assert len(m["time_to_target"]) == 3 and all(t is not None for t in m["time_to_target"]), m
+    assert float(jnp.min(rec.delta)) >= 0.0
+    assert m["min_dsm"] > 0.0, "the unclipped DSM stays positive: no predicted violation (paper Fig. 4)"
+    for k in VIOLATION_KEYS:
+        assert m[k] <= 1e-6, (k, m[k])
+    assert not m["nonfinite"]
+
+
+def test_exp2_without_wall_dsm_transient_overshoots_the_applied_reference():
+    """Paper: without the wall DSM the wall is crossed by almost 2 cm. This
+    simulation (nominal model, no sensing delay) does not cross the paper's
+    wall: the closest approach is ~5.6 cm at t ≈ 4.2 s while q_v itself stays
+    ~13 cm away (README, "Exp 2"). What the paper's point rests on does hold:
+    the arm's transient overshoots q_v towards the wall by several cm, which
+    nothing in the navigation field accounts for."""
+    ex, rec, m = _run("exp2")
+    wall = np.asarray(rec.wall_dist[:, 0])
+    c, d = ex.scenario.obstacles.wall_normal[0], ex.scenario.obstacles.wall_offset[0]
+    wall_qv = np.asarray(jax.vmap(lambda qv: jnp.min(d - dynamics.points(ex.params.model, qv) @ c))(rec.q_v))
+    assert wall.min() < wall_qv.min() - 0.05, (wall.min(), wall_qv.min())
+    assert m["violation_wall"] == pytest.approx(max(0.0, -wall.min()), abs=2e-3)
+
+
+def test_exp3_with_wall_dsm_never_crosses_and_settles_short_of_the_reference():
+    _, rec, m = _run("exp3")
+    assert m["violation_wall"] == 0.0, m
+    assert m["final_reference_gap"] > 0.05, m
+    assert m["time_to_target"][0] is not None and m["time_to_target"][1] is None
+    for k in ("violation_torque", "violation_joint", "violation_joint_speed"):
+        assert m[k] <= 1e-6, (k, m[k])
+
+
+def test_vmapped_parameter_batch_equals_loop_of_single_rollouts():
+    cfg = config.load(
+        CONFIGS / "exp3.toml",
+        ["scenario.duration=1.2", "scenario.references=[{time=0.1,q=[0.72,0.21,0.05,-2.47,-0.07,2.69,0.75]}]"],
+    )
+    ex = config.build(cfg, backend="jax")
+    kappas = jnp.asarray([3.0, 9.0, 20.0])
+    kds = jnp.asarray([6.0, 8.0, 10.0])
+    batch = jax.tree.map(lambda x: jnp.broadcast_to(x, (3,) + x.shape), ex.params)
+    batch = batch.__class__(**{**vars(batch), "kappa_tau": kappas, "kd": batch.kd.at[:, 0].set(kds)})
+    in_axes = jax.tree.map(lambda _: 0, batch)
+    fn = jax.jit(jax.vmap(simulate.rollout, in_axes=(in_axes, None, None, None)), static_argnums=3)
+    batched = fn(batch, ex.scenario, jax.random.key(0), ex.setup)
+    single = jax.jit(simulate.rollout, static_argnums=3)
+    for i in range(3):
+        p = jax.tree.map(lambda x: x[i], batch)
+        one = single(p, ex.scenario, jax.random.key(0), ex.setup)
+        for field in ("q", "q_v", "delta", "dsm_terms", "violation", "tau_cmd"):
+            a, b = np.asarray(getattr(batched, field))[i], np.asarray(getattr(one, field))
+            np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-10, err_msg=f"{field} of set {i}")
+    q_end = np.asarray(batched.q[:, -1])
+    assert np.abs(q_end[0] - q_end[2]).max() > 1e-3, "different parameters must give different rollouts"
+
+
+PAPER_SETTINGS_REASON = (
+    "measured: with the paper's horizon (100 x 2 ms) and E_term = 12 J, 1 of these 12 seeded "
+    "scenarios crosses its wall by 5.3 mm at t = 2.74 s: q_v is held 20 cm from the wall from "
+    "t = 2.50 s (Delta = 0), but the arm's transient already carries it 20 cm towards the wall. The "
+    "0.2 s prediction sees the crossing too late and the terminal set V <= 12 J is not inside the "
+    "wall constraint. Same scenarios, 0.4 s horizon or E_term = 3 J: no violation."
+)
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        pytest.param((), id="paper", marks=pytest.mark.xfail(strict=True, reason=PAPER_SETTINGS_REASON)),
+        pytest.param(("erg.n_pred=200",), id="horizon_0.4s"),
+        pytest.param(("erg.e_term=3.0",), id="e_term_3J"),
+    ],
+)
+def test_static_safety_random_references_and_walls(overrides):
+    """Seeded random joint references and walls, every constraint class on:
+    zero violations of the plant's trajectory (vmapped over scenarios)."""
+    n = 12
+    rng = np.random.default_rng(2026)
+    cfg = config.load(
+        CONFIGS / "exp3.toml",
+        [
+            "scenario.duration=4.0",
+            "scenario.references=[{time=0.2,q=[0.72,0.21,0.05,-2.47,-0.07,2.69,0.75]}]",
+            "erg.dsm=['torque','joint','joint_speed','ee_speed','wall','energy']",
+            *overrides,
+        ],
+    )
+    ex = config.build(cfg, backend="jax")
+    lo, hi = np.asarray(ex.params.q_min), np.asarray(ex.params.q_max)
+    q0 = np.asarray(ex.scenario.q0)
+    pts0 = np.asarray(dynamics.points(ex.params.model, jnp.asarray(q0)))
+    refs, normals, offsets = [], [], []
+    for _ in range(n):
+        refs.append(rng.uniform(lo + 0.05, hi - 0.05))
+        az, el = rng.uniform(0, 2 * np.pi), rng.uniform(-0.4, 0.4)
+        nrm = np.array([np.cos(az) * np.cos(el), np.sin(az) * np.cos(el), np.sin(el)])
+        normals.append(nrm)
+        offsets.append(float((pts0 @ nrm).max() + rng.uniform(0.05, 0.3)))
+    sc = ex.scenario
+    obs = sc.obstacles.__class__(**{**vars(sc.obstacles),
+                                    "wall_normal": jnp.asarray(normals)[:, None, :],
+                                    "wall_offset": jnp.asarray(offsets)[:, None]})
+    batch = sc.__class__(q0=sc.q0, ref_q=jnp.asarray(refs)[:, None, :], ref_start=sc.ref_start, obstacles=obs, plant=sc.plant)
+    axes = sc.__class__(q0=None, ref_q=0, ref_start=None,
+                        obstacles=obs.__class__(**{k: (0 if k.startswith("wall") else None) for k in vars(obs)}),
+                        plant=None)
+    fn = jax.jit(jax.vmap(simulate.rollout, in_axes=(None, axes, None, None)), static_argnums=3)
+    rec = fn(ex.params, batch, jax.random.key(0), ex.setup)
+    worst = np.asarray(rec.violation).max(axis=1)  # (n, 7)
+    moved = np.abs(np.asarray(rec.q[:, -1]) - q0).max(axis=1)
+    assert (moved > 0.05).sum() >= n // 2, "most references must make the arm move"
+    bad = {simulate.VIOLATIONS[j]: float(worst[:, j].max()) for j in range(7) if worst[:, j].max() > 1e-6}
+    assert not bad, f"violations over {n} random scenarios: {bad}"
+    assert not bool(np.asarray(rec.nonfinite).any())
