@@ -1,0 +1,107 @@
+"""Bad input is rejected before compilation, with the key, the value and what is allowed."""
+
+import json
+import pathlib
+
+import pytest
+
+from erg_jax import cli, config
+from erg_jax.errors import ConfigError
+
+CONFIGS = pathlib.Path(__file__).resolve().parent.parent / "configs"
+EXP1 = CONFIGS / "exp1.toml"
+
+
+@pytest.mark.parametrize("name", ["exp1", "exp2", "exp3"])
+def test_shipped_configs_validate(name):
+    cfg = config.load(CONFIGS / f"{name}.toml")
+    assert cfg.name == name
+    assert cfg.erg["kappa_tau"] == 9.0 and cfg.pd["kp"][0] == 120.0 and cfg.erg["n_pred"] == 100
+
+
+BAD = [
+    (["erg.kappa_qq=1"], "erg.kappa_qq = 1: unknown key; allowed keys: ["),
+    (["pd.kp=[1.0, 2.0]"], "pd.kp = [1.0, 2.0]: must have exactly 7 entries, got 2"),
+    (["pd.kd=[8.0, 8.0, 8.0, 5.0, 2.0, 2.0, -1.0]"], "pd.kd[6] = -1.0: must be > 0.0"),
+    (["erg.kappa_tau=-9.0"], "erg.kappa_tau = -9.0: must be > 0.0"),
+    (["erg.zeta_w=0.005"], "erg.zeta_w = 0.005: must be > erg.delta_w = 0.01"),
+    (["erg.delta_q=0.2"], "erg.zeta_q = 0.15: must be > erg.delta_q = 0.2"),
+    (["erg.e_term=nan"], "erg.e_term = nan: must be a finite number"),
+    (["erg.kappa_x=inf"], "erg.kappa_x = inf: must be a finite number"),
+    (["erg.dsm=['torque','walls']"], "erg.dsm = ['torque', 'walls']: unknown constraint name 'walls'; allowed: ["),
+    (["erg.dsm=[]"], "erg.dsm = []: must name at least one DSM term"),
+    (
+        ["erg.q_min=[-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, 4.0, -2.8973]"],
+        "erg.q_min[5] = 4.0: must be < erg.q_max[5] = 3.7525",
+    ),
+    (
+        ["scenario.references=[{time=0.5, q=[0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0]}]"],
+        "scenario.references[0].q[3] = 0.0: must be inside the joint range [-3.0718, -0.0698] rad",
+    ),
+    (["scenario.q0=[0,0,0,-1,0,1]"], "scenario.q0 = [0, 0, 0, -1, 0, 1]: must have exactly 7 entries, got 6"),
+    (["plant.backend='gpu'"], "plant.backend = 'gpu': must be one of ['auto', 'jax', 'mjx']"),
+    (["erg.n_pred=1.5"], "erg.n_pred = 1.5: must be an integer"),
+    (["erg.t_erg=0.0105"], "erg.t_erg = 0.0105: must be a whole multiple of plant.dt = 0.001"),
+    (["robot.payload_mass=-1"], "robot.payload_mass = -1: must be >= 0.0"),
+    (["scenario.walls=[{offset=0.5}]"], "needs exactly one of 'normal' (3 floats) or 'azimuth_deg'"),
+    (["metrics.target_tolerance=true"], "metrics.target_tolerance = True: must be a number"),
+    (["nonsense"], "--set = 'nonsense': must look like section.key=value"),
+]
+
+
+@pytest.mark.parametrize("overrides,message", BAD, ids=[b[1].split(" ")[0] for b in BAD])
+def test_bad_values_are_named(overrides, message):
+    with pytest.raises(ConfigError) as err:
+        config.load(EXP1, overrides)
+    assert message in str(err.value)
+    assert str(EXP1) in str(err.value) or message.startswith("--set")
+
+
+def test_unknown_top_level_and_missing_file(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[controler]\nkp = 1\n')
+    with pytest.raises(ConfigError, match=r"controler = \{'kp': 1\}: unknown key; allowed keys"):
+        config.load(bad)
+    with pytest.raises(ConfigError, match="must be an existing TOML file"):
+        config.load(tmp_path / "missing.toml")
+    broken = tmp_path / "broken.toml"
+    broken.write_text("[erg\n")
+    with pytest.raises(ConfigError, match="is not valid TOML"):
+        config.load(broken)
+
+
+def test_cli_rejects_bad_value_without_writing_anything(tmp_path, capsys):
+    out = tmp_path / "run"
+    code = cli.main(["run", str(EXP1), "--out", str(out), "--set", "erg.kappa_q=-1"])
+    assert code == 2
+    assert "erg.kappa_q = -1: must be > 0.0" in capsys.readouterr().err
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_cli_run_writes_a_complete_results_folder(tmp_path, capsys):
+    out = tmp_path / "short"
+    overrides = [
+        "scenario.duration=1.0",
+        "scenario.references=[{time=0.2, q=[0.72, 0.21, 0.05, -2.47, -0.07, 2.69, 0.75]}]",
+    ]
+    args = ["run", str(EXP1), "--out", str(out)] + [a for o in overrides for a in ("--set", o)]
+    assert cli.main(args) == 0
+    files = sorted(p.name for p in out.iterdir())
+    assert files == ["manifest.json", "metrics.json", "plot.png", "timeseries.csv", "timeseries.npz"]
+    m = json.loads((out / "metrics.json").read_text())
+    for key in (
+        "violation_torque", "violation_joint", "violation_joint_speed", "violation_ee_linear_speed",
+        "violation_ee_angular_speed", "violation_wall", "violation_obstacle", "final_error",
+        "final_reference_gap", "min_dsm", "time_to_target", "nonfinite",
+    ):
+        assert key in m, key
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["config"]["scenario"]["duration"] == 1.0 and man["overrides"] == overrides
+    assert man["versions"]["jax"] and man["device"]["backend"] == "cpu" and man["wall_time_s"]["run"] > 0
+    assert (out / "plot.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    header = (out / "timeseries.csv").read_text().splitlines()[0].split(",")
+    assert header[:2] == ["t", "q_1"] and "dsm_torque" in header
+    assert len((out / "timeseries.csv").read_text().splitlines()) == 1 + 100
+    # an existing folder is not overwritten without --force
+    assert cli.main(args) == 2
+    assert "exists" in capsys.readouterr().err
