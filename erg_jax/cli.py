@@ -109,7 +109,13 @@ def _cmd_run(args) -> int:
 def _cmd_bench(args) -> int:
     from erg_jax import bench
 
-    bench.main(out_dir=pathlib.Path(args.out), quick=args.quick, batches=args.batch)
+    bench.main(
+        out_dir=pathlib.Path(args.out),
+        quick=args.quick,
+        batches=args.batch,
+        rollout_backends=tuple(args.backends.split(",")),
+        mjx_duration=args.mjx_duration,
+    )
     return 0
 
 
@@ -127,6 +133,10 @@ def main(argv=None) -> int:
     b.add_argument("--quick", action="store_true", help="fewer repetitions and batch sizes")
     b.add_argument("--batch", type=lambda s: [int(x) for x in s.split(",")], default=None,
                    help="comma-separated batch sizes for the batched figures")
+    b.add_argument("--backends", default="jax",
+                   help="plant backends for the batched rollouts, comma-separated: jax,mjx (mjx needs a GPU "
+                        "to compile in reasonable time)")
+    b.add_argument("--mjx-duration", type=float, default=1.0, help="rollout length (s) for the mjx backend")
     b.set_defaults(fn=_cmd_bench)
     args = parser.parse_args(argv)
     try:
