@@ -67,7 +67,7 @@ def summarize(record: Record, ref_start: jax.Array, tolerance: float, t_erg: flo
     out["min_dsm"] = jnp.min(record.delta_raw)
     out["time_to_target"] = time_to_target(record, ref_start, tolerance, t_erg)
     out["min_wall_distance"] = jnp.min(record.wall_dist, initial=jnp.inf)
-    out["standstill_fraction"] = jnp.mean(record.delta <= 0.0)
+    out["standstill_fraction"] = jnp.mean((record.delta <= 0.0).astype(record.delta.dtype))
     out["nonfinite"] = jnp.any(record.nonfinite)
     return out
 
