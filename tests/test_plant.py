@@ -89,3 +89,24 @@ def test_mjx_plant_matches_mj_step():
     assert saturated
     err = np.abs(ours - ref).max()
     assert err < 1e-6, f"max |q_mjx − q_mujoco| over 1 s = {err:.3g} rad"
+
+
+def test_mjx_rollout_equals_jax_rollout():
+    """A whole closed-loop rollout (ERG + PD+g + plant, 1.5 s) on the MJX plant
+    equals the same rollout on the JAX plant."""
+    import pathlib
+
+    from erg_jax import config, simulate
+
+    cfg = config.load(
+        pathlib.Path(__file__).resolve().parent.parent / "configs" / "exp1.toml",
+        ["scenario.duration=1.5", "scenario.references=[{time=0.5,q=[0.72,0.21,0.05,-2.47,-0.07,2.69,0.75]}]"],
+    )
+    recs = {}
+    for backend in ("jax", "mjx"):
+        ex = config.build(cfg, backend=backend)
+        sc = ex.scenario  # closed over: see _drive
+        recs[backend] = jax.jit(lambda p, sc=sc, ex=ex: simulate.rollout(p, sc, jax.random.key(0), ex.setup))(ex.params)
+    dq = np.abs(np.asarray(recs["mjx"].q) - np.asarray(recs["jax"].q)).max()
+    assert dq < 1e-9, f"max |q_mjx − q_jax| = {dq:.3g} rad"
+    assert np.abs(np.asarray(recs["jax"].q[-1]) - robot.Q0).max() > 0.3
