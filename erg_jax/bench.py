@@ -119,14 +119,20 @@ def erg_update_batched(dtype: str, batches, repeats: int) -> list[dict]:
     return rows
 
 
-def rollout_batched(dtype: str, backend: str, batches, repeats: int, duration: float = 10.0) -> list[dict]:
+def rollout_batched(dtype: str, backend: str, batches, repeats: int, duration: float = 10.0,
+                    unroll: int = 1) -> list[dict]:
     """(b): full closed-loop rollouts, vmapped over parameter sets (κ_τ spread)."""
+    import dataclasses
+
     import jax
     import jax.numpy as jnp
 
     from erg_jax import simulate
 
     ex = _experiment(dtype, backend, duration)
+    if unroll != 1:
+        ex = dataclasses.replace(ex, setup=dataclasses.replace(
+            ex.setup, structure=dataclasses.replace(ex.setup.structure, unroll=unroll)))
     rows = []
     for b in batches:
         params = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), ex.params)
@@ -144,7 +150,7 @@ def rollout_batched(dtype: str, backend: str, batches, repeats: int, duration: f
         n_upd = ex.setup.n_updates
         rows.append({
             "what": f"closed-loop rollout of {duration:g} s (1 kHz plant, 100 Hz ERG), vmapped over parameter sets",
-            "plant_backend": backend, "dtype": dtype, "batch": b, "compile_plus_first_run_s": compile_s,
+            "plant_backend": backend, "dtype": dtype, "batch": b, "prediction_unroll": unroll, "compile_plus_first_run_s": compile_s,
             "median_s": med, "rollouts_per_s": b / med, "predicted_steps_per_s": b * n_upd * 100 / med,
             "plant_steps_per_s": b * n_upd * ex.setup.substeps / med, "all_finite": ok,
         })
@@ -164,7 +170,8 @@ def _table(result: dict) -> str:
         lines.append(f"| ERG update, vmapped | — | {r['dtype']} | {r['batch']} | {r['median_s'] * 1e3:.2f} ms "
                      f"| {r['predicted_steps_per_s']:.3g} pred. steps/s | {r['compile_s']:.1f} s |")
     for r in result["rollout_batched"]:
-        lines.append(f"| {r['what'].split(' (')[0].replace('closed-loop rollout of ', '')} rollout, vmapped | {r['plant_backend']} | {r['dtype']} | {r['batch']} | {r['median_s']:.2f} s "
+        unroll = f", unroll {r['prediction_unroll']}" if r.get("prediction_unroll", 1) != 1 else ""
+        lines.append(f"| {r['what'].split(' (')[0].replace('closed-loop rollout of ', '')} rollout, vmapped{unroll} | {r['plant_backend']} | {r['dtype']} | {r['batch']} | {r['median_s']:.2f} s "
                      f"| {r['predicted_steps_per_s']:.3g} pred. steps/s ({r['rollouts_per_s']:.3g} rollouts/s) "
                      f"| {r['compile_plus_first_run_s']:.1f} s |")
     return "\n".join(lines)
@@ -221,6 +228,11 @@ def main(out_dir: pathlib.Path = pathlib.Path("results/bench"), quick: bool = Fa
                 result["rollout_batched"].append(row)
                 print(json.dumps(row), flush=True)
                 save()
+    if on_accel:  # variant side by side: unrolled prediction scan at the largest batch
+        for row in rollout_batched("float32", "jax", batches[-1:], 3, 10.0, unroll=5):
+            result["rollout_batched"].append(row)
+            print(json.dumps(row), flush=True)
+            save()
     result["table_markdown"] = _table(result)
     save()
     print(result["table_markdown"])

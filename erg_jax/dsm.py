@@ -128,7 +128,9 @@ def predict(params: Params, structure: Structure, q, qd, q_v, obstacles: Obstacl
         return (q_h + dt * qd_n, qd_n, worst), None
 
     worst0 = jnp.full((7,), jnp.inf, q.dtype)
-    (q_e, qd_e, worst), _ = jax.lax.scan(body, (q, qd, worst0), None, length=structure.n_pred)
+    (q_e, qd_e, worst), _ = jax.lax.scan(
+        body, (q, qd, worst0), None, length=structure.n_pred, unroll=structure.unroll
+    )
     # the last sample t' = t + T
     mass, _, grav, kin = dynamics.dynamics_terms(params.model, q_e, qd_e)
     tau_e = params.kp * (q_v - q_e) - params.kd * qd_e + grav

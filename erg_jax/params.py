@@ -134,12 +134,14 @@ class Structure:
     nf: the repulsion terms of the navigation field (subset of :data:`NF_TERMS`).
     n_pred: prediction samples (paper: 100).
     t_erg: s, ERG period (paper: 0.01); the applied reference is held between updates.
+    unroll: unroll factor of the prediction scan (speed only; results are identical).
     """
 
     dsm: tuple[str, ...] = DSM_TERMS
     nf: tuple[str, ...] = NF_TERMS
     n_pred: int = 100
     t_erg: float = 0.01
+    unroll: int = 1
 
     def has(self, term: str) -> bool:
         return term in self.dsm
