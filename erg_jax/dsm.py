@@ -21,7 +21,7 @@ from erg_jax import dynamics, geometry
 from erg_jax.navigation import point_radii
 from erg_jax.params import DSM_TERMS, Obstacles, Params, Structure
 
-__all__ = ["Margin", "margin", "constraint_margins", "predict", "predicted_trajectory"]
+__all__ = ["Margin", "margin", "constraint_margins", "obstacle_distances", "predict", "predicted_trajectory"]
 
 
 @jax.tree_util.register_dataclass
@@ -40,6 +40,32 @@ class Margin:
     raw: jax.Array
     terms: jax.Array
     energy: jax.Array
+
+
+def obstacle_distances(link_radii: jax.Array, pts: jax.Array, obstacles: Obstacles):
+    """Signed surface distances of the arm (joint points ``pts`` (8, 3), link
+    capsules of ``link_radii``) to each wall (Nw,), sphere (Ns,) and capsule (Nc,).
+
+    Walls: eq. (38) with errata 4 over every joint point and the flange;
+    spheres and capsules: eqs. (39)–(40), the closest link.
+    """
+    wall = jnp.min(
+        obstacles.wall_offset[:, None] - obstacles.wall_normal @ pts.T - point_radii(link_radii)[None, :],
+        axis=1,
+        initial=jnp.inf,
+    )
+
+    def sphere(center, radius):
+        d = jax.vmap(lambda a, b: geometry.point_segment_distance(center, a, b)[0])(pts[:-1], pts[1:])
+        return jnp.min(d - link_radii) - radius
+
+    def capsule(start, end, radius):
+        d = jax.vmap(lambda a, b: geometry.segment_segment_distance(a, b, start, end)[0])(pts[:-1], pts[1:])
+        return jnp.min(d - link_radii) - radius
+
+    sph = jax.vmap(sphere)(obstacles.sphere_center, obstacles.sphere_radius)
+    cap = jax.vmap(capsule)(obstacles.capsule_start, obstacles.capsule_end, obstacles.capsule_radius)
+    return wall, sph, cap
 
 
 def constraint_margins(
@@ -66,26 +92,16 @@ def constraint_margins(
         twist = dynamics.ee_jacobian(params.model, q, kin) @ qd
         out[3] = jnp.minimum(params.v_max - jnp.linalg.norm(twist[:3]), params.w_max - jnp.linalg.norm(twist[3:]))
     n_wall, n_sphere, n_capsule = obstacles.counts
-    pts = kin.points
-    if structure.has("wall") and n_wall:
-        dist = obstacles.wall_offset[:, None] - obstacles.wall_normal @ pts.T  # (Nw, 8)
-        out[4] = jnp.min(dist - point_radii(params.link_radii)[None, :])
-    if structure.has("sphere") and n_sphere:
-
-        def sphere_dist(center, radius):
-            d = jax.vmap(lambda a, b: geometry.point_segment_distance(center, a, b)[0])(pts[:-1], pts[1:])
-            return jnp.min(d - params.link_radii) - radius
-
-        out[5] = jnp.min(jax.vmap(sphere_dist)(obstacles.sphere_center, obstacles.sphere_radius))
-    if structure.has("cylinder") and n_capsule:
-
-        def capsule_dist(start, end, radius):
-            d = jax.vmap(lambda a, b: geometry.segment_segment_distance(a, b, start, end)[0])(pts[:-1], pts[1:])
-            return jnp.min(d - params.link_radii) - radius
-
-        out[6] = jnp.min(
-            jax.vmap(capsule_dist)(obstacles.capsule_start, obstacles.capsule_end, obstacles.capsule_radius)
-        )
+    if (structure.has("wall") and n_wall) or (structure.has("sphere") and n_sphere) or (
+        structure.has("cylinder") and n_capsule
+    ):
+        wall, sph, cap = obstacle_distances(params.link_radii, kin.points, obstacles)
+        if structure.has("wall") and n_wall:
+            out[4] = jnp.min(wall)
+        if structure.has("sphere") and n_sphere:
+            out[5] = jnp.min(sph)
+        if structure.has("cylinder") and n_capsule:
+            out[6] = jnp.min(cap)
     return jnp.stack([jnp.asarray(x, q.dtype) for x in out])
 
 

@@ -72,8 +72,10 @@ def _unit(x: jax.Array, eta: jax.Array) -> jax.Array:
     return x / jnp.maximum(jnp.linalg.norm(x), eta)
 
 
-def _amplitude(zeta, delta, dist):
-    return jnp.maximum((zeta - dist) / (zeta - delta), 0.0)
+def _repulsion(zeta, delta, eta, dist, jac, v, damping):
+    """Amplitude max((ζ − d)/(ζ − δ), 0) times the unit joint-space direction J†v."""
+    amplitude = jnp.maximum((zeta - dist) / (zeta - delta), 0.0)
+    return amplitude * _unit(damped_pinv_apply(jac, v, damping), eta)
 
 
 def field(
@@ -115,9 +117,7 @@ def field(
             def wall_term(c, d):
                 def per_point(p, jac, r):
                     dist = geometry.wall_distance(c, d, p) - r
-                    return _amplitude(params.zeta_w, params.delta_w, dist) * _unit(
-                        damped_pinv_apply(jac, -c, damping), params.eta_w
-                    )
+                    return _repulsion(params.zeta_w, params.delta_w, params.eta_w, dist, jac, -c, damping)
 
                 # eq. (22): the end points of the links, p_2..p_{n+1}
                 return jnp.sum(jax.vmap(per_point)(pts[1:], jacs[1:], r_pt[1:]), axis=0)
@@ -132,9 +132,7 @@ def field(
                     v = p - center
                     dist = jnp.linalg.norm(v) - radius - params.link_radii[i]
                     jac = link_point_jacobian(jacs, i, lam)
-                    return _amplitude(params.zeta_s, params.delta_s, dist) * _unit(
-                        damped_pinv_apply(jac, v, damping), params.eta_s
-                    )
+                    return _repulsion(params.zeta_s, params.delta_s, params.eta_s, dist, jac, v, damping)
 
                 return jnp.sum(jax.vmap(per_link)(links), axis=0)
 
@@ -148,9 +146,7 @@ def field(
                     v = p - t
                     dist = jnp.linalg.norm(v) - radius - params.link_radii[i]
                     jac = link_point_jacobian(jacs, i, lam)
-                    return _amplitude(params.zeta_c, params.delta_c, dist) * _unit(
-                        damped_pinv_apply(jac, v, damping), params.eta_c
-                    )
+                    return _repulsion(params.zeta_c, params.delta_c, params.eta_c, dist, jac, v, damping)
 
                 return jnp.sum(jax.vmap(per_link)(links), axis=0)
 

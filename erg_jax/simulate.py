@@ -22,8 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from erg_jax import dynamics, geometry, governor, robot
-from erg_jax.navigation import point_radii
+from erg_jax import dynamics, governor, robot
+from erg_jax.dsm import obstacle_distances
 from erg_jax.params import Obstacles, Params, Structure
 
 __all__ = ["Scenario", "Setup", "Record", "rollout", "reference_at", "VIOLATIONS", "plant_violations"]
@@ -108,26 +108,6 @@ def reference_at(scenario: Scenario, k: jax.Array) -> jax.Array:
     idx = jnp.sum(scenario.ref_start <= k) - 1
     ref = scenario.ref_q[jnp.clip(idx, 0, scenario.ref_q.shape[0] - 1)]
     return jnp.where(idx >= 0, ref, scenario.q0)
-
-
-def obstacle_distances(link_radii, pts, obstacles: Obstacles):
-    """Signed surface distances: walls (Nw,), spheres (Ns,), capsules (Nc,)."""
-    r_pt = point_radii(link_radii)
-    wall = jnp.min(
-        obstacles.wall_offset[:, None] - obstacles.wall_normal @ pts.T - r_pt[None, :], axis=1, initial=jnp.inf
-    )
-
-    def sphere(center, radius):
-        d = jax.vmap(lambda a, b: geometry.point_segment_distance(center, a, b)[0])(pts[:-1], pts[1:])
-        return jnp.min(d - link_radii) - radius
-
-    def capsule(start, end, radius):
-        d = jax.vmap(lambda a, b: geometry.segment_segment_distance(a, b, start, end)[0])(pts[:-1], pts[1:])
-        return jnp.min(d - link_radii) - radius
-
-    sph = jax.vmap(sphere)(obstacles.sphere_center, obstacles.sphere_radius)
-    cap = jax.vmap(capsule)(obstacles.capsule_start, obstacles.capsule_end, obstacles.capsule_radius)
-    return wall, sph, cap
 
 
 def plant_violations(link_radii, q, qd, tau_cmd, twist, pts, obstacles: Obstacles) -> jax.Array:
