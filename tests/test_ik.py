@@ -1,0 +1,54 @@
+"""IK on random reachable poses: ≥ 99 % solved to 1e-4 m and 1e-3 rad, failures reported."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from erg_jax import dynamics, ik, robot
+
+MODEL = dynamics.arm_model(robot.RobotConfig(), jnp.float64)
+LO, HI = jnp.asarray(robot.Q_MIN), jnp.asarray(robot.Q_MAX)
+
+
+def _targets(seed, n):
+    rng = np.random.default_rng(seed)
+    qs = rng.uniform(robot.Q_MIN + 0.05, robot.Q_MAX - 0.05, size=(n, 7))
+    kin = jax.vmap(lambda q: dynamics.kinematics(MODEL, q))(jnp.asarray(qs))
+    return kin.flange, kin.rot[:, -1]
+
+
+def test_random_reachable_poses_are_solved_and_failures_reported():
+    pos, rot = _targets(seed=1, n=400)  # not the seed the defaults were chosen on
+    inits = ik.starts(jnp.asarray(robot.Q0), LO, HI, jax.random.key(7))
+    res = jax.jit(jax.vmap(lambda p, r: ik.solve_multi(MODEL, p, r, inits, LO, HI)))(pos, rot)
+    ok = np.asarray(res.success)
+    # independent check of every claimed success and failure by forward kinematics
+    kin = jax.vmap(lambda q: dynamics.kinematics(MODEL, q))(res.q)
+    pos_err = np.linalg.norm(np.asarray(kin.flange - pos), axis=1)
+    rot_err = np.asarray(jax.vmap(ik.rotation_angle)(kin.rot[:, -1], rot))
+    truly = (pos_err <= 1e-4) & (rot_err <= 1e-3)
+    np.testing.assert_array_equal(ok, truly, err_msg="success flags must match the actual pose error")
+    assert np.all(np.asarray(res.q) >= robot.Q_MIN) and np.all(np.asarray(res.q) <= robot.Q_MAX)
+    assert ok.mean() >= 0.99, (
+        f"solved {ok.mean():.1%}; failures: pos err {pos_err[~ok]}, rot err {rot_err[~ok]}"
+    )
+
+
+def test_warm_start_tracks_a_moving_pose():
+    """A pose moving 1 cm and 0.02 rad per step is followed from the previous solution alone."""
+    q = jnp.asarray(robot.Q0)
+    kin = dynamics.kinematics(MODEL, q)
+    p, r = kin.flange, kin.rot[-1]
+    step = jax.jit(lambda q, p, r: ik.solve(MODEL, p, r, q, LO, HI, iterations=20))
+    for k in range(30):
+        c, s = np.cos(0.02 * k), np.sin(0.02 * k)
+        rz = jnp.asarray([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        res = step(q, p + jnp.asarray([0.0, 0.01 * k, 0.0]), rz @ r)
+        assert bool(res.success), (k, float(res.pos_err), float(res.rot_err))
+        q = res.q
+
+
+def test_unreachable_pose_is_a_reported_failure():
+    far = jnp.asarray([2.0, 0.0, 0.5])  # beyond the arm's reach
+    res = ik.solve_multi(MODEL, far, jnp.eye(3), ik.starts(jnp.asarray(robot.Q0), LO, HI, jax.random.key(0)), LO, HI)
+    assert not bool(res.success) and float(res.pos_err) > 0.5
