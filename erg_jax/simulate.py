@@ -48,7 +48,9 @@ class Scenario:
     q0: (7,) rad, initial configuration (at rest); also q_r before the first step.
     ref_q: (K, 7) rad, joint references; ref_start: (K,) int, the ERG update
       index from which each is the target (ascending).
-    obstacles: :class:`Obstacles`, static over the rollout.
+    obstacles: :class:`Obstacles`: static over the rollout, or, with
+      ``Setup.moving_obstacles``, tracks with a leading axis of one entry per
+      ERG update (T, N, ...), each held over its 10 ms period.
     plant: a plant pytree (:mod:`erg_jax.plant`).
     """
 
@@ -66,6 +68,7 @@ class Setup:
     structure: Structure
     n_updates: int
     substeps: int = 10
+    moving_obstacles: bool = False
 
 
 @jax.tree_util.register_dataclass
@@ -141,7 +144,7 @@ def rollout(params: Params, scenario: Scenario, key: jax.Array, setup: Setup) ->
     del key  # Exp 1–3 are deterministic
     plant = scenario.plant
     arm = plant.arm
-    obstacles = scenario.obstacles
+    tracks = scenario.obstacles
     structure = setup.structure
     dtype = scenario.q0.dtype
     t_erg = structure.t_erg
@@ -149,6 +152,7 @@ def rollout(params: Params, scenario: Scenario, key: jax.Array, setup: Setup) ->
     def period(carry, k):
         state, q_v = carry
         q_r = reference_at(scenario, k)
+        obstacles = jax.tree.map(lambda x: x[k], tracks) if setup.moving_obstacles else tracks
         erg = governor.update(params, structure, state.q, state.qd, q_v, q_r, obstacles)
         q_v_new = erg.q_v
         kin0 = dynamics.kinematics(arm, state.q)

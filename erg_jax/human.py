@@ -1,0 +1,218 @@
+"""A person next to the robot: a kinematic body and a seeded, vmappable motion sampler.
+
+Body (sizes are parameters; ``shared/hrc/facts.md``): a head sphere
+(r = 0.10 m), an upper-arm capsule shoulder→elbow and a forearm capsule
+elbow→wrist (r = 0.05 m, fixed lengths 0.29 m and 0.27 m). The elbow follows
+from shoulder and wrist by two-link geometry with the elbow hanging below
+the arm's line, so segment lengths never change.
+
+Motion families, mixed by weights: ``reach`` (wrist from rest to a point in a
+target region and back, minimum-jerk), ``intrusion`` (wrist straight at a
+point of the robot, fast), ``lean`` (head towards the robot), ``idle`` (small
+smooth jitter). Start time and dwell are random. Every family is a function
+of a phase s ∈ [0, 1] through a minimum-jerk profile, so its duration sets
+every point's speed exactly: the duration is made long enough that no point
+of the arm exceeds ``hand_speed_cap`` (ISO 13855: 2.0 m/s) and the head does
+not exceed ``body_speed_cap`` (1.6 m/s) — by construction, not by clipping.
+
+``sample(key, params, n_steps, dt)`` is pure: the same key gives the same
+motion; ``vmap`` over keys gives thousands of them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from erg_jax.params import Obstacles
+
+__all__ = ["HumanParams", "Motion", "default_human", "sample", "to_obstacles", "elbow_position", "min_jerk", "FAMILIES"]
+
+FAMILIES = ("reach", "intrusion", "lean", "idle")
+_S = jnp.linspace(0.0, 1.0, 1025)  # phase samples used to bound speeds
+# The elbow's speed grows without bound as the arm straightens (h = √(a² − x²)
+# has an infinite slope at full stretch): reach stops at 95 % of a + b.
+_MAX_STRETCH = 0.95
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class HumanParams:
+    """Body sizes (m), regions (m, base frame), speeds (m/s), family weights.
+
+    shoulder_center/shoulder_half: box the shoulder is drawn from.
+    target_center/target_half: box reach targets are drawn from.
+    robot_points: (P, 3) points on the robot that intrusions aim at.
+    head_offset: (3,) head centre relative to the shoulder.
+    peak_speed_min/max: wrist peak speed range of reach and intrusion motions.
+    weights: (4,) relative weights of :data:`FAMILIES`.
+    """
+
+    head_radius: jax.Array
+    arm_radius: jax.Array
+    upper_arm: jax.Array
+    forearm: jax.Array
+    shoulder_center: jax.Array
+    shoulder_half: jax.Array
+    target_center: jax.Array
+    target_half: jax.Array
+    robot_points: jax.Array
+    head_offset: jax.Array
+    peak_speed_min: jax.Array
+    peak_speed_max: jax.Array
+    hand_speed_cap: jax.Array
+    body_speed_cap: jax.Array
+    weights: jax.Array
+
+
+def default_human(robot_points, dtype=jnp.float32) -> HumanParams:
+    """A person standing across the table from the robot base (x ≈ 0.9 m)."""
+    f = lambda x: jnp.asarray(np.asarray(x, np.float64), dtype)  # noqa: E731
+    return HumanParams(
+        head_radius=f(0.10),
+        arm_radius=f(0.05),
+        upper_arm=f(0.29),
+        forearm=f(0.27),
+        shoulder_center=f([0.95, 0.0, 0.45]),
+        shoulder_half=f([0.10, 0.30, 0.05]),
+        target_center=f([0.45, 0.0, 0.45]),
+        target_half=f([0.15, 0.30, 0.15]),
+        robot_points=f(robot_points),
+        head_offset=f([0.05, 0.18, 0.27]),
+        peak_speed_min=f(0.3),
+        peak_speed_max=f(2.0),
+        hand_speed_cap=f(2.0),
+        body_speed_cap=f(1.6),
+        weights=f([0.5, 0.2, 0.15, 0.15]),
+    )
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Motion:
+    """Tracks at the sampling times (T, 3), m: head, shoulder, elbow, wrist; family index."""
+
+    head: jax.Array
+    shoulder: jax.Array
+    elbow: jax.Array
+    wrist: jax.Array
+    family: jax.Array
+
+
+def min_jerk(s: jax.Array) -> jax.Array:
+    """10 s³ − 15 s⁴ + 6 s⁵ on [0, 1], clamped outside; peak slope 1.875 at s = ½."""
+    s = jnp.clip(s, 0.0, 1.0)
+    return s**3 * (10.0 + s * (-15.0 + 6.0 * s))
+
+
+def elbow_position(shoulder, wrist, upper, fore):
+    """Elbow of a two-link arm, hanging below the shoulder–wrist line; the wrist
+    is pulled in along that line beyond 95 % of full reach. Returns (elbow, wrist)."""
+    d_vec = wrist - shoulder
+    d = jnp.linalg.norm(d_vec)
+    u = d_vec / jnp.maximum(d, 1e-9)
+    d_c = jnp.clip(d, jnp.abs(upper - fore) + 1e-3, _MAX_STRETCH * (upper + fore))
+    wrist = shoulder + d_c * u
+    x = (upper**2 - fore**2 + d_c**2) / (2.0 * d_c)
+    h = jnp.sqrt(jnp.maximum(upper**2 - x**2, 0.0))
+    down = jnp.asarray([0.0, 0.0, -1.0], shoulder.dtype)
+    side = jnp.asarray([0.0, 1.0, 0.0], shoulder.dtype)
+    n = down - jnp.dot(down, u) * u
+    n_alt = side - jnp.dot(side, u) * u  # arm pointing straight down: bend sideways
+    n = jnp.where(jnp.linalg.norm(n) > 1e-3, n, n_alt)
+    n = n / jnp.maximum(jnp.linalg.norm(n), 1e-9)
+    return shoulder + x * u + h * n, wrist
+
+
+def _phase(t, t0, dur, dwell):
+    """0 → 1 (out), hold, 1 → 0 (back): the phase of an out-and-back motion at time t."""
+    out = min_jerk((t - t0) / dur)
+    back = min_jerk((t - t0 - dur - dwell) / dur)
+    return out - back
+
+
+def _duration_for_cap(path, nominal, cap):
+    """Shortest duration ≥ nominal at which the path point, driven by a minimum-jerk
+    phase, never exceeds ``cap``. ``path``: s ∈ [0, 1] → (..., 3)."""
+    pts = jax.vmap(path)(min_jerk(_S))  # (1025, ..., 3)
+    step = jnp.linalg.norm(jnp.diff(pts, axis=0), axis=-1)  # (1024, ...)
+    peak_unit = jnp.max(step) / (_S[1] - _S[0])  # max |dp/ds| with D = 1
+    return jnp.maximum(nominal, peak_unit / (0.97 * cap))
+
+
+def sample(key: jax.Array, hp: HumanParams, n_steps: int, dt: float) -> Motion:
+    """One random motion, ``n_steps`` samples ``dt`` apart."""
+    dtype = hp.shoulder_center.dtype
+    k = jax.random.split(key, 9)
+    u = lambda kk, shape=(): jax.random.uniform(kk, shape, dtype)  # noqa: E731
+    horizon = n_steps * dt
+    t = jnp.arange(n_steps, dtype=dtype) * dt
+
+    shoulder = hp.shoulder_center + hp.shoulder_half * (2.0 * u(k[0], (3,)) - 1.0)
+    rest = shoulder + jnp.asarray([-0.12, 0.0, -0.48], dtype)
+    family = jax.random.categorical(k[1], jnp.log(hp.weights))
+
+    reach_target = hp.target_center + hp.target_half * (2.0 * u(k[2], (3,)) - 1.0)
+    idx = jax.random.randint(k[3], (), 0, hp.robot_points.shape[0] - 1)
+    lam = u(k[4])
+    aim = (1.0 - lam) * hp.robot_points[idx] + lam * hp.robot_points[idx + 1]
+    aim = aim + 0.1 * (aim - rest) / jnp.maximum(jnp.linalg.norm(aim - rest), 1e-9)  # go through it
+    target = jnp.where(family == 1, aim, reach_target)
+    peak = hp.peak_speed_min + (hp.peak_speed_max - hp.peak_speed_min) * u(k[5])
+    peak = jnp.where(family == 1, jnp.maximum(peak, 1.0), peak)
+    dist = jnp.linalg.norm(target - rest)
+
+    def arm_path(s):
+        wrist = rest + s * (target - rest)
+        elbow, wrist = elbow_position(shoulder, wrist, hp.upper_arm, hp.forearm)
+        return jnp.stack([elbow, wrist])
+
+    dur_arm = _duration_for_cap(arm_path, 1.875 * dist / peak, hp.hand_speed_cap)
+
+    lean_to = jnp.asarray([0.25, 0.0, 0.0], dtype) * (0.5 + u(k[6]))
+    lean_to = lean_to * jnp.asarray([-1.0, 0.0, 0.0], dtype)  # towards the robot (−x)
+    dur_head = _duration_for_cap(lambda s: s * lean_to, 1.875 * jnp.linalg.norm(lean_to) / hp.body_speed_cap,
+                                 hp.body_speed_cap)
+
+    t0 = u(k[7]) * 0.5 * horizon
+    dwell = 0.2 + 1.3 * u(k[8])
+    s_arm = jnp.where((family == 0) | (family == 1), _phase(t, t0, dur_arm, dwell), 0.0)
+    s_head = jnp.where(family == 2, _phase(t, t0, dur_head, dwell), 0.0)
+
+    # idle: a slow 2 cm wobble of the wrist (peak speed 2π·0.02·0.5 ≈ 0.06 m/s)
+    wobble = 0.02 * jnp.stack([jnp.sin(np.pi * t + 3.0 * t0), jnp.cos(0.8 * np.pi * t), 0.0 * t], axis=-1)
+    wobble = jnp.where(family == 3, 1.0, 0.0) * wobble
+
+    wrist_target = rest[None] + s_arm[:, None] * (target - rest)[None] + wobble
+    elbow, wrist = jax.vmap(lambda w: elbow_position(shoulder, w, hp.upper_arm, hp.forearm))(wrist_target)
+    head = shoulder[None] + hp.head_offset[None] + s_head[:, None] * lean_to[None]
+    return Motion(
+        head=head,
+        shoulder=jnp.broadcast_to(shoulder, (n_steps, 3)),
+        elbow=elbow,
+        wrist=wrist,
+        family=family,
+    )
+
+
+def to_obstacles(motion: Motion, hp: HumanParams, walls: Obstacles | None = None) -> Obstacles:
+    """Obstacle tracks (T, ...): the head sphere, upper-arm and forearm capsules (plus walls)."""
+    n = motion.head.shape[0]
+    dtype = motion.head.dtype
+    if walls is None:
+        wall_n, wall_d = jnp.zeros((n, 0, 3), dtype), jnp.zeros((n, 0), dtype)
+    else:
+        wall_n = jnp.broadcast_to(walls.wall_normal, (n,) + walls.wall_normal.shape)
+        wall_d = jnp.broadcast_to(walls.wall_offset, (n,) + walls.wall_offset.shape)
+    return Obstacles(
+        wall_normal=wall_n,
+        wall_offset=wall_d,
+        sphere_center=motion.head[:, None, :],
+        sphere_radius=jnp.broadcast_to(hp.head_radius, (n, 1)),
+        capsule_start=jnp.stack([motion.shoulder, motion.elbow], axis=1),
+        capsule_end=jnp.stack([motion.elbow, motion.wrist], axis=1),
+        capsule_radius=jnp.broadcast_to(hp.arm_radius, (n, 2)),
+    )

@@ -1,0 +1,54 @@
+"""Human motion sampler: speed caps by construction, rigid segments, determinism, diversity."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from erg_jax import dynamics, human, robot
+
+ROBOT_POINTS = np.asarray(dynamics.points(dynamics.arm_model(robot.RobotConfig(), jnp.float64), jnp.asarray(robot.Q0)))
+HP = human.default_human(ROBOT_POINTS, jnp.float64)
+DT = 0.002  # finer than the 100 Hz the controller sees, so speed peaks are not missed
+N_STEPS = 2500  # 5 s
+
+
+def _batch(n, seed=0):
+    keys = jax.random.split(jax.random.key(seed), n)
+    return jax.jit(jax.vmap(lambda k: human.sample(k, HP, N_STEPS, DT)))(keys)
+
+
+def test_speed_caps_hold_over_thousands_of_samples():
+    m = _batch(2000)
+    speed = lambda x: np.linalg.norm(np.diff(np.asarray(x), axis=1), axis=-1) / DT  # noqa: E731
+    arm = max(speed(m.wrist).max(), speed(m.elbow).max())
+    head = speed(m.head).max()
+    assert arm <= 2.0, f"arm point at {arm:.3f} m/s"
+    assert head <= 1.6, f"head at {head:.3f} m/s"
+    fam = np.asarray(m.family)
+    assert set(np.unique(fam)) == {0, 1, 2, 3}, "every family is drawn"
+    # the caps are reached, not avoided by moving slowly: intrusions come near 2 m/s
+    assert speed(m.wrist)[fam == 1].max() > 1.5
+
+
+def test_segment_lengths_stay_fixed():
+    m = _batch(300, seed=1)
+    upper = np.linalg.norm(np.asarray(m.elbow - m.shoulder), axis=-1)
+    fore = np.linalg.norm(np.asarray(m.wrist - m.elbow), axis=-1)
+    np.testing.assert_allclose(upper, 0.29, atol=1e-9)
+    np.testing.assert_allclose(fore, 0.27, atol=1e-9)
+
+
+def test_same_key_same_motion_different_keys_differ():
+    a = human.sample(jax.random.key(5), HP, 500, 0.01)
+    b = human.sample(jax.random.key(5), HP, 500, 0.01)
+    c = human.sample(jax.random.key(6), HP, 500, 0.01)
+    for f in ("head", "shoulder", "elbow", "wrist"):
+        np.testing.assert_array_equal(np.asarray(getattr(a, f)), np.asarray(getattr(b, f)))
+    assert np.abs(np.asarray(a.shoulder - c.shoulder)).max() > 1e-3
+
+
+def test_obstacle_tracks_have_one_entry_per_step():
+    m = human.sample(jax.random.key(0), HP, 300, 0.01)
+    obs = human.to_obstacles(m, HP)
+    assert obs.sphere_center.shape == (300, 1, 3) and obs.capsule_start.shape == (300, 2, 3)
+    np.testing.assert_array_equal(np.asarray(obs.capsule_end[:, 0]), np.asarray(obs.capsule_start[:, 1]))
