@@ -34,6 +34,10 @@ Layout (every key optional except where noted; defaults are the paper's)::
     [plant.robot]                      # the true robot, if it differs from [robot]
     [metrics]
     target_tolerance = 0.05            # rad, for time_to_target
+    [human]                            # optional: a person (head sphere, arm capsules)
+    motion = "reach"                   # scripted out-and-back reach of the wrist
+    shoulder, target = [3 floats]      # m; peak_speed (m/s, <= 2.0), start, dwell (s)
+    head_radius, arm_radius, upper_arm, forearm, head_offset
 """
 
 from __future__ import annotations
@@ -115,7 +119,21 @@ DEFAULT_SCENARIO = {
     "capsules": [],
 }
 
-TOP_KEYS = ("name", "description", "scenario", "robot", "pd", "erg", "plant", "metrics")
+DEFAULT_HUMAN = {
+    "motion": "reach",
+    "shoulder": [0.75, 0.0, 0.55],
+    "target": [0.31, 0.0, 0.59],
+    "peak_speed": 0.3,
+    "start": 1.0,
+    "dwell": 1.0,
+    "head_radius": 0.10,
+    "arm_radius": 0.05,
+    "upper_arm": 0.29,
+    "forearm": 0.27,
+    "head_offset": [0.05, 0.18, 0.27],
+}
+
+TOP_KEYS = ("name", "description", "scenario", "robot", "pd", "erg", "plant", "metrics", "human")
 
 # --------------------------------------------------------------------------- checks
 
@@ -183,6 +201,7 @@ class Config:
     erg: dict
     plant: dict
     metrics: dict
+    human: dict | None = None
     source: str | None = None
 
     def as_dict(self) -> dict:
@@ -362,9 +381,22 @@ def validate(raw: dict, source: str | None = None) -> Config:
         )
     sc["capsules"] = capsules
 
+    human = None
+    if "human" in raw:
+        human = _merged(DEFAULT_HUMAN, c.table("human", raw["human"], DEFAULT_HUMAN))
+        human["motion"] = c.string("human.motion", human["motion"], ("reach",))
+        for key in ("shoulder", "target", "head_offset"):
+            human[key] = c.vector(f"human.{key}", human[key], 3)
+        human["peak_speed"] = c.number("human.peak_speed", human["peak_speed"], gt=0.0, le=2.0)
+        for key in ("start", "dwell"):
+            human[key] = c.number(f"human.{key}", human[key], ge=0.0)
+        for key in ("head_radius", "arm_radius", "upper_arm", "forearm"):
+            human[key] = c.number(f"human.{key}", human[key], gt=0.0)
+
     return Config(
         name=name,
         description=description,
+        human=human,
         scenario=sc,
         robot=robot,
         pd=pd,
@@ -504,6 +536,10 @@ def build(cfg: Config, backend: str | None = None):
         capsule_end=arr(sc["capsules"], "end", (3,)),
         capsule_radius=arr(sc["capsules"], "radius", ()),
     )
+    n_updates = int(round(sc["duration"] / erg["t_erg"]))
+    moving = cfg.human is not None
+    if moving:
+        obstacles = _with_human(cfg.human, obstacles, n_updates, erg["t_erg"], dtype)
     refs = sc["references"]
     if refs:
         ref_q = np.asarray([r["q"] for r in refs])
@@ -524,10 +560,56 @@ def build(cfg: Config, backend: str | None = None):
         obstacles=obstacles,
         plant=the_plant,
     )
-    n_updates = int(round(sc["duration"] / erg["t_erg"]))
     setup = simulate.Setup(
-        structure=structure, n_updates=n_updates, substeps=int(round(erg["t_erg"] / cfg.plant["dt"]))
+        structure=structure,
+        n_updates=n_updates,
+        substeps=int(round(erg["t_erg"] / cfg.plant["dt"])),
+        moving_obstacles=moving,
     )
     return Experiment(
         config=cfg, params=params, scenario=scenario, setup=setup, backend=backend, dtype=dtype, ref_start=ref_start
+    )
+
+
+def _with_human(section: dict, static, n_updates: int, t_erg: float, dtype):
+    """Obstacle tracks (one entry per ERG update): the scenario's static obstacles
+    followed by the person's head sphere and upper-arm and forearm capsules."""
+    import jax.numpy as jnp
+
+    from erg_jax import human as human_lib
+    from erg_jax.params import Obstacles
+
+    f = lambda x: jnp.asarray(np.asarray(x, np.float64), dtype)  # noqa: E731
+    hp = human_lib.HumanParams(
+        head_radius=f(section["head_radius"]),
+        arm_radius=f(section["arm_radius"]),
+        upper_arm=f(section["upper_arm"]),
+        forearm=f(section["forearm"]),
+        shoulder_center=f(section["shoulder"]),
+        shoulder_half=f(np.zeros(3)),
+        target_center=f(section["target"]),
+        target_half=f(np.zeros(3)),
+        robot_points=f(np.zeros((2, 3))),
+        head_offset=f(section["head_offset"]),
+        peak_speed_min=f(section["peak_speed"]),
+        peak_speed_max=f(section["peak_speed"]),
+        hand_speed_cap=f(2.0),
+        body_speed_cap=f(1.6),
+        weights=f([1.0, 0.0, 0.0, 0.0]),
+    )
+    motion = human_lib.scripted_reach(
+        hp, section["shoulder"], section["target"], section["peak_speed"], section["start"], section["dwell"],
+        n_updates, t_erg,
+    )
+    person = human_lib.to_obstacles(motion, hp)
+    tile = lambda x: jnp.broadcast_to(x, (n_updates,) + x.shape)  # noqa: E731
+    cat = lambda a, b: jnp.concatenate([tile(a), b], axis=1)  # noqa: E731
+    return Obstacles(
+        wall_normal=tile(static.wall_normal),
+        wall_offset=tile(static.wall_offset),
+        sphere_center=cat(static.sphere_center, person.sphere_center),
+        sphere_radius=cat(static.sphere_radius, person.sphere_radius),
+        capsule_start=cat(static.capsule_start, person.capsule_start),
+        capsule_end=cat(static.capsule_end, person.capsule_end),
+        capsule_radius=cat(static.capsule_radius, person.capsule_radius),
     )

@@ -29,7 +29,10 @@ import numpy as np
 
 from erg_jax.params import Obstacles
 
-__all__ = ["HumanParams", "Motion", "default_human", "sample", "to_obstacles", "elbow_position", "min_jerk", "FAMILIES"]
+__all__ = [
+    "HumanParams", "Motion", "default_human", "sample", "scripted_reach", "to_obstacles", "elbow_position",
+    "min_jerk", "FAMILIES",
+]
 
 FAMILIES = ("reach", "intrusion", "lean", "idle")
 _S = jnp.linspace(0.0, 1.0, 1025)  # phase samples used to bound speeds
@@ -143,6 +146,45 @@ def _duration_for_cap(path, nominal, cap):
     return jnp.maximum(nominal, peak_unit / (0.97 * cap))
 
 
+def _rest(shoulder):
+    return shoulder + jnp.asarray([-0.12, 0.0, -0.48], shoulder.dtype)
+
+
+def _arm_duration(hp: HumanParams, shoulder, rest, target, peak):
+    def arm_path(s):
+        elbow, wrist = elbow_position(shoulder, rest + s * (target - rest), hp.upper_arm, hp.forearm)
+        return jnp.stack([elbow, wrist])
+
+    return _duration_for_cap(arm_path, 1.875 * jnp.linalg.norm(target - rest) / peak, hp.hand_speed_cap)
+
+
+def _assemble(hp, t, shoulder, wrist_target, s_head, lean_to, family) -> Motion:
+    elbow, wrist = jax.vmap(lambda w: elbow_position(shoulder, w, hp.upper_arm, hp.forearm))(wrist_target)
+    head = shoulder[None] + hp.head_offset[None] + s_head[:, None] * lean_to[None]
+    return Motion(
+        head=head,
+        shoulder=jnp.broadcast_to(shoulder, (t.shape[0], 3)),
+        elbow=elbow,
+        wrist=wrist,
+        family=family,
+    )
+
+
+def scripted_reach(hp: HumanParams, shoulder, target, peak_speed, start, dwell, n_steps: int, dt: float) -> Motion:
+    """One out-and-back reach of the wrist from rest to ``target`` (m) with the given
+    peak speed (m/s; lowered if an arm point would exceed the cap), starting at
+    ``start`` (s) and holding ``dwell`` (s) there. The head stays put."""
+    dtype = hp.shoulder_center.dtype
+    shoulder = jnp.asarray(shoulder, dtype)
+    target = jnp.asarray(target, dtype)
+    t = jnp.arange(n_steps, dtype=dtype) * dt
+    rest = _rest(shoulder)
+    dur = _arm_duration(hp, shoulder, rest, target, jnp.asarray(peak_speed, dtype))
+    s_arm = _phase(t, jnp.asarray(start, dtype), dur, jnp.asarray(dwell, dtype))
+    wrist_target = rest[None] + s_arm[:, None] * (target - rest)[None]
+    return _assemble(hp, t, shoulder, wrist_target, jnp.zeros_like(t), jnp.zeros(3, dtype), jnp.asarray(0))
+
+
 def sample(key: jax.Array, hp: HumanParams, n_steps: int, dt: float) -> Motion:
     """One random motion, ``n_steps`` samples ``dt`` apart."""
     dtype = hp.shoulder_center.dtype
@@ -152,7 +194,7 @@ def sample(key: jax.Array, hp: HumanParams, n_steps: int, dt: float) -> Motion:
     t = jnp.arange(n_steps, dtype=dtype) * dt
 
     shoulder = hp.shoulder_center + hp.shoulder_half * (2.0 * u(k[0], (3,)) - 1.0)
-    rest = shoulder + jnp.asarray([-0.12, 0.0, -0.48], dtype)
+    rest = _rest(shoulder)
     family = jax.random.categorical(k[1], jnp.log(hp.weights))
 
     reach_target = hp.target_center + hp.target_half * (2.0 * u(k[2], (3,)) - 1.0)
@@ -163,17 +205,9 @@ def sample(key: jax.Array, hp: HumanParams, n_steps: int, dt: float) -> Motion:
     target = jnp.where(family == 1, aim, reach_target)
     peak = hp.peak_speed_min + (hp.peak_speed_max - hp.peak_speed_min) * u(k[5])
     peak = jnp.where(family == 1, jnp.maximum(peak, 1.0), peak)
-    dist = jnp.linalg.norm(target - rest)
+    dur_arm = _arm_duration(hp, shoulder, rest, target, peak)
 
-    def arm_path(s):
-        wrist = rest + s * (target - rest)
-        elbow, wrist = elbow_position(shoulder, wrist, hp.upper_arm, hp.forearm)
-        return jnp.stack([elbow, wrist])
-
-    dur_arm = _duration_for_cap(arm_path, 1.875 * dist / peak, hp.hand_speed_cap)
-
-    lean_to = jnp.asarray([0.25, 0.0, 0.0], dtype) * (0.5 + u(k[6]))
-    lean_to = lean_to * jnp.asarray([-1.0, 0.0, 0.0], dtype)  # towards the robot (−x)
+    lean_to = jnp.asarray([-0.25, 0.0, 0.0], dtype) * (0.5 + u(k[6]))  # towards the robot (−x)
     dur_head = _duration_for_cap(lambda s: s * lean_to, 1.875 * jnp.linalg.norm(lean_to) / hp.body_speed_cap,
                                  hp.body_speed_cap)
 
@@ -185,17 +219,8 @@ def sample(key: jax.Array, hp: HumanParams, n_steps: int, dt: float) -> Motion:
     # idle: a slow 2 cm wobble of the wrist (peak speed 2π·0.02·0.5 ≈ 0.06 m/s)
     wobble = 0.02 * jnp.stack([jnp.sin(np.pi * t + 3.0 * t0), jnp.cos(0.8 * np.pi * t), 0.0 * t], axis=-1)
     wobble = jnp.where(family == 3, 1.0, 0.0) * wobble
-
     wrist_target = rest[None] + s_arm[:, None] * (target - rest)[None] + wobble
-    elbow, wrist = jax.vmap(lambda w: elbow_position(shoulder, w, hp.upper_arm, hp.forearm))(wrist_target)
-    head = shoulder[None] + hp.head_offset[None] + s_head[:, None] * lean_to[None]
-    return Motion(
-        head=head,
-        shoulder=jnp.broadcast_to(shoulder, (n_steps, 3)),
-        elbow=elbow,
-        wrist=wrist,
-        family=family,
-    )
+    return _assemble(hp, t, shoulder, wrist_target, s_head, lean_to, family)
 
 
 def to_obstacles(motion: Motion, hp: HumanParams, walls: Obstacles | None = None) -> Obstacles:

@@ -12,7 +12,7 @@ CONFIGS = pathlib.Path(__file__).resolve().parent.parent / "configs"
 EXP1 = CONFIGS / "exp1.toml"
 
 
-@pytest.mark.parametrize("name", ["exp1", "exp2", "exp3"])
+@pytest.mark.parametrize("name", ["exp1", "exp2", "exp3", "exp5"])
 def test_shipped_configs_validate(name):
     cfg = config.load(CONFIGS / f"{name}.toml")
     assert cfg.name == name
@@ -46,6 +46,9 @@ BAD = [
     (["scenario.walls=[{offset=0.5}]"], "needs exactly one of 'normal' (3 floats) or 'azimuth_deg'"),
     (["metrics.target_tolerance=true"], "metrics.target_tolerance = True: must be a number"),
     (["nonsense"], "--set = 'nonsense': must look like section.key=value"),
+    (["human.peak_speed=2.5"], "human.peak_speed = 2.5: must be <= 2.0"),
+    (["human.shoulder=[1.0, 0.0]"], "human.shoulder = [1.0, 0.0]: must have exactly 3 entries, got 2"),
+    (["human.motion='dance'"], "human.motion = 'dance': must be one of ['reach']"),
 ]
 
 

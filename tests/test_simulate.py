@@ -142,3 +142,16 @@ def test_static_safety_random_references_and_walls(overrides):
     bad = {simulate.VIOLATIONS[j]: float(worst[:, j].max()) for j in range(7) if worst[:, j].max() > 1e-6}
     assert not bad, f"violations over {n} random scenarios: {bad}"
     assert not bool(np.asarray(rec.nonfinite).any())
+
+
+def test_exp5_slow_approach_no_contact_robot_yields_and_returns():
+    """Paper Exp 5 (Sec. 5.5.1): the person's arm approaches at 0.3 m/s; the robot
+    moves away, never touches it, and goes back to q0 once the arm retreats."""
+    ex, rec, m = _run("exp5")
+    human_dist = np.minimum(np.asarray(rec.sphere_dist).min(axis=1), np.asarray(rec.capsule_dist).min(axis=1))
+    assert human_dist.min() > 0.0, f"contact: min distance {human_dist.min():.3f} m"
+    dev = np.linalg.norm(np.asarray(rec.q) - np.asarray(ex.scenario.q0), axis=1)
+    assert dev.max() > 0.2, "the robot must move away from the approaching arm"
+    assert m["final_error"] < 0.01, "and come back to q0"
+    for k in VIOLATION_KEYS:
+        assert m[k] <= 1e-6, (k, m[k])
