@@ -24,6 +24,7 @@ Layout (every key optional except where noted; defaults are the paper's)::
     [erg]
     dsm = ["torque", "joint", ...]     # DSM terms in Δ (params.DSM_TERMS)
     nf = ["joint", "wall", ...]        # repulsion terms (params.NF_TERMS)
+    obstacle_motion = "static"         # or "velocity": extrapolate tracked obstacles
     n_pred, t_erg, dt_pred, update_dt, eta, eta_w/s/c, zeta_q/w/s/c,
     delta_q/w/s/c, kappa_tau/q/qd/x/w/s/c/e, e_term, pinv_damping,
     link_radii, tau_max, q_min, q_max, qd_max, v_max, w_max
@@ -63,6 +64,7 @@ DEFAULT_ERG = {
     "dsm": list(DSM_TERMS),
     "nf": list(NF_TERMS),
     "n_pred": 100,
+    "obstacle_motion": "static",
     "t_erg": 0.01,
     "dt_pred": 0.002,
     "update_dt": 0.001,
@@ -268,6 +270,7 @@ def validate(raw: dict, source: str | None = None) -> Config:
     if not erg["dsm"]:
         c.fail("erg.dsm", erg["dsm"], "must name at least one DSM term (an empty Δ would be unbounded)")
     erg["n_pred"] = c.integer("erg.n_pred", erg["n_pred"], ge=1)
+    erg["obstacle_motion"] = c.string("erg.obstacle_motion", erg["obstacle_motion"], ("static", "velocity"))
     for key in ("t_erg", "dt_pred", "update_dt", "eta", "eta_w", "eta_s", "eta_c", "e_term", "v_max", "w_max"):
         erg[key] = c.number(f"erg.{key}", erg[key], gt=0.0)
     erg["pinv_damping"] = c.number("erg.pinv_damping", erg["pinv_damping"], gt=0.0)
@@ -521,7 +524,13 @@ def build(cfg: Config, backend: str | None = None):
         )},
         model=dynamics.arm_model(robot_config(cfg.robot), dtype),
     )
-    structure = Structure(dsm=tuple(erg["dsm"]), nf=tuple(erg["nf"]), n_pred=erg["n_pred"], t_erg=erg["t_erg"])
+    structure = Structure(
+        dsm=tuple(erg["dsm"]),
+        nf=tuple(erg["nf"]),
+        n_pred=erg["n_pred"],
+        t_erg=erg["t_erg"],
+        obstacle_motion=erg["obstacle_motion"],
+    )
 
     def arr(rows, key, width):
         data = np.asarray([r[key] for r in rows], dtype=np.float64).reshape((len(rows),) + width)

@@ -132,21 +132,39 @@ def predicted_trajectory(params: Params, n_pred: int, q, qd, q_v):
     return cat(qs, q_e), cat(qds, qd_e), cat(taus, tau_e)
 
 
-def predict(params: Params, structure: Structure, q, qd, q_v, obstacles: Obstacles):
-    """Run the prediction; return (running-min margins (7,), V at t + T, last (q̂, q̂̇))."""
-    dt = params.dt_pred
+def _moved(obstacles: Obstacles, velocities: Obstacles | None, t):
+    """Obstacles extrapolated by t seconds at their tracked velocity (radii and walls fixed)."""
+    if velocities is None:
+        return obstacles
+    return jax.tree.map(lambda x, v: x + t * v, obstacles, velocities)
 
-    def body(carry, _):
+
+def predict(params: Params, structure: Structure, q, qd, q_v, obstacles: Obstacles, velocities=None):
+    """Run the prediction; return (running-min margins (7,), V at t + T, last (q̂, q̂̇)).
+
+    ``velocities`` (an :class:`Obstacles` of rates, zeros for radii and walls)
+    is used when ``structure.obstacle_motion == "velocity"``: each predicted
+    sample then meets the obstacles where their tracked velocity takes them.
+    Otherwise obstacles are held still over the horizon (the paper).
+    """
+    dt = params.dt_pred
+    if structure.obstacle_motion != "velocity":
+        velocities = None
+
+    def body(carry, j):
         q_h, qd_h, worst = carry
         tau, qdd, _, kin = _closed_loop(params, q_h, qd_h, q_v)
-        worst = jnp.minimum(worst, constraint_margins(params, structure, q_h, qd_h, tau, obstacles, kin))
+        obs_j = _moved(obstacles, velocities, j * dt)
+        worst = jnp.minimum(worst, constraint_margins(params, structure, q_h, qd_h, tau, obs_j, kin))
         qd_n = qd_h + dt * qdd
         return (q_h + dt * qd_n, qd_n, worst), None
 
     worst0 = jnp.full((7,), jnp.inf, q.dtype)
+    steps = jnp.arange(structure.n_pred, dtype=q.dtype)
     (q_e, qd_e, worst), _ = jax.lax.scan(
-        body, (q, qd, worst0), None, length=structure.n_pred, unroll=structure.unroll
+        body, (q, qd, worst0), steps, unroll=structure.unroll
     )
+    obstacles = _moved(obstacles, velocities, structure.n_pred * dt)
     # the last sample t' = t + T
     mass, _, grav, kin = dynamics.dynamics_terms(params.model, q_e, qd_e)
     tau_e = params.kp * (q_v - q_e) - params.kd * qd_e + grav
@@ -156,9 +174,9 @@ def predict(params: Params, structure: Structure, q, qd, q_v, obstacles: Obstacl
     return worst, energy, (q_e, qd_e)
 
 
-def margin(params: Params, structure: Structure, q, qd, q_v, obstacles: Obstacles) -> Margin:
-    """Δ(q, q̇, q_v) for one arm (eqs. 31–43 with errata 1–7)."""
-    worst, energy, _ = predict(params, structure, q, qd, q_v, obstacles)
+def margin(params: Params, structure: Structure, q, qd, q_v, obstacles: Obstacles, velocities=None) -> Margin:
+    """Δ(q, q̇, q_v) for one arm (eqs. 31–43 with errata 1–7); see :func:`predict`."""
+    worst, energy, _ = predict(params, structure, q, qd, q_v, obstacles, velocities)
     kappas = jnp.stack(
         [
             params.kappa_tau,

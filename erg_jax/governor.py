@@ -42,9 +42,10 @@ def update(
     q_v: jax.Array,
     q_r: jax.Array,
     obstacles: Obstacles,
+    velocities: Obstacles | None = None,
 ) -> ErgStep:
-    """One trajectory-based ERG step for one arm."""
+    """One trajectory-based ERG step for one arm (``velocities``: see :func:`dsm.predict`)."""
     nf = navigation.field(params, structure, q_v, q_r, obstacles)
-    m = dsm.margin(params, structure, q, qd, q_v, obstacles)
+    m = dsm.margin(params, structure, q, qd, q_v, obstacles, velocities)
     q_v_new = q_v + params.update_dt * nf.rho * m.delta
     return ErgStep(q_v=q_v_new, nf=nf, margin=m)

@@ -135,6 +135,8 @@ class Structure:
     n_pred: prediction samples (paper: 100).
     t_erg: s, ERG period (paper: 0.01); the applied reference is held between updates.
     unroll: unroll factor of the prediction scan (speed only; results are identical).
+    obstacle_motion: "static" (the paper: obstacles held still over the horizon)
+      or "velocity" (each obstacle extrapolated at its tracked velocity).
     """
 
     dsm: tuple[str, ...] = DSM_TERMS
@@ -142,6 +144,7 @@ class Structure:
     n_pred: int = 100
     t_erg: float = 0.01
     unroll: int = 1
+    obstacle_motion: str = "static"
 
     def has(self, term: str) -> bool:
         return term in self.dsm

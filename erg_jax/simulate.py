@@ -152,8 +152,14 @@ def rollout(params: Params, scenario: Scenario, key: jax.Array, setup: Setup) ->
     def period(carry, k):
         state, q_v = carry
         q_r = reference_at(scenario, k)
-        obstacles = jax.tree.map(lambda x: x[k], tracks) if setup.moving_obstacles else tracks
-        erg = governor.update(params, structure, state.q, state.qd, q_v, q_r, obstacles)
+        if setup.moving_obstacles:
+            obstacles = jax.tree.map(lambda x: x[k], tracks)
+            # tracked velocity: backward difference of the 100 Hz tracks (radii do not move)
+            previous = jax.tree.map(lambda x: x[jnp.maximum(k - 1, 0)], tracks)
+            velocities = jax.tree.map(lambda a, b: (a - b) / t_erg, obstacles, previous)
+        else:
+            obstacles, velocities = tracks, None
+        erg = governor.update(params, structure, state.q, state.qd, q_v, q_r, obstacles, velocities)
         q_v_new = erg.q_v
         kin0 = dynamics.kinematics(arm, state.q)
         twist0 = _twist(arm, state.q, state.qd, kin0)

@@ -134,3 +134,35 @@ def test_switched_off_terms_are_inf_and_delta_is_clipped():
         *(jnp.zeros((0, 3)), jnp.zeros((0,)), jnp.zeros((0, 3)), jnp.zeros((0,)), jnp.zeros((0, 3)), jnp.zeros((0, 3)), jnp.zeros((0,)))
     ))
     assert float(far.raw) < 0.0 and float(far.delta) == 0.0
+
+
+def test_velocity_variant_meets_moving_obstacles_where_they_will_be():
+    """obstacle_motion = "velocity": the sphere margin is the brute-force minimum over
+    the window of the distance to the sphere *moved* at its velocity; "static"
+    (the paper) holds it still."""
+    q, qd, q_v = _state()
+    ref_q, _, _, _, pts = _mujoco_prediction(q, qd, q_v)
+    flange = pts[0, -1]
+    center0 = flange + np.array([0.45, 0.0, 0.0])
+    vel = np.array([-1.5, 0.0, 0.0])  # approaching at 1.5 m/s
+    z3, z = jnp.zeros((0, 3)), jnp.zeros((0,))
+    obs = Obstacles(z3, z, jnp.asarray([center0]), jnp.asarray([0.1]), z3, z3, z)
+    vels = Obstacles(z3, z, jnp.asarray([vel]), jnp.asarray([0.0]), z3, z3, z)
+    s = np.linspace(0, 1, 2001)
+    dt = float(P.dt_pred)
+
+    def brute(moving):
+        best = np.inf
+        for k in range(N_PRED + 1):
+            c = center0 + (vel * k * dt if moving else 0.0)
+            for i in range(7):
+                seg = pts[k, i][None] + s[:, None] * (pts[k, i + 1] - pts[k, i])[None]
+                best = min(best, np.linalg.norm(seg - c, axis=1).min() - 0.1)
+        return best
+
+    idx = DSM_TERMS.index("sphere")
+    for motion, moving in (("velocity", True), ("static", False)):
+        st = Structure(dsm=("sphere",), n_pred=N_PRED, obstacle_motion=motion)
+        m = dsm.margin(P, st, jnp.asarray(q), jnp.asarray(qd), jnp.asarray(q_v), obs, vels)
+        np.testing.assert_allclose(float(m.terms[idx]) / float(P.kappa_s), brute(moving), atol=2e-3, err_msg=motion)
+    assert brute(True) < brute(False) - 0.2, "the moving sphere comes much nearer within the horizon"
