@@ -2,6 +2,7 @@
 
     erg-jax run CONFIG [--out DIR] [--set key=value ...] [--force]
     erg-jax bench [--out results/bench] [--quick]
+    erg-jax study obstacle-motion [--n 32] [--seed 0]
 
 Configs are validated before anything is compiled; a bad value exits with
 status 2 and a message naming the key, the value and what is allowed, and
@@ -119,6 +120,29 @@ def _cmd_bench(args) -> int:
     return 0
 
 
+def _cmd_study(args) -> int:
+    from erg_jax import provenance, studies
+
+    table = studies.obstacle_motion(n=args.n, seed=args.seed)
+    table.update(date=provenance.now_utc(), versions=provenance.versions(), device=provenance.device_info(),
+                 git=provenance.git_commit())
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"obstacle-motion-n{args.n}-seed{args.seed}.json"
+    _write_json(path, table)
+    print("| DSM obstacle model | contact rollouts | contact rate (Wilson 95 %) | mean min distance | "
+          "mean contact time | mean flange speed at contact onset |")
+    print("|---|---|---|---|---|---|")
+    for name, r in table["variants"].items():
+        lo, hi = r["contact_rate_wilson95"]
+        spd = r["flange_speed_at_contact_mean_mps"]
+        print(f"| {name} | {r['contact_rollouts']}/{r['rollouts']} | {r['contact_rate']:.2f} [{lo:.2f}, {hi:.2f}] | "
+              f"{r['min_distance_mean_m'] * 100:.1f} cm | {r['contact_time_mean_s']:.2f} s | "
+              f"{'—' if spd is None else f'{spd:.3f} m/s'} |")
+    print(f"wrote {path}")
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="erg-jax", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="cmd", required=True)
@@ -138,6 +162,12 @@ def main(argv=None) -> int:
                         "to compile in reasonable time)")
     b.add_argument("--mjx-duration", type=float, default=1.0, help="rollout length (s) for the mjx backend")
     b.set_defaults(fn=_cmd_bench)
+    st = sub.add_parser("study", help="compare the static and velocity obstacle models of the DSM on seeded intrusions")
+    st.add_argument("which", choices=["obstacle-motion"])
+    st.add_argument("--n", type=int, default=32, help="number of seeded intrusions")
+    st.add_argument("--seed", type=int, default=0)
+    st.add_argument("--out", default="results/studies")
+    st.set_defaults(fn=_cmd_study)
     args = parser.parse_args(argv)
     try:
         return args.fn(args)
