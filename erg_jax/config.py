@@ -35,6 +35,9 @@ Layout (every key optional except where noted; defaults are the paper's)::
     [plant.robot]                      # the true robot, if it differs from [robot]
     [metrics]
     target_tolerance = 0.05            # rad, for time_to_target
+    [sensing]                          # how the controller sees moving obstacles
+    delay = 0.0                        # s, a multiple of erg.t_erg (Vicon: one 10 ms frame)
+    noise = 0.0                        # m, std of Gaussian noise on every tracked position
     [human]                            # optional: a person (head sphere, arm capsules)
     motion = "reach"                   # scripted out-and-back reach of the wrist
     shoulder, target = [3 floats]      # m; peak_speed (m/s, <= 2.0), start, dwell (s)
@@ -135,7 +138,9 @@ DEFAULT_HUMAN = {
     "head_offset": [0.05, 0.18, 0.27],
 }
 
-TOP_KEYS = ("name", "description", "scenario", "robot", "pd", "erg", "plant", "metrics", "human")
+DEFAULT_SENSING = {"delay": 0.0, "noise": 0.0}
+
+TOP_KEYS = ("name", "description", "scenario", "robot", "pd", "erg", "plant", "metrics", "human", "sensing")
 
 # --------------------------------------------------------------------------- checks
 
@@ -204,6 +209,7 @@ class Config:
     plant: dict
     metrics: dict
     human: dict | None = None
+    sensing: dict = dataclasses.field(default_factory=lambda: dict(DEFAULT_SENSING))
     source: str | None = None
 
     def as_dict(self) -> dict:
@@ -384,6 +390,13 @@ def validate(raw: dict, source: str | None = None) -> Config:
         )
     sc["capsules"] = capsules
 
+    sensing = _merged(DEFAULT_SENSING, c.table("sensing", raw.get("sensing", {}), DEFAULT_SENSING))
+    sensing["delay"] = c.number("sensing.delay", sensing["delay"], ge=0.0, le=1.0)
+    steps = sensing["delay"] / erg["t_erg"]
+    if abs(steps - round(steps)) > 1e-9:
+        c.fail("sensing.delay", sensing["delay"], f"must be a whole multiple of erg.t_erg = {erg['t_erg']} s")
+    sensing["noise"] = c.number("sensing.noise", sensing["noise"], ge=0.0, le=0.5)
+
     human = None
     if "human" in raw:
         human = _merged(DEFAULT_HUMAN, c.table("human", raw["human"], DEFAULT_HUMAN))
@@ -400,6 +413,7 @@ def validate(raw: dict, source: str | None = None) -> Config:
         name=name,
         description=description,
         human=human,
+        sensing=sensing,
         scenario=sc,
         robot=robot,
         pd=pd,
@@ -568,12 +582,14 @@ def build(cfg: Config, backend: str | None = None):
         ref_start=jnp.asarray(ref_start),
         obstacles=obstacles,
         plant=the_plant,
+        sensing_noise=f(cfg.sensing["noise"]),
     )
     setup = simulate.Setup(
         structure=structure,
         n_updates=n_updates,
         substeps=int(round(erg["t_erg"] / cfg.plant["dt"])),
         moving_obstacles=moving,
+        sensing_delay=int(round(cfg.sensing["delay"] / erg["t_erg"])),
     )
     return Experiment(
         config=cfg, params=params, scenario=scenario, setup=setup, backend=backend, dtype=dtype, ref_start=ref_start

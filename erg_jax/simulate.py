@@ -26,7 +26,7 @@ from erg_jax import dynamics, governor, robot
 from erg_jax.dsm import obstacle_distances
 from erg_jax.params import Obstacles, Params, Structure
 
-__all__ = ["Scenario", "Setup", "Record", "rollout", "reference_at", "VIOLATIONS", "plant_violations"]
+__all__ = ["Scenario", "Setup", "Record", "rollout", "reference_at", "sensed", "VIOLATIONS", "plant_violations"]
 
 #: Columns of ``Record.violation``, in the units of metrics.json.
 VIOLATIONS = (
@@ -52,6 +52,9 @@ class Scenario:
       ``Setup.moving_obstacles``, tracks with a leading axis of one entry per
       ERG update (T, N, ...), each held over its 10 ms period.
     plant: a plant pytree (:mod:`erg_jax.plant`).
+    sensing_noise: m, standard deviation of the noise on the obstacle positions
+      the controller sees (moving obstacles only; ``Setup.sensing_delay`` is the
+      latency in ERG updates). The plant and the metrics use the true geometry.
     """
 
     q0: jax.Array
@@ -59,6 +62,7 @@ class Scenario:
     ref_start: jax.Array
     obstacles: Obstacles
     plant: Any
+    sensing_noise: jax.Array | float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,6 +73,7 @@ class Setup:
     n_updates: int
     substeps: int = 10
     moving_obstacles: bool = False
+    sensing_delay: int = 0
 
 
 @jax.tree_util.register_dataclass
@@ -131,6 +136,22 @@ def plant_violations(link_radii, q, qd, tau_cmd, twist, pts, obstacles: Obstacle
     )
 
 
+def sensed(tracks: Obstacles, k, delay: int, noise: jax.Array, key: jax.Array) -> Obstacles:
+    """Obstacles as the controller sees them at update k: the track ``delay`` updates
+    earlier (clamped at the start), with independent Gaussian noise of standard
+    deviation ``noise`` (m) on every position; radii and walls are exact."""
+    j = jnp.clip(k - delay, 0, tracks.sphere_radius.shape[0] - 1)
+    obs = jax.tree.map(lambda x: x[j], tracks)
+    kk = jax.random.fold_in(key, jnp.maximum(k, 0))
+    names = ("sphere_center", "capsule_start", "capsule_end")
+    keys = jax.random.split(kk, len(names))
+    noisy = {
+        n: getattr(obs, n) + noise * jax.random.normal(kq, getattr(obs, n).shape, getattr(obs, n).dtype)
+        for n, kq in zip(names, keys)
+    }
+    return dataclasses.replace(obs, **noisy)
+
+
 def _twist(arm: dynamics.ArmModel, q, qd, kin):
     return dynamics.ee_jacobian(arm, q, kin) @ qd
 
@@ -138,10 +159,9 @@ def _twist(arm: dynamics.ArmModel, q, qd, kin):
 def rollout(params: Params, scenario: Scenario, key: jax.Array, setup: Setup) -> Record:
     """Simulate one closed loop for ``setup.n_updates`` ERG periods.
 
-    ``key`` seeds the rollout's randomness (sensing noise and sampled
-    disturbances of later scenarios); the paper's Exp 1–3 use none.
+    ``key`` seeds the rollout's randomness (the sensing noise); without
+    noise the rollout is deterministic.
     """
-    del key  # Exp 1–3 are deterministic
     plant = scenario.plant
     arm = plant.arm
     tracks = scenario.obstacles
@@ -153,13 +173,16 @@ def rollout(params: Params, scenario: Scenario, key: jax.Array, setup: Setup) ->
         state, q_v = carry
         q_r = reference_at(scenario, k)
         if setup.moving_obstacles:
-            obstacles = jax.tree.map(lambda x: x[k], tracks)
-            # tracked velocity: backward difference of the 100 Hz tracks (radii do not move)
-            previous = jax.tree.map(lambda x: x[jnp.maximum(k - 1, 0)], tracks)
-            velocities = jax.tree.map(lambda a, b: (a - b) / t_erg, obstacles, previous)
+            obstacles = jax.tree.map(lambda x: x[k], tracks)  # the truth: plant and metrics
+            # what the controller sees: `sensing_delay` updates old, with noise on positions
+            seen = sensed(tracks, k, setup.sensing_delay, scenario.sensing_noise, key)
+            before = sensed(tracks, k - 1, setup.sensing_delay, scenario.sensing_noise, key)
+            velocities = jax.tree.map(lambda a, b: (a - b) / t_erg, seen, before)  # tracked velocity
+            velocities = jax.tree.map(lambda v: jnp.where(k > 0, v, 0.0), velocities)
         else:
-            obstacles, velocities = tracks, None
-        erg = governor.update(params, structure, state.q, state.qd, q_v, q_r, obstacles, velocities)
+            obstacles = seen = tracks
+            velocities = None
+        erg = governor.update(params, structure, state.q, state.qd, q_v, q_r, seen, velocities)
         q_v_new = erg.q_v
         kin0 = dynamics.kinematics(arm, state.q)
         twist0 = _twist(arm, state.q, state.qd, kin0)

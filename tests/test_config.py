@@ -47,6 +47,8 @@ BAD = [
     (["metrics.target_tolerance=true"], "metrics.target_tolerance = True: must be a number"),
     (["nonsense"], "--set = 'nonsense': must look like section.key=value"),
     (["human.peak_speed=2.5"], "human.peak_speed = 2.5: must be <= 2.0"),
+    (["sensing.delay=0.015"], "sensing.delay = 0.015: must be a whole multiple of erg.t_erg = 0.01 s"),
+    (["sensing.noise=-0.01"], "sensing.noise = -0.01: must be >= 0.0"),
     (["human.shoulder=[1.0, 0.0]"], "human.shoulder = [1.0, 0.0]: must have exactly 3 entries, got 2"),
     (["human.motion='dance'"], "human.motion = 'dance': must be one of ['reach']"),
 ]

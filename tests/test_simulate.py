@@ -133,7 +133,7 @@ def test_static_safety_random_references_and_walls(overrides):
     batch = sc.__class__(q0=sc.q0, ref_q=jnp.asarray(refs)[:, None, :], ref_start=sc.ref_start, obstacles=obs, plant=sc.plant)
     axes = sc.__class__(q0=None, ref_q=0, ref_start=None,
                         obstacles=obs.__class__(**{k: (0 if k.startswith("wall") else None) for k in vars(obs)}),
-                        plant=None)
+                        plant=None, sensing_noise=None)
     fn = jax.jit(jax.vmap(simulate.rollout, in_axes=(None, axes, None, None)), static_argnums=3)
     rec = fn(ex.params, batch, jax.random.key(0), ex.setup)
     worst = np.asarray(rec.violation).max(axis=1)  # (n, 7)
@@ -155,3 +155,21 @@ def test_exp5_slow_approach_no_contact_robot_yields_and_returns():
     assert m["final_error"] < 0.01, "and come back to q0"
     for k in VIOLATION_KEYS:
         assert m[k] <= 1e-6, (k, m[k])
+
+
+def test_sensing_delay_and_noise_reach_the_controller_not_the_metrics():
+    """The controller sees obstacles late and noisy; the record's distances use the truth."""
+    from erg_jax.simulate import sensed
+
+    _, rec0, _ = _run("exp5")
+    ex, rec1, _ = _run("exp5", ("sensing.delay=0.05", "sensing.noise=0.01"))
+    tracks = ex.scenario.obstacles
+    seen = sensed(tracks, jnp.asarray(300), 5, jnp.asarray(0.0), jax.random.key(0))
+    np.testing.assert_array_equal(np.asarray(seen.capsule_end), np.asarray(tracks.capsule_end[295]))
+    noisy = sensed(tracks, jnp.asarray(300), 5, jnp.asarray(0.01), jax.random.key(0))
+    err = np.asarray(noisy.capsule_end - tracks.capsule_end[295])
+    assert 0.003 < err.std() < 0.03 and np.all(np.asarray(noisy.capsule_radius) == np.asarray(tracks.capsule_radius[295]))
+    # the truth the metrics see is the same arm track in both runs; the robot reacts differently
+    assert not np.allclose(np.asarray(rec0.q), np.asarray(rec1.q))
+    human0 = np.minimum(np.asarray(rec0.sphere_dist).min(1), np.asarray(rec0.capsule_dist).min(1))
+    assert human0.min() > 0.0
