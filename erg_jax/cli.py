@@ -55,7 +55,10 @@ def run_experiment(cfg, out: pathlib.Path, *, overrides=(), force: bool = False,
     record = jax.block_until_ready(compiled(ex.params, ex.scenario, jax.random.key(0)))
     t_run = time.perf_counter() - t0
     say(f"  simulated in {t_run:.2f} s ({cfg.scenario['duration'] / t_run:.1f}x real time)")
-    m = metrics.to_json(metrics.summarize(record, ex.ref_start, cfg.metrics["target_tolerance"], ex.t_erg))
+    m = metrics.to_json(metrics.summarize(
+        record, ex.ref_start, cfg.metrics["target_tolerance"], ex.t_erg, ex.body_mass, ex.energy_limit,
+        cfg.metrics["moving_threshold"],
+    ))
 
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))

@@ -35,6 +35,7 @@ Layout (every key optional except where noted; defaults are the paper's)::
     [plant.robot]                      # the true robot, if it differs from [robot]
     [metrics]
     target_tolerance = 0.05            # rad, for time_to_target
+    moving_threshold = 0.02            # m/s: a contact onset faster than this is the robot moving into it
     [sensing]                          # how the controller sees moving obstacles
     delay = 0.0                        # s, a multiple of erg.t_erg (Vicon: one 10 ms frame)
     noise = 0.0                        # m, std of Gaussian noise on every tracked position
@@ -114,7 +115,7 @@ DEFAULT_ROBOT = {
     "friction_scale": 0.0,
 }
 DEFAULT_PLANT = {"backend": "auto", "dt": 0.001, "dtype": "float64"}
-DEFAULT_METRICS = {"target_tolerance": 0.05}
+DEFAULT_METRICS = {"target_tolerance": 0.05, "moving_threshold": 0.02}
 DEFAULT_SCENARIO = {
     "duration": 10.0,
     "q0": robot_lib.Q0.tolist(),
@@ -315,6 +316,7 @@ def validate(raw: dict, source: str | None = None) -> Config:
     # ---- metrics
     metrics = _merged(DEFAULT_METRICS, c.table("metrics", raw.get("metrics", {}), DEFAULT_METRICS))
     metrics["target_tolerance"] = c.number("metrics.target_tolerance", metrics["target_tolerance"], gt=0.0)
+    metrics["moving_threshold"] = c.number("metrics.moving_threshold", metrics["moving_threshold"], ge=0.0)
 
     # ---- scenario
     sc = _merged(DEFAULT_SCENARIO, c.table("scenario", raw.get("scenario", {}), DEFAULT_SCENARIO))
@@ -485,6 +487,8 @@ class Experiment:
     backend: str
     dtype: Any
     ref_start: np.ndarray
+    body_mass: np.ndarray  # (Ns + Nc,) kg per sphere then capsule; inf = not a person
+    energy_limit: np.ndarray  # (Ns + Nc,) J, ISO/TS 15066; inf = not a person
 
     @property
     def t_erg(self) -> float:
@@ -591,8 +595,19 @@ def build(cfg: Config, backend: str | None = None):
         moving_obstacles=moving,
         sensing_delay=int(round(cfg.sensing["delay"] / erg["t_erg"])),
     )
+    from erg_jax import human as human_lib
+
+    ns, nc = len(sc["spheres"]), len(sc["capsules"])
+    inf = np.inf
+    if moving:  # static spheres, the head; static capsules, upper arm, forearm
+        m_h, e_h = human_lib.REGION_MASS, human_lib.REGION_ENERGY_LIMIT
+        body_mass = np.array([inf] * ns + [m_h[0]] + [inf] * nc + list(m_h[1:]))
+        energy_limit = np.array([inf] * ns + [e_h[0]] + [inf] * nc + list(e_h[1:]))
+    else:
+        body_mass = energy_limit = np.full(ns + nc, inf)
     return Experiment(
-        config=cfg, params=params, scenario=scenario, setup=setup, backend=backend, dtype=dtype, ref_start=ref_start
+        config=cfg, params=params, scenario=scenario, setup=setup, backend=backend, dtype=dtype, ref_start=ref_start,
+        body_mass=body_mass, energy_limit=energy_limit,
     )
 
 

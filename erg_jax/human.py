@@ -31,7 +31,7 @@ from erg_jax.params import Obstacles
 
 __all__ = [
     "HumanParams", "Motion", "default_human", "sample", "scripted_reach", "to_obstacles", "elbow_position",
-    "min_jerk", "FAMILIES",
+    "min_jerk", "FAMILIES", "REGION_MASS", "REGION_ENERGY_LIMIT",
 ]
 
 FAMILIES = ("reach", "intrusion", "lean", "idle")
@@ -221,6 +221,12 @@ def sample(key: jax.Array, hp: HumanParams, n_steps: int, dt: float) -> Motion:
     wobble = jnp.where(family == 3, 1.0, 0.0) * wobble
     wrist_target = rest[None] + s_arm[:, None] * (target - rest)[None] + wobble
     return _assemble(hp, t, shoulder, wrist_target, s_head, lean_to, family)
+
+
+#: ISO/TS 15066 (shared/hrc/facts.md): effective mass (kg) and transferable energy (J)
+#: of the body regions of the primitives of :func:`to_obstacles`: head, upper arm, forearm.
+REGION_MASS = (4.4, 3.0, 2.0)
+REGION_ENERGY_LIMIT = (0.11, 1.5, 1.3)
 
 
 def to_obstacles(motion: Motion, hp: HumanParams, walls: Obstacles | None = None) -> Obstacles:

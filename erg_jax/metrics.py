@@ -33,6 +33,13 @@ METRIC_UNITS = {
     "time_to_target": "s per reference step",
     "min_wall_distance": "m",
     "standstill_fraction": "1",
+    "tracking_error_integral": "rad·s",
+    "min_distance": "m (signed, surface to surface, spheres and capsules)",
+    "contact_count": "1 (contact onsets)",
+    "contact_time": "s",
+    "contact_energy_ratio_max": "1 (ISO/TS 15066 transferred energy over its body-region limit)",
+    "contact_robot_moving": "1 (onsets with the robot moving towards the person faster than the threshold)",
+    "contact_speed_max": "m/s",
     "nonfinite": "bool",
 }
 
@@ -58,7 +65,42 @@ def time_to_target(record: Record, ref_start: jax.Array, tolerance: float, t_erg
     return jax.vmap(one)(ref_start, ends)
 
 
-def summarize(record: Record, ref_start: jax.Array, tolerance: float, t_erg: float) -> dict:
+def contact_metrics(record: Record, body_mass, energy_limit, t_erg: float, moving_threshold: float) -> dict:
+    """Contacts with spheres and capsules (signed distance < 0), per ISO/TS 15066.
+
+    body_mass, energy_limit: (Ns + Nc,) effective human mass (kg) and transferable
+    energy (J) of each primitive's body region (inf for inanimate obstacles).
+    At each contact onset: the robot's speed towards the person v (m/s, along the
+    line of closest points), μ = (1/m_H + 1/m_R)⁻¹ with the robot's effective mass
+    m_R, E = ½ μ v², and E over the region's limit.
+    """
+    dist = jnp.concatenate([record.sphere_dist, record.capsule_dist], axis=1)  # (T, K)
+    inside = dist < 0.0
+    before = jnp.concatenate([jnp.zeros_like(inside[:1]), inside[:-1]], axis=0)
+    onset = inside & ~before
+    v = jnp.maximum(record.contact_speed, 0.0)
+    mu = 1.0 / (1.0 / body_mass[None, :] + 1.0 / record.contact_mass)
+    ratio = 0.5 * mu * v * v / energy_limit[None, :]
+    zero = jnp.zeros((), dist.dtype)
+    return {
+        "min_distance": jnp.min(dist, initial=jnp.inf),
+        "contact_count": jnp.sum(onset),
+        "contact_time": jnp.sum(jnp.any(inside, axis=1)) * t_erg,
+        "contact_energy_ratio_max": jnp.max(jnp.where(onset, ratio, zero), initial=zero),
+        "contact_robot_moving": jnp.sum(onset & (v > moving_threshold)),
+        "contact_speed_max": jnp.max(jnp.where(onset, v, zero), initial=zero),
+    }
+
+
+def summarize(
+    record: Record,
+    ref_start: jax.Array,
+    tolerance: float,
+    t_erg: float,
+    body_mass=None,
+    energy_limit=None,
+    moving_threshold: float = 0.02,
+) -> dict:
     """Scalar (and per-step) metrics of one rollout, as jnp arrays."""
     worst = jnp.max(record.violation, axis=0)
     out = {name: worst[i] for i, name in enumerate(VIOLATIONS)}
@@ -68,6 +110,16 @@ def summarize(record: Record, ref_start: jax.Array, tolerance: float, t_erg: flo
     out["time_to_target"] = time_to_target(record, ref_start, tolerance, t_erg)
     out["min_wall_distance"] = jnp.min(record.wall_dist, initial=jnp.inf)
     out["standstill_fraction"] = jnp.mean((record.delta <= 0.0).astype(record.delta.dtype))
+    out["tracking_error_integral"] = jnp.sum(jnp.linalg.norm(record.q_r - record.q, axis=-1)) * t_erg
+    k = record.contact_speed.shape[-1]
+    inf = jnp.full((k,), jnp.inf, record.q.dtype)
+    out.update(contact_metrics(
+        record,
+        inf if body_mass is None else jnp.asarray(body_mass, record.q.dtype),
+        inf if energy_limit is None else jnp.asarray(energy_limit, record.q.dtype),
+        t_erg,
+        moving_threshold,
+    ))
     out["nonfinite"] = jnp.any(record.nonfinite)
     return out
 
@@ -76,6 +128,8 @@ def _json_value(x):
     a = np.asarray(x)
     if a.dtype == bool:
         return bool(a) if a.ndim == 0 else [bool(v) for v in a]
+    if a.dtype.kind in "iu" and a.ndim == 0:
+        return int(a)
     if a.ndim == 0:
         v = float(a)
         return v if math.isfinite(v) else None

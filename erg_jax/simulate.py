@@ -22,8 +22,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from erg_jax import dynamics, governor, robot
+from erg_jax import dynamics, geometry, governor, robot
 from erg_jax.dsm import obstacle_distances
+from erg_jax.navigation import link_point_jacobian
 from erg_jax.params import Obstacles, Params, Structure
 
 __all__ = ["Scenario", "Setup", "Record", "rollout", "reference_at", "sensed", "VIOLATIONS", "plant_violations"]
@@ -86,7 +87,10 @@ class Record:
     clipping), dsm_terms (T, 8) κ-scaled, energy (V at the horizon's end),
     ee_pos (T, 3), ee_rot (T, 3, 3), ee_twist (T, 6), wall_dist (T, Nw),
     sphere_dist (T, Ns), capsule_dist (T, Nc) (signed, robot link radii
-    subtracted), violation (T, 7) worst excess over the period's plant steps
+    subtracted), contact_speed (T, Ns + Nc) m/s: the speed of the robot's
+    closest point towards each sphere then capsule along the line between the
+    closest points, contact_mass (T, Ns + Nc) kg: the robot's effective mass
+    (uᵀ J M⁻¹ Jᵀ u)⁻¹ there (true model), violation (T, 7) worst excess over the period's plant steps
     (columns :data:`VIOLATIONS`), nonfinite (T,) bool.
     """
 
@@ -107,6 +111,8 @@ class Record:
     wall_dist: jax.Array
     sphere_dist: jax.Array
     capsule_dist: jax.Array
+    contact_speed: jax.Array
+    contact_mass: jax.Array
     violation: jax.Array
     nonfinite: jax.Array
 
@@ -150,6 +156,39 @@ def sensed(tracks: Obstacles, k, delay: int, noise: jax.Array, key: jax.Array) -
         for n, kq in zip(names, keys)
     }
     return dataclasses.replace(obs, **noisy)
+
+
+def contact_kinematics(arm: dynamics.ArmModel, link_radii, q, qd, kin, obstacles: Obstacles):
+    """Per sphere then capsule: the robot's speed towards it (m/s, > 0 approaching)
+    at its closest robot point, and the robot's effective mass there (kg)."""
+    pts = kin.points
+    jacs = dynamics.point_jacobians(arm, q, kin)
+    mass = dynamics.mass_matrix(arm, q)
+
+    def at(link_lam_p_t):
+        i, lam, p, t = link_lam_p_t
+        jac = link_point_jacobian(jacs, i, lam)
+        u = t - p
+        u = u / jnp.maximum(jnp.linalg.norm(u), 1e-9)
+        w = jac.T @ u
+        m_r = 1.0 / jnp.maximum(w @ jnp.linalg.solve(mass, w), 1e-12)
+        return u @ (jac @ qd), m_r
+
+    def sphere(center, radius):
+        lam, p = jax.vmap(lambda a, b: geometry.closest_on_segment(center, a, b))(pts[:-1], pts[1:])
+        d = jnp.linalg.norm(p - center[None], axis=-1) - link_radii
+        i = jnp.argmin(d)
+        return at((i, lam[i], p[i], center))
+
+    def capsule(start, end, radius):
+        lam, _, p, t = jax.vmap(lambda a, b: geometry.closest_segment_segment(a, b, start, end))(pts[:-1], pts[1:])
+        d = jnp.linalg.norm(p - t, axis=-1) - link_radii
+        i = jnp.argmin(d)
+        return at((i, lam[i], p[i], t[i]))
+
+    vs, ms = jax.vmap(sphere)(obstacles.sphere_center, obstacles.sphere_radius)
+    vc, mc = jax.vmap(capsule)(obstacles.capsule_start, obstacles.capsule_end, obstacles.capsule_radius)
+    return jnp.concatenate([vs, vc]), jnp.concatenate([ms, mc])
 
 
 def _twist(arm: dynamics.ArmModel, q, qd, kin):
@@ -199,6 +238,7 @@ def rollout(params: Params, scenario: Scenario, key: jax.Array, setup: Setup) ->
         worst0 = jnp.zeros((len(VIOLATIONS),), dtype)
         (state_next, worst), (tau_c, tau_a) = jax.lax.scan(physics, (state, worst0), None, length=setup.substeps)
         wall, sph, cap = obstacle_distances(params.link_radii, kin0.points, obstacles)
+        c_speed, c_mass = contact_kinematics(arm, params.link_radii, state.q, state.qd, kin0, obstacles)
         finite = (
             jnp.all(jnp.isfinite(state.q))
             & jnp.all(jnp.isfinite(state.qd))
@@ -223,6 +263,8 @@ def rollout(params: Params, scenario: Scenario, key: jax.Array, setup: Setup) ->
             wall_dist=wall,
             sphere_dist=sph,
             capsule_dist=cap,
+            contact_speed=c_speed,
+            contact_mass=c_mass,
             violation=worst,
             nonfinite=~finite,
         )
