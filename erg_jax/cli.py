@@ -133,15 +133,15 @@ def _cmd_study(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     path = out / f"obstacle-motion-n{args.n}-seed{args.seed}.json"
     _write_json(path, table)
-    print("| DSM obstacle model | contact rollouts | contact rate (Wilson 95 %) | mean min distance | "
-          "mean contact time | mean flange speed at contact onset |")
-    print("|---|---|---|---|---|---|")
+    print("| DSM obstacle model | rollouts with contact | robot moving into the person | energy over ISO/TS 15066 limit "
+          "| max energy ratio | mean min distance | mean contact time |")
+    print("|---|---|---|---|---|---|---|")
     for name, r in table["variants"].items():
-        lo, hi = r["contact_rate_wilson95"]
-        spd = r["flange_speed_at_contact_mean_mps"]
-        print(f"| {name} | {r['contact_rollouts']}/{r['rollouts']} | {r['contact_rate']:.2f} [{lo:.2f}, {hi:.2f}] | "
-              f"{r['min_distance_mean_m'] * 100:.1f} cm | {r['contact_time_mean_s']:.2f} s | "
-              f"{'—' if spd is None else f'{spd:.3f} m/s'} |")
+        cell = lambda key, rate: f"{r[key]}/{r['rollouts']} [{r[rate][0]:.2f}, {r[rate][1]:.2f}]"  # noqa: E731
+        print(f"| {name} | {cell('contact_rollouts', 'contact_rate_wilson95')} "
+              f"| {cell('robot_moving_contact_rollouts', 'robot_moving_contact_rate_wilson95')} "
+              f"| {cell('energy_over_limit_rollouts', 'energy_over_limit_rate_wilson95')} "
+              f"| {r['energy_ratio_max']:.3g} | {r['min_distance_mean_m'] * 100:.1f} cm | {r['contact_time_mean_s']:.2f} s |")
     print(f"wrote {path}")
     return 0
 

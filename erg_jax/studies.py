@@ -33,7 +33,7 @@ def wilson(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float,
 
 def obstacle_motion(n: int = 32, seed: int = 0, duration: float = 5.0) -> dict:
     """Run the same ``n`` seeded intrusions under both DSM variants; return the table."""
-    from erg_jax import config as config_lib, dynamics, human, simulate
+    from erg_jax import config as config_lib, dynamics, human, metrics, simulate
 
     rows = {}
     keys = jax.random.split(jax.random.key(seed), n)
@@ -70,21 +70,26 @@ def obstacle_motion(n: int = 32, seed: int = 0, duration: float = 5.0) -> dict:
             ex.params, batch, jax.random.key(0), setup
         )
         dist = np.minimum(np.asarray(rec.sphere_dist).min(axis=2), np.asarray(rec.capsule_dist).min(axis=2))  # (n, T)
-        contact = dist < 0.0
-        any_contact = contact.any(axis=1)
-        # robot flange speed at the first contact (a proxy for "the robot drove into the person")
-        speed = np.linalg.norm(np.asarray(rec.ee_twist)[..., :3], axis=-1)
-        onset = np.argmax(contact, axis=1)
-        onset_speed = np.where(any_contact, speed[np.arange(n), onset], np.nan)
+        cm = jax.vmap(lambda r: metrics.contact_metrics(
+            r, jnp.asarray(human.REGION_MASS, ex.dtype), jnp.asarray(human.REGION_ENERGY_LIMIT, ex.dtype),
+            ex.t_erg, 0.02))(rec)
+        any_contact = np.asarray(cm["contact_count"]) > 0
         k = int(any_contact.sum())
+        moving = np.asarray(cm["contact_robot_moving"]) > 0
+        over = np.asarray(cm["contact_energy_ratio_max"]) > 1.0
         rows[motion] = {
             "rollouts": n,
             "contact_rollouts": k,
             "contact_rate": k / n,
             "contact_rate_wilson95": wilson(k, n),
+            "robot_moving_contact_rollouts": int(moving.sum()),
+            "robot_moving_contact_rate_wilson95": wilson(int(moving.sum()), n),
+            "energy_over_limit_rollouts": int(over.sum()),
+            "energy_over_limit_rate_wilson95": wilson(int(over.sum()), n),
+            "energy_ratio_max": float(np.asarray(cm["contact_energy_ratio_max"]).max()),
             "min_distance_mean_m": float(dist.min(axis=1).mean()),
-            "contact_time_mean_s": float(contact.sum(axis=1).mean() * ex.t_erg),
-            "flange_speed_at_contact_mean_mps": float(np.nanmean(onset_speed)) if k else None,
+            "contact_time_mean_s": float(np.asarray(cm["contact_time"]).mean()),
+            "speed_towards_person_at_onset_max_mps": float(np.asarray(cm["contact_speed_max"]).max()),
             "nonfinite": bool(np.asarray(rec.nonfinite).any()),
         }
     return {"seed": seed, "duration_s": duration, "variants": rows}

@@ -28,13 +28,14 @@ def test_wilson_known_value():
 
 
 def test_velocity_dsm_gives_fewer_or_softer_contacts_on_fast_intrusions():
-    """Issue 3: fewer *or* softer. Measured (README, n = 64): not fewer (38 vs 36
-    rollouts with contact, intervals overlapping) but far softer: the flange
-    moves at 0.009 m/s at contact onset instead of 0.30 m/s."""
+    """Issue 3: fewer *or* softer (README has the n = 64 table)."""
     table = studies.obstacle_motion(n=16, seed=0)["variants"]
     static, velocity = table["static"], table["velocity"]
     assert static["contact_rollouts"] > 0, "the intrusions must be fast enough to force contacts"
     fewer = velocity["contact_rollouts"] < static["contact_rollouts"]
-    softer = velocity["flange_speed_at_contact_mean_mps"] < 0.5 * static["flange_speed_at_contact_mean_mps"]
+    softer = (
+        velocity["robot_moving_contact_rollouts"] <= static["robot_moving_contact_rollouts"]
+        and velocity["energy_ratio_max"] < static["energy_ratio_max"]
+    )
     assert fewer or softer, table
     assert not static["nonfinite"] and not velocity["nonfinite"]
