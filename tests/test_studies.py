@@ -28,8 +28,9 @@ def test_wilson_known_value():
 
 
 def test_velocity_dsm_gives_fewer_or_softer_contacts_on_fast_intrusions():
-    """Issue 3: fewer *or* softer (README has the n = 64 table)."""
-    table = studies.obstacle_motion(n=16, seed=0)["variants"]
+    """Issue 3: fewer *or* softer, on the README's 64 seeded intrusions. (With 16 of
+    them neither variant has a single robot-moving contact: no difference to see.)"""
+    table = studies.obstacle_motion(n=64, seed=0)["variants"]
     static, velocity = table["static"], table["velocity"]
     assert static["contact_rollouts"] > 0, "the intrusions must be fast enough to force contacts"
     fewer = velocity["contact_rollouts"] < static["contact_rollouts"]
