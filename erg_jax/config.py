@@ -39,6 +39,10 @@ Layout (every key optional except where noted; defaults are the paper's)::
     [sensing]                          # how the controller sees moving obstacles
     delay = 0.0                        # s, a multiple of erg.t_erg (Vicon: one 10 ms frame)
     noise = 0.0                        # m, std of Gaussian noise on every tracked position
+    [pose_reference]                   # optional: a moving flange pose instead of joint steps
+    kind = "plate"                     # the paper's reference plate (Exp 4, 6), solved by IK
+    center, amplitude = [3 floats]     # m: Lissajous path of the plate; period (s)
+    offset = 0.25                      # m above the plate; yaw_amplitude (rad); start (s)
     [human]                            # optional: a person (head sphere, arm capsules)
     motion = "reach"                   # scripted out-and-back reach of the wrist
     shoulder, target = [3 floats]      # m; peak_speed (m/s, <= 2.0), start, dwell (s)
@@ -140,8 +144,19 @@ DEFAULT_HUMAN = {
 }
 
 DEFAULT_SENSING = {"delay": 0.0, "noise": 0.0}
+DEFAULT_POSE_REFERENCE = {
+    "kind": "plate",
+    "center": [0.45, 0.0, 0.30],
+    "amplitude": [0.10, 0.25, 0.05],
+    "period": 8.0,
+    "offset": 0.25,
+    "yaw_amplitude": 0.3,
+    "start": 0.5,
+}
 
-TOP_KEYS = ("name", "description", "scenario", "robot", "pd", "erg", "plant", "metrics", "human", "sensing")
+TOP_KEYS = (
+    "name", "description", "scenario", "robot", "pd", "erg", "plant", "metrics", "human", "sensing", "pose_reference",
+)
 
 # --------------------------------------------------------------------------- checks
 
@@ -210,6 +225,7 @@ class Config:
     plant: dict
     metrics: dict
     human: dict | None = None
+    pose_reference: dict | None = None
     sensing: dict = dataclasses.field(default_factory=lambda: dict(DEFAULT_SENSING))
     source: str | None = None
 
@@ -399,6 +415,20 @@ def validate(raw: dict, source: str | None = None) -> Config:
         c.fail("sensing.delay", sensing["delay"], f"must be a whole multiple of erg.t_erg = {erg['t_erg']} s")
     sensing["noise"] = c.number("sensing.noise", sensing["noise"], ge=0.0, le=0.5)
 
+    pose = None
+    if "pose_reference" in raw:
+        pose = _merged(DEFAULT_POSE_REFERENCE, c.table("pose_reference", raw["pose_reference"], DEFAULT_POSE_REFERENCE))
+        pose["kind"] = c.string("pose_reference.kind", pose["kind"], ("plate",))
+        pose["center"] = c.vector("pose_reference.center", pose["center"], 3)
+        pose["amplitude"] = c.vector("pose_reference.amplitude", pose["amplitude"], 3, ge=0.0)
+        pose["period"] = c.number("pose_reference.period", pose["period"], gt=0.0)
+        pose["offset"] = c.number("pose_reference.offset", pose["offset"], ge=0.0)
+        pose["yaw_amplitude"] = c.number("pose_reference.yaw_amplitude", pose["yaw_amplitude"], ge=0.0, le=math.pi)
+        pose["start"] = c.number("pose_reference.start", pose["start"], ge=0.0)
+        if sc["references"]:
+            c.fail("scenario.references", raw["scenario"]["references"],
+                   "must be empty when [pose_reference] gives the target")
+
     human = None
     if "human" in raw:
         human = _merged(DEFAULT_HUMAN, c.table("human", raw["human"], DEFAULT_HUMAN))
@@ -416,6 +446,7 @@ def validate(raw: dict, source: str | None = None) -> Config:
         description=description,
         human=human,
         sensing=sensing,
+        pose_reference=pose,
         scenario=sc,
         robot=robot,
         pd=pd,
@@ -487,6 +518,7 @@ class Experiment:
     backend: str
     dtype: Any
     ref_start: np.ndarray
+    ik_failures: int  # pose-reference steps IK did not solve (the previous target was held)
     body_mass: np.ndarray  # (Ns + Nc,) kg per sphere then capsule; inf = not a person
     energy_limit: np.ndarray  # (Ns + Nc,) J, ISO/TS 15066; inf = not a person
 
@@ -568,7 +600,21 @@ def build(cfg: Config, backend: str | None = None):
     if moving:
         obstacles = _with_human(cfg.human, obstacles, n_updates, erg["t_erg"], dtype)
     refs = sc["references"]
-    if refs:
+    ik_failures = 0
+    if cfg.pose_reference is not None:
+        from erg_jax import scenarios
+
+        pr = cfg.pose_reference
+        rot0 = dynamics.kinematics(params.model, f(sc["q0"])).rot[-1]
+        pos, rot = scenarios.plate_track(
+            n_updates, erg["t_erg"], pr["center"], pr["amplitude"], pr["period"], pr["offset"], np.asarray(rot0),
+            pr["yaw_amplitude"], pr["start"],
+        )
+        ref_q, solved = scenarios.ik_track(params.model, f(pos), f(rot), f(sc["q0"]), params.q_min, params.q_max)
+        ref_q = np.asarray(ref_q)
+        ref_start = np.arange(n_updates, dtype=np.int32)
+        ik_failures = int((~np.asarray(solved)).sum())
+    elif refs:
         ref_q = np.asarray([r["q"] for r in refs])
         ref_start = simulate.ref_starts_from_times([r["time"] for r in refs], erg["t_erg"])
     else:  # hold q0
@@ -607,7 +653,7 @@ def build(cfg: Config, backend: str | None = None):
         body_mass = energy_limit = np.full(ns + nc, inf)
     return Experiment(
         config=cfg, params=params, scenario=scenario, setup=setup, backend=backend, dtype=dtype, ref_start=ref_start,
-        body_mass=body_mass, energy_limit=energy_limit,
+        body_mass=body_mass, energy_limit=energy_limit, ik_failures=ik_failures,
     )
 
 

@@ -12,7 +12,7 @@ CONFIGS = pathlib.Path(__file__).resolve().parent.parent / "configs"
 EXP1 = CONFIGS / "exp1.toml"
 
 
-@pytest.mark.parametrize("name", ["exp1", "exp2", "exp3", "exp5"])
+@pytest.mark.parametrize("name", ["exp1", "exp2", "exp3", "exp4", "exp5", "exp6"])
 def test_shipped_configs_validate(name):
     cfg = config.load(CONFIGS / f"{name}.toml")
     assert cfg.name == name
@@ -47,6 +47,8 @@ BAD = [
     (["metrics.target_tolerance=true"], "metrics.target_tolerance = True: must be a number"),
     (["nonsense"], "--set = 'nonsense': must look like section.key=value"),
     (["human.peak_speed=2.5"], "human.peak_speed = 2.5: must be <= 2.0"),
+    (["scenario.references=[{time=0.5, q=[0.0, -0.7, 0.0, -2.3, 0.0, 1.5, 0.7]}]", "pose_reference.period=4.0"],
+     "must be empty when [pose_reference] gives the target"),
     (["sensing.delay=0.015"], "sensing.delay = 0.015: must be a whole multiple of erg.t_erg = 0.01 s"),
     (["sensing.noise=-0.01"], "sensing.noise = -0.01: must be >= 0.0"),
     (["human.shoulder=[1.0, 0.0]"], "human.shoulder = [1.0, 0.0]: must have exactly 3 entries, got 2"),

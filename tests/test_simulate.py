@@ -173,3 +173,31 @@ def test_sensing_delay_and_noise_reach_the_controller_not_the_metrics():
     assert not np.allclose(np.asarray(rec0.q), np.asarray(rec1.q))
     human0 = np.minimum(np.asarray(rec0.sphere_dist).min(1), np.asarray(rec0.capsule_dist).min(1))
     assert human0.min() > 0.0
+
+
+def test_exp4_follows_the_plate_and_never_crosses_the_virtual_wall():
+    ex, rec, m = _run("exp4")
+    assert ex.ik_failures == 0
+    # the pose reference does lie behind the wall for part of the run
+    ref_flange = np.asarray(jax.vmap(lambda q: dynamics.points(ex.params.model, q)[-1])(rec.q_r))
+    assert ref_flange[:, 1].max() > 0.15 + 0.05, "the reference must cross the wall"
+    assert m["violation_wall"] == 0.0, m
+    for k in VIOLATION_KEYS:
+        assert m[k] <= 1e-6, (k, m[k])
+    # where the reference is well inside the admissible side, the arm keeps up
+    err = np.linalg.norm(np.asarray(rec.q_r - rec.q), axis=1)
+    free = ref_flange[:, 1] < -0.1
+    assert free.any() and np.median(err[free]) < 0.1
+
+
+def test_exp6_follows_the_plate_around_the_person():
+    ex, rec, m = _run("exp6")
+    _, rec4, m4 = _run("exp4")
+    assert ex.ik_failures == 0
+    human_dist = np.minimum(np.asarray(rec.sphere_dist).min(1), np.asarray(rec.capsule_dist).min(1))
+    assert human_dist.min() > 0.0, "no contact with the person"
+    for k in VIOLATION_KEYS:
+        assert m[k] <= 1e-6, (k, m[k])
+    # the person costs tracking: the arm leaves the plate's path while it is there
+    err6 = np.linalg.norm(np.asarray(rec.q_r - rec.q), axis=1)
+    assert err6.max() > 0.2
