@@ -180,7 +180,7 @@ def main(argv=None) -> int:
     except ConfigError as e:
         print(f"erg-jax: configuration error: {e}", file=sys.stderr)
         return 2
-    except ErgJaxError as e:
+    except ErgJaxError as e:  # e.g. an existing results folder, a malformed motion file
         print(f"erg-jax: {e}", file=sys.stderr)
         return 2
 

@@ -44,7 +44,8 @@ Layout (every key optional except where noted; defaults are the paper's)::
     center, amplitude = [3 floats]     # m: Lissajous path of the plate; period (s)
     offset = 0.25                      # m above the plate; yaw_amplitude (rad); start (s)
     [human]                            # optional: a person (head sphere, arm capsules)
-    motion = "reach"                   # scripted out-and-back reach of the wrist
+    motion = "reach"                   # scripted out-and-back reach of the wrist, or "file":
+    file = "walk.csv"                  # recorded tracks (erg_jax.recorded), relative to the config
     shoulder, target = [3 floats]      # m; peak_speed (m/s, <= 2.0), start, dwell (s)
     head_radius, arm_radius, upper_arm, forearm, head_offset
 """
@@ -131,6 +132,8 @@ DEFAULT_SCENARIO = {
 
 DEFAULT_HUMAN = {
     "motion": "reach",
+    "file": "",
+    "max_speed": 5.0,
     "shoulder": [0.75, 0.0, 0.55],
     "target": [0.31, 0.0, 0.59],
     "peak_speed": 0.3,
@@ -432,7 +435,18 @@ def validate(raw: dict, source: str | None = None) -> Config:
     human = None
     if "human" in raw:
         human = _merged(DEFAULT_HUMAN, c.table("human", raw["human"], DEFAULT_HUMAN))
-        human["motion"] = c.string("human.motion", human["motion"], ("reach",))
+        human["motion"] = c.string("human.motion", human["motion"], ("reach", "file"))
+        human["max_speed"] = c.number("human.max_speed", human["max_speed"], gt=0.0)
+        if human["motion"] == "file":
+            from erg_jax import recorded
+
+            if not isinstance(human["file"], str) or not human["file"]:
+                c.fail("human.file", human["file"], "must name a CSV or NPZ motion file (relative to the config)")
+            path = pathlib.Path(human["file"])
+            if not path.is_absolute() and source:
+                path = pathlib.Path(source).parent / path
+            recorded.read_tracks(path, human["max_speed"])  # validated now, before anything compiles
+            human["file"] = str(path)
         for key in ("shoulder", "target", "head_offset"):
             human[key] = c.vector(f"human.{key}", human[key], 3)
         human["peak_speed"] = c.number("human.peak_speed", human["peak_speed"], gt=0.0, le=2.0)
@@ -683,10 +697,15 @@ def _with_human(section: dict, static, n_updates: int, t_erg: float, dtype):
         body_speed_cap=f(1.6),
         weights=f([1.0, 0.0, 0.0, 0.0]),
     )
-    motion = human_lib.scripted_reach(
-        hp, section["shoulder"], section["target"], section["peak_speed"], section["start"], section["dwell"],
-        n_updates, t_erg,
-    )
+    if section["motion"] == "file":
+        from erg_jax import recorded
+
+        motion = recorded.load_motion(section["file"], n_updates, t_erg, section["max_speed"], dtype)
+    else:
+        motion = human_lib.scripted_reach(
+            hp, section["shoulder"], section["target"], section["peak_speed"], section["start"], section["dwell"],
+            n_updates, t_erg,
+        )
     person = human_lib.to_obstacles(motion, hp)
     tile = lambda x: jnp.broadcast_to(x, (n_updates,) + x.shape)  # noqa: E731
     cat = lambda a, b: jnp.concatenate([tile(a), b], axis=1)  # noqa: E731

@@ -78,3 +78,25 @@ def test_malformed_npz_and_format(tmp_path):
     (tmp_path / "c.txt").write_text("x")
     with pytest.raises(MotionFileError, match="unknown format '.txt'"):
         recorded.read_tracks(tmp_path / "c.txt")
+
+
+def test_a_recorded_motion_drives_a_rollout_and_bad_files_stop_the_cli(tmp_path, capsys):
+    import pathlib
+
+    from erg_jax import cli
+
+    exp5 = pathlib.Path(__file__).resolve().parent.parent / "configs" / "exp5.toml"
+    d = _tracks()
+    _write_csv(tmp_path / "person.csv", d)
+    out = tmp_path / "run"
+    sets = ["human.motion='file'", f"human.file='{tmp_path / 'person.csv'}'", "scenario.duration=2.0"]
+    assert cli.main(["run", str(exp5), "--out", str(out)] + [a for s in sets for a in ("--set", s)]) == 0
+    import json
+
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["min_distance"] is not None and m["min_distance"] > 0.0
+    _write_csv(tmp_path / "bad.csv", d, lambda h, r: (h[:-1], [x[:-1] for x in r]))
+    sets[1] = f"human.file='{tmp_path / 'bad.csv'}'"
+    out2 = tmp_path / "run2"
+    assert cli.main(["run", str(exp5), "--out", str(out2)] + [a for s in sets for a in ("--set", s)]) == 2
+    assert "missing column(s) ['wrist_z']" in capsys.readouterr().err and not out2.exists()
