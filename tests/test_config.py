@@ -52,7 +52,7 @@ BAD = [
     (["sensing.delay=0.015"], "sensing.delay = 0.015: must be a whole multiple of erg.t_erg = 0.01 s"),
     (["sensing.noise=-0.01"], "sensing.noise = -0.01: must be >= 0.0"),
     (["human.shoulder=[1.0, 0.0]"], "human.shoulder = [1.0, 0.0]: must have exactly 3 entries, got 2"),
-    (["human.motion='dance'"], "human.motion = 'dance': must be one of ['reach']"),
+    (["human.motion='dance'"], "human.motion = 'dance': must be one of ['reach', 'file']"),
 ]
 
 
