@@ -2,8 +2,9 @@
 
 Modules, one per stage: ``robot`` (numbers and MuJoCo model), ``dynamics``
 (the controller's internal model), ``geometry``, ``navigation``, ``dsm``,
-``governor``, ``plant``, ``simulate``, ``metrics``, ``report``, ``config``,
-``cli``, ``bench``.
+``governor``, ``plant``, ``human`` (body and motion sampler), ``recorded``
+(motion files), ``ik``, ``scenarios`` (pose references), ``simulate``,
+``metrics``, ``report``, ``studies``, ``config``, ``cli``, ``bench``.
 """
 
 import os as _os
