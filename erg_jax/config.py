@@ -54,6 +54,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import difflib
 import math
 import pathlib
 import tomllib
@@ -211,7 +212,9 @@ class _Checker:
             self.fail(key, value, "must be a table")
         for k in value:
             if k not in allowed:
-                self.fail(f"{key}.{k}" if key else k, value[k], f"unknown key; allowed keys: {sorted(allowed)}")
+                near = difflib.get_close_matches(str(k), [str(a) for a in allowed], n=1)
+                hint = f"did you mean {near[0]!r}? " if near else ""
+                self.fail(f"{key}.{k}" if key else k, value[k], f"unknown key; {hint}allowed keys: {sorted(allowed)}")
         return value
 
 

@@ -20,7 +20,7 @@ def test_shipped_configs_validate(name):
 
 
 BAD = [
-    (["erg.kappa_qq=1"], "erg.kappa_qq = 1: unknown key; allowed keys: ["),
+    (["erg.kappa_qq=1"], "erg.kappa_qq = 1: unknown key; did you mean 'kappa_q'? allowed keys: ["),
     (["pd.kp=[1.0, 2.0]"], "pd.kp = [1.0, 2.0]: must have exactly 7 entries, got 2"),
     (["pd.kd=[8.0, 8.0, 8.0, 5.0, 2.0, 2.0, -1.0]"], "pd.kd[6] = -1.0: must be > 0.0"),
     (["erg.kappa_tau=-9.0"], "erg.kappa_tau = -9.0: must be > 0.0"),
