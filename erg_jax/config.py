@@ -640,7 +640,18 @@ def build(cfg: Config, backend: str | None = None):
     backend = resolve_backend(backend or cfg.plant["backend"])
     true_robot = robot_config(cfg.plant["robot"])
     if backend == "mjx":
-        the_plant = plant_lib.mjx_plant(true_robot, dtype, cfg.plant["dt"])
+        people = None
+        if moving:  # the person's head sphere and arm capsules collide with the arm
+            n_people_caps = 2
+            seg = np.asarray(obstacles.capsule_end[0, -n_people_caps:] - obstacles.capsule_start[0, -n_people_caps:])
+            people = robot_lib.PeopleGeometry(
+                sphere_radius=(float(cfg.human["head_radius"]),),
+                capsule_radius=(float(cfg.human["arm_radius"]),) * n_people_caps,
+                capsule_length=tuple(float(x) for x in np.linalg.norm(seg, axis=-1)),
+            )
+        the_plant = plant_lib.mjx_plant(
+            true_robot, dtype, cfg.plant["dt"], people=people, link_radii=np.asarray(params.link_radii)
+        )
     else:
         the_plant = plant_lib.jax_plant(true_robot, dtype, cfg.plant["dt"])
     scenario = simulate.Scenario(

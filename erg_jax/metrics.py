@@ -40,6 +40,7 @@ METRIC_UNITS = {
     "contact_energy_ratio_max": "1 (ISO/TS 15066 transferred energy over its body-region limit)",
     "contact_robot_moving": "1 (onsets with the robot moving towards the person faster than the threshold)",
     "contact_speed_max": "m/s",
+    "contact_force_max": "N (MJX plant's contact solver; null on the JAX plant)",
     "nonfinite": "bool",
 }
 
@@ -89,6 +90,8 @@ def contact_metrics(record: Record, body_mass, energy_limit, t_erg: float, movin
         "contact_energy_ratio_max": jnp.max(jnp.where(onset, ratio, zero), initial=zero),
         "contact_robot_moving": jnp.sum(onset & (v > moving_threshold)),
         "contact_speed_max": jnp.max(jnp.where(onset, v, zero), initial=zero),
+        # NaN (→ null) where the plant computes no contact forces
+        "contact_force_max": jnp.max(record.contact_force),
     }
 
 

@@ -3,16 +3,19 @@
 ``MjxPlant`` steps MuJoCo MJX (``mjx.step``) on the model of
 :func:`erg_jax.robot.load_mjmodel`: the product's plant, built for wide
 batches on accelerators. ``JaxPlant`` reproduces MuJoCo's ``Euler`` step for
-this contact-free arm in plain JAX, which compiles in seconds and runs fast
-on a CPU (measured: one MJX step of this arm ~12 ms on this project's CPU,
-and a ``lax.scan`` over 100 of them did not finish compiling in 15 min):
+the arm without contact in plain JAX, which compiles in seconds and runs
+fast on a CPU (an MJX rollout compiles in ~6 s on this project's 2-core CPU
+with the XLA flag :mod:`erg_jax` sets, but steps slower):
 
   τ_a = clip(τ_cmd, −τ_max, τ_max)                    (actuator saturation)
   f   = τ_a + τ_friction(q̇) − c(q, q̇) − D q̇           (qfrc_smooth, c = C q̇ + g)
   q̈   = (M(q) + h D)⁻¹ f                                (implicit damping, eulerdamp)
   q̇  ← q̇ + h q̈,  q ← q + h q̇                          (semi-implicit Euler)
 
-Both are tested against MuJoCo C's ``mj_step``. Gaz et al.'s joint friction,
+Both are tested against MuJoCo C's ``mj_step``. Only ``MjxPlant`` simulates
+contact with people (mocap primitives, :class:`erg_jax.robot.PeopleGeometry`):
+a person there is kinematic and does not yield, so a contact force is what an
+unyielding body would feel; on the JAX plant contact is measured geometrically. Gaz et al.'s joint friction,
 if enabled, enters both as ``qfrc_applied`` computed from q̇ at the start of
 the step: the controller's model does not know it.
 
@@ -83,8 +86,10 @@ class JaxPlant:
     def init(self, q0: jax.Array, qd0: jax.Array | None = None) -> PlantState:
         return PlantState(q=q0, qd=jnp.zeros_like(q0) if qd0 is None else qd0)
 
-    def step(self, state: PlantState, tau_cmd: jax.Array) -> tuple[PlantState, jax.Array, dynamics.Kinematics]:
-        """One physics step. Returns (next state, applied τ, kinematics at the start)."""
+    def step(self, state: PlantState, tau_cmd: jax.Array, obstacles=None) -> tuple[PlantState, jax.Array, dynamics.Kinematics]:
+        """One physics step. Returns (next state, applied τ, kinematics at the start).
+        ``obstacles`` are ignored: this plant has no contact (it is measured
+        geometrically by the rollout)."""
         q, qd = state.q, state.qd
         mass, coriolis, grav, kin = dynamics.dynamics_terms(self.model, q, qd)
         tau = jnp.clip(tau_cmd, -self.tau_max, self.tau_max)
@@ -92,6 +97,10 @@ class JaxPlant:
         qdd = jnp.linalg.solve(mass + jnp.diag(self.dt * self.damping), force)
         qd_n = qd + self.dt * qdd
         return PlantState(q=q + self.dt * qd_n, qd=qd_n), tau, kin
+
+    def contact_force(self, state: PlantState) -> jax.Array:
+        """NaN: this plant computes no contact forces."""
+        return jnp.full((), jnp.nan, state.q.dtype)
 
 
 def jax_plant(cfg: robot.RobotConfig = robot.RobotConfig(), dtype=jnp.float32, dt: float = 0.001) -> JaxPlant:
@@ -106,6 +115,14 @@ def jax_plant(cfg: robot.RobotConfig = robot.RobotConfig(), dtype=jnp.float32, d
     )
 
 
+def _z_to(u: jax.Array) -> jax.Array:
+    """(4,) quaternion (w, x, y, z) rotating +z onto the unit vector u."""
+    q = jnp.stack([1.0 + u[2], -u[1], u[0], jnp.zeros_like(u[0])])
+    flip = jnp.asarray([0.0, 1.0, 0.0, 0.0], u.dtype)  # u = −z: half turn about x
+    q = jnp.where(1.0 + u[2] > 1e-9, q, flip)
+    return q / jnp.linalg.norm(q)
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class MjxPlant:
@@ -113,6 +130,10 @@ class MjxPlant:
 
     mjx_model: ``mjx.Model``. kin_model: the same arm as an ArmModel, for the
     kinematics that the rollout records (identical to MuJoCo's body frames).
+    n_spheres, n_capsules: the people's primitives in the model (static): at
+    every step they are moved to the *last* n_spheres spheres and n_capsules
+    capsules of the true obstacles (the person follows any static obstacles in
+    a scenario's lists), so the arm's capsules collide with them.
     """
 
     mjx_model: Any
@@ -120,6 +141,8 @@ class MjxPlant:
     tau_max: jax.Array
     friction_phi: jax.Array
     friction_scale: jax.Array
+    n_spheres: int = dataclasses.field(default=0, metadata=dict(static=True))
+    n_capsules: int = dataclasses.field(default=0, metadata=dict(static=True))
 
     @property
     def arm(self) -> dynamics.ArmModel:
@@ -134,10 +157,28 @@ class MjxPlant:
         data = data.replace(qpos=q0.astype(data.qpos.dtype), qvel=qd0.astype(data.qvel.dtype))
         return PlantState(q=q0, qd=qd0, data=data)
 
-    def step(self, state: PlantState, tau_cmd: jax.Array):
+    def _mocap(self, data, obstacles):
+        ns, nc = self.n_spheres, self.n_capsules
+        if ns + nc == 0 or obstacles is None:
+            return data
+        dt = data.mocap_pos.dtype
+        pos, quat = [], []
+        if ns:
+            pos.append(obstacles.sphere_center[-ns:])
+            quat.append(jnp.broadcast_to(jnp.asarray([1.0, 0.0, 0.0, 0.0], dt), (ns, 4)))
+        if nc:
+            a, b = obstacles.capsule_start[-nc:], obstacles.capsule_end[-nc:]
+            axis = b - a
+            u = axis / jnp.maximum(jnp.linalg.norm(axis, axis=-1, keepdims=True), 1e-9)
+            pos.append(0.5 * (a + b))
+            quat.append(jax.vmap(_z_to)(u))
+        return data.replace(mocap_pos=jnp.concatenate(pos).astype(dt), mocap_quat=jnp.concatenate(quat).astype(dt))
+
+    def step(self, state: PlantState, tau_cmd: jax.Array, obstacles=None):
+        """One ``mjx.step``; ``obstacles``: the true obstacles now (people moved there first)."""
         from mujoco import mjx
 
-        data = state.data
+        data = self._mocap(state.data, obstacles)
         kin = dynamics.kinematics(self.kin_model, state.q)
         tau = jnp.clip(tau_cmd, -self.tau_max, self.tau_max)
         applied = gaz_friction(state.qd, self.friction_phi, self.friction_scale)
@@ -148,11 +189,28 @@ class MjxPlant:
         qd = data.qvel.astype(state.qd.dtype)
         return PlantState(q=q, qd=qd, data=data), tau, kin
 
+    def contact_force(self, state: PlantState) -> jax.Array:
+        """N: the summed normal force of the arm's contacts with people in the
+        step that produced ``state`` (0 without contact)."""
+        if self.n_spheres + self.n_capsules == 0:
+            return jnp.zeros((), state.q.dtype)
+        impl = state.data._impl  # MJX's JAX implementation holds contacts and constraint forces
+        con = impl.contact
+        if con.dist.shape[0] == 0:
+            return jnp.zeros((), state.q.dtype)
+        # condim 1: one constraint row per contact, its force is the normal force
+        force = impl.efc_force[con.efc_address]
+        active = (con.efc_address >= 0) & (con.dist < 0.0)
+        return jnp.sum(jnp.where(active, force, 0.0)).astype(state.q.dtype)
 
-def mjx_plant(cfg: robot.RobotConfig = robot.RobotConfig(), dtype=jnp.float32, dt: float = 0.001) -> MjxPlant:
+
+def mjx_plant(cfg: robot.RobotConfig = robot.RobotConfig(), dtype=jnp.float32, dt: float = 0.001, *,
+              people: robot.PeopleGeometry | None = None, link_radii=None) -> MjxPlant:
+    """The MJX plant; with ``people``, their primitives collide with the arm's link
+    capsules (radii ``link_radii``, m; see :func:`robot.load_mjmodel`)."""
     from mujoco import mjx
 
-    mj_model = robot.load_mjmodel(cfg, timestep=dt)
+    mj_model = robot.load_mjmodel(cfg, timestep=dt, people=people, link_radii=link_radii)
     f = lambda x: jnp.asarray(np.asarray(x, np.float64), dtype)  # noqa: E731
     return MjxPlant(
         mjx_model=mjx.put_model(mj_model),
@@ -160,4 +218,6 @@ def mjx_plant(cfg: robot.RobotConfig = robot.RobotConfig(), dtype=jnp.float32, d
         tau_max=f(robot.TAU_MAX),
         friction_phi=f(robot.FRICTION_PHI),
         friction_scale=f(cfg.friction_scale),
+        n_spheres=len(people.sphere_radius) if people else 0,
+        n_capsules=len(people.capsule_radius) if people else 0,
     )

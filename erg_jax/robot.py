@@ -38,6 +38,7 @@ __all__ = [
     "RobotConfig",
     "ASSET_PATH",
     "load_mjmodel",
+    "PeopleGeometry",
     "fixed_transforms",
     "merged_link_inertials",
 ]
@@ -172,13 +173,44 @@ def merged_link_inertials(cfg: RobotConfig) -> tuple[np.ndarray, np.ndarray, np.
     return mass, com, inertia
 
 
-def load_mjmodel(cfg: RobotConfig = RobotConfig(), timestep: float = 0.001):
+@dataclasses.dataclass(frozen=True)
+class PeopleGeometry:
+    """Collision primitives of the people in the plant (m): spheres then capsules,
+    each a mocap body moved to the true track at every plant step. A capsule's
+    length is fixed (the body's segment length); its track sets the midpoint and
+    the axis."""
+
+    sphere_radius: tuple[float, ...] = ()
+    capsule_radius: tuple[float, ...] = ()
+    capsule_length: tuple[float, ...] = ()
+
+    def __post_init__(self):
+        if len(self.capsule_radius) != len(self.capsule_length):
+            raise ValueError("PeopleGeometry: capsule_radius and capsule_length differ in length")
+        for name in ("sphere_radius", "capsule_radius", "capsule_length"):
+            bad = [x for x in getattr(self, name) if not (x > 0.0 and np.isfinite(x))]
+            if bad:
+                raise ValueError(f"PeopleGeometry.{name}: {bad[0]!r} is not a positive length (m)")
+
+
+#: Contact classes: link capsules collide with people only (not with each other).
+_ROBOT_CONTYPE, _PEOPLE_CONTYPE = 2, 1
+
+
+def load_mjmodel(cfg: RobotConfig = RobotConfig(), timestep: float = 0.001, *,
+                 link_radii=None, people: PeopleGeometry | None = None):
     """The MuJoCo model of the arm, completed from ``cfg``.
 
     The payload's inertia is merged into link 7 (it is welded to the flange)
     and a massless body ``payload`` shows it; armature and damping are set
     per joint. Gaz friction is not a MuJoCo passive force:
     the plant applies it through ``qfrc_applied``.
+
+    With ``people``, the model holds their primitives as mocap bodies
+    (``person_sphere{j}``, ``person_capsule{j}``) whose geoms collide with the
+    link capsules p_i → p_{i+1} (radii ``link_radii``, 7 values, m; default
+    the file's): frictionless (condim 1) contacts, so each contact's constraint
+    force is its normal force. The base and the payload picture never collide.
     """
     import mujoco  # deferred: the JAX-only paths need no MuJoCo
 
@@ -212,4 +244,30 @@ def load_mjmodel(cfg: RobotConfig = RobotConfig(), timestep: float = 0.001):
             mass="0",
             rgba="0.8 0.4 0.1 1",
         )
+    if people is not None:
+        _add_people(root, people, link_radii)
     return mujoco.MjModel.from_xml_string(ET.tostring(root, encoding="unicode"))
+
+
+def _add_people(root, people: PeopleGeometry, link_radii) -> None:
+    for i in range(N_JOINTS):
+        geom = root.find(f".//geom[@name='link{i + 1}_geom']")
+        if link_radii is not None:
+            # a radius of 0 (a point constraint) still needs a geom: 0.1 mm
+            r = max(float(link_radii[i]), 1e-4)
+            size = geom.get("size").split()
+            geom.set("size", " ".join([repr(r)] + size[1:]))
+        geom.set("contype", str(_ROBOT_CONTYPE))
+        geom.set("conaffinity", str(_PEOPLE_CONTYPE))
+        geom.set("condim", "1")  # a contact takes the larger condim of its two geoms
+    world = root.find("worldbody")
+    common = dict(contype=str(_PEOPLE_CONTYPE), conaffinity=str(_ROBOT_CONTYPE), condim="1", group="2",
+                  rgba="0.9 0.6 0.5 0.6", mass="0")
+    # far away until the first step moves them
+    for j, r in enumerate(people.sphere_radius):
+        body = ET.SubElement(world, "body", name=f"person_sphere{j}", mocap="true", pos=f"0 0 {-10.0 - j}")
+        ET.SubElement(body, "geom", name=f"person_sphere{j}_geom", type="sphere", size=repr(float(r)), **common)
+    for j, (r, length) in enumerate(zip(people.capsule_radius, people.capsule_length)):
+        body = ET.SubElement(world, "body", name=f"person_capsule{j}", mocap="true", pos=f"0 0 {-20.0 - j}")
+        ET.SubElement(body, "geom", name=f"person_capsule{j}_geom", type="capsule",
+                      size=f"{float(r)!r} {0.5 * float(length)!r}", **common)

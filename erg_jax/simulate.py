@@ -90,7 +90,9 @@ class Record:
     subtracted), contact_speed (T, Ns + Nc) m/s: the speed of the robot's
     closest point towards each sphere then capsule along the line between the
     closest points, contact_mass (T, Ns + Nc) kg: the robot's effective mass
-    (uᵀ J M⁻¹ Jᵀ u)⁻¹ there (true model), violation (T, 7) worst excess over the period's plant steps
+    (uᵀ J M⁻¹ Jᵀ u)⁻¹ there (true model), contact_force (T,) N: the largest
+    summed normal force between arm and people over the period's plant steps
+    (MJX plant; NaN on the JAX plant, which has no contact dynamics), violation (T, 7) worst excess over the period's plant steps
     (columns :data:`VIOLATIONS`), nonfinite (T,) bool.
     """
 
@@ -113,6 +115,7 @@ class Record:
     capsule_dist: jax.Array
     contact_speed: jax.Array
     contact_mass: jax.Array
+    contact_force: jax.Array
     violation: jax.Array
     nonfinite: jax.Array
 
@@ -229,14 +232,16 @@ def rollout(params: Params, scenario: Scenario, key: jax.Array, setup: Setup) ->
         def physics(c, _):
             st, worst = c
             tau_cmd = governor.pd_torque(params, st.q, st.qd, q_v_new)
-            st_next, tau_app, kin = plant.step(st, tau_cmd)
+            st_next, tau_app, kin = plant.step(st, tau_cmd, obstacles)
             viol = plant_violations(
                 params.link_radii, st.q, st.qd, tau_cmd, _twist(arm, st.q, st.qd, kin), kin.points, obstacles
             )
-            return (st_next, jnp.maximum(worst, viol)), (tau_cmd, tau_app)
+            return (st_next, jnp.maximum(worst, viol)), (tau_cmd, tau_app, plant.contact_force(st_next))
 
         worst0 = jnp.zeros((len(VIOLATIONS),), dtype)
-        (state_next, worst), (tau_c, tau_a) = jax.lax.scan(physics, (state, worst0), None, length=setup.substeps)
+        (state_next, worst), (tau_c, tau_a, force) = jax.lax.scan(
+            physics, (state, worst0), None, length=setup.substeps
+        )
         wall, sph, cap = obstacle_distances(params.link_radii, kin0.points, obstacles)
         c_speed, c_mass = contact_kinematics(arm, params.link_radii, state.q, state.qd, kin0, obstacles)
         finite = (
@@ -265,6 +270,7 @@ def rollout(params: Params, scenario: Scenario, key: jax.Array, setup: Setup) ->
             capsule_dist=cap,
             contact_speed=c_speed,
             contact_mass=c_mass,
+            contact_force=jnp.max(force),
             violation=worst,
             nonfinite=~finite,
         )
