@@ -66,7 +66,8 @@ def test_energy_ratio_follows_iso_ts_15066():
     rec = rec.__class__(**{**vars(rec),
                            "sphere_dist": jnp.asarray(dist[:, :1]), "capsule_dist": jnp.asarray(dist[:, 1:]),
                            "contact_speed": jnp.asarray([[0.0, 0.0], [0.3, 0.5], [0.4, 0.1], [0.0, 0.0]]),
-                           "contact_mass": jnp.asarray(np.full((4, 2), 8.0))})
+                           "contact_mass": jnp.asarray(np.full((4, 2), 8.0)),
+                           "contact_force": jnp.asarray([0.0, 0.0, 31.5, 2.0])})
     out = metrics.contact_metrics(rec, jnp.asarray([4.4, 2.0]), jnp.asarray([0.11, 1.3]), 0.01, 0.02)
     # onsets: capsule at row 1 (v 0.5, forearm), sphere at row 2 (v 0.4, head)
     mu_head, mu_arm = 1 / (1 / 4.4 + 1 / 8.0), 1 / (1 / 2.0 + 1 / 8.0)
@@ -75,6 +76,7 @@ def test_energy_ratio_follows_iso_ts_15066():
     np.testing.assert_allclose(float(out["contact_energy_ratio_max"]), expect, rtol=1e-12)
     np.testing.assert_allclose(float(out["contact_time"]), 0.02, rtol=1e-12)
     np.testing.assert_allclose(float(out["min_distance"]), -0.02)
+    assert float(out["contact_force_max"]) == 31.5
 
 
 def test_fast_intrusion_finds_the_robot_at_standstill():
