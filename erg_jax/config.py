@@ -48,6 +48,8 @@ Layout (every key optional except where noted; defaults are the paper's)::
     file = "walk.csv"                  # recorded tracks (erg_jax.recorded), relative to the config
     shoulder, target = [3 floats]      # m; peak_speed (m/s, <= 2.0), start, dwell (s)
     head_radius, arm_radius, upper_arm, forearm, head_offset
+    hand, second_arm, torso = false    # optional parts (erg_jax.human.Body): hand sphere,
+    hand_radius, torso_radius          #   second arm at rest, torso capsule leaning with the head
 """
 
 from __future__ import annotations
@@ -145,6 +147,11 @@ DEFAULT_HUMAN = {
     "upper_arm": 0.29,
     "forearm": 0.27,
     "head_offset": [0.05, 0.18, 0.27],
+    "hand": False,
+    "second_arm": False,
+    "torso": False,
+    "hand_radius": 0.10,
+    "torso_radius": 0.15,
 }
 
 DEFAULT_SENSING = {"delay": 0.0, "noise": 0.0}
@@ -201,6 +208,11 @@ class _Checker:
         if len(value) != n:
             self.fail(key, value, f"must have exactly {n} entries, got {len(value)}")
         return [self.number(f"{key}[{i}]", x, **bounds) for i, x in enumerate(value)]
+
+    def boolean(self, key, value) -> bool:
+        if not isinstance(value, bool):
+            self.fail(key, value, "must be true or false")
+        return value
 
     def string(self, key, value, choices) -> str:
         if not isinstance(value, str) or value not in choices:
@@ -455,8 +467,10 @@ def validate(raw: dict, source: str | None = None) -> Config:
         human["peak_speed"] = c.number("human.peak_speed", human["peak_speed"], gt=0.0, le=2.0)
         for key in ("start", "dwell"):
             human[key] = c.number(f"human.{key}", human[key], ge=0.0)
-        for key in ("head_radius", "arm_radius", "upper_arm", "forearm"):
+        for key in ("head_radius", "arm_radius", "upper_arm", "forearm", "hand_radius", "torso_radius"):
             human[key] = c.number(f"human.{key}", human[key], gt=0.0)
+        for key in ("hand", "second_arm", "torso"):
+            human[key] = c.boolean(f"human.{key}", human[key])
 
     return Config(
         name=name,
@@ -614,6 +628,9 @@ def build(cfg: Config, backend: str | None = None):
     )
     n_updates = int(round(sc["duration"] / erg["t_erg"]))
     moving = cfg.human is not None
+    from erg_jax import human as human_lib
+
+    body = human_body(cfg.human) if moving else None
     if moving:
         obstacles = _with_human(cfg.human, obstacles, n_updates, erg["t_erg"], dtype)
     refs = sc["references"]
@@ -641,12 +658,12 @@ def build(cfg: Config, backend: str | None = None):
     true_robot = robot_config(cfg.plant["robot"])
     if backend == "mjx":
         people = None
-        if moving:  # the person's head sphere and arm capsules collide with the arm
-            n_people_caps = 2
-            seg = np.asarray(obstacles.capsule_end[0, -n_people_caps:] - obstacles.capsule_start[0, -n_people_caps:])
+        if moving:  # the person's spheres and capsules (the last in the lists) collide with the arm
+            n_s, n_c = (len(x) for x in human_lib.regions(body))
+            seg = np.asarray(obstacles.capsule_end[0, -n_c:] - obstacles.capsule_start[0, -n_c:])
             people = robot_lib.PeopleGeometry(
-                sphere_radius=(float(cfg.human["head_radius"]),),
-                capsule_radius=(float(cfg.human["arm_radius"]),) * n_people_caps,
+                sphere_radius=tuple(float(x) for x in np.asarray(obstacles.sphere_radius[0, -n_s:])),
+                capsule_radius=tuple(float(x) for x in np.asarray(obstacles.capsule_radius[0, -n_c:])),
                 capsule_length=tuple(float(x) for x in np.linalg.norm(seg, axis=-1)),
             )
         the_plant = plant_lib.mjx_plant(
@@ -669,14 +686,12 @@ def build(cfg: Config, backend: str | None = None):
         moving_obstacles=moving,
         sensing_delay=int(round(cfg.sensing["delay"] / erg["t_erg"])),
     )
-    from erg_jax import human as human_lib
-
     ns, nc = len(sc["spheres"]), len(sc["capsules"])
     inf = np.inf
-    if moving:  # static spheres, the head; static capsules, upper arm, forearm
-        m_h, e_h = human_lib.REGION_MASS, human_lib.REGION_ENERGY_LIMIT
-        body_mass = np.array([inf] * ns + [m_h[0]] + [inf] * nc + list(m_h[1:]))
-        energy_limit = np.array([inf] * ns + [e_h[0]] + [inf] * nc + list(e_h[1:]))
+    if moving:  # static spheres, the person's; static capsules, the person's (human.regions)
+        sph, cap = human_lib.regions(body)
+        body_mass = np.array([inf] * ns + [m for m, _ in sph] + [inf] * nc + [m for m, _ in cap])
+        energy_limit = np.array([inf] * ns + [e for _, e in sph] + [inf] * nc + [e for _, e in cap])
     else:
         body_mass = energy_limit = np.full(ns + nc, inf)
     return Experiment(
@@ -685,9 +700,20 @@ def build(cfg: Config, backend: str | None = None):
     )
 
 
+def human_body(section: dict):
+    """The optional parts of the ``[human]`` section as an :class:`erg_jax.human.Body`."""
+    from erg_jax import human as human_lib
+
+    return human_lib.Body(
+        hand=section["hand"], second_arm=section["second_arm"], torso=section["torso"],
+        hand_radius=section["hand_radius"], torso_radius=section["torso_radius"],
+    )
+
+
 def _with_human(section: dict, static, n_updates: int, t_erg: float, dtype):
     """Obstacle tracks (one entry per ERG update): the scenario's static obstacles
-    followed by the person's head sphere and upper-arm and forearm capsules."""
+    followed by the person's primitives (head sphere, arm capsules, optional parts;
+    :func:`erg_jax.human.to_obstacles`)."""
     import jax.numpy as jnp
 
     from erg_jax import human as human_lib
@@ -718,9 +744,9 @@ def _with_human(section: dict, static, n_updates: int, t_erg: float, dtype):
     else:
         motion = human_lib.scripted_reach(
             hp, section["shoulder"], section["target"], section["peak_speed"], section["start"], section["dwell"],
-            n_updates, t_erg,
+            n_updates, t_erg, human_body(section),
         )
-    person = human_lib.to_obstacles(motion, hp)
+    person = human_lib.to_obstacles(motion, hp, body=human_body(section))
     tile = lambda x: jnp.broadcast_to(x, (n_updates,) + x.shape)  # noqa: E731
     cat = lambda a, b: jnp.concatenate([tile(a), b], axis=1)  # noqa: E731
     return Obstacles(

@@ -15,6 +15,12 @@ every point's speed exactly: the duration is made long enough that no point
 of the arm exceeds ``hand_speed_cap`` (ISO 13855: 2.0 m/s) and the head does
 not exceed ``body_speed_cap`` (1.6 m/s) — by construction, not by clipping.
 
+Optional parts (:class:`Body`, static): a hand sphere beyond the wrist on
+the forearm's line, the second arm hanging at rest from the other shoulder,
+and a torso capsule from the hips to between the shoulders that leans with
+the head (by half the head's lean, rotated about the hips, so its length is
+fixed and its speed is at most half the head's).
+
 ``sample(key, params, n_steps, dt)`` is pure: the same key gives the same
 motion; ``vmap`` over keys gives thousands of them.
 """
@@ -31,7 +37,7 @@ from erg_jax.params import Obstacles
 
 __all__ = [
     "HumanParams", "Motion", "default_human", "sample", "scripted_reach", "to_obstacles", "elbow_position",
-    "min_jerk", "FAMILIES", "REGION_MASS", "REGION_ENERGY_LIMIT",
+    "min_jerk", "FAMILIES", "REGION_MASS", "REGION_ENERGY_LIMIT", "Body", "regions", "parts",
 ]
 
 FAMILIES = ("reach", "intrusion", "lean", "idle")
@@ -93,6 +99,28 @@ def default_human(robot_points, dtype=jnp.float32) -> HumanParams:
     )
 
 
+@dataclasses.dataclass(frozen=True)
+class Body:
+    """Which optional parts the person has, and their sizes (m). Static: it sets
+    the number of obstacles. hand_offset: wrist to hand-sphere centre along the
+    forearm; torso: capsule of ``torso_length`` from the hips up to the point
+    between the shoulders (the other shoulder is mirrored about the head)."""
+
+    hand: bool = False
+    second_arm: bool = False
+    torso: bool = False
+    hand_radius: float = 0.10
+    hand_offset: float = 0.09
+    torso_radius: float = 0.15
+    torso_length: float = 0.50
+
+    def __post_init__(self):
+        for name in ("hand_radius", "hand_offset", "torso_radius", "torso_length"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0.0):
+                raise ValueError(f"Body.{name} = {v!r}: must be a positive length in m")
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Motion:
@@ -150,10 +178,16 @@ def _rest(shoulder):
     return shoulder + jnp.asarray([-0.12, 0.0, -0.48], shoulder.dtype)
 
 
-def _arm_duration(hp: HumanParams, shoulder, rest, target, peak):
+def _hand(elbow, wrist, offset):
+    u = wrist - elbow
+    return wrist + offset * u / jnp.maximum(jnp.linalg.norm(u, axis=-1, keepdims=True), 1e-9)
+
+
+def _arm_duration(hp: HumanParams, shoulder, rest, target, peak, body: Body = Body()):
     def arm_path(s):
         elbow, wrist = elbow_position(shoulder, rest + s * (target - rest), hp.upper_arm, hp.forearm)
-        return jnp.stack([elbow, wrist])
+        pts = [elbow, wrist] + ([_hand(elbow, wrist, body.hand_offset)] if body.hand else [])
+        return jnp.stack(pts)
 
     return _duration_for_cap(arm_path, 1.875 * jnp.linalg.norm(target - rest) / peak, hp.hand_speed_cap)
 
@@ -170,7 +204,8 @@ def _assemble(hp, t, shoulder, wrist_target, s_head, lean_to, family) -> Motion:
     )
 
 
-def scripted_reach(hp: HumanParams, shoulder, target, peak_speed, start, dwell, n_steps: int, dt: float) -> Motion:
+def scripted_reach(hp: HumanParams, shoulder, target, peak_speed, start, dwell, n_steps: int, dt: float,
+                   body: Body = Body()) -> Motion:
     """One out-and-back reach of the wrist from rest to ``target`` (m) with the given
     peak speed (m/s; lowered if an arm point would exceed the cap), starting at
     ``start`` (s) and holding ``dwell`` (s) there. The head stays put."""
@@ -179,14 +214,15 @@ def scripted_reach(hp: HumanParams, shoulder, target, peak_speed, start, dwell, 
     target = jnp.asarray(target, dtype)
     t = jnp.arange(n_steps, dtype=dtype) * dt
     rest = _rest(shoulder)
-    dur = _arm_duration(hp, shoulder, rest, target, jnp.asarray(peak_speed, dtype))
+    dur = _arm_duration(hp, shoulder, rest, target, jnp.asarray(peak_speed, dtype), body)
     s_arm = _phase(t, jnp.asarray(start, dtype), dur, jnp.asarray(dwell, dtype))
     wrist_target = rest[None] + s_arm[:, None] * (target - rest)[None]
     return _assemble(hp, t, shoulder, wrist_target, jnp.zeros_like(t), jnp.zeros(3, dtype), jnp.asarray(0))
 
 
-def sample(key: jax.Array, hp: HumanParams, n_steps: int, dt: float) -> Motion:
-    """One random motion, ``n_steps`` samples ``dt`` apart."""
+def sample(key: jax.Array, hp: HumanParams, n_steps: int, dt: float, body: Body = Body()) -> Motion:
+    """One random motion, ``n_steps`` samples ``dt`` apart. With ``body.hand`` the
+    hand sphere is held to the arm's speed cap too."""
     dtype = hp.shoulder_center.dtype
     k = jax.random.split(key, 9)
     u = lambda kk, shape=(): jax.random.uniform(kk, shape, dtype)  # noqa: E731
@@ -205,7 +241,7 @@ def sample(key: jax.Array, hp: HumanParams, n_steps: int, dt: float) -> Motion:
     target = jnp.where(family == 1, aim, reach_target)
     peak = hp.peak_speed_min + (hp.peak_speed_max - hp.peak_speed_min) * u(k[5])
     peak = jnp.where(family == 1, jnp.maximum(peak, 1.0), peak)
-    dur_arm = _arm_duration(hp, shoulder, rest, target, peak)
+    dur_arm = _arm_duration(hp, shoulder, rest, target, peak, body)
 
     lean_to = jnp.asarray([-0.25, 0.0, 0.0], dtype) * (0.5 + u(k[6]))  # towards the robot (−x)
     dur_head = _duration_for_cap(lambda s: s * lean_to, 1.875 * jnp.linalg.norm(lean_to) / hp.body_speed_cap,
@@ -227,10 +263,43 @@ def sample(key: jax.Array, hp: HumanParams, n_steps: int, dt: float) -> Motion:
 #: of the body regions of the primitives of :func:`to_obstacles`: head, upper arm, forearm.
 REGION_MASS = (4.4, 3.0, 2.0)
 REGION_ENERGY_LIMIT = (0.11, 1.5, 1.3)
+_HAND, _UPPER, _FORE, _HEAD, _CHEST = (0.6, 0.49), (3.0, 1.5), (2.0, 1.3), (4.4, 0.11), (40.0, 1.6)
 
 
-def to_obstacles(motion: Motion, hp: HumanParams, walls: Obstacles | None = None) -> Obstacles:
-    """Obstacle tracks (T, ...): the head sphere, upper-arm and forearm capsules (plus walls)."""
+def regions(body: Body = Body()):
+    """ISO/TS 15066 (mass kg, energy J) of each primitive of :func:`to_obstacles`:
+    (spheres, capsules), in their order."""
+    spheres = [_HEAD] + ([_HAND] if body.hand else [])
+    capsules = [_UPPER, _FORE] + ([_UPPER, _FORE] if body.second_arm else []) + ([_CHEST] if body.torso else [])
+    return spheres, capsules
+
+
+def parts(motion: Motion, hp: HumanParams, body: Body = Body()) -> dict:
+    """Tracks (T, 3) of the optional parts, derived from the motion (so recorded
+    motions get them too): ``hand``; ``shoulder2``, ``elbow2``, ``wrist2``;
+    ``torso_bottom``, ``torso_top``."""
+    out = {}
+    if body.hand:
+        out["hand"] = _hand(motion.elbow, motion.wrist, body.hand_offset)
+    side = (jnp.asarray([0.0, 1.0, 0.0], motion.head.dtype) * hp.head_offset[1])[None]
+    if body.second_arm:  # mirrored about the head, hanging at rest
+        s2 = motion.shoulder + 2.0 * side
+        e2, w2 = jax.vmap(lambda sh: elbow_position(sh, _rest(sh), hp.upper_arm, hp.forearm))(s2)
+        out.update(shoulder2=s2, elbow2=e2, wrist2=w2)
+    if body.torso:
+        mid = motion.shoulder + side
+        hip = mid - jnp.asarray([[0.0, 0.0, body.torso_length]], mid.dtype)
+        lean = motion.head - motion.shoulder - hp.head_offset[None]  # the head's lean from its rest offset
+        up = mid + 0.5 * lean - hip
+        top = hip + body.torso_length * up / jnp.linalg.norm(up, axis=-1, keepdims=True)
+        out.update(torso_bottom=hip, torso_top=top)
+    return out
+
+
+def to_obstacles(motion: Motion, hp: HumanParams, walls: Obstacles | None = None, body: Body = Body()) -> Obstacles:
+    """Obstacle tracks (T, ...) of the person (plus walls). Spheres: head (, hand);
+    capsules: upper arm, forearm (, second upper arm, forearm)(, torso) — the
+    order of :func:`regions`."""
     n = motion.head.shape[0]
     dtype = motion.head.dtype
     if walls is None:
@@ -238,12 +307,26 @@ def to_obstacles(motion: Motion, hp: HumanParams, walls: Obstacles | None = None
     else:
         wall_n = jnp.broadcast_to(walls.wall_normal, (n,) + walls.wall_normal.shape)
         wall_d = jnp.broadcast_to(walls.wall_offset, (n,) + walls.wall_offset.shape)
+    extra = parts(motion, hp, body)
+    centers, radii = [motion.head], [hp.head_radius]
+    starts, ends, caps_r = [motion.shoulder, motion.elbow], [motion.elbow, motion.wrist], [hp.arm_radius] * 2
+    if body.hand:
+        centers.append(extra["hand"])
+        radii.append(jnp.asarray(body.hand_radius, dtype))
+    if body.second_arm:
+        starts += [extra["shoulder2"], extra["elbow2"]]
+        ends += [extra["elbow2"], extra["wrist2"]]
+        caps_r += [hp.arm_radius] * 2
+    if body.torso:
+        starts.append(extra["torso_bottom"])
+        ends.append(extra["torso_top"])
+        caps_r.append(jnp.asarray(body.torso_radius, dtype))
     return Obstacles(
         wall_normal=wall_n,
         wall_offset=wall_d,
-        sphere_center=motion.head[:, None, :],
-        sphere_radius=jnp.broadcast_to(hp.head_radius, (n, 1)),
-        capsule_start=jnp.stack([motion.shoulder, motion.elbow], axis=1),
-        capsule_end=jnp.stack([motion.elbow, motion.wrist], axis=1),
-        capsule_radius=jnp.broadcast_to(hp.arm_radius, (n, 2)),
+        sphere_center=jnp.stack(centers, axis=1),
+        sphere_radius=jnp.broadcast_to(jnp.stack(radii), (n, len(radii))),
+        capsule_start=jnp.stack(starts, axis=1),
+        capsule_end=jnp.stack(ends, axis=1),
+        capsule_radius=jnp.broadcast_to(jnp.stack(caps_r), (n, len(caps_r))),
     )

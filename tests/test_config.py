@@ -53,6 +53,8 @@ BAD = [
     (["sensing.noise=-0.01"], "sensing.noise = -0.01: must be >= 0.0"),
     (["human.shoulder=[1.0, 0.0]"], "human.shoulder = [1.0, 0.0]: must have exactly 3 entries, got 2"),
     (["human.motion='dance'"], "human.motion = 'dance': must be one of ['reach', 'file']"),
+    (["human.hand=1"], "human.hand = 1: must be true or false"),
+    (["human.torso_radius=0"], "human.torso_radius = 0: must be > 0.0"),
 ]
 
 
@@ -112,3 +114,13 @@ def test_cli_run_writes_a_complete_results_folder(tmp_path, capsys):
     # an existing folder is not overwritten without --force
     assert cli.main(args) == 2
     assert "exists" in capsys.readouterr().err
+
+
+def test_optional_body_parts_become_obstacles_with_their_regions():
+    cfg = config.load(CONFIGS / "exp5.toml", ["human.hand=true", "human.torso=true", "scenario.duration=0.1"])
+    ex = config.build(cfg, backend="jax")
+    obs = ex.scenario.obstacles
+    assert obs.sphere_center.shape[1:] == (2, 3) and obs.capsule_start.shape[1:] == (3, 3)
+    # head, hand; upper arm, forearm, chest (ISO/TS 15066 masses and energies)
+    assert ex.body_mass.tolist() == [4.4, 0.6, 3.0, 2.0, 40.0]
+    assert ex.energy_limit.tolist() == [0.11, 0.49, 1.5, 1.3, 1.6]

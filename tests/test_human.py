@@ -52,3 +52,43 @@ def test_obstacle_tracks_have_one_entry_per_step():
     obs = human.to_obstacles(m, HP)
     assert obs.sphere_center.shape == (300, 1, 3) and obs.capsule_start.shape == (300, 2, 3)
     np.testing.assert_array_equal(np.asarray(obs.capsule_end[:, 0]), np.asarray(obs.capsule_start[:, 1]))
+
+
+FULL = human.Body(hand=True, second_arm=True, torso=True)
+
+
+def test_optional_parts_keep_caps_and_lengths():
+    keys = jax.random.split(jax.random.key(3), 600)
+
+    def one(k):
+        m = human.sample(k, HP, N_STEPS, DT, FULL)
+        return m, human.parts(m, HP, FULL)
+
+    m, extra = jax.jit(jax.vmap(one))(keys)
+    speed = lambda x: np.linalg.norm(np.diff(np.asarray(x), axis=1), axis=-1) / DT  # noqa: E731
+    hand = speed(extra["hand"]).max()
+    assert hand <= 2.0, f"hand at {hand:.3f} m/s"
+    assert speed(extra["torso_top"]).max() <= 1.6
+    fam = np.asarray(m.family)
+    assert speed(extra["hand"])[fam == 1].max() > 1.5, "intrusions still come near the cap"
+    assert speed(extra["torso_top"])[fam == 2].max() > 0.1, "the torso leans with the head"
+    length = lambda a, b: np.linalg.norm(np.asarray(extra[b] - extra[a]), axis=-1)  # noqa: E731
+    np.testing.assert_allclose(length("shoulder2", "elbow2"), 0.29, atol=1e-9)
+    np.testing.assert_allclose(length("elbow2", "wrist2"), 0.27, atol=1e-9)
+    np.testing.assert_allclose(length("torso_bottom", "torso_top"), FULL.torso_length, atol=1e-9)
+    hand_off = np.linalg.norm(np.asarray(extra["hand"] - m.wrist), axis=-1)
+    np.testing.assert_allclose(hand_off, FULL.hand_offset, atol=1e-9)
+    # the second arm is the first one's mirror image about the head
+    np.testing.assert_allclose(np.asarray(extra["shoulder2"] - m.shoulder)[..., 1], 2 * 0.18, atol=1e-12)
+
+
+def test_obstacles_follow_the_region_order():
+    m = human.sample(jax.random.key(1), HP, 50, 0.01, FULL)
+    obs = human.to_obstacles(m, HP, body=FULL)
+    spheres, capsules = human.regions(FULL)
+    assert obs.sphere_center.shape == (50, len(spheres), 3) and obs.capsule_start.shape == (50, len(capsules), 3)
+    np.testing.assert_allclose(np.asarray(obs.sphere_radius[0]), [0.10, FULL.hand_radius])
+    np.testing.assert_allclose(np.asarray(obs.capsule_radius[0]), [0.05] * 4 + [FULL.torso_radius])
+    assert spheres == [(4.4, 0.11), (0.6, 0.49)]
+    assert capsules[-1] == (40.0, 1.6)
+    assert human.regions() == ([(4.4, 0.11)], [(3.0, 1.5), (2.0, 1.3)])
