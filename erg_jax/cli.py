@@ -59,8 +59,9 @@ def run_experiment(cfg, out: pathlib.Path, *, overrides=(), force: bool = False,
         record, ex.ref_start, cfg.metrics["target_tolerance"], ex.t_erg, ex.body_mass, ex.energy_limit,
         cfg.metrics["moving_threshold"],
     ))
-    if cfg.pose_reference is not None:  # a moving target has no "steps": see tracking_error_integral
-        m["time_to_target"] = None
+    if cfg.pose_reference is not None:
+        if cfg.pose_reference["kind"] == "plate":  # a moving target has no "steps": see tracking_error_integral
+            m["time_to_target"] = None
         m["ik_failures"] = ex.ik_failures
 
     out.parent.mkdir(parents=True, exist_ok=True)

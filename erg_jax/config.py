@@ -43,6 +43,8 @@ Layout (every key optional except where noted; defaults are the paper's)::
     kind = "plate"                     # the paper's reference plate (Exp 4, 6), solved by IK
     center, amplitude = [3 floats]     # m: Lissajous path of the plate; period (s)
     offset = 0.25                      # m above the plate; yaw_amplitude (rad); start (s)
+    # or kind = "pick_and_place": seeded pick and place points in boxes (pick_center/_half,
+    # place_center/_half, m), hover (m), cycles, segment (s per waypoint), yaw_max (rad), seed
     [human]                            # optional: a person (head sphere, arm capsules)
     motion = "reach"                   # scripted out-and-back reach of the wrist, or "file":
     file = "walk.csv"                  # recorded tracks (erg_jax.recorded), relative to the config
@@ -163,6 +165,16 @@ DEFAULT_POSE_REFERENCE = {
     "offset": 0.25,
     "yaw_amplitude": 0.3,
     "start": 0.5,
+    # kind = "pick_and_place" (erg_jax.scenarios.pick_and_place)
+    "pick_center": [0.45, -0.25, 0.25],
+    "pick_half": [0.08, 0.08, 0.0],
+    "place_center": [0.45, 0.25, 0.25],
+    "place_half": [0.08, 0.08, 0.0],
+    "hover": 0.15,
+    "cycles": 2,
+    "segment": 1.0,
+    "yaw_max": 0.5,
+    "seed": 0,
 }
 
 TOP_KEYS = (
@@ -436,7 +448,16 @@ def validate(raw: dict, source: str | None = None) -> Config:
     pose = None
     if "pose_reference" in raw:
         pose = _merged(DEFAULT_POSE_REFERENCE, c.table("pose_reference", raw["pose_reference"], DEFAULT_POSE_REFERENCE))
-        pose["kind"] = c.string("pose_reference.kind", pose["kind"], ("plate",))
+        pose["kind"] = c.string("pose_reference.kind", pose["kind"], ("plate", "pick_and_place"))
+        for key in ("pick_center", "place_center"):
+            pose[key] = c.vector(f"pose_reference.{key}", pose[key], 3)
+        for key in ("pick_half", "place_half"):
+            pose[key] = c.vector(f"pose_reference.{key}", pose[key], 3, ge=0.0)
+        pose["hover"] = c.number("pose_reference.hover", pose["hover"], ge=0.0)
+        pose["cycles"] = c.integer("pose_reference.cycles", pose["cycles"], ge=1)
+        pose["segment"] = c.number("pose_reference.segment", pose["segment"], gt=0.0)
+        pose["yaw_max"] = c.number("pose_reference.yaw_max", pose["yaw_max"], ge=0.0, le=math.pi)
+        pose["seed"] = c.integer("pose_reference.seed", pose["seed"], ge=0)
         pose["center"] = c.vector("pose_reference.center", pose["center"], 3)
         pose["amplitude"] = c.vector("pose_reference.amplitude", pose["amplitude"], 3, ge=0.0)
         pose["period"] = c.number("pose_reference.period", pose["period"], gt=0.0)
@@ -446,6 +467,14 @@ def validate(raw: dict, source: str | None = None) -> Config:
         if sc["references"]:
             c.fail("scenario.references", raw["scenario"]["references"],
                    "must be empty when [pose_reference] gives the target")
+        if pose["kind"] == "pick_and_place":
+            from erg_jax.scenarios import WAYPOINTS_PER_CYCLE
+
+            need = pose["start"] + WAYPOINTS_PER_CYCLE * pose["cycles"] * pose["segment"]
+            if sc["duration"] < need - 1e-9:
+                c.fail("scenario.duration", sc["duration"],
+                       f"must be >= pose_reference.start + {WAYPOINTS_PER_CYCLE} waypoints x cycles x segment = "
+                       f"{need:g} s")
 
     human = None
     if "human" in raw:
@@ -640,14 +669,18 @@ def build(cfg: Config, backend: str | None = None):
 
         pr = cfg.pose_reference
         rot0 = dynamics.kinematics(params.model, f(sc["q0"])).rot[-1]
-        pos, rot = scenarios.plate_track(
-            n_updates, erg["t_erg"], pr["center"], pr["amplitude"], pr["period"], pr["offset"], np.asarray(rot0),
-            pr["yaw_amplitude"], pr["start"],
-        )
-        ref_q, solved = scenarios.ik_track(params.model, f(pos), f(rot), f(sc["q0"]), params.q_min, params.q_max)
-        ref_q = np.asarray(ref_q)
-        ref_start = np.arange(n_updates, dtype=np.int32)
-        ik_failures = int((~np.asarray(solved)).sum())
+        if pr["kind"] == "pick_and_place":
+            ref_q, solved, ref_start = _pick_and_place(pr, params, f(sc["q0"]), rot0, erg["t_erg"])
+            ik_failures = int((~np.asarray(solved)).sum())
+        else:
+            pos, rot = scenarios.plate_track(
+                n_updates, erg["t_erg"], pr["center"], pr["amplitude"], pr["period"], pr["offset"], np.asarray(rot0),
+                pr["yaw_amplitude"], pr["start"],
+            )
+            ref_q, solved = scenarios.ik_track(params.model, f(pos), f(rot), f(sc["q0"]), params.q_min, params.q_max)
+            ref_q = np.asarray(ref_q)
+            ref_start = np.arange(n_updates, dtype=np.int32)
+            ik_failures = int((~np.asarray(solved)).sum())
     elif refs:
         ref_q = np.asarray([r["q"] for r in refs])
         ref_start = simulate.ref_starts_from_times([r["time"] for r in refs], erg["t_erg"])
@@ -698,6 +731,24 @@ def build(cfg: Config, backend: str | None = None):
         config=cfg, params=params, scenario=scenario, setup=setup, backend=backend, dtype=dtype, ref_start=ref_start,
         body_mass=body_mass, energy_limit=energy_limit, ik_failures=ik_failures,
     )
+
+
+def _pick_and_place(pr: dict, params, q0, rot0, t_erg: float):
+    """(ref_q (K, 7), solved (K,), ref_start (K,)) of a sampled pick-and-place sequence."""
+    import jax
+    import jax.numpy as jnp
+
+    from erg_jax import scenarios
+    from erg_jax.simulate import ref_starts_from_times as ref_starts
+
+    f = lambda x: jnp.asarray(np.asarray(x, np.float64), q0.dtype)  # noqa: E731
+    pos, rot = scenarios.pick_and_place(
+        jax.random.key(pr["seed"]), pr["cycles"], f(pr["pick_center"]), f(pr["pick_half"]), f(pr["place_center"]),
+        f(pr["place_half"]), pr["hover"], rot0, pr["yaw_max"],
+    )
+    ref_q, solved = scenarios.ik_sequence(params.model, pos, rot, q0, params.q_min, params.q_max)
+    times = pr["start"] + pr["segment"] * np.arange(pos.shape[0])
+    return np.asarray(ref_q), np.asarray(solved), ref_starts(times, t_erg)
 
 
 def human_body(section: dict):

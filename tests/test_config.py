@@ -3,6 +3,7 @@
 import json
 import pathlib
 
+import numpy as np
 import pytest
 
 from erg_jax import cli, config
@@ -12,7 +13,7 @@ CONFIGS = pathlib.Path(__file__).resolve().parent.parent / "configs"
 EXP1 = CONFIGS / "exp1.toml"
 
 
-@pytest.mark.parametrize("name", ["exp1", "exp2", "exp3", "exp4", "exp5", "exp6"])
+@pytest.mark.parametrize("name", ["exp1", "exp2", "exp3", "exp4", "exp5", "exp6", "pick_place"])
 def test_shipped_configs_validate(name):
     cfg = config.load(CONFIGS / f"{name}.toml")
     assert cfg.name == name
@@ -124,3 +125,14 @@ def test_optional_body_parts_become_obstacles_with_their_regions():
     # head, hand; upper arm, forearm, chest (ISO/TS 15066 masses and energies)
     assert ex.body_mass.tolist() == [4.4, 0.6, 3.0, 2.0, 40.0]
     assert ex.energy_limit.tolist() == [0.11, 0.49, 1.5, 1.3, 1.6]
+
+
+def test_pick_and_place_needs_time_for_every_waypoint():
+    with pytest.raises(ConfigError) as err:
+        config.load(CONFIGS / "pick_place.toml", ["scenario.duration=10.0"])
+    assert str(err.value).endswith(
+        "scenario.duration = 10.0: must be >= pose_reference.start + 6 waypoints x cycles x segment = 24.5 s"
+    )
+    ex = config.build(config.load(CONFIGS / "pick_place.toml"), backend="jax")
+    assert ex.ik_failures == 0
+    np.testing.assert_array_equal(ex.ref_start, 50 + 200 * np.arange(12))

@@ -52,3 +52,34 @@ def test_unreachable_pose_is_a_reported_failure():
     far = jnp.asarray([2.0, 0.0, 0.5])  # beyond the arm's reach
     res = ik.solve_multi(MODEL, far, jnp.eye(3), ik.starts(jnp.asarray(robot.Q0), LO, HI, jax.random.key(0)), LO, HI)
     assert not bool(res.success) and float(res.pos_err) > 0.5
+
+
+def test_pick_and_place_sequences_are_seeded_in_their_boxes_and_solved():
+    from erg_jax import scenarios
+
+    q0 = jnp.asarray(robot.Q0)
+    rot0 = dynamics.kinematics(MODEL, q0).rot[-1]
+    f = jnp.asarray
+    box = (f([0.45, -0.25, 0.25]), f([0.08, 0.08, 0.0]), f([0.45, 0.25, 0.25]), f([0.08, 0.08, 0.0]))
+    sample = jax.jit(jax.vmap(lambda k: scenarios.pick_and_place(k, 2, *box, 0.15, rot0, 0.5)))
+    pos, rot = sample(jax.random.split(jax.random.key(3), 8))
+    again, _ = sample(jax.random.split(jax.random.key(3), 8))
+    np.testing.assert_array_equal(np.asarray(pos), np.asarray(again))
+    assert pos.shape == (8, 12, 3) and np.abs(np.diff(np.asarray(pos[:, 1]), axis=0)).max() > 1e-3
+    pos_np = np.asarray(pos).reshape(8, 2, 6, 3)
+    pick, place = pos_np[:, :, 1], pos_np[:, :, 4]
+    assert np.all(np.abs(pick - [0.45, -0.25, 0.25]) <= [0.08, 0.08, 1e-12])
+    assert np.all(np.abs(place - [0.45, 0.25, 0.25]) <= [0.08, 0.08, 1e-12])
+    np.testing.assert_allclose(pos_np[:, :, 0] - pick, np.broadcast_to([0, 0, 0.15], pick.shape), atol=1e-12)
+    # the flange keeps pointing down; yaw within ±0.5 rad of rot0
+    np.testing.assert_allclose(np.asarray(rot)[..., 2, 2], -1.0, atol=1e-12)
+    yaw = np.asarray(jax.vmap(jax.vmap(lambda r: ik.rotation_angle(r, rot0)))(rot))
+    assert yaw.max() <= 0.5 + 1e-9
+
+    solve = jax.jit(jax.vmap(lambda p, r: scenarios.ik_sequence(MODEL, p, r, q0, LO, HI)))
+    qs, ok = solve(pos, rot)
+    kin = jax.vmap(jax.vmap(lambda q: dynamics.kinematics(MODEL, q)))(qs)
+    pos_err = np.linalg.norm(np.asarray(kin.flange - pos), axis=-1)
+    rot_err = np.asarray(jax.vmap(jax.vmap(ik.rotation_angle))(kin.rot[..., -1, :, :], rot))
+    np.testing.assert_array_equal(np.asarray(ok), (pos_err <= 1e-4) & (rot_err <= 1e-3))
+    assert np.asarray(ok).all(), f"{(~np.asarray(ok)).sum()} of {ok.size} waypoints unsolved"
