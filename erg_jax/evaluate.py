@@ -1,0 +1,277 @@
+"""The batch evaluator: metrics of every (parameter set, scenario) pair.
+
+``evaluate(ex, params, tracks, keys)`` runs P parameter sets (a
+:class:`~erg_jax.params.Params` with a leading axis P on every leaf) against S
+scenarios (obstacle tracks with a leading axis S, one rollout key each) and
+returns every metric of :func:`erg_jax.metrics.summarize` as an array
+[P, S, ...]. The base experiment ``ex`` gives everything else (q0, references,
+plant, static setup).
+
+Chunking: the P·S pairs are evaluated in chunks of a fixed size (one compiled
+shape; the last chunk is padded with repeats of its first pair and trimmed).
+The chunk size is the requested one, lowered to what fits the memory budget:
+a rollout's per-update record times its length, times a safety factor of 3
+for XLA's temporaries, against half the device's memory (``bytes_limit``) on
+an accelerator or a quarter of the machine's RAM on a CPU. If even one
+rollout does not fit, :class:`ChunkTooLarge` is raised before compiling.
+
+Sharding: each chunk's pair indices are split over all local devices along a
+1-D mesh (``jax.sharding.NamedSharding``), the parameter and scenario arrays
+replicated; the chunk size is a multiple of the device count. On several
+hosts, call ``jax.distributed.initialize()`` first and give each process its
+own ``chunks`` (e.g. ``range(jax.process_index(), n_chunks, jax.process_count())``)
+and output folder: chunks are independent and results are per chunk.
+
+Deterministic: a pair's metrics depend only on its parameter set, scenario
+and key, not on the chunk or device it ran on (tested against a loop of
+single rollouts and against 4 forced CPU devices).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from collections.abc import Callable, Iterable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from erg_jax import metrics as metrics_lib
+from erg_jax import simulate
+from erg_jax.errors import ErgJaxError
+
+__all__ = ["evaluate", "Plan", "plan", "ChunkTooLarge", "record_bytes", "stack_params", "memory_budget"]
+
+_SAFETY = 3.0
+
+
+class ChunkTooLarge(ErgJaxError):
+    """Not even one rollout fits the memory budget."""
+
+
+def record_bytes(ex, tracks=None) -> int:
+    """Bytes of one rollout's record (measured from its shapes, not run)."""
+    scenario = ex.scenario if tracks is None else dataclasses.replace(
+        ex.scenario, obstacles=jax.tree.map(lambda x: x[0], tracks))
+    shape = jax.eval_shape(lambda p, s: simulate.rollout(p, s, jax.random.key(0), _setup(ex, tracks)),
+                           ex.params, scenario)
+    return int(sum(math.prod(x.shape) * x.dtype.itemsize for x in jax.tree.leaves(shape)))
+
+
+def _setup(ex, tracks):
+    return ex.setup if tracks is None else dataclasses.replace(ex.setup, moving_obstacles=True)
+
+
+def memory_budget(device=None) -> int:
+    """Bytes a chunk may use on ``device``: half its memory limit, or a quarter of RAM on a CPU."""
+    device = device or jax.local_devices()[0]
+    stats = None
+    try:
+        stats = device.memory_stats()
+    except Exception:  # noqa: BLE001 - CPU devices may not report
+        stats = None
+    if stats and stats.get("bytes_limit"):
+        return int(stats["bytes_limit"] * 0.5)
+    try:
+        ram = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        ram = 8 << 30
+    return int(ram * 0.25)
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """How P·S pairs are cut: ``chunk`` pairs per call, ``n_chunks`` calls, over ``devices``."""
+
+    n_params: int
+    n_scenarios: int
+    chunk: int
+    n_chunks: int
+    devices: tuple
+    bytes_per_rollout: int
+    budget: int
+
+    @property
+    def n_pairs(self) -> int:
+        return self.n_params * self.n_scenarios
+
+
+def plan(ex, n_params: int, n_scenarios: int, tracks=None, chunk: int | None = None, budget: int | None = None,
+         devices=None) -> Plan:
+    """Choose the chunk size (see the module docstring); raises before compiling."""
+    devices = tuple(devices or jax.local_devices())
+    n_dev = len(devices)
+    per = record_bytes(ex, tracks)
+    budget = memory_budget(devices[0]) if budget is None else int(budget)
+    fits = int(budget // (_SAFETY * per))  # per device
+    if fits < 1:
+        raise ChunkTooLarge(
+            f"one rollout needs about {_SAFETY * per / 2**20:.0f} MiB ({per / 2**20:.0f} MiB of record x {_SAFETY:g}), "
+            f"more than the memory budget of {budget / 2**20:.0f} MiB per device: shorten scenario.duration or use "
+            f"a device with more memory"
+        )
+    n_pairs = n_params * n_scenarios
+    want = n_pairs if chunk is None else int(chunk)
+    if want < 1:
+        raise ErgJaxError(f"chunk = {chunk!r}: must be a positive number of rollouts")
+    size = min(want, fits * n_dev, -(-n_pairs // n_dev) * n_dev)
+    size = max(n_dev, (size // n_dev) * n_dev)
+    return Plan(n_params, n_scenarios, size, -(-n_pairs // size), devices, per, budget)
+
+
+def _make_chunk_fn(ex, tracks, keys, tolerance, moving_threshold, devices):
+    setup = _setup(ex, tracks)
+    body_mass = jnp.asarray(ex.body_mass, ex.dtype)
+    energy_limit = jnp.asarray(ex.energy_limit, ex.dtype)
+    ref_start = jnp.asarray(ex.ref_start)
+    base = ex.scenario  # closed over: an mjx.Model as a jit argument costs ~1 s per call
+
+    def one(params_batch, tracks_b, keys_b, p_idx, s_idx):
+        p = jax.tree.map(lambda x: x[p_idx], params_batch)
+        sc = base if tracks_b is None else dataclasses.replace(base, obstacles=jax.tree.map(lambda x: x[s_idx], tracks_b))
+        rec = simulate.rollout(p, sc, keys_b[s_idx], setup)
+        return metrics_lib.summarize(rec, ref_start, tolerance, ex.t_erg, body_mass, energy_limit, moving_threshold)
+
+    batched = jax.vmap(one, in_axes=(None, None, None, 0, 0))
+    if len(devices) > 1:
+        from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+        mesh = Mesh(np.asarray(devices), ("pairs",))
+        split, whole = NamedSharding(mesh, PartitionSpec("pairs")), NamedSharding(mesh, PartitionSpec())
+        fn = jax.jit(batched, in_shardings=(whole, whole, whole, split, split), out_shardings=split)
+    else:
+        fn = jax.jit(batched)
+    return fn
+
+
+def evaluate(
+    ex,
+    params,
+    tracks=None,
+    keys=None,
+    *,
+    chunk: int | None = None,
+    budget: int | None = None,
+    devices=None,
+    chunks: Iterable[int] | None = None,
+    on_chunk: Callable[[int, dict, float], None] | None = None,
+    tolerance: float | None = None,
+    moving_threshold: float | None = None,
+) -> dict:
+    """Metrics [P, S, ...] of every pair (see the module docstring).
+
+    params: Params with a leading axis P. tracks: Obstacles tracks (S, T, ...)
+    or None (the base scenario's obstacles, S = 1). keys: (S,) rollout keys
+    (default: ``jax.random.key(s)``). chunks: which chunk indices to compute
+    (default all; the others come back as NaN); on_chunk(i, metrics, seconds)
+    is called with each finished chunk's metrics (numpy, flat over its pairs).
+    """
+    n_params = jax.tree.leaves(params)[0].shape[0]
+    n_scen = 1 if tracks is None else jax.tree.leaves(tracks)[0].shape[0]
+    keys = jax.vmap(jax.random.key)(jnp.arange(n_scen)) if keys is None else keys
+    pl = plan(ex, n_params, n_scen, tracks, chunk, budget, devices)
+    tol = ex.config.metrics["target_tolerance"] if tolerance is None else tolerance
+    thr = ex.config.metrics["moving_threshold"] if moving_threshold is None else moving_threshold
+    fn = _make_chunk_fn(ex, tracks, keys, tol, thr, pl.devices)
+    todo = range(pl.n_chunks) if chunks is None else sorted(set(chunks))
+
+    import time
+
+    out = None
+    for i in todo:
+        start = i * pl.chunk
+        idx = np.arange(start, start + pl.chunk)
+        valid = idx < pl.n_pairs
+        idx = np.where(valid, idx, start)  # pad with the chunk's first pair
+        t0 = time.perf_counter()
+        res = fn(params, tracks, keys, jnp.asarray(idx // n_scen), jnp.asarray(idx % n_scen))
+        res = jax.tree.map(lambda x: np.asarray(x)[valid], res)
+        seconds = time.perf_counter() - t0
+        if on_chunk is not None:
+            on_chunk(i, res, seconds)
+        if out is None:
+            out = {k: np.full((pl.n_pairs,) + v.shape[1:], np.nan if v.dtype.kind == "f" else 0, v.dtype)
+                   for k, v in res.items()}
+        for k, v in res.items():
+            out[k][start:start + v.shape[0]] = v
+    if out is None:
+        return {}
+    return {k: v.reshape((n_params, n_scen) + v.shape[1:]) for k, v in out.items()}
+
+
+def stack_params(base, values: dict) -> object:
+    """A Params batch: ``base`` repeated P times with the named scalar fields set to
+    ``values[name]`` ((P,) arrays). Field names are those of :class:`~erg_jax.params.Params`."""
+    sizes = {len(np.asarray(v)) for v in values.values()}
+    if len(sizes) != 1:
+        raise ErgJaxError(f"stack_params: every value list needs the same length, got {sorted(sizes)}")
+    n = sizes.pop()
+    batch = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), base)
+    fields = {}
+    for name, v in values.items():
+        if not hasattr(base, name):
+            raise ErgJaxError(f"stack_params: {name!r} is not a Params field")
+        ref = getattr(base, name)
+        v = jnp.asarray(np.asarray(v, np.float64), ref.dtype)
+        fields[name] = jnp.broadcast_to(v.reshape((n,) + (1,) * ref.ndim), (n,) + ref.shape)
+    return dataclasses.replace(batch, **fields)
+
+
+def with_people(ex, keys, hp=None, body=None):
+    """The experiment with a sampled person instead of its scripted one: returns
+    (experiment, tracks (S, T, ...)) for ``keys`` (S,). The scenario's static
+    walls, spheres and capsules (from its config) come first in every track;
+    ``hp``: :class:`~erg_jax.human.HumanParams` (default: ``default_human`` at
+    the robot's q0); ``body``: optional parts (default: the config's
+    ``[human]`` parts, else none)."""
+    from erg_jax import config as config_lib
+    from erg_jax import dynamics, human
+    from erg_jax.params import Obstacles
+
+    dtype = ex.dtype
+    if hp is None:
+        hp = human.default_human(np.asarray(dynamics.points(ex.params.model, ex.scenario.q0)), dtype)
+    if body is None:
+        body = config_lib.human_body(ex.config.human) if ex.config.human else human.Body()
+    sc = ex.config.scenario
+    f = lambda x, shape: jnp.asarray(np.asarray(x, np.float64).reshape(shape), dtype)  # noqa: E731
+    walls = Obstacles(
+        wall_normal=f([w["normal"] for w in sc["walls"]], (-1, 3)), wall_offset=f([w["offset"] for w in sc["walls"]], (-1,)),
+        sphere_center=f([s["center"] for s in sc["spheres"]], (-1, 3)),
+        sphere_radius=f([s["radius"] for s in sc["spheres"]], (-1,)),
+        capsule_start=f([c["start"] for c in sc["capsules"]], (-1, 3)),
+        capsule_end=f([c["end"] for c in sc["capsules"]], (-1, 3)),
+        capsule_radius=f([c["radius"] for c in sc["capsules"]], (-1,)),
+    )
+    n_up = ex.setup.n_updates
+
+    def one(key):
+        person = human.to_obstacles(human.sample(key, hp, n_up, ex.t_erg, body), hp, body=body)
+        tile = lambda x: jnp.broadcast_to(x, (n_up,) + x.shape)  # noqa: E731
+        cat = lambda a, b: jnp.concatenate([tile(a), b], axis=1)  # noqa: E731
+        return Obstacles(
+            wall_normal=tile(walls.wall_normal), wall_offset=tile(walls.wall_offset),
+            sphere_center=cat(walls.sphere_center, person.sphere_center),
+            sphere_radius=cat(walls.sphere_radius, person.sphere_radius),
+            capsule_start=cat(walls.capsule_start, person.capsule_start),
+            capsule_end=cat(walls.capsule_end, person.capsule_end),
+            capsule_radius=cat(walls.capsule_radius, person.capsule_radius),
+        )
+
+    tracks = jax.jit(jax.vmap(one))(keys)
+    sph, cap = human.regions(body)
+    ns, nc = len(sc["spheres"]), len(sc["capsules"])
+    inf = [np.inf]
+    body_mass = np.array(inf * ns + [m for m, _ in sph] + inf * nc + [m for m, _ in cap])
+    energy_limit = np.array(inf * ns + [e for _, e in sph] + inf * nc + [e for _, e in cap])
+    pl = ex.scenario.plant
+    if ex.backend == "mjx" and (pl.n_spheres, pl.n_capsules) != (len(sph), len(cap)):
+        raise ErgJaxError(
+            f"with_people: the MJX plant holds {pl.n_spheres} sphere(s) and {pl.n_capsules} capsule(s) of people, "
+            f"the sampled person has {len(sph)} and {len(cap)}: give the base config a [human] section with "
+            f"the same parts")
+    ex2 = dataclasses.replace(ex, setup=dataclasses.replace(ex.setup, moving_obstacles=True),
+                              body_mass=body_mass, energy_limit=energy_limit)
+    return ex2, tracks

@@ -1,0 +1,85 @@
+"""The batch evaluator against a loop of single rollouts, and sharded against unsharded."""
+
+import os
+import pathlib
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from erg_jax import config, evaluate, metrics, simulate
+from erg_jax.errors import ErgJaxError
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+OVERRIDES = ["scenario.duration=0.6", "human.peak_speed=2.0", "human.start=0.0"]
+
+
+def _setup():
+    ex = config.build(config.load(ROOT / "configs" / "exp5.toml", OVERRIDES), backend="jax")
+    keys = jax.random.split(jax.random.key(11), 3)
+    ex, tracks = evaluate.with_people(ex, keys)
+    params = evaluate.stack_params(ex.params, {"kappa_s": [150.0, 40.0], "zeta_s": [0.4, 0.25]})
+    return ex, params, tracks, keys
+
+
+def test_evaluate_equals_a_loop_of_single_rollouts():
+    ex, params, tracks, keys = _setup()
+    chunks = []
+    got = evaluate.evaluate(ex, params, tracks, keys, chunk=4, on_chunk=lambda i, m, s: chunks.append(i))
+    assert chunks == [0, 1], "6 pairs in chunks of 4: the last one padded"
+    single = jax.jit(simulate.rollout, static_argnums=3)
+    for p in range(2):
+        for s in range(3):
+            pp = jax.tree.map(lambda x: x[p], params)
+            sc = ex.scenario.__class__(**{**vars(ex.scenario), "obstacles": jax.tree.map(lambda x: x[s], tracks)})
+            rec = single(pp, sc, keys[s], ex.setup)
+            want = metrics.summarize(rec, jnp.asarray(ex.ref_start), 0.05, ex.t_erg, ex.body_mass, ex.energy_limit,
+                                     0.02)
+            for name, w in want.items():
+                np.testing.assert_allclose(got[name][p, s], np.asarray(w), rtol=1e-9, atol=1e-12, err_msg=name)
+    assert got["min_distance"].shape == (2, 3)
+    assert np.ptp(got["min_distance"]) > 1e-3, "the sampled motions must differ"
+
+
+def test_plan_refuses_a_rollout_that_cannot_fit():
+    ex, params, tracks, keys = _setup()
+    with pytest.raises(evaluate.ChunkTooLarge, match="more than the memory budget of 0 MiB"):
+        evaluate.plan(ex, 2, 3, tracks, budget=1000)
+    pl = evaluate.plan(ex, 2, 3, tracks, chunk=100)
+    assert pl.chunk == 6 and pl.n_chunks == 1
+    with pytest.raises(ErgJaxError, match="chunk = 0"):
+        evaluate.plan(ex, 2, 3, tracks, chunk=0)
+
+
+SHARDED = """
+import os, sys, pathlib, numpy as np, jax
+jax.config.update("jax_enable_x64", True)
+sys.path.insert(0, {tests!r})
+import test_evaluate as T
+from erg_jax import evaluate
+assert len(jax.devices()) == 4, jax.devices()
+ex, params, tracks, keys = T._setup()
+one = evaluate.evaluate(ex, params, tracks, keys, chunk=4, devices=jax.devices()[:1])
+four = evaluate.evaluate(ex, params, tracks, keys, chunk=4, devices=jax.devices())
+for k in one:
+    np.testing.assert_array_equal(one[k], four[k], err_msg=k)
+np.savez({out!r}, **four)
+print("ok", evaluate.plan(ex, 2, 3, tracks, chunk=4, devices=jax.devices()).chunk)
+"""
+
+
+def test_sharded_over_four_cpu_devices_equals_unsharded(tmp_path):
+    out = tmp_path / "four.npz"
+    env = dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4")
+    code = SHARDED.format(tests=str(ROOT / "tests"), out=str(out))
+    res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert res.stdout.strip().splitlines()[-1] == "ok 4"
+    ex, params, tracks, keys = _setup()
+    here = evaluate.evaluate(ex, params, tracks, keys, chunk=4)
+    four = np.load(out)
+    for k in here:
+        np.testing.assert_allclose(four[k], here[k], rtol=1e-12, err_msg=k)
