@@ -150,6 +150,32 @@ def _cmd_study(args) -> int:
     return 0
 
 
+def _cmd_sweep(args) -> int:
+    from erg_jax import sweep
+
+    sw = sweep.load(args.sweep)
+    out = pathlib.Path(args.out) if args.out else pathlib.Path("results") / "sweeps" / sw.name
+    try:
+        summary = sweep.run(sw, out, resume=args.resume, force=args.force, backend=args.backend)
+    except KeyboardInterrupt:
+        return 130
+    best = [r for r in summary if r["rates"]["static_violation"]["count"] == 0]
+    key = "time_to_target_mean"
+    scored = [r for r in best if r["means"].get(key, {}).get("mean") is not None]
+    kinds = {}
+    for r in summary:
+        for k, n in r["violations_by_kind"].items():
+            kinds[k] = kinds.get(k, 0) + (n > 0)
+    print(f"{len(best)} of {len(summary)} parameter sets without any static violation"
+          + ("" if not any(kinds.values()) else " (sets with a violation, by kind: "
+             + ", ".join(f"{k.removeprefix('violation_')} {n}" for k, n in kinds.items() if n) + ")"))
+    if scored:
+        r = min(scored, key=lambda r: r["means"][key]["mean"])
+        print(f"fastest of them (mean {key} {r['means'][key]['mean']:.3f} s): " +
+              ", ".join(f"{k}={v:.4g}" for k, v in r["parameters"].items()))
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="erg-jax", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="cmd", required=True)
@@ -175,6 +201,13 @@ def main(argv=None) -> int:
     st.add_argument("--seed", type=int, default=0)
     st.add_argument("--out", default="results/studies")
     st.set_defaults(fn=_cmd_study)
+    sw = sub.add_parser("sweep", help="evaluate parameter sets x sampled people from a sweep file")
+    sw.add_argument("sweep", help="sweep TOML file, e.g. sweeps/exp1-kappa.toml")
+    sw.add_argument("--out", help="results folder (default: results/sweeps/<name>)")
+    sw.add_argument("--resume", action="store_true", help="complete an interrupted sweep, keeping its finished chunks")
+    sw.add_argument("--force", action="store_true", help="replace an existing results folder")
+    sw.add_argument("--backend", choices=["auto", "jax", "mjx"], default=None, help="override plant.backend")
+    sw.set_defaults(fn=_cmd_sweep)
     args = parser.parse_args(argv)
     try:
         return args.fn(args)
