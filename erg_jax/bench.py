@@ -238,3 +238,150 @@ def main(out_dir: pathlib.Path = pathlib.Path("results/bench"), quick: bool = Fa
     print(result["table_markdown"])
     print(f"wrote {path}")
     return result
+
+
+# --------------------------------------------------------------------------- issue 4: the sweep workload
+
+SWEEP_OVERRIDES = [
+    "scenario.duration=10.0",
+    "scenario.walls=[{normal=[-1.0, 0.0, 0.0], offset=0.4}]",  # behind the base: one wall to check
+    "erg.dsm=['torque','joint','joint_speed','ee_speed','wall','sphere','cylinder','energy']",
+    "erg.nf=['joint','wall','sphere','cylinder']",
+    "erg.link_radii=[0.135, 0.110, 0.110, 0.086, 0.086, 0.085, 0.112]",
+    "human.start=0.0",
+]
+
+
+def sweep_experiment(dtype: str, backend: str, duration: float = 10.0):
+    """The evaluator's benchmark workload: Exp 6 (moving pose reference), 10 s, head sphere +
+    two arm capsules (sampled people) + one wall, 7 link capsules, 100-step prediction."""
+    from erg_jax import config as config_lib
+
+    root = pathlib.Path(__file__).resolve().parent.parent
+    over = [o for o in SWEEP_OVERRIDES if not o.startswith("scenario.duration")] + [
+        f"scenario.duration={duration}", f"plant.dtype='{dtype}'"]
+    return config_lib.build(config_lib.load(root / "configs" / "exp6.toml", over), backend=backend)
+
+
+def _peak_bytes():
+    import resource
+
+    import jax
+
+    try:
+        stats = jax.local_devices()[0].memory_stats() or {}
+    except Exception:  # noqa: BLE001
+        stats = {}
+    if "peak_bytes_in_use" in stats:
+        return {"device_peak_bytes": int(stats["peak_bytes_in_use"])}
+    return {"process_max_rss_bytes": int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)}
+
+
+def sweep_workload(dtype: str, backend: str, batches, loop_n: int, duration: float = 10.0) -> list[dict]:
+    """Rollouts/s and predicted steps/s of ``evaluate`` (metrics included) against batch
+    size, and the same rollouts as a Python loop of single jitted rollouts."""
+    import jax
+    import jax.numpy as jnp
+
+    from erg_jax import evaluate, metrics, simulate
+
+    base = sweep_experiment(dtype, backend, duration)
+    rows = []
+    n_upd, n_pred = base.setup.n_updates, base.setup.structure.n_pred
+    for b in batches:
+        s = min(b, 16)
+        p = b // s
+        keys = jax.random.split(jax.random.key(b), s)
+        ex, tracks = evaluate.with_people(base, keys)
+        params = evaluate.stack_params(ex.params, {"kappa_s": np.linspace(100.0, 200.0, p),
+                                                   "zeta_c": np.linspace(0.3, 0.5, p)})
+        times = []
+
+        def timed(i, res, sec):
+            times.append(sec)
+
+        t0 = time.perf_counter()
+        out = evaluate.evaluate(ex, params, tracks, keys, chunk=p * s, on_chunk=timed)
+        first = time.perf_counter() - t0
+        runs = []
+        for _ in range(2):
+            times.clear()
+            evaluate.evaluate(ex, params, tracks, keys, chunk=p * s, on_chunk=timed)
+            runs.append(times[0])
+        med = float(np.median(runs))
+        rows.append({
+            "what": f"evaluate: {p} parameter sets x {s} sampled people, rollouts of {duration:g} s with metrics",
+            "plant_backend": backend, "dtype": dtype, "batch": p * s, "compile_plus_first_run_s": first,
+            "median_s": med, "rollouts_per_s": p * s / med, "predicted_steps_per_s": p * s * n_upd * n_pred / med,
+            "all_finite": not bool(np.asarray(out["nonfinite"]).any()), **_peak_bytes(),
+        })
+        print(json.dumps(rows[-1]), flush=True)
+
+    # what a user without the evaluator does: one jitted single rollout, called in a loop
+    keys = jax.random.split(jax.random.key(0), loop_n)
+    ex, tracks = evaluate.with_people(base, keys)
+    body_mass, energy_limit = jnp.asarray(ex.body_mass, ex.dtype), jnp.asarray(ex.energy_limit, ex.dtype)
+    sc0 = ex.scenario
+
+    def single(params, obstacles, key):
+        import dataclasses
+
+        rec = simulate.rollout(params, dataclasses.replace(sc0, obstacles=obstacles), key, ex.setup)
+        return metrics.summarize(rec, jnp.asarray(ex.ref_start), 0.05, ex.t_erg, body_mass, energy_limit, 0.02)
+
+    fn = jax.jit(single)
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(ex.params, jax.tree.map(lambda x: x[0], tracks), keys[0]))
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for i in range(loop_n):
+        jax.block_until_ready(fn(ex.params, jax.tree.map(lambda x, i=i: x[i], tracks), keys[i]))
+    sec = time.perf_counter() - t0
+    rows.append({
+        "what": f"loop of {loop_n} single jitted rollouts of {duration:g} s with metrics (no evaluator)",
+        "plant_backend": backend, "dtype": dtype, "batch": 1, "loop_n": loop_n, "compile_plus_first_run_s": first,
+        "median_s": sec / loop_n, "rollouts_per_s": loop_n / sec,
+        "predicted_steps_per_s": loop_n * n_upd * n_pred / sec, **_peak_bytes(),
+    })
+    print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
+def sweep_main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=None, backends=("jax",),
+               dtype: str | None = None, duration: float = 10.0, loop_n: int | None = None) -> dict:
+    import jax
+
+    from erg_jax import provenance
+
+    on_accel = jax.default_backend() != "cpu"
+    batches = batches or ([256, 1024, 4096, 16384] if on_accel else [16, 64])
+    dtype = dtype or ("float32" if on_accel else "float64")
+    loop_n = loop_n or (16 if on_accel else 4)
+    dev = provenance.device_info()
+    result = {
+        "date": provenance.now_utc(), "device": dev, "versions": provenance.versions(), "git": provenance.git_commit(),
+        "workload": "Exp 6-like: moving pose reference (plate), sampled people (head sphere + upper-arm and forearm "
+                    "capsules) + one wall, 7 link capsules, 1 kHz plant, 100 Hz ERG, n_pred = 100, dt_pred = 2 ms; "
+                    f"{duration:g} s rollouts; metrics included",
+        "overrides_on_configs_exp6": SWEEP_OVERRIDES,
+        "rows": [],
+    }
+    out_dir.mkdir(parents=True, exist_ok=True)
+    kind = re.sub(r"[^A-Za-z0-9]+", "-", dev["device_kind"]).strip("-").lower() or dev["backend"]
+    path = out_dir / f"{result['date'][:10]}-{kind}-sweep.json"
+    for backend in backends:
+        result["rows"] += sweep_workload(dtype, backend, batches, loop_n, duration)
+        path.write_text(json.dumps(result, indent=2) + "\n")
+    best = max((r for r in result["rows"] if r["batch"] > 1), key=lambda r: r["rollouts_per_s"])
+    loop = [r for r in result["rows"] if r["batch"] == 1 and r["plant_backend"] == best["plant_backend"]][0]
+    result["best"] = {
+        "plant_backend": best["plant_backend"], "batch": best["batch"], "rollouts_per_s": best["rollouts_per_s"],
+        "predicted_steps_per_s": best["predicted_steps_per_s"],
+        "speedup_over_loop": best["rollouts_per_s"] / loop["rollouts_per_s"],
+        "estimated_s_for_262144_rollouts": 262144 / best["rollouts_per_s"] * (10.0 / duration),
+        "target_predicted_steps_per_s": 1e8, "target_s_for_262144_rollouts": 600,
+    }
+    path.write_text(json.dumps(result, indent=2) + "\n")
+    print(json.dumps(result["best"], indent=2))
+    print(f"wrote {path}")
+    return result

@@ -117,6 +117,10 @@ def _cmd_run(args) -> int:
 def _cmd_bench(args) -> int:
     from erg_jax import bench
 
+    if args.workload == "sweep":
+        bench.sweep_main(out_dir=pathlib.Path(args.out), batches=args.batch,
+                         backends=tuple(args.backends.split(",")), duration=args.duration)
+        return 0
     bench.main(
         out_dir=pathlib.Path(args.out),
         quick=args.quick,
@@ -176,6 +180,32 @@ def _cmd_sweep(args) -> int:
     return 0
 
 
+def _cmd_report(args) -> int:
+    from erg_jax import sweep
+
+    text = sweep.report(args.dir, max_robot_moving_rate=args.max_robot_moving_rate,
+                        max_energy_rate=args.max_energy_rate, all_kinds=args.all_kinds, top=args.top)
+    print(text)
+    print(f"wrote {pathlib.Path(args.dir) / 'report.md'}")
+    return 0
+
+
+def _cmd_rerun(args) -> int:
+    from erg_jax import report, sweep
+
+    ex, sc, key, rec, m = sweep.rerun(args.dir, args.param_set, args.scenario)
+    out = pathlib.Path(args.out) if args.out else pathlib.Path(args.dir) / "reruns" / f"p{args.param_set}-s{args.scenario}"
+    if out.exists() and not args.force:
+        raise ErgJaxError(f"results folder {str(out)!r} exists: choose another --out or pass --force to replace it")
+    out.mkdir(parents=True, exist_ok=True)
+    report.write_timeseries(rec, out)
+    report.plot_rollout(rec, out / "plot.png", title=f"{args.dir}: parameter set {args.param_set}, scenario {args.scenario}")
+    _write_json(out / "metrics.json", m)
+    _print_metrics(m)
+    print(f"wrote {out}/")
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="erg-jax", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="cmd", required=True)
@@ -194,6 +224,10 @@ def main(argv=None) -> int:
                    help="plant backends for the batched rollouts, comma-separated: jax,mjx (mjx needs a GPU "
                         "to compile in reasonable time)")
     b.add_argument("--mjx-duration", type=float, default=1.0, help="rollout length (s) for the mjx backend")
+    b.add_argument("--workload", choices=["erg", "sweep"], default="erg",
+                   help="erg: the control law (ERG update, Exp 1 rollouts); sweep: the evaluator on the Exp 6-like "
+                        "sweep workload against a loop of single rollouts")
+    b.add_argument("--duration", type=float, default=10.0, help="rollout length (s) for --workload sweep")
     b.set_defaults(fn=_cmd_bench)
     st = sub.add_parser("study", help="compare the static and velocity obstacle models of the DSM on seeded intrusions")
     st.add_argument("which", choices=["obstacle-motion"])
@@ -208,6 +242,20 @@ def main(argv=None) -> int:
     sw.add_argument("--force", action="store_true", help="replace an existing results folder")
     sw.add_argument("--backend", choices=["auto", "jax", "mjx"], default=None, help="override plant.backend")
     sw.set_defaults(fn=_cmd_sweep)
+    rp = sub.add_parser("report", help="summarize a sweep results folder (best settings, worst rollouts) as Markdown")
+    rp.add_argument("dir")
+    rp.add_argument("--max-robot-moving-rate", type=float, default=0.0)
+    rp.add_argument("--max-energy-rate", type=float, default=0.0)
+    rp.add_argument("--all-kinds", action="store_true", help="count every limit, also those the DSM does not guard")
+    rp.add_argument("--top", type=int, default=5)
+    rp.set_defaults(fn=_cmd_report)
+    rr = sub.add_parser("rerun", help="re-simulate one rollout of a sweep alone and write a run folder")
+    rr.add_argument("dir")
+    rr.add_argument("--param-set", type=int, required=True)
+    rr.add_argument("--scenario", type=int, required=True)
+    rr.add_argument("--out")
+    rr.add_argument("--force", action="store_true")
+    rr.set_defaults(fn=_cmd_rerun)
     args = parser.parse_args(argv)
     try:
         return args.fn(args)

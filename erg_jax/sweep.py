@@ -311,22 +311,11 @@ def run(sw: Sweep, out: pathlib.Path, *, resume: bool = False, force: bool = Fal
             raise ErgJaxError(f"{out}: made by a different sweep file (digest {old.get('sweep_digest')} vs "
                               f"{sw.digest}); --force to replace it")
     vals = parameter_sets(sw)
-    cfg = config.load(sw.base, list(sw.overrides))
-    ex = config.build(cfg, backend=backend)
+    cfg, ex, params, tracks, keys = _build(sw, vals, backend)
     n_params = len(next(iter(vals.values())))
-    params = evaluate.stack_params(ex.params, {n.split(".", 1)[1]: v for n, v in vals.items()})
-    tracks = keys = None
-    if sw.human is not None:
-        import jax.numpy as jnp
-
-        from erg_jax import dynamics, human
-
-        hp = human.default_human(np.asarray(dynamics.points(ex.params.model, ex.scenario.q0)), ex.dtype)
-        hp = dataclasses.replace(hp, weights=jnp.asarray(sw.human["weights"], ex.dtype))
-        keys = jax.random.split(jax.random.key(sw.human["seed"]), sw.human["count"])
-        ex, tracks = evaluate.with_people(ex, keys, hp)
     n_scen = 1 if tracks is None else sw.human["count"]
     pl = evaluate.plan(ex, n_params, n_scen, tracks, sw.chunk)
+    moving_target = cfg.pose_reference is not None and cfg.pose_reference["kind"] == "plate"
     chunk_dir = out / "chunks"
     chunk_dir.mkdir(parents=True, exist_ok=True)
     names = None
@@ -370,6 +359,8 @@ def run(sw: Sweep, out: pathlib.Path, *, resume: bool = False, force: bool = Fal
 
     def on_chunk(i, res, seconds):
         start = i * pl.chunk
+        if moving_target:  # a moving target has no steps: tracking_error_integral measures performance
+            res = {k: v for k, v in res.items() if k != "time_to_target"}
         rows = next(iter(res.values())).shape[0]
         data = {"pair": np.arange(start, start + rows), **res}
         _atomic_npz(chunk_dir / f"chunk-{i:05d}.npz", data)
@@ -392,6 +383,65 @@ def run(sw: Sweep, out: pathlib.Path, *, resume: bool = False, force: bool = Fal
     summary = write_results(out, sw, vals, merged, n_scen, ex)
     say(f"  wrote {out}/ (manifest.json, metrics.parquet, summary.json, plots)")
     return summary
+
+
+def _build(sw: Sweep, vals: dict, backend=None):
+    """(config, experiment, params batch, people tracks or None, keys or None) of a sweep."""
+    import jax
+
+    from erg_jax import config, evaluate
+
+    cfg = config.load(sw.base, list(sw.overrides))
+    ex = config.build(cfg, backend=backend)
+    params = evaluate.stack_params(ex.params, {n.split(".", 1)[1]: v for n, v in vals.items()})
+    tracks = keys = None
+    if sw.human is not None:
+        import jax.numpy as jnp
+
+        from erg_jax import dynamics, human
+
+        hp = human.default_human(np.asarray(dynamics.points(ex.params.model, ex.scenario.q0)), ex.dtype)
+        hp = dataclasses.replace(hp, weights=jnp.asarray(sw.human["weights"], ex.dtype))
+        keys = jax.random.split(jax.random.key(sw.human["seed"]), sw.human["count"])
+        ex, tracks = evaluate.with_people(ex, keys, hp)
+    return cfg, ex, params, tracks, keys
+
+
+def rerun(folder, param_set: int, scenario: int, backend=None):
+    """Re-simulate one rollout of a sweep alone, from its folder's manifest:
+    (experiment, scenario, key, record, metrics as JSON). The same setting and
+    seed give the stored metrics (tested)."""
+    import jax
+
+    from erg_jax import metrics, simulate
+
+    folder = pathlib.Path(folder)
+    man = _manifest(folder)
+    sw = loads(man["sweep"], man["sweep_file"])
+    vals = {k: np.asarray(v) for k, v in man["parameters"].items()}
+    n_params = len(next(iter(vals.values())))
+    n_scen = man["plan"]["scenarios"]
+    if not 0 <= param_set < n_params:
+        raise ErgJaxError(f"param_set = {param_set}: must be in 0..{n_params - 1}")
+    if not 0 <= scenario < n_scen:
+        raise ErgJaxError(f"scenario = {scenario}: must be in 0..{n_scen - 1}")
+    one = {k: v[param_set:param_set + 1] for k, v in vals.items()}
+    cfg, ex, params, tracks, keys = _build(sw, one, backend or man.get("backend"))
+    p = jax.tree.map(lambda x: x[0], params)
+    sc = ex.scenario if tracks is None else dataclasses.replace(
+        ex.scenario, obstacles=jax.tree.map(lambda x: x[scenario], tracks))
+    key = jax.random.key(scenario) if keys is None else keys[scenario]
+    rec = jax.jit(simulate.rollout, static_argnums=3)(p, sc, key, ex.setup)
+    m = metrics.to_json(metrics.summarize(rec, ex.ref_start, cfg.metrics["target_tolerance"], ex.t_erg,
+                                          ex.body_mass, ex.energy_limit, cfg.metrics["moving_threshold"]))
+    return ex, sc, key, rec, m
+
+
+def _manifest(folder: pathlib.Path) -> dict:
+    path = folder / "manifest.json"
+    if not path.is_file():
+        raise ErgJaxError(f"{folder}: no manifest.json: not a sweep results folder")
+    return json.loads(path.read_text())
 
 
 def _after_chunk(i: int) -> None:
@@ -519,3 +569,89 @@ def _plots(out: pathlib.Path, cols: dict, vals: dict) -> None:
         fig.tight_layout()
         fig.savefig(out / "safety_performance.png", dpi=110)
         plt.close(fig)
+
+
+# --------------------------------------------------------------------------- report
+
+#: DSM term → the violation columns it is meant to prevent
+GUARDS = {
+    "torque": ("violation_torque",), "joint": ("violation_joint",), "joint_speed": ("violation_joint_speed",),
+    "ee_speed": ("violation_ee_linear_speed", "violation_ee_angular_speed"), "wall": ("violation_wall",),
+    "sphere": ("violation_obstacle",), "cylinder": ("violation_obstacle",),
+}
+WORST = (("min_distance", "lowest"), ("contact_energy_ratio_max", "highest"), ("violation_wall", "highest"),
+         ("violation_torque", "highest"), ("time_to_target_mean", "highest"), ("tracking_error_integral", "highest"))
+
+
+def report(folder, *, max_robot_moving_rate: float = 0.0, max_energy_rate: float = 0.0, all_kinds: bool = False,
+           top: int = 5) -> str:
+    """Markdown: the best parameter sets under the stated safety constraints and the
+    worst rollouts (with what re-runs each alone). Also written to ``folder/report.md``."""
+    import pyarrow.parquet as pq
+
+    folder = pathlib.Path(folder)
+    man = _manifest(folder)
+    if not (folder / "summary.json").is_file() or not (folder / "metrics.parquet").is_file():
+        raise ErgJaxError(f"{folder}: the sweep is not complete (no summary.json / metrics.parquet); "
+                          f"run it again with --resume")
+    summary = json.loads((folder / "summary.json").read_text())["parameter_sets"]
+    cols = pq.read_table(folder / "metrics.parquet").to_pydict()
+    dsm = man["resolved_base"]["erg"]["dsm"]
+    kinds = list(STATIC) if all_kinds else sorted({c for t in dsm for c in GUARDS.get(t, ())})
+    perf = "time_to_target_mean" if any(r["means"].get("time_to_target_mean", {}).get("mean") is not None
+                                        for r in summary) else "tracking_error_integral"
+    lines = [f"# Sweep report: {json.loads(json.dumps(man['sweep_file']))}", ""]
+    plan = man["plan"]
+    lines += [f"{plan['parameter_sets']} parameter sets × {plan['scenarios']} scenarios = {plan['pairs']} rollouts; "
+              f"{man['backend']} plant, {man['dtype']}; {man.get('device', {}).get('device_kind', '?')}; "
+              f"{man.get('date', '?')}.", ""]
+    lines += ["## Safety constraints", "",
+              f"- no static violation of: {', '.join(k.removeprefix('violation_') for k in kinds)}"
+              + ("" if all_kinds else " (the limits the base config's DSM guards; `--all-kinds` for every limit)"),
+              f"- robot-moving contact rate ≤ {max_robot_moving_rate:g}, energy-over-limit rate ≤ {max_energy_rate:g}",
+              "- no non-finite values", ""]
+    feasible = []
+    for r in summary:
+        ok = all(r["violations_by_kind"].get(k, 0) == 0 for k in kinds)
+        ok &= r["rates"]["robot_moving_contact"]["rate"] <= max_robot_moving_rate
+        ok &= r["rates"]["energy_over_limit"]["rate"] <= max_energy_rate
+        ok &= r["rates"]["nonfinite"]["count"] == 0
+        if ok and r["means"].get(perf, {}).get("mean") is not None:
+            feasible.append(r)
+    feasible.sort(key=lambda r: r["means"][perf]["mean"])
+    lines += [f"## Best settings ({len(feasible)} of {len(summary)} sets meet the constraints; by mean {perf})", ""]
+    if feasible:
+        names = list(feasible[0]["parameters"])
+        lines.append("| set | " + " | ".join(names) + f" | {perf} (95 % CI) | min distance (m) | contact rate (Wilson 95 %) |")
+        lines.append("|---" * (len(names) + 4) + "|")
+        for r in feasible[:top]:
+            m, ci = r["means"][perf]["mean"], r["means"][perf]["ci95"]
+            ci_s = f"[{ci[0]:.3f}, {ci[1]:.3f}]" if ci[0] is not None else "—"
+            md = r["means"].get("min_distance", {}).get("mean")
+            c = r["rates"]["contact"]
+            lines.append(f"| {r['param_set']} | " + " | ".join(f"{r['parameters'][n]:.4g}" for n in names)
+                         + f" | {m:.3f} {ci_s} | {'—' if md is None else f'{md:.3f}'} "
+                         f"| {c['count']}/{r['rollouts']} [{c['wilson95'][0]:.2f}, {c['wilson95'][1]:.2f}] |")
+    else:
+        lines.append("No parameter set meets the constraints.")
+    lines += ["", "## Worst rollouts", "",
+              "Re-run one alone: `erg-jax rerun DIR --param-set P --scenario S` (same setting, same seed).", ""]
+    n = len(cols["param_set"])
+    for metric, which in WORST:
+        if metric not in cols:
+            continue
+        x = np.asarray(cols[metric], np.float64)
+        fin = np.isfinite(x)
+        positive_only = metric.startswith("violation") or metric == "contact_energy_ratio_max"
+        if positive_only:
+            fin &= x > 0
+        if not fin.any():
+            continue
+        order = np.argsort(np.where(fin, x, np.inf) if which == "lowest" else np.where(fin, -x, np.inf))
+        order = order[:min(top, int(fin.sum()))]
+        lines.append(f"**{metric}** ({which}): " + "; ".join(
+            f"P {cols['param_set'][i]} S {cols['scenario'][i]} → {x[i]:.4g}" for i in order))
+        lines.append("")
+    text = "\n".join(lines) + "\n"
+    _atomic_text(folder / "report.md", text)
+    return text

@@ -130,3 +130,21 @@ def test_wilson_matches_the_inverted_score_test(k, n):
 def test_cli_sweep_refuses_bad_file_before_compiling(tmp_path, capsys):
     assert cli.main(["sweep", str(tmp_path / "nope.toml")]) == 2
     assert "no such sweep file" in capsys.readouterr().err
+
+
+def test_rerun_alone_reproduces_the_stored_metrics_and_report_names_it(tmp_path):
+    sw = sweep.load(_small(tmp_path))
+    out = tmp_path / "res"
+    sweep.run(sw, out, quiet=True)
+    table = pq.read_table(out / "metrics.parquet").to_pydict()
+    row = [i for i in range(len(table["param_set"])) if table["param_set"][i] == 2 and table["scenario"][i] == 1][0]
+    _, _, _, _, m = sweep.rerun(out, 2, 1)
+    for k in ("min_distance", "tracking_error_integral", "contact_count", "min_dsm", "violation_obstacle"):
+        want = table[k][row]
+        assert (m[k] is None and want != want) or abs(m[k] - want) <= 1e-9 * max(1.0, abs(want)), (k, m[k], want)
+    assert table["erg.kappa_s"][row] == json.loads((out / "manifest.json").read_text())["parameters"]["erg.kappa_s"][2]
+    text = sweep.report(out)
+    assert "## Best settings" in text and "## Worst rollouts" in text and "**min_distance** (lowest)" in text
+    assert (out / "report.md").read_text() == text
+    with pytest.raises(ErgJaxError, match="param_set = 3: must be in 0..2"):
+        sweep.rerun(out, 3, 0)
