@@ -121,6 +121,23 @@ def plan(ex, n_params: int, n_scenarios: int, tracks=None, chunk: int | None = N
     return Plan(n_params, n_scenarios, size, -(-n_pairs // size), devices, per, budget)
 
 
+_FNS: dict = {}  # id(ex), ... → (ex, jitted chunk function): compiled once per experiment
+
+
+def _chunk_fn(ex, tracks, tolerance, moving_threshold, devices):
+    """The jitted chunk function of ``ex``, reused across calls (a tuner calls
+    ``evaluate`` many times on one experiment: each new closure would compile again)."""
+    key = (id(ex), tracks is None, float(tolerance), float(moving_threshold), tuple(devices))
+    hit = _FNS.get(key)
+    if hit is not None and hit[0] is ex:
+        return hit[1]
+    fn = _make_chunk_fn(ex, tracks, None, tolerance, moving_threshold, devices)
+    if len(_FNS) >= 8:
+        _FNS.pop(next(iter(_FNS)))
+    _FNS[key] = (ex, fn)  # holds ex, so its id is not reused while cached
+    return fn
+
+
 def _make_chunk_fn(ex, tracks, keys, tolerance, moving_threshold, devices):
     setup = _setup(ex, tracks)
     body_mass = jnp.asarray(ex.body_mass, ex.dtype)
@@ -174,7 +191,7 @@ def evaluate(
     pl = plan(ex, n_params, n_scen, tracks, chunk, budget, devices)
     tol = ex.config.metrics["target_tolerance"] if tolerance is None else tolerance
     thr = ex.config.metrics["moving_threshold"] if moving_threshold is None else moving_threshold
-    fn = _make_chunk_fn(ex, tracks, keys, tol, thr, pl.devices)
+    fn = _chunk_fn(ex, tracks, tol, thr, pl.devices)
     todo = range(pl.n_chunks) if chunks is None else sorted(set(chunks))
 
     import time

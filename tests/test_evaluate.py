@@ -41,6 +41,10 @@ def test_evaluate_equals_a_loop_of_single_rollouts():
             for name, w in want.items():
                 np.testing.assert_allclose(got[name][p, s], np.asarray(w), rtol=1e-9, atol=1e-12, err_msg=name)
     assert got["min_distance"].shape == (2, 3)
+    again = evaluate.evaluate(ex, params, tracks, keys, chunk=4)  # the compiled chunk function is reused
+    assert evaluate._chunk_fn(ex, tracks, 0.05, 0.02, tuple(jax.local_devices())) is \
+        evaluate._FNS[(id(ex), False, 0.05, 0.02, tuple(jax.local_devices()))][1]
+    np.testing.assert_array_equal(again["min_distance"], got["min_distance"])
     assert np.ptp(got["min_distance"]) > 1e-3, "the sampled motions must differ"
 
 
