@@ -148,3 +148,35 @@ def test_rerun_alone_reproduces_the_stored_metrics_and_report_names_it(tmp_path)
     assert (out / "report.md").read_text() == text
     with pytest.raises(ErgJaxError, match="param_set = 3: must be in 0..2"):
         sweep.rerun(out, 3, 0)
+
+
+def test_a_killed_sweep_resumes_to_the_same_results(tmp_path):
+    """SIGKILL in the middle (no handler runs): finished chunks are whole files, and
+    --resume completes the sweep to the same metrics.parquet."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    path = _small(tmp_path)
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "erg_jax.cli", "sweep", str(path), "--out", str(killed)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    first = killed / "chunks" / "chunk-00000.npz"
+    deadline = time.time() + 300
+    while not first.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert first.exists(), "the first chunk must be on disk before the kill"
+    for chunk in (killed / "chunks").glob("chunk-*.npz"):  # every visible chunk is whole (tmp + rename)
+        with np.load(chunk) as z:
+            assert "pair" in z.files
+    sw = sweep.load(path)
+    sweep.run(sw, killed, resume=True, quiet=True)
+    whole = tmp_path / "whole"
+    sweep.run(sw, whole, quiet=True)
+    a, b = pq.read_table(whole / "metrics.parquet").to_pydict(), pq.read_table(killed / "metrics.parquet").to_pydict()
+    for k in a:
+        np.testing.assert_array_equal(np.asarray(a[k], float), np.asarray(b[k], float), err_msg=k)
