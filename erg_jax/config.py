@@ -606,23 +606,16 @@ def resolve_backend(name: str) -> str:
     return "mjx" if jax.default_backend() in ("gpu", "cuda", "rocm", "tpu") else "jax"
 
 
-def build(cfg: Config, backend: str | None = None):
-    """Turn a validated config into an :class:`Experiment` (arrays in its dtype).
-
-    float64 needs ``jax_enable_x64``; it is switched on here if asked for.
-    """
-    import jax
+def controller_law(cfg: Config, dtype):
+    """(Params, Structure) of the controller a config describes: gains, margins,
+    limits and the controller's robot model; which terms exist, horizon, period."""
     import jax.numpy as jnp
 
-    from erg_jax import dynamics, plant as plant_lib, simulate
-    from erg_jax.params import Obstacles, Params, Structure
+    from erg_jax import dynamics
+    from erg_jax.params import Params, Structure
 
-    if cfg.plant["dtype"] == "float64" and not jax.config.jax_enable_x64:
-        jax.config.update("jax_enable_x64", True)
-    dtype = jnp.float64 if cfg.plant["dtype"] == "float64" else jnp.float32
     f = lambda x: jnp.asarray(np.asarray(x, dtype=np.float64), dtype)  # noqa: E731
-    erg, pd, sc = cfg.erg, cfg.pd, cfg.scenario
-
+    erg, pd = cfg.erg, cfg.pd
     params = Params(
         kp=f(pd["kp"]),
         kd=f(pd["kd"]),
@@ -641,6 +634,27 @@ def build(cfg: Config, backend: str | None = None):
         t_erg=erg["t_erg"],
         obstacle_motion=erg["obstacle_motion"],
     )
+    return params, structure
+
+
+def build(cfg: Config, backend: str | None = None):
+    """Turn a validated config into an :class:`Experiment` (arrays in its dtype).
+
+    float64 needs ``jax_enable_x64``; it is switched on here if asked for.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from erg_jax import dynamics, plant as plant_lib, simulate
+    from erg_jax.params import Obstacles
+
+    if cfg.plant["dtype"] == "float64" and not jax.config.jax_enable_x64:
+        jax.config.update("jax_enable_x64", True)
+    dtype = jnp.float64 if cfg.plant["dtype"] == "float64" else jnp.float32
+    f = lambda x: jnp.asarray(np.asarray(x, dtype=np.float64), dtype)  # noqa: E731
+    erg, sc = cfg.erg, cfg.scenario
+
+    params, structure = controller_law(cfg, dtype)
 
     def arr(rows, key, width):
         data = np.asarray([r[key] for r in rows], dtype=np.float64).reshape((len(rows),) + width)

@@ -293,9 +293,7 @@ class _Progress:
 def run(sw: Sweep, out: pathlib.Path, *, resume: bool = False, force: bool = False, quiet: bool = False,
         backend: str | None = None) -> dict:
     """Evaluate the sweep into ``out`` (see the module docstring). Returns the summary."""
-    import jax
-
-    from erg_jax import config, evaluate, provenance
+    from erg_jax import evaluate, provenance
 
     out = pathlib.Path(out)
     if out.exists() and not (resume or force):
@@ -318,7 +316,6 @@ def run(sw: Sweep, out: pathlib.Path, *, resume: bool = False, force: bool = Fal
     moving_target = cfg.pose_reference is not None and cfg.pose_reference["kind"] == "plate"
     chunk_dir = out / "chunks"
     chunk_dir.mkdir(parents=True, exist_ok=True)
-    names = None
     done = {}
     for i in range(pl.n_chunks):
         path = chunk_dir / f"chunk-{i:05d}.npz"
@@ -636,7 +633,6 @@ def report(folder, *, max_robot_moving_rate: float = 0.0, max_energy_rate: float
         lines.append("No parameter set meets the constraints.")
     lines += ["", "## Worst rollouts", "",
               "Re-run one alone: `erg-jax rerun DIR --param-set P --scenario S` (same setting, same seed).", ""]
-    n = len(cols["param_set"])
     for metric, which in WORST:
         if metric not in cols:
             continue
