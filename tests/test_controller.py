@@ -1,0 +1,86 @@
+"""The exported setting and the single-instance controller: round trip, checks on
+loading, and parity with the evaluator's rollout (q within 1e-6 rad over 10 s)."""
+
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from erg_jax import config, export, simulate
+from erg_jax.controller import Controller
+from erg_jax.errors import ConfigError
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+CONFIGS = ROOT / "configs"
+
+
+def _drive(ctl: Controller, ex, pose=None):
+    """Step the experiment's plant through the controller, as a robot loop would."""
+    plant, setup = ex.scenario.plant, ex.setup
+    step = jax.jit(lambda st, tau, obs: plant.step(st, jnp.asarray(tau), obs)[0])
+    state = plant.init(ex.scenario.q0)
+    ctl.reset(np.asarray(ex.scenario.q0))
+    qs = []
+    for k in range(setup.n_updates):
+        qs.append(np.asarray(state.q))
+        obs = jax.tree.map(lambda x: x[k], ex.scenario.obstacles) if setup.moving_obstacles else ex.scenario.obstacles
+        ref = (pose[0][k], pose[1][k]) if pose is not None else np.asarray(simulate.reference_at(ex.scenario, k))
+        ctl.update(np.asarray(state.q), np.asarray(state.qd), ref, obs)
+        for _ in range(setup.substeps):
+            state = step(state, ctl.torque(np.asarray(state.q), np.asarray(state.qd)), obs)
+    return np.asarray(qs)
+
+
+def _rollout_q(ex):
+    return np.asarray(jax.jit(simulate.rollout, static_argnums=3)(ex.params, ex.scenario, jax.random.key(0), ex.setup).q)
+
+
+@pytest.mark.parametrize("name,overrides", [
+    ("exp5", ["scenario.duration=10.0", "human.peak_speed=1.0", "erg.obstacle_motion='velocity'"]),
+    ("exp6", ["scenario.duration=10.0"]),
+])
+def test_controller_reproduces_the_rollout(tmp_path, name, overrides):
+    cfg = config.load(CONFIGS / f"{name}.toml", overrides)
+    ex = config.build(cfg, backend="jax")
+    path = export.export(cfg, tmp_path / "tuned.toml", {"source": str(CONFIGS / f"{name}.toml"), "seed": 0})
+    ctl = Controller.from_file(path)
+    pose = None
+    if cfg.pose_reference is not None:  # the controller gets the pose and solves IK itself
+        from erg_jax import dynamics, scenarios
+
+        pr = cfg.pose_reference
+        rot0 = dynamics.kinematics(ex.params.model, ex.scenario.q0).rot[-1]
+        pose = scenarios.plate_track(ex.setup.n_updates, ex.t_erg, pr["center"], pr["amplitude"], pr["period"],
+                                     pr["offset"], np.asarray(rot0), pr["yaw_amplitude"], pr["start"])
+    ours = _drive(ctl, ex, pose)
+    want = _rollout_q(ex)
+    err = np.abs(ours - want).max()
+    assert err < 1e-6, f"max |q_controller − q_rollout| over 10 s = {err:.3g} rad"
+    assert np.abs(want - want[0]).max() > 0.1, "the arm must move"
+
+
+def test_exported_file_round_trips_and_bad_files_are_named(tmp_path):
+    cfg = config.load(CONFIGS / "exp6.toml", ["erg.kappa_s=321.5", "pd.kp=[100,100,100,90,40,40,10]"])
+    path = export.export(cfg, tmp_path / "tuned.toml", {"tuning_problem": "x.toml", "validation": {"n": 3}})
+    back = export.load(path)
+    assert back.erg == cfg.erg and back.pd == cfg.pd and back.robot == cfg.robot
+    text = path.read_text()
+    assert 'schema = "erg_jax.tuned/1"' in text and '"erg.kappa_s" = "rad/(s·m)"' in text
+    assert export.provenance_of(path)["validation"] == '{"n": 3}'
+
+    def bad(old, new, message):
+        p = tmp_path / "bad.toml"
+        p.write_text(text.replace(old, new, 1))
+        with pytest.raises(ConfigError, match=message):
+            export.load(p)
+
+    bad('schema = "erg_jax.tuned/1"', 'schema = "erg_jax.tuned/0"', "schema = 'erg_jax.tuned/0': must be 'erg_jax.tuned/1'")
+    bad('robot_model = "franka_panda/craig-dh/gaz2019"', 'robot_model = "ur5e"', "tuned for another robot")
+    bad("kappa_s = 321.5", "kappa_s = -1.0", "erg.kappa_s = -1.0: must be > 0.0")
+    bad("zeta_s = 0.4", "zeta_s = 0.001", "erg.zeta_s = 0.001: must be > erg.delta_s")
+    with pytest.raises(ValueError, match=r"reference: shape \(6,\), expected \(7,\)"):
+        ctl = Controller(back)
+        ctl.reset(np.zeros(7) - 0.5)
+        ctl.update(np.zeros(7), np.zeros(7), np.zeros(6))
