@@ -19,7 +19,6 @@ from __future__ import annotations
 import json
 import pathlib
 import re
-import statistics
 import time
 
 import numpy as np
@@ -383,5 +382,71 @@ def sweep_main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=No
     }
     path.write_text(json.dumps(result, indent=2) + "\n")
     print(json.dumps(result["best"], indent=2))
+    print(f"wrote {path}")
+    return result
+
+
+# --------------------------------------------------------------------------- issue 5: the single-instance controller
+
+
+def controller_latency(repeats: int = 2000, dtype: str = "float64") -> dict:
+    """``Controller.update`` with the Exp 6 constraint set (head sphere, two arm capsules;
+    torque, joint, joint-speed, Cartesian-speed and energy terms; 100-step prediction)
+    and ``Controller.torque``, called as a robot loop calls them: numpy in, numpy out."""
+    from erg_jax.controller import Controller
+
+    root = pathlib.Path(__file__).resolve().parent.parent
+    ctl = Controller.from_config(root / "configs" / "exp6.toml", dtype=dtype)
+    q0 = np.asarray([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
+    q_r = q0 + np.asarray([0.3, 0.2, -0.1, 0.2, 0.0, -0.1, 0.1])
+    obstacles = {"spheres": [([0.55, 0.25, 0.80], 0.10)],
+                 "capsules": [([0.80, 0.20, 0.55], [0.60, 0.15, 0.40], 0.05),
+                              ([0.60, 0.15, 0.40], [0.45, 0.05, 0.50], 0.05)]}
+    rng = np.random.default_rng(0)
+    ctl.reset(q0)
+    t0 = time.perf_counter()
+    ctl.update(q0, np.zeros(7), q_r, obstacles)
+    ctl.torque(q0, np.zeros(7))
+    compile_s = time.perf_counter() - t0
+    upd, tor = [], []
+    q = q0.copy()
+    for i in range(repeats + 50):
+        dq = 0.1 * rng.standard_normal(7)
+        t = time.perf_counter()
+        ctl.update(q, dq, q_r, obstacles)
+        t1 = time.perf_counter()
+        ticks = []
+        for _ in range(10):  # the 1 kHz pattern: ten torque calls per update
+            t2 = time.perf_counter()
+            ctl.torque(q, dq)
+            ticks.append(time.perf_counter() - t2)
+        if i >= 50:
+            upd.append(t1 - t)
+            tor.extend(ticks)
+    upd, tor = np.asarray(upd), np.asarray(tor)
+    return {
+        "what": "Controller.update (Exp 6 constraint set, 100-step prediction) and Controller.torque (ten per "
+                "update, as at 1 kHz), numpy in/out",
+        "dtype": dtype, "repeats": repeats, "compile_s": compile_s,
+        "update_median_ms": float(np.median(upd) * 1e3), "update_p99_ms": float(np.percentile(upd, 99) * 1e3),
+        "update_mean_ms": float(upd.mean() * 1e3),
+        "torque_median_us": float(np.median(tor) * 1e6), "torque_p99_us": float(np.percentile(tor, 99) * 1e6),
+        "targets": {"update_median_ms": 0.5, "update_p99_ms": 1.0, "torque_median_us": 50.0},
+    }
+
+
+def controller_main(out_dir: pathlib.Path = pathlib.Path("results/bench"), repeats: int = 2000) -> dict:
+    from erg_jax import provenance
+
+    dev = provenance.device_info()
+    result = {"date": provenance.now_utc(), "device": dev, "versions": provenance.versions(),
+              "git": provenance.git_commit(), "rows": []}
+    for dt in ("float64", "float32"):
+        result["rows"].append(controller_latency(repeats, dt))
+        print(json.dumps(result["rows"][-1]), flush=True)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    kind = re.sub(r"[^A-Za-z0-9]+", "-", dev["device_kind"]).strip("-").lower() or dev["backend"]
+    path = out_dir / f"{result['date'][:10]}-{kind}-controller.json"
+    path.write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {path}")
     return result

@@ -117,6 +117,9 @@ def _cmd_run(args) -> int:
 def _cmd_bench(args) -> int:
     from erg_jax import bench
 
+    if args.workload == "controller":
+        bench.controller_main(out_dir=pathlib.Path(args.out), repeats=200 if args.quick else 2000)
+        return 0
     if args.workload == "sweep":
         bench.sweep_main(out_dir=pathlib.Path(args.out), batches=args.batch,
                          backends=tuple(args.backends.split(",")), duration=args.duration)
@@ -206,6 +209,31 @@ def _cmd_rerun(args) -> int:
     return 0
 
 
+def _cmd_export(args) -> int:
+    from erg_jax import config as config_lib, export, provenance
+
+    cfg = config_lib.load(args.config, args.set or [])
+    path = export.export(cfg, args.out, {"source": str(args.config), "overrides": list(args.set or []),
+                                         "git": provenance.git_commit(), "date": provenance.now_utc()})
+    print(f"wrote {path}")
+    return 0
+
+
+def _cmd_drive(args) -> int:
+    from erg_jax import config as config_lib, realtime
+    from erg_jax.controller import Controller
+
+    cfg = config_lib.load(args.config, args.set or [])
+    ctl = Controller.from_file(args.tuned) if args.tuned else Controller(cfg)
+    ex = config_lib.build(cfg, backend="jax")
+    print(f"erg-jax drive: {cfg.name} at 1 kHz wall-clock time for {args.duration:g} s, controller from "
+          f"{args.tuned or args.config}")
+    realtime.drive(ctl, ex, args.duration, pathlib.Path(args.log) if args.log else None)
+    if args.log:
+        print(f"wrote {args.log}/timing.json, loop.npz")
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="erg-jax", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="cmd", required=True)
@@ -224,9 +252,10 @@ def main(argv=None) -> int:
                    help="plant backends for the batched rollouts, comma-separated: jax,mjx (mjx needs a GPU "
                         "to compile in reasonable time)")
     b.add_argument("--mjx-duration", type=float, default=1.0, help="rollout length (s) for the mjx backend")
-    b.add_argument("--workload", choices=["erg", "sweep"], default="erg",
+    b.add_argument("--workload", choices=["erg", "sweep", "controller"], default="erg",
                    help="erg: the control law (ERG update, Exp 1 rollouts); sweep: the evaluator on the Exp 6-like "
-                        "sweep workload against a loop of single rollouts")
+                        "sweep workload against a loop of single rollouts; controller: the single-instance "
+                        "controller's update and torque latency")
     b.add_argument("--duration", type=float, default=10.0, help="rollout length (s) for --workload sweep")
     b.set_defaults(fn=_cmd_bench)
     st = sub.add_parser("study", help="compare the static and velocity obstacle models of the DSM on seeded intrusions")
@@ -256,6 +285,18 @@ def main(argv=None) -> int:
     rr.add_argument("--out")
     rr.add_argument("--force", action="store_true")
     rr.set_defaults(fn=_cmd_rerun)
+    dr = sub.add_parser("drive", help="run the simulated arm in real time through the single-instance controller")
+    dr.add_argument("config", help="scenario TOML (plant, references, obstacles; and the controller unless --tuned)")
+    dr.add_argument("--tuned", help="an exported tuned.toml to control with")
+    dr.add_argument("--duration", type=float, default=3.0, help="seconds of wall-clock time")
+    dr.add_argument("--log", help="folder for timing.json and loop.npz")
+    dr.add_argument("--set", action="append", metavar="KEY=VALUE")
+    dr.set_defaults(fn=_cmd_drive)
+    ex_ = sub.add_parser("export", help="write a config's controller as a tuned.toml for Controller.from_file")
+    ex_.add_argument("config")
+    ex_.add_argument("--out", required=True)
+    ex_.add_argument("--set", action="append", metavar="KEY=VALUE")
+    ex_.set_defaults(fn=_cmd_export)
     args = parser.parse_args(argv)
     try:
         return args.fn(args)

@@ -23,7 +23,48 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["Controller"]
+__all__ = ["Controller", "NumpyGravity"]
+
+
+class NumpyGravity:
+    """g(q) of an :class:`~erg_jax.dynamics.ArmModel` in plain numpy, for the 1 kHz
+    loop: a jitted call costs ~80 µs of dispatch on a 2-core CPU, this ~45 µs.
+    Same formula as :func:`erg_jax.dynamics.gravity` (tested equal to 1e-12):
+    g_i = −z_i · Σ_{b ≥ i} (c_b − o_i) × m_b g."""
+
+    def __init__(self, model):
+        f = lambda x: np.asarray(x, np.float64)  # noqa: E731
+        self.jp, self.jr, self.com = f(model.joint_pos), f(model.joint_rot), f(model.com)
+        self.force = f(model.mass)[:, None] * f(model.gravity)[None, :]  # (7, 3) m_b g
+
+    def __call__(self, q) -> np.ndarray:
+        c, s = np.cos(q)[:, None], np.sin(q)[:, None]
+        jr = self.jr
+        local = np.empty((7, 3, 3))  # joint_rot @ Rz(q), column by column
+        local[:, :, 0] = jr[:, :, 0] * c + jr[:, :, 1] * s
+        local[:, :, 1] = jr[:, :, 1] * c - jr[:, :, 0] * s
+        local[:, :, 2] = jr[:, :, 2]
+        rot = np.empty((7, 3, 3))
+        org = np.empty((7, 3))
+        r, p = np.eye(3), np.zeros(3)
+        for i in range(7):
+            p = p + r @ self.jp[i]
+            r = r @ local[i]
+            rot[i], org[i] = r, p
+        com_w = org + (rot * self.com[:, None, :]).sum(axis=2)
+        cf = _cross(com_w, self.force)[::-1].cumsum(axis=0)[::-1]  # Σ_{b≥i} c_b × F_b
+        f_sum = self.force[::-1].cumsum(axis=0)[::-1]  # Σ_{b≥i} F_b
+        moment = cf - _cross(org, f_sum)
+        return -(rot[:, :, 2] * moment).sum(axis=1)
+
+
+def _cross(a, b):
+    """Row-wise cross product of (n, 3) arrays (np.cross is slow on tiny arrays)."""
+    out = np.empty_like(a)
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
 
 
 class Controller:
@@ -39,11 +80,15 @@ class Controller:
         if dtype == "float64" and not jax.config.jax_enable_x64:
             jax.config.update("jax_enable_x64", True)
         self.dtype = jnp.float64 if dtype == "float64" else jnp.float32
+        self._np_dtype = np.float64 if dtype == "float64" else np.float32
         self.config = cfg
         self.params, self.structure = config_lib.controller_law(cfg, self.dtype)
         self.t_erg = cfg.erg["t_erg"]
         p, s = self.params, self.structure
-        self._torque = jax.jit(lambda q, qd, qv: governor.pd_torque(p, q, qd, qv))
+        self._torque = jax.jit(lambda q, qd, qv: governor.pd_torque(p, q, qd, qv))  # the reference
+        self._gravity = NumpyGravity(p.model)
+        self._kp, self._kd = np.asarray(p.kp, np.float64), np.asarray(p.kd, np.float64)
+        self._q_v_np = None
         self._update = jax.jit(lambda q, qd, qv, qr, obs, vel: governor.update(p, s, q, qd, qv, qr, obs, vel).q_v)
         self._update_static = jax.jit(lambda q, qd, qv, qr, obs: governor.update(p, s, q, qd, qv, qr, obs).q_v)
         from erg_jax import ik
@@ -71,27 +116,35 @@ class Controller:
         return cls(config_lib.load(path, overrides), dtype)
 
     def _arr(self, x, shape, name):
-        a = np.asarray(x, np.float64)
+        """Checked numpy input in the controller's dtype (jit converts numpy arguments
+        more cheaply than a separate ``jnp.asarray`` per array)."""
+        a = np.asarray(x, self._np_dtype)
         if a.shape != shape:
             raise ValueError(f"{name}: shape {a.shape}, expected {shape}")
-        if not np.all(np.isfinite(a)):
+        if not np.isfinite(a).all():
             raise ValueError(f"{name}: non-finite value {a.tolist()}")
-        import jax.numpy as jnp
-
-        return jnp.asarray(a, self.dtype)
+        return a
 
     def reset(self, q) -> None:
         """Start from the measured configuration: q_v = q, no IK history."""
         self.q_v = self._arr(q, (7,), "q")
+        self._q_v_np = None
         self._q_ref = None
         self._prev_obstacles = None
         self.updates = 0
 
     def torque(self, q, dq) -> np.ndarray:
-        """(7,) N·m: K_P (q_v − q) − K_D q̇ + g(q) with the current applied reference."""
+        """(7,) N·m: K_P (q_v − q) − K_D q̇ + g(q) with the current applied reference
+        (:func:`erg_jax.governor.pd_torque`, computed in numpy: see :class:`NumpyGravity`)."""
         if self.q_v is None:
             raise RuntimeError("Controller.torque before reset(q)")
-        return np.asarray(self._torque(self._arr(q, (7,), "q"), self._arr(dq, (7,), "dq"), self.q_v))
+        q = np.asarray(q, np.float64)
+        dq = np.asarray(dq, np.float64)
+        if q.shape != (7,) or dq.shape != (7,):
+            raise ValueError(f"q, dq: shapes {q.shape}, {dq.shape}, expected (7,)")
+        if self._q_v_np is None:
+            self._q_v_np = np.asarray(self.q_v, np.float64)
+        return self._kp * (self._q_v_np - q) - self._kd * dq + self._gravity(q)
 
     def _reference(self, reference):
         if isinstance(reference, tuple) and len(reference) == 2:
@@ -107,15 +160,14 @@ class Controller:
         return self._arr(reference, (7,), "reference")
 
     def _obstacles(self, obstacles):
-        import jax.numpy as jnp
-
         from erg_jax.params import Obstacles
 
         if obstacles is None:
             obstacles = {}
+        dt = self._np_dtype
         if isinstance(obstacles, Obstacles):
-            return jax_tree_as(obstacles, self.dtype)
-        f = lambda x, shape: jnp.asarray(np.asarray(x, np.float64).reshape(shape), self.dtype)  # noqa: E731
+            return Obstacles(*(np.asarray(getattr(obstacles, f.name), dt) for f in _fields(Obstacles)))
+        f = lambda x, shape: np.asarray(x, dt).reshape(shape)  # noqa: E731
         walls, spheres, caps = obstacles.get("walls", []), obstacles.get("spheres", []), obstacles.get("capsules", [])
         return Obstacles(
             wall_normal=f([w[0] for w in walls], (-1, 3)), wall_offset=f([w[1] for w in walls], (-1,)),
@@ -135,19 +187,19 @@ class Controller:
         obs = self._obstacles(obstacles)
         if self.structure.obstacle_motion == "velocity":
             if self._prev_obstacles is None:
-                vel = jax.tree.map(lambda x: 0.0 * x, obs)
+                vel = jax.tree.map(np.zeros_like, obs)
             else:
                 vel = jax.tree.map(lambda a, b: (a - b) / self.t_erg, obs, self._prev_obstacles)
             self._prev_obstacles = obs
-            self.q_v = self._update(q, dq, self.q_v, q_r, obs, vel)
+            self.q_v = np.asarray(self._update(q, dq, self.q_v, q_r, obs, vel))
         else:
-            self.q_v = self._update_static(q, dq, self.q_v, q_r, obs)
+            self.q_v = np.asarray(self._update_static(q, dq, self.q_v, q_r, obs))
         self.updates += 1
-        return np.asarray(self.q_v)
+        self._q_v_np = np.asarray(self.q_v, np.float64)
+        return self.q_v
 
 
-def jax_tree_as(tree, dtype):
-    import jax
-    import jax.numpy as jnp
+def _fields(cls):
+    import dataclasses
 
-    return jax.tree.map(lambda x: jnp.asarray(x, dtype), tree)
+    return dataclasses.fields(cls)

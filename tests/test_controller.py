@@ -84,3 +84,21 @@ def test_exported_file_round_trips_and_bad_files_are_named(tmp_path):
         ctl = Controller(back)
         ctl.reset(np.zeros(7) - 0.5)
         ctl.update(np.zeros(7), np.zeros(7), np.zeros(6))
+
+
+def test_numpy_gravity_matches_mujoco_c():
+    import mujoco
+
+    from erg_jax import dynamics, robot
+    from erg_jax.controller import NumpyGravity
+
+    cfg = robot.RobotConfig(payload_mass=2.5, payload_com=(0.01, 0.0, 0.05))
+    g = NumpyGravity(dynamics.arm_model(cfg, jnp.float64))
+    m = robot.load_mjmodel(cfg)
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        q = rng.uniform(robot.Q_MIN, robot.Q_MAX)
+        d.qpos[:], d.qvel[:] = q, 0.0
+        mujoco.mj_forward(m, d)
+        np.testing.assert_allclose(g(q), d.qfrc_bias, rtol=1e-9, atol=1e-9)
