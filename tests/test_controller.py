@@ -102,3 +102,16 @@ def test_numpy_gravity_matches_mujoco_c():
         d.qpos[:], d.qvel[:] = q, 0.0
         mujoco.mj_forward(m, d)
         np.testing.assert_allclose(g(q), d.qfrc_bias, rtol=1e-9, atol=1e-9)
+
+
+def test_drive_paces_the_loop_and_logs_its_timing(tmp_path):
+    from erg_jax import realtime
+
+    cfg = config.load(CONFIGS / "exp1.toml", ["scenario.duration=1.0",
+                                              "scenario.references=[{time=0.5,q=[0.72,0.21,0.05,-2.47,-0.07,2.69,0.75]}]"])
+    ex = config.build(cfg, backend="jax")
+    out = realtime.drive(Controller(cfg), ex, 0.3, tmp_path, say=lambda *a: None)
+    assert out["ticks"] == 300 and 0.29 < out["wall_s"] < 1.0
+    assert (tmp_path / "timing.json").is_file() and (tmp_path / "loop.npz").is_file()
+    # before the first step (t = 0.5 s) the arm holds q0
+    np.testing.assert_allclose(out["final_q"], np.asarray(ex.scenario.q0), atol=1e-3)
