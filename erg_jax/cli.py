@@ -209,6 +209,26 @@ def _cmd_rerun(args) -> int:
     return 0
 
 
+def _cmd_tune(args) -> int:
+    from erg_jax import tune
+
+    pb = tune.load(args.problem)
+    out = pathlib.Path(args.out) if args.out else pathlib.Path("results") / "tune" / pb.name
+    res = tune.run(pb, out, force=args.force, backend=args.backend)
+    val = res.get("validation")
+    if val:
+        for label in ("base", "tuned"):
+            v = val[label]
+            print(f"{label:>5} on the validation motions: mean {pb.objective} {v['objective_mean']:.4f}; "
+                  f"static violations {v['static_violation']['count']}, robot-moving contacts "
+                  f"{v['robot_moving_contact']['count']}, energy over limit {v['energy_over_limit']['count']}; "
+                  + ", ".join(f"{k}={x:.4g}" for k, x in v["parameters"].items()))
+        if val["improvement"] is not None:
+            print(f"improvement of the objective over the base setting: {100 * val['improvement']:.1f} %")
+        print(f"wrote {out / 'tuned.toml'}")
+    return 0
+
+
 def _cmd_export(args) -> int:
     from erg_jax import config as config_lib, export, provenance
 
@@ -285,6 +305,12 @@ def main(argv=None) -> int:
     rr.add_argument("--out")
     rr.add_argument("--force", action="store_true")
     rr.set_defaults(fn=_cmd_rerun)
+    tu = sub.add_parser("tune", help="search the controller's knobs for a tuning problem and export the result")
+    tu.add_argument("problem", help="tuning problem TOML, e.g. sweeps/exp6-tune.toml")
+    tu.add_argument("--out", help="results folder (default: results/tune/<name>)")
+    tu.add_argument("--force", action="store_true")
+    tu.add_argument("--backend", choices=["auto", "jax", "mjx"], default=None)
+    tu.set_defaults(fn=_cmd_tune)
     dr = sub.add_parser("drive", help="run the simulated arm in real time through the single-instance controller")
     dr.add_argument("config", help="scenario TOML (plant, references, obstacles; and the controller unless --tuned)")
     dr.add_argument("--tuned", help="an exported tuned.toml to control with")

@@ -1,0 +1,530 @@
+"""Automatic search of the controller's knobs: ``erg-jax tune PROBLEM.toml``.
+
+A tuning problem (TOML)::
+
+    name = "exp6-margins"
+    base = "../configs/exp6.toml"            # relative to the problem file
+    overrides = ["scenario.duration=8.0"]
+    [free]                                     # the knobs and their ranges
+    "erg.kappa_s" = { min = 30.0, max = 600.0, scale = "log" }
+    "erg.zeta_s"  = { min = 0.15, max = 0.6 }
+    [objective]
+    metric = "tracking_error_integral"         # mean over the training motions; minimised
+    [constraints]                              # feasibility first, then the objective
+    static = "guarded"                         # no violation of the limits the DSM guards ("all": every limit)
+    max_robot_moving_rate = 0.0
+    max_energy_over_limit_rate = 0.0
+    [train]
+    count = 16
+    seed = 1
+    weights = { reach = 0.5, intrusion = 0.2, lean = 0.15, idle = 0.15 }
+    [validation]                               # never seen by the search
+    count = 64
+    seed = 1001
+    [search]
+    method = "cmaes"                           # or "sobol"
+    population = 16
+    generations = 8
+    seed = 0
+
+Constraint handling is explicit (Deb's rules): a feasible candidate always
+ranks ahead of an infeasible one; feasible ones by the objective, infeasible
+ones by their total constraint excess. No penalty lets an unsafe setting win.
+
+CMA-ES (Hansen's standard update, in :func:`cmaes_step`, jit-compiled) works
+on the unit cube of the free parameters (log-scaled where asked); each
+generation's whole population is one batched :func:`erg_jax.evaluate.evaluate`
+call. Sobol is the space-filling baseline with the same budget.
+
+Results folder: ``candidates.parquet`` (every evaluated candidate),
+``pareto.csv`` / ``pareto.png`` (feasible candidates: objective against
+minimum distance), ``best.json`` (the chosen setting and the base setting on
+the *validation* motions: rates with Wilson intervals, means with intervals),
+``tuned.toml`` (the chosen setting, :mod:`erg_jax.export`), ``manifest.json``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import json
+import math
+import pathlib
+import sys
+import time
+import tomllib
+
+import numpy as np
+
+from erg_jax.errors import ConfigError, ErgJaxError
+
+__all__ = ["Problem", "load", "loads", "run", "rank", "cmaes_init", "cmaes_step"]
+
+TOP = ("name", "description", "base", "overrides", "free", "objective", "constraints", "train", "validation",
+       "search")
+FAMILIES = ("reach", "intrusion", "lean", "idle")
+
+
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    name: str
+    source: str
+    text: str
+    base: pathlib.Path
+    overrides: tuple
+    free: dict
+    objective: str
+    static: str
+    max_robot_moving_rate: float
+    max_energy_rate: float
+    train: dict | None
+    validation: dict | None
+    method: str
+    population: int
+    generations: int
+    seed: int
+
+
+def _fail(src, key, value, allowed):
+    raise ConfigError(key, value, allowed, src)
+
+
+def _people(src, key, t):
+    if t is None:
+        return None
+    if not isinstance(t, dict) or not set(t) <= {"count", "seed", "weights"}:
+        _fail(src, key, t, "must be a table with count, seed and weights")
+    n, seed = t.get("count"), t.get("seed", 0)
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        _fail(src, f"{key}.count", n, "must be a positive integer")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        _fail(src, f"{key}.seed", seed, "must be an integer >= 0")
+    w = t.get("weights", {"reach": 0.5, "intrusion": 0.2, "lean": 0.15, "idle": 0.15})
+    if not isinstance(w, dict) or not set(w) <= set(FAMILIES) or sum(float(v) for v in w.values()) <= 0:
+        _fail(src, f"{key}.weights", w, f"must give non-negative weights for {list(FAMILIES)}, not all 0")
+    return {"count": n, "seed": seed, "weights": [float(w.get(f, 0.0)) for f in FAMILIES]}
+
+
+def loads(text: str, source: str = "<problem>") -> Problem:
+    from erg_jax import config, metrics, sweep
+
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ErgJaxError(f"{source}: not valid TOML: {e}") from None
+    for k in raw:
+        if k not in TOP:
+            near = difflib.get_close_matches(k, TOP, n=1)
+            _fail(source, k, raw[k], f"unknown key; {'did you mean %r? ' % near[0] if near else ''}allowed: {list(TOP)}")
+    for k in ("name", "base"):
+        if not isinstance(raw.get(k), str) or not raw[k]:
+            _fail(source, k, raw.get(k), "must be a non-empty string")
+    base = pathlib.Path(raw["base"])
+    if not base.is_absolute():
+        base = pathlib.Path(source).parent / base
+    if not base.is_file():
+        _fail(source, "base", raw["base"], f"must name an existing config file (looked for {base})")
+    overrides = tuple(raw.get("overrides", []))
+    cfg = config.load(base, list(overrides))
+    free = raw.get("free")
+    if not isinstance(free, dict) or not free:
+        _fail(source, "free", free, "must name at least one parameter with { min, max, scale }")
+    allowed = sweep.sweepable()
+    for name, spec in free.items():
+        key = f"free.{name!r}"
+        if name not in allowed:
+            near = difflib.get_close_matches(name, allowed, n=1)
+            _fail(source, key, spec, f"unknown parameter; {'did you mean %r? ' % near[0] if near else ''}"
+                                     f"free parameters: {list(allowed)}")
+        if not isinstance(spec, dict) or not set(spec) <= {"min", "max", "scale"} or "min" not in spec \
+                or "max" not in spec:
+            _fail(source, key, spec, "must be { min, max, scale = 'linear'|'log' }")
+        lo, hi, scale = spec["min"], spec["max"], spec.get("scale", "linear")
+        if not (isinstance(lo, (int, float)) and isinstance(hi, (int, float)) and lo < hi):
+            _fail(source, key, spec, f"empty range: min = {lo} must be < max = {hi}")
+        if scale not in ("linear", "log") or (scale == "log" and lo <= 0):
+            _fail(source, key, spec, "scale must be 'linear' or 'log' (log needs min > 0)")
+        for v in (lo, hi):  # both ends must be allowed by the config's own checks
+            sec, k = name.split(".", 1)
+            try:
+                config.validate({**_raw(base, overrides), sec: {**_raw(base, overrides).get(sec, {}), k: float(v)}},
+                                str(base))
+            except ConfigError as e:
+                _fail(source, key, spec, f"the end {v} is not allowed: {e}")
+    obj = raw.get("objective", {})
+    metric = obj.get("metric", "tracking_error_integral") if isinstance(obj, dict) else None
+    choices = sorted(set(metrics.METRIC_UNITS) | {"time_to_target_mean"})
+    if metric not in choices:
+        _fail(source, "objective.metric", metric, f"must be one of {choices}")
+    if metric in ("time_to_target", "time_to_target_mean") and cfg.pose_reference is not None \
+            and cfg.pose_reference["kind"] == "plate":
+        _fail(source, "objective.metric", metric, "a moving plate reference has no steps: use tracking_error_integral")
+    con = raw.get("constraints", {})
+    if not isinstance(con, dict) or not set(con) <= {"static", "max_robot_moving_rate", "max_energy_over_limit_rate"}:
+        _fail(source, "constraints", con, "allowed keys: static, max_robot_moving_rate, max_energy_over_limit_rate")
+    static = con.get("static", "guarded")
+    if static not in ("guarded", "all"):
+        _fail(source, "constraints.static", static, "must be 'guarded' (limits the DSM guards) or 'all'")
+    rates = []
+    for k in ("max_robot_moving_rate", "max_energy_over_limit_rate"):
+        v = con.get(k, 0.0)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0:
+            _fail(source, f"constraints.{k}", v, "must be a rate in [0, 1]")
+        rates.append(float(v))
+    search = raw.get("search", {})
+    if not isinstance(search, dict) or not set(search) <= {"method", "population", "generations", "seed"}:
+        _fail(source, "search", search, "allowed keys: method, population, generations, seed")
+    method = search.get("method", "cmaes")
+    if method not in ("cmaes", "sobol"):
+        _fail(source, "search.method", method, "must be 'cmaes' or 'sobol'")
+    ints = {}
+    for k, d, lo in (("population", 16, 2), ("generations", 8, 1), ("seed", 0, 0)):
+        v = search.get(k, d)
+        if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+            _fail(source, f"search.{k}", v, f"must be an integer >= {lo}")
+        ints[k] = v
+    return Problem(
+        name=raw["name"], source=source, text=text, base=base, overrides=overrides, free=free, objective=metric,
+        static=static, max_robot_moving_rate=rates[0], max_energy_rate=rates[1],
+        train=_people(source, "train", raw.get("train")), validation=_people(source, "validation", raw.get("validation")),
+        method=method, population=ints["population"], generations=ints["generations"], seed=ints["seed"],
+    )
+
+
+def _raw(base, overrides):
+    from erg_jax import config
+
+    return config.apply_overrides(tomllib.loads(pathlib.Path(base).read_text()), list(overrides), str(base))
+
+
+def load(path) -> Problem:
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise ErgJaxError(f"{path}: no such tuning problem")
+    return loads(path.read_text(), str(path))
+
+
+# --------------------------------------------------------------------------- search space
+
+
+def to_values(pb: Problem, u: np.ndarray) -> dict:
+    """Unit-cube points (n, d) → {name: (n,) values}."""
+    out = {}
+    for j, (name, spec) in enumerate(pb.free.items()):
+        lo, hi, x = float(spec["min"]), float(spec["max"]), np.clip(u[:, j], 0.0, 1.0)
+        out[name] = np.exp(np.log(lo) + x * (np.log(hi) - np.log(lo))) if spec.get("scale") == "log" \
+            else lo + x * (hi - lo)
+    return out
+
+
+def to_unit(pb: Problem, values: dict) -> np.ndarray:
+    cols = []
+    for name, spec in pb.free.items():
+        lo, hi, v = float(spec["min"]), float(spec["max"]), np.asarray(values[name], np.float64)
+        cols.append((np.log(v) - np.log(lo)) / (np.log(hi) - np.log(lo)) if spec.get("scale") == "log"
+                    else (v - lo) / (hi - lo))
+    return np.stack(cols, axis=-1)
+
+
+# --------------------------------------------------------------------------- CMA-ES (jit-compiled update)
+
+
+def cmaes_init(dim: int, mean, sigma: float, popsize: int) -> dict:
+    """State of Hansen's CMA-ES (The CMA Evolution Strategy: A Tutorial, 2016) for ``dim`` parameters."""
+    import jax.numpy as jnp
+
+    mu = popsize // 2
+    w = np.log(mu + 0.5) - np.log(np.arange(1, mu + 1))
+    w = w / w.sum()
+    mueff = 1.0 / np.sum(w**2)
+    cc = (4 + mueff / dim) / (dim + 4 + 2 * mueff / dim)
+    cs = (mueff + 2) / (dim + mueff + 5)
+    c1 = 2 / ((dim + 1.3) ** 2 + mueff)
+    cmu = min(1 - c1, 2 * (mueff - 2 + 1 / mueff) / ((dim + 2) ** 2 + mueff))
+    damps = 1 + 2 * max(0.0, math.sqrt((mueff - 1) / (dim + 1)) - 1) + cs
+    chi_n = math.sqrt(dim) * (1 - 1 / (4 * dim) + 1 / (21 * dim**2))
+    f = lambda x: jnp.asarray(x, jnp.float64)  # noqa: E731
+    return dict(mean=f(mean), sigma=f(sigma), cov=jnp.eye(dim), pc=jnp.zeros(dim), ps=jnp.zeros(dim),
+                gen=f(0.0), weights=f(w), mueff=f(mueff), cc=f(cc), cs=f(cs), c1=f(c1), cmu=f(cmu),
+                damps=f(damps), chi_n=f(chi_n))
+
+
+def _ask(state, key, popsize):
+    import jax
+    import jax.numpy as jnp
+
+    evals, evecs = jnp.linalg.eigh(state["cov"])
+    b = evecs * jnp.sqrt(jnp.maximum(evals, 1e-20))[None, :]
+    z = jax.random.normal(key, (popsize, state["mean"].shape[0]), jnp.float64)
+    return state["mean"][None, :] + state["sigma"] * z @ b.T
+
+
+def _tell(state, x, order):
+    import jax.numpy as jnp
+
+    w, mueff, cc, cs, c1, cmu = (state[k] for k in ("weights", "mueff", "cc", "cs", "c1", "cmu"))
+    mu = w.shape[0]
+    dim = x.shape[1]
+    sel = x[order[:mu]]
+    old = state["mean"]
+    mean = w @ sel
+    sigma = state["sigma"]
+    evals, evecs = jnp.linalg.eigh(state["cov"])
+    inv_sqrt = evecs @ jnp.diag(1.0 / jnp.sqrt(jnp.maximum(evals, 1e-20))) @ evecs.T
+    ps = (1 - cs) * state["ps"] + jnp.sqrt(cs * (2 - cs) * mueff) * inv_sqrt @ (mean - old) / sigma
+    gen = state["gen"] + 1
+    hsig = (jnp.linalg.norm(ps) / jnp.sqrt(1 - (1 - cs) ** (2 * gen)) / state["chi_n"]) < (1.4 + 2 / (dim + 1))
+    pc = (1 - cc) * state["pc"] + hsig * jnp.sqrt(cc * (2 - cc) * mueff) * (mean - old) / sigma
+    y = (sel - old[None, :]) / sigma
+    rank_mu = (y * w[:, None]).T @ y
+    cov = ((1 - c1 - cmu) * state["cov"] + c1 * (jnp.outer(pc, pc) + (1 - hsig) * cc * (2 - cc) * state["cov"])
+           + cmu * rank_mu)
+    sigma = sigma * jnp.exp((cs / state["damps"]) * (jnp.linalg.norm(ps) / state["chi_n"] - 1))
+    return {**state, "mean": mean, "sigma": sigma, "cov": 0.5 * (cov + cov.T), "pc": pc, "ps": ps, "gen": gen}
+
+
+def cmaes_step(state, x, order):
+    """One CMA-ES update from population ``x`` (λ, d) ranked best first by ``order``."""
+    import jax
+
+    return jax.jit(_tell)(state, x, order)
+
+
+def cmaes_ask(state, key, popsize: int):
+    import jax
+
+    return jax.jit(_ask, static_argnums=2)(state, key, popsize)
+
+
+# --------------------------------------------------------------------------- ranking
+
+
+def rank(objective: np.ndarray, excess: np.ndarray) -> np.ndarray:
+    """Order (best first) by Deb's feasibility rules: feasible (excess == 0) by the
+    objective (NaN last), then infeasible by total excess."""
+    objective = np.where(np.isfinite(objective), objective, np.inf)
+    feasible = excess <= 0.0
+    key = np.where(feasible, objective, np.inf)
+    return np.lexsort((objective, excess, key, ~feasible))
+
+
+def _scores(pb: Problem, m: dict, guarded: list[str]) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Per candidate (P,): mean objective over the motions, total constraint excess, and details."""
+    from erg_jax import sweep
+
+    kinds = list(sweep.STATIC) if pb.static == "all" else guarded
+    static = sum(np.sum(m[k] > 0, axis=1) for k in kinds) if kinds else np.zeros(m["contact_count"].shape[0])
+    moving = np.mean(m["contact_robot_moving"] > 0, axis=1)
+    energy = np.mean(m["contact_energy_ratio_max"] > 1.0, axis=1)
+    nonfinite = np.sum(m["nonfinite"], axis=1)
+    excess = (static + nonfinite + np.maximum(moving - pb.max_robot_moving_rate, 0.0)
+              + np.maximum(energy - pb.max_energy_rate, 0.0))
+    if pb.objective == "time_to_target_mean":
+        ttt = m["time_to_target"]
+        per = np.where(np.isnan(ttt).any(axis=-1), np.nan, np.nanmean(ttt, axis=-1))
+    else:
+        per = np.asarray(m[pb.objective], np.float64)
+    with np.errstate(all="ignore"):
+        obj = np.where(np.isnan(per).any(axis=1), np.nan, per.mean(axis=1))
+    return obj, excess.astype(np.float64), {"static_violations": static, "robot_moving_rate": moving,
+                                            "energy_over_limit_rate": energy,
+                                            "min_distance_mean": np.mean(m["min_distance"], axis=1)}
+
+
+# --------------------------------------------------------------------------- running
+
+
+def _people_set(ex, people: dict | None):
+    import dataclasses as dc
+
+    import jax
+    import jax.numpy as jnp
+
+    from erg_jax import dynamics, evaluate, human
+
+    if people is None:
+        return ex, None, None
+    hp = human.default_human(np.asarray(dynamics.points(ex.params.model, ex.scenario.q0)), ex.dtype)
+    hp = dc.replace(hp, weights=jnp.asarray(people["weights"], ex.dtype))
+    keys = jax.random.split(jax.random.key(people["seed"]), people["count"])
+    ex2, tracks = evaluate.with_people(ex, keys, hp)
+    return ex2, tracks, keys
+
+
+def run(pb: Problem, out, *, force: bool = False, quiet: bool = False, backend=None) -> dict:
+    """Search, validate the chosen setting on the validation motions, export it."""
+    import jax
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from erg_jax import config, evaluate, export, provenance, sweep
+
+    out = pathlib.Path(out)
+    if out.exists() and not force:
+        raise ErgJaxError(f"{out}: results folder exists; pass --force to replace it")
+    out.mkdir(parents=True, exist_ok=True)
+    say = (lambda *a: None) if quiet else (lambda *a: print(*a, file=sys.stderr, flush=True))  # noqa: E731
+    cfg = config.load(pb.base, list(pb.overrides))
+    base_ex = config.build(cfg, backend=backend)
+    ex, tracks, keys = _people_set(base_ex, pb.train)
+    guarded = sorted({c for t in cfg.erg["dsm"] for c in sweep.GUARDS.get(t, ())})
+    names = list(pb.free)
+    dim = len(names)
+    rows, t0 = [], time.perf_counter()
+    best = None
+
+    def evaluate_population(u, gen):
+        nonlocal best
+        vals = to_values(pb, u)
+        _check_sets(pb, cfg, vals)
+        params = evaluate.stack_params(ex.params, {n.split(".", 1)[1]: v for n, v in vals.items()})
+        m = evaluate.evaluate(ex, params, tracks, keys)
+        obj, excess, detail = _scores(pb, m, guarded)
+        for i in range(u.shape[0]):
+            row = {"generation": gen, "candidate": len(rows), **{n: float(vals[n][i]) for n in names},
+                   "objective": float(obj[i]), "constraint_excess": float(excess[i]), "feasible": bool(excess[i] <= 0),
+                   **{k: float(v[i]) for k, v in detail.items()}}
+            rows.append(row)
+            if row["feasible"] and np.isfinite(row["objective"]) and (best is None or row["objective"] < best["objective"]):
+                best = row
+        so_far = "none" if best is None else f"{best['objective']:.4f}"
+        say(f"  generation {gen + 1}: {int((excess <= 0).sum())}/{u.shape[0]} feasible; best feasible "
+            f"{pb.objective} so far: {so_far} ({time.perf_counter() - t0:.0f} s)")
+        return obj, excess
+
+    say(f"erg-jax tune {pb.name}: {pb.method}, {pb.generations} x {pb.population} candidates x "
+        f"{1 if tracks is None else pb.train['count']} training motions; objective mean {pb.objective}")
+    if pb.method == "sobol":
+        from scipy.stats import qmc
+
+        u_all = qmc.Sobol(dim, scramble=True, seed=pb.seed).random(pb.population * pb.generations)
+        for g in range(pb.generations):
+            evaluate_population(u_all[g * pb.population:(g + 1) * pb.population], g)
+    else:
+        start = to_unit(pb, {n: np.asarray([cfg.erg[n.split(".", 1)[1]]]) for n in names})[0]
+        state = cmaes_init(dim, np.clip(start, 0.05, 0.95), 0.25, pb.population)
+        key = jax.random.key(pb.seed)
+        for g in range(pb.generations):
+            key, sub = jax.random.split(key)
+            x = np.asarray(cmaes_ask(state, sub, pb.population))
+            obj, excess = evaluate_population(np.clip(x, 0.0, 1.0), g)
+            # a point outside the cube is ranked as its clipped twin plus its distance outside
+            outside = np.abs(x - np.clip(x, 0.0, 1.0)).sum(axis=1)
+            order = rank(obj + outside, excess)
+            state = cmaes_step(state, np.asarray(x), np.asarray(order))
+
+    table = {k: [r[k] for r in rows] for k in rows[0]}
+    pq.write_table(pa.table(table), out / "candidates.parquet")
+    _pareto(out, rows, pb.objective)
+    result = {"problem": pb.name, "problem_file": pb.source, "objective": pb.objective, "method": pb.method,
+              "evaluated": len(rows), "search_seconds": time.perf_counter() - t0, "best_on_training": best}
+    if best is None:
+        say("  no feasible candidate found")
+    else:
+        chosen = {n: best[n] for n in names}
+        result["validation"] = _validate(pb, cfg, base_ex, chosen, guarded)
+        tuned = config.load(pb.base, list(pb.overrides) + [f"{n}={v!r}" for n, v in chosen.items()])
+        export.export(tuned, out / "tuned.toml", {
+            "tuning_problem": pb.source, "method": pb.method, "search_seed": pb.seed,
+            "train": json.dumps(pb.train), "validation_set": json.dumps(pb.validation),
+            "validation": json.dumps(result["validation"]), "git": json.dumps(provenance.git_commit()),
+            "date": provenance.now_utc()})
+    (out / "best.json").write_text(json.dumps(result, indent=2, default=float) + "\n")
+    (out / "manifest.json").write_text(json.dumps({
+        "command": "erg-jax tune", "problem": pb.text, "versions": provenance.versions(),
+        "git": provenance.git_commit(), "device": provenance.device_info(), "date": provenance.now_utc()},
+        indent=2, default=str) + "\n")
+    say(f"  wrote {out}/ (candidates.parquet, pareto.csv/png, best.json, tuned.toml, manifest.json)")
+    return result
+
+
+def _check_sets(pb, cfg, vals):
+    """Every candidate passes the base config's own validation (e.g. ζ > δ)."""
+    from erg_jax import config
+
+    raw = _raw(pb.base, pb.overrides)
+    n = len(next(iter(vals.values())))
+    for i in range(n):
+        r = json.loads(json.dumps(raw))
+        for name, v in vals.items():
+            sec, key = name.split(".", 1)
+            r.setdefault(sec, {})[key] = float(v[i])
+        try:
+            config.validate(r, str(pb.base))
+        except ConfigError as e:
+            raise ErgJaxError(f"{pb.source}: candidate {dict((k, float(v[i])) for k, v in vals.items())} is not "
+                              f"allowed by the base config ({e}); narrow the ranges in [free]") from None
+
+
+def _validate(pb, cfg, base_ex, chosen: dict, guarded) -> dict:
+    """The chosen setting and the base (hand-tuned) setting on the validation motions."""
+    from erg_jax import evaluate, sweep
+    from erg_jax.studies import wilson
+
+    ex, tracks, keys = _people_set(base_ex, pb.validation or pb.train)
+    base_vals = {n: cfg.erg[n.split(".", 1)[1]] for n in chosen}
+    params = evaluate.stack_params(ex.params, {n.split(".", 1)[1]: [base_vals[n], chosen[n]] for n in chosen})
+    m = evaluate.evaluate(ex, params, tracks, keys)
+    obj, excess, detail = _scores(pb, m, guarded)
+    out = {}
+    for i, label in enumerate(("base", "tuned")):
+        n = m["contact_count"].shape[1]
+        per = np.asarray(m[pb.objective][i] if pb.objective != "time_to_target_mean" else np.nan, np.float64)
+        rate = lambda e: {"count": int(e.sum()), "rate": float(e.mean()), "wilson95": list(wilson(int(e.sum()), n))}  # noqa: E731
+        static_any = np.zeros(n, bool)
+        for k in (sweep.STATIC if pb.static == "all" else guarded):
+            static_any |= m[k][i] > 0
+        out[label] = {
+            "parameters": base_vals if label == "base" else chosen,
+            "objective_mean": float(obj[i]),
+            "objective_ci95": _ci(per),
+            "static_violation": rate(static_any),
+            "robot_moving_contact": rate(m["contact_robot_moving"][i] > 0),
+            "energy_over_limit": rate(m["contact_energy_ratio_max"][i] > 1.0),
+            "contact": rate(m["contact_count"][i] > 0),
+            "min_distance_mean": float(np.mean(m["min_distance"][i])),
+            "feasible": bool(excess[i] <= 0),
+        }
+    b, t = out["base"]["objective_mean"], out["tuned"]["objective_mean"]
+    out["improvement"] = None if not (np.isfinite(b) and np.isfinite(t) and b != 0) else float((b - t) / abs(b))
+    return out
+
+
+def _ci(x):
+    x = np.asarray(x, np.float64).ravel()
+    x = x[np.isfinite(x)]
+    if x.size < 2:
+        return [None, None]
+    h = 1.959963984540054 * float(x.std(ddof=1)) / math.sqrt(x.size)
+    return [float(x.mean()) - h, float(x.mean()) + h]
+
+
+def _pareto(out: pathlib.Path, rows: list[dict], objective: str) -> None:
+    feas = [r for r in rows if r["feasible"] and np.isfinite(r["objective"])]
+    front = []
+    for r in sorted(feas, key=lambda r: r["objective"]):
+        if not front or r["min_distance_mean"] > front[-1]["min_distance_mean"]:
+            front.append(r)
+    keys = list(rows[0])
+    with open(out / "pareto.csv", "w") as fh:
+        fh.write(",".join(keys) + "\n")
+        for r in front:
+            fh.write(",".join(str(r[k]) for k in keys) + "\n")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.6))
+    inf = [r for r in rows if not r["feasible"]]
+    if inf:
+        ax.scatter([r["objective"] for r in inf], [r["min_distance_mean"] for r in inf], s=8, c="0.7",
+                   label="infeasible")
+    ax.scatter([r["objective"] for r in feas], [r["min_distance_mean"] for r in feas], s=10, label="feasible")
+    ax.plot([r["objective"] for r in front], [r["min_distance_mean"] for r in front], "r.-", label="Pareto front")
+    ax.set_xlabel(f"mean {objective}")
+    ax.set_ylabel("mean minimum distance (m)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "pareto.png", dpi=110)
+    plt.close(fig)

@@ -1,0 +1,98 @@
+"""The tuner: CMA-ES on a known function, feasibility-first ranking, a tiny tuning run."""
+
+import json
+import pathlib
+
+import jax
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from erg_jax import export, tune
+from erg_jax.errors import ErgJaxError
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+
+
+def test_cmaes_finds_the_minimum_of_a_rotated_ellipsoid():
+    rng = np.random.default_rng(0)
+    rot, _ = np.linalg.qr(rng.normal(size=(4, 4)))
+    target = np.array([0.3, 0.7, 0.2, 0.55])
+    scale = np.diag([1.0, 10.0, 100.0, 3.0])
+
+    def f(x):
+        d = (x - target) @ rot
+        return np.einsum("ni,ij,nj->n", d, scale, d)
+
+    state = tune.cmaes_init(4, np.full(4, 0.5), 0.3, 12)
+    key = jax.random.key(1)
+    for _ in range(80):
+        key, sub = jax.random.split(key)
+        x = np.asarray(tune.cmaes_ask(state, sub, 12))
+        state = tune.cmaes_step(state, x, np.argsort(f(x)))
+    np.testing.assert_allclose(np.asarray(state["mean"]), target, atol=1e-4)
+
+
+def test_feasible_candidates_always_rank_first():
+    obj = np.array([5.0, 1.0, np.nan, 0.1, 3.0, 2.0])
+    excess = np.array([0.0, 0.0, 0.0, 2.0, 0.5, 0.0])
+    order = tune.rank(obj, excess)
+    # brute force: feasible by objective (NaN last), then infeasible by excess
+    feas = sorted([i for i in range(6) if excess[i] == 0], key=lambda i: (np.isnan(obj[i]), obj[i]))
+    infeas = sorted([i for i in range(6) if excess[i] > 0], key=lambda i: excess[i])
+    assert order.tolist() == feas + infeas
+
+
+PROBLEM = """
+name = "tiny"
+base = "{base}"
+overrides = ["scenario.duration=0.6", "human.start=0.0", "human.peak_speed=2.0"]
+[free]
+"erg.kappa_s" = {{ min = 40.0, max = 400.0, scale = "log" }}
+"erg.zeta_s" = {{ min = 0.2, max = 0.6 }}
+[objective]
+metric = "tracking_error_integral"
+[train]
+count = 2
+seed = 3
+[validation]
+count = 3
+seed = 1003
+[search]
+method = "{method}"
+population = 4
+generations = 2
+"""
+
+
+@pytest.mark.parametrize("method", ["cmaes", "sobol"])
+def test_a_tiny_tuning_run_writes_everything_and_validates_on_unseen_motions(tmp_path, method):
+    path = tmp_path / "p.toml"
+    path.write_text(PROBLEM.format(base=ROOT / "configs" / "exp5.toml", method=method))
+    res = tune.run(tune.load(path), tmp_path / "out", quiet=True)
+    cands = pq.read_table(tmp_path / "out" / "candidates.parquet").to_pydict()
+    assert len(cands["candidate"]) == 8 and set(cands["generation"]) == {0, 1}
+    best = res["best_on_training"]
+    assert best["feasible"]
+    feas = [o for o, f in zip(cands["objective"], cands["feasible"]) if f]
+    assert best["objective"] == min(feas)
+    val = res["validation"]
+    assert set(val) == {"base", "tuned", "improvement"} and val["tuned"]["parameters"]["erg.kappa_s"] == best["erg.kappa_s"]
+    assert val["tuned"]["contact"]["count"] <= 3
+    tuned = export.load(tmp_path / "out" / "tuned.toml")
+    assert tuned.erg["kappa_s"] == pytest.approx(best["erg.kappa_s"])
+    assert json.loads(export.provenance_of(tmp_path / "out" / "tuned.toml")["validation"])["tuned"]["feasible"] in (
+        True, False)
+    for f in ("pareto.csv", "pareto.png", "best.json", "manifest.json"):
+        assert (tmp_path / "out" / f).stat().st_size > 0
+
+
+def test_bad_problems_are_named(tmp_path):
+    path = tmp_path / "p.toml"
+    path.write_text(PROBLEM.format(base=ROOT / "configs" / "exp5.toml", method="cmaes").replace(
+        '"erg.zeta_s" = { min = 0.2, max = 0.6 }', '"erg.zeta_s" = { min = 0.001, max = 0.6 }'))
+    with pytest.raises(ErgJaxError, match=r"free.'erg.zeta_s'.*the end 0.001 is not allowed"):
+        tune.load(path)
+    path.write_text(PROBLEM.format(base=ROOT / "configs" / "exp5.toml", method="annealing"))
+    with pytest.raises(ErgJaxError, match="search.method = 'annealing': must be 'cmaes' or 'sobol'"):
+        tune.load(path)
