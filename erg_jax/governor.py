@@ -11,7 +11,6 @@ from __future__ import annotations
 import dataclasses
 
 import jax
-import jax.numpy as jnp
 
 from erg_jax import dsm, dynamics, navigation
 from erg_jax.params import Obstacles, Params, Structure
