@@ -90,7 +90,8 @@ def constraint_margins(
         out[2] = jnp.min(params.qd_max - jnp.abs(qd))
     if structure.has("ee_speed"):
         twist = dynamics.ee_jacobian(params.model, q, kin) @ qd
-        out[3] = jnp.minimum(params.v_max - jnp.linalg.norm(twist[:3]), params.w_max - jnp.linalg.norm(twist[3:]))
+        out[3] = jnp.minimum(params.v_max - geometry.safe_norm(twist[:3]),
+                             params.w_max - geometry.safe_norm(twist[3:]))
     n_wall, n_sphere, n_capsule = obstacles.counts
     if (structure.has("wall") and n_wall) or (structure.has("sphere") and n_sphere) or (
         structure.has("cylinder") and n_capsule

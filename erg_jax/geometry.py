@@ -14,12 +14,25 @@ import jax
 import jax.numpy as jnp
 
 __all__ = [
+    "safe_norm",
     "closest_on_segment",
     "closest_segment_segment",
     "wall_distance",
     "point_segment_distance",
     "segment_segment_distance",
 ]
+
+
+def safe_norm(x: jax.Array, axis: int = -1) -> jax.Array:
+    """‖x‖ along ``axis``, with a finite gradient (0) at x = 0.
+
+    ``jnp.linalg.norm`` has a NaN gradient at the zero vector, and the control
+    law meets zero vectors all the time (q_v = q_r, an arm at rest, the
+    Panda's zero-length links p_1p_2 and p_5p_6 whose Jacobians vanish), so a
+    gradient through a rollout would be NaN. Forward values are identical."""
+    n2 = jnp.sum(x * x, axis=axis)
+    pos = n2 > 0.0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, n2, 1.0)), 0.0)
 
 
 def _tiny(dtype) -> float:
@@ -104,10 +117,10 @@ def wall_distance(normal: jax.Array, offset: jax.Array, p: jax.Array) -> jax.Arr
 def point_segment_distance(p, a, b):
     """Distance from p to segment [a, b] and the closest point on it."""
     _, c = closest_on_segment(p, a, b)
-    return jnp.linalg.norm(p - c), c
+    return safe_norm(p - c), c
 
 
 def segment_segment_distance(p0, p1, q0, q1):
     """Distance between two segments and their closest points."""
     _, _, pc, qc = closest_segment_segment(p0, p1, q0, q1)
-    return jnp.linalg.norm(pc - qc), pc, qc
+    return safe_norm(pc - qc), pc, qc

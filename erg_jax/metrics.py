@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from erg_jax.geometry import safe_norm
 from erg_jax.simulate import VIOLATIONS, Record
 
 __all__ = ["summarize", "to_json", "time_to_target", "METRIC_UNITS"]
@@ -50,7 +51,7 @@ def time_to_target(record: Record, ref_start: jax.Array, tolerance: float, t_erg
     ‖q_r − q‖ stays below ``tolerance`` until the next step (or the end);
     NaN if it never does.
     """
-    err = jnp.linalg.norm(record.q_r - record.q, axis=-1)  # (T,)
+    err = safe_norm(record.q_r - record.q)  # (T,)
     n = err.shape[0]
     idx = jnp.arange(n)
     ends = jnp.concatenate([ref_start[1:], jnp.array([n], ref_start.dtype)])
@@ -107,13 +108,13 @@ def summarize(
     """Scalar (and per-step) metrics of one rollout, as jnp arrays."""
     worst = jnp.max(record.violation, axis=0)
     out = {name: worst[i] for i, name in enumerate(VIOLATIONS)}
-    out["final_error"] = jnp.linalg.norm(record.q_r[-1] - record.q[-1])
-    out["final_reference_gap"] = jnp.linalg.norm(record.q_r[-1] - record.q_v[-1])
+    out["final_error"] = safe_norm(record.q_r[-1] - record.q[-1])
+    out["final_reference_gap"] = safe_norm(record.q_r[-1] - record.q_v[-1])
     out["min_dsm"] = jnp.min(record.delta_raw)
     out["time_to_target"] = time_to_target(record, ref_start, tolerance, t_erg)
     out["min_wall_distance"] = jnp.min(record.wall_dist, initial=jnp.inf)
     out["standstill_fraction"] = jnp.mean((record.delta <= 0.0).astype(record.delta.dtype))
-    out["tracking_error_integral"] = jnp.sum(jnp.linalg.norm(record.q_r - record.q, axis=-1)) * t_erg
+    out["tracking_error_integral"] = jnp.sum(safe_norm(record.q_r - record.q)) * t_erg
     k = record.contact_speed.shape[-1]
     inf = jnp.full((k,), jnp.inf, record.q.dtype)
     out.update(contact_metrics(

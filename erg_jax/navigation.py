@@ -69,7 +69,7 @@ def link_point_jacobian(jacs: jax.Array, link: int | jax.Array, lam: jax.Array) 
 
 
 def _unit(x: jax.Array, eta: jax.Array) -> jax.Array:
-    return x / jnp.maximum(jnp.linalg.norm(x), eta)
+    return x / jnp.maximum(geometry.safe_norm(x), eta)
 
 
 def _repulsion(zeta, delta, eta, dist, jac, v, damping):
@@ -87,7 +87,7 @@ def field(
 ) -> NavigationField:
     """ρ(q_v, q_r) for one arm: eqs. (13)–(30) with errata 8–12."""
     diff = q_r - q_v
-    attraction = diff / jnp.maximum(jnp.linalg.norm(diff), params.eta)
+    attraction = diff / jnp.maximum(geometry.safe_norm(diff), params.eta)
     zero = jnp.zeros_like(q_v)
 
     joint = zero
@@ -130,7 +130,7 @@ def field(
                 def per_link(i):
                     lam, p = geometry.closest_on_segment(center, pts[i], pts[i + 1])
                     v = p - center
-                    dist = jnp.linalg.norm(v) - radius - params.link_radii[i]
+                    dist = geometry.safe_norm(v) - radius - params.link_radii[i]
                     jac = link_point_jacobian(jacs, i, lam)
                     return _repulsion(params.zeta_s, params.delta_s, params.eta_s, dist, jac, v, damping)
 
@@ -144,7 +144,7 @@ def field(
                 def per_link(i):
                     lam, _, p, t = geometry.closest_segment_segment(pts[i], pts[i + 1], start, end)
                     v = p - t
-                    dist = jnp.linalg.norm(v) - radius - params.link_radii[i]
+                    dist = geometry.safe_norm(v) - radius - params.link_radii[i]
                     jac = link_point_jacobian(jacs, i, lam)
                     return _repulsion(params.zeta_c, params.delta_c, params.eta_c, dist, jac, v, damping)
 

@@ -96,3 +96,38 @@ def test_bad_problems_are_named(tmp_path):
     path.write_text(PROBLEM.format(base=ROOT / "configs" / "exp5.toml", method="annealing"))
     with pytest.raises(ErgJaxError, match="search.method = 'annealing': must be 'cmaes' or 'sobol'"):
         tune.load(path)
+
+
+def test_gradient_through_a_rollout_is_finite_and_matches_finite_differences():
+    """Gradient-based refinement needs d(objective)/d(knob) through the whole closed
+    loop: zero vectors (q_v = q_r, an arm at rest, the zero-length links) must not
+    turn it into NaN (geometry.safe_norm)."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    from erg_jax import config, evaluate, simulate
+
+    cfg = config.load(ROOT / "configs" / "exp6.toml", ["scenario.duration=1.5"])
+    ex = config.build(cfg, backend="jax")
+    keys = jax.random.split(jax.random.key(1), 2)
+    ex, tracks = evaluate.with_people(ex, keys)
+
+    def objective(theta):
+        p = dataclasses.replace(ex.params, zeta_s=theta[0], zeta_c=theta[1])
+
+        def one(obs, key):
+            rec = simulate.rollout(p, dataclasses.replace(ex.scenario, obstacles=obs), key, ex.setup)
+            return jnp.sum(jnp.sqrt(jnp.sum((rec.q_r - rec.q) ** 2, axis=-1) + 1e-30)) * ex.t_erg
+
+        return jnp.mean(jax.vmap(one)(tracks, keys))
+
+    theta = jnp.asarray([0.4, 0.4])
+    grad = np.asarray(jax.jit(jax.grad(objective))(theta))
+    f = jax.jit(objective)
+    h = 1e-3
+    fd = np.array([(float(f(theta.at[i].add(h))) - float(f(theta.at[i].add(-h)))) / (2 * h) for i in range(2)])
+    assert np.all(np.isfinite(grad)), grad
+    assert np.abs(fd).max() > 1e-3, f"the margins must matter here: {fd}"
+    # piecewise smooth (max, clip in the law): central differences agree to ~1e-3 of |∇|
+    np.testing.assert_allclose(grad, fd, rtol=0.02, atol=1e-3 * np.abs(fd).max())
