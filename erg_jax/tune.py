@@ -26,6 +26,8 @@ A tuning problem (TOML)::
     population = 16
     generations = 8
     seed = 0
+    refine_steps = 0                           # Adam steps (optax) on the gradient afterwards
+    refine_lr = 0.02                           # in unit-cube units
 
 Constraint handling is explicit (Deb's rules): a feasible candidate always
 ranks ahead of an infeasible one; feasible ones by the objective, infeasible
@@ -34,7 +36,11 @@ ones by their total constraint excess. No penalty lets an unsafe setting win.
 CMA-ES (Hansen's standard update, in :func:`cmaes_step`, jit-compiled) works
 on the unit cube of the free parameters (log-scaled where asked); each
 generation's whole population is one batched :func:`erg_jax.evaluate.evaluate`
-call. Sobol is the space-filling baseline with the same budget.
+call. Sobol is the space-filling baseline with the same budget. With
+``refine_steps``, Adam (optax) then follows the gradient of the mean training
+objective through the rollouts from the best feasible candidate; each step is
+re-evaluated and kept only if feasible and better, and ``best.json`` records
+whether the refinement helped.
 
 Results folder: ``candidates.parquet`` (every evaluated candidate),
 ``pareto.csv`` / ``pareto.png`` (feasible candidates: objective against
@@ -83,6 +89,8 @@ class Problem:
     population: int
     generations: int
     seed: int
+    refine_steps: int = 0
+    refine_lr: float = 0.02
 
 
 def _fail(src, key, value, allowed):
@@ -172,22 +180,27 @@ def loads(text: str, source: str = "<problem>") -> Problem:
             _fail(source, f"constraints.{k}", v, "must be a rate in [0, 1]")
         rates.append(float(v))
     search = raw.get("search", {})
-    if not isinstance(search, dict) or not set(search) <= {"method", "population", "generations", "seed"}:
-        _fail(source, "search", search, "allowed keys: method, population, generations, seed")
+    if not isinstance(search, dict) or not set(search) <= {"method", "population", "generations", "seed",
+                                                           "refine_steps", "refine_lr"}:
+        _fail(source, "search", search, "allowed keys: method, population, generations, seed, refine_steps, refine_lr")
     method = search.get("method", "cmaes")
     if method not in ("cmaes", "sobol"):
         _fail(source, "search.method", method, "must be 'cmaes' or 'sobol'")
     ints = {}
-    for k, d, lo in (("population", 16, 2), ("generations", 8, 1), ("seed", 0, 0)):
+    for k, d, lo in (("population", 16, 2), ("generations", 8, 1), ("seed", 0, 0), ("refine_steps", 0, 0)):
         v = search.get(k, d)
         if isinstance(v, bool) or not isinstance(v, int) or v < lo:
             _fail(source, f"search.{k}", v, f"must be an integer >= {lo}")
         ints[k] = v
+    lr = search.get("refine_lr", 0.02)
+    if isinstance(lr, bool) or not isinstance(lr, (int, float)) or not 0.0 < lr <= 1.0:
+        _fail(source, "search.refine_lr", lr, "must be a step size in (0, 1] (unit-cube units)")
     return Problem(
         name=raw["name"], source=source, text=text, base=base, overrides=overrides, free=free, objective=metric,
         static=static, max_robot_moving_rate=rates[0], max_energy_rate=rates[1],
         train=_people(source, "train", raw.get("train")), validation=_people(source, "validation", raw.get("validation")),
         method=method, population=ints["population"], generations=ints["generations"], seed=ints["seed"],
+        refine_steps=ints["refine_steps"], refine_lr=float(lr),
     )
 
 
@@ -375,6 +388,7 @@ def run(pb: Problem, out, *, force: bool = False, quiet: bool = False, backend=N
 
     def evaluate_population(u, gen):
         nonlocal best
+        u = np.asarray(u, np.float64)
         vals = to_values(pb, u)
         _check_sets(pb, cfg, vals)
         params = evaluate.stack_params(ex.params, {n.split(".", 1)[1]: v for n, v in vals.items()})
@@ -413,11 +427,15 @@ def run(pb: Problem, out, *, force: bool = False, quiet: bool = False, backend=N
             order = rank(obj + outside, excess)
             state = cmaes_step(state, np.asarray(x), np.asarray(order))
 
+    refinement = None
+    if pb.refine_steps and best is not None:
+        refinement = _refine(pb, ex, tracks, keys, names, best, evaluate_population, say)
     table = {k: [r[k] for r in rows] for k in rows[0]}
     pq.write_table(pa.table(table), out / "candidates.parquet")
     _pareto(out, rows, pb.objective)
     result = {"problem": pb.name, "problem_file": pb.source, "objective": pb.objective, "method": pb.method,
-              "evaluated": len(rows), "search_seconds": time.perf_counter() - t0, "best_on_training": best}
+              "evaluated": len(rows), "search_seconds": time.perf_counter() - t0, "best_on_training": best,
+              "refinement": refinement}
     if best is None:
         say("  no feasible candidate found")
     else:
@@ -436,6 +454,73 @@ def run(pb: Problem, out, *, force: bool = False, quiet: bool = False, backend=N
         indent=2, default=str) + "\n")
     say(f"  wrote {out}/ (candidates.parquet, pareto.csv/png, best.json, tuned.toml, manifest.json)")
     return result
+
+
+def _smooth_objective(pb, ex, tracks, keys, names):
+    """Mean training objective as a differentiable function of the unit-cube point."""
+    import jax
+    import jax.numpy as jnp
+
+    from erg_jax import metrics, simulate
+
+    setup = ex.setup if tracks is None else dataclasses.replace(ex.setup, moving_obstacles=True)
+    lo = jnp.asarray([float(pb.free[n]["min"]) for n in names])
+    hi = jnp.asarray([float(pb.free[n]["max"]) for n in names])
+    log = jnp.asarray([pb.free[n].get("scale") == "log" for n in names])
+    bm, el = jnp.asarray(ex.body_mass, ex.dtype), jnp.asarray(ex.energy_limit, ex.dtype)
+
+    def f(u):
+        u = jnp.clip(u, 0.0, 1.0)
+        v = jnp.where(log, jnp.exp(jnp.log(lo) + u * (jnp.log(hi) - jnp.log(lo))), lo + u * (hi - lo))
+        p = dataclasses.replace(ex.params, **{n.split(".", 1)[1]: v[j].astype(ex.dtype) for j, n in enumerate(names)})
+
+        def one(obs, key):
+            sc = ex.scenario if obs is None else dataclasses.replace(ex.scenario, obstacles=obs)
+            rec = simulate.rollout(p, sc, key, setup)
+            return metrics.summarize(rec, jnp.asarray(ex.ref_start), ex.config.metrics["target_tolerance"], ex.t_erg,
+                                     bm, el, ex.config.metrics["moving_threshold"])[pb.objective]
+
+        if tracks is None:
+            return one(None, jax.random.key(0))
+        return jnp.mean(jax.vmap(one)(tracks, keys))
+
+    return f
+
+
+def _refine(pb, ex, tracks, keys, names, best, evaluate_population, say) -> dict:
+    """Adam (optax) on the mean training objective from the best feasible candidate;
+    every step is re-evaluated by the batched evaluator and only a feasible, better
+    point replaces the best (feasibility first, as in the search)."""
+    import jax
+    import jax.numpy as jnp
+    import optax
+
+    if pb.objective in ("time_to_target", "time_to_target_mean", "contact_count", "contact_robot_moving"):
+        return {"skipped": f"{pb.objective} is piecewise constant: no informative gradient"}
+    f = _smooth_objective(pb, ex, tracks, keys, names)
+    grad = jax.jit(jax.value_and_grad(f))
+    u = jnp.asarray(to_unit(pb, {n: np.asarray([best[n]]) for n in names})[0])
+    opt = optax.adam(pb.refine_lr)
+    state = opt.init(u)
+    start = dict(best)
+    steps = []
+    current = best["objective"]
+    for i in range(pb.refine_steps):
+        value, g = grad(u)
+        if not np.all(np.isfinite(np.asarray(g))):
+            steps.append({"step": i, "gradient": "non-finite"})
+            break
+        upd, state = opt.update(g, state)
+        u = jnp.clip(optax.apply_updates(u, upd), 0.0, 1.0)
+        obj, excess = evaluate_population(np.asarray(u)[None, :], pb.generations + i)
+        steps.append({"step": i, "objective_before": float(value), "gradient_norm": float(jnp.linalg.norm(g)),
+                      "objective": float(obj[0]), "feasible": bool(excess[0] <= 0)})
+        if excess[0] <= 0 and obj[0] < current:
+            current = float(obj[0])
+    helped = current < start["objective"]
+    say(f"  gradient refinement: {pb.refine_steps} Adam steps, objective {start['objective']:.4f} -> "
+        f"{current:.4f} ({'helped' if helped else 'did not help'})")
+    return {"start_objective": start["objective"], "final_best_objective": current, "helped": helped, "steps": steps}
 
 
 def _check_sets(pb, cfg, vals):

@@ -131,3 +131,17 @@ def test_gradient_through_a_rollout_is_finite_and_matches_finite_differences():
     assert np.abs(fd).max() > 1e-3, f"the margins must matter here: {fd}"
     # piecewise smooth (max, clip in the law): central differences agree to ~1e-3 of |∇|
     np.testing.assert_allclose(grad, fd, rtol=0.02, atol=1e-3 * np.abs(fd).max())
+
+
+def test_gradient_refinement_runs_and_reports_whether_it_helped(tmp_path):
+    path = tmp_path / "p.toml"
+    text = PROBLEM.format(base=ROOT / "configs" / "exp5.toml", method="cmaes").replace(
+        "generations = 2", "generations = 1\nrefine_steps = 2\nrefine_lr = 0.05")
+    path.write_text(text)
+    res = tune.run(tune.load(path), tmp_path / "out", quiet=True)
+    ref = res["refinement"]
+    assert len(ref["steps"]) == 2 and all(np.isfinite(s["gradient_norm"]) for s in ref["steps"])
+    assert ref["helped"] == (ref["final_best_objective"] < ref["start_objective"])
+    cands = pq.read_table(tmp_path / "out" / "candidates.parquet").to_pydict()
+    assert len(cands["candidate"]) == 4 + 2, "each refinement step is evaluated and recorded"
+    assert res["best_on_training"]["objective"] == ref["final_best_objective"]
