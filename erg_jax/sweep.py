@@ -91,8 +91,9 @@ def _fail(src, key, value, allowed):
     raise ConfigError(key, value, allowed, src)
 
 
-def loads(text: str, source: str = "<sweep>") -> Sweep:
-    """Validate a sweep file's text (paths relative to ``source``)."""
+def read_header(text: str, source: str, top) -> tuple[dict, pathlib.Path, list]:
+    """Parse a sweep or tuning-problem file: (raw table, base config path, overrides),
+    with unknown top-level keys, name, base and overrides checked (shared by both)."""
     from erg_jax import config
 
     try:
@@ -100,9 +101,9 @@ def loads(text: str, source: str = "<sweep>") -> Sweep:
     except tomllib.TOMLDecodeError as e:
         raise ErgJaxError(f"{source}: not valid TOML: {e}") from None
     for k in raw:
-        if k not in TOP:
-            near = difflib.get_close_matches(k, TOP, n=1)
-            _fail(source, k, raw[k], f"unknown key; {'did you mean %r? ' % near[0] if near else ''}allowed: {list(TOP)}")
+        if k not in top:
+            near = difflib.get_close_matches(k, top, n=1)
+            _fail(source, k, raw[k], f"unknown key; {'did you mean %r? ' % near[0] if near else ''}allowed: {list(top)}")
     for k in ("name", "base"):
         if not isinstance(raw.get(k), str) or not raw[k]:
             _fail(source, k, raw.get(k), "must be a non-empty string")
@@ -115,6 +116,76 @@ def loads(text: str, source: str = "<sweep>") -> Sweep:
     if not isinstance(overrides, list) or not all(isinstance(o, str) for o in overrides):
         _fail(source, "overrides", overrides, "must be a list of 'section.key=value' strings")
     config.load(base, overrides)  # the base must be valid on its own
+    return raw, base, overrides
+
+
+def check_parameter(source: str, key: str, name: str) -> None:
+    """``name`` must be a sweepable parameter (with a suggestion if it is not)."""
+    allowed = sweepable()
+    if name not in allowed:
+        near = difflib.get_close_matches(name, allowed, n=1)
+        _fail(source, key, name, f"unknown parameter; {'did you mean %r? ' % near[0] if near else ''}"
+                                 f"sweepable: {list(allowed)}")
+
+
+def check_range(source: str, key: str, spec, what: str) -> None:
+    """A { min, max, scale = 'linear'|'log' } table: finite, non-empty, log needs min > 0."""
+    if not isinstance(spec, dict) or not set(spec) <= {"min", "max", "scale"} or "min" not in spec \
+            or "max" not in spec:
+        _fail(source, key, spec, f"{what} need {{ min, max, scale = 'linear'|'log' }}")
+    lo, hi, scale = spec["min"], spec["max"], spec.get("scale", "linear")
+    for v in (lo, hi):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            _fail(source, key, spec, f"min and max must be finite numbers, got {v!r}")
+    if not lo < hi:
+        _fail(source, key, spec, f"empty range: min = {lo} must be < max = {hi}")
+    if scale not in ("linear", "log"):
+        _fail(source, key, spec, "scale must be 'linear' or 'log'")
+    if scale == "log" and lo <= 0:
+        _fail(source, key, spec, f"a log range needs min > 0, got {lo}")
+
+
+def people_spec(source: str, key: str, table) -> dict | None:
+    """A sampled-people table {count, seed, weights} → {count, seed, weights (4,)}."""
+    if table is None:
+        return None
+    if not isinstance(table, dict) or not set(table) <= {"count", "seed", "weights"}:
+        _fail(source, key, table, "must be a table with count, seed and weights")
+    n, seed = table.get("count"), table.get("seed", 0)
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        _fail(source, f"{key}.count", n, "must be a positive integer")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        _fail(source, f"{key}.seed", seed, "must be an integer >= 0")
+    w = table.get("weights", {"reach": 0.5, "intrusion": 0.2, "lean": 0.15, "idle": 0.15})
+    if not isinstance(w, dict) or not set(w) <= set(FAMILY_NAMES):
+        _fail(source, f"{key}.weights", w, f"must be a table of weights for {list(FAMILY_NAMES)}")
+    for k, v in w.items():
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (v >= 0 and math.isfinite(v)):
+            _fail(source, f"{key}.weights.{k}", v, "must be a number >= 0")
+    if sum(w.values()) <= 0:
+        _fail(source, f"{key}.weights", w, "at least one weight must be > 0")
+    return {"count": n, "seed": seed, "weights": [float(w.get(k, 0.0)) for k in FAMILY_NAMES]}
+
+
+def sample_people(ex, spec: dict | None):
+    """(experiment, tracks, keys) with the people of ``spec`` (or the experiment unchanged)."""
+    import jax
+    import jax.numpy as jnp
+
+    from erg_jax import dynamics, evaluate, human
+
+    if spec is None:
+        return ex, None, None
+    hp = human.default_human(np.asarray(dynamics.points(ex.params.model, ex.scenario.q0)), ex.dtype)
+    hp = dataclasses.replace(hp, weights=jnp.asarray(spec["weights"], ex.dtype))
+    keys = jax.random.split(jax.random.key(spec["seed"]), spec["count"])
+    ex2, tracks = evaluate.with_people(ex, keys, hp)
+    return ex2, tracks, keys
+
+
+def loads(text: str, source: str = "<sweep>") -> Sweep:
+    """Validate a sweep file's text (paths relative to ``source``)."""
+    raw, base, overrides = read_header(text, source, TOP)
 
     par = raw.get("parameters")
     if not isinstance(par, dict):
@@ -128,13 +199,9 @@ def loads(text: str, source: str = "<sweep>") -> Sweep:
     ranges = par.get("ranges")
     if not isinstance(ranges, dict) or not ranges:
         _fail(source, "parameters.ranges", ranges, "must name at least one parameter")
-    allowed = sweepable()
     for name, spec in ranges.items():
         key = f"parameters.ranges.{name!r}"
-        if name not in allowed:
-            near = difflib.get_close_matches(name, allowed, n=1)
-            _fail(source, key, spec, f"unknown parameter; {'did you mean %r? ' % near[0] if near else ''}"
-                                     f"sweepable: {list(allowed)}")
+        check_parameter(source, key, name)
         if not isinstance(spec, dict):
             _fail(source, key, spec, "must be a table {min, max, scale} or {values}")
         if method == "grid":
@@ -145,18 +212,7 @@ def loads(text: str, source: str = "<sweep>") -> Sweep:
                 if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                     _fail(source, key, spec, f"values must be finite numbers, got {v!r}")
         else:
-            if not set(spec) <= {"min", "max", "scale"} or "min" not in spec or "max" not in spec:
-                _fail(source, key, spec, f"{method} sweeps need {{ min, max, scale = 'linear'|'log' }}")
-            lo, hi, scale = spec["min"], spec["max"], spec.get("scale", "linear")
-            for v in (lo, hi):
-                if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                    _fail(source, key, spec, f"min and max must be finite numbers, got {v!r}")
-            if not lo < hi:
-                _fail(source, key, spec, f"empty range: min = {lo} must be < max = {hi}")
-            if scale not in ("linear", "log"):
-                _fail(source, key, spec, "scale must be 'linear' or 'log'")
-            if scale == "log" and lo <= 0:
-                _fail(source, key, spec, f"a log range needs min > 0, got {lo}")
+            check_range(source, key, spec, f"{method} sweeps")
     count = par.get("count", 0 if method == "grid" else None)
     if method != "grid":
         if isinstance(count, bool) or not isinstance(count, int) or count < 1:
@@ -165,25 +221,7 @@ def loads(text: str, source: str = "<sweep>") -> Sweep:
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         _fail(source, "parameters.seed", seed, "must be an integer >= 0")
 
-    human = raw.get("human")
-    if human is not None:
-        if not isinstance(human, dict) or not set(human) <= {"count", "seed", "weights"}:
-            _fail(source, "human", human, "must be a table with count, seed and weights")
-        n = human.get("count")
-        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-            _fail(source, "human.count", n, "must be a positive integer")
-        hs = human.get("seed", 0)
-        if isinstance(hs, bool) or not isinstance(hs, int) or hs < 0:
-            _fail(source, "human.seed", hs, "must be an integer >= 0")
-        w = human.get("weights", {"reach": 0.5, "intrusion": 0.2, "lean": 0.15, "idle": 0.15})
-        if not isinstance(w, dict) or not set(w) <= set(FAMILY_NAMES):
-            _fail(source, "human.weights", w, f"must be a table of weights for {list(FAMILY_NAMES)}")
-        for k, v in w.items():
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (v >= 0 and math.isfinite(v)):
-                _fail(source, f"human.weights.{k}", v, "must be a number >= 0")
-        if sum(w.values()) <= 0:
-            _fail(source, "human.weights", w, "at least one weight must be > 0")
-        human = {"count": n, "seed": hs, "weights": [float(w.get(k, 0.0)) for k in FAMILY_NAMES]}
+    human = people_spec(source, "human", raw.get("human"))
     run_ = raw.get("run", {})
     if not isinstance(run_, dict) or not set(run_) <= {"chunk"}:
         _fail(source, "run", run_, "must be a table with chunk")
@@ -384,23 +422,12 @@ def run(sw: Sweep, out: pathlib.Path, *, resume: bool = False, force: bool = Fal
 
 def _build(sw: Sweep, vals: dict, backend=None):
     """(config, experiment, params batch, people tracks or None, keys or None) of a sweep."""
-    import jax
-
     from erg_jax import config, evaluate
 
     cfg = config.load(sw.base, list(sw.overrides))
     ex = config.build(cfg, backend=backend)
     params = evaluate.stack_params(ex.params, {n.split(".", 1)[1]: v for n, v in vals.items()})
-    tracks = keys = None
-    if sw.human is not None:
-        import jax.numpy as jnp
-
-        from erg_jax import dynamics, human
-
-        hp = human.default_human(np.asarray(dynamics.points(ex.params.model, ex.scenario.q0)), ex.dtype)
-        hp = dataclasses.replace(hp, weights=jnp.asarray(sw.human["weights"], ex.dtype))
-        keys = jax.random.split(jax.random.key(sw.human["seed"]), sw.human["count"])
-        ex, tracks = evaluate.with_people(ex, keys, hp)
+    ex, tracks, keys = sample_people(ex, sw.human)
     return cfg, ex, params, tracks, keys
 
 
@@ -532,8 +559,14 @@ def _plots(out: pathlib.Path, cols: dict, vals: dict) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    shown = [k for k in ("time_to_target_mean", "tracking_error_integral", "min_distance", "min_dsm",
-                         "contact_energy_ratio_max", "standstill_fraction") if k in cols]
+    def varies(k):  # a metric worth a panel: present, with finite values that are not all equal
+        x = np.asarray(cols.get(k, []), np.float64)
+        x = x[np.isfinite(x)]
+        return x.size > 0 and np.ptp(x) > 0
+
+    shown = [k for k in ("time_to_target_mean", "tracking_error_integral", "min_distance", "min_wall_distance",
+                         "min_dsm", "violation_wall", "violation_obstacle", "contact_energy_ratio_max",
+                         "standstill_fraction") if varies(k)] or ["min_dsm"]
     fig, axes = plt.subplots(1, len(shown), figsize=(3.2 * len(shown), 2.8))
     for ax, k in zip(np.atleast_1d(axes), shown):
         x = np.asarray(cols[k], np.float64)

@@ -52,7 +52,6 @@ the *validation* motions: rates with Wilson intervals, means with intervals),
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import json
 import math
 import pathlib
@@ -68,7 +67,6 @@ __all__ = ["Problem", "load", "loads", "run", "rank", "cmaes_init", "cmaes_step"
 
 TOP = ("name", "description", "base", "overrides", "free", "objective", "constraints", "train", "validation",
        "search")
-FAMILIES = ("reach", "intrusion", "lean", "idle")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,61 +95,20 @@ def _fail(src, key, value, allowed):
     raise ConfigError(key, value, allowed, src)
 
 
-def _people(src, key, t):
-    if t is None:
-        return None
-    if not isinstance(t, dict) or not set(t) <= {"count", "seed", "weights"}:
-        _fail(src, key, t, "must be a table with count, seed and weights")
-    n, seed = t.get("count"), t.get("seed", 0)
-    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-        _fail(src, f"{key}.count", n, "must be a positive integer")
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        _fail(src, f"{key}.seed", seed, "must be an integer >= 0")
-    w = t.get("weights", {"reach": 0.5, "intrusion": 0.2, "lean": 0.15, "idle": 0.15})
-    if not isinstance(w, dict) or not set(w) <= set(FAMILIES) or sum(float(v) for v in w.values()) <= 0:
-        _fail(src, f"{key}.weights", w, f"must give non-negative weights for {list(FAMILIES)}, not all 0")
-    return {"count": n, "seed": seed, "weights": [float(w.get(f, 0.0)) for f in FAMILIES]}
-
-
 def loads(text: str, source: str = "<problem>") -> Problem:
     from erg_jax import config, metrics, sweep
 
-    try:
-        raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise ErgJaxError(f"{source}: not valid TOML: {e}") from None
-    for k in raw:
-        if k not in TOP:
-            near = difflib.get_close_matches(k, TOP, n=1)
-            _fail(source, k, raw[k], f"unknown key; {'did you mean %r? ' % near[0] if near else ''}allowed: {list(TOP)}")
-    for k in ("name", "base"):
-        if not isinstance(raw.get(k), str) or not raw[k]:
-            _fail(source, k, raw.get(k), "must be a non-empty string")
-    base = pathlib.Path(raw["base"])
-    if not base.is_absolute():
-        base = pathlib.Path(source).parent / base
-    if not base.is_file():
-        _fail(source, "base", raw["base"], f"must name an existing config file (looked for {base})")
-    overrides = tuple(raw.get("overrides", []))
+    raw, base, overrides = sweep.read_header(text, source, TOP)
+    overrides = tuple(overrides)
     cfg = config.load(base, list(overrides))
     free = raw.get("free")
     if not isinstance(free, dict) or not free:
         _fail(source, "free", free, "must name at least one parameter with { min, max, scale }")
-    allowed = sweep.sweepable()
     for name, spec in free.items():
         key = f"free.{name!r}"
-        if name not in allowed:
-            near = difflib.get_close_matches(name, allowed, n=1)
-            _fail(source, key, spec, f"unknown parameter; {'did you mean %r? ' % near[0] if near else ''}"
-                                     f"free parameters: {list(allowed)}")
-        if not isinstance(spec, dict) or not set(spec) <= {"min", "max", "scale"} or "min" not in spec \
-                or "max" not in spec:
-            _fail(source, key, spec, "must be { min, max, scale = 'linear'|'log' }")
-        lo, hi, scale = spec["min"], spec["max"], spec.get("scale", "linear")
-        if not (isinstance(lo, (int, float)) and isinstance(hi, (int, float)) and lo < hi):
-            _fail(source, key, spec, f"empty range: min = {lo} must be < max = {hi}")
-        if scale not in ("linear", "log") or (scale == "log" and lo <= 0):
-            _fail(source, key, spec, "scale must be 'linear' or 'log' (log needs min > 0)")
+        sweep.check_parameter(source, key, name)
+        sweep.check_range(source, key, spec, "free parameters")
+        lo, hi = spec["min"], spec["max"]
         for v in (lo, hi):  # both ends must be allowed by the config's own checks
             sec, k = name.split(".", 1)
             try:
@@ -198,7 +155,8 @@ def loads(text: str, source: str = "<problem>") -> Problem:
     return Problem(
         name=raw["name"], source=source, text=text, base=base, overrides=overrides, free=free, objective=metric,
         static=static, max_robot_moving_rate=rates[0], max_energy_rate=rates[1],
-        train=_people(source, "train", raw.get("train")), validation=_people(source, "validation", raw.get("validation")),
+        train=sweep.people_spec(source, "train", raw.get("train")),
+        validation=sweep.people_spec(source, "validation", raw.get("validation")),
         method=method, population=ints["population"], generations=ints["generations"], seed=ints["seed"],
         refine_steps=ints["refine_steps"], refine_lr=float(lr),
     )
@@ -347,23 +305,6 @@ def _scores(pb: Problem, m: dict, guarded: list[str]) -> tuple[np.ndarray, np.nd
 # --------------------------------------------------------------------------- running
 
 
-def _people_set(ex, people: dict | None):
-    import dataclasses as dc
-
-    import jax
-    import jax.numpy as jnp
-
-    from erg_jax import dynamics, evaluate, human
-
-    if people is None:
-        return ex, None, None
-    hp = human.default_human(np.asarray(dynamics.points(ex.params.model, ex.scenario.q0)), ex.dtype)
-    hp = dc.replace(hp, weights=jnp.asarray(people["weights"], ex.dtype))
-    keys = jax.random.split(jax.random.key(people["seed"]), people["count"])
-    ex2, tracks = evaluate.with_people(ex, keys, hp)
-    return ex2, tracks, keys
-
-
 def run(pb: Problem, out, *, force: bool = False, quiet: bool = False, backend=None) -> dict:
     """Search, validate the chosen setting on the validation motions, export it."""
     import jax
@@ -379,7 +320,7 @@ def run(pb: Problem, out, *, force: bool = False, quiet: bool = False, backend=N
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, file=sys.stderr, flush=True))  # noqa: E731
     cfg = config.load(pb.base, list(pb.overrides))
     base_ex = config.build(cfg, backend=backend)
-    ex, tracks, keys = _people_set(base_ex, pb.train)
+    ex, tracks, keys = sweep.sample_people(base_ex, pb.train)
     guarded = sorted({c for t in cfg.erg["dsm"] for c in sweep.GUARDS.get(t, ())})
     names = list(pb.free)
     dim = len(names)
@@ -546,7 +487,7 @@ def _validate(pb, cfg, base_ex, chosen: dict, guarded) -> dict:
     from erg_jax import evaluate, sweep
     from erg_jax.studies import wilson
 
-    ex, tracks, keys = _people_set(base_ex, pb.validation or pb.train)
+    ex, tracks, keys = sweep.sample_people(base_ex, pb.validation or pb.train)
     base_vals = {n: cfg.erg[n.split(".", 1)[1]] for n in chosen}
     params = evaluate.stack_params(ex.params, {n.split(".", 1)[1]: [base_vals[n], chosen[n]] for n in chosen})
     m = evaluate.evaluate(ex, params, tracks, keys)

@@ -81,8 +81,8 @@ def test_a_tiny_tuning_run_writes_everything_and_validates_on_unseen_motions(tmp
     assert val["tuned"]["contact"]["count"] <= 3
     tuned = export.load(tmp_path / "out" / "tuned.toml")
     assert tuned.erg["kappa_s"] == pytest.approx(best["erg.kappa_s"])
-    assert json.loads(export.provenance_of(tmp_path / "out" / "tuned.toml")["validation"])["tuned"]["feasible"] in (
-        True, False)
+    stored = json.loads(export.provenance_of(tmp_path / "out" / "tuned.toml")["validation"])
+    assert stored["tuned"] == json.loads(json.dumps(val["tuned"])), "the export carries the validation statistics"
     for f in ("pareto.csv", "pareto.png", "best.json", "manifest.json"):
         assert (tmp_path / "out" / f).stat().st_size > 0
 
@@ -141,6 +141,10 @@ def test_gradient_refinement_runs_and_reports_whether_it_helped(tmp_path):
     res = tune.run(tune.load(path), tmp_path / "out", quiet=True)
     ref = res["refinement"]
     assert len(ref["steps"]) == 2 and all(np.isfinite(s["gradient_norm"]) for s in ref["steps"])
+    # a step is kept only if feasible and better: the best never gets worse, and it is the best kept step
+    assert ref["final_best_objective"] <= ref["start_objective"]
+    kept = [s["objective"] for s in ref["steps"] if s["feasible"]] + [ref["start_objective"]]
+    assert ref["final_best_objective"] == min(kept)
     assert ref["helped"] == (ref["final_best_objective"] < ref["start_objective"])
     cands = pq.read_table(tmp_path / "out" / "candidates.parquet").to_pydict()
     assert len(cands["candidate"]) == 4 + 2, "each refinement step is evaluated and recorded"
