@@ -190,6 +190,20 @@ def _cmd_report(args) -> int:
                         max_energy_rate=args.max_energy_rate, all_kinds=args.all_kinds, top=args.top)
     print(text)
     print(f"wrote {pathlib.Path(args.dir) / 'report.md'}")
+    if args.html:
+        from erg_jax import page
+
+        print(f"wrote {page.write(args.dir, max_robot_moving_rate=args.max_robot_moving_rate, max_energy_rate=args.max_energy_rate, all_kinds=args.all_kinds, top=args.top)}")
+    return 0
+
+
+def _cmd_viz(args) -> int:
+    from erg_jax import viz
+
+    entries = viz.viz(args.dir, args.by, args.worst, out=args.out, spawn=args.spawn)
+    bad = [e for e in entries if not e["match"]]
+    print(f"wrote {len(entries)} recording(s) to {pathlib.Path(args.out) if args.out else pathlib.Path(args.dir) / 'viz'}/"
+          + (f"; {len(bad)} did not reproduce the stored metrics (said in each recording)" if bad else ""))
     return 0
 
 
@@ -297,7 +311,17 @@ def main(argv=None) -> int:
     rp.add_argument("--max-energy-rate", type=float, default=0.0)
     rp.add_argument("--all-kinds", action="store_true", help="count every limit, also those the DSM does not guard")
     rp.add_argument("--top", type=int, default=5)
+    rp.add_argument("--html", action="store_true",
+                    help="also write DIR/report.html: one self-contained page (plots, tables, links to recordings)")
     rp.set_defaults(fn=_cmd_report)
+    vz = sub.add_parser("viz", help="rerun recordings (.rrd) of the worst rollouts of a sweep by one metric")
+    vz.add_argument("dir", help="sweep results folder")
+    vz.add_argument("--worst", type=int, default=3, help="how many rollouts (default 3)")
+    vz.add_argument("--by", default="min_distance",
+                    help="metric of metrics.parquet to rank by (lowest first for min_*, else highest; default min_distance)")
+    vz.add_argument("--out", help="folder for the .rrd files (default DIR/viz)")
+    vz.add_argument("--spawn", action="store_true", help="open the recordings in the rerun viewer where one is available")
+    vz.set_defaults(fn=_cmd_viz)
     rr = sub.add_parser("rerun", help="re-simulate one rollout of a sweep alone and write a run folder")
     rr.add_argument("dir")
     rr.add_argument("--param-set", type=int, required=True)

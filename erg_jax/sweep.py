@@ -433,7 +433,7 @@ def _build(sw: Sweep, vals: dict, backend=None):
 
 def rerun(folder, param_set: int, scenario: int, backend=None):
     """Re-simulate one rollout of a sweep alone, from its folder's manifest:
-    (experiment, scenario, key, record, metrics as JSON). The same setting and
+    (experiment with this rollout's parameters, scenario, key, record, metrics as JSON). The same setting and
     seed give the stored metrics (tested)."""
     import jax
 
@@ -458,7 +458,7 @@ def rerun(folder, param_set: int, scenario: int, backend=None):
     rec = jax.jit(simulate.rollout, static_argnums=3)(p, sc, key, ex.setup)
     m = metrics.to_json(metrics.summarize(rec, ex.ref_start, cfg.metrics["target_tolerance"], ex.t_erg,
                                           ex.body_mass, ex.energy_limit, cfg.metrics["moving_threshold"]))
-    return ex, sc, key, rec, m
+    return dataclasses.replace(ex, params=p), sc, key, rec, m
 
 
 def _manifest(folder: pathlib.Path) -> dict:
@@ -570,7 +570,9 @@ def _plots(out: pathlib.Path, cols: dict, vals: dict) -> None:
     fig, axes = plt.subplots(1, len(shown), figsize=(3.2 * len(shown), 2.8))
     for ax, k in zip(np.atleast_1d(axes), shown):
         x = np.asarray(cols[k], np.float64)
-        ax.hist(x[np.isfinite(x)], bins=30)
+        v = x[np.isfinite(x)]
+        # a spread of a few ulps cannot be cut into 30 bins (numpy raises): one bin then
+        ax.hist(v, bins=30 if v.size and np.ptp(v) > 1e-9 * max(1.0, float(np.max(np.abs(v)))) else 1)
         ax.set_title(k, fontsize=8)
     fig.tight_layout()
     fig.savefig(out / "distributions.png", dpi=110)
@@ -613,10 +615,10 @@ WORST = (("min_distance", "lowest"), ("contact_energy_ratio_max", "highest"), ("
          ("violation_torque", "highest"), ("time_to_target_mean", "highest"), ("tracking_error_integral", "highest"))
 
 
-def report(folder, *, max_robot_moving_rate: float = 0.0, max_energy_rate: float = 0.0, all_kinds: bool = False,
-           top: int = 5) -> str:
-    """Markdown: the best parameter sets under the stated safety constraints and the
-    worst rollouts (with what re-runs each alone). Also written to ``folder/report.md``."""
+def report_data(folder, *, max_robot_moving_rate: float = 0.0, max_energy_rate: float = 0.0,
+                all_kinds: bool = False, top: int = 5) -> dict:
+    """What the reports show, as data: the header, the stated constraints, the best
+    parameter sets meeting them and the worst rollouts by each metric of :data:`WORST`."""
     import pyarrow.parquet as pq
 
     folder = pathlib.Path(folder)
@@ -630,16 +632,7 @@ def report(folder, *, max_robot_moving_rate: float = 0.0, max_energy_rate: float
     kinds = list(STATIC) if all_kinds else sorted({c for t in dsm for c in GUARDS.get(t, ())})
     perf = "time_to_target_mean" if any(r["means"].get("time_to_target_mean", {}).get("mean") is not None
                                         for r in summary) else "tracking_error_integral"
-    lines = [f"# Sweep report: {json.loads(json.dumps(man['sweep_file']))}", ""]
     plan = man["plan"]
-    lines += [f"{plan['parameter_sets']} parameter sets × {plan['scenarios']} scenarios = {plan['pairs']} rollouts; "
-              f"{man['backend']} plant, {man['dtype']}; {man.get('device', {}).get('device_kind', '?')}; "
-              f"{man.get('date', '?')}.", ""]
-    lines += ["## Safety constraints", "",
-              f"- no static violation of: {', '.join(k.removeprefix('violation_') for k in kinds)}"
-              + ("" if all_kinds else " (the limits the base config's DSM guards; `--all-kinds` for every limit)"),
-              f"- robot-moving contact rate ≤ {max_robot_moving_rate:g}, energy-over-limit rate ≤ {max_energy_rate:g}",
-              "- no non-finite values", ""]
     feasible = []
     for r in summary:
         ok = all(r["violations_by_kind"].get(k, 0) == 0 for k in kinds)
@@ -649,37 +642,74 @@ def report(folder, *, max_robot_moving_rate: float = 0.0, max_energy_rate: float
         if ok and r["means"].get(perf, {}).get("mean") is not None:
             feasible.append(r)
     feasible.sort(key=lambda r: r["means"][perf]["mean"])
-    lines += [f"## Best settings ({len(feasible)} of {len(summary)} sets meet the constraints; by mean {perf})", ""]
-    if feasible:
-        names = list(feasible[0]["parameters"])
-        lines.append("| set | " + " | ".join(names) + f" | {perf} (95 % CI) | min distance (m) | contact rate (Wilson 95 %) |")
-        lines.append("|---" * (len(names) + 4) + "|")
-        for r in feasible[:top]:
-            m, ci = r["means"][perf]["mean"], r["means"][perf]["ci95"]
-            ci_s = f"[{ci[0]:.3f}, {ci[1]:.3f}]" if ci[0] is not None else "—"
-            md = r["means"].get("min_distance", {}).get("mean")
-            c = r["rates"]["contact"]
-            lines.append(f"| {r['param_set']} | " + " | ".join(f"{r['parameters'][n]:.4g}" for n in names)
-                         + f" | {m:.3f} {ci_s} | {'—' if md is None else f'{md:.3f}'} "
-                         f"| {c['count']}/{r['rollouts']} [{c['wilson95'][0]:.2f}, {c['wilson95'][1]:.2f}] |")
-    else:
-        lines.append("No parameter set meets the constraints.")
-    lines += ["", "## Worst rollouts", "",
-              "Re-run one alone: `erg-jax rerun DIR --param-set P --scenario S` (same setting, same seed).", ""]
+    worst = []
     for metric, which in WORST:
         if metric not in cols:
             continue
-        x = np.asarray(cols[metric], np.float64)
+        x = np.asarray([np.nan if v is None else v for v in cols[metric]], np.float64)
         fin = np.isfinite(x)
-        positive_only = metric.startswith("violation") or metric == "contact_energy_ratio_max"
-        if positive_only:
+        if metric.startswith("violation") or metric == "contact_energy_ratio_max":
             fin &= x > 0
         if not fin.any():
             continue
         order = np.argsort(np.where(fin, x, np.inf) if which == "lowest" else np.where(fin, -x, np.inf))
         order = order[:min(top, int(fin.sum()))]
-        lines.append(f"**{metric}** ({which}): " + "; ".join(
-            f"P {cols['param_set'][i]} S {cols['scenario'][i]} → {x[i]:.4g}" for i in order))
+        worst.append({"metric": metric, "which": which, "rollouts": [
+            {"param_set": int(cols["param_set"][i]), "scenario": int(cols["scenario"][i]), "value": float(x[i])}
+            for i in order]})
+    return {
+        "title": f"Sweep report: {man['sweep_file']}",
+        "plan": f"{plan['parameter_sets']} parameter sets × {plan['scenarios']} scenarios = {plan['pairs']} rollouts; "
+                f"{man['backend']} plant, {man['dtype']}; {man.get('device', {}).get('device_kind', '?')}; "
+                f"{man.get('date', '?')}.",
+        "constraints": [
+            f"no static violation of: {', '.join(k.removeprefix('violation_') for k in kinds)}"
+            + ("" if all_kinds else " (the limits the base config's DSM guards; `--all-kinds` for every limit)"),
+            f"robot-moving contact rate ≤ {max_robot_moving_rate:g}, energy-over-limit rate ≤ {max_energy_rate:g}",
+            "no non-finite values"],
+        "perf": perf, "n_sets": len(summary), "feasible": feasible[:top], "n_feasible": len(feasible), "worst": worst,
+    }
+
+
+def _best_rows(d: dict):
+    """(header, rows) of the best-settings table, as strings."""
+    perf = d["perf"]
+    names = list(d["feasible"][0]["parameters"]) if d["feasible"] else []
+    head = ["set", *names, f"{perf} (95 % CI)", "min distance (m)", "contact rate (Wilson 95 %)"]
+    out = []
+    for r in d["feasible"]:
+        m, ci = r["means"][perf]["mean"], r["means"][perf]["ci95"]
+        ci_s = f"[{ci[0]:.3f}, {ci[1]:.3f}]" if ci[0] is not None else "—"
+        md = r["means"].get("min_distance", {}).get("mean")
+        c = r["rates"]["contact"]
+        out.append([str(r["param_set"]), *(f"{r['parameters'][n]:.4g}" for n in names), f"{m:.3f} {ci_s}",
+                    "—" if md is None else f"{md:.3f}",
+                    f"{c['count']}/{r['rollouts']} [{c['wilson95'][0]:.2f}, {c['wilson95'][1]:.2f}]"])
+    return head, out
+
+
+def report(folder, *, max_robot_moving_rate: float = 0.0, max_energy_rate: float = 0.0, all_kinds: bool = False,
+           top: int = 5) -> str:
+    """Markdown: the best parameter sets under the stated safety constraints and the
+    worst rollouts (with what re-runs each alone). Also written to ``folder/report.md``."""
+    folder = pathlib.Path(folder)
+    d = report_data(folder, max_robot_moving_rate=max_robot_moving_rate, max_energy_rate=max_energy_rate,
+                    all_kinds=all_kinds, top=top)
+    lines = [f"# {d['title']}", "", d["plan"], "", "## Safety constraints", ""]
+    lines += [f"- {c}" for c in d["constraints"]] + [""]
+    lines += [f"## Best settings ({d['n_feasible']} of {d['n_sets']} sets meet the constraints; by mean {d['perf']})", ""]
+    if d["feasible"]:
+        head, body = _best_rows(d)
+        lines.append("| " + " | ".join(head) + " |")
+        lines.append("|---" * len(head) + "|")
+        lines += ["| " + " | ".join(row) + " |" for row in body]
+    else:
+        lines.append("No parameter set meets the constraints.")
+    lines += ["", "## Worst rollouts", "",
+              "Re-run one alone: `erg-jax rerun DIR --param-set P --scenario S` (same setting, same seed).", ""]
+    for w in d["worst"]:
+        lines.append(f"**{w['metric']}** ({w['which']}): " + "; ".join(
+            f"P {r['param_set']} S {r['scenario']} → {r['value']:.4g}" for r in w["rollouts"]))
         lines.append("")
     text = "\n".join(lines) + "\n"
     _atomic_text(folder / "report.md", text)

@@ -1,0 +1,152 @@
+"""A self-contained HTML report of a sweep results folder (``erg-jax report DIR --html``).
+
+One file, ``DIR/report.html``: the sweep's plots embedded as PNG data (no file
+beside it is needed to see them), the best settings under the stated
+constraints, every parameter set's rates with Wilson 95 % intervals, the
+worst rollouts with the command that re-runs each alone, and links to the
+rerun recordings of ``erg-jax viz`` (``DIR/viz/index.json``), relative so the
+folder can be moved. A small script marks any image that fails to load, on
+the page and in ``<body data-images-loaded="N/M">``.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import pathlib
+
+from erg_jax import sweep
+
+__all__ = ["write", "render", "PLOTS"]
+
+#: The sweep's plots, in the order shown (those that exist).
+PLOTS = (("safety_performance.png", "Safety against performance"), ("response.png", "Response to each swept parameter"),
+         ("distributions.png", "Metric distributions"))
+
+_STYLE = """
+body { font-family: system-ui, sans-serif; margin: 2em auto; max-width: 1200px; color: #222; }
+table { border-collapse: collapse; margin: 0.5em 0 1.5em; font-size: 0.9em; }
+th, td { border: 1px solid #ccc; padding: 0.25em 0.6em; text-align: right; }
+th { background: #f2f2f2; } td.l, th.l { text-align: left; }
+img { max-width: 100%; border: 1px solid #ddd; }
+code { background: #f5f5f5; padding: 0 0.2em; }
+.bad { color: #b00; font-weight: bold; }
+figure { margin: 1em 0 2em; }
+"""
+
+# Marks images that did not load (visible, and in body's data attribute for scripts).
+_CHECK = """
+window.addEventListener("load", function () {
+  var imgs = document.images, ok = 0;
+  for (var i = 0; i < imgs.length; i++) {
+    if (imgs[i].complete && imgs[i].naturalWidth > 0) { ok++; continue; }
+    var p = document.createElement("p"); p.className = "bad";
+    p.textContent = "image failed to load: " + (imgs[i].alt || imgs[i].src.slice(0, 60));
+    imgs[i].insertAdjacentElement("afterend", p);
+  }
+  document.body.setAttribute("data-images-loaded", ok + "/" + imgs.length);
+});
+"""
+
+
+def _table(head, rows, left=0) -> str:
+    e = html.escape
+    th = "".join(f'<th class="l">{e(h)}</th>' if i < left else f"<th>{e(h)}</th>" for i, h in enumerate(head))
+    body = "".join("<tr>" + "".join(f'<td class="l">{c}</td>' if i < left else f"<td>{c}</td>" for i, c in enumerate(r))
+                   + "</tr>" for r in rows)
+    return f"<table><tr>{th}</tr>{body}</table>"
+
+
+def _rate(r: dict, n: int) -> str:
+    lo, hi = r["wilson95"]
+    return f"{r['count']}/{n} [{lo:.2f}, {hi:.2f}]"
+
+
+def _recordings(folder: pathlib.Path) -> list[dict]:
+    index = folder / "viz" / "index.json"
+    if not index.is_file():
+        return []
+    return [r for r in json.loads(index.read_text())["recordings"] if (folder / "viz" / r["file"]).is_file()]
+
+
+def render(folder, **constraints) -> str:
+    """The page as a string (see the module docstring); ``constraints`` as for :func:`sweep.report_data`."""
+    folder = pathlib.Path(folder)
+    d = sweep.report_data(folder, **constraints)
+    summary = json.loads((folder / "summary.json").read_text())["parameter_sets"]
+    e = html.escape
+    recs = _recordings(folder)
+    by_pair = {}
+    for r in recs:
+        by_pair.setdefault((r["param_set"], r["scenario"]), []).append(r)
+
+    parts = [f"<h1>{e(d['title'])}</h1>", f"<p>{e(d['plan'])}</p>", "<h2>Safety constraints</h2><ul>"]
+    parts += [f"<li>{e(c)}</li>" for c in d["constraints"]] + ["</ul>"]
+    parts.append(f"<h2>Best settings ({d['n_feasible']} of {d['n_sets']} sets meet the constraints; "
+                 f"by mean {e(d['perf'])})</h2>")
+    if d["feasible"]:
+        head, body = sweep._best_rows(d)
+        parts.append(_table(head, [[e(c) for c in row] for row in body]))
+    else:
+        parts.append("<p>No parameter set meets the constraints.</p>")
+
+    parts.append("<h2>Plots</h2>")
+    for name, caption in PLOTS:
+        path = folder / name
+        if path.is_file():
+            data = base64.b64encode(path.read_bytes()).decode("ascii")
+            parts.append(f'<figure><img alt="{e(caption)}" src="data:image/png;base64,{data}">'
+                         f"<figcaption>{e(caption)} ({e(name)})</figcaption></figure>")
+
+    parts.append("<h2>Worst rollouts</h2><p>Re-run one alone: <code>erg-jax rerun DIR --param-set P --scenario S</code>; "
+                 "record the worst by any metric: <code>erg-jax viz DIR --worst K --by METRIC</code>.</p>")
+    rows = []
+    for w in d["worst"]:
+        for r in w["rollouts"]:
+            links = " ".join(f'<a href="viz/{e(x["file"])}">{e(x["file"])}</a>'
+                             for x in by_pair.get((r["param_set"], r["scenario"]), []))
+            rows.append([e(w["metric"]), e(w["which"]), str(r["param_set"]), str(r["scenario"]), f"{r['value']:.4g}",
+                         f"<code>erg-jax rerun DIR --param-set {r['param_set']} --scenario {r['scenario']}</code>",
+                         links or "—"])
+    parts.append(_table(["metric", "worst is", "set", "scenario", "value", "re-run", "recording"], rows, left=2)
+                 if rows else "<p>No rollout has a finite value of these metrics.</p>")
+
+    parts.append("<h2>Recordings</h2>")
+    if recs:
+        parts.append("<p>Open with the rerun viewer (<code>rerun FILE.rrd</code>).</p>")
+        parts.append(_table(["file", "by", "rank", "set", "scenario", "value", "re-simulation"], [
+            [f'<a href="viz/{e(r["file"])}">{e(r["file"])}</a>', e(r["by"]), str(r["rank"]), str(r["param_set"]),
+             str(r["scenario"]), "—" if r["value"] is None else f"{r['value']:.4g}",
+             "equals the stored metrics" if r["match"]
+             else '<span class="bad">differs: ' + e("; ".join(r["mismatch"])) + "</span>"] for r in recs], left=2))
+    else:
+        parts.append("<p>None yet: <code>erg-jax viz DIR --worst 3 --by min_distance</code> writes them.</p>")
+
+    parts.append("<h2>Every parameter set</h2>")
+    names = list(summary[0]["parameters"]) if summary else []
+    perf = d["perf"]
+    rows = []
+    for r in summary:
+        n = r["rollouts"]
+        m = r["means"].get(perf, {}).get("mean")
+        rows.append([str(r["param_set"]), *(f"{r['parameters'][k]:.4g}" for k in names),
+                     _rate(r["rates"]["static_violation"], n), _rate(r["rates"]["contact"], n),
+                     _rate(r["rates"]["robot_moving_contact"], n), _rate(r["rates"]["energy_over_limit"], n),
+                     "—" if m is None else f"{m:.3f}"])
+    parts.append(_table(["set", *names, "static violation (Wilson 95 %)", "contact", "robot-moving contact",
+                         "energy over limit", f"mean {perf}"], rows))
+    body = "\n".join(parts)
+    return (f"<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>{e(d['title'])}</title>"
+            f"<style>{_STYLE}</style><script>{_CHECK}</script></head>\n<body>\n{body}\n</body></html>\n")
+
+
+def write(folder, **constraints) -> pathlib.Path:
+    """Write ``folder/report.html`` atomically; returns its path."""
+    folder = pathlib.Path(folder)
+    text = render(folder, **constraints)
+    path = folder / "report.html"
+    tmp = path.with_suffix(".html.tmp")
+    tmp.write_text(text, encoding="utf-8")
+    tmp.replace(path)
+    return path

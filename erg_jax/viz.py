@@ -1,0 +1,473 @@
+"""Rerun recordings of the worst rollouts of a sweep results folder.
+
+``viz(folder, by, worst)`` ranks the rollouts of ``folder/metrics.parquet`` by
+one metric, re-simulates each of the ``worst`` alone from its setting and seed
+(:func:`erg_jax.sweep.rerun`), checks the result against the stored metrics and
+writes one ``.rrd`` per rollout plus ``index.json``:
+
+- ``world/robot``: the arm as link capsules in a transform hierarchy driven by
+  q (``link1/…/link7``, each a :class:`rerun.Transform3D` relative to its
+  parent); ``world/applied`` (q_v) and ``world/target`` (q_r) the same,
+  translucent; the payload at the flange; the target flange pose as axes.
+- ``world/people``: spheres and capsules (moving tracks or static); walls as
+  translucent squares; ``world/closest``: the closest-point line from the arm
+  to each obstacle, coloured by margin (red: contact, orange: inside δ,
+  yellow: inside ζ, green: clear); ``world/contacts``: contact onsets with
+  their ISO/TS 15066 energy ratio.
+- ``plots``: q, q_v, q_r per joint; Δ, min(Δ_T, Δ_V) and each κ-scaled DSM
+  term; distances to each obstacle; |τ|/τ_max per joint against 1.
+- ``summary``: the rollout's identity, its parameters and stored against
+  re-computed metrics (a mismatch is said there and in ``log``).
+
+One timeline, ``time``, in seconds. A blueprint lays the views out.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import pathlib
+
+import numpy as np
+
+from erg_jax.errors import ErgJaxError
+from erg_jax.params import DSM_TERMS
+
+__all__ = ["viz", "worst_rollouts", "record", "LOWEST", "TIMELINE"]
+
+TIMELINE = "time"
+#: Metrics for which the smallest value is the worst; the others rank highest first.
+LOWEST = ("min_distance", "min_wall_distance", "min_dsm")
+#: Metrics for which "never" (NaN) is the worst value rather than no value.
+NAN_IS_WORST = ("time_to_target", "time_to_target_mean", "time_to_target_max")
+#: Columns of metrics.parquet that identify a rollout rather than measure it.
+_ID_COLUMNS = ("param_set", "scenario", "human_seed")
+
+_ROBOTS = {  # entity, record field, RGBA
+    "robot": ("q", (90, 110, 140, 255)),
+    "applied": ("q_v", (60, 160, 230, 90)),
+    "target": ("q_r", (240, 190, 60, 70)),
+}
+_MARGIN_COLORS = {"contact": (230, 30, 30, 255), "delta": (245, 130, 20, 255), "zeta": (235, 215, 40, 255),
+                  "clear": (60, 190, 90, 255)}
+_PERSON = (230, 80, 200, 120)  # the paper's magenta, translucent
+_WALL = (150, 150, 160, 60)
+_MIN_VISUAL_RADIUS = 0.012  # m: links of zero radius are drawn as thin capsules
+
+
+def _metric_columns(cols: dict) -> list[str]:
+    out = []
+    for k, v in cols.items():
+        if k in _ID_COLUMNS or k.startswith("erg.") or k.startswith("robot.") or k.startswith("human."):
+            continue
+        if len(v) and all(x is None or isinstance(x, (int, float, bool, np.integer, np.floating)) for x in v[:1]):
+            out.append(k)
+    return sorted(out)
+
+
+def worst_rollouts(folder, by: str, worst: int) -> list[dict]:
+    """The ``worst`` rollouts of a sweep folder by metric ``by``: dicts with rank,
+    param_set, scenario and value, worst first."""
+    import pyarrow.parquet as pq
+
+    folder = pathlib.Path(folder)
+    if not isinstance(worst, int) or isinstance(worst, bool) or worst < 1:
+        raise ErgJaxError(f"--worst = {worst!r}: must be an integer ≥ 1")
+    path = folder / "metrics.parquet"
+    if not (folder / "manifest.json").is_file():
+        raise ErgJaxError(f"{folder}: no manifest.json: not a sweep results folder")
+    if not path.is_file():
+        raise ErgJaxError(f"{folder}: the sweep is not complete (no metrics.parquet); run it again with --resume")
+    cols = pq.read_table(path).to_pydict()
+    allowed = _metric_columns(cols)
+    if by not in allowed:
+        raise ErgJaxError(f"--by = {by!r}: not a metric of {path}; allowed: {', '.join(allowed)}")
+    x = np.array([np.nan if v is None else float(v) for v in cols[by]], np.float64)
+    lowest = by in LOWEST
+    key = x if lowest else -x
+    if by in NAN_IS_WORST:
+        key = np.where(np.isnan(x), -np.inf, key)
+    else:
+        key = np.where(np.isnan(x), np.inf, key)
+    order = [i for i in np.argsort(key, kind="stable") if np.isfinite(key[i]) or (by in NAN_IS_WORST and np.isnan(x[i]))]
+    return [{"rank": r + 1, "param_set": int(cols["param_set"][i]), "scenario": int(cols["scenario"][i]),
+             "value": None if np.isnan(x[i]) else float(x[i]), "direction": "lowest" if lowest else "highest"}
+            for r, i in enumerate(order[:worst])]
+
+
+def _stored_metrics(folder: pathlib.Path, param_set: int, scenario: int) -> dict:
+    import pyarrow.parquet as pq
+
+    cols = pq.read_table(folder / "metrics.parquet").to_pydict()
+    rows = [i for i in range(len(cols["param_set"]))
+            if cols["param_set"][i] == param_set and cols["scenario"][i] == scenario]
+    i = rows[0]
+    return {k: cols[k][i] for k in _metric_columns(cols)}
+
+
+def compare(stored: dict, recomputed: dict, rtol: float = 1e-6) -> list[str]:
+    """Names (with both values) of the metrics that differ beyond ``rtol``."""
+    bad = []
+    for k, want in stored.items():
+        if k not in recomputed:
+            continue
+        got = recomputed[k]
+        # metrics.json writes non-finite values as null; compare them as "no finite value"
+        w = None if want is None or not math.isfinite(float(want)) else float(want)
+        g = None if got is None or not math.isfinite(float(got)) else float(got)
+        if w is None and g is None:
+            continue
+        if w is None or g is None:
+            bad.append(f"{k}: stored {want}, re-computed {got}")
+        elif abs(w - g) > rtol * max(1.0, abs(w)):
+            bad.append(f"{k}: stored {w:.9g}, re-computed {g:.9g}")
+    return bad
+
+
+# --------------------------------------------------------------------------- geometry of the scene
+
+
+def link_transforms(model, q: np.ndarray) -> np.ndarray:
+    """(T, 7, 3, 3) rotation of link frame i relative to frame i−1 at q (T, 7)."""
+    c, s = np.cos(q), np.sin(q)
+    rz = np.zeros(q.shape + (3, 3))
+    rz[..., 0, 0], rz[..., 0, 1], rz[..., 1, 0], rz[..., 1, 1], rz[..., 2, 2] = c, -s, s, c, 1.0
+    return np.einsum("jab,tjbc->tjac", np.asarray(model.joint_rot, np.float64), rz)
+
+
+def world_frames(model, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(T, 8, 3) joint points p1..p7 and flange; (T, 7, 3, 3) link orientations."""
+    local = link_transforms(model, q)
+    pos = np.asarray(model.joint_pos, np.float64)
+    t = q.shape[0]
+    rot_w, pos_w = np.broadcast_to(np.eye(3), (t, 3, 3)), np.zeros((t, 3))
+    pts, rots = [], []
+    for i in range(local.shape[1]):
+        pos_w = pos_w + np.einsum("tab,b->ta", rot_w, pos[i])
+        rot_w = np.einsum("tab,tbc->tac", rot_w, local[:, i])
+        pts.append(pos_w)
+        rots.append(rot_w)
+    pts.append(pos_w + np.einsum("tab,b->ta", rot_w, np.asarray(model.flange_pos, np.float64)))
+    return np.stack(pts, 1), np.stack(rots, 1)
+
+
+def _z_to(v: np.ndarray) -> np.ndarray:
+    """Quaternion (x, y, z, w) turning +z onto v (v ≠ 0; identity for v = 0)."""
+    n = np.linalg.norm(v)
+    if n < 1e-12:
+        return np.array([0.0, 0.0, 0.0, 1.0])
+    u = v / n
+    axis = np.cross([0.0, 0.0, 1.0], u)
+    s, c = np.linalg.norm(axis), u[2]
+    if s < 1e-12:
+        return np.array([0.0, 0.0, 0.0, 1.0]) if c > 0 else np.array([1.0, 0.0, 0.0, 0.0])
+    half = math.atan2(s, c) / 2
+    return np.concatenate([axis / s * math.sin(half), [math.cos(half)]])
+
+
+def _closest_link_point(pts: np.ndarray, a: np.ndarray, b: np.ndarray, radii: np.ndarray):
+    """For one time: the link segment (of ``pts`` (8, 3)) nearest to segment a–b, and
+    the closest points on both (a = b for a sphere)."""
+    best = (np.inf, None, None)
+    for k in range(pts.shape[0] - 1):
+        p, q = _segment_segment(pts[k], pts[k + 1], a, b)
+        d = np.linalg.norm(p - q) - radii[k]
+        if d < best[0]:
+            best = (d, p, q)
+    return best
+
+
+def _segment_segment(p0, p1, q0, q1):
+    """Closest points of segments p0p1 and q0q1 (brute-force safe clamped solution)."""
+    d1, d2, r = p1 - p0, q1 - q0, p0 - q0
+    a, e, f = d1 @ d1, d2 @ d2, d2 @ r
+    if a < 1e-16 and e < 1e-16:
+        return p0, q0
+    if a < 1e-16:
+        return p0, q0 + np.clip(f / e, 0, 1) * d2
+    c = d1 @ r
+    if e < 1e-16:
+        return p0 + np.clip(-c / a, 0, 1) * d1, q0
+    b = d1 @ d2
+    den = a * e - b * b
+    s = np.clip((b * f - c * e) / den, 0, 1) if den > 1e-16 else 0.0
+    t = (b * s + f) / e
+    if t < 0:
+        t, s = 0.0, np.clip(-c / a, 0, 1)
+    elif t > 1:
+        t, s = 1.0, np.clip((b - c) / a, 0, 1)
+    return p0 + s * d1, q0 + t * d2
+
+
+def _margin_color(d: float, zeta: float, delta: float):
+    if d < 0:
+        return _MARGIN_COLORS["contact"]
+    if d < delta:
+        return _MARGIN_COLORS["delta"]
+    if d < zeta:
+        return _MARGIN_COLORS["zeta"]
+    return _MARGIN_COLORS["clear"]
+
+
+def _obstacles_per_step(obstacles, n: int, moving: bool) -> dict:
+    """numpy arrays with a leading (T,) axis, whether the scenario's obstacles move or not."""
+    out = {}
+    for k, v in vars(obstacles).items():
+        a = np.asarray(v, np.float64)
+        out[k] = a[:n] if moving else np.broadcast_to(a, (n,) + a.shape)
+    return out
+
+
+def _blueprint():
+    import rerun.blueprint as rrb
+
+    joints = [rrb.TimeSeriesView(origin=f"/plots/joint{j}", name=f"joint {j}: q, q_v, q_r (rad)") for j in range(1, 8)]
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(
+                rrb.Spatial3DView(origin="/world", name="robot, people, walls"),
+                rrb.TextDocumentView(origin="/summary", name="summary"),
+                row_shares=[3, 1],
+            ),
+            rrb.Vertical(
+                rrb.Tabs(*joints, name="joints"),
+                rrb.TimeSeriesView(origin="/plots/dsm", name="Δ and its terms (κ-scaled)"),
+                rrb.TimeSeriesView(origin="/plots/distance", name="distance to each obstacle (m)"),
+                rrb.TimeSeriesView(origin="/plots/torque", name="|τ| / τ_max per joint"),
+                rrb.TextLogView(origin="/log", name="events"),
+            ),
+            column_shares=[3, 2],
+        ),
+        collapse_panels=True,
+    )
+
+
+# --------------------------------------------------------------------------- one recording
+
+
+def record(path, ex, sc, rec, *, title: str, summary_md: str, mismatch: list[str], application_id="erg_jax") -> None:
+    """Write one rollout (experiment ``ex``, scenario ``sc``, record ``rec``) as ``path`` (.rrd)."""
+    import jax
+    import rerun as rr
+
+    p = jax.tree.map(np.asarray, ex.params)
+    r = {k: np.asarray(v, np.float64) for k, v in vars(rec).items()}
+    t = r["t"]
+    n = t.shape[0]
+    model = p.model
+    radii = np.asarray(p.link_radii, np.float64)
+    stream = rr.RecordingStream(application_id, recording_id=pathlib.Path(path).stem)
+    stream.set_log_time_enabled(False)  # one timeline: simulated time in seconds
+    stream.set_log_tick_enabled(False)
+    stream.save(str(path), default_blueprint=_blueprint())
+    time = [rr.TimeColumn(TIMELINE, duration=t)]
+    stream.log("/", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+
+    # the three arms: a transform hierarchy driven by q, q_v, q_r
+    joint_pos = np.asarray(model.joint_pos, np.float64)
+    flange = np.asarray(model.flange_pos, np.float64)
+    for name, (field, color) in _ROBOTS.items():
+        local = link_transforms(model, r[field])
+        parent = f"/world/{name}"
+        for i in range(7):
+            ent = f"{parent}/link{i + 1}"
+            stream.send_columns(ent, indexes=time, columns=rr.Transform3D.columns(
+                translation=np.broadcast_to(joint_pos[i], (n, 3)), mat3x3=local[:, i]))
+            end = joint_pos[i + 1] if i < 6 else flange
+            stream.log(f"{ent}/shape", rr.Capsules3D(
+                lengths=[float(np.linalg.norm(end))], radii=[max(float(radii[i]), _MIN_VISUAL_RADIUS)],
+                translations=[[0.0, 0.0, 0.0]], quaternions=[_z_to(end)], colors=[color],
+                labels=[f"{name} link {i + 1}"]), static=True)
+            parent = ent
+        if name == "robot":
+            pay = ex.config.robot["payload_mass"]
+            if pay > 0:
+                com = flange + np.asarray(ex.config.robot["payload_com"], np.float64)
+                stream.log(f"{parent}/payload", rr.Ellipsoids3D(
+                    centers=[com], half_sizes=[[0.05, 0.05, 0.05]], colors=[(200, 120, 60, 255)],
+                    labels=[f"payload {pay:g} kg"], fill_mode="solid"), static=True)
+
+    # the target flange pose and the flange's path
+    pts_r, rot_r = world_frames(model, r["q_r"])
+    stream.send_columns("/world/target_pose", indexes=time, columns=rr.Transform3D.columns(
+        translation=pts_r[:, -1], mat3x3=rot_r[:, -1]))
+    stream.log("/world/target_pose", rr.TransformAxes3D(0.12), static=True)
+    stream.log("/world/flange_path", rr.LineStrips3D([r["ee_pos"]], colors=[(90, 110, 140, 255)], radii=[0.003]),
+               static=True)
+
+    # walls, people, closest-point lines, contacts
+    moving = ex.setup.moving_obstacles
+    obs = _obstacles_per_step(sc.obstacles, n, moving)
+    n_wall, n_sph, n_cap = obs["wall_offset"].shape[1], obs["sphere_radius"].shape[1], obs["capsule_radius"].shape[1]
+    pts_q, _ = world_frames(model, r["q"])
+    for j in range(n_wall):
+        nrm, off = obs["wall_normal"][0, j], float(obs["wall_offset"][0, j])
+        x = np.array([0.3, 0.0, 0.5])
+        c = x - (nrm @ x - off) * nrm
+        u = np.cross(nrm, [0.0, 0.0, 1.0] if abs(nrm[2]) < 0.9 else [1.0, 0.0, 0.0])
+        u /= np.linalg.norm(u)
+        v = np.cross(nrm, u)
+        h = 0.8
+        quad = [c - h * u - h * v, c + h * u - h * v, c + h * u + h * v, c - h * u + h * v]
+        stream.log(f"/world/walls/wall{j + 1}", rr.Mesh3D(vertex_positions=quad, triangle_indices=[[0, 1, 2], [0, 2, 3]],
+                                                        albedo_factor=_WALL), static=True)
+    zeta = {"wall": float(p.zeta_w), "sphere": float(p.zeta_s), "capsule": float(p.zeta_c)}
+    delta = {"wall": float(p.delta_w), "sphere": float(p.delta_s), "capsule": float(p.delta_c)}
+    body_mass = np.asarray(ex.body_mass, np.float64)
+    energy_limit = np.asarray(ex.energy_limit, np.float64)
+    dist = np.concatenate([r["sphere_dist"], r["capsule_dist"]], axis=1)
+    v_towards = np.maximum(r["contact_speed"], 0.0)
+    mu = 1.0 / (1.0 / body_mass[None, :] + 1.0 / r["contact_mass"]) if dist.shape[1] else dist
+    ratio = 0.5 * mu * v_towards ** 2 / energy_limit[None, :] if dist.shape[1] else dist
+    inside = dist < 0
+    onset = inside & ~np.concatenate([np.zeros_like(inside[:1]), inside[:-1]], axis=0)
+
+    def people(k, static):
+        if n_sph:
+            stream.log("/world/people/spheres", rr.Ellipsoids3D(
+                centers=obs["sphere_center"][k], half_sizes=np.repeat(obs["sphere_radius"][k][:, None], 3, 1),
+                colors=[_PERSON] * n_sph, fill_mode="solid"), static=static)
+        if n_cap:
+            seg = obs["capsule_end"][k] - obs["capsule_start"][k]
+            stream.log("/world/people/capsules", rr.Capsules3D(
+                lengths=np.linalg.norm(seg, axis=1), radii=obs["capsule_radius"][k],
+                translations=obs["capsule_start"][k], quaternions=[_z_to(s) for s in seg],
+                colors=[_PERSON] * n_cap, fill_mode="solid"), static=static)
+
+    if not moving:
+        people(0, True)
+    for k in range(n):
+        stream.set_time(TIMELINE, duration=float(t[k]))
+        if moving:
+            people(k, False)
+        strips, colors, labels = [], [], []
+        for j in range(n_wall):
+            nrm, off = obs["wall_normal"][k, j], obs["wall_offset"][k, j]
+            gap = off - pts_q[k] @ nrm - np.concatenate([radii, [0.0]])
+            i = int(np.argmin(gap))
+            strips.append([pts_q[k, i], pts_q[k, i] + (off - pts_q[k, i] @ nrm) * nrm])
+            colors.append(_margin_color(float(r["wall_dist"][k, j]), zeta["wall"], delta["wall"]))
+            labels.append(f"wall {j + 1}: {r['wall_dist'][k, j]:.3f} m")
+        for j in range(n_sph):
+            c = obs["sphere_center"][k, j]
+            _, a, b = _closest_link_point(pts_q[k], c, c, radii)
+            strips.append([a, b])
+            colors.append(_margin_color(float(r["sphere_dist"][k, j]), zeta["sphere"], delta["sphere"]))
+            labels.append(f"sphere {j + 1}: {r['sphere_dist'][k, j]:.3f} m")
+        for j in range(n_cap):
+            _, a, b = _closest_link_point(pts_q[k], obs["capsule_start"][k, j], obs["capsule_end"][k, j], radii)
+            strips.append([a, b])
+            colors.append(_margin_color(float(r["capsule_dist"][k, j]), zeta["capsule"], delta["capsule"]))
+            labels.append(f"capsule {j + 1}: {r['capsule_dist'][k, j]:.3f} m")
+        if strips:
+            stream.log("/world/closest", rr.LineStrips3D(strips, colors=colors, labels=labels, radii=[0.004]))
+            if dist.shape[1] and onset[k].any():
+                where = [strips[n_wall + j][1] for j in np.flatnonzero(onset[k])]
+                text = [f"contact {'sphere' if j < n_sph else 'capsule'} {j + 1 if j < n_sph else j - n_sph + 1}: "
+                        f"E/E_max = {ratio[k, j]:.3g}, v = {v_towards[k, j]:.3f} m/s" for j in np.flatnonzero(onset[k])]
+                stream.log("/world/contacts", rr.Points3D(where, radii=[0.025], colors=[_MARGIN_COLORS["contact"]],
+                                                          labels=text))
+                for s in text:
+                    stream.log("/log", rr.TextLog(f"t = {t[k]:.2f} s: {s}", level="WARN"))
+
+    # time series
+    for j in range(7):
+        for field in ("q", "q_v", "q_r"):
+            stream.send_columns(f"/plots/joint{j + 1}/{field}", indexes=time,
+                                columns=rr.Scalars.columns(scalars=r[field][:, j]))
+    stream.send_columns("/plots/dsm/applied", indexes=time, columns=rr.Scalars.columns(scalars=r["delta"]))
+    stream.send_columns("/plots/dsm/raw", indexes=time, columns=rr.Scalars.columns(scalars=r["delta_raw"]))
+    for i, name in enumerate(DSM_TERMS):
+        col = r["dsm_terms"][:, i]
+        if np.isfinite(col).any():  # a switched-off term is +inf throughout
+            stream.send_columns(f"/plots/dsm/{name}", indexes=time, columns=rr.Scalars.columns(scalars=col))
+    for field, label in (("wall_dist", "wall"), ("sphere_dist", "sphere"), ("capsule_dist", "capsule")):
+        for j in range(r[field].shape[1]):
+            stream.send_columns(f"/plots/distance/{label}{j + 1}", indexes=time,
+                                columns=rr.Scalars.columns(scalars=r[field][:, j]))
+    alld = np.concatenate([r["wall_dist"], dist], axis=1)
+    if alld.shape[1]:
+        stream.send_columns("/plots/distance/min", indexes=time, columns=rr.Scalars.columns(scalars=alld.min(axis=1)))
+    tau_max = np.asarray(p.tau_max, np.float64)
+    for j in range(7):
+        stream.send_columns(f"/plots/torque/joint{j + 1}", indexes=time,
+                            columns=rr.Scalars.columns(scalars=np.abs(r["tau_cmd"][:, j]) / tau_max[j]))
+    stream.send_columns("/plots/torque/limit", indexes=time, columns=rr.Scalars.columns(scalars=np.ones(n)))
+    stream.log("/plots/torque/limit", rr.SeriesLines(colors=[(230, 30, 30)], names=["limit"]), static=True)
+    for field, style in (("q", 2.0), ("q_v", 1.0), ("q_r", 0.5)):
+        for j in range(7):
+            stream.log(f"/plots/joint{j + 1}/{field}", rr.SeriesLines(names=[field], widths=[style]), static=True)
+
+    stream.log("/summary", rr.TextDocument(summary_md, media_type="text/markdown"), static=True)
+    stream.set_time(TIMELINE, duration=0.0)
+    if mismatch:
+        stream.log("/log", rr.TextLog("re-simulated metrics differ from the stored ones: " + "; ".join(mismatch),
+                                      level="ERROR"))
+    else:
+        stream.log("/log", rr.TextLog(f"{title}: re-simulated metrics equal the stored ones", level="INFO"))
+    stream.flush()
+    stream.disconnect()
+
+
+def _summary_markdown(title, entry, params, stored, recomputed, mismatch) -> str:
+    lines = [f"# {title}", "", f"param set {entry['param_set']}, scenario {entry['scenario']}: "
+             f"`erg-jax rerun DIR --param-set {entry['param_set']} --scenario {entry['scenario']}`", ""]
+    if mismatch:
+        lines += ["**The re-simulated metrics differ from the stored ones:**", ""] + [f"- {m}" for m in mismatch] + [""]
+    else:
+        lines += ["The re-simulated metrics equal the stored ones.", ""]
+    if params:
+        lines += ["| parameter | value |", "|---|---|"] + [f"| {k} | {v:.6g} |" for k, v in params.items()] + [""]
+    lines += ["| metric | stored | re-computed |", "|---|---|---|"]
+    fmt = lambda x: "—" if x is None else (f"{x:.6g}" if isinstance(x, float) else str(x))  # noqa: E731
+    lines += [f"| {k} | {fmt(stored[k])} | {fmt(recomputed.get(k))} |" for k in sorted(stored)]
+    return "\n".join(lines) + "\n"
+
+
+def viz(folder, by: str, worst: int = 3, out=None, spawn: bool = False, quiet: bool = False) -> list[dict]:
+    """Recordings of the ``worst`` rollouts of sweep ``folder`` by metric ``by``.
+
+    Writes ``out`` (default ``folder/viz``)/``<by>-<rank>-p<P>-s<S>.rrd`` and
+    ``index.json``; returns the index entries (with ``match``: whether the
+    re-simulation reproduced the stored metrics)."""
+    from erg_jax import provenance, sweep
+
+    folder = pathlib.Path(folder)
+    picks = worst_rollouts(folder, by, worst)  # validates before any compilation
+    out = folder / "viz" if out is None else pathlib.Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    man = json.loads((folder / "manifest.json").read_text())
+    values = man["parameters"]
+    entries = []
+    for e in picks:
+        ex, sc, _, rec, recomputed = sweep.rerun(folder, e["param_set"], e["scenario"])
+        stored = _stored_metrics(folder, e["param_set"], e["scenario"])
+        mismatch = compare(stored, recomputed)
+        params = {k: float(v[e["param_set"]]) for k, v in values.items()}
+        title = f"{pathlib.Path(man['sweep_file']).stem}: worst {e['rank']} by {by} ({e['direction']}) = {e['value']}"
+        path = out / f"{by}-{e['rank']}-p{e['param_set']}-s{e['scenario']}.rrd"
+        record(path, ex, sc, rec, title=title, summary_md=_summary_markdown(title, e, params, stored, recomputed, mismatch),
+               mismatch=mismatch)
+        entries.append({**e, "by": by, "file": path.name, "match": not mismatch, "mismatch": mismatch,
+                        "parameters": params})
+        if not quiet:
+            print(f"{path}  ({by} = {e['value']}; {'matches the stored metrics' if not mismatch else 'MISMATCH: ' + '; '.join(mismatch)})",
+                  flush=True)
+    index_path = out / "index.json"
+    old = json.loads(index_path.read_text())["recordings"] if index_path.is_file() else []
+    names = {x["file"] for x in entries}
+    index = {"folder": str(folder), "date": provenance.now_utc(),
+             "recordings": [x for x in old if x["file"] not in names] + entries}
+    tmp = index_path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(index, indent=2) + "\n")
+    tmp.replace(index_path)
+    if spawn and entries:
+        import shutil
+        import subprocess
+
+        exe = shutil.which("rerun")
+        if exe is None:
+            print("--spawn: no rerun viewer on this machine; open the files elsewhere with `rerun FILE.rrd`")
+        else:
+            subprocess.Popen([exe, *[str(out / x["file"]) for x in entries]], start_new_session=True)
+    return entries

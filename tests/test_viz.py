@@ -1,0 +1,247 @@
+"""Recordings of the worst rollouts (read back with rerun's own reader) and the HTML report
+(rendered in headless Chromium)."""
+
+import json
+import os
+import pathlib
+import re
+import shutil
+import subprocess
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+from rerun.chunk import RrdReader
+
+from erg_jax import cli, dynamics, page, sweep, viz
+from erg_jax.errors import ErgJaxError
+from erg_jax.params import DSM_TERMS
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+
+# Exp 5's scripted reach at 2 m/s into the standing arm, weak repulsion (ζ = 0.05 m), one wall
+# behind the base: a contact, a wall line and moving people in 0.8 s.
+SWEEP = """
+name = "viz-small"
+base = "{base}"
+overrides = ["scenario.duration=0.8", "human.start=0.0", "human.peak_speed=2.0", "erg.zeta_s=0.05", "erg.zeta_c=0.05",
+             "scenario.walls=[{{normal=[-1.0, 0.0, 0.0], offset=0.4}}]",
+             "erg.dsm=['torque','joint','joint_speed','ee_speed','wall','sphere','cylinder','energy']",
+             "erg.nf=['joint','wall','sphere','cylinder']"]
+[parameters]
+method = "grid"
+[parameters.ranges]
+"erg.kappa_c" = {{ values = [50.0, 150.0] }}
+[run]
+chunk = 2
+"""
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("viz")
+    path = tmp / "viz-small.toml"
+    path.write_text(SWEEP.format(base=ROOT / "configs" / "exp5.toml"))
+    out = tmp / "res"
+    sweep.run(sweep.load(path), out, quiet=True)
+    entries = viz.viz(out, "contact_energy_ratio_max", 2, quiet=True)
+    return out, entries
+
+
+def _chunks(path):
+    by = {}
+    for ch in RrdReader(str(path)).stream().to_chunks():
+        by.setdefault(ch.entity_path, []).append(ch)
+    return by
+
+
+def _column(chunks, name):
+    """(times s, values) of one component over an entity's temporal chunks, time-sorted."""
+    ts, vs = [], []
+    for ch in chunks:
+        if ch.is_static:
+            continue
+        b = ch.to_record_batch()
+        t = b.column("time").cast(pa.int64()).to_numpy() * 1e-9
+        ts.append(t)
+        vs += b.column(name).to_pylist()
+    t = np.concatenate(ts)
+    order = np.argsort(t, kind="stable")
+    return t[order], [vs[i] for i in order]
+
+
+def _static(chunks, name):
+    for ch in chunks:
+        if ch.is_static:
+            b = ch.to_record_batch()
+            if name in b.schema.names:
+                v = b.column(name).to_pylist()[0]
+                return v[0] if isinstance(v, list) else v
+    raise KeyError(name)
+
+
+def test_worst_rollouts_rank_as_a_brute_force_sort_and_bad_requests_are_named(results):
+    out, _ = results
+    cols = pq.read_table(out / "metrics.parquet").to_pydict()
+    for by in ("min_distance", "contact_energy_ratio_max", "tracking_error_integral"):
+        got = viz.worst_rollouts(out, by, 2)
+        vals = [(cols[by][i], cols["param_set"][i]) for i in range(len(cols[by]))]
+        want = sorted(vals, key=lambda v: v[0], reverse=by not in viz.LOWEST)
+        assert [g["value"] for g in got] == [w[0] for w in want]
+    with pytest.raises(ErgJaxError, match=r"--by = 'min_distanse': not a metric of .*allowed: .*min_distance"):
+        viz.worst_rollouts(out, "min_distanse", 1)
+    with pytest.raises(ErgJaxError, match="--worst = 0: must be an integer ≥ 1"):
+        viz.worst_rollouts(out, "min_distance", 0)
+    with pytest.raises(ErgJaxError, match="not a sweep results folder"):
+        viz.worst_rollouts(out / "viz", "min_distance", 1)
+    assert cli.main(["viz", str(out), "--by", "nonsense"]) == 2
+
+
+def test_a_recording_holds_the_scene_and_equals_the_rollout_record(results):
+    out, entries = results
+    assert [e["match"] for e in entries] == [True, True]
+    e = entries[0]
+    ex, sc, _, rec, m = sweep.rerun(out, e["param_set"], e["scenario"])  # the reference: a separate re-simulation
+    r = {k: np.asarray(v, np.float64) for k, v in vars(rec).items()}
+    path = out / "viz" / e["file"]
+    reader = RrdReader(str(path))
+    assert [s.kind for s in reader.blueprints()] == ["blueprint"]
+    ch = _chunks(path)
+    timelines = {t for cs in ch.values() for c in cs for t in c.timeline_names}
+    assert timelines == {"time"}
+
+    link = lambda name, i: f"/world/{name}" + "".join(f"/link{k + 1}" for k in range(i + 1))  # noqa: E731
+    for name in ("robot", "applied", "target"):
+        for i in range(7):
+            assert f"{link(name, i)}/shape" in ch
+    for ent in ("/world/people/spheres", "/world/people/capsules", "/world/walls/wall1", "/world/closest",
+                "/world/contacts", "/world/target_pose", "/world/robot/link1/link2/link3/link4/link5/link6/link7/payload",
+                "/plots/dsm/applied", "/plots/distance/min", "/plots/torque/limit", "/summary", "/log"):
+        assert ent in ch, ent
+
+    # time series equal the record
+    for j in range(7):
+        for field in ("q", "q_v", "q_r"):
+            t, v = _column(ch[f"/plots/joint{j + 1}/{field}"], "Scalars:scalars")
+            np.testing.assert_allclose(t, r["t"], atol=1e-9)
+            np.testing.assert_array_equal(np.array(v)[:, 0], r[field][:, j])
+    for i, name in enumerate(DSM_TERMS):
+        np.testing.assert_array_equal(np.array(_column(ch[f"/plots/dsm/{name}"], "Scalars:scalars")[1])[:, 0],
+                                      r["dsm_terms"][:, i])
+    np.testing.assert_array_equal(np.array(_column(ch["/plots/dsm/applied"], "Scalars:scalars")[1])[:, 0], r["delta"])
+    d = np.concatenate([r["wall_dist"], r["sphere_dist"], r["capsule_dist"]], axis=1)
+    np.testing.assert_array_equal(np.array(_column(ch["/plots/distance/min"], "Scalars:scalars")[1])[:, 0], d.min(1))
+    tau_max = np.asarray(ex.params.tau_max, np.float64)
+    np.testing.assert_allclose(np.array(_column(ch["/plots/torque/joint1"], "Scalars:scalars")[1])[:, 0],
+                               np.abs(r["tau_cmd"][:, 0]) / tau_max[0])
+
+    # the transform hierarchy, composed from the logged translations and (column-major) matrices,
+    # puts every joint point where the controller's forward kinematics (JAX) does
+    fk = jax.vmap(lambda q: dynamics.kinematics(ex.params.model, q).points)
+    for name, field in (("robot", "q"), ("applied", "q_v"), ("target", "q_r")):
+        rot, pos = np.broadcast_to(np.eye(3), (len(r["t"]), 3, 3)), np.zeros((len(r["t"]), 3))
+        pts = []
+        for i in range(7):
+            _, tr = _column(ch[link(name, i)], "Transform3D:translation")
+            _, mat = _column(ch[link(name, i)], "Transform3D:mat3x3")
+            tr = np.array(tr, np.float64).reshape(-1, 3)
+            mat = np.array(mat, np.float64).reshape(-1, 3, 3).transpose(0, 2, 1)
+            pos = pos + np.einsum("tab,tb->ta", rot, tr)
+            rot = np.einsum("tab,tbc->tac", rot, mat)
+            pts.append(pos)
+        want = np.asarray(fk(jnp.asarray(r[field])))[:, :7]
+        np.testing.assert_allclose(np.stack(pts, 1), want, atol=2e-6)
+
+    # people where the scenario had them; closest-point lines as long as the distances say
+    obs = jax.tree.map(np.asarray, sc.obstacles)
+    _, caps = _column(ch["/world/people/capsules"], "Capsules3D:translations")
+    np.testing.assert_allclose(np.array(caps, np.float64), obs.capsule_start[: len(r["t"])], atol=1e-6)
+    _, strips = _column(ch["/world/closest"], "LineStrips3D:strips")
+    strips = np.array(strips, np.float64)  # (T, Nw + Ns + Nc, 2, 3)
+    length = np.linalg.norm(strips[:, :, 1] - strips[:, :, 0], axis=-1)
+    radii = np.concatenate([obs.sphere_radius[: len(r["t"])], obs.capsule_radius[: len(r["t"])]], axis=1)
+    np.testing.assert_allclose(length[:, 1:] - radii, np.concatenate([r["sphere_dist"], r["capsule_dist"]], 1),
+                               atol=1e-5)  # link radii are 0 in Exp 5
+    np.testing.assert_allclose(length[:, 0], r["wall_dist"][:, 0], atol=1e-5)
+    colors = np.array(_column(ch["/world/closest"], "LineStrips3D:colors")[1])
+    red = int.from_bytes(bytes(viz._MARGIN_COLORS["contact"]), "big")
+    np.testing.assert_array_equal(colors[:, 1:] == red, np.concatenate([r["sphere_dist"], r["capsule_dist"]], 1) < 0)
+
+    # contact onsets with their energy ratio: the largest is the stored metric
+    _, labels = _column(ch["/world/contacts"], "Points3D:labels")
+    ratios = [float(x) for ls in labels for x in re.findall(r"E/E_max = ([0-9.e+-]+)", " ".join(ls))]
+    assert m["contact_count"] == len(ratios) >= 1
+    assert max(ratios) == pytest.approx(m["contact_energy_ratio_max"], rel=1e-2)
+    text = _static(ch["/summary"], "TextDocument:text")
+    assert "re-simulated metrics equal the stored ones" in text and "erg.kappa_c" in text
+
+
+def test_a_recording_that_does_not_reproduce_the_stored_metrics_says_so(results, tmp_path):
+    out, _ = results
+    bad = tmp_path / "bad"
+    shutil.copytree(out, bad, ignore=shutil.ignore_patterns("viz"))
+    t = pq.read_table(bad / "metrics.parquet")
+    col = t.column("min_distance").to_numpy().copy()
+    col[:] += 0.01
+    pq.write_table(t.set_column(t.schema.get_field_index("min_distance"), "min_distance", pa.array(col)),
+                   bad / "metrics.parquet")
+    (e,) = viz.viz(bad, "min_distance", 1, quiet=True)
+    assert not e["match"] and e["mismatch"][0].startswith("min_distance: stored")
+    ch = _chunks(bad / "viz" / e["file"])
+    logs = [x for ls in _column(ch["/log"], "TextLog:text")[1] for x in ls]
+    assert any("differ from the stored ones: min_distance" in x for x in logs)
+    assert "**The re-simulated metrics differ from the stored ones:**" in _static(ch["/summary"], "TextDocument:text")
+    assert json.loads((bad / "viz" / "index.json").read_text())["recordings"][0]["match"] is False
+
+
+def _chromium():
+    """A headless Chromium: on PATH, else installed with apt (Debian's `chromium`) when this
+    process may do so; None (with the reason) otherwise."""
+    for name in ("chromium", "chromium-browser", "google-chrome"):
+        if shutil.which(name):
+            return shutil.which(name), ""
+    if not shutil.which("apt-get"):
+        return None, "no chromium on PATH and no apt-get to install Debian's chromium package"
+    if os.geteuid() != 0:
+        return None, "no chromium on PATH, and installing Debian's chromium package needs root"
+    env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
+    for cmd in (["apt-get", "update", "-qq"], ["apt-get", "install", "-y", "-qq", "chromium"]):
+        p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=900)
+        if p.returncode:
+            return None, f"`{' '.join(cmd)}` failed: {p.stderr.strip()[-300:]}"
+    exe = shutil.which("chromium")
+    return (exe, "") if exe else (None, "apt-get installed chromium but it is not on PATH")
+
+
+def _render(exe, html_path):
+    p = subprocess.run([exe, "--headless", "--no-sandbox", "--disable-gpu", "--virtual-time-budget=5000",
+                        "--dump-dom", html_path.resolve().as_uri()], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr[-2000:]
+    return p.stdout
+
+
+def test_the_html_report_is_self_contained_and_its_images_load_in_chromium(results, tmp_path):
+    out, entries = results
+    assert cli.main(["report", str(out), "--html"]) == 0
+    html_path = out / "report.html"
+    text = html_path.read_text()
+    srcs = re.findall(r'<img[^>]* src="([^"]*)"', text)
+    assert len(srcs) == 3 and all(s.startswith("data:image/png;base64,") for s in srcs)
+    links = re.findall(r'<a href="([^"]*)"', text)
+    assert {f"viz/{e['file']}" for e in entries} <= set(links)
+    assert all((out / h).is_file() for h in links)  # relative links that resolve from the page
+    assert "equals the stored metrics" in text and "erg.kappa_c" in text
+
+    exe, why = _chromium()
+    if exe is None:
+        pytest.skip(f"cannot render the page in headless Chromium here: {why}")
+    dom = _render(exe, html_path)
+    assert 'data-images-loaded="3/3"' in dom
+    # the check can fail: one image's data broken → Chromium reports 2 of 3 and the page says so
+    broken = tmp_path / "broken.html"
+    broken.write_text(text.replace(srcs[1], "data:image/png;base64,AAAA", 1))
+    dom = _render(exe, broken)
+    assert 'data-images-loaded="2/3"' in dom and "image failed to load" in dom
