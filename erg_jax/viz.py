@@ -9,7 +9,9 @@ writes one ``.rrd`` per rollout plus ``index.json``:
   q (``link1/…/link7``, each a :class:`rerun.Transform3D` relative to its
   parent); ``world/applied`` (q_v) and ``world/target`` (q_r) the same,
   translucent; the payload at the flange; the target flange pose as axes.
-- ``world/people``: spheres and capsules (moving tracks or static); walls as
+- ``world/people``: spheres and capsules (moving tracks or static);
+  ``world/sensed``: the same as the controller saw them under sensing delay or
+  noise (wireframe); walls as
   translucent squares; ``world/closest``: the closest-point line from the arm
   to each obstacle, coloured by margin (red: contact, orange: inside δ,
   yellow: inside ζ, green: clear); ``world/contacts``: contact onsets with
@@ -245,8 +247,10 @@ def _blueprint():
 # --------------------------------------------------------------------------- one recording
 
 
-def record(path, ex, sc, rec, *, title: str, summary_md: str, mismatch: list[str], application_id="erg_jax") -> None:
-    """Write one rollout (experiment ``ex``, scenario ``sc``, record ``rec``) as ``path`` (.rrd)."""
+def record(path, ex, sc, rec, *, title: str, summary_md: str, mismatch: list[str], key=None,
+           application_id="erg_jax") -> None:
+    """Write one rollout (experiment ``ex``, scenario ``sc``, record ``rec``; ``key`` the
+    rollout's key, for the sensed obstacles under sensing delay or noise) as ``path`` (.rrd)."""
     import jax
     import rerun as rr
 
@@ -322,17 +326,28 @@ def record(path, ex, sc, rec, *, title: str, summary_md: str, mismatch: list[str
     inside = dist < 0
     onset = inside & ~np.concatenate([np.zeros_like(inside[:1]), inside[:-1]], axis=0)
 
-    def people(k, static):
+    sensed = None
+    noisy = float(np.asarray(sc.sensing_noise)) > 0 or ex.setup.sensing_delay > 0
+    if moving and noisy and key is not None and n_sph + n_cap:
+        import jax.numpy as jnp
+
+        from erg_jax import simulate
+
+        seen = jax.vmap(lambda k: simulate.sensed(sc.obstacles, k, ex.setup.sensing_delay, sc.sensing_noise, key))(
+            jnp.arange(n))
+        sensed = {k: np.asarray(v, np.float64) for k, v in vars(seen).items()}
+
+    def people(k, static, o=obs, root="/world/people", color=_PERSON, fill="solid"):
         if n_sph:
-            stream.log("/world/people/spheres", rr.Ellipsoids3D(
-                centers=obs["sphere_center"][k], half_sizes=np.repeat(obs["sphere_radius"][k][:, None], 3, 1),
-                colors=[_PERSON] * n_sph, fill_mode="solid"), static=static)
+            stream.log(f"{root}/spheres", rr.Ellipsoids3D(
+                centers=o["sphere_center"][k], half_sizes=np.repeat(o["sphere_radius"][k][:, None], 3, 1),
+                colors=[color] * n_sph, fill_mode=fill), static=static)
         if n_cap:
-            seg = obs["capsule_end"][k] - obs["capsule_start"][k]
-            stream.log("/world/people/capsules", rr.Capsules3D(
-                lengths=np.linalg.norm(seg, axis=1), radii=obs["capsule_radius"][k],
-                translations=obs["capsule_start"][k], quaternions=[_z_to(s) for s in seg],
-                colors=[_PERSON] * n_cap, fill_mode="solid"), static=static)
+            seg = o["capsule_end"][k] - o["capsule_start"][k]
+            stream.log(f"{root}/capsules", rr.Capsules3D(
+                lengths=np.linalg.norm(seg, axis=1), radii=o["capsule_radius"][k],
+                translations=o["capsule_start"][k], quaternions=[_z_to(s) for s in seg],
+                colors=[color] * n_cap, fill_mode=fill), static=static)
 
     if not moving:
         people(0, True)
@@ -340,6 +355,8 @@ def record(path, ex, sc, rec, *, title: str, summary_md: str, mismatch: list[str
         stream.set_time(TIMELINE, duration=float(t[k]))
         if moving:
             people(k, False)
+        if sensed is not None:  # what the controller saw (delayed, noisy)
+            people(k, False, sensed, "/world/sensed", (40, 40, 40, 255), "majorwireframe")
         strips, colors, labels = [], [], []
         for j in range(n_wall):
             nrm, off = obs["wall_normal"][k, j], obs["wall_offset"][k, j]
@@ -440,14 +457,14 @@ def viz(folder, by: str, worst: int = 3, out=None, spawn: bool = False, quiet: b
     values = man["parameters"]
     entries = []
     for e in picks:
-        ex, sc, _, rec, recomputed = sweep.rerun(folder, e["param_set"], e["scenario"])
+        ex, sc, key, rec, recomputed = sweep.rerun(folder, e["param_set"], e["scenario"])
         stored = _stored_metrics(folder, e["param_set"], e["scenario"])
         mismatch = compare(stored, recomputed)
         params = {k: float(v[e["param_set"]]) for k, v in values.items()}
         title = f"{pathlib.Path(man['sweep_file']).stem}: worst {e['rank']} by {by} ({e['direction']}) = {e['value']}"
         path = out / f"{by}-{e['rank']}-p{e['param_set']}-s{e['scenario']}.rrd"
         record(path, ex, sc, rec, title=title, summary_md=_summary_markdown(title, e, params, stored, recomputed, mismatch),
-               mismatch=mismatch)
+               mismatch=mismatch, key=key)
         entries.append({**e, "by": by, "file": path.name, "match": not mismatch, "mismatch": mismatch,
                         "parameters": params})
         if not quiet:

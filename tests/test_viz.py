@@ -16,21 +16,22 @@ import pyarrow.parquet as pq
 import pytest
 from rerun.chunk import RrdReader
 
-from erg_jax import cli, dynamics, page, sweep, viz
+from erg_jax import cli, dynamics, sweep, viz
 from erg_jax.errors import ErgJaxError
 from erg_jax.params import DSM_TERMS
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 # Exp 5's scripted reach at 2 m/s into the standing arm, weak repulsion (ζ = 0.05 m), one wall
-# behind the base: a contact, a wall line and moving people in 0.8 s.
+# behind the base, sensing 20 ms late with 5 mm noise: a contact, a wall line, moving and
+# sensed people in 0.8 s.
 SWEEP = """
 name = "viz-small"
 base = "{base}"
 overrides = ["scenario.duration=0.8", "human.start=0.0", "human.peak_speed=2.0", "erg.zeta_s=0.05", "erg.zeta_c=0.05",
              "scenario.walls=[{{normal=[-1.0, 0.0, 0.0], offset=0.4}}]",
              "erg.dsm=['torque','joint','joint_speed','ee_speed','wall','sphere','cylinder','energy']",
-             "erg.nf=['joint','wall','sphere','cylinder']"]
+             "erg.nf=['joint','wall','sphere','cylinder']", "sensing.delay=0.02", "sensing.noise=0.005"]
 [parameters]
 method = "grid"
 [parameters.ranges]
@@ -175,6 +176,10 @@ def test_a_recording_holds_the_scene_and_equals_the_rollout_record(results):
     ratios = [float(x) for ls in labels for x in re.findall(r"E/E_max = ([0-9.e+-]+)", " ".join(ls))]
     assert m["contact_count"] == len(ratios) >= 1
     assert max(ratios) == pytest.approx(m["contact_energy_ratio_max"], rel=1e-2)
+    # the controller's view: the track two updates late, with 5 mm noise on every position
+    _, seen = _column(ch["/world/sensed/spheres"], "Ellipsoids3D:centers")
+    err = np.array(seen, np.float64)[2:, 0] - obs.sphere_center[: len(r["t"]) - 2, 0]
+    assert 0.003 < err.std() < 0.007 and abs(err.mean()) < 0.003
     text = _static(ch["/summary"], "TextDocument:text")
     assert "re-simulated metrics equal the stored ones" in text and "erg.kappa_c" in text
 
