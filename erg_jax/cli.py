@@ -233,11 +233,17 @@ def _cmd_tune(args) -> int:
     if val:
         for label in ("base", "tuned"):
             v = val[label]
-            print(f"{label:>5} on the validation motions: mean {pb.objective} {v['objective_mean']:.4f}; "
+            what = f"{pb.maximize} (maximised)" if pb.maximize else f"mean {pb.objective}"
+            value = -v["objective_mean"] if pb.maximize else v["objective_mean"]
+            print(f"{label:>5} on the validation motions: {what} {value:.4f}; "
                   f"static violations {v['static_violation']['count']}, robot-moving contacts "
                   f"{v['robot_moving_contact']['count']}, energy over limit {v['energy_over_limit']['count']}; "
                   + ", ".join(f"{k}={x:.4g}" for k, x in v["parameters"].items()))
-        if val["improvement"] is not None:
+        if pb.maximize:
+            b, t = val["base"], val["tuned"]
+            print(f"largest feasible {pb.maximize} found: {-t['objective_mean']:.4g} (base {-b['objective_mean']:.4g}, "
+                  f"{'feasible' if b['feasible'] else 'infeasible'} here)")
+        elif val["improvement"] is not None:
             print(f"improvement of the objective over the base setting: {100 * val['improvement']:.1f} %")
         print(f"wrote {out / 'tuned.toml'}")
     return 0

@@ -10,8 +10,10 @@ A tuning problem (TOML)::
     "erg.zeta_s"  = { min = 0.15, max = 0.6 }
     [objective]
     metric = "tracking_error_integral"         # mean over the training motions; minimised
+                                               # (or: maximize = "erg.e_term", a free parameter)
     [constraints]                              # feasibility first, then the objective
-    static = "guarded"                         # no violation of the limits the DSM guards ("all": every limit)
+    static = "guarded"                         # no violation of the limits the DSM guards
+                                               # ("fail_safe": the robot's reflex limits; "all": every limit)
     max_robot_moving_rate = 0.0
     max_energy_over_limit_rate = 0.0
     [train]
@@ -65,6 +67,11 @@ from erg_jax.errors import ConfigError, ErgJaxError
 
 __all__ = ["Problem", "load", "loads", "run", "rank", "cmaes_init", "cmaes_step"]
 
+#: constraints.static: which plant-measured limits a candidate must never exceed
+STATIC_SETS = ("guarded", "fail_safe", "all")
+FAIL_SAFE = ("violation_torque", "violation_joint", "violation_joint_speed", "violation_ee_linear_speed",
+             "violation_ee_angular_speed")
+
 TOP = ("name", "description", "base", "overrides", "free", "objective", "constraints", "train", "validation",
        "search")
 
@@ -89,6 +96,7 @@ class Problem:
     seed: int
     refine_steps: int = 0
     refine_lr: float = 0.02
+    maximize: str = ""  # a free parameter to maximise instead of a metric to minimise (guideline 6)
 
 
 def _fail(src, key, value, allowed):
@@ -117,9 +125,14 @@ def loads(text: str, source: str = "<problem>") -> Problem:
             except ConfigError as e:
                 _fail(source, key, spec, f"the end {v} is not allowed: {e}")
     obj = raw.get("objective", {})
-    metric = obj.get("metric", "tracking_error_integral") if isinstance(obj, dict) else None
+    if not isinstance(obj, dict) or not set(obj) <= {"metric", "maximize"} or len(obj) > 1:
+        _fail(source, "objective", obj, "a table with either metric = METRIC (minimised) or maximize = FREE_PARAMETER")
+    maximize = obj.get("maximize", "")
+    if "maximize" in obj and maximize not in free:
+        _fail(source, "objective.maximize", maximize, f"must be one of the free parameters {sorted(free)}")
+    metric = f"-{maximize}" if maximize else obj.get("metric", "tracking_error_integral")
     choices = sorted(set(metrics.METRIC_UNITS) | {"time_to_target_mean"})
-    if metric not in choices:
+    if not maximize and metric not in choices:
         _fail(source, "objective.metric", metric, f"must be one of {choices}")
     if metric in ("time_to_target", "time_to_target_mean") and cfg.pose_reference is not None \
             and cfg.pose_reference["kind"] == "plate":
@@ -128,8 +141,9 @@ def loads(text: str, source: str = "<problem>") -> Problem:
     if not isinstance(con, dict) or not set(con) <= {"static", "max_robot_moving_rate", "max_energy_over_limit_rate"}:
         _fail(source, "constraints", con, "allowed keys: static, max_robot_moving_rate, max_energy_over_limit_rate")
     static = con.get("static", "guarded")
-    if static not in ("guarded", "all"):
-        _fail(source, "constraints.static", static, "must be 'guarded' (limits the DSM guards) or 'all'")
+    if static not in STATIC_SETS:
+        _fail(source, "constraints.static", static, "must be 'guarded' (limits the DSM guards), 'fail_safe' (the "
+              "robot's reflex limits: torque, joint range, joint speed, Cartesian speeds) or 'all'")
     rates = []
     for k in ("max_robot_moving_rate", "max_energy_over_limit_rate"):
         v = con.get(k, 0.0)
@@ -158,7 +172,7 @@ def loads(text: str, source: str = "<problem>") -> Problem:
         train=sweep.people_spec(source, "train", raw.get("train")),
         validation=sweep.people_spec(source, "validation", raw.get("validation")),
         method=method, population=ints["population"], generations=ints["generations"], seed=ints["seed"],
-        refine_steps=ints["refine_steps"], refine_lr=float(lr),
+        refine_steps=ints["refine_steps"], refine_lr=float(lr), maximize=maximize,
     )
 
 
@@ -279,22 +293,33 @@ def rank(objective: np.ndarray, excess: np.ndarray) -> np.ndarray:
     return np.lexsort((objective, excess, key, ~feasible))
 
 
-def _scores(pb: Problem, m: dict, guarded: list[str]) -> tuple[np.ndarray, np.ndarray, dict]:
-    """Per candidate (P,): mean objective over the motions, total constraint excess, and details."""
+def _kinds(pb: Problem, guarded: list[str]) -> list[str]:
     from erg_jax import sweep
 
-    kinds = list(sweep.STATIC) if pb.static == "all" else guarded
+    return {"all": list(sweep.STATIC), "fail_safe": list(FAIL_SAFE)}.get(pb.static, guarded)
+
+
+def _per_motion(pb: Problem, m: dict, vals: dict) -> np.ndarray:
+    """(P, S) objective of each candidate on each motion (minimised)."""
+    if pb.maximize:
+        return -np.broadcast_to(np.asarray(vals[pb.maximize], np.float64)[:, None], m["contact_count"].shape)
+    if pb.objective == "time_to_target_mean":
+        ttt = m["time_to_target"]
+        with np.errstate(all="ignore"):
+            return np.where(np.isnan(ttt).any(axis=-1), np.nan, np.nanmean(ttt, axis=-1))
+    return np.asarray(m[pb.objective], np.float64)
+
+
+def _scores(pb: Problem, m: dict, guarded: list[str], vals: dict) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Per candidate (P,): mean objective over the motions, total constraint excess, and details."""
+    kinds = _kinds(pb, guarded)
     static = sum(np.sum(m[k] > 0, axis=1) for k in kinds) if kinds else np.zeros(m["contact_count"].shape[0])
     moving = np.mean(m["contact_robot_moving"] > 0, axis=1)
     energy = np.mean(m["contact_energy_ratio_max"] > 1.0, axis=1)
     nonfinite = np.sum(m["nonfinite"], axis=1)
     excess = (static + nonfinite + np.maximum(moving - pb.max_robot_moving_rate, 0.0)
               + np.maximum(energy - pb.max_energy_rate, 0.0))
-    if pb.objective == "time_to_target_mean":
-        ttt = m["time_to_target"]
-        per = np.where(np.isnan(ttt).any(axis=-1), np.nan, np.nanmean(ttt, axis=-1))
-    else:
-        per = np.asarray(m[pb.objective], np.float64)
+    per = _per_motion(pb, m, vals)
     with np.errstate(all="ignore"):
         obj = np.where(np.isnan(per).any(axis=1), np.nan, per.mean(axis=1))
     return obj, excess.astype(np.float64), {"static_violations": static, "robot_moving_rate": moving,
@@ -334,7 +359,7 @@ def run(pb: Problem, out, *, force: bool = False, quiet: bool = False, backend=N
         _check_sets(pb, cfg, vals)
         params = evaluate.stack_params(ex.params, {n.split(".", 1)[1]: v for n, v in vals.items()})
         m = evaluate.evaluate(ex, params, tracks, keys)
-        obj, excess, detail = _scores(pb, m, guarded)
+        obj, excess, detail = _scores(pb, m, guarded, vals)
         for i in range(u.shape[0]):
             row = {"generation": gen, "candidate": len(rows), **{n: float(vals[n][i]) for n in names},
                    "objective": float(obj[i]), "constraint_excess": float(excess[i]), "feasible": bool(excess[i] <= 0),
@@ -436,6 +461,8 @@ def _refine(pb, ex, tracks, keys, names, best, evaluate_population, say) -> dict
     import jax.numpy as jnp
     import optax
 
+    if pb.maximize:
+        return {"skipped": f"the objective is the free parameter {pb.maximize} itself: nothing to follow"}
     if pb.objective in ("time_to_target", "time_to_target_mean", "contact_count", "contact_robot_moving"):
         return {"skipped": f"{pb.objective} is piecewise constant: no informative gradient"}
     f = _smooth_objective(pb, ex, tracks, keys, names)
@@ -491,14 +518,16 @@ def _validate(pb, cfg, base_ex, chosen: dict, guarded) -> dict:
     base_vals = {n: cfg.erg[n.split(".", 1)[1]] for n in chosen}
     params = evaluate.stack_params(ex.params, {n.split(".", 1)[1]: [base_vals[n], chosen[n]] for n in chosen})
     m = evaluate.evaluate(ex, params, tracks, keys)
-    obj, excess, detail = _scores(pb, m, guarded)
+    vals = {n: np.asarray([base_vals[n], chosen[n]]) for n in chosen}
+    obj, excess, detail = _scores(pb, m, guarded, vals)
+    per_all = _per_motion(pb, m, vals)
     out = {}
     for i, label in enumerate(("base", "tuned")):
         n = m["contact_count"].shape[1]
-        per = np.asarray(m[pb.objective][i] if pb.objective != "time_to_target_mean" else np.nan, np.float64)
+        per = per_all[i]
         rate = lambda e: {"count": int(e.sum()), "rate": float(e.mean()), "wilson95": list(wilson(int(e.sum()), n))}  # noqa: E731
         static_any = np.zeros(n, bool)
-        for k in (sweep.STATIC if pb.static == "all" else guarded):
+        for k in _kinds(pb, guarded):
             static_any |= m[k][i] > 0
         out[label] = {
             "parameters": base_vals if label == "base" else chosen,

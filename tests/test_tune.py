@@ -149,3 +149,30 @@ def test_gradient_refinement_runs_and_reports_whether_it_helped(tmp_path):
     cands = pq.read_table(tmp_path / "out" / "candidates.parquet").to_pydict()
     assert len(cands["candidate"]) == 4 + 2, "each refinement step is evaluated and recorded"
     assert res["best_on_training"]["objective"] == ref["final_best_objective"]
+
+
+def test_maximising_a_free_parameter_picks_the_largest_feasible_value(tmp_path):
+    """Guideline 6's form: the objective is a knob itself (E_term there; κ_s here, on the
+    tiny problem's compiled shapes), the constraints the robot's fail-safe limits."""
+    text = PROBLEM.format(base=ROOT / "configs" / "exp5.toml", method="sobol").replace(
+        'metric = "tracking_error_integral"', 'maximize = "erg.kappa_s"').replace(
+        "[train]", '[constraints]\nstatic = "fail_safe"\n[train]')
+    path = tmp_path / "p.toml"
+    path.write_text(text)
+    pb = tune.load(path)
+    assert pb.maximize == "erg.kappa_s" and pb.static == "fail_safe"
+    res = tune.run(pb, tmp_path / "out", quiet=True)
+    cands = pq.read_table(tmp_path / "out" / "candidates.parquet").to_pydict()
+    feas = [k for k, f in zip(cands["erg.kappa_s"], cands["feasible"]) if f]
+    assert feas and res["best_on_training"]["erg.kappa_s"] == max(feas)
+    assert res["validation"]["tuned"]["objective_mean"] == pytest.approx(-max(feas))
+    assert res["refinement"] is None
+
+    for bad, match in (('maximize = "erg.kappa_c"', r"objective.maximize = 'erg.kappa_c': must be one of the free"),
+                       ('maximize = "erg.kappa_s"\nmetric = "min_dsm"', "either metric = METRIC .* or maximize")):
+        path.write_text(text.replace('maximize = "erg.kappa_s"', bad))
+        with pytest.raises(ErgJaxError, match=match):
+            tune.load(path)
+    path.write_text(text.replace('static = "fail_safe"', 'static = "reflex"'))
+    with pytest.raises(ErgJaxError, match="constraints.static = 'reflex': must be 'guarded'.*'fail_safe'"):
+        tune.load(path)
