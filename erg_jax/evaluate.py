@@ -32,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import re
 from collections.abc import Callable, Iterable
 
 import jax
@@ -218,9 +219,18 @@ def evaluate(
     return {k: v.reshape((n_params, n_scen) + v.shape[1:]) for k, v in out.items()}
 
 
+def field_of(name: str) -> tuple[str, int | None]:
+    """A knob's Params field and element: ``"kappa_s"`` → ("kappa_s", None),
+    ``"kp[3]"`` → ("kp", 2) (joints numbered from 1, as in the paper)."""
+    m = re.fullmatch(r"(\w+)\[(\d+)\]", name)
+    return (m[1], int(m[2]) - 1) if m else (name, None)
+
+
 def stack_params(base, values: dict) -> object:
-    """A Params batch: ``base`` repeated P times with the named scalar fields set to
-    ``values[name]`` ((P,) arrays). Field names are those of :class:`~erg_jax.params.Params`."""
+    """A Params batch: ``base`` repeated P times with the named knobs set to
+    ``values[name]`` ((P,) arrays). Names are :class:`~erg_jax.params.Params` fields
+    (a scalar field, or a vector field set whole) or one element of a vector
+    field, ``"kp[3]"`` (joint 3)."""
     sizes = {len(np.asarray(v)) for v in values.values()}
     if len(sizes) != 1:
         raise ErgJaxError(f"stack_params: every value list needs the same length, got {sorted(sizes)}")
@@ -228,12 +238,31 @@ def stack_params(base, values: dict) -> object:
     batch = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), base)
     fields = {}
     for name, v in values.items():
-        if not hasattr(base, name):
+        field, index = field_of(name)
+        if not hasattr(base, field):
             raise ErgJaxError(f"stack_params: {name!r} is not a Params field")
-        ref = getattr(base, name)
+        ref = getattr(base, field)
         v = jnp.asarray(np.asarray(v, np.float64), ref.dtype)
-        fields[name] = jnp.broadcast_to(v.reshape((n,) + (1,) * ref.ndim), (n,) + ref.shape)
+        if index is None:
+            fields[field] = jnp.broadcast_to(v.reshape((n,) + (1,) * ref.ndim), (n,) + ref.shape)
+        else:
+            if ref.ndim != 1 or not 0 <= index < ref.shape[0]:
+                raise ErgJaxError(f"stack_params: {name!r}: {field} has shape {ref.shape}, no element {index + 1}")
+            cur = fields.get(field, getattr(batch, field))
+            fields[field] = cur.at[:, index].set(v)
     return dataclasses.replace(batch, **fields)
+
+
+def set_params(base, values: dict) -> object:
+    """One Params with the named knobs (as for :func:`stack_params`) set to scalars
+    (traced values allowed: used to differentiate through a rollout)."""
+    fields = {}
+    for name, v in values.items():
+        field, index = field_of(name)
+        ref = fields.get(field, getattr(base, field))
+        v = jnp.asarray(v, ref.dtype)
+        fields[field] = v if index is None else ref.at[index].set(v)
+    return dataclasses.replace(base, **fields)
 
 
 def with_people(ex, keys, hp=None, body=None):

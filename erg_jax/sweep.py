@@ -41,6 +41,7 @@ import json
 import math
 import os
 import pathlib
+import re
 import shutil
 import sys
 import time
@@ -58,13 +59,58 @@ FAMILY_NAMES = ("reach", "intrusion", "lean", "idle")
 
 
 def sweepable() -> tuple[str, ...]:
-    """``erg.*`` keys whose value is one number: the parameters a sweep may vary."""
+    """The knobs a sweep or a tuning problem may vary: ``erg.*`` keys whose value is
+    one number, and each joint's PD gain, ``pd.kp[1]`` … ``pd.kd[7]``."""
     from erg_jax import config, params
 
     fields = {f.name for f in dataclasses.fields(params.Params)}
-    return tuple(sorted(f"erg.{k}" for k, v in config.DEFAULT_ERG.items()
-                        if k in fields and isinstance(v, (int, float)) and not isinstance(v, bool)
-                        and k not in ("update_dt", "dt_pred")))
+    erg = [f"erg.{k}" for k, v in config.DEFAULT_ERG.items()
+           if k in fields and isinstance(v, (int, float)) and not isinstance(v, bool) and k not in ("update_dt", "dt_pred")]
+    pd = [f"pd.{g}[{j}]" for g in ("kp", "kd") for j in range(1, 8)]
+    return tuple(sorted(erg) + pd)
+
+
+_PD_KNOB = re.compile(r"pd\.(kp|kd)\[([1-7])\]")
+
+
+def knob_field(name: str) -> str:
+    """The knob's key for :func:`erg_jax.evaluate.stack_params`: ``erg.kappa_s`` → ``kappa_s``,
+    ``pd.kp[3]`` → ``kp[3]``."""
+    return name.split(".", 1)[1]
+
+
+def set_knob(raw: dict, name: str, value: float) -> None:
+    """Set knob ``name`` in a raw (unvalidated) config dict, in place."""
+    from erg_jax import config
+
+    m = _PD_KNOB.fullmatch(name)
+    if m:
+        pd = raw.setdefault("pd", {})
+        vec = list(pd.get(m[1], config.DEFAULT_PD[m[1]]))
+        vec[int(m[2]) - 1] = float(value)
+        pd[m[1]] = vec
+    else:
+        sec, key = name.split(".", 1)
+        raw.setdefault(sec, {})[key] = float(value)
+
+
+def knob_value(cfg, name: str) -> float:
+    """The knob's value in a validated config."""
+    m = _PD_KNOB.fullmatch(name)
+    return float(cfg.pd[m[1]][int(m[2]) - 1]) if m else float(cfg.erg[name.split(".", 1)[1]])
+
+
+def knob_overrides(cfg, values: dict) -> list[str]:
+    """``--set`` overrides that give ``cfg`` the knob values ``values`` (name → number)."""
+    out, pd = [], {}
+    for name, v in values.items():
+        m = _PD_KNOB.fullmatch(name)
+        if m:
+            vec = pd.setdefault(m[1], [float(x) for x in cfg.pd[m[1]]])
+            vec[int(m[2]) - 1] = float(v)
+        else:
+            out.append(f"{name}={float(v)!r}")
+    return out + [f"pd.{g}={vec!r}" for g, vec in pd.items()]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -270,8 +316,7 @@ def parameter_sets(sw: Sweep) -> dict[str, np.ndarray]:
     for i in range(n):
         r = json.loads(json.dumps(raw))
         for name, v in vals.items():
-            sec, key = name.split(".", 1)
-            r.setdefault(sec, {})[key] = float(v[i])
+            set_knob(r, name, v[i])
         try:
             config.validate(r, str(sw.base))
         except ConfigError as e:
@@ -426,7 +471,7 @@ def _build(sw: Sweep, vals: dict, backend=None):
 
     cfg = config.load(sw.base, list(sw.overrides))
     ex = config.build(cfg, backend=backend)
-    params = evaluate.stack_params(ex.params, {n.split(".", 1)[1]: v for n, v in vals.items()})
+    params = evaluate.stack_params(ex.params, {knob_field(n): v for n, v in vals.items()})
     ex, tracks, keys = sample_people(ex, sw.human)
     return cfg, ex, params, tracks, keys
 

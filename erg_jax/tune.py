@@ -118,10 +118,10 @@ def loads(text: str, source: str = "<problem>") -> Problem:
         sweep.check_range(source, key, spec, "free parameters")
         lo, hi = spec["min"], spec["max"]
         for v in (lo, hi):  # both ends must be allowed by the config's own checks
-            sec, k = name.split(".", 1)
+            r = _raw(base, overrides)
+            sweep.set_knob(r, name, v)
             try:
-                config.validate({**_raw(base, overrides), sec: {**_raw(base, overrides).get(sec, {}), k: float(v)}},
-                                str(base))
+                config.validate(r, str(base))
             except ConfigError as e:
                 _fail(source, key, spec, f"the end {v} is not allowed: {e}")
     obj = raw.get("objective", {})
@@ -357,7 +357,7 @@ def run(pb: Problem, out, *, force: bool = False, quiet: bool = False, backend=N
         u = np.asarray(u, np.float64)
         vals = to_values(pb, u)
         _check_sets(pb, cfg, vals)
-        params = evaluate.stack_params(ex.params, {n.split(".", 1)[1]: v for n, v in vals.items()})
+        params = evaluate.stack_params(ex.params, {sweep.knob_field(n): v for n, v in vals.items()})
         m = evaluate.evaluate(ex, params, tracks, keys)
         obj, excess, detail = _scores(pb, m, guarded, vals)
         for i in range(u.shape[0]):
@@ -381,7 +381,7 @@ def run(pb: Problem, out, *, force: bool = False, quiet: bool = False, backend=N
         for g in range(pb.generations):
             evaluate_population(u_all[g * pb.population:(g + 1) * pb.population], g)
     else:
-        start = to_unit(pb, {n: np.asarray([cfg.erg[n.split(".", 1)[1]]]) for n in names})[0]
+        start = to_unit(pb, {n: np.asarray([sweep.knob_value(cfg, n)]) for n in names})[0]
         state = cmaes_init(dim, np.clip(start, 0.05, 0.95), 0.25, pb.population)
         key = jax.random.key(pb.seed)
         for g in range(pb.generations):
@@ -407,7 +407,7 @@ def run(pb: Problem, out, *, force: bool = False, quiet: bool = False, backend=N
     else:
         chosen = {n: best[n] for n in names}
         result["validation"] = _validate(pb, cfg, base_ex, chosen, guarded)
-        tuned = config.load(pb.base, list(pb.overrides) + [f"{n}={v!r}" for n, v in chosen.items()])
+        tuned = config.load(pb.base, list(pb.overrides) + sweep.knob_overrides(cfg, chosen))
         export.export(tuned, out / "tuned.toml", {
             "tuning_problem": pb.source, "method": pb.method, "search_seed": pb.seed,
             "train": json.dumps(pb.train), "validation_set": json.dumps(pb.validation),
@@ -427,7 +427,7 @@ def _smooth_objective(pb, ex, tracks, keys, names):
     import jax
     import jax.numpy as jnp
 
-    from erg_jax import metrics, simulate
+    from erg_jax import evaluate, metrics, simulate, sweep
 
     setup = ex.setup if tracks is None else dataclasses.replace(ex.setup, moving_obstacles=True)
     lo = jnp.asarray([float(pb.free[n]["min"]) for n in names])
@@ -438,7 +438,7 @@ def _smooth_objective(pb, ex, tracks, keys, names):
     def f(u):
         u = jnp.clip(u, 0.0, 1.0)
         v = jnp.where(log, jnp.exp(jnp.log(lo) + u * (jnp.log(hi) - jnp.log(lo))), lo + u * (hi - lo))
-        p = dataclasses.replace(ex.params, **{n.split(".", 1)[1]: v[j].astype(ex.dtype) for j, n in enumerate(names)})
+        p = evaluate.set_params(ex.params, {sweep.knob_field(n): v[j] for j, n in enumerate(names)})
 
         def one(obs, key):
             sc = ex.scenario if obs is None else dataclasses.replace(ex.scenario, obstacles=obs)
@@ -493,15 +493,14 @@ def _refine(pb, ex, tracks, keys, names, best, evaluate_population, say) -> dict
 
 def _check_sets(pb, cfg, vals):
     """Every candidate passes the base config's own validation (e.g. ζ > δ)."""
-    from erg_jax import config
+    from erg_jax import config, sweep
 
     raw = _raw(pb.base, pb.overrides)
     n = len(next(iter(vals.values())))
     for i in range(n):
         r = json.loads(json.dumps(raw))
         for name, v in vals.items():
-            sec, key = name.split(".", 1)
-            r.setdefault(sec, {})[key] = float(v[i])
+            sweep.set_knob(r, name, v[i])
         try:
             config.validate(r, str(pb.base))
         except ConfigError as e:
@@ -515,8 +514,8 @@ def _validate(pb, cfg, base_ex, chosen: dict, guarded) -> dict:
     from erg_jax.studies import wilson
 
     ex, tracks, keys = sweep.sample_people(base_ex, pb.validation or pb.train)
-    base_vals = {n: cfg.erg[n.split(".", 1)[1]] for n in chosen}
-    params = evaluate.stack_params(ex.params, {n.split(".", 1)[1]: [base_vals[n], chosen[n]] for n in chosen})
+    base_vals = {n: sweep.knob_value(cfg, n) for n in chosen}
+    params = evaluate.stack_params(ex.params, {sweep.knob_field(n): [base_vals[n], chosen[n]] for n in chosen})
     m = evaluate.evaluate(ex, params, tracks, keys)
     vals = {n: np.asarray([base_vals[n], chosen[n]]) for n in chosen}
     obj, excess, detail = _scores(pb, m, guarded, vals)
@@ -541,7 +540,8 @@ def _validate(pb, cfg, base_ex, chosen: dict, guarded) -> dict:
             "feasible": bool(excess[i] <= 0),
         }
     b, t = out["base"]["objective_mean"], out["tuned"]["objective_mean"]
-    out["improvement"] = None if not (np.isfinite(b) and np.isfinite(t) and b != 0) else float((b - t) / abs(b))
+    ok = np.isfinite(b) and np.isfinite(t) and b != 0 and not pb.maximize  # a knob's own value is no improvement
+    out["improvement"] = float((b - t) / abs(b)) if ok else None
     return out
 
 
