@@ -78,6 +78,10 @@ def worst_rollouts(folder, by: str, worst: int) -> list[dict]:
     path = folder / "metrics.parquet"
     if not (folder / "manifest.json").is_file():
         raise ErgJaxError(f"{folder}: no manifest.json: not a sweep results folder")
+    command = json.loads((folder / "manifest.json").read_text()).get("command")
+    if command != "erg-jax sweep":
+        raise ErgJaxError(f"{folder}: a results folder of {command!r}, not of 'erg-jax sweep': "
+                          "viz re-simulates the rollouts of a sweep")
     if not path.is_file():
         raise ErgJaxError(f"{folder}: the sweep is not complete (no metrics.parquet); run it again with --resume")
     cols = pq.read_table(path).to_pydict()

@@ -98,6 +98,11 @@ def test_worst_rollouts_rank_as_a_brute_force_sort_and_bad_requests_are_named(re
         viz.worst_rollouts(out, "min_distance", 0)
     with pytest.raises(ErgJaxError, match="not a sweep results folder"):
         viz.worst_rollouts(out / "viz", "min_distance", 1)
+    tuned = out.parent / "tune-like"
+    tuned.mkdir(exist_ok=True)
+    (tuned / "manifest.json").write_text(json.dumps({"command": "erg-jax tune"}))
+    with pytest.raises(ErgJaxError, match="a results folder of 'erg-jax tune', not of 'erg-jax sweep'"):
+        viz.worst_rollouts(tuned, "min_distance", 1)
     assert cli.main(["viz", str(out), "--by", "nonsense"]) == 2
 
 
