@@ -324,7 +324,8 @@ def _scores(pb: Problem, m: dict, guarded: list[str], vals: dict) -> tuple[np.nd
         obj = np.where(np.isnan(per).any(axis=1), np.nan, per.mean(axis=1))
     return obj, excess.astype(np.float64), {"static_violations": static, "robot_moving_rate": moving,
                                             "energy_over_limit_rate": energy,
-                                            "min_distance_mean": np.mean(m["min_distance"], axis=1)}
+                                            "min_distance_mean": np.mean(m["min_distance"], axis=1),
+                                            "min_dsm_mean": np.mean(m["min_dsm"], axis=1)}
 
 
 # --------------------------------------------------------------------------- running
@@ -555,10 +556,14 @@ def _ci(x):
 
 
 def _pareto(out: pathlib.Path, rows: list[dict], objective: str) -> None:
+    """Feasible candidates not beaten on both the objective and the safety margin: the
+    mean minimum distance to the people, or, where there are none (obstacle-free
+    problems), the mean smallest DSM Δ (how close the predictions came to a limit)."""
+    safety = "min_distance_mean" if any(np.isfinite(r["min_distance_mean"]) for r in rows) else "min_dsm_mean"
     feas = [r for r in rows if r["feasible"] and np.isfinite(r["objective"])]
     front = []
     for r in sorted(feas, key=lambda r: r["objective"]):
-        if not front or r["min_distance_mean"] > front[-1]["min_distance_mean"]:
+        if not front or r[safety] > front[-1][safety]:
             front.append(r)
     keys = list(rows[0])
     with open(out / "pareto.csv", "w") as fh:
@@ -573,12 +578,11 @@ def _pareto(out: pathlib.Path, rows: list[dict], objective: str) -> None:
     fig, ax = plt.subplots(figsize=(5, 3.6))
     inf = [r for r in rows if not r["feasible"]]
     if inf:
-        ax.scatter([r["objective"] for r in inf], [r["min_distance_mean"] for r in inf], s=8, c="0.7",
-                   label="infeasible")
-    ax.scatter([r["objective"] for r in feas], [r["min_distance_mean"] for r in feas], s=10, label="feasible")
-    ax.plot([r["objective"] for r in front], [r["min_distance_mean"] for r in front], "r.-", label="Pareto front")
+        ax.scatter([r["objective"] for r in inf], [r[safety] for r in inf], s=8, c="0.7", label="infeasible")
+    ax.scatter([r["objective"] for r in feas], [r[safety] for r in feas], s=10, label="feasible")
+    ax.plot([r["objective"] for r in front], [r[safety] for r in front], "r.-", label="Pareto front")
     ax.set_xlabel(f"mean {objective}")
-    ax.set_ylabel("mean minimum distance (m)")
+    ax.set_ylabel("mean minimum distance (m)" if safety == "min_distance_mean" else "mean smallest DSM Δ")
     ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(out / "pareto.png", dpi=110)
