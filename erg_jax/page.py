@@ -15,6 +15,7 @@ import base64
 import html
 import json
 import pathlib
+import re
 
 from erg_jax import sweep
 
@@ -58,6 +59,11 @@ def _table(head, rows, left=0) -> str:
     return f"<table><tr>{th}</tr>{body}</table>"
 
 
+def _code(text: str) -> str:
+    """Markdown's `inline code` as <code> (in already escaped text)."""
+    return re.sub(r"`([^`]+)`", r"<code>\1</code>", text)
+
+
 def _rate(r: dict, n: int) -> str:
     lo, hi = r["wilson95"]
     return f"{r['count']}/{n} [{lo:.2f}, {hi:.2f}]"
@@ -82,7 +88,7 @@ def render(folder, **constraints) -> str:
         by_pair.setdefault((r["param_set"], r["scenario"]), []).append(r)
 
     parts = [f"<h1>{e(d['title'])}</h1>", f"<p>{e(d['plan'])}</p>", "<h2>Safety constraints</h2><ul>"]
-    parts += [f"<li>{e(c)}</li>" for c in d["constraints"]] + ["</ul>"]
+    parts += [f"<li>{_code(e(c))}</li>" for c in d["constraints"]] + ["</ul>"]
     parts.append(f"<h2>Best settings ({d['n_feasible']} of {d['n_sets']} sets meet the constraints; "
                  f"by mean {e(d['perf'])})</h2>")
     if d["feasible"]:
