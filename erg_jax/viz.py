@@ -17,7 +17,8 @@ writes one ``.rrd`` per rollout plus ``index.json``:
   yellow: inside ζ, green: clear); ``world/contacts``: contact onsets with
   their ISO/TS 15066 energy ratio.
 - ``plots``: q, q_v, q_r per joint; Δ, min(Δ_T, Δ_V) and each κ-scaled DSM
-  term; distances to each obstacle; |τ|/τ_max per joint against 1.
+  term; distances to each obstacle; |τ|/τ_max per joint against 1. ``log``:
+  which term sets Δ, each time that changes; contact onsets; a mismatch.
 - ``summary``: the rollout's identity, its parameters and stored against
   re-computed metrics (a mismatch is said there and in ``log``).
 
@@ -406,6 +407,14 @@ def record(path, ex, sc, rec, *, title: str, summary_md: str, mismatch: list[str
         for j in range(r[field].shape[1]):
             stream.send_columns(f"/plots/distance/{label}{j + 1}", indexes=time,
                                 columns=rr.Scalars.columns(scalars=r[field][:, j]))
+    # which term sets Δ when: an event each time the smallest κ-scaled term changes
+    terms = np.where(np.isfinite(r["dsm_terms"]), r["dsm_terms"], np.inf)
+    if np.isfinite(terms).any():
+        active = np.argmin(terms, axis=1)
+        for k in np.flatnonzero(np.concatenate([[True], active[1:] != active[:-1]])):
+            stream.set_time(TIMELINE, duration=float(t[k]))
+            stream.log("/log", rr.TextLog(f"t = {t[k]:.2f} s: Δ set by the {DSM_TERMS[active[k]]} term "
+                                          f"({terms[k, active[k]]:.3g})", level="DEBUG"))
     alld = np.concatenate([r["wall_dist"], dist], axis=1)
     if alld.shape[1]:
         stream.send_columns("/plots/distance/min", indexes=time, columns=rr.Scalars.columns(scalars=alld.min(axis=1)))

@@ -181,6 +181,15 @@ def test_a_recording_holds_the_scene_and_equals_the_rollout_record(results):
     ratios = [float(x) for ls in labels for x in re.findall(r"E/E_max = ([0-9.e+-]+)", " ".join(ls))]
     assert m["contact_count"] == len(ratios) >= 1
     assert max(ratios) == pytest.approx(m["contact_energy_ratio_max"], rel=1e-2)
+    # the term that sets Δ, logged at each change, is the smallest κ-scaled term there
+    ts, texts = _column(ch["/log"], "TextLog:text")
+    terms = np.where(np.isfinite(r["dsm_terms"]), r["dsm_terms"], np.inf)
+    active = np.argmin(terms, axis=1)
+    changes = [(t0, x) for t0, ls in zip(ts, texts) for x in ls if "Δ set by" in x]
+    assert len(changes) == 1 + int(np.sum(active[1:] != active[:-1]))
+    for t0, x in changes:
+        k = int(np.argmin(np.abs(r["t"] - t0)))
+        assert f"the {DSM_TERMS[active[k]]} term" in x
     # the controller's view: the track two updates late, with 5 mm noise on every position
     _, seen = _column(ch["/world/sensed/spheres"], "Ellipsoids3D:centers")
     err = np.array(seen, np.float64)[2:, 0] - obs.sphere_center[: len(r["t"]) - 2, 0]
