@@ -276,9 +276,11 @@ def _peak_bytes():
     return {"process_max_rss_bytes": int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)}
 
 
-def sweep_workload(dtype: str, backend: str, batches, loop_n: int, duration: float = 10.0) -> list[dict]:
+def sweep_workload(dtype: str, backend: str, batches, loop_n: int, duration: float = 10.0, on_row=None) -> list[dict]:
     """Rollouts/s and predicted steps/s of ``evaluate`` (metrics included) against batch
-    size, and the same rollouts as a Python loop of single jitted rollouts."""
+    size, and the same rollouts as a Python loop of single jitted rollouts. ``on_row(rows)``
+    after each figure (the caller saves them: a run cut short keeps what it measured)."""
+    on_row = on_row or (lambda rows: None)
     import jax
     import jax.numpy as jnp
 
@@ -315,6 +317,7 @@ def sweep_workload(dtype: str, backend: str, batches, loop_n: int, duration: flo
             "all_finite": not bool(np.asarray(out["nonfinite"]).any()), **_peak_bytes(),
         })
         print(json.dumps(rows[-1]), flush=True)
+        on_row(rows)
 
     # what a user without the evaluator does: one jitted single rollout, called in a loop
     keys = jax.random.split(jax.random.key(0), loop_n)
@@ -343,6 +346,7 @@ def sweep_workload(dtype: str, backend: str, batches, loop_n: int, duration: flo
         "predicted_steps_per_s": loop_n * n_upd * n_pred / sec, **_peak_bytes(),
     })
     print(json.dumps(rows[-1]), flush=True)
+    on_row(rows)
     return rows
 
 
@@ -369,7 +373,12 @@ def sweep_main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=No
     kind = re.sub(r"[^A-Za-z0-9]+", "-", dev["device_kind"]).strip("-").lower() or dev["backend"]
     path = out_dir / f"{result['date'][:10]}-{kind}-sweep.json"
     for backend in backends:
-        result["rows"] += sweep_workload(dtype, backend, batches, loop_n, duration)
+        done = list(result["rows"])
+
+        def save(rows, done=done):
+            path.write_text(json.dumps({**result, "rows": done + rows}, indent=2) + "\n")
+
+        result["rows"] = done + sweep_workload(dtype, backend, batches, loop_n, duration, on_row=save)
         path.write_text(json.dumps(result, indent=2) + "\n")
     best = max((r for r in result["rows"] if r["batch"] > 1), key=lambda r: r["rollouts_per_s"])
     loop = [r for r in result["rows"] if r["batch"] == 1 and r["plant_backend"] == best["plant_backend"]][0]
