@@ -398,14 +398,14 @@ def sweep_main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=No
 # --------------------------------------------------------------------------- issue 5: the single-instance controller
 
 
-def controller_latency(repeats: int = 2000, dtype: str = "float64") -> dict:
+def controller_latency(repeats: int = 2000, dtype: str = "float64", margins_in_scan: bool = False) -> dict:
     """``Controller.update`` with the Exp 6 constraint set (head sphere, two arm capsules;
     torque, joint, joint-speed, Cartesian-speed and energy terms; 100-step prediction)
     and ``Controller.torque``, called as a robot loop calls them: numpy in, numpy out."""
     from erg_jax.controller import Controller
 
     root = pathlib.Path(__file__).resolve().parent.parent
-    ctl = Controller.from_config(root / "configs" / "exp6.toml", dtype=dtype)
+    ctl = Controller.from_config(root / "configs" / "exp6.toml", dtype=dtype, margins_in_scan=margins_in_scan)
     q0 = np.asarray([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
     q_r = q0 + np.asarray([0.3, 0.2, -0.1, 0.2, 0.0, -0.1, 0.1])
     obstacles = {"spheres": [([0.55, 0.25, 0.80], 0.10)],
@@ -436,7 +436,7 @@ def controller_latency(repeats: int = 2000, dtype: str = "float64") -> dict:
     return {
         "what": "Controller.update (Exp 6 constraint set, 100-step prediction) and Controller.torque (ten per "
                 "update, as at 1 kHz), numpy in/out",
-        "dtype": dtype, "repeats": repeats, "compile_s": compile_s,
+        "dtype": dtype, "margins_in_scan": margins_in_scan, "repeats": repeats, "compile_s": compile_s,
         "update_median_ms": float(np.median(upd) * 1e3), "update_p99_ms": float(np.percentile(upd, 99) * 1e3),
         "update_mean_ms": float(upd.mean() * 1e3),
         "torque_median_us": float(np.median(tor) * 1e6), "torque_p99_us": float(np.percentile(tor, 99) * 1e6),
@@ -450,9 +450,11 @@ def controller_main(out_dir: pathlib.Path = pathlib.Path("results/bench"), repea
     dev = provenance.device_info()
     result = {"date": provenance.now_utc(), "device": dev, "versions": provenance.versions(),
               "git": provenance.git_commit(), "rows": []}
+    # the two layouts of the margin computation side by side (Structure.margins_in_scan), interleaved
     for dt in ("float64", "float32"):
-        result["rows"].append(controller_latency(repeats, dt))
-        print(json.dumps(result["rows"][-1]), flush=True)
+        for in_scan in (False, True):
+            result["rows"].append(controller_latency(repeats, dt, in_scan))
+            print(json.dumps(result["rows"][-1]), flush=True)
     out_dir.mkdir(parents=True, exist_ok=True)
     kind = re.sub(r"[^A-Za-z0-9]+", "-", dev["device_kind"]).strip("-").lower() or dev["backend"]
     path = out_dir / f"{result['date'][:10]}-{kind}-controller.json"

@@ -21,6 +21,8 @@ over 10 s).
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 __all__ = ["Controller", "NumpyGravity"]
@@ -70,7 +72,7 @@ def _cross(a, b):
 class Controller:
     """PD+g at 1 kHz and the ERG at 100 Hz for one arm (see the module docstring)."""
 
-    def __init__(self, cfg, dtype: str = "float64"):
+    def __init__(self, cfg, dtype: str = "float64", margins_in_scan: bool = False):
         import jax
         import jax.numpy as jnp
 
@@ -82,7 +84,10 @@ class Controller:
         self.dtype = jnp.float64 if dtype == "float64" else jnp.float32
         self._np_dtype = np.float64 if dtype == "float64" else np.float32
         self.config = cfg
-        self.params, self.structure = config_lib.controller_law(cfg, self.dtype)
+        self.params, structure = config_lib.controller_law(cfg, self.dtype)
+        # one arm: the margins of all predicted samples in one vectorised pass after the
+        # prediction scan are ~1.5x faster than inside it (same values; Structure docs)
+        self.structure = dataclasses.replace(structure, margins_in_scan=margins_in_scan)
         self.t_erg = cfg.erg["t_erg"]
         p, s = self.params, self.structure
         self._torque = jax.jit(lambda q, qd, qv: governor.pd_torque(p, q, qd, qv))  # the reference
@@ -109,11 +114,11 @@ class Controller:
         return cls(export.load(path), dtype)
 
     @classmethod
-    def from_config(cls, path, overrides=(), dtype: str = "float64") -> Controller:
-        """The controller of a scenario config (its [robot], [pd] and [erg])."""
+    def from_config(cls, path, overrides=(), dtype: str = "float64", **kw) -> Controller:
+        """The controller of a scenario config (its [robot], [pd] and [erg]); ``kw`` as for the constructor."""
         from erg_jax import config as config_lib
 
-        return cls(config_lib.load(path, overrides), dtype)
+        return cls(config_lib.load(path, overrides), dtype, **kw)
 
     def _arr(self, x, shape, name):
         """Checked numpy input in the controller's dtype (jit converts numpy arguments

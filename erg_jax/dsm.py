@@ -152,24 +152,41 @@ def predict(params: Params, structure: Structure, q, qd, q_v, obstacles: Obstacl
     if structure.obstacle_motion != "velocity":
         velocities = None
 
-    def body(carry, j):
-        q_h, qd_h, worst = carry
-        tau, qdd, _, kin = _closed_loop(params, q_h, qd_h, q_v)
-        obs_j = _moved(obstacles, velocities, j * dt)
-        worst = jnp.minimum(worst, constraint_margins(params, structure, q_h, qd_h, tau, obs_j, kin))
-        qd_n = qd_h + dt * qdd
-        return (q_h + dt * qd_n, qd_n, worst), None
+    if structure.margins_in_scan:
+        def body(carry, j):
+            q_h, qd_h, worst = carry
+            tau, qdd, _, kin = _closed_loop(params, q_h, qd_h, q_v)
+            obs_j = _moved(obstacles, velocities, j * dt)
+            worst = jnp.minimum(worst, constraint_margins(params, structure, q_h, qd_h, tau, obs_j, kin))
+            qd_n = qd_h + dt * qdd
+            return (q_h + dt * qd_n, qd_n, worst), None
 
-    worst0 = jnp.full((7,), jnp.inf, q.dtype)
-    steps = jnp.arange(structure.n_pred, dtype=q.dtype)
-    (q_e, qd_e, worst), _ = jax.lax.scan(
-        body, (q, qd, worst0), steps, unroll=structure.unroll
-    )
-    obstacles = _moved(obstacles, velocities, structure.n_pred * dt)
-    # the last sample t' = t + T
-    mass, _, grav, kin = dynamics.dynamics_terms(params.model, q_e, qd_e)
-    tau_e = params.kp * (q_v - q_e) - params.kd * qd_e + grav
-    worst = jnp.minimum(worst, constraint_margins(params, structure, q_e, qd_e, tau_e, obstacles, kin))
+        worst0 = jnp.full((7,), jnp.inf, q.dtype)
+        steps = jnp.arange(structure.n_pred, dtype=q.dtype)
+        (q_e, qd_e, worst), _ = jax.lax.scan(body, (q, qd, worst0), steps, unroll=structure.unroll)
+        # the last sample t' = t + T
+        mass, _, grav, kin = dynamics.dynamics_terms(params.model, q_e, qd_e)
+        tau_e = params.kp * (q_v - q_e) - params.kd * qd_e + grav
+        obs_e = _moved(obstacles, velocities, structure.n_pred * dt)
+        worst = jnp.minimum(worst, constraint_margins(params, structure, q_e, qd_e, tau_e, obs_e, kin))
+    else:
+        def body(carry, _):
+            q_h, qd_h = carry
+            tau, qdd, _, kin = _closed_loop(params, q_h, qd_h, q_v)
+            qd_n = qd_h + dt * qdd
+            return (q_h + dt * qd_n, qd_n), (q_h, qd_h, tau, kin)
+
+        (q_e, qd_e), samples = jax.lax.scan(body, (q, qd), None, length=structure.n_pred, unroll=structure.unroll)
+        # the last sample t' = t + T
+        mass, _, grav, kin = dynamics.dynamics_terms(params.model, q_e, qd_e)
+        tau_e = params.kp * (q_v - q_e) - params.kd * qd_e + grav
+        samples = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]], axis=0), samples, (q_e, qd_e, tau_e, kin))
+        times = jnp.arange(structure.n_pred + 1, dtype=q.dtype) * dt
+
+        def one(q_h, qd_h, tau, kin_h, t):
+            return constraint_margins(params, structure, q_h, qd_h, tau, _moved(obstacles, velocities, t), kin_h)
+
+        worst = jnp.min(jax.vmap(one)(*samples, times), axis=0)
     err = q_v - q_e
     energy = 0.5 * qd_e @ (mass @ qd_e) + 0.5 * jnp.sum(params.kp * err * err)
     return worst, energy, (q_e, qd_e)

@@ -137,6 +137,13 @@ class Structure:
     unroll: unroll factor of the prediction scan (speed only; results are identical).
     obstacle_motion: "static" (the paper: obstacles held still over the horizon)
       or "velocity" (each obstacle extrapolated at its tracked velocity).
+    margins_in_scan: where the constraint margins of the predicted samples are
+      computed (speed only; the values agree to ~1e-15): True (default) inside
+      the prediction scan, one sample per step; False after it, all samples in
+      one vectorised pass, leaving only the closed-loop integration sequential.
+      Measured on a 2-core CPU (README "Speed"): False is ~1.5x faster for one
+      arm (the single-instance controller uses it), True faster for vmapped
+      batches (the evaluator).
     """
 
     dsm: tuple[str, ...] = DSM_TERMS
@@ -145,6 +152,7 @@ class Structure:
     t_erg: float = 0.01
     unroll: int = 1
     obstacle_motion: str = "static"
+    margins_in_scan: bool = True
 
     def has(self, term: str) -> bool:
         return term in self.dsm

@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+import pytest
 
 from erg_jax import dsm, robot
 from erg_jax.params import DSM_TERMS, Obstacles, Structure, default_params
@@ -60,7 +61,9 @@ def test_prediction_matches_mujoco_euler():
     assert np.abs(ref_q[-1] - ref_q[0]).max() > 0.01, "the prediction must move"
 
 
-def test_margins_match_brute_force_over_the_window():
+@pytest.mark.parametrize("in_scan", [True, False], ids=["margins-in-scan", "margins-after-scan"])
+def test_margins_match_brute_force_over_the_window(in_scan):
+    """Both layouts of the margin computation (Structure.margins_in_scan) against brute force."""
     q, qd, q_v = _state()
     ref_q, ref_qd, ref_tau, twist, pts = _mujoco_prediction(q, qd, q_v)
     flange = pts[0, -1]
@@ -79,7 +82,8 @@ def test_margins_match_brute_force_over_the_window():
         capsule_end=jnp.asarray([cap[1]]),
         capsule_radius=jnp.asarray([0.05]),
     )
-    m = dsm.margin(params, Structure(n_pred=N_PRED), jnp.asarray(q), jnp.asarray(qd), jnp.asarray(q_v), obs)
+    m = dsm.margin(params, Structure(n_pred=N_PRED, margins_in_scan=in_scan), jnp.asarray(q), jnp.asarray(qd),
+                   jnp.asarray(q_v), obs)
 
     # brute force on MuJoCo's trajectory; obstacle distances by dense sampling of each link
     s = np.linspace(0, 1, 2001)
@@ -136,7 +140,8 @@ def test_switched_off_terms_are_inf_and_delta_is_clipped():
     assert float(far.raw) < 0.0 and float(far.delta) == 0.0
 
 
-def test_velocity_variant_meets_moving_obstacles_where_they_will_be():
+@pytest.mark.parametrize("in_scan", [True, False], ids=["margins-in-scan", "margins-after-scan"])
+def test_velocity_variant_meets_moving_obstacles_where_they_will_be(in_scan):
     """obstacle_motion = "velocity": the sphere margin is the brute-force minimum over
     the window of the distance to the sphere *moved* at its velocity; "static"
     (the paper) holds it still."""
@@ -162,7 +167,7 @@ def test_velocity_variant_meets_moving_obstacles_where_they_will_be():
 
     idx = DSM_TERMS.index("sphere")
     for motion, moving in (("velocity", True), ("static", False)):
-        st = Structure(dsm=("sphere",), n_pred=N_PRED, obstacle_motion=motion)
+        st = Structure(dsm=("sphere",), n_pred=N_PRED, obstacle_motion=motion, margins_in_scan=in_scan)
         m = dsm.margin(P, st, jnp.asarray(q), jnp.asarray(qd), jnp.asarray(q_v), obs, vels)
         np.testing.assert_allclose(float(m.terms[idx]) / float(P.kappa_s), brute(moving), atol=2e-3, err_msg=motion)
     assert brute(True) < brute(False) - 0.2, "the moving sphere comes much nearer within the horizon"
