@@ -61,7 +61,7 @@ _MIN_VISUAL_RADIUS = 0.012  # m: links of zero radius are drawn as thin capsules
 def _metric_columns(cols: dict) -> list[str]:
     out = []
     for k, v in cols.items():
-        if k in _ID_COLUMNS or k.startswith("erg.") or k.startswith("robot.") or k.startswith("human."):
+        if k in _ID_COLUMNS or k.startswith(("erg.", "pd.", "robot.", "human.")):  # ids and swept knobs
             continue
         if len(v) and all(x is None or isinstance(x, (int, float, bool, np.integer, np.floating)) for x in v[:1]):
             out.append(k)
@@ -97,6 +97,8 @@ def worst_rollouts(folder, by: str, worst: int) -> list[dict]:
     else:
         key = np.where(np.isnan(x), np.inf, key)
     order = [i for i in np.argsort(key, kind="stable") if np.isfinite(key[i]) or (by in NAN_IS_WORST and np.isnan(x[i]))]
+    if not order:
+        raise ErgJaxError(f"--by = {by!r}: no rollout of {path} has a finite value of it (e.g. no people or walls)")
     return [{"rank": r + 1, "param_set": int(cols["param_set"][i]), "scenario": int(cols["scenario"][i]),
              "value": None if np.isnan(x[i]) else float(x[i]), "direction": "lowest" if lowest else "highest"}
             for r, i in enumerate(order[:worst])]

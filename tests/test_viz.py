@@ -94,6 +94,8 @@ def test_worst_rollouts_rank_as_a_brute_force_sort_and_bad_requests_are_named(re
         assert [g["value"] for g in got] == [w[0] for w in want]
     with pytest.raises(ErgJaxError, match=r"--by = 'min_distanse': not a metric of .*allowed: .*min_distance"):
         viz.worst_rollouts(out, "min_distanse", 1)
+    with pytest.raises(ErgJaxError, match="--by = 'contact_force_max': no rollout .* has a finite value"):
+        viz.worst_rollouts(out, "contact_force_max", 1)  # the JAX plant computes no contact forces
     with pytest.raises(ErgJaxError, match="--worst = 0: must be an integer ≥ 1"):
         viz.worst_rollouts(out, "min_distance", 0)
     with pytest.raises(ErgJaxError, match="not a sweep results folder"):
