@@ -221,16 +221,16 @@ def evaluate(
 
 def field_of(name: str) -> tuple[str, int | None]:
     """A knob's Params field and element: ``"kappa_s"`` → ("kappa_s", None),
-    ``"kp[3]"`` → ("kp", 2) (joints numbered from 1, as in the paper)."""
+    ``"kp[3]"`` → ("kp", 3) (indices from 0, as in the config's arrays and its errors)."""
     m = re.fullmatch(r"(\w+)\[(\d+)\]", name)
-    return (m[1], int(m[2]) - 1) if m else (name, None)
+    return (m[1], int(m[2])) if m else (name, None)
 
 
 def stack_params(base, values: dict) -> object:
     """A Params batch: ``base`` repeated P times with the named knobs set to
     ``values[name]`` ((P,) arrays). Names are :class:`~erg_jax.params.Params` fields
     (a scalar field, or a vector field set whole) or one element of a vector
-    field, ``"kp[3]"`` (joint 3)."""
+    field, ``"kp[3]"`` (element 3 from 0: the fourth joint)."""
     sizes = {len(np.asarray(v)) for v in values.values()}
     if len(sizes) != 1:
         raise ErgJaxError(f"stack_params: every value list needs the same length, got {sorted(sizes)}")
@@ -247,7 +247,7 @@ def stack_params(base, values: dict) -> object:
             fields[field] = jnp.broadcast_to(v.reshape((n,) + (1,) * ref.ndim), (n,) + ref.shape)
         else:
             if ref.ndim != 1 or not 0 <= index < ref.shape[0]:
-                raise ErgJaxError(f"stack_params: {name!r}: {field} has shape {ref.shape}, no element {index + 1}")
+                raise ErgJaxError(f"stack_params: {name!r}: {field} has shape {ref.shape}, no element {index}")
             cur = fields.get(field, getattr(batch, field))
             fields[field] = cur.at[:, index].set(v)
     return dataclasses.replace(batch, **fields)

@@ -60,17 +60,18 @@ FAMILY_NAMES = ("reach", "intrusion", "lean", "idle")
 
 def sweepable() -> tuple[str, ...]:
     """The knobs a sweep or a tuning problem may vary: ``erg.*`` keys whose value is
-    one number, and each joint's PD gain, ``pd.kp[1]`` … ``pd.kd[7]``."""
+    one number, and each joint's PD gain, ``pd.kp[0]`` … ``pd.kd[6]`` (indices from 0, as
+    in the config's ``pd.kp`` array and in its error messages)."""
     from erg_jax import config, params
 
     fields = {f.name for f in dataclasses.fields(params.Params)}
     erg = [f"erg.{k}" for k, v in config.DEFAULT_ERG.items()
            if k in fields and isinstance(v, (int, float)) and not isinstance(v, bool) and k not in ("update_dt", "dt_pred")]
-    pd = [f"pd.{g}[{j}]" for g in ("kp", "kd") for j in range(1, 8)]
+    pd = [f"pd.{g}[{j}]" for g in ("kp", "kd") for j in range(7)]
     return tuple(sorted(erg) + pd)
 
 
-_PD_KNOB = re.compile(r"pd\.(kp|kd)\[([1-7])\]")
+_PD_KNOB = re.compile(r"pd\.(kp|kd)\[([0-6])\]")
 
 
 def knob_field(name: str) -> str:
@@ -87,7 +88,7 @@ def set_knob(raw: dict, name: str, value: float) -> None:
     if m:
         pd = raw.setdefault("pd", {})
         vec = list(pd.get(m[1], config.DEFAULT_PD[m[1]]))
-        vec[int(m[2]) - 1] = float(value)
+        vec[int(m[2])] = float(value)
         pd[m[1]] = vec
     else:
         sec, key = name.split(".", 1)
@@ -97,7 +98,7 @@ def set_knob(raw: dict, name: str, value: float) -> None:
 def knob_value(cfg, name: str) -> float:
     """The knob's value in a validated config."""
     m = _PD_KNOB.fullmatch(name)
-    return float(cfg.pd[m[1]][int(m[2]) - 1]) if m else float(cfg.erg[name.split(".", 1)[1]])
+    return float(cfg.pd[m[1]][int(m[2])]) if m else float(cfg.erg[name.split(".", 1)[1]])
 
 
 def knob_overrides(cfg, values: dict) -> list[str]:
@@ -107,7 +108,7 @@ def knob_overrides(cfg, values: dict) -> list[str]:
         m = _PD_KNOB.fullmatch(name)
         if m:
             vec = pd.setdefault(m[1], [float(x) for x in cfg.pd[m[1]]])
-            vec[int(m[2]) - 1] = float(v)
+            vec[int(m[2])] = float(v)
         else:
             out.append(f"{name}={float(v)!r}")
     return out + [f"pd.{g}={vec!r}" for g, vec in pd.items()]
@@ -507,10 +508,14 @@ def rerun(folder, param_set: int, scenario: int, backend=None):
 
 
 def _manifest(folder: pathlib.Path) -> dict:
-    path = folder / "manifest.json"
+    """A sweep folder's manifest; a folder of another command (run, tune) is named as such."""
+    path = pathlib.Path(folder) / "manifest.json"
     if not path.is_file():
         raise ErgJaxError(f"{folder}: no manifest.json: not a sweep results folder")
-    return json.loads(path.read_text())
+    man = json.loads(path.read_text())
+    if man.get("command") != "erg-jax sweep":
+        raise ErgJaxError(f"{folder}: a results folder of {man.get('command')!r}, not of 'erg-jax sweep'")
+    return man
 
 
 def _after_chunk(i: int) -> None:

@@ -575,13 +575,15 @@ def _pareto(out: pathlib.Path, rows: list[dict], objective: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    # a maximised knob is minimised as its negative: plot it as itself
+    sign, xlabel = (-1.0, f"{objective[1:]} (maximised)") if objective.startswith("-") else (1.0, f"mean {objective}")
     fig, ax = plt.subplots(figsize=(5, 3.6))
     inf = [r for r in rows if not r["feasible"]]
     if inf:
-        ax.scatter([r["objective"] for r in inf], [r[safety] for r in inf], s=8, c="0.7", label="infeasible")
-    ax.scatter([r["objective"] for r in feas], [r[safety] for r in feas], s=10, label="feasible")
-    ax.plot([r["objective"] for r in front], [r[safety] for r in front], "r.-", label="Pareto front")
-    ax.set_xlabel(f"mean {objective}")
+        ax.scatter([sign * r["objective"] for r in inf], [r[safety] for r in inf], s=8, c="0.7", label="infeasible")
+    ax.scatter([sign * r["objective"] for r in feas], [r[safety] for r in feas], s=10, label="feasible")
+    ax.plot([sign * r["objective"] for r in front], [r[safety] for r in front], "r.-", label="Pareto front")
+    ax.set_xlabel(xlabel)
     ax.set_ylabel("mean minimum distance (m)" if safety == "min_distance_mean" else "mean smallest DSM Δ")
     ax.legend(fontsize=7)
     fig.tight_layout()

@@ -73,16 +73,13 @@ def worst_rollouts(folder, by: str, worst: int) -> list[dict]:
     param_set, scenario and value, worst first."""
     import pyarrow.parquet as pq
 
+    from erg_jax import sweep
+
     folder = pathlib.Path(folder)
     if not isinstance(worst, int) or isinstance(worst, bool) or worst < 1:
         raise ErgJaxError(f"--worst = {worst!r}: must be an integer ≥ 1")
     path = folder / "metrics.parquet"
-    if not (folder / "manifest.json").is_file():
-        raise ErgJaxError(f"{folder}: no manifest.json: not a sweep results folder")
-    command = json.loads((folder / "manifest.json").read_text()).get("command")
-    if command != "erg-jax sweep":
-        raise ErgJaxError(f"{folder}: a results folder of {command!r}, not of 'erg-jax sweep': "
-                          "viz re-simulates the rollouts of a sweep")
+    sweep._manifest(folder)  # a sweep's folder, or a named error
     if not path.is_file():
         raise ErgJaxError(f"{folder}: the sweep is not complete (no metrics.parquet); run it again with --resume")
     cols = pq.read_table(path).to_pydict()
@@ -174,38 +171,24 @@ def _z_to(v: np.ndarray) -> np.ndarray:
     return np.concatenate([axis / s * math.sin(half), [math.cos(half)]])
 
 
-def _closest_link_point(pts: np.ndarray, a: np.ndarray, b: np.ndarray, radii: np.ndarray):
-    """For one time: the link segment (of ``pts`` (8, 3)) nearest to segment a–b, and
-    the closest points on both (a = b for a sphere)."""
-    best = (np.inf, None, None)
-    for k in range(pts.shape[0] - 1):
-        p, q = _segment_segment(pts[k], pts[k + 1], a, b)
-        d = np.linalg.norm(p - q) - radii[k]
-        if d < best[0]:
-            best = (d, p, q)
-    return best
+def closest_points(pts, radii, start, end) -> np.ndarray:
+    """(T, K, 2, 3): for each time and obstacle segment ``start``–``end`` (T, K, 3) (a
+    sphere: start = end), the closest points on the arm's nearest link (by surface
+    distance, link radii ``radii`` (7,)) and on the obstacle's axis; ``pts`` (T, 8, 3)."""
+    import jax
+    import jax.numpy as jnp
 
+    from erg_jax import geometry
 
-def _segment_segment(p0, p1, q0, q1):
-    """Closest points of segments p0p1 and q0q1 (brute-force safe clamped solution)."""
-    d1, d2, r = p1 - p0, q1 - q0, p0 - q0
-    a, e, f = d1 @ d1, d2 @ d2, d2 @ r
-    if a < 1e-16 and e < 1e-16:
-        return p0, q0
-    if a < 1e-16:
-        return p0, q0 + np.clip(f / e, 0, 1) * d2
-    c = d1 @ r
-    if e < 1e-16:
-        return p0 + np.clip(-c / a, 0, 1) * d1, q0
-    b = d1 @ d2
-    den = a * e - b * b
-    s = np.clip((b * f - c * e) / den, 0, 1) if den > 1e-16 else 0.0
-    t = (b * s + f) / e
-    if t < 0:
-        t, s = 0.0, np.clip(-c / a, 0, 1)
-    elif t > 1:
-        t, s = 1.0, np.clip((b - c) / a, 0, 1)
-    return p0 + s * d1, q0 + t * d2
+    def one(p8, a, b):
+        _, _, pa, pb = jax.vmap(lambda s0, s1: geometry.closest_segment_segment(s0, s1, a, b))(p8[:-1], p8[1:])
+        k = jnp.argmin(jnp.linalg.norm(pa - pb, axis=-1) - radii)
+        return jnp.stack([pa[k], pb[k]])
+
+    if start.shape[1] == 0:
+        return np.zeros(start.shape[:2] + (2, 3))
+    f = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0, 0))))
+    return np.asarray(f(jnp.asarray(pts), jnp.asarray(start), jnp.asarray(end)), np.float64)
 
 
 def _margin_color(d: float, zeta: float, delta: float):
@@ -358,6 +341,8 @@ def record(path, ex, sc, rec, *, title: str, summary_md: str, mismatch: list[str
 
     if not moving:
         people(0, True)
+    near_sph = closest_points(pts_q, radii, obs["sphere_center"], obs["sphere_center"])
+    near_cap = closest_points(pts_q, radii, obs["capsule_start"], obs["capsule_end"])
     for k in range(n):
         stream.set_time(TIMELINE, duration=float(t[k]))
         if moving:
@@ -373,14 +358,11 @@ def record(path, ex, sc, rec, *, title: str, summary_md: str, mismatch: list[str
             colors.append(_margin_color(float(r["wall_dist"][k, j]), zeta["wall"], delta["wall"]))
             labels.append(f"wall {j + 1}: {r['wall_dist'][k, j]:.3f} m")
         for j in range(n_sph):
-            c = obs["sphere_center"][k, j]
-            _, a, b = _closest_link_point(pts_q[k], c, c, radii)
-            strips.append([a, b])
+            strips.append(near_sph[k, j])
             colors.append(_margin_color(float(r["sphere_dist"][k, j]), zeta["sphere"], delta["sphere"]))
             labels.append(f"sphere {j + 1}: {r['sphere_dist'][k, j]:.3f} m")
         for j in range(n_cap):
-            _, a, b = _closest_link_point(pts_q[k], obs["capsule_start"][k, j], obs["capsule_end"][k, j], radii)
-            strips.append([a, b])
+            strips.append(near_cap[k, j])
             colors.append(_margin_color(float(r["capsule_dist"][k, j]), zeta["capsule"], delta["capsule"]))
             labels.append(f"capsule {j + 1}: {r['capsule_dist'][k, j]:.3f} m")
         if strips:

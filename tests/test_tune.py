@@ -166,7 +166,8 @@ def test_maximising_a_free_parameter_picks_the_largest_feasible_value(tmp_path):
     feas = [k for k, f in zip(cands["erg.kappa_s"], cands["feasible"]) if f]
     assert feas and res["best_on_training"]["erg.kappa_s"] == max(feas)
     assert res["validation"]["tuned"]["objective_mean"] == pytest.approx(-max(feas))
-    assert res["refinement"] is None
+    # nothing to follow by gradient when the objective is the knob itself
+    assert "nothing to follow" in tune._refine(pb, None, None, None, [], None, None, print)["skipped"]
 
     for bad, match in (('maximize = "erg.kappa_c"', r"objective.maximize = 'erg.kappa_c': must be one of the free"),
                        ('maximize = "erg.kappa_s"\nmetric = "min_dsm"', "either metric = METRIC .* or maximize")):
@@ -179,32 +180,33 @@ def test_maximising_a_free_parameter_picks_the_largest_feasible_value(tmp_path):
 
 
 def test_pd_gains_are_knobs_per_joint(tmp_path):
-    """K_P and K_D as free parameters, one joint at a time: the batch carries the value in
-    that element only, the exported controller has it, every other gain is the base one."""
+    """K_P and K_D as free parameters, one joint at a time (indexed from 0 like the config's
+    arrays, so a range error names the same element): the batch carries the value in that
+    element only, the exported controller has it, every other gain is the base one."""
     from erg_jax import config, evaluate, sweep
 
     cfg = config.load(ROOT / "configs" / "exp5.toml")
     ex = config.build(cfg, backend="jax")
-    batch = evaluate.stack_params(ex.params, {"kp[2]": [80.0, 200.0], "kd[2]": [4.0, 12.0], "kappa_s": [10.0, 20.0]})
+    batch = evaluate.stack_params(ex.params, {"kp[1]": [80.0, 200.0], "kd[1]": [4.0, 12.0], "kappa_s": [10.0, 20.0]})
     kp, kd = np.asarray(batch.kp), np.asarray(batch.kd)
     want = np.tile(np.asarray(cfg.pd["kp"]), (2, 1))
     want[:, 1] = [80.0, 200.0]
     np.testing.assert_array_equal(kp, want)
     assert kd[:, 1].tolist() == [4.0, 12.0] and np.all(kd[:, [0, 2, 3, 4, 5, 6]] == np.asarray(cfg.pd["kd"])[[0, 2, 3, 4, 5, 6]])
-    one = evaluate.set_params(ex.params, {"kp[2]": 80.0, "kappa_s": 10.0})
+    one = evaluate.set_params(ex.params, {"kp[1]": 80.0, "kappa_s": 10.0})
     assert np.asarray(one.kp).tolist() == want[0].tolist() and float(one.kappa_s) == 10.0
-    assert "pd.kd[7]" in sweep.sweepable() and sweep.knob_value(cfg, "pd.kp[4]") == cfg.pd["kp"][3]
+    assert "pd.kd[6]" in sweep.sweepable() and "pd.kp[7]" not in sweep.sweepable() and sweep.knob_value(cfg, "pd.kp[3]") == cfg.pd["kp"][3]
 
     text = PROBLEM.format(base=ROOT / "configs" / "exp5.toml", method="sobol").replace(
-        '"erg.zeta_s" = { min = 0.2, max = 0.6 }', '"pd.kp[2]" = { min = 60.0, max = 240.0, scale = "log" }')
+        '"erg.zeta_s" = { min = 0.2, max = 0.6 }', '"pd.kp[1]" = { min = 60.0, max = 240.0, scale = "log" }')
     path = tmp_path / "p.toml"
     path.write_text(text)
     res = tune.run(tune.load(path), tmp_path / "out", quiet=True)
     best = res["best_on_training"]
     tuned = export.load(tmp_path / "out" / "tuned.toml")
-    assert tuned.pd["kp"][1] == pytest.approx(best["pd.kp[2]"])
+    assert tuned.pd["kp"][1] == pytest.approx(best["pd.kp[1]"])
     assert [k for i, k in enumerate(tuned.pd["kp"]) if i != 1] == [k for i, k in enumerate(cfg.pd["kp"]) if i != 1]
-    assert res["validation"]["base"]["parameters"]["pd.kp[2]"] == cfg.pd["kp"][1]
+    assert res["validation"]["base"]["parameters"]["pd.kp[1]"] == cfg.pd["kp"][1]
     path.write_text(text.replace('min = 60.0, max = 240.0, scale = "log"', 'min = -5.0, max = 240.0'))
-    with pytest.raises(ErgJaxError, match=r"free.'pd.kp\[2\]'.*the end -5.0 is not allowed"):
+    with pytest.raises(ErgJaxError, match=r"free.'pd.kp\[1\]'.*the end -5.0 is not allowed.*pd.kp\[1\] = -5.0: must be > 0"):
         tune.load(path)

@@ -105,6 +105,8 @@ def test_worst_rollouts_rank_as_a_brute_force_sort_and_bad_requests_are_named(re
     (tuned / "manifest.json").write_text(json.dumps({"command": "erg-jax tune"}))
     with pytest.raises(ErgJaxError, match="a results folder of 'erg-jax tune', not of 'erg-jax sweep'"):
         viz.worst_rollouts(tuned, "min_distance", 1)
+    with pytest.raises(ErgJaxError, match="a results folder of 'erg-jax tune', not of 'erg-jax sweep'"):
+        sweep.report(tuned)
     assert cli.main(["viz", str(out), "--by", "nonsense"]) == 2
 
 
