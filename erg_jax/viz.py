@@ -423,9 +423,9 @@ def record(path, ex, sc, rec, *, title: str, summary_md: str, mismatch: list[str
     stream.disconnect()
 
 
-def _summary_markdown(title, entry, params, stored, recomputed, mismatch) -> str:
+def _summary_markdown(title, folder, entry, params, stored, recomputed, mismatch) -> str:
     lines = [f"# {title}", "", f"param set {entry['param_set']}, scenario {entry['scenario']}: "
-             f"`erg-jax rerun DIR --param-set {entry['param_set']} --scenario {entry['scenario']}`", ""]
+             f"`erg-jax rerun {folder} --param-set {entry['param_set']} --scenario {entry['scenario']}`", ""]
     if mismatch:
         lines += ["**The re-simulated metrics differ from the stored ones:**", ""] + [f"- {m}" for m in mismatch] + [""]
     else:
@@ -433,7 +433,7 @@ def _summary_markdown(title, entry, params, stored, recomputed, mismatch) -> str
     if params:
         lines += ["| parameter | value |", "|---|---|"] + [f"| {k} | {v:.6g} |" for k, v in params.items()] + [""]
     lines += ["| metric | stored | re-computed |", "|---|---|---|"]
-    fmt = lambda x: "—" if x is None else (f"{x:.6g}" if isinstance(x, float) else str(x))  # noqa: E731
+    fmt = lambda x: "null (non-finite)" if x is None else (f"{x:.6g}" if isinstance(x, float) else str(x))  # noqa: E731
     lines += [f"| {k} | {fmt(stored[k])} | {fmt(recomputed.get(k))} |" for k in sorted(stored)]
     return "\n".join(lines) + "\n"
 
@@ -458,9 +458,9 @@ def viz(folder, by: str, worst: int = 3, out=None, spawn: bool = False, quiet: b
         stored = _stored_metrics(folder, e["param_set"], e["scenario"])
         mismatch = compare(stored, recomputed)
         params = {k: float(v[e["param_set"]]) for k, v in values.items()}
-        title = f"{pathlib.Path(man['sweep_file']).stem}: worst {e['rank']} by {by} ({e['direction']}) = {e['value']}"
+        title = f"{pathlib.Path(man['sweep_file']).stem}: worst {e['rank']} by {by} ({e['direction']}) = {'never' if e['value'] is None else format(e['value'], '.4g')}"
         path = out / f"{by}-{e['rank']}-p{e['param_set']}-s{e['scenario']}.rrd"
-        record(path, ex, sc, rec, title=title, summary_md=_summary_markdown(title, e, params, stored, recomputed, mismatch),
+        record(path, ex, sc, rec, title=title, summary_md=_summary_markdown(title, folder, e, params, stored, recomputed, mismatch),
                mismatch=mismatch, key=key)
         entries.append({**e, "by": by, "file": path.name, "match": not mismatch, "mismatch": mismatch,
                         "parameters": params})
