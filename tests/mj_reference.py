@@ -7,7 +7,7 @@ import xml.etree.ElementTree as ET
 import mujoco
 import numpy as np
 
-from erg_jax import robot
+from erg_jax.law import robot
 
 
 def separate_payload_model(cfg: robot.RobotConfig) -> mujoco.MjModel:

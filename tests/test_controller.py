@@ -8,8 +8,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from erg_jax import config, export, simulate
-from erg_jax.controller import Controller
+from erg_jax import config as config
+from erg_jax.deploy import export
+from erg_jax.sim import rollout as simulate
+from erg_jax.deploy.controller import Controller
 from erg_jax.errors import ConfigError
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -48,7 +50,8 @@ def test_controller_reproduces_the_rollout(tmp_path, name, overrides):
     ctl = Controller.from_file(path)
     pose = None
     if cfg.pose_reference is not None:  # the controller gets the pose and solves IK itself
-        from erg_jax import dynamics, scenarios
+        from erg_jax.law import dynamics
+        from erg_jax.sim import scenarios
 
         pr = cfg.pose_reference
         rot0 = dynamics.kinematics(ex.params.model, ex.scenario.q0).rot[-1]
@@ -89,8 +92,8 @@ def test_exported_file_round_trips_and_bad_files_are_named(tmp_path):
 def test_numpy_gravity_matches_mujoco_c():
     import mujoco
 
-    from erg_jax import dynamics, robot
-    from erg_jax.controller import NumpyGravity
+    from erg_jax.law import dynamics, robot
+    from erg_jax.deploy.controller import NumpyGravity
 
     cfg = robot.RobotConfig(payload_mass=2.5, payload_com=(0.01, 0.0, 0.05))
     g = NumpyGravity(dynamics.arm_model(cfg, jnp.float64))
@@ -105,7 +108,7 @@ def test_numpy_gravity_matches_mujoco_c():
 
 
 def test_drive_paces_the_loop_and_logs_its_timing(tmp_path):
-    from erg_jax import realtime
+    from erg_jax.deploy import realtime
 
     cfg = config.load(CONFIGS / "exp1.toml", ["scenario.duration=1.0",
                                               "scenario.references=[{time=0.5,q=[0.72,0.21,0.05,-2.47,-0.07,2.69,0.75]}]"])

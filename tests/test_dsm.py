@@ -6,8 +6,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from erg_jax import dsm, robot
-from erg_jax.params import DSM_TERMS, Obstacles, Structure, default_params
+from erg_jax.law import dsm, robot
+from erg_jax.law.params import DSM_TERMS, Obstacles, Structure, default_params
 
 from mj_reference import gravity
 

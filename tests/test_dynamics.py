@@ -6,7 +6,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from erg_jax import dynamics, robot
+from erg_jax.law import dynamics, robot
 
 from mj_reference import full_mass, separate_payload_model
 

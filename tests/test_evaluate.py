@@ -10,7 +10,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from erg_jax import config, evaluate, metrics, simulate
+from erg_jax import config as config
+from erg_jax.batch import evaluate
+from erg_jax.sim import metrics, rollout as simulate
 from erg_jax.errors import ErgJaxError
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -63,7 +65,7 @@ import os, sys, pathlib, numpy as np, jax
 jax.config.update("jax_enable_x64", True)
 sys.path.insert(0, {tests!r})
 import test_evaluate as T
-from erg_jax import evaluate
+from erg_jax.batch import evaluate
 assert len(jax.devices()) == 4, jax.devices()
 ex, params, tracks, keys = T._setup()
 one = evaluate.evaluate(ex, params, tracks, keys, chunk=4, devices=jax.devices()[:1])

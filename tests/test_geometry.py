@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from erg_jax import geometry
+from erg_jax.law import geometry
 
 N_SAMPLES = 801  # per segment: spacing 1/800 of its length
 

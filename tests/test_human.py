@@ -4,7 +4,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from erg_jax import dynamics, human, robot
+from erg_jax.law import dynamics, robot
+from erg_jax.sim import human
 
 ROBOT_POINTS = np.asarray(dynamics.points(dynamics.arm_model(robot.RobotConfig(), jnp.float64), jnp.asarray(robot.Q0)))
 HP = human.default_human(ROBOT_POINTS, jnp.float64)

@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from erg_jax import dynamics, ik, robot
+from erg_jax.law import dynamics, ik, robot
 
 MODEL = dynamics.arm_model(robot.RobotConfig(), jnp.float64)
 LO, HI = jnp.asarray(robot.Q_MIN), jnp.asarray(robot.Q_MAX)
@@ -55,7 +55,7 @@ def test_unreachable_pose_is_a_reported_failure():
 
 
 def test_pick_and_place_sequences_are_seeded_in_their_boxes_and_solved():
-    from erg_jax import scenarios
+    from erg_jax.sim import scenarios
 
     q0 = jnp.asarray(robot.Q0)
     rot0 = dynamics.kinematics(MODEL, q0).rot[-1]

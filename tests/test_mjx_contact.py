@@ -6,8 +6,9 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from erg_jax import dynamics, plant, robot
-from erg_jax.params import Obstacles
+from erg_jax.law import dynamics, robot
+from erg_jax.sim import plant
+from erg_jax.law.params import Obstacles
 
 PEOPLE = robot.PeopleGeometry(sphere_radius=(0.10,), capsule_radius=(0.05, 0.05), capsule_length=(0.29, 0.27))
 RADII = robot.SAFETY_SHIELD_RADII
@@ -104,7 +105,8 @@ def test_mjx_rollout_records_contact_forces():
     recorded (the JAX plant reports null: it has no contact dynamics)."""
     import pathlib
 
-    from erg_jax import config, metrics, simulate
+    from erg_jax import config as config
+    from erg_jax.sim import metrics, rollout as simulate
 
     cfg = config.load(
         pathlib.Path(__file__).resolve().parent.parent / "configs" / "exp5.toml",

@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from erg_jax import dynamics, navigation, robot
-from erg_jax.params import Obstacles, Structure, default_params
+from erg_jax.law import dynamics, navigation, robot
+from erg_jax.law.params import Obstacles, Structure, default_params
 
 P = default_params(dtype=jnp.float64)
 Q0 = jnp.asarray(robot.Q0)
@@ -93,7 +93,7 @@ def test_repulsion_moves_away_and_vanishes_outside_influence(kind):
 
         def dist(q):
             pts = np.asarray(dynamics.points(P.model, q))
-            from erg_jax import geometry
+            from erg_jax.law import geometry
 
             return min(float(geometry.point_segment_distance(jnp.asarray(center), pts[i], pts[i + 1])[0]) for i in range(7))
 
@@ -105,7 +105,7 @@ def test_repulsion_moves_away_and_vanishes_outside_influence(kind):
 
         def dist(q):
             pts = np.asarray(dynamics.points(P.model, q))
-            from erg_jax import geometry
+            from erg_jax.law import geometry
 
             return min(
                 float(geometry.segment_segment_distance(pts[i], pts[i + 1], jnp.asarray(start), jnp.asarray(end))[0])

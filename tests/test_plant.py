@@ -6,8 +6,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from erg_jax import governor, plant, robot
-from erg_jax.params import default_params
+from erg_jax.law import governor, robot
+from erg_jax.sim import plant
+from erg_jax.law.params import default_params
 
 from mj_reference import pd_closed_loop
 
@@ -96,7 +97,8 @@ def test_mjx_rollout_equals_jax_rollout():
     equals the same rollout on the JAX plant."""
     import pathlib
 
-    from erg_jax import config, simulate
+    from erg_jax import config as config
+    from erg_jax.sim import rollout as simulate
 
     cfg = config.load(
         pathlib.Path(__file__).resolve().parent.parent / "configs" / "exp1.toml",

@@ -5,8 +5,8 @@ import csv
 import numpy as np
 import pytest
 
-from erg_jax import recorded
-from erg_jax.recorded import MotionFileError
+from erg_jax.sim import recorded
+from erg_jax.sim.recorded import MotionFileError
 
 T = np.linspace(0.0, 2.0, 121)  # 60 Hz
 
@@ -83,7 +83,7 @@ def test_malformed_npz_and_format(tmp_path):
 def test_a_recorded_motion_drives_a_rollout_and_bad_files_stop_the_cli(tmp_path, capsys):
     import pathlib
 
-    from erg_jax import cli
+    from erg_jax.app import cli
 
     exp5 = pathlib.Path(__file__).resolve().parent.parent / "configs" / "exp5.toml"
     d = _tracks()

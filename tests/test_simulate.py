@@ -8,7 +8,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from erg_jax import config, dynamics, metrics, simulate
+from erg_jax import config as config
+from erg_jax.law import dynamics
+from erg_jax.sim import metrics, rollout as simulate
 
 CONFIGS = pathlib.Path(__file__).resolve().parent.parent / "configs"
 
@@ -159,7 +161,7 @@ def test_exp5_slow_approach_no_contact_robot_yields_and_returns():
 
 def test_sensing_delay_and_noise_reach_the_controller_not_the_metrics():
     """The controller sees obstacles late and noisy; the record's distances use the truth."""
-    from erg_jax.simulate import sensed
+    from erg_jax.sim.rollout import sensed
 
     _, rec0, _ = _run("exp5")
     ex, rec1, _ = _run("exp5", ("sensing.delay=0.05", "sensing.noise=0.01"))

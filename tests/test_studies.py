@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from erg_jax import studies
+from erg_jax.app import studies
 
 
 @pytest.mark.parametrize("k,n", [(0, 10), (3, 10), (10, 10), (21, 32), (500, 1000)])

@@ -8,7 +8,8 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from erg_jax import cli, studies, sweep
+from erg_jax.app import cli, studies
+from erg_jax.batch import sweep
 from erg_jax.errors import ErgJaxError
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -161,7 +162,7 @@ def test_a_killed_sweep_resumes_to_the_same_results(tmp_path):
 
     path = _small(tmp_path)
     killed = tmp_path / "killed"
-    proc = subprocess.Popen([sys.executable, "-m", "erg_jax.cli", "sweep", str(path), "--out", str(killed)],
+    proc = subprocess.Popen([sys.executable, "-m", "erg_jax", "sweep", str(path), "--out", str(killed)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     first = killed / "chunks" / "chunk-00000.npz"
     deadline = time.time() + 300

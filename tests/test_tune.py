@@ -8,7 +8,8 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from erg_jax import export, tune
+from erg_jax.deploy import export
+from erg_jax.batch import tune
 from erg_jax.errors import ErgJaxError
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -106,7 +107,9 @@ def test_gradient_through_a_rollout_is_finite_and_matches_finite_differences():
 
     import jax.numpy as jnp
 
-    from erg_jax import config, evaluate, simulate
+    from erg_jax import config as config
+    from erg_jax.batch import evaluate
+    from erg_jax.sim import rollout as simulate
 
     cfg = config.load(ROOT / "configs" / "exp6.toml", ["scenario.duration=1.5"])
     ex = config.build(cfg, backend="jax")
@@ -183,7 +186,8 @@ def test_pd_gains_are_knobs_per_joint(tmp_path):
     """K_P and K_D as free parameters, one joint at a time (indexed from 0 like the config's
     arrays, so a range error names the same element): the batch carries the value in that
     element only, the exported controller has it, every other gain is the base one."""
-    from erg_jax import config, evaluate, sweep
+    from erg_jax import config as config
+    from erg_jax.batch import evaluate, sweep
 
     cfg = config.load(ROOT / "configs" / "exp5.toml")
     ex = config.build(cfg, backend="jax")

@@ -16,9 +16,11 @@ import pyarrow.parquet as pq
 import pytest
 from rerun.chunk import RrdReader
 
-from erg_jax import cli, dynamics, sweep, viz
+from erg_jax.app import cli, viz
+from erg_jax.law import dynamics
+from erg_jax.batch import sweep
 from erg_jax.errors import ErgJaxError
-from erg_jax.params import DSM_TERMS
+from erg_jax.law.params import DSM_TERMS
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 

@@ -36,7 +36,10 @@ def run_experiment(cfg, out: pathlib.Path, *, overrides=(), force: bool = False,
     """Simulate ``cfg`` once and write the results folder ``out``. Returns metrics."""
     import jax
 
-    from erg_jax import config as config_lib, metrics, provenance, report, simulate
+    from erg_jax import provenance
+    from erg_jax import config as config_lib
+    from erg_jax.sim import metrics, rollout as simulate
+    from erg_jax.app import runs as report
 
     out = pathlib.Path(out)
     if out.exists() and not force:
@@ -115,7 +118,7 @@ def _cmd_run(args) -> int:
 
 
 def _cmd_bench(args) -> int:
-    from erg_jax import bench
+    from erg_jax.app import bench
 
     if args.workload == "controller":
         bench.controller_main(out_dir=pathlib.Path(args.out), repeats=200 if args.quick else 2000)
@@ -135,7 +138,8 @@ def _cmd_bench(args) -> int:
 
 
 def _cmd_study(args) -> int:
-    from erg_jax import provenance, studies
+    from erg_jax import provenance
+    from erg_jax.app import studies
 
     table = studies.obstacle_motion(n=args.n, seed=args.seed)
     table.update(date=provenance.now_utc(), versions=provenance.versions(), device=provenance.device_info(),
@@ -158,7 +162,7 @@ def _cmd_study(args) -> int:
 
 
 def _cmd_sweep(args) -> int:
-    from erg_jax import sweep
+    from erg_jax.batch import sweep
 
     sw = sweep.load(args.sweep)
     out = pathlib.Path(args.out) if args.out else pathlib.Path("results") / "sweeps" / sw.name
@@ -184,21 +188,21 @@ def _cmd_sweep(args) -> int:
 
 
 def _cmd_report(args) -> int:
-    from erg_jax import sweep
+    from erg_jax.batch import sweep
 
     text = sweep.report(args.dir, max_robot_moving_rate=args.max_robot_moving_rate,
                         max_energy_rate=args.max_energy_rate, all_kinds=args.all_kinds, top=args.top)
     print(text)
     print(f"wrote {pathlib.Path(args.dir) / 'report.md'}")
     if args.html:
-        from erg_jax import page
+        from erg_jax.app import page
 
         print(f"wrote {page.write(args.dir, max_robot_moving_rate=args.max_robot_moving_rate, max_energy_rate=args.max_energy_rate, all_kinds=args.all_kinds, top=args.top)}")
     return 0
 
 
 def _cmd_viz(args) -> int:
-    from erg_jax import viz
+    from erg_jax.app import viz
 
     entries = viz.viz(args.dir, args.by, args.worst, out=args.out, spawn=args.spawn)
     bad = [e for e in entries if not e["match"]]
@@ -208,7 +212,8 @@ def _cmd_viz(args) -> int:
 
 
 def _cmd_rerun(args) -> int:
-    from erg_jax import report, sweep
+    from erg_jax.app import runs as report
+    from erg_jax.batch import sweep
 
     ex, sc, key, rec, m = sweep.rerun(args.dir, args.param_set, args.scenario)
     out = pathlib.Path(args.out) if args.out else pathlib.Path(args.dir) / "reruns" / f"p{args.param_set}-s{args.scenario}"
@@ -224,7 +229,7 @@ def _cmd_rerun(args) -> int:
 
 
 def _cmd_tune(args) -> int:
-    from erg_jax import tune
+    from erg_jax.batch import tune
 
     pb = tune.load(args.problem)
     out = pathlib.Path(args.out) if args.out else pathlib.Path("results") / "tune" / pb.name
@@ -250,7 +255,9 @@ def _cmd_tune(args) -> int:
 
 
 def _cmd_export(args) -> int:
-    from erg_jax import config as config_lib, export, provenance
+    from erg_jax import provenance
+    from erg_jax import config as config_lib
+    from erg_jax.deploy import export
 
     cfg = config_lib.load(args.config, args.set or [])
     path = export.export(cfg, args.out, {"source": str(args.config), "overrides": list(args.set or []),
@@ -260,8 +267,9 @@ def _cmd_export(args) -> int:
 
 
 def _cmd_drive(args) -> int:
-    from erg_jax import config as config_lib, realtime
-    from erg_jax.controller import Controller
+    from erg_jax import config as config_lib
+    from erg_jax.deploy import realtime
+    from erg_jax.deploy.controller import Controller
 
     cfg = config_lib.load(args.config, args.set or [])
     ctl = Controller.from_file(args.tuned) if args.tuned else Controller(cfg)

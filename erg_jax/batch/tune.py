@@ -37,7 +37,7 @@ ones by their total constraint excess. No penalty lets an unsafe setting win.
 
 CMA-ES (Hansen's standard update, in :func:`cmaes_step`, jit-compiled) works
 on the unit cube of the free parameters (log-scaled where asked); each
-generation's whole population is one batched :func:`erg_jax.evaluate.evaluate`
+generation's whole population is one batched :func:`erg_jax.batch.evaluate.evaluate`
 call. Sobol is the space-filling baseline with the same budget. With
 ``refine_steps``, Adam (optax) then follows the gradient of the mean training
 objective through the rollouts from the best feasible candidate; each step is
@@ -48,7 +48,7 @@ Results folder: ``candidates.parquet`` (every evaluated candidate),
 ``pareto.csv`` / ``pareto.png`` (feasible candidates: objective against
 minimum distance), ``best.json`` (the chosen setting and the base setting on
 the *validation* motions: rates with Wilson intervals, means with intervals),
-``tuned.toml`` (the chosen setting, :mod:`erg_jax.export`), ``manifest.json``.
+``tuned.toml`` (the chosen setting, :mod:`erg_jax.deploy.export`), ``manifest.json``.
 """
 
 from __future__ import annotations
@@ -104,7 +104,9 @@ def _fail(src, key, value, allowed):
 
 
 def loads(text: str, source: str = "<problem>") -> Problem:
-    from erg_jax import config, metrics, sweep
+    from erg_jax import config as config
+    from erg_jax.sim import metrics
+    from erg_jax.batch import sweep
 
     raw, base, overrides = sweep.read_header(text, source, TOP)
     overrides = tuple(overrides)
@@ -177,7 +179,7 @@ def loads(text: str, source: str = "<problem>") -> Problem:
 
 
 def _raw(base, overrides):
-    from erg_jax import config
+    from erg_jax import config as config
 
     return config.apply_overrides(tomllib.loads(pathlib.Path(base).read_text()), list(overrides), str(base))
 
@@ -294,7 +296,7 @@ def rank(objective: np.ndarray, excess: np.ndarray) -> np.ndarray:
 
 
 def _kinds(pb: Problem, guarded: list[str]) -> list[str]:
-    from erg_jax import sweep
+    from erg_jax.batch import sweep
 
     return {"all": list(sweep.STATIC), "fail_safe": list(FAIL_SAFE)}.get(pb.static, guarded)
 
@@ -337,7 +339,10 @@ def run(pb: Problem, out, *, force: bool = False, quiet: bool = False, backend=N
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from erg_jax import config, evaluate, export, provenance, sweep
+    from erg_jax import provenance
+    from erg_jax import config as config
+    from erg_jax.batch import evaluate, sweep
+    from erg_jax.deploy import export
 
     out = pathlib.Path(out)
     if out.exists() and not force:
@@ -428,7 +433,8 @@ def _smooth_objective(pb, ex, tracks, keys, names):
     import jax
     import jax.numpy as jnp
 
-    from erg_jax import evaluate, metrics, simulate, sweep
+    from erg_jax.batch import evaluate, sweep
+    from erg_jax.sim import metrics, rollout as simulate
 
     setup = ex.setup if tracks is None else dataclasses.replace(ex.setup, moving_obstacles=True)
     lo = jnp.asarray([float(pb.free[n]["min"]) for n in names])
@@ -494,7 +500,8 @@ def _refine(pb, ex, tracks, keys, names, best, evaluate_population, say) -> dict
 
 def _check_sets(pb, cfg, vals):
     """Every candidate passes the base config's own validation (e.g. ζ > δ)."""
-    from erg_jax import config, sweep
+    from erg_jax import config as config
+    from erg_jax.batch import sweep
 
     raw = _raw(pb.base, pb.overrides)
     n = len(next(iter(vals.values())))
@@ -511,8 +518,8 @@ def _check_sets(pb, cfg, vals):
 
 def _validate(pb, cfg, base_ex, chosen: dict, guarded) -> dict:
     """The chosen setting and the base (hand-tuned) setting on the validation motions."""
-    from erg_jax import evaluate, sweep
-    from erg_jax.studies import wilson
+    from erg_jax.batch import evaluate, sweep
+    from erg_jax.app.studies import wilson
 
     ex, tracks, keys = sweep.sample_people(base_ex, pb.validation or pb.train)
     base_vals = {n: sweep.knob_value(cfg, n) for n in chosen}

@@ -26,7 +26,7 @@ def drive(ctl, ex, duration: float, log_dir: pathlib.Path | None = None, say=pri
     import jax
     import jax.numpy as jnp
 
-    from erg_jax import simulate
+    from erg_jax.sim import rollout as simulate
 
     plant, setup = ex.scenario.plant, ex.setup
     step = jax.jit(lambda st, tau, obs: plant.step(st, jnp.asarray(tau, st.q.dtype), obs)[0])

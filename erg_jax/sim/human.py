@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from erg_jax.params import Obstacles
+from erg_jax.law.params import Obstacles
 
 __all__ = [
     "HumanParams", "Motion", "default_human", "sample", "scripted_reach", "to_obstacles", "elbow_position",

@@ -12,8 +12,8 @@ import dataclasses
 
 import jax
 
-from erg_jax import dsm, dynamics, navigation
-from erg_jax.params import Obstacles, Params, Structure
+from erg_jax.law import dsm, dynamics, navigation
+from erg_jax.law.params import Obstacles, Params, Structure
 
 __all__ = ["pd_torque", "update", "ErgStep"]
 

@@ -15,8 +15,8 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from erg_jax import dynamics, geometry
-from erg_jax.params import Obstacles, Params, Structure
+from erg_jax.law import dynamics, geometry
+from erg_jax.law.params import Obstacles, Params, Structure
 
 __all__ = ["NavigationField", "field", "point_radii", "damped_pinv_apply", "link_point_jacobian"]
 

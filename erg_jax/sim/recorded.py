@@ -127,10 +127,10 @@ def read_tracks(path, max_speed: float = 5.0) -> dict[str, np.ndarray]:
 
 def load_motion(path, n_steps: int, dt: float, max_speed: float = 5.0, dtype=np.float64):
     """A validated file resampled to ``n_steps`` samples ``dt`` apart (linear; held
-    at the last sample past the file's end), as :class:`erg_jax.human.Motion`."""
+    at the last sample past the file's end), as :class:`erg_jax.sim.human.Motion`."""
     import jax.numpy as jnp
 
-    from erg_jax.human import Motion
+    from erg_jax.sim.human import Motion
 
     d = read_tracks(path, max_speed)
     t = np.arange(n_steps) * dt + d["t"][0]

@@ -22,10 +22,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from erg_jax import dynamics, geometry, governor, robot
-from erg_jax.dsm import obstacle_distances
-from erg_jax.navigation import link_point_jacobian
-from erg_jax.params import Obstacles, Params, Structure
+from erg_jax.law import dynamics, geometry, governor, robot
+from erg_jax.law.dsm import obstacle_distances
+from erg_jax.law.navigation import link_point_jacobian
+from erg_jax.law.params import Obstacles, Params, Structure
 
 __all__ = ["Scenario", "Setup", "Record", "rollout", "reference_at", "sensed", "VIOLATIONS", "plant_violations"]
 
@@ -52,7 +52,7 @@ class Scenario:
     obstacles: :class:`Obstacles`: static over the rollout, or, with
       ``Setup.moving_obstacles``, tracks with a leading axis of one entry per
       ERG update (T, N, ...), each held over its 10 ms period.
-    plant: a plant pytree (:mod:`erg_jax.plant`).
+    plant: a plant pytree (:mod:`erg_jax.sim.plant`).
     sensing_noise: m, standard deviation of the noise on the obstacle positions
       the controller sees (moving obstacles only; ``Setup.sensing_delay`` is the
       latency in ERG updates). The plant and the metrics use the true geometry.

@@ -47,10 +47,10 @@ Layout (every key optional except where noted; defaults are the paper's)::
     # place_center/_half, m), hover (m), cycles, segment (s per waypoint), yaw_max (rad), seed
     [human]                            # optional: a person (head sphere, arm capsules)
     motion = "reach"                   # scripted out-and-back reach of the wrist, or "file":
-    file = "walk.csv"                  # recorded tracks (erg_jax.recorded), relative to the config
+    file = "walk.csv"                  # recorded tracks (erg_jax.sim.recorded), relative to the config
     shoulder, target = [3 floats]      # m; peak_speed (m/s, <= 2.0), start, dwell (s)
     head_radius, arm_radius, upper_arm, forearm, head_offset
-    hand, second_arm, torso = false    # optional parts (erg_jax.human.Body): hand sphere,
+    hand, second_arm, torso = false    # optional parts (erg_jax.sim.human.Body): hand sphere,
     hand_radius, torso_radius          #   second arm at rest, torso capsule leaning with the head
 """
 
@@ -66,11 +66,12 @@ from typing import Any
 
 import numpy as np
 
-from erg_jax import robot as robot_lib
+from erg_jax.law import robot as robot_lib
 from erg_jax.errors import ConfigError
-from erg_jax.params import DSM_TERMS, NF_TERMS
+from erg_jax.law.params import DSM_TERMS, NF_TERMS
 
-__all__ = ["load", "loads", "validate", "apply_overrides", "Config", "build", "Experiment", "DEFAULT_ERG"]
+__all__ = ["load", "loads", "validate", "apply_overrides", "Config", "build", "Experiment", "DEFAULT_ERG", "DEFAULT_PD",
+           "controller_law", "human_body", "robot_config", "resolve_backend"]
 
 N = robot_lib.N_JOINTS
 
@@ -165,7 +166,7 @@ DEFAULT_POSE_REFERENCE = {
     "offset": 0.25,
     "yaw_amplitude": 0.3,
     "start": 0.5,
-    # kind = "pick_and_place" (erg_jax.scenarios.pick_and_place)
+    # kind = "pick_and_place" (erg_jax.sim.scenarios.pick_and_place)
     "pick_center": [0.45, -0.25, 0.25],
     "pick_half": [0.08, 0.08, 0.0],
     "place_center": [0.45, 0.25, 0.25],
@@ -468,7 +469,7 @@ def validate(raw: dict, source: str | None = None) -> Config:
             c.fail("scenario.references", raw["scenario"]["references"],
                    "must be empty when [pose_reference] gives the target")
         if pose["kind"] == "pick_and_place":
-            from erg_jax.scenarios import WAYPOINTS_PER_CYCLE
+            from erg_jax.sim.scenarios import WAYPOINTS_PER_CYCLE
 
             need = pose["start"] + WAYPOINTS_PER_CYCLE * pose["cycles"] * pose["segment"]
             if sc["duration"] < need - 1e-9:
@@ -482,7 +483,7 @@ def validate(raw: dict, source: str | None = None) -> Config:
         human["motion"] = c.string("human.motion", human["motion"], ("reach", "file"))
         human["max_speed"] = c.number("human.max_speed", human["max_speed"], gt=0.0)
         if human["motion"] == "file":
-            from erg_jax import recorded
+            from erg_jax.sim import recorded
 
             if not isinstance(human["file"], str) or not human["file"]:
                 c.fail("human.file", human["file"], "must name a CSV or NPZ motion file (relative to the config)")
@@ -611,8 +612,8 @@ def controller_law(cfg: Config, dtype):
     limits and the controller's robot model; which terms exist, horizon, period."""
     import jax.numpy as jnp
 
-    from erg_jax import dynamics
-    from erg_jax.params import Params, Structure
+    from erg_jax.law import dynamics
+    from erg_jax.law.params import Params, Structure
 
     f = lambda x: jnp.asarray(np.asarray(x, dtype=np.float64), dtype)  # noqa: E731
     erg, pd = cfg.erg, cfg.pd
@@ -645,8 +646,9 @@ def build(cfg: Config, backend: str | None = None):
     import jax
     import jax.numpy as jnp
 
-    from erg_jax import dynamics, plant as plant_lib, simulate
-    from erg_jax.params import Obstacles
+    from erg_jax.law import dynamics
+    from erg_jax.sim import plant as plant_lib, rollout as simulate
+    from erg_jax.law.params import Obstacles
 
     if cfg.plant["dtype"] == "float64" and not jax.config.jax_enable_x64:
         jax.config.update("jax_enable_x64", True)
@@ -671,7 +673,7 @@ def build(cfg: Config, backend: str | None = None):
     )
     n_updates = int(round(sc["duration"] / erg["t_erg"]))
     moving = cfg.human is not None
-    from erg_jax import human as human_lib
+    from erg_jax.sim import human as human_lib
 
     body = human_body(cfg.human) if moving else None
     if moving:
@@ -679,7 +681,7 @@ def build(cfg: Config, backend: str | None = None):
     refs = sc["references"]
     ik_failures = 0
     if cfg.pose_reference is not None:
-        from erg_jax import scenarios
+        from erg_jax.sim import scenarios
 
         pr = cfg.pose_reference
         rot0 = dynamics.kinematics(params.model, f(sc["q0"])).rot[-1]
@@ -752,8 +754,8 @@ def _pick_and_place(pr: dict, params, q0, rot0, t_erg: float):
     import jax
     import jax.numpy as jnp
 
-    from erg_jax import scenarios
-    from erg_jax.simulate import ref_starts_from_times as ref_starts
+    from erg_jax.sim import scenarios
+    from erg_jax.sim.rollout import ref_starts_from_times as ref_starts
 
     f = lambda x: jnp.asarray(np.asarray(x, np.float64), q0.dtype)  # noqa: E731
     pos, rot = scenarios.pick_and_place(
@@ -766,8 +768,8 @@ def _pick_and_place(pr: dict, params, q0, rot0, t_erg: float):
 
 
 def human_body(section: dict):
-    """The optional parts of the ``[human]`` section as an :class:`erg_jax.human.Body`."""
-    from erg_jax import human as human_lib
+    """The optional parts of the ``[human]`` section as an :class:`erg_jax.sim.human.Body`."""
+    from erg_jax.sim import human as human_lib
 
     return human_lib.Body(
         hand=section["hand"], second_arm=section["second_arm"], torso=section["torso"],
@@ -778,11 +780,11 @@ def human_body(section: dict):
 def _with_human(section: dict, static, n_updates: int, t_erg: float, dtype):
     """Obstacle tracks (one entry per ERG update): the scenario's static obstacles
     followed by the person's primitives (head sphere, arm capsules, optional parts;
-    :func:`erg_jax.human.to_obstacles`)."""
+    :func:`erg_jax.sim.human.to_obstacles`)."""
     import jax.numpy as jnp
 
-    from erg_jax import human as human_lib
-    from erg_jax.params import Obstacles
+    from erg_jax.sim import human as human_lib
+    from erg_jax.law.params import Obstacles
 
     f = lambda x: jnp.asarray(np.asarray(x, np.float64), dtype)  # noqa: E731
     hp = human_lib.HumanParams(
@@ -803,7 +805,7 @@ def _with_human(section: dict, static, n_updates: int, t_erg: float, dtype):
         weights=f([1.0, 0.0, 0.0, 0.0]),
     )
     if section["motion"] == "file":
-        from erg_jax import recorded
+        from erg_jax.sim import recorded
 
         motion = recorded.load_motion(section["file"], n_updates, t_erg, section["max_speed"], dtype)
     else:

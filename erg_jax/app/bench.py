@@ -47,7 +47,8 @@ STEP2 = [0.18, 0.24, -0.85, -1.64, 0.14, 1.81, 0.85]
 
 def _experiment(dtype: str, backend: str, duration: float = 10.0):
     """Exp 1 (the paper's values are the config defaults) as an Experiment."""
-    from erg_jax import config as config_lib, robot
+    from erg_jax import config as config_lib
+    from erg_jax.law import robot
 
     refs = [{"time": 0.5, "q": STEP1}, {"time": 3.5, "q": STEP2}, {"time": 6.5, "q": robot.Q0.tolist()}]
     raw = {
@@ -64,8 +65,8 @@ def erg_update_latency(dtype: str, repeats: int) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from erg_jax import governor
-    from erg_jax.params import Structure
+    from erg_jax.law import governor
+    from erg_jax.law.params import Structure
 
     ex = _experiment(dtype, "jax")
     s = Structure(dsm=EXP1_DSM, nf=("joint",), n_pred=100, t_erg=0.01)
@@ -93,8 +94,8 @@ def erg_update_batched(dtype: str, batches, repeats: int) -> list[dict]:
     import jax
     import jax.numpy as jnp
 
-    from erg_jax import governor
-    from erg_jax.params import Structure
+    from erg_jax.law import governor
+    from erg_jax.law.params import Structure
 
     ex = _experiment(dtype, "jax")
     s = Structure(dsm=EXP1_DSM, nf=("joint",), n_pred=100, t_erg=0.01)
@@ -126,7 +127,7 @@ def rollout_batched(dtype: str, backend: str, batches, repeats: int, duration: f
     import jax
     import jax.numpy as jnp
 
-    from erg_jax import simulate
+    from erg_jax.sim import rollout as simulate
 
     ex = _experiment(dtype, backend, duration)
     if unroll != 1:
@@ -256,7 +257,7 @@ def sweep_experiment(dtype: str, backend: str, duration: float = 10.0):
     two arm capsules (sampled people) + one wall, 7 link capsules, 100-step prediction."""
     from erg_jax import config as config_lib
 
-    root = pathlib.Path(__file__).resolve().parent.parent
+    root = pathlib.Path(__file__).resolve().parents[2]
     over = [o for o in SWEEP_OVERRIDES if not o.startswith("scenario.duration")] + [
         f"scenario.duration={duration}", f"plant.dtype='{dtype}'"]
     return config_lib.build(config_lib.load(root / "configs" / "exp6.toml", over), backend=backend)
@@ -284,7 +285,8 @@ def sweep_workload(dtype: str, backend: str, batches, loop_n: int, duration: flo
     import jax
     import jax.numpy as jnp
 
-    from erg_jax import evaluate, metrics, simulate
+    from erg_jax.batch import evaluate
+    from erg_jax.sim import metrics, rollout as simulate
 
     base = sweep_experiment(dtype, backend, duration)
     rows = []
@@ -402,9 +404,9 @@ def controller_latency(repeats: int = 2000, dtype: str = "float64", margins_in_s
     """``Controller.update`` with the Exp 6 constraint set (head sphere, two arm capsules;
     torque, joint, joint-speed, Cartesian-speed and energy terms; 100-step prediction)
     and ``Controller.torque``, called as a robot loop calls them: numpy in, numpy out."""
-    from erg_jax.controller import Controller
+    from erg_jax.deploy.controller import Controller
 
-    root = pathlib.Path(__file__).resolve().parent.parent
+    root = pathlib.Path(__file__).resolve().parents[2]
     ctl = Controller.from_config(root / "configs" / "exp6.toml", dtype=dtype, margins_in_scan=margins_in_scan)
     q0 = np.asarray([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
     q_r = q0 + np.asarray([0.3, 0.2, -0.1, 0.2, 0.0, -0.1, 0.1])

@@ -2,7 +2,7 @@
 
 ``viz(folder, by, worst)`` ranks the rollouts of ``folder/metrics.parquet`` by
 one metric, re-simulates each of the ``worst`` alone from its setting and seed
-(:func:`erg_jax.sweep.rerun`), checks the result against the stored metrics and
+(:func:`erg_jax.batch.sweep.rerun`), checks the result against the stored metrics and
 writes one ``.rrd`` per rollout plus ``index.json``:
 
 - ``world/robot``: the arm as link capsules in a transform hierarchy driven by
@@ -34,7 +34,7 @@ import pathlib
 import numpy as np
 
 from erg_jax.errors import ErgJaxError
-from erg_jax.params import DSM_TERMS
+from erg_jax.law.params import DSM_TERMS
 
 __all__ = ["viz", "worst_rollouts", "record", "LOWEST", "TIMELINE"]
 
@@ -73,7 +73,7 @@ def worst_rollouts(folder, by: str, worst: int) -> list[dict]:
     param_set, scenario and value, worst first."""
     import pyarrow.parquet as pq
 
-    from erg_jax import sweep
+    from erg_jax.batch import sweep
 
     folder = pathlib.Path(folder)
     if not isinstance(worst, int) or isinstance(worst, bool) or worst < 1:
@@ -178,7 +178,7 @@ def closest_points(pts, radii, start, end) -> np.ndarray:
     import jax
     import jax.numpy as jnp
 
-    from erg_jax import geometry
+    from erg_jax.law import geometry
 
     def one(p8, a, b):
         _, _, pa, pb = jax.vmap(lambda s0, s1: geometry.closest_segment_segment(s0, s1, a, b))(p8[:-1], p8[1:])
@@ -321,7 +321,7 @@ def record(path, ex, sc, rec, *, title: str, summary_md: str, mismatch: list[str
     if moving and noisy and key is not None and n_sph + n_cap:
         import jax.numpy as jnp
 
-        from erg_jax import simulate
+        from erg_jax.sim import rollout as simulate
 
         seen = jax.vmap(lambda k: simulate.sensed(sc.obstacles, k, ex.setup.sensing_delay, sc.sensing_noise, key))(
             jnp.arange(n))
@@ -444,7 +444,8 @@ def viz(folder, by: str, worst: int = 3, out=None, spawn: bool = False, quiet: b
     Writes ``out`` (default ``folder/viz``)/``<by>-<rank>-p<P>-s<S>.rrd`` and
     ``index.json``; returns the index entries (with ``match``: whether the
     re-simulation reproduced the stored metrics)."""
-    from erg_jax import provenance, sweep
+    from erg_jax import provenance
+    from erg_jax.batch import sweep
 
     folder = pathlib.Path(folder)
     picks = worst_rollouts(folder, by, worst)  # validates before any compilation

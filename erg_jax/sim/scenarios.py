@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from erg_jax import dynamics, ik
+from erg_jax.law import dynamics, ik
 
 __all__ = ["plate_track", "ik_track", "pick_and_place", "ik_sequence", "WAYPOINTS_PER_CYCLE"]
 

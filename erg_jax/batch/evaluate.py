@@ -1,9 +1,9 @@
 """The batch evaluator: metrics of every (parameter set, scenario) pair.
 
 ``evaluate(ex, params, tracks, keys)`` runs P parameter sets (a
-:class:`~erg_jax.params.Params` with a leading axis P on every leaf) against S
+:class:`~erg_jax.law.params.Params` with a leading axis P on every leaf) against S
 scenarios (obstacle tracks with a leading axis S, one rollout key each) and
-returns every metric of :func:`erg_jax.metrics.summarize` as an array
+returns every metric of :func:`erg_jax.sim.metrics.summarize` as an array
 [P, S, ...]. The base experiment ``ex`` gives everything else (q0, references,
 plant, static setup).
 
@@ -39,8 +39,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from erg_jax import metrics as metrics_lib
-from erg_jax import simulate
+from erg_jax.sim import metrics as metrics_lib
+from erg_jax.sim import rollout as simulate
 from erg_jax.errors import ErgJaxError
 
 __all__ = ["evaluate", "Plan", "plan", "ChunkTooLarge", "record_bytes", "stack_params", "memory_budget"]
@@ -228,7 +228,7 @@ def field_of(name: str) -> tuple[str, int | None]:
 
 def stack_params(base, values: dict) -> object:
     """A Params batch: ``base`` repeated P times with the named knobs set to
-    ``values[name]`` ((P,) arrays). Names are :class:`~erg_jax.params.Params` fields
+    ``values[name]`` ((P,) arrays). Names are :class:`~erg_jax.law.params.Params` fields
     (a scalar field, or a vector field set whole) or one element of a vector
     field, ``"kp[3]"`` (element 3 from 0: the fourth joint)."""
     sizes = {len(np.asarray(v)) for v in values.values()}
@@ -269,12 +269,13 @@ def with_people(ex, keys, hp=None, body=None):
     """The experiment with a sampled person instead of its scripted one: returns
     (experiment, tracks (S, T, ...)) for ``keys`` (S,). The scenario's static
     walls, spheres and capsules (from its config) come first in every track;
-    ``hp``: :class:`~erg_jax.human.HumanParams` (default: ``default_human`` at
+    ``hp``: :class:`~erg_jax.sim.human.HumanParams` (default: ``default_human`` at
     the robot's q0); ``body``: optional parts (default: the config's
     ``[human]`` parts, else none)."""
     from erg_jax import config as config_lib
-    from erg_jax import dynamics, human
-    from erg_jax.params import Obstacles
+    from erg_jax.law import dynamics
+    from erg_jax.sim import human
+    from erg_jax.law.params import Obstacles
 
     dtype = ex.dtype
     if hp is None:

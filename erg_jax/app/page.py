@@ -17,7 +17,7 @@ import json
 import pathlib
 import re
 
-from erg_jax import sweep
+from erg_jax.batch import sweep
 
 __all__ = ["write", "render", "PLOTS"]
 

@@ -7,13 +7,13 @@
 
 ``reference`` is a joint vector (7,) or a flange pose ``(position (3,),
 rotation (3, 3))``, solved by the same warm-started IK the evaluator uses;
-``obstacles`` an :class:`~erg_jax.params.Obstacles` or a dict with lists
+``obstacles`` an :class:`~erg_jax.law.params.Obstacles` or a dict with lists
 ``walls`` [(normal, offset)], ``spheres`` [(center, radius)], ``capsules``
 [(start, end, radius)] (m). With ``erg.obstacle_motion = "velocity"`` the
 controller estimates each obstacle's velocity from its last two updates, as
 the rollout does. Each distinct number of obstacles compiles once.
 
-The functions are those of :mod:`erg_jax.simulate` (``governor.pd_torque``,
+The functions are those of :mod:`erg_jax.sim.rollout` (``governor.pd_torque``,
 ``governor.update``, ``ik``), so driving a plant through this class
 reproduces the evaluator's rollout (tested: q within 1e-6 rad in float64
 over 10 s).
@@ -29,9 +29,9 @@ __all__ = ["Controller", "NumpyGravity"]
 
 
 class NumpyGravity:
-    """g(q) of an :class:`~erg_jax.dynamics.ArmModel` in plain numpy, for the 1 kHz
+    """g(q) of an :class:`~erg_jax.law.dynamics.ArmModel` in plain numpy, for the 1 kHz
     loop: a jitted call costs ~80 µs of dispatch on a 2-core CPU, this ~45 µs.
-    Same formula as :func:`erg_jax.dynamics.gravity` (tested equal to 1e-12):
+    Same formula as :func:`erg_jax.law.dynamics.gravity` (tested equal to 1e-12):
     g_i = −z_i · Σ_{b ≥ i} (c_b − o_i) × m_b g."""
 
     def __init__(self, model):
@@ -77,7 +77,7 @@ class Controller:
         import jax.numpy as jnp
 
         from erg_jax import config as config_lib
-        from erg_jax import governor
+        from erg_jax.law import governor
 
         if dtype == "float64" and not jax.config.jax_enable_x64:
             jax.config.update("jax_enable_x64", True)
@@ -96,7 +96,7 @@ class Controller:
         self._q_v_np = None
         self._update = jax.jit(lambda q, qd, qv, qr, obs, vel: governor.update(p, s, q, qd, qv, qr, obs, vel).q_v)
         self._update_static = jax.jit(lambda q, qd, qv, qr, obs: governor.update(p, s, q, qd, qv, qr, obs).q_v)
-        from erg_jax import ik
+        from erg_jax.law import ik
 
         self._ik_first = jax.jit(lambda pos, rot, q: ik.solve_multi(
             p.model, pos, rot, ik.starts(q, p.q_min, p.q_max, jax.random.key(0)), p.q_min, p.q_max))
@@ -108,8 +108,8 @@ class Controller:
 
     @classmethod
     def from_file(cls, path, dtype: str = "float64") -> Controller:
-        """Load an exported setting (:func:`erg_jax.export.load` checks it)."""
-        from erg_jax import export
+        """Load an exported setting (:func:`erg_jax.deploy.export.load` checks it)."""
+        from erg_jax.deploy import export
 
         return cls(export.load(path), dtype)
 
@@ -140,7 +140,7 @@ class Controller:
 
     def torque(self, q, dq) -> np.ndarray:
         """(7,) N·m: K_P (q_v − q) − K_D q̇ + g(q) with the current applied reference
-        (:func:`erg_jax.governor.pd_torque`, computed in numpy: see :class:`NumpyGravity`)."""
+        (:func:`erg_jax.law.governor.pd_torque`, computed in numpy: see :class:`NumpyGravity`)."""
         if self.q_v is None:
             raise RuntimeError("Controller.torque before reset(q)")
         q = np.asarray(q, np.float64)
@@ -165,7 +165,7 @@ class Controller:
         return self._arr(reference, (7,), "reference")
 
     def _obstacles(self, obstacles):
-        from erg_jax.params import Obstacles
+        from erg_jax.law.params import Obstacles
 
         if obstacles is None:
             obstacles = {}

@@ -17,9 +17,9 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from erg_jax import dynamics, geometry
-from erg_jax.navigation import point_radii
-from erg_jax.params import DSM_TERMS, Obstacles, Params, Structure
+from erg_jax.law import dynamics, geometry
+from erg_jax.law.navigation import point_radii
+from erg_jax.law.params import DSM_TERMS, Obstacles, Params, Structure
 
 __all__ = ["Margin", "margin", "constraint_margins", "obstacle_distances", "predict", "predicted_trajectory"]
 

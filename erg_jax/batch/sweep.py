@@ -62,7 +62,8 @@ def sweepable() -> tuple[str, ...]:
     """The knobs a sweep or a tuning problem may vary: ``erg.*`` keys whose value is
     one number, and each joint's PD gain, ``pd.kp[0]`` … ``pd.kd[6]`` (indices from 0, as
     in the config's ``pd.kp`` array and in its error messages)."""
-    from erg_jax import config, params
+    from erg_jax import config as config
+    from erg_jax.law import params
 
     fields = {f.name for f in dataclasses.fields(params.Params)}
     erg = [f"erg.{k}" for k, v in config.DEFAULT_ERG.items()
@@ -75,14 +76,14 @@ _PD_KNOB = re.compile(r"pd\.(kp|kd)\[([0-6])\]")
 
 
 def knob_field(name: str) -> str:
-    """The knob's key for :func:`erg_jax.evaluate.stack_params`: ``erg.kappa_s`` → ``kappa_s``,
+    """The knob's key for :func:`erg_jax.batch.evaluate.stack_params`: ``erg.kappa_s`` → ``kappa_s``,
     ``pd.kp[3]`` → ``kp[3]``."""
     return name.split(".", 1)[1]
 
 
 def set_knob(raw: dict, name: str, value: float) -> None:
     """Set knob ``name`` in a raw (unvalidated) config dict, in place."""
-    from erg_jax import config
+    from erg_jax import config as config
 
     m = _PD_KNOB.fullmatch(name)
     if m:
@@ -141,7 +142,7 @@ def _fail(src, key, value, allowed):
 def read_header(text: str, source: str, top) -> tuple[dict, pathlib.Path, list]:
     """Parse a sweep or tuning-problem file: (raw table, base config path, overrides),
     with unknown top-level keys, name, base and overrides checked (shared by both)."""
-    from erg_jax import config
+    from erg_jax import config as config
 
     try:
         raw = tomllib.loads(text)
@@ -219,7 +220,9 @@ def sample_people(ex, spec: dict | None):
     import jax
     import jax.numpy as jnp
 
-    from erg_jax import dynamics, evaluate, human
+    from erg_jax.law import dynamics
+    from erg_jax.batch import evaluate
+    from erg_jax.sim import human
 
     if spec is None:
         return ex, None, None
@@ -309,7 +312,7 @@ def _values(sw: Sweep) -> dict[str, np.ndarray]:
 
 def parameter_sets(sw: Sweep) -> dict[str, np.ndarray]:
     """{'erg.kappa_q': (P,) values, ...}, each set checked by the base config's validation."""
-    from erg_jax import config
+    from erg_jax import config as config
 
     vals = _values(sw)
     raw = config.apply_overrides(tomllib.loads(sw.base.read_text()), list(sw.overrides), str(sw.base))
@@ -377,7 +380,8 @@ class _Progress:
 def run(sw: Sweep, out: pathlib.Path, *, resume: bool = False, force: bool = False, quiet: bool = False,
         backend: str | None = None) -> dict:
     """Evaluate the sweep into ``out`` (see the module docstring). Returns the summary."""
-    from erg_jax import evaluate, provenance
+    from erg_jax import provenance
+    from erg_jax.batch import evaluate
 
     out = pathlib.Path(out)
     if out.exists() and not (resume or force):
@@ -468,7 +472,8 @@ def run(sw: Sweep, out: pathlib.Path, *, resume: bool = False, force: bool = Fal
 
 def _build(sw: Sweep, vals: dict, backend=None):
     """(config, experiment, params batch, people tracks or None, keys or None) of a sweep."""
-    from erg_jax import config, evaluate
+    from erg_jax import config as config
+    from erg_jax.batch import evaluate
 
     cfg = config.load(sw.base, list(sw.overrides))
     ex = config.build(cfg, backend=backend)
@@ -483,7 +488,7 @@ def rerun(folder, param_set: int, scenario: int, backend=None):
     seed give the stored metrics (tested)."""
     import jax
 
-    from erg_jax import metrics, simulate
+    from erg_jax.sim import metrics, rollout as simulate
 
     folder = pathlib.Path(folder)
     man = _manifest(folder)
@@ -562,7 +567,7 @@ def _mean_ci(x):
 
 def summarize(cols: dict, vals: dict) -> list[dict]:
     """Per parameter set: safety rates with Wilson 95 % intervals, performance means with 95 % intervals."""
-    from erg_jax.studies import wilson
+    from erg_jax.app.studies import wilson
 
     out = []
     for p in range(len(next(iter(vals.values())))):

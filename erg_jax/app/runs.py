@@ -7,8 +7,8 @@ import pathlib
 
 import numpy as np
 
-from erg_jax.params import DSM_TERMS
-from erg_jax.simulate import VIOLATIONS
+from erg_jax.law.params import DSM_TERMS
+from erg_jax.sim.rollout import VIOLATIONS
 
 __all__ = ["plot_rollout", "write_timeseries"]
 

@@ -1,7 +1,7 @@
 """The simulated robot the controller drives: MuJoCo physics, two backends.
 
 ``MjxPlant`` steps MuJoCo MJX (``mjx.step``) on the model of
-:func:`erg_jax.robot.load_mjmodel`: the product's plant, built for wide
+:func:`erg_jax.law.robot.load_mjmodel`: the product's plant, built for wide
 batches on accelerators. ``JaxPlant`` reproduces MuJoCo's ``Euler`` step for
 the arm without contact in plain JAX, which compiles in seconds and runs
 fast on a CPU (an MJX rollout compiles in ~6 s on this project's 2-core CPU
@@ -13,7 +13,7 @@ with the XLA flag :mod:`erg_jax` sets, but steps slower):
   q̇  ← q̇ + h q̈,  q ← q + h q̇                          (semi-implicit Euler)
 
 Both are tested against MuJoCo C's ``mj_step``. Only ``MjxPlant`` simulates
-contact with people (mocap primitives, :class:`erg_jax.robot.PeopleGeometry`):
+contact with people (mocap primitives, :class:`erg_jax.law.robot.PeopleGeometry`):
 a person there is kinematic and does not yield, so a contact force is what an
 unyielding body would feel; on the JAX plant contact is measured geometrically. Gaz et al.'s joint friction,
 if enabled, enters both as ``qfrc_applied`` computed from q̇ at the start of
@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from erg_jax import dynamics, robot
+from erg_jax.law import dynamics, robot
 
 __all__ = ["PlantState", "JaxPlant", "MjxPlant", "jax_plant", "mjx_plant", "gaz_friction", "BACKENDS"]
 

@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from erg_jax import dynamics, robot
+from erg_jax.law import dynamics, robot
 
 __all__ = ["Params", "Obstacles", "Structure", "DSM_TERMS", "NF_TERMS", "default_params", "no_obstacles"]
 

@@ -1,4 +1,4 @@
-"""Metrics of one rollout: pure reductions over its :class:`~erg_jax.simulate.Record`.
+"""Metrics of one rollout: pure reductions over its :class:`~erg_jax.sim.rollout.Record`.
 
 ``summarize`` is jnp-only (vmappable, for the batch evaluator);
 ``to_json`` turns one rollout's metrics into the flat ``metrics.json`` object.
@@ -15,8 +15,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from erg_jax.geometry import safe_norm
-from erg_jax.simulate import VIOLATIONS, Record
+from erg_jax.law.geometry import safe_norm
+from erg_jax.sim.rollout import VIOLATIONS, Record
 
 __all__ = ["summarize", "to_json", "time_to_target", "METRIC_UNITS"]
 

@@ -18,7 +18,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from erg_jax import dynamics
+from erg_jax.law import dynamics
 
 __all__ = ["IKResult", "solve", "solve_multi", "starts", "pose_error", "rotation_angle"]
 

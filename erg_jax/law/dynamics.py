@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from erg_jax import robot as robot_lib
+from erg_jax.law import robot as robot_lib
 
 __all__ = [
     "ArmModel",

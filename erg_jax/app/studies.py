@@ -33,7 +33,9 @@ def wilson(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float,
 
 def obstacle_motion(n: int = 32, seed: int = 0, duration: float = 5.0) -> dict:
     """Run the same ``n`` seeded intrusions under both DSM variants; return the table."""
-    from erg_jax import config as config_lib, dynamics, human, metrics, simulate
+    from erg_jax import config as config_lib
+    from erg_jax.law import dynamics
+    from erg_jax.sim import human, metrics, rollout as simulate
 
     rows = {}
     keys = jax.random.split(jax.random.key(seed), n)
