@@ -121,7 +121,7 @@ def test_cli_run_writes_a_complete_results_folder(tmp_path, capsys):
 def test_optional_body_parts_become_obstacles_with_their_regions():
     cfg = config.load(CONFIGS / "exp5.toml", ["human.hand=true", "human.torso=true", "scenario.duration=0.1"])
     ex = config.build(cfg, backend="jax")
-    obs = ex.scenario.obstacles
+    obs = ex.world.obstacles
     assert obs.sphere_center.shape[1:] == (2, 3) and obs.capsule_start.shape[1:] == (3, 3)
     # head, hand; upper arm, forearm, chest (ISO/TS 15066 masses and energies)
     assert ex.body_mass.tolist() == [4.4, 0.6, 3.0, 2.0, 40.0]

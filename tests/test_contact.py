@@ -90,7 +90,7 @@ def test_fast_intrusion_finds_the_robot_at_standstill():
     cfg = config.load(CONFIGS / "exp5.toml", ["human.peak_speed=2.0", "human.target=[0.0, 0.0, 0.40]",
                                               "human.shoulder=[0.45, 0.0, 0.55]", "scenario.duration=4.0"])
     ex = config.build(cfg, backend="jax")
-    rec = jax.jit(simulate.rollout, static_argnums=3)(ex.params, ex.scenario, jax.random.key(0), ex.setup)
+    rec = jax.jit(simulate.rollout, static_argnums=3)(ex.params, ex.world, jax.random.key(0), ex.shape)
     m = metrics.summarize(rec, ex.ref_start, 0.05, ex.t_erg, ex.body_mass, ex.energy_limit, 0.02)
     dist = np.concatenate([np.asarray(rec.sphere_dist), np.asarray(rec.capsule_dist)], axis=1)
     inside = dist < 0

@@ -20,15 +20,15 @@ CONFIGS = ROOT / "configs"
 
 def _drive(ctl: Controller, ex, pose=None):
     """Step the experiment's plant through the controller, as a robot loop would."""
-    plant, setup = ex.scenario.plant, ex.setup
+    plant, setup = ex.world.plant, ex.shape
     step = jax.jit(lambda st, tau, obs: plant.step(st, jnp.asarray(tau), obs)[0])
-    state = plant.init(ex.scenario.q0)
-    ctl.reset(np.asarray(ex.scenario.q0))
+    state = plant.init(ex.world.q0)
+    ctl.reset(np.asarray(ex.world.q0))
     qs = []
     for k in range(setup.n_updates):
         qs.append(np.asarray(state.q))
-        obs = jax.tree.map(lambda x: x[k], ex.scenario.obstacles) if setup.moving_obstacles else ex.scenario.obstacles
-        ref = (pose[0][k], pose[1][k]) if pose is not None else np.asarray(simulate.reference_at(ex.scenario, k))
+        obs = jax.tree.map(lambda x: x[k], ex.world.obstacles) if setup.moving_obstacles else ex.world.obstacles
+        ref = (pose[0][k], pose[1][k]) if pose is not None else np.asarray(simulate.reference_at(ex.world, k))
         ctl.update(np.asarray(state.q), np.asarray(state.qd), ref, obs)
         for _ in range(setup.substeps):
             state = step(state, ctl.torque(np.asarray(state.q), np.asarray(state.qd)), obs)
@@ -36,7 +36,7 @@ def _drive(ctl: Controller, ex, pose=None):
 
 
 def _rollout_q(ex):
-    return np.asarray(jax.jit(simulate.rollout, static_argnums=3)(ex.params, ex.scenario, jax.random.key(0), ex.setup).q)
+    return np.asarray(jax.jit(simulate.rollout, static_argnums=3)(ex.params, ex.world, jax.random.key(0), ex.shape).q)
 
 
 @pytest.mark.parametrize("name,overrides", [
@@ -54,8 +54,8 @@ def test_controller_reproduces_the_rollout(tmp_path, name, overrides):
         from erg_jax.sim import scenarios
 
         pr = cfg.pose_reference
-        rot0 = dynamics.kinematics(ex.params.model, ex.scenario.q0).rot[-1]
-        pose = scenarios.plate_track(ex.setup.n_updates, ex.t_erg, pr["center"], pr["amplitude"], pr["period"],
+        rot0 = dynamics.kinematics(ex.params.model, ex.world.q0).rot[-1]
+        pose = scenarios.plate_track(ex.shape.n_updates, ex.t_erg, pr["center"], pr["amplitude"], pr["period"],
                                      pr["offset"], np.asarray(rot0), pr["yaw_amplitude"], pr["start"])
     ours = _drive(ctl, ex, pose)
     want = _rollout_q(ex)
@@ -117,4 +117,4 @@ def test_drive_paces_the_loop_and_logs_its_timing(tmp_path):
     assert out["ticks"] == 300 and 0.29 < out["wall_s"] < 1.0
     assert (tmp_path / "timing.json").is_file() and (tmp_path / "loop.npz").is_file()
     # before the first step (t = 0.5 s) the arm holds q0
-    np.testing.assert_allclose(out["final_q"], np.asarray(ex.scenario.q0), atol=1e-3)
+    np.testing.assert_allclose(out["final_q"], np.asarray(ex.world.q0), atol=1e-3)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from erg_jax.law import dsm, robot
-from erg_jax.law.params import DSM_TERMS, Obstacles, Structure, default_params
+from erg_jax.law.params import DSM_TERMS, Obstacles, LawStructure, default_params
 
 from mj_reference import gravity
 
@@ -63,7 +63,7 @@ def test_prediction_matches_mujoco_euler():
 
 @pytest.mark.parametrize("in_scan", [True, False], ids=["margins-in-scan", "margins-after-scan"])
 def test_margins_match_brute_force_over_the_window(in_scan):
-    """Both layouts of the margin computation (Structure.margins_in_scan) against brute force."""
+    """Both layouts of the margin computation (LawStructure.margins_in_scan) against brute force."""
     q, qd, q_v = _state()
     ref_q, ref_qd, ref_tau, twist, pts = _mujoco_prediction(q, qd, q_v)
     flange = pts[0, -1]
@@ -82,7 +82,7 @@ def test_margins_match_brute_force_over_the_window(in_scan):
         capsule_end=jnp.asarray([cap[1]]),
         capsule_radius=jnp.asarray([0.05]),
     )
-    m = dsm.margin(params, Structure(n_pred=N_PRED, margins_in_scan=in_scan), jnp.asarray(q), jnp.asarray(qd),
+    m = dsm.margin(params, LawStructure(n_pred=N_PRED, margins_in_scan=in_scan), jnp.asarray(q), jnp.asarray(qd),
                    jnp.asarray(q_v), obs)
 
     # brute force on MuJoCo's trajectory; obstacle distances by dense sampling of each link
@@ -125,7 +125,7 @@ def test_margins_match_brute_force_over_the_window(in_scan):
 
 def test_switched_off_terms_are_inf_and_delta_is_clipped():
     q, qd, q_v = _state()
-    m = dsm.margin(P, Structure(dsm=("torque", "energy")), jnp.asarray(q), jnp.asarray(qd), jnp.asarray(q_v), Obstacles(
+    m = dsm.margin(P, LawStructure(dsm=("torque", "energy")), jnp.asarray(q), jnp.asarray(qd), jnp.asarray(q_v), Obstacles(
         *(jnp.zeros((0, 3)), jnp.zeros((0,)), jnp.zeros((0, 3)), jnp.zeros((0,)), jnp.zeros((0, 3)), jnp.zeros((0, 3)), jnp.zeros((0,)))
     ))
     terms = np.asarray(m.terms)
@@ -134,7 +134,7 @@ def test_switched_off_terms_are_inf_and_delta_is_clipped():
     assert all(np.isinf(terms[i]) and terms[i] > 0 for i in range(8) if i not in on)
     assert float(m.raw) == terms[on].min()
     # a far-away q_v makes the first predicted torque exceed its limit: Δ clips to 0
-    far = dsm.margin(P, Structure(dsm=("torque",)), jnp.asarray(q), jnp.asarray(qd), jnp.asarray(q) + 1.0, Obstacles(
+    far = dsm.margin(P, LawStructure(dsm=("torque",)), jnp.asarray(q), jnp.asarray(qd), jnp.asarray(q) + 1.0, Obstacles(
         *(jnp.zeros((0, 3)), jnp.zeros((0,)), jnp.zeros((0, 3)), jnp.zeros((0,)), jnp.zeros((0, 3)), jnp.zeros((0, 3)), jnp.zeros((0,)))
     ))
     assert float(far.raw) < 0.0 and float(far.delta) == 0.0
@@ -167,7 +167,7 @@ def test_velocity_variant_meets_moving_obstacles_where_they_will_be(in_scan):
 
     idx = DSM_TERMS.index("sphere")
     for motion, moving in (("velocity", True), ("static", False)):
-        st = Structure(dsm=("sphere",), n_pred=N_PRED, obstacle_motion=motion, margins_in_scan=in_scan)
+        st = LawStructure(dsm=("sphere",), n_pred=N_PRED, obstacle_motion=motion, margins_in_scan=in_scan)
         m = dsm.margin(P, st, jnp.asarray(q), jnp.asarray(qd), jnp.asarray(q_v), obs, vels)
         np.testing.assert_allclose(float(m.terms[idx]) / float(P.kappa_s), brute(moving), atol=2e-3, err_msg=motion)
     assert brute(True) < brute(False) - 0.2, "the moving sphere comes much nearer within the horizon"

@@ -36,8 +36,8 @@ def test_evaluate_equals_a_loop_of_single_rollouts():
     for p in range(2):
         for s in range(3):
             pp = jax.tree.map(lambda x: x[p], params)
-            sc = ex.scenario.__class__(**{**vars(ex.scenario), "obstacles": jax.tree.map(lambda x: x[s], tracks)})
-            rec = single(pp, sc, keys[s], ex.setup)
+            sc = ex.world.__class__(**{**vars(ex.world), "obstacles": jax.tree.map(lambda x: x[s], tracks)})
+            rec = single(pp, sc, keys[s], ex.shape)
             want = metrics.summarize(rec, jnp.asarray(ex.ref_start), 0.05, ex.t_erg, ex.body_mass, ex.energy_limit,
                                      0.02)
             for name, w in want.items():

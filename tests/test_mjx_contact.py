@@ -116,8 +116,8 @@ def test_mjx_rollout_records_contact_forces():
     recs, mets = {}, {}
     for backend in ("jax", "mjx"):
         ex = config.build(cfg, backend=backend)
-        sc = ex.scenario  # closed over: an mjx.Model as a jit argument costs ~1 s per call
-        rec = jax.jit(lambda p, sc=sc, ex=ex: simulate.rollout(p, sc, jax.random.key(0), ex.setup))(ex.params)
+        sc = ex.world  # closed over: an mjx.Model as a jit argument costs ~1 s per call
+        rec = jax.jit(lambda p, sc=sc, ex=ex: simulate.rollout(p, sc, jax.random.key(0), ex.shape))(ex.params)
         recs[backend] = rec
         mets[backend] = metrics.to_json(
             metrics.summarize(rec, ex.ref_start, 0.05, ex.t_erg, ex.body_mass, ex.energy_limit, 0.02)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from erg_jax.law import dynamics, navigation, robot
-from erg_jax.law.params import Obstacles, Structure, default_params
+from erg_jax.law.params import Obstacles, LawStructure, default_params
 
 P = default_params(dtype=jnp.float64)
 Q0 = jnp.asarray(robot.Q0)
@@ -56,14 +56,14 @@ def test_damped_pseudo_inverse_matches_numpy_and_vanishes_for_zero_jacobian():
 
 def test_attraction_and_joint_repulsion_follow_eqs_14_16():
     qr = Q0 + 0.01  # ‖q_r − q_v‖ = 0.026 < eta: linear, not unit
-    nf = navigation.field(P, Structure(nf=("joint",)), Q0, qr, _obstacles())
+    nf = navigation.field(P, LawStructure(nf=("joint",)), Q0, qr, _obstacles())
     np.testing.assert_allclose(nf.attraction, (qr - Q0) / 0.05, rtol=1e-12)
     far = Q0.at[0].add(1.0)
-    nf = navigation.field(P, Structure(nf=("joint",)), Q0, far, _obstacles())
+    nf = navigation.field(P, LawStructure(nf=("joint",)), Q0, far, _obstacles())
     np.testing.assert_allclose(float(jnp.linalg.norm(nf.attraction)), 1.0, rtol=1e-12)
     # joint 4 at 0.12 rad above its lower limit: inside zeta_q = 0.15, amplitude (0.15 − 0.12)/0.05
     qv = Q0.at[3].set(robot.Q_MIN[3] + 0.12)
-    nf = navigation.field(P, Structure(nf=("joint",)), qv, qv, _obstacles())
+    nf = navigation.field(P, LawStructure(nf=("joint",)), qv, qv, _obstacles())
     expect = np.zeros(7)
     expect[3] = (0.15 - 0.12) / (0.15 - 0.1)
     np.testing.assert_allclose(nf.joint, expect, atol=1e-12)
@@ -112,7 +112,7 @@ def test_repulsion_moves_away_and_vanishes_outside_influence(kind):
                 for i in range(7)
             )
 
-    s = Structure(nf=(kind,))
+    s = LawStructure(nf=(kind,))
     nf = navigation.field(P, s, Q0, Q0, near)
     term = np.asarray(getattr(nf, kind))
     assert np.linalg.norm(term) > 0.1, "inside the influence margin the repulsion acts"

@@ -107,8 +107,8 @@ def test_mjx_rollout_equals_jax_rollout():
     recs = {}
     for backend in ("jax", "mjx"):
         ex = config.build(cfg, backend=backend)
-        sc = ex.scenario  # closed over: see _drive
-        recs[backend] = jax.jit(lambda p, sc=sc, ex=ex: simulate.rollout(p, sc, jax.random.key(0), ex.setup))(ex.params)
+        sc = ex.world  # closed over: see _drive
+        recs[backend] = jax.jit(lambda p, sc=sc, ex=ex: simulate.rollout(p, sc, jax.random.key(0), ex.shape))(ex.params)
     dq = np.abs(np.asarray(recs["mjx"].q) - np.asarray(recs["jax"].q)).max()
     assert dq < 1e-9, f"max |q_mjx − q_jax| = {dq:.3g} rad"
     assert np.abs(np.asarray(recs["jax"].q[-1]) - robot.Q0).max() > 0.3

@@ -19,7 +19,7 @@ CONFIGS = pathlib.Path(__file__).resolve().parent.parent / "configs"
 def _run(name: str, overrides: tuple = ()):
     cfg = config.load(CONFIGS / f"{name}.toml", list(overrides))
     ex = config.build(cfg, backend="jax")
-    rec = jax.jit(simulate.rollout, static_argnums=3)(ex.params, ex.scenario, jax.random.key(0), ex.setup)
+    rec = jax.jit(simulate.rollout, static_argnums=3)(ex.params, ex.world, jax.random.key(0), ex.shape)
     m = metrics.to_json(metrics.summarize(rec, ex.ref_start, cfg.metrics["target_tolerance"], ex.t_erg))
     return ex, rec, m
 
@@ -47,7 +47,7 @@ def test_exp2_without_wall_dsm_transient_overshoots_the_applied_reference():
     nothing in the navigation field accounts for."""
     ex, rec, m = _run("exp2")
     wall = np.asarray(rec.wall_dist[:, 0])
-    c, d = ex.scenario.obstacles.wall_normal[0], ex.scenario.obstacles.wall_offset[0]
+    c, d = ex.world.obstacles.wall_normal[0], ex.world.obstacles.wall_offset[0]
     wall_qv = np.asarray(jax.vmap(lambda qv: jnp.min(d - dynamics.points(ex.params.model, qv) @ c))(rec.q_v))
     assert wall.min() < wall_qv.min() - 0.05, (wall.min(), wall_qv.min())
     assert m["violation_wall"] == pytest.approx(max(0.0, -wall.min()), abs=2e-3)
@@ -74,11 +74,11 @@ def test_vmapped_parameter_batch_equals_loop_of_single_rollouts():
     batch = batch.__class__(**{**vars(batch), "kappa_tau": kappas, "kd": batch.kd.at[:, 0].set(kds)})
     in_axes = jax.tree.map(lambda _: 0, batch)
     fn = jax.jit(jax.vmap(simulate.rollout, in_axes=(in_axes, None, None, None)), static_argnums=3)
-    batched = fn(batch, ex.scenario, jax.random.key(0), ex.setup)
+    batched = fn(batch, ex.world, jax.random.key(0), ex.shape)
     single = jax.jit(simulate.rollout, static_argnums=3)
     for i in range(3):
         p = jax.tree.map(lambda x: x[i], batch)
-        one = single(p, ex.scenario, jax.random.key(0), ex.setup)
+        one = single(p, ex.world, jax.random.key(0), ex.shape)
         for field in ("q", "q_v", "delta", "dsm_terms", "violation", "tau_cmd"):
             a, b = np.asarray(getattr(batched, field))[i], np.asarray(getattr(one, field))
             np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-10, err_msg=f"{field} of set {i}")
@@ -119,7 +119,7 @@ def test_static_safety_random_references_and_walls(overrides):
     )
     ex = config.build(cfg, backend="jax")
     lo, hi = np.asarray(ex.params.q_min), np.asarray(ex.params.q_max)
-    q0 = np.asarray(ex.scenario.q0)
+    q0 = np.asarray(ex.world.q0)
     pts0 = np.asarray(dynamics.points(ex.params.model, jnp.asarray(q0)))
     refs, normals, offsets = [], [], []
     for _ in range(n):
@@ -128,7 +128,7 @@ def test_static_safety_random_references_and_walls(overrides):
         nrm = np.array([np.cos(az) * np.cos(el), np.sin(az) * np.cos(el), np.sin(el)])
         normals.append(nrm)
         offsets.append(float((pts0 @ nrm).max() + rng.uniform(0.05, 0.3)))
-    sc = ex.scenario
+    sc = ex.world
     obs = sc.obstacles.__class__(**{**vars(sc.obstacles),
                                     "wall_normal": jnp.asarray(normals)[:, None, :],
                                     "wall_offset": jnp.asarray(offsets)[:, None]})
@@ -137,7 +137,7 @@ def test_static_safety_random_references_and_walls(overrides):
                         obstacles=obs.__class__(**{k: (0 if k.startswith("wall") else None) for k in vars(obs)}),
                         plant=None, sensing_noise=None)
     fn = jax.jit(jax.vmap(simulate.rollout, in_axes=(None, axes, None, None)), static_argnums=3)
-    rec = fn(ex.params, batch, jax.random.key(0), ex.setup)
+    rec = fn(ex.params, batch, jax.random.key(0), ex.shape)
     worst = np.asarray(rec.violation).max(axis=1)  # (n, 7)
     moved = np.abs(np.asarray(rec.q[:, -1]) - q0).max(axis=1)
     assert (moved > 0.05).sum() >= n // 2, "most references must make the arm move"
@@ -152,7 +152,7 @@ def test_exp5_slow_approach_no_contact_robot_yields_and_returns():
     ex, rec, m = _run("exp5")
     human_dist = np.minimum(np.asarray(rec.sphere_dist).min(axis=1), np.asarray(rec.capsule_dist).min(axis=1))
     assert human_dist.min() > 0.0, f"contact: min distance {human_dist.min():.3f} m"
-    dev = np.linalg.norm(np.asarray(rec.q) - np.asarray(ex.scenario.q0), axis=1)
+    dev = np.linalg.norm(np.asarray(rec.q) - np.asarray(ex.world.q0), axis=1)
     assert dev.max() > 0.2, "the robot must move away from the approaching arm"
     assert m["final_error"] < 0.01, "and come back to q0"
     for k in VIOLATION_KEYS:
@@ -165,7 +165,7 @@ def test_sensing_delay_and_noise_reach_the_controller_not_the_metrics():
 
     _, rec0, _ = _run("exp5")
     ex, rec1, _ = _run("exp5", ("sensing.delay=0.05", "sensing.noise=0.01"))
-    tracks = ex.scenario.obstacles
+    tracks = ex.world.obstacles
     seen = sensed(tracks, jnp.asarray(300), 5, jnp.asarray(0.0), jax.random.key(0))
     np.testing.assert_array_equal(np.asarray(seen.capsule_end), np.asarray(tracks.capsule_end[295]))
     noisy = sensed(tracks, jnp.asarray(300), 5, jnp.asarray(0.01), jax.random.key(0))

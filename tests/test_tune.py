@@ -120,7 +120,7 @@ def test_gradient_through_a_rollout_is_finite_and_matches_finite_differences():
         p = dataclasses.replace(ex.params, zeta_s=theta[0], zeta_c=theta[1])
 
         def one(obs, key):
-            rec = simulate.rollout(p, dataclasses.replace(ex.scenario, obstacles=obs), key, ex.setup)
+            rec = simulate.rollout(p, dataclasses.replace(ex.world, obstacles=obs), key, ex.shape)
             return jnp.sum(jnp.sqrt(jnp.sum((rec.q_r - rec.q) ** 2, axis=-1) + 1e-30)) * ex.t_erg
 
         return jnp.mean(jax.vmap(one)(tracks, keys))

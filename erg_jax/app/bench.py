@@ -66,19 +66,19 @@ def erg_update_latency(dtype: str, repeats: int) -> dict:
     import jax.numpy as jnp
 
     from erg_jax.law import governor
-    from erg_jax.law.params import Structure
+    from erg_jax.law.params import LawStructure
 
     ex = _experiment(dtype, "jax")
-    s = Structure(dsm=EXP1_DSM, nf=("joint",), n_pred=100, t_erg=0.01)
-    q = ex.scenario.q0
-    q_r = ex.scenario.ref_q[0]
+    s = LawStructure(dsm=EXP1_DSM, nf=("joint",), n_pred=100, t_erg=0.01)
+    q = ex.world.q0
+    q_r = ex.world.ref_q[0]
     q_v = q + 0.1 * (q_r - q)
     qd = 0.3 * jnp.ones_like(q)
     fn = jax.jit(lambda p, q, qd, qv, qr, o: governor.update(p, s, q, qd, qv, qr, o))
     t0 = time.perf_counter()
-    jax.block_until_ready(fn(ex.params, q, qd, q_v, q_r, ex.scenario.obstacles))
+    jax.block_until_ready(fn(ex.params, q, qd, q_v, q_r, ex.world.obstacles))
     compile_s = time.perf_counter() - t0
-    t = _timeit(fn, ex.params, q, qd, q_v, q_r, ex.scenario.obstacles, repeats=repeats, warmup=20)
+    t = _timeit(fn, ex.params, q, qd, q_v, q_r, ex.world.obstacles, repeats=repeats, warmup=20)
     return {
         "what": "one ERG update (NF + DSM, 100-step prediction), single instance",
         "dtype": dtype,
@@ -95,18 +95,18 @@ def erg_update_batched(dtype: str, batches, repeats: int) -> list[dict]:
     import jax.numpy as jnp
 
     from erg_jax.law import governor
-    from erg_jax.law.params import Structure
+    from erg_jax.law.params import LawStructure
 
     ex = _experiment(dtype, "jax")
-    s = Structure(dsm=EXP1_DSM, nf=("joint",), n_pred=100, t_erg=0.01)
+    s = LawStructure(dsm=EXP1_DSM, nf=("joint",), n_pred=100, t_erg=0.01)
     rows = []
     for b in batches:
         key = jax.random.key(b)
-        q = ex.scenario.q0 + 0.05 * jax.random.normal(key, (b, 7), ex.dtype)
+        q = ex.world.q0 + 0.05 * jax.random.normal(key, (b, 7), ex.dtype)
         qd = 0.3 * jax.random.normal(jax.random.fold_in(key, 1), (b, 7), ex.dtype)
-        q_r = jnp.broadcast_to(ex.scenario.ref_q[0], (b, 7))
+        q_r = jnp.broadcast_to(ex.world.ref_q[0], (b, 7))
         q_v = q + 0.1 * (q_r - q)
-        fn = jax.jit(jax.vmap(lambda q, qd, qv, qr: governor.update(ex.params, s, q, qd, qv, qr, ex.scenario.obstacles)))
+        fn = jax.jit(jax.vmap(lambda q, qd, qv, qr: governor.update(ex.params, s, q, qd, qv, qr, ex.world.obstacles)))
         t0 = time.perf_counter()
         jax.block_until_ready(fn(q, qd, q_v, q_r))
         compile_s = time.perf_counter() - t0
@@ -131,28 +131,28 @@ def rollout_batched(dtype: str, backend: str, batches, repeats: int, duration: f
 
     ex = _experiment(dtype, backend, duration)
     if unroll != 1:
-        ex = dataclasses.replace(ex, setup=dataclasses.replace(
-            ex.setup, structure=dataclasses.replace(ex.setup.structure, unroll=unroll)))
+        ex = dataclasses.replace(ex, shape=dataclasses.replace(
+            ex.shape, structure=dataclasses.replace(ex.shape.structure, unroll=unroll)))
     rows = []
     for b in batches:
         params = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), ex.params)
         params = params.__class__(**{**vars(params), "kappa_tau": jnp.linspace(6.0, 12.0, b, dtype=ex.dtype)})
         axes = jax.tree.map(lambda _: 0, params)
-        scenario = ex.scenario
+        scenario = ex.world
         # close over the scenario: flattening an mjx.Model per call is slow on a CPU
-        fn = jax.jit(jax.vmap(lambda p: simulate.rollout(p, scenario, jax.random.key(0), ex.setup), in_axes=(axes,)))
+        fn = jax.jit(jax.vmap(lambda p: simulate.rollout(p, scenario, jax.random.key(0), ex.shape), in_axes=(axes,)))
         t0 = time.perf_counter()
         rec = jax.block_until_ready(fn(params))
         compile_s = time.perf_counter() - t0
         ok = not bool(np.asarray(rec.nonfinite).any())
         t = _timeit(fn, params, repeats=repeats, warmup=0)
         med = float(np.median(t))
-        n_upd = ex.setup.n_updates
+        n_upd = ex.shape.n_updates
         rows.append({
             "what": f"closed-loop rollout of {duration:g} s (1 kHz plant, 100 Hz ERG), vmapped over parameter sets",
             "plant_backend": backend, "dtype": dtype, "batch": b, "prediction_unroll": unroll, "compile_plus_first_run_s": compile_s,
             "median_s": med, "rollouts_per_s": b / med, "predicted_steps_per_s": b * n_upd * 100 / med,
-            "plant_steps_per_s": b * n_upd * ex.setup.substeps / med, "all_finite": ok,
+            "plant_steps_per_s": b * n_upd * ex.shape.substeps / med, "all_finite": ok,
         })
     return rows
 
@@ -290,7 +290,7 @@ def sweep_workload(dtype: str, backend: str, batches, loop_n: int, duration: flo
 
     base = sweep_experiment(dtype, backend, duration)
     rows = []
-    n_upd, n_pred = base.setup.n_updates, base.setup.structure.n_pred
+    n_upd, n_pred = base.shape.n_updates, base.shape.structure.n_pred
     for b in batches:
         s = min(b, 16)
         p = b // s
@@ -325,12 +325,12 @@ def sweep_workload(dtype: str, backend: str, batches, loop_n: int, duration: flo
     keys = jax.random.split(jax.random.key(0), loop_n)
     ex, tracks = evaluate.with_people(base, keys)
     body_mass, energy_limit = jnp.asarray(ex.body_mass, ex.dtype), jnp.asarray(ex.energy_limit, ex.dtype)
-    sc0 = ex.scenario
+    sc0 = ex.world
 
     def single(params, obstacles, key):
         import dataclasses
 
-        rec = simulate.rollout(params, dataclasses.replace(sc0, obstacles=obstacles), key, ex.setup)
+        rec = simulate.rollout(params, dataclasses.replace(sc0, obstacles=obstacles), key, ex.shape)
         return metrics.summarize(rec, jnp.asarray(ex.ref_start), 0.05, ex.t_erg, body_mass, energy_limit, 0.02)
 
     fn = jax.jit(single)
@@ -452,7 +452,7 @@ def controller_main(out_dir: pathlib.Path = pathlib.Path("results/bench"), repea
     dev = provenance.device_info()
     result = {"date": provenance.now_utc(), "device": dev, "versions": provenance.versions(),
               "git": provenance.git_commit(), "rows": []}
-    # the two layouts of the margin computation side by side (Structure.margins_in_scan), interleaved
+    # the two layouts of the margin computation side by side (LawStructure.margins_in_scan), interleaved
     for dt in ("float64", "float32"):
         for in_scan in (False, True):
             result["rows"].append(controller_latency(repeats, dt, in_scan))

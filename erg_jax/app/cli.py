@@ -51,11 +51,11 @@ def run_experiment(cfg, out: pathlib.Path, *, overrides=(), force: bool = False,
 
     fn = jax.jit(simulate.rollout, static_argnums=3)
     t0 = time.perf_counter()
-    compiled = fn.lower(ex.params, ex.scenario, jax.random.key(0), ex.setup).compile()
+    compiled = fn.lower(ex.params, ex.world, jax.random.key(0), ex.shape).compile()
     t_compile = time.perf_counter() - t0
     say(f"  compiled in {t_compile:.1f} s")
     t0 = time.perf_counter()
-    record = jax.block_until_ready(compiled(ex.params, ex.scenario, jax.random.key(0)))
+    record = jax.block_until_ready(compiled(ex.params, ex.world, jax.random.key(0)))
     t_run = time.perf_counter() - t0
     say(f"  simulated in {t_run:.2f} s ({cfg.scenario['duration'] / t_run:.1f}x real time)")
     m = metrics.to_json(metrics.summarize(

@@ -51,7 +51,7 @@ def obstacle_motion(n: int = 32, seed: int = 0, duration: float = 5.0) -> dict:
             "plant": {"backend": "jax"},
         }
         ex = config_lib.build(config_lib.validate(raw), backend="jax")
-        pts = dynamics.points(ex.params.model, ex.scenario.q0)
+        pts = dynamics.points(ex.params.model, ex.world.q0)
         hp = human.default_human(np.asarray(pts), ex.dtype)
         hp = dataclasses.replace(
             hp,
@@ -60,13 +60,13 @@ def obstacle_motion(n: int = 32, seed: int = 0, duration: float = 5.0) -> dict:
             weights=jnp.asarray([0.0, 1.0, 0.0, 0.0], ex.dtype),  # intrusions only
             peak_speed_min=jnp.asarray(1.5, ex.dtype),
         )
-        n_up = ex.setup.n_updates
+        n_up = ex.shape.n_updates
         motions = jax.vmap(lambda k: human.sample(k, hp, n_up, ex.t_erg))(keys)
         tracks = jax.vmap(lambda m: human.to_obstacles(m, hp))(motions)
-        setup = dataclasses.replace(ex.setup, moving_obstacles=True)
-        batch = dataclasses.replace(ex.scenario, obstacles=tracks)
+        setup = dataclasses.replace(ex.shape, moving_obstacles=True)
+        batch = dataclasses.replace(ex.world, obstacles=tracks)
         axes = dataclasses.replace(
-            jax.tree.map(lambda _: None, ex.scenario), obstacles=jax.tree.map(lambda _: 0, tracks)
+            jax.tree.map(lambda _: None, ex.world), obstacles=jax.tree.map(lambda _: 0, tracks)
         )
         rec = jax.jit(jax.vmap(simulate.rollout, in_axes=(None, axes, None, None)), static_argnums=3)(
             ex.params, batch, jax.random.key(0), setup

@@ -290,7 +290,7 @@ def record(path, ex, sc, rec, *, title: str, summary_md: str, mismatch: list[str
                static=True)
 
     # walls, people, closest-point lines, contacts
-    moving = ex.setup.moving_obstacles
+    moving = ex.shape.moving_obstacles
     obs = _obstacles_per_step(sc.obstacles, n, moving)
     n_wall, n_sph, n_cap = obs["wall_offset"].shape[1], obs["sphere_radius"].shape[1], obs["capsule_radius"].shape[1]
     pts_q, _ = world_frames(model, r["q"])
@@ -317,13 +317,13 @@ def record(path, ex, sc, rec, *, title: str, summary_md: str, mismatch: list[str
     onset = inside & ~np.concatenate([np.zeros_like(inside[:1]), inside[:-1]], axis=0)
 
     sensed = None
-    noisy = float(np.asarray(sc.sensing_noise)) > 0 or ex.setup.sensing_delay > 0
+    noisy = float(np.asarray(sc.sensing_noise)) > 0 or ex.shape.sensing_delay > 0
     if moving and noisy and key is not None and n_sph + n_cap:
         import jax.numpy as jnp
 
         from erg_jax.sim import rollout as simulate
 
-        seen = jax.vmap(lambda k: simulate.sensed(sc.obstacles, k, ex.setup.sensing_delay, sc.sensing_noise, key))(
+        seen = jax.vmap(lambda k: simulate.sensed(sc.obstacles, k, ex.shape.sensing_delay, sc.sensing_noise, key))(
             jnp.arange(n))
         sensed = {k: np.asarray(v, np.float64) for k, v in vars(seen).items()}
 

@@ -54,15 +54,15 @@ class ChunkTooLarge(ErgJaxError):
 
 def record_bytes(ex, tracks=None) -> int:
     """Bytes of one rollout's record (measured from its shapes, not run)."""
-    scenario = ex.scenario if tracks is None else dataclasses.replace(
-        ex.scenario, obstacles=jax.tree.map(lambda x: x[0], tracks))
+    scenario = ex.world if tracks is None else dataclasses.replace(
+        ex.world, obstacles=jax.tree.map(lambda x: x[0], tracks))
     shape = jax.eval_shape(lambda p, s: simulate.rollout(p, s, jax.random.key(0), _setup(ex, tracks)),
                            ex.params, scenario)
     return int(sum(math.prod(x.shape) * x.dtype.itemsize for x in jax.tree.leaves(shape)))
 
 
 def _setup(ex, tracks):
-    return ex.setup if tracks is None else dataclasses.replace(ex.setup, moving_obstacles=True)
+    return ex.shape if tracks is None else dataclasses.replace(ex.shape, moving_obstacles=True)
 
 
 def memory_budget(device=None) -> int:
@@ -144,7 +144,7 @@ def _make_chunk_fn(ex, tracks, keys, tolerance, moving_threshold, devices):
     body_mass = jnp.asarray(ex.body_mass, ex.dtype)
     energy_limit = jnp.asarray(ex.energy_limit, ex.dtype)
     ref_start = jnp.asarray(ex.ref_start)
-    base = ex.scenario  # closed over: an mjx.Model as a jit argument costs ~1 s per call
+    base = ex.world  # closed over: an mjx.Model as a jit argument costs ~1 s per call
 
     def one(params_batch, tracks_b, keys_b, p_idx, s_idx):
         p = jax.tree.map(lambda x: x[p_idx], params_batch)
@@ -279,7 +279,7 @@ def with_people(ex, keys, hp=None, body=None):
 
     dtype = ex.dtype
     if hp is None:
-        hp = human.default_human(np.asarray(dynamics.points(ex.params.model, ex.scenario.q0)), dtype)
+        hp = human.default_human(np.asarray(dynamics.points(ex.params.model, ex.world.q0)), dtype)
     if body is None:
         body = config_lib.human_body(ex.config.human) if ex.config.human else human.Body()
     sc = ex.config.scenario
@@ -292,7 +292,7 @@ def with_people(ex, keys, hp=None, body=None):
         capsule_end=f([c["end"] for c in sc["capsules"]], (-1, 3)),
         capsule_radius=f([c["radius"] for c in sc["capsules"]], (-1,)),
     )
-    n_up = ex.setup.n_updates
+    n_up = ex.shape.n_updates
 
     def one(key):
         person = human.to_obstacles(human.sample(key, hp, n_up, ex.t_erg, body), hp, body=body)
@@ -313,12 +313,12 @@ def with_people(ex, keys, hp=None, body=None):
     inf = [np.inf]
     body_mass = np.array(inf * ns + [m for m, _ in sph] + inf * nc + [m for m, _ in cap])
     energy_limit = np.array(inf * ns + [e for _, e in sph] + inf * nc + [e for _, e in cap])
-    pl = ex.scenario.plant
+    pl = ex.world.plant
     if ex.backend == "mjx" and (pl.n_spheres, pl.n_capsules) != (len(sph), len(cap)):
         raise ErgJaxError(
             f"with_people: the MJX plant holds {pl.n_spheres} sphere(s) and {pl.n_capsules} capsule(s) of people, "
             f"the sampled person has {len(sph)} and {len(cap)}: give the base config a [human] section with "
             f"the same parts")
-    ex2 = dataclasses.replace(ex, setup=dataclasses.replace(ex.setup, moving_obstacles=True),
+    ex2 = dataclasses.replace(ex, shape=dataclasses.replace(ex.shape, moving_obstacles=True),
                               body_mass=body_mass, energy_limit=energy_limit)
     return ex2, tracks

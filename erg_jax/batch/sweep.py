@@ -226,7 +226,7 @@ def sample_people(ex, spec: dict | None):
 
     if spec is None:
         return ex, None, None
-    hp = human.default_human(np.asarray(dynamics.points(ex.params.model, ex.scenario.q0)), ex.dtype)
+    hp = human.default_human(np.asarray(dynamics.points(ex.params.model, ex.world.q0)), ex.dtype)
     hp = dataclasses.replace(hp, weights=jnp.asarray(spec["weights"], ex.dtype))
     keys = jax.random.split(jax.random.key(spec["seed"]), spec["count"])
     ex2, tracks = evaluate.with_people(ex, keys, hp)
@@ -503,10 +503,10 @@ def rerun(folder, param_set: int, scenario: int, backend=None):
     one = {k: v[param_set:param_set + 1] for k, v in vals.items()}
     cfg, ex, params, tracks, keys = _build(sw, one, backend or man.get("backend"))
     p = jax.tree.map(lambda x: x[0], params)
-    sc = ex.scenario if tracks is None else dataclasses.replace(
-        ex.scenario, obstacles=jax.tree.map(lambda x: x[scenario], tracks))
+    sc = ex.world if tracks is None else dataclasses.replace(
+        ex.world, obstacles=jax.tree.map(lambda x: x[scenario], tracks))
     key = jax.random.key(scenario) if keys is None else keys[scenario]
-    rec = jax.jit(simulate.rollout, static_argnums=3)(p, sc, key, ex.setup)
+    rec = jax.jit(simulate.rollout, static_argnums=3)(p, sc, key, ex.shape)
     m = metrics.to_json(metrics.summarize(rec, ex.ref_start, cfg.metrics["target_tolerance"], ex.t_erg,
                                           ex.body_mass, ex.energy_limit, cfg.metrics["moving_threshold"]))
     return dataclasses.replace(ex, params=p), sc, key, rec, m

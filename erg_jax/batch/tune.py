@@ -436,7 +436,7 @@ def _smooth_objective(pb, ex, tracks, keys, names):
     from erg_jax.batch import evaluate, sweep
     from erg_jax.sim import metrics, rollout as simulate
 
-    setup = ex.setup if tracks is None else dataclasses.replace(ex.setup, moving_obstacles=True)
+    setup = ex.shape if tracks is None else dataclasses.replace(ex.shape, moving_obstacles=True)
     lo = jnp.asarray([float(pb.free[n]["min"]) for n in names])
     hi = jnp.asarray([float(pb.free[n]["max"]) for n in names])
     log = jnp.asarray([pb.free[n].get("scale") == "log" for n in names])
@@ -448,7 +448,7 @@ def _smooth_objective(pb, ex, tracks, keys, names):
         p = evaluate.set_params(ex.params, {sweep.knob_field(n): v[j] for j, n in enumerate(names)})
 
         def one(obs, key):
-            sc = ex.scenario if obs is None else dataclasses.replace(ex.scenario, obstacles=obs)
+            sc = ex.world if obs is None else dataclasses.replace(ex.world, obstacles=obs)
             rec = simulate.rollout(p, sc, key, setup)
             return metrics.summarize(rec, jnp.asarray(ex.ref_start), ex.config.metrics["target_tolerance"], ex.t_erg,
                                      bm, el, ex.config.metrics["moving_threshold"])[pb.objective]

@@ -1,4 +1,4 @@
-"""Scenario/controller configuration: TOML in, validated, frozen pytrees out.
+"""World/controller configuration: TOML in, validated, frozen pytrees out.
 
 Everything is checked before anything is compiled: unknown keys, wrong
 types and vector lengths, negative gains, ζ ≤ δ, q_min ≥ q_max, non-finite
@@ -570,12 +570,13 @@ def load(path: str | pathlib.Path, overrides=()) -> Config:
 
 @dataclasses.dataclass(frozen=True)
 class Experiment:
-    """What a run needs: traced pytrees, static setup, and the config they came from."""
+    """Everything one run needs: the config it came from, the law's traced parameters,
+    the traced world and the static rollout shape, and how the metrics judge it."""
 
     config: Config
-    params: Any
-    scenario: Any
-    setup: Any
+    params: Any  # law.params.Params: gains, margins, limits, internal model (traced)
+    world: Any  # sim.rollout.World: q0, references, obstacle tracks, plant (traced)
+    shape: Any  # sim.rollout.RolloutShape: law structure, length, rates (static: what is compiled)
     backend: str
     dtype: Any
     ref_start: np.ndarray
@@ -608,12 +609,12 @@ def resolve_backend(name: str) -> str:
 
 
 def controller_law(cfg: Config, dtype):
-    """(Params, Structure) of the controller a config describes: gains, margins,
+    """(Params, LawStructure) of the controller a config describes: gains, margins,
     limits and the controller's robot model; which terms exist, horizon, period."""
     import jax.numpy as jnp
 
     from erg_jax.law import dynamics
-    from erg_jax.law.params import Params, Structure
+    from erg_jax.law.params import Params, LawStructure
 
     f = lambda x: jnp.asarray(np.asarray(x, dtype=np.float64), dtype)  # noqa: E731
     erg, pd = cfg.erg, cfg.pd
@@ -628,7 +629,7 @@ def controller_law(cfg: Config, dtype):
         )},
         model=dynamics.arm_model(robot_config(cfg.robot), dtype),
     )
-    structure = Structure(
+    structure = LawStructure(
         dsm=tuple(erg["dsm"]),
         nf=tuple(erg["nf"]),
         n_pred=erg["n_pred"],
@@ -720,7 +721,7 @@ def build(cfg: Config, backend: str | None = None):
         )
     else:
         the_plant = plant_lib.jax_plant(true_robot, dtype, cfg.plant["dt"])
-    scenario = simulate.Scenario(
+    world = simulate.World(
         q0=f(sc["q0"]),
         ref_q=f(ref_q),
         ref_start=jnp.asarray(ref_start),
@@ -728,7 +729,7 @@ def build(cfg: Config, backend: str | None = None):
         plant=the_plant,
         sensing_noise=f(cfg.sensing["noise"]),
     )
-    setup = simulate.Setup(
+    shape = simulate.RolloutShape(
         structure=structure,
         n_updates=n_updates,
         substeps=int(round(erg["t_erg"] / cfg.plant["dt"])),
@@ -744,7 +745,7 @@ def build(cfg: Config, backend: str | None = None):
     else:
         body_mass = energy_limit = np.full(ns + nc, inf)
     return Experiment(
-        config=cfg, params=params, scenario=scenario, setup=setup, backend=backend, dtype=dtype, ref_start=ref_start,
+        config=cfg, params=params, world=world, shape=shape, backend=backend, dtype=dtype, ref_start=ref_start,
         body_mass=body_mass, energy_limit=energy_limit, ik_failures=ik_failures,
     )
 

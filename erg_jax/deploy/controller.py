@@ -86,7 +86,7 @@ class Controller:
         self.config = cfg
         self.params, structure = config_lib.controller_law(cfg, self.dtype)
         # one arm: the margins of all predicted samples in one vectorised pass after the
-        # prediction scan are ~1.5x faster than inside it (same values; Structure docs)
+        # prediction scan are ~1.5x faster than inside it (same values; LawStructure docs)
         self.structure = dataclasses.replace(structure, margins_in_scan=margins_in_scan)
         self.t_erg = cfg.erg["t_erg"]
         p, s = self.params, self.structure

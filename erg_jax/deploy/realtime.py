@@ -28,20 +28,20 @@ def drive(ctl, ex, duration: float, log_dir: pathlib.Path | None = None, say=pri
 
     from erg_jax.sim import rollout as simulate
 
-    plant, setup = ex.scenario.plant, ex.setup
+    plant, setup = ex.world.plant, ex.shape
     step = jax.jit(lambda st, tau, obs: plant.step(st, jnp.asarray(tau, st.q.dtype), obs)[0])
-    state = plant.init(ex.scenario.q0)
-    ctl.reset(np.asarray(ex.scenario.q0))
+    state = plant.init(ex.world.q0)
+    ctl.reset(np.asarray(ex.world.q0))
     dt = float(ex.config.plant["dt"])
     n_ticks = int(round(duration / dt))
-    obstacles_at = (lambda k: jax.tree.map(lambda x: x[min(k, setup.n_updates - 1)], ex.scenario.obstacles)) \
-        if setup.moving_obstacles else (lambda k: ex.scenario.obstacles)
+    obstacles_at = (lambda k: jax.tree.map(lambda x: x[min(k, setup.n_updates - 1)], ex.world.obstacles)) \
+        if setup.moving_obstacles else (lambda k: ex.world.obstacles)
     # warm up (compile) outside the timed loop
     obs0 = obstacles_at(0)
-    ctl.update(np.asarray(state.q), np.asarray(state.qd), np.asarray(simulate.reference_at(ex.scenario, 0)), obs0)
+    ctl.update(np.asarray(state.q), np.asarray(state.qd), np.asarray(simulate.reference_at(ex.world, 0)), obs0)
     jax.block_until_ready(step(state, ctl.torque(np.asarray(state.q), np.asarray(state.qd)), obs0))
-    ctl.reset(np.asarray(ex.scenario.q0))
-    refs = [np.asarray(simulate.reference_at(ex.scenario, k)) for k in range(setup.n_updates)]
+    ctl.reset(np.asarray(ex.world.q0))
+    refs = [np.asarray(simulate.reference_at(ex.world, k)) for k in range(setup.n_updates)]
 
     t_upd, t_tor, periods, overruns = [], [], [], 0
     qs = []

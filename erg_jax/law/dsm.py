@@ -19,7 +19,7 @@ import jax.numpy as jnp
 
 from erg_jax.law import dynamics, geometry
 from erg_jax.law.navigation import point_radii
-from erg_jax.law.params import DSM_TERMS, Obstacles, Params, Structure
+from erg_jax.law.params import DSM_TERMS, Obstacles, Params, LawStructure
 
 __all__ = ["Margin", "margin", "constraint_margins", "obstacle_distances", "predict", "predicted_trajectory"]
 
@@ -70,7 +70,7 @@ def obstacle_distances(link_radii: jax.Array, pts: jax.Array, obstacles: Obstacl
 
 def constraint_margins(
     params: Params,
-    structure: Structure,
+    structure: LawStructure,
     q: jax.Array,
     qd: jax.Array,
     tau: jax.Array,
@@ -140,7 +140,7 @@ def _moved(obstacles: Obstacles, velocities: Obstacles | None, t):
     return jax.tree.map(lambda x, v: x + t * v, obstacles, velocities)
 
 
-def predict(params: Params, structure: Structure, q, qd, q_v, obstacles: Obstacles, velocities=None):
+def predict(params: Params, structure: LawStructure, q, qd, q_v, obstacles: Obstacles, velocities=None):
     """Run the prediction; return (running-min margins (7,), V at t + T, last (q̂, q̂̇)).
 
     ``velocities`` (an :class:`Obstacles` of rates, zeros for radii and walls)
@@ -192,7 +192,7 @@ def predict(params: Params, structure: Structure, q, qd, q_v, obstacles: Obstacl
     return worst, energy, (q_e, qd_e)
 
 
-def margin(params: Params, structure: Structure, q, qd, q_v, obstacles: Obstacles, velocities=None) -> Margin:
+def margin(params: Params, structure: LawStructure, q, qd, q_v, obstacles: Obstacles, velocities=None) -> Margin:
     """Δ(q, q̇, q_v) for one arm (eqs. 31–43 with errata 1–7); see :func:`predict`."""
     worst, energy, _ = predict(params, structure, q, qd, q_v, obstacles, velocities)
     kappas = jnp.stack(

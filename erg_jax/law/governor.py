@@ -13,7 +13,7 @@ import dataclasses
 import jax
 
 from erg_jax.law import dsm, dynamics, navigation
-from erg_jax.law.params import Obstacles, Params, Structure
+from erg_jax.law.params import Obstacles, Params, LawStructure
 
 __all__ = ["pd_torque", "update", "ErgStep"]
 
@@ -35,7 +35,7 @@ class ErgStep:
 
 def update(
     params: Params,
-    structure: Structure,
+    structure: LawStructure,
     q: jax.Array,
     qd: jax.Array,
     q_v: jax.Array,

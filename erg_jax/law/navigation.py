@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from erg_jax.law import dynamics, geometry
-from erg_jax.law.params import Obstacles, Params, Structure
+from erg_jax.law.params import Obstacles, Params, LawStructure
 
 __all__ = ["NavigationField", "field", "point_radii", "damped_pinv_apply", "link_point_jacobian"]
 
@@ -80,7 +80,7 @@ def _repulsion(zeta, delta, eta, dist, jac, v, damping):
 
 def field(
     params: Params,
-    structure: Structure,
+    structure: LawStructure,
     q_v: jax.Array,
     q_r: jax.Array,
     obstacles: Obstacles,

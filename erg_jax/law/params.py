@@ -2,7 +2,7 @@
 
 What is traced and what is static is decided by type (as in MJX): fields of
 :class:`Params` and :class:`Obstacles` are arrays, so a batch of parameter
-sets or obstacle placements is a ``vmap``; :class:`Structure` is a frozen,
+sets or obstacle placements is a ``vmap``; :class:`LawStructure` is a frozen,
 hashable dataclass of Python values (which constraint classes exist, the
 horizon length) and selects what is compiled.
 """
@@ -17,7 +17,7 @@ import numpy as np
 
 from erg_jax.law import dynamics, robot
 
-__all__ = ["Params", "Obstacles", "Structure", "DSM_TERMS", "NF_TERMS", "default_params", "no_obstacles"]
+__all__ = ["Params", "Obstacles", "LawStructure", "DSM_TERMS", "NF_TERMS", "default_params", "no_obstacles"]
 
 #: Order of the DSM components everywhere they are stacked (records, plots).
 DSM_TERMS = ("torque", "joint", "joint_speed", "ee_speed", "wall", "sphere", "cylinder", "energy")
@@ -127,7 +127,7 @@ def no_obstacles(dtype=jnp.float32) -> Obstacles:
 
 
 @dataclasses.dataclass(frozen=True)
-class Structure:
+class LawStructure:
     """Static structure of the control law (selects what is compiled).
 
     dsm: the DSM terms that enter Δ (a subset of :data:`DSM_TERMS`).

@@ -1,6 +1,6 @@
 """Closed-loop rollout: ERG at 100 Hz, PD+g and the plant at 1 kHz.
 
-``rollout(params, scenario, key, setup)`` is a pure function of one parameter
+``rollout(params, world, key, shape)`` is a pure function of one parameter
 set and one scenario; a batch of parameter sets is ``jax.vmap`` over
 ``params`` (``in_axes`` a pytree that is ``None`` except for swept fields
 works too). Nothing raises inside: non-finite values and constraint
@@ -25,9 +25,9 @@ import numpy as np
 from erg_jax.law import dynamics, geometry, governor, robot
 from erg_jax.law.dsm import obstacle_distances
 from erg_jax.law.navigation import link_point_jacobian
-from erg_jax.law.params import Obstacles, Params, Structure
+from erg_jax.law.params import Obstacles, Params, LawStructure
 
-__all__ = ["Scenario", "Setup", "Record", "rollout", "reference_at", "sensed", "VIOLATIONS", "plant_violations"]
+__all__ = ["World", "RolloutShape", "Record", "rollout", "reference_at", "sensed", "VIOLATIONS", "plant_violations"]
 
 #: Columns of ``Record.violation``, in the units of metrics.json.
 VIOLATIONS = (
@@ -43,18 +43,18 @@ VIOLATIONS = (
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class Scenario:
-    """The world of one rollout.
+class World:
+    """The traced world of one rollout (what differs between scenarios of a batch).
 
     q0: (7,) rad, initial configuration (at rest); also q_r before the first step.
     ref_q: (K, 7) rad, joint references; ref_start: (K,) int, the ERG update
       index from which each is the target (ascending).
     obstacles: :class:`Obstacles`: static over the rollout, or, with
-      ``Setup.moving_obstacles``, tracks with a leading axis of one entry per
+      ``RolloutShape.moving_obstacles``, tracks with a leading axis of one entry per
       ERG update (T, N, ...), each held over its 10 ms period.
     plant: a plant pytree (:mod:`erg_jax.sim.plant`).
     sensing_noise: m, standard deviation of the noise on the obstacle positions
-      the controller sees (moving obstacles only; ``Setup.sensing_delay`` is the
+      the controller sees (moving obstacles only; ``RolloutShape.sensing_delay`` is the
       latency in ERG updates). The plant and the metrics use the true geometry.
     """
 
@@ -67,10 +67,10 @@ class Scenario:
 
 
 @dataclasses.dataclass(frozen=True)
-class Setup:
-    """Static shape of a rollout: control-law structure, length, rates."""
+class RolloutShape:
+    """The static shape of a rollout (what is compiled): law structure, length, rates."""
 
-    structure: Structure
+    structure: LawStructure
     n_updates: int
     substeps: int = 10
     moving_obstacles: bool = False
@@ -120,7 +120,7 @@ class Record:
     nonfinite: jax.Array
 
 
-def reference_at(scenario: Scenario, k: jax.Array) -> jax.Array:
+def reference_at(scenario: World, k: jax.Array) -> jax.Array:
     """q_r at ERG update k: the latest reference whose start is ≤ k, else q0."""
     idx = jnp.sum(scenario.ref_start <= k) - 1
     ref = scenario.ref_q[jnp.clip(idx, 0, scenario.ref_q.shape[0] - 1)]
@@ -198,27 +198,27 @@ def _twist(arm: dynamics.ArmModel, q, qd, kin):
     return dynamics.ee_jacobian(arm, q, kin) @ qd
 
 
-def rollout(params: Params, scenario: Scenario, key: jax.Array, setup: Setup) -> Record:
-    """Simulate one closed loop for ``setup.n_updates`` ERG periods.
+def rollout(params: Params, world: World, key: jax.Array, shape: RolloutShape) -> Record:
+    """Simulate one closed loop for ``shape.n_updates`` ERG periods.
 
     ``key`` seeds the rollout's randomness (the sensing noise); without
     noise the rollout is deterministic.
     """
-    plant = scenario.plant
+    plant = world.plant
     arm = plant.arm
-    tracks = scenario.obstacles
-    structure = setup.structure
-    dtype = scenario.q0.dtype
+    tracks = world.obstacles
+    structure = shape.structure
+    dtype = world.q0.dtype
     t_erg = structure.t_erg
 
     def period(carry, k):
         state, q_v = carry
-        q_r = reference_at(scenario, k)
-        if setup.moving_obstacles:
+        q_r = reference_at(world, k)
+        if shape.moving_obstacles:
             obstacles = jax.tree.map(lambda x: x[k], tracks)  # the truth: plant and metrics
             # what the controller sees: `sensing_delay` updates old, with noise on positions
-            seen = sensed(tracks, k, setup.sensing_delay, scenario.sensing_noise, key)
-            before = sensed(tracks, k - 1, setup.sensing_delay, scenario.sensing_noise, key)
+            seen = sensed(tracks, k, shape.sensing_delay, world.sensing_noise, key)
+            before = sensed(tracks, k - 1, shape.sensing_delay, world.sensing_noise, key)
             velocities = jax.tree.map(lambda a, b: (a - b) / t_erg, seen, before)  # tracked velocity
             velocities = jax.tree.map(lambda v: jnp.where(k > 0, v, 0.0), velocities)
         else:
@@ -240,7 +240,7 @@ def rollout(params: Params, scenario: Scenario, key: jax.Array, setup: Setup) ->
 
         worst0 = jnp.zeros((len(VIOLATIONS),), dtype)
         (state_next, worst), (tau_c, tau_a, force) = jax.lax.scan(
-            physics, (state, worst0), None, length=setup.substeps
+            physics, (state, worst0), None, length=shape.substeps
         )
         wall, sph, cap = obstacle_distances(params.link_radii, kin0.points, obstacles)
         c_speed, c_mass = contact_kinematics(arm, params.link_radii, state.q, state.qd, kin0, obstacles)
@@ -276,8 +276,8 @@ def rollout(params: Params, scenario: Scenario, key: jax.Array, setup: Setup) ->
         )
         return (state_next, q_v_new), rec
 
-    state0 = plant.init(scenario.q0)
-    _, record = jax.lax.scan(period, (state0, scenario.q0), jnp.arange(setup.n_updates))
+    state0 = plant.init(world.q0)
+    _, record = jax.lax.scan(period, (state0, world.q0), jnp.arange(shape.n_updates))
     return record
 
 
