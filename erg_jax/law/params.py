@@ -159,41 +159,8 @@ class LawStructure:
 
 
 def default_params(cfg: robot.RobotConfig = robot.RobotConfig(), dtype=jnp.float32) -> Params:
-    """The paper's Exp 1 values (Sec. 5.2–5.3), with the Sec. 5.4–5.5 margins."""
-    f = lambda x: jnp.asarray(np.asarray(x, np.float64), dtype)  # noqa: E731
-    return Params(
-        kp=f([120.0, 120.0, 120.0, 100.0, 50.0, 45.0, 15.0]),
-        kd=f([8.0, 8.0, 8.0, 5.0, 2.0, 2.0, 1.0]),
-        eta=f(0.05),
-        eta_w=f(1e-3),
-        eta_s=f(1e-3),
-        eta_c=f(1e-3),
-        zeta_q=f(0.15),
-        delta_q=f(0.1),
-        zeta_w=f(0.25),
-        delta_w=f(0.01),
-        zeta_s=f(0.40),
-        delta_s=f(0.01),
-        zeta_c=f(0.40),
-        delta_c=f(0.01),
-        pinv_damping=f(1e-3),
-        kappa_tau=f(9.0),
-        kappa_q=f(115.0),
-        kappa_qd=f(70.0),
-        kappa_x=f(70.0),
-        kappa_w=f(100.0),
-        kappa_s=f(150.0),
-        kappa_c=f(150.0),
-        kappa_e=f(7.5),
-        e_term=f(12.0),
-        dt_pred=f(0.002),
-        update_dt=f(0.001),
-        tau_max=f(robot.TAU_MAX),
-        q_min=f(robot.Q_MIN),
-        q_max=f(robot.Q_MAX),
-        qd_max=f(robot.QD_MAX),
-        v_max=f(robot.V_MAX),
-        w_max=f(robot.W_MAX),
-        link_radii=f(np.zeros(robot.N_JOINTS)),
-        model=dynamics.arm_model(cfg, dtype),
-    )
+    """The paper's values (Sec. 5.2–5.5; the rows of :mod:`erg_jax.law.settings`) for the
+    robot ``cfg``."""
+    from erg_jax.law import settings
+
+    return settings.law(settings.defaults(), dtype, model=dynamics.arm_model(cfg, dtype))[0]

@@ -1,0 +1,76 @@
+"""Atomic writes: a file or a folder appears complete or not at all.
+
+Every result erg_jax writes goes through these, so an interrupted run never
+leaves a half-written file where a complete one is expected. A file is
+written next to its destination under a hidden temporary name, flushed to
+disk and renamed over the destination (``os.replace`` is atomic on one file
+system); a folder is filled under a hidden temporary name beside it and
+renamed into place, replacing an existing one.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import pathlib
+import shutil
+import tempfile
+from collections.abc import Callable, Iterator
+from typing import IO
+
+__all__ = ["write_bytes", "write_text", "write_json", "write_with", "replace_folder"]
+
+
+def write_with(path, write: Callable[[IO[bytes]], None]) -> pathlib.Path:
+    """Write ``path`` atomically: ``write(fh)`` fills a binary file handle."""
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            write(fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def write_bytes(path, data: bytes) -> pathlib.Path:
+    return write_with(path, lambda fh: fh.write(data))
+
+
+def write_text(path, text: str) -> pathlib.Path:
+    return write_bytes(path, text.encode("utf-8"))
+
+
+def write_json(path, obj, **kw) -> pathlib.Path:
+    """``obj`` as indented JSON (``kw`` as for :func:`json.dumps`), with a final newline."""
+    kw.setdefault("indent", 2)
+    return write_text(path, json.dumps(obj, **kw) + "\n")
+
+
+@contextlib.contextmanager
+def replace_folder(path) -> Iterator[pathlib.Path]:
+    """``with replace_folder(out) as tmp:`` fill ``tmp``; on success it replaces ``out``
+    (an existing folder is removed only then), on any error it is removed and
+    ``out`` is left as it was."""
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+    try:
+        yield tmp
+        if path.exists():
+            old = pathlib.Path(tempfile.mkdtemp(prefix=f".{path.name}.old.", dir=path.parent))
+            os.replace(path, old / path.name)  # move aside first: the rename below cannot replace a folder
+            os.replace(tmp, path)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
