@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from erg_jax.app import cli
-from erg_jax import config as config
+from erg_jax import config
 from erg_jax.errors import ConfigError
 
 CONFIGS = pathlib.Path(__file__).resolve().parent.parent / "configs"

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from erg_jax import config as config
+from erg_jax import config
 from erg_jax.law import dynamics, geometry, robot
 from erg_jax.sim import metrics, rollout as simulate
 from erg_jax.law.params import Obstacles

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from erg_jax import config as config
+from erg_jax import config
 from erg_jax.deploy import export
 from erg_jax.sim import rollout as simulate
 from erg_jax.deploy.controller import Controller

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from erg_jax import config as config
+from erg_jax import config
 from erg_jax.batch import evaluate
 from erg_jax.sim import metrics, rollout as simulate
 from erg_jax.errors import ErgJaxError
@@ -22,7 +22,7 @@ OVERRIDES = ["scenario.duration=0.6", "human.peak_speed=2.0", "human.start=0.0"]
 def _setup():
     ex = config.build(config.load(ROOT / "configs" / "exp5.toml", OVERRIDES), backend="jax")
     keys = jax.random.split(jax.random.key(11), 3)
-    ex, tracks = evaluate.with_people(ex, keys)
+    ex, tracks = config.with_people(ex, keys)
     params = evaluate.stack_params(ex.params, {"kappa_s": [150.0, 40.0], "zeta_s": [0.4, 0.25]})
     return ex, params, tracks, keys
 

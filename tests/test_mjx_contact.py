@@ -105,7 +105,7 @@ def test_mjx_rollout_records_contact_forces():
     recorded (the JAX plant reports null: it has no contact dynamics)."""
     import pathlib
 
-    from erg_jax import config as config
+    from erg_jax import config
     from erg_jax.sim import metrics, rollout as simulate
 
     cfg = config.load(

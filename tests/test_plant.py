@@ -97,7 +97,7 @@ def test_mjx_rollout_equals_jax_rollout():
     equals the same rollout on the JAX plant."""
     import pathlib
 
-    from erg_jax import config as config
+    from erg_jax import config
     from erg_jax.sim import rollout as simulate
 
     cfg = config.load(

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from erg_jax import config as config
+from erg_jax import config
 from erg_jax.law import dynamics
 from erg_jax.sim import metrics, rollout as simulate
 

@@ -107,14 +107,14 @@ def test_gradient_through_a_rollout_is_finite_and_matches_finite_differences():
 
     import jax.numpy as jnp
 
-    from erg_jax import config as config
+    from erg_jax import config
     from erg_jax.batch import evaluate
     from erg_jax.sim import rollout as simulate
 
     cfg = config.load(ROOT / "configs" / "exp6.toml", ["scenario.duration=1.5"])
     ex = config.build(cfg, backend="jax")
     keys = jax.random.split(jax.random.key(1), 2)
-    ex, tracks = evaluate.with_people(ex, keys)
+    ex, tracks = config.with_people(ex, keys)
 
     def objective(theta):
         p = dataclasses.replace(ex.params, zeta_s=theta[0], zeta_c=theta[1])
@@ -186,7 +186,7 @@ def test_pd_gains_are_knobs_per_joint(tmp_path):
     """K_P and K_D as free parameters, one joint at a time (indexed from 0 like the config's
     arrays, so a range error names the same element): the batch carries the value in that
     element only, the exported controller has it, every other gain is the base one."""
-    from erg_jax import config as config
+    from erg_jax import config
     from erg_jax.batch import evaluate, sweep
 
     cfg = config.load(ROOT / "configs" / "exp5.toml")

@@ -285,6 +285,7 @@ def sweep_workload(dtype: str, backend: str, batches, loop_n: int, duration: flo
     import jax
     import jax.numpy as jnp
 
+    from erg_jax import config
     from erg_jax.batch import evaluate
     from erg_jax.sim import metrics, rollout as simulate
 
@@ -295,7 +296,7 @@ def sweep_workload(dtype: str, backend: str, batches, loop_n: int, duration: flo
         s = min(b, 16)
         p = b // s
         keys = jax.random.split(jax.random.key(b), s)
-        ex, tracks = evaluate.with_people(base, keys)
+        ex, tracks = config.with_people(base, keys)
         params = evaluate.stack_params(ex.params, {"kappa_s": np.linspace(100.0, 200.0, p),
                                                    "zeta_c": np.linspace(0.3, 0.5, p)})
         times = []
@@ -323,7 +324,7 @@ def sweep_workload(dtype: str, backend: str, batches, loop_n: int, duration: flo
 
     # what a user without the evaluator does: one jitted single rollout, called in a loop
     keys = jax.random.split(jax.random.key(0), loop_n)
-    ex, tracks = evaluate.with_people(base, keys)
+    ex, tracks = config.with_people(base, keys)
     body_mass, energy_limit = jnp.asarray(ex.body_mass, ex.dtype), jnp.asarray(ex.energy_limit, ex.dtype)
     sc0 = ex.world
 

@@ -43,7 +43,7 @@ from erg_jax.sim import metrics as metrics_lib
 from erg_jax.sim import rollout as simulate
 from erg_jax.errors import ErgJaxError
 
-__all__ = ["evaluate", "Plan", "plan", "ChunkTooLarge", "record_bytes", "stack_params", "memory_budget"]
+__all__ = ["evaluate", "Plan", "plan", "ChunkTooLarge", "record_bytes", "stack_params", "set_params", "memory_budget"]
 
 _SAFETY = 3.0
 
@@ -263,62 +263,3 @@ def set_params(base, values: dict) -> object:
         v = jnp.asarray(v, ref.dtype)
         fields[field] = v if index is None else ref.at[index].set(v)
     return dataclasses.replace(base, **fields)
-
-
-def with_people(ex, keys, hp=None, body=None):
-    """The experiment with a sampled person instead of its scripted one: returns
-    (experiment, tracks (S, T, ...)) for ``keys`` (S,). The scenario's static
-    walls, spheres and capsules (from its config) come first in every track;
-    ``hp``: :class:`~erg_jax.sim.human.HumanParams` (default: ``default_human`` at
-    the robot's q0); ``body``: optional parts (default: the config's
-    ``[human]`` parts, else none)."""
-    from erg_jax import config as config_lib
-    from erg_jax.law import dynamics
-    from erg_jax.sim import human
-    from erg_jax.law.params import Obstacles
-
-    dtype = ex.dtype
-    if hp is None:
-        hp = human.default_human(np.asarray(dynamics.points(ex.params.model, ex.world.q0)), dtype)
-    if body is None:
-        body = config_lib.human_body(ex.config.human) if ex.config.human else human.Body()
-    sc = ex.config.scenario
-    f = lambda x, shape: jnp.asarray(np.asarray(x, np.float64).reshape(shape), dtype)  # noqa: E731
-    walls = Obstacles(
-        wall_normal=f([w["normal"] for w in sc["walls"]], (-1, 3)), wall_offset=f([w["offset"] for w in sc["walls"]], (-1,)),
-        sphere_center=f([s["center"] for s in sc["spheres"]], (-1, 3)),
-        sphere_radius=f([s["radius"] for s in sc["spheres"]], (-1,)),
-        capsule_start=f([c["start"] for c in sc["capsules"]], (-1, 3)),
-        capsule_end=f([c["end"] for c in sc["capsules"]], (-1, 3)),
-        capsule_radius=f([c["radius"] for c in sc["capsules"]], (-1,)),
-    )
-    n_up = ex.shape.n_updates
-
-    def one(key):
-        person = human.to_obstacles(human.sample(key, hp, n_up, ex.t_erg, body), hp, body=body)
-        tile = lambda x: jnp.broadcast_to(x, (n_up,) + x.shape)  # noqa: E731
-        cat = lambda a, b: jnp.concatenate([tile(a), b], axis=1)  # noqa: E731
-        return Obstacles(
-            wall_normal=tile(walls.wall_normal), wall_offset=tile(walls.wall_offset),
-            sphere_center=cat(walls.sphere_center, person.sphere_center),
-            sphere_radius=cat(walls.sphere_radius, person.sphere_radius),
-            capsule_start=cat(walls.capsule_start, person.capsule_start),
-            capsule_end=cat(walls.capsule_end, person.capsule_end),
-            capsule_radius=cat(walls.capsule_radius, person.capsule_radius),
-        )
-
-    tracks = jax.jit(jax.vmap(one))(keys)
-    sph, cap = human.regions(body)
-    ns, nc = len(sc["spheres"]), len(sc["capsules"])
-    inf = [np.inf]
-    body_mass = np.array(inf * ns + [m for m, _ in sph] + inf * nc + [m for m, _ in cap])
-    energy_limit = np.array(inf * ns + [e for _, e in sph] + inf * nc + [e for _, e in cap])
-    pl = ex.world.plant
-    if ex.backend == "mjx" and (pl.n_spheres, pl.n_capsules) != (len(sph), len(cap)):
-        raise ErgJaxError(
-            f"with_people: the MJX plant holds {pl.n_spheres} sphere(s) and {pl.n_capsules} capsule(s) of people, "
-            f"the sampled person has {len(sph)} and {len(cap)}: give the base config a [human] section with "
-            f"the same parts")
-    ex2 = dataclasses.replace(ex, shape=dataclasses.replace(ex.shape, moving_obstacles=True),
-                              body_mass=body_mass, energy_limit=energy_limit)
-    return ex2, tracks

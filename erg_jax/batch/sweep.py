@@ -62,7 +62,7 @@ def sweepable() -> tuple[str, ...]:
     """The knobs a sweep or a tuning problem may vary: ``erg.*`` keys whose value is
     one number, and each joint's PD gain, ``pd.kp[0]`` … ``pd.kd[6]`` (indices from 0, as
     in the config's ``pd.kp`` array and in its error messages)."""
-    from erg_jax import config as config
+    from erg_jax import config
     from erg_jax.law import params
 
     fields = {f.name for f in dataclasses.fields(params.Params)}
@@ -83,7 +83,7 @@ def knob_field(name: str) -> str:
 
 def set_knob(raw: dict, name: str, value: float) -> None:
     """Set knob ``name`` in a raw (unvalidated) config dict, in place."""
-    from erg_jax import config as config
+    from erg_jax import config
 
     m = _PD_KNOB.fullmatch(name)
     if m:
@@ -142,7 +142,7 @@ def _fail(src, key, value, allowed):
 def read_header(text: str, source: str, top) -> tuple[dict, pathlib.Path, list]:
     """Parse a sweep or tuning-problem file: (raw table, base config path, overrides),
     with unknown top-level keys, name, base and overrides checked (shared by both)."""
-    from erg_jax import config as config
+    from erg_jax import config
 
     try:
         raw = tomllib.loads(text)
@@ -213,24 +213,6 @@ def people_spec(source: str, key: str, table) -> dict | None:
     if sum(w.values()) <= 0:
         _fail(source, f"{key}.weights", w, "at least one weight must be > 0")
     return {"count": n, "seed": seed, "weights": [float(w.get(k, 0.0)) for k in FAMILY_NAMES]}
-
-
-def sample_people(ex, spec: dict | None):
-    """(experiment, tracks, keys) with the people of ``spec`` (or the experiment unchanged)."""
-    import jax
-    import jax.numpy as jnp
-
-    from erg_jax.law import dynamics
-    from erg_jax.batch import evaluate
-    from erg_jax.sim import human
-
-    if spec is None:
-        return ex, None, None
-    hp = human.default_human(np.asarray(dynamics.points(ex.params.model, ex.world.q0)), ex.dtype)
-    hp = dataclasses.replace(hp, weights=jnp.asarray(spec["weights"], ex.dtype))
-    keys = jax.random.split(jax.random.key(spec["seed"]), spec["count"])
-    ex2, tracks = evaluate.with_people(ex, keys, hp)
-    return ex2, tracks, keys
 
 
 def loads(text: str, source: str = "<sweep>") -> Sweep:
@@ -312,7 +294,7 @@ def _values(sw: Sweep) -> dict[str, np.ndarray]:
 
 def parameter_sets(sw: Sweep) -> dict[str, np.ndarray]:
     """{'erg.kappa_q': (P,) values, ...}, each set checked by the base config's validation."""
-    from erg_jax import config as config
+    from erg_jax import config
 
     vals = _values(sw)
     raw = config.apply_overrides(tomllib.loads(sw.base.read_text()), list(sw.overrides), str(sw.base))
@@ -472,13 +454,13 @@ def run(sw: Sweep, out: pathlib.Path, *, resume: bool = False, force: bool = Fal
 
 def _build(sw: Sweep, vals: dict, backend=None):
     """(config, experiment, params batch, people tracks or None, keys or None) of a sweep."""
-    from erg_jax import config as config
+    from erg_jax import config
     from erg_jax.batch import evaluate
 
     cfg = config.load(sw.base, list(sw.overrides))
     ex = config.build(cfg, backend=backend)
     params = evaluate.stack_params(ex.params, {knob_field(n): v for n, v in vals.items()})
-    ex, tracks, keys = sample_people(ex, sw.human)
+    ex, tracks, keys = config.sample_people(ex, sw.human)
     return cfg, ex, params, tracks, keys
 
 

@@ -104,7 +104,7 @@ def _fail(src, key, value, allowed):
 
 
 def loads(text: str, source: str = "<problem>") -> Problem:
-    from erg_jax import config as config
+    from erg_jax import config
     from erg_jax.sim import metrics
     from erg_jax.batch import sweep
 
@@ -179,7 +179,7 @@ def loads(text: str, source: str = "<problem>") -> Problem:
 
 
 def _raw(base, overrides):
-    from erg_jax import config as config
+    from erg_jax import config
 
     return config.apply_overrides(tomllib.loads(pathlib.Path(base).read_text()), list(overrides), str(base))
 
@@ -340,7 +340,7 @@ def run(pb: Problem, out, *, force: bool = False, quiet: bool = False, backend=N
     import pyarrow.parquet as pq
 
     from erg_jax import provenance
-    from erg_jax import config as config
+    from erg_jax import config
     from erg_jax.batch import evaluate, sweep
     from erg_jax.deploy import export
 
@@ -351,7 +351,7 @@ def run(pb: Problem, out, *, force: bool = False, quiet: bool = False, backend=N
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, file=sys.stderr, flush=True))  # noqa: E731
     cfg = config.load(pb.base, list(pb.overrides))
     base_ex = config.build(cfg, backend=backend)
-    ex, tracks, keys = sweep.sample_people(base_ex, pb.train)
+    ex, tracks, keys = config.sample_people(base_ex, pb.train)
     guarded = sorted({c for t in cfg.erg["dsm"] for c in sweep.GUARDS.get(t, ())})
     names = list(pb.free)
     dim = len(names)
@@ -500,7 +500,7 @@ def _refine(pb, ex, tracks, keys, names, best, evaluate_population, say) -> dict
 
 def _check_sets(pb, cfg, vals):
     """Every candidate passes the base config's own validation (e.g. ζ > δ)."""
-    from erg_jax import config as config
+    from erg_jax import config
     from erg_jax.batch import sweep
 
     raw = _raw(pb.base, pb.overrides)
@@ -521,7 +521,7 @@ def _validate(pb, cfg, base_ex, chosen: dict, guarded) -> dict:
     from erg_jax.batch import evaluate, sweep
     from erg_jax.app.studies import wilson
 
-    ex, tracks, keys = sweep.sample_people(base_ex, pb.validation or pb.train)
+    ex, tracks, keys = config.sample_people(base_ex, pb.validation or pb.train)
     base_vals = {n: sweep.knob_value(cfg, n) for n in chosen}
     params = evaluate.stack_params(ex.params, {sweep.knob_field(n): [base_vals[n], chosen[n]] for n in chosen})
     m = evaluate.evaluate(ex, params, tracks, keys)

@@ -67,11 +67,12 @@ from typing import Any
 import numpy as np
 
 from erg_jax.law import robot as robot_lib
-from erg_jax.errors import ConfigError
+from erg_jax.errors import ConfigError, ErgJaxError
 from erg_jax.law.params import DSM_TERMS, NF_TERMS
 
 __all__ = ["load", "loads", "validate", "apply_overrides", "Config", "build", "Experiment", "DEFAULT_ERG", "DEFAULT_PD",
-           "controller_law", "human_body", "robot_config", "resolve_backend"]
+           "controller_law", "human_body", "robot_config", "resolve_backend", "with_people", "sample_people",
+           "static_obstacles"]
 
 N = robot_lib.N_JOINTS
 
@@ -264,6 +265,14 @@ class Config:
         d = dataclasses.asdict(self)
         d.pop("source")
         return d
+
+    @property
+    def controller(self):
+        """The controller's part (``robot``, ``pd``, ``erg``) as a
+        :class:`~erg_jax.law.settings.ControllerSettings`."""
+        from erg_jax.law.settings import ControllerSettings
+
+        return ControllerSettings(name=self.name, robot=self.robot, pd=self.pd, erg=self.erg)
 
 
 def _merged(defaults: dict, given: dict) -> dict:
@@ -659,19 +668,7 @@ def build(cfg: Config, backend: str | None = None):
 
     params, structure = controller_law(cfg, dtype)
 
-    def arr(rows, key, width):
-        data = np.asarray([r[key] for r in rows], dtype=np.float64).reshape((len(rows),) + width)
-        return f(data)
-
-    obstacles = Obstacles(
-        wall_normal=arr(sc["walls"], "normal", (3,)),
-        wall_offset=arr(sc["walls"], "offset", ()),
-        sphere_center=arr(sc["spheres"], "center", (3,)),
-        sphere_radius=arr(sc["spheres"], "radius", ()),
-        capsule_start=arr(sc["capsules"], "start", (3,)),
-        capsule_end=arr(sc["capsules"], "end", (3,)),
-        capsule_radius=arr(sc["capsules"], "radius", ()),
-    )
+    obstacles = static_obstacles(cfg, dtype)
     n_updates = int(round(sc["duration"] / erg["t_erg"]))
     moving = cfg.human is not None
     from erg_jax.sim import human as human_lib
@@ -736,14 +733,7 @@ def build(cfg: Config, backend: str | None = None):
         moving_obstacles=moving,
         sensing_delay=int(round(cfg.sensing["delay"] / erg["t_erg"])),
     )
-    ns, nc = len(sc["spheres"]), len(sc["capsules"])
-    inf = np.inf
-    if moving:  # static spheres, the person's; static capsules, the person's (human.regions)
-        sph, cap = human_lib.regions(body)
-        body_mass = np.array([inf] * ns + [m for m, _ in sph] + [inf] * nc + [m for m, _ in cap])
-        energy_limit = np.array([inf] * ns + [e for _, e in sph] + [inf] * nc + [e for _, e in cap])
-    else:
-        body_mass = energy_limit = np.full(ns + nc, inf)
+    body_mass, energy_limit = _regions(cfg, body)
     return Experiment(
         config=cfg, params=params, world=world, shape=shape, backend=backend, dtype=dtype, ref_start=ref_start,
         body_mass=body_mass, energy_limit=energy_limit, ik_failures=ik_failures,
@@ -778,14 +768,31 @@ def human_body(section: dict):
     )
 
 
+def static_obstacles(cfg: Config, dtype):
+    """The scenario's walls, spheres and capsules as :class:`~erg_jax.law.params.Obstacles` (no time axis)."""
+    import jax.numpy as jnp
+
+    from erg_jax.law.params import Obstacles
+
+    sc = cfg.scenario
+    f = lambda rows, key, width: jnp.asarray(  # noqa: E731
+        np.asarray([r[key] for r in rows], np.float64).reshape((len(rows),) + width), dtype)
+    return Obstacles(
+        wall_normal=f(sc["walls"], "normal", (3,)), wall_offset=f(sc["walls"], "offset", ()),
+        sphere_center=f(sc["spheres"], "center", (3,)), sphere_radius=f(sc["spheres"], "radius", ()),
+        capsule_start=f(sc["capsules"], "start", (3,)), capsule_end=f(sc["capsules"], "end", (3,)),
+        capsule_radius=f(sc["capsules"], "radius", ()),
+    )
+
+
 def _with_human(section: dict, static, n_updates: int, t_erg: float, dtype):
     """Obstacle tracks (one entry per ERG update): the scenario's static obstacles
     followed by the person's primitives (head sphere, arm capsules, optional parts;
     :func:`erg_jax.sim.human.to_obstacles`)."""
     import jax.numpy as jnp
 
+    from erg_jax.law import params as params_lib
     from erg_jax.sim import human as human_lib
-    from erg_jax.law.params import Obstacles
 
     f = lambda x: jnp.asarray(np.asarray(x, np.float64), dtype)  # noqa: E731
     hp = human_lib.HumanParams(
@@ -815,14 +822,75 @@ def _with_human(section: dict, static, n_updates: int, t_erg: float, dtype):
             n_updates, t_erg, human_body(section),
         )
     person = human_lib.to_obstacles(motion, hp, body=human_body(section))
-    tile = lambda x: jnp.broadcast_to(x, (n_updates,) + x.shape)  # noqa: E731
-    cat = lambda a, b: jnp.concatenate([tile(a), b], axis=1)  # noqa: E731
-    return Obstacles(
-        wall_normal=tile(static.wall_normal),
-        wall_offset=tile(static.wall_offset),
-        sphere_center=cat(static.sphere_center, person.sphere_center),
-        sphere_radius=cat(static.sphere_radius, person.sphere_radius),
-        capsule_start=cat(static.capsule_start, person.capsule_start),
-        capsule_end=cat(static.capsule_end, person.capsule_end),
-        capsule_radius=cat(static.capsule_radius, person.capsule_radius),
-    )
+    return params_lib.with_moving(static, person)
+
+
+def with_people(ex: Experiment, keys, hp=None, body=None):
+    """The experiment with sampled people instead of its scripted one: returns
+    (experiment, tracks (S, T, ...)) for ``keys`` (S,). The scenario's static
+    walls, spheres and capsules come first in every track
+    (:func:`erg_jax.law.params.with_moving`); ``hp``: :class:`~erg_jax.sim.human.HumanParams`
+    (default: ``default_human`` at the robot's q0); ``body``: optional parts (default:
+    the config's ``[human]`` parts, else none)."""
+    import jax
+
+    from erg_jax.law import dynamics
+    from erg_jax.law import params as params_lib
+    from erg_jax.sim import human
+
+    dtype = ex.dtype
+    if hp is None:
+        hp = human.default_human(np.asarray(dynamics.points(ex.params.model, ex.world.q0)), dtype)
+    if body is None:
+        body = human_body(ex.config.human) if ex.config.human else human.Body()
+    static = static_obstacles(ex.config, dtype)
+    n_up = ex.shape.n_updates
+
+    def one(key):
+        return params_lib.with_moving(static, human.to_obstacles(human.sample(key, hp, n_up, ex.t_erg, body), hp, body=body))
+
+    tracks = jax.jit(jax.vmap(one))(keys)
+    body_mass, energy_limit = _regions(ex.config, body)
+    pl = ex.world.plant
+    if ex.backend == "mjx" and (pl.n_spheres, pl.n_capsules) != tuple(len(x) for x in human.regions(body)):
+        n_s, n_c = (len(x) for x in human.regions(body))
+        raise ErgJaxError(
+            f"with_people: the MJX plant holds {pl.n_spheres} sphere(s) and {pl.n_capsules} capsule(s) of people, "
+            f"the sampled person has {n_s} and {n_c}: give the base config a [human] section with the same parts")
+    ex2 = dataclasses.replace(ex, shape=dataclasses.replace(ex.shape, moving_obstacles=True),
+                              body_mass=body_mass, energy_limit=energy_limit)
+    return ex2, tracks
+
+
+def sample_people(ex: Experiment, spec: dict | None):
+    """(experiment, tracks, keys) with the people of a sampled-people spec ``{count, seed,
+    weights (4,)}`` (sweep files' ``[human]``, tuning problems' ``[train]``/``[validation]``),
+    or ``(ex, None, None)`` for None."""
+    import jax
+    import jax.numpy as jnp
+
+    from erg_jax.law import dynamics
+    from erg_jax.sim import human
+
+    if spec is None:
+        return ex, None, None
+    hp = human.default_human(np.asarray(dynamics.points(ex.params.model, ex.world.q0)), ex.dtype)
+    hp = dataclasses.replace(hp, weights=jnp.asarray(spec["weights"], ex.dtype))
+    keys = jax.random.split(jax.random.key(spec["seed"]), spec["count"])
+    ex2, tracks = with_people(ex, keys, hp)
+    return ex2, tracks, keys
+
+
+def _regions(cfg: Config, body):
+    """(body_mass, energy_limit) (Ns + Nc,) of every sphere then capsule: inf for the scenario's
+    static obstacles, the ISO/TS 15066 region of each of the person's primitives after them."""
+    from erg_jax.sim import human
+
+    ns, nc = len(cfg.scenario["spheres"]), len(cfg.scenario["capsules"])
+    inf = [np.inf]
+    if body is None:
+        return np.full(ns + nc, np.inf), np.full(ns + nc, np.inf)
+    sph, cap = human.regions(body)
+    body_mass = np.array(inf * ns + [m for m, _ in sph] + inf * nc + [m for m, _ in cap])
+    energy_limit = np.array(inf * ns + [e for _, e in sph] + inf * nc + [e for _, e in cap])
+    return body_mass, energy_limit

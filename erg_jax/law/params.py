@@ -17,7 +17,8 @@ import numpy as np
 
 from erg_jax.law import dynamics, robot
 
-__all__ = ["Params", "Obstacles", "LawStructure", "DSM_TERMS", "NF_TERMS", "default_params", "no_obstacles"]
+__all__ = ["Params", "Obstacles", "LawStructure", "DSM_TERMS", "NF_TERMS", "default_params", "no_obstacles",
+           "with_moving"]
 
 #: Order of the DSM components everywhere they are stacked (records, plots).
 DSM_TERMS = ("torque", "joint", "joint_speed", "ee_speed", "wall", "sphere", "cylinder", "energy")
@@ -118,6 +119,24 @@ class Obstacles:
     @property
     def counts(self) -> tuple[int, int, int]:
         return self.wall_offset.shape[-1], self.sphere_radius.shape[-1], self.capsule_radius.shape[-1]
+
+
+def with_moving(static: Obstacles, moving: Obstacles) -> Obstacles:
+    """Obstacle tracks (T, ...): the ``static`` obstacles (held at every update) followed
+    by the ``moving`` ones (tracks with a leading axis T), walls from ``static`` only.
+    The order (static spheres, then moving spheres; the same for capsules) is the one
+    the metrics' per-primitive body regions follow."""
+    n = moving.sphere_center.shape[0]
+    tile = lambda x: jnp.broadcast_to(x, (n,) + x.shape)  # noqa: E731
+    cat = lambda a, b: jnp.concatenate([tile(a), b], axis=1)  # noqa: E731
+    return Obstacles(
+        wall_normal=tile(static.wall_normal), wall_offset=tile(static.wall_offset),
+        sphere_center=cat(static.sphere_center, moving.sphere_center),
+        sphere_radius=cat(static.sphere_radius, moving.sphere_radius),
+        capsule_start=cat(static.capsule_start, moving.capsule_start),
+        capsule_end=cat(static.capsule_end, moving.capsule_end),
+        capsule_radius=cat(static.capsule_radius, moving.capsule_radius),
+    )
 
 
 def no_obstacles(dtype=jnp.float32) -> Obstacles:
