@@ -29,8 +29,17 @@ from typing import Any
 
 from erg_jax.errors import ConfigError
 
-__all__ = ["Checker", "Field", "Section", "number", "integer", "vector", "flag", "choice", "names", "text",
-           "strings", "table", "section"]
+__all__ = ["Checker", "Field", "Section", "REQUIRED", "number", "integer", "vector", "flag", "choice", "names",
+           "text", "strings", "table", "section", "rows"]
+
+
+class _Required:
+    def __repr__(self):
+        return "REQUIRED"
+
+
+#: The default of a key that must be given.
+REQUIRED = _Required()
 
 
 class Checker:
@@ -168,6 +177,10 @@ class Field:
             return copy.deepcopy(value)
         if k == "section":
             return self.sub.validate(value, c, prefix=key)
+        if k == "rows":
+            if not isinstance(value, list):
+                c.fail(key, value, "must be a list of tables")
+            return [self.sub.validate(row, c, prefix=f"{key}[{i}]") for i, row in enumerate(value)]
         raise AssertionError(f"unknown field kind {k!r}")
 
 
@@ -180,7 +193,10 @@ def integer(name, default, unit="", doc="", **bounds) -> Field:
 
 
 def vector(name, default, size: int, unit="", doc="", **bounds) -> Field:
-    return Field(name, [float(x) for x in default], "vector", unit, doc, bounds, size=size)
+    """``size`` numbers; ``default`` a sequence, :data:`REQUIRED` or None (absent unless given)."""
+    if default is not REQUIRED and default is not None:
+        default = [float(x) for x in default]
+    return Field(name, default, "vector", unit, doc, bounds, size=size)
 
 
 def flag(name, default: bool, doc="") -> Field:
@@ -208,6 +224,11 @@ def table(name, default=None, doc="") -> Field:
     return Field(name, default, "table", "", doc)
 
 
+def rows(name, sub: Section, doc="") -> Field:
+    """A list of tables, each a ``sub`` section (``key[i].field`` in messages); default empty."""
+    return Field(name, [], "rows", "", doc or sub.doc, sub=sub)
+
+
 def section(sub: Section, doc="", required: bool = False) -> Field:
     """A nested section; absent means None unless ``required`` (then its defaults)."""
     return Field(sub.name, {} if required else None, "section", "", doc or sub.doc, sub=sub)
@@ -231,8 +252,10 @@ class Section:
         return self.fields[key]
 
     def defaults(self) -> dict:
-        """Every key with its default (nested sections that default to absent are None)."""
-        return {k: (f.sub.defaults() if f.kind == "section" and f.default is not None else copy.deepcopy(f.default))
+        """Every key with its default (nested sections that default to absent are None;
+        required keys are :data:`REQUIRED`)."""
+        return {k: (f.sub.defaults() if f.kind == "section" and f.default is not None
+                    else f.default if f.default is REQUIRED else copy.deepcopy(f.default))
                 for k, f in self.fields.items()}
 
     def validate(self, raw, c: Checker, prefix: str | None = None, defaults: dict | None = None) -> dict:
@@ -246,6 +269,8 @@ class Section:
             key = f"{prefix}.{k}" if prefix else k
             if k in raw:
                 out[k] = f.check(c, key, raw[k])
+            elif f.default is REQUIRED:
+                c.fail(prefix, raw, f"needs {k!r}" + (f" ({f.unit})" if f.unit else "") + (f": {f.doc}" if f.doc else ""))
             elif f.kind == "section" and base.get(k) is not None:
                 out[k] = f.sub.validate({}, c, prefix=key, defaults=base[k])
             else:
@@ -260,8 +285,8 @@ class Section:
         out = {}
         for k, f in self.fields.items():
             key = f"{prefix}.{k}" if prefix else k
-            if f.kind == "section":
-                out.update(f.sub.units(key))
+            if f.kind in ("section", "rows"):
+                out.update(f.sub.units(key if f.kind == "section" else f"{key}[]"))
             elif f.unit:
                 out[key] = f.unit
         return out
@@ -272,8 +297,8 @@ class Section:
         lines = []
         for k, f in self.fields.items():
             key = f"{prefix}.{k}" if prefix else k
-            if f.kind == "section":
-                lines += f.sub.describe(key)
+            if f.kind in ("section", "rows"):
+                lines += f.sub.describe(key if f.kind == "section" else f"{key}[]")
                 continue
             unit = f" [{f.unit}]" if f.unit and f.unit != "names" else ""
             lines.append(f"{key} = {f.default!r}{unit}: {f.doc}".rstrip(": "))

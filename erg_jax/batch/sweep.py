@@ -62,11 +62,10 @@ def sweepable() -> tuple[str, ...]:
     """The knobs a sweep or a tuning problem may vary: ``erg.*`` keys whose value is
     one number, and each joint's PD gain, ``pd.kp[0]`` … ``pd.kd[6]`` (indices from 0, as
     in the config's ``pd.kp`` array and in its error messages)."""
-    from erg_jax import config
-    from erg_jax.law import params
+    from erg_jax.law import params, settings
 
     fields = {f.name for f in dataclasses.fields(params.Params)}
-    erg = [f"erg.{k}" for k, v in config.DEFAULT_ERG.items()
+    erg = [f"erg.{k}" for k, v in settings.ERG.defaults().items()
            if k in fields and isinstance(v, (int, float)) and not isinstance(v, bool) and k not in ("update_dt", "dt_pred")]
     pd = [f"pd.{g}[{j}]" for g in ("kp", "kd") for j in range(7)]
     return tuple(sorted(erg) + pd)
@@ -83,12 +82,12 @@ def knob_field(name: str) -> str:
 
 def set_knob(raw: dict, name: str, value: float) -> None:
     """Set knob ``name`` in a raw (unvalidated) config dict, in place."""
-    from erg_jax import config
+    from erg_jax.law import settings
 
     m = _PD_KNOB.fullmatch(name)
     if m:
         pd = raw.setdefault("pd", {})
-        vec = list(pd.get(m[1], config.DEFAULT_PD[m[1]]))
+        vec = list(pd.get(m[1], settings.PD[m[1]].default))
         vec[int(m[2])] = float(value)
         pd[m[1]] = vec
     else:

@@ -1,6 +1,14 @@
-"""The config layer: TOML files validated against one declarative schema, and the
-assembly of a validated config into an :class:`Experiment` (traced pytrees,
-static shape, people, plant)."""
+"""The config layer: TOML files checked against one declarative schema (:mod:`.schema`),
+and their assembly into an :class:`Experiment` (:mod:`.assemble`).
 
-from erg_jax.config.assemble import *  # noqa: F401,F403
-from erg_jax.config.assemble import __all__  # noqa: F401
+    cfg = config.load("configs/exp1.toml", ["erg.kappa_q=100"])   # validated, or ConfigError
+    ex = config.build(cfg)                                         # params, world, shape, regions
+"""
+
+from erg_jax.config.assemble import (
+    Experiment, build, human_body, resolve_backend, sample_people, static_obstacles, with_people,
+)
+from erg_jax.config.schema import Config, apply_overrides, describe, load, loads, units, validate
+
+__all__ = ["Config", "Experiment", "apply_overrides", "build", "describe", "human_body", "load", "loads",
+           "resolve_backend", "sample_people", "static_obstacles", "units", "validate", "with_people"]

@@ -24,29 +24,18 @@ import json
 import math
 import pathlib
 
-from erg_jax import config as config_lib
+from erg_jax import files
 from erg_jax.errors import ConfigError, ErgJaxError
+from erg_jax.law import settings as settings_lib
+from erg_jax.law.settings import ControllerSettings
 
-__all__ = ["SCHEMA", "ROBOT_MODEL", "UNITS", "export", "load", "dumps"]
+__all__ = ["SCHEMA", "ROBOT_MODEL", "UNITS", "export", "load", "dumps", "provenance_of"]
 
 SCHEMA = "erg_jax.tuned/1"
 ROBOT_MODEL = "franka_panda/craig-dh/gaz2019"
 
-UNITS = {
-    "pd.kp": "N·m/rad", "pd.kd": "N·m·s/rad",
-    "erg.dsm": "names", "erg.nf": "names", "erg.n_pred": "steps", "erg.obstacle_motion": "static|velocity",
-    "erg.t_erg": "s", "erg.dt_pred": "s", "erg.update_dt": "s",
-    "erg.eta": "1", "erg.eta_w": "m", "erg.eta_s": "m", "erg.eta_c": "m",
-    "erg.zeta_q": "rad", "erg.delta_q": "rad", "erg.zeta_w": "m", "erg.delta_w": "m",
-    "erg.zeta_s": "m", "erg.delta_s": "m", "erg.zeta_c": "m", "erg.delta_c": "m",
-    "erg.kappa_tau": "rad/(s·N·m)", "erg.kappa_q": "1/s", "erg.kappa_qd": "1", "erg.kappa_x": "rad/m",
-    "erg.kappa_w": "rad/(s·m)", "erg.kappa_s": "rad/(s·m)", "erg.kappa_c": "rad/(s·m)", "erg.kappa_e": "rad/(s·J)",
-    "erg.e_term": "J", "erg.pinv_damping": "1", "erg.link_radii": "m", "erg.tau_max": "N·m",
-    "erg.q_min": "rad", "erg.q_max": "rad", "erg.qd_max": "rad/s", "erg.v_max": "m/s", "erg.w_max": "rad/s",
-    "robot.payload_mass": "kg", "robot.payload_com": "m (flange frame)",
-    "robot.payload_inertia": "kg·m² (xx, yy, zz, xy, xz, yz about the CoM)", "robot.armature": "kg·m²",
-    "robot.damping": "N·m·s/rad", "robot.friction_scale": "1",
-}
+#: The unit of every value a tuned file holds, from the rows of :mod:`erg_jax.law.settings`.
+UNITS = {**settings_lib.PD.units(), **settings_lib.ERG.units(), **settings_lib.ROBOT.units()}
 
 
 def _value(v) -> str:
@@ -73,8 +62,10 @@ def _table(name: str, values: dict) -> list[str]:
     return lines + [""]
 
 
-def dumps(cfg: config_lib.Config, provenance: dict | None = None) -> str:
-    """The tuned.toml text of the controller in ``cfg``."""
+def dumps(cfg: ControllerSettings, provenance: dict | None = None) -> str:
+    """The tuned.toml text of the controller ``cfg`` (a :class:`ControllerSettings`, or a
+    validated config: its ``.controller``)."""
+    cfg = getattr(cfg, "controller", cfg)
     prov = {k: (v if isinstance(v, (str, int, float, bool, list)) else json.dumps(v, default=str))
             for k, v in (provenance or {}).items()}
     erg = {k: (float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) and k != "n_pred" else v)
@@ -89,44 +80,44 @@ def dumps(cfg: config_lib.Config, provenance: dict | None = None) -> str:
     return "\n".join(lines)
 
 
-def export(cfg: config_lib.Config, path, provenance: dict | None = None) -> pathlib.Path:
-    """Write ``cfg``'s controller to ``path`` (atomically) and check it loads back."""
-    path = pathlib.Path(path)
+def export(cfg: ControllerSettings, path, provenance: dict | None = None) -> pathlib.Path:
+    """Write the controller ``cfg`` (as for :func:`dumps`) to ``path`` atomically, after
+    checking that the text loads back."""
     text = dumps(cfg, provenance)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    load(tmp)  # what is written must load
-    tmp.replace(path)
-    return path
+    loads(text, str(path))  # what is written must load
+    return files.write_text(path, text)
 
 
-def load(path) -> config_lib.Config:
-    """A validated :class:`~erg_jax.config.Config` of the controller in a tuned file."""
-    import tomllib
-
+def load(path) -> ControllerSettings:
+    """The validated controller of a tuned file (every value through the rows of
+    :mod:`erg_jax.law.settings`, as a scenario config's)."""
     path = pathlib.Path(path)
     if not path.is_file():
         raise ErgJaxError(f"{path}: no such tuned-controller file")
+    return loads(path.read_text(), str(path))
+
+
+def loads(text: str, source: str = "<tuned>") -> ControllerSettings:
+    import tomllib
+
     try:
-        raw = tomllib.loads(path.read_text())
+        raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
-        raise ErgJaxError(f"{path}: not valid TOML: {e}") from None
-    src = str(path)
+        raise ErgJaxError(f"{source}: not valid TOML: {e}") from None
     if raw.get("schema") != SCHEMA:
-        raise ConfigError("schema", raw.get("schema"), f"must be {SCHEMA!r} (this erg_jax reads that version)", src)
+        raise ConfigError("schema", raw.get("schema"), f"must be {SCHEMA!r} (this erg_jax reads that version)", source)
     if raw.get("robot_model") != ROBOT_MODEL:
         raise ConfigError("robot_model", raw.get("robot_model"),
-                          f"must be {ROBOT_MODEL!r}: this setting was tuned for another robot", src)
+                          f"must be {ROBOT_MODEL!r}: this setting was tuned for another robot", source)
     for sec in ("robot", "pd", "erg"):
         if not isinstance(raw.get(sec), dict):
-            raise ConfigError(sec, raw.get(sec), "must be a table", src)
+            raise ConfigError(sec, raw.get(sec), "must be a table", source)
     allowed = {"schema", "robot_model", "name", "robot", "pd", "erg", "units", "provenance"}
     for k in raw:
         if k not in allowed:
-            raise ConfigError(k, raw[k], f"unknown key; allowed: {sorted(allowed)}", src)
-    cfg_raw = {"name": raw.get("name", path.stem), "robot": raw["robot"], "pd": raw["pd"], "erg": raw["erg"]}
-    return config_lib.validate(cfg_raw, src)
+            raise ConfigError(k, raw[k], f"unknown key; allowed: {sorted(allowed)}", source)
+    name = raw.get("name", pathlib.Path(source).stem)
+    return settings_lib.validate(raw, source, name=name)
 
 
 def provenance_of(path) -> dict:

@@ -29,36 +29,18 @@ NF_TERMS = ("joint", "wall", "sphere", "cylinder")
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Params:
-    """Gains, margins and limits of PD+g and the trajectory-based ERG.
+    """Gains, margins and limits of PD+g and the trajectory-based ERG (traced: sweepable with vmap).
 
-    PD+g (eq. 9):
-      kp: (7,) N·m/rad, kd: (7,) N·m·s/rad. Stiffer = faster, less compliant.
-    Navigation field (eqs. 13–30):
-      eta: rad, attraction smoothing (eq. 14). Larger = slower final approach.
-      eta_w, eta_s, eta_c: repulsion-direction smoothing (eqs. 20, 24, 28).
-      zeta_*: influence margins (rad for joints, m otherwise): where repulsion starts.
-      delta_*: static safety margins; repulsion reaches full strength there.
-        zeta > delta > 0 is required.
-      pinv_damping: m·rad, damping of the link-point pseudo-inverse J^T(J J^T + λ²I)^-1.
-    Dynamic safety margin (eqs. 31–43):
-      kappa_*: scale of each DSM term (dimensionless per its units). Larger =
-        the governor lets q_v move faster near that constraint: less safe margin
-        against the 100 Hz discretisation, faster motion.
-      e_term: J, terminal energy bound on V at the end of the horizon (eq. 41).
-      dt_pred: s, prediction sampling time (paper: 2 ms; 100 samples = 200 ms).
-      update_dt: s, integration step of the discrete update
-        q_v ← q_v + update_dt · ρ · Δ, applied once per ERG period. Errata 17
-        writes it as T_erg = 0.01 s; the paper's κ values only keep the arm
-        inside its limits with 0.001 s (the 1 kHz control period, as in a
-        public reimplementation with the same gains). Only the product
-        update_dt · κ matters: Δ is linear in every κ.
-    Limits the DSM enforces (symmetric where the robot's are):
-      tau_max (7,) N·m, q_min/q_max (7,) rad, qd_max (7,) rad/s,
-      v_max m/s, w_max rad/s (flange linear / angular speed norms).
-    Geometry:
-      link_radii: (7,) m, robot link capsule radii (0 = the paper's segments).
-    Internal model:
-      model: :class:`dynamics.ArmModel` the controller believes in.
+    One field per row of :data:`erg_jax.law.settings.PD` (kp, kd: (7,)) and of
+    :data:`erg_jax.law.settings.ERG` that is a number or a vector (those rows give
+    each field's unit, default and meaning; they are the single definition), plus
+    ``model``, the :class:`~erg_jax.law.dynamics.ArmModel` the controller believes in.
+    In short: PD gains (eq. 9); navigation-field smoothing η, influence margins ζ and
+    static safety margins δ (ζ > δ > 0; eqs. 13–30); DSM gains κ and the terminal
+    energy (eqs. 31–43; larger κ = faster near that constraint, less margin against the
+    discrete update); prediction step ``dt_pred``; the update step ``update_dt`` of
+    q_v ← q_v + update_dt · ρ · Δ (errata 17; only update_dt · κ matters); the limits
+    the DSM enforces; link capsule radii.
     """
 
     kp: jax.Array
