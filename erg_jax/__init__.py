@@ -1,13 +1,68 @@
 """erg_jax: tune a trajectory-based Explicit Reference Governor for a Franka Panda by measurement.
 
-Modules, one per stage: ``robot`` (numbers and MuJoCo model), ``dynamics``
-(the controller's internal model), ``geometry``, ``navigation``, ``dsm``,
-``governor``, ``plant``, ``human`` (body and motion sampler), ``recorded``
-(motion files), ``ik``, ``scenarios`` (pose references), ``simulate``,
-``metrics``, ``report``, ``studies``, ``config``, ``cli``, ``bench``.
+Layers, data flowing down the list (a module imports only from its own layer and
+those above it in this list; ``tests/test_layers.py`` reads the imports and
+enforces it; the deployment layer needs the control law only):
+
+base (any layer may use them)
+  ``errors``      the root exception ErgJaxError and its kinds
+  ``fields``      declarative tables of settings: default, bounds, unit, doc per key
+  ``files``       atomic writes of files and folders
+  ``provenance``  versions, git commit, device, date of a result
+control law, ``erg_jax.law`` (one arm, pure functions on frozen pytrees)
+  ``robot``       the Panda's published numbers and its MuJoCo model
+  ``settings``    every knob of the controller as one table; ControllerSettings → Params
+  ``params``      the traced Params and Obstacles, the static LawStructure
+  ``dynamics``    the controller's internal model: kinematics, Jacobians, M, C q̇, g
+  ``geometry``    closest points, signed distances, quaternions
+  ``navigation``  the navigation field ρ (attraction and repulsion)
+  ``dsm``         the trajectory prediction and the dynamic safety margin Δ
+  ``governor``    PD+g and the discrete q_v update
+  ``tracking``    obstacle velocity from sensed positions
+  ``ik``          flange-pose inverse kinematics
+simulation, ``erg_jax.sim`` (the world the law is judged in)
+  ``plant``       the simulated robot: MuJoCo's step in JAX, or MJX
+  ``human``       the person's body and its seeded motion sampler
+  ``recorded``    motion files
+  ``scenarios``   pose references (plate, pick and place) turned into joint targets
+  ``rollout``     one closed loop: World (traced), RolloutShape (static), Record
+  ``metrics``     reductions of a Record: violations, contacts, performance
+config, ``erg_jax.config``
+  ``schema``      the config file's sections as tables; Config, load, validate
+  ``assemble``    a Config made into an Experiment (people, references, plant)
+batch, ``erg_jax.batch`` (many rollouts)
+  ``evaluate``    metrics of P parameter sets × S scenarios, chunked and sharded
+  ``knobs``       the knobs a sweep or a tuning problem may vary
+  ``limits``      which violation columns a constraint set counts
+  ``stats``       rates with exact intervals, means with t-intervals
+  ``store``       a sweep's results folder: manifest, fingerprint, chunks, replay
+  ``report``      a sweep's plots, best settings and worst rollouts
+  ``sweep``       sweep files and the resumable runner
+  ``tune``        tuning problems, CMA-ES / Sobol search, validation, export
+deployment, ``erg_jax.deploy`` (what runs next to a robot)
+  ``export``      tuned.toml: write and load a chosen setting
+  ``controller``  the single-instance controller (torque at 1 kHz, update at 100 Hz)
+  ``realtime``    a wall-clock-paced loop through the controller
+application, ``erg_jax.app``
+  ``cli``         the ``erg-jax`` command
+  ``runs``        ``erg-jax run``: one rollout's results folder, time series and plot
+  ``page``        the self-contained HTML report of a sweep
+  ``viz``         rerun recordings of the worst rollouts
+  ``bench``       benchmarks written to results/bench/
+  ``studies``     seeded comparisons (``erg-jax study``)
+
+The public API, importable from the top (lazily: importing erg_jax starts no JAX):
+
+  ``load_config(path, overrides=())`` → Config;   ``build(cfg)`` → Experiment
+  ``rollout(params, world, key, shape)`` → Record; ``summarize(record, ...)`` → metrics
+  ``evaluate(ex, params, tracks, keys)`` → metrics [P, S];  ``with_people(ex, keys)``
+  ``Controller`` (``Controller.from_file("tuned.toml")``); ``export_tuned(settings, path)``,
+  ``load_tuned(path)``; ``ErgJaxError``, ``ConfigError``.
 """
 
 import os as _os
+
+from erg_jax.errors import ConfigError, ErgJaxError
 
 
 def _xla_cpu_workaround() -> None:
@@ -32,3 +87,29 @@ def _xla_cpu_workaround() -> None:
 _xla_cpu_workaround()
 
 __version__ = "0.1.0"
+
+#: public name → (module, attribute), imported on first use
+_PUBLIC = {
+    "load_config": ("erg_jax.config", "load"),
+    "build": ("erg_jax.config", "build"),
+    "with_people": ("erg_jax.config", "with_people"),
+    "rollout": ("erg_jax.sim.rollout", "rollout"),
+    "summarize": ("erg_jax.sim.metrics", "summarize"),
+    "evaluate": ("erg_jax.batch.evaluate", "evaluate"),
+    "Controller": ("erg_jax.deploy.controller", "Controller"),
+    "export_tuned": ("erg_jax.deploy.export", "export"),
+    "load_tuned": ("erg_jax.deploy.export", "load"),
+}
+
+__all__ = ["ConfigError", "ErgJaxError", *_PUBLIC]
+
+
+def __getattr__(name: str):
+    if name in _PUBLIC:
+        import importlib
+
+        module, attr = _PUBLIC[name]
+        value = getattr(importlib.import_module(module), attr)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'erg_jax' has no attribute {name!r}")

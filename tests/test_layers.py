@@ -91,3 +91,57 @@ def test_the_check_catches_an_upward_import(tmp_path):
     found = list(_imports("erg_jax.law.dsm", path))
     assert (2, "erg_jax.batch.sweep") in found and (3, "erg_jax.app.cli") in found
     assert _layer("erg_jax.batch.sweep") not in ALLOWED["law"] | {"law"}
+
+
+def test_every_module_is_listed_in_the_package_docstring():
+    import erg_jax
+
+    missing = []
+    for name, path in _modules():
+        parts = name.split(".")
+        if name in ("erg_jax", "erg_jax.__main__"):
+            continue
+        if path.name == "__init__.py":  # a subpackage: named as erg_jax.law
+            wanted = f"``{name}``"
+        else:
+            wanted = f"``{parts[-1]}``"
+        if wanted not in erg_jax.__doc__:
+            missing.append(name)
+    assert not missing, f"modules not described in erg_jax/__init__.py: {missing}"
+
+
+def test_every_command_is_listed_in_the_cli_docstring():
+    from erg_jax.app import cli
+
+    parser_commands = set()
+    import argparse
+
+    real = argparse.ArgumentParser.parse_args
+    try:  # collect the sub-commands main() defines, without running one
+        def capture(self, args=None, namespace=None):
+            for action in self._actions:
+                if isinstance(action, argparse._SubParsersAction):
+                    parser_commands.update(action.choices)
+            raise SystemExit(0)
+
+        argparse.ArgumentParser.parse_args = capture
+        try:
+            cli.main([])
+        except SystemExit:
+            pass
+    finally:
+        argparse.ArgumentParser.parse_args = real
+    assert parser_commands, "no sub-commands found"
+    missing = [c for c in parser_commands if f"erg-jax {c}" not in cli.__doc__ and f"``{c}``" not in cli.__doc__]
+    assert not missing, f"commands not in erg_jax/app/cli.py's docstring: {missing}"
+
+
+def test_the_public_api_resolves_without_starting_jax():
+    import subprocess
+    import sys
+
+    code = ("import sys, erg_jax; assert 'jax' not in sys.modules, 'import erg_jax imported jax'; "
+            "names = erg_jax.__all__; [getattr(erg_jax, n) for n in names]; "
+            "assert callable(erg_jax.Controller.from_file) and callable(erg_jax.evaluate); print(len(names))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr

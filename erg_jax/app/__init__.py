@@ -1,0 +1,1 @@
+"""The application: the ``erg-jax`` command, run folders, reports, recordings, benchmarks."""
