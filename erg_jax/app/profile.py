@@ -1,0 +1,227 @@
+"""Where the evaluator's time goes: kernels, flops and bytes per predicted step, top kernels.
+
+``python -m erg_jax.app.profile --out DIR [--batches 1024,16384,65536] [--trace-batch 16384]``
+measures the sweep workload of :func:`erg_jax.app.bench.sweep_experiment` (Exp 6 with
+sampled people, one wall, link capsules, float32 on an accelerator) and writes
+``DIR/<date>-<device>-profile.json`` after every figure:
+
+- ``hlo``: the compiled chunk function's loops (XLA's optimized HLO): for each
+  ``while`` its trip count and what its body launches per iteration (fusions,
+  library calls by target, other kernels). The loop of 100 iterations is the
+  prediction, the one of 10 the plant's substeps.
+- ``step_cost``: XLA's ``cost_analysis()`` of one predicted step (closed-loop
+  dynamics, the solve, every constraint margin) vmapped over a batch, per arm:
+  flops and bytes accessed, so the achieved fraction of the card's rates can be
+  read off the measured throughput.
+- ``device``: a measured copy bandwidth (device to device, bytes read + written).
+- ``throughput``: ``evaluate`` at each batch (median of 2 after a first call):
+  rollouts/s, predicted steps/s, µs per sequential step.
+- ``kernels``: the top kernels by total time in a ``jax.profiler`` trace of one
+  chunk (Perfetto JSON written by JAX), with their share.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import gzip
+import json
+import pathlib
+import re
+import time
+
+import numpy as np
+
+__all__ = ["hlo_loops", "main"]
+
+_FREE = {"parameter", "constant", "get-tuple-element", "tuple", "bitcast", "while", "after-all", "partition-id",
+         "replica-id", "copy-start", "copy-done", "opt-barrier", "conditional", "call"}
+
+
+def hlo_loops(text: str) -> list[dict]:
+    """Per ``while`` loop of an optimized HLO module: trip count (if XLA knows it) and the
+    instructions its body computation runs per iteration (not those of nested loops)."""
+    comps, name, body = {}, None, []
+    for line in text.splitlines():
+        head = re.match(r"^(?:ENTRY )?%?([\w.\-]+) .*\{\s*$", line)
+        if head and not line.startswith(" "):
+            name, body = head.group(1), []
+            comps[name] = body
+        elif name is not None and line.strip() and line.strip() != "}":
+            body.append(line.strip())
+    loops = []
+    for cname, lines in comps.items():
+        for ins in lines:
+            m = re.search(r"= [^=]*? while\(.*?body=%?([\w.\-]+)", ins)
+            if not m:
+                continue
+            trip = re.search(r'"known_trip_count":\{"n":"(\d+)"', ins)
+            ops = collections.Counter()
+            calls = collections.Counter()
+            for b in comps.get(m.group(1), []):
+                op = re.search(r"= [^ ]+ ([\w\-]+)\(", b) or re.search(r"= \([^)]*\) ([\w\-]+)\(", b)
+                if not op:
+                    continue
+                kind = op.group(1)
+                if kind == "custom-call":
+                    tgt = re.search(r'custom_call_target="([^"]+)"', b)
+                    calls[tgt.group(1) if tgt else "?"] += 1
+                elif kind not in _FREE:
+                    ops[kind] += 1
+            loops.append({"in": cname, "body": m.group(1), "trip_count": int(trip.group(1)) if trip else None,
+                          "kernels_per_iteration": sum(ops.values()) + sum(calls.values()),
+                          "fusions": ops.get("fusion", 0), "library_calls": dict(calls),
+                          "other": {k: v for k, v in ops.items() if k != "fusion"}})
+    return loops
+
+
+def _top_kernels(trace_dir: pathlib.Path, top: int = 15) -> dict:
+    """Device kernels by total duration from the Perfetto trace JAX writes."""
+    files = sorted(trace_dir.rglob("*.trace.json.gz")) + sorted(trace_dir.rglob("perfetto_trace.json.gz"))
+    if not files:
+        return {"error": f"no trace file under {trace_dir}"}
+    with gzip.open(files[-1], "rt") as fh:
+        data = json.load(fh)
+    events = data["traceEvents"] if isinstance(data, dict) else data
+    pids = {e["pid"]: e.get("args", {}).get("name", "") for e in events
+            if e.get("ph") == "M" and e.get("name") == "process_name"}
+    dev = {p for p, n in pids.items() if "/device:" in n or "GPU" in n or "gpu" in n}
+    total = collections.Counter()
+    count = collections.Counter()
+    for e in events:
+        if e.get("ph") == "X" and e.get("pid") in dev and "dur" in e:
+            total[e["name"]] += float(e["dur"])
+            count[e["name"]] += 1
+    all_us = sum(total.values())
+    return {"file": files[-1].name, "device_processes": sorted(pids[p] for p in dev), "kernel_time_us": all_us,
+            "launches": int(sum(count.values())),
+            "top": [{"name": k[:120], "total_us": v, "share": v / all_us if all_us else None, "launches": count[k]}
+                    for k, v in total.most_common(top)]}
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(prog="python -m erg_jax.app.profile", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", default="results/bench")
+    ap.add_argument("--batches", default="1024,16384,65536")
+    ap.add_argument("--trace-batch", type=int, default=16384)
+    ap.add_argument("--duration", type=float, default=1.0, help="rollout length (s) of the throughput rows")
+    ap.add_argument("--dtype", default=None, help="float32 (default on an accelerator) or float64")
+    args = ap.parse_args(argv)
+
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+
+    from erg_jax import config, provenance
+    from erg_jax.app import bench
+    from erg_jax.batch import evaluate
+    from erg_jax.law import dsm
+
+    dtype = args.dtype or ("float64" if jax.default_backend() == "cpu" else "float32")
+    out_dir = pathlib.Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    dev = jax.devices()[0]
+    path = out_dir / f"{provenance.now_utc()[:10]}-{re.sub(r'[^a-z0-9]+', '-', dev.device_kind.lower()).strip('-')}-profile.json"
+    result = {"command": "python -m erg_jax.app.profile", "date": provenance.now_utc(), "device": provenance.device_info(),
+              "versions": provenance.versions(), "git": provenance.git_commit(), "dtype": dtype,
+              "workload": "bench.sweep_experiment: Exp 6 plate, sampled people (head sphere, 2 arm capsules), one "
+                          "wall, link capsules, 100-step prediction, jax plant"}
+
+    def save():
+        path.write_text(json.dumps(result, indent=2, default=str) + "\n")
+        print(f"saved {path}", flush=True)
+
+    base = bench.sweep_experiment(dtype, "jax", args.duration)
+    n_upd, n_pred = base.shape.n_updates, base.shape.structure.n_pred
+
+    # 1. the chunk function's loops, from the optimized HLO
+    keys = jax.random.split(jax.random.key(0), 16)
+    ex, tracks = config.with_people(base, keys)
+    params = evaluate.stack_params(ex.params, {"kappa_s": np.linspace(100.0, 200.0, 4)})
+    fn = evaluate._make_chunk_fn(ex, tracks, None, 0.05, 0.02, tuple(jax.local_devices()[:1]))
+    idx = jnp.zeros(64, jnp.int32)
+    t0 = time.perf_counter()
+    compiled = fn.lower(params, tracks, keys, idx, idx).compile()
+    result["hlo"] = {"compile_s_batch64": time.perf_counter() - t0, "loops": hlo_loops(compiled.as_text())}
+    save()
+
+    # 2. one predicted step's cost per arm
+    p0 = jax.tree.map(lambda x: x[0], params)
+    obs0 = jax.tree.map(lambda x: x[0, 0], tracks)
+    structure = ex.shape.structure
+
+    def step(q, qd, q_v):
+        tau, qdd, _, kin = dsm._closed_loop(p0, q, qd, q_v)
+        return dsm.constraint_margins(p0, structure, q, qd, tau, obs0, kin), qdd
+
+    b = 4096
+    q = jnp.broadcast_to(ex.world.q0, (b, 7)) + 0.01
+    cost = jax.jit(jax.vmap(step)).lower(q, q * 0.1, q).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    result["step_cost"] = {"batch": b, "flops_per_arm": float(cost.get("flops", np.nan)) / b,
+                           "bytes_accessed_per_arm": float(cost.get("bytes accessed", np.nan)) / b,
+                           "transcendentals_per_arm": float(cost.get("transcendentals", np.nan)) / b}
+    save()
+
+    # 3. the card's copy bandwidth, measured
+    if jax.default_backend() != "cpu":
+        x = jnp.ones((1 << 28,), jnp.float32)  # 1 GiB
+        cp = jax.jit(lambda a: a * 1.0000001)
+        jax.block_until_ready(cp(x))
+        ts = []
+        for _ in range(5):
+            t0 = time.perf_counter()
+            jax.block_until_ready(cp(x))
+            ts.append(time.perf_counter() - t0)
+        result["device_bandwidth_GBps"] = 2 * x.nbytes / float(np.median(ts)) / 1e9
+        del x
+        save()
+
+    # 4. throughput by batch
+    result["throughput"] = []
+    for bsz in [int(v) for v in args.batches.split(",") if v]:
+        s = min(bsz, 16)
+        pcount = bsz // s
+        keys = jax.random.split(jax.random.key(bsz), s)
+        exb, tr = config.with_people(base, keys)
+        pb = evaluate.stack_params(exb.params, {"kappa_s": np.linspace(100.0, 200.0, pcount)})
+        times = []
+        t0 = time.perf_counter()
+        evaluate.evaluate(exb, pb, tr, keys, chunk=pcount * s, on_chunk=lambda i, r, sec: times.append(sec))
+        first = time.perf_counter() - t0
+        runs = []
+        for _ in range(2):
+            times.clear()
+            evaluate.evaluate(exb, pb, tr, keys, chunk=pcount * s, on_chunk=lambda i, r, sec: times.append(sec))
+            runs.append(times[0])
+        med = float(np.median(runs))
+        steps = pcount * s * n_upd * n_pred
+        row = {"batch": pcount * s, "duration_s": args.duration, "compile_plus_first_s": first, "median_s": med,
+               "rollouts_per_s": pcount * s / med, "predicted_steps_per_s": steps / med,
+               "us_per_sequential_step": med / (n_upd * (n_pred + ex.shape.substeps)) * 1e6}
+        fl = result["step_cost"]["flops_per_arm"]
+        row["achieved_tflops_prediction_only"] = steps * fl / med / 1e12
+        result["throughput"].append(row)
+        print(json.dumps(row), flush=True)
+        save()
+
+    # 5. a trace of one chunk
+    if args.trace_batch:
+        bsz = args.trace_batch
+        s = min(bsz, 16)
+        keys = jax.random.split(jax.random.key(7), s)
+        short = dataclasses.replace(base, shape=dataclasses.replace(base.shape, n_updates=min(20, n_upd)))
+        exb, tr = config.with_people(short, keys)
+        pb = evaluate.stack_params(exb.params, {"kappa_s": np.linspace(100.0, 200.0, bsz // s)})
+        evaluate.evaluate(exb, pb, tr, keys, chunk=bsz)  # compile outside the trace
+        trace_dir = out_dir / "trace"
+        with jax.profiler.trace(str(trace_dir), create_perfetto_trace=True):
+            evaluate.evaluate(exb, pb, tr, keys, chunk=bsz)
+        result["kernels"] = {"batch": bsz, "updates": short.shape.n_updates, **_top_kernels(trace_dir)}
+        save()
+    return result
+
+
+if __name__ == "__main__":
+    main()
