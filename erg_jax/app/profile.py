@@ -178,7 +178,24 @@ def main(argv=None) -> dict:
         del x
         save()
 
-    # 4. throughput by batch
+    # 4. a trace of one short chunk (before the long rows: a run cut short keeps it)
+    if args.trace_batch:
+        bsz = args.trace_batch
+        s = min(bsz, 16)
+        keys = jax.random.split(jax.random.key(7), s)
+        short = dataclasses.replace(base, shape=dataclasses.replace(base.shape, n_updates=min(20, n_upd)))
+        exb, tr = config.with_people(short, keys)
+        pb = evaluate.stack_params(exb.params, {"kappa_s": np.linspace(100.0, 200.0, bsz // s)})
+        evaluate.evaluate(exb, pb, tr, keys, chunk=bsz)  # compile outside the trace
+        trace_dir = out_dir / "trace"
+        try:
+            with jax.profiler.trace(str(trace_dir), create_perfetto_trace=True):
+                evaluate.evaluate(exb, pb, tr, keys, chunk=bsz)
+            result["kernels"] = {"batch": bsz, "updates": short.shape.n_updates, **_top_kernels(trace_dir)}
+        except Exception as e:  # noqa: BLE001 - a profiler that cannot run must not cost the other figures
+            result["kernels"] = {"error": f"{type(e).__name__}: {e}"}
+        save()
+    # 5. throughput by batch
     result["throughput"] = []
     for bsz in [int(v) for v in args.batches.split(",") if v]:
         s = min(bsz, 16)
@@ -206,20 +223,6 @@ def main(argv=None) -> dict:
         print(json.dumps(row), flush=True)
         save()
 
-    # 5. a trace of one chunk
-    if args.trace_batch:
-        bsz = args.trace_batch
-        s = min(bsz, 16)
-        keys = jax.random.split(jax.random.key(7), s)
-        short = dataclasses.replace(base, shape=dataclasses.replace(base.shape, n_updates=min(20, n_upd)))
-        exb, tr = config.with_people(short, keys)
-        pb = evaluate.stack_params(exb.params, {"kappa_s": np.linspace(100.0, 200.0, bsz // s)})
-        evaluate.evaluate(exb, pb, tr, keys, chunk=bsz)  # compile outside the trace
-        trace_dir = out_dir / "trace"
-        with jax.profiler.trace(str(trace_dir), create_perfetto_trace=True):
-            evaluate.evaluate(exb, pb, tr, keys, chunk=bsz)
-        result["kernels"] = {"batch": bsz, "updates": short.shape.n_updates, **_top_kernels(trace_dir)}
-        save()
     return result
 
 
