@@ -1,4 +1,4 @@
-"""Plots and tables of one rollout (like the paper's Fig. 4/6/8)."""
+"""``erg-jax run``: one rollout's results folder, its time series and its plot (like the paper's Fig. 4/6/8)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import numpy as np
 from erg_jax.law.params import DSM_TERMS
 from erg_jax.sim.rollout import VIOLATIONS
 
-__all__ = ["plot_rollout", "write_timeseries"]
+__all__ = ["run_experiment", "plot_rollout", "write_timeseries"]
 
 
 def _np(record) -> dict:
@@ -98,3 +98,55 @@ def plot_rollout(record, path: pathlib.Path, title: str = "") -> pathlib.Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def run_experiment(cfg, out: pathlib.Path, *, overrides=(), force: bool = False, quiet: bool = False) -> dict:
+    """Simulate ``cfg`` once and write the results folder ``out`` (all of it or nothing:
+    :func:`erg_jax.files.replace_folder`). Returns the metrics as written to metrics.json."""
+    import time
+
+    import jax
+
+    from erg_jax import config as config_lib
+    from erg_jax import files, provenance
+    from erg_jax.errors import ErgJaxError
+    from erg_jax.sim import metrics
+    from erg_jax.sim import rollout as rollout_lib
+
+    out = pathlib.Path(out)
+    if out.exists() and not force:
+        raise ErgJaxError(f"results folder {str(out)!r} exists: choose another --out or pass --force to replace it")
+    ex = config_lib.build(cfg)
+    say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))  # noqa: E731
+    say(f"erg-jax run {cfg.name}: {cfg.scenario['duration']} s, backend {ex.backend}, {cfg.plant['dtype']}, "
+        f"device {jax.devices()[0].device_kind}")
+    fn = jax.jit(rollout_lib.rollout, static_argnums=3)
+    t0 = time.perf_counter()
+    compiled = fn.lower(ex.params, ex.world, jax.random.key(0), ex.shape).compile()
+    t_compile = time.perf_counter() - t0
+    say(f"  compiled in {t_compile:.1f} s")
+    t0 = time.perf_counter()
+    record = jax.block_until_ready(compiled(ex.params, ex.world, jax.random.key(0)))
+    t_run = time.perf_counter() - t0
+    say(f"  simulated in {t_run:.2f} s ({cfg.scenario['duration'] / t_run:.1f}x real time)")
+    m = metrics.to_json(metrics.summarize(
+        record, ex.ref_start, cfg.metrics["target_tolerance"], ex.t_erg, ex.body_mass, ex.energy_limit,
+        cfg.metrics["moving_threshold"],
+    ))
+    if cfg.pose_reference is not None:
+        if cfg.pose_reference["kind"] == "plate":  # a moving target has no "steps": see tracking_error_integral
+            m["time_to_target"] = None
+        m["ik_failures"] = ex.ik_failures
+    with files.replace_folder(out) as tmp:
+        write_timeseries(record, tmp)
+        plot_rollout(record, tmp / "plot.png", title=f"{cfg.name}: {cfg.description}")
+        files.write_json(tmp / "metrics.json", m, allow_nan=False)
+        files.write_json(tmp / "manifest.json", {
+            "command": "erg-jax run", "config_file": cfg.source, "overrides": list(overrides), "config": cfg.as_dict(),
+            "backend": ex.backend, "dtype": cfg.plant["dtype"], "versions": provenance.versions(),
+            "git": provenance.git_commit(), "device": provenance.device_info(), "date": provenance.now_utc(),
+            "wall_time_s": {"compile": t_compile, "run": t_run}, "units": metrics.METRIC_UNITS,
+            "files": ["metrics.json", "timeseries.npz", "timeseries.csv", "plot.png"],
+        }, allow_nan=False)
+    say(f"  wrote {out}/ (metrics.json, manifest.json, timeseries.npz/.csv, plot.png)")
+    return m
