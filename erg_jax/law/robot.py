@@ -16,6 +16,8 @@ import xml.etree.ElementTree as ET
 
 import numpy as np
 
+from erg_jax.errors import ErgJaxError
+
 __all__ = [
     "N_JOINTS",
     "N_POINTS",
@@ -186,11 +188,11 @@ class PeopleGeometry:
 
     def __post_init__(self):
         if len(self.capsule_radius) != len(self.capsule_length):
-            raise ValueError("PeopleGeometry: capsule_radius and capsule_length differ in length")
+            raise ErgJaxError("PeopleGeometry: capsule_radius and capsule_length differ in length")
         for name in ("sphere_radius", "capsule_radius", "capsule_length"):
             bad = [x for x in getattr(self, name) if not (x > 0.0 and np.isfinite(x))]
             if bad:
-                raise ValueError(f"PeopleGeometry.{name}: {bad[0]!r} is not a positive length (m)")
+                raise ErgJaxError(f"PeopleGeometry.{name}: {bad[0]!r} is not a positive length (m)")
 
 
 #: Contact classes: link capsules collide with people only (not with each other).
