@@ -83,3 +83,26 @@ def test_pick_and_place_sequences_are_seeded_in_their_boxes_and_solved():
     rot_err = np.asarray(jax.vmap(jax.vmap(ik.rotation_angle))(kin.rot[..., -1, :, :], rot))
     np.testing.assert_array_equal(np.asarray(ok), (pos_err <= 1e-4) & (rot_err <= 1e-3))
     assert np.asarray(ok).all(), f"{(~np.asarray(ok)).sum()} of {ok.size} waypoints unsolved"
+
+
+def test_an_unreachable_pose_in_a_plate_track_holds_the_previous_target():
+    """scenarios.ik_track: a pose beyond reach in the middle of the plate's track is
+    reported unsolved and its joint target is the previous one, exactly; the track
+    is picked up again after it."""
+    from erg_jax.sim import scenarios
+
+    q0 = jnp.asarray(robot.Q0)
+    rot0 = np.asarray(dynamics.kinematics(MODEL, q0).rot[-1])
+    pos, rot = scenarios.plate_track(24, 0.01, [0.45, 0.0, 0.30], [0.10, 0.25, 0.05], 0.5, 0.25, rot0, 0.3)
+    bad = 12
+    pos[bad] = [2.0, 0.0, 0.5]  # 2 m away: beyond the arm's reach
+    qs, ok = jax.jit(scenarios.ik_track)(MODEL, jnp.asarray(pos), jnp.asarray(rot), q0, LO, HI)
+    qs, ok = np.asarray(qs), np.asarray(ok)
+    assert not ok[bad] and ok[:bad].all() and ok[bad + 1:].all(), ok
+    np.testing.assert_array_equal(qs[bad], qs[bad - 1], err_msg="the unsolved pose keeps the previous target")
+    # every claimed solution does reach its pose (forward kinematics), the held one does not
+    kin = jax.vmap(lambda q: dynamics.kinematics(MODEL, q))(jnp.asarray(qs))
+    pos_err = np.linalg.norm(np.asarray(kin.flange) - pos, axis=1)
+    rot_err = np.asarray(jax.vmap(ik.rotation_angle)(kin.rot[:, -1], jnp.asarray(rot)))
+    np.testing.assert_array_equal(ok, (pos_err <= 1e-4) & (rot_err <= 1e-3))
+    assert np.abs(np.diff(qs[:bad], axis=0)).max() > 1e-3, "the track moves: holding is not the default"

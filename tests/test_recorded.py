@@ -95,6 +95,26 @@ def test_a_recorded_motion_drives_a_rollout_and_bad_files_stop_the_cli(tmp_path,
 
     m = json.loads((out / "metrics.json").read_text())
     assert m["min_distance"] is not None and m["min_distance"] > 0.0
+    # the person in the run is the file's: the recorded head distances are those of the
+    # run's q to the file's head track (resampled at 100 Hz), by brute force
+    import jax
+
+    from erg_jax import config
+    from erg_jax.law import dynamics
+
+    ts = np.load(out / "timeseries.npz")
+    cfg = config.load(exp5, sets)
+    ex = config.build(cfg, backend="jax")
+    t = np.arange(ts["q"].shape[0]) * ex.t_erg + T[0]
+    head = np.stack([np.interp(t, T, d["head"][:, a]) for a in range(3)], axis=-1)
+    pts = np.asarray(jax.vmap(lambda q: dynamics.points(ex.world.plant.arm, q))(ts["q"]))
+    a, b = pts[:, :-1], pts[:, 1:]
+    ab = b - a
+    ab2 = np.sum(ab * ab, -1)
+    lam = np.clip(np.sum((head[:, None] - a) * ab, -1) / np.where(ab2 > 0, ab2, 1.0), 0.0, 1.0)
+    d_link = np.linalg.norm(a + lam[..., None] * ab - head[:, None], axis=-1) - np.asarray(ex.params.link_radii)
+    want = d_link.min(axis=1) - cfg.human["head_radius"]
+    np.testing.assert_allclose(ts["sphere_dist"][:, 0], want, atol=1e-9, err_msg="head distance to the file's head")
     _write_csv(tmp_path / "bad.csv", d, lambda h, r: (h[:-1], [x[:-1] for x in r]))
     sets[1] = f"human.file='{tmp_path / 'bad.csv'}'"
     out2 = tmp_path / "run2"

@@ -31,7 +31,6 @@ def test_exp1_reaches_every_reference_safely():
     _, rec, m = _run("exp1")
     assert m["final_error"] < 0.01, m
     assert len(m["time_to_target"]) == 3 and all(t is not None for t in m["time_to_target"]), m
-    assert float(jnp.min(rec.delta)) >= 0.0
     assert m["min_dsm"] > 0.0, "the unclipped DSM stays positive: no predicted violation (paper Fig. 4)"
     for k in VIOLATION_KEYS:
         assert m[k] <= 1e-6, (k, m[k])
@@ -159,9 +158,37 @@ def test_exp5_slow_approach_no_contact_robot_yields_and_returns():
         assert m[k] <= 1e-6, (k, m[k])
 
 
+def _point_segment(p, a, b):
+    """Brute force, numpy: distance (...,) from points p to segments [a, b] (broadcast over ...)."""
+    ab = b - a
+    ab2 = np.sum(ab * ab, -1)
+    s = np.clip(np.sum((p - a) * ab, -1) / np.where(ab2 > 0.0, ab2, 1.0), 0.0, 1.0)  # a point-like link: s = 0
+    return np.linalg.norm(a + s[..., None] * ab - p, axis=-1)
+
+
+def _distances(arm, link_radii, qs, obstacles):
+    """Brute force: signed distances (T, Ns), (T, Nc) of the arm's link capsules at qs (T, 7)
+    to spheres and capsules (T, N, ...). A capsule's distance is the least over 201 points
+    along each link (the distance is convex along a segment: error < 1e-5 m here)."""
+    pts = np.asarray(jax.vmap(lambda q: dynamics.points(arm, q))(jnp.asarray(qs)))  # (T, 8, 3)
+    a, b = pts[:, :-1, None, :], pts[:, 1:, None, :]  # (T, 7, 1, 3)
+    r = np.asarray(link_radii)[None, :, None]
+    c = np.asarray(obstacles.sphere_center)[:, None]  # (T, 1, Ns, 3)
+    sph = (_point_segment(c, a, b) - r).min(axis=1) - np.asarray(obstacles.sphere_radius)
+    lam = np.linspace(0.0, 1.0, 201)[None, None, :, None]
+    along = a + lam * (b - a)  # (T, 7, 201, 3)
+    cap = []
+    for j in range(np.asarray(obstacles.capsule_radius).shape[1]):
+        s0 = np.asarray(obstacles.capsule_start)[:, None, None, j]
+        s1 = np.asarray(obstacles.capsule_end)[:, None, None, j]
+        d = _point_segment(along, s0, s1).min(axis=2) - np.asarray(link_radii)[None]
+        cap.append(d.min(axis=1) - np.asarray(obstacles.capsule_radius)[:, j])
+    return sph, np.stack(cap, axis=1)
+
+
 def test_sensing_delay_and_noise_reach_the_controller_not_the_metrics():
     """The controller sees obstacles late and noisy; the record's distances use the truth."""
-    from erg_jax.sim.rollout import sensed
+    from erg_jax.sim.rollout import perceived, sensed
 
     _, rec0, _ = _run("exp5")
     ex, rec1, _ = _run("exp5", ("sensing.delay=0.05", "sensing.noise=0.01"))
@@ -171,10 +198,19 @@ def test_sensing_delay_and_noise_reach_the_controller_not_the_metrics():
     noisy = sensed(tracks, jnp.asarray(300), 5, jnp.asarray(0.01), jax.random.key(0))
     err = np.asarray(noisy.capsule_end - tracks.capsule_end[295])
     assert 0.003 < err.std() < 0.03 and np.all(np.asarray(noisy.capsule_radius) == np.asarray(tracks.capsule_radius[295]))
-    # the truth the metrics see is the same arm track in both runs; the robot reacts differently
-    assert not np.allclose(np.asarray(rec0.q), np.asarray(rec1.q))
-    human0 = np.minimum(np.asarray(rec0.sphere_dist).min(1), np.asarray(rec0.capsule_dist).min(1))
-    assert human0.min() > 0.0
+    assert not np.allclose(np.asarray(rec0.q), np.asarray(rec1.q)), "the robot reacts to what it sees"
+    # the record's distances are those of the robot's q to the true track, by brute force ...
+    rows = np.arange(0, ex.shape.n_updates, 4)
+    at = lambda obs: jax.tree.map(lambda x: np.asarray(x)[rows], obs)  # noqa: E731
+    arm, radii = ex.world.plant.arm, ex.params.link_radii
+    sph, cap = _distances(arm, radii, np.asarray(rec1.q)[rows], at(tracks))
+    np.testing.assert_allclose(np.asarray(rec1.sphere_dist)[rows], sph, atol=1e-9, err_msg="sphere_dist: true track")
+    np.testing.assert_allclose(np.asarray(rec1.capsule_dist)[rows], cap, atol=1e-4, err_msg="capsule_dist: true track")
+    # ... not to the late, noisy track the controller saw
+    seen_all, _ = perceived(tracks, jax.random.key(0), ex.world.sensing_noise, ex.shape.sensing_delay, ex.t_erg,
+                            ex.shape.n_updates)
+    sph_seen, cap_seen = _distances(arm, radii, np.asarray(rec1.q)[rows], at(seen_all))
+    assert np.abs(sph_seen - sph).max() > 5e-3 and np.abs(cap_seen - cap).max() > 5e-3
 
 
 def test_exp4_follows_the_plate_and_never_crosses_the_virtual_wall():
@@ -194,12 +230,14 @@ def test_exp4_follows_the_plate_and_never_crosses_the_virtual_wall():
 
 def test_exp6_follows_the_plate_around_the_person():
     ex, rec, m = _run("exp6")
-    _, rec4, m4 = _run("exp4")
     assert ex.ik_failures == 0
     human_dist = np.minimum(np.asarray(rec.sphere_dist).min(1), np.asarray(rec.capsule_dist).min(1))
     assert human_dist.min() > 0.0, "no contact with the person"
     for k in VIOLATION_KEYS:
         assert m[k] <= 1e-6, (k, m[k])
-    # the person costs tracking: the arm leaves the plate's path while it is there
-    err6 = np.linalg.norm(np.asarray(rec.q_r - rec.q), axis=1)
-    assert err6.max() > 0.2
+    # the person costs tracking: the arm leaves the plate's path while the person is
+    # within the repulsion's reach (zeta = 0.40 m), and keeps up with it otherwise
+    err = np.linalg.norm(np.asarray(rec.q_r - rec.q), axis=1)
+    near = human_dist < 0.40
+    assert near.any() and (~near).any()
+    assert err[near].max() > 0.2 and np.median(err[~near]) < 0.1, (err[near].max(), np.median(err[~near]))

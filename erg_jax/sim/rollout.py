@@ -22,12 +22,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from erg_jax.law import dynamics, geometry, governor, robot
+from erg_jax.law import dynamics, geometry, governor, robot, tracking
 from erg_jax.law.dsm import obstacle_distances
 from erg_jax.law.navigation import link_point_jacobian
 from erg_jax.law.params import Obstacles, Params, LawStructure
 
-__all__ = ["World", "RolloutShape", "Record", "rollout", "reference_at", "sensed", "VIOLATIONS", "plant_violations"]
+__all__ = [
+    "World", "RolloutShape", "Record", "rollout", "reference_at", "sensed", "perceived", "VIOLATIONS", "plant_violations",
+]
 
 #: Columns of ``Record.violation``, in the units of metrics.json.
 VIOLATIONS = (
@@ -55,7 +57,8 @@ class World:
     plant: a plant pytree (:mod:`erg_jax.sim.plant`).
     sensing_noise: m, standard deviation of the noise on the obstacle positions
       the controller sees (moving obstacles only; ``RolloutShape.sensing_delay`` is the
-      latency in ERG updates). The plant and the metrics use the true geometry.
+      latency in ERG updates; see :func:`perceived`). The plant and the metrics use
+      the true geometry.
     """
 
     q0: jax.Array
@@ -161,6 +164,31 @@ def sensed(tracks: Obstacles, k, delay: int, noise: jax.Array, key: jax.Array) -
     return dataclasses.replace(obs, **noisy)
 
 
+def perceived(tracks: Obstacles, key: jax.Array, noise, delay: int, t_erg: float, n_updates: int):
+    """What the controller sees at every update k < n_updates: ``(seen, velocities)``.
+
+    seen: :class:`Obstacles` (T, ...), the :func:`sensed` sample of update k.
+    velocities: :class:`Obstacles` (T, ...) of rates (m/s; zero for radii and
+      walls), as a tracker estimates them from the sensed samples up to k: the
+      least-squares slope of :mod:`erg_jax.law.tracking` over the last
+      ``tracking.WINDOW`` samples (zero at k = 0). Exact for constant-velocity
+      motion from k = 1; with noise σ its noise is σ / t_erg · 0.154 (the
+      two-sample difference: σ / t_erg · 1.41).
+
+    Depends on the tracks and the noise only, not on the robot: a pure function,
+    the same samples as the single-instance controller gets.
+    """
+    first = jax.tree.map(lambda x: x[0], tracks)
+
+    def step(track, k):
+        seen = sensed(tracks, k, delay, noise, key)
+        track = tracking.push(track, seen)
+        return track, (seen, tracking.velocity(track, t_erg))
+
+    _, (seen, velocities) = jax.lax.scan(step, tracking.init(first), jnp.arange(n_updates))
+    return seen, velocities
+
+
 def contact_kinematics(arm: dynamics.ArmModel, link_radii, q, qd, kin, obstacles: Obstacles):
     """Per sphere then capsule: the robot's speed towards it (m/s, > 0 approaching)
     at its closest robot point, and the robot's effective mass there (kg)."""
@@ -211,16 +239,19 @@ def rollout(params: Params, world: World, key: jax.Array, shape: RolloutShape) -
     dtype = world.q0.dtype
     t_erg = structure.t_erg
 
+    if shape.moving_obstacles:
+        # what the controller sees: `sensing_delay` updates old, noisy, velocities tracked
+        seen_all, velocities_all = perceived(
+            tracks, key, world.sensing_noise, shape.sensing_delay, t_erg, shape.n_updates
+        )
+
     def period(carry, k):
         state, q_v = carry
         q_r = reference_at(world, k)
         if shape.moving_obstacles:
             obstacles = jax.tree.map(lambda x: x[k], tracks)  # the truth: plant and metrics
-            # what the controller sees: `sensing_delay` updates old, with noise on positions
-            seen = sensed(tracks, k, shape.sensing_delay, world.sensing_noise, key)
-            before = sensed(tracks, k - 1, shape.sensing_delay, world.sensing_noise, key)
-            velocities = jax.tree.map(lambda a, b: (a - b) / t_erg, seen, before)  # tracked velocity
-            velocities = jax.tree.map(lambda v: jnp.where(k > 0, v, 0.0), velocities)
+            seen = jax.tree.map(lambda x: x[k], seen_all)
+            velocities = jax.tree.map(lambda x: x[k], velocities_all)
         else:
             obstacles = seen = tracks
             velocities = None

@@ -1,0 +1,129 @@
+"""What each metric of metrics.json means, on hand-made records whose answers are known by hand."""
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from erg_jax.sim import metrics
+from erg_jax.sim.rollout import VIOLATIONS, Record
+
+T_ERG = 0.01
+TOL = 0.05
+N = 100
+
+
+def _record(err, q_v_gap=None, delta=None, delta_raw=None, violation=None, wall=None, nonfinite=None) -> Record:
+    """A record of N rows whose joint error ‖q_r − q‖ is ``err`` (N,) rad (on joint 2, sign
+    alternating, so only its norm counts); the other fields are neutral unless given."""
+    err = np.asarray(err, np.float64)
+    n = err.size
+    q = np.tile(np.array([0.1, -0.2, 0.0, -1.5, 0.0, 1.2, 0.4]), (n, 1))  # joint 2 at 0: ‖e‖ = err exactly
+    q_r = q.copy()
+    q_r[:, 2] += err * np.where(np.arange(n) % 2 == 0, 1.0, -1.0)
+    q_v = q_r.copy()
+    if q_v_gap is not None:
+        q_v[:, 5] -= q_v_gap
+    f = jnp.asarray
+    fields = {name: None for name in Record.__dataclass_fields__}
+    fields.update(
+        t=f(np.arange(n) * T_ERG), q=f(q), q_r=f(q_r), q_v=f(q_v),
+        delta=f(np.ones(n) if delta is None else delta),
+        delta_raw=f(np.ones(n) if delta_raw is None else delta_raw),
+        violation=f(np.zeros((n, len(VIOLATIONS))) if violation is None else violation),
+        wall_dist=f(np.zeros((n, 0)) if wall is None else wall),
+        sphere_dist=f(np.zeros((n, 0))), capsule_dist=f(np.zeros((n, 0))),
+        contact_speed=f(np.zeros((n, 0))), contact_mass=f(np.zeros((n, 0))), contact_force=f(np.full(n, np.nan)),
+        nonfinite=f(np.zeros(n, bool) if nonfinite is None else nonfinite),
+    )
+    return Record(**fields)
+
+
+def _ttt(err, starts):
+    return np.asarray(metrics.time_to_target(_record(err), jnp.asarray(starts), TOL, T_ERG))
+
+
+def _err(bad_rows, n=N, big=0.3, small=0.01):
+    """Error ``big`` on the rows in ``bad_rows`` (a boolean mask or index array), ``small`` elsewhere."""
+    e = np.full(n, small)
+    e[bad_rows] = big
+    return e
+
+
+def test_time_to_target_is_from_the_step_to_the_last_entry_into_the_band():
+    # step at update 10; the error is outside the band until update 46, inside from 47 on
+    np.testing.assert_allclose(_ttt(_err(np.arange(0, 47)), [10]), [0.37], rtol=1e-12)
+    # inside the band from the step on: 0 s
+    np.testing.assert_allclose(_ttt(_err(np.arange(0, 10)), [10]), [0.0], atol=1e-15)
+    # the band is strict: ‖e‖ = tolerance is outside it
+    e = _err(np.arange(0, 47))
+    e[60] = TOL
+    np.testing.assert_allclose(_ttt(e, [10]), [0.51], rtol=1e-12)
+
+
+def test_leaving_the_band_again_resets_the_settling_time():
+    # in the band at 30, out again at 50–55, in for good from 56: settled at 56
+    bad = np.zeros(N, bool)
+    bad[:30] = bad[50:56] = True
+    np.testing.assert_allclose(_ttt(_err(bad), [10]), [0.46], rtol=1e-12)
+
+
+def test_a_step_that_never_settles_is_nan():
+    assert np.isnan(_ttt(_err(np.arange(0, N)), [10])).all()
+    # out of the band on the last update: never settled "for good"
+    assert np.isnan(_ttt(_err(np.array([5, N - 1])), [10])).all()
+    # a step after the end of the record has no settling time either
+    assert np.isnan(_ttt(_err(np.arange(0, 20)), [N + 5])).all()
+
+
+def test_two_steps_each_timed_from_its_own_start_until_the_next_one():
+    # step 1 at 10 settles at 40; step 2 at 60 settles at 81
+    bad = np.zeros(N, bool)
+    bad[10:40] = bad[60:81] = True
+    np.testing.assert_allclose(_ttt(_err(bad), [10, 60]), [0.30, 0.21], rtol=1e-12)
+    # step 1 still outside the band on update 59, the last before step 2: NaN, although
+    # the error is inside the band at 60 (that belongs to step 2)
+    bad = np.zeros(N, bool)
+    bad[10:60] = bad[60:70] = True
+    ttt = _ttt(_err(bad), [10, 60])
+    assert math.isnan(ttt[0]) and ttt[1] == pytest.approx(0.10, rel=1e-12)
+
+
+def test_summary_scalars_mean_what_the_units_say():
+    e = np.zeros(N)
+    e[20:40] = 0.5  # 20 updates of 0.5 rad
+    e[-1] = 0.02
+    gap = np.zeros(N)
+    gap[-1] = 0.03
+    delta = np.ones(N)
+    delta[[3, 4, 5, 50, 51]] = 0.0  # 5 of 100 updates at standstill
+    delta_raw = np.linspace(1.0, 2.0, N)
+    delta_raw[70] = -0.25
+    viol = np.zeros((N, len(VIOLATIONS)))
+    viol[12, VIOLATIONS.index("violation_wall")] = 0.004
+    viol[13, VIOLATIONS.index("violation_wall")] = 0.002
+    viol[90, VIOLATIONS.index("violation_torque")] = 1.5
+    wall = np.full((N, 2), 0.3)
+    wall[33, 1] = 0.012
+    nonfinite = np.zeros(N, bool)
+    rec = _record(e, q_v_gap=gap, delta=delta, delta_raw=delta_raw, violation=viol, wall=wall, nonfinite=nonfinite)
+    m = metrics.to_json(metrics.summarize(rec, jnp.asarray([0]), TOL, T_ERG))
+    assert m["tracking_error_integral"] == pytest.approx(20 * 0.5 * T_ERG + 0.02 * T_ERG, rel=1e-12)  # rad·s
+    assert m["standstill_fraction"] == pytest.approx(0.05, rel=1e-12)
+    assert m["final_error"] == pytest.approx(0.02, rel=1e-12)
+    assert m["final_reference_gap"] == pytest.approx(0.03, rel=1e-12)  # ‖q_r − q_v‖ at the end, not q
+    assert m["min_dsm"] == pytest.approx(-0.25, rel=1e-12)
+    assert m["min_wall_distance"] == pytest.approx(0.012, rel=1e-12)
+    assert m["violation_wall"] == pytest.approx(0.004) and m["violation_torque"] == pytest.approx(1.5)
+    assert all(m[k] == 0.0 for k in VIOLATIONS if k not in ("violation_wall", "violation_torque"))
+    # out of the band (0.5 rad) until update 39, inside (0 and 0.02 rad) from 40 on
+    assert m["time_to_target"] == [pytest.approx(0.40, rel=1e-12)]
+    assert m["nonfinite"] is False and m["contact_force_max"] is None
+    # no walls: no distance (null), not 0; a second step at 95 that never settles: null
+    e[-1] = 0.3
+    m0 = metrics.to_json(metrics.summarize(_record(e), jnp.asarray([0, 95]), TOL, T_ERG))
+    assert m0["min_wall_distance"] is None and m0["time_to_target"] == [pytest.approx(0.40), None]
+    nonfinite[77] = True
+    m1 = metrics.to_json(metrics.summarize(_record(e, nonfinite=nonfinite), jnp.asarray([0]), TOL, T_ERG))
+    assert m1["nonfinite"] is True
