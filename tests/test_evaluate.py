@@ -43,11 +43,33 @@ def test_evaluate_equals_a_loop_of_single_rollouts():
             for name, w in want.items():
                 np.testing.assert_allclose(got[name][p, s], np.asarray(w), rtol=1e-9, atol=1e-12, err_msg=name)
     assert got["min_distance"].shape == (2, 3)
-    again = evaluate.evaluate(ex, params, tracks, keys, chunk=4)  # the compiled chunk function is reused
-    assert evaluate._chunk_fn(ex, tracks, 0.05, 0.02, tuple(jax.local_devices())) is \
-        evaluate._FNS[(id(ex), False, 0.05, 0.02, tuple(jax.local_devices()))][1]
-    np.testing.assert_array_equal(again["min_distance"], got["min_distance"])
+    assert got["contact_count"].dtype.kind == "i" and got["nonfinite"].dtype == bool, "all computed: own dtypes"
     assert np.ptp(got["min_distance"]) > 1e-3, "the sampled motions must differ"
+
+    # a tuner calls evaluate many times on one experiment: nothing is compiled again
+    compiles = []
+
+    def listen(event, seconds, **kw):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(event)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        again = evaluate.evaluate(ex, params, tracks, keys, chunk=4)
+        part = evaluate.evaluate(ex, params, tracks, keys, chunk=4, chunks=[0])
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert compiles == [], f"{len(compiles)} compilation(s) on a repeated call"
+    np.testing.assert_array_equal(again["min_distance"], got["min_distance"])
+
+    # chunk 0 holds pairs 0..3 = (p 0, s 0..2), (p 1, s 0); the rest is NaN in every metric, ints and flags too
+    for name, v in part.items():
+        assert v.dtype == np.float64, name
+        flat = v.reshape((6,) + v.shape[2:])
+        assert np.isnan(flat[4:]).all(), name
+        np.testing.assert_array_equal(flat[:4], got[name].reshape(flat.shape)[:4].astype(np.float64), err_msg=name)
+    with pytest.raises(ErgJaxError, match="chunks: 2 is not a chunk index; allowed: 0..1"):
+        evaluate.evaluate(ex, params, tracks, keys, chunk=4, chunks=[2])
 
 
 def test_plan_refuses_a_rollout_that_cannot_fit():

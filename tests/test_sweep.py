@@ -1,15 +1,15 @@
-"""Sweep files: validation, resume after an interruption, Wilson intervals."""
+"""Sweep files: validation, Sobol sets, resume after an interruption (and its refusal after a change),
+replay of one rollout."""
 
 import json
-import math
 import pathlib
 
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from erg_jax.app import cli, studies
-from erg_jax.batch import sweep
+from erg_jax.app import cli
+from erg_jax.batch import report, store, sweep
 from erg_jax.errors import ErgJaxError
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -104,28 +104,46 @@ def test_parameter_set_outside_the_configs_range_names_the_set(tmp_path):
         sweep.load(_small(tmp_path, text))
 
 
-def _wilson_by_inversion(k, n, z=1.959963984540054):
-    """The set of p whose score test does not reject k of n, by bisection."""
-    phat = k / n
+def test_sobol_sets_are_scipys_points_mapped_to_the_ranges(tmp_path):
+    from scipy.stats import qmc
 
-    def inside(p):
-        return abs(phat - p) <= z * math.sqrt(p * (1 - p) / n)
-
-    def edge(lo, hi):  # lo inside, hi outside
-        for _ in range(200):
-            mid = 0.5 * (lo + hi)
-            lo, hi = (mid, hi) if inside(mid) else (lo, mid)
-        return lo
-
-    centre = (k + z * z / 2) / (n + z * z)
-    return (0.0 if k == 0 else edge(centre, 0.0), 1.0 if k == n else edge(centre, 1.0))
+    text = SMALL.replace('method = "random"', 'method = "sobol"').replace("count = 3", "count = 8").replace(
+        '"erg.kappa_s" = {{ min = 20.0, max = 300.0, scale = "log" }}',
+        '"erg.kappa_s" = {{ min = 20.0, max = 300.0, scale = "log" }}\n"erg.zeta_s" = {{ min = 0.2, max = 0.5 }}')
+    sw = sweep.load(_small(tmp_path, text))
+    vals = sweep.parameter_sets(sw)
+    u = qmc.Sobol(2, scramble=True, seed=4).random(8)
+    np.testing.assert_allclose(vals["erg.kappa_s"], 20.0 * (300.0 / 20.0) ** u[:, 0], rtol=1e-12)  # uniform in log
+    np.testing.assert_allclose(vals["erg.zeta_s"], 0.2 + 0.3 * u[:, 1], rtol=1e-12)
+    assert sw.human == {"count": 2, "seed": 7, "weights": [0.5, 0.5, 0.0, 0.0]}
 
 
-@pytest.mark.parametrize("k,n", [(0, 10), (3, 10), (10, 10), (1, 64), (36, 64), (250, 1000)])
-def test_wilson_matches_the_inverted_score_test(k, n):
-    lo, hi = studies.wilson(k, n)
-    ref = _wilson_by_inversion(k, n)
-    assert abs(lo - ref[0]) < 1e-9 and abs(hi - ref[1]) < 1e-9, ((lo, hi), ref)
+def test_resume_after_editing_the_base_config_is_refused_naming_the_change(tmp_path, monkeypatch):
+    """The manifest's fingerprint is written before the first chunk; a resume compares it
+    before touching a chunk (no rollout is compiled here: evaluation is cut at once)."""
+    from erg_jax.batch import evaluate
+
+    base = tmp_path / "base.toml"
+    base.write_text((ROOT / "configs" / "exp5.toml").read_text())
+    path = tmp_path / "small.toml"
+    path.write_text(SMALL.format(base=base))
+
+    def interrupt(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(evaluate, "evaluate", interrupt)
+    out = tmp_path / "res"
+    with pytest.raises(KeyboardInterrupt):
+        sweep.run(sweep.load(path), out, quiet=True)
+    assert json.loads((out / "manifest.json").read_text())["fingerprint"]["base config"]["erg"]["kappa_q"] == 115.0
+    with pytest.raises(KeyboardInterrupt):  # unchanged inputs: the resume goes on to evaluate
+        sweep.run(sweep.load(path), out, resume=True, quiet=True)
+    base.write_text(base.read_text().replace("[erg]\n", "[erg]\nkappa_q = 120.0\n"))
+    with pytest.raises(ErgJaxError, match=r"cannot --resume: .*base config changed: erg.kappa_q 115.0 -> 120.0"):
+        sweep.run(sweep.load(path), out, resume=True, quiet=True)
+    path.write_text(SMALL.format(base=base).replace("chunk = 2", "chunk = 4"))
+    with pytest.raises(ErgJaxError, match=r"chunk plan changed: chunk 2 -> 4; chunks 3 -> 2.*sweep file changed"):
+        sweep.run(sweep.load(path), out, resume=True, quiet=True)
 
 
 def test_cli_sweep_refuses_bad_file_before_compiling(tmp_path, capsys):
@@ -133,22 +151,26 @@ def test_cli_sweep_refuses_bad_file_before_compiling(tmp_path, capsys):
     assert "no such sweep file" in capsys.readouterr().err
 
 
-def test_rerun_alone_reproduces_the_stored_metrics_and_report_names_it(tmp_path):
+def test_replay_through_the_cli_reproduces_the_stored_metrics_and_report_names_it(tmp_path, capsys):
     sw = sweep.load(_small(tmp_path))
     out = tmp_path / "res"
     sweep.run(sw, out, quiet=True)
     table = pq.read_table(out / "metrics.parquet").to_pydict()
     row = [i for i in range(len(table["param_set"])) if table["param_set"][i] == 2 and table["scenario"][i] == 1][0]
-    _, _, _, _, m = sweep.rerun(out, 2, 1)
+    assert cli.main(["replay", str(out), "--param-set", "2", "--scenario", "1", "--out", str(tmp_path / "one")]) == 0
+    m = json.loads((tmp_path / "one" / "metrics.json").read_text())
     for k in ("min_distance", "tracking_error_integral", "contact_count", "min_dsm", "violation_obstacle"):
         want = table[k][row]
         assert (m[k] is None and want != want) or abs(m[k] - want) <= 1e-9 * max(1.0, abs(want)), (k, m[k], want)
     assert table["erg.kappa_s"][row] == json.loads((out / "manifest.json").read_text())["parameters"]["erg.kappa_s"][2]
-    text = sweep.report(out)
+    text = report.markdown(out)
     assert "## Best settings" in text and "## Worst rollouts" in text and "**min_distance** (lowest)" in text
+    assert "erg-jax replay DIR" in text and "Clopper–Pearson" in text
     assert (out / "report.md").read_text() == text
     with pytest.raises(ErgJaxError, match="param_set = 3: must be in 0..2"):
-        sweep.rerun(out, 3, 0)
+        store.replay(out, 3, 0)
+    assert cli.main(["rerun", str(out), "--param-set", "0", "--scenario", "2"]) == 2  # the alias, refused before compiling
+    assert "scenario = 2: must be in 0..1" in capsys.readouterr().err
 
 
 def test_a_killed_sweep_resumes_to_the_same_results(tmp_path):

@@ -34,14 +34,22 @@ def test_cmaes_finds_the_minimum_of_a_rotated_ellipsoid():
     np.testing.assert_allclose(np.asarray(state["mean"]), target, atol=1e-4)
 
 
-def test_feasible_candidates_always_rank_first():
-    obj = np.array([5.0, 1.0, np.nan, 0.1, 3.0, 2.0])
-    excess = np.array([0.0, 0.0, 0.0, 2.0, 0.5, 0.0])
-    order = tune.rank(obj, excess)
-    # brute force: feasible by objective (NaN last), then infeasible by excess
-    feas = sorted([i for i in range(6) if excess[i] == 0], key=lambda i: (np.isnan(obj[i]), obj[i]))
-    infeas = sorted([i for i in range(6) if excess[i] > 0], key=lambda i: excess[i])
-    assert order.tolist() == feas + infeas
+def test_ranking_is_debs_order_by_brute_force():
+    """Many random candidates (ties, NaN objectives, infinite excess of refused ones)
+    against Deb's rules written out: feasible first by objective (NaN last), then
+    infeasible by excess; ``rank`` breaks remaining ties by the objective, then index."""
+    rng = np.random.default_rng(0)
+    for trial in range(50):
+        n = int(rng.integers(1, 40))
+        obj = rng.choice([0.5, 1.0, 2.0, np.nan], n) if trial % 2 else rng.normal(size=n)
+        obj = np.where(rng.random(n) < 0.1, np.nan, obj)
+        excess = np.where(rng.random(n) < 0.5, 0.0, rng.choice([0.25, 1.0, 3.0, np.inf], n))
+
+        def deb(i):
+            o = np.inf if np.isnan(obj[i]) else obj[i]
+            return (0, o, 0.0, i) if excess[i] == 0 else (1, excess[i], o, i)
+
+        assert tune.rank(obj, excess).tolist() == sorted(range(n), key=deb), trial
 
 
 PROBLEM = """
@@ -66,7 +74,7 @@ generations = 2
 """
 
 
-@pytest.mark.parametrize("method", ["cmaes", "sobol"])
+@pytest.mark.parametrize("method", ["cmaes"])  # sobol: tests/test_cli_batch.py, through the CLI
 def test_a_tiny_tuning_run_writes_everything_and_validates_on_unseen_motions(tmp_path, method):
     path = tmp_path / "p.toml"
     path.write_text(PROBLEM.format(base=ROOT / "configs" / "exp5.toml", method=method))
@@ -78,7 +86,7 @@ def test_a_tiny_tuning_run_writes_everything_and_validates_on_unseen_motions(tmp
     feas = [o for o, f in zip(cands["objective"], cands["feasible"]) if f]
     assert best["objective"] == min(feas)
     val = res["validation"]
-    assert set(val) == {"base", "tuned", "improvement"} and val["tuned"]["parameters"]["erg.kappa_s"] == best["erg.kappa_s"]
+    assert set(val) == {"validated_on", "base", "tuned", "improvement"} and val["tuned"]["parameters"]["erg.kappa_s"] == best["erg.kappa_s"]
     assert val["tuned"]["contact"]["count"] <= 3
     tuned = export.load(tmp_path / "out" / "tuned.toml")
     assert tuned.erg["kappa_s"] == pytest.approx(best["erg.kappa_s"])
@@ -97,6 +105,21 @@ def test_bad_problems_are_named(tmp_path):
     path.write_text(PROBLEM.format(base=ROOT / "configs" / "exp5.toml", method="annealing"))
     with pytest.raises(ErgJaxError, match="search.method = 'annealing': must be 'cmaes' or 'sobol'"):
         tune.load(path)
+    text = PROBLEM.format(base=ROOT / "configs" / "exp5.toml", method="cmaes")
+    path.write_text(text.replace("[validation]\ncount = 3\nseed = 1003\n", ""))
+    with pytest.raises(ErgJaxError, match="validation = None: missing: give \\[validation\\].*validation = 'train'"):
+        tune.load(path)
+    path.write_text(text.replace("[validation]\ncount = 3\nseed = 1003\n", "").replace(
+        "[free]", 'validation = "train"\n[free]'))
+    pb = tune.load(path)
+    assert pb.validation == "train" and pb.validation_people == pb.train
+    path.write_text(text.replace("[validation]\ncount = 3\nseed = 1003\n", "").replace(
+        "[free]", 'validation = "unseen"\n[free]'))
+    with pytest.raises(ErgJaxError, match="validation = 'unseen': must be a table of sampled people"):
+        tune.load(path)
+    path.write_text(text.replace("count = 3", "count = 0"))
+    with pytest.raises(ErgJaxError, match="validation.count = 0: must be a positive integer"):
+        tune.load(path)
 
 
 def test_gradient_through_a_rollout_is_finite_and_matches_finite_differences():
@@ -108,7 +131,6 @@ def test_gradient_through_a_rollout_is_finite_and_matches_finite_differences():
     import jax.numpy as jnp
 
     from erg_jax import config
-    from erg_jax.batch import evaluate
     from erg_jax.sim import rollout as simulate
 
     cfg = config.load(ROOT / "configs" / "exp6.toml", ["scenario.duration=1.5"])
@@ -187,7 +209,7 @@ def test_pd_gains_are_knobs_per_joint(tmp_path):
     arrays, so a range error names the same element): the batch carries the value in that
     element only, the exported controller has it, every other gain is the base one."""
     from erg_jax import config
-    from erg_jax.batch import evaluate, sweep
+    from erg_jax.batch import evaluate, knobs
 
     cfg = config.load(ROOT / "configs" / "exp5.toml")
     ex = config.build(cfg, backend="jax")
@@ -199,7 +221,7 @@ def test_pd_gains_are_knobs_per_joint(tmp_path):
     assert kd[:, 1].tolist() == [4.0, 12.0] and np.all(kd[:, [0, 2, 3, 4, 5, 6]] == np.asarray(cfg.pd["kd"])[[0, 2, 3, 4, 5, 6]])
     one = evaluate.set_params(ex.params, {"kp[1]": 80.0, "kappa_s": 10.0})
     assert np.asarray(one.kp).tolist() == want[0].tolist() and float(one.kappa_s) == 10.0
-    assert "pd.kd[6]" in sweep.sweepable() and "pd.kp[7]" not in sweep.sweepable() and sweep.knob_value(cfg, "pd.kp[3]") == cfg.pd["kp"][3]
+    assert "pd.kd[6]" in knobs.sweepable() and "pd.kp[7]" not in knobs.sweepable() and knobs.knob_value(cfg, "pd.kp[3]") == cfg.pd["kp"][3]
 
     text = PROBLEM.format(base=ROOT / "configs" / "exp5.toml", method="sobol").replace(
         '"erg.zeta_s" = { min = 0.2, max = 0.6 }', '"pd.kp[1]" = { min = 60.0, max = 240.0, scale = "log" }')

@@ -2,8 +2,9 @@
 
 One file, ``DIR/report.html``: the sweep's plots embedded as PNG data (no file
 beside it is needed to see them), the best settings under the stated
-constraints, every parameter set's rates with Wilson 95 % intervals, the
-worst rollouts with the command that re-runs each alone, and links to the
+constraints, every parameter set's rates with exact Clopper–Pearson 95 %
+intervals and n (:mod:`erg_jax.batch.stats`), the worst rollouts with the
+command that re-simulates each alone (``erg-jax replay``), and links to the
 rerun recordings of ``erg-jax viz`` (``DIR/viz/index.json``), relative so the
 folder can be moved. A small script marks any image that fails to load, on
 the page and in ``<body data-images-loaded="N/M">``.
@@ -17,7 +18,8 @@ import json
 import pathlib
 import re
 
-from erg_jax.batch import sweep
+from erg_jax import files
+from erg_jax.batch import report, stats
 
 __all__ = ["write", "render", "PLOTS"]
 
@@ -64,11 +66,6 @@ def _code(text: str) -> str:
     return re.sub(r"`([^`]+)`", r"<code>\1</code>", text)
 
 
-def _rate(r: dict, n: int) -> str:
-    lo, hi = r["wilson95"]
-    return f"{r['count']}/{n} [{lo:.2f}, {hi:.2f}]"
-
-
 def _recordings(folder: pathlib.Path) -> list[dict]:
     index = folder / "viz" / "index.json"
     if not index.is_file():
@@ -77,9 +74,10 @@ def _recordings(folder: pathlib.Path) -> list[dict]:
 
 
 def render(folder, **constraints) -> str:
-    """The page as a string (see the module docstring); ``constraints`` as for :func:`sweep.report_data`."""
+    """The page as a string (see the module docstring); ``constraints`` as for
+    :func:`erg_jax.batch.report.report_data`."""
     folder = pathlib.Path(folder)
-    d = sweep.report_data(folder, **constraints)
+    d = report.report_data(folder, **constraints)
     summary = json.loads((folder / "summary.json").read_text())["parameter_sets"]
     e = html.escape
     recs = _recordings(folder)
@@ -90,9 +88,10 @@ def render(folder, **constraints) -> str:
     parts = [f"<h1>{e(d['title'])}</h1>", f"<p>{e(d['plan'])}</p>", "<h2>Safety constraints</h2><ul>"]
     parts += [f"<li>{_code(e(c))}</li>" for c in d["constraints"]] + ["</ul>"]
     parts.append(f"<h2>Best settings ({d['n_feasible']} of {d['n_sets']} sets meet the constraints; "
-                 f"by mean {e(d['perf'])})</h2>")
+                 f"{e(d['ranking'])})</h2>")
+    parts.append(f"<p>Intervals: {e(d['intervals'])}.</p>")
     if d["feasible"]:
-        head, body = sweep._best_rows(d)
+        head, body = report.best_rows(d)
         parts.append(_table(head, [[e(c) for c in row] for row in body]))
     else:
         parts.append("<p>No parameter set meets the constraints.</p>")
@@ -105,7 +104,7 @@ def render(folder, **constraints) -> str:
             parts.append(f'<figure><img alt="{e(caption)}" src="data:image/png;base64,{data}">'
                          f"<figcaption>{e(caption)} ({e(name)})</figcaption></figure>")
 
-    parts.append("<h2>Worst rollouts</h2><p>Re-run one alone: <code>erg-jax rerun DIR --param-set P --scenario S</code>; "
+    parts.append("<h2>Worst rollouts</h2><p>Re-simulate one alone: <code>erg-jax replay DIR --param-set P --scenario S</code>; "
                  "record the worst by any metric: <code>erg-jax viz DIR --worst K --by METRIC</code>.</p>")
     rows = []
     for w in d["worst"]:
@@ -113,7 +112,7 @@ def render(folder, **constraints) -> str:
             links = " ".join(f'<a href="viz/{e(x["file"])}">{e(x["file"])}</a>'
                              for x in by_pair.get((r["param_set"], r["scenario"]), []))
             rows.append([e(w["metric"]), e(w["which"]), str(r["param_set"]), str(r["scenario"]), f"{r['value']:.4g}",
-                         f"<code>erg-jax rerun {e(str(folder))} --param-set {r['param_set']} --scenario {r['scenario']}</code>",
+                         f"<code>erg-jax replay {e(str(folder))} --param-set {r['param_set']} --scenario {r['scenario']}</code>",
                          links or "—"])
     parts.append(_table(["metric", "worst is", "set", "scenario", "value", "re-run", "recording"], rows, left=2)
                  if rows else "<p>No rollout has a finite value of these metrics.</p>")
@@ -132,16 +131,17 @@ def render(folder, **constraints) -> str:
     parts.append("<h2>Every parameter set</h2>")
     names = list(summary[0]["parameters"]) if summary else []
     perf = d["perf"]
+    never = perf == "time_to_target_mean"
     rows = []
     for r in summary:
-        n = r["rollouts"]
-        m = r["means"].get(perf, {}).get("mean")
+        rates = r["rates"]
         rows.append([str(r["param_set"]), *(f"{r['parameters'][k]:.4g}" for k in names),
-                     _rate(r["rates"]["static_violation"], n), _rate(r["rates"]["contact"], n),
-                     _rate(r["rates"]["robot_moving_contact"], n), _rate(r["rates"]["energy_over_limit"], n),
-                     "—" if m is None else f"{m:.3f}"])
-    parts.append(_table(["set", *names, "static violation (Wilson 95 %)", "contact", "robot-moving contact",
-                         "energy over limit", f"mean {perf}"], rows))
+                     *(e(stats.format_rate(rates[k])) for k in ("static_violation", "contact", "robot_moving_contact",
+                                                                "energy_over_limit")),
+                     *([e(stats.format_rate(rates["never_settled"]))] if never else []),
+                     e(stats.format_mean(r["means"][perf])) if perf in r["means"] else "—"])
+    parts.append(_table(["set", *names, "static violation (Clopper–Pearson 95 %)", "contact", "robot-moving contact",
+                         "energy over limit", *(["never settled"] if never else []), f"mean {perf} (95 % CI, n)"], rows))
     body = "\n".join(parts)
     return (f"<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>{e(d['title'])}</title>"
             f"<style>{_STYLE}</style><script>{_CHECK}</script></head>\n<body>\n{body}\n</body></html>\n")
@@ -151,8 +151,4 @@ def write(folder, **constraints) -> pathlib.Path:
     """Write ``folder/report.html`` atomically; returns its path."""
     folder = pathlib.Path(folder)
     text = render(folder, **constraints)
-    path = folder / "report.html"
-    tmp = path.with_suffix(".html.tmp")
-    tmp.write_text(text, encoding="utf-8")
-    tmp.replace(path)
-    return path
+    return files.write_text(folder / "report.html", text)

@@ -1,5 +1,7 @@
 """Small comparative studies that answer one question each with seeded data.
 
+Rates carry exact Clopper–Pearson 95 % intervals and n (:mod:`erg_jax.batch.stats`).
+
 ``obstacle_motion``: does predicting each obstacle's motion from its tracked
 velocity (erg.obstacle_motion = "velocity") give fewer or softer contacts
 than holding obstacles still over the horizon (the paper), on the same
@@ -9,31 +11,18 @@ seeded fast intrusions?
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["wilson", "obstacle_motion"]
-
-
-def wilson(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
-    """Wilson score interval (95 % by default) for a rate of successes / n."""
-    if n <= 0:
-        raise ValueError(f"n = {n}: the number of trials must be positive")
-    p = successes / n
-    den = 1.0 + z * z / n
-    mid = (p + z * z / (2 * n)) / den
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    lo = 0.0 if successes == 0 else max(0.0, mid - half)  # exact at the ends, not 1 − 1e-16
-    hi = 1.0 if successes == n else min(1.0, mid + half)
-    return lo, hi
+__all__ = ["obstacle_motion"]
 
 
 def obstacle_motion(n: int = 32, seed: int = 0, duration: float = 5.0) -> dict:
     """Run the same ``n`` seeded intrusions under both DSM variants; return the table."""
     from erg_jax import config as config_lib
+    from erg_jax.batch import stats
     from erg_jax.law import dynamics
     from erg_jax.sim import human, metrics, rollout as simulate
 
@@ -81,13 +70,9 @@ def obstacle_motion(n: int = 32, seed: int = 0, duration: float = 5.0) -> dict:
         over = np.asarray(cm["contact_energy_ratio_max"]) > 1.0
         rows[motion] = {
             "rollouts": n,
-            "contact_rollouts": k,
-            "contact_rate": k / n,
-            "contact_rate_wilson95": wilson(k, n),
-            "robot_moving_contact_rollouts": int(moving.sum()),
-            "robot_moving_contact_rate_wilson95": wilson(int(moving.sum()), n),
-            "energy_over_limit_rollouts": int(over.sum()),
-            "energy_over_limit_rate_wilson95": wilson(int(over.sum()), n),
+            "contact": stats.rate(k, n),
+            "robot_moving_contact": stats.rate_of(moving),
+            "energy_over_limit": stats.rate_of(over),
             "energy_ratio_max": float(np.asarray(cm["contact_energy_ratio_max"]).max()),
             "min_distance_mean_m": float(dist.min(axis=1).mean()),
             "contact_time_mean_s": float(np.asarray(cm["contact_time"]).mean()),

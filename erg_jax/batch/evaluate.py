@@ -183,8 +183,13 @@ def evaluate(
     params: Params with a leading axis P. tracks: Obstacles tracks (S, T, ...)
     or None (the base scenario's obstacles, S = 1). keys: (S,) rollout keys
     (default: ``jax.random.key(s)``). chunks: which chunk indices to compute
-    (default all; the others come back as NaN); on_chunk(i, metrics, seconds)
-    is called with each finished chunk's metrics (numpy, flat over its pairs).
+    (default all); on_chunk(i, metrics, seconds) is called with each finished
+    chunk's metrics (numpy, flat over its pairs, in their own dtypes).
+
+    With every chunk computed, each metric keeps its dtype (counts int, flags
+    bool). Where ``chunks`` leaves some out, every metric comes back as float64
+    with NaN in the pairs not computed (a count or a flag as 0.0 / 1.0), so an
+    uncomputed entry can never pass for a zero or a False.
     """
     n_params = jax.tree.leaves(params)[0].shape[0]
     n_scen = 1 if tracks is None else jax.tree.leaves(tracks)[0].shape[0]
@@ -194,6 +199,10 @@ def evaluate(
     thr = ex.config.metrics["moving_threshold"] if moving_threshold is None else moving_threshold
     fn = _chunk_fn(ex, tracks, tol, thr, pl.devices)
     todo = range(pl.n_chunks) if chunks is None else sorted(set(chunks))
+    bad = [i for i in todo if not 0 <= i < pl.n_chunks]
+    if bad:
+        raise ErgJaxError(f"chunks: {bad[0]} is not a chunk index; allowed: 0..{pl.n_chunks - 1}")
+    partial = len(todo) < pl.n_chunks
 
     import time
 
@@ -210,8 +219,9 @@ def evaluate(
         if on_chunk is not None:
             on_chunk(i, res, seconds)
         if out is None:
-            out = {k: np.full((pl.n_pairs,) + v.shape[1:], np.nan if v.dtype.kind == "f" else 0, v.dtype)
-                   for k, v in res.items()}
+            # every pair is written below unless `partial`: then NaN marks the ones not computed
+            out = {k: np.full((pl.n_pairs,) + v.shape[1:], np.nan) if partial
+                   else np.empty((pl.n_pairs,) + v.shape[1:], v.dtype) for k, v in res.items()}
         for k, v in res.items():
             out[k][start:start + v.shape[0]] = v
     if out is None:

@@ -20,9 +20,10 @@ A tuning problem (TOML)::
     count = 16
     seed = 1
     weights = { reach = 0.5, intrusion = 0.2, lean = 0.15, idle = 0.15 }
-    [validation]                               # never seen by the search
+    [validation]                               # required: never seen by the search
     count = 64
     seed = 1001
+    # or, at top level: validation = "train" (the search's own motions, said as such in the results)
     [search]
     method = "cmaes"                           # or "sobol"
     population = 16
@@ -31,9 +32,15 @@ A tuning problem (TOML)::
     refine_steps = 0                           # Adam steps (optax) on the gradient afterwards
     refine_lr = 0.02                           # in unit-cube units
 
+The header and the sampled-people tables are those of sweep files
+(:data:`erg_jax.batch.sweep.HEADER`, :data:`erg_jax.batch.sweep.PEOPLE`).
+
 Constraint handling is explicit (Deb's rules): a feasible candidate always
 ranks ahead of an infeasible one; feasible ones by the objective, infeasible
 ones by their total constraint excess. No penalty lets an unsafe setting win.
+A candidate the base config's own validation refuses (e.g. a free ζ drawn
+below a free δ) is not simulated: it is infeasible with infinite excess and
+its reason is recorded (``candidates.parquet`` column ``rejected``).
 
 CMA-ES (Hansen's standard update, in :func:`cmaes_step`, jit-compiled) works
 on the unit cube of the free parameters (log-scaled where asked); each
@@ -44,11 +51,14 @@ objective through the rollouts from the best feasible candidate; each step is
 re-evaluated and kept only if feasible and better, and ``best.json`` records
 whether the refinement helped.
 
-Results folder: ``candidates.parquet`` (every evaluated candidate),
-``pareto.csv`` / ``pareto.png`` (feasible candidates: objective against
-minimum distance), ``best.json`` (the chosen setting and the base setting on
-the *validation* motions: rates with Wilson intervals, means with intervals),
-``tuned.toml`` (the chosen setting, :mod:`erg_jax.deploy.export`), ``manifest.json``.
+Results folder (written whole: an existing one is replaced only when the run
+completes, :func:`erg_jax.files.replace_folder`): ``candidates.parquet``
+(every evaluated candidate), ``pareto.csv`` / ``pareto.png`` (feasible
+candidates: objective against minimum distance), ``best.json`` (the chosen
+setting and the base setting on the *validation* motions: rates with exact
+Clopper–Pearson intervals, means with Student-t intervals, each with n),
+``tuned.toml`` (the chosen setting, :mod:`erg_jax.deploy.export`; absent when
+no candidate is feasible), ``manifest.json``.
 """
 
 from __future__ import annotations
@@ -63,17 +73,92 @@ import tomllib
 
 import numpy as np
 
-from erg_jax.errors import ConfigError, ErgJaxError
+from erg_jax import files
+from erg_jax.batch import knobs, stats
+from erg_jax.batch.limits import FAIL_SAFE, STATIC, guarded as guarded_by
+from erg_jax.errors import ErgJaxError
+from erg_jax.fields import Checker, Field, Section, integer, number, table, text
 
-__all__ = ["Problem", "load", "loads", "run", "rank", "cmaes_init", "cmaes_step"]
+__all__ = ["Problem", "load", "loads", "run", "rank", "cmaes_init", "cmaes_step", "cmaes_ask"]
 
 #: constraints.static: which plant-measured limits a candidate must never exceed
 STATIC_SETS = ("guarded", "fail_safe", "all")
-FAIL_SAFE = ("violation_torque", "violation_joint", "violation_joint_speed", "violation_ee_linear_speed",
-             "violation_ee_angular_speed")
+_STATIC_ALLOWED = ("must be 'guarded' (limits the DSM guards), 'fail_safe' (the robot's reflex limits: torque, joint "
+                   "range, joint speed, Cartesian speeds) or 'all'")
+TRAIN = "train"  # validation = "train": validate on the training motions, labelled as such
 
-TOP = ("name", "description", "base", "overrides", "free", "objective", "constraints", "train", "validation",
-       "search")
+
+def _metric_choices() -> list[str]:
+    from erg_jax.sim import metrics
+
+    return sorted(set(metrics.METRIC_UNITS) | {"time_to_target_mean"})
+
+
+def _check_objective(o: dict, c: Checker, prefix: str) -> None:
+    if o["metric"] is not None and o["maximize"] is not None:
+        c.fail(prefix, {k: v for k, v in o.items() if v is not None},
+               "a table with either metric = METRIC (minimised) or maximize = FREE_PARAMETER")
+    if o["metric"] is not None and o["metric"] not in _metric_choices():
+        c.fail(f"{prefix}.metric", o["metric"], f"must be one of {_metric_choices()}")
+
+
+def _check_constraints(o: dict, c: Checker, prefix: str) -> None:
+    if o["static"] not in STATIC_SETS:
+        c.fail(f"{prefix}.static", o["static"], _STATIC_ALLOWED)
+
+
+def _check_search(o: dict, c: Checker, prefix: str) -> None:
+    if o["method"] not in ("cmaes", "sobol"):
+        c.fail(f"{prefix}.method", o["method"], "must be 'cmaes' or 'sobol'")
+
+
+OBJECTIVE = Section("objective", "what the search minimises (a mean over the training motions)", [
+    text("metric", None, "the metric minimised (default tracking_error_integral)"),
+    text("maximize", None, "a free parameter maximised instead (guideline 6)"),
+], check=_check_objective)
+
+CONSTRAINTS = Section("constraints", "what makes a candidate feasible (Deb's rules: feasible first)", [
+    text("static", "guarded", "guarded: the limits the DSM guards; fail_safe: the robot's reflex limits; all"),
+    number("max_robot_moving_rate", 0.0, "1", "largest allowed rate of contacts with the robot moving", ge=0.0, le=1.0),
+    number("max_energy_over_limit_rate", 0.0, "1", "largest allowed rate of contacts over the ISO/TS 15066 energy",
+           ge=0.0, le=1.0),
+], check=_check_constraints)
+
+SEARCH = Section("search", "how the free parameters are searched", [
+    text("method", "cmaes", "cmaes (CMA-ES) or sobol (space-filling baseline)"),
+    integer("population", 16, "candidates", "candidates per generation", ge=2),
+    integer("generations", 8, "", "generations", ge=1),
+    integer("seed", 0, "", "seed of the search", ge=0),
+    integer("refine_steps", 0, "steps", "Adam steps on the gradient from the best feasible candidate", ge=0),
+    number("refine_lr", 0.02, "unit-cube units", "Adam step size", gt=0.0, le=1.0),
+], check=_check_search)
+
+
+@dataclasses.dataclass(frozen=True)
+class _PeopleOrTrain(Field):
+    """``[validation]``: a sampled-people table, or the string ``"train"``; required."""
+
+    def check(self, c: Checker, key: str, value):
+        from erg_jax.batch import sweep
+
+        if value == TRAIN:
+            return TRAIN
+        if not isinstance(value, dict):
+            c.fail(key, value, f"must be a table of sampled people {{count, seed, weights}} or {TRAIN!r}")
+        return sweep.PEOPLE.validate(value, c, prefix=key)
+
+
+def _top() -> Section:
+    from erg_jax.batch import sweep
+
+    return Section("", "a tuning problem", sweep.HEADER + [
+        table("free", None, "knob → { min, max, scale = 'linear'|'log' }: the searched parameters"),
+        Field("objective", {}, "section", "", OBJECTIVE.doc, sub=OBJECTIVE),
+        Field("constraints", {}, "section", "", CONSTRAINTS.doc, sub=CONSTRAINTS),
+        sweep.people("train", "the training motions (absent: the base config's own scenario)"),
+        _PeopleOrTrain("validation", None, "table", "", "the validation motions, never seen by the search"),
+        Field("search", {}, "section", "", SEARCH.doc, sub=SEARCH),
+    ])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,7 +174,7 @@ class Problem:
     max_robot_moving_rate: float
     max_energy_rate: float
     train: dict | None
-    validation: dict | None
+    validation: dict | str | None  # people, or "train" (validated on the training motions)
     method: str
     population: int
     generations: int
@@ -98,84 +183,10 @@ class Problem:
     refine_lr: float = 0.02
     maximize: str = ""  # a free parameter to maximise instead of a metric to minimise (guideline 6)
 
-
-def _fail(src, key, value, allowed):
-    raise ConfigError(key, value, allowed, src)
-
-
-def loads(text: str, source: str = "<problem>") -> Problem:
-    from erg_jax import config
-    from erg_jax.sim import metrics
-    from erg_jax.batch import sweep
-
-    raw, base, overrides = sweep.read_header(text, source, TOP)
-    overrides = tuple(overrides)
-    cfg = config.load(base, list(overrides))
-    free = raw.get("free")
-    if not isinstance(free, dict) or not free:
-        _fail(source, "free", free, "must name at least one parameter with { min, max, scale }")
-    for name, spec in free.items():
-        key = f"free.{name!r}"
-        sweep.check_parameter(source, key, name)
-        sweep.check_range(source, key, spec, "free parameters")
-        lo, hi = spec["min"], spec["max"]
-        for v in (lo, hi):  # both ends must be allowed by the config's own checks
-            r = _raw(base, overrides)
-            sweep.set_knob(r, name, v)
-            try:
-                config.validate(r, str(base))
-            except ConfigError as e:
-                _fail(source, key, spec, f"the end {v} is not allowed: {e}")
-    obj = raw.get("objective", {})
-    if not isinstance(obj, dict) or not set(obj) <= {"metric", "maximize"} or len(obj) > 1:
-        _fail(source, "objective", obj, "a table with either metric = METRIC (minimised) or maximize = FREE_PARAMETER")
-    maximize = obj.get("maximize", "")
-    if "maximize" in obj and maximize not in free:
-        _fail(source, "objective.maximize", maximize, f"must be one of the free parameters {sorted(free)}")
-    metric = f"-{maximize}" if maximize else obj.get("metric", "tracking_error_integral")
-    choices = sorted(set(metrics.METRIC_UNITS) | {"time_to_target_mean"})
-    if not maximize and metric not in choices:
-        _fail(source, "objective.metric", metric, f"must be one of {choices}")
-    if metric in ("time_to_target", "time_to_target_mean") and cfg.pose_reference is not None \
-            and cfg.pose_reference["kind"] == "plate":
-        _fail(source, "objective.metric", metric, "a moving plate reference has no steps: use tracking_error_integral")
-    con = raw.get("constraints", {})
-    if not isinstance(con, dict) or not set(con) <= {"static", "max_robot_moving_rate", "max_energy_over_limit_rate"}:
-        _fail(source, "constraints", con, "allowed keys: static, max_robot_moving_rate, max_energy_over_limit_rate")
-    static = con.get("static", "guarded")
-    if static not in STATIC_SETS:
-        _fail(source, "constraints.static", static, "must be 'guarded' (limits the DSM guards), 'fail_safe' (the "
-              "robot's reflex limits: torque, joint range, joint speed, Cartesian speeds) or 'all'")
-    rates = []
-    for k in ("max_robot_moving_rate", "max_energy_over_limit_rate"):
-        v = con.get(k, 0.0)
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0:
-            _fail(source, f"constraints.{k}", v, "must be a rate in [0, 1]")
-        rates.append(float(v))
-    search = raw.get("search", {})
-    if not isinstance(search, dict) or not set(search) <= {"method", "population", "generations", "seed",
-                                                           "refine_steps", "refine_lr"}:
-        _fail(source, "search", search, "allowed keys: method, population, generations, seed, refine_steps, refine_lr")
-    method = search.get("method", "cmaes")
-    if method not in ("cmaes", "sobol"):
-        _fail(source, "search.method", method, "must be 'cmaes' or 'sobol'")
-    ints = {}
-    for k, d, lo in (("population", 16, 2), ("generations", 8, 1), ("seed", 0, 0), ("refine_steps", 0, 0)):
-        v = search.get(k, d)
-        if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-            _fail(source, f"search.{k}", v, f"must be an integer >= {lo}")
-        ints[k] = v
-    lr = search.get("refine_lr", 0.02)
-    if isinstance(lr, bool) or not isinstance(lr, (int, float)) or not 0.0 < lr <= 1.0:
-        _fail(source, "search.refine_lr", lr, "must be a step size in (0, 1] (unit-cube units)")
-    return Problem(
-        name=raw["name"], source=source, text=text, base=base, overrides=overrides, free=free, objective=metric,
-        static=static, max_robot_moving_rate=rates[0], max_energy_rate=rates[1],
-        train=sweep.people_spec(source, "train", raw.get("train")),
-        validation=sweep.people_spec(source, "validation", raw.get("validation")),
-        method=method, population=ints["population"], generations=ints["generations"], seed=ints["seed"],
-        refine_steps=ints["refine_steps"], refine_lr=float(lr), maximize=maximize,
-    )
+    @property
+    def validation_people(self) -> dict | None:
+        """The people the chosen setting is validated on."""
+        return self.train if self.validation == TRAIN else self.validation
 
 
 def _raw(base, overrides):
@@ -184,33 +195,52 @@ def _raw(base, overrides):
     return config.apply_overrides(tomllib.loads(pathlib.Path(base).read_text()), list(overrides), str(base))
 
 
+def loads(text_: str, source: str = "<problem>") -> Problem:
+    from erg_jax import config
+    from erg_jax.batch import sweep
+
+    v, base, overrides = sweep.read_header(text_, source, _top())
+    c = Checker(source)
+    overrides = tuple(overrides)
+    cfg = config.load(base, list(overrides))
+    free = v["free"]
+    if not free:
+        c.fail("free", free, "must name at least one parameter with { min, max, scale }")
+    checked = {}
+    raw = _raw(base, overrides)
+    for name, spec in free.items():
+        key = f"free.{name!r}"
+        knobs.check_parameter(c, key, name)
+        checked[name] = knobs.check_range(c, key, spec, "free parameters")
+        for end in (checked[name]["min"], checked[name]["max"]):  # both ends allowed by the config's own checks
+            why = knobs.disallowed(raw, {name: [end]}, str(base))[0]
+            if why is not None:
+                c.fail(key, spec, f"the end {end} is not allowed: {why}")
+    obj = v["objective"]
+    maximize = obj["maximize"] or ""
+    if maximize and maximize not in checked:
+        c.fail("objective.maximize", maximize, f"must be one of the free parameters {sorted(checked)}")
+    metric = f"-{maximize}" if maximize else (obj["metric"] or "tracking_error_integral")
+    if metric == "time_to_target_mean" and cfg.pose_reference is not None and cfg.pose_reference["kind"] == "plate":
+        c.fail("objective.metric", metric, "a moving plate reference has no steps: use tracking_error_integral")
+    if v["validation"] is None:
+        c.fail("validation", None, "missing: give [validation] (count, seed, weights: people the search never sees) "
+               f"or validation = {TRAIN!r} to validate on the training motions (said as such in the results)")
+    con, search = v["constraints"], v["search"]
+    return Problem(
+        name=v["name"], source=source, text=text_, base=base, overrides=overrides, free=checked, objective=metric,
+        static=con["static"], max_robot_moving_rate=con["max_robot_moving_rate"],
+        max_energy_rate=con["max_energy_over_limit_rate"], train=v["train"], validation=v["validation"],
+        method=search["method"], population=search["population"], generations=search["generations"],
+        seed=search["seed"], refine_steps=search["refine_steps"], refine_lr=search["refine_lr"], maximize=maximize,
+    )
+
+
 def load(path) -> Problem:
     path = pathlib.Path(path)
     if not path.is_file():
         raise ErgJaxError(f"{path}: no such tuning problem")
     return loads(path.read_text(), str(path))
-
-
-# --------------------------------------------------------------------------- search space
-
-
-def to_values(pb: Problem, u: np.ndarray) -> dict:
-    """Unit-cube points (n, d) → {name: (n,) values}."""
-    out = {}
-    for j, (name, spec) in enumerate(pb.free.items()):
-        lo, hi, x = float(spec["min"]), float(spec["max"]), np.clip(u[:, j], 0.0, 1.0)
-        out[name] = np.exp(np.log(lo) + x * (np.log(hi) - np.log(lo))) if spec.get("scale") == "log" \
-            else lo + x * (hi - lo)
-    return out
-
-
-def to_unit(pb: Problem, values: dict) -> np.ndarray:
-    cols = []
-    for name, spec in pb.free.items():
-        lo, hi, v = float(spec["min"]), float(spec["max"]), np.asarray(values[name], np.float64)
-        cols.append((np.log(v) - np.log(lo)) / (np.log(hi) - np.log(lo)) if spec.get("scale") == "log"
-                    else (v - lo) / (hi - lo))
-    return np.stack(cols, axis=-1)
 
 
 # --------------------------------------------------------------------------- CMA-ES (jit-compiled update)
@@ -296,9 +326,7 @@ def rank(objective: np.ndarray, excess: np.ndarray) -> np.ndarray:
 
 
 def _kinds(pb: Problem, guarded: list[str]) -> list[str]:
-    from erg_jax.batch import sweep
-
-    return {"all": list(sweep.STATIC), "fail_safe": list(FAIL_SAFE)}.get(pb.static, guarded)
+    return {"all": list(STATIC), "fail_safe": list(FAIL_SAFE)}.get(pb.static, guarded)
 
 
 def _per_motion(pb: Problem, m: dict, vals: dict) -> np.ndarray:
@@ -312,8 +340,10 @@ def _per_motion(pb: Problem, m: dict, vals: dict) -> np.ndarray:
     return np.asarray(m[pb.objective], np.float64)
 
 
-def _scores(pb: Problem, m: dict, guarded: list[str], vals: dict) -> tuple[np.ndarray, np.ndarray, dict]:
-    """Per candidate (P,): mean objective over the motions, total constraint excess, and details."""
+def _scores(pb: Problem, m: dict, guarded: list[str], vals: dict, rejected=None) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Per candidate (P,): mean objective over the motions, total constraint excess, and details.
+    ``rejected`` (P,) bool: candidates the base config refuses (not simulated): infinite
+    excess, NaN objective and details."""
     kinds = _kinds(pb, guarded)
     static = sum(np.sum(m[k] > 0, axis=1) for k in kinds) if kinds else np.zeros(m["contact_count"].shape[0])
     moving = np.mean(m["contact_robot_moving"] > 0, axis=1)
@@ -324,70 +354,86 @@ def _scores(pb: Problem, m: dict, guarded: list[str], vals: dict) -> tuple[np.nd
     per = _per_motion(pb, m, vals)
     with np.errstate(all="ignore"):
         obj = np.where(np.isnan(per).any(axis=1), np.nan, per.mean(axis=1))
-    return obj, excess.astype(np.float64), {"static_violations": static, "robot_moving_rate": moving,
-                                            "energy_over_limit_rate": energy,
-                                            "min_distance_mean": np.mean(m["min_distance"], axis=1),
-                                            "min_dsm_mean": np.mean(m["min_dsm"], axis=1)}
+    detail = {"static_violations": static, "robot_moving_rate": moving, "energy_over_limit_rate": energy,
+              "min_distance_mean": np.mean(m["min_distance"], axis=1), "min_dsm_mean": np.mean(m["min_dsm"], axis=1)}
+    excess = excess.astype(np.float64)
+    if rejected is not None and np.any(rejected):
+        excess = np.where(rejected, np.inf, excess)
+        obj = np.where(rejected, np.nan, obj)
+        detail = {k: np.where(rejected, np.nan, np.asarray(v, np.float64)) for k, v in detail.items()}
+    return obj, excess, detail
 
 
 # --------------------------------------------------------------------------- running
 
 
 def run(pb: Problem, out, *, force: bool = False, quiet: bool = False, backend=None) -> dict:
-    """Search, validate the chosen setting on the validation motions, export it."""
+    """Search, validate the chosen setting on the validation motions, export it.
+
+    ``out`` is written whole: into a temporary folder that replaces an existing one
+    (``force``) only when the run completes. Without a feasible candidate nothing is
+    exported (no tuned.toml) and ``result["exported"]`` is None."""
     import jax
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from erg_jax import provenance
-    from erg_jax import config
+    from erg_jax import config, provenance
     from erg_jax.batch import evaluate, sweep
     from erg_jax.deploy import export
 
     out = pathlib.Path(out)
     if out.exists() and not force:
         raise ErgJaxError(f"{out}: results folder exists; pass --force to replace it")
-    out.mkdir(parents=True, exist_ok=True)
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, file=sys.stderr, flush=True))  # noqa: E731
     cfg = config.load(pb.base, list(pb.overrides))
     base_ex = config.build(cfg, backend=backend)
     ex, tracks, keys = config.sample_people(base_ex, pb.train)
-    guarded = sorted({c for t in cfg.erg["dsm"] for c in sweep.GUARDS.get(t, ())})
+    guarded = guarded_by(cfg.erg["dsm"])
     names = list(pb.free)
     dim = len(names)
+    base_vals = {n: knobs.knob_value(cfg, n) for n in names}
+    raw = _raw(pb.base, pb.overrides)
     rows, t0 = [], time.perf_counter()
     best = None
 
     def evaluate_population(u, gen):
         nonlocal best
         u = np.asarray(u, np.float64)
-        vals = to_values(pb, u)
-        _check_sets(pb, cfg, vals)
-        params = evaluate.stack_params(ex.params, {sweep.knob_field(n): v for n, v in vals.items()})
-        m = evaluate.evaluate(ex, params, tracks, keys)
-        obj, excess, detail = _scores(pb, m, guarded, vals)
+        vals = knobs.from_unit(pb.free, u)
+        why = knobs.disallowed(raw, vals, str(pb.base))
+        rejected = np.array([w is not None for w in why])
+        if rejected.all():  # nothing to simulate
+            obj, excess = np.full(len(why), np.nan), np.full(len(why), np.inf)
+            detail = {k: obj for k in ("static_violations", "robot_moving_rate", "energy_over_limit_rate",
+                                       "min_distance_mean", "min_dsm_mean")}
+        else:
+            # a refused candidate is simulated as the base setting (same compiled shape), then ranked infeasible
+            sim = {n: np.where(rejected, base_vals[n], v) for n, v in vals.items()}
+            params = evaluate.stack_params(ex.params, {knobs.knob_field(n): v for n, v in sim.items()})
+            m = evaluate.evaluate(ex, params, tracks, keys)
+            obj, excess, detail = _scores(pb, m, guarded, vals, rejected)
         for i in range(u.shape[0]):
             row = {"generation": gen, "candidate": len(rows), **{n: float(vals[n][i]) for n in names},
                    "objective": float(obj[i]), "constraint_excess": float(excess[i]), "feasible": bool(excess[i] <= 0),
-                   **{k: float(v[i]) for k, v in detail.items()}}
+                   **{k: float(v[i]) for k, v in detail.items()},
+                   "rejected": "" if why[i] is None else f"not allowed by the base config: {why[i]}"}
             rows.append(row)
             if row["feasible"] and np.isfinite(row["objective"]) and (best is None or row["objective"] < best["objective"]):
                 best = row
         so_far = "none" if best is None else f"{best['objective']:.4f}"
-        say(f"  generation {gen + 1}: {int((excess <= 0).sum())}/{u.shape[0]} feasible; best feasible "
-            f"{pb.objective} so far: {so_far} ({time.perf_counter() - t0:.0f} s)")
+        say(f"  generation {gen + 1}: {int((excess <= 0).sum())}/{u.shape[0]} feasible"
+            + (f" ({int(rejected.sum())} refused by the base config)" if rejected.any() else "")
+            + f"; best feasible {pb.objective} so far: {so_far} ({time.perf_counter() - t0:.0f} s)")
         return obj, excess
 
     say(f"erg-jax tune {pb.name}: {pb.method}, {pb.generations} x {pb.population} candidates x "
         f"{1 if tracks is None else pb.train['count']} training motions; objective mean {pb.objective}")
     if pb.method == "sobol":
-        from scipy.stats import qmc
-
-        u_all = qmc.Sobol(dim, scramble=True, seed=pb.seed).random(pb.population * pb.generations)
+        u_all = sweep.unit_points("sobol", pb.population * pb.generations, dim, pb.seed)
         for g in range(pb.generations):
             evaluate_population(u_all[g * pb.population:(g + 1) * pb.population], g)
     else:
-        start = to_unit(pb, {n: np.asarray([sweep.knob_value(cfg, n)]) for n in names})[0]
+        start = knobs.to_unit(pb.free, {n: np.asarray([base_vals[n]]) for n in names})[0]
         state = cmaes_init(dim, np.clip(start, 0.05, 0.95), 0.25, pb.population)
         key = jax.random.key(pb.seed)
         for g in range(pb.generations):
@@ -402,30 +448,40 @@ def run(pb: Problem, out, *, force: bool = False, quiet: bool = False, backend=N
     refinement = None
     if pb.refine_steps and best is not None:
         refinement = _refine(pb, ex, tracks, keys, names, best, evaluate_population, say)
-    table = {k: [r[k] for r in rows] for k in rows[0]}
-    pq.write_table(pa.table(table), out / "candidates.parquet")
-    _pareto(out, rows, pb.objective)
     result = {"problem": pb.name, "problem_file": pb.source, "objective": pb.objective, "method": pb.method,
-              "evaluated": len(rows), "search_seconds": time.perf_counter() - t0, "best_on_training": best,
-              "refinement": refinement}
-    if best is None:
-        say("  no feasible candidate found")
-    else:
-        chosen = {n: best[n] for n in names}
-        result["validation"] = _validate(pb, cfg, base_ex, chosen, guarded)
-        tuned = config.load(pb.base, list(pb.overrides) + sweep.knob_overrides(cfg, chosen))
-        export.export(tuned, out / "tuned.toml", {
-            "tuning_problem": pb.source, "method": pb.method, "search_seed": pb.seed,
-            "train": json.dumps(pb.train), "validation_set": json.dumps(pb.validation),
-            "validation": json.dumps(result["validation"]), "git": json.dumps(provenance.git_commit()),
-            "date": provenance.now_utc()})
-    (out / "best.json").write_text(json.dumps(result, indent=2, default=float) + "\n")
-    (out / "manifest.json").write_text(json.dumps({
-        "command": "erg-jax tune", "problem": pb.text, "versions": provenance.versions(),
-        "git": provenance.git_commit(), "device": provenance.device_info(), "date": provenance.now_utc()},
-        indent=2, default=str) + "\n")
-    say(f"  wrote {out}/ (candidates.parquet, pareto.csv/png, best.json, tuned.toml, manifest.json)")
+              "evaluated": len(rows), "feasible": sum(r["feasible"] for r in rows),
+              "search_seconds": time.perf_counter() - t0, "best_on_training": best, "refinement": refinement,
+              "validation_set": _validation_label(pb), "exported": None}
+    with files.replace_folder(out) as tmp:
+        table = {k: [r[k] for r in rows] for k in rows[0]}
+        files.write_with(tmp / "candidates.parquet", lambda fh: pq.write_table(pa.table(table), fh))
+        _pareto(tmp, rows, pb.objective)
+        if best is None:
+            say(f"  no feasible candidate among {len(rows)}: nothing exported")
+        else:
+            chosen = {n: best[n] for n in names}
+            result["validation"] = _validate(pb, cfg, base_ex, chosen, guarded)
+            tuned = config.load(pb.base, list(pb.overrides) + knobs.knob_overrides(cfg, chosen))
+            export.export(tuned.controller, tmp / "tuned.toml", {
+                "tuning_problem": pb.source, "method": pb.method, "search_seed": pb.seed,
+                "train": json.dumps(pb.train), "validation_set": result["validation_set"],
+                "validation": json.dumps(result["validation"]), "git": json.dumps(provenance.git_commit()),
+                "date": provenance.now_utc()})
+            result["exported"] = "tuned.toml"
+        files.write_json(tmp / "best.json", result, default=float)
+        files.write_json(tmp / "manifest.json", {
+            "command": "erg-jax tune", "problem": pb.text, "versions": provenance.versions(),
+            "git": provenance.git_commit(), "device": provenance.device_info(), "date": provenance.now_utc()},
+            default=str)
+    say(f"  wrote {out}/ (candidates.parquet, pareto.csv/png, best.json, "
+        + ("tuned.toml, " if result["exported"] else "") + "manifest.json)")
     return result
+
+
+def _validation_label(pb: Problem) -> str:
+    if pb.validation == TRAIN:
+        return f"train: the training motions {json.dumps(pb.train)} (validation = 'train'; not an unseen set)"
+    return json.dumps(pb.validation)
 
 
 def _smooth_objective(pb, ex, tracks, keys, names):
@@ -433,7 +489,7 @@ def _smooth_objective(pb, ex, tracks, keys, names):
     import jax
     import jax.numpy as jnp
 
-    from erg_jax.batch import evaluate, sweep
+    from erg_jax.batch import evaluate
     from erg_jax.sim import metrics, rollout as simulate
 
     setup = ex.shape if tracks is None else dataclasses.replace(ex.shape, moving_obstacles=True)
@@ -445,7 +501,7 @@ def _smooth_objective(pb, ex, tracks, keys, names):
     def f(u):
         u = jnp.clip(u, 0.0, 1.0)
         v = jnp.where(log, jnp.exp(jnp.log(lo) + u * (jnp.log(hi) - jnp.log(lo))), lo + u * (hi - lo))
-        p = evaluate.set_params(ex.params, {sweep.knob_field(n): v[j] for j, n in enumerate(names)})
+        p = evaluate.set_params(ex.params, {knobs.knob_field(n): v[j] for j, n in enumerate(names)})
 
         def one(obs, key):
             sc = ex.world if obs is None else dataclasses.replace(ex.world, obstacles=obs)
@@ -474,7 +530,7 @@ def _refine(pb, ex, tracks, keys, names, best, evaluate_population, say) -> dict
         return {"skipped": f"{pb.objective} is piecewise constant: no informative gradient"}
     f = _smooth_objective(pb, ex, tracks, keys, names)
     grad = jax.jit(jax.value_and_grad(f))
-    u = jnp.asarray(to_unit(pb, {n: np.asarray([best[n]]) for n in names})[0])
+    u = jnp.asarray(knobs.to_unit(pb.free, {n: np.asarray([best[n]]) for n in names})[0])
     opt = optax.adam(pb.refine_lr)
     state = opt.init(u)
     start = dict(best)
@@ -498,52 +554,35 @@ def _refine(pb, ex, tracks, keys, names, best, evaluate_population, say) -> dict
     return {"start_objective": start["objective"], "final_best_objective": current, "helped": helped, "steps": steps}
 
 
-def _check_sets(pb, cfg, vals):
-    """Every candidate passes the base config's own validation (e.g. ζ > δ)."""
-    from erg_jax import config
-    from erg_jax.batch import sweep
-
-    raw = _raw(pb.base, pb.overrides)
-    n = len(next(iter(vals.values())))
-    for i in range(n):
-        r = json.loads(json.dumps(raw))
-        for name, v in vals.items():
-            sweep.set_knob(r, name, v[i])
-        try:
-            config.validate(r, str(pb.base))
-        except ConfigError as e:
-            raise ErgJaxError(f"{pb.source}: candidate {dict((k, float(v[i])) for k, v in vals.items())} is not "
-                              f"allowed by the base config ({e}); narrow the ranges in [free]") from None
-
-
 def _validate(pb, cfg, base_ex, chosen: dict, guarded) -> dict:
-    """The chosen setting and the base (hand-tuned) setting on the validation motions."""
-    from erg_jax.batch import evaluate, sweep
-    from erg_jax.app.studies import wilson
+    """The chosen setting and the base (hand-tuned) setting on the validation motions
+    (the training ones where ``validation = "train"``, said in ``validated_on``)."""
+    from erg_jax import config
+    from erg_jax.batch import evaluate
 
-    ex, tracks, keys = config.sample_people(base_ex, pb.validation or pb.train)
-    base_vals = {n: sweep.knob_value(cfg, n) for n in chosen}
-    params = evaluate.stack_params(ex.params, {sweep.knob_field(n): [base_vals[n], chosen[n]] for n in chosen})
+    ex, tracks, keys = config.sample_people(base_ex, pb.validation_people)
+    base_vals = {n: knobs.knob_value(cfg, n) for n in chosen}
+    params = evaluate.stack_params(ex.params, {knobs.knob_field(n): [base_vals[n], chosen[n]] for n in chosen})
     m = evaluate.evaluate(ex, params, tracks, keys)
     vals = {n: np.asarray([base_vals[n], chosen[n]]) for n in chosen}
     obj, excess, detail = _scores(pb, m, guarded, vals)
     per_all = _per_motion(pb, m, vals)
-    out = {}
+    out = {"validated_on": _validation_label(pb)}
     for i, label in enumerate(("base", "tuned")):
         n = m["contact_count"].shape[1]
-        per = per_all[i]
-        rate = lambda e: {"count": int(e.sum()), "rate": float(e.mean()), "wilson95": list(wilson(int(e.sum()), n))}  # noqa: E731
         static_any = np.zeros(n, bool)
         for k in _kinds(pb, guarded):
             static_any |= m[k][i] > 0
+        objective = stats.mean(per_all[i])
         out[label] = {
             "parameters": base_vals if label == "base" else chosen,
-            "objective_mean": float(obj[i]),
-            "objective_ci95": _ci(per),
-            "static_violation": rate(static_any),
-            "robot_moving_contact": rate(m["contact_robot_moving"][i] > 0),
-            "energy_over_limit": rate(m["contact_energy_ratio_max"][i] > 1.0),
-            "contact": rate(m["contact_count"][i] > 0),
+            "objective_mean": float(obj[i]),  # NaN if any motion has no value (e.g. never settled)
+            "objective_ci95": objective["ci95"],
+            "objective_n": objective["n"],
+            "static_violation": stats.rate_of(static_any),
+            "robot_moving_contact": stats.rate_of(m["contact_robot_moving"][i] > 0),
+            "energy_over_limit": stats.rate_of(m["contact_energy_ratio_max"][i] > 1.0),
+            "contact": stats.rate_of(m["contact_count"][i] > 0),
             "min_distance_mean": float(np.mean(m["min_distance"][i])),
             "feasible": bool(excess[i] <= 0),
         }
@@ -551,15 +590,6 @@ def _validate(pb, cfg, base_ex, chosen: dict, guarded) -> dict:
     ok = np.isfinite(b) and np.isfinite(t) and b != 0 and not pb.maximize  # a knob's own value is no improvement
     out["improvement"] = float((b - t) / abs(b)) if ok else None
     return out
-
-
-def _ci(x):
-    x = np.asarray(x, np.float64).ravel()
-    x = x[np.isfinite(x)]
-    if x.size < 2:
-        return [None, None]
-    h = 1.959963984540054 * float(x.std(ddof=1)) / math.sqrt(x.size)
-    return [float(x.mean()) - h, float(x.mean()) + h]
 
 
 def _pareto(out: pathlib.Path, rows: list[dict], objective: str) -> None:

@@ -1,0 +1,270 @@
+"""What a sweep found: its tables (one row per rollout, one summary per parameter
+set), its plots, and the report of the best settings and the worst rollouts.
+
+``metrics.parquet`` has one row per rollout; ``summary.json`` per parameter
+set the rates of static violation, contact, robot-moving contact, energy over
+the ISO/TS 15066 limit, non-finite values and never settling, each with its
+exact Clopper–Pearson 95 % interval and n (:mod:`erg_jax.batch.stats`), and
+the means of the performance metrics with Student-t 95 % intervals and the n
+they are over.
+
+Ranking by time to target: a rollout that never settles has no time to target
+(NaN), so a mean over the others would favour a set that sometimes never
+gets there. The rule (:func:`rank_key`): a set where every rollout settled
+ranks ahead of any set with a never-settled rollout; among the first by the
+mean time to target, among the second by the count of never-settled
+rollouts, then the mean over those that settled.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+import numpy as np
+
+from erg_jax import files
+from erg_jax.batch import stats, store
+from erg_jax.batch.limits import STATIC, guarded
+from erg_jax.errors import ErgJaxError
+
+__all__ = ["PERFORMANCE", "WORST", "RANK_RULE", "columns", "summarize", "write_results", "plots", "rank_key",
+           "report_data", "best_rows", "markdown"]
+
+PERFORMANCE = ("time_to_target_mean", "tracking_error_integral", "min_distance", "standstill_fraction",
+               "final_error", "contact_energy_ratio_max")
+WORST = (("min_distance", "lowest"), ("contact_energy_ratio_max", "highest"), ("violation_wall", "highest"),
+         ("violation_torque", "highest"), ("time_to_target_mean", "highest"), ("tracking_error_integral", "highest"))
+RANK_RULE = ("a set where every rollout reached its targets ranks ahead of any set with a rollout that never "
+             "settled (no time to target); those follow by their count of never-settled rollouts, then by the mean "
+             "over the rollouts that settled")
+
+
+def columns(vals: dict, merged: dict, n_scen: int, human_seed) -> dict:
+    """Columns of metrics.parquet: one row per rollout. ``time_to_target_mean`` is NaN for
+    a rollout that never settled on some step, ``time_to_target_unsettled`` counts those steps."""
+    pair = merged["pair"]
+    cols = {"param_set": pair // n_scen, "scenario": pair % n_scen}
+    cols["human_seed"] = np.full(pair.shape, -1 if human_seed is None else human_seed)
+    for name, v in vals.items():
+        cols[name] = np.asarray(v)[pair // n_scen]
+    for k, v in merged.items():
+        if k != "pair" and v.ndim == 1:
+            cols[k] = v
+    if "time_to_target" in merged:
+        ttt = merged["time_to_target"]
+        with np.errstate(all="ignore"):
+            cols["time_to_target_mean"] = np.where(np.isnan(ttt).any(axis=1), np.nan, ttt.mean(axis=1))
+        cols["time_to_target_unsettled"] = np.isnan(ttt).sum(axis=1)
+    return cols
+
+
+def summarize(cols: dict, vals: dict) -> list[dict]:
+    """Per parameter set: rates (:func:`erg_jax.batch.stats.rate`) of static violation,
+    contact, robot-moving contact, energy over limit, non-finite and (where there are
+    steps) never settled; means (:func:`erg_jax.batch.stats.mean`) of :data:`PERFORMANCE`."""
+    out = []
+    for p in range(len(next(iter(vals.values())))):
+        sel = np.asarray(cols["param_set"]) == p
+        n = int(sel.sum())
+        static = np.zeros(n, bool)
+        for k in STATIC:
+            if k in cols:
+                static |= np.asarray(cols[k])[sel] > 0
+        events = {
+            "static_violation": static,
+            "contact": np.asarray(cols["contact_count"])[sel] > 0,
+            "robot_moving_contact": np.asarray(cols["contact_robot_moving"])[sel] > 0,
+            "energy_over_limit": np.asarray(cols["contact_energy_ratio_max"])[sel] > 1.0,
+            "nonfinite": np.asarray(cols["nonfinite"])[sel].astype(bool),
+        }
+        if "time_to_target_unsettled" in cols:
+            events["never_settled"] = np.asarray(cols["time_to_target_unsettled"])[sel] > 0
+        row = {"param_set": p, "parameters": {k: float(v[p]) for k, v in vals.items()}, "rollouts": n}
+        row["rates"] = {k: stats.rate_of(e) for k, e in events.items()}
+        row["violations_by_kind"] = {k: int((np.asarray(cols[k])[sel] > 0).sum()) for k in STATIC if k in cols}
+        row["means"] = {k: stats.mean(np.asarray(cols[k], np.float64)[sel]) for k in PERFORMANCE if k in cols}
+        out.append(row)
+    return out
+
+
+def write_results(out: pathlib.Path, name: str, vals: dict, merged: dict, n_scen: int, human_seed) -> list[dict]:
+    """metrics.parquet, summary.json and the plots of a finished sweep; returns the summary."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    out = pathlib.Path(out)
+    cols = columns(vals, merged, n_scen, human_seed)
+    table = pa.table({k: pa.array(np.asarray(v)) for k, v in cols.items()})
+    files.write_with(out / "metrics.parquet", lambda fh: pq.write_table(table, fh))
+    summary = summarize(cols, vals)
+    files.write_json(out / "summary.json", {"sweep": name, "rates": stats.RATE_METHOD, "means": stats.MEAN_METHOD,
+                                            "ranking": RANK_RULE, "parameter_sets": summary})
+    plots(out, cols, vals)
+    return summary
+
+
+def plots(out: pathlib.Path, cols: dict, vals: dict) -> None:
+    """distributions.png, response.png and safety_performance.png of a sweep's columns."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    def varies(k):  # a metric worth a panel: present, with finite values that are not all equal
+        x = np.asarray(cols.get(k, []), np.float64)
+        x = x[np.isfinite(x)]
+        return x.size > 0 and np.ptp(x) > 0
+
+    shown = [k for k in ("time_to_target_mean", "tracking_error_integral", "min_distance", "min_wall_distance",
+                         "min_dsm", "violation_wall", "violation_obstacle", "contact_energy_ratio_max",
+                         "standstill_fraction") if varies(k)] or ["min_dsm"]
+    fig, axes = plt.subplots(1, len(shown), figsize=(3.2 * len(shown), 2.8))
+    for ax, k in zip(np.atleast_1d(axes), shown):
+        x = np.asarray(cols[k], np.float64)
+        v = x[np.isfinite(x)]
+        # a spread of a few ulps cannot be cut into 30 bins (numpy raises): one bin then
+        ax.hist(v, bins=30 if v.size and np.ptp(v) > 1e-9 * max(1.0, float(np.max(np.abs(v)))) else 1)
+        never = int(x.size - v.size)
+        ax.set_title(k + (f" ({never} never)" if never and k == "time_to_target_mean" else ""), fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "distributions.png", dpi=110)
+    plt.close(fig)
+
+    names = list(vals)
+    fig, axes = plt.subplots(len(shown), len(names), figsize=(3.2 * len(names), 2.4 * len(shown)), squeeze=False)
+    for i, k in enumerate(shown):
+        for j, n in enumerate(names):
+            axes[i, j].scatter(cols[n], cols[k], s=4, alpha=0.5)
+            axes[i, j].set_xlabel(n, fontsize=8)
+            axes[i, j].set_ylabel(k, fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "response.png", dpi=110)
+    plt.close(fig)
+
+    if "time_to_target_mean" in cols or "tracking_error_integral" in cols:
+        perf = "time_to_target_mean" if np.isfinite(np.asarray(cols.get("time_to_target_mean", [np.nan]))).any() \
+            else "tracking_error_integral"
+        dist = np.asarray(cols["min_distance"], np.float64)
+        fig, ax = plt.subplots(figsize=(4.5, 3.5))
+        ax.scatter(cols[perf], dist if np.isfinite(dist).any() else cols["min_dsm"], s=4, alpha=0.5)
+        ax.set_xlabel(perf)
+        ax.set_ylabel("min_distance (m)" if np.isfinite(dist).any() else "min_dsm")
+        ax.set_title("safety against performance", fontsize=9)
+        fig.tight_layout()
+        fig.savefig(out / "safety_performance.png", dpi=110)
+        plt.close(fig)
+
+
+def rank_key(row: dict, perf: str) -> tuple:
+    """Sort key of a summary row, best first, by ``perf`` (see the module docstring):
+    (never-settled count, mean) for time to target, else (0, mean); no mean sorts last."""
+    m = row["means"].get(perf, {}).get("mean")
+    never = row["rates"]["never_settled"]["count"] if perf == "time_to_target_mean" and "never_settled" in row["rates"] \
+        else 0
+    return (never, np.inf if m is None else m)
+
+
+def report_data(folder, *, max_robot_moving_rate: float = 0.0, max_energy_rate: float = 0.0,
+                all_kinds: bool = False, top: int = 5) -> dict:
+    """What the reports show, as data: the header, the stated constraints, the best
+    parameter sets meeting them (by :func:`rank_key`) and the worst rollouts by each
+    metric of :data:`WORST`."""
+    import pyarrow.parquet as pq
+
+    folder = pathlib.Path(folder)
+    man = store.manifest(folder)
+    if not (folder / "summary.json").is_file() or not (folder / "metrics.parquet").is_file():
+        raise ErgJaxError(f"{folder}: the sweep is not complete (no summary.json / metrics.parquet); "
+                          f"run it again with --resume")
+    summary = json.loads((folder / "summary.json").read_text())["parameter_sets"]
+    cols = pq.read_table(folder / "metrics.parquet").to_pydict()
+    kinds = list(STATIC) if all_kinds else guarded(man["resolved_base"]["erg"]["dsm"])
+    perf = "time_to_target_mean" if any(r["means"].get("time_to_target_mean", {}).get("mean") is not None
+                                        for r in summary) else "tracking_error_integral"
+    plan = man["plan"]
+    feasible = []
+    for r in summary:
+        ok = all(r["violations_by_kind"].get(k, 0) == 0 for k in kinds)
+        ok &= r["rates"]["robot_moving_contact"]["rate"] <= max_robot_moving_rate
+        ok &= r["rates"]["energy_over_limit"]["rate"] <= max_energy_rate
+        ok &= r["rates"]["nonfinite"]["count"] == 0
+        if ok and r["means"].get(perf, {}).get("mean") is not None:
+            feasible.append(r)
+    feasible.sort(key=lambda r: rank_key(r, perf))
+    worst = []
+    for metric, which in WORST:
+        if metric not in cols:
+            continue
+        x = np.asarray([np.nan if v is None else v for v in cols[metric]], np.float64)
+        fin = np.isfinite(x)
+        if metric.startswith("violation") or metric == "contact_energy_ratio_max":
+            fin &= x > 0
+        if not fin.any():
+            continue
+        order = np.argsort(np.where(fin, x, np.inf) if which == "lowest" else np.where(fin, -x, np.inf))
+        order = order[:min(top, int(fin.sum()))]
+        worst.append({"metric": metric, "which": which, "rollouts": [
+            {"param_set": int(cols["param_set"][i]), "scenario": int(cols["scenario"][i]), "value": float(x[i])}
+            for i in order]})
+    guards = "" if all_kinds else " (the limits the base config's DSM guards; `--all-kinds` for every limit)"
+    return {
+        "title": f"Sweep report: {man['sweep_file']}",
+        "plan": f"{plan['parameter_sets']} parameter sets × {plan['scenarios']} scenarios = {plan['pairs']} rollouts; "
+                f"{man['backend']} plant, {man['dtype']}; {man.get('device', {}).get('device_kind', '?')}; "
+                f"{man.get('date', '?')}.",
+        "constraints": [
+            f"no static violation of: {', '.join(k.removeprefix('violation_') for k in kinds)}" + guards,
+            f"robot-moving contact rate ≤ {max_robot_moving_rate:g}, energy-over-limit rate ≤ {max_energy_rate:g}",
+            "no non-finite values"],
+        "ranking": f"by mean {perf}" + (f"; {RANK_RULE}" if perf == "time_to_target_mean" else ""),
+        "intervals": f"rates: {stats.RATE_METHOD} (count/n [low, high]; 0 of n also gives the one-sided 95 % "
+                     f"upper bound after ≤); means: {stats.MEAN_METHOD} over n rollouts",
+        "perf": perf, "n_sets": len(summary), "feasible": feasible[:top], "n_feasible": len(feasible), "worst": worst,
+    }
+
+
+def best_rows(d: dict) -> tuple[list[str], list[list[str]]]:
+    """(header, rows) of the best-settings table of :func:`report_data`'s ``d``, as strings."""
+    perf = d["perf"]
+    names = list(d["feasible"][0]["parameters"]) if d["feasible"] else []
+    never = perf == "time_to_target_mean"
+    head = ["set", *names, f"{perf} (95 % CI, n)", *(["never settled"] if never else []), "min distance (m)",
+            "contact rate (Clopper–Pearson 95 %)"]
+    out = []
+    for r in d["feasible"]:
+        md = r["means"].get("min_distance", {}).get("mean")
+        out.append([str(r["param_set"]), *(f"{r['parameters'][n]:.4g}" for n in names),
+                    stats.format_mean(r["means"][perf]),
+                    *([stats.format_rate(r["rates"]["never_settled"])] if never else []),
+                    "—" if md is None else f"{md:.3f}", stats.format_rate(r["rates"]["contact"])])
+    return head, out
+
+
+def markdown(folder, *, max_robot_moving_rate: float = 0.0, max_energy_rate: float = 0.0, all_kinds: bool = False,
+             top: int = 5) -> str:
+    """Markdown: the best parameter sets under the stated safety constraints and the
+    worst rollouts (with what re-simulates each alone). Also written to ``folder/report.md``."""
+    folder = pathlib.Path(folder)
+    d = report_data(folder, max_robot_moving_rate=max_robot_moving_rate, max_energy_rate=max_energy_rate,
+                    all_kinds=all_kinds, top=top)
+    lines = [f"# {d['title']}", "", d["plan"], "", "## Safety constraints", ""]
+    lines += [f"- {c}" for c in d["constraints"]] + [""]
+    lines += [f"## Best settings ({d['n_feasible']} of {d['n_sets']} sets meet the constraints; {d['ranking']})", "",
+              f"Intervals: {d['intervals']}.", ""]
+    if d["feasible"]:
+        head, body = best_rows(d)
+        lines.append("| " + " | ".join(head) + " |")
+        lines.append("|---" * len(head) + "|")
+        lines += ["| " + " | ".join(row) + " |" for row in body]
+    else:
+        lines.append("No parameter set meets the constraints.")
+    lines += ["", "## Worst rollouts", "",
+              "Re-simulate one alone: `erg-jax replay DIR --param-set P --scenario S` (same setting, same seed).", ""]
+    for w in d["worst"]:
+        lines.append(f"**{w['metric']}** ({w['which']}): " + "; ".join(
+            f"P {r['param_set']} S {r['scenario']} → {r['value']:.4g}" for r in w["rollouts"]))
+        lines.append("")
+    text = "\n".join(lines) + "\n"
+    files.write_text(folder / "report.md", text)
+    return text

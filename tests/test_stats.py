@@ -1,0 +1,68 @@
+"""Confidence intervals against scipy computed independently, and hand cases."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy import stats as sp
+
+from erg_jax.batch import stats
+
+
+@pytest.mark.parametrize("k,n", [(0, 32), (1, 32), (16, 32), (31, 32), (32, 32), (3, 10), (250, 1000)])
+def test_rate_is_the_exact_clopper_pearson_interval(k, n):
+    r = stats.rate(k, n)
+    lo, hi = r["ci95"]
+    # independent reference: the beta quantiles of Clopper & Pearson (1934)
+    want_lo = 0.0 if k == 0 else sp.beta.ppf(0.025, k, n - k + 1)
+    want_hi = 1.0 if k == n else sp.beta.ppf(0.975, k + 1, n - k)
+    assert lo == pytest.approx(want_lo, abs=1e-10) and hi == pytest.approx(want_hi, abs=1e-10)
+    # and its definition: at each end the binomial tail beyond k is exactly 2.5 %
+    if k < n:
+        assert sp.binom.cdf(k, n, hi) == pytest.approx(0.025, abs=1e-9)
+    if k > 0:
+        assert sp.binom.sf(k - 1, n, lo) == pytest.approx(0.025, abs=1e-9)
+    assert r["count"] == k and r["n"] == n and r["rate"] == k / n and lo <= k / n <= hi
+
+
+def test_zero_of_32_by_hand():
+    r = stats.rate(0, 32)
+    # two-sided upper end: 1 - 0.025^(1/32); one-sided 95 % bound 1 - 0.05^(1/32) ≈ 3/n
+    assert r["ci95"] == [0.0, pytest.approx(0.1089, abs=1e-4)]
+    assert r["upper95_one_sided"] == pytest.approx(1 - 0.05 ** (1 / 32), rel=1e-12)
+    assert abs(r["upper95_one_sided"] - 3 / 32) < 0.01
+    assert stats.format_rate(r) == "0/32 [0.00, 0.11], ≤ 0.09"
+    assert "upper95_one_sided" not in stats.rate(1, 32)
+    with pytest.raises(ValueError, match="k = 3, n = 2"):
+        stats.rate(3, 2)
+
+
+def test_mean_is_the_student_t_interval():
+    x = np.arange(1.0, 11.0)  # mean 5.5, s = 3.0277
+    m = stats.mean(x)
+    lo, hi = sp.t.interval(0.95, 9, loc=x.mean(), scale=sp.sem(x))
+    assert m["mean"] == 5.5 and m["n"] == 10 and m["excluded"] == 0
+    np.testing.assert_allclose(m["ci95"], [lo, hi], rtol=1e-12)
+    # by hand: t(0.975, 9) = 2.262157 (tables)
+    np.testing.assert_allclose(m["ci95"], [5.5 - 2.262157 * 3.0276504 / math.sqrt(10),
+                                           5.5 + 2.262157 * 3.0276504 / math.sqrt(10)], rtol=1e-6)
+
+
+def test_a_z_interval_at_n_32_is_four_percent_too_narrow():
+    x = np.random.default_rng(0).normal(size=32)
+    m = stats.mean(x)
+    half = (m["ci95"][1] - m["ci95"][0]) / 2
+    z_half = 1.959963984540054 * x.std(ddof=1) / math.sqrt(32)
+    assert half / z_half == pytest.approx(sp.t.ppf(0.975, 31) / 1.959963984540054, rel=1e-12)
+    assert 1.035 < half / z_half < 1.045
+
+
+def test_mean_says_what_it_left_out():
+    m = stats.mean([1.0, np.nan, 3.0, np.inf])
+    assert m["mean"] == 2.0 and m["n"] == 2 and m["excluded"] == 2
+    assert stats.format_mean(m) == f"2.000 [{m['ci95'][0]:.3f}, {m['ci95'][1]:.3f}] (n = 2, 2 not finite)"
+    one = stats.mean([4.0])
+    assert one["ci95"] == [None, None] and one["n"] == 1
+    assert stats.mean([2.0, 2.0, 2.0])["ci95"] == [2.0, 2.0]
+    none = stats.mean([np.nan])
+    assert none["mean"] is None and none["excluded"] == 1 and stats.format_mean(none) == "— (n = 0, 1 not finite)"
