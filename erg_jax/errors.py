@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["ErgJaxError", "ConfigError"]
+__all__ = ["ErgJaxError", "ConfigError", "InputError", "NotReadyError"]
 
 
 class ErgJaxError(Exception):
@@ -22,3 +22,22 @@ class ConfigError(ErgJaxError, ValueError):
         self.source = source
         where = f"{source}: " if source else ""
         super().__init__(f"{where}{key} = {value!r}: {allowed}")
+
+
+class InputError(ErgJaxError, ValueError):
+    """A value handed over at run time (an array given to the controller, a command-line
+    choice, a constructor argument) is malformed or out of range.
+
+    The message names the input, its value and what is allowed, as ConfigError's does.
+    """
+
+    def __init__(self, name: str, value, allowed: str):
+        self.name = name
+        self.value = value
+        self.allowed = allowed
+        super().__init__(f"{name} = {value!r}: {allowed}")
+
+
+class NotReadyError(ErgJaxError, RuntimeError):
+    """An object was used before the call that sets it up (e.g. ``Controller.torque``
+    before ``Controller.reset``); the message names the call to make first."""

@@ -1,7 +1,9 @@
 """The exported setting and the single-instance controller: round trip, checks on
 loading, and parity with the evaluator's rollout (q within 1e-6 rad over 10 s)."""
 
+import json
 import pathlib
+import re
 
 import jax
 import jax.numpy as jnp
@@ -12,7 +14,8 @@ from erg_jax import config
 from erg_jax.deploy import export
 from erg_jax.sim import rollout as simulate
 from erg_jax.deploy.controller import Controller
-from erg_jax.errors import ConfigError
+from erg_jax.errors import ConfigError, ErgJaxError, InputError, NotReadyError
+from erg_jax.law import dynamics, robot
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 CONFIGS = ROOT / "configs"
@@ -46,7 +49,7 @@ def _rollout_q(ex):
 def test_controller_reproduces_the_rollout(tmp_path, name, overrides):
     cfg = config.load(CONFIGS / f"{name}.toml", overrides)
     ex = config.build(cfg, backend="jax")
-    path = export.export(cfg, tmp_path / "tuned.toml", {"source": str(CONFIGS / f"{name}.toml"), "seed": 0})
+    path = export.export(cfg.controller, tmp_path / "tuned.toml", {"source": str(CONFIGS / f"{name}.toml"), "seed": 0})
     ctl = Controller.from_file(path)
     pose = None
     if cfg.pose_reference is not None:  # the controller gets the pose and solves IK itself
@@ -66,7 +69,7 @@ def test_controller_reproduces_the_rollout(tmp_path, name, overrides):
 
 def test_exported_file_round_trips_and_bad_files_are_named(tmp_path):
     cfg = config.load(CONFIGS / "exp6.toml", ["erg.kappa_s=321.5", "pd.kp=[100,100,100,90,40,40,10]"])
-    path = export.export(cfg, tmp_path / "tuned.toml", {"tuning_problem": "x.toml", "validation": {"n": 3}})
+    path = export.export(cfg.controller, tmp_path / "tuned.toml", {"tuning_problem": "x.toml", "validation": {"n": 3}})
     back = export.load(path)
     assert back.erg == cfg.erg and back.pd == cfg.pd and back.robot == cfg.robot
     text = path.read_text()
@@ -83,38 +86,95 @@ def test_exported_file_round_trips_and_bad_files_are_named(tmp_path):
     bad('robot_model = "franka_panda/craig-dh/gaz2019"', 'robot_model = "ur5e"', "tuned for another robot")
     bad("kappa_s = 321.5", "kappa_s = -1.0", "erg.kappa_s = -1.0: must be > 0.0")
     bad("zeta_s = 0.4", "zeta_s = 0.001", "erg.zeta_s = 0.001: must be > erg.delta_s")
-    with pytest.raises(ValueError, match=r"reference: shape \(6,\), expected \(7,\)"):
-        ctl = Controller(back)
-        ctl.reset(np.zeros(7) - 0.5)
+
+
+def test_every_bad_input_is_a_named_error():
+    """Each mistake a robot integration can make raises an ErgJaxError subclass whose
+    message names the input, its value and what is allowed (checked in full)."""
+    ctl = Controller(config.load(CONFIGS / "exp1.toml").controller)
+    ex = re.escape
+    with pytest.raises(NotReadyError, match=ex("Controller.torque before Controller.reset(q): reset with the measured "
+                                               "q first")):
+        ctl.torque(np.zeros(7), np.zeros(7))
+    with pytest.raises(NotReadyError, match=ex("Controller.update before Controller.reset(q)")):
+        ctl.update(np.zeros(7), np.zeros(7), np.zeros(7))
+    with pytest.raises(InputError, match="^" + ex("q = [0.0, 0.0]: must have shape (7,) (rad), got shape (2,)") + "$"):
+        ctl.reset([0.0, 0.0])
+    with pytest.raises(InputError, match="^" + ex("q = [nan, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]: must be finite") + "$"):
+        ctl.reset([np.nan] + [0.0] * 6)
+    ctl.reset(np.asarray(robot.Q0))
+    with pytest.raises(InputError, match="^" + ex("dq = [0.0, 0.0, 0.0]: must have shape (7,) (rad/s), got shape (3,)")):
+        ctl.torque(np.zeros(7), np.zeros(3))
+    with pytest.raises(InputError, match="^" + ex("reference = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]: must have shape (7,) "
+                                                  "(rad, or a pose (position (3,), rotation (3, 3))), got shape (6,)")):
         ctl.update(np.zeros(7), np.zeros(7), np.zeros(6))
+    with pytest.raises(InputError, match="^" + ex("reference rotation = [1.0, 0.0, 0.0]: must have shape (3, 3) "
+                                                  "(rotation matrix), got shape (3,)")):
+        ctl.update(np.zeros(7), np.zeros(7), (np.zeros(3), np.asarray([1.0, 0.0, 0.0])))
+    with pytest.raises(InputError, match="^" + ex("obstacles['cylinders'] = []: unknown key; allowed: walls, spheres, "
+                                                  "capsules") + "$"):
+        ctl.update(np.zeros(7), np.zeros(7), np.zeros(7), {"cylinders": []})
+    with pytest.raises(InputError, match="^" + ex("obstacles['spheres'] = [([0.5, 0.0], 0.1)]: must be a list of "
+                                                  "(center (3,), radius) in m") + "$"):
+        ctl.update(np.zeros(7), np.zeros(7), np.zeros(7), {"spheres": [([0.5, 0.0], 0.1)]})
+    with pytest.raises(InputError, match="^" + ex("obstacles (sphere_radius) = [inf]: must be finite") + "$"):
+        ctl.update(np.zeros(7), np.zeros(7), np.zeros(7), {"spheres": [([0.5, 0.0, 0.5], np.inf)]})
+    with pytest.raises(InputError, match="^" + ex("Controller(dtype) = 'float16': allowed: float32, float64") + "$"):
+        Controller(config.load(CONFIGS / "exp1.toml").controller, dtype="float16")
+    with pytest.raises(InputError, match="^" + ex("Controller(settings) = 'Config': must be an "
+                                                  "erg_jax.law.settings.ControllerSettings (a validated config's "
+                                                  ".controller)") + "$"):
+        Controller(config.load(CONFIGS / "exp1.toml"))
+    # still the builtin kinds a caller may already catch
+    assert issubclass(InputError, ValueError) and issubclass(NotReadyError, RuntimeError)
+    assert issubclass(InputError, ErgJaxError) and issubclass(NotReadyError, ErgJaxError)
 
 
-def test_numpy_gravity_matches_mujoco_c():
-    import mujoco
+@pytest.mark.parametrize("payload", [
+    dict(payload_mass=2.5),
+    dict(payload_mass=1.7, payload_com=(0.01, -0.02, 0.04), payload_inertia=(0.012, 0.018, 0.009, 0.001, -0.002, 0.0015)),
+])
+def test_torque_equals_the_laws_pd_torque(payload):
+    """The 1 kHz torque (MuJoCo C's mj_rne) against the law's JAX PD+g (governor.pd_torque,
+    whose g(q) is dynamics.gravity), float64, random states and applied references."""
+    from erg_jax.law import governor, settings
 
-    from erg_jax.law import dynamics, robot
-    from erg_jax.deploy.controller import NumpyGravity
+    s = settings.validate({"robot": payload})
+    ctl = Controller(s)
+    params, _ = settings.law(s, jnp.float64)
+    want_fn = jax.jit(lambda q, qd, qv: governor.pd_torque(params, q, qd, qv))
+    rng = np.random.default_rng(3)
+    for _ in range(25):
+        q, q_v = rng.uniform(robot.Q_MIN, robot.Q_MAX, (2, 7))
+        qd = rng.normal(scale=1.0, size=7)
+        ctl.reset(q_v)
+        got = ctl.torque(q, qd)
+        want = np.asarray(want_fn(q, qd, q_v))
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-9, err_msg="Controller.torque vs governor.pd_torque")
+    ctl.reset(q)  # K_P (q_v − q) = 0 and q̇ = 0: the torque is g(q) alone
+    g = np.asarray(jax.jit(dynamics.gravity)(params.model, jnp.asarray(q)))
+    np.testing.assert_allclose(ctl.torque(q, np.zeros(7)), g, rtol=0, atol=1e-9, err_msg="g(q)")
 
-    cfg = robot.RobotConfig(payload_mass=2.5, payload_com=(0.01, 0.0, 0.05))
-    g = NumpyGravity(dynamics.arm_model(cfg, jnp.float64))
-    m = robot.load_mjmodel(cfg)
-    d = mujoco.MjData(m)
-    rng = np.random.default_rng(2)
-    for _ in range(20):
-        q = rng.uniform(robot.Q_MIN, robot.Q_MAX)
-        d.qpos[:], d.qvel[:] = q, 0.0
-        mujoco.mj_forward(m, d)
-        np.testing.assert_allclose(g(q), d.qfrc_bias, rtol=1e-9, atol=1e-9)
 
-
-def test_drive_paces_the_loop_and_logs_its_timing(tmp_path):
+def test_drive_runs_the_loop_and_logs_every_tick(tmp_path):
+    """Structure, not speed: every tick is logged, an update every 10th, and before the
+    first reference step (t = 0.5 s) the arm holds q0."""
     from erg_jax.deploy import realtime
 
     cfg = config.load(CONFIGS / "exp1.toml", ["scenario.duration=1.0",
                                               "scenario.references=[{time=0.5,q=[0.72,0.21,0.05,-2.47,-0.07,2.69,0.75]}]"])
     ex = config.build(cfg, backend="jax")
-    out = realtime.drive(Controller(cfg), ex, 0.3, tmp_path, say=lambda *a: None)
-    assert out["ticks"] == 300 and 0.29 < out["wall_s"] < 1.0
-    assert (tmp_path / "timing.json").is_file() and (tmp_path / "loop.npz").is_file()
-    # before the first step (t = 0.5 s) the arm holds q0
+    plant = ex.world.plant
+    step = jax.jit(lambda st, tau, obs: plant.step(st, jnp.asarray(tau), obs)[0])
+    refs = [np.asarray(simulate.reference_at(ex.world, k)) for k in range(ex.shape.n_updates)]
+    out = realtime.drive(Controller(cfg.controller), step, plant.init(ex.world.q0), refs, [ex.world.obstacles],
+                         cfg.plant["dt"], ex.shape.substeps, 0.3, tmp_path, say=lambda *a: None)
+    assert out["ticks"] == 300 and out["updates"] == 30
+    log = np.load(tmp_path / "loop.npz")
+    assert log["period_s"].shape == (300,) and log["torque_s"].shape == (300,) and log["update_s"].shape == (30,)
+    assert log["q"].shape == (30, 7) and np.all(log["period_s"] > 0)
+    assert json.loads((tmp_path / "timing.json").read_text())["ticks"] == 300
     np.testing.assert_allclose(out["final_q"], np.asarray(ex.world.q0), atol=1e-3)
+    with pytest.raises(InputError, match=re.escape("substeps = 0: must be an integer ≥ 1 (plant ticks per ERG update)")):
+        realtime.drive(Controller(cfg.controller), step, plant.init(ex.world.q0), refs, [ex.world.obstacles],
+                       cfg.plant["dt"], 0, 0.3)

@@ -122,3 +122,16 @@ def test_float32_agrees_with_float64():
         assert b[0].dtype == jnp.float32
         for x, y, name in zip(a[:3], b[:3], ("M", "C q̇", "g")):
             np.testing.assert_allclose(y, x, atol=2e-5 * float(np.abs(x).max()) + 1e-6, err_msg=name)
+
+
+def test_kinematics_vmapped_over_time_keeps_its_points_and_axes():
+    """A Kinematics from vmap (leading time axis) gives the same points and axes as
+    each sample alone (viz draws recordings from the vmapped one)."""
+    model = dynamics.arm_model(robot.RobotConfig(), jnp.float64)
+    qs = jnp.asarray(np.random.default_rng(5).uniform(robot.Q_MIN, robot.Q_MAX, (4, 7)))
+    kin = jax.vmap(dynamics.kinematics, in_axes=(None, 0))(model, qs)
+    assert kin.points.shape == (4, 8, 3) and kin.axes.shape == (4, 7, 3)
+    for t in range(4):
+        one = dynamics.kinematics(model, qs[t])
+        np.testing.assert_array_equal(kin.points[t], one.points)
+        np.testing.assert_array_equal(kin.axes[t], one.axes)

@@ -93,3 +93,15 @@ def test_obstacles_follow_the_region_order():
     assert spheres == [(4.4, 0.11), (0.6, 0.49)]
     assert capsules[-1] == (40.0, 1.6)
     assert human.regions() == ([(4.4, 0.11)], [(3.0, 1.5), (2.0, 1.3)])
+
+
+def test_a_bad_body_size_is_a_named_error():
+    import re
+
+    import pytest
+
+    from erg_jax.errors import InputError
+
+    for name, value in (("hand_radius", -0.1), ("torso_length", float("nan")), ("hand_offset", "9 cm")):
+        with pytest.raises(InputError, match="^" + re.escape(f"Body.{name} = {value!r}: must be a positive length in m") + "$"):
+            human.Body(**{name: value})

@@ -48,6 +48,7 @@ def test_people_collide_and_forces_match_mujoco_c():
     tau = dynamics.gravity(arm, q0)
 
     state0 = the_plant.init(q0)
+    assert len(the_plant.touch_adr) == 3
     step = jax.jit(lambda s: the_plant.step(s, tau, obs))
     state1, _, _ = step(state0)
     ours = float(jax.jit(the_plant.contact_force)(state1))
@@ -90,13 +91,35 @@ def test_people_collide_and_forces_match_mujoco_c():
 
 
 def test_quaternion_takes_z_onto_any_direction():
+    """geometry.quat_z_to, MuJoCo's (w, x, y, z): MuJoCo C rotates +z onto u with it, for
+    random directions of any length, ±z, and directions within rounding of −z."""
+    from erg_jax.law import geometry
+
     rng = np.random.default_rng(0)
-    dirs = [_unit(v) for v in rng.normal(size=(50, 3))] + [np.array([0, 0, 1.0]), np.array([0, 0, -1.0])]
+    dirs = [v * s for v, s in zip(rng.normal(size=(50, 3)), rng.uniform(0.01, 5.0, 50))]
+    dirs += [np.array([0, 0, 1.0]), np.array([0, 0, -1.0]), np.array([0, 0, -3.0]), np.array([1e-9, 0, -1.0]),
+             np.array([0, -1e-12, -1.0]), np.array([1.0, 0, 0]), np.array([0, 1.0, 1e-15])]
+    f = jax.jit(geometry.quat_z_to)
     for u in dirs:
-        q = np.asarray(plant._z_to(jnp.asarray(u)))
+        q = np.asarray(f(jnp.asarray(u)))
+        assert abs(np.linalg.norm(q) - 1.0) < 1e-12
+        res = np.zeros(3)
+        mujoco.mju_rotVecQuat(res, np.array([0.0, 0.0, 1.0]), q)
+        np.testing.assert_allclose(res, _unit(u), atol=1e-12, err_msg=f"u = {u}")
         mat = np.zeros(9)
         mujoco.mju_quat2Mat(mat, q)
-        np.testing.assert_allclose(mat.reshape(3, 3)[:, 2], u, atol=1e-12)
+        np.testing.assert_allclose(mat.reshape(3, 3)[:, 2], _unit(u), atol=1e-12)
+    np.testing.assert_array_equal(np.asarray(f(jnp.zeros(3))), [1.0, 0.0, 0.0, 0.0])  # u = 0: the identity
+
+
+def test_the_plant_reads_contacts_through_mjx_public_api_only():
+    """Defect 8: contact forces come from the people's touch sensors (sensordata), not
+    from MJX's private ``Data._impl``."""
+    import inspect
+
+    assert "_impl" not in inspect.getsource(plant)
+    the_plant = plant.mjx_plant(robot.RobotConfig(), jnp.float64, people=PEOPLE, link_radii=RADII)
+    assert len(the_plant.touch_adr) == 3  # one per primitive: a sphere, two capsules
 
 
 def test_mjx_rollout_records_contact_forces():

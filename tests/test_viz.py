@@ -2,7 +2,6 @@
 (rendered in headless Chromium)."""
 
 import json
-import os
 import pathlib
 import re
 import shutil
@@ -10,6 +9,7 @@ import subprocess
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -17,8 +17,8 @@ import pytest
 from rerun.chunk import RrdReader
 
 from erg_jax.app import cli, viz
-from erg_jax.law import dynamics
-from erg_jax.batch import sweep
+from erg_jax.law import dsm, dynamics, robot, settings
+from erg_jax.batch import report, store, sweep
 from erg_jax.errors import ErgJaxError
 from erg_jax.law.params import DSM_TERMS
 
@@ -108,7 +108,7 @@ def test_worst_rollouts_rank_as_a_brute_force_sort_and_bad_requests_are_named(re
     with pytest.raises(ErgJaxError, match="a results folder of 'erg-jax tune', not of 'erg-jax sweep'"):
         viz.worst_rollouts(tuned, "min_distance", 1)
     with pytest.raises(ErgJaxError, match="a results folder of 'erg-jax tune', not of 'erg-jax sweep'"):
-        sweep.report(tuned)
+        report.markdown(tuned)
     assert cli.main(["viz", str(out), "--by", "nonsense"]) == 2
 
 
@@ -116,7 +116,7 @@ def test_a_recording_holds_the_scene_and_equals_the_rollout_record(results):
     out, entries = results
     assert [e["match"] for e in entries] == [True, True]
     e = entries[0]
-    ex, sc, _, rec, m = sweep.rerun(out, e["param_set"], e["scenario"])  # the reference: a separate re-simulation
+    ex, sc, _, rec, m = store.replay(out, e["param_set"], e["scenario"])  # the reference: a separate re-simulation
     r = {k: np.asarray(v, np.float64) for k, v in vars(rec).items()}
     path = out / "viz" / e["file"]
     reader = RrdReader(str(path))
@@ -151,11 +151,23 @@ def test_a_recording_holds_the_scene_and_equals_the_rollout_record(results):
                                np.abs(r["tau_cmd"][:, 0]) / tau_max[0])
 
     # the transform hierarchy, composed from the logged translations and (column-major) matrices,
-    # puts every joint point where the controller's forward kinematics (JAX) does
-    fk = jax.vmap(lambda q: dynamics.kinematics(ex.params.model, q).points)
+    # puts every link frame where MuJoCo C's mj_kinematics puts the controller's arm
+    mj = robot.load_mjmodel(settings.robot_config(ex.config.robot))
+    d = mujoco.MjData(mj)
+    bodies = [mj.body(f"link{i + 1}").id for i in range(7)]
+
+    def mujoco_frames(qs):
+        pos, mat = [], []
+        for q in qs:
+            d.qpos[:] = q
+            mujoco.mj_kinematics(mj, d)
+            pos.append(d.xpos[bodies].copy())
+            mat.append(d.xmat[bodies].reshape(7, 3, 3).copy())
+        return np.asarray(pos), np.asarray(mat)
+
     for name, field in (("robot", "q"), ("applied", "q_v"), ("target", "q_r")):
         rot, pos = np.broadcast_to(np.eye(3), (len(r["t"]), 3, 3)), np.zeros((len(r["t"]), 3))
-        pts = []
+        pts, rots = [], []
         for i in range(7):
             _, tr = _column(ch[link(name, i)], "Transform3D:translation")
             _, mat = _column(ch[link(name, i)], "Transform3D:mat3x3")
@@ -164,8 +176,11 @@ def test_a_recording_holds_the_scene_and_equals_the_rollout_record(results):
             pos = pos + np.einsum("tab,tb->ta", rot, tr)
             rot = np.einsum("tab,tbc->tac", rot, mat)
             pts.append(pos)
-        want = np.asarray(fk(jnp.asarray(r[field])))[:, :7]
-        np.testing.assert_allclose(np.stack(pts, 1), want, atol=2e-6)
+            rots.append(rot)
+        want_pos, want_rot = mujoco_frames(r[field])
+        # rerun stores float32: 2e-6 m and rad of rounding over seven composed frames
+        np.testing.assert_allclose(np.stack(pts, 1), want_pos, atol=2e-6, err_msg=f"{name}: link origins")
+        np.testing.assert_allclose(np.stack(rots, 1), want_rot, atol=2e-6, err_msg=f"{name}: link orientations")
 
     # people where the scenario had them; closest-point lines as long as the distances say
     obs = jax.tree.map(np.asarray, sc.obstacles)
@@ -204,6 +219,58 @@ def test_a_recording_holds_the_scene_and_equals_the_rollout_record(results):
     assert "re-simulated metrics equal the stored ones" in text and "erg.kappa_c" in text
 
 
+def test_wall_lines_end_at_the_arms_nearest_capsule_surface():
+    """Defect 7: the line to a wall starts at the joint point whose *capsule surface* is
+    nearest (point radii, not per-joint link radii). Brute force over the link capsules:
+    capsule i's distance to the plane is its nearer end's minus its radius; the line's
+    length minus the radius of a capsule at its start is the minimum (and is the wall
+    distance of the DSM)."""
+    radii = robot.SAFETY_SHIELD_RADII  # unequal link radii, 0.085-0.135 m
+    model = dynamics.arm_model(robot.RobotConfig(), jnp.float64)
+    rng = np.random.default_rng(7)
+    n = 200
+    q = rng.uniform(robot.Q_MIN, robot.Q_MAX, (n, 7))
+    pts, _ = viz.arm_frames(model, q)
+    normal = rng.normal(size=(n, 3))
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    offset = np.max(np.einsum("tpa,ta->tp", pts, normal), axis=1) + rng.uniform(0.0, 0.3, n)  # all points admissible
+    lines, idx = viz.wall_lines(pts, radii, normal, offset)
+
+    plane = offset[:, None] - np.einsum("tpa,ta->tp", pts, normal)  # (T, 8)
+    brute = np.min(np.minimum(plane[:, :-1], plane[:, 1:]) - radii[None, :], axis=1)  # capsule i: p_i → p_{i+1}
+    length = np.linalg.norm(lines[:, 1] - lines[:, 0], axis=1)
+    np.testing.assert_allclose(lines[:, 0], pts[np.arange(n), idx], atol=0, err_msg="starts at a joint point")
+    np.testing.assert_allclose(np.einsum("ta,ta->t", lines[:, 1], normal), offset, atol=1e-12, err_msg="ends on the wall")
+    adjacent = [[i - 1, i] if 0 < i < 7 else ([0] if i == 0 else [6]) for i in range(8)]  # capsules at point i
+    best = np.asarray([min(abs(length[t] - radii[c] - brute[t]) for c in adjacent[idx[t]]) for t in range(n)])
+    assert best.max() < 1e-12, f"{np.sum(best > 1e-12)} of {n} lines do not end on the nearest capsule surface"
+    law = jax.vmap(lambda p, c, o: dsm.obstacle_distances(jnp.asarray(radii), p, _wall(c, o))[0][0])(
+        jnp.asarray(pts), jnp.asarray(normal), jnp.asarray(offset))
+    np.testing.assert_allclose(brute, law, atol=1e-12, err_msg="brute force vs the DSM's wall distance")
+
+
+def _wall(normal, offset):
+    from erg_jax.law.params import Obstacles
+
+    z3, z = jnp.zeros((0, 3)), jnp.zeros((0,))
+    return Obstacles(normal[None], offset[None], z3, z, z3, z3, z)
+
+
+def test_quaternions_for_rerun_are_xyzw_and_turn_z_onto_the_direction():
+    """rerun's (x, y, z, w) order, checked with scipy (also scalar-last), for random
+    directions of any length, ±z and a direction within 1e-9 rad of −z."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(1)
+    v = np.concatenate([rng.normal(size=(30, 3)) * rng.uniform(0.01, 3.0, (30, 1)),
+                        [[0, 0, 2.0], [0, 0, -0.5], [1e-9, 0, -1.0]]])
+    got = viz.quaternions_xyzw(v.reshape(3, 11, 3)).reshape(-1, 4)
+    u = v / np.linalg.norm(v, axis=1, keepdims=True)
+    np.testing.assert_allclose(Rotation.from_quat(got).apply([0.0, 0.0, 1.0]), u, atol=1e-12)
+    np.testing.assert_allclose(viz.quaternions_xyzw(np.zeros(3)), [0, 0, 0, 1.0], err_msg="zero: the identity")
+    assert viz.quaternions_xyzw(np.zeros((0, 3))).shape == (0, 4)
+
+
 def test_a_recording_that_does_not_reproduce_the_stored_metrics_says_so(results, tmp_path):
     out, _ = results
     bad = tmp_path / "bad"
@@ -222,25 +289,6 @@ def test_a_recording_that_does_not_reproduce_the_stored_metrics_says_so(results,
     assert json.loads((bad / "viz" / "index.json").read_text())["recordings"][0]["match"] is False
 
 
-def _chromium():
-    """A headless Chromium: on PATH, else installed with apt (Debian's `chromium`) when this
-    process may do so; None (with the reason) otherwise."""
-    for name in ("chromium", "chromium-browser", "google-chrome"):
-        if shutil.which(name):
-            return shutil.which(name), ""
-    if not shutil.which("apt-get"):
-        return None, "no chromium on PATH and no apt-get to install Debian's chromium package"
-    if os.geteuid() != 0:
-        return None, "no chromium on PATH, and installing Debian's chromium package needs root"
-    env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
-    for cmd in (["apt-get", "update", "-qq"], ["apt-get", "install", "-y", "-qq", "chromium"]):
-        p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=900)
-        if p.returncode:
-            return None, f"`{' '.join(cmd)}` failed: {p.stderr.strip()[-300:]}"
-    exe = shutil.which("chromium")
-    return (exe, "") if exe else (None, "apt-get installed chromium but it is not on PATH")
-
-
 def _render(exe, html_path):
     p = subprocess.run([exe, "--headless", "--no-sandbox", "--disable-gpu", "--virtual-time-budget=5000",
                         "--dump-dom", html_path.resolve().as_uri()], capture_output=True, text=True, timeout=120)
@@ -248,7 +296,7 @@ def _render(exe, html_path):
     return p.stdout
 
 
-def test_the_html_report_is_self_contained_and_its_images_load_in_chromium(results, tmp_path):
+def test_the_html_report_is_self_contained_and_its_images_load_in_chromium(results, tmp_path, browser):
     out, entries = results
     assert cli.main(["report", str(out), "--html"]) == 0
     html_path = out / "report.html"
@@ -260,9 +308,7 @@ def test_the_html_report_is_self_contained_and_its_images_load_in_chromium(resul
     assert all((out / h).is_file() for h in links)  # relative links that resolve from the page
     assert "equals the stored metrics" in text and "erg.kappa_c" in text
 
-    exe, why = _chromium()
-    if exe is None:
-        pytest.skip(f"cannot render the page in headless Chromium here: {why}")
+    exe = browser  # the declared test dependency (tests/conftest.py): skipped with the reason if absent
     dom = _render(exe, html_path)
     assert 'data-images-loaded="3/3"' in dom
     # the check can fail: one image's data broken → Chromium reports 2 of 3 and the page says so

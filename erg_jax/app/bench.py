@@ -23,9 +23,24 @@ import time
 
 import numpy as np
 
-__all__ = ["main"]
+from erg_jax.errors import InputError
+from erg_jax.sim.plant import BACKENDS
+
+__all__ = ["main", "sweep_main", "controller_main", "plant_backends"]
 
 EXP1_DSM = ("torque", "joint", "joint_speed", "ee_speed", "energy")
+
+
+def plant_backends(text) -> tuple[str, ...]:
+    """The backends of a comma-separated ``--backends`` value (or a sequence of names),
+    checked against :data:`erg_jax.sim.plant.BACKENDS` before anything compiles."""
+    names = tuple(x.strip() for x in text.split(",")) if isinstance(text, str) else tuple(text)
+    for name in names:
+        if name not in BACKENDS:
+            raise InputError("--backends", name, f"not a plant backend; allowed: {', '.join(BACKENDS)}")
+    if not names:
+        raise InputError("--backends", text, f"must name at least one plant backend of {', '.join(BACKENDS)}")
+    return names
 
 
 def _timeit(fn, *args, repeats: int, warmup: int = 3):
@@ -183,6 +198,7 @@ def main(out_dir: pathlib.Path = pathlib.Path("results/bench"), quick: bool = Fa
 
     from erg_jax import provenance
 
+    rollout_backends = plant_backends(rollout_backends)
     on_accel = jax.default_backend() != "cpu"
     dev = provenance.device_info()
     if batches is None:
@@ -220,8 +236,6 @@ def main(out_dir: pathlib.Path = pathlib.Path("results/bench"), quick: bool = Fa
             print(json.dumps(row), flush=True)
             save()
     for backend in rollout_backends:
-        if backend not in ("jax", "mjx"):
-            raise ValueError(f"--backends: unknown plant backend {backend!r}; allowed: jax, mjx")
         duration = 10.0 if backend == "jax" else mjx_duration
         for dt in dtypes_batched:
             for row in rollout_batched(dt, backend, batches, 3 if not quick else 1, duration):
@@ -359,6 +373,7 @@ def sweep_main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=No
 
     from erg_jax import provenance
 
+    backends = plant_backends(backends)
     on_accel = jax.default_backend() != "cpu"
     batches = batches or ([256, 1024, 4096, 16384] if on_accel else [16, 64])
     dtype = dtype or ("float32" if on_accel else "float64")
@@ -405,10 +420,12 @@ def controller_latency(repeats: int = 2000, dtype: str = "float64", margins_in_s
     """``Controller.update`` with the Exp 6 constraint set (head sphere, two arm capsules;
     torque, joint, joint-speed, Cartesian-speed and energy terms; 100-step prediction)
     and ``Controller.torque``, called as a robot loop calls them: numpy in, numpy out."""
+    from erg_jax import config as config_lib
     from erg_jax.deploy.controller import Controller
 
     root = pathlib.Path(__file__).resolve().parents[2]
-    ctl = Controller.from_config(root / "configs" / "exp6.toml", dtype=dtype, margins_in_scan=margins_in_scan)
+    ctl = Controller(config_lib.load(root / "configs" / "exp6.toml").controller, dtype=dtype,
+                     margins_in_scan=margins_in_scan)
     q0 = np.asarray([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
     q_r = q0 + np.asarray([0.3, 0.2, -0.1, 0.2, 0.0, -0.1, 0.1])
     obstacles = {"spheres": [([0.55, 0.25, 0.80], 0.10)],

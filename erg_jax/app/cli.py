@@ -1,102 +1,38 @@
-"""``erg-jax``: run a scenario, benchmark the control law.
+"""``erg-jax``: simulate, sweep, tune, export and drive the ERG of a Franka Panda.
 
-    erg-jax run CONFIG [--out DIR] [--set key=value ...] [--force]
-    erg-jax bench [--out results/bench] [--quick]
-    erg-jax study obstacle-motion [--n 32] [--seed 0]
+    erg-jax run CONFIG [--out DIR] [--set key=value ...] [--force]      one rollout → a run folder
+    erg-jax sweep SWEEP.toml [--out DIR] [--resume] [--force]          parameter sets × sampled people
+    erg-jax report DIR [--html] [--max-robot-moving-rate R] ...        best settings, worst rollouts
+    erg-jax replay DIR --param-set P --scenario S [--out DIR]          one rollout of a sweep, alone
+    erg-jax viz DIR [--worst K] [--by METRIC] [--spawn]                rerun recordings of the worst
+    erg-jax tune PROBLEM.toml [--out DIR] [--force]                    search the knobs, export tuned.toml
+    erg-jax export CONFIG --out tuned.toml [--set key=value ...]       a config's controller as tuned.toml
+    erg-jax drive CONFIG [--tuned FILE] [--duration S] [--log DIR]     the simulated arm in real time
+    erg-jax bench [--workload erg|sweep|controller] [--out DIR]        benchmarks → results/bench/
+    erg-jax study obstacle-motion [--n 32] [--seed 0]                  a seeded comparison
 
-Configs are validated before anything is compiled; a bad value exits with
-status 2 and a message naming the key, the value and what is allowed, and
-no results folder is written. Results are written to a temporary folder
-that is renamed into place only when complete.
+(``rerun`` is an alias of ``replay``.) Configs are validated before anything
+is compiled; a bad value exits with status 2 and a message naming the key,
+the value and what is allowed, and no results folder is written. Results
+are written to a temporary folder that is renamed into place only when
+complete.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import pathlib
-import shutil
 import sys
-import tempfile
 import time
 
+from erg_jax import files
 from erg_jax.errors import ConfigError, ErgJaxError
 
-__all__ = ["main", "run_experiment"]
+__all__ = ["main"]
 
 
 def _write_json(path: pathlib.Path, obj) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2, allow_nan=False) + "\n")
-    os.replace(tmp, path)
-
-
-def run_experiment(cfg, out: pathlib.Path, *, overrides=(), force: bool = False, quiet: bool = False) -> dict:
-    """Simulate ``cfg`` once and write the results folder ``out``. Returns metrics."""
-    import jax
-
-    from erg_jax import provenance
-    from erg_jax import config as config_lib
-    from erg_jax.sim import metrics, rollout as simulate
-    from erg_jax.app import runs as report
-
-    out = pathlib.Path(out)
-    if out.exists() and not force:
-        raise ErgJaxError(f"results folder {str(out)!r} exists: choose another --out or pass --force to replace it")
-    ex = config_lib.build(cfg)
-    say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
-    say(f"erg-jax run {cfg.name}: {cfg.scenario['duration']} s, backend {ex.backend}, {cfg.plant['dtype']}, "
-        f"device {jax.devices()[0].device_kind}")
-
-    fn = jax.jit(simulate.rollout, static_argnums=3)
-    t0 = time.perf_counter()
-    compiled = fn.lower(ex.params, ex.world, jax.random.key(0), ex.shape).compile()
-    t_compile = time.perf_counter() - t0
-    say(f"  compiled in {t_compile:.1f} s")
-    t0 = time.perf_counter()
-    record = jax.block_until_ready(compiled(ex.params, ex.world, jax.random.key(0)))
-    t_run = time.perf_counter() - t0
-    say(f"  simulated in {t_run:.2f} s ({cfg.scenario['duration'] / t_run:.1f}x real time)")
-    m = metrics.to_json(metrics.summarize(
-        record, ex.ref_start, cfg.metrics["target_tolerance"], ex.t_erg, ex.body_mass, ex.energy_limit,
-        cfg.metrics["moving_threshold"],
-    ))
-    if cfg.pose_reference is not None:
-        if cfg.pose_reference["kind"] == "plate":  # a moving target has no "steps": see tracking_error_integral
-            m["time_to_target"] = None
-        m["ik_failures"] = ex.ik_failures
-
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
-        report.write_timeseries(record, tmp)
-        report.plot_rollout(record, tmp / "plot.png", title=f"{cfg.name}: {cfg.description}")
-        _write_json(tmp / "metrics.json", m)
-        manifest = {
-            "command": "erg-jax run",
-            "config_file": cfg.source,
-            "overrides": list(overrides),
-            "config": cfg.as_dict(),
-            "backend": ex.backend,
-            "dtype": cfg.plant["dtype"],
-            "versions": provenance.versions(),
-            "git": provenance.git_commit(),
-            "device": provenance.device_info(),
-            "date": provenance.now_utc(),
-            "wall_time_s": {"compile": t_compile, "run": t_run},
-            "units": metrics.METRIC_UNITS,
-            "files": ["metrics.json", "timeseries.npz", "timeseries.csv", "plot.png"],
-        }
-        _write_json(tmp / "manifest.json", manifest)
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    say(f"  wrote {out}/ (metrics.json, manifest.json, timeseries.npz/.csv, plot.png)")
-    return m
+    files.write_json(path, obj, allow_nan=False)
 
 
 def _print_metrics(m: dict) -> None:
@@ -112,7 +48,9 @@ def _cmd_run(args) -> int:
     out = pathlib.Path(args.out) if args.out else pathlib.Path("results") / "runs" / (
         f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     )
-    m = run_experiment(cfg, out, overrides=args.set or [], force=args.force)
+    from erg_jax.app import runs
+
+    m = runs.run_experiment(cfg, out, overrides=args.set or [], force=args.force)
     _print_metrics(m)
     return 0
 
@@ -120,18 +58,19 @@ def _cmd_run(args) -> int:
 def _cmd_bench(args) -> int:
     from erg_jax.app import bench
 
+    backends = bench.plant_backends(args.backends)  # a named error before anything compiles
     if args.workload == "controller":
         bench.controller_main(out_dir=pathlib.Path(args.out), repeats=200 if args.quick else 2000)
         return 0
     if args.workload == "sweep":
-        bench.sweep_main(out_dir=pathlib.Path(args.out), batches=args.batch,
-                         backends=tuple(args.backends.split(",")), duration=args.duration)
+        bench.sweep_main(out_dir=pathlib.Path(args.out), batches=args.batch, backends=backends,
+                         duration=args.duration)
         return 0
     bench.main(
         out_dir=pathlib.Path(args.out),
         quick=args.quick,
         batches=args.batch,
-        rollout_backends=tuple(args.backends.split(",")),
+        rollout_backends=backends,
         mjx_duration=args.mjx_duration,
     )
     return 0
@@ -148,14 +87,15 @@ def _cmd_study(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     path = out / f"obstacle-motion-n{args.n}-seed{args.seed}.json"
     _write_json(path, table)
+    from erg_jax.batch.stats import RATE_METHOD, format_rate
+
+    print(f"Rates: k/n [{RATE_METHOD} interval]; 0 of n also gives the one-sided 95 % upper bound after ≤.")
     print("| DSM obstacle model | rollouts with contact | robot moving into the person | energy over ISO/TS 15066 limit "
           "| max energy ratio | mean min distance | mean contact time |")
     print("|---|---|---|---|---|---|---|")
     for name, r in table["variants"].items():
-        cell = lambda key, rate: f"{r[key]}/{r['rollouts']} [{r[rate][0]:.2f}, {r[rate][1]:.2f}]"  # noqa: E731
-        print(f"| {name} | {cell('contact_rollouts', 'contact_rate_wilson95')} "
-              f"| {cell('robot_moving_contact_rollouts', 'robot_moving_contact_rate_wilson95')} "
-              f"| {cell('energy_over_limit_rollouts', 'energy_over_limit_rate_wilson95')} "
+        print(f"| {name} | {format_rate(r['contact'])} | {format_rate(r['robot_moving_contact'])} "
+              f"| {format_rate(r['energy_over_limit'])} "
               f"| {r['energy_ratio_max']:.3g} | {r['min_distance_mean_m'] * 100:.1f} cm | {r['contact_time_mean_s']:.2f} s |")
     print(f"wrote {path}")
     return 0
@@ -170,9 +110,12 @@ def _cmd_sweep(args) -> int:
         summary = sweep.run(sw, out, resume=args.resume, force=args.force, backend=args.backend)
     except KeyboardInterrupt:
         return 130
+    from erg_jax.batch import report
+
     best = [r for r in summary if r["rates"]["static_violation"]["count"] == 0]
     key = "time_to_target_mean"
-    scored = [r for r in best if r["means"].get(key, {}).get("mean") is not None]
+    scored = sorted((r for r in best if r["means"].get(key, {}).get("mean") is not None),
+                    key=lambda r: report.rank_key(r, key))
     kinds = {}
     for r in summary:
         for k, n in r["violations_by_kind"].items():
@@ -180,17 +123,19 @@ def _cmd_sweep(args) -> int:
     print(f"{len(best)} of {len(summary)} parameter sets without any static violation"
           + ("" if not any(kinds.values()) else " (sets with a violation, by kind: "
              + ", ".join(f"{k.removeprefix('violation_')} {n}" for k, n in kinds.items() if n) + ")"))
-    if scored:
-        r = min(scored, key=lambda r: r["means"][key]["mean"])
-        print(f"fastest of them (mean {key} {r['means'][key]['mean']:.3f} s): " +
-              ", ".join(f"{k}={v:.4g}" for k, v in r["parameters"].items()))
+    if scored:  # a set with a rollout that never settled cannot be the fastest (report.RANK_RULE)
+        r = scored[0]
+        never = r["rates"].get("never_settled", {}).get("count", 0)
+        print(f"fastest of them (mean {key} {r['means'][key]['mean']:.3f} s over {r['means'][key]['n']} rollouts"
+              + (f"; {never} of {r['rollouts']} never settled: no set settles every time" if never else "") + "): "
+              + ", ".join(f"{k}={v:.4g}" for k, v in r["parameters"].items()))
     return 0
 
 
 def _cmd_report(args) -> int:
-    from erg_jax.batch import sweep
+    from erg_jax.batch import report
 
-    text = sweep.report(args.dir, max_robot_moving_rate=args.max_robot_moving_rate,
+    text = report.markdown(args.dir, max_robot_moving_rate=args.max_robot_moving_rate,
                         max_energy_rate=args.max_energy_rate, all_kinds=args.all_kinds, top=args.top)
     print(text)
     print(f"wrote {pathlib.Path(args.dir) / 'report.md'}")
@@ -211,18 +156,19 @@ def _cmd_viz(args) -> int:
     return 0
 
 
-def _cmd_rerun(args) -> int:
+def _cmd_replay(args) -> int:
     from erg_jax.app import runs as report
-    from erg_jax.batch import sweep
+    from erg_jax.batch import store
 
-    ex, sc, key, rec, m = sweep.rerun(args.dir, args.param_set, args.scenario)
-    out = pathlib.Path(args.out) if args.out else pathlib.Path(args.dir) / "reruns" / f"p{args.param_set}-s{args.scenario}"
-    if out.exists() and not args.force:
+    out = pathlib.Path(args.out) if args.out else pathlib.Path(args.dir) / "replays" / f"p{args.param_set}-s{args.scenario}"
+    if out.exists() and not args.force:  # before simulating
         raise ErgJaxError(f"results folder {str(out)!r} exists: choose another --out or pass --force to replace it")
-    out.mkdir(parents=True, exist_ok=True)
-    report.write_timeseries(rec, out)
-    report.plot_rollout(rec, out / "plot.png", title=f"{args.dir}: parameter set {args.param_set}, scenario {args.scenario}")
-    _write_json(out / "metrics.json", m)
+    ex, sc, key, rec, m = store.replay(args.dir, args.param_set, args.scenario)
+    with files.replace_folder(out) as tmp:
+        report.write_timeseries(rec, tmp)
+        report.plot_rollout(rec, tmp / "plot.png",
+                            title=f"{args.dir}: parameter set {args.param_set}, scenario {args.scenario}")
+        _write_json(tmp / "metrics.json", m)
     _print_metrics(m)
     print(f"wrote {out}/")
     return 0
@@ -234,13 +180,18 @@ def _cmd_tune(args) -> int:
     pb = tune.load(args.problem)
     out = pathlib.Path(args.out) if args.out else pathlib.Path("results") / "tune" / pb.name
     res = tune.run(pb, out, force=args.force, backend=args.backend)
+    if res["exported"] is None:
+        print(f"erg-jax tune: no feasible candidate among {res['evaluated']}: nothing exported "
+              f"(every candidate is in {out / 'candidates.parquet'})", file=sys.stderr)
+        return 1
     val = res.get("validation")
     if val:
+        where = "training motions (validation = 'train')" if pb.validation == tune.TRAIN else "validation motions"
         for label in ("base", "tuned"):
             v = val[label]
             what = f"{pb.maximize} (maximised)" if pb.maximize else f"mean {pb.objective}"
             value = -v["objective_mean"] if pb.maximize else v["objective_mean"]
-            print(f"{label:>5} on the validation motions: {what} {value:.4f}; "
+            print(f"{label:>5} on the {where}: {what} {value:.4f}; "
                   f"static violations {v['static_violation']['count']}, robot-moving contacts "
                   f"{v['robot_moving_contact']['count']}, energy over limit {v['energy_over_limit']['count']}; "
                   + ", ".join(f"{k}={x:.4g}" for k, x in v["parameters"].items()))
@@ -260,23 +211,38 @@ def _cmd_export(args) -> int:
     from erg_jax.deploy import export
 
     cfg = config_lib.load(args.config, args.set or [])
-    path = export.export(cfg, args.out, {"source": str(args.config), "overrides": list(args.set or []),
-                                         "git": provenance.git_commit(), "date": provenance.now_utc()})
+    path = export.export(cfg.controller, args.out, {"source": str(args.config), "overrides": list(args.set or []),
+                                                    "git": provenance.git_commit(), "date": provenance.now_utc()})
     print(f"wrote {path}")
     return 0
 
 
 def _cmd_drive(args) -> int:
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
     from erg_jax import config as config_lib
     from erg_jax.deploy import realtime
     from erg_jax.deploy.controller import Controller
+    from erg_jax.errors import InputError
+    from erg_jax.sim import rollout
 
+    if not args.duration > 0:
+        raise InputError("--duration", args.duration, "must be > 0 s")
     cfg = config_lib.load(args.config, args.set or [])
-    ctl = Controller.from_file(args.tuned) if args.tuned else Controller(cfg)
+    ctl = Controller.from_file(args.tuned) if args.tuned else Controller(cfg.controller)
     ex = config_lib.build(cfg, backend="jax")
-    print(f"erg-jax drive: {cfg.name} at 1 kHz wall-clock time for {args.duration:g} s, controller from "
-          f"{args.tuned or args.config}")
-    realtime.drive(ctl, ex, args.duration, pathlib.Path(args.log) if args.log else None)
+    world, shape, plant = ex.world, ex.shape, ex.world.plant
+    step = jax.jit(lambda st, tau, obs: plant.step(st, jnp.asarray(tau, st.q.dtype), obs)[0])
+    refs = np.asarray(jax.vmap(lambda k: rollout.reference_at(world, k))(jnp.arange(shape.n_updates)))
+    tracks = jax.tree.map(np.asarray, world.obstacles)
+    obstacles = ([jax.tree.map(lambda x, k=k: x[k], tracks) for k in range(shape.n_updates)]
+                 if shape.moving_obstacles else [tracks])
+    print(f"erg-jax drive: {cfg.name} at {1 / cfg.plant['dt']:g} Hz wall-clock time for {args.duration:g} s, "
+          f"controller from {args.tuned or args.config}")
+    realtime.drive(ctl, step, plant.init(world.q0), list(refs), obstacles, float(cfg.plant["dt"]), shape.substeps,
+                   args.duration, pathlib.Path(args.log) if args.log else None)
     if args.log:
         print(f"wrote {args.log}/timing.json, loop.npz")
     return 0
@@ -336,13 +302,14 @@ def main(argv=None) -> int:
     vz.add_argument("--out", help="folder for the .rrd files (default DIR/viz)")
     vz.add_argument("--spawn", action="store_true", help="open the recordings in the rerun viewer where one is available")
     vz.set_defaults(fn=_cmd_viz)
-    rr = sub.add_parser("rerun", help="re-simulate one rollout of a sweep alone and write a run folder")
+    rr = sub.add_parser("replay", aliases=["rerun"],
+                        help="re-simulate one rollout of a sweep alone and write a run folder (DIR/replays/pP-sS)")
     rr.add_argument("dir")
     rr.add_argument("--param-set", type=int, required=True)
     rr.add_argument("--scenario", type=int, required=True)
     rr.add_argument("--out")
     rr.add_argument("--force", action="store_true")
-    rr.set_defaults(fn=_cmd_rerun)
+    rr.set_defaults(fn=_cmd_replay)
     tu = sub.add_parser("tune", help="search the controller's knobs for a tuning problem and export the result")
     tu.add_argument("problem", help="tuning problem TOML, e.g. sweeps/exp6-tune.toml")
     tu.add_argument("--out", help="results folder (default: results/tune/<name>)")

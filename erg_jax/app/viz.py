@@ -2,7 +2,7 @@
 
 ``viz(folder, by, worst)`` ranks the rollouts of ``folder/metrics.parquet`` by
 one metric, re-simulates each of the ``worst`` alone from its setting and seed
-(:func:`erg_jax.batch.sweep.rerun`), checks the result against the stored metrics and
+(:func:`erg_jax.batch.store.replay`), checks the result against the stored metrics and
 writes one ``.rrd`` per rollout plus ``index.json``:
 
 - ``world/robot``: the arm as link capsules in a transform hierarchy driven by
@@ -34,7 +34,9 @@ import pathlib
 import numpy as np
 
 from erg_jax.errors import ErgJaxError
+from erg_jax.law import dynamics, geometry, navigation
 from erg_jax.law.params import DSM_TERMS
+from erg_jax.sim import metrics
 
 __all__ = ["viz", "worst_rollouts", "record", "LOWEST", "TIMELINE"]
 
@@ -73,13 +75,13 @@ def worst_rollouts(folder, by: str, worst: int) -> list[dict]:
     param_set, scenario and value, worst first."""
     import pyarrow.parquet as pq
 
-    from erg_jax.batch import sweep
+    from erg_jax.batch import store
 
     folder = pathlib.Path(folder)
     if not isinstance(worst, int) or isinstance(worst, bool) or worst < 1:
         raise ErgJaxError(f"--worst = {worst!r}: must be an integer ≥ 1")
     path = folder / "metrics.parquet"
-    sweep._manifest(folder)  # a sweep's folder, or a named error
+    store.manifest(folder)  # a sweep's folder, or a named error
     if not path.is_file():
         raise ErgJaxError(f"{folder}: the sweep is not complete (no metrics.parquet); run it again with --resume")
     cols = pq.read_table(path).to_pydict()
@@ -133,42 +135,57 @@ def compare(stored: dict, recomputed: dict, rtol: float = 1e-6) -> list[str]:
 # --------------------------------------------------------------------------- geometry of the scene
 
 
-def link_transforms(model, q: np.ndarray) -> np.ndarray:
-    """(T, 7, 3, 3) rotation of link frame i relative to frame i−1 at q (T, 7)."""
-    c, s = np.cos(q), np.sin(q)
-    rz = np.zeros(q.shape + (3, 3))
-    rz[..., 0, 0], rz[..., 0, 1], rz[..., 1, 0], rz[..., 1, 1], rz[..., 2, 2] = c, -s, s, c, 1.0
-    return np.einsum("jab,tjbc->tjac", np.asarray(model.joint_rot, np.float64), rz)
+def arm_frames(model, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The controller's forward kinematics (:func:`erg_jax.law.dynamics.kinematics`) over
+    time: (T, 8, 3) m joint points p1..p7 and the flange, (T, 7, 3, 3) link orientations
+    in the base frame, at q (T, 7) rad."""
+    import jax
+    import jax.numpy as jnp
+
+    fk = jax.jit(jax.vmap(dynamics.kinematics, in_axes=(None, 0)))
+    kin = fk(model, jnp.asarray(q, np.asarray(model.joint_pos).dtype))
+    return np.asarray(kin.points, np.float64), np.asarray(kin.rot, np.float64)
 
 
-def world_frames(model, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(T, 8, 3) joint points p1..p7 and flange; (T, 7, 3, 3) link orientations."""
-    local = link_transforms(model, q)
-    pos = np.asarray(model.joint_pos, np.float64)
-    t = q.shape[0]
-    rot_w, pos_w = np.broadcast_to(np.eye(3), (t, 3, 3)), np.zeros((t, 3))
-    pts, rots = [], []
-    for i in range(local.shape[1]):
-        pos_w = pos_w + np.einsum("tab,b->ta", rot_w, pos[i])
-        rot_w = np.einsum("tab,tbc->tac", rot_w, local[:, i])
-        pts.append(pos_w)
-        rots.append(rot_w)
-    pts.append(pos_w + np.einsum("tab,b->ta", rot_w, np.asarray(model.flange_pos, np.float64)))
-    return np.stack(pts, 1), np.stack(rots, 1)
+def local_rotations(rot: np.ndarray) -> np.ndarray:
+    """(T, 7, 3, 3) rotation of link frame i relative to frame i−1 (R_{i−1}ᵀ R_i), from the
+    base-frame orientations ``rot`` (T, 7, 3, 3) of :func:`arm_frames`."""
+    parent = np.concatenate([np.broadcast_to(np.eye(3), rot[:, :1].shape), rot[:, :-1]], axis=1)
+    return np.einsum("tjba,tjbc->tjac", parent, rot)
 
 
-def _z_to(v: np.ndarray) -> np.ndarray:
-    """Quaternion (x, y, z, w) turning +z onto v (v ≠ 0; identity for v = 0)."""
-    n = np.linalg.norm(v)
-    if n < 1e-12:
-        return np.array([0.0, 0.0, 0.0, 1.0])
-    u = v / n
-    axis = np.cross([0.0, 0.0, 1.0], u)
-    s, c = np.linalg.norm(axis), u[2]
-    if s < 1e-12:
-        return np.array([0.0, 0.0, 0.0, 1.0]) if c > 0 else np.array([1.0, 0.0, 0.0, 0.0])
-    half = math.atan2(s, c) / 2
-    return np.concatenate([axis / s * math.sin(half), [math.cos(half)]])
+def quaternions_xyzw(v: np.ndarray) -> np.ndarray:
+    """(..., 4) quaternions taking +z onto each direction v (..., 3), in rerun's
+    (x, y, z, w) order: :func:`erg_jax.law.geometry.quat_z_to` gives MuJoCo's
+    (w, x, y, z), rolled by one."""
+    import jax
+    import jax.numpy as jnp
+
+    v = np.asarray(v, np.float64)
+    flat = v.reshape(-1, 3)
+    if flat.shape[0] == 0:
+        return np.zeros(v.shape[:-1] + (4,))
+    wxyz = np.asarray(jax.jit(jax.vmap(geometry.quat_z_to))(jnp.asarray(flat)), np.float64)
+    return np.roll(wxyz, -1, axis=-1).reshape(v.shape[:-1] + (4,))
+
+
+def wall_lines(pts: np.ndarray, radii: np.ndarray, normal: np.ndarray, offset: np.ndarray):
+    """For each time, the line from the arm's joint point nearest the wall c·x ≤ d (by
+    surface distance: the point's radius is :func:`erg_jax.law.navigation.point_radii` of
+    the link radii ``radii`` (7,), as in the DSM's wall margin) to its foot on the wall.
+
+    pts: (T, 8, 3) m; normal c: (T, 3); offset d: (T,) m.
+    Returns (lines (T, 2, 3), index of the point (T,)): on the admissible side a line's
+    length minus that point's radius is the wall distance the rollout records.
+    """
+    import jax.numpy as jnp
+
+    r_pt = np.asarray(navigation.point_radii(jnp.asarray(np.asarray(radii, np.float64))), np.float64)
+    plane = offset[:, None] - np.einsum("tpa,ta->tp", pts, normal)  # (T, 8) m, point to wall
+    i = np.argmin(plane - r_pt[None, :], axis=1)
+    t = np.arange(pts.shape[0])
+    start = pts[t, i]
+    return np.stack([start, start + plane[t, i][:, None] * normal], axis=1), i
 
 
 def closest_points(pts, radii, start, end) -> np.ndarray:
@@ -260,17 +277,19 @@ def record(path, ex, sc, rec, *, title: str, summary_md: str, mismatch: list[str
     # the three arms: a transform hierarchy driven by q, q_v, q_r
     joint_pos = np.asarray(model.joint_pos, np.float64)
     flange = np.asarray(model.flange_pos, np.float64)
+    frames = {field: arm_frames(model, r[field]) for field, _ in _ROBOTS.values()}  # (points, rotations)
+    link_end = np.concatenate([joint_pos[1:], flange[None]])  # (7, 3): link i's far end in frame i
+    link_quat = quaternions_xyzw(link_end)
     for name, (field, color) in _ROBOTS.items():
-        local = link_transforms(model, r[field])
+        local = local_rotations(frames[field][1])
         parent = f"/world/{name}"
         for i in range(7):
             ent = f"{parent}/link{i + 1}"
             stream.send_columns(ent, indexes=time, columns=rr.Transform3D.columns(
                 translation=np.broadcast_to(joint_pos[i], (n, 3)), mat3x3=local[:, i]))
-            end = joint_pos[i + 1] if i < 6 else flange
             stream.log(f"{ent}/shape", rr.Capsules3D(
-                lengths=[float(np.linalg.norm(end))], radii=[max(float(radii[i]), _MIN_VISUAL_RADIUS)],
-                translations=[[0.0, 0.0, 0.0]], quaternions=[_z_to(end)], colors=[color],
+                lengths=[float(np.linalg.norm(link_end[i]))], radii=[max(float(radii[i]), _MIN_VISUAL_RADIUS)],
+                translations=[[0.0, 0.0, 0.0]], quaternions=[link_quat[i]], colors=[color],
                 labels=[f"{name} link {i + 1}"]), static=True)
             parent = ent
         if name == "robot":
@@ -282,7 +301,7 @@ def record(path, ex, sc, rec, *, title: str, summary_md: str, mismatch: list[str
                     labels=[f"payload {pay:g} kg"], fill_mode="solid"), static=True)
 
     # the target flange pose and the flange's path
-    pts_r, rot_r = world_frames(model, r["q_r"])
+    pts_r, rot_r = frames["q_r"]
     stream.send_columns("/world/target_pose", indexes=time, columns=rr.Transform3D.columns(
         translation=pts_r[:, -1], mat3x3=rot_r[:, -1]))
     stream.log("/world/target_pose", rr.TransformAxes3D(0.12), static=True)
@@ -293,7 +312,7 @@ def record(path, ex, sc, rec, *, title: str, summary_md: str, mismatch: list[str
     moving = ex.shape.moving_obstacles
     obs = _obstacles_per_step(sc.obstacles, n, moving)
     n_wall, n_sph, n_cap = obs["wall_offset"].shape[1], obs["sphere_radius"].shape[1], obs["capsule_radius"].shape[1]
-    pts_q, _ = world_frames(model, r["q"])
+    pts_q = frames["q"][0]
     for j in range(n_wall):
         nrm, off = obs["wall_normal"][0, j], float(obs["wall_offset"][0, j])
         x = np.array([0.3, 0.0, 0.5])
@@ -311,8 +330,7 @@ def record(path, ex, sc, rec, *, title: str, summary_md: str, mismatch: list[str
     energy_limit = np.asarray(ex.energy_limit, np.float64)
     dist = np.concatenate([r["sphere_dist"], r["capsule_dist"]], axis=1)
     v_towards = np.maximum(r["contact_speed"], 0.0)
-    mu = 1.0 / (1.0 / body_mass[None, :] + 1.0 / r["contact_mass"]) if dist.shape[1] else dist
-    ratio = 0.5 * mu * v_towards ** 2 / energy_limit[None, :] if dist.shape[1] else dist
+    ratio = metrics.energy_ratio(v_towards, r["contact_mass"], body_mass[None, :], energy_limit[None, :])
     inside = dist < 0
     onset = inside & ~np.concatenate([np.zeros_like(inside[:1]), inside[:-1]], axis=0)
 
@@ -327,6 +345,8 @@ def record(path, ex, sc, rec, *, title: str, summary_md: str, mismatch: list[str
             jnp.arange(n))
         sensed = {k: np.asarray(v, np.float64) for k, v in vars(seen).items()}
 
+    cap_quat = {id(o): quaternions_xyzw(o["capsule_end"] - o["capsule_start"]) for o in (obs, sensed) if o is not None}
+
     def people(k, static, o=obs, root="/world/people", color=_PERSON, fill="solid"):
         if n_sph:
             stream.log(f"{root}/spheres", rr.Ellipsoids3D(
@@ -336,13 +356,14 @@ def record(path, ex, sc, rec, *, title: str, summary_md: str, mismatch: list[str
             seg = o["capsule_end"][k] - o["capsule_start"][k]
             stream.log(f"{root}/capsules", rr.Capsules3D(
                 lengths=np.linalg.norm(seg, axis=1), radii=o["capsule_radius"][k],
-                translations=o["capsule_start"][k], quaternions=[_z_to(s) for s in seg],
+                translations=o["capsule_start"][k], quaternions=cap_quat[id(o)][k],
                 colors=[color] * n_cap, fill_mode=fill), static=static)
 
     if not moving:
         people(0, True)
     near_sph = closest_points(pts_q, radii, obs["sphere_center"], obs["sphere_center"])
     near_cap = closest_points(pts_q, radii, obs["capsule_start"], obs["capsule_end"])
+    near_wall = [wall_lines(pts_q, radii, obs["wall_normal"][:, j], obs["wall_offset"][:, j])[0] for j in range(n_wall)]
     for k in range(n):
         stream.set_time(TIMELINE, duration=float(t[k]))
         if moving:
@@ -351,10 +372,7 @@ def record(path, ex, sc, rec, *, title: str, summary_md: str, mismatch: list[str
             people(k, False, sensed, "/world/sensed", (40, 40, 40, 255), "majorwireframe")
         strips, colors, labels = [], [], []
         for j in range(n_wall):
-            nrm, off = obs["wall_normal"][k, j], obs["wall_offset"][k, j]
-            gap = off - pts_q[k] @ nrm - np.concatenate([radii, [0.0]])
-            i = int(np.argmin(gap))
-            strips.append([pts_q[k, i], pts_q[k, i] + (off - pts_q[k, i] @ nrm) * nrm])
+            strips.append(near_wall[j][k])
             colors.append(_margin_color(float(r["wall_dist"][k, j]), zeta["wall"], delta["wall"]))
             labels.append(f"wall {j + 1}: {r['wall_dist'][k, j]:.3f} m")
         for j in range(n_sph):
@@ -425,7 +443,7 @@ def record(path, ex, sc, rec, *, title: str, summary_md: str, mismatch: list[str
 
 def _summary_markdown(title, folder, entry, params, stored, recomputed, mismatch) -> str:
     lines = [f"# {title}", "", f"param set {entry['param_set']}, scenario {entry['scenario']}: "
-             f"`erg-jax rerun {folder} --param-set {entry['param_set']} --scenario {entry['scenario']}`", ""]
+             f"`erg-jax replay {folder} --param-set {entry['param_set']} --scenario {entry['scenario']}`", ""]
     if mismatch:
         lines += ["**The re-simulated metrics differ from the stored ones:**", ""] + [f"- {m}" for m in mismatch] + [""]
     else:
@@ -445,7 +463,7 @@ def viz(folder, by: str, worst: int = 3, out=None, spawn: bool = False, quiet: b
     ``index.json``; returns the index entries (with ``match``: whether the
     re-simulation reproduced the stored metrics)."""
     from erg_jax import provenance
-    from erg_jax.batch import sweep
+    from erg_jax.batch import store
 
     folder = pathlib.Path(folder)
     picks = worst_rollouts(folder, by, worst)  # validates before any compilation
@@ -455,7 +473,7 @@ def viz(folder, by: str, worst: int = 3, out=None, spawn: bool = False, quiet: b
     values = man["parameters"]
     entries = []
     for e in picks:
-        ex, sc, key, rec, recomputed = sweep.rerun(folder, e["param_set"], e["scenario"])
+        ex, sc, key, rec, recomputed = store.replay(folder, e["param_set"], e["scenario"])
         stored = _stored_metrics(folder, e["param_set"], e["scenario"])
         mismatch = compare(stored, recomputed)
         params = {k: float(v[e["param_set"]]) for k, v in values.items()}

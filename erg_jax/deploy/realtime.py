@@ -1,13 +1,14 @@
 """A wall-clock-paced robot loop through the single-instance controller.
 
-``erg-jax drive CONFIG|TUNED`` runs the simulated arm (the JAX plant) at
-1 kHz real time: every tick reads q, q̇, computes ``Controller.torque`` and
-steps the plant; every 10th tick first runs ``Controller.update``. The loop
-sleeps to the next tick's deadline and logs what it achieved: tick periods,
-compute times of update and torque, and deadline overruns. On a real robot
-the plant step is the robot's driver (e.g. libfranka's 1 kHz callback) and
-the ERG update would run in its own 100 Hz thread; here both share one
-thread, so an update longer than a tick shows up as an overrun.
+``drive`` runs a plant at its period in real time: every tick reads q, q̇,
+computes ``Controller.torque`` and steps the plant; every ``substeps``-th tick
+first runs ``Controller.update``. The loop sleeps to the next tick's deadline
+and logs what it achieved: tick periods, compute times of update and torque,
+and deadline overruns. On a real robot ``step`` is the robot's driver (e.g.
+libfranka's 1 kHz callback) and the ERG update would run in its own 100 Hz
+thread; here both share one thread, so an update longer than a tick shows up
+as an overrun. ``erg-jax drive`` assembles a simulated plant for it from a
+scenario config.
 """
 
 from __future__ import annotations
@@ -15,33 +16,51 @@ from __future__ import annotations
 import json
 import pathlib
 import time
+from collections.abc import Callable, Sequence
 
 import numpy as np
+
+from erg_jax import files
+from erg_jax.errors import InputError
 
 __all__ = ["drive"]
 
 
-def drive(ctl, ex, duration: float, log_dir: pathlib.Path | None = None, say=print) -> dict:
-    """Drive ``ex``'s plant through ``ctl`` for ``duration`` s of wall-clock time."""
-    import jax
-    import jax.numpy as jnp
+def drive(ctl, step: Callable, state, references: Sequence, obstacles: Sequence, dt: float, substeps: int,
+          duration: float, log_dir: pathlib.Path | None = None, say=print) -> dict:
+    """Drive a plant through ``ctl`` for ``duration`` s of wall-clock time.
 
-    from erg_jax.sim import rollout as simulate
+    ctl: a :class:`~erg_jax.deploy.controller.Controller`; reset here to ``state.q``.
+    step: ``step(state, tau (7,) N·m, obstacles) -> state``, one plant period; the state
+      has ``q`` (7,) rad and ``qd`` (7,) rad/s (reading them must wait for the step).
+    state: the plant's initial state.
+    references: what ``ctl.update`` gets at ERG update k (a (7,) joint vector or a
+      pose), one per update; after the last, the last is held.
+    obstacles: the obstacles at update k (as ``ctl.update`` takes them), one per
+      update (a single entry: static); given to ``step`` too; the last is held.
+    dt: s, the plant period (the tick); substeps: plant ticks per ERG update.
 
-    plant, setup = ex.world.plant, ex.shape
-    step = jax.jit(lambda st, tau, obs: plant.step(st, jnp.asarray(tau, st.q.dtype), obs)[0])
-    state = plant.init(ex.world.q0)
-    ctl.reset(np.asarray(ex.world.q0))
-    dt = float(ex.config.plant["dt"])
+    Returns the timing summary (also ``log_dir``/timing.json, with every tick's
+    period and compute times in ``log_dir``/loop.npz).
+    """
+    if not (dt > 0):
+        raise InputError("dt", dt, "must be a positive period in s")
+    if not (isinstance(substeps, int) and substeps >= 1):
+        raise InputError("substeps", substeps, "must be an integer ≥ 1 (plant ticks per ERG update)")
+    if not (len(references) and len(obstacles)):
+        raise InputError("references, obstacles", (len(references), len(obstacles)),
+                         "need at least one entry each (one per ERG update)")
     n_ticks = int(round(duration / dt))
-    obstacles_at = (lambda k: jax.tree.map(lambda x: x[min(k, setup.n_updates - 1)], ex.world.obstacles)) \
-        if setup.moving_obstacles else (lambda k: ex.world.obstacles)
+    if n_ticks < 1:
+        raise InputError("duration", duration, f"must be at least one tick ({dt:g} s)")
+    ref_at = lambda k: references[min(k, len(references) - 1)]  # noqa: E731
+    obs_at = lambda k: obstacles[min(k, len(obstacles) - 1)]  # noqa: E731
+    q0 = np.asarray(state.q)
     # warm up (compile) outside the timed loop
-    obs0 = obstacles_at(0)
-    ctl.update(np.asarray(state.q), np.asarray(state.qd), np.asarray(simulate.reference_at(ex.world, 0)), obs0)
-    jax.block_until_ready(step(state, ctl.torque(np.asarray(state.q), np.asarray(state.qd)), obs0))
-    ctl.reset(np.asarray(ex.world.q0))
-    refs = [np.asarray(simulate.reference_at(ex.world, k)) for k in range(setup.n_updates)]
+    ctl.reset(q0)
+    ctl.update(q0, np.asarray(state.qd), ref_at(0), obs_at(0))
+    np.asarray(step(state, ctl.torque(q0, np.asarray(state.qd)), obs_at(0)).q)
+    ctl.reset(q0)
 
     t_upd, t_tor, periods, overruns = [], [], [], 0
     qs = []
@@ -50,18 +69,18 @@ def drive(ctl, ex, duration: float, log_dir: pathlib.Path | None = None, say=pri
     for i in range(n_ticks):
         deadline = start + (i + 1) * dt
         q, qd = np.asarray(state.q), np.asarray(state.qd)
-        k = i // setup.substeps
-        obs = obstacles_at(k)
-        if i % setup.substeps == 0:
+        k = i // substeps
+        obs = obs_at(k)
+        if i % substeps == 0:
             t0 = time.perf_counter()
-            ctl.update(q, qd, refs[min(k, len(refs) - 1)], obs)
+            ctl.update(q, qd, ref_at(k), obs)
             t_upd.append(time.perf_counter() - t0)
             qs.append(q)
         t0 = time.perf_counter()
         tau = ctl.torque(q, qd)
         t_tor.append(time.perf_counter() - t0)
         state = step(state, tau, obs)
-        jax.block_until_ready(state.q)
+        np.asarray(state.q)  # wait for the step
         now = time.perf_counter()
         if now > deadline:
             overruns += 1
@@ -75,7 +94,7 @@ def drive(ctl, ex, duration: float, log_dir: pathlib.Path | None = None, say=pri
     wall = time.perf_counter() - start
     ms = lambda a, p: float(np.percentile(np.asarray(a) * 1e3, p))  # noqa: E731
     out = {
-        "ticks": n_ticks, "tick_s": dt, "wall_s": wall, "real_time_factor": n_ticks * dt / wall,
+        "ticks": n_ticks, "updates": len(t_upd), "tick_s": dt, "wall_s": wall, "real_time_factor": n_ticks * dt / wall,
         "overruns": overruns, "overrun_fraction": overruns / n_ticks,
         "period_ms": {"median": ms(periods, 50), "p99": ms(periods, 99), "max": float(np.max(periods) * 1e3)},
         "update_ms": {"median": ms(t_upd, 50), "p99": ms(t_upd, 99), "max": float(np.max(t_upd) * 1e3)},
@@ -89,7 +108,7 @@ def drive(ctl, ex, duration: float, log_dir: pathlib.Path | None = None, say=pri
     if log_dir is not None:
         log_dir = pathlib.Path(log_dir)
         log_dir.mkdir(parents=True, exist_ok=True)
-        (log_dir / "timing.json").write_text(json.dumps(out, indent=2) + "\n")
-        np.savez(log_dir / "loop.npz", period_s=np.asarray(periods), update_s=np.asarray(t_upd),
-                 torque_s=np.asarray(t_tor), q=np.asarray(qs))
+        files.write_text(log_dir / "timing.json", json.dumps(out, indent=2) + "\n")
+        files.write_with(log_dir / "loop.npz", lambda fh: np.savez(
+            fh, period_s=np.asarray(periods), update_s=np.asarray(t_upd), torque_s=np.asarray(t_tor), q=np.asarray(qs)))
     return out

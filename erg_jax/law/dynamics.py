@@ -93,7 +93,8 @@ def _mv(a, v):
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Kinematics:
-    """Body frames in the base frame.
+    """Body frames in the base frame (with leading batch axes where vmapped: the
+    properties work on either).
 
     rot: (7, 3, 3) orientation of link frames 1..7.
     origin: (7, 3) m, joint points p_1..p_7 (origins of frames 1..7).
@@ -107,12 +108,12 @@ class Kinematics:
     @property
     def axes(self) -> jax.Array:
         """(7, 3) joint axes z_1..z_7 in the base frame."""
-        return self.rot[:, :, 2]
+        return self.rot[..., :, :, 2]
 
     @property
     def points(self) -> jax.Array:
         """(8, 3) joint points p_1..p_7 and the flange p_8."""
-        return jnp.concatenate([self.origin, self.flange[None]], axis=0)
+        return jnp.concatenate([self.origin, self.flange[..., None, :]], axis=-2)
 
 
 def kinematics(model: ArmModel, q: jax.Array) -> Kinematics:

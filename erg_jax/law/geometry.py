@@ -20,6 +20,7 @@ __all__ = [
     "wall_distance",
     "point_segment_distance",
     "segment_segment_distance",
+    "quat_z_to",
 ]
 
 
@@ -124,3 +125,21 @@ def segment_segment_distance(p0, p1, q0, q1):
     """Distance between two segments and their closest points."""
     _, _, pc, qc = closest_segment_segment(p0, p1, q0, q1)
     return safe_norm(pc - qc), pc, qc
+
+
+def quat_z_to(u: jax.Array) -> jax.Array:
+    """(4,) unit quaternion (w, x, y, z), MuJoCo's order, of a rotation taking +z onto
+    the direction of u (3,) (any length; u = 0 gives the identity).
+
+    For u_z ≥ 0 the shortest one, the half-way quaternion (1 + u_z, −u_y, u_x, 0)
+    normalised; for u_z < 0 a half turn about x followed by the shortest rotation onto
+    (u_x, −u_y, −u_z): (−u_y, 1 − u_z, 0, u_x) normalised. Both have norm² ≥ 2 where
+    used, so directions at (or within rounding of) −z are exact too. The twist about u
+    jumps at u_z = 0: right for what is symmetric about its axis (capsules).
+    """
+    u = u / jnp.maximum(safe_norm(u), jnp.finfo(u.dtype).tiny)
+    zero = jnp.zeros_like(u[0])
+    up = jnp.stack([1.0 + u[2], -u[1], u[0], zero])
+    down = jnp.stack([-u[1], 1.0 - u[2], zero, u[0]])
+    q = jnp.where(u[2] >= 0.0, up, down)
+    return q / safe_norm(q)

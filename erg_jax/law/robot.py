@@ -265,11 +265,23 @@ def _add_people(root, people: PeopleGeometry, link_radii) -> None:
     world = root.find("worldbody")
     common = dict(contype=str(_PEOPLE_CONTYPE), conaffinity=str(_ROBOT_CONTYPE), condim="1", group="2",
                   rgba="0.9 0.6 0.5 0.6", mass="0")
-    # far away until the first step moves them
+    # far away until the first step moves them.
+    # Each primitive carries a touch sensor: the summed normal force of its body's contacts
+    # (read from MJX's public sensordata). Its zone, a site 5 cm larger than the geom,
+    # holds every contact point of the geom (the mid-points of the penetrations).
+    sensors = root.find("sensor")
+    if sensors is None:
+        sensors = ET.SubElement(root, "sensor")
+    zone = dict(group="5", rgba="0 0 0 0")
     for j, r in enumerate(people.sphere_radius):
         body = ET.SubElement(world, "body", name=f"person_sphere{j}", mocap="true", pos=f"0 0 {-10.0 - j}")
         ET.SubElement(body, "geom", name=f"person_sphere{j}_geom", type="sphere", size=repr(float(r)), **common)
+        ET.SubElement(body, "site", name=f"person_sphere{j}_zone", type="sphere", size=repr(float(r) + 0.05), **zone)
+        ET.SubElement(sensors, "touch", name=f"person_sphere{j}_touch", site=f"person_sphere{j}_zone")
     for j, (r, length) in enumerate(zip(people.capsule_radius, people.capsule_length)):
         body = ET.SubElement(world, "body", name=f"person_capsule{j}", mocap="true", pos=f"0 0 {-20.0 - j}")
         ET.SubElement(body, "geom", name=f"person_capsule{j}_geom", type="capsule",
                       size=f"{float(r)!r} {0.5 * float(length)!r}", **common)
+        ET.SubElement(body, "site", name=f"person_capsule{j}_zone", type="capsule",
+                      size=f"{float(r) + 0.05!r} {0.5 * float(length)!r}", **zone)
+        ET.SubElement(sensors, "touch", name=f"person_capsule{j}_touch", site=f"person_capsule{j}_zone")

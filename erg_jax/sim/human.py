@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from erg_jax.errors import InputError
 from erg_jax.law.params import Obstacles
 
 __all__ = [
@@ -41,7 +42,7 @@ __all__ = [
 ]
 
 FAMILIES = ("reach", "intrusion", "lean", "idle")
-_S = jnp.linspace(0.0, 1.0, 1025)  # phase samples used to bound speeds
+_N_PHASE = 1025  # phase samples used to bound speeds
 # The elbow's speed grows without bound as the arm straightens (h = √(a² − x²)
 # has an infinite slope at full stretch): reach stops at 95 % of a + b.
 _MAX_STRETCH = 0.95
@@ -118,7 +119,7 @@ class Body:
         for name in ("hand_radius", "hand_offset", "torso_radius", "torso_length"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0.0):
-                raise ValueError(f"Body.{name} = {v!r}: must be a positive length in m")
+                raise InputError(f"Body.{name}", v, "must be a positive length in m")
 
 
 @jax.tree_util.register_dataclass
@@ -168,9 +169,10 @@ def _phase(t, t0, dur, dwell):
 def _duration_for_cap(path, nominal, cap):
     """Shortest duration ≥ nominal at which the path point, driven by a minimum-jerk
     phase, never exceeds ``cap``. ``path``: s ∈ [0, 1] → (..., 3)."""
-    pts = jax.vmap(path)(min_jerk(_S))  # (1025, ..., 3)
+    s = jnp.linspace(0.0, 1.0, _N_PHASE, dtype=jnp.result_type(nominal))  # in the person's dtype, not x64's
+    pts = jax.vmap(path)(min_jerk(s))  # (1025, ..., 3)
     step = jnp.linalg.norm(jnp.diff(pts, axis=0), axis=-1)  # (1024, ...)
-    peak_unit = jnp.max(step) / (_S[1] - _S[0])  # max |dp/ds| with D = 1
+    peak_unit = jnp.max(step) / (s[1] - s[0])  # max |dp/ds| with D = 1
     return jnp.maximum(nominal, peak_unit / (0.97 * cap))
 
 

@@ -18,7 +18,7 @@ import numpy as np
 from erg_jax.law.geometry import safe_norm
 from erg_jax.sim.rollout import VIOLATIONS, Record
 
-__all__ = ["summarize", "to_json", "time_to_target", "METRIC_UNITS"]
+__all__ = ["summarize", "to_json", "time_to_target", "contact_metrics", "energy_ratio", "METRIC_UNITS"]
 
 METRIC_UNITS = {
     "violation_torque": "N·m",
@@ -67,6 +67,20 @@ def time_to_target(record: Record, ref_start: jax.Array, tolerance: float, t_erg
     return jax.vmap(one)(ref_start, ends)
 
 
+def energy_ratio(v, robot_mass, body_mass, energy_limit):
+    """ISO/TS 15066 transferred energy over its body-region limit: E / E_max with
+    E = ½ μ v², μ = (1/m_H + 1/m_R)⁻¹ the two-body reduced mass.
+
+    v: m/s, the robot's speed towards the person, clipped at 0 by the caller (moving away
+    transfers nothing);
+    robot_mass m_R and body_mass m_H: kg (inf for an inanimate obstacle's m_H);
+    energy_limit E_max: J (inf: no limit, ratio 0). Arrays of one shape (or
+    broadcastable at equal rank), numpy or jnp: the result is of the same kind.
+    """
+    mu = 1.0 / (1.0 / body_mass + 1.0 / robot_mass)
+    return 0.5 * mu * v * v / energy_limit
+
+
 def contact_metrics(record: Record, body_mass, energy_limit, t_erg: float, moving_threshold: float) -> dict:
     """Contacts with spheres and capsules (signed distance < 0), per ISO/TS 15066.
 
@@ -81,8 +95,7 @@ def contact_metrics(record: Record, body_mass, energy_limit, t_erg: float, movin
     before = jnp.concatenate([jnp.zeros_like(inside[:1]), inside[:-1]], axis=0)
     onset = inside & ~before
     v = jnp.maximum(record.contact_speed, 0.0)
-    mu = 1.0 / (1.0 / body_mass[None, :] + 1.0 / record.contact_mass)
-    ratio = 0.5 * mu * v * v / energy_limit[None, :]
+    ratio = energy_ratio(v, record.contact_mass, body_mass[None, :], energy_limit[None, :])
     zero = jnp.zeros((), dist.dtype)
     return {
         "min_distance": jnp.min(dist, initial=jnp.inf),

@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from erg_jax.law import dynamics, robot
+from erg_jax.law import dynamics, geometry, robot
 
 __all__ = ["PlantState", "JaxPlant", "MjxPlant", "jax_plant", "mjx_plant", "gaz_friction", "BACKENDS"]
 
@@ -115,14 +115,6 @@ def jax_plant(cfg: robot.RobotConfig = robot.RobotConfig(), dtype=jnp.float32, d
     )
 
 
-def _z_to(u: jax.Array) -> jax.Array:
-    """(4,) quaternion (w, x, y, z) rotating +z onto the unit vector u."""
-    q = jnp.stack([1.0 + u[2], -u[1], u[0], jnp.zeros_like(u[0])])
-    flip = jnp.asarray([0.0, 1.0, 0.0, 0.0], u.dtype)  # u = −z: half turn about x
-    q = jnp.where(1.0 + u[2] > 1e-9, q, flip)
-    return q / jnp.linalg.norm(q)
-
-
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class MjxPlant:
@@ -134,6 +126,7 @@ class MjxPlant:
     every step they are moved to the *last* n_spheres spheres and n_capsules
     capsules of the true obstacles (the person follows any static obstacles in
     a scenario's lists), so the arm's capsules collide with them.
+    touch_adr: addresses in ``sensordata`` of the people's touch sensors (static).
     """
 
     mjx_model: Any
@@ -143,6 +136,7 @@ class MjxPlant:
     friction_scale: jax.Array
     n_spheres: int = dataclasses.field(default=0, metadata=dict(static=True))
     n_capsules: int = dataclasses.field(default=0, metadata=dict(static=True))
+    touch_adr: tuple[int, ...] = dataclasses.field(default=(), metadata=dict(static=True))
 
     @property
     def arm(self) -> dynamics.ArmModel:
@@ -168,10 +162,8 @@ class MjxPlant:
             quat.append(jnp.broadcast_to(jnp.asarray([1.0, 0.0, 0.0, 0.0], dt), (ns, 4)))
         if nc:
             a, b = obstacles.capsule_start[-nc:], obstacles.capsule_end[-nc:]
-            axis = b - a
-            u = axis / jnp.maximum(jnp.linalg.norm(axis, axis=-1, keepdims=True), 1e-9)
             pos.append(0.5 * (a + b))
-            quat.append(jax.vmap(_z_to)(u))
+            quat.append(jax.vmap(geometry.quat_z_to)(b - a))  # MuJoCo's (w, x, y, z)
         return data.replace(mocap_pos=jnp.concatenate(pos).astype(dt), mocap_quat=jnp.concatenate(quat).astype(dt))
 
     def step(self, state: PlantState, tau_cmd: jax.Array, obstacles=None):
@@ -191,17 +183,18 @@ class MjxPlant:
 
     def contact_force(self, state: PlantState) -> jax.Array:
         """N: the summed normal force of the arm's contacts with people in the
-        step that produced ``state`` (0 without contact)."""
+        step that produced ``state`` (0 without contact; NaN for a model without
+        the people's touch sensors).
+
+        Read from MJX's public ``sensordata``: one MuJoCo touch sensor per person
+        primitive (:func:`robot.load_mjmodel`) sums the normal forces of that body's
+        contacts, computed by ``mjx.step`` from its own contacts and constraint forces.
+        """
         if self.n_spheres + self.n_capsules == 0:
             return jnp.zeros((), state.q.dtype)
-        impl = state.data._impl  # MJX's JAX implementation holds contacts and constraint forces
-        con = impl.contact
-        if con.dist.shape[0] == 0:
-            return jnp.zeros((), state.q.dtype)
-        # condim 1: one constraint row per contact, its force is the normal force
-        force = impl.efc_force[con.efc_address]
-        active = (con.efc_address >= 0) & (con.dist < 0.0)
-        return jnp.sum(jnp.where(active, force, 0.0)).astype(state.q.dtype)
+        if not self.touch_adr:
+            return jnp.full((), jnp.nan, state.q.dtype)
+        return jnp.sum(state.data.sensordata[np.asarray(self.touch_adr)]).astype(state.q.dtype)
 
 
 def mjx_plant(cfg: robot.RobotConfig = robot.RobotConfig(), dtype=jnp.float32, dt: float = 0.001, *,
@@ -210,7 +203,11 @@ def mjx_plant(cfg: robot.RobotConfig = robot.RobotConfig(), dtype=jnp.float32, d
     capsules (radii ``link_radii``, m; see :func:`robot.load_mjmodel`)."""
     from mujoco import mjx
 
+    import mujoco
+
     mj_model = robot.load_mjmodel(cfg, timestep=dt, people=people, link_radii=link_radii)
+    touch = [int(mj_model.sensor_adr[i]) for i in range(mj_model.nsensor)
+             if mj_model.sensor_type[i] == mujoco.mjtSensor.mjSENS_TOUCH]
     f = lambda x: jnp.asarray(np.asarray(x, np.float64), dtype)  # noqa: E731
     return MjxPlant(
         mjx_model=mjx.put_model(mj_model),
@@ -220,4 +217,5 @@ def mjx_plant(cfg: robot.RobotConfig = robot.RobotConfig(), dtype=jnp.float32, d
         friction_scale=f(cfg.friction_scale),
         n_spheres=len(people.sphere_radius) if people else 0,
         n_capsules=len(people.capsule_radius) if people else 0,
+        touch_adr=tuple(touch),
     )

@@ -1,0 +1,148 @@
+"""What a user of the deployment path does: export a controller, drive the simulated arm
+with it, feed it a changing scene, and mistype a command (named errors, exit status 2)."""
+
+import json
+import pathlib
+import re
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from erg_jax.app import bench, cli
+from erg_jax.deploy import controller as controller_lib, export
+from erg_jax.errors import InputError
+from erg_jax.law import governor, robot, settings, tracking
+from erg_jax.law.params import Obstacles
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+EXP1 = str(ROOT / "configs" / "exp1.toml")
+FAST = ["--set", "erg.n_pred=10"]  # a short prediction: the same code, compiled in a fraction of the time
+
+
+def test_export_then_drive_with_the_tuned_file(tmp_path, capsys, monkeypatch):
+    tuned = tmp_path / "tuned.toml"
+    assert cli.main(["export", EXP1, "--out", str(tuned), *FAST, "--set", "pd.kp=[100,100,100,90,40,40,10]"]) == 0
+    assert capsys.readouterr().out == f"wrote {tuned}\n"
+    want = export.load(tuned)
+    assert want.erg["n_pred"] == 10 and want.pd["kp"] == [100.0, 100.0, 100.0, 90.0, 40.0, 40.0, 10.0]
+
+    built = []  # the settings every Controller is built from
+    init = controller_lib.Controller.__init__
+    monkeypatch.setattr(controller_lib.Controller, "__init__",
+                        lambda self, s, *a, **kw: (built.append(s), init(self, s, *a, **kw))[1])
+    log = tmp_path / "log"
+    assert cli.main(["drive", EXP1, "--tuned", str(tuned), "--duration", "0.05", "--log", str(log)]) == 0
+    out = capsys.readouterr().out
+    assert f"controller from {tuned}" in out and f"wrote {log}/timing.json, loop.npz" in out
+    assert built == [want], "drive --tuned must control with the tuned file's settings"
+    timing = json.loads((log / "timing.json").read_text())
+    assert timing["ticks"] == 50 and timing["updates"] == 5 and len(timing["final_q"]) == 7
+    assert np.load(log / "loop.npz")["period_s"].shape == (50,)
+
+    # without --tuned: the config's own controller (with its overrides)
+    assert cli.main(["drive", EXP1, *FAST, "--duration", "0.02"]) == 0
+    assert built[-1].erg["n_pred"] == 10 and built[-1].pd["kp"] != want.pd["kp"]
+    assert "20 ticks of 1 ms" in capsys.readouterr().out
+
+
+def test_drive_and_export_mistakes_exit_2_with_a_named_error(tmp_path, capsys):
+    missing = tmp_path / "nope.toml"
+    assert cli.main(["drive", EXP1, "--tuned", str(missing), "--duration", "0.05"]) == 2
+    assert capsys.readouterr().err == f"erg-jax: {missing}: no such tuned-controller file\n"
+    assert cli.main(["drive", EXP1, "--duration", "0"]) == 2
+    assert capsys.readouterr().err == "erg-jax: --duration = 0.0: must be > 0 s\n"
+    assert cli.main(["export", EXP1, "--out", str(tmp_path / "t.toml"), "--set", "erg.kappa_s=-1.0"]) == 2
+    assert "erg.kappa_s = -1.0: must be > 0.0" in capsys.readouterr().err
+    assert not (tmp_path / "t.toml").exists()
+
+
+@pytest.mark.parametrize("workload", ["erg", "sweep", "controller"])
+def test_bench_with_an_unknown_backend_exits_2_before_compiling(workload, capsys, monkeypatch):
+    def compiled(*a, **kw):
+        raise AssertionError("the bench started although --backends is wrong")
+
+    for name in ("erg_update_latency", "erg_update_batched", "rollout_batched", "sweep_workload", "controller_latency"):
+        monkeypatch.setattr(bench, name, compiled)
+    assert cli.main(["bench", "--workload", workload, "--backends", "jax,foo"]) == 2
+    assert capsys.readouterr().err == "erg-jax: --backends = 'foo': not a plant backend; allowed: jax, mjx\n"
+    assert bench.plant_backends("jax, mjx") == ("jax", "mjx")
+    with pytest.raises(InputError, match="^" + re.escape("--backends = '': not a plant backend; allowed: jax, mjx") + "$"):
+        bench.plant_backends("")
+
+
+def _spheres(k):
+    """Two spheres near the forearm, drifting 1 cm per update (m)."""
+    c = np.asarray([[0.45, 0.15, 0.55], [0.40, -0.20, 0.45]]) + 0.01 * k * np.asarray([1.0, 0.5, 0.0])
+    return c, np.asarray([0.10, 0.08])
+
+
+def _capsule(k):
+    a = np.asarray([0.55, 0.10 + 0.01 * k, 0.40])
+    return a, a + np.asarray([0.0, 0.25, 0.1]), 0.05
+
+
+def _scene(kind, k):
+    """The same obstacles as the dict a user passes and as the law's Obstacles."""
+    z3, z = np.zeros((0, 3)), np.zeros((0,))
+    if kind == "none":
+        return {}, Obstacles(z3, z, z3, z, z3, z3, z)
+    if kind == "spheres":
+        c, r = _spheres(k)
+        return ({"spheres": [(c[0], r[0]), (c[1], r[1])]}, Obstacles(z3, z, c, r, z3, z3, z))
+    a, b, r = _capsule(k)
+    return {"capsules": [(a, b, r)]}, Obstacles(z3, z, z3, z, a[None], b[None], np.asarray([r]))
+
+
+def test_a_changing_number_of_obstacles_compiles_each_count_once(monkeypatch):
+    """0, then 2 spheres, then 1 capsule, then 2 spheres again, with tracked obstacle
+    velocities: every update equals the law's governor.update on the same inputs (the
+    velocities from law.tracking, whose history starts again with each new set), each
+    count is traced once, and a fresh controller fed the same inputs after a reset gives
+    the same references."""
+    s = settings.validate({"erg": {"n_pred": 10, "obstacle_motion": "velocity"}})
+    params, structure = settings.law(s, jnp.float64)
+    law_update = governor.update
+
+    @jax.jit
+    def reference(q, qd, qv, qr, obs, track):
+        track = tracking.push(track, obs)
+        vel = tracking.velocity(track, s.erg["t_erg"])
+        return law_update(params, structure, q, qd, qv, qr, obs, vel).q_v, track
+
+    traced = {}
+
+    def counting(p, st, q, qd, qv, qr, obs, vel=None):
+        traced[obs.counts] = traced.get(obs.counts, 0) + 1
+        return law_update(p, st, q, qd, qv, qr, obs, vel)
+
+    monkeypatch.setattr(governor, "update", counting)
+    ctl = controller_lib.Controller(s)
+    rng = np.random.default_rng(4)
+    q0 = np.asarray(robot.Q0)
+    q_r = q0 + np.asarray([0.4, 0.3, -0.2, 0.3, 0.1, -0.2, 0.2])
+    plan = [("none", 2), ("spheres", 3), ("capsules", 3), ("spheres", 2)]
+    inputs = [(kind, k, q0 + 0.05 * rng.standard_normal(7), 0.2 * rng.standard_normal(7))
+              for kind, n in plan for k in range(n)]
+
+    ctl.reset(q0)
+    q_v, track, got = q0, None, []
+    for i, (kind, k, q, qd) in enumerate(inputs):
+        given, obs = _scene(kind, k)
+        got.append(ctl.update(q, qd, q_r, given))
+        if i == 0 or inputs[i - 1][0] != kind:
+            track = tracking.init(obs)
+        q_v, track = reference(q, qd, q_v, q_r, obs, track)
+        np.testing.assert_allclose(got[-1], q_v, rtol=0, atol=1e-12, err_msg=f"update with {kind} (k = {k})")
+    assert traced == {(0, 0, 0): 1, (0, 2, 0): 1, (0, 0, 1): 1}, traced
+    assert np.abs(np.asarray(got[2]) - np.asarray(got[1])).max() > 0, "the reference must move"
+
+    # a reset forgets the obstacle history: the last segment again, against a fresh controller
+    fresh = controller_lib.Controller(s)
+    for c in (ctl, fresh):
+        c.reset(q0)
+    for kind, k, q, qd in inputs[-2:]:
+        np.testing.assert_array_equal(ctl.update(q, qd, q_r, _scene(kind, k)[0]),
+                                      fresh.update(q, qd, q_r, _scene(kind, k)[0]))
+    assert traced[(0, 2, 0)] == 2, "the fresh controller compiles for itself; the first one did not again"
