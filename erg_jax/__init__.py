@@ -49,6 +49,7 @@ application, ``erg_jax.app``
   ``page``        the self-contained HTML report of a sweep
   ``viz``         rerun recordings of the worst rollouts
   ``bench``       benchmarks written to results/bench/
+  ``profile``     where the evaluator's time goes on a GPU (kernels, flops, bytes)
   ``studies``     seeded comparisons (``erg-jax study``)
 
 The public API, importable from the top (lazily: importing erg_jax starts no JAX):

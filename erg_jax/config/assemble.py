@@ -63,7 +63,6 @@ def build(cfg: Config, backend: str | None = None):
 
     from erg_jax.law import dynamics
     from erg_jax.sim import plant as plant_lib, rollout as simulate
-    from erg_jax.law.params import Obstacles
 
     if cfg.plant["dtype"] == "float64" and not jax.config.jax_enable_x64:
         jax.config.update("jax_enable_x64", True)
