@@ -72,6 +72,18 @@ def test_tune_through_the_cli(tmp_path, capsys):
     v = best["validation"]["tuned"]
     assert v["contact"]["n"] == 3 and v["contact"]["method"].startswith("Clopper–Pearson")
 
+    # --revalidate measures the validation again from the folder alone: a doctored best.json is
+    # put right (the same code gives the same numbers), and tuned.toml says when
+    doctored = {**best, "validation": {"tuned": {"objective_mean": -1.0}}}
+    (out / "best.json").write_text(json.dumps(doctored))
+    assert cli.main(["tune", "--revalidate", str(out)]) == 0
+    again = json.loads((out / "best.json").read_text())
+    assert again["validation"] == best["validation"] and again["revalidated"]["versions"]["jax"]
+    assert "revalidated" in export.provenance_of(out / "tuned.toml")
+    assert export.load(out / "tuned.toml").erg == tuned.erg
+    assert cli.main(["tune", str(_problem(tmp_path)), "--revalidate", str(out)]) == 2
+    assert "takes the problem from DIR's manifest" in capsys.readouterr().err
+
     # an existing folder needs --force; a run without a feasible candidate replaces it and exports nothing
     assert cli.main(["tune", str(_problem(tmp_path)), "--out", str(out)]) == 2
     assert "results folder exists; pass --force" in capsys.readouterr().err

@@ -79,7 +79,7 @@ from erg_jax.batch.limits import FAIL_SAFE, STATIC, guarded as guarded_by
 from erg_jax.errors import ErgJaxError
 from erg_jax.fields import Checker, Field, Section, integer, number, table, text
 
-__all__ = ["Problem", "load", "loads", "run", "rank", "cmaes_init", "cmaes_step", "cmaes_ask"]
+__all__ = ["revalidate", "Problem", "load", "loads", "run", "rank", "cmaes_init", "cmaes_step", "cmaes_ask"]
 
 #: constraints.static: which plant-measured limits a candidate must never exceed
 STATIC_SETS = ("guarded", "fail_safe", "all")
@@ -590,6 +590,43 @@ def _validate(pb, cfg, base_ex, chosen: dict, guarded) -> dict:
     ok = np.isfinite(b) and np.isfinite(t) and b != 0 and not pb.maximize  # a knob's own value is no improvement
     out["improvement"] = float((b - t) / abs(b)) if ok else None
     return out
+
+
+def revalidate(folder, *, quiet: bool = False, backend=None) -> dict:
+    """Measure a tuning result's chosen and base settings on its validation motions again,
+    with this version of erg_jax (after a change of the metrics or the statistics): the
+    problem is the one in the folder's manifest, the chosen setting its ``best.json``'s.
+    Rewrites ``best.json``'s ``validation`` (with ``revalidated``: date, versions, commit)
+    and the validation in ``tuned.toml``'s provenance; the search is not repeated."""
+    import tomllib
+
+    from erg_jax import config, provenance
+    from erg_jax.batch import store
+    from erg_jax.deploy import export
+
+    folder = pathlib.Path(folder)
+    man = store.manifest(folder, "erg-jax tune")
+    best_path = folder / "best.json"
+    if not best_path.is_file() or not (folder / "tuned.toml").is_file():
+        raise ErgJaxError(f"{folder}: no best.json and tuned.toml: a tuning run without a feasible candidate has "
+                          f"nothing to revalidate")
+    result = json.loads(best_path.read_text())
+    pb = loads(man["problem"], result["problem_file"])
+    say = (lambda *a: None) if quiet else (lambda *a: print(*a, file=sys.stderr, flush=True))  # noqa: E731
+    cfg = config.load(pb.base, list(pb.overrides))
+    base_ex = config.build(cfg, backend=backend)
+    chosen = {n: float(result["best_on_training"][n]) for n in pb.free}
+    say(f"erg-jax tune --revalidate {folder}: base and chosen setting on the {_validation_label(pb)} motions")
+    validation = _validate(pb, cfg, base_ex, chosen, guarded_by(cfg.erg["dsm"]))
+    stamp = {"date": provenance.now_utc(), "versions": provenance.versions(), "git": provenance.git_commit()}
+    result.update(validation=validation, validation_set=_validation_label(pb), revalidated=stamp)
+    prov = tomllib.loads((folder / "tuned.toml").read_text()).get("provenance", {})
+    prov.update(validation=json.dumps(validation), validation_set=_validation_label(pb),
+                revalidated=json.dumps(stamp))
+    tuned = config.load(pb.base, list(pb.overrides) + knobs.knob_overrides(cfg, chosen))
+    export.export(tuned.controller, folder / "tuned.toml", prov)
+    files.write_json(best_path, result, default=float)
+    return result
 
 
 def _pareto(out: pathlib.Path, rows: list[dict], objective: str) -> None:
