@@ -592,12 +592,15 @@ def _validate(pb, cfg, base_ex, chosen: dict, guarded) -> dict:
     return out
 
 
-def revalidate(folder, *, quiet: bool = False, backend=None) -> dict:
-    """Measure a tuning result's chosen and base settings on its validation motions again,
-    with this version of erg_jax (after a change of the metrics or the statistics): the
-    problem is the one in the folder's manifest, the chosen setting its ``best.json``'s.
-    Rewrites ``best.json``'s ``validation`` (with ``revalidated``: date, versions, commit)
-    and the validation in ``tuned.toml``'s provenance; the search is not repeated."""
+def revalidate(folder, pb: Problem | None = None, *, quiet: bool = False, backend=None) -> dict:
+    """Measure a tuning result's chosen setting and the base setting on validation motions
+    again, with this version of erg_jax (after a change of the metrics or the statistics),
+    without repeating the search. The chosen setting is ``folder``'s (``best.json``); the
+    problem (base config, validation motions, constraints, objective) is ``pb``, by
+    default the one in the folder's manifest with paths relative to its recorded problem
+    file. ``pb`` must free the same knobs. Rewrites ``best.json``'s ``validation`` (with
+    ``revalidated``: date, versions, commit, problem file) and the validation in
+    ``tuned.toml``'s provenance."""
     import tomllib
 
     from erg_jax import config, provenance
@@ -611,14 +614,20 @@ def revalidate(folder, *, quiet: bool = False, backend=None) -> dict:
         raise ErgJaxError(f"{folder}: no best.json and tuned.toml: a tuning run without a feasible candidate has "
                           f"nothing to revalidate")
     result = json.loads(best_path.read_text())
-    pb = loads(man["problem"], result["problem_file"])
+    if pb is None:
+        pb = loads(man["problem"], result["problem_file"])
+    tuned_knobs = sorted(k for k in result["best_on_training"] if "." in k)
+    if sorted(pb.free) != tuned_knobs:
+        raise ErgJaxError(f"{pb.source}: frees {sorted(pb.free)}, but {folder} tuned {tuned_knobs}")
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, file=sys.stderr, flush=True))  # noqa: E731
     cfg = config.load(pb.base, list(pb.overrides))
     base_ex = config.build(cfg, backend=backend)
     chosen = {n: float(result["best_on_training"][n]) for n in pb.free}
-    say(f"erg-jax tune --revalidate {folder}: base and chosen setting on the {_validation_label(pb)} motions")
+    say(f"erg-jax tune --revalidate {folder}: the base and the chosen setting on the validation motions "
+        f"{_validation_label(pb)} of {pb.source}")
     validation = _validate(pb, cfg, base_ex, chosen, guarded_by(cfg.erg["dsm"]))
-    stamp = {"date": provenance.now_utc(), "versions": provenance.versions(), "git": provenance.git_commit()}
+    stamp = {"date": provenance.now_utc(), "versions": provenance.versions(), "git": provenance.git_commit(),
+             "problem_file": pb.source}
     result.update(validation=validation, validation_set=_validation_label(pb), revalidated=stamp)
     prov = tomllib.loads((folder / "tuned.toml").read_text()).get("provenance", {})
     prov.update(validation=json.dumps(validation), validation_set=_validation_label(pb),

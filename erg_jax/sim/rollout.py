@@ -178,15 +178,21 @@ def perceived(tracks: Obstacles, key: jax.Array, noise, delay: int, t_erg: float
     Depends on the tracks and the noise only, not on the robot: a pure function,
     the same samples as the single-instance controller gets.
     """
-    first = jax.tree.map(lambda x: x[0], tracks)
-
     def step(track, k):
-        seen = sensed(tracks, k, delay, noise, key)
-        track = tracking.push(track, seen)
-        return track, (seen, tracking.velocity(track, t_erg))
+        track, seen, velocity = perceive(tracks, track, k, key, noise, delay, t_erg)
+        return track, (seen, velocity)
 
-    _, (seen, velocities) = jax.lax.scan(step, tracking.init(first), jnp.arange(n_updates))
+    _, (seen, velocities) = jax.lax.scan(step, tracking.init(jax.tree.map(lambda x: x[0], tracks)),
+                                         jnp.arange(n_updates))
     return seen, velocities
+
+
+def perceive(tracks: Obstacles, track: tracking.TrackState, k, key, noise, delay: int, t_erg: float):
+    """One update of :func:`perceived`: ``(track, seen, velocity)`` at update k, from the
+    tracker's state after update k − 1 (the rollout carries it in its scan)."""
+    seen = sensed(tracks, k, delay, noise, key)
+    track = tracking.push(track, seen)
+    return track, seen, tracking.velocity(track, t_erg)
 
 
 def contact_kinematics(arm: dynamics.ArmModel, link_radii, q, qd, kin, obstacles: Obstacles):
@@ -239,19 +245,15 @@ def rollout(params: Params, world: World, key: jax.Array, shape: RolloutShape) -
     dtype = world.q0.dtype
     t_erg = structure.t_erg
 
-    if shape.moving_obstacles:
-        # what the controller sees: `sensing_delay` updates old, noisy, velocities tracked
-        seen_all, velocities_all = perceived(
-            tracks, key, world.sensing_noise, shape.sensing_delay, t_erg, shape.n_updates
-        )
-
     def period(carry, k):
-        state, q_v = carry
+        state, q_v, track = carry
         q_r = reference_at(world, k)
         if shape.moving_obstacles:
             obstacles = jax.tree.map(lambda x: x[k], tracks)  # the truth: plant and metrics
-            seen = jax.tree.map(lambda x: x[k], seen_all)
-            velocities = jax.tree.map(lambda x: x[k], velocities_all)
+            # what the controller sees: `sensing_delay` updates old, noisy, velocities tracked
+            # (the tracker's few samples ride in the carry: precomputed (T, ...) tracks of what
+            # was seen cost 40 % of a batched 10 s rollout on a CPU, measured)
+            track, seen, velocities = perceive(tracks, track, k, key, world.sensing_noise, shape.sensing_delay, t_erg)
         else:
             obstacles = seen = tracks
             velocities = None
@@ -305,10 +307,11 @@ def rollout(params: Params, world: World, key: jax.Array, shape: RolloutShape) -
             violation=worst,
             nonfinite=~finite,
         )
-        return (state_next, q_v_new), rec
+        return (state_next, q_v_new, track), rec
 
     state0 = plant.init(world.q0)
-    _, record = jax.lax.scan(period, (state0, world.q0), jnp.arange(shape.n_updates))
+    track0 = tracking.init(jax.tree.map(lambda x: x[0], tracks)) if shape.moving_obstacles else None
+    _, record = jax.lax.scan(period, (state0, world.q0, track0), jnp.arange(shape.n_updates))
     return record
 
 
