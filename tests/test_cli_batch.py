@@ -81,8 +81,10 @@ def test_tune_through_the_cli(tmp_path, capsys):
     assert again["validation"] == best["validation"] and again["revalidated"]["versions"]["jax"]
     assert "revalidated" in export.provenance_of(out / "tuned.toml")
     assert export.load(out / "tuned.toml").erg == tuned.erg
-    assert cli.main(["tune", str(_problem(tmp_path)), "--revalidate", str(out)]) == 2
-    assert "takes the problem from DIR's manifest" in capsys.readouterr().err
+    other = _problem(tmp_path, zeta=(0.03, 0.6)).read_text().replace("erg.kappa_s", "erg.kappa_c")
+    (tmp_path / "other.toml").write_text(other)
+    assert cli.main(["tune", str(tmp_path / "other.toml"), "--revalidate", str(out)]) == 2
+    assert "frees ['erg.delta_s', 'erg.kappa_c', 'erg.zeta_s'], but" in capsys.readouterr().err
 
     # an existing folder needs --force; a run without a feasible candidate replaces it and exports nothing
     assert cli.main(["tune", str(_problem(tmp_path)), "--out", str(out)]) == 2

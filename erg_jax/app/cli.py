@@ -6,7 +6,7 @@
     erg-jax replay DIR --param-set P --scenario S [--out DIR]          one rollout of a sweep, alone
     erg-jax viz DIR [--worst K] [--by METRIC] [--spawn]                rerun recordings of the worst
     erg-jax tune PROBLEM.toml [--out DIR] [--force]                    search the knobs, export tuned.toml
-    erg-jax tune --revalidate DIR                                      measure a tuning result again
+    erg-jax tune [PROBLEM.toml] --revalidate DIR                       measure a tuning result again
     erg-jax export CONFIG --out tuned.toml [--set key=value ...]       a config's controller as tuned.toml
     erg-jax drive CONFIG [--tuned FILE] [--duration S] [--log DIR]     the simulated arm in real time
     erg-jax bench [--workload erg|sweep|controller] [--out DIR]        benchmarks → results/bench/
@@ -180,11 +180,11 @@ def _cmd_tune(args) -> int:
     from erg_jax.batch import tune
 
     if args.revalidate:
-        if args.problem:
-            raise ErgJaxError("tune --revalidate DIR takes the problem from DIR's manifest: give no PROBLEM.toml")
-        res = tune.revalidate(args.revalidate, backend=args.backend)
-        val, pb = res["validation"], tune.loads(
-            json.loads((pathlib.Path(args.revalidate) / "manifest.json").read_text())["problem"], res["problem_file"])
+        pb = tune.load(args.problem) if args.problem else None
+        res = tune.revalidate(args.revalidate, pb, backend=args.backend)
+        val = res["validation"]
+        pb = pb or tune.loads(json.loads((pathlib.Path(args.revalidate) / "manifest.json").read_text())["problem"],
+                              res["problem_file"])
         out = pathlib.Path(args.revalidate)
     else:
         if not args.problem:
@@ -325,8 +325,9 @@ def main(argv=None) -> int:
     tu = sub.add_parser("tune", help="search the controller's knobs for a tuning problem and export the result")
     tu.add_argument("problem", nargs="?", help="tuning problem TOML, e.g. sweeps/exp6-tune.toml")
     tu.add_argument("--revalidate", metavar="DIR",
-                    help="measure a finished tuning result's base and chosen settings on its validation motions "
-                         "again (this erg_jax's metrics and statistics); rewrites DIR/best.json and tuned.toml")
+                    help="measure a finished tuning result's chosen setting and the base setting on validation "
+                         "motions again (this erg_jax's metrics and statistics; PROBLEM.toml's motions if given, "
+                         "else the folder's own problem); rewrites DIR/best.json and tuned.toml")
     tu.add_argument("--out", help="results folder (default: results/tune/<name>)")
     tu.add_argument("--force", action="store_true")
     tu.add_argument("--backend", choices=["auto", "jax", "mjx"], default=None)
