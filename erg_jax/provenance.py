@@ -11,12 +11,13 @@ import sys
 
 __all__ = ["versions", "git_commit", "device_info", "now_utc"]
 
-_PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "numpy", "optax", "rerun-sdk")
+_PACKAGES = ("erg_jax", "jax", "jaxlib", "mujoco", "mujoco-mjx", "numpy", "optax", "rerun-sdk")
 
 
-def versions() -> dict:
+def versions(packages=_PACKAGES) -> dict:
+    """Python, the platform and the installed version of each of ``packages`` (None if absent)."""
     out = {"python": sys.version.split()[0], "platform": platform.platform()}
-    for name in _PACKAGES:
+    for name in packages:
         try:
             out[name] = importlib.metadata.version(name)
         except importlib.metadata.PackageNotFoundError:

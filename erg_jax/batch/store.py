@@ -15,7 +15,6 @@ new chunks would be mixed in one table. :func:`replay` re-simulates one
 from __future__ import annotations
 
 import hashlib
-import importlib.metadata
 import json
 import pathlib
 
@@ -54,13 +53,10 @@ def _jsonable(x):
 
 
 def _versions() -> dict:
-    out = {}
-    for name in _VERSIONED:
-        try:
-            out[name] = importlib.metadata.version(name)
-        except importlib.metadata.PackageNotFoundError:
-            out[name] = None
-    return out
+    from erg_jax import provenance
+
+    v = provenance.versions(_VERSIONED)
+    return {k: v[k] for k in _VERSIONED}
 
 
 def fingerprint(sweep_text: str, cfg, plan, backend: str, dtype: str, device_kind: str) -> dict:
