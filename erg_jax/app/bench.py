@@ -23,6 +23,7 @@ import time
 
 import numpy as np
 
+from erg_jax import files
 from erg_jax.errors import InputError
 from erg_jax.sim.plant import BACKENDS
 
@@ -222,9 +223,7 @@ def main(out_dir: pathlib.Path = pathlib.Path("results/bench"), quick: bool = Fa
     path = out_dir / f"{result['date'][:10]}-{kind}.json"
 
     def save():
-        tmp = path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(result, indent=2) + "\n")
-        tmp.replace(path)
+        files.write_json(path, result)
 
     for dt in ("float32", "float64"):
         result["erg_update_single"].append(erg_update_latency(dt, repeats))
@@ -394,10 +393,10 @@ def sweep_main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=No
         done = list(result["rows"])
 
         def save(rows, done=done):
-            path.write_text(json.dumps({**result, "rows": done + rows}, indent=2) + "\n")
+            files.write_json(path, {**result, "rows": done + rows})
 
         result["rows"] = done + sweep_workload(dtype, backend, batches, loop_n, duration, on_row=save)
-        path.write_text(json.dumps(result, indent=2) + "\n")
+        files.write_json(path, result)
     best = max((r for r in result["rows"] if r["batch"] > 1), key=lambda r: r["rollouts_per_s"])
     loop = [r for r in result["rows"] if r["batch"] == 1 and r["plant_backend"] == best["plant_backend"]][0]
     result["best"] = {
@@ -407,7 +406,7 @@ def sweep_main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=No
         "estimated_s_for_262144_rollouts": 262144 / best["rollouts_per_s"] * (10.0 / duration),
         "target_predicted_steps_per_s": 1e8, "target_s_for_262144_rollouts": 600,
     }
-    path.write_text(json.dumps(result, indent=2) + "\n")
+    files.write_json(path, result)
     print(json.dumps(result["best"], indent=2))
     print(f"wrote {path}")
     return result
@@ -478,6 +477,6 @@ def controller_main(out_dir: pathlib.Path = pathlib.Path("results/bench"), repea
     out_dir.mkdir(parents=True, exist_ok=True)
     kind = re.sub(r"[^A-Za-z0-9]+", "-", dev["device_kind"]).strip("-").lower() or dev["backend"]
     path = out_dir / f"{result['date'][:10]}-{kind}-controller.json"
-    path.write_text(json.dumps(result, indent=2) + "\n")
+    files.write_json(path, result)
     print(f"wrote {path}")
     return result

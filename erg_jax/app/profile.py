@@ -113,7 +113,7 @@ def main(argv=None) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from erg_jax import config, provenance
+    from erg_jax import config, files, provenance
     from erg_jax.app import bench
     from erg_jax.batch import evaluate
     from erg_jax.law import dsm
@@ -129,7 +129,7 @@ def main(argv=None) -> dict:
                           "wall, link capsules, 100-step prediction, jax plant"}
 
     def save():
-        path.write_text(json.dumps(result, indent=2, default=str) + "\n")
+        files.write_json(path, result, default=str)
         print(f"saved {path}", flush=True)
 
     base = bench.sweep_experiment(dtype, "jax", args.duration)

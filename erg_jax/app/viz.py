@@ -33,6 +33,7 @@ import pathlib
 
 import numpy as np
 
+from erg_jax import files
 from erg_jax.errors import ErgJaxError
 from erg_jax.law import dynamics, geometry, navigation
 from erg_jax.law.params import DSM_TERMS
@@ -491,9 +492,7 @@ def viz(folder, by: str, worst: int = 3, out=None, spawn: bool = False, quiet: b
     names = {x["file"] for x in entries}
     index = {"folder": str(folder), "date": provenance.now_utc(),
              "recordings": [x for x in old if x["file"] not in names] + entries}
-    tmp = index_path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(index, indent=2) + "\n")
-    tmp.replace(index_path)
+    files.write_json(index_path, index)
     if spawn and entries:
         import shutil
         import subprocess
