@@ -87,7 +87,9 @@ def test_a_tiny_tuning_run_writes_everything_and_validates_on_unseen_motions(tmp
     assert best["objective"] == min(feas)
     val = res["validation"]
     assert set(val) == {"validated_on", "base", "tuned", "improvement"} and val["tuned"]["parameters"]["erg.kappa_s"] == best["erg.kappa_s"]
-    assert val["tuned"]["contact"]["count"] <= 3
+    # measured on the 3 validation motions, not on the 2 it was chosen on
+    assert val["tuned"]["contact"]["n"] == 3 and val["tuned"]["objective_n"] == 3
+    assert val["tuned"]["objective_mean"] != pytest.approx(best["objective"], rel=1e-9)
     tuned = export.load(tmp_path / "out" / "tuned.toml")
     assert tuned.erg["kappa_s"] == pytest.approx(best["erg.kappa_s"])
     stored = json.loads(export.provenance_of(tmp_path / "out" / "tuned.toml")["validation"])
