@@ -11,7 +11,7 @@
   sphere where the two points coincide), for pictures and distances; they
   never collide (contype = conaffinity = 0): this plant is contact-free.
 
-  Not in this file, set from configuration by erg_jax.robot.load_mjmodel:
+  Not in this file, set from configuration by erg_jax.law.robot.load_mjmodel:
   the payload (a body "payload" is added at the flange), rotor inertia
   (armature), joint damping, joint friction. Joint ranges are written for
   reference with limited="false": the real arm's range is guarded by the
