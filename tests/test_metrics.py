@@ -33,8 +33,11 @@ def _record(err, q_v_gap=None, delta=None, delta_raw=None, violation=None, wall=
         delta_raw=f(np.ones(n) if delta_raw is None else delta_raw),
         violation=f(np.zeros((n, len(VIOLATIONS))) if violation is None else violation),
         wall_dist=f(np.zeros((n, 0)) if wall is None else wall),
-        sphere_dist=f(np.zeros((n, 0))), capsule_dist=f(np.zeros((n, 0))),
-        contact_speed=f(np.zeros((n, 0))), contact_mass=f(np.zeros((n, 0))), contact_force=f(np.full(n, np.nan)),
+        wall_min=f(np.zeros((n, 0)) if wall is None else wall),
+        sphere_dist=f(np.zeros((n, 0))), capsule_dist=f(np.zeros((n, 0))), contact_dist_min=f(np.zeros((n, 0))),
+        contact_onsets=f(np.zeros((n, 0), np.int32)), contact_onset_time=f(np.zeros((n, 0))),
+        contact_speed=f(np.zeros((n, 0))), contact_mass=f(np.zeros((n, 0))), contact_time=f(np.zeros(n)),
+        contact_force=f(np.full(n, np.nan)),
         nonfinite=f(np.zeros(n, bool) if nonfinite is None else nonfinite),
     )
     return Record(**fields)

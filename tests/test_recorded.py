@@ -112,7 +112,7 @@ def test_a_recorded_motion_drives_a_rollout_and_bad_files_stop_the_cli(tmp_path,
     ab = b - a
     ab2 = np.sum(ab * ab, -1)
     lam = np.clip(np.sum((head[:, None] - a) * ab, -1) / np.where(ab2 > 0, ab2, 1.0), 0.0, 1.0)
-    d_link = np.linalg.norm(a + lam[..., None] * ab - head[:, None], axis=-1) - np.asarray(ex.params.link_radii)
+    d_link = np.linalg.norm(a + lam[..., None] * ab - head[:, None], axis=-1) - np.asarray(ex.world.plant.link_radii)
     want = d_link.min(axis=1) - cfg.human["head_radius"]
     np.testing.assert_allclose(ts["sphere_dist"][:, 0], want, atol=1e-9, err_msg="head distance to the file's head")
     _write_csv(tmp_path / "bad.csv", d, lambda h, r: (h[:-1], [x[:-1] for x in r]))

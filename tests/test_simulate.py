@@ -15,8 +15,13 @@ from erg_jax.sim import metrics, rollout as simulate
 CONFIGS = pathlib.Path(__file__).resolve().parent.parent / "configs"
 
 
+#: The paper judges its robot as line segments through the joint points (c·p_i ≤ d, eqs. 38-40):
+#: its published behaviour is reproduced with that geometry, not the physical capsules.
+PAPER_GEOMETRY = ("plant.robot.link_radii=[0,0,0,0,0,0,0]",)
+
+
 @functools.lru_cache(maxsize=None)
-def _run(name: str, overrides: tuple = ()):
+def _run(name: str, overrides: tuple = PAPER_GEOMETRY):
     cfg = config.load(CONFIGS / f"{name}.toml", list(overrides))
     ex = config.build(cfg, backend="jax")
     rec = jax.jit(simulate.rollout, static_argnums=3)(ex.params, ex.world, jax.random.key(0), ex.shape)
@@ -59,6 +64,25 @@ def test_exp3_with_wall_dsm_never_crosses_and_settles_short_of_the_reference():
     assert m["time_to_target"][0] is not None and m["time_to_target"][1] is None
     for k in ("violation_torque", "violation_joint", "violation_joint_speed"):
         assert m[k] <= 1e-6, (k, m[k])
+
+
+def test_the_true_geometry_judges_and_does_not_act():
+    """Exp 3 with the physical link capsules (the default): the same trajectory as with the
+    paper's points (the JAX plant has no contact, the controller assumes 0 either way), but
+    the distances are the capsules' (brute force here), so the thick arm is found inside the
+    wall the point-robot never crosses."""
+    ex0, rec0, m0 = _run("exp3")
+    ex, rec, m = _run("exp3", ())
+    np.testing.assert_array_equal(np.asarray(rec.q), np.asarray(rec0.q))
+    radii = np.asarray(ex.world.plant.link_radii)
+    assert radii.min() > 0.05
+    point_r = np.concatenate([radii[:1], np.maximum(radii[:-1], radii[1:]), radii[-1:]])
+    c, d = np.asarray(ex.world.obstacles.wall_normal[0]), float(ex.world.obstacles.wall_offset[0])
+    pts = np.asarray(jax.vmap(lambda q: dynamics.points(ex.world.plant.arm, q))(rec.q))  # (T, 8, 3)
+    want = np.min(d - pts @ c - point_r[None], axis=1)
+    np.testing.assert_allclose(np.asarray(rec.wall_dist[:, 0]), want, atol=1e-12)
+    assert m0["violation_wall"] == 0.0 and m["violation_wall"] > 0.01, (m0["violation_wall"], m["violation_wall"])
+    assert m["min_wall_distance"] <= want.min() + 1e-12  # the 1 kHz minimum is no larger than the 100 Hz one
 
 
 def test_vmapped_parameter_batch_equals_loop_of_single_rollouts():
@@ -113,6 +137,7 @@ def test_static_safety_random_references_and_walls(overrides):
             "scenario.duration=4.0",
             "scenario.references=[{time=0.2,q=[0.72,0.21,0.05,-2.47,-0.07,2.69,0.75]}]",
             "erg.dsm=['torque','joint','joint_speed','ee_speed','wall','energy']",
+            *PAPER_GEOMETRY,  # the paper's guarantee is for its point robot
             *overrides,
         ],
     )
@@ -134,7 +159,7 @@ def test_static_safety_random_references_and_walls(overrides):
     batch = sc.__class__(q0=sc.q0, ref_q=jnp.asarray(refs)[:, None, :], ref_start=sc.ref_start, obstacles=obs, plant=sc.plant)
     axes = sc.__class__(q0=None, ref_q=0, ref_start=None,
                         obstacles=obs.__class__(**{k: (0 if k.startswith("wall") else None) for k in vars(obs)}),
-                        plant=None, sensing_noise=None)
+                        plant=None, sensing_noise=None, sensing_delay=None, control_latency=None)
     fn = jax.jit(jax.vmap(simulate.rollout, in_axes=(None, axes, None, None)), static_argnums=3)
     rec = fn(ex.params, batch, jax.random.key(0), ex.shape)
     worst = np.asarray(rec.violation).max(axis=1)  # (n, 7)
@@ -202,12 +227,12 @@ def test_sensing_delay_and_noise_reach_the_controller_not_the_metrics():
     # the record's distances are those of the robot's q to the true track, by brute force ...
     rows = np.arange(0, ex.shape.n_updates, 4)
     at = lambda obs: jax.tree.map(lambda x: np.asarray(x)[rows], obs)  # noqa: E731
-    arm, radii = ex.world.plant.arm, ex.params.link_radii
+    arm, radii = ex.world.plant.arm, ex.world.plant.link_radii  # the true robot's capsules judge
     sph, cap = _distances(arm, radii, np.asarray(rec1.q)[rows], at(tracks))
     np.testing.assert_allclose(np.asarray(rec1.sphere_dist)[rows], sph, atol=1e-9, err_msg="sphere_dist: true track")
     np.testing.assert_allclose(np.asarray(rec1.capsule_dist)[rows], cap, atol=1e-4, err_msg="capsule_dist: true track")
     # ... not to the late, noisy track the controller saw
-    seen_all, _ = perceived(tracks, jax.random.key(0), ex.world.sensing_noise, ex.shape.sensing_delay, ex.t_erg,
+    seen_all, _ = perceived(tracks, jax.random.key(0), ex.world.sensing_noise, ex.world.sensing_delay, ex.t_erg,
                             ex.shape.n_updates)
     sph_seen, cap_seen = _distances(arm, radii, np.asarray(rec1.q)[rows], at(seen_all))
     assert np.abs(sph_seen - sph).max() > 5e-3 and np.abs(cap_seen - cap).max() > 5e-3

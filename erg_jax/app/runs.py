@@ -31,6 +31,12 @@ def write_timeseries(record, directory: pathlib.Path) -> list[pathlib.Path]:
     cols += [(f"ee_twist_{a}", r["ee_twist"][:, i]) for i, a in enumerate(("vx", "vy", "vz", "wx", "wy", "wz"))]
     for field, label in (("wall_dist", "wall"), ("sphere_dist", "sphere"), ("capsule_dist", "capsule")):
         cols += [(f"{label}{j + 1}_distance", r[field][:, j]) for j in range(r[field].shape[1])]
+    # the closest over each period's 1 kHz plant steps, and the contact onsets there
+    cols += [(f"wall{j + 1}_distance_min", r["wall_min"][:, j]) for j in range(r["wall_min"].shape[1])]
+    n_s = r["sphere_dist"].shape[1]
+    names = [f"sphere{j + 1}" for j in range(n_s)] + [f"capsule{j + 1}" for j in range(r["capsule_dist"].shape[1])]
+    cols += [(f"{nm}_distance_min", r["contact_dist_min"][:, j]) for j, nm in enumerate(names)]
+    cols += [(f"{nm}_onsets", r["contact_onsets"][:, j]) for j, nm in enumerate(names)]
     cols += [(name, r["violation"][:, i]) for i, name in enumerate(VIOLATIONS)]
     cols += [("nonfinite", r["nonfinite"].astype(int))]
     path = directory / "timeseries.csv"
@@ -133,6 +139,7 @@ def run_experiment(cfg, out: pathlib.Path, *, overrides=(), force: bool = False,
         record, ex.ref_start, cfg.metrics["target_tolerance"], ex.t_erg, ex.body_mass, ex.energy_limit,
         cfg.metrics["moving_threshold"],
     ))
+    m["geometry"] = config_lib.geometry(cfg)
     if cfg.pose_reference is not None:
         if cfg.pose_reference["kind"] == "plate":  # a moving target has no "steps": see tracking_error_integral
             m["time_to_target"] = None
@@ -146,6 +153,7 @@ def run_experiment(cfg, out: pathlib.Path, *, overrides=(), force: bool = False,
             "backend": ex.backend, "dtype": cfg.plant["dtype"], "versions": provenance.versions(),
             "git": provenance.git_commit(), "device": provenance.device_info(), "date": provenance.now_utc(),
             "wall_time_s": {"compile": t_compile, "run": t_run}, "units": metrics.METRIC_UNITS,
+            "geometry": m["geometry"],
             "files": ["metrics.json", "timeseries.npz", "timeseries.csv", "plot.png"],
         }, allow_nan=False)
     say(f"  wrote {out}/ (metrics.json, manifest.json, timeseries.npz/.csv, plot.png)")

@@ -267,7 +267,7 @@ def record(path, ex, sc, rec, *, title: str, summary_md: str, mismatch: list[str
     t = r["t"]
     n = t.shape[0]
     model = p.model
-    radii = np.asarray(p.link_radii, np.float64)
+    radii = np.asarray(ex.world.plant.link_radii, np.float64)  # the true robot's capsules, as the metrics
     stream = rr.RecordingStream(application_id, recording_id=pathlib.Path(path).stem)
     stream.set_log_time_enabled(False)  # one timeline: simulated time in seconds
     stream.set_log_tick_enabled(False)
@@ -332,17 +332,17 @@ def record(path, ex, sc, rec, *, title: str, summary_md: str, mismatch: list[str
     dist = np.concatenate([r["sphere_dist"], r["capsule_dist"]], axis=1)
     v_towards = np.maximum(r["contact_speed"], 0.0)
     ratio = metrics.energy_ratio(v_towards, r["contact_mass"], body_mass[None, :], energy_limit[None, :])
-    inside = dist < 0
-    onset = inside & ~np.concatenate([np.zeros_like(inside[:1]), inside[:-1]], axis=0)
+    onset = r["contact_onsets"] > 0  # onsets at 1 kHz within each period (speed and mass at the first)
 
     sensed = None
-    noisy = float(np.asarray(sc.sensing_noise)) > 0 or ex.shape.sensing_delay > 0
+    delay = int(np.asarray(sc.sensing_delay))
+    noisy = float(np.asarray(sc.sensing_noise)) > 0 or delay > 0
     if moving and noisy and key is not None and n_sph + n_cap:
         import jax.numpy as jnp
 
         from erg_jax.sim import rollout as simulate
 
-        seen = jax.vmap(lambda k: simulate.sensed(sc.obstacles, k, ex.shape.sensing_delay, sc.sensing_noise, key))(
+        seen = jax.vmap(lambda k: simulate.sensed(sc.obstacles, k, delay, sc.sensing_noise, key))(
             jnp.arange(n))
         sensed = {k: np.asarray(v, np.float64) for k, v in vars(seen).items()}
 

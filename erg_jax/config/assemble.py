@@ -21,7 +21,7 @@ from erg_jax.law import robot as robot_lib
 from erg_jax.law import settings
 
 __all__ = ["Experiment", "build", "resolve_backend", "human_body", "static_obstacles", "with_people",
-           "sample_people"]
+           "sample_people", "geometry"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -107,6 +107,7 @@ def build(cfg: Config, backend: str | None = None):
         ref_start = np.zeros(1, np.int32)
     backend = resolve_backend(backend or cfg.plant["backend"])
     true_robot = settings.robot_config(cfg.plant["robot"])
+    true_radii = np.asarray(cfg.plant["robot"]["link_radii"], np.float64)  # the geometry that judges
     if backend == "mjx":
         people = None
         if moving:  # the person's spheres and capsules (the last in the lists) collide with the arm
@@ -117,11 +118,9 @@ def build(cfg: Config, backend: str | None = None):
                 capsule_radius=tuple(float(x) for x in np.asarray(obstacles.capsule_radius[0, -n_c:])),
                 capsule_length=tuple(float(x) for x in np.linalg.norm(seg, axis=-1)),
             )
-        the_plant = plant_lib.mjx_plant(
-            true_robot, dtype, cfg.plant["dt"], people=people, link_radii=np.asarray(params.link_radii)
-        )
+        the_plant = plant_lib.mjx_plant(true_robot, dtype, cfg.plant["dt"], people=people, link_radii=true_radii)
     else:
-        the_plant = plant_lib.jax_plant(true_robot, dtype, cfg.plant["dt"])
+        the_plant = plant_lib.jax_plant(true_robot, dtype, cfg.plant["dt"], link_radii=true_radii)
     world = simulate.World(
         q0=f(sc["q0"]),
         ref_q=f(ref_q),
@@ -129,19 +128,32 @@ def build(cfg: Config, backend: str | None = None):
         obstacles=obstacles,
         plant=the_plant,
         sensing_noise=f(cfg.sensing["noise"]),
+        sensing_delay=jnp.asarray(int(round(cfg.sensing["delay"] / erg["t_erg"])), jnp.int32),
+        control_latency=jnp.asarray(cfg.plant["latency"], jnp.int32),
     )
     shape = simulate.RolloutShape(
         structure=structure,
         n_updates=n_updates,
         substeps=int(round(erg["t_erg"] / cfg.plant["dt"])),
         moving_obstacles=moving,
-        sensing_delay=int(round(cfg.sensing["delay"] / erg["t_erg"])),
     )
     body_mass, energy_limit = _regions(cfg, body)
     return Experiment(
         config=cfg, params=params, world=world, shape=shape, backend=backend, dtype=dtype, ref_start=ref_start,
         body_mass=body_mass, energy_limit=energy_limit, ik_failures=ik_failures,
     )
+
+
+def geometry(cfg: Config) -> dict:
+    """Which robot geometry judged a run's distances, contacts and energies (for
+    metrics.json and manifests): the true robot's capsules, not the controller's."""
+    return {
+        "judged_by": "plant.robot.link_radii",
+        "plant_link_radii_m": list(cfg.plant["robot"]["link_radii"]),
+        "controller_link_radii_m": list(cfg.erg["link_radii"]),
+        "sampled_at": f"every plant step (plant.dt = {cfg.plant['dt']:g} s); obstacle tracks interpolated linearly "
+                      "between ERG updates",
+    }
 
 
 def _pick_and_place(pr: dict, params, q0, rot0, t_erg: float):

@@ -83,11 +83,21 @@ SCENARIO = Section("scenario", "the world of a run: length, start, targets, stat
     rows("capsules", CAPSULE, "static capsules [{start, end, radius}]"),
 ])
 
+#: The true robot: [robot]'s rows (defaults: the controller's [robot]) and the geometry that judges.
+PLANT_ROBOT = Section("robot", "the true robot, if it differs from [robot] (default: [robot])", list(settings.ROBOT.fields.values()) + [
+    vector("link_radii", robot_lib.SAFETY_SHIELD_RADII.tolist(), N, "m",
+           "the true robot's link capsule radii (links 1-7): every distance, contact, energy, the MJX contact "
+           "geoms and the recordings use them (default: the Panda's physical capsules, shared/panda/facts.md); "
+           "erg.link_radii is what the controller assumes", ge=0.0),
+], check=settings.ROBOT.check)
+
 PLANT = Section("plant", "the simulated robot", [
     choice("backend", "auto", ("auto", "jax", "mjx"), "auto: mjx on a GPU, the JAX plant otherwise"),
     number("dt", 0.001, "s", "plant step (PD+g rate)", gt=0.0, le=0.01),
     choice("dtype", "float64", ("float64", "float32"), "floating point type of the whole run"),
-    section(settings.ROBOT, "the true robot, if it differs from [robot] (default: [robot])"),
+    integer("latency", 0, "plant steps", "the applied torque lags the command by this many 1 kHz steps (a real "
+            "1 kHz loop sends its command in the next cycle: 1)", ge=0, le=1),
+    section(PLANT_ROBOT),
 ])
 
 METRICS = Section("metrics", "how a rollout is judged", [
@@ -196,7 +206,8 @@ def validate(raw: dict, source: str | None = None) -> Config:
     plant_raw = dict(c.keys("plant", raw.get("plant", {}), PLANT.fields))
     plant_robot = plant_raw.pop("robot", None)
     plant = PLANT.validate(plant_raw, c)
-    plant["robot"] = settings.ROBOT.validate(plant_robot, c, prefix="plant.robot", defaults=robot)
+    plant["robot"] = PLANT_ROBOT.validate(plant_robot, c, prefix="plant.robot",
+                                          defaults={**robot, "link_radii": PLANT_ROBOT.defaults()["link_radii"]})
     ratio = erg["t_erg"] / plant["dt"]
     if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
         c.fail("erg.t_erg", erg["t_erg"], f"must be a whole multiple of plant.dt = {plant['dt']}")

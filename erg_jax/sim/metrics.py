@@ -35,9 +35,10 @@ METRIC_UNITS = {
     "min_wall_distance": "m",
     "standstill_fraction": "1",
     "tracking_error_integral": "rad·s",
-    "min_distance": "m (signed, surface to surface, spheres and capsules)",
-    "contact_count": "1 (contact onsets)",
-    "contact_time": "s",
+    "min_distance": "m (signed, surface to surface, spheres and capsules; the true robot's capsules, 1 kHz)",
+    "contact_count": "1 (contact onsets, 1 kHz)",
+    "first_contact_time": "s (the first contact onset; null without contact)",
+    "contact_time": "s (plant steps in contact)",
     "contact_energy_ratio_max": "1 (ISO/TS 15066 transferred energy over its body-region limit)",
     "contact_robot_moving": "1 (onsets with the robot moving towards the person faster than the threshold)",
     "contact_speed_max": "m/s",
@@ -81,28 +82,31 @@ def energy_ratio(v, robot_mass, body_mass, energy_limit):
     return 0.5 * mu * v * v / energy_limit
 
 
-def contact_metrics(record: Record, body_mass, energy_limit, t_erg: float, moving_threshold: float) -> dict:
-    """Contacts with spheres and capsules (signed distance < 0), per ISO/TS 15066.
+def contact_metrics(record: Record, body_mass, energy_limit, moving_threshold: float) -> dict:
+    """Contacts with spheres and capsules (signed distance < 0), per ISO/TS 15066,
+    measured at every plant step with the true robot's geometry.
 
     body_mass, energy_limit: (Ns + Nc,) effective human mass (kg) and transferable
     energy (J) of each primitive's body region (inf for inanimate obstacles).
-    At each contact onset: the robot's speed towards the person v (m/s, along the
-    line of closest points), μ = (1/m_H + 1/m_R)⁻¹ with the robot's effective mass
-    m_R, E = ½ μ v², and E over the region's limit.
+    At each contact onset (the first plant step inside): the robot's speed towards
+    the person v (m/s, along the line of closest points), μ = (1/m_H + 1/m_R)⁻¹
+    with the robot's effective mass m_R, E = ½ μ v², and E over the region's
+    limit. Where one primitive has several onsets in one ERG period (in and out
+    within 10 ms), all are counted and the first one's speed and mass stand for them.
     """
-    dist = jnp.concatenate([record.sphere_dist, record.capsule_dist], axis=1)  # (T, K)
-    inside = dist < 0.0
-    before = jnp.concatenate([jnp.zeros_like(inside[:1]), inside[:-1]], axis=0)
-    onset = inside & ~before
+    dist = record.contact_dist_min  # (T, K)
+    onsets = record.contact_onsets
+    onset = onsets > 0
     v = jnp.maximum(record.contact_speed, 0.0)
     ratio = energy_ratio(v, record.contact_mass, body_mass[None, :], energy_limit[None, :])
     zero = jnp.zeros((), dist.dtype)
     return {
         "min_distance": jnp.min(dist, initial=jnp.inf),
-        "contact_count": jnp.sum(onset),
-        "contact_time": jnp.sum(jnp.any(inside, axis=1)) * t_erg,
+        "contact_count": jnp.sum(onsets),
+        "first_contact_time": jnp.min(jnp.where(onset, record.contact_onset_time, jnp.inf), initial=jnp.inf),
+        "contact_time": jnp.sum(record.contact_time),
         "contact_energy_ratio_max": jnp.max(jnp.where(onset, ratio, zero), initial=zero),
-        "contact_robot_moving": jnp.sum(onset & (v > moving_threshold)),
+        "contact_robot_moving": jnp.sum(jnp.where(v > moving_threshold, onsets, 0)),
         "contact_speed_max": jnp.max(jnp.where(onset, v, zero), initial=zero),
         # NaN (→ null) where the plant computes no contact forces
         "contact_force_max": jnp.max(record.contact_force),
@@ -125,7 +129,7 @@ def summarize(
     out["final_reference_gap"] = safe_norm(record.q_r[-1] - record.q_v[-1])
     out["min_dsm"] = jnp.min(record.delta_raw)
     out["time_to_target"] = time_to_target(record, ref_start, tolerance, t_erg)
-    out["min_wall_distance"] = jnp.min(record.wall_dist, initial=jnp.inf)
+    out["min_wall_distance"] = jnp.min(record.wall_min, initial=jnp.inf)
     out["standstill_fraction"] = jnp.mean((record.delta <= 0.0).astype(record.delta.dtype))
     out["tracking_error_integral"] = jnp.sum(safe_norm(record.q_r - record.q)) * t_erg
     k = record.contact_speed.shape[-1]
@@ -134,7 +138,6 @@ def summarize(
         record,
         inf if body_mass is None else jnp.asarray(body_mass, record.q.dtype),
         inf if energy_limit is None else jnp.asarray(energy_limit, record.q.dtype),
-        t_erg,
         moving_threshold,
     ))
     out["nonfinite"] = jnp.any(record.nonfinite)

@@ -69,6 +69,8 @@ class JaxPlant:
     damping: (7,) N·m·s/rad. tau_max: (7,) N·m actuator saturation.
     friction_phi: (3, 7) Gaz parameters; friction_scale: scalar (0 = off).
     dt: s, the physics step (1 ms).
+    link_radii: (7,) m, the true robot's link capsule radii (what the rollout's
+      distances and contacts are measured with; ``[plant.robot] link_radii``).
     """
 
     model: dynamics.ArmModel
@@ -77,6 +79,7 @@ class JaxPlant:
     friction_phi: jax.Array
     friction_scale: jax.Array
     dt: jax.Array
+    link_radii: jax.Array
 
     @property
     def arm(self) -> dynamics.ArmModel:
@@ -103,7 +106,9 @@ class JaxPlant:
         return jnp.full((), jnp.nan, state.q.dtype)
 
 
-def jax_plant(cfg: robot.RobotConfig = robot.RobotConfig(), dtype=jnp.float32, dt: float = 0.001) -> JaxPlant:
+def jax_plant(cfg: robot.RobotConfig = robot.RobotConfig(), dtype=jnp.float32, dt: float = 0.001, *,
+              link_radii=robot.SAFETY_SHIELD_RADII) -> JaxPlant:
+    """The JAX plant of the robot ``cfg``, whose link capsules have ``link_radii`` (m)."""
     f = lambda x: jnp.asarray(np.asarray(x, np.float64), dtype)  # noqa: E731
     return JaxPlant(
         model=dynamics.arm_model(cfg, dtype),
@@ -112,6 +117,7 @@ def jax_plant(cfg: robot.RobotConfig = robot.RobotConfig(), dtype=jnp.float32, d
         friction_phi=f(robot.FRICTION_PHI),
         friction_scale=f(cfg.friction_scale),
         dt=f(dt),
+        link_radii=f(link_radii),
     )
 
 
@@ -127,6 +133,10 @@ class MjxPlant:
     capsules of the true obstacles (the person follows any static obstacles in
     a scenario's lists), so the arm's capsules collide with them.
     touch_adr: addresses in ``sensordata`` of the people's touch sensors (static).
+    link_radii: (7,) m, the true robot's link capsule radii: the model's collision
+      capsules and what the rollout's distances are measured with.
+    link7_body: the body index of link 7 (static): the body that carries the payload
+      (:mod:`erg_jax.sim.mismatch` replaces its inertial).
     """
 
     mjx_model: Any
@@ -134,6 +144,8 @@ class MjxPlant:
     tau_max: jax.Array
     friction_phi: jax.Array
     friction_scale: jax.Array
+    link_radii: jax.Array
+    link7_body: int = dataclasses.field(metadata=dict(static=True))
     n_spheres: int = dataclasses.field(default=0, metadata=dict(static=True))
     n_capsules: int = dataclasses.field(default=0, metadata=dict(static=True))
     touch_adr: tuple[int, ...] = dataclasses.field(default=(), metadata=dict(static=True))
@@ -198,7 +210,7 @@ class MjxPlant:
 
 
 def mjx_plant(cfg: robot.RobotConfig = robot.RobotConfig(), dtype=jnp.float32, dt: float = 0.001, *,
-              people: robot.PeopleGeometry | None = None, link_radii=None) -> MjxPlant:
+              people: robot.PeopleGeometry | None = None, link_radii=robot.SAFETY_SHIELD_RADII) -> MjxPlant:
     """The MJX plant; with ``people``, their primitives collide with the arm's link
     capsules (radii ``link_radii``, m; see :func:`robot.load_mjmodel`)."""
     from mujoco import mjx
@@ -215,6 +227,8 @@ def mjx_plant(cfg: robot.RobotConfig = robot.RobotConfig(), dtype=jnp.float32, d
         tau_max=f(robot.TAU_MAX),
         friction_phi=f(robot.FRICTION_PHI),
         friction_scale=f(cfg.friction_scale),
+        link_radii=f(link_radii),
+        link7_body=int(mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, "link7")),
         n_spheres=len(people.sphere_radius) if people else 0,
         n_capsules=len(people.capsule_radius) if people else 0,
         touch_adr=tuple(touch),

@@ -11,6 +11,22 @@ q_r(t_k) and computes q_v(t_k); PD+g then runs every plant step with that
 q_v held until t_{k+1}. The record has one row per ERG update (100 Hz);
 the violation columns are the worst excess over the 1 kHz plant states of
 that period, so no violation between samples is missed.
+
+The true robot judges: every distance, contact, speed towards a person and
+effective mass is computed from the plant's own link capsules
+(``plant.link_radii``, ``[plant.robot] link_radii``), not from what the
+controller assumes (``params.link_radii``, ``erg.link_radii``), at every
+1 kHz plant step. Moving obstacles' tracks have one entry per ERG update;
+the truth between two entries (what the plant collides with and the metrics
+measure) is their linear interpolation at each plant step, while the
+controller sees the sampled, delayed, noisy entries (:func:`perceive`). A
+contact onset is the first plant step inside a primitive; one shorter than
+an ERG period is counted (the record's ``contact_onsets`` and
+``contact_onset_time`` hold each period's onsets at 1 kHz).
+
+``World.control_latency`` (plant steps, 0 or 1) delays the torque: the
+plant applies the command computed one control period earlier, as a
+1 kHz loop that sends its command in the next cycle does.
 """
 
 from __future__ import annotations
@@ -56,9 +72,12 @@ class World:
       ERG update (T, N, ...), each held over its 10 ms period.
     plant: a plant pytree (:mod:`erg_jax.sim.plant`).
     sensing_noise: m, standard deviation of the noise on the obstacle positions
-      the controller sees (moving obstacles only; ``RolloutShape.sensing_delay`` is the
-      latency in ERG updates; see :func:`perceived`). The plant and the metrics use
-      the true geometry.
+      the controller sees (moving obstacles only; see :func:`perceived`). The plant
+      and the metrics use the true geometry.
+    sensing_delay: int, the latency of what the controller sees, in ERG updates
+      (moving obstacles only).
+    control_latency: int, 0 or 1: plant steps by which the applied torque lags
+      the command (1: the command of the previous 1 kHz step).
     """
 
     q0: jax.Array
@@ -67,6 +86,8 @@ class World:
     obstacles: Obstacles
     plant: Any
     sensing_noise: jax.Array | float = 0.0
+    sensing_delay: jax.Array | int = 0
+    control_latency: jax.Array | int = 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,7 +98,6 @@ class RolloutShape:
     n_updates: int
     substeps: int = 10
     moving_obstacles: bool = False
-    sensing_delay: int = 0
 
 
 @jax.tree_util.register_dataclass
@@ -88,15 +108,27 @@ class Record:
     t, q, qd, q_v (applied during the period), q_r, tau_cmd / tau_applied (first
     plant step of the period), delta (Δ), delta_raw (min(Δ_T, Δ_V) before
     clipping), dsm_terms (T, 8) κ-scaled, energy (V at the horizon's end),
-    ee_pos (T, 3), ee_rot (T, 3, 3), ee_twist (T, 6), wall_dist (T, Nw),
-    sphere_dist (T, Ns), capsule_dist (T, Nc) (signed, robot link radii
-    subtracted), contact_speed (T, Ns + Nc) m/s: the speed of the robot's
-    closest point towards each sphere then capsule along the line between the
-    closest points, contact_mass (T, Ns + Nc) kg: the robot's effective mass
-    (uᵀ J M⁻¹ Jᵀ u)⁻¹ there (true model), contact_force (T,) N: the largest
-    summed normal force between arm and people over the period's plant steps
-    (MJX plant; NaN on the JAX plant, which has no contact dynamics), violation (T, 7) worst excess over the period's plant steps
-    (columns :data:`VIOLATIONS`), nonfinite (T,) bool.
+    ee_pos (T, 3), ee_rot (T, 3, 3), ee_twist (T, 6).
+
+    Distances are signed, surface to surface, with the *plant's* link radii:
+    wall_dist (T, Nw), sphere_dist (T, Ns), capsule_dist (T, Nc) at the update
+    instant t_k; wall_min (T, Nw) and contact_dist_min (T, Ns + Nc) (spheres
+    then capsules) the smallest over the period's 1 kHz plant steps.
+
+    Contacts, per sphere then capsule (K = Ns + Nc), at 1 kHz: contact_onsets
+    (T, K) int, onsets in the period (a plant step inside after one outside);
+    contact_onset_time (T, K) s, the time of the period's first onset (NaN if
+    none); contact_speed (T, K) m/s, the speed of the robot's closest point
+    towards the primitive along the line of closest points, and contact_mass
+    (T, K) kg, the robot's effective mass (uᵀ J M⁻¹ Jᵀ u)⁻¹ there (true model),
+    both at the period's first onset, or at t_k where there is none;
+    contact_time (T,) s, the time of the period's plant steps with any contact;
+    contact_force (T,) N: the largest summed normal force between arm and
+    people over the period's plant steps (MJX plant; NaN on the JAX plant,
+    which has no contact dynamics).
+
+    violation (T, 7) worst excess over the period's plant steps (columns
+    :data:`VIOLATIONS`), nonfinite (T,) bool.
     """
 
     t: jax.Array
@@ -116,8 +148,13 @@ class Record:
     wall_dist: jax.Array
     sphere_dist: jax.Array
     capsule_dist: jax.Array
+    wall_min: jax.Array
+    contact_dist_min: jax.Array
+    contact_onsets: jax.Array
+    contact_onset_time: jax.Array
     contact_speed: jax.Array
     contact_mass: jax.Array
+    contact_time: jax.Array
     contact_force: jax.Array
     violation: jax.Array
     nonfinite: jax.Array
@@ -130,11 +167,11 @@ def reference_at(scenario: World, k: jax.Array) -> jax.Array:
     return jnp.where(idx >= 0, ref, scenario.q0)
 
 
-def plant_violations(link_radii, q, qd, tau_cmd, twist, pts, obstacles: Obstacles) -> jax.Array:
-    """(7,) excess of one plant state over the Panda's published limits (≥ 0)."""
+def plant_violations(q, qd, tau_cmd, twist, wall, dist) -> jax.Array:
+    """(7,) excess of one plant state over the Panda's published limits (≥ 0);
+    ``wall`` (Nw,) and ``dist`` (Ns + Nc,): its signed distances (true geometry)."""
     dt = q.dtype
     pos = lambda x: jnp.maximum(x, 0.0)  # noqa: E731
-    wall, sph, cap = obstacle_distances(link_radii, pts, obstacles)
     return jnp.stack(
         [
             pos(jnp.max(jnp.abs(tau_cmd) - jnp.asarray(robot.TAU_MAX, dt))),
@@ -143,7 +180,7 @@ def plant_violations(link_radii, q, qd, tau_cmd, twist, pts, obstacles: Obstacle
             pos(jnp.linalg.norm(twist[:3]) - robot.V_MAX),
             pos(jnp.linalg.norm(twist[3:]) - robot.W_MAX),
             pos(-jnp.min(wall, initial=jnp.inf)),
-            pos(-jnp.minimum(jnp.min(sph, initial=jnp.inf), jnp.min(cap, initial=jnp.inf))),
+            pos(-jnp.min(dist, initial=jnp.inf)),
         ]
     )
 
@@ -196,8 +233,9 @@ def perceive(tracks: Obstacles, track: tracking.TrackState, k, key, noise, delay
 
 
 def contact_kinematics(arm: dynamics.ArmModel, link_radii, q, qd, kin, obstacles: Obstacles):
-    """Per sphere then capsule: the robot's speed towards it (m/s, > 0 approaching)
-    at its closest robot point, and the robot's effective mass there (kg)."""
+    """Per sphere then capsule (K,): the signed surface distance (m, link capsules of
+    ``link_radii``), the robot's speed towards it (m/s, > 0 approaching) at its
+    closest robot point, and the robot's effective mass there (kg)."""
     pts = kin.points
     jacs = dynamics.point_jacobians(arm, q, kin)
     mass = dynamics.mass_matrix(arm, q)
@@ -213,19 +251,33 @@ def contact_kinematics(arm: dynamics.ArmModel, link_radii, q, qd, kin, obstacles
 
     def sphere(center, radius):
         lam, p = jax.vmap(lambda a, b: geometry.closest_on_segment(center, a, b))(pts[:-1], pts[1:])
-        d = jnp.linalg.norm(p - center[None], axis=-1) - link_radii
+        d = geometry.safe_norm(p - center[None]) - link_radii
         i = jnp.argmin(d)
-        return at((i, lam[i], p[i], center))
+        return (d[i] - radius,) + at((i, lam[i], p[i], center))
 
     def capsule(start, end, radius):
         lam, _, p, t = jax.vmap(lambda a, b: geometry.closest_segment_segment(a, b, start, end))(pts[:-1], pts[1:])
-        d = jnp.linalg.norm(p - t, axis=-1) - link_radii
+        d = geometry.safe_norm(p - t) - link_radii
         i = jnp.argmin(d)
-        return at((i, lam[i], p[i], t[i]))
+        return (d[i] - radius,) + at((i, lam[i], p[i], t[i]))
 
-    vs, ms = jax.vmap(sphere)(obstacles.sphere_center, obstacles.sphere_radius)
-    vc, mc = jax.vmap(capsule)(obstacles.capsule_start, obstacles.capsule_end, obstacles.capsule_radius)
-    return jnp.concatenate([vs, vc]), jnp.concatenate([ms, mc])
+    ds, vs, ms = jax.vmap(sphere)(obstacles.sphere_center, obstacles.sphere_radius)
+    dc, vc, mc = jax.vmap(capsule)(obstacles.capsule_start, obstacles.capsule_end, obstacles.capsule_radius)
+    return jnp.concatenate([ds, dc]), jnp.concatenate([vs, vc]), jnp.concatenate([ms, mc])
+
+
+def between(tracks: Obstacles, k, frac) -> Obstacles:
+    """The true obstacles at t_k + frac·T_erg (0 ≤ frac < 1): positions interpolated
+    linearly between track entries k and k + 1 (held after the last); radii and
+    walls of entry k."""
+    last = tracks.sphere_radius.shape[0] - 1
+    now = jax.tree.map(lambda x: x[k], tracks)
+    nxt = jax.tree.map(lambda x: x[jnp.minimum(k + 1, last)], tracks)
+    mix = lambda a, b: a + frac * (b - a)  # noqa: E731
+    return dataclasses.replace(
+        now, sphere_center=mix(now.sphere_center, nxt.sphere_center),
+        capsule_start=mix(now.capsule_start, nxt.capsule_start), capsule_end=mix(now.capsule_end, nxt.capsule_end),
+    )
 
 
 def _twist(arm: dynamics.ArmModel, q, qd, kin):
@@ -240,20 +292,23 @@ def rollout(params: Params, world: World, key: jax.Array, shape: RolloutShape) -
     """
     plant = world.plant
     arm = plant.arm
+    radii = plant.link_radii  # the true robot's capsules judge (the controller's are params.link_radii)
     tracks = world.obstacles
     structure = shape.structure
     dtype = world.q0.dtype
     t_erg = structure.t_erg
+    dt = t_erg / shape.substeps
+    lagged = jnp.asarray(world.control_latency) > 0
 
     def period(carry, k):
-        state, q_v, track = carry
+        state, q_v, track, tau_prev, inside_prev = carry
         q_r = reference_at(world, k)
         if shape.moving_obstacles:
-            obstacles = jax.tree.map(lambda x: x[k], tracks)  # the truth: plant and metrics
+            obstacles = jax.tree.map(lambda x: x[k], tracks)  # the truth at t_k
             # what the controller sees: `sensing_delay` updates old, noisy, velocities tracked
             # (the tracker's few samples ride in the carry: precomputed (T, ...) tracks of what
             # was seen cost 40 % of a batched 10 s rollout on a CPU, measured)
-            track, seen, velocities = perceive(tracks, track, k, key, world.sensing_noise, shape.sensing_delay, t_erg)
+            track, seen, velocities = perceive(tracks, track, k, key, world.sensing_noise, world.sensing_delay, t_erg)
         else:
             obstacles = seen = tracks
             velocities = None
@@ -262,29 +317,38 @@ def rollout(params: Params, world: World, key: jax.Array, shape: RolloutShape) -
         kin0 = dynamics.kinematics(arm, state.q)
         twist0 = _twist(arm, state.q, state.qd, kin0)
 
-        def physics(c, _):
-            st, worst = c
+        def physics(c, j):
+            st, worst, prev = c
+            truth = between(tracks, k, j / shape.substeps) if shape.moving_obstacles else obstacles
             tau_cmd = governor.pd_torque(params, st.q, st.qd, q_v_new)
-            st_next, tau_app, kin = plant.step(st, tau_cmd, obstacles)
-            viol = plant_violations(
-                params.link_radii, st.q, st.qd, tau_cmd, _twist(arm, st.q, st.qd, kin), kin.points, obstacles
-            )
-            return (st_next, jnp.maximum(worst, viol)), (tau_cmd, tau_app, plant.contact_force(st_next))
+            tau_in = jnp.where(lagged, prev, tau_cmd)  # what reaches the joints this step
+            st_next, tau_app, kin = plant.step(st, tau_in, truth)
+            wall = obstacle_distances(radii, kin.points, truth)[0]
+            dist, speed, mass = contact_kinematics(arm, radii, st.q, st.qd, kin, truth)
+            viol = plant_violations(st.q, st.qd, tau_in, _twist(arm, st.q, st.qd, kin), wall, dist)
+            out = (tau_cmd, tau_app, plant.contact_force(st_next), wall, dist, speed, mass)
+            return (st_next, jnp.maximum(worst, viol), tau_cmd), out
 
         worst0 = jnp.zeros((len(VIOLATIONS),), dtype)
-        (state_next, worst), (tau_c, tau_a, force) = jax.lax.scan(
-            physics, (state, worst0), None, length=shape.substeps
+        (state_next, worst, tau_last), (tau_c, tau_a, force, wall_j, dist_j, speed_j, mass_j) = jax.lax.scan(
+            physics, (state, worst0, tau_prev), jnp.arange(shape.substeps)
         )
-        wall, sph, cap = obstacle_distances(params.link_radii, kin0.points, obstacles)
-        c_speed, c_mass = contact_kinematics(arm, params.link_radii, state.q, state.qd, kin0, obstacles)
+        # contacts at 1 kHz: an onset is a plant step inside after one outside
+        inside = dist_j < 0.0  # (substeps, K)
+        onset = inside & ~jnp.concatenate([inside_prev[None], inside[:-1]], axis=0)
+        first = jnp.argmax(onset, axis=0)  # (K,): the period's first onset (0 where none)
+        has = jnp.any(onset, axis=0)
+        at_first = lambda x: jnp.where(has, jnp.take_along_axis(x, first[None], axis=0)[0], x[0])  # noqa: E731
+        n_s = obstacles.sphere_radius.shape[0]
         finite = (
             jnp.all(jnp.isfinite(state.q))
             & jnp.all(jnp.isfinite(state.qd))
             & jnp.all(jnp.isfinite(q_v_new))
             & jnp.isfinite(erg.margin.delta)
         )
+        t_k = k.astype(dtype) * t_erg
         rec = Record(
-            t=k.astype(dtype) * t_erg,
+            t=t_k,
             q=state.q,
             qd=state.qd,
             q_v=q_v_new,
@@ -298,20 +362,29 @@ def rollout(params: Params, world: World, key: jax.Array, shape: RolloutShape) -
             ee_pos=kin0.flange,
             ee_rot=kin0.rot[-1],
             ee_twist=twist0,
-            wall_dist=wall,
-            sphere_dist=sph,
-            capsule_dist=cap,
-            contact_speed=c_speed,
-            contact_mass=c_mass,
+            wall_dist=wall_j[0],
+            sphere_dist=dist_j[0, :n_s],
+            capsule_dist=dist_j[0, n_s:],
+            wall_min=jnp.min(wall_j, axis=0),
+            contact_dist_min=jnp.min(dist_j, axis=0),
+            contact_onsets=jnp.sum(onset, axis=0, dtype=jnp.int32),
+            contact_onset_time=jnp.where(has, t_k + first.astype(dtype) * dt, jnp.nan),
+            contact_speed=at_first(speed_j),
+            contact_mass=at_first(mass_j),
+            contact_time=jnp.sum(jnp.any(inside, axis=1)).astype(dtype) * dt,
             contact_force=jnp.max(force),
             violation=worst,
             nonfinite=~finite,
         )
-        return (state_next, q_v_new, track), rec
+        return (state_next, q_v_new, track, tau_last, inside[-1]), rec
 
     state0 = plant.init(world.q0)
     track0 = tracking.init(jax.tree.map(lambda x: x[0], tracks)) if shape.moving_obstacles else None
-    _, record = jax.lax.scan(period, (state0, world.q0, track0), jnp.arange(shape.n_updates))
+    tau0 = governor.pd_torque(params, world.q0, jnp.zeros_like(world.q0), world.q0)  # holding torque before t = 0
+    first_obs = jax.tree.map(lambda x: x[0], tracks) if shape.moving_obstacles else tracks
+    n_k = first_obs.sphere_radius.shape[0] + first_obs.capsule_radius.shape[0]
+    carry0 = (state0, world.q0, track0, tau0, jnp.zeros((n_k,), bool))
+    _, record = jax.lax.scan(period, carry0, jnp.arange(shape.n_updates))
     return record
 
 
