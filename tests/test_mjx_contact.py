@@ -123,9 +123,10 @@ def test_the_plant_reads_contacts_through_mjx_public_api_only():
 
 
 def test_mjx_rollout_records_contact_forces():
-    """The fast intrusion of test_contact on the MJX plant: identical to the JAX
-    plant until the person touches the arm, then MuJoCo's contact force is
-    recorded (the JAX plant reports null: it has no contact dynamics)."""
+    """The fast intrusion of test_contact on the MJX plant (physical link capsules, the
+    person starting clear of them): identical to the JAX plant until the person touches
+    the arm, then MuJoCo's contact force is recorded (the JAX plant reports null: it has
+    no contact dynamics)."""
     import pathlib
 
     from erg_jax import config
@@ -133,7 +134,7 @@ def test_mjx_rollout_records_contact_forces():
 
     cfg = config.load(
         pathlib.Path(__file__).resolve().parent.parent / "configs" / "exp5.toml",
-        ["human.peak_speed=2.0", "human.target=[0.0, 0.0, 0.40]", "human.shoulder=[0.45, 0.0, 0.55]",
+        ["human.peak_speed=2.0", "human.target=[0.0, 0.0, 0.40]", "human.shoulder=[0.60, 0.0, 0.55]",
          "scenario.duration=1.5"],
     )
     recs, mets = {}, {}
@@ -145,9 +146,9 @@ def test_mjx_rollout_records_contact_forces():
         mets[backend] = metrics.to_json(
             metrics.summarize(rec, ex.ref_start, 0.05, ex.t_erg, ex.body_mass, ex.energy_limit, 0.02)
         )
-    dist = np.concatenate([np.asarray(recs["jax"].sphere_dist), np.asarray(recs["jax"].capsule_dist)], axis=1)
-    assert (dist < 0).any(), "the intrusion must reach the arm"
-    onset = int(np.argmax((dist < 0).any(axis=1)))
+    onsets = np.asarray(recs["jax"].contact_onsets)
+    assert onsets.any(), "the intrusion must reach the arm"
+    onset = int(np.argmax(onsets.any(axis=1)))  # the period of the first plant step inside
     dq = np.abs(np.asarray(recs["mjx"].q[: onset + 1]) - np.asarray(recs["jax"].q[: onset + 1])).max()
     assert dq < 1e-9, f"before contact the plants agree: {dq:.3g} rad"
     force = np.asarray(recs["mjx"].contact_force)

@@ -56,7 +56,7 @@ SCALES = {
     "min_dsm": 100.0,  # Δ up to ~70 here
     "contact_energy_ratio_max": 1.0,
     "contact_speed_max": 1.0,  # m/s
-    "contact_time": 0.01,  # s: one update either way
+    "contact_time": 0.1,  # s: ~100 float32 plant steps summed
     # excess over a limit, in the limit's units
     "violation_torque": 100.0,  # N·m
     "violation_joint": math.pi,  # rad
@@ -109,5 +109,10 @@ def test_float32_evaluate_matches_float64_on_sampled_people():
     np.testing.assert_allclose(t32[~np.isnan(t32)], t64[~np.isnan(t64)], atol=ex64.t_erg + 1e-9)
     np.testing.assert_array_equal(lo["min_wall_distance"], hi["min_wall_distance"])
     np.testing.assert_array_equal(lo["contact_force_max"], hi["contact_force_max"])
-    checked = set(SCALES) | set(COUNTED) | {"time_to_target", "min_wall_distance", "contact_force_max"}
+    # the first onset: the same plant step (or none in both)
+    f32, f64 = np.asarray(lo["first_contact_time"], np.float64), np.asarray(hi["first_contact_time"], np.float64)
+    np.testing.assert_array_equal(np.isinf(f32), np.isinf(f64))
+    np.testing.assert_allclose(f32[np.isfinite(f32)], f64[np.isfinite(f64)], atol=1e-6)
+    checked = set(SCALES) | set(COUNTED) | {"time_to_target", "min_wall_distance", "contact_force_max",
+                                            "first_contact_time"}
     assert checked == set(hi), f"metrics not compared: {sorted(set(hi) ^ checked)}"

@@ -190,9 +190,16 @@ def test_a_recording_holds_the_scene_and_equals_the_rollout_record(results):
     strips = np.array(strips, np.float64)  # (T, Nw + Ns + Nc, 2, 3)
     length = np.linalg.norm(strips[:, :, 1] - strips[:, :, 0], axis=-1)
     radii = np.concatenate([obs.sphere_radius[: len(r["t"])], obs.capsule_radius[: len(r["t"])]], axis=1)
-    np.testing.assert_allclose(length[:, 1:] - radii, np.concatenate([r["sphere_dist"], r["capsule_dist"]], 1),
-                               atol=1e-5)  # link radii are 0 in Exp 5
-    np.testing.assert_allclose(length[:, 0], r["wall_dist"][:, 0], atol=1e-5)
+    # a line joins the axes of the nearest link and of the obstacle: its length less the two radii is
+    # the recorded surface distance for one of the robot's links (the plant's physical capsules)
+    link_r = np.asarray(sc.plant.link_radii)
+    assert link_r.min() > 0.05
+    dist = np.concatenate([r["sphere_dist"], r["capsule_dist"]], 1)
+    gap = np.abs((length[:, 1:] - radii)[..., None] - link_r - dist[..., None]).min(axis=-1)
+    assert gap.max() < 1e-5, gap.max()
+    point_r = np.concatenate([link_r[:1], np.maximum(link_r[:-1], link_r[1:]), link_r[-1:]])
+    wall_gap = np.abs(length[:, :1] - point_r[None, :] - r["wall_dist"][:, :1]).min(axis=-1)
+    assert wall_gap.max() < 1e-5, wall_gap.max()
     colors = np.array(_column(ch["/world/closest"], "LineStrips3D:colors")[1])
     red = int.from_bytes(bytes(viz._MARGIN_COLORS["contact"]), "big")
     np.testing.assert_array_equal(colors[:, 1:] == red, np.concatenate([r["sphere_dist"], r["capsule_dist"]], 1) < 0)

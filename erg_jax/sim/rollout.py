@@ -319,7 +319,7 @@ def rollout(params: Params, world: World, key: jax.Array, shape: RolloutShape) -
 
         def physics(c, j):
             st, worst, prev = c
-            truth = between(tracks, k, j / shape.substeps) if shape.moving_obstacles else obstacles
+            truth = between(tracks, k, j.astype(dtype) / shape.substeps) if shape.moving_obstacles else obstacles
             tau_cmd = governor.pd_torque(params, st.q, st.qd, q_v_new)
             tau_in = jnp.where(lagged, prev, tau_cmd)  # what reaches the joints this step
             st_next, tau_app, kin = plant.step(st, tau_in, truth)
