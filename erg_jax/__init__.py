@@ -24,6 +24,7 @@ simulation, ``erg_jax.sim`` (the world the law is judged in)
   ``plant``       the simulated robot: MuJoCo's step in JAX, or MJX
   ``human``       the person's body and its seeded motion sampler
   ``recorded``    motion files
+  ``mismatch``    model error (payload, friction, latency, sensing) drawn per scenario
   ``scenarios``   pose references (plate, pick and place) turned into joint targets
   ``rollout``     one closed loop: World (traced), RolloutShape (static), Record
   ``metrics``     reductions of a Record: violations, contacts, performance

@@ -43,6 +43,7 @@ __all__ = [
     "PeopleGeometry",
     "fixed_transforms",
     "merged_link_inertials",
+    "merge_payload",
 ]
 
 N_JOINTS = 7
@@ -102,9 +103,10 @@ SAFETY_SHIELD_RADII = np.array([0.135, 0.110, 0.110, 0.086, 0.086, 0.085, 0.112]
 ASSET_PATH = pathlib.Path(__file__).parent / "assets" / "panda.xml"
 
 
-def _inertia_matrix(six) -> np.ndarray:
-    xx, yy, zz, xy, xz, yz = six
-    return np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]], dtype=float)
+def _inertia_matrix(six, xp=np):
+    """(3, 3) symmetric inertia from (xx, yy, zz, xy, xz, yz); ``xp``: numpy or jax.numpy."""
+    xx, yy, zz, xy, xz, yz = (six[i] for i in range(6))
+    return xp.stack([xp.stack([xx, xy, xz]), xp.stack([xy, yy, yz]), xp.stack([xz, yz, zz])])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -152,26 +154,50 @@ def fixed_transforms() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def merged_link_inertials(cfg: RobotConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Link masses, CoMs and CoM inertias with the payload merged into link 7.
+    """Link masses, CoMs and CoM inertias with ``cfg``'s payload merged into link 7.
 
-    Returns (mass (7,), com (7, 3), inertia (7, 3, 3)), all in link frames.
+    Returns (mass (7,), com (7, 3), inertia (7, 3, 3)), all in link frames (float64).
     """
-    mass = LINK_MASS.copy()
-    com = LINK_COM.copy()
-    inertia = np.stack([_inertia_matrix(r) for r in LINK_INERTIA])
-    mp = float(cfg.payload_mass)
-    if mp > 0.0:
-        cp = np.array([0.0, 0.0, FLANGE_D]) + np.asarray(cfg.payload_com, dtype=float)
-        m7, c7, i7 = mass[6], com[6], inertia[6]
-        mt = m7 + mp
-        ct = (m7 * c7 + mp * cp) / mt
+    return merge_payload(np.float64(cfg.payload_mass), np.asarray(cfg.payload_com, np.float64),
+                         np.asarray(cfg.payload_inertia, np.float64))
 
-        def shifted(i_c, m, c):  # parallel-axis theorem, about ct
-            r = c - ct
-            return i_c + m * (np.dot(r, r) * np.eye(3) - np.outer(r, r))
 
-        inertia[6] = shifted(i7, m7, c7) + shifted(_inertia_matrix(cfg.payload_inertia), mp, cp)
-        mass[6], com[6] = mt, ct
+def merge_payload(payload_mass, payload_com, payload_inertia, xp=np):
+    """Link masses, CoMs and CoM inertias with a payload welded to the flange merged
+    into link 7: the one implementation, for numpy (model building) and for
+    jax.numpy (traced model error, :mod:`erg_jax.sim.mismatch`).
+
+    Args:
+      payload_mass: kg, scalar; 0 (or less) leaves link 7 as published.
+      payload_com: (3,) m, payload CoM in flange axes, from the flange origin.
+      payload_inertia: (6,) kg·m², about the payload CoM, flange axes (xx, yy, zz, xy, xz, yz).
+      xp: ``numpy`` or ``jax.numpy``. With jax.numpy there is no branch on the values
+        (jit- and vmap-safe).
+
+    Returns (mass (7,), com (7, 3), inertia (7, 3, 3)) in link frames, in the dtype of
+    the payload's arrays.
+    """
+    mp, cp_flange, ip6 = xp.asarray(payload_mass), xp.asarray(payload_com), xp.asarray(payload_inertia)
+    dtype = xp.result_type(mp, cp_flange, ip6)
+    mass = xp.asarray(LINK_MASS, dtype)
+    com = xp.asarray(LINK_COM, dtype)
+    inertia = xp.stack([_inertia_matrix(xp.asarray(r, dtype), xp) for r in LINK_INERTIA])
+    m7, c7, i7 = mass[6], com[6], inertia[6]
+    has = mp > 0.0
+    mp_ = xp.where(has, mp, 0.0).astype(dtype)  # a zero payload is not merged (no 0/0 below)
+    cp = xp.asarray([0.0, 0.0, FLANGE_D], dtype) + cp_flange.astype(dtype)
+    mt = m7 + mp_
+    ct = (m7 * c7 + mp_ * cp) / mt
+    eye = xp.eye(3, dtype=dtype)
+
+    def shifted(i_c, m, c):  # parallel-axis theorem, about ct
+        r = c - ct
+        return i_c + m * (xp.sum(r * r) * eye - r[:, None] * r[None, :])
+
+    i_t = shifted(i7, m7, c7) + shifted(_inertia_matrix(ip6.astype(dtype), xp), mp_, cp)
+    mass = xp.concatenate([mass[:6], xp.where(has, mt, m7)[None]])
+    com = xp.concatenate([com[:6], xp.where(has, ct, c7)[None]])
+    inertia = xp.concatenate([inertia[:6], xp.where(has, i_t, i7)[None]])
     return mass, com, inertia
 
 
