@@ -1,4 +1,5 @@
-"""The obstacle-motion DSM study, run through ``erg-jax study`` (intervals: tests/test_stats.py)."""
+"""The studies run through ``erg-jax study``: the obstacle-motion DSM comparison (intervals:
+tests/test_stats.py) and Exp 2 on a mismatched robot."""
 
 import json
 
@@ -24,3 +25,68 @@ def test_velocity_dsm_gives_fewer_or_softer_contacts_on_fast_intrusions(tmp_path
     c = static["contact"]
     assert f"| static | {c['count']}/64 [{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}]" in printed
     assert "Clopper–Pearson" in printed
+
+
+def test_exp2_mismatch_plants_carry_the_preset_and_paper_matches_a_plain_run(tmp_path, capsys):
+    """Issue 12 item 4, the plumbing (shortened to 3.6 s, nominal values only): each variant's
+    true robot has its factor at the REALISTIC nominal value and nothing else changed (the
+    controller is the paper's), and the batched paper variant is a plain ``erg-jax run``."""
+    import jax
+    import numpy as np
+
+    from erg_jax import config
+    from erg_jax.app.studies import EXP2_FACTORS
+    from erg_jax.law import robot
+    from erg_jax.sim.mismatch import REALISTIC
+
+    assert cli.main(["study", "exp2-mismatch", "--quick", "--duration", "3.6", "--out", str(tmp_path / "s")]) == 0
+    printed = capsys.readouterr().out
+    table = json.loads((tmp_path / "s" / "exp2-mismatch.json").read_text())
+    variants = table["variants"]
+    assert set(variants) == {"paper", "all nominal", *EXP2_FACTORS}
+    assert table["duration_s"] == 3.6 and table["plant"]["backend"] == "jax" and table["plant"]["dtype"] == "float64"
+    nominal = {f: REALISTIC[f]["nominal"] for f in EXP2_FACTORS}
+    assert variants["all nominal"]["mismatch"] == nominal
+
+    def built(overrides):
+        return config.build(config.load("configs/exp2.toml", ["plant.backend=jax", *overrides]), backend="jax")
+
+    paper = built(variants["paper"]["overrides"])
+    assert variants["paper"]["overrides"] == [] and float(paper.world.plant.friction_scale) == 0.0
+    for name in [*EXP2_FACTORS, "all nominal"]:
+        v = variants[name]
+        if name != "all nominal":
+            assert v["mismatch"] == {name: nominal[name]}, name
+        ex = built(v["overrides"])
+        plant, want = ex.world.plant, {**{"payload_mass": 2.5, "friction_scale": 0.0, "damping": 0.0,
+                                          "armature": 0.0, "control_latency": 0, "payload_com_x": 0.0,
+                                          "payload_com_y": 0.0, "payload_com_z": 0.0}, **v["mismatch"]}
+        # the published link masses and CoMs plus the payload welded at the flange (frame 7's axes)
+        mp = want["payload_mass"]
+        com_p = np.array([0.0, 0.0, robot.FLANGE_D]) + [want[f"payload_com_{a}"] for a in "xyz"]
+        np.testing.assert_allclose(np.sum(plant.model.mass), np.sum(robot.LINK_MASS) + mp, rtol=1e-12, err_msg=name)
+        np.testing.assert_allclose(plant.model.mass[6] * plant.model.com[6],
+                                   robot.LINK_MASS[6] * np.asarray(robot.LINK_COM[6]) + mp * com_p, atol=1e-12,
+                                   err_msg=name)
+        np.testing.assert_allclose(plant.friction_scale, want["friction_scale"], rtol=0, err_msg=name)
+        np.testing.assert_allclose(plant.damping, [want["damping"]] * 7, rtol=0, err_msg=name)
+        np.testing.assert_allclose(plant.model.armature, [want["armature"]] * 7, rtol=0, err_msg=name)
+        assert int(ex.world.control_latency) == want["control_latency"], name
+        same = [np.array_equal(a, b) for a, b in zip(jax.tree.leaves(ex.params), jax.tree.leaves(paper.params))]
+        assert all(same), f"{name}: the controller must stay the paper's"
+    # the factors take effect, each in its own rollout of the batch: those whose nominal value
+    # is the controller's model give the paper's rollout exactly, the others do not
+    d = {k: v["points"]["min_wall_distance_m"] for k, v in variants.items()}
+    for name in EXP2_FACTORS:
+        changed = name in ("payload_com_z", "friction_scale", "control_latency")
+        assert (d[name] != d["paper"]) == changed, (name, d[name], d["paper"])
+    # the paper variant is a plain run judged by the joint points and the flange
+    assert cli.main(["run", "configs/exp2.toml", "--set", "scenario.duration=3.6", "--set", "plant.backend=jax",
+                     "--set", "plant.robot.link_radii=[0,0,0,0,0,0,0]", "--out", str(tmp_path / "run")]) == 0
+    plain = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    np.testing.assert_allclose(d["paper"], plain["min_wall_distance"], rtol=0, atol=1e-9)
+    assert variants["paper"]["points"]["violation_wall"] == plain["violation_wall"]
+    # the physical capsules are thicker than points: the wall is nearer by at least the thinnest radius
+    for v in variants.values():
+        assert v["physical"]["min_wall_distance_m"] <= v["points"]["min_wall_distance_m"] - 0.085 + 1e-12
+    assert f"| paper | none | {d['paper'] * 100:.2f} cm |" in printed

@@ -11,6 +11,7 @@
     erg-jax drive CONFIG [--tuned FILE] [--duration S] [--log DIR]     the simulated arm in real time
     erg-jax bench [--workload erg|sweep|controller] [--out DIR]        benchmarks → results/bench/
     erg-jax study obstacle-motion [--n 32] [--seed 0]                  a seeded comparison
+    erg-jax study exp2-mismatch [--quick] [--duration S]               Exp 2 on a mismatched robot
 
 (``rerun`` is an alias of ``replay``.) Configs are validated before anything
 is compiled; a bad value exits with status 2 and a message naming the key,
@@ -78,10 +79,48 @@ def _cmd_bench(args) -> int:
     return 0
 
 
+def _print_exp2_mismatch(table: dict) -> None:
+    print("Exp 2 on the true robot: min wall distance (negative = crossed) over the 1 kHz plant steps; "
+          "points = joint points and flange (the paper's c·p ≤ d), physical = the Panda's capsules.")
+    print("| variant | mismatch | points: min wall distance | when (s) | nearest | physical: min wall distance "
+          "| physical: crossed (s) | max joint speed / limit | violations (points) |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for name, v in table["variants"].items():
+        p, ph = v["points"], v["physical"]
+        mis = ", ".join(f"{k} {x:g}" for k, x in v["mismatch"].items()) if name not in ("paper", "all nominal") \
+            else ("none" if name == "paper" else "every factor at its nominal value")
+        viol = ", ".join(f"{k.removeprefix('violation_')} {x:.3g}" for k, x in p.items()
+                         if k.startswith("violation_") and x) or "none"
+        crossed = "no" if ph["crossed_from_s"] is None else f"{ph['crossed_from_s']:.2f}–{ph['crossed_until_s']:.2f}"
+        print(f"| {name} | {mis} | {p['min_wall_distance_m'] * 100:.2f} cm | {p['closest_period_start_s']:.2f} "
+              f"| {p['closest_point']} | {ph['min_wall_distance_m'] * 100:.2f} cm | {crossed} "
+              f"| {p['max_joint_speed_ratio']:.3f} | {viol} |")
+    search = table.get("corner_search")
+    if search:
+        from erg_jax.batch.stats import format_rate
+
+        for geo in ("points", "physical"):
+            s = search[geo]
+            lo, hi = s["min_wall_distance_m"]
+            print(f"{search['corners']} corners of the ranges, {geo}: min wall distance {lo * 100:.2f} to "
+                  f"{hi * 100:.2f} cm; crossed in {format_rate(s['crossing'])}")
+
+
 def _cmd_study(args) -> int:
     from erg_jax import provenance
     from erg_jax.app import studies
 
+    if args.which == "exp2-mismatch":
+        table = studies.exp2_mismatch(duration=args.duration, ends=not args.quick, corners=not args.quick)
+        table.update(date=provenance.now_utc(), versions=provenance.versions(), device=provenance.device_info(),
+                     git=provenance.git_commit())
+        out = pathlib.Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        path = out / "exp2-mismatch.json"
+        _write_json(path, table)
+        _print_exp2_mismatch(table)
+        print(f"wrote {path}")
+        return 0
     table = studies.obstacle_motion(n=args.n, seed=args.seed)
     table.update(date=provenance.now_utc(), versions=provenance.versions(), device=provenance.device_info(),
                  git=provenance.git_commit())
@@ -284,8 +323,13 @@ def main(argv=None) -> int:
                         "controller's update and torque latency")
     b.add_argument("--duration", type=float, default=10.0, help="rollout length (s) for --workload sweep")
     b.set_defaults(fn=_cmd_bench)
-    st = sub.add_parser("study", help="compare the static and velocity obstacle models of the DSM on seeded intrusions")
-    st.add_argument("which", choices=["obstacle-motion"])
+    st = sub.add_parser("study", help="obstacle-motion: the static and velocity obstacle models of the DSM on seeded "
+                                      "intrusions; exp2-mismatch: Exp 2's wall on a realistically mismatched robot")
+    st.add_argument("which", choices=["obstacle-motion", "exp2-mismatch"])
+    st.add_argument("--quick", action="store_true",
+                    help="exp2-mismatch: the nominal values only (no range ends, no corners of the ranges)")
+    st.add_argument("--duration", type=float, default=None,
+                    help="exp2-mismatch: shorten the rollouts (s, past the last reference; default: the config's)")
     st.add_argument("--n", type=int, default=32, help="number of seeded intrusions")
     st.add_argument("--seed", type=int, default=0)
     st.add_argument("--out", default="results/studies")

@@ -6,6 +6,10 @@ Rates carry exact Clopper–Pearson 95 % intervals and n (:mod:`erg_jax.batch.st
 velocity (erg.obstacle_motion = "velocity") give fewer or softer contacts
 than holding obstacles still over the horizon (the paper), on the same
 seeded fast intrusions?
+
+``exp2_mismatch``: does Exp 2 cross the wall, as the paper's real robot did,
+once the plant differs from the controller's model as a real Panda does
+(:data:`erg_jax.sim.mismatch.REALISTIC`), and which factor does it?
 """
 
 from __future__ import annotations
@@ -16,7 +20,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["obstacle_motion"]
+from erg_jax.errors import ErgJaxError
+
+__all__ = ["obstacle_motion", "exp2_mismatch", "exp2_variants", "exp2_overrides", "EXP2_FACTORS", "EXP2_GEOMETRIES"]
 
 
 def obstacle_motion(n: int = 32, seed: int = 0, duration: float = 5.0) -> dict:
@@ -60,10 +66,10 @@ def obstacle_motion(n: int = 32, seed: int = 0, duration: float = 5.0) -> dict:
         rec = jax.jit(jax.vmap(simulate.rollout, in_axes=(None, axes, None, None)), static_argnums=3)(
             ex.params, batch, jax.random.key(0), setup
         )
-        dist = np.minimum(np.asarray(rec.sphere_dist).min(axis=2), np.asarray(rec.capsule_dist).min(axis=2))  # (n, T)
+        dist = np.asarray(rec.contact_dist_min).min(axis=2)  # (n, T): the closest over each period, 1 kHz
         cm = jax.vmap(lambda r: metrics.contact_metrics(
             r, jnp.asarray(human.REGION_MASS, ex.dtype), jnp.asarray(human.REGION_ENERGY_LIMIT, ex.dtype),
-            ex.t_erg, 0.02))(rec)
+            0.02))(rec)
         any_contact = np.asarray(cm["contact_count"]) > 0
         k = int(any_contact.sum())
         moving = np.asarray(cm["contact_robot_moving"]) > 0
@@ -80,3 +86,185 @@ def obstacle_motion(n: int = 32, seed: int = 0, duration: float = 5.0) -> dict:
             "nonfinite": bool(np.asarray(rec.nonfinite).any()),
         }
     return {"seed": seed, "duration_s": duration, "variants": rows}
+
+
+#: Exp 2 (paper Sec. 5.4.1): the mismatch fields that apply to it and the [plant] key each one
+#: sets (the sensing_* fields do not apply: Exp 2 has no person to sense).
+EXP2_FACTORS = {
+    "payload_mass": "plant.robot.payload_mass",
+    "payload_com_x": "plant.robot.payload_com[0]",
+    "payload_com_y": "plant.robot.payload_com[1]",
+    "payload_com_z": "plant.robot.payload_com[2]",
+    "friction_scale": "plant.robot.friction_scale",
+    "damping": "plant.robot.damping (every joint)",
+    "armature": "plant.robot.armature (every joint)",
+    "control_latency": "plant.latency",
+}
+
+#: How the wall is judged: the paper's joint points and flange against c·p ≤ d, and the
+#: physical Panda capsules (the [plant.robot] link_radii default).
+EXP2_GEOMETRIES = {"points": [0.0] * 7, "physical": None}
+
+
+def exp2_overrides(values: dict, base_com=(0.0, 0.0, 0.0)) -> list[str]:
+    """The ``--set`` overrides that give the true robot of an Exp 2 config the mismatch
+    ``values`` (field of :data:`EXP2_FACTORS` → value in its unit); ``base_com`` (3,) m is
+    the config's plant.robot.payload_com, kept on the axes ``values`` does not name."""
+    unknown = sorted(set(values) - set(EXP2_FACTORS))
+    if unknown:
+        raise ErgJaxError(f"mismatch field(s) {unknown} do not apply to Exp 2; allowed: {sorted(EXP2_FACTORS)}")
+    out = []
+    if "payload_mass" in values:
+        out.append(f"plant.robot.payload_mass={float(values['payload_mass'])!r}")
+    if any(f"payload_com_{a}" in values for a in "xyz"):
+        com = [float(values.get(f"payload_com_{a}", c)) for a, c in zip("xyz", base_com)]
+        out.append(f"plant.robot.payload_com={com}")
+    if "friction_scale" in values:
+        out.append(f"plant.robot.friction_scale={float(values['friction_scale'])!r}")
+    for name in ("damping", "armature"):
+        if name in values:
+            out.append(f"plant.robot.{name}={[float(values[name])] * 7}")
+    if "control_latency" in values:
+        out.append(f"plant.latency={int(values['control_latency'])}")
+    return out
+
+
+def exp2_variants(ends: bool = True, corners: bool = True) -> dict[str, dict]:
+    """The Exp 2 variants (name → the mismatch values of the true robot): ``paper`` (the
+    plant is the controller's model), each factor alone at its :data:`~erg_jax.sim.mismatch.REALISTIC`
+    nominal value, all of them together; with ``ends`` each factor alone at the low and
+    high end of its range; with ``corners`` every corner of the ranges (named
+    ``corner <i>``; 2⁷ of them: control_latency's range is the single value 1)."""
+    import itertools
+
+    from erg_jax.sim.mismatch import REALISTIC
+
+    preset = {f: REALISTIC[f] for f in EXP2_FACTORS}
+    out = {"paper": {}}
+    out.update({f: {f: p["nominal"]} for f, p in preset.items()})
+    out["all nominal"] = {f: p["nominal"] for f, p in preset.items()}
+    if ends:
+        for f, p in preset.items():
+            if p["min"] != p["max"]:
+                out[f"{f} = min"] = {f: p["min"]}
+                out[f"{f} = max"] = {f: p["max"]}
+    if corners:
+        choices = [sorted({p["min"], p["max"]}) for p in preset.values()]
+        for i, combo in enumerate(itertools.product(*choices)):
+            out[f"corner {i}"] = dict(zip(preset, combo))
+    return out
+
+
+def _wall_row(rec, m: dict, arm, radii, walls, t_erg: float) -> dict:
+    """One rollout's wall table row (numpy): ``rec`` its record, ``m`` its metrics (jnp)."""
+    from erg_jax.law import dynamics
+    from erg_jax.law.navigation import point_radii
+    from erg_jax.law.robot import QD_MAX
+    from erg_jax.sim import metrics
+
+    wall_min = np.asarray(rec.wall_min).min(axis=1)  # (T,) m: the closest over each period's 1 kHz steps
+    k = int(np.argmin(wall_min))
+    crossed = np.flatnonzero(wall_min < 0.0)
+    # which point is nearest, at the update instant of the period that holds the minimum
+    pts = np.asarray(dynamics.points(arm, rec.q[k]))
+    per_point = (np.asarray(walls.wall_offset)[:, None] - np.asarray(walls.wall_normal) @ pts.T
+                 - np.asarray(point_radii(radii))[None, :]).min(axis=0)
+    j = int(np.argmin(per_point))
+    t = np.round(np.asarray(rec.t, np.float64), 6)  # k·t_erg, printed to the microsecond
+    row = {
+        "min_wall_distance_m": float(wall_min[k]),
+        "crossing_depth_m": float(max(0.0, -wall_min[k])),
+        "closest_period_start_s": float(t[k]),
+        "closest_point": "flange" if j == 7 else f"p{j + 1}",
+        "crossed_from_s": float(t[crossed[0]]) if crossed.size else None,
+        "crossed_until_s": round(float(t[crossed[-1]] + t_erg), 6) if crossed.size else None,
+        # 100 Hz samples of the plant state (violation_joint_speed is the 1 kHz excess over the limit)
+        "max_joint_speed_ratio": float(np.max(np.abs(np.asarray(rec.qd)) / QD_MAX)),
+    }
+    js = metrics.to_json(m)
+    row.update({name: js[name] for name in js if name.startswith("violation_")})
+    row["nonfinite"] = js["nonfinite"]
+    return row
+
+
+def exp2_mismatch(config: str = "configs/exp2.toml", duration: float | None = None, ends: bool = True,
+                  corners: bool = True) -> dict:
+    """Exp 2 on the true robot: does a realistic model error make it cross the wall, as the
+    paper's real robot did (Sec. 5.4.1, Fig. 7: almost 2 cm at t ≈ 4.3 s), and which factor?
+
+    Every variant of :func:`exp2_variants` is one rollout of ``config`` (JAX plant, its dtype),
+    judged twice (:data:`EXP2_GEOMETRIES`): the wall against the joint points and the flange
+    (link radii 0, as the paper judged it) and against the physical capsules. The controller
+    is the same in every variant (its [robot] model never changes); only the plant does.
+    ``duration`` (s) shortens the rollouts (it must stay past the config's last reference).
+    Returns the table: per variant its mismatch values, the ``--set`` overrides that
+    reproduce it with ``erg-jax run`` (plus ``plant.robot.link_radii=[0,0,0,0,0,0,0]`` for
+    the points), and one row per geometry (m, s). With ``corners``, ``worst corner`` is the
+    corner nearest the wall judged by the points, and ``corner_search`` holds the range of
+    the minimum over all corners and how many crossed, per geometry.
+    """
+    from erg_jax import config as config_lib
+    from erg_jax.batch import stats
+    from erg_jax.sim import metrics, rollout as simulate
+    from erg_jax.sim.mismatch import REALISTIC
+
+    base = ["plant.backend=jax"] + ([f"scenario.duration={float(duration)!r}"] if duration is not None else [])
+    cfg0 = config_lib.load(config, base)
+    base_com = tuple(cfg0.plant["robot"]["payload_com"])
+    variants = exp2_variants(ends=ends, corners=corners)
+    runs = []  # (variant, geometry, overrides, Experiment)
+    for name, values in variants.items():
+        over = exp2_overrides(values, base_com)
+        for geo, radii in EXP2_GEOMETRIES.items():
+            extra = [] if radii is None else [f"plant.robot.link_radii={radii}"]
+            ex = config_lib.build(config_lib.load(config, base + over + extra), backend="jax")
+            runs.append((name, geo, over + extra, ex))
+    ex0 = runs[0][3]
+    for _, _, over, ex in runs:  # one compiled shape, one controller: only the plant and the latency differ
+        same_law = jax.tree.all(jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), ex.params, ex0.params))
+        if ex.shape != ex0.shape or not same_law:
+            raise ErgJaxError(f"overrides {over} change the controller or the rollout's shape, not only the plant")
+    worlds = jax.tree.map(lambda *xs: jnp.stack(xs), *(ex.world for *_, ex in runs))
+    rec = jax.jit(jax.vmap(simulate.rollout, in_axes=(None, 0, None, None)), static_argnums=3)(
+        ex0.params, worlds, jax.random.key(0), ex0.shape
+    )
+    cfg = ex0.config
+    m = jax.vmap(lambda r: metrics.summarize(
+        r, ex0.ref_start, cfg.metrics["target_tolerance"], ex0.t_erg, ex0.body_mass, ex0.energy_limit,
+        cfg.metrics["moving_threshold"]))(rec)
+    rows = {}
+    for i, (name, geo, over, ex) in enumerate(runs):
+        one = lambda x: x[i]  # noqa: E731
+        row = _wall_row(jax.tree.map(one, rec), jax.tree.map(one, m), ex.world.plant.arm, ex.world.plant.link_radii,
+                        ex.world.obstacles, ex.t_erg)
+        entry = rows.setdefault(name, {"mismatch": variants[name], "overrides": exp2_overrides(variants[name], base_com)})
+        entry[geo] = row
+    table = {k: v for k, v in rows.items() if not k.startswith("corner ")}
+    out = {
+        "question": "Does Exp 2 cross the wall on a realistically mismatched robot, as the paper's did "
+                    "(Sec. 5.4.1, Fig. 7: by almost 2 cm at t = 4.3 s), and which factor does it?",
+        "config": str(config),
+        "duration_s": cfg.scenario["duration"],
+        "plant": {"backend": "jax", "dtype": cfg.plant["dtype"], "dt_s": cfg.plant["dt"]},
+        "geometries": {"points": "joint points p1..p7 and the flange against c·p ≤ d (link radii 0, as the paper)",
+                       "physical": "the Panda's capsules, plant.robot.link_radii = "
+                                   f"{list(cfg0.plant['robot']['link_radii'])} m"},
+        "times": "closest_period_start_s: the start of the 10 ms ERG period holding the 1 kHz minimum; "
+                 "crossed_from/until_s: the first/last such period with the wall crossed",
+        "preset": {f: REALISTIC[f] for f in EXP2_FACTORS},
+        "variants": table,
+    }
+    cs = {k: v for k, v in rows.items() if k.startswith("corner ")}
+    if cs:
+        search = {"corners": len(cs)}
+        for geo in EXP2_GEOMETRIES:
+            worst = min(cs, key=lambda k: cs[k][geo]["min_wall_distance_m"])
+            best = max(cs, key=lambda k: cs[k][geo]["min_wall_distance_m"])
+            search[geo] = {"worst": worst, "worst_mismatch": cs[worst]["mismatch"],
+                           "min_wall_distance_m": [cs[worst][geo]["min_wall_distance_m"],
+                                                   cs[best][geo]["min_wall_distance_m"]],
+                           "crossing": stats.rate(sum(cs[k][geo]["min_wall_distance_m"] < 0.0 for k in cs), len(cs))}
+        worst = search["points"]["worst"]
+        table["worst corner"] = cs[worst]
+        out["corner_search"] = search
+    return out
