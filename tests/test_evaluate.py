@@ -111,3 +111,50 @@ def test_sharded_over_four_cpu_devices_equals_unsharded(tmp_path):
     four = np.load(out)
     for k in here:
         np.testing.assert_allclose(four[k], here[k], rtol=1e-12, err_msg=k)
+
+
+def _mismatch_spec(**ranges):
+    from erg_jax.fields import Checker
+    from erg_jax.sim import mismatch
+
+    return mismatch.MISMATCH.validate({"seed": 5, **ranges}, Checker("<test>"))
+
+
+def test_evaluate_with_mismatch_equals_a_loop_of_single_rollouts_with_applied_worlds():
+    """Each scenario's world gets its own drawn model error inside the batch, exactly as
+    ``mismatch.apply`` on that scenario alone."""
+    from erg_jax.law import settings
+    from erg_jax.sim import mismatch
+
+    ex, params, tracks, keys = _setup()
+    spec = _mismatch_spec(payload_mass={"min": 0.0, "max": 8.0}, payload_com_z={"min": 0.0, "max": 0.1},
+                          friction_scale={"min": 0.5, "max": 2.0}, damping={"min": 0.0, "max": 2.0},
+                          armature={"min": 0.0, "max": 0.2}, sensing_delay={"min": 0.0, "max": 0.03},
+                          sensing_noise={"min": 0.0, "max": 0.01}, control_latency={"min": 0, "max": 1})
+    values = mismatch.draw(spec, 3, 11, ex.t_erg)
+    got = evaluate.evaluate(ex, params, tracks, keys, mismatch=values, chunk=4)
+    robot_cfg = settings.robot_config(ex.config.plant["robot"])
+    single = jax.jit(simulate.rollout, static_argnums=3)
+
+    def summary(pp, world, key):
+        rec = single(pp, world, key, ex.shape)
+        return metrics.summarize(rec, jnp.asarray(ex.ref_start), 0.05, ex.t_erg, ex.body_mass, ex.energy_limit, 0.02)
+
+    changed = []
+    for s in range(3):
+        plain = ex.world.__class__(**{**vars(ex.world), "obstacles": jax.tree.map(lambda x: x[s], tracks)})
+        world = mismatch.apply(plain, {k: jnp.asarray(v[s]) for k, v in values.items()}, robot_cfg, t_erg=ex.t_erg)
+        for p in range(2):
+            pp = jax.tree.map(lambda x: x[p], params)
+            want = summary(pp, world, keys[s])
+            for name, w in want.items():
+                np.testing.assert_allclose(got[name][p, s], np.asarray(w), rtol=1e-9, atol=1e-12,
+                                           err_msg=f"{name} (p {p}, s {s})")
+        exact = summary(jax.tree.map(lambda x: x[0], params), plain, keys[s])
+        changed.append(abs(float(exact["tracking_error_integral"]) - got["tracking_error_integral"][0, s]))
+    assert max(changed) > 1e-4, f"the drawn model error must change the rollouts: {changed}"
+
+    with pytest.raises(ErgJaxError, match=r"mismatch: every drawn field needs one value per scenario \(3\)"):
+        evaluate.evaluate(ex, params, tracks, keys, mismatch={"damping": np.zeros(2)})
+    with pytest.raises(ErgJaxError, match="mismatch: 'mass' is not a mismatch field; allowed: "):
+        evaluate.evaluate(ex, params, tracks, keys, mismatch={"mass": np.zeros(3)})

@@ -203,3 +203,140 @@ def test_a_killed_sweep_resumes_to_the_same_results(tmp_path):
     a, b = pq.read_table(whole / "metrics.parquet").to_pydict(), pq.read_table(killed / "metrics.parquet").to_pydict()
     for k in a:
         np.testing.assert_array_equal(np.asarray(a[k], float), np.asarray(b[k], float), err_msg=k)
+
+
+MISMATCH = SMALL.replace("[run]", """[mismatch]
+seed = 3
+preset = "realistic"
+payload_mass = {{ min = 0.0, max = 6.0 }}
+friction_scale = 1.5
+[run]""")
+
+
+def test_a_mismatch_sweep_resumes_and_stores_each_rollouts_draw(tmp_path, monkeypatch):
+    """[mismatch]: one draw per person (stream: the people's seed), a column per drawn field
+    holding what ``mismatch.draw`` gives; interrupted and resumed, every row is what its
+    pair gives alone (replay applies the same draw); the report names the most
+    influential value and the page shows its plot."""
+    from erg_jax.app import page
+    from erg_jax.sim import mismatch
+
+    sw = sweep.load(_small(tmp_path, MISMATCH))
+    assert sw.mismatch["ranges"]["payload_mass"] == [0.0, 6.0] and sw.mismatch["ranges"]["friction_scale"] == [1.5, 1.5]
+    out = tmp_path / "res"
+    calls = []
+
+    def stop_after_one(i):
+        calls.append(i)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(sweep, "_after_chunk", stop_after_one)
+    with pytest.raises(KeyboardInterrupt):
+        sweep.run(sw, out, quiet=True)
+    monkeypatch.setattr(sweep, "_after_chunk", lambda i: calls.append(("resumed", i)))
+    sweep.run(sw, out, resume=True, quiet=True)
+    assert calls == [0, ("resumed", 1), ("resumed", 2)]
+
+    want = mismatch.draw(sw.mismatch, 2, 7, 0.01)
+    assert list(want) == [f.name for f in mismatch.FIELDS], "the preset draws every field"
+    table = pq.read_table(out / "metrics.parquet").to_pydict()
+    drawn = [k for k in table if k.startswith("mismatch.")]
+    assert drawn == [f"mismatch.{k}" for k in want]
+    for k, v in want.items():
+        np.testing.assert_array_equal(np.asarray(table[f"mismatch.{k}"]), v[np.asarray(table["scenario"])], err_msg=k)
+    assert np.ptp(want["payload_mass"]) > 0.5
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["mismatch"]["spec"] == sw.mismatch and man["mismatch"]["stream"] == 7
+    assert man["mismatch"]["values"] == {k: v.tolist() for k, v in want.items()}
+    # a row from before the interruption and one after: each equals its pair re-simulated alone
+    for p, s in ((0, 0), (2, 1)):
+        row = [i for i in range(len(table["param_set"])) if table["param_set"][i] == p and table["scenario"][i] == s][0]
+        _, world, _, _, m = store.replay(out, p, s)
+        assert float(world.plant.model.mass[6]) > want["payload_mass"][s], "link 7 carries the drawn payload"
+        for k in ("min_distance", "tracking_error_integral", "min_dsm", "contact_count"):
+            w = table[k][row]
+            assert (m[k] is None and w != w) or abs(m[k] - w) <= 1e-9 * max(1.0, abs(w)), (p, s, k, m[k], w)
+
+    summary = json.loads((out / "summary.json").read_text())
+    inf = summary["mismatch_influence"]
+    assert inf["column"] in drawn and inf["rule"] == report.INFLUENCE_RULE and inf["n"] == 6
+    assert sum(b["n"] for b in inf["bins"]) == 6 and (out / "mismatch.png").stat().st_size > 0
+    md = report.markdown(out)
+    assert "## Model error" in md and inf["column"] in md and report.INFLUENCE_RULE in md
+    html = page.render(out)
+    assert 'alt="Unsafe rate (static violation or contact)' in html and inf["column"] in html
+
+
+def test_mismatch_influence_picks_the_column_with_the_largest_binned_spread():
+    """Brute force: unsafe only where payload_mass > 4 (and one static violation at low
+    mass); friction drawn but irrelevant; the constant column is skipped."""
+    rng = np.random.default_rng(0)
+    n = 200
+    mass, fric = rng.uniform(0.0, 8.0, n), rng.uniform(0.5, 1.5, n)
+    cols = {"contact_count": (mass > 4.0).astype(int), "violation_torque": np.zeros(n), "mismatch.payload_mass": mass,
+            "mismatch.friction_scale": fric, "mismatch.damping": np.full(n, 0.1),
+            "mismatch.control_latency": rng.integers(0, 2, n).astype(float)}
+    cols["violation_torque"][np.argmin(mass)] = 1.0
+    inf = report.mismatch_influence(cols)
+    assert inf["column"] == "mismatch.payload_mass" and set(inf["spread"]) == {
+        "mismatch.payload_mass", "mismatch.friction_scale", "mismatch.control_latency"}
+    bad = (mass > 4.0) | (np.arange(n) == np.argmin(mass))
+    edges = np.quantile(mass, np.linspace(0, 1, report.BINS + 1))
+    for i, b in enumerate(inf["bins"]):
+        inside = (mass >= edges[i]) & ((mass < edges[i + 1]) if i < report.BINS - 1 else (mass <= edges[i + 1]))
+        assert (b["n"], b["count"]) == (int(inside.sum()), int(bad[inside].sum())), i
+    assert "depends most on mismatch.payload_mass (spread 1.00 over n = 200" in report.influence_text(inf)
+    assert inf["spread"]["mismatch.payload_mass"] == pytest.approx(
+        max(b["rate"] for b in inf["bins"]) - min(b["rate"] for b in inf["bins"]))
+    lat = {b["lo"]: b["n"] for b in report.mismatch_influence({**cols, "mismatch.payload_mass": np.zeros(n),
+                                                                "mismatch.friction_scale": np.zeros(n)})["bins"]}
+    assert lat == {0.0: int((cols["mismatch.control_latency"] == 0).sum()), 1.0: int(cols["mismatch.control_latency"].sum())}
+    assert report.mismatch_influence({**cols, **{k: np.zeros(n) for k in cols if k.startswith("mismatch.")}}) is None
+
+
+def test_a_mismatch_sweep_without_people_draws_count_scenarios(tmp_path, monkeypatch):
+    """Without [human], S = mismatch.count draws of the base scenario (stream 0); editing the
+    [mismatch] table refuses a resume. Nothing is compiled: evaluation is captured and cut."""
+    from erg_jax.batch import evaluate
+    from erg_jax.sim import mismatch
+
+    text = SMALL.replace("[human]\ncount = 2\nseed = 7\nweights = {{ reach = 0.5, intrusion = 0.5 }}\n",
+                         "[mismatch]\ncount = 5\ndamping = {{ min = 0.0, max = 1.0 }}\n")
+    sw = sweep.load(_small(tmp_path, text))
+    assert sw.human is None and sw.n_scenarios == 5
+    seen = {}
+
+    def capture(ex, params, tracks, keys, **kw):
+        seen.update(tracks=tracks, keys=keys, **kw)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(evaluate, "evaluate", capture)
+    out = tmp_path / "res"
+    with pytest.raises(KeyboardInterrupt):
+        sweep.run(sw, out, quiet=True)
+    assert seen["tracks"] is None and list(seen["mismatch"]) == ["damping"]
+    np.testing.assert_array_equal(seen["mismatch"]["damping"], mismatch.draw(sw.mismatch, 5, 0, 0.01)["damping"])
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["plan"]["scenarios"] == 5 and man["plan"]["pairs"] == 15 and man["mismatch"]["stream"] == 0
+    (tmp_path / "small.toml").write_text((tmp_path / "small.toml").read_text().replace("count = 5", "count = 5\nseed = 1"))
+    with pytest.raises(ErgJaxError, match=r"cannot --resume: .*mismatch draws changed.*sweep file changed"):
+        sweep.run(sweep.load(tmp_path / "small.toml"), out, resume=True, quiet=True)
+
+
+BAD_MISMATCH = [
+    ("[mismatch]\ndamping = 0.1\n", "mismatch.count = None: required without \\[human\\]", True),
+    ("[mismatch]\ncount = 3\ndamping = 0.1\n", "mismatch.count = 3: must equal human.count = 2 .*or be left out", False),
+    ("[mismatch]\nsensing_delay = 0.015\n", "mismatch.sensing_delay = 0.015: must be a whole multiple of erg.t_erg",
+     False),
+    ("[mismatch]\ndamping = { min = 1.0, max = 0.5 }\n", "mismatch.damping = .*min .* must be <= max", False),
+    ("[mismatch]\ndampin = 0.1\n", "mismatch.dampin", False),
+]
+
+
+@pytest.mark.parametrize("table,message,no_people", BAD_MISMATCH, ids=[b[1][:28] for b in BAD_MISMATCH])
+def test_bad_mismatch_tables_are_named_before_compiling(tmp_path, table, message, no_people):
+    text = SMALL.replace("[run]", table.replace("{", "{{").replace("}", "}}") + "[run]")
+    if no_people:
+        text = text.replace("[human]\ncount = 2\nseed = 7\nweights = {{ reach = 0.5, intrusion = 0.5 }}\n", "")
+    with pytest.raises(ErgJaxError, match=message):
+        sweep.load(_small(tmp_path, text))

@@ -238,3 +238,74 @@ def test_pd_gains_are_knobs_per_joint(tmp_path):
     path.write_text(text.replace('min = 60.0, max = 240.0, scale = "log"', 'min = -5.0, max = 240.0'))
     with pytest.raises(ErgJaxError, match=r"free.'pd.kp\[1\]'.*the end -5.0 is not allowed.*pd.kp\[1\] = -5.0: must be > 0"):
         tune.load(path)
+
+
+MISMATCH = """[mismatch]
+seed = 2
+payload_mass = { min = 0.0, max = 6.0 }
+friction_scale = { min = 0.5, max = 1.5 }
+control_latency = { min = 0, max = 1 }
+[search]"""
+
+
+def test_tuning_with_mismatch_validates_on_draws_it_never_saw(tmp_path, monkeypatch):
+    """Training scenarios draw with the training seed as stream, validation ones with the
+    validation seed; the gradient path runs the same scenarios as the batch (its value at
+    the start is the search's best training objective); revalidate uses the validation
+    draws; best.json and the manifest record the spec."""
+    from erg_jax.batch import evaluate
+    from erg_jax.sim import mismatch
+
+    text = PROBLEM.format(base=ROOT / "configs" / "exp5.toml", method="cmaes").replace("[search]", MISMATCH).replace(
+        "generations = 2", "generations = 1\nrefine_steps = 1\nrefine_lr = 0.05")
+    path = tmp_path / "p.toml"
+    path.write_text(text)
+    pb = tune.load(path)
+    train, val = mismatch.draw(pb.mismatch, 2, 3, 0.01), mismatch.draw(pb.mismatch, 3, 1003, 0.01)
+    assert not np.allclose(train["payload_mass"], val["payload_mass"][:2])
+    seen = []
+    real = evaluate.evaluate
+
+    def spy(ex, params, tracks, keys, **kw):
+        seen.append(kw.get("mismatch"))
+        return real(ex, params, tracks, keys, **kw)
+
+    monkeypatch.setattr(evaluate, "evaluate", spy)
+    res = tune.run(pb, tmp_path / "out", quiet=True)
+    assert len(seen) == 1 + 1 + 1, "one generation, one refinement step, one validation"
+    for got, want in zip(seen, (train, train, val)):
+        assert list(got) == list(want)
+        for k in want:
+            np.testing.assert_array_equal(got[k], want[k], err_msg=k)
+    ref = res["refinement"]
+    assert ref["steps"][0]["objective_before"] == pytest.approx(ref["start_objective"], rel=1e-9), \
+        "the gradient path must evaluate the same scenarios (people and draws) as the search"
+    record = {"spec": pb.mismatch, "train_stream": 3, "validation_stream": 1003}
+    assert json.loads(json.dumps(res["mismatch"])) == json.loads(json.dumps(record))
+    assert json.loads((tmp_path / "out" / "best.json").read_text())["mismatch"] == json.loads(json.dumps(record))
+    assert json.loads((tmp_path / "out" / "manifest.json").read_text())["mismatch"] == json.loads(json.dumps(record))
+    assert res["validation"]["mismatch"] == {"stream": 1003, "drawn": list(val), "scenarios": 3}
+
+    def cut(ex, params, tracks, keys, **kw):  # revalidate: capture its evaluation, compile nothing
+        seen.append(kw.get("mismatch"))
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(evaluate, "evaluate", cut)
+    with pytest.raises(KeyboardInterrupt):
+        tune.revalidate(tmp_path / "out", quiet=True)
+    np.testing.assert_array_equal(seen[-1]["payload_mass"], val["payload_mass"])
+
+
+def test_bad_mismatch_in_a_tuning_problem_is_named(tmp_path):
+    text = PROBLEM.format(base=ROOT / "configs" / "exp5.toml", method="cmaes")
+    path = tmp_path / "p.toml"
+    path.write_text(text.replace("[search]", "[mismatch]\ncount = 2\ndamping = 0.1\n[search]"))
+    with pytest.raises(ErgJaxError, match=r"mismatch.count = 2: must equal validation.count = 3 \(one draw per person\)"):
+        tune.load(path)
+    no_train = text.replace("[train]\ncount = 2\nseed = 3\n", "")
+    path.write_text(no_train.replace("[search]", "[mismatch]\ndamping = 0.1\n[search]"))
+    with pytest.raises(ErgJaxError, match=r"mismatch.count = None: required without \[train\]"):
+        tune.load(path)
+    path.write_text(text.replace("[search]", "[mismatch]\nsensing_delay = { min = 0.0, max = 0.025 }\n[search]"))
+    with pytest.raises(ErgJaxError, match=r"mismatch.sensing_delay.max = 0.025: must be a whole multiple"):
+        tune.load(path)

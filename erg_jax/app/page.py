@@ -7,7 +7,9 @@ intervals and n (:mod:`erg_jax.batch.stats`), the worst rollouts with the
 command that re-simulates each alone (``erg-jax replay``), and links to the
 rerun recordings of ``erg-jax viz`` (``DIR/viz/index.json``), relative so the
 folder can be moved. A small script marks any image that fails to load, on
-the page and in ``<body data-images-loaded="N/M">``.
+the page and in ``<body data-images-loaded="N/M">``. A sweep with ``[mismatch]``
+also gets its unsafe rate against the most influential drawn model error, with
+the rule that chose it (:func:`erg_jax.batch.report.mismatch_influence`).
 """
 
 from __future__ import annotations
@@ -25,7 +27,8 @@ __all__ = ["write", "render", "PLOTS"]
 
 #: The sweep's plots, in the order shown (those that exist).
 PLOTS = (("safety_performance.png", "Safety against performance"), ("response.png", "Response to each swept parameter"),
-         ("distributions.png", "Metric distributions"))
+         ("distributions.png", "Metric distributions"),
+         ("mismatch.png", "Unsafe rate (static violation or contact) against the most influential model error"))
 
 _STYLE = """
 body { font-family: system-ui, sans-serif; margin: 2em auto; max-width: 1200px; color: #222; }
@@ -97,6 +100,8 @@ def render(folder, **constraints) -> str:
         parts.append("<p>No parameter set meets the constraints.</p>")
 
     parts.append("<h2>Plots</h2>")
+    if d.get("mismatch"):
+        parts.append(f"<p>Model error: {e(d['mismatch'])}</p>")
     for name, caption in PLOTS:
         path = folder / name
         if path.is_file():

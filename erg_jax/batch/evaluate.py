@@ -22,9 +22,16 @@ hosts, call ``jax.distributed.initialize()`` first and give each process its
 own ``chunks`` (e.g. ``range(jax.process_index(), n_chunks, jax.process_count())``)
 and output folder: chunks are independent and results are per chunk.
 
-Deterministic: a pair's metrics depend only on its parameter set, scenario
-and key, not on the chunk or device it ran on (tested against a loop of
-single rollouts and against 4 forced CPU devices).
+Model error (``mismatch``): each scenario s may carry its own drawn plant,
+sensing and control-loop errors (:mod:`erg_jax.sim.mismatch`), given as
+``{name: (S,) values}``; scenario s's world is
+``mismatch.apply(world, {name: values[s]}, true robot, t_erg=...)`` inside the compiled
+chunk (the values are arguments, so new draws of the same fields compile
+nothing).
+
+Deterministic: a pair's metrics depend only on its parameter set, scenario,
+key and drawn values, not on the chunk or device it ran on (tested against a
+loop of single rollouts and against 4 forced CPU devices).
 """
 
 from __future__ import annotations
@@ -39,11 +46,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from erg_jax.law import settings
 from erg_jax.sim import metrics as metrics_lib
+from erg_jax.sim import mismatch as mismatch_lib
 from erg_jax.sim import rollout as simulate
 from erg_jax.errors import ErgJaxError
 
-__all__ = ["evaluate", "Plan", "plan", "ChunkTooLarge", "record_bytes", "stack_params", "set_params", "memory_budget"]
+__all__ = ["evaluate", "world_of", "true_robot", "Plan", "plan", "ChunkTooLarge", "record_bytes", "stack_params",
+           "set_params", "memory_budget"]
 
 _SAFETY = 3.0
 
@@ -125,40 +135,58 @@ def plan(ex, n_params: int, n_scenarios: int, tracks=None, chunk: int | None = N
 _FNS: dict = {}  # id(ex), ... → (ex, jitted chunk function): compiled once per experiment
 
 
-def _chunk_fn(ex, tracks, tolerance, moving_threshold, devices):
+def _chunk_fn(ex, tracks, drawn, tolerance, moving_threshold, devices):
     """The jitted chunk function of ``ex``, reused across calls (a tuner calls
-    ``evaluate`` many times on one experiment: each new closure would compile again)."""
-    key = (id(ex), tracks is None, float(tolerance), float(moving_threshold), tuple(devices))
+    ``evaluate`` many times on one experiment: each new closure would compile again).
+    ``drawn``: the names of the mismatch fields drawn (a different set is another function)."""
+    key = (id(ex), tracks is None, drawn, float(tolerance), float(moving_threshold), tuple(devices))
     hit = _FNS.get(key)
     if hit is not None and hit[0] is ex:
         return hit[1]
-    fn = _make_chunk_fn(ex, tracks, None, tolerance, moving_threshold, devices)
+    fn = _make_chunk_fn(ex, tracks, drawn, tolerance, moving_threshold, devices)
     if len(_FNS) >= 8:
         _FNS.pop(next(iter(_FNS)))
     _FNS[key] = (ex, fn)  # holds ex, so its id is not reused while cached
     return fn
 
 
-def _make_chunk_fn(ex, tracks, keys, tolerance, moving_threshold, devices):
+def world_of(ex, tracks, values, robot_cfg, s):
+    """Scenario ``s``'s world: the base world with its obstacles ``tracks[s]`` (None: the
+    base obstacles) and its drawn model errors ``values[name][s]`` applied (empty: none).
+    Traced; shared by the chunk function and the tuner's gradient path."""
+    world = ex.world if tracks is None else dataclasses.replace(
+        ex.world, obstacles=jax.tree.map(lambda x: x[s], tracks))
+    if values:
+        world = mismatch_lib.apply(world, {k: v[s] for k, v in values.items()}, robot_cfg, t_erg=ex.t_erg)
+    return world
+
+
+def true_robot(ex):
+    """The base config's true robot (``[plant.robot]``): what mismatch fields not drawn keep."""
+    return settings.robot_config(ex.config.plant["robot"])
+
+
+def _make_chunk_fn(ex, tracks, drawn, tolerance, moving_threshold, devices):
     setup = _setup(ex, tracks)
     body_mass = jnp.asarray(ex.body_mass, ex.dtype)
     energy_limit = jnp.asarray(ex.energy_limit, ex.dtype)
     ref_start = jnp.asarray(ex.ref_start)
-    base = ex.world  # closed over: an mjx.Model as a jit argument costs ~1 s per call
+    robot_cfg = true_robot(ex) if drawn else None  # static: the payload fields not drawn
+    # ex.world is closed over (in world_of): an mjx.Model as a jit argument costs ~1 s per call
 
-    def one(params_batch, tracks_b, keys_b, p_idx, s_idx):
+    def one(params_batch, tracks_b, keys_b, values_b, p_idx, s_idx):
         p = jax.tree.map(lambda x: x[p_idx], params_batch)
-        sc = base if tracks_b is None else dataclasses.replace(base, obstacles=jax.tree.map(lambda x: x[s_idx], tracks_b))
+        sc = world_of(ex, tracks_b, values_b, robot_cfg, s_idx)
         rec = simulate.rollout(p, sc, keys_b[s_idx], setup)
         return metrics_lib.summarize(rec, ref_start, tolerance, ex.t_erg, body_mass, energy_limit, moving_threshold)
 
-    batched = jax.vmap(one, in_axes=(None, None, None, 0, 0))
+    batched = jax.vmap(one, in_axes=(None, None, None, None, 0, 0))
     if len(devices) > 1:
         from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
         mesh = Mesh(np.asarray(devices), ("pairs",))
         split, whole = NamedSharding(mesh, PartitionSpec("pairs")), NamedSharding(mesh, PartitionSpec())
-        fn = jax.jit(batched, in_shardings=(whole, whole, whole, split, split), out_shardings=split)
+        fn = jax.jit(batched, in_shardings=(whole, whole, whole, whole, split, split), out_shardings=split)
     else:
         fn = jax.jit(batched)
     return fn
@@ -170,6 +198,7 @@ def evaluate(
     tracks=None,
     keys=None,
     *,
+    mismatch: dict | None = None,
     chunk: int | None = None,
     budget: int | None = None,
     devices=None,
@@ -181,8 +210,11 @@ def evaluate(
     """Metrics [P, S, ...] of every pair (see the module docstring).
 
     params: Params with a leading axis P. tracks: Obstacles tracks (S, T, ...)
-    or None (the base scenario's obstacles, S = 1). keys: (S,) rollout keys
-    (default: ``jax.random.key(s)``). chunks: which chunk indices to compute
+    or None (the base scenario's obstacles). keys: (S,) rollout keys
+    (default: ``jax.random.key(s)``). mismatch: ``{name: (S,) values}`` of drawn
+    model errors (:func:`erg_jax.sim.mismatch.draw`; units of
+    :data:`erg_jax.sim.mismatch.FIELDS`), or None. S is the tracks' leading axis,
+    else the mismatch values' length, else 1. chunks: which chunk indices to compute
     (default all); on_chunk(i, metrics, seconds) is called with each finished
     chunk's metrics (numpy, flat over its pairs, in their own dtypes).
 
@@ -192,12 +224,26 @@ def evaluate(
     uncomputed entry can never pass for a zero or a False.
     """
     n_params = jax.tree.leaves(params)[0].shape[0]
-    n_scen = 1 if tracks is None else jax.tree.leaves(tracks)[0].shape[0]
+    mismatch = mismatch or {}
+    lengths = sorted({int(np.shape(v)[0]) if np.ndim(v) else -1 for v in mismatch.values()})
+    if tracks is not None:
+        n_scen = jax.tree.leaves(tracks)[0].shape[0]
+    else:
+        n_scen = lengths[-1] if lengths else 1
+    if lengths and lengths != [n_scen]:
+        raise ErgJaxError(f"mismatch: every drawn field needs one value per scenario ({n_scen}), got lengths "
+                          f"{lengths} for {sorted(mismatch)}")
+    unknown = sorted(set(mismatch) - {f.name for f in mismatch_lib.FIELDS})
+    if unknown:
+        raise ErgJaxError(f"mismatch: {unknown[0]!r} is not a mismatch field; allowed: "
+                          f"{[f.name for f in mismatch_lib.FIELDS]}")
     keys = jax.vmap(jax.random.key)(jnp.arange(n_scen)) if keys is None else keys
     pl = plan(ex, n_params, n_scen, tracks, chunk, budget, devices)
     tol = ex.config.metrics["target_tolerance"] if tolerance is None else tolerance
     thr = ex.config.metrics["moving_threshold"] if moving_threshold is None else moving_threshold
-    fn = _chunk_fn(ex, tracks, tol, thr, pl.devices)
+    drawn = tuple(f.name for f in mismatch_lib.FIELDS if f.name in mismatch)  # FIELDS order: one key per set
+    values = {k: jnp.asarray(np.asarray(mismatch[k], np.float64)) for k in drawn}
+    fn = _chunk_fn(ex, tracks, drawn, tol, thr, pl.devices)
     todo = range(pl.n_chunks) if chunks is None else sorted(set(chunks))
     bad = [i for i in todo if not 0 <= i < pl.n_chunks]
     if bad:
@@ -213,7 +259,7 @@ def evaluate(
         valid = idx < pl.n_pairs
         idx = np.where(valid, idx, start)  # pad with the chunk's first pair
         t0 = time.perf_counter()
-        res = fn(params, tracks, keys, jnp.asarray(idx // n_scen), jnp.asarray(idx % n_scen))
+        res = fn(params, tracks, keys, values, jnp.asarray(idx // n_scen), jnp.asarray(idx % n_scen))
         res = jax.tree.map(lambda x: np.asarray(x)[valid], res)
         seconds = time.perf_counter() - t0
         if on_chunk is not None:

@@ -14,6 +14,13 @@ gets there. The rule (:func:`rank_key`): a set where every rollout settled
 ranks ahead of any set with a never-settled rollout; among the first by the
 mean time to target, among the second by the count of never-settled
 rollouts, then the mean over those that settled.
+
+Model error (sweeps with ``[mismatch]``): each drawn value is a column
+``mismatch.<name>`` of metrics.parquet, and :func:`mismatch_influence` names
+the most influential one by :data:`INFLUENCE_RULE`; ``summary.json`` records
+it (``mismatch_influence``) and ``mismatch.png`` plots the unsafe rate (a
+static violation or a contact, as in the summary's ``static_violation`` and
+``contact``) against it, per bin with its Clopper–Pearson 95 % interval.
 """
 
 from __future__ import annotations
@@ -27,27 +34,39 @@ from erg_jax import files
 from erg_jax.batch import stats, store
 from erg_jax.batch.limits import STATIC, guarded
 from erg_jax.errors import ErgJaxError
+from erg_jax.sim import mismatch as mismatch_lib
 
 __all__ = ["PERFORMANCE", "WORST", "RANK_RULE", "columns", "summarize", "write_results", "plots", "rank_key",
-           "report_data", "best_rows", "markdown"]
+           "report_data", "best_rows", "markdown", "mismatch_influence", "influence_text", "INFLUENCE_RULE",
+           "UNSAFE", "BINS"]
 
 PERFORMANCE = ("time_to_target_mean", "tracking_error_integral", "min_distance", "standstill_fraction",
                "final_error", "contact_energy_ratio_max")
 WORST = (("min_distance", "lowest"), ("contact_energy_ratio_max", "highest"), ("violation_wall", "highest"),
          ("violation_torque", "highest"), ("time_to_target_mean", "highest"), ("tracking_error_integral", "highest"))
+BINS = 5
+UNSAFE = "static violation or contact"
+INFLUENCE_RULE = (f"rollouts of every parameter set pooled (a scenario's draw counts once per set, and the intervals "
+                  f"treat the rollouts as independent); each drawn mismatch value cut into {BINS} quantile bins "
+                  f"(its distinct values where it has at most {BINS}); the most influential is the one whose binned "
+                  f"rate of {UNSAFE} has the largest spread (highest minus lowest bin rate; ties: the first in "
+                  f"erg_jax.sim.mismatch.FIELDS order)")
 RANK_RULE = ("a set where every rollout reached its targets ranks ahead of any set with a rollout that never "
              "settled (no time to target); those follow by their count of never-settled rollouts, then by the mean "
              "over the rollouts that settled")
 
 
-def columns(vals: dict, merged: dict, n_scen: int, human_seed) -> dict:
+def columns(vals: dict, merged: dict, n_scen: int, human_seed, mismatch: dict | None = None) -> dict:
     """Columns of metrics.parquet: one row per rollout. ``time_to_target_mean`` is NaN for
-    a rollout that never settled on some step, ``time_to_target_unsettled`` counts those steps."""
+    a rollout that never settled on some step, ``time_to_target_unsettled`` counts those steps.
+    ``mismatch``: name → (S,) drawn values: a column ``mismatch.<name>`` each (its scenario's value)."""
     pair = merged["pair"]
     cols = {"param_set": pair // n_scen, "scenario": pair % n_scen}
     cols["human_seed"] = np.full(pair.shape, -1 if human_seed is None else human_seed)
     for name, v in vals.items():
         cols[name] = np.asarray(v)[pair // n_scen]
+    if mismatch:
+        cols.update(mismatch_lib.columns({k: np.asarray(v)[pair % n_scen] for k, v in mismatch.items()}))
     for k, v in merged.items():
         if k != "pair" and v.ndim == 1:
             cols[k] = v
@@ -88,20 +107,98 @@ def summarize(cols: dict, vals: dict) -> list[dict]:
     return out
 
 
-def write_results(out: pathlib.Path, name: str, vals: dict, merged: dict, n_scen: int, human_seed) -> list[dict]:
-    """metrics.parquet, summary.json and the plots of a finished sweep; returns the summary."""
+def write_results(out: pathlib.Path, name: str, vals: dict, merged: dict, n_scen: int, human_seed,
+                  mismatch: dict | None = None) -> list[dict]:
+    """metrics.parquet, summary.json and the plots of a finished sweep; returns the summary.
+    ``mismatch``: the drawn model errors (name → (S,) values), or None."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     out = pathlib.Path(out)
-    cols = columns(vals, merged, n_scen, human_seed)
+    cols = columns(vals, merged, n_scen, human_seed, mismatch)
     table = pa.table({k: pa.array(np.asarray(v)) for k, v in cols.items()})
     files.write_with(out / "metrics.parquet", lambda fh: pq.write_table(table, fh))
     summary = summarize(cols, vals)
+    influence = mismatch_influence(cols)
     files.write_json(out / "summary.json", {"sweep": name, "rates": stats.RATE_METHOD, "means": stats.MEAN_METHOD,
-                                            "ranking": RANK_RULE, "parameter_sets": summary})
+                                            "ranking": RANK_RULE, "parameter_sets": summary,
+                                            **({} if influence is None else {"mismatch_influence": influence})})
     plots(out, cols, vals)
+    if influence is not None:
+        _influence_plot(out, influence)
     return summary
+
+
+def _unsafe(cols: dict) -> np.ndarray:
+    """(rollouts,) bool: a static violation of any kind or a contact (the summary's
+    ``static_violation`` or ``contact``)."""
+    bad = np.asarray(cols["contact_count"]) > 0
+    for k in STATIC:
+        if k in cols:
+            bad = bad | (np.asarray(cols[k]) > 0)
+    return bad
+
+
+def _bins(x: np.ndarray) -> list[tuple[float, float, np.ndarray]]:
+    """(lo, hi, member mask) of each non-empty bin of ``x``: its distinct values where it has
+    at most BINS of them, else BINS quantile bins [e_i, e_i+1) (the last one closed)."""
+    distinct = np.unique(x)
+    if distinct.size <= BINS:
+        return [(float(v), float(v), x == v) for v in distinct]
+    edges = np.unique(np.quantile(x, np.linspace(0.0, 1.0, BINS + 1)))
+    idx = np.clip(np.searchsorted(edges, x, side="right") - 1, 0, edges.size - 2)
+    return [(float(edges[i]), float(edges[i + 1]), idx == i) for i in range(edges.size - 1) if np.any(idx == i)]
+
+
+def mismatch_influence(cols: dict) -> dict | None:
+    """The drawn mismatch value the unsafe rate depends on most, by :data:`INFLUENCE_RULE`:
+    ``{column, event, rule, spread: {column: spread}, bins: [{lo, hi, mean, rate...}]}``
+    (rates: :func:`erg_jax.batch.stats.rate`), or None where no ``mismatch.*`` column
+    varies."""
+    bad = _unsafe(cols)
+    order = [k for k in mismatch_lib.columns({f.name: np.zeros(1) for f in mismatch_lib.FIELDS}) if k in cols]
+    best, spread, found = None, {}, {}
+    for k in order:
+        x = np.asarray(cols[k], np.float64)
+        if np.ptp(x) <= 0:
+            continue
+        bins = [{"lo": lo, "hi": hi, "mean": float(x[m].mean()), **stats.rate_of(bad[m])} for lo, hi, m in _bins(x)]
+        rates = [b["rate"] for b in bins]
+        spread[k] = float(max(rates) - min(rates))
+        found[k] = bins
+        if best is None or spread[k] > spread[best]:
+            best = k
+    if best is None:
+        return None
+    return {"column": best, "event": UNSAFE, "rule": INFLUENCE_RULE, "n": int(bad.size), "spread": spread,
+            "bins": found[best]}
+
+
+def _influence_plot(out: pathlib.Path, inf: dict) -> None:
+    """mismatch.png: the unsafe rate per bin of the most influential mismatch value, with
+    Clopper–Pearson 95 % intervals."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    b = inf["bins"]
+    x = np.asarray([r["mean"] for r in b])
+    y = np.asarray([r["rate"] for r in b])
+    lo = np.asarray([r["ci95"][0] for r in b])
+    hi = np.asarray([r["ci95"][1] for r in b])
+    unit = {f"mismatch.{f.name}": f.unit for f in mismatch_lib.FIELDS}.get(inf["column"], "")
+    fig, ax = plt.subplots(figsize=(4.8, 3.4))
+    ax.errorbar(x, y, yerr=[y - lo, hi - y], fmt="o-", capsize=3)
+    for xi, r in zip(x, b):
+        ax.annotate(f"{r['count']}/{r['n']}", (xi, r["rate"]), textcoords="offset points", xytext=(4, 4), fontsize=7)
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_xlabel(f"{inf['column']} ({unit}), mean of each bin")
+    ax.set_ylabel(f"rate ({stats.RATE_METHOD})")
+    ax.set_title(f"{UNSAFE} rate against {inf['column']} (n = {inf['n']})", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "mismatch.png", dpi=110)
+    plt.close(fig)
 
 
 def plots(out: pathlib.Path, cols: dict, vals: dict) -> None:
@@ -208,6 +305,7 @@ def report_data(folder, *, max_robot_moving_rate: float = 0.0, max_energy_rate: 
             {"param_set": int(cols["param_set"][i]), "scenario": int(cols["scenario"][i]), "value": float(x[i])}
             for i in order]})
     guards = "" if all_kinds else " (the limits the base config's DSM guards; `--all-kinds` for every limit)"
+    inf = json.loads((folder / "summary.json").read_text()).get("mismatch_influence")
     return {
         "title": f"Sweep report: {man['sweep_file']}",
         "plan": f"{plan['parameter_sets']} parameter sets × {plan['scenarios']} scenarios = {plan['pairs']} rollouts; "
@@ -221,7 +319,20 @@ def report_data(folder, *, max_robot_moving_rate: float = 0.0, max_energy_rate: 
         "intervals": f"rates: {stats.RATE_METHOD} (count/n [low, high]; 0 of n also gives the one-sided 95 % "
                      f"upper bound after ≤); means: {stats.MEAN_METHOD} over n rollouts",
         "perf": perf, "n_sets": len(summary), "feasible": feasible[:top], "n_feasible": len(feasible), "worst": worst,
+        "mismatch": None if inf is None else influence_text(inf),
     }
+
+
+def influence_text(inf: dict) -> str:
+    """One paragraph: which mismatch value the unsafe rate depends on most, the rule, and
+    its rate per bin (count/n [Clopper–Pearson 95 %])."""
+    per = "; ".join(f"[{b['lo']:.4g}, {b['hi']:.4g}]: {stats.format_rate(b)}" for b in inf["bins"])
+    if inf["spread"][inf["column"]] == 0:
+        return (f"No drawn mismatch value changes the {inf['event']} rate: every bin of every value has the same rate "
+                f"(n = {inf['n']} rollouts; {inf['column']} is shown, the first varying one). Rule: {inf['rule']}. "
+                f"Per bin: {per}.")
+    return (f"The {inf['event']} rate depends most on {inf['column']} (spread {inf['spread'][inf['column']]:.2f} over "
+            f"n = {inf['n']} rollouts). Rule: {inf['rule']}. Per bin: {per}.")
 
 
 def best_rows(d: dict) -> tuple[list[str], list[list[str]]]:
@@ -259,6 +370,8 @@ def markdown(folder, *, max_robot_moving_rate: float = 0.0, max_energy_rate: flo
         lines += ["| " + " | ".join(row) + " |" for row in body]
     else:
         lines.append("No parameter set meets the constraints.")
+    if d["mismatch"]:
+        lines += ["", "## Model error", "", d["mismatch"], "", "Plot: `mismatch.png`."]
     lines += ["", "## Worst rollouts", "",
               "Re-simulate one alone: `erg-jax replay DIR --param-set P --scenario S` (same setting, same seed).", ""]
     for w in d["worst"]:

@@ -59,11 +59,21 @@ def _versions() -> dict:
     return {k: v[k] for k in _VERSIONED}
 
 
-def fingerprint(sweep_text: str, cfg, plan, backend: str, dtype: str, device_kind: str) -> dict:
+def fingerprint(sweep_text: str, cfg, plan, backend: str, dtype: str, device_kind: str,
+                mismatch: dict | None = None) -> dict:
     """Every input that changes a stored result: the sweep file's text (digest), the
     resolved base config (its file and overrides applied), the chunk plan, plant
     backend and dtype, the versions of jax, jaxlib, mujoco, mujoco-mjx and erg_jax,
-    and the device kind."""
+    the device kind and, where model error is drawn, a digest of the drawn values
+    (``mismatch``: name → (S,) values; a change of how they are drawn is caught
+    even where no version number moved)."""
+    extra = {}
+    if mismatch is not None:
+        h = hashlib.sha256()
+        for k in sorted(mismatch):
+            h.update(k.encode())
+            h.update(np.ascontiguousarray(np.asarray(mismatch[k], np.float64)).tobytes())
+        extra["mismatch draws"] = h.hexdigest()[:16]
     return _jsonable({
         "sweep file": hashlib.sha256(sweep_text.encode()).hexdigest()[:16],
         "base config": cfg.as_dict(),
@@ -73,6 +83,7 @@ def fingerprint(sweep_text: str, cfg, plan, backend: str, dtype: str, device_kin
         "dtype": dtype,
         "versions": _versions(),
         "device kind": device_kind,
+        **extra,
     })
 
 
@@ -137,13 +148,13 @@ def read_chunk(path, rows: int) -> dict:
 
 def replay(folder, param_set: int, scenario: int, backend=None):
     """Re-simulate one rollout of a sweep alone, from its folder's manifest:
-    (experiment with this rollout's parameters, world, key, record, metrics as JSON).
-    The same setting and seed give the stored metrics (tested)."""
+    (experiment with this rollout's parameters, world (its drawn model error applied),
+    key, record, metrics as JSON). The same setting and seed give the stored metrics (tested)."""
     import dataclasses
 
     import jax
 
-    from erg_jax.batch import sweep
+    from erg_jax.batch import evaluate, sweep
     from erg_jax.sim import metrics, rollout
 
     folder = pathlib.Path(folder)
@@ -159,8 +170,9 @@ def replay(folder, param_set: int, scenario: int, backend=None):
     one = {k: v[param_set:param_set + 1] for k, v in vals.items()}
     cfg, ex, params, tracks, keys = sweep.build(sw, one, backend or man.get("backend"))
     p = jax.tree.map(lambda x: x[0], params)
-    world = ex.world if tracks is None else dataclasses.replace(
-        ex.world, obstacles=jax.tree.map(lambda x: x[scenario], tracks))
+    drawn = sweep.mismatch_draws(sw.mismatch, sw.human, ex.t_erg) or {}
+    world = evaluate.world_of(ex, tracks, {k: jax.numpy.asarray(v) for k, v in drawn.items()},
+                              evaluate.true_robot(ex) if drawn else None, scenario)
     key = jax.random.key(scenario) if keys is None else keys[scenario]
     rec = jax.jit(rollout.rollout, static_argnums=3)(p, world, key, ex.shape)
     m = metrics.to_json(metrics.summarize(rec, ex.ref_start, cfg.metrics["target_tolerance"], ex.t_erg,

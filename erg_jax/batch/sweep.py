@@ -17,6 +17,9 @@ A sweep file (see ``sweeps/README.md``)::
     count = 16
     seed = 1
     weights = { reach = 0.5, intrusion = 0.2, lean = 0.15, idle = 0.15 }
+    [mismatch]                             # optional: model error drawn per scenario
+    preset = "realistic"                   # erg_jax.sim.mismatch.REALISTIC's ranges
+    payload_mass = { min = 2.0, max = 3.5 }  # explicit keys override the preset
     [run]
     chunk = 256                            # rollouts per call (lowered to fit memory)
 
@@ -29,6 +32,14 @@ anything compiles; an error names the set.
 Random sets are uniform on the unit cube (numpy's PCG64 with ``seed``), Sobol
 sets scrambled Sobol points (``scipy.stats.qmc.Sobol(d, scramble=True,
 seed=seed)``); both are mapped onto the ranges by :func:`erg_jax.batch.knobs.from_unit`.
+
+Model error (``[mismatch]``, :data:`erg_jax.sim.mismatch.MISMATCH`): with
+sampled people, one draw per person (the draws' stream is the people's seed;
+a ``count`` that differs from ``human.count`` is an error); without them,
+``count`` draws of the base scenario (required). The draws are checked against
+the base config (:func:`erg_jax.sim.mismatch.check_config`) before anything
+compiles, recorded in the manifest, and each rollout's values are columns
+``mismatch.<name>`` of metrics.parquet.
 
 The run writes a results folder (:mod:`erg_jax.batch.store`: manifest,
 fingerprint, chunks) and, once every chunk is there, the tables and plots of
@@ -53,9 +64,10 @@ import numpy as np
 from erg_jax.batch import knobs, store
 from erg_jax.errors import ErgJaxError
 from erg_jax.fields import Checker, Field, Section, choice, integer, number, section, strings, table, text
+from erg_jax.sim import mismatch as mismatch_lib
 
 __all__ = ["Sweep", "load", "loads", "parameter_sets", "run", "build", "unit_points", "read_header", "people",
-           "HEADER", "PEOPLE", "FAMILY_NAMES"]
+           "HEADER", "PEOPLE", "FAMILY_NAMES", "check_mismatch", "mismatch_draws"]
 
 METHODS = ("grid", "random", "sobol")
 FAMILY_NAMES = ("reach", "intrusion", "lean", "idle")
@@ -142,6 +154,7 @@ RUN = Section("run", "how the rollouts are cut", [
 TOP = Section("", "a sweep file", HEADER + [
     Field("parameters", None, "section", "", PARAMETERS.doc, sub=PARAMETERS),
     people("human", "sampled people (absent: the base config's own scenario, one rollout per set)"),
+    section(mismatch_lib.MISMATCH, "model error drawn per scenario (absent: the base config's plant and sensing)"),
     section(RUN, required=True),
 ])
 
@@ -160,6 +173,14 @@ class Sweep:
     ranges: dict
     human: dict | None
     chunk: int | None
+    mismatch: dict | None = None  # checked [mismatch] spec (mismatch.MISMATCH), or None
+
+    @property
+    def n_scenarios(self) -> int:
+        """Scenarios per parameter set: the people, else the mismatch draws, else 1."""
+        if self.human is not None:
+            return self.human["count"]
+        return 1 if self.mismatch is None else self.mismatch["count"]
 
     @property
     def digest(self) -> str:
@@ -189,15 +210,46 @@ def read_header(text_: str, source: str, top: Section) -> tuple[dict, pathlib.Pa
     return v, base, v["overrides"]
 
 
+def check_mismatch(spec: dict | None, people: dict[str, dict | None], cfg, c: Checker) -> None:
+    """Cross-check a ``[mismatch]`` spec before compiling: against the base config
+    (:func:`erg_jax.sim.mismatch.check_config`), and its ``count`` against each
+    sampled-people table it is drawn for (``people``: table name → spec or None):
+    with people there is one draw per person, so a given count must equal theirs;
+    without people the count is required."""
+    if spec is None:
+        return
+    mismatch_lib.check_config(spec, cfg, c)
+    for name, p in people.items():
+        if p is None and spec["count"] is None:
+            c.fail("mismatch.count", None, f"required without [{name}] (sampled people): how many draws of the base "
+                   f"scenario; with people there is one draw per person")
+        if p is not None and spec["count"] is not None and spec["count"] != p["count"]:
+            c.fail("mismatch.count", spec["count"], f"must equal {name}.count = {p['count']} (one draw per person) "
+                   f"or be left out")
+
+
+def mismatch_draws(spec: dict | None, people: dict | None, t_erg: float) -> dict | None:
+    """``{name: (S,) values}`` of a checked spec: one draw per person of ``people``
+    (stream: their seed), else ``spec["count"]`` draws (stream 0); None without a spec."""
+    if spec is None:
+        return None
+    if people is None:
+        return mismatch_lib.draw(spec, spec["count"], 0, t_erg)
+    return mismatch_lib.draw(spec, people["count"], people["seed"], t_erg)
+
+
 def loads(text_: str, source: str = "<sweep>") -> Sweep:
     """Validate a sweep file's text (paths relative to ``source``)."""
+    from erg_jax import config
+
     v, base, overrides = read_header(text_, source, TOP)
     par = v["parameters"]
     if par is None:
         Checker(source).fail("parameters", None, "must be a table with method, ranges (and count, seed)")
+    check_mismatch(v["mismatch"], {"human": v["human"]}, config.load(base, overrides), Checker(source))
     sw = Sweep(name=v["name"], description=v["description"], source=source, text=text_, base=base,
                overrides=tuple(overrides), method=par["method"], count=par["count"], seed=par["seed"],
-               ranges=par["ranges"], human=v["human"], chunk=v["run"]["chunk"])
+               ranges=par["ranges"], human=v["human"], chunk=v["run"]["chunk"], mismatch=v["mismatch"])
     parameter_sets(sw)  # every set is validated here, before anything compiles
     return sw
 
@@ -283,12 +335,13 @@ def run(sw: Sweep, out: pathlib.Path, *, resume: bool = False, force: bool = Fal
         old = store.manifest(out)  # a sweep's folder, or a named error
     vals = parameter_sets(sw)
     cfg, ex, params, tracks, keys = build(sw, vals, backend)
+    drawn = mismatch_draws(sw.mismatch, sw.human, ex.t_erg)
     n_params = len(next(iter(vals.values())))
-    n_scen = 1 if tracks is None else sw.human["count"]
+    n_scen = sw.n_scenarios
     pl = evaluate.plan(ex, n_params, n_scen, tracks, sw.chunk)
     dtype = str(np.dtype(ex.dtype))
     device = provenance.device_info()
-    fp = store.fingerprint(sw.text, cfg, pl, ex.backend, dtype, device["device_kind"])
+    fp = store.fingerprint(sw.text, cfg, pl, ex.backend, dtype, device["device_kind"], drawn)
     if old is not None:
         store.check_resume(out, old.get("fingerprint"), fp)  # before any chunk is touched
     elif out.exists() and force:
@@ -309,6 +362,9 @@ def run(sw: Sweep, out: pathlib.Path, *, resume: bool = False, force: bool = Fal
         "resolved_base": cfg.as_dict(),
         "parameters": {k: v.tolist() for k, v in vals.items()},
         "human": sw.human,
+        "mismatch": None if drawn is None else {
+            "spec": sw.mismatch, "stream": 0 if sw.human is None else sw.human["seed"],
+            "values": {k: v.tolist() for k, v in drawn.items()}},
         "backend": ex.backend,
         "dtype": dtype,
         "plan": {"pairs": pl.n_pairs, "parameter_sets": n_params, "scenarios": n_scen, "chunk": pl.chunk,
@@ -324,7 +380,9 @@ def run(sw: Sweep, out: pathlib.Path, *, resume: bool = False, force: bool = Fal
     }
     store.write_manifest(out, manifest)
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, file=sys.stderr))  # noqa: E731
-    say(f"erg-jax sweep {sw.name}: {n_params} parameter sets x {n_scen} scenarios = {pl.n_pairs} rollouts "
+    say(f"erg-jax sweep {sw.name}: {n_params} parameter sets x {n_scen} scenarios"
+        + ("" if drawn is None else f" (each with its draw of {', '.join(drawn)})")
+        + f" = {pl.n_pairs} rollouts "
         f"of {cfg.scenario['duration']:g} s, {pl.n_chunks} chunks of {pl.chunk} on {len(pl.devices)} device(s) "
         f"({ex.backend} plant); {len(done)} chunk(s) already done")
     bar = _Progress(pl.n_chunks, len(done))
@@ -346,13 +404,15 @@ def run(sw: Sweep, out: pathlib.Path, *, resume: bool = False, force: bool = Fal
     todo = [i for i in range(pl.n_chunks) if i not in done]
     try:
         if todo:
-            evaluate.evaluate(ex, params, tracks, keys, chunk=pl.chunk, chunks=todo, on_chunk=on_chunk)
+            evaluate.evaluate(ex, params, tracks, keys, mismatch=drawn, chunk=pl.chunk, chunks=todo,
+                              on_chunk=on_chunk)
     except KeyboardInterrupt:
         say(f"\ninterrupted: {len(done)} of {pl.n_chunks} chunks are kept in {out}; "
             f"`erg-jax sweep {sw.source} --out {out} --resume` completes it")
         raise
     merged = {k: np.concatenate([done[i][k] for i in range(pl.n_chunks)]) for k in done[0]}
-    summary = report.write_results(out, sw.name, vals, merged, n_scen, None if sw.human is None else sw.human["seed"])
+    summary = report.write_results(out, sw.name, vals, merged, n_scen, None if sw.human is None else sw.human["seed"],
+                                   mismatch=drawn)
     say(f"  wrote {out}/ (manifest.json, metrics.parquet, summary.json, plots)")
     return summary
 

@@ -24,6 +24,8 @@ A tuning problem (TOML)::
     count = 64
     seed = 1001
     # or, at top level: validation = "train" (the search's own motions, said as such in the results)
+    [mismatch]                                 # optional: model error, one draw per motion
+    preset = "realistic"                       # (erg_jax.sim.mismatch.MISMATCH)
     [search]
     method = "cmaes"                           # or "sobol"
     population = 16
@@ -34,6 +36,15 @@ A tuning problem (TOML)::
 
 The header and the sampled-people tables are those of sweep files
 (:data:`erg_jax.batch.sweep.HEADER`, :data:`erg_jax.batch.sweep.PEOPLE`).
+
+Model error (``[mismatch]``, as in sweep files): each training motion gets its
+own draw (stream: the training seed) and each validation motion its own
+(stream: the validation seed), so the chosen setting is validated on model
+errors the search never saw; the constraints hold over people × model error
+(every scenario with its person and its draw), and the gradient refinement
+follows the same scenarios. Without training people, ``count`` draws of the
+base scenario are the training set (required); a ``count`` that differs from
+a people table's count is an error.
 
 Constraint handling is explicit (Deb's rules): a feasible candidate always
 ranks ahead of an infeasible one; feasible ones by the objective, infeasible
@@ -77,7 +88,8 @@ from erg_jax import files
 from erg_jax.batch import knobs, stats
 from erg_jax.batch.limits import FAIL_SAFE, STATIC, guarded as guarded_by
 from erg_jax.errors import ErgJaxError
-from erg_jax.fields import Checker, Field, Section, integer, number, table, text
+from erg_jax.fields import Checker, Field, Section, integer, number, section, table, text
+from erg_jax.sim import mismatch as mismatch_lib
 
 __all__ = ["revalidate", "Problem", "load", "loads", "run", "rank", "cmaes_init", "cmaes_step", "cmaes_ask"]
 
@@ -157,6 +169,7 @@ def _top() -> Section:
         Field("constraints", {}, "section", "", CONSTRAINTS.doc, sub=CONSTRAINTS),
         sweep.people("train", "the training motions (absent: the base config's own scenario)"),
         _PeopleOrTrain("validation", None, "table", "", "the validation motions, never seen by the search"),
+        section(mismatch_lib.MISMATCH, "model error, one draw per motion (absent: the base config's plant and sensing)"),
         Field("search", {}, "section", "", SEARCH.doc, sub=SEARCH),
     ])
 
@@ -182,6 +195,7 @@ class Problem:
     refine_steps: int = 0
     refine_lr: float = 0.02
     maximize: str = ""  # a free parameter to maximise instead of a metric to minimise (guideline 6)
+    mismatch: dict | None = None  # checked [mismatch] spec (mismatch.MISMATCH), or None
 
     @property
     def validation_people(self) -> dict | None:
@@ -226,6 +240,10 @@ def loads(text_: str, source: str = "<problem>") -> Problem:
     if v["validation"] is None:
         c.fail("validation", None, "missing: give [validation] (count, seed, weights: people the search never sees) "
                f"or validation = {TRAIN!r} to validate on the training motions (said as such in the results)")
+    people = {"train": v["train"]}
+    if v["validation"] != TRAIN:
+        people["validation"] = v["validation"]
+    sweep.check_mismatch(v["mismatch"], people, cfg, c)
     con, search = v["constraints"], v["search"]
     return Problem(
         name=v["name"], source=source, text=text_, base=base, overrides=overrides, free=checked, objective=metric,
@@ -233,6 +251,7 @@ def loads(text_: str, source: str = "<problem>") -> Problem:
         max_energy_rate=con["max_energy_over_limit_rate"], train=v["train"], validation=v["validation"],
         method=search["method"], population=search["population"], generations=search["generations"],
         seed=search["seed"], refine_steps=search["refine_steps"], refine_lr=search["refine_lr"], maximize=maximize,
+        mismatch=v["mismatch"],
     )
 
 
@@ -388,6 +407,10 @@ def run(pb: Problem, out, *, force: bool = False, quiet: bool = False, backend=N
     cfg = config.load(pb.base, list(pb.overrides))
     base_ex = config.build(cfg, backend=backend)
     ex, tracks, keys = config.sample_people(base_ex, pb.train)
+    draws = sweep.mismatch_draws(pb.mismatch, pb.train, ex.t_erg)  # one per training motion
+    if draws is not None and keys is None:  # the evaluator's default keys, also for the gradient path
+        keys = jax.vmap(jax.random.key)(jax.numpy.arange(pb.mismatch["count"]))
+    n_train = 1 if keys is None else keys.shape[0]
     guarded = guarded_by(cfg.erg["dsm"])
     names = list(pb.free)
     dim = len(names)
@@ -410,7 +433,7 @@ def run(pb: Problem, out, *, force: bool = False, quiet: bool = False, backend=N
             # a refused candidate is simulated as the base setting (same compiled shape), then ranked infeasible
             sim = {n: np.where(rejected, base_vals[n], v) for n, v in vals.items()}
             params = evaluate.stack_params(ex.params, {knobs.knob_field(n): v for n, v in sim.items()})
-            m = evaluate.evaluate(ex, params, tracks, keys)
+            m = evaluate.evaluate(ex, params, tracks, keys, mismatch=draws)
             obj, excess, detail = _scores(pb, m, guarded, vals, rejected)
         for i in range(u.shape[0]):
             row = {"generation": gen, "candidate": len(rows), **{n: float(vals[n][i]) for n in names},
@@ -427,7 +450,8 @@ def run(pb: Problem, out, *, force: bool = False, quiet: bool = False, backend=N
         return obj, excess
 
     say(f"erg-jax tune {pb.name}: {pb.method}, {pb.generations} x {pb.population} candidates x "
-        f"{1 if tracks is None else pb.train['count']} training motions; objective mean {pb.objective}")
+        f"{n_train} training scenarios" + ("" if draws is None else f" (each with its draw of {', '.join(draws)})")
+        + f"; objective mean {pb.objective}")
     if pb.method == "sobol":
         u_all = sweep.unit_points("sobol", pb.population * pb.generations, dim, pb.seed)
         for g in range(pb.generations):
@@ -447,11 +471,11 @@ def run(pb: Problem, out, *, force: bool = False, quiet: bool = False, backend=N
 
     refinement = None
     if pb.refine_steps and best is not None:
-        refinement = _refine(pb, ex, tracks, keys, names, best, evaluate_population, say)
+        refinement = _refine(pb, ex, tracks, keys, names, best, evaluate_population, say, draws)
     result = {"problem": pb.name, "problem_file": pb.source, "objective": pb.objective, "method": pb.method,
               "evaluated": len(rows), "feasible": sum(r["feasible"] for r in rows),
               "search_seconds": time.perf_counter() - t0, "best_on_training": best, "refinement": refinement,
-              "validation_set": _validation_label(pb), "exported": None}
+              "validation_set": _validation_label(pb), "mismatch": _mismatch_record(pb), "exported": None}
     with files.replace_folder(out) as tmp:
         table = {k: [r[k] for r in rows] for k in rows[0]}
         files.write_with(tmp / "candidates.parquet", lambda fh: pq.write_table(pa.table(table), fh))
@@ -465,17 +489,28 @@ def run(pb: Problem, out, *, force: bool = False, quiet: bool = False, backend=N
             export.export(tuned.controller, tmp / "tuned.toml", {
                 "tuning_problem": pb.source, "method": pb.method, "search_seed": pb.seed,
                 "train": json.dumps(pb.train), "validation_set": result["validation_set"],
-                "validation": json.dumps(result["validation"]), "git": json.dumps(provenance.git_commit()),
-                "date": provenance.now_utc()})
+                "validation": json.dumps(result["validation"]), "mismatch": json.dumps(result["mismatch"]),
+                "git": json.dumps(provenance.git_commit()), "date": provenance.now_utc()})
             result["exported"] = "tuned.toml"
         files.write_json(tmp / "best.json", result, default=float)
         files.write_json(tmp / "manifest.json", {
-            "command": "erg-jax tune", "problem": pb.text, "versions": provenance.versions(),
+            "command": "erg-jax tune", "problem": pb.text, "mismatch": result["mismatch"],
+            "versions": provenance.versions(),
             "git": provenance.git_commit(), "device": provenance.device_info(), "date": provenance.now_utc()},
             default=str)
     say(f"  wrote {out}/ (candidates.parquet, pareto.csv/png, best.json, "
         + ("tuned.toml, " if result["exported"] else "") + "manifest.json)")
     return result
+
+
+def _mismatch_record(pb: Problem) -> dict | None:
+    """What best.json and the manifest say of the model error: the checked spec and the
+    draws' streams (training: the training seed; validation: the validation seed, or the
+    training one where validation = "train"; 0 without people)."""
+    if pb.mismatch is None:
+        return None
+    stream = lambda p: 0 if p is None else p["seed"]  # noqa: E731
+    return {"spec": pb.mismatch, "train_stream": stream(pb.train), "validation_stream": stream(pb.validation_people)}
 
 
 def _validation_label(pb: Problem) -> str:
@@ -484,8 +519,10 @@ def _validation_label(pb: Problem) -> str:
     return json.dumps(pb.validation)
 
 
-def _smooth_objective(pb, ex, tracks, keys, names):
-    """Mean training objective as a differentiable function of the unit-cube point."""
+def _smooth_objective(pb, ex, tracks, keys, names, draws=None):
+    """Mean training objective as a differentiable function of the unit-cube point, over
+    the training scenarios: each with its motion (``tracks``), key and drawn model error
+    (``draws``: name → (S,) values, or None), as the batched evaluator runs them."""
     import jax
     import jax.numpy as jnp
 
@@ -497,26 +534,28 @@ def _smooth_objective(pb, ex, tracks, keys, names):
     hi = jnp.asarray([float(pb.free[n]["max"]) for n in names])
     log = jnp.asarray([pb.free[n].get("scale") == "log" for n in names])
     bm, el = jnp.asarray(ex.body_mass, ex.dtype), jnp.asarray(ex.energy_limit, ex.dtype)
+    values = {k: jnp.asarray(np.asarray(v, np.float64)) for k, v in (draws or {}).items()}
+    robot_cfg = evaluate.true_robot(ex) if values else None
 
     def f(u):
         u = jnp.clip(u, 0.0, 1.0)
         v = jnp.where(log, jnp.exp(jnp.log(lo) + u * (jnp.log(hi) - jnp.log(lo))), lo + u * (hi - lo))
         p = evaluate.set_params(ex.params, {knobs.knob_field(n): v[j] for j, n in enumerate(names)})
 
-        def one(obs, key):
-            sc = ex.world if obs is None else dataclasses.replace(ex.world, obstacles=obs)
+        def one(s, key):
+            sc = evaluate.world_of(ex, tracks, values, robot_cfg, s)
             rec = simulate.rollout(p, sc, key, setup)
             return metrics.summarize(rec, jnp.asarray(ex.ref_start), ex.config.metrics["target_tolerance"], ex.t_erg,
                                      bm, el, ex.config.metrics["moving_threshold"])[pb.objective]
 
-        if tracks is None:
-            return one(None, jax.random.key(0))
-        return jnp.mean(jax.vmap(one)(tracks, keys))
+        if keys is None:  # the base scenario alone
+            return one(0, jax.random.key(0))
+        return jnp.mean(jax.vmap(one)(jnp.arange(keys.shape[0]), keys))
 
     return f
 
 
-def _refine(pb, ex, tracks, keys, names, best, evaluate_population, say) -> dict:
+def _refine(pb, ex, tracks, keys, names, best, evaluate_population, say, draws=None) -> dict:
     """Adam (optax) on the mean training objective from the best feasible candidate;
     every step is re-evaluated by the batched evaluator and only a feasible, better
     point replaces the best (feasibility first, as in the search)."""
@@ -528,7 +567,7 @@ def _refine(pb, ex, tracks, keys, names, best, evaluate_population, say) -> dict
         return {"skipped": f"the objective is the free parameter {pb.maximize} itself: nothing to follow"}
     if pb.objective in ("time_to_target", "time_to_target_mean", "contact_count", "contact_robot_moving"):
         return {"skipped": f"{pb.objective} is piecewise constant: no informative gradient"}
-    f = _smooth_objective(pb, ex, tracks, keys, names)
+    f = _smooth_objective(pb, ex, tracks, keys, names, draws)
     grad = jax.jit(jax.value_and_grad(f))
     u = jnp.asarray(knobs.to_unit(pb.free, {n: np.asarray([best[n]]) for n in names})[0])
     opt = optax.adam(pb.refine_lr)
@@ -558,16 +597,20 @@ def _validate(pb, cfg, base_ex, chosen: dict, guarded) -> dict:
     """The chosen setting and the base (hand-tuned) setting on the validation motions
     (the training ones where ``validation = "train"``, said in ``validated_on``)."""
     from erg_jax import config
-    from erg_jax.batch import evaluate
+    from erg_jax.batch import evaluate, sweep
 
     ex, tracks, keys = config.sample_people(base_ex, pb.validation_people)
+    draws = sweep.mismatch_draws(pb.mismatch, pb.validation_people, ex.t_erg)  # one per validation motion
     base_vals = {n: knobs.knob_value(cfg, n) for n in chosen}
     params = evaluate.stack_params(ex.params, {knobs.knob_field(n): [base_vals[n], chosen[n]] for n in chosen})
-    m = evaluate.evaluate(ex, params, tracks, keys)
+    m = evaluate.evaluate(ex, params, tracks, keys, mismatch=draws)
     vals = {n: np.asarray([base_vals[n], chosen[n]]) for n in chosen}
     obj, excess, detail = _scores(pb, m, guarded, vals)
     per_all = _per_motion(pb, m, vals)
     out = {"validated_on": _validation_label(pb)}
+    if draws is not None:
+        out["mismatch"] = {"stream": _mismatch_record(pb)["validation_stream"], "drawn": list(draws),
+                           "scenarios": int(m["contact_count"].shape[1])}
     for i, label in enumerate(("base", "tuned")):
         n = m["contact_count"].shape[1]
         static_any = np.zeros(n, bool)
@@ -628,7 +671,8 @@ def revalidate(folder, pb: Problem | None = None, *, quiet: bool = False, backen
     validation = _validate(pb, cfg, base_ex, chosen, guarded_by(cfg.erg["dsm"]))
     stamp = {"date": provenance.now_utc(), "versions": provenance.versions(), "git": provenance.git_commit(),
              "problem_file": pb.source}
-    result.update(validation=validation, validation_set=_validation_label(pb), revalidated=stamp)
+    result.update(validation=validation, validation_set=_validation_label(pb), mismatch=_mismatch_record(pb),
+                  revalidated=stamp)
     prov = tomllib.loads((folder / "tuned.toml").read_text()).get("provenance", {})
     prov.update(validation=json.dumps(validation), validation_set=_validation_label(pb),
                 revalidated=json.dumps(stamp))
