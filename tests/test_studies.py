@@ -11,7 +11,7 @@ def test_velocity_dsm_gives_fewer_or_softer_contacts_on_fast_intrusions(tmp_path
     them neither variant has a single robot-moving contact: no difference to see.)"""
     assert cli.main(["study", "obstacle-motion", "--n", "64", "--seed", "0", "--out", str(tmp_path)]) == 0
     printed = capsys.readouterr().out
-    table = json.loads((tmp_path / "obstacle-motion-n64-seed0.json").read_text())["variants"]
+    table = json.loads((tmp_path / "obstacle-motion-n64-seed0-controller-zero.json").read_text())["variants"]
     static, velocity = table["static"], table["velocity"]
     assert static["contact"]["n"] == 64 and static["contact"]["method"].startswith("Clopper–Pearson")
     assert static["contact"]["count"] > 0, "the intrusions must be fast enough to force contacts"

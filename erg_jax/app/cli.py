@@ -10,7 +10,7 @@
     erg-jax export CONFIG --out tuned.toml [--set key=value ...]       a config's controller as tuned.toml
     erg-jax drive CONFIG [--tuned FILE] [--duration S] [--log DIR]     the simulated arm in real time
     erg-jax bench [--workload erg|sweep|controller] [--out DIR]        benchmarks → results/bench/
-    erg-jax study obstacle-motion [--n 32] [--seed 0]                  a seeded comparison
+    erg-jax study obstacle-motion [--n 32] [--seed 0] [--controller-radii zero|physical]   a seeded comparison
     erg-jax study exp2-mismatch [--quick] [--duration S]               Exp 2 on a mismatched robot
 
 (``rerun`` is an alias of ``replay``.) Configs are validated before anything
@@ -121,12 +121,12 @@ def _cmd_study(args) -> int:
         _print_exp2_mismatch(table)
         print(f"wrote {path}")
         return 0
-    table = studies.obstacle_motion(n=args.n, seed=args.seed)
+    table = studies.obstacle_motion(n=args.n, seed=args.seed, controller_radii=args.controller_radii)
     table.update(date=provenance.now_utc(), versions=provenance.versions(), device=provenance.device_info(),
                  git=provenance.git_commit())
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    path = out / f"obstacle-motion-n{args.n}-seed{args.seed}.json"
+    path = out / f"obstacle-motion-n{args.n}-seed{args.seed}-controller-{args.controller_radii}.json"
     _write_json(path, table)
     from erg_jax.batch.stats import RATE_METHOD, format_rate
 
@@ -331,6 +331,8 @@ def main(argv=None) -> int:
     st.add_argument("--duration", type=float, default=None,
                     help="exp2-mismatch: shorten the rollouts (s, past the last reference; default: the config's)")
     st.add_argument("--n", type=int, default=32, help="number of seeded intrusions")
+    st.add_argument("--controller-radii", choices=["zero", "physical"], default="zero",
+                    help="obstacle-motion: the link radii the controller assumes (the physical capsules judge)")
     st.add_argument("--seed", type=int, default=0)
     st.add_argument("--out", default="results/studies")
     st.set_defaults(fn=_cmd_study)

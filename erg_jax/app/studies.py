@@ -25,8 +25,22 @@ from erg_jax.errors import ErgJaxError
 __all__ = ["obstacle_motion", "exp2_mismatch", "exp2_variants", "exp2_overrides", "EXP2_FACTORS", "EXP2_GEOMETRIES"]
 
 
-def obstacle_motion(n: int = 32, seed: int = 0, duration: float = 5.0) -> dict:
-    """Run the same ``n`` seeded intrusions under both DSM variants; return the table."""
+#: what the controller may assume about the robot's thickness in a study (the plant's physical capsules judge)
+CONTROLLER_RADII = ("zero", "physical")
+
+
+def obstacle_motion(n: int = 32, seed: int = 0, duration: float = 5.0, controller_radii: str = "zero") -> dict:
+    """Run the same ``n`` seeded intrusions under both DSM variants; return the table.
+
+    The physical link capsules (``[plant.robot] link_radii`` default) judge every contact;
+    ``controller_radii``: what the controller assumes, "zero" (the paper) or "physical"
+    (``erg.link_radii`` = the same capsules)."""
+    from erg_jax.errors import ErgJaxError
+    from erg_jax.law import robot as robot_lib
+
+    if controller_radii not in CONTROLLER_RADII:
+        raise ErgJaxError(f"controller_radii = {controller_radii!r}: must be one of {CONTROLLER_RADII}")
+    assumed = [0.0] * 7 if controller_radii == "zero" else robot_lib.SAFETY_SHIELD_RADII.tolist()
     from erg_jax import config as config_lib
     from erg_jax.batch import stats
     from erg_jax.law import dynamics
@@ -42,6 +56,7 @@ def obstacle_motion(n: int = 32, seed: int = 0, duration: float = 5.0) -> dict:
                 "dsm": ["torque", "joint", "joint_speed", "ee_speed", "sphere", "cylinder", "energy"],
                 "nf": ["joint", "sphere", "cylinder"],
                 "obstacle_motion": motion,
+                "link_radii": assumed,
             },
             "plant": {"backend": "jax"},
         }
@@ -85,7 +100,7 @@ def obstacle_motion(n: int = 32, seed: int = 0, duration: float = 5.0) -> dict:
             "speed_towards_person_at_onset_max_mps": float(np.asarray(cm["contact_speed_max"]).max()),
             "nonfinite": bool(np.asarray(rec.nonfinite).any()),
         }
-    return {"seed": seed, "duration_s": duration, "variants": rows}
+    return {"seed": seed, "duration_s": duration, "geometry": config_lib.geometry(ex.config), "variants": rows}
 
 
 #: Exp 2 (paper Sec. 5.4.1): the mismatch fields that apply to it and the [plant] key each one
