@@ -204,7 +204,10 @@ def _cmd_replay(args) -> int:
     out = pathlib.Path(args.out) if args.out else pathlib.Path(args.dir) / "replays" / f"p{args.param_set}-s{args.scenario}"
     if out.exists() and not args.force:  # before simulating
         raise ErgJaxError(f"results folder {str(out)!r} exists: choose another --out or pass --force to replace it")
+    from erg_jax import config as config_lib
+
     ex, sc, key, rec, m = store.replay(args.dir, args.param_set, args.scenario)
+    m = {**m, "geometry": config_lib.geometry(ex.config)}  # which robot judged
     with files.replace_folder(out) as tmp:
         report.write_timeseries(rec, tmp)
         report.plot_rollout(rec, tmp / "plot.png",
