@@ -33,6 +33,8 @@ A tuning problem (TOML)::
     seed = 0
     refine_steps = 0                           # Adam steps (optax) on the gradient afterwards
     refine_lr = 0.02                           # in unit-cube units
+    [run]                                      # optional
+    chunk = 128                                # rollouts per compiled call (default: as many as fit)
 
 The header and the sampled-people tables are those of sweep files
 (:data:`erg_jax.batch.sweep.HEADER`, :data:`erg_jax.batch.sweep.PEOPLE`).
@@ -171,6 +173,7 @@ def _top() -> Section:
         _PeopleOrTrain("validation", None, "table", "", "the validation motions, never seen by the search"),
         section(mismatch_lib.MISMATCH, "model error, one draw per motion (absent: the base config's plant and sensing)"),
         Field("search", {}, "section", "", SEARCH.doc, sub=SEARCH),
+        Field("run", {}, "section", "", sweep.RUN.doc, sub=sweep.RUN),
     ])
 
 
@@ -196,6 +199,7 @@ class Problem:
     refine_lr: float = 0.02
     maximize: str = ""  # a free parameter to maximise instead of a metric to minimise (guideline 6)
     mismatch: dict | None = None  # checked [mismatch] spec (mismatch.MISMATCH), or None
+    chunk: int | None = None  # [run] chunk: rollouts per compiled call (None: as many as fit)
 
     @property
     def validation_people(self) -> dict | None:
@@ -251,7 +255,7 @@ def loads(text_: str, source: str = "<problem>") -> Problem:
         max_energy_rate=con["max_energy_over_limit_rate"], train=v["train"], validation=v["validation"],
         method=search["method"], population=search["population"], generations=search["generations"],
         seed=search["seed"], refine_steps=search["refine_steps"], refine_lr=search["refine_lr"], maximize=maximize,
-        mismatch=v["mismatch"],
+        mismatch=v["mismatch"], chunk=v["run"]["chunk"],
     )
 
 
@@ -433,7 +437,7 @@ def run(pb: Problem, out, *, force: bool = False, quiet: bool = False, backend=N
             # a refused candidate is simulated as the base setting (same compiled shape), then ranked infeasible
             sim = {n: np.where(rejected, base_vals[n], v) for n, v in vals.items()}
             params = evaluate.stack_params(ex.params, {knobs.knob_field(n): v for n, v in sim.items()})
-            m = evaluate.evaluate(ex, params, tracks, keys, mismatch=draws)
+            m = evaluate.evaluate(ex, params, tracks, keys, mismatch=draws, chunk=pb.chunk)
             obj, excess, detail = _scores(pb, m, guarded, vals, rejected)
         for i in range(u.shape[0]):
             row = {"generation": gen, "candidate": len(rows), **{n: float(vals[n][i]) for n in names},
@@ -603,7 +607,7 @@ def _validate(pb, cfg, base_ex, chosen: dict, guarded) -> dict:
     draws = sweep.mismatch_draws(pb.mismatch, pb.validation_people, ex.t_erg)  # one per validation motion
     base_vals = {n: knobs.knob_value(cfg, n) for n in chosen}
     params = evaluate.stack_params(ex.params, {knobs.knob_field(n): [base_vals[n], chosen[n]] for n in chosen})
-    m = evaluate.evaluate(ex, params, tracks, keys, mismatch=draws)
+    m = evaluate.evaluate(ex, params, tracks, keys, mismatch=draws, chunk=pb.chunk)
     vals = {n: np.asarray([base_vals[n], chosen[n]]) for n in chosen}
     obj, excess, detail = _scores(pb, m, guarded, vals)
     per_all = _per_motion(pb, m, vals)
