@@ -161,13 +161,18 @@ def test_gradient_through_a_rollout_is_finite_and_matches_finite_differences():
 
 
 def test_gradient_refinement_runs_and_reports_whether_it_helped(tmp_path):
+    """With model error drawn (one compiled gradient for both checks): the gradient path runs
+    the same scenarios, people and draws, as the batch: its value at the start is the search's
+    best training objective."""
     path = tmp_path / "p.toml"
-    text = PROBLEM.format(base=ROOT / "configs" / "exp5.toml", method="cmaes").replace(
+    text = PROBLEM.format(base=ROOT / "configs" / "exp5.toml", method="cmaes").replace("[search]", MISMATCH).replace(
         "generations = 2", "generations = 1\nrefine_steps = 2\nrefine_lr = 0.05")
     path.write_text(text)
     res = tune.run(tune.load(path), tmp_path / "out", quiet=True)
     ref = res["refinement"]
     assert len(ref["steps"]) == 2 and all(np.isfinite(s["gradient_norm"]) for s in ref["steps"])
+    assert ref["steps"][0]["objective_before"] == pytest.approx(ref["start_objective"], rel=1e-9), \
+        "the gradient path must evaluate the same scenarios (people and draws) as the search"
     # a step is kept only if feasible and better: the best never gets worse, and it is the best kept step
     assert ref["final_best_objective"] <= ref["start_objective"]
     kept = [s["objective"] for s in ref["steps"] if s["feasible"]] + [ref["start_objective"]]
@@ -250,14 +255,13 @@ control_latency = { min = 0, max = 1 }
 
 def test_tuning_with_mismatch_validates_on_draws_it_never_saw(tmp_path, monkeypatch):
     """Training scenarios draw with the training seed as stream, validation ones with the
-    validation seed; the gradient path runs the same scenarios as the batch (its value at
-    the start is the search's best training objective); revalidate uses the validation
-    draws; best.json and the manifest record the spec."""
+    validation seed; revalidate uses the validation draws; best.json and the manifest record
+    the spec. (The gradient path's scenarios: test_gradient_refinement_runs_and_reports_whether_it_helped.)"""
     from erg_jax.batch import evaluate
     from erg_jax.sim import mismatch
 
     text = PROBLEM.format(base=ROOT / "configs" / "exp5.toml", method="cmaes").replace("[search]", MISMATCH).replace(
-        "generations = 2", "generations = 1\nrefine_steps = 1\nrefine_lr = 0.05")
+        "generations = 2", "generations = 1")
     path = tmp_path / "p.toml"
     path.write_text(text)
     pb = tune.load(path)
@@ -272,14 +276,11 @@ def test_tuning_with_mismatch_validates_on_draws_it_never_saw(tmp_path, monkeypa
 
     monkeypatch.setattr(evaluate, "evaluate", spy)
     res = tune.run(pb, tmp_path / "out", quiet=True)
-    assert len(seen) == 1 + 1 + 1, "one generation, one refinement step, one validation"
-    for got, want in zip(seen, (train, train, val)):
+    assert len(seen) == 1 + 1, "one generation, one validation"
+    for got, want in zip(seen, (train, val)):
         assert list(got) == list(want)
         for k in want:
             np.testing.assert_array_equal(got[k], want[k], err_msg=k)
-    ref = res["refinement"]
-    assert ref["steps"][0]["objective_before"] == pytest.approx(ref["start_objective"], rel=1e-9), \
-        "the gradient path must evaluate the same scenarios (people and draws) as the search"
     record = {"spec": pb.mismatch, "train_stream": 3, "validation_stream": 1003}
     assert json.loads(json.dumps(res["mismatch"])) == json.loads(json.dumps(record))
     assert json.loads((tmp_path / "out" / "best.json").read_text())["mismatch"] == json.loads(json.dumps(record))
