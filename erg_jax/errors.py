@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["ErgJaxError", "ConfigError", "InputError", "NotReadyError"]
+__all__ = ["ErgJaxError", "ConfigError", "InputError", "NotReadyError", "ErgJaxWarning"]
 
 
 class ErgJaxError(Exception):
@@ -41,3 +41,8 @@ class InputError(ErgJaxError, ValueError):
 class NotReadyError(ErgJaxError, RuntimeError):
     """An object was used before the call that sets it up (e.g. ``Controller.torque``
     before ``Controller.reset``); the message names the call to make first."""
+
+
+class ErgJaxWarning(UserWarning):
+    """A valid setting that gives up a guarantee (e.g. a certified terminal set with a
+    discrete update that can overshoot it); the message names the keys and the fix."""

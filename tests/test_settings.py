@@ -14,7 +14,7 @@ from erg_jax.law import params, robot, settings
 
 
 def test_params_fields_are_the_rows_of_the_table():
-    fields = {f.name for f in dataclasses.fields(params.Params)} - {"model"}
+    fields = {f.name for f in dataclasses.fields(params.Params)} - {"model", "certificate"}
     assert fields == set(settings.PARAM_FIELDS) | {"kp", "kd"}
 
 

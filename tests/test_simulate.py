@@ -124,6 +124,8 @@ PAPER_SETTINGS_REASON = (
         pytest.param((), id="paper", marks=pytest.mark.xfail(strict=True, reason=PAPER_SETTINGS_REASON)),
         pytest.param(("erg.n_pred=200",), id="horizon_0.4s"),
         pytest.param(("erg.e_term=3.0",), id="e_term_3J"),
+        # the certified terminal set (law/certificate.py) is inside every guarded constraint
+        pytest.param(("erg.terminal='certified'", "erg.step_check=true"), id="certified"),
     ],
 )
 def test_static_safety_random_references_and_walls(overrides):

@@ -202,6 +202,7 @@ def validate(raw: dict, source: str | None = None) -> Config:
     description = c.string("description", raw.get("description", ""))
     pd = settings.PD.validate(raw.get("pd"), c)
     erg = settings.ERG.validate(raw.get("erg"), c)
+    settings.warn_discrete_update(pd, erg)
     robot = settings.ROBOT.validate(raw.get("robot"), c)
     plant_raw = dict(c.keys("plant", raw.get("plant", {}), PLANT.fields))
     plant_robot = plant_raw.pop("robot", None)

@@ -17,11 +17,12 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from erg_jax.law import dynamics, geometry
+from erg_jax.law import certificate, dynamics, geometry
 from erg_jax.law.navigation import point_radii
 from erg_jax.law.params import DSM_TERMS, Obstacles, Params, LawStructure
 
-__all__ = ["Margin", "margin", "constraint_margins", "obstacle_distances", "predict", "predicted_trajectory"]
+__all__ = ["Margin", "margin", "constraint_margins", "sample_slack", "obstacle_distances", "predict",
+           "predicted_trajectory", "terminal_level"]
 
 
 @jax.tree_util.register_dataclass
@@ -34,12 +35,15 @@ class Margin:
     terms: (8,) κ-scaled terms in the order of :data:`DSM_TERMS`; +inf for a
       term that is switched off or has nothing to act on.
     energy: J, V at the end of the horizon.
+    level: J, the terminal level V is held to: E_term (paper) or Γ(q_v) (certified);
+      +inf without the energy term.
     """
 
     delta: jax.Array
     raw: jax.Array
     terms: jax.Array
     energy: jax.Array
+    level: jax.Array
 
 
 def obstacle_distances(link_radii: jax.Array, pts: jax.Array, obstacles: Obstacles):
@@ -106,6 +110,40 @@ def constraint_margins(
     return jnp.stack([jnp.asarray(x, q.dtype) for x in out])
 
 
+def sample_slack(params: Params, structure: LawStructure, qd: jax.Array, qdd: jax.Array) -> jax.Array:
+    """(7,) how far each margin of :func:`constraint_margins` can fall within half a
+    prediction step after a sample (``structure.sample_margin``), to first order.
+
+    From the sample's q̇ and q̈ and the certificate's constants: joint range
+    |q̇_i|; joint speed |q̈_i|; torque |K_P,i q̇_i + K_D,i q̈_i| + Σ_j sup|∂g_i/∂q_j| |q̇_j|;
+    point speeds (walls, spheres, capsules) Σ_j ℓ_jk |q̇_j|; flange speeds
+    Σ_j ℓ_j,flange |q̈_j| and Σ_j |q̈_j| (the J̇ q̇ term, second order in q̇, is left
+    out). Each times dt_pred / 2, the largest over joints or points. Subtracted from
+    samples 0..n−1: between two samples a margin with that rate cannot dip by more
+    (the last sample ends the window; the terminal set takes over there).
+    """
+    cert = params.certificate
+    aqd, aqdd = jnp.abs(qd), jnp.abs(qdd)
+    half = 0.5 * params.dt_pred
+    point_speed = jnp.max(aqd @ cert.reach)  # (7,) @ (7, 8)
+    rates = jnp.stack([
+        jnp.max(jnp.abs(params.kp * qd + params.kd * qdd) + cert.dgrav @ aqd),
+        jnp.max(aqd),
+        jnp.max(aqdd),
+        jnp.maximum(aqdd @ cert.reach[:, -1], jnp.sum(aqdd)),
+        point_speed, point_speed, point_speed,
+    ])
+    return half * rates
+
+
+def terminal_level(params: Params, structure: LawStructure, q_v, obstacles: Obstacles) -> jax.Array:
+    """The energy the terminal term allows: E_term (paper, eq. 41) or Γ(q_v)
+    (``structure.terminal == "certified"``, :mod:`erg_jax.law.certificate`)."""
+    if structure.terminal == "certified":
+        return certificate.level(params, structure, q_v, obstacles)
+    return params.e_term
+
+
 def _closed_loop(params, q, qd, q_v):
     """τ̂, q̈ and kinematics of the PD+g closed loop at (q, q̇), internal model."""
     mass, coriolis, grav, kin = dynamics.dynamics_terms(params.model, q, qd)
@@ -157,7 +195,10 @@ def predict(params: Params, structure: LawStructure, q, qd, q_v, obstacles: Obst
             q_h, qd_h, worst = carry
             tau, qdd, _, kin = _closed_loop(params, q_h, qd_h, q_v)
             obs_j = _moved(obstacles, velocities, j * dt)
-            worst = jnp.minimum(worst, constraint_margins(params, structure, q_h, qd_h, tau, obs_j, kin))
+            m = constraint_margins(params, structure, q_h, qd_h, tau, obs_j, kin)
+            if structure.sample_margin:
+                m = m - sample_slack(params, structure, qd_h, qdd)
+            worst = jnp.minimum(worst, m)
             qd_n = qd_h + dt * qdd
             return (q_h + dt * qd_n, qd_n, worst), None
 
@@ -174,19 +215,25 @@ def predict(params: Params, structure: LawStructure, q, qd, q_v, obstacles: Obst
             q_h, qd_h = carry
             tau, qdd, _, kin = _closed_loop(params, q_h, qd_h, q_v)
             qd_n = qd_h + dt * qdd
-            return (q_h + dt * qd_n, qd_n), (q_h, qd_h, tau, kin)
+            return (q_h + dt * qd_n, qd_n), (q_h, qd_h, tau, kin, qdd)
 
         (q_e, qd_e), samples = jax.lax.scan(body, (q, qd), None, length=structure.n_pred, unroll=structure.unroll)
         # the last sample t' = t + T
         mass, _, grav, kin = dynamics.dynamics_terms(params.model, q_e, qd_e)
         tau_e = params.kp * (q_v - q_e) - params.kd * qd_e + grav
-        samples = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]], axis=0), samples, (q_e, qd_e, tau_e, kin))
+        # the last sample has no interval after it: no slack (zero rates)
+        samples = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]], axis=0), samples,
+                               (q_e, qd_e, tau_e, kin, jnp.zeros_like(qd_e)))
         times = jnp.arange(structure.n_pred + 1, dtype=q.dtype) * dt
+        interior = jnp.arange(structure.n_pred + 1) < structure.n_pred
 
-        def one(q_h, qd_h, tau, kin_h, t):
-            return constraint_margins(params, structure, q_h, qd_h, tau, _moved(obstacles, velocities, t), kin_h)
+        def one(q_h, qd_h, tau, kin_h, qdd_h, t, inner):
+            m = constraint_margins(params, structure, q_h, qd_h, tau, _moved(obstacles, velocities, t), kin_h)
+            if structure.sample_margin:
+                m = m - jnp.where(inner, sample_slack(params, structure, qd_h, qdd_h), 0.0)
+            return m
 
-        worst = jnp.min(jax.vmap(one)(*samples, times), axis=0)
+        worst = jnp.min(jax.vmap(one)(*samples, times, interior), axis=0)
     err = q_v - q_e
     energy = 0.5 * qd_e @ (mass @ qd_e) + 0.5 * jnp.sum(params.kp * err * err)
     return worst, energy, (q_e, qd_e)
@@ -209,8 +256,13 @@ def margin(params: Params, structure: LawStructure, q, qd, q_v, obstacles: Obsta
     inf = jnp.asarray(jnp.inf, q.dtype)
     # κ·(+inf) stays +inf for terms that are off
     scaled = jnp.where(jnp.isinf(worst) & (worst > 0), inf, kappas * worst)
-    e_term = params.kappa_e * (params.e_term - energy) if structure.has("energy") else inf
+    cap = terminal_level(params, structure, q_v, obstacles) if structure.has("energy") else inf
+    if structure.has("energy") and structure.terminal == "certified":
+        # κ_E E_term (1 − V/Γ): zero at the same V as κ_E (Γ − V), as steep as the paper's term at Γ = E_term
+        e_term = params.kappa_e * params.e_term * (1.0 - energy / jnp.maximum(cap, 1e-12))
+    else:
+        e_term = params.kappa_e * (cap - energy) if structure.has("energy") else inf
     terms = jnp.concatenate([scaled, jnp.reshape(e_term, (1,))])
     raw = jnp.min(terms)
     assert len(DSM_TERMS) == terms.shape[0]
-    return Margin(delta=jnp.maximum(raw, 0.0), raw=raw, terms=terms, energy=energy)
+    return Margin(delta=jnp.maximum(raw, 0.0), raw=raw, terms=terms, energy=energy, level=jnp.asarray(cap, q.dtype))

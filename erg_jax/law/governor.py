@@ -4,6 +4,14 @@
 ``update`` is the discrete ERG step of errata 17,
 ``q_v ← q_v + h · ρ(q_v, q_r) · Δ(q, q̇, q_v)``, once per ERG period T_erg,
 with the integration step h = ``Params.update_dt`` (see its docstring).
+
+The continuous-time argument (Δ ≥ 0 along the way keeps the state admissible)
+does not survive a step that is too long: the torque margin moves with q_v at
+gain K_P, so a step with h·κ^τ·K_P,i·|ρ_i| > 1 can carry Δ below zero (errata
+17). With ``structure.step_check`` the step is accepted only where the raw
+margin at the new q_v stays ≥ 0 — tried at the full step and at half of it
+(one batched prediction of both), else q_v is held: holding is safe, since the
+current q_v's own prediction was accepted when it was applied.
 """
 
 from __future__ import annotations
@@ -11,11 +19,15 @@ from __future__ import annotations
 import dataclasses
 
 import jax
+import jax.numpy as jnp
 
 from erg_jax.law import dsm, dynamics, navigation
 from erg_jax.law.params import Obstacles, Params, LawStructure
 
-__all__ = ["pd_torque", "update", "ErgStep"]
+__all__ = ["pd_torque", "update", "ErgStep", "STEP_FRACTIONS"]
+
+#: The fractions of the step the step check tries, largest first.
+STEP_FRACTIONS = (1.0, 0.5)
 
 
 def pd_torque(params: Params, q: jax.Array, qd: jax.Array, q_v: jax.Array) -> jax.Array:
@@ -31,6 +43,7 @@ class ErgStep:
     q_v: jax.Array
     nf: navigation.NavigationField
     margin: dsm.Margin
+    step: jax.Array  # the fraction of h·ρ·Δ taken: 1, 0.5 or 0 (step check), else 1
 
 
 def update(
@@ -46,5 +59,11 @@ def update(
     """One trajectory-based ERG step for one arm (``velocities``: see :func:`dsm.predict`)."""
     nf = navigation.field(params, structure, q_v, q_r, obstacles)
     m = dsm.margin(params, structure, q, qd, q_v, obstacles, velocities)
-    q_v_new = q_v + params.update_dt * nf.rho * m.delta
-    return ErgStep(q_v=q_v_new, nf=nf, margin=m)
+    step = params.update_dt * nf.rho * m.delta
+    if not structure.step_check:
+        return ErgStep(q_v=q_v + step, nf=nf, margin=m, step=jnp.ones((), q.dtype))
+    fractions = jnp.asarray(STEP_FRACTIONS, q.dtype)
+    raw = jax.vmap(lambda a: dsm.margin(params, structure, q, qd, q_v + a * step, obstacles, velocities).raw)(fractions)
+    ok = raw >= 0.0
+    taken = jnp.where(jnp.any(ok), fractions[jnp.argmax(ok)], 0.0)
+    return ErgStep(q_v=q_v + taken * step, nf=nf, margin=m, step=taken)

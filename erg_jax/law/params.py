@@ -14,6 +14,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
+from erg_jax.law import certificate as certificate_lib
 from erg_jax.law import dynamics, robot
 
 __all__ = ["Params", "Obstacles", "LawStructure", "DSM_TERMS", "NF_TERMS", "default_params", "no_obstacles",
@@ -33,7 +34,9 @@ class Params:
     One field per row of :data:`erg_jax.law.settings.PD` (kp, kd: (7,)) and of
     :data:`erg_jax.law.settings.ERG` that is a number or a vector (those rows give
     each field's unit, default and meaning; they are the single definition), plus
-    ``model``, the :class:`~erg_jax.law.dynamics.ArmModel` the controller believes in.
+    ``model``, the :class:`~erg_jax.law.dynamics.ArmModel` the controller believes in, and
+    ``certificate``, that model's constants for the certified terminal set
+    (:class:`~erg_jax.law.certificate.Certificate`).
     In short: PD gains (eq. 9); navigation-field smoothing η, influence margins ζ and
     static safety margins δ (ζ > δ > 0; eqs. 13–30); DSM gains κ and the terminal
     energy (eqs. 31–43; larger κ = faster near that constraint, less margin against the
@@ -76,6 +79,7 @@ class Params:
     w_max: jax.Array
     link_radii: jax.Array
     model: dynamics.ArmModel
+    certificate: certificate_lib.Certificate
 
 
 @jax.tree_util.register_dataclass
@@ -144,6 +148,12 @@ class LawStructure:
       Measured on a 2-core CPU (README "Speed"): False is ~1.5x faster for one
       arm (the single-instance controller uses it), True faster for vmapped
       batches (the evaluator).
+    terminal: "paper" (Δ_V = κ_E (E_term − V(t + T)), eq. 41) or "certified"
+      (Δ_V = κ_E (Γ(q_v) − V(t + T)), :mod:`erg_jax.law.certificate`).
+    step_check: accept an update only where Δ at the new q_v stays ≥ 0, else
+      try half the step, else hold q_v (:func:`erg_jax.law.governor.update`).
+    sample_margin: tighten every sampled constraint margin of the prediction by
+      its first-order change over half a prediction step (:func:`erg_jax.law.dsm.predict`).
     """
 
     dsm: tuple[str, ...] = DSM_TERMS
@@ -153,6 +163,9 @@ class LawStructure:
     unroll: int = 1
     obstacle_motion: str = "static"
     margins_in_scan: bool = True
+    terminal: str = "paper"
+    step_check: bool = False
+    sample_margin: bool = False
 
     def has(self, term: str) -> bool:
         return term in self.dsm

@@ -18,11 +18,12 @@ import dataclasses
 
 import numpy as np
 
-from erg_jax.fields import Checker, Section, choice, integer, names, number, vector
+from erg_jax.fields import Checker, Section, choice, flag, integer, names, number, vector
 from erg_jax.law import robot as robot_lib
 from erg_jax.law.params import DSM_TERMS, NF_TERMS
 
-__all__ = ["ROBOT", "PD", "ERG", "ControllerSettings", "validate", "law", "robot_config", "PARAM_FIELDS"]
+__all__ = ["ROBOT", "PD", "ERG", "ControllerSettings", "validate", "law", "robot_config", "PARAM_FIELDS",
+           "STRUCTURE_FIELDS", "discrete_update_ratio", "warn_discrete_update"]
 
 N = robot_lib.N_JOINTS
 
@@ -55,6 +56,32 @@ PD = Section("pd", "PD + gravity compensation (eq. 9), 1 kHz", [
 ])
 
 
+def discrete_update_ratio(kp, erg: dict) -> float:
+    """h · κ^τ · max_i K_P,i: one update is torque-safe for every |ρ_i| ≤ 1 only if ≤ 1.
+
+    The torque margin τ_max − |τ| moves with q_v at gain K_P, so an update of
+    h·ρ·Δ changes Δ_τ by up to κ^τ·K_P,i·h·|ρ_i|·Δ (errata 17): beyond 1 one step
+    can carry Δ from ≥ 0 to < 0 (the attraction part of ρ has norm ≤ 1).
+    """
+    return float(erg["update_dt"] * erg["kappa_tau"] * max(kp))
+
+
+def warn_discrete_update(pd: dict, erg: dict, prefix: str = "erg") -> None:
+    """Warn where the certified terminal set is asked for but one update can leave it
+    (:func:`discrete_update_ratio` > 1 with the torque term on and no step check)."""
+    import warnings
+
+    from erg_jax.errors import ErgJaxWarning
+
+    ratio = discrete_update_ratio(pd["kp"], erg)
+    if erg["terminal"] == "certified" and "torque" in erg["dsm"] and not erg["step_check"] and ratio > 1.0:
+        warnings.warn(
+            f"{prefix}.terminal = 'certified' with {prefix}.update_dt·kappa_tau·max(pd.kp) = "
+            f"{erg['update_dt']:g}·{erg['kappa_tau']:g}·{max(pd['kp']):g} = {ratio:.3g} > 1: one update can carry "
+            f"Δ below 0 and void the guarantee; set {prefix}.step_check = true, or kappa_tau <= "
+            f"{1.0 / (erg['update_dt'] * max(pd['kp'])):.4g}", ErgJaxWarning, stacklevel=3)
+
+
 def _check_erg(e: dict, c: Checker, prefix: str) -> None:
     for cls in ("q", "w", "s", "c"):
         if not e[f"zeta_{cls}"] > e[f"delta_{cls}"]:
@@ -73,6 +100,13 @@ ERG = Section("erg", "the explicit reference governor: navigation field × dynam
     integer("n_pred", 100, "steps", "prediction samples over the horizon (paper: 100)", ge=1),
     choice("obstacle_motion", "static", ("static", "velocity"),
            "static: obstacles held still over the horizon (paper); velocity: extrapolated at their tracked velocity"),
+    choice("terminal", "paper", ("paper", "certified"),
+           "terminal set of the energy term: paper = V ≤ e_term (eq. 41, not inside the constraints); certified = "
+           "V ≤ Γ(q_v) ≤ e_term, the largest level whose set provably satisfies every guarded constraint"),
+    flag("step_check", False, "accept an update only where Δ at the new q_v stays ≥ 0, else half the step, else hold "
+         "q_v (one prediction more per update, of two candidates)"),
+    flag("sample_margin", False, "tighten each predicted sample's margins by their first-order change over half a "
+         "prediction step (what can happen between samples)"),
     number("t_erg", 0.01, "s", "ERG period; the applied reference is held between updates", **_POS),
     number("dt_pred", 0.002, "s", "prediction sampling time (paper: 2 ms)", **_POS),
     number("update_dt", 0.001, "s", "step of the discrete update q_v ← q_v + update_dt·ρ·Δ (errata 17: the 1 ms "
@@ -110,7 +144,8 @@ ERG = Section("erg", "the explicit reference governor: navigation field × dynam
 ], check=_check_erg)
 
 #: ERG rows that are traced fields of Params (the rest are structure: which terms, horizon, period)
-PARAM_FIELDS = tuple(k for k in ERG.fields if k not in ("dsm", "nf", "n_pred", "obstacle_motion", "t_erg"))
+STRUCTURE_FIELDS = ("dsm", "nf", "n_pred", "obstacle_motion", "t_erg", "terminal", "step_check", "sample_margin")
+PARAM_FIELDS = tuple(k for k in ERG.fields if k not in STRUCTURE_FIELDS)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -126,8 +161,10 @@ class ControllerSettings:
 def validate(raw: dict, source: str | None = None, name: str = "controller") -> ControllerSettings:
     """The ``robot``, ``pd`` and ``erg`` sections of ``raw`` checked row by row (defaults filled in)."""
     c = Checker(source)
-    return ControllerSettings(name=name, robot=ROBOT.validate(raw.get("robot"), c), pd=PD.validate(raw.get("pd"), c),
-                              erg=ERG.validate(raw.get("erg"), c))
+    out = ControllerSettings(name=name, robot=ROBOT.validate(raw.get("robot"), c), pd=PD.validate(raw.get("pd"), c),
+                             erg=ERG.validate(raw.get("erg"), c))
+    warn_discrete_update(out.pd, out.erg)
+    return out
 
 
 def defaults() -> ControllerSettings:
@@ -150,13 +187,21 @@ def law(settings: ControllerSettings, dtype, model=None):
     which terms exist, horizon and period."""
     import jax.numpy as jnp
 
-    from erg_jax.law import dynamics
+    from erg_jax.law import certificate, dynamics
     from erg_jax.law.params import LawStructure, Params
 
     f = lambda x: jnp.asarray(np.asarray(x, dtype=np.float64), dtype)  # noqa: E731
     erg, pd = settings.erg, settings.pd
-    params = Params(kp=f(pd["kp"]), kd=f(pd["kd"]), **{k: f(erg[k]) for k in PARAM_FIELDS},
-                    model=dynamics.arm_model(robot_config(settings.robot), dtype) if model is None else model)
+    model = dynamics.arm_model(robot_config(settings.robot), dtype) if model is None else model
+    if erg["terminal"] == "certified" or erg["sample_margin"]:
+        lo = np.minimum(erg["q_min"], robot_lib.Q_MIN)  # the box q can reach: the DSM's limits or the robot's
+        hi = np.maximum(erg["q_max"], robot_lib.Q_MAX)
+        cert = certificate.constants(model, lo, hi, dtype)
+    else:
+        cert = certificate.unknown(model, dtype)
+    params = Params(kp=f(pd["kp"]), kd=f(pd["kd"]), **{k: f(erg[k]) for k in PARAM_FIELDS}, model=model,
+                    certificate=cert)
     structure = LawStructure(dsm=tuple(erg["dsm"]), nf=tuple(erg["nf"]), n_pred=erg["n_pred"], t_erg=erg["t_erg"],
-                             obstacle_motion=erg["obstacle_motion"])
+                             obstacle_motion=erg["obstacle_motion"], terminal=erg["terminal"],
+                             step_check=erg["step_check"], sample_margin=erg["sample_margin"])
     return params, structure

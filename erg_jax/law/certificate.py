@@ -1,0 +1,229 @@
+"""A terminal set that provably lies inside the constraints: Γ(q_v) (``erg.terminal = "certified"``).
+
+The DSM's terminal term asks the predicted state at t + T to lie in the sublevel
+set S(Γ) = {(q, q̇) : V(q, q̇; q_v) ≤ Γ} of the Lyapunov function
+V = ½ q̇ᵀ M(q) q̇ + ½ eᵀ K_P e, e = q_v − q. With q_v held, PD + exact gravity
+compensation and no saturation, V̇ = −q̇ᵀ K_D q̇ ≤ 0, so S(Γ) is invariant: a
+trajectory that reaches it stays in it. The paper takes Γ = E_term (12 J), which
+is invariant but not inside the constraints (a 12 J set allows 0.45 rad on
+joint 1). Here Γ(q_v) = min(E_term, Γ^q, Γ^q̇, Γ^x, Γ^τ, Γ^w, Γ^s, Γ^c), each the
+largest level whose sublevel set at the held q_v satisfies one constraint class
+(derivations on each function). Every state in S(Γ) has
+
+* ``½ eᵀ K_P e ≤ Γ``, so ``|e_i| ≤ √(2Γ/K_P,i)`` and ``u = √(eᵀK_P e) ≤ √(2Γ)``;
+* ``½ q̇ᵀ M q̇ ≤ Γ``, so ``|q̇_i| ≤ √(2Γ (M⁻¹)_ii)`` and, for a linear map A,
+  ``‖A q̇‖² ≤ λ_max(A M⁻¹ Aᵀ) · 2Γ``;
+* for every point p_k (joint points and flange), along the straight path from
+  q_v to q (inside the set: its q-projection is an ellipsoid),
+  ``‖p_k(q) − p_k(q_v)‖ ≤ Σ_j ℓ_jk |e_j| ≤ L_k √(2Γ)``, ``L_k = √(Σ_j ℓ_jk²/K_P,j)``
+  (Cauchy–Schwarz), with ℓ_jk ≥ the distance of p_k from joint axis j in every
+  configuration (:func:`reach`, from the model's fixed transforms).
+
+Assumptions, and what covers each in discrete time:
+
+* the controller's gravity model is the plant's and no torque saturates inside
+  S(Γ): Γ^τ makes every torque in the set feasible, so the second holds by
+  construction; the first is the nominal case (model error is measured by the
+  sampled mismatch, not certified);
+* continuous time: the ERG's discrete update can cross the set (one step moves
+  q_v by h·ρ·Δ): ``erg.step_check`` accepts a step only where Δ at the new q_v
+  stays ≥ 0, and the config check warns where h·κ^τ·K_P > 1
+  (:func:`erg_jax.law.settings.discrete_update_ratio`);
+* the prediction is sampled every dt_pred: ``erg.sample_margin`` tightens each
+  sampled margin by its first-order change over half a step (:mod:`erg_jax.law.dsm`);
+* sup (M⁻¹)_ii, sup |∂g_i/∂q_j| and sup λ_max(J M⁻¹ Jᵀ) over the joint box are
+  estimated by sampling (:func:`constants`, ``SAMPLES`` configurations) and
+  multiplied by ``SAFETY``; tests/test_certificate.py searches densely (and by
+  gradient ascent) for a configuration above them.
+
+The model constants are a :class:`Certificate` in :class:`~erg_jax.law.params.Params`
+(traced, computed once per robot model by :func:`constants`); the levels are
+computed per update from q_v (:func:`levels`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from erg_jax.law import dynamics, geometry
+from erg_jax.law import robot as robot_lib
+
+__all__ = ["Certificate", "LEVELS", "SAFETY", "SAMPLES", "reach", "constants", "unknown", "point_gains", "levels", "level"]
+
+#: Order of the components of :func:`levels`.
+LEVELS = ("e_term", "joint", "joint_speed", "ee_speed", "torque", "wall", "sphere", "cylinder")
+#: Factor on every sampled supremum (M⁻¹ diagonal, gravity Jacobian, flange gains).
+SAFETY = 1.25
+#: Configurations sampled (uniformly in the joint box, seed 0) for the suprema.
+SAMPLES = 4096
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Certificate:
+    """Model constants of the certified terminal set.
+
+    reach: (7, 8) m, ℓ_jk: an upper bound, over every configuration, of the
+      distance of point k (p_1..p_7, flange) from joint axis j; 0 where joint j
+      does not move point k.
+    minv: (7,) 1/(kg·m²), SAFETY × sup_q (M(q)⁻¹)_ii.
+    dgrav: (7, 7) N·m/rad, SAFETY × sup_q |∂g_i/∂q_j|.
+    ee_gain: (2,) SAFETY × sup_q λ_max(J_v M⁻¹ J_vᵀ) (m²/(kg·m²)) and
+      λ_max(J_ω M⁻¹ J_ωᵀ) (1/(kg·m²)), J_v, J_ω the flange's linear and angular rows.
+    Dynamic constants are NaN where the law does not need them (terminal = "paper",
+    no sample margin): a use by mistake shows as NaN, never as a silent bound.
+    """
+
+    reach: jax.Array
+    minv: jax.Array
+    dgrav: jax.Array
+    ee_gain: jax.Array
+
+
+def reach(joint_pos: np.ndarray, flange_pos: np.ndarray) -> np.ndarray:
+    """(7, 8) ℓ_jk from the fixed transforms (frame i's origin in frame i−1, the flange in frame 7).
+
+    p_k − o_j = R_j t_{j+1} + Σ_{i=j+2..k} R_{i−1} t_i: the first translation is fixed
+    in frame j (whose z is axis j), so only its part normal to the axis counts; every
+    later one is rotated by later joints and counts with its full length (triangle
+    inequality). Point k is moved by joints j < k (point 0 = p_1 by none).
+    """
+    t = [np.asarray(x, np.float64) for x in joint_pos] + [np.asarray(flange_pos, np.float64)]  # t[i]: origin i in i−1
+    out = np.zeros((robot_lib.N_JOINTS, robot_lib.N_POINTS))
+    for k in range(robot_lib.N_POINTS):
+        for j in range(k):
+            out[j, k] = np.hypot(*t[j + 1][:2]) + sum(np.linalg.norm(t[i]) for i in range(j + 2, k + 1))
+    return out
+
+
+def unknown(model: dynamics.ArmModel, dtype) -> Certificate:
+    """The geometric constants only (dynamic ones NaN): what a law that needs none gets."""
+    nan = lambda *s: jnp.full(s, jnp.nan, dtype)  # noqa: E731
+    r = reach(np.asarray(model.joint_pos), np.asarray(model.flange_pos))
+    return Certificate(reach=jnp.asarray(r, dtype), minv=nan(7), dgrav=nan(7, 7), ee_gain=nan(2))
+
+
+@functools.cache
+def _sampler():
+    def one(model, q):
+        mass = dynamics.mass_matrix(model, q)
+        minv = jnp.linalg.inv(mass)
+        minv = 0.5 * (minv + minv.T)
+        dgrav = jax.jacfwd(lambda x: dynamics.gravity(model, x))(q)
+        jac = dynamics.ee_jacobian(model, q)
+        a = jac @ minv @ jac.T
+        ev = jnp.linalg.eigvalsh(a[:3, :3])[-1]
+        ew = jnp.linalg.eigvalsh(a[3:, 3:])[-1]
+        return jnp.diag(minv), jnp.abs(dgrav), jnp.stack([ev, ew])
+
+    def sup(model, qs):
+        minv, dgrav, ee = jax.vmap(one, in_axes=(None, 0))(model, qs)
+        return jnp.max(minv, 0), jnp.max(dgrav, 0), jnp.max(ee, 0)
+
+    return jax.jit(sup)
+
+
+_CACHE: dict = {}
+
+
+def constants(model: dynamics.ArmModel, q_lo, q_hi, dtype) -> Certificate:
+    """Every constant of ``model`` over the joint box [q_lo, q_hi] (sampled suprema × SAFETY).
+
+    Cached per model and box (a few seconds the first time: one compilation and
+    SAMPLES configurations)."""
+    leaves = [np.asarray(x, np.float64) for x in jax.tree.leaves(model)]
+    key = (str(np.dtype(dtype)), tuple(x.tobytes() for x in leaves),
+           np.asarray(q_lo, np.float64).tobytes(), np.asarray(q_hi, np.float64).tobytes())
+    hit = _CACHE.get(key)
+    if hit is None:
+        rng = np.random.default_rng(0)
+        qs = rng.uniform(np.asarray(q_lo, np.float64), np.asarray(q_hi, np.float64), size=(SAMPLES, 7))
+        minv, dgrav, ee = _sampler()(jax.tree.map(lambda x: jnp.asarray(x, dtype), model), jnp.asarray(qs, dtype))
+        r = reach(np.asarray(model.joint_pos), np.asarray(model.flange_pos))
+        hit = tuple(np.asarray(x, np.float64) for x in (r, SAFETY * np.asarray(minv), SAFETY * np.asarray(dgrav),
+                                                      SAFETY * np.asarray(ee)))
+        _CACHE[key] = hit
+    r, minv, dgrav, ee = (jnp.asarray(x, dtype) for x in hit)
+    return Certificate(reach=r, minv=minv, dgrav=dgrav, ee_gain=ee)
+
+
+def _sq_over(gap, gain):
+    """gap₊² / (2 gain²), with gain = 0 meaning the distance cannot change: +inf if gap ≥ 0, else 0."""
+    inf = jnp.asarray(jnp.inf, gap.dtype)
+    safe = jnp.where(gain > 0, gain, 1.0)
+    return jnp.where(gain > 0, jnp.square(jnp.maximum(gap, 0.0)) / (2.0 * jnp.square(safe)),
+                     jnp.where(gap >= 0, inf, 0.0))
+
+
+def point_gains(params) -> jax.Array:
+    """(8,) L_k = √(Σ_j ℓ_jk² / K_P,j): m of point displacement per √J of V."""
+    return jnp.sqrt(jnp.sum(jnp.square(params.certificate.reach) / params.kp[:, None], axis=0))
+
+
+def levels(params, structure, q_v: jax.Array, obstacles) -> jax.Array:
+    """(8,) J: the level of each class (order :data:`LEVELS`) at the held q_v; +inf for a
+    class the DSM does not guard (torque is always certified: invariance needs no saturation).
+
+    * joints: |e_i| ≤ √(2Γ/K_P,i) ≤ distance of q_v,i to its nearer limit;
+    * joint speeds: √(2Γ sup(M⁻¹)_ii) ≤ q̇_max,i;
+    * flange speeds: √(2Γ sup λ_max(J M⁻¹ Jᵀ)) ≤ v_max (linear rows), w_max (angular);
+    * torque: |τ_i| ≤ |g_i(q_v)| + a_i u + b_i w with u² + w² ≤ 2Γ (u = √(eᵀK_P e),
+      w = √(q̇ᵀMq̇)), a_i = √K_P,i + √(Σ_j (∂g)_ij²/K_P,j), b_i = K_D,i √sup(M⁻¹)_ii, so
+      |τ_i| ≤ |g_i(q_v)| + √(a_i² + b_i²) √(2Γ) ≤ τ_max,i;
+    * walls: each point's signed distance at q_v minus L_k √(2Γ) ≥ 0;
+    * spheres, capsules: each link segment's distance at q_v (surface to surface)
+      minus the larger endpoint bound max(L_k, L_k+1) √(2Γ) ≥ 0 (every point of the
+      moved segment is within it of the held one).
+    """
+    from erg_jax.law.navigation import point_radii  # navigation imports params, which imports this module
+
+    cert = params.certificate
+    dtype = q_v.dtype
+    inf = jnp.asarray(jnp.inf, dtype)
+    out = {name: inf for name in LEVELS}
+    out["e_term"] = params.e_term
+    if structure.has("joint"):
+        room = jnp.minimum(q_v - params.q_min, params.q_max - q_v)
+        out["joint"] = jnp.min(0.5 * params.kp * jnp.square(jnp.maximum(room, 0.0)))
+    if structure.has("joint_speed"):
+        out["joint_speed"] = jnp.min(jnp.square(params.qd_max) / (2.0 * cert.minv))
+    if structure.has("ee_speed"):
+        out["ee_speed"] = jnp.minimum(jnp.square(params.v_max) / (2.0 * cert.ee_gain[0]),
+                                      jnp.square(params.w_max) / (2.0 * cert.ee_gain[1]))
+    grav = dynamics.gravity(params.model, q_v)
+    a = jnp.sqrt(params.kp) + jnp.sqrt(jnp.sum(jnp.square(cert.dgrav) / params.kp[None, :], axis=1))
+    b = params.kd * jnp.sqrt(cert.minv)
+    out["torque"] = jnp.min(_sq_over(params.tau_max - jnp.abs(grav), jnp.sqrt(a * a + b * b)))
+    n_wall, n_sphere, n_capsule = obstacles.counts
+    guards = {"wall": n_wall, "sphere": n_sphere, "cylinder": n_capsule}
+    if any(structure.has(k) and n for k, n in guards.items()):
+        pts = dynamics.points(params.model, q_v)
+        gain = point_gains(params)  # (8,)
+        if structure.has("wall") and n_wall:
+            gap = obstacles.wall_offset[:, None] - obstacles.wall_normal @ pts.T - point_radii(params.link_radii)[None]
+            out["wall"] = jnp.min(_sq_over(gap, gain[None, :]))
+        seg_gain = jnp.maximum(gain[:-1], gain[1:])  # (7,)
+
+        def seg_level(dist_fn, radius):
+            d = jax.vmap(dist_fn)(pts[:-1], pts[1:]) - params.link_radii - radius
+            return jnp.min(_sq_over(d, seg_gain))
+
+        if structure.has("sphere") and n_sphere:
+            out["sphere"] = jnp.min(jax.vmap(
+                lambda c, r: seg_level(lambda a_, b_: geometry.point_segment_distance(c, a_, b_)[0], r)
+            )(obstacles.sphere_center, obstacles.sphere_radius))
+        if structure.has("cylinder") and n_capsule:
+            out["cylinder"] = jnp.min(jax.vmap(
+                lambda s, e, r: seg_level(lambda a_, b_: geometry.segment_segment_distance(a_, b_, s, e)[0], r)
+            )(obstacles.capsule_start, obstacles.capsule_end, obstacles.capsule_radius))
+    return jnp.stack([jnp.asarray(out[k], dtype) for k in LEVELS])
+
+
+def level(params, structure, q_v: jax.Array, obstacles) -> jax.Array:
+    """Γ(q_v), J: the smallest of :func:`levels`."""
+    return jnp.min(levels(params, structure, q_v, obstacles))

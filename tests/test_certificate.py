@@ -1,0 +1,252 @@
+"""The certified terminal set (law/certificate.py): every level's sublevel set satisfies
+the constraint it certifies, checked on its boundary by brute force; the sampled
+model constants bound an independent, denser search; the discrete-update safeguards.
+"""
+
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from erg_jax import config
+from erg_jax.errors import ErgJaxWarning
+from erg_jax.law import certificate, dsm, dynamics, governor, robot
+from erg_jax.law.params import Obstacles
+
+CONFIGS = __import__("pathlib").Path(__file__).parent.parent / "configs"
+ALL = "erg.dsm=['torque','joint','joint_speed','ee_speed','wall','sphere','cylinder','energy']"
+
+
+@pytest.fixture(scope="module")
+def law():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ErgJaxWarning)
+        cfg = config.load(CONFIGS / "exp1.toml", ["erg.terminal='certified'", ALL, "erg.link_radii=[0.06,0.06,0.06,0.06,0.06,0.06,0.06]"])
+    ex = config.build(cfg, backend="jax")
+    return ex.params, ex.shape.structure
+
+
+def _obstacles(pts: np.ndarray, rng, radii=0.06) -> Obstacles:
+    """A wall, a sphere and a capsule 2 to 20 cm from the arm at its held pose (redrawn
+    until the brute-force clearance is at least 2 cm)."""
+    n = rng.normal(size=3)
+    n /= np.linalg.norm(n)
+    off = (pts @ n).max() + radii + rng.uniform(0.02, 0.2)
+    rr = np.full(7, radii)
+    while True:
+        k = rng.integers(2, 8)
+        d = rng.normal(size=3)
+        d /= np.linalg.norm(d)
+        c = pts[k] + d * (radii + 0.05 + rng.uniform(0.02, 0.2))
+        s = pts[k - 1] + d * 0.35
+        e = s + np.array([0.0, 0.0, 0.3])
+        if (_segment_clearance(pts, rr, lambda x: np.linalg.norm(x - c, axis=1) - 0.05) > 0.02
+                and _segment_clearance(pts, rr, lambda x: _point_capsule(x, s, e, 0.04)) > 0.02):
+            break
+    f = lambda v, shape: jnp.asarray(np.asarray(v, np.float64).reshape(shape))  # noqa: E731
+    return Obstacles(wall_normal=f(n, (1, 3)), wall_offset=f([off], (1,)), sphere_center=f(c, (1, 3)),
+                     sphere_radius=f([0.05], (1,)), capsule_start=f(s, (1, 3)), capsule_end=f(e, (1, 3)),
+                     capsule_radius=f([0.04], (1,)))
+
+
+def _segment_clearance(pts, radii, dist_to_point):
+    """Brute force: the smallest surface distance of the link capsules, 200 points per link."""
+    lam = np.linspace(0.0, 1.0, 200)[:, None]
+    out = np.inf
+    for i in range(7):
+        seg = (1 - lam) * pts[i] + lam * pts[i + 1]
+        out = min(out, dist_to_point(seg).min() - radii[i])
+    return out
+
+
+def _point_capsule(x, a, b, r):
+    ab = b - a
+    t = np.clip(((x - a) @ ab) / (ab @ ab), 0.0, 1.0)
+    return np.linalg.norm(x - (a + t[:, None] * ab), axis=1) - r
+
+
+def test_boundary_states_of_every_level_satisfy_their_constraint(law):
+    """Random q_v and obstacles; states with V exactly at each class's level, energy
+    split at random between e and q̇ (and all of it in one joint, the extreme cases):
+    the class's constraint holds at every one (brute-force constraint evaluation)."""
+    params, structure = law
+    rng = np.random.default_rng(7)
+    lo, hi = np.asarray(params.q_min) + 0.15, np.asarray(params.q_max) - 0.15
+    kp, kd = np.asarray(params.kp), np.asarray(params.kd)
+    radii = np.asarray(params.link_radii)
+    pr = np.concatenate([radii[:1], np.maximum(radii[:-1], radii[1:]), radii[-1:]])
+    lv_fn = jax.jit(lambda qv, obs: certificate.levels(params, structure, qv, obs))
+
+    @jax.jit
+    def state_terms(q, qd):
+        kin = dynamics.kinematics(params.model, q)
+        return (dynamics.mass_matrix(params.model, q), dynamics.gravity(params.model, q), kin.points,
+                dynamics.ee_jacobian(params.model, q, kin))
+
+    checked = {name: 0 for name in certificate.LEVELS[1:]}
+    for _ in range(6):
+        q_v = rng.uniform(lo, hi)
+        pts_v = np.asarray(dynamics.points(params.model, jnp.asarray(q_v)))
+        obs = _obstacles(pts_v, rng)
+        levels = dict(zip(certificate.LEVELS, np.asarray(lv_fn(jnp.asarray(q_v), obs))))
+        for name in certificate.LEVELS[1:]:
+            gamma = levels[name]
+            assert 0.0 < gamma < np.inf, (name, gamma)
+            for trial in range(40):
+                if trial < 14:  # all energy in one joint's position (0-6) or speed (7-13)
+                    j, in_pos = trial % 7, trial < 7
+                    de, dv = np.eye(7)[j] * in_pos, np.eye(7)[j] * (not in_pos)
+                    lam = 1.0 if in_pos else 0.0
+                else:
+                    de, dv, lam = rng.normal(size=7), rng.normal(size=7), rng.uniform()
+                e = de * np.sqrt(2 * lam * gamma / max(de @ (kp * de), 1e-300))
+                q = q_v - e
+                mass, grav, pts, jac = (np.asarray(x) for x in state_terms(jnp.asarray(q), None))
+                qd = dv * np.sqrt(2 * (1 - lam) * gamma / max(dv @ mass @ dv, 1e-300))
+                v = 0.5 * qd @ mass @ qd + 0.5 * e @ (kp * e)
+                np.testing.assert_allclose(v, gamma, rtol=1e-9)
+                if name == "joint":
+                    margin = min((q - np.asarray(params.q_min)).min(), (np.asarray(params.q_max) - q).min())
+                elif name == "joint_speed":
+                    margin = (np.asarray(params.qd_max) - np.abs(qd)).min()
+                elif name == "ee_speed":
+                    tw = jac @ qd
+                    margin = min(float(params.v_max) - np.linalg.norm(tw[:3]), float(params.w_max) - np.linalg.norm(tw[3:]))
+                elif name == "torque":
+                    tau = kp * e - kd * qd + grav
+                    margin = (np.asarray(params.tau_max) - np.abs(tau)).min()
+                elif name == "wall":
+                    n, d = np.asarray(obs.wall_normal)[0], float(obs.wall_offset[0])
+                    margin = (d - pts @ n - pr).min()
+                elif name == "sphere":
+                    c, r = np.asarray(obs.sphere_center)[0], float(obs.sphere_radius[0])
+                    margin = _segment_clearance(pts, radii, lambda x: np.linalg.norm(x - c, axis=1) - r)
+                else:
+                    a, b = np.asarray(obs.capsule_start)[0], np.asarray(obs.capsule_end)[0]
+                    margin = _segment_clearance(pts, radii, lambda x: _point_capsule(x, a, b, float(obs.capsule_radius[0])))
+                assert margin >= -1e-9, f"{name}: level {gamma:.4g} J, state with V = level violates by {-margin:.3g}"
+                checked[name] += 1
+    assert all(n == 240 for n in checked.values()), checked
+
+
+def test_sampled_constants_bound_a_denser_independent_search(law):
+    """sup (M⁻¹)_ii, sup |∂g_i/∂q_j| (finite differences here), sup λ_max(J M⁻¹ Jᵀ) over
+    20,000 other configurations and a gradient ascent from the worst: all below the
+    stored constants (sampled suprema x SAFETY); the reach bounds every axis-point distance."""
+    params, _ = law
+    cert = params.certificate
+    model = params.model
+    rng = np.random.default_rng(123)
+    qs = jnp.asarray(rng.uniform(robot.Q_MIN, robot.Q_MAX, size=(20000, 7)))
+
+    def terms(q):
+        minv = jnp.linalg.inv(dynamics.mass_matrix(model, q))
+        jac = dynamics.ee_jacobian(model, q)
+        a = jac @ minv @ jac.T
+        h = 1e-6
+        fd = jnp.stack([(dynamics.gravity(model, q + h * jnp.eye(7)[j]) - dynamics.gravity(model, q - h * jnp.eye(7)[j]))
+                        / (2 * h) for j in range(7)], axis=1)
+        kin = dynamics.kinematics(model, q)
+        lever = kin.points[None, :, :] - kin.origin[:, None, :]  # (7 axes, 8 points, 3)
+        along = jnp.sum(lever * kin.axes[:, None, :], -1, keepdims=True) * kin.axes[:, None, :]
+        return (jnp.diag(minv), jnp.abs(fd), jnp.stack([jnp.linalg.eigvalsh(a[:3, :3])[-1],
+                                                       jnp.linalg.eigvalsh(a[3:, 3:])[-1]]),
+                jnp.linalg.norm(lever - along, axis=-1))
+
+    minv, dg, ee, dist = jax.jit(jax.vmap(terms))(qs)
+    worst = np.asarray(minv).max(0)
+    # gradient ascent on each diagonal entry from its worst sample, inside the box
+    for i in range(7):
+        q = qs[int(np.argmax(np.asarray(minv)[:, i]))]
+        f = jax.jit(jax.value_and_grad(lambda x: jnp.linalg.inv(dynamics.mass_matrix(model, x))[i, i]))
+        for _ in range(30):
+            val, g = f(q)
+            worst[i] = max(worst[i], float(val))
+            q = jnp.clip(q + 0.02 * g / (jnp.linalg.norm(g) + 1e-12), robot.Q_MIN, robot.Q_MAX)
+    assert (worst <= np.asarray(cert.minv)).all(), (worst, np.asarray(cert.minv))
+    assert (np.asarray(dg).max(0) <= np.asarray(cert.dgrav) + 1e-7).all()  # 1e-7: the differences' rounding
+    assert (np.asarray(ee).max(0) <= np.asarray(cert.ee_gain)).all()
+    # not vacuous: the stored suprema are within SAFETY of what is found here
+    assert (np.asarray(cert.minv) <= certificate.SAFETY * worst * 1.05).all()
+    reach = np.asarray(cert.reach)
+    moved = np.tril(np.ones((8, 7)), k=-1).T > 0  # (7 axes, 8 points): joint j moves point k > j
+    found = np.asarray(dist).max(0)
+    assert (found[moved] <= reach[moved] + 1e-12).all()
+    assert (reach[~moved] == 0).all()
+    assert (reach[moved] <= 1.5 * found[moved] + 1e-9).all(), "the triangle bound is within 50 % of the search"
+
+
+def test_step_check_keeps_the_raw_margin_of_the_applied_reference_non_negative(law):
+    """At rest with q_v a few cm ahead (the certified energy term near its level) and a far
+    reference: without the check a full step carries the new q_v's raw margin below 0
+    (measured: lead 0.05 rad, −13.5); with it, the step is halved or held, and the new
+    q_v's raw margin (recomputed) is ≥ 0."""
+    import dataclasses
+
+    params, structure = law
+    structure = dataclasses.replace(structure, dsm=("torque", "joint", "energy"))
+    q0 = jnp.asarray([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
+    obs = Obstacles(*(jnp.zeros(s) for s in ((0, 3), (0,), (0, 3), (0,), (0, 3), (0, 3), (0,))))
+    checked = dataclasses.replace(structure, step_check=True)
+    upd = jax.jit(governor.update, static_argnums=1)
+    raw_of = jax.jit(lambda qv: dsm.margin(params, structure, q0, jnp.zeros(7), qv, obs).raw)
+    q_r = q0 + jnp.asarray([0.7, 1.0, 0.05, -0.1, -0.07, 1.1, 0.0])
+    found = 0
+    for lead in (0.02, 0.05, 0.07):  # q_v already ahead of the arm: the energy term binds
+        q_v = q0 + lead * (q_r - q0) / jnp.linalg.norm(q_r - q0)
+        free = upd(params, structure, q0, jnp.zeros(7), q_v, q_r, obs)
+        safe = upd(params, checked, q0, jnp.zeros(7), q_v, q_r, obs)
+        raw_free, raw_safe = float(raw_of(free.q_v)), float(raw_of(safe.q_v))
+        assert raw_safe >= 0.0, (lead, raw_safe, float(safe.step))
+        assert float(safe.step) in governor.STEP_FRACTIONS + (0.0,)
+        if raw_free < 0 <= float(free.margin.raw):
+            found += 1
+            assert float(safe.step) < 1.0
+            np.testing.assert_allclose(np.asarray(safe.q_v), np.asarray(q_v + safe.step * (free.q_v - q_v)), atol=1e-15)
+    assert found >= 1, "the case must overshoot without the check"
+
+
+def test_sample_margin_covers_what_happens_between_prediction_samples(law):
+    """The prediction sampled at dt_pred with the slack subtracted is no larger than the
+    same closed loop's margins sampled 10x finer (the finer samples are the truth here)."""
+    import dataclasses
+
+    params, structure = law
+    obs_free = Obstacles(*(jnp.zeros(s) for s in ((0, 3), (0,), (0, 3), (0,), (0, 3), (0, 3), (0,))))
+    rng = np.random.default_rng(3)
+    q = jnp.asarray([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
+    pts = np.asarray(dynamics.points(params.model, q))
+    obs = _obstacles(pts, rng)
+    obs = dataclasses.replace(obs, sphere_radius=obs_free.sphere_radius, sphere_center=obs_free.sphere_center,
+                              capsule_start=obs_free.capsule_start, capsule_end=obs_free.capsule_end,
+                              capsule_radius=obs_free.capsule_radius)
+    st = dataclasses.replace(structure, dsm=("torque", "joint", "joint_speed", "ee_speed", "wall"), n_pred=50)
+    coarse = dataclasses.replace(st, sample_margin=True)
+    fine_p = dataclasses.replace(params, dt_pred=params.dt_pred / 10)
+    fine = dataclasses.replace(st, n_pred=500)
+    run = jax.jit(lambda p, s, qd, qv: dsm.predict(p, s, q, qd, qv, obs)[0], static_argnums=1)
+    bigger = 0
+    for _ in range(4):
+        qd = jnp.asarray(rng.normal(size=7) * 0.8)
+        q_v = q + jnp.asarray(rng.normal(size=7) * 0.3)
+        tight = np.asarray(run(params, coarse, qd, q_v))
+        plain = np.asarray(run(params, st, qd, q_v))
+        truth = np.asarray(run(fine_p, fine, qd, q_v))
+        assert (tight <= plain + 1e-12).all()
+        # the 2 ms prediction's own error against the 0.2 ms one is part of what the slack must cover
+        assert (tight <= truth + 1e-9).all(), dict(tight=tight, truth=truth, plain=plain)
+        bigger += int((plain > truth + 1e-9).any())
+    assert bigger >= 1, "the plain samples must miss a dip somewhere (else this test checks nothing)"
+
+
+def test_certified_without_the_step_check_warns_with_the_ratio_and_the_fixes():
+    with pytest.warns(ErgJaxWarning, match=r"update_dt·kappa_tau·max\(pd.kp\) = 0.001·9·120 = 1.08 > 1.*"
+                                           r"step_check = true, or kappa_tau <= 8.333"):
+        config.load(CONFIGS / "exp1.toml", ["erg.terminal='certified'"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ErgJaxWarning)
+        config.load(CONFIGS / "exp1.toml", ["erg.terminal='certified'", "erg.step_check=true"])
+        config.load(CONFIGS / "exp1.toml", ["erg.terminal='certified'", "erg.kappa_tau=8.0"])
+        config.load(CONFIGS / "exp1.toml")  # the paper's setting claims no certificate: no warning
