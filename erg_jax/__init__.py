@@ -16,6 +16,7 @@ control law, ``erg_jax.law`` (one arm, pure functions on frozen pytrees)
   ``dynamics``    the controller's internal model: kinematics, Jacobians, M, C q̇, g
   ``geometry``    closest points, signed distances, quaternions
   ``navigation``  the navigation field ρ (attraction and repulsion)
+  ``certificate`` the certified terminal set Γ(q_v): levels of V inside the constraints
   ``dsm``         the trajectory prediction and the dynamic safety margin Δ
   ``governor``    PD+g and the discrete q_v update
   ``tracking``    obstacle velocity from sensed positions
@@ -40,6 +41,7 @@ batch, ``erg_jax.batch`` (many rollouts)
   ``report``      a sweep's plots, best settings and worst rollouts
   ``sweep``       sweep files and the resumable runner
   ``tune``        tuning problems, CMA-ES / Sobol search, validation, export
+  ``falsify``     static worlds searched (random, CMA-ES) for a violation of the guarded limits
 deployment, ``erg_jax.deploy`` (what runs next to a robot)
   ``export``      tuned.toml: write and load a chosen setting
   ``controller``  the single-instance controller (torque at 1 kHz, update at 100 Hz)
@@ -68,22 +70,35 @@ from erg_jax.errors import ConfigError, ErgJaxError
 
 
 def _xla_cpu_workaround() -> None:
-    """jaxlib < 0.11's CPU fusion emitters compile MJX's kinematics into very slow
-    code (measured here: an mjx.step ~8 ms instead of ~0.5 ms, a 1.5 s MJX
-    rollout 12 s instead of 0.17 s). Turn them off unless the user set XLA_FLAGS
-    themselves or asked us not to. jaxlib 0.11 fixed it and removed the flag
-    (setting it there aborts). Only effective before JAX's first computation.
+    """Two XLA:CPU defaults of the jaxlib releases this project supports are turned off,
+    unless the user set the flag in XLA_FLAGS themselves or set ERG_JAX_KEEP_XLA_FLAGS.
+    Only effective before JAX's first computation.
+
+    * jaxlib < 0.11's fusion emitters compile MJX's kinematics into very slow code
+      (measured here: an mjx.step ~8 ms instead of ~0.5 ms, a 1.5 s MJX rollout 12 s
+      instead of 0.17 s). jaxlib 0.11 fixed it and removed the flag (setting it there aborts).
+    * jaxlib 0.10.2 and 0.11.0's YNN fusion hangs or crashes on rank-7/8
+      broadcast-multiply-reduce kernels (jax-ml/jax#39257), which a vmapped Jacobian of
+      this project's dynamics produces: measured here, the certificate's sampler and a
+      1,024-rollout evaluator chunk waited forever. ``--xla_cpu_experimental_ynn_fusion_type=``
+      (empty) disables it (known to parse from jaxlib 0.10.1 on).
     """
-    if _os.environ.get("ERG_JAX_KEEP_XLA_FLAGS") or "xla_cpu_use_fusion_emitters" in _os.environ.get("XLA_FLAGS", ""):
+    if _os.environ.get("ERG_JAX_KEEP_XLA_FLAGS"):
         return
     try:
         from importlib.metadata import version
 
-        major, minor = (int(x) for x in version("jaxlib").split(".")[:2])
+        v = tuple(int(x) for x in version("jaxlib").split(".")[:3])
     except Exception:  # noqa: BLE001 - no jaxlib metadata: leave XLA alone
         return
-    if (major, minor) < (0, 11):
-        _os.environ["XLA_FLAGS"] = (_os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false").strip()
+    flags = _os.environ.get("XLA_FLAGS", "")
+    add = []
+    if v[:2] < (0, 11) and "xla_cpu_use_fusion_emitters" not in flags:
+        add.append("--xla_cpu_use_fusion_emitters=false")
+    if (0, 10, 1) <= v < (0, 12) and "ynn_fusion_type" not in flags:
+        add.append("--xla_cpu_experimental_ynn_fusion_type=")
+    if add:
+        _os.environ["XLA_FLAGS"] = " ".join([flags, *add]).strip()
 
 
 _xla_cpu_workaround()

@@ -23,7 +23,9 @@ ALL = "erg.dsm=['torque','joint','joint_speed','ee_speed','wall','sphere','cylin
 def law():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ErgJaxWarning)
-        cfg = config.load(CONFIGS / "exp1.toml", ["erg.terminal='certified'", ALL, "erg.link_radii=[0.06,0.06,0.06,0.06,0.06,0.06,0.06]"])
+        # certified_all: every class has a level (certified leaves the speeds to the prediction)
+        cfg = config.load(CONFIGS / "exp1.toml", ["erg.terminal='certified_all'", ALL,
+                                                  "erg.link_radii=[0.06,0.06,0.06,0.06,0.06,0.06,0.06]"])
     ex = config.build(cfg, backend="jax")
     return ex.params, ex.shape.structure
 
@@ -155,7 +157,11 @@ def test_sampled_constants_bound_a_denser_independent_search(law):
                                                        jnp.linalg.eigvalsh(a[3:, 3:])[-1]]),
                 jnp.linalg.norm(lever - along, axis=-1))
 
-    minv, dg, ee, dist = jax.jit(jax.vmap(terms))(qs)
+    # blocks of 500, each fetched before the next: 2,000 configurations' batched 7x7 inverses in one
+    # call wait forever on jaxlib 0.10.2's CPU runtime here (measured; 512 do not)
+    fn = jax.jit(jax.vmap(terms))
+    parts = [[np.asarray(x) for x in fn(qs[i:i + 500])] for i in range(0, qs.shape[0], 500)]
+    minv, dg, ee, dist = (np.concatenate(xs) for xs in zip(*parts))
     worst = np.asarray(minv).max(0)
     # gradient ascent on each diagonal entry from its worst sample, inside the box
     for i in range(7):

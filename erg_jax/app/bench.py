@@ -415,7 +415,8 @@ def sweep_main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=No
 # --------------------------------------------------------------------------- issue 5: the single-instance controller
 
 
-def controller_latency(repeats: int = 2000, dtype: str = "float64", margins_in_scan: bool = False) -> dict:
+def controller_latency(repeats: int = 2000, dtype: str = "float64", margins_in_scan: bool = False,
+                       overrides: tuple[str, ...] = ()) -> dict:
     """``Controller.update`` with the Exp 6 constraint set (head sphere, two arm capsules;
     torque, joint, joint-speed, Cartesian-speed and energy terms; 100-step prediction)
     and ``Controller.torque``, called as a robot loop calls them: numpy in, numpy out."""
@@ -423,8 +424,14 @@ def controller_latency(repeats: int = 2000, dtype: str = "float64", margins_in_s
     from erg_jax.deploy.controller import Controller
 
     root = pathlib.Path(__file__).resolve().parents[2]
-    ctl = Controller(config_lib.load(root / "configs" / "exp6.toml").controller, dtype=dtype,
-                     margins_in_scan=margins_in_scan)
+    import warnings
+
+    from erg_jax.errors import ErgJaxWarning
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ErgJaxWarning)  # measured as given (the warning is for users, not timings)
+        settings = config_lib.load(root / "configs" / "exp6.toml", list(overrides)).controller
+    ctl = Controller(settings, dtype=dtype, margins_in_scan=margins_in_scan)
     q0 = np.asarray([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
     q_r = q0 + np.asarray([0.3, 0.2, -0.1, 0.2, 0.0, -0.1, 0.1])
     obstacles = {"spheres": [([0.55, 0.25, 0.80], 0.10)],
@@ -455,7 +462,8 @@ def controller_latency(repeats: int = 2000, dtype: str = "float64", margins_in_s
     return {
         "what": "Controller.update (Exp 6 constraint set, 100-step prediction) and Controller.torque (ten per "
                 "update, as at 1 kHz), numpy in/out",
-        "dtype": dtype, "margins_in_scan": margins_in_scan, "repeats": repeats, "compile_s": compile_s,
+        "dtype": dtype, "margins_in_scan": margins_in_scan, "overrides": list(overrides), "repeats": repeats,
+        "compile_s": compile_s,
         "update_median_ms": float(np.median(upd) * 1e3), "update_p99_ms": float(np.percentile(upd, 99) * 1e3),
         "update_mean_ms": float(upd.mean() * 1e3),
         "torque_median_us": float(np.median(tor) * 1e6), "torque_p99_us": float(np.percentile(tor, 99) * 1e6),
@@ -477,6 +485,32 @@ def controller_main(out_dir: pathlib.Path = pathlib.Path("results/bench"), repea
     out_dir.mkdir(parents=True, exist_ok=True)
     kind = re.sub(r"[^A-Za-z0-9]+", "-", dev["device_kind"]).strip("-").lower() or dev["backend"]
     path = out_dir / f"{result['date'][:10]}-{kind}-controller.json"
+    files.write_json(path, result)
+    print(f"wrote {path}")
+    return result
+
+
+def certification_main(out_dir: pathlib.Path = pathlib.Path("results/bench"), repeats: int = 1000,
+                       rounds: int = 2) -> dict:
+    """``Controller.update`` (Exp 6 constraint set, float64) of each variant of the
+    certification study (:data:`erg_jax.app.studies.CERTIFICATION_VARIANTS`), side by side:
+    ``rounds`` interleaved rounds of ``repeats`` updates each, so the machine's drift
+    falls on every variant alike. Writes ``<date>-<device>-certification.json``."""
+    from erg_jax import provenance
+    from erg_jax.app.studies import CERTIFICATION_VARIANTS
+
+    dev = provenance.device_info()
+    result = {"date": provenance.now_utc(), "device": dev, "versions": provenance.versions(),
+              "git": provenance.git_commit(), "rounds": rounds, "rows": []}
+    for r in range(rounds):
+        for name, over in CERTIFICATION_VARIANTS.items():
+            row = controller_latency(repeats, "float64", False, tuple(over))
+            row.update(variant=name, round=r)
+            result["rows"].append(row)
+            print(json.dumps({k: row[k] for k in ("variant", "round", "update_median_ms", "update_p99_ms")}), flush=True)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    kind = re.sub(r"[^A-Za-z0-9]+", "-", dev["device_kind"]).strip("-").lower() or dev["backend"]
+    path = out_dir / f"{result['date'][:10]}-{kind}-certification.json"
     files.write_json(path, result)
     print(f"wrote {path}")
     return result

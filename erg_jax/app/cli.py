@@ -5,13 +5,17 @@
     erg-jax report DIR [--html] [--max-robot-moving-rate R] ...        best settings, worst rollouts
     erg-jax replay DIR --param-set P --scenario S [--out DIR]          one rollout of a sweep, alone
     erg-jax viz DIR [--worst K] [--by METRIC] [--spawn]                rerun recordings of the worst
+    erg-jax falsify CONFIG [--n N] [--method random|cmaes] [--seed S] [--robot nominal|true]
+                    [--ranges FILE] [--set key=value ...] [--chunk C] [--out DIR] [--resume] [--force]
+                                                                       static worlds that break the guarded limits
     erg-jax tune PROBLEM.toml [--out DIR] [--force]                    search the knobs, export tuned.toml
     erg-jax tune [PROBLEM.toml] --revalidate DIR                       measure a tuning result again
     erg-jax export CONFIG --out tuned.toml [--set key=value ...]       a config's controller as tuned.toml
     erg-jax drive CONFIG [--tuned FILE] [--duration S] [--log DIR]     the simulated arm in real time
-    erg-jax bench [--workload erg|sweep|controller] [--out DIR]        benchmarks → results/bench/
+    erg-jax bench [--workload erg|sweep|controller|certification] [--out DIR]   benchmarks → results/bench/
     erg-jax study obstacle-motion [--n 32] [--seed 0] [--controller-radii zero|physical]   a seeded comparison
     erg-jax study exp2-mismatch [--quick] [--duration S]               Exp 2 on a mismatched robot
+    erg-jax study certification [--n 16] [--seed 5001]                 what the certified terminal set costs
 
 (``rerun`` is an alias of ``replay``.) Configs are validated before anything
 is compiled; a bad value exits with status 2 and a message naming the key,
@@ -62,6 +66,9 @@ def _cmd_bench(args) -> int:
     from erg_jax.app import bench
 
     backends = bench.plant_backends(args.backends)  # a named error before anything compiles
+    if args.workload == "certification":
+        bench.certification_main(out_dir=pathlib.Path(args.out), repeats=200 if args.quick else 1000)
+        return 0
     if args.workload == "controller":
         bench.controller_main(out_dir=pathlib.Path(args.out), repeats=200 if args.quick else 2000)
         return 0
@@ -106,10 +113,37 @@ def _print_exp2_mismatch(table: dict) -> None:
                   f"{hi * 100:.2f} cm; crossed in {format_rate(s['crossing'])}")
 
 
+def _print_certification(table: dict) -> None:
+    from erg_jax.batch.stats import format_rate
+
+    fmt = lambda xs: ", ".join("—" if x is None else f"{x:.2f}" for x in xs)  # noqa: E731
+    print("| variant | Exp 1 time to target (s) | Exp 1 violations | Exp 3 reference gap (rad) | Exp 3 min wall "
+          "distance | Exp 6 tracking error (rad·s) | Exp 6 contact |")
+    print("|---|---|---|---|---|---|---|")
+    for name, r in table["variants"].items():
+        te = r["exp6"]["tracking_error_integral"]
+        print(f"| {name} | {fmt(r['exp1']['time_to_target_s'])} | {r['exp1']['violations'] or 'none'} | "
+              f"{fmt(r['exp3']['reference_gap_rad'])} | {r['exp3']['min_wall_distance_m'] * 100:.1f} cm | "
+              f"{te['mean']:.3f} [{te['ci95'][0]:.3f}, {te['ci95'][1]:.3f}] | {format_rate(r['exp6']['contact'])} |")
+
+
 def _cmd_study(args) -> int:
     from erg_jax import provenance
     from erg_jax.app import studies
 
+    if args.which == "certification":
+        args.n = 16 if args.n is None else args.n
+        args.seed = 5001 if args.seed is None else args.seed
+        table = studies.certification(people=args.n, seed=args.seed)
+        table.update(date=provenance.now_utc(), versions=provenance.versions(), device=provenance.device_info(),
+                     git=provenance.git_commit())
+        out = pathlib.Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        path = out / f"certification-n{args.n}-seed{args.seed}.json"
+        _write_json(path, table)
+        _print_certification(table)
+        print(f"wrote {path}")
+        return 0
     if args.which == "exp2-mismatch":
         table = studies.exp2_mismatch(duration=args.duration, ends=not args.quick, corners=not args.quick)
         table.update(date=provenance.now_utc(), versions=provenance.versions(), device=provenance.device_info(),
@@ -121,6 +155,8 @@ def _cmd_study(args) -> int:
         _print_exp2_mismatch(table)
         print(f"wrote {path}")
         return 0
+    args.n = 32 if args.n is None else args.n
+    args.seed = 0 if args.seed is None else args.seed
     table = studies.obstacle_motion(n=args.n, seed=args.seed, controller_radii=args.controller_radii)
     table.update(date=provenance.now_utc(), versions=provenance.versions(), device=provenance.device_info(),
                  git=provenance.git_commit())
@@ -215,6 +251,18 @@ def _cmd_replay(args) -> int:
         _write_json(tmp / "metrics.json", m)
     _print_metrics(m)
     print(f"wrote {out}/")
+    return 0
+
+
+def _cmd_falsify(args) -> int:
+    from erg_jax.batch import falsify
+
+    try:
+        f = falsify.run(args.config, args.set or [], n=args.n, method=args.method, seed=args.seed, ranges=args.ranges,
+                        chunk=args.chunk, out=args.out, resume=args.resume, force=args.force, robot=args.robot)
+    except KeyboardInterrupt:
+        return 130
+    print("\n".join(falsify.summary_lines(f)))
     return 0
 
 
@@ -320,23 +368,26 @@ def main(argv=None) -> int:
                    help="plant backends for the batched rollouts, comma-separated: jax,mjx (mjx needs a GPU "
                         "to compile in reasonable time)")
     b.add_argument("--mjx-duration", type=float, default=1.0, help="rollout length (s) for the mjx backend")
-    b.add_argument("--workload", choices=["erg", "sweep", "controller"], default="erg",
+    b.add_argument("--workload", choices=["erg", "sweep", "controller", "certification"], default="erg",
                    help="erg: the control law (ERG update, Exp 1 rollouts); sweep: the evaluator on the Exp 6-like "
                         "sweep workload against a loop of single rollouts; controller: the single-instance "
-                        "controller's update and torque latency")
+                        "controller's update and torque latency; certification: the update of the paper's "
+                        "setting beside the certified ones (step check, sample margin), interleaved")
     b.add_argument("--duration", type=float, default=10.0, help="rollout length (s) for --workload sweep")
     b.set_defaults(fn=_cmd_bench)
     st = sub.add_parser("study", help="obstacle-motion: the static and velocity obstacle models of the DSM on seeded "
                                       "intrusions; exp2-mismatch: Exp 2's wall on a realistically mismatched robot")
-    st.add_argument("which", choices=["obstacle-motion", "exp2-mismatch"])
+    st.add_argument("which", choices=["obstacle-motion", "exp2-mismatch", "certification"])
     st.add_argument("--quick", action="store_true",
                     help="exp2-mismatch: the nominal values only (no range ends, no corners of the ranges)")
     st.add_argument("--duration", type=float, default=None,
                     help="exp2-mismatch: shorten the rollouts (s, past the last reference; default: the config's)")
-    st.add_argument("--n", type=int, default=32, help="number of seeded intrusions")
+    st.add_argument("--n", type=int, default=None,
+                    help="number of seeded intrusions (obstacle-motion, default 32) or Exp 6 people (certification, "
+                         "default 16)")
     st.add_argument("--controller-radii", choices=["zero", "physical"], default="zero",
                     help="obstacle-motion: the link radii the controller assumes (the physical capsules judge)")
-    st.add_argument("--seed", type=int, default=0)
+    st.add_argument("--seed", type=int, default=None, help="obstacle-motion: default 0; certification: the Exp 6 people's seed, default 5001")
     st.add_argument("--out", default="results/studies")
     st.set_defaults(fn=_cmd_study)
     sw = sub.add_parser("sweep", help="evaluate parameter sets x sampled people from a sweep file")
@@ -346,7 +397,8 @@ def main(argv=None) -> int:
     sw.add_argument("--force", action="store_true", help="replace an existing results folder")
     sw.add_argument("--backend", choices=["auto", "jax", "mjx"], default=None, help="override plant.backend")
     sw.set_defaults(fn=_cmd_sweep)
-    rp = sub.add_parser("report", help="summarize a sweep results folder (best settings, worst rollouts) as Markdown")
+    rp = sub.add_parser("report", help="summarize a sweep (or falsify) results folder (best settings, worst "
+                                       "rollouts) as Markdown")
     rp.add_argument("dir")
     rp.add_argument("--max-robot-moving-rate", type=float, default=0.0)
     rp.add_argument("--max-energy-rate", type=float, default=0.0)
@@ -371,6 +423,25 @@ def main(argv=None) -> int:
     rr.add_argument("--out")
     rr.add_argument("--force", action="store_true")
     rr.set_defaults(fn=_cmd_replay)
+    fz = sub.add_parser("falsify", help="search static worlds (start, joint steps, walls, spheres, capsules) for a "
+                                        "violation of the limits the config's DSM guards; a results folder like a sweep's")
+    fz.add_argument("config", help="scenario TOML file, e.g. configs/exp3.toml (its controller and plant are judged)")
+    fz.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config value, e.g. erg.e_term=3.0")
+    fz.add_argument("--n", type=int, default=256, help="rollouts (worlds) in all (default 256)")
+    fz.add_argument("--method", choices=["random", "cmaes"], default="random",
+                    help="random: world i from (seed, i); cmaes: an adversary minimising the guarded plant margin")
+    fz.add_argument("--seed", type=int, default=0)
+    fz.add_argument("--ranges", metavar="FILE", help="TOML file narrowing the ranges worlds are drawn in "
+                                                    "(erg_jax.batch.falsify.RANGES; e.g. configs/falsify/ranges.toml)")
+    fz.add_argument("--chunk", type=int, help="rollouts per compiled call (default: 16 on a CPU, as many as fit on an accelerator; "
+                                          "cmaes: one population)")
+    fz.add_argument("--robot", choices=["nominal", "true"], default="nominal",
+                    help="nominal: the plant is the robot the controller models (its link radii, no latency), what "
+                         "a guarantee is about; true: the config's [plant.robot] (physical capsules, friction)")
+    fz.add_argument("--out", help="results folder (default: results/falsify/<name>-<method>-seed<S>-n<N>)")
+    fz.add_argument("--resume", action="store_true", help="complete an interrupted run, keeping its finished chunks")
+    fz.add_argument("--force", action="store_true", help="replace an existing results folder")
+    fz.set_defaults(fn=_cmd_falsify)
     tu = sub.add_parser("tune", help="search the controller's knobs for a tuning problem and export the result")
     tu.add_argument("problem", nargs="?", help="tuning problem TOML, e.g. sweeps/exp6-tune.toml")
     tu.add_argument("--revalidate", metavar="DIR",

@@ -283,3 +283,77 @@ def exp2_mismatch(config: str = "configs/exp2.toml", duration: float | None = No
         table["worst corner"] = cs[worst]
         out["corner_search"] = search
     return out
+
+
+#: The variants of the certification study: overrides on each experiment's config.
+CERTIFICATION_VARIANTS = {
+    "paper": [],
+    "certified": ["erg.terminal='certified'"],
+    "certified + step check": ["erg.terminal='certified'", "erg.step_check=true"],
+    "certified + step check + sample margin": ["erg.terminal='certified'", "erg.step_check=true",
+                                               "erg.sample_margin=true"],
+}
+
+
+def _segments(ref_start: np.ndarray, n: int) -> list[tuple[int, int]]:
+    """(first, last) update index of each reference's segment."""
+    starts = [int(s) for s in ref_start]
+    return [(s, (starts[i + 1] if i + 1 < len(starts) else n) - 1) for i, s in enumerate(starts)]
+
+
+def certification(people: int = 16, seed: int = 5001, variants: dict | None = None) -> dict:
+    """What the certified terminal set and the discrete-time safeguards cost, per variant of
+    :data:`CERTIFICATION_VARIANTS`, on the paper's scenarios (JAX plant, the configs' dtype,
+    the true robot's capsules judging as everywhere):
+
+    * Exp 1: time to each target (s; None: not within its segment) and the worst violation;
+    * Exp 3: the reference gap ‖q_v − q_r‖ (rad) at the end of each segment (the second
+      target is behind the wall: the gap is the admissible approximation's distance) and
+      the smallest wall distance (m);
+    * Exp 6: the tracking error integral (rad·s, mean with its t-interval) and the contact
+      rate (k/n, Clopper–Pearson) over ``people`` sampled people (``seed``).
+    """
+    import warnings
+
+    from erg_jax import config as config_lib
+    from erg_jax.batch import evaluate, stats
+    from erg_jax.errors import ErgJaxWarning
+    from erg_jax.sim import metrics, rollout as simulate
+
+    variants = CERTIFICATION_VARIANTS if variants is None else variants
+    out = {"question": "What do the certified terminal set, the step check and the sample margin cost in "
+                       "performance on the paper's scenarios, and do they remove the violations?",
+           "plant": "jax", "people": {"count": people, "seed": seed}, "variants": {}}
+    run = jax.jit(simulate.rollout, static_argnums=3)
+    for name, over in variants.items():
+        row = {"overrides": over}
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ErgJaxWarning)  # the certified-without-check warning is the point here
+            cfgs = {e: config_lib.load(f"configs/{e}.toml", ["plant.backend=jax", *over]) for e in ("exp1", "exp3",
+                                                                                                   "exp6")}
+        for e in ("exp1", "exp3"):
+            ex = config_lib.build(cfgs[e], backend="jax")
+            rec = run(ex.params, ex.world, jax.random.key(0), ex.shape)
+            m = metrics.to_json(metrics.summarize(rec, ex.ref_start, cfgs[e].metrics["target_tolerance"], ex.t_erg,
+                                                  ex.body_mass, ex.energy_limit, cfgs[e].metrics["moving_threshold"]))
+            worst = {k: m[k] for k in m if k.startswith("violation_") and m[k] > 0}
+            if e == "exp1":
+                row["exp1"] = {"time_to_target_s": m["time_to_target"], "violations": worst,
+                               "tracking_error_integral": m["tracking_error_integral"]}
+            else:
+                q_v, q_r = np.asarray(rec.q_v), np.asarray(rec.q_r)
+                gaps = [float(np.linalg.norm(q_v[b] - q_r[b])) for _, b in _segments(ex.ref_start, q_v.shape[0])]
+                row["exp3"] = {"reference_gap_rad": gaps, "min_wall_distance_m": float(np.asarray(rec.wall_min).min()),
+                               "violations": worst}
+        ex = config_lib.build(cfgs["exp6"], backend="jax")
+        ex, tracks, keys = config_lib.sample_people(ex, {"count": people, "seed": seed,
+                                                         "weights": [0.5, 0.2, 0.15, 0.15]})
+        params = jax.tree.map(lambda x: x[None], ex.params)
+        res = evaluate.evaluate(ex, params, tracks, keys, chunk=min(people, 16))
+        track = np.asarray(res["tracking_error_integral"])[0]
+        contact = np.asarray(res["contact_time"])[0] > 0
+        row["exp6"] = {"tracking_error_integral": stats.mean(track), "contact": stats.rate(int(contact.sum()), people),
+                       "violations": {k: float(np.asarray(v).max()) for k, v in res.items()
+                                      if k.startswith("violation_") and float(np.asarray(v).max()) > 0}}
+        out["variants"][name] = row
+    return out

@@ -1,4 +1,5 @@
-"""Rerun recordings of the worst rollouts of a sweep results folder.
+"""Rerun recordings of the worst rollouts of a sweep results folder (or a falsifier's:
+``erg-jax falsify`` writes the same tables, its worlds' parameters as ``world.*`` columns).
 
 ``viz(folder, by, worst)`` ranks the rollouts of ``folder/metrics.parquet`` by
 one metric, re-simulates each of the ``worst`` alone from its setting and seed
@@ -43,7 +44,7 @@ __all__ = ["viz", "worst_rollouts", "record", "LOWEST", "TIMELINE"]
 
 TIMELINE = "time"
 #: Metrics for which the smallest value is the worst; the others rank highest first.
-LOWEST = ("min_distance", "min_wall_distance", "min_dsm")
+LOWEST = ("min_distance", "min_wall_distance", "min_dsm", "plant_margin", "guarded_margin")
 #: Metrics for which "never" (NaN) is the worst value rather than no value.
 NAN_IS_WORST = ("time_to_target", "time_to_target_mean", "time_to_target_max")
 #: Columns of metrics.parquet that identify a rollout rather than measure it.
@@ -64,7 +65,8 @@ _MIN_VISUAL_RADIUS = 0.012  # m: links of zero radius are drawn as thin capsules
 def _metric_columns(cols: dict) -> list[str]:
     out = []
     for k, v in cols.items():
-        if k in _ID_COLUMNS or k.startswith(("erg.", "pd.", "robot.", "human.")):  # ids and swept knobs
+        # ids, swept knobs, a falsifier's world parameters and search bookkeeping
+        if k in _ID_COLUMNS or k.startswith(("erg.", "pd.", "robot.", "human.", "world.", "search.")):
             continue
         if len(v) and all(x is None or isinstance(x, (int, float, bool, np.integer, np.floating)) for x in v[:1]):
             out.append(k)
@@ -82,7 +84,7 @@ def worst_rollouts(folder, by: str, worst: int) -> list[dict]:
     if not isinstance(worst, int) or isinstance(worst, bool) or worst < 1:
         raise ErgJaxError(f"--worst = {worst!r}: must be an integer ≥ 1")
     path = folder / "metrics.parquet"
-    store.manifest(folder)  # a sweep's folder, or a named error
+    store.manifest(folder, store.RESULTS)  # a sweep's (or falsifier's) folder, or a named error
     if not path.is_file():
         raise ErgJaxError(f"{folder}: the sweep is not complete (no metrics.parquet); run it again with --resume")
     cols = pq.read_table(path).to_pydict()
@@ -478,7 +480,7 @@ def viz(folder, by: str, worst: int = 3, out=None, spawn: bool = False, quiet: b
         stored = _stored_metrics(folder, e["param_set"], e["scenario"])
         mismatch = compare(stored, recomputed)
         params = {k: float(v[e["param_set"]]) for k, v in values.items()}
-        title = f"{pathlib.Path(man['sweep_file']).stem}: worst {e['rank']} by {by} ({e['direction']}) = {'never' if e['value'] is None else format(e['value'], '.4g')}"
+        title = f"{pathlib.Path(man.get('sweep_file') or man['config']).stem}: worst {e['rank']} by {by} ({e['direction']}) = {'never' if e['value'] is None else format(e['value'], '.4g')}"
         path = out / f"{by}-{e['rank']}-p{e['param_set']}-s{e['scenario']}.rrd"
         record(path, ex, sc, rec, title=title, summary_md=_summary_markdown(title, folder, e, params, stored, recomputed, mismatch),
                mismatch=mismatch, key=key)

@@ -29,9 +29,21 @@ sensing and control-loop errors (:mod:`erg_jax.sim.mismatch`), given as
 chunk (the values are arguments, so new draws of the same fields compile
 nothing).
 
+Per-scenario static worlds (``worlds``): each scenario s may also carry its own
+start, references and static obstacles, ``{"q0": (S, 7), "ref_q": (S, K, 7),
+"ref_start": (S, K) int, "obstacles": Obstacles with a leading axis S and no time
+axis}`` (any subset; the falsifier, :mod:`erg_jax.batch.falsify`, gives them all).
+Scenario s's world is the base world with those fields replaced by entry s
+(:func:`world_of`), and the metrics that time reference steps (time to target)
+use the scenario's own ``ref_start``; a world's own obstacles are inanimate (no
+ISO/TS 15066 body region: infinite mass and energy limit). The values are
+arguments, so new worlds of the same shapes compile nothing. Static obstacles
+need a base experiment without moving ones, and exclude ``tracks``;
+:func:`check_worlds` names a bad field before anything compiles.
+
 Deterministic: a pair's metrics depend only on its parameter set, scenario,
-key and drawn values, not on the chunk or device it ran on (tested against a
-loop of single rollouts and against 4 forced CPU devices).
+key, drawn values and world, not on the chunk or device it ran on (tested
+against a loop of single rollouts and against 4 forced CPU devices).
 """
 
 from __future__ import annotations
@@ -53,19 +65,44 @@ from erg_jax.sim import rollout as simulate
 from erg_jax.errors import ErgJaxError
 
 __all__ = ["evaluate", "world_of", "true_robot", "Plan", "plan", "ChunkTooLarge", "record_bytes", "stack_params",
-           "set_params", "memory_budget"]
+           "set_params", "memory_budget", "WORLD_FIELDS", "check_worlds"]
 
 _SAFETY = 3.0
+
+#: The World fields a scenario may carry of its own (``worlds=``), leading axis S.
+WORLD_FIELDS = ("q0", "ref_q", "ref_start", "obstacles")
 
 
 class ChunkTooLarge(ErgJaxError):
     """Not even one rollout fits the memory budget."""
 
 
-def record_bytes(ex, tracks=None) -> int:
-    """Bytes of one rollout's record (measured from its shapes, not run)."""
+_BYTES: dict = {}  # id(ex), input shapes → (ex, bytes): tracing a rollout for its shapes costs ~0.3 s a call
+
+
+def _signature(tree) -> tuple:
+    """Per-scenario shapes and dtypes of a tree with a leading axis S (S itself does not matter)."""
+    return tuple((tuple(np.shape(x))[1:], str(getattr(x, "dtype", type(x)))) for x in jax.tree.leaves(tree))
+
+
+def record_bytes(ex, tracks=None, worlds=None) -> int:
+    """Bytes of one rollout's record (measured from its shapes, not run; remembered per
+    experiment and input shapes)."""
+    key = (id(ex), _signature(tracks), tuple(sorted(worlds or ())), _signature(worlds))
+    hit = _BYTES.get(key)
+    if hit is not None and hit[0] is ex:
+        return hit[1]
+    if len(_BYTES) >= 16:
+        _BYTES.pop(next(iter(_BYTES)))
+    _BYTES[key] = (ex, _record_bytes(ex, tracks, worlds))  # holds ex, so its id is not reused while cached
+    return _BYTES[key][1]
+
+
+def _record_bytes(ex, tracks, worlds) -> int:
     scenario = ex.world if tracks is None else dataclasses.replace(
         ex.world, obstacles=jax.tree.map(lambda x: x[0], tracks))
+    if worlds:
+        scenario = dataclasses.replace(scenario, **{k: jax.tree.map(lambda x: x[0], v) for k, v in worlds.items()})
     shape = jax.eval_shape(lambda p, s: simulate.rollout(p, s, jax.random.key(0), _setup(ex, tracks)),
                            ex.params, scenario)
     return int(sum(math.prod(x.shape) * x.dtype.itemsize for x in jax.tree.leaves(shape)))
@@ -110,11 +147,11 @@ class Plan:
 
 
 def plan(ex, n_params: int, n_scenarios: int, tracks=None, chunk: int | None = None, budget: int | None = None,
-         devices=None) -> Plan:
+         devices=None, worlds=None) -> Plan:
     """Choose the chunk size (see the module docstring); raises before compiling."""
     devices = tuple(devices or jax.local_devices())
     n_dev = len(devices)
-    per = record_bytes(ex, tracks)
+    per = record_bytes(ex, tracks, worlds)
     budget = memory_budget(devices[0]) if budget is None else int(budget)
     fits = int(budget // (_SAFETY * per))  # per device
     if fits < 1:
@@ -135,11 +172,12 @@ def plan(ex, n_params: int, n_scenarios: int, tracks=None, chunk: int | None = N
 _FNS: dict = {}  # id(ex), ... → (ex, jitted chunk function): compiled once per experiment
 
 
-def _chunk_fn(ex, tracks, drawn, tolerance, moving_threshold, devices):
+def _chunk_fn(ex, tracks, drawn, tolerance, moving_threshold, devices, own=()):
     """The jitted chunk function of ``ex``, reused across calls (a tuner calls
     ``evaluate`` many times on one experiment: each new closure would compile again).
-    ``drawn``: the names of the mismatch fields drawn (a different set is another function)."""
-    key = (id(ex), tracks is None, drawn, float(tolerance), float(moving_threshold), tuple(devices))
+    ``drawn``: the names of the mismatch fields drawn (a different set is another function);
+    ``own``: the World fields the scenarios carry of their own (``worlds``)."""
+    key = (id(ex), tracks is None, drawn, float(tolerance), float(moving_threshold), tuple(devices), own)
     hit = _FNS.get(key)
     if hit is not None and hit[0] is ex:
         return hit[1]
@@ -150,12 +188,15 @@ def _chunk_fn(ex, tracks, drawn, tolerance, moving_threshold, devices):
     return fn
 
 
-def world_of(ex, tracks, values, robot_cfg, s):
+def world_of(ex, tracks, values, robot_cfg, s, worlds=None):
     """Scenario ``s``'s world: the base world with its obstacles ``tracks[s]`` (None: the
-    base obstacles) and its drawn model errors ``values[name][s]`` applied (empty: none).
-    Traced; shared by the chunk function and the tuner's gradient path."""
+    base obstacles), its own fields ``worlds[name][s]`` (:data:`WORLD_FIELDS`; None or
+    empty: the base world's) and its drawn model errors ``values[name][s]`` applied
+    (empty: none). Traced; shared by the chunk function and the tuner's gradient path."""
     world = ex.world if tracks is None else dataclasses.replace(
         ex.world, obstacles=jax.tree.map(lambda x: x[s], tracks))
+    if worlds:
+        world = dataclasses.replace(world, **{k: jax.tree.map(lambda x: x[s], v) for k, v in worlds.items()})
     if values:
         world = mismatch_lib.apply(world, {k: v[s] for k, v in values.items()}, robot_cfg, t_erg=ex.t_erg)
     return world
@@ -174,19 +215,23 @@ def _make_chunk_fn(ex, tracks, drawn, tolerance, moving_threshold, devices):
     robot_cfg = true_robot(ex) if drawn else None  # static: the payload fields not drawn
     # ex.world is closed over (in world_of): an mjx.Model as a jit argument costs ~1 s per call
 
-    def one(params_batch, tracks_b, keys_b, values_b, p_idx, s_idx):
+    def one(params_batch, tracks_b, keys_b, values_b, worlds_b, p_idx, s_idx):
         p = jax.tree.map(lambda x: x[p_idx], params_batch)
-        sc = world_of(ex, tracks_b, values_b, robot_cfg, s_idx)
+        sc = world_of(ex, tracks_b, values_b, robot_cfg, s_idx, worlds_b)
         rec = simulate.rollout(p, sc, keys_b[s_idx], setup)
-        return metrics_lib.summarize(rec, ref_start, tolerance, ex.t_erg, body_mass, energy_limit, moving_threshold)
+        starts = ref_start if not worlds_b or "ref_start" not in worlds_b else worlds_b["ref_start"][s_idx]
+        bm, el = body_mass, energy_limit
+        if worlds_b and "obstacles" in worlds_b:  # a world's own static obstacles are inanimate: no body region
+            bm = el = None
+        return metrics_lib.summarize(rec, starts, tolerance, ex.t_erg, bm, el, moving_threshold)
 
-    batched = jax.vmap(one, in_axes=(None, None, None, None, 0, 0))
+    batched = jax.vmap(one, in_axes=(None, None, None, None, None, 0, 0))
     if len(devices) > 1:
         from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
         mesh = Mesh(np.asarray(devices), ("pairs",))
         split, whole = NamedSharding(mesh, PartitionSpec("pairs")), NamedSharding(mesh, PartitionSpec())
-        fn = jax.jit(batched, in_shardings=(whole, whole, whole, whole, split, split), out_shardings=split)
+        fn = jax.jit(batched, in_shardings=(whole, whole, whole, whole, whole, split, split), out_shardings=split)
     else:
         fn = jax.jit(batched)
     return fn
@@ -199,6 +244,7 @@ def evaluate(
     keys=None,
     *,
     mismatch: dict | None = None,
+    worlds: dict | None = None,
     chunk: int | None = None,
     budget: int | None = None,
     devices=None,
@@ -213,8 +259,10 @@ def evaluate(
     or None (the base scenario's obstacles). keys: (S,) rollout keys
     (default: ``jax.random.key(s)``). mismatch: ``{name: (S,) values}`` of drawn
     model errors (:func:`erg_jax.sim.mismatch.draw`; units of
-    :data:`erg_jax.sim.mismatch.FIELDS`), or None. S is the tracks' leading axis,
-    else the mismatch values' length, else 1. chunks: which chunk indices to compute
+    :data:`erg_jax.sim.mismatch.FIELDS`), or None. worlds: per-scenario World fields
+    (see the module docstring and :func:`check_worlds`), or None. S is the tracks'
+    leading axis, else the worlds', else the mismatch values' length, else 1 (all that
+    are given must agree). chunks: which chunk indices to compute
     (default all); on_chunk(i, metrics, seconds) is called with each finished
     chunk's metrics (numpy, flat over its pairs, in their own dtypes).
 
@@ -225,9 +273,15 @@ def evaluate(
     """
     n_params = jax.tree.leaves(params)[0].shape[0]
     mismatch = mismatch or {}
+    worlds = check_worlds(ex, worlds, tracks)
     lengths = sorted({int(np.shape(v)[0]) if np.ndim(v) else -1 for v in mismatch.values()})
+    n_worlds = None if worlds is None else int(jax.tree.leaves(worlds)[0].shape[0])
     if tracks is not None:
         n_scen = jax.tree.leaves(tracks)[0].shape[0]
+        if n_worlds is not None and n_worlds != n_scen:
+            raise ErgJaxError(f"worlds: {n_worlds} scenarios, the tracks {n_scen}: one world per scenario")
+    elif n_worlds is not None:
+        n_scen = n_worlds
     else:
         n_scen = lengths[-1] if lengths else 1
     if lengths and lengths != [n_scen]:
@@ -238,12 +292,12 @@ def evaluate(
         raise ErgJaxError(f"mismatch: {unknown[0]!r} is not a mismatch field; allowed: "
                           f"{[f.name for f in mismatch_lib.FIELDS]}")
     keys = jax.vmap(jax.random.key)(jnp.arange(n_scen)) if keys is None else keys
-    pl = plan(ex, n_params, n_scen, tracks, chunk, budget, devices)
+    pl = plan(ex, n_params, n_scen, tracks, chunk, budget, devices, worlds)
     tol = ex.config.metrics["target_tolerance"] if tolerance is None else tolerance
     thr = ex.config.metrics["moving_threshold"] if moving_threshold is None else moving_threshold
     drawn = tuple(f.name for f in mismatch_lib.FIELDS if f.name in mismatch)  # FIELDS order: one key per set
     values = {k: jnp.asarray(np.asarray(mismatch[k], np.float64)) for k in drawn}
-    fn = _chunk_fn(ex, tracks, drawn, tol, thr, pl.devices)
+    fn = _chunk_fn(ex, tracks, drawn, tol, thr, pl.devices, () if worlds is None else tuple(sorted(worlds)))
     todo = range(pl.n_chunks) if chunks is None else sorted(set(chunks))
     bad = [i for i in todo if not 0 <= i < pl.n_chunks]
     if bad:
@@ -259,7 +313,7 @@ def evaluate(
         valid = idx < pl.n_pairs
         idx = np.where(valid, idx, start)  # pad with the chunk's first pair
         t0 = time.perf_counter()
-        res = fn(params, tracks, keys, values, jnp.asarray(idx // n_scen), jnp.asarray(idx % n_scen))
+        res = fn(params, tracks, keys, values, worlds, jnp.asarray(idx // n_scen), jnp.asarray(idx % n_scen))
         res = jax.tree.map(lambda x: np.asarray(x)[valid], res)
         seconds = time.perf_counter() - t0
         if on_chunk is not None:
@@ -273,6 +327,70 @@ def evaluate(
     if out is None:
         return {}
     return {k: v.reshape((n_params, n_scen) + v.shape[1:]) for k, v in out.items()}
+
+
+def check_worlds(ex, worlds: dict | None, tracks=None) -> dict | None:
+    """``worlds`` checked before compiling and made into arrays of the experiment's dtype
+    (``ref_start`` int32), or None. Raises :class:`~erg_jax.errors.ErgJaxError` naming the
+    field: an unknown one, leading axes that differ, shapes other than q0 (S, 7), ref_q
+    (S, K, 7), ref_start (S, K) with K ≥ 1, obstacles an Obstacles of (S, N, ...) static
+    fields; static obstacles with moving ones (a base experiment with people, or ``tracks``)."""
+    if not worlds:
+        return None
+    from erg_jax.law.params import Obstacles
+
+    unknown = sorted(set(worlds) - set(WORLD_FIELDS))
+    if unknown:
+        raise ErgJaxError(f"worlds: {unknown[0]!r} is not a World field a scenario may carry; allowed: "
+                          f"{list(WORLD_FIELDS)}")
+    n_joints = int(np.shape(ex.world.q0)[0])
+    out = {}
+    for k in WORLD_FIELDS:
+        if k not in worlds:
+            continue
+        v = worlds[k]
+        if k == "obstacles":
+            if not isinstance(v, Obstacles):
+                raise ErgJaxError(f"worlds['obstacles']: must be an Obstacles with a leading axis S, got "
+                                  f"{type(v).__name__}")
+            if tracks is not None or ex.shape.moving_obstacles:
+                raise ErgJaxError("worlds['obstacles']: static per-scenario obstacles need a base experiment "
+                                  "without moving obstacles (no people, no tracks)")
+            want = {"wall_normal": 3, "wall_offset": 2, "sphere_center": 3, "sphere_radius": 2, "capsule_start": 3,
+                    "capsule_end": 3, "capsule_radius": 2}
+            for name, nd in want.items():
+                a = np.shape(getattr(v, name))
+                if len(a) != nd or (nd == 3 and a[-1] != 3):
+                    raise ErgJaxError(f"worlds['obstacles'].{name}: shape {a}, must be (S, N" + (", 3)" if nd == 3
+                                                                                              else ")"))
+            out[k] = jax.tree.map(lambda x: jnp.asarray(x, ex.dtype), v)
+        elif k == "ref_start":
+            a = np.asarray(v)
+            if a.ndim != 2 or a.shape[1] < 1 or a.dtype.kind not in "iu":
+                raise ErgJaxError(f"worlds['ref_start']: shape {a.shape} of {a.dtype}, must be (S, K) integers, K ≥ 1")
+            out[k] = jnp.asarray(a, jnp.int32)
+        else:
+            a = np.shape(v)
+            shape_ok = (len(a) == 2 and a[1] == n_joints) if k == "q0" else (len(a) == 3 and a[2] == n_joints
+                                                                              and a[1] >= 1)
+            if not shape_ok:
+                raise ErgJaxError(f"worlds[{k!r}]: shape {a}, must be " + (f"(S, {n_joints})" if k == "q0" else
+                                                                          f"(S, K, {n_joints}), K ≥ 1"))
+            out[k] = jnp.asarray(v, ex.dtype)
+    sizes = {k: int(v.shape[0]) for k, v in out.items() if k != "obstacles"}
+    if "obstacles" in out:
+        sizes.update({f"obstacles.{n}": int(np.shape(x)[0]) for n, x in vars(out["obstacles"]).items()})
+    if len(set(sizes.values())) != 1:
+        raise ErgJaxError(f"worlds: every field needs the same leading axis S (one entry per scenario), got {sizes}")
+    if "ref_q" in out and "ref_start" in out and out["ref_q"].shape[1] != out["ref_start"].shape[1]:
+        raise ErgJaxError(f"worlds: ref_q has {out['ref_q'].shape[1]} references, ref_start "
+                          f"{out['ref_start'].shape[1]}: one start per reference")
+    base_k = int(np.shape(ex.world.ref_start)[0])
+    for k, other in (("ref_q", "ref_start"), ("ref_start", "ref_q")):
+        if k in out and other not in out and out[k].shape[1] != base_k:
+            raise ErgJaxError(f"worlds: {k} has {out[k].shape[1]} references, the base world {base_k}: give {other} "
+                              f"too")
+    return out
 
 
 def field_of(name: str) -> tuple[str, int | None]:

@@ -21,6 +21,12 @@ the most influential one by :data:`INFLUENCE_RULE`; ``summary.json`` records
 it (``mismatch_influence``) and ``mismatch.png`` plots the unsafe rate (a
 static violation or a contact, as in the summary's ``static_violation`` and
 ``contact``) against it, per bin with its Clopper–Pearson 95 % interval.
+
+A falsifier's folder (``erg-jax falsify``, :mod:`erg_jax.batch.falsify`) is read the
+same way: one parameter set (the config's own, no swept knob) against its drawn
+worlds; its report adds the falsification's result (``summary.json``'s
+``falsify``: violation rate with its exact interval, per-class counts, the worst
+margin) and ranks the worst rollouts by the guarded plant margin first.
 """
 
 from __future__ import annotations
@@ -38,7 +44,7 @@ from erg_jax.sim import mismatch as mismatch_lib
 
 __all__ = ["PERFORMANCE", "WORST", "RANK_RULE", "columns", "summarize", "write_results", "plots", "rank_key",
            "report_data", "best_rows", "markdown", "mismatch_influence", "influence_text", "INFLUENCE_RULE",
-           "UNSAFE", "BINS"]
+           "UNSAFE", "BINS", "falsify_text"]
 
 PERFORMANCE = ("time_to_target_mean", "tracking_error_integral", "min_distance", "standstill_fraction",
                "final_error", "contact_energy_ratio_max")
@@ -83,7 +89,7 @@ def summarize(cols: dict, vals: dict) -> list[dict]:
     contact, robot-moving contact, energy over limit, non-finite and (where there are
     steps) never settled; means (:func:`erg_jax.batch.stats.mean`) of :data:`PERFORMANCE`."""
     out = []
-    for p in range(len(next(iter(vals.values())))):
+    for p in range(len(next(iter(vals.values()))) if vals else 1):  # no swept knob: the config's own set
         sel = np.asarray(cols["param_set"]) == p
         n = int(sel.sum())
         static = np.zeros(n, bool)
@@ -229,15 +235,16 @@ def plots(out: pathlib.Path, cols: dict, vals: dict) -> None:
     plt.close(fig)
 
     names = list(vals)
-    fig, axes = plt.subplots(len(shown), len(names), figsize=(3.2 * len(names), 2.4 * len(shown)), squeeze=False)
-    for i, k in enumerate(shown):
-        for j, n in enumerate(names):
-            axes[i, j].scatter(cols[n], cols[k], s=4, alpha=0.5)
-            axes[i, j].set_xlabel(n, fontsize=8)
-            axes[i, j].set_ylabel(k, fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out / "response.png", dpi=110)
-    plt.close(fig)
+    if names:  # no swept knob (a falsifier's folder): no response to plot
+        fig, axes = plt.subplots(len(shown), len(names), figsize=(3.2 * len(names), 2.4 * len(shown)), squeeze=False)
+        for i, k in enumerate(shown):
+            for j, n in enumerate(names):
+                axes[i, j].scatter(cols[n], cols[k], s=4, alpha=0.5)
+                axes[i, j].set_xlabel(n, fontsize=8)
+                axes[i, j].set_ylabel(k, fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out / "response.png", dpi=110)
+        plt.close(fig)
 
     if "time_to_target_mean" in cols or "tracking_error_integral" in cols:
         perf = "time_to_target_mean" if np.isfinite(np.asarray(cols.get("time_to_target_mean", [np.nan]))).any() \
@@ -270,11 +277,13 @@ def report_data(folder, *, max_robot_moving_rate: float = 0.0, max_energy_rate: 
     import pyarrow.parquet as pq
 
     folder = pathlib.Path(folder)
-    man = store.manifest(folder)
+    man = store.manifest(folder, store.RESULTS)
+    falsify = man["command"] == store.FALSIFY
     if not (folder / "summary.json").is_file() or not (folder / "metrics.parquet").is_file():
-        raise ErgJaxError(f"{folder}: the sweep is not complete (no summary.json / metrics.parquet); "
-                          f"run it again with --resume")
-    summary = json.loads((folder / "summary.json").read_text())["parameter_sets"]
+        raise ErgJaxError(f"{folder}: the {'run' if falsify else 'sweep'} is not complete (no summary.json / "
+                          f"metrics.parquet); run it again with --resume")
+    whole = json.loads((folder / "summary.json").read_text())
+    summary = whole["parameter_sets"]
     cols = pq.read_table(folder / "metrics.parquet").to_pydict()
     kinds = list(STATIC) if all_kinds else guarded(man["resolved_base"]["erg"]["dsm"])
     perf = "time_to_target_mean" if any(r["means"].get("time_to_target_mean", {}).get("mean") is not None
@@ -290,7 +299,7 @@ def report_data(folder, *, max_robot_moving_rate: float = 0.0, max_energy_rate: 
             feasible.append(r)
     feasible.sort(key=lambda r: rank_key(r, perf))
     worst = []
-    for metric, which in WORST:
+    for metric, which in ((("guarded_margin", "lowest"), ("plant_margin", "lowest")) if falsify else ()) + WORST:
         if metric not in cols:
             continue
         x = np.asarray([np.nan if v is None else v for v in cols[metric]], np.float64)
@@ -305,9 +314,10 @@ def report_data(folder, *, max_robot_moving_rate: float = 0.0, max_energy_rate: 
             {"param_set": int(cols["param_set"][i]), "scenario": int(cols["scenario"][i]), "value": float(x[i])}
             for i in order]})
     guards = "" if all_kinds else " (the limits the base config's DSM guards; `--all-kinds` for every limit)"
-    inf = json.loads((folder / "summary.json").read_text()).get("mismatch_influence")
+    inf = whole.get("mismatch_influence")
     return {
-        "title": f"Sweep report: {man['sweep_file']}",
+        "title": f"Falsification report: {man['config']} ({man['method']}, seed {man['seed']})" if falsify
+                 else f"Sweep report: {man['sweep_file']}",
         "plan": f"{plan['parameter_sets']} parameter sets × {plan['scenarios']} scenarios = {plan['pairs']} rollouts; "
                 f"{man['backend']} plant, {man['dtype']}; {man.get('device', {}).get('device_kind', '?')}; "
                 f"{man.get('date', '?')}.",
@@ -320,7 +330,28 @@ def report_data(folder, *, max_robot_moving_rate: float = 0.0, max_energy_rate: 
                      f"upper bound after ≤); means: {stats.MEAN_METHOD} over n rollouts",
         "perf": perf, "n_sets": len(summary), "feasible": feasible[:top], "n_feasible": len(feasible), "worst": worst,
         "mismatch": None if inf is None else influence_text(inf),
+        "falsify": falsify_text(whole["falsify"]) if falsify and "falsify" in whole else None,
     }
+
+
+def falsify_text(f: dict) -> list[str]:
+    """Lines of a falsifier's result (``summary.json``'s ``falsify``): the violation rate
+    of the guarded limits with its exact interval, per-class counts, the worst margin and
+    the rollouts until the first violation."""
+    w = f["worst"]
+    first = f["first_violation_after"]
+    lines = [
+        (f"{f['method']} search of {f['n']} static worlds (seed {f['seed']}) for a violation of the limits the "
+         f"config's DSM guards ({', '.join(k.removeprefix('violation_') for k in f['guarded'])}); worlds: "
+         f"{f['worlds']}."),
+        f"Violation rate: {stats.format_rate(f['violation'])} ({f['violation']['method']}).",
+        "Per class: " + (", ".join(f"{k.removeprefix('violation_')} {n}" for k, n in f["by_class"].items() if n)
+                         or "none") + (f"; non-finite rollouts {f['nonfinite']}" if f["nonfinite"] else "") + ".",
+        (f"Worst guarded margin: {w['guarded_margin']:.4g} ({w['class'].removeprefix('violation_')}) in world "
+         f"{w['scenario']} (`erg-jax replay DIR --param-set 0 --scenario {w['scenario']}`)."),
+        "First violation: " + ("none" if first is None else f"after {first} rollouts") + ".",
+    ]
+    return lines
 
 
 def influence_text(inf: dict) -> str:
@@ -359,7 +390,10 @@ def markdown(folder, *, max_robot_moving_rate: float = 0.0, max_energy_rate: flo
     folder = pathlib.Path(folder)
     d = report_data(folder, max_robot_moving_rate=max_robot_moving_rate, max_energy_rate=max_energy_rate,
                     all_kinds=all_kinds, top=top)
-    lines = [f"# {d['title']}", "", d["plan"], "", "## Safety constraints", ""]
+    lines = [f"# {d['title']}", "", d["plan"], ""]
+    if d.get("falsify"):
+        lines += ["## Falsification", ""] + [f"- {x}" for x in d["falsify"]] + [""]
+    lines += ["## Safety constraints", ""]
     lines += [f"- {c}" for c in d["constraints"]] + [""]
     lines += [f"## Best settings ({d['n_feasible']} of {d['n_sets']} sets meet the constraints; {d['ranking']})", "",
               f"Intervals: {d['intervals']}.", ""]

@@ -1,6 +1,10 @@
 """The results store of a sweep: its manifest, fingerprint and chunk files, and the
 re-simulation of one stored rollout.
 
+A falsifier's folder (``erg-jax falsify``, :mod:`erg_jax.batch.falsify`) is laid out the
+same way (one parameter set, the config's own, against its drawn worlds), so the
+readers of results (:data:`RESULTS`: reports, recordings, :func:`replay`) take both.
+
 A sweep folder holds ``manifest.json`` (the sweep, the resolved base config,
 the plan, versions, device, chunk timings and the :func:`fingerprint`) and
 ``chunks/chunk-NNNNN.npz``, each written atomically (:mod:`erg_jax.files`)
@@ -24,23 +28,30 @@ from erg_jax import files
 from erg_jax.errors import ErgJaxError
 
 __all__ = ["MANIFEST", "manifest", "write_manifest", "fingerprint", "check_resume", "chunk_path", "write_chunk",
-           "read_chunk", "replay"]
+           "read_chunk", "replay", "SWEEP", "FALSIFY", "RESULTS"]
 
 MANIFEST = "manifest.json"
 SWEEP = "erg-jax sweep"
+FALSIFY = "erg-jax falsify"
+#: The commands whose folders hold a sweep's tables (metrics.parquet, summary.json, chunks)
+RESULTS = (SWEEP, FALSIFY)
 _VERSIONED = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "erg_jax")
 
 
-def manifest(folder, command: str = SWEEP) -> dict:
-    """The manifest of a results folder of ``command``; a folder without one, or of
-    another command (run, tune), is named as such."""
+def manifest(folder, command: str | tuple[str, ...] = SWEEP) -> dict:
+    """The manifest of a results folder of ``command`` (or of any of a tuple of commands,
+    e.g. :data:`RESULTS`); a folder without one, or of another command (run, tune), is
+    named as such."""
     folder = pathlib.Path(folder)
     path = folder / MANIFEST
+    commands = (command,) if isinstance(command, str) else tuple(command)
+    nor = "".join(f" (nor a {c.removeprefix('erg-jax ')} one)" for c in commands[1:])
     if not path.is_file():
-        raise ErgJaxError(f"{folder}: no {MANIFEST}: not a {command.removeprefix('erg-jax ')} results folder")
+        raise ErgJaxError(f"{folder}: no {MANIFEST}: not a {commands[0].removeprefix('erg-jax ')} results folder{nor}")
     man = json.loads(path.read_text())
-    if man.get("command") != command:
-        raise ErgJaxError(f"{folder}: a results folder of {man.get('command')!r}, not of {command!r}")
+    if man.get("command") not in commands:
+        raise ErgJaxError(f"{folder}: a results folder of {man.get('command')!r}, not of {commands[0]!r}"
+                          + "".join(f" (nor of {c!r})" for c in commands[1:]))
     return man
 
 
@@ -60,14 +71,16 @@ def _versions() -> dict:
 
 
 def fingerprint(sweep_text: str, cfg, plan, backend: str, dtype: str, device_kind: str,
-                mismatch: dict | None = None) -> dict:
+                mismatch: dict | None = None, *, source: str = "sweep file", extra: dict | None = None) -> dict:
     """Every input that changes a stored result: the sweep file's text (digest), the
     resolved base config (its file and overrides applied), the chunk plan, plant
     backend and dtype, the versions of jax, jaxlib, mujoco, mujoco-mjx and erg_jax,
     the device kind and, where model error is drawn, a digest of the drawn values
     (``mismatch``: name → (S,) values; a change of how they are drawn is caught
-    even where no version number moved)."""
-    extra = {}
+    even where no version number moved). ``source``: what ``sweep_text`` is (named in a
+    refused resume); ``extra``: further parts (name → JSON-able value), e.g. a digest of
+    the falsifier's drawn worlds."""
+    extra = dict(extra or {})
     if mismatch is not None:
         h = hashlib.sha256()
         for k in sorted(mismatch):
@@ -75,7 +88,7 @@ def fingerprint(sweep_text: str, cfg, plan, backend: str, dtype: str, device_kin
             h.update(np.ascontiguousarray(np.asarray(mismatch[k], np.float64)).tobytes())
         extra["mismatch draws"] = h.hexdigest()[:16]
     return _jsonable({
-        "sweep file": hashlib.sha256(sweep_text.encode()).hexdigest()[:16],
+        source: hashlib.sha256(sweep_text.encode()).hexdigest()[:16],
         "base config": cfg.as_dict(),
         "chunk plan": {"chunk": plan.chunk, "chunks": plan.n_chunks, "pairs": plan.n_pairs,
                        "parameter_sets": plan.n_params, "scenarios": plan.n_scenarios, "devices": len(plan.devices)},
@@ -147,7 +160,8 @@ def read_chunk(path, rows: int) -> dict:
 
 
 def replay(folder, param_set: int, scenario: int, backend=None):
-    """Re-simulate one rollout of a sweep alone, from its folder's manifest:
+    """Re-simulate one rollout of a sweep (or of a falsifier's run:
+    :func:`erg_jax.batch.falsify.replay`) alone, from its folder's manifest:
     (experiment with this rollout's parameters, world (its drawn model error applied),
     key, record, metrics as JSON). The same setting and seed give the stored metrics (tested)."""
     import dataclasses
@@ -158,7 +172,11 @@ def replay(folder, param_set: int, scenario: int, backend=None):
     from erg_jax.sim import metrics, rollout
 
     folder = pathlib.Path(folder)
-    man = manifest(folder)
+    man = manifest(folder, RESULTS)
+    if man["command"] == FALSIFY:
+        from erg_jax.batch import falsify
+
+        return falsify.replay(folder, param_set, scenario, backend)
     sw = sweep.loads(man["sweep"], man["sweep_file"])
     vals = {k: np.asarray(v) for k, v in man["parameters"].items()}
     n_params = len(next(iter(vals.values())))

@@ -53,7 +53,8 @@ import numpy as np
 from erg_jax.law import dynamics, geometry
 from erg_jax.law import robot as robot_lib
 
-__all__ = ["Certificate", "LEVELS", "SAFETY", "SAMPLES", "reach", "constants", "unknown", "point_gains", "levels", "level"]
+__all__ = ["Certificate", "LEVELS", "SAFETY", "SAMPLES", "reach", "constants", "unknown", "point_gains", "levels", "level",
+           "torque_levels"]
 
 #: Order of the components of :func:`levels`.
 LEVELS = ("e_term", "joint", "joint_speed", "ee_speed", "torque", "wall", "sphere", "cylinder")
@@ -122,13 +123,13 @@ def _sampler():
         return jnp.diag(minv), jnp.abs(dgrav), jnp.stack([ev, ew])
 
     def sup(model, qs):
-        minv, dgrav, ee = jax.vmap(one, in_axes=(None, 0))(model, qs)
-        return jnp.max(minv, 0), jnp.max(dgrav, 0), jnp.max(ee, 0)
+        return tuple(jnp.max(x, 0) for x in jax.vmap(one, in_axes=(None, 0))(model, qs))
 
     return jax.jit(sup)
 
 
 _CACHE: dict = {}
+_BLOCK = 128  # configurations per call of the sampler
 
 
 def constants(model: dynamics.ArmModel, q_lo, q_hi, dtype) -> Certificate:
@@ -143,10 +144,14 @@ def constants(model: dynamics.ArmModel, q_lo, q_hi, dtype) -> Certificate:
     if hit is None:
         rng = np.random.default_rng(0)
         qs = rng.uniform(np.asarray(q_lo, np.float64), np.asarray(q_hi, np.float64), size=(SAMPLES, 7))
-        minv, dgrav, ee = _sampler()(jax.tree.map(lambda x: jnp.asarray(x, dtype), model), jnp.asarray(qs, dtype))
+        fn, m = _sampler(), jax.tree.map(lambda x: jnp.asarray(x, dtype), model)
+        # in blocks, each fetched before the next: 2,000 configurations' batched 7x7 inverses in one call
+        # wait forever on jaxlib 0.10.2's CPU runtime (measured on this project's machine; 512 do not)
+        parts = [[np.asarray(x) for x in fn(m, jnp.asarray(qs[i:i + _BLOCK], dtype))]
+                 for i in range(0, SAMPLES, _BLOCK)]
+        sups = [np.max(np.stack(xs), axis=0) for xs in zip(*parts)]
         r = reach(np.asarray(model.joint_pos), np.asarray(model.flange_pos))
-        hit = tuple(np.asarray(x, np.float64) for x in (r, SAFETY * np.asarray(minv), SAFETY * np.asarray(dgrav),
-                                                      SAFETY * np.asarray(ee)))
+        hit = (r, *(SAFETY * np.asarray(x, np.float64) for x in sups))
         _CACHE[key] = hit
     r, minv, dgrav, ee = (jnp.asarray(x, dtype) for x in hit)
     return Certificate(reach=r, minv=minv, dgrav=dgrav, ee_gain=ee)
@@ -165,16 +170,37 @@ def point_gains(params) -> jax.Array:
     return jnp.sqrt(jnp.sum(jnp.square(params.certificate.reach) / params.kp[:, None], axis=0))
 
 
+def torque_levels(params, q_v: jax.Array) -> jax.Array:
+    """(7,) J: per joint, the largest Γ with every torque in S(Γ) within ±τ_max,i.
+
+    |τ_i| ≤ |g_i(q_v)| + a_i u + b_i w with u = √(eᵀK_P e), w = √(q̇ᵀMq̇), u² + w² ≤ 2Γ,
+    a_i = √K_P,i + √(Σ_j sup|∂g_i/∂q_j|²/K_P,j) (K_P,i|e_i| ≤ √K_P,i u; the gravity
+    change along the path from q_v), b_i = K_D,i √sup(M⁻¹)_ii (|q̇_i| ≤ √((M⁻¹)_ii) w).
+    By Cauchy–Schwarz |τ_i| ≤ |g_i(q_v)| + √(a_i² + b_i²) √(2Γ) ≤ τ_max,i.
+
+    M⁻¹'s supremum over the whole joint box, not near q_v: a local value plus a sampled
+    Lipschitz bound of (M⁻¹)_ii gave levels 50 % higher, but its slopes are heavy-tailed
+    (a denser search found twice the sampled supremum), so it was not a bound.
+    """
+    cert = params.certificate
+    grav = dynamics.gravity(params.model, q_v)
+    a = jnp.sqrt(params.kp) + jnp.sqrt(jnp.sum(jnp.square(cert.dgrav) / params.kp[None, :], axis=1))
+    b = params.kd * jnp.sqrt(cert.minv)
+    return _sq_over(params.tau_max - jnp.abs(grav), jnp.sqrt(a * a + b * b))
+
+
 def levels(params, structure, q_v: jax.Array, obstacles) -> jax.Array:
     """(8,) J: the level of each class (order :data:`LEVELS`) at the held q_v; +inf for a
     class the DSM does not guard (torque is always certified: invariance needs no saturation).
+    Joint and flange speeds count only with ``terminal = "certified_all"``: on the Panda's
+    light wrist (M₇₇ ≈ 0.005 kg·m²) 0.01 J of kinetic energy is already joint 7's speed
+    limit, a level that leaves the arm barely moving (README "A static guarantee");
+    "certified" leaves the speeds to the horizon's prediction, as the paper does.
 
     * joints: |e_i| ≤ √(2Γ/K_P,i) ≤ distance of q_v,i to its nearer limit;
     * joint speeds: √(2Γ sup(M⁻¹)_ii) ≤ q̇_max,i;
     * flange speeds: √(2Γ sup λ_max(J M⁻¹ Jᵀ)) ≤ v_max (linear rows), w_max (angular);
-    * torque: |τ_i| ≤ |g_i(q_v)| + a_i u + b_i w with u² + w² ≤ 2Γ (u = √(eᵀK_P e),
-      w = √(q̇ᵀMq̇)), a_i = √K_P,i + √(Σ_j (∂g)_ij²/K_P,j), b_i = K_D,i √sup(M⁻¹)_ii, so
-      |τ_i| ≤ |g_i(q_v)| + √(a_i² + b_i²) √(2Γ) ≤ τ_max,i;
+    * torque: :func:`torque_levels`;
     * walls: each point's signed distance at q_v minus L_k √(2Γ) ≥ 0;
     * spheres, capsules: each link segment's distance at q_v (surface to surface)
       minus the larger endpoint bound max(L_k, L_k+1) √(2Γ) ≥ 0 (every point of the
@@ -190,15 +216,13 @@ def levels(params, structure, q_v: jax.Array, obstacles) -> jax.Array:
     if structure.has("joint"):
         room = jnp.minimum(q_v - params.q_min, params.q_max - q_v)
         out["joint"] = jnp.min(0.5 * params.kp * jnp.square(jnp.maximum(room, 0.0)))
-    if structure.has("joint_speed"):
+    speeds = structure.terminal == "certified_all"
+    if speeds and structure.has("joint_speed"):
         out["joint_speed"] = jnp.min(jnp.square(params.qd_max) / (2.0 * cert.minv))
-    if structure.has("ee_speed"):
+    if speeds and structure.has("ee_speed"):
         out["ee_speed"] = jnp.minimum(jnp.square(params.v_max) / (2.0 * cert.ee_gain[0]),
                                       jnp.square(params.w_max) / (2.0 * cert.ee_gain[1]))
-    grav = dynamics.gravity(params.model, q_v)
-    a = jnp.sqrt(params.kp) + jnp.sqrt(jnp.sum(jnp.square(cert.dgrav) / params.kp[None, :], axis=1))
-    b = params.kd * jnp.sqrt(cert.minv)
-    out["torque"] = jnp.min(_sq_over(params.tau_max - jnp.abs(grav), jnp.sqrt(a * a + b * b)))
+    out["torque"] = jnp.min(torque_levels(params, q_v))
     n_wall, n_sphere, n_capsule = obstacles.counts
     guards = {"wall": n_wall, "sphere": n_sphere, "cylinder": n_capsule}
     if any(structure.has(k) and n for k, n in guards.items()):

@@ -138,8 +138,8 @@ def sample_slack(params: Params, structure: LawStructure, qd: jax.Array, qdd: ja
 
 def terminal_level(params: Params, structure: LawStructure, q_v, obstacles: Obstacles) -> jax.Array:
     """The energy the terminal term allows: E_term (paper, eq. 41) or Γ(q_v)
-    (``structure.terminal == "certified"``, :mod:`erg_jax.law.certificate`)."""
-    if structure.terminal == "certified":
+    (``structure.terminal`` "certified" or "certified_all", :mod:`erg_jax.law.certificate`)."""
+    if structure.terminal != "paper":
         return certificate.level(params, structure, q_v, obstacles)
     return params.e_term
 
@@ -257,7 +257,7 @@ def margin(params: Params, structure: LawStructure, q, qd, q_v, obstacles: Obsta
     # κ·(+inf) stays +inf for terms that are off
     scaled = jnp.where(jnp.isinf(worst) & (worst > 0), inf, kappas * worst)
     cap = terminal_level(params, structure, q_v, obstacles) if structure.has("energy") else inf
-    if structure.has("energy") and structure.terminal == "certified":
+    if structure.has("energy") and structure.terminal != "paper":
         # κ_E E_term (1 − V/Γ): zero at the same V as κ_E (Γ − V), as steep as the paper's term at Γ = E_term
         e_term = params.kappa_e * params.e_term * (1.0 - energy / jnp.maximum(cap, 1e-12))
     else:

@@ -148,8 +148,8 @@ class LawStructure:
       Measured on a 2-core CPU (README "Speed"): False is ~1.5x faster for one
       arm (the single-instance controller uses it), True faster for vmapped
       batches (the evaluator).
-    terminal: "paper" (Δ_V = κ_E (E_term − V(t + T)), eq. 41) or "certified"
-      (Δ_V = κ_E (Γ(q_v) − V(t + T)), :mod:`erg_jax.law.certificate`).
+    terminal: "paper" (Δ_V = κ_E (E_term − V(t + T)), eq. 41), "certified" or
+      "certified_all" (Δ_V = κ_E E_term (1 − V(t + T)/Γ(q_v)), :mod:`erg_jax.law.certificate`).
     step_check: accept an update only where Δ at the new q_v stays ≥ 0, else
       try half the step, else hold q_v (:func:`erg_jax.law.governor.update`).
     sample_margin: tighten every sampled constraint margin of the prediction by

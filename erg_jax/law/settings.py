@@ -74,9 +74,9 @@ def warn_discrete_update(pd: dict, erg: dict, prefix: str = "erg") -> None:
     from erg_jax.errors import ErgJaxWarning
 
     ratio = discrete_update_ratio(pd["kp"], erg)
-    if erg["terminal"] == "certified" and "torque" in erg["dsm"] and not erg["step_check"] and ratio > 1.0:
+    if erg["terminal"] != "paper" and "torque" in erg["dsm"] and not erg["step_check"] and ratio > 1.0:
         warnings.warn(
-            f"{prefix}.terminal = 'certified' with {prefix}.update_dt·kappa_tau·max(pd.kp) = "
+            f"{prefix}.terminal = {erg['terminal']!r} with {prefix}.update_dt·kappa_tau·max(pd.kp) = "
             f"{erg['update_dt']:g}·{erg['kappa_tau']:g}·{max(pd['kp']):g} = {ratio:.3g} > 1: one update can carry "
             f"Δ below 0 and void the guarantee; set {prefix}.step_check = true, or kappa_tau <= "
             f"{1.0 / (erg['update_dt'] * max(pd['kp'])):.4g}", ErgJaxWarning, stacklevel=3)
@@ -100,9 +100,10 @@ ERG = Section("erg", "the explicit reference governor: navigation field × dynam
     integer("n_pred", 100, "steps", "prediction samples over the horizon (paper: 100)", ge=1),
     choice("obstacle_motion", "static", ("static", "velocity"),
            "static: obstacles held still over the horizon (paper); velocity: extrapolated at their tracked velocity"),
-    choice("terminal", "paper", ("paper", "certified"),
+    choice("terminal", "paper", ("paper", "certified", "certified_all"),
            "terminal set of the energy term: paper = V ≤ e_term (eq. 41, not inside the constraints); certified = "
-           "V ≤ Γ(q_v) ≤ e_term, the largest level whose set provably satisfies every guarded constraint"),
+           "V ≤ Γ(q_v) ≤ e_term, the largest level whose set provably keeps the joint ranges, walls, spheres, "
+           "capsules and torques; certified_all = the speeds too (far slower on a Panda)"),
     flag("step_check", False, "accept an update only where Δ at the new q_v stays ≥ 0, else half the step, else hold "
          "q_v (one prediction more per update, of two candidates)"),
     flag("sample_margin", False, "tighten each predicted sample's margins by their first-order change over half a "
@@ -193,7 +194,7 @@ def law(settings: ControllerSettings, dtype, model=None):
     f = lambda x: jnp.asarray(np.asarray(x, dtype=np.float64), dtype)  # noqa: E731
     erg, pd = settings.erg, settings.pd
     model = dynamics.arm_model(robot_config(settings.robot), dtype) if model is None else model
-    if erg["terminal"] == "certified" or erg["sample_margin"]:
+    if erg["terminal"] != "paper" or erg["sample_margin"]:
         lo = np.minimum(erg["q_min"], robot_lib.Q_MIN)  # the box q can reach: the DSM's limits or the robot's
         hi = np.maximum(erg["q_max"], robot_lib.Q_MAX)
         cert = certificate.constants(model, lo, hi, dtype)

@@ -5,6 +5,25 @@
 Violations are measured on the *plant's* trajectory at 1 kHz (the record's
 violation columns hold each period's worst excess), against the Panda's
 published limits, in their units; 0 when never exceeded.
+
+The signed plant margin (``plant_margin``, ``plant_margins``) says how close a
+rollout came to a limit, also when it never crossed one: per class of
+:data:`~erg_jax.sim.rollout.VIOLATIONS` the smallest signed margin over the
+rollout's 1 kHz plant steps, limit − value, made dimensionless by the scales of
+:data:`~erg_jax.sim.rollout.MARGIN_SCALES`:
+
+  class                       scale (what a scaled margin of 1 is)
+  violation_torque            τ_max,i joint by joint (87 N·m joints 1-4, 12 N·m 5-7): no torque
+  violation_joint             0.1 rad: 0.1 rad inside the range
+  violation_joint_speed       q̇_max,i joint by joint (2.175 rad/s 1-4, 2.61 rad/s 5-7): at rest
+  violation_ee_linear_speed   1.7 m/s: the flange at rest
+  violation_ee_angular_speed  2.5 rad/s: the flange at rest
+  violation_wall              0.1 m: 10 cm clear of every wall
+  violation_obstacle          0.1 m: 10 cm clear of every sphere and capsule
+
+``plant_margin`` is the smallest over the classes: negative exactly where some
+``violation_*`` is > 0 (0: at a limit, not over it). A class with nothing to violate
+(no walls; no spheres or capsules) is +inf there and never binds.
 """
 
 from __future__ import annotations
@@ -18,7 +37,8 @@ import numpy as np
 from erg_jax.law.geometry import safe_norm
 from erg_jax.sim.rollout import VIOLATIONS, Record
 
-__all__ = ["summarize", "to_json", "time_to_target", "contact_metrics", "energy_ratio", "METRIC_UNITS"]
+__all__ = ["summarize", "to_json", "time_to_target", "contact_metrics", "energy_ratio", "METRIC_UNITS",
+           "METRIC_DOCS"]
 
 METRIC_UNITS = {
     "violation_torque": "N·m",
@@ -44,6 +64,19 @@ METRIC_UNITS = {
     "contact_speed_max": "m/s",
     "contact_force_max": "N (MJX plant's contact solver; null on the JAX plant)",
     "nonfinite": "bool",
+    "plant_margin": "1 (smallest signed plant margin over the classes, each over its scale; < 0: a violation)",
+    "plant_margin_class": "index into VIOLATIONS of the class that sets plant_margin",
+    "plant_margins": "1 (7,): the smallest signed margin of each class of VIOLATIONS over its scale (inf: nothing to "
+                     "violate)",
+}
+
+#: What the signed-margin metrics mean (the others are said by their names and units).
+METRIC_DOCS = {
+    "plant_margin": "how close the plant came to any of its limits: per class of VIOLATIONS the smallest limit − value "
+                    "over the rollout's 1 kHz steps over the class's scale (rollout.MARGIN_SCALES), then the smallest "
+                    "class; ≥ 0: never over a limit, < 0: violated",
+    "plant_margin_class": "which class of VIOLATIONS (index from 0) set plant_margin",
+    "plant_margins": "plant_margin of each class separately (a class with nothing to violate: inf)",
 }
 
 
@@ -141,6 +174,11 @@ def summarize(
         moving_threshold,
     ))
     out["nonfinite"] = jnp.any(record.nonfinite)
+    if record.margin_scaled is not None:  # a hand-made record may have none
+        per_class = jnp.min(record.margin_scaled, axis=0)  # (7,)
+        out["plant_margins"] = per_class
+        out["plant_margin"] = jnp.min(per_class)
+        out["plant_margin_class"] = jnp.argmin(per_class).astype(jnp.int32)
     return out
 
 

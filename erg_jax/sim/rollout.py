@@ -27,6 +27,15 @@ an ERG period is counted (the record's ``contact_onsets`` and
 ``World.control_latency`` (plant steps, 0 or 1) delays the torque: the
 plant applies the command computed one control period earlier, as a
 1 kHz loop that sends its command in the next cycle does.
+
+Signed plant margins: besides each period's worst excess over the limits
+(``Record.violation``, clipped at 0, so a safe rollout carries no signal), the
+record holds each period's smallest *signed* margin per class (``margin``,
+limit − value in the class's units: the negative of the unclipped excess) and
+the same made dimensionless element by element (``margin_scaled``, by
+:data:`MARGIN_SCALES`), so that classes and rollouts can be compared and an
+adversary can follow a margin that has not yet crossed 0. A class with nothing
+to violate (no walls, no spheres or capsules) has margin +inf.
 """
 
 from __future__ import annotations
@@ -45,6 +54,7 @@ from erg_jax.law.params import Obstacles, Params, LawStructure
 
 __all__ = [
     "World", "RolloutShape", "Record", "rollout", "reference_at", "sensed", "perceived", "VIOLATIONS", "plant_violations",
+    "plant_excess", "plant_margins", "MARGIN_SCALES",
 ]
 
 #: Columns of ``Record.violation``, in the units of metrics.json.
@@ -57,6 +67,20 @@ VIOLATIONS = (
     "violation_wall",
     "violation_obstacle",
 )
+
+#: The scale that makes each class's signed margin dimensionless (``Record.margin_scaled``,
+#: the metric ``plant_margin``): class → (scale, unit, what). Torque and joint speed are
+#: scaled joint by joint, by that joint's own limit, before the smallest is taken; the
+#: others by one number. 1 means "a whole limit (or 10 cm, 0.1 rad) inside"; < 0 a violation.
+MARGIN_SCALES = {
+    "violation_torque": (robot.TAU_MAX, "N·m", "τ_max,i of each joint (87 N·m joints 1-4, 12 N·m joints 5-7)"),
+    "violation_joint": (0.1, "rad", "0.1 rad"),
+    "violation_joint_speed": (robot.QD_MAX, "rad/s", "q̇_max,i of each joint (2.175 rad/s joints 1-4, 2.61 rad/s 5-7)"),
+    "violation_ee_linear_speed": (robot.V_MAX, "m/s", "the flange's linear speed limit, 1.7 m/s"),
+    "violation_ee_angular_speed": (robot.W_MAX, "rad/s", "the flange's angular speed limit, 2.5 rad/s"),
+    "violation_wall": (0.1, "m", "0.1 m"),
+    "violation_obstacle": (0.1, "m", "0.1 m"),
+}
 
 
 @jax.tree_util.register_dataclass
@@ -128,7 +152,11 @@ class Record:
     which has no contact dynamics).
 
     violation (T, 7) worst excess over the period's plant steps (columns
-    :data:`VIOLATIONS`), nonfinite (T,) bool.
+    :data:`VIOLATIONS`; ≥ 0), margin (T, 7) the smallest signed margin over them,
+    limit − value in the same units (the negative of the unclipped excess: violation
+    = max(0, −margin); +inf for a class with nothing to violate), margin_scaled
+    (T, 7) the smallest dimensionless margin (:func:`plant_margins`, scales
+    :data:`MARGIN_SCALES`), nonfinite (T,) bool.
     """
 
     t: jax.Array
@@ -157,6 +185,8 @@ class Record:
     contact_time: jax.Array
     contact_force: jax.Array
     violation: jax.Array
+    margin: jax.Array
+    margin_scaled: jax.Array
     nonfinite: jax.Array
 
 
@@ -167,20 +197,49 @@ def reference_at(scenario: World, k: jax.Array) -> jax.Array:
     return jnp.where(idx >= 0, ref, scenario.q0)
 
 
+def plant_excess(q, qd, tau_cmd, twist, wall, dist) -> jax.Array:
+    """(7,) excess of one plant state over the Panda's published limits, not clipped
+    (columns :data:`VIOLATIONS`, in their units; negative: inside by that much);
+    ``wall`` (Nw,) and ``dist`` (Ns + Nc,): its signed distances (true geometry). A class
+    with nothing to violate (no walls; no spheres or capsules) has excess −inf."""
+    dt = q.dtype
+    return jnp.stack(
+        [
+            jnp.max(jnp.abs(tau_cmd) - jnp.asarray(robot.TAU_MAX, dt)),
+            jnp.max(jnp.maximum(jnp.asarray(robot.Q_MIN, dt) - q, q - jnp.asarray(robot.Q_MAX, dt))),
+            jnp.max(jnp.abs(qd) - jnp.asarray(robot.QD_MAX, dt)),
+            jnp.linalg.norm(twist[:3]) - robot.V_MAX,
+            jnp.linalg.norm(twist[3:]) - robot.W_MAX,
+            -jnp.min(wall, initial=jnp.inf),
+            -jnp.min(dist, initial=jnp.inf),
+        ]
+    )
+
+
 def plant_violations(q, qd, tau_cmd, twist, wall, dist) -> jax.Array:
     """(7,) excess of one plant state over the Panda's published limits (≥ 0);
     ``wall`` (Nw,) and ``dist`` (Ns + Nc,): its signed distances (true geometry)."""
+    return jnp.maximum(plant_excess(q, qd, tau_cmd, twist, wall, dist), 0.0)
+
+
+def plant_margins(q, qd, tau_cmd, twist, wall, dist) -> jax.Array:
+    """(7,) dimensionless signed margins of one plant state (columns :data:`VIOLATIONS`):
+    per class the smallest (limit − value) / scale over its elements, scales
+    :data:`MARGIN_SCALES` (torque and joint speed joint by joint). ≥ 0: inside (0 at the
+    limit); < 0 exactly where the class is violated; +inf for a class with nothing to violate."""
     dt = q.dtype
-    pos = lambda x: jnp.maximum(x, 0.0)  # noqa: E731
+    s = {k: v[0] for k, v in MARGIN_SCALES.items()}
+    rel = lambda x, scale: jnp.min(x / jnp.asarray(scale, dt), initial=jnp.inf)  # noqa: E731
+    q_lo, q_hi = jnp.asarray(robot.Q_MIN, dt), jnp.asarray(robot.Q_MAX, dt)
     return jnp.stack(
         [
-            pos(jnp.max(jnp.abs(tau_cmd) - jnp.asarray(robot.TAU_MAX, dt))),
-            pos(jnp.max(jnp.maximum(jnp.asarray(robot.Q_MIN, dt) - q, q - jnp.asarray(robot.Q_MAX, dt)))),
-            pos(jnp.max(jnp.abs(qd) - jnp.asarray(robot.QD_MAX, dt))),
-            pos(jnp.linalg.norm(twist[:3]) - robot.V_MAX),
-            pos(jnp.linalg.norm(twist[3:]) - robot.W_MAX),
-            pos(-jnp.min(wall, initial=jnp.inf)),
-            pos(-jnp.min(dist, initial=jnp.inf)),
+            rel(jnp.asarray(robot.TAU_MAX, dt) - jnp.abs(tau_cmd), s["violation_torque"]),
+            rel(jnp.minimum(q - q_lo, q_hi - q), s["violation_joint"]),
+            rel(jnp.asarray(robot.QD_MAX, dt) - jnp.abs(qd), s["violation_joint_speed"]),
+            (robot.V_MAX - jnp.linalg.norm(twist[:3])) / s["violation_ee_linear_speed"],
+            (robot.W_MAX - jnp.linalg.norm(twist[3:])) / s["violation_ee_angular_speed"],
+            rel(wall, s["violation_wall"]),
+            rel(dist, s["violation_obstacle"]),
         ]
     )
 
@@ -318,21 +377,25 @@ def rollout(params: Params, world: World, key: jax.Array, shape: RolloutShape) -
         twist0 = _twist(arm, state.q, state.qd, kin0)
 
         def physics(c, j):
-            st, worst, prev = c
+            st, worst, low, low_scaled, prev = c
             truth = between(tracks, k, j.astype(dtype) / shape.substeps) if shape.moving_obstacles else obstacles
             tau_cmd = governor.pd_torque(params, st.q, st.qd, q_v_new)
             tau_in = jnp.where(lagged, prev, tau_cmd)  # what reaches the joints this step
             st_next, tau_app, kin = plant.step(st, tau_in, truth)
             wall = obstacle_distances(radii, kin.points, truth)[0]
             dist, speed, mass = contact_kinematics(arm, radii, st.q, st.qd, kin, truth)
-            viol = plant_violations(st.q, st.qd, tau_in, _twist(arm, st.q, st.qd, kin), wall, dist)
+            twist = _twist(arm, st.q, st.qd, kin)
+            excess = plant_excess(st.q, st.qd, tau_in, twist, wall, dist)
+            viol = jnp.maximum(excess, 0.0)  # = plant_violations
+            scaled = plant_margins(st.q, st.qd, tau_in, twist, wall, dist)
             out = (tau_cmd, tau_app, plant.contact_force(st_next), wall, dist, speed, mass)
-            return (st_next, jnp.maximum(worst, viol), tau_cmd), out
+            return (st_next, jnp.maximum(worst, viol), jnp.minimum(low, -excess), jnp.minimum(low_scaled, scaled),
+                    tau_cmd), out
 
         worst0 = jnp.zeros((len(VIOLATIONS),), dtype)
-        (state_next, worst, tau_last), (tau_c, tau_a, force, wall_j, dist_j, speed_j, mass_j) = jax.lax.scan(
-            physics, (state, worst0, tau_prev), jnp.arange(shape.substeps)
-        )
+        low0 = jnp.full((len(VIOLATIONS),), jnp.inf, dtype)
+        (state_next, worst, low, low_scaled, tau_last), (tau_c, tau_a, force, wall_j, dist_j, speed_j, mass_j) = \
+            jax.lax.scan(physics, (state, worst0, low0, low0, tau_prev), jnp.arange(shape.substeps))
         # contacts at 1 kHz: an onset is a plant step inside after one outside
         inside = dist_j < 0.0  # (substeps, K)
         onset = inside & ~jnp.concatenate([inside_prev[None], inside[:-1]], axis=0)
@@ -374,6 +437,8 @@ def rollout(params: Params, world: World, key: jax.Array, shape: RolloutShape) -
             contact_time=jnp.sum(jnp.any(inside, axis=1)).astype(dtype) * dt,
             contact_force=jnp.max(force),
             violation=worst,
+            margin=low,
+            margin_scaled=low_scaled,
             nonfinite=~finite,
         )
         return (state_next, q_v_new, track, tau_last, inside[-1]), rec
