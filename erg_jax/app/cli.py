@@ -6,7 +6,7 @@
     erg-jax replay DIR --param-set P --scenario S [--out DIR]          one rollout of a sweep, alone
     erg-jax viz DIR [--worst K] [--by METRIC] [--spawn]                rerun recordings of the worst
     erg-jax falsify CONFIG [--n N] [--method random|cmaes] [--seed S] [--robot nominal|true]
-                    [--ranges FILE] [--set key=value ...] [--chunk C] [--out DIR] [--resume] [--force]
+                    [--ranges FILE] [--population P] [--set key=value ...] [--chunk C] [--out DIR] [--resume] [--force]
                                                                        static worlds that break the guarded limits
     erg-jax tune PROBLEM.toml [--out DIR] [--force]                    search the knobs, export tuned.toml
     erg-jax tune [PROBLEM.toml] --revalidate DIR                       measure a tuning result again
@@ -259,7 +259,8 @@ def _cmd_falsify(args) -> int:
 
     try:
         f = falsify.run(args.config, args.set or [], n=args.n, method=args.method, seed=args.seed, ranges=args.ranges,
-                        chunk=args.chunk, out=args.out, resume=args.resume, force=args.force, robot=args.robot)
+                        chunk=args.chunk, out=args.out, resume=args.resume, force=args.force, robot=args.robot,
+                        population=args.population)
     except KeyboardInterrupt:
         return 130
     print("\n".join(falsify.summary_lines(f)))
@@ -435,6 +436,8 @@ def main(argv=None) -> int:
                                                     "(erg_jax.batch.falsify.RANGES; e.g. configs/falsify/ranges.toml)")
     fz.add_argument("--chunk", type=int, help="rollouts per compiled call (default: 16 on a CPU, as many as fit on an accelerator; "
                                           "cmaes: one population)")
+    fz.add_argument("--population", type=int, help="cmaes: worlds per generation (default Hansen's 4 + 3 ln d; "
+                                                   "a wide one suits an accelerator)")
     fz.add_argument("--robot", choices=["nominal", "true"], default="nominal",
                     help="nominal: the plant is the robot the controller models (its link radii, no latency), what "
                          "a guarantee is about; true: the config's [plant.robot] (physical capsules, friction)")
