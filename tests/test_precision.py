@@ -113,6 +113,13 @@ def test_float32_evaluate_matches_float64_on_sampled_people():
     f32, f64 = np.asarray(lo["first_contact_time"], np.float64), np.asarray(hi["first_contact_time"], np.float64)
     np.testing.assert_array_equal(np.isinf(f32), np.isinf(f64))
     np.testing.assert_allclose(f32[np.isfinite(f32)], f64[np.isfinite(f64)], atol=1e-6)
+    # the signed plant margins, dimensionless (a metre-scale error x 10, a torque's x 1/12 per N·m): within
+    # 10x the bound; +inf (nothing to violate) in both at once; the same binding class
+    m32, m64 = np.asarray(lo["plant_margins"], np.float64), np.asarray(hi["plant_margins"], np.float64)
+    np.testing.assert_array_equal(np.isinf(m32), np.isinf(m64))
+    assert np.abs(m32[np.isfinite(m32)] - m64[np.isfinite(m64)]).max() <= 10 * bound
+    assert np.abs(np.asarray(lo["plant_margin"], np.float64) - np.asarray(hi["plant_margin"])).max() <= 10 * bound
+    np.testing.assert_array_equal(lo["plant_margin_class"], hi["plant_margin_class"])
     checked = set(SCALES) | set(COUNTED) | {"time_to_target", "min_wall_distance", "contact_force_max",
-                                            "first_contact_time"}
+                                            "first_contact_time", "plant_margins", "plant_margin", "plant_margin_class"}
     assert checked == set(hi), f"metrics not compared: {sorted(set(hi) ^ checked)}"

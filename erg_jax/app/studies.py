@@ -236,7 +236,7 @@ def exp2_mismatch(config: str = "configs/exp2.toml", duration: float | None = No
             runs.append((name, geo, over + extra, ex))
     ex0 = runs[0][3]
     for _, _, over, ex in runs:  # one compiled shape, one controller: only the plant and the latency differ
-        same_law = jax.tree.all(jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), ex.params, ex0.params))
+        same_law = jax.tree.all(jax.tree.map(lambda a, b: bool(np.array_equal(a, b, equal_nan=True)), ex.params, ex0.params))
         if ex.shape != ex0.shape or not same_law:
             raise ErgJaxError(f"overrides {over} change the controller or the rollout's shape, not only the plant")
     worlds = jax.tree.map(lambda *xs: jnp.stack(xs), *(ex.world for *_, ex in runs))
