@@ -70,18 +70,13 @@ from erg_jax.errors import ConfigError, ErgJaxError
 
 
 def _xla_cpu_workaround() -> None:
-    """Two XLA:CPU defaults of the jaxlib releases this project supports are turned off,
+    """An XLA:CPU default of the jaxlib releases this project supports is turned off,
     unless the user set the flag in XLA_FLAGS themselves or set ERG_JAX_KEEP_XLA_FLAGS.
     Only effective before JAX's first computation.
 
     * jaxlib < 0.11's fusion emitters compile MJX's kinematics into very slow code
       (measured here: an mjx.step ~8 ms instead of ~0.5 ms, a 1.5 s MJX rollout 12 s
       instead of 0.17 s). jaxlib 0.11 fixed it and removed the flag (setting it there aborts).
-    * jaxlib 0.10.2 and 0.11.0's YNN fusion hangs or crashes on rank-7/8
-      broadcast-multiply-reduce kernels (jax-ml/jax#39257), which a vmapped Jacobian of
-      this project's dynamics produces: measured here, the certificate's sampler and a
-      1,024-rollout evaluator chunk waited forever. ``--xla_cpu_experimental_ynn_fusion_type=``
-      (empty) disables it (known to parse from jaxlib 0.10.1 on).
     """
     if _os.environ.get("ERG_JAX_KEEP_XLA_FLAGS"):
         return
@@ -95,8 +90,6 @@ def _xla_cpu_workaround() -> None:
     add = []
     if v[:2] < (0, 11) and "xla_cpu_use_fusion_emitters" not in flags:
         add.append("--xla_cpu_use_fusion_emitters=false")
-    if (0, 10, 1) <= v < (0, 12) and "ynn_fusion_type" not in flags:
-        add.append("--xla_cpu_experimental_ynn_fusion_type=")
     if add:
         _os.environ["XLA_FLAGS"] = " ".join([flags, *add]).strip()
 

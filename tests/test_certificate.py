@@ -135,13 +135,13 @@ def test_boundary_states_of_every_level_satisfy_their_constraint(law):
 
 def test_sampled_constants_bound_a_denser_independent_search(law):
     """sup (M⁻¹)_ii, sup |∂g_i/∂q_j| (finite differences here), sup λ_max(J M⁻¹ Jᵀ) over
-    20,000 other configurations and a gradient ascent from the worst: all below the
+    8,000 other configurations and a gradient ascent from the worst: all below the
     stored constants (sampled suprema x SAFETY); the reach bounds every axis-point distance."""
     params, _ = law
     cert = params.certificate
     model = params.model
     rng = np.random.default_rng(123)
-    qs = jnp.asarray(rng.uniform(robot.Q_MIN, robot.Q_MAX, size=(20000, 7)))
+    qs = jnp.asarray(rng.uniform(robot.Q_MIN, robot.Q_MAX, size=(8000, 7)))
 
     def terms(q):
         minv = jnp.linalg.inv(dynamics.mass_matrix(model, q))

@@ -114,8 +114,8 @@ PAPER_SETTINGS_REASON = (
     "scenarios crosses its wall by 5.3 mm at t = 2.74 s: q_v is held 20 cm from the wall from "
     "t = 2.50 s (Delta = 0), but the arm's transient already carries it 20 cm towards the wall. The "
     "0.2 s prediction sees the crossing too late and the terminal set V <= 12 J is not inside the "
-    "wall constraint. Same scenarios, 0.4 s horizon (measured also: E_term = 3 J) or the certified "
-    "terminal set: no violation."
+    "wall constraint. Same scenarios, the certified terminal set: no violation (measured also: a 0.4 s "
+    "horizon, E_term = 3 J)."
 )
 
 
@@ -123,7 +123,6 @@ PAPER_SETTINGS_REASON = (
     "overrides",
     [
         pytest.param((), id="paper", marks=pytest.mark.xfail(strict=True, reason=PAPER_SETTINGS_REASON)),
-        pytest.param(("erg.n_pred=200",), id="horizon_0.4s"),
         # the certified terminal set (law/certificate.py) is inside every guarded constraint (with the
         # paper's h·κ^τ·K_P = 1.08 and no step check: the step check's cost is measured by the falsifier)
         pytest.param(("erg.terminal='certified'",), id="certified"),

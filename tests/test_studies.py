@@ -72,7 +72,7 @@ def test_exp2_mismatch_plants_carry_the_preset_and_paper_matches_a_plain_run(tmp
         np.testing.assert_allclose(plant.damping, [want["damping"]] * 7, rtol=0, err_msg=name)
         np.testing.assert_allclose(plant.model.armature, [want["armature"]] * 7, rtol=0, err_msg=name)
         assert int(ex.world.control_latency) == want["control_latency"], name
-        same = [np.array_equal(a, b) for a, b in zip(jax.tree.leaves(ex.params), jax.tree.leaves(paper.params))]
+        same = [np.array_equal(a, b, equal_nan=True) for a, b in zip(jax.tree.leaves(ex.params), jax.tree.leaves(paper.params))]
         assert all(same), f"{name}: the controller must stay the paper's"
     # the factors take effect, each in its own rollout of the batch: those whose nominal value
     # is the controller's model give the paper's rollout exactly, the others do not
