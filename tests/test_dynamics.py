@@ -135,3 +135,33 @@ def test_kinematics_vmapped_over_time_keeps_its_points_and_axes():
         one = dynamics.kinematics(model, qs[t])
         np.testing.assert_array_equal(kin.points[t], one.points)
         np.testing.assert_array_equal(kin.axes[t], one.axes)
+
+
+def test_spd_solve_matches_lapack_on_mass_matrices_and_random_spd():
+    """The unrolled Cholesky solve against numpy's LAPACK solve: the arm's mass matrices
+    (with and without the plant's implicit damping term) and random SPD matrices of
+    condition up to 1e8; a non-positive-definite matrix gives NaN, not a wrong answer."""
+    rng = np.random.default_rng(3)
+    model = dynamics.arm_model(dtype=jnp.float64)
+    qs = rng.uniform(robot.Q_MIN, robot.Q_MAX, size=(64, 7))
+    mats = [np.asarray(dynamics.mass_matrix(model, jnp.asarray(q))) for q in qs[:32]]
+    mats += [m + np.diag(rng.uniform(0, 0.01, 7)) for m in mats[:8]]
+    for c in np.logspace(0, 8, 24):
+        u, _ = np.linalg.qr(rng.normal(size=(7, 7)))
+        mats.append(u @ np.diag(np.geomspace(1.0, 1.0 / c, 7)) @ u.T)
+    a = np.stack(mats)
+    b = rng.normal(size=(len(a), 7)) * 10.0
+    solve = jax.jit(jax.vmap(dynamics.spd_solve))
+    x = np.asarray(solve(jnp.asarray(a), jnp.asarray(b)))
+    ref = np.linalg.solve(a, b[..., None])[..., 0]
+    cond = np.linalg.cond(a)
+    err = np.linalg.norm(x - ref, axis=1) / np.linalg.norm(ref, axis=1)
+    assert np.all(err <= 1e-13 * cond + 1e-14), (err / cond).max()
+    with dynamics.use_solver("lu"):
+        x_lu = np.asarray(jax.jit(jax.vmap(dynamics.spd_solve))(jnp.asarray(a), jnp.asarray(b)))
+    np.testing.assert_allclose(x_lu, ref, rtol=1e-6)
+    bad = np.diag([1.0, 1.0, -1.0, 1.0, 1.0, 1.0, 1.0])
+    assert np.isnan(np.asarray(dynamics.spd_solve(jnp.asarray(bad), jnp.ones(7)))).any()
+    with pytest.raises(Exception, match="solver"):
+        with dynamics.use_solver("qr"):
+            pass

@@ -514,3 +514,96 @@ def certification_main(out_dir: pathlib.Path = pathlib.Path("results/bench"), re
     files.write_json(path, result)
     print(f"wrote {path}")
     return result
+
+
+# --------------------------------------------------------------------------- issue 15: layouts side by side
+
+#: the compiled layouts measured against each other: name → (what it is, a context manager
+#: that traces with it). "lu" is the layout before the fused solve; add a row per change.
+def _layouts():
+    from erg_jax.law import dynamics
+
+    return {
+        "lu": ("jnp.linalg.solve (LU with pivoting: library calls) for the 7x7 solves of the prediction, the "
+               "JAX plant and the contact's effective mass", lambda: dynamics.use_solver("lu")),
+        "cholesky": ("dynamics.spd_solve: an unrolled Cholesky solve in element-wise operations",
+                     lambda: dynamics.use_solver("cholesky")),
+    }
+
+
+def _rollout_difference(layouts, duration: float) -> dict:
+    """One Exp 6-like float64 rollout (one sampled person) traced under each layout: the largest
+    differences of q, q_v, τ, Δ and the contact's effective mass from the first layout's."""
+    import dataclasses
+
+    import jax
+
+    from erg_jax import config
+    from erg_jax.sim import rollout as simulate
+
+    recs = {}
+    for name, (_, ctx) in layouts.items():
+        with ctx():
+            base = sweep_experiment("float64", "jax", duration)
+            keys = jax.random.split(jax.random.key(7), 1)
+            ex, tracks = config.with_people(base, keys)
+            world = dataclasses.replace(ex.world, obstacles=jax.tree.map(lambda x: x[0], tracks))
+            rec = jax.jit(lambda p, w, k, ex=ex: simulate.rollout(p, w, k, ex.shape))(ex.params, world, keys[0])
+            recs[name] = {f: np.asarray(getattr(rec, f)) for f in ("q", "q_v", "tau_cmd", "delta", "contact_mass")}
+    first, out = next(iter(recs)), {}
+    for name, r in recs.items():
+        out[name] = {f"max_abs_diff_{f}": float(np.max(np.abs(r[f] - recs[first][f]))) for f in r}
+    return {"against": first, "duration_s": duration, "dtype": "float64", "layouts": out}
+
+
+def layout_main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=None, repeats: int = 1000,
+                rounds: int = 2, duration: float = 1.0, names=None) -> dict:
+    """The compiled layouts of :func:`_layouts` side by side in one run: their float64
+    rollouts' differences, ``Controller.update`` latency (CPU-style single instance,
+    ``rounds`` interleaved rounds) and the evaluator's throughput on the sweep workload
+    (float32 on an accelerator) at each batch. Writes ``<date>-<device>-layout.json``
+    after every figure."""
+    import jax
+
+    from erg_jax import provenance
+
+    layouts = _layouts()
+    if names:
+        bad = [n for n in names if n not in layouts]
+        if bad:
+            raise InputError("--layouts", ",".join(bad), f"must be among {list(layouts)}")
+        layouts = {n: layouts[n] for n in names}
+    on_accel = jax.default_backend() != "cpu"
+    batches = batches or ([1024, 16384, 65536] if on_accel else [16])
+    dtype = "float32" if on_accel else "float64"
+    dev = provenance.device_info()
+    result = {"date": provenance.now_utc(), "device": dev, "versions": provenance.versions(),
+              "git": provenance.git_commit(), "layouts": {n: w for n, (w, _) in layouts.items()},
+              "equality": None, "controller": [], "sweep": []}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    kind = re.sub(r"[^A-Za-z0-9]+", "-", dev["device_kind"]).strip("-").lower() or dev["backend"]
+    path = out_dir / f"{result['date'][:10]}-{kind}-layout.json"
+    result["equality"] = _rollout_difference(layouts, duration)
+    print(json.dumps(result["equality"]), flush=True)
+    files.write_json(path, result)
+    for r in range(rounds):
+        for name, (_, ctx) in layouts.items():
+            with ctx():
+                row = controller_latency(repeats, "float64", False)
+            row.update(layout=name, round=r)
+            result["controller"].append(row)
+            print(json.dumps({k: row[k] for k in ("layout", "round", "compile_s", "update_median_ms",
+                                                  "update_p99_ms")}), flush=True)
+            files.write_json(path, result)
+    for name, (_, ctx) in layouts.items():
+        done = list(result["sweep"])
+
+        def save(rows, done=done, name=name):
+            result["sweep"] = done + [dict(r, layout=name) for r in rows]
+            files.write_json(path, result)
+
+        with ctx():
+            save(sweep_workload(dtype, "jax", batches, 1, duration, on_row=save))
+    files.write_json(path, result)
+    print(f"wrote {path}")
+    return result

@@ -69,12 +69,16 @@ def _cmd_bench(args) -> int:
     if args.workload == "certification":
         bench.certification_main(out_dir=pathlib.Path(args.out), repeats=200 if args.quick else 1000)
         return 0
+    if args.workload == "layout":
+        bench.layout_main(out_dir=pathlib.Path(args.out), batches=args.batch, repeats=200 if args.quick else 1000,
+                          duration=args.duration or 1.0)
+        return 0
     if args.workload == "controller":
         bench.controller_main(out_dir=pathlib.Path(args.out), repeats=200 if args.quick else 2000)
         return 0
     if args.workload == "sweep":
         bench.sweep_main(out_dir=pathlib.Path(args.out), batches=args.batch, backends=backends,
-                         duration=args.duration)
+                         duration=args.duration or 10.0)
         return 0
     bench.main(
         out_dir=pathlib.Path(args.out),
@@ -369,12 +373,14 @@ def main(argv=None) -> int:
                    help="plant backends for the batched rollouts, comma-separated: jax,mjx (mjx needs a GPU "
                         "to compile in reasonable time)")
     b.add_argument("--mjx-duration", type=float, default=1.0, help="rollout length (s) for the mjx backend")
-    b.add_argument("--workload", choices=["erg", "sweep", "controller", "certification"], default="erg",
+    b.add_argument("--workload", choices=["erg", "sweep", "controller", "certification", "layout"], default="erg",
                    help="erg: the control law (ERG update, Exp 1 rollouts); sweep: the evaluator on the Exp 6-like "
                         "sweep workload against a loop of single rollouts; controller: the single-instance "
                         "controller's update and torque latency; certification: the update of the paper's "
-                        "setting beside the certified ones (step check, sample margin), interleaved")
-    b.add_argument("--duration", type=float, default=10.0, help="rollout length (s) for --workload sweep")
+                        "setting beside the certified ones (step check, sample margin), interleaved; layout: the "
+                        "compiled layouts of the prediction side by side (equality, update latency, throughput)")
+    b.add_argument("--duration", type=float, default=None,
+                   help="rollout length (s) for --workload sweep (default 10) and layout (default 1)")
     b.set_defaults(fn=_cmd_bench)
     st = sub.add_parser("study", help="obstacle-motion: the static and velocity obstacle models of the DSM on seeded "
                                       "intrusions; exp2-mismatch: Exp 2's wall on a realistically mismatched robot")

@@ -148,7 +148,7 @@ def _closed_loop(params, q, qd, q_v):
     """τ̂, q̈ and kinematics of the PD+g closed loop at (q, q̇), internal model."""
     mass, coriolis, grav, kin = dynamics.dynamics_terms(params.model, q, qd)
     tau = params.kp * (q_v - q) - params.kd * qd + grav
-    qdd = jnp.linalg.solve(mass, tau - coriolis - grav)
+    qdd = dynamics.spd_solve(mass, tau - coriolis - grav)
     return tau, qdd, mass, kin
 
 

@@ -15,6 +15,7 @@ products are written as broadcast-multiply-sum for the same reason.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 
 import jax
@@ -35,6 +36,9 @@ __all__ = [
     "bias",
     "gravity",
     "dynamics_terms",
+    "spd_solve",
+    "SOLVERS",
+    "use_solver",
 ]
 
 
@@ -241,3 +245,56 @@ def dynamics_terms(model: ArmModel, q: jax.Array, qd: jax.Array, kin: Kinematics
     mass = _mass_matrix(model, jv, jw, inertia_w)
     cq = _velocity_product(model, kin, com_w, jv, jw, inertia_w, mask, qd)
     return mass, cq, _gravity(model, jv), kin
+
+
+#: how :func:`spd_solve` solves: "cholesky" (unrolled, element-wise: the default) or "lu"
+#: (``jnp.linalg.solve``, the layout before; kept to measure the two side by side)
+SOLVERS = ("cholesky", "lu")
+_SOLVER = ["cholesky"]
+
+
+@contextlib.contextmanager
+def use_solver(name: str):
+    """Trace with solver ``name`` (one of :data:`SOLVERS`) inside the block.
+
+    Read when a function is traced: a compiled function keeps the solver it was
+    traced with, so build a new experiment (or jit a new closure) per solver."""
+    if name not in SOLVERS:
+        from erg_jax.errors import InputError
+
+        raise InputError("solver", name, f"must be one of {list(SOLVERS)}")
+    before, _SOLVER[0] = _SOLVER[0], name
+    try:
+        yield
+    finally:
+        _SOLVER[0] = before
+
+
+def spd_solve(a: jax.Array, b: jax.Array) -> jax.Array:
+    """x with a x = b, for a symmetric positive definite (n, n) ``a`` and (n,) ``b``.
+
+    An unrolled Cholesky factorisation and two triangular substitutions in
+    element-wise operations (n = 7: 7 square roots, ~200 multiply-adds), which XLA
+    fuses with the code around it. ``jnp.linalg.solve`` lowers to an LU
+    factorisation with pivoting and two triangular solves: library calls
+    (cuSOLVER/cuBLAS on a GPU, LAPACK on a CPU) that cannot fuse, one launch each
+    per predicted step. Only the lower triangle of ``a`` is read. A matrix that
+    is not positive definite gives NaN (nothing raises inside jit).
+    """
+    if _SOLVER[0] == "lu":
+        return jnp.linalg.solve(a, b)
+    n = a.shape[-1]
+    low = [[None] * n for _ in range(n)]
+    inv_diag = [None] * n
+    for j in range(n):
+        d = jnp.sqrt(a[j, j] - sum(low[j][k] * low[j][k] for k in range(j)))
+        low[j][j], inv_diag[j] = d, 1.0 / d
+        for i in range(j + 1, n):
+            low[i][j] = (a[i, j] - sum(low[i][k] * low[j][k] for k in range(j))) * inv_diag[j]
+    y = [None] * n
+    for i in range(n):  # L y = b
+        y[i] = (b[i] - sum(low[i][k] * y[k] for k in range(i))) * inv_diag[i]
+    x = [None] * n
+    for i in reversed(range(n)):  # Lᵀ x = y
+        x[i] = (y[i] - sum(low[k][i] * x[k] for k in range(i + 1, n))) * inv_diag[i]
+    return jnp.stack(x)

@@ -97,7 +97,7 @@ class JaxPlant:
         mass, coriolis, grav, kin = dynamics.dynamics_terms(self.model, q, qd)
         tau = jnp.clip(tau_cmd, -self.tau_max, self.tau_max)
         force = tau + gaz_friction(qd, self.friction_phi, self.friction_scale) - coriolis - grav - self.damping * qd
-        qdd = jnp.linalg.solve(mass + jnp.diag(self.dt * self.damping), force)
+        qdd = dynamics.spd_solve(mass + jnp.diag(self.dt * self.damping), force)
         qd_n = qd + self.dt * qdd
         return PlantState(q=q + self.dt * qd_n, qd=qd_n), tau, kin
 

@@ -305,7 +305,7 @@ def contact_kinematics(arm: dynamics.ArmModel, link_radii, q, qd, kin, obstacles
         u = t - p
         u = u / jnp.maximum(jnp.linalg.norm(u), 1e-9)
         w = jac.T @ u
-        m_r = 1.0 / jnp.maximum(w @ jnp.linalg.solve(mass, w), 1e-12)
+        m_r = 1.0 / jnp.maximum(w @ dynamics.spd_solve(mass, w), 1e-12)
         return u @ (jac @ qd), m_r
 
     def sphere(center, radius):
