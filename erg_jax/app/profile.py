@@ -5,9 +5,10 @@ measures the sweep workload of :func:`erg_jax.app.bench.sweep_experiment` (Exp 6
 sampled people, one wall, link capsules, float32 on an accelerator) and writes
 ``DIR/<date>-<device>-profile.json`` after every figure:
 
-- ``hlo``: the compiled chunk function's loops (XLA's optimized HLO): for each
-  ``while`` its trip count and what its body launches per iteration (fusions,
-  library calls by target, other kernels). The loop of 100 iterations is the
+- ``hlo``: the compiled chunk function's loops (XLA's optimized HLO), per 7×7
+  solver layout (:data:`erg_jax.law.dynamics.SOLVERS`: "lu", the layout before,
+  and today's "cholesky"): for each ``while`` its trip count and what its body
+  launches per iteration (fusions, library calls by target, other kernels). The loop of 100 iterations is the
   prediction, the one of 10 the plant's substeps.
 - ``step_cost``: XLA's ``cost_analysis()`` of one predicted step (closed-loop
   dynamics, the solve, every constraint margin) vmapped over a batch, per arm:
@@ -116,7 +117,7 @@ def main(argv=None) -> dict:
     from erg_jax import config, files, provenance
     from erg_jax.app import bench
     from erg_jax.batch import evaluate
-    from erg_jax.law import dsm
+    from erg_jax.law import dsm, dynamics
 
     dtype = args.dtype or ("float64" if jax.default_backend() == "cpu" else "float32")
     out_dir = pathlib.Path(args.out)
@@ -139,12 +140,15 @@ def main(argv=None) -> dict:
     keys = jax.random.split(jax.random.key(0), 16)
     ex, tracks = config.with_people(base, keys)
     params = evaluate.stack_params(ex.params, {"kappa_s": np.linspace(100.0, 200.0, 4)})
-    fn = evaluate._make_chunk_fn(ex, tracks, None, 0.05, 0.02, tuple(jax.local_devices()[:1]))
     idx = jnp.zeros(64, jnp.int32)
-    t0 = time.perf_counter()
-    compiled = fn.lower(params, tracks, keys, idx, idx).compile()
-    result["hlo"] = {"compile_s_batch64": time.perf_counter() - t0, "loops": hlo_loops(compiled.as_text())}
-    save()
+    result["hlo"] = {}
+    for solver in dynamics.SOLVERS[::-1]:  # the layout before ("lu") beside today's
+        with dynamics.use_solver(solver):
+            fn = evaluate._make_chunk_fn(ex, tracks, None, 0.05, 0.02, tuple(jax.local_devices()[:1]))
+            t0 = time.perf_counter()
+            compiled = fn.lower(params, tracks, keys, {}, None, idx, idx).compile()  # no model error, no own worlds
+        result["hlo"][solver] = {"compile_s_batch64": time.perf_counter() - t0, "loops": hlo_loops(compiled.as_text())}
+        save()
 
     # 2. one predicted step's cost per arm
     p0 = jax.tree.map(lambda x: x[0], params)
