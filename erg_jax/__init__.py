@@ -45,7 +45,8 @@ batch, ``erg_jax.batch`` (many rollouts)
 deployment, ``erg_jax.deploy`` (what runs next to a robot)
   ``export``      tuned.toml: write and load a chosen setting
   ``controller``  the single-instance controller (torque at 1 kHz, update at 100 Hz)
-  ``realtime``    a wall-clock-paced loop through the controller
+  ``realtime``    the 1 kHz loop with the ERG beside it (thread or process), and its log
+  ``franka``      a Panda through pylibfranka (and a simulated one), the ERG beside the torque loop
 application, ``erg_jax.app``
   ``cli``         the ``erg-jax`` command
   ``runs``        ``erg-jax run``: one rollout's results folder, time series and plot
@@ -54,6 +55,7 @@ application, ``erg_jax.app``
   ``bench``       benchmarks written to results/bench/
   ``profile``     where the evaluator's time goes on a GPU (kernels, flops, bytes)
   ``studies``     seeded comparisons (``erg-jax study``)
+  ``franka_cli``  ``erg-jax drive`` and ``erg-jax franka``: arguments and commands
 
 The public API, importable from the top (lazily: importing erg_jax starts no JAX):
 

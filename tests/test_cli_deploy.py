@@ -19,6 +19,7 @@ from erg_jax.law.params import Obstacles
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 EXP1 = str(ROOT / "configs" / "exp1.toml")
 FAST = ["--set", "erg.n_pred=10"]  # a short prediction: the same code, compiled in a fraction of the time
+THREAD = ["--erg-mode", "thread", "--priority", "none"]  # no child process to start and compile (~10 s here)
 
 
 def test_export_then_drive_with_the_tuned_file(tmp_path, capsys, monkeypatch):
@@ -33,7 +34,7 @@ def test_export_then_drive_with_the_tuned_file(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(controller_lib.Controller, "__init__",
                         lambda self, s, *a, **kw: (built.append(s), init(self, s, *a, **kw))[1])
     log = tmp_path / "log"
-    assert cli.main(["drive", EXP1, "--tuned", str(tuned), "--duration", "0.05", "--log", str(log)]) == 0
+    assert cli.main(["drive", EXP1, "--tuned", str(tuned), "--duration", "0.05", "--log", str(log), *THREAD]) == 0
     out = capsys.readouterr().out
     assert f"controller from {tuned}" in out and f"wrote {log}/timing.json, loop.npz" in out
     assert built == [want], "drive --tuned must control with the tuned file's settings"
@@ -42,9 +43,55 @@ def test_export_then_drive_with_the_tuned_file(tmp_path, capsys, monkeypatch):
     assert np.load(log / "loop.npz")["period_s"].shape == (50,)
 
     # without --tuned: the config's own controller (with its overrides)
-    assert cli.main(["drive", EXP1, *FAST, "--duration", "0.02"]) == 0
+    assert cli.main(["drive", EXP1, *FAST, "--duration", "0.02", *THREAD]) == 0
     assert built[-1].erg["n_pred"] == 10 and built[-1].pd["kp"] != want.pd["kp"]
     assert "20 ticks of 1 ms" in capsys.readouterr().out
+
+
+def test_drive_inline_and_the_franka_dry_run(tmp_path, capsys, monkeypatch):
+    """drive --erg-mode inline: the update inside the tick, applied at once (thread: above);
+    franka --dry-run says it simulated and moves the simulated arm."""
+    import test_realtime
+
+    tuned = tmp_path / "tuned.toml"
+    assert cli.main(["export", EXP1, "--out", str(tuned), *FAST]) == 0
+    ctl = test_realtime.controller()  # compiled once for several test files: the tuned file's law
+    assert export.load(tuned) == ctl.settings
+    monkeypatch.setattr(controller_lib.Controller, "from_file", classmethod(lambda cls, path, *a, **kw: ctl))
+    for mode in ("inline",):
+        log = tmp_path / mode
+        assert cli.main(["drive", EXP1, "--tuned", str(tuned), "--duration", "0.1", "--log", str(log),
+                         "--erg-mode", mode, "--priority", "none"]) == 0
+        timing = json.loads((log / "timing.json").read_text())
+        assert timing["mode"] == mode and timing["updates"] == 10 and timing["ticks"] == 100
+        assert sum(timing["reference_age_histogram"]["counts"]) == 100
+        applied = np.load(log / "loop.npz")["applied_update"]
+        assert applied[15] == 1 and applied[9] == 0, "inline: update k applied from tick 10 k"
+    assert "ERG inline" in capsys.readouterr().out
+    target = "0.1,-0.6,0.1,-2.2,0.1,1.7,0.7"
+    assert cli.main(["franka", "--tuned", str(tuned), "--dry-run", "--duration", "0.6", "--target", target,
+                     "--erg-mode", "thread", "--priority", "none", "--log", str(tmp_path / "fr")]) == 0
+    out = capsys.readouterr().out
+    assert "SIMULATED Panda (dry run, no robot)" in out and "simulated (dry run: no robot was driven): completed" in out
+    rec = json.loads((tmp_path / "fr" / "franka.json").read_text())
+    assert rec["robot"].startswith("simulated") and rec["ticks"] == 600
+    assert np.abs(np.asarray(rec["final_q"]) - robot.Q0).max() > 1e-3, "the simulated arm moved towards the target"
+
+
+def test_franka_mistakes_exit_2_with_a_named_error(tmp_path, capsys):
+    missing = tmp_path / "nope.toml"
+    assert cli.main(["franka", "--tuned", str(missing), "--dry-run"]) == 2
+    assert capsys.readouterr().err == f"erg-jax: {missing}: no such tuned-controller file\n"
+    tuned = tmp_path / "tuned.toml"
+    assert cli.main(["export", EXP1, "--out", str(tuned), *FAST]) == 0
+    capsys.readouterr()
+    assert cli.main(["franka", "--tuned", str(tuned), "--dry-run", "--target", "0.1,0.2"]) == 2
+    assert capsys.readouterr().err == "erg-jax: --target = [0.1, 0.2]: must be 7 joint angles (rad), comma-separated\n"
+    assert cli.main(["franka", "--tuned", str(tuned), "--dry-run", "--duration", "-1"]) == 2
+    assert capsys.readouterr().err == "erg-jax: --duration = -1.0: must be > 0 s\n"
+    with pytest.raises(SystemExit):  # argparse: one of --robot-ip and --dry-run is required
+        cli.main(["franka", "--tuned", str(tuned)])
+    assert "one of the arguments --robot-ip --dry-run is required" in capsys.readouterr().err
 
 
 def test_drive_and_export_mistakes_exit_2_with_a_named_error(tmp_path, capsys):

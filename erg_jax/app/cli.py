@@ -11,8 +11,11 @@
     erg-jax tune PROBLEM.toml [--out DIR] [--force]                    search the knobs, export tuned.toml
     erg-jax tune [PROBLEM.toml] --revalidate DIR                       measure a tuning result again
     erg-jax export CONFIG --out tuned.toml [--set key=value ...]       a config's controller as tuned.toml
-    erg-jax drive CONFIG [--tuned FILE] [--duration S] [--log DIR]     the simulated arm in real time
-    erg-jax bench [--workload erg|sweep|controller|certification] [--out DIR]   benchmarks → results/bench/
+    erg-jax drive CONFIG [--tuned FILE] [--duration S] [--log DIR] [--plant mujoco|jax]
+                  [--erg-mode process|thread|inline|deterministic] [--priority auto|none|N]   the simulated arm in real time
+    erg-jax franka --tuned FILE (--robot-ip IP | --dry-run) [--duration S] [--config CONFIG | --target Q]
+                   [--erg-mode process|thread|inline] [--priority auto|none|N] [--log DIR]   a Panda through pylibfranka
+    erg-jax bench [--workload erg|sweep|controller|certification|layout] [--out DIR]   benchmarks → results/bench/
     erg-jax study obstacle-motion [--n 32] [--seed 0] [--controller-radii zero|physical]   a seeded comparison
     erg-jax study exp2-mismatch [--quick] [--duration S]               Exp 2 on a mismatched robot
     erg-jax study certification [--n 16] [--seed 5001]                 what the certified terminal set costs
@@ -324,37 +327,6 @@ def _cmd_export(args) -> int:
     return 0
 
 
-def _cmd_drive(args) -> int:
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-
-    from erg_jax import config as config_lib
-    from erg_jax.deploy import realtime
-    from erg_jax.deploy.controller import Controller
-    from erg_jax.errors import InputError
-    from erg_jax.sim import rollout
-
-    if not args.duration > 0:
-        raise InputError("--duration", args.duration, "must be > 0 s")
-    cfg = config_lib.load(args.config, args.set or [])
-    ctl = Controller.from_file(args.tuned) if args.tuned else Controller(cfg.controller)
-    ex = config_lib.build(cfg, backend="jax")
-    world, shape, plant = ex.world, ex.shape, ex.world.plant
-    step = jax.jit(lambda st, tau, obs: plant.step(st, jnp.asarray(tau, st.q.dtype), obs)[0])
-    refs = np.asarray(jax.vmap(lambda k: rollout.reference_at(world, k))(jnp.arange(shape.n_updates)))
-    tracks = jax.tree.map(np.asarray, world.obstacles)
-    obstacles = ([jax.tree.map(lambda x, k=k: x[k], tracks) for k in range(shape.n_updates)]
-                 if shape.moving_obstacles else [tracks])
-    print(f"erg-jax drive: {cfg.name} at {1 / cfg.plant['dt']:g} Hz wall-clock time for {args.duration:g} s, "
-          f"controller from {args.tuned or args.config}")
-    realtime.drive(ctl, step, plant.init(world.q0), list(refs), obstacles, float(cfg.plant["dt"]), shape.substeps,
-                   args.duration, pathlib.Path(args.log) if args.log else None)
-    if args.log:
-        print(f"wrote {args.log}/timing.json, loop.npz")
-    return 0
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="erg-jax", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="cmd", required=True)
@@ -461,13 +433,13 @@ def main(argv=None) -> int:
     tu.add_argument("--force", action="store_true")
     tu.add_argument("--backend", choices=["auto", "jax", "mjx"], default=None)
     tu.set_defaults(fn=_cmd_tune)
-    dr = sub.add_parser("drive", help="run the simulated arm in real time through the single-instance controller")
-    dr.add_argument("config", help="scenario TOML (plant, references, obstacles; and the controller unless --tuned)")
-    dr.add_argument("--tuned", help="an exported tuned.toml to control with")
-    dr.add_argument("--duration", type=float, default=3.0, help="seconds of wall-clock time")
-    dr.add_argument("--log", help="folder for timing.json and loop.npz")
-    dr.add_argument("--set", action="append", metavar="KEY=VALUE")
-    dr.set_defaults(fn=_cmd_drive)
+    from erg_jax.app import franka_cli
+
+    dr = sub.add_parser("drive", help="run the simulated arm in real time through the single-instance controller, "
+                                      "the ERG beside the 1 kHz loop")
+    franka_cli.add_drive_arguments(dr)
+    dr.set_defaults(fn=franka_cli.cmd_drive)
+    franka_cli.add_franka_parser(sub)
     ex_ = sub.add_parser("export", help="write a config's controller as a tuned.toml for Controller.from_file")
     ex_.add_argument("config")
     ex_.add_argument("--out", required=True)

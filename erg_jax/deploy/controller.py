@@ -23,7 +23,10 @@ plant through this class reproduces the evaluator's rollout (tested: q within
 ``governor.pd_torque`` to 1e-9): ~2 µs a call where a jitted JAX call costs
 ~80 µs of dispatch on a 2-core CPU.
 
-A Controller is not thread-safe: ``torque`` writes into its own ``MjData``.
+A Controller is not thread-safe, with one exception: ``update`` may run in one
+thread while ``torque(..., q_v=...)`` runs in another (the two share no mutable
+state then: ``torque`` writes into its own ``MjData``, ``update`` into the ERG's
+state), which is how :mod:`erg_jax.deploy.realtime` runs them.
 """
 
 from __future__ import annotations
@@ -132,24 +135,36 @@ class Controller:
         self._track = None
         self.updates = 0
 
-    def torque(self, q, dq) -> np.ndarray:
+    def torque(self, q, dq, q_v=None, gravity: bool = True) -> np.ndarray:
         """(7,) N·m: K_P (q_v − q) − K_D q̇ + g(q) with the current applied reference
         (:func:`erg_jax.law.governor.pd_torque`; g(q) from MuJoCo C's ``mj_rne``).
-        q (7,) rad, dq (7,) rad/s."""
-        if self._q_v_np is None:
-            raise NotReadyError("Controller.torque before Controller.reset(q): reset with the measured q first")
+        q (7,) rad, dq (7,) rad/s.
+
+        q_v: (7,) rad, the applied reference to use instead of the last update's (a loop
+          that runs the ERG in another thread publishes its references itself,
+          :mod:`erg_jax.deploy.realtime`); not checked: the caller's own float64 array.
+        gravity: False leaves g(q) out, for a robot that compensates gravity itself
+          (libfranka's torque commands are "without gravity").
+        """
+        if q_v is None:
+            q_v = self._q_v_np
+            if q_v is None:
+                raise NotReadyError("Controller.torque before Controller.reset(q): reset with the measured q first")
         q = np.asarray(q, np.float64)
         dq = np.asarray(dq, np.float64)
         if q.shape != (7,):
             raise InputError("q", q.tolist(), f"must have shape (7,) (rad), got shape {q.shape}")
         if dq.shape != (7,):
             raise InputError("dq", dq.tolist(), f"must have shape (7,) (rad/s), got shape {dq.shape}")
+        tau = self._kp * (q_v - q) - self._kd * dq
+        if not gravity:
+            return tau
         m, d = self._mj_model, self._mj_data
         d.qpos[:] = q
         self._mj_kinematics(m, d)
         self._mj_com_pos(m, d)
         self._mj_rne(m, d, 0, self._gravity)
-        return self._kp * (self._q_v_np - q) - self._kd * dq + self._gravity
+        return tau + self._gravity
 
     def _reference(self, reference):
         if isinstance(reference, tuple) and len(reference) == 2:

@@ -8,7 +8,8 @@ violations are reported in the returned :class:`Record`.
 
 Timing (errata 16–17): at t_k = k·T_erg the ERG reads the plant state and
 q_r(t_k) and computes q_v(t_k); PD+g then runs every plant step with that
-q_v held until t_{k+1}. The record has one row per ERG update (100 Hz);
+q_v held until t_{k+1} (with ``RolloutShape.erg_delay = 1``: from t_{k+1} to
+t_{k+2}, as a robot whose ERG runs in a thread beside the torque loop). The record has one row per ERG update (100 Hz);
 the violation columns are the worst excess over the 1 kHz plant states of
 that period, so no violation between samples is missed.
 
@@ -47,6 +48,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from erg_jax.errors import InputError
 from erg_jax.law import dynamics, geometry, governor, robot, tracking
 from erg_jax.law.dsm import obstacle_distances
 from erg_jax.law.navigation import link_point_jacobian
@@ -116,12 +118,24 @@ class World:
 
 @dataclasses.dataclass(frozen=True)
 class RolloutShape:
-    """The static shape of a rollout (what is compiled): law structure, length, rates."""
+    """The static shape of a rollout (what is compiled): law structure, length, rates.
+
+    erg_delay: 0 or 1, ERG periods between the state an update reads and the q_v it
+      computes being applied. 0: at once (the update runs inside the control loop);
+      1: from the next update instant on (the ERG runs in its own thread beside a
+      1 kHz loop, :mod:`erg_jax.deploy.realtime`), the previous q_v held meanwhile.
+    """
 
     structure: LawStructure
     n_updates: int
     substeps: int = 10
     moving_obstacles: bool = False
+    erg_delay: int = 0
+
+    def __post_init__(self):
+        if self.erg_delay not in (0, 1) or isinstance(self.erg_delay, bool):
+            raise InputError("RolloutShape.erg_delay", self.erg_delay,
+                             "allowed: 0 (q_v applied at once) or 1 (from the next ERG update on)")
 
 
 @jax.tree_util.register_dataclass
@@ -373,13 +387,14 @@ def rollout(params: Params, world: World, key: jax.Array, shape: RolloutShape) -
             velocities = None
         erg = governor.update(params, structure, state.q, state.qd, q_v, q_r, seen, velocities)
         q_v_new = erg.q_v
+        q_v_applied = q_v if shape.erg_delay else q_v_new  # erg_delay 1: the previous update's
         kin0 = dynamics.kinematics(arm, state.q)
         twist0 = _twist(arm, state.q, state.qd, kin0)
 
         def physics(c, j):
             st, worst, low, low_scaled, prev = c
             truth = between(tracks, k, j.astype(dtype) / shape.substeps) if shape.moving_obstacles else obstacles
-            tau_cmd = governor.pd_torque(params, st.q, st.qd, q_v_new)
+            tau_cmd = governor.pd_torque(params, st.q, st.qd, q_v_applied)
             tau_in = jnp.where(lagged, prev, tau_cmd)  # what reaches the joints this step
             st_next, tau_app, kin = plant.step(st, tau_in, truth)
             wall = obstacle_distances(radii, kin.points, truth)[0]
@@ -414,7 +429,7 @@ def rollout(params: Params, world: World, key: jax.Array, shape: RolloutShape) -
             t=t_k,
             q=state.q,
             qd=state.qd,
-            q_v=q_v_new,
+            q_v=q_v_applied,
             q_r=q_r,
             tau_cmd=tau_c[0],
             tau_applied=tau_a[0],

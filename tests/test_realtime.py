@@ -1,0 +1,204 @@
+"""The 1 kHz loop with the ERG beside it: one ERG period of delay between the state read
+and q_v applied, which the evaluator models (``RolloutShape.erg_delay = 1``), and a
+torque path that never waits for a slow update."""
+
+import dataclasses
+import functools
+import re
+import threading
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from erg_jax import config
+from erg_jax.deploy import realtime
+from erg_jax.deploy.controller import Controller
+from erg_jax.errors import InputError
+from erg_jax.sim import rollout as simulate
+
+from test_controller import CONFIGS
+
+#: max |q_drive − q_rollout| (rad) over the run, float64: the two differ only by rounding
+#: (g(q) from MuJoCo C against the law's RNEA, a jitted step against the same step in a scan)
+TOL = 1e-8
+#: exp1 with its first reference step at 0.05 s, shortened, a short prediction (fast compiles)
+OVERRIDES = ["scenario.duration=0.3", "erg.n_pred=10",
+             "scenario.references=[{time=0.05,q=[0.72,0.21,0.05,-2.47,-0.07,2.69,0.75]}]"]
+
+
+@functools.cache
+def controller() -> Controller:
+    """One compiled controller of exp1's law for these tests and test_franka's (a compile
+    costs ~5 s here; every use starts with a reset)."""
+    return Controller(config.load(CONFIGS / "exp1.toml", OVERRIDES).controller)
+
+
+@pytest.fixture(scope="module")
+def exp1():
+    cfg = config.load(CONFIGS / "exp1.toml", OVERRIDES)
+    ex = config.build(cfg, backend="jax")
+    plant = ex.world.plant
+    step = jax.jit(lambda st, tau, obs: plant.step(st, jnp.asarray(tau), obs)[0])
+    refs = [np.asarray(simulate.reference_at(ex.world, k)) for k in range(ex.shape.n_updates)]
+    return cfg, ex, step, refs
+
+
+def _plain_loop(ctl, ex, step, refs, delay):
+    """Single thread, no clock: the state at each update instant, with q_v applied at once
+    (delay 0) or from the next update on (delay 1)."""
+    state = ex.world.plant.init(ex.world.q0)
+    ctl.reset(np.asarray(ex.world.q0))
+    applied, qs = np.asarray(ex.world.q0), []
+    for k in range(ex.shape.n_updates):
+        q, qd = np.asarray(state.q), np.asarray(state.qd)
+        qs.append(q)
+        new = np.array(ctl.update(q, qd, refs[k], ex.world.obstacles))
+        if not delay:
+            applied = new
+        for _ in range(ex.shape.substeps):
+            state = step(state, ctl.torque(np.asarray(state.q), np.asarray(state.qd), q_v=applied),
+                         ex.world.obstacles)
+        applied = new
+    return np.asarray(qs)
+
+
+def test_threaded_drive_matches_the_evaluator_with_one_period_of_erg_delay(exp1, tmp_path):
+    """The threaded loop, its delay forced to exactly one ERG period ("deterministic"),
+    against the evaluator's rollout with erg_delay = 1 and against a plain single-thread
+    loop that applies each q_v one period late; a loop without the delay differs."""
+    cfg, ex, step, refs = exp1
+    ctl = controller()
+    out = realtime.drive(ctl, step, ex.world.plant.init(ex.world.q0), refs, [ex.world.obstacles], cfg.plant["dt"],
+                         ex.shape.substeps, 0.3, tmp_path, say=lambda *a: None, mode="deterministic")
+    log = np.load(tmp_path / "loop.npz")
+    ours = log["q"]
+    assert out["updates"] == ex.shape.n_updates == 30 and out["stale_reads"] == 0 and out["late_updates"] == 0
+    assert np.array_equal(log["update_tick"], 10 * np.arange(30)), "each update reads its period's first tick"
+    np.testing.assert_array_equal(log["applied_update"], np.arange(300) // 10 - 1,
+                                  err_msg="tick i applies update i // 10 - 1")
+
+    rec = jax.jit(simulate.rollout, static_argnums=3)(ex.params, ex.world, jax.random.key(0),
+                                                      dataclasses.replace(ex.shape, erg_delay=1))
+    want = np.asarray(rec.q)
+    err = np.abs(ours - want).max()
+    assert err < TOL, f"max |q_drive − q_rollout(erg_delay=1)| = {err:.3g} rad"
+    plain = _plain_loop(ctl, ex, step, refs, delay=1)
+    np.testing.assert_allclose(want, plain, rtol=0, atol=TOL, err_msg="rollout(erg_delay=1) against a plain loop")
+    assert np.array_equal(np.asarray(rec.q_v)[0], np.asarray(ex.world.q0)), "period 0 applies q0 (delay 1)"
+
+    undelayed = _plain_loop(ctl, ex, step, refs, delay=0)
+    assert np.abs(undelayed - want).max() > 1e3 * TOL, "the delay must show (else this test cannot fail)"
+    assert np.abs(want[-1] - want[0]).max() > 0.01, "the arm must move"
+
+
+def test_erg_delay_is_checked():
+    cfg = config.load(CONFIGS / "exp1.toml", OVERRIDES)
+    shape = config.build(cfg, backend="jax").shape
+    with pytest.raises(InputError, match="^" + re.escape(
+            "RolloutShape.erg_delay = 2: allowed: 0 (q_v applied at once) or 1 (from the next ERG update on)") + "$"):
+        dataclasses.replace(shape, erg_delay=2)
+
+
+class _SlowErg:
+    """A controller whose update sleeps (releasing the GIL, as XLA does) for ``update_s``."""
+
+    def __init__(self, update_s):
+        self.update_s, self.calls, self.q_v = update_s, 0, None
+
+    def reset(self, q):
+        self.q_v = np.asarray(q, np.float64)
+
+    def update(self, q, dq, reference, obstacles=None):
+        time.sleep(self.update_s)
+        self.calls += 1
+        self.q_v = np.asarray(q, np.float64) + 0.001 * self.calls
+        return self.q_v
+
+    def torque(self, q, dq, q_v=None, gravity=True):
+        return np.asarray(q_v if q_v is not None else self.q_v) - q
+
+
+@dataclasses.dataclass(frozen=True)
+class _State:
+    q: np.ndarray
+    qd: np.ndarray
+
+
+def _step(state, tau, obs):
+    return _State(state.q + 1e-4 * tau, state.qd)
+
+
+@pytest.mark.parametrize("mode", ["thread", "inline"])
+def test_a_slow_update_delays_the_torque_only_inline(mode, tmp_path):
+    """A 25 ms update (2.5 ERG periods): threaded, no torque callback waits for it (the
+    applied reference is held, the late updates are counted); inline, each update tick
+    overruns by the update."""
+    state = _State(np.zeros(7), np.zeros(7))
+    ctl = _SlowErg(0.025)
+    out = realtime.drive(ctl, _step, state, [np.zeros(7)], [None], 0.001, 10, 0.2, tmp_path, say=lambda *a: None,
+                         mode=mode)
+    log = np.load(tmp_path / "loop.npz")
+    if mode == "thread":
+        assert log["torque_s"].max() < 0.005, f"a torque callback took {log['torque_s'].max() * 1e3:.1f} ms"
+        assert out["late_updates"] >= 5 and out["skipped_updates"] >= 5, out
+        assert out["updates"] <= 9, "a 25 ms update can run at most 8 times in 0.2 s (+1 running at the end)"
+        assert np.all(log["applied_update"] <= np.arange(200) // 10 - 1), "never applied before the next period"
+        assert out["reference_age_ms"]["max"] > 25.0
+    else:
+        assert out["updates"] == 20 and out["overruns_caused_by_erg"] >= 19, out
+        assert np.sort(log["torque_s"])[-20:].min() >= 0.025
+
+
+def test_on_time_updates_are_applied_exactly_one_period_later(tmp_path):
+    """Threaded with a 2 ms update: tick i applies update i // 10 − 1 (or an older one when
+    an update was late: counted), never a newer one; the age of the applied reference is
+    the time since the state it came from was read: never under one period."""
+    state = _State(np.zeros(7), np.zeros(7))
+    out = realtime.drive(_SlowErg(0.002), _step, state, [np.zeros(7)], [None], 0.001, 10, 0.2, tmp_path,
+                         say=lambda *a: None)
+    log = np.load(tmp_path / "loop.npz")
+    want = np.arange(200) // 10 - 1
+    assert np.all(log["applied_update"] <= want)
+    on_time = np.mean(log["applied_update"][10:] == want[10:])
+    assert on_time >= 0.9 and out["late_updates"] <= 2, (on_time, out)
+    hist = out["reference_age_histogram"]
+    assert sum(hist["counts"]) == 200 and hist["edges_ms"][:3] == [0.0, 1.0, 2.0]
+    ages = log["reference_age_s"][10:][log["applied_update"][10:] == want[10:]] * 1e3
+    # in wall-clock time the age is a measurement (a loop catching up after a late tick shortens it): only
+    # its sign is certain; the tick indices above are what the law promises
+    assert np.all(np.isfinite(ages)) and ages.min() > 0, ages.min()
+
+
+def test_bad_modes_and_settings_are_named():
+    state = _State(np.zeros(7), np.zeros(7))
+    for kw, message in [
+        ({"mode": "async"}, "mode = 'async': allowed: thread, process, inline, deterministic"),
+        ({"switch_interval": 0.5}, "switch_interval = 0.5: must be in (0, 0.01] s, or None (leave it)"),
+        ({"erg_priority": 100}, "erg_priority = 100: must be None (inherit), 0 (normal) or a SCHED_FIFO "
+                                "priority 1..99"),
+        ({"priority": 0}, "priority = 0: must be a SCHED_FIFO priority, an integer in 1..99, or None"),
+    ]:
+        with pytest.raises(InputError, match="^" + re.escape(message) + "$"):
+            realtime.drive(_SlowErg(0.0), _step, state, [np.zeros(7)], [None], 0.001, 10, 0.01, **kw)
+    assert not [t for t in threading.enumerate() if t.name == "erg-jax ERG"], "no ERG thread left behind"
+
+
+def test_overrun_attribution():
+    """Ticks 1, 3, 5 overran by slow work, tick 4 by a late start; updates computed over
+    ticks 1-2 and 4-5: sharing the GIL (a thread) the ERG may have caused ticks 1, 4, 5;
+    from a process only the slow ticks 1 and 5 (tick 4 is a late wake-up)."""
+    ms = 1e-3
+    start = np.asarray([0.0, 1.0, 2.0, 3.0, 4.7, 5.2]) * ms
+    end = start + np.asarray([0.5, 1.5, 0.5, 1.2, 0.4, 1.1]) * ms
+    deadline = np.arange(1, 7) * ms
+    args = (start, end, deadline, [1.2 * ms, 4.9 * ms], [2.4 * ms, 6.5 * ms], ms)
+    thread = realtime.overrun_attribution(*args)
+    assert thread == {"overruns": 4, "overruns_caused_by_erg": 3, "overruns_not_erg": 1,
+                      "overruns_during_an_update": 3, "overruns_late_wakeup": 1, "ticks_overlapping_an_update": 4}
+    process = realtime.overrun_attribution(*args, shares_gil=False)
+    assert process["overruns_caused_by_erg"] == 2 and process["overruns_not_erg"] == 2
+    inline = realtime.overrun_attribution(start, end, deadline, [], [], ms, np.arange(6) % 3 == 0)
+    assert inline["overruns_caused_by_erg"] == 1 and inline["overruns"] == 4  # tick 3 ran an update
