@@ -42,6 +42,8 @@ batch, ``erg_jax.batch`` (many rollouts)
   ``sweep``       sweep files and the resumable runner
   ``tune``        tuning problems, CMA-ES / Sobol search, validation, export
   ``falsify``     static worlds searched (random, CMA-ES) for a violation of the guarded limits
+  ``guide``       erg-jax guide: the paper's eight tuning guidelines as measurements, resumable
+  ``guide_page``  the guide's figures and its self-contained guide.html
 deployment, ``erg_jax.deploy`` (what runs next to a robot)
   ``export``      tuned.toml: write and load a chosen setting
   ``controller``  the single-instance controller (torque at 1 kHz, update at 100 Hz)

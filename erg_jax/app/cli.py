@@ -11,6 +11,8 @@
     erg-jax tune PROBLEM.toml [--out DIR] [--force]                    search the knobs, export tuned.toml
     erg-jax tune [PROBLEM.toml] --revalidate DIR                       measure a tuning result again
     erg-jax export CONFIG --out tuned.toml [--set key=value ...]       a config's controller as tuned.toml
+    erg-jax guide CONFIG [--people N] [--mismatch realistic|none] [--budget small|full] [--prefer fast|balanced|soft|W]
+                  [--sensing-range R] [--out DIR] [--force]        the paper's eight guidelines, measured → guide.html, tuned.toml
     erg-jax drive CONFIG [--tuned FILE] [--duration S] [--log DIR] [--plant mujoco|jax]
                   [--erg-mode process|thread|inline|deterministic] [--priority auto|none|N]   the simulated arm in real time
     erg-jax franka --tuned FILE (--robot-ip IP | --dry-run) [--duration S] [--config CONFIG | --target Q]
@@ -445,6 +447,9 @@ def main(argv=None) -> int:
     ex_.add_argument("--out", required=True)
     ex_.add_argument("--set", action="append", metavar="KEY=VALUE")
     ex_.set_defaults(fn=_cmd_export)
+    from erg_jax.batch.guide import add_guide_parser
+
+    add_guide_parser(sub)
     args = parser.parse_args(argv)
     try:
         return args.fn(args)

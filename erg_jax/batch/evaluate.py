@@ -41,6 +41,12 @@ arguments, so new worlds of the same shapes compile nothing. Static obstacles
 need a base experiment without moving ones, and exclude ``tracks``;
 :func:`check_worlds` names a bad field before anything compiles.
 
+Extra reductions (``extra``): a function ``extra(record, world) -> {name: array}`` of one
+rollout's :class:`~erg_jax.sim.rollout.Record` and its World, traced inside the chunk next to
+:func:`erg_jax.sim.metrics.summarize`; its entries join the metrics (a name summarize already
+uses is an error). Pass the same function object to reuse the compiled chunk (it is part of
+the cache key).
+
 Deterministic: a pair's metrics depend only on its parameter set, scenario,
 key, drawn values and world, not on the chunk or device it ran on (tested
 against a loop of single rollouts and against 4 forced CPU devices).
@@ -172,19 +178,19 @@ def plan(ex, n_params: int, n_scenarios: int, tracks=None, chunk: int | None = N
 _FNS: dict = {}  # id(ex), ... → (ex, jitted chunk function): compiled once per experiment
 
 
-def _chunk_fn(ex, tracks, drawn, tolerance, moving_threshold, devices, own=()):
+def _chunk_fn(ex, tracks, drawn, tolerance, moving_threshold, devices, own=(), extra=None):
     """The jitted chunk function of ``ex``, reused across calls (a tuner calls
     ``evaluate`` many times on one experiment: each new closure would compile again).
     ``drawn``: the names of the mismatch fields drawn (a different set is another function);
     ``own``: the World fields the scenarios carry of their own (``worlds``)."""
-    key = (id(ex), tracks is None, drawn, float(tolerance), float(moving_threshold), tuple(devices), own)
+    key = (id(ex), tracks is None, drawn, float(tolerance), float(moving_threshold), tuple(devices), own, id(extra))
     hit = _FNS.get(key)
-    if hit is not None and hit[0] is ex:
+    if hit is not None and hit[0] is ex and hit[2] is extra:
         return hit[1]
-    fn = _make_chunk_fn(ex, tracks, drawn, tolerance, moving_threshold, devices)
+    fn = _make_chunk_fn(ex, tracks, drawn, tolerance, moving_threshold, devices, extra)
     if len(_FNS) >= 8:
         _FNS.pop(next(iter(_FNS)))
-    _FNS[key] = (ex, fn)  # holds ex, so its id is not reused while cached
+    _FNS[key] = (ex, fn, extra)  # holds ex and extra, so their ids are not reused while cached
     return fn
 
 
@@ -207,7 +213,7 @@ def true_robot(ex):
     return settings.robot_config(ex.config.plant["robot"])
 
 
-def _make_chunk_fn(ex, tracks, drawn, tolerance, moving_threshold, devices):
+def _make_chunk_fn(ex, tracks, drawn, tolerance, moving_threshold, devices, extra=None):
     setup = _setup(ex, tracks)
     body_mass = jnp.asarray(ex.body_mass, ex.dtype)
     energy_limit = jnp.asarray(ex.energy_limit, ex.dtype)
@@ -223,7 +229,14 @@ def _make_chunk_fn(ex, tracks, drawn, tolerance, moving_threshold, devices):
         bm, el = body_mass, energy_limit
         if worlds_b and "obstacles" in worlds_b:  # a world's own static obstacles are inanimate: no body region
             bm = el = None
-        return metrics_lib.summarize(rec, starts, tolerance, ex.t_erg, bm, el, moving_threshold)
+        out = metrics_lib.summarize(rec, starts, tolerance, ex.t_erg, bm, el, moving_threshold)
+        if extra is not None:
+            more = extra(rec, sc)
+            clash = sorted(set(more) & set(out))
+            if clash:
+                raise ErgJaxError(f"extra: {clash[0]!r} is already a metric of summarize; name it otherwise")
+            out = {**out, **more}
+        return out
 
     batched = jax.vmap(one, in_axes=(None, None, None, None, None, 0, 0))
     if len(devices) > 1:
@@ -252,6 +265,7 @@ def evaluate(
     on_chunk: Callable[[int, dict, float], None] | None = None,
     tolerance: float | None = None,
     moving_threshold: float | None = None,
+    extra: Callable | None = None,
 ) -> dict:
     """Metrics [P, S, ...] of every pair (see the module docstring).
 
@@ -269,7 +283,8 @@ def evaluate(
     With every chunk computed, each metric keeps its dtype (counts int, flags
     bool). Where ``chunks`` leaves some out, every metric comes back as float64
     with NaN in the pairs not computed (a count or a flag as 0.0 / 1.0), so an
-    uncomputed entry can never pass for a zero or a False.
+    uncomputed entry can never pass for a zero or a False. extra: more reductions of each
+    rollout (see the module docstring), or None.
     """
     n_params = jax.tree.leaves(params)[0].shape[0]
     mismatch = mismatch or {}
@@ -297,7 +312,7 @@ def evaluate(
     thr = ex.config.metrics["moving_threshold"] if moving_threshold is None else moving_threshold
     drawn = tuple(f.name for f in mismatch_lib.FIELDS if f.name in mismatch)  # FIELDS order: one key per set
     values = {k: jnp.asarray(np.asarray(mismatch[k], np.float64)) for k in drawn}
-    fn = _chunk_fn(ex, tracks, drawn, tol, thr, pl.devices, () if worlds is None else tuple(sorted(worlds)))
+    fn = _chunk_fn(ex, tracks, drawn, tol, thr, pl.devices, () if worlds is None else tuple(sorted(worlds)), extra)
     todo = range(pl.n_chunks) if chunks is None else sorted(set(chunks))
     bad = [i for i in todo if not 0 <= i < pl.n_chunks]
     if bad:
