@@ -151,8 +151,11 @@ def test_spd_solve_matches_lapack_on_mass_matrices_and_random_spd():
         mats.append(u @ np.diag(np.geomspace(1.0, 1.0 / c, 7)) @ u.T)
     a = np.stack(mats)
     b = rng.normal(size=(len(a), 7)) * 10.0
-    solve = jax.jit(jax.vmap(dynamics.spd_solve))
-    x = np.asarray(solve(jnp.asarray(a), jnp.asarray(b)))
+    with dynamics.use_solver("cholesky"):
+        assert dynamics.solver() == "cholesky"
+        x = np.asarray(jax.jit(jax.vmap(dynamics.spd_solve))(jnp.asarray(a), jnp.asarray(b)))
+        bad = np.diag([1.0, 1.0, -1.0, 1.0, 1.0, 1.0, 1.0])
+        assert np.isnan(np.asarray(dynamics.spd_solve(jnp.asarray(bad), jnp.ones(7)))).any()
     ref = np.linalg.solve(a, b[..., None])[..., 0]
     cond = np.linalg.cond(a)
     err = np.linalg.norm(x - ref, axis=1) / np.linalg.norm(ref, axis=1)
@@ -160,8 +163,33 @@ def test_spd_solve_matches_lapack_on_mass_matrices_and_random_spd():
     with dynamics.use_solver("lu"):
         x_lu = np.asarray(jax.jit(jax.vmap(dynamics.spd_solve))(jnp.asarray(a), jnp.asarray(b)))
     np.testing.assert_allclose(x_lu, ref, rtol=1e-6)
-    bad = np.diag([1.0, 1.0, -1.0, 1.0, 1.0, 1.0, 1.0])
-    assert np.isnan(np.asarray(dynamics.spd_solve(jnp.asarray(bad), jnp.ones(7)))).any()
+    assert dynamics.solver() == ("lu" if jax.default_backend() == "cpu" else "cholesky")  # "auto"
     with pytest.raises(Exception, match="solver"):
         with dynamics.use_solver("qr"):
             pass
+
+
+def test_the_solvers_give_the_same_prediction_and_plant_steps_in_float64():
+    """The layouts side by side (issue 15: equal to 1e-9 in float64): a 100-step prediction
+    of the PD+g loop (dsm) and 200 steps of the JAX plant, traced with each solver."""
+    from erg_jax.law import dsm, settings
+    from erg_jax.sim import plant as plant_lib
+
+    params, _ = settings.law(settings.defaults(), jnp.float64)
+    q0 = jnp.asarray([0.1, -0.6, 0.2, -2.2, 0.1, 1.7, 0.6])
+    q_v = q0 + jnp.asarray([0.3, 0.2, -0.2, 0.3, 0.2, -0.2, 0.3])
+    pl = plant_lib.jax_plant(dtype=jnp.float64)
+
+    def plant_run(q):
+        def body(st, _):
+            tau = params.kp * (q_v - st.q) - params.kd * st.qd + dynamics.gravity(params.model, st.q)
+            return pl.step(st, tau)[0], st.q
+        return jax.lax.scan(body, pl.init(q), None, length=200)[1]
+
+    out = {}
+    for name in ("lu", "cholesky"):
+        with dynamics.use_solver(name):
+            pred = jax.jit(lambda q, qd: dsm.predicted_trajectory(params, 100, q, qd, q_v))(q0, 0.1 * q0)
+            out[name] = (*pred, jax.jit(plant_run)(q0))
+    for a, b in zip(out["lu"], out["cholesky"]):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=0, atol=1e-9)

@@ -142,7 +142,7 @@ def main(argv=None) -> dict:
     params = evaluate.stack_params(ex.params, {"kappa_s": np.linspace(100.0, 200.0, 4)})
     idx = jnp.zeros(64, jnp.int32)
     result["hlo"] = {}
-    for solver in dynamics.SOLVERS[::-1]:  # the layout before ("lu") beside today's
+    for solver in ("lu", "cholesky"):  # the layout before beside the fused one
         with dynamics.use_solver(solver):
             fn = evaluate._make_chunk_fn(ex, tracks, None, 0.05, 0.02, tuple(jax.local_devices()[:1]))
             t0 = time.perf_counter()

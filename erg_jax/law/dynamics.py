@@ -39,6 +39,7 @@ __all__ = [
     "spd_solve",
     "SOLVERS",
     "use_solver",
+    "solver",
 ]
 
 
@@ -247,10 +248,21 @@ def dynamics_terms(model: ArmModel, q: jax.Array, qd: jax.Array, kin: Kinematics
     return mass, cq, _gravity(model, jv), kin
 
 
-#: how :func:`spd_solve` solves: "cholesky" (unrolled, element-wise: the default) or "lu"
-#: (``jnp.linalg.solve``, the layout before; kept to measure the two side by side)
-SOLVERS = ("cholesky", "lu")
-_SOLVER = ["cholesky"]
+#: how :func:`spd_solve` solves: "cholesky" (unrolled, element-wise), "lu" (``jnp.linalg.solve``,
+#: the layout before) or "auto" (the default): "lu" where the computation is traced for a CPU,
+#: "cholesky" elsewhere. On a CPU LAPACK's call is cheap and the unrolled solve brought no
+#: measured speed (one update 2.22 against 2.24 ms) but a third more compile time for gradients
+#: through a rollout (55 against 41 s); on a GPU each library call is a kernel launch per
+#: predicted step that cannot fuse (issue 15).
+SOLVERS = ("auto", "cholesky", "lu")
+_SOLVER = ["auto"]
+
+
+def solver() -> str:
+    """The solver :func:`spd_solve` traces with now: "cholesky" or "lu" ("auto" resolved)."""
+    if _SOLVER[0] != "auto":
+        return _SOLVER[0]
+    return "lu" if jax.default_backend() == "cpu" else "cholesky"
 
 
 @contextlib.contextmanager
@@ -273,7 +285,7 @@ def use_solver(name: str):
 def spd_solve(a: jax.Array, b: jax.Array) -> jax.Array:
     """x with a x = b, for a symmetric positive definite (n, n) ``a`` and (n,) ``b``.
 
-    An unrolled Cholesky factorisation and two triangular substitutions in
+    With :func:`solver` "cholesky": an unrolled Cholesky factorisation and two triangular substitutions in
     element-wise operations (n = 7: 7 square roots, ~200 multiply-adds), which XLA
     fuses with the code around it. ``jnp.linalg.solve`` lowers to an LU
     factorisation with pivoting and two triangular solves: library calls
@@ -281,7 +293,7 @@ def spd_solve(a: jax.Array, b: jax.Array) -> jax.Array:
     per predicted step. Only the lower triangle of ``a`` is read. A matrix that
     is not positive definite gives NaN (nothing raises inside jit).
     """
-    if _SOLVER[0] == "lu":
+    if solver() == "lu":
         return jnp.linalg.solve(a, b)
     n = a.shape[-1]
     low = [[None] * n for _ in range(n)]
