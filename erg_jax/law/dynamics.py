@@ -251,8 +251,8 @@ def dynamics_terms(model: ArmModel, q: jax.Array, qd: jax.Array, kin: Kinematics
 #: how :func:`spd_solve` solves: "cholesky" (unrolled, element-wise), "lu" (``jnp.linalg.solve``,
 #: the layout before) or "auto" (the default): "lu" where the computation is traced for a CPU,
 #: "cholesky" elsewhere. On a CPU LAPACK's call is cheap and the unrolled solve brought no
-#: measured speed (one update 2.22 against 2.24 ms) but a third more compile time for gradients
-#: through a rollout (55 against 41 s); on a GPU each library call is a kernel launch per
+#: measured speed but more compile time (README "Speed": a gradient through a rollout 55 against
+#: 41 s; results/bench/2026-12-18-cpu-layout.json); on a GPU each library call is a kernel launch per
 #: predicted step that cannot fuse (issue 15).
 SOLVERS = ("auto", "cholesky", "lu")
 _SOLVER = ["auto"]
@@ -290,8 +290,9 @@ def spd_solve(a: jax.Array, b: jax.Array) -> jax.Array:
     fuses with the code around it. ``jnp.linalg.solve`` lowers to an LU
     factorisation with pivoting and two triangular solves: library calls
     (cuSOLVER/cuBLAS on a GPU, LAPACK on a CPU) that cannot fuse, one launch each
-    per predicted step. Only the lower triangle of ``a`` is read. A matrix that
-    is not positive definite gives NaN (nothing raises inside jit).
+    per predicted step (used with solver "lu"). The Cholesky solve reads only the
+    lower triangle of ``a``, and a matrix that is not positive definite gives NaN
+    (nothing raises inside jit).
     """
     if solver() == "lu":
         return jnp.linalg.solve(a, b)
