@@ -41,21 +41,6 @@ code { background: #f5f5f5; padding: 0 0.2em; }
 figure { margin: 1em 0 2em; }
 """
 
-# Marks images that did not load (visible, and in body's data attribute for scripts).
-_CHECK = """
-window.addEventListener("load", function () {
-  var imgs = document.images, ok = 0;
-  for (var i = 0; i < imgs.length; i++) {
-    if (imgs[i].complete && imgs[i].naturalWidth > 0) { ok++; continue; }
-    var p = document.createElement("p"); p.className = "bad";
-    p.textContent = "image failed to load: " + (imgs[i].alt || imgs[i].src.slice(0, 60));
-    imgs[i].insertAdjacentElement("afterend", p);
-  }
-  document.body.setAttribute("data-images-loaded", ok + "/" + imgs.length);
-});
-"""
-
-
 def _table(head, rows, left=0) -> str:
     e = html.escape
     th = "".join(f'<th class="l">{e(h)}</th>' if i < left else f"<th>{e(h)}</th>" for i, h in enumerate(head))
@@ -149,7 +134,7 @@ def render(folder, **constraints) -> str:
                          "energy over limit", *(["never settled"] if never else []), f"mean {perf} (95 % CI, n)"], rows))
     body = "\n".join(parts)
     return (f"<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>{e(d['title'])}</title>"
-            f"<style>{_STYLE}</style><script>{_CHECK}</script></head>\n<body>\n{body}\n</body></html>\n")
+            f"<style>{_STYLE}</style><script>{report.IMAGE_CHECK_JS}</script></head>\n<body>\n{body}\n</body></html>\n")
 
 
 def write(folder, **constraints) -> pathlib.Path:

@@ -19,6 +19,7 @@ import pathlib
 import numpy as np
 
 from erg_jax import files
+from erg_jax.batch import report
 
 __all__ = ["plot_step", "render", "write"]
 
@@ -31,20 +32,6 @@ tr.chosen td { background: #e8f4e8; font-weight: bold; }
 img { max-width: 100%; border: 1px solid #ddd; }
 .bad { color: #b00; font-weight: bold; } .reason { background: #f7f7f0; padding: 0.5em 1em; }
 """
-
-_CHECK = """
-window.addEventListener("load", function () {
-  var imgs = document.images, ok = 0;
-  for (var i = 0; i < imgs.length; i++) {
-    if (imgs[i].complete && imgs[i].naturalWidth > 0) { ok++; continue; }
-    var p = document.createElement("p"); p.className = "bad";
-    p.textContent = "image failed to load: " + (imgs[i].alt || imgs[i].src.slice(0, 60));
-    imgs[i].insertAdjacentElement("afterend", p);
-  }
-  document.body.setAttribute("data-images-loaded", ok + "/" + imgs.length);
-});
-"""
-
 
 def _num(v):
     return np.nan if v is None else float(v)
@@ -132,7 +119,7 @@ def render(out, state: dict, ctx, results: dict) -> str:
     e = html.escape
     val = state.get("validation", {})
     parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>erg-jax guide: {e(ctx.cfg.name)}</title>"
-             f"<style>{_STYLE}</style><script>{_CHECK}</script></head><body>",
+             f"<style>{_STYLE}</style><script>{report.IMAGE_CHECK_JS}</script></head><body>",
              f"<h1>erg-jax guide: {e(ctx.cfg.name)}</h1>",
              f"<p>The paper's eight tuning guidelines (Sec. 5.2), each run as a measurement that fixes its knobs before "
              f"the next. Config <code>{e(str(ctx.path))}</code>, budget <b>{e(ctx.budget.name)}</b>, model error "

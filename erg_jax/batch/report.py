@@ -42,9 +42,24 @@ from erg_jax.batch.limits import STATIC, guarded
 from erg_jax.errors import ErgJaxError
 from erg_jax.sim import mismatch as mismatch_lib
 
+#: JavaScript for a self-contained HTML page: marks every image that did not load (visible, and in
+#: body's data-images-loaded attribute, which the page tests read); shared by `report --html` and the guide
+IMAGE_CHECK_JS = """
+window.addEventListener("load", function () {
+  var imgs = document.images, ok = 0;
+  for (var i = 0; i < imgs.length; i++) {
+    if (imgs[i].complete && imgs[i].naturalWidth > 0) { ok++; continue; }
+    var p = document.createElement("p"); p.className = "bad";
+    p.textContent = "image failed to load: " + (imgs[i].alt || imgs[i].src.slice(0, 60));
+    imgs[i].insertAdjacentElement("afterend", p);
+  }
+  document.body.setAttribute("data-images-loaded", ok + "/" + imgs.length);
+});
+"""
+
 __all__ = ["PERFORMANCE", "WORST", "RANK_RULE", "columns", "summarize", "write_results", "plots", "rank_key",
            "report_data", "best_rows", "markdown", "mismatch_influence", "influence_text", "INFLUENCE_RULE",
-           "UNSAFE", "BINS", "falsify_text"]
+           "UNSAFE", "BINS", "falsify_text", "IMAGE_CHECK_JS"]
 
 PERFORMANCE = ("time_to_target_mean", "tracking_error_integral", "min_distance", "standstill_fraction",
                "final_error", "contact_energy_ratio_max")
