@@ -163,3 +163,8 @@ def test_report_filters_and_ranking_through_the_cli(tmp_path, capsys):
     html = page.render(out)
     assert "Clopper–Pearson" in html and "never settled" in html and "Wilson" not in html
     assert "erg-jax replay" in html and "(n = 4)" in html
+
+
+def test_bench_batch_sizes_are_checked_before_anything_compiles(capsys):
+    assert cli.main(["bench", "--workload", "layout", "--batch", "0,16"]) == 2
+    assert "--batch = '0,16': must be positive batch sizes" in capsys.readouterr().err

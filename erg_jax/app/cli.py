@@ -38,7 +38,7 @@ import sys
 import time
 
 from erg_jax import files
-from erg_jax.errors import ConfigError, ErgJaxError
+from erg_jax.errors import ConfigError, ErgJaxError, InputError
 
 __all__ = ["main"]
 
@@ -71,6 +71,8 @@ def _cmd_bench(args) -> int:
     from erg_jax.app import bench
 
     backends = bench.plant_backends(args.backends)  # a named error before anything compiles
+    if args.batch is not None and any(b < 1 for b in args.batch):
+        raise InputError("--batch", ",".join(map(str, args.batch)), "must be positive batch sizes, comma-separated")
     if args.workload == "certification":
         bench.certification_main(out_dir=pathlib.Path(args.out), repeats=200 if args.quick else 1000)
         return 0
