@@ -353,10 +353,12 @@ def test_report_replay_and_viz_read_the_folder(small, tmp_path, capsys):
 
 def test_the_nominal_robot_is_the_controllers_model_and_true_keeps_the_plant():
     cfg = config.load(CONFIG, list(falsify.CLEARED) + OVERRIDES + ["erg.link_radii=[0.01,0.02,0.03,0.04,0.05,0.06,0.07]",
-                                                                  "plant.latency=1"])
+                                                                  "plant.latency=1", "plant.erg_delay=1"])
     nominal = config.load(CONFIG, list(falsify.CLEARED) + OVERRIDES + ["erg.link_radii=[0.01,0.02,0.03,0.04,0.05,0.06,0.07]",
-                                                                      "plant.latency=1"] + falsify.nominal_overrides(cfg))
+                                                                      "plant.latency=1", "plant.erg_delay=1"]
+                          + falsify.nominal_overrides(cfg))
     assert nominal.plant["robot"] == {**cfg.robot, "link_radii": [0.01, 0.02, 0.03, 0.04, 0.05, 0.06, 0.07]}
+    assert cfg.plant["erg_delay"] == 1 and nominal.plant["erg_delay"] == 0
     assert nominal.plant["latency"] == 0 and nominal.erg == cfg.erg and nominal.robot == cfg.robot
     assert cfg.plant["robot"]["link_radii"] == [0.135, 0.110, 0.110, 0.086, 0.086, 0.085, 0.112]  # true: physical
     with pytest.raises(ErgJaxError, match=r"robot = 'ideal': must be one of \['nominal', 'true'\]"):

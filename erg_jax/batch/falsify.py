@@ -575,11 +575,11 @@ def default_out(cfg, method: str, seed: int, n: int, robot: str = "nominal") -> 
 
 def nominal_overrides(cfg) -> list[str]:
     """``--set`` overrides that make the plant the robot the controller models: ``[plant.robot]``
-    = ``[robot]`` with ``link_radii`` = ``erg.link_radii``, no control latency. A guarantee is a
+    = ``[robot]`` with ``link_radii`` = ``erg.link_radii``, no control latency, no ERG delay. A guarantee is a
     statement about the controller's own model; judged on another robot, a violation could be
     the model error's, not the guarantee's (``robot = "true"`` measures that)."""
     vals = {**cfg.robot, "link_radii": list(cfg.erg["link_radii"])}
-    return [f"plant.robot.{k}={json.dumps(v)}" for k, v in vals.items()] + ["plant.latency=0"]
+    return [f"plant.robot.{k}={json.dumps(v)}" for k, v in vals.items()] + ["plant.latency=0", "plant.erg_delay=0"]
 
 
 ROBOTS = ("nominal", "true")

@@ -136,6 +136,7 @@ def build(cfg: Config, backend: str | None = None):
         n_updates=n_updates,
         substeps=int(round(erg["t_erg"] / cfg.plant["dt"])),
         moving_obstacles=moving,
+        erg_delay=int(cfg.plant["erg_delay"]),
     )
     body_mass, energy_limit = _regions(cfg, body)
     return Experiment(

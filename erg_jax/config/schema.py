@@ -97,6 +97,9 @@ PLANT = Section("plant", "the simulated robot", [
     choice("dtype", "float64", ("float64", "float32"), "floating point type of the whole run"),
     integer("latency", 0, "plant steps", "the applied torque lags the command by this many 1 kHz steps (a real "
             "1 kHz loop sends its command in the next cycle: 1)", ge=0, le=1),
+    integer("erg_delay", 0, "ERG periods", "periods between the state an ERG update reads and the q_v it applies: "
+            "0 applies it at once; 1 from the next update on, as an ERG beside the 1 kHz loop (erg-jax drive, "
+            "erg-jax franka) does", ge=0, le=1),
     section(PLANT_ROBOT),
 ])
 
