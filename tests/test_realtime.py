@@ -16,7 +16,7 @@ import pytest
 from erg_jax import config
 from erg_jax.deploy import realtime
 from erg_jax.deploy.controller import Controller
-from erg_jax.errors import InputError
+from erg_jax.errors import ErgJaxError, InputError
 from erg_jax.sim import rollout as simulate
 
 from test_controller import CONFIGS
@@ -100,6 +100,11 @@ def test_erg_delay_is_checked():
     with pytest.raises(InputError, match="^" + re.escape(
             "RolloutShape.erg_delay = 2: allowed: 0 (q_v applied at once) or 1 (from the next ERG update on)") + "$"):
         dataclasses.replace(shape, erg_delay=2)
+    assert shape.erg_delay == 0, "the default applies each update at once"
+    assert config.build(config.load(CONFIGS / "exp1.toml", OVERRIDES + ["plant.erg_delay=1"]),
+                        backend="jax").shape.erg_delay == 1, "plant.erg_delay reaches the rollout"
+    with pytest.raises(ErgJaxError, match=re.escape("plant.erg_delay = 2: must be an integer <= 1")):
+        config.load(CONFIGS / "exp1.toml", OVERRIDES + ["plant.erg_delay=2"])
 
 
 class _SlowErg:
@@ -196,9 +201,42 @@ def test_overrun_attribution():
     deadline = np.arange(1, 7) * ms
     args = (start, end, deadline, [1.2 * ms, 4.9 * ms], [2.4 * ms, 6.5 * ms], ms)
     thread = realtime.overrun_attribution(*args)
-    assert thread == {"overruns": 4, "overruns_caused_by_erg": 3, "overruns_not_erg": 1,
-                      "overruns_during_an_update": 3, "overruns_late_wakeup": 1, "ticks_overlapping_an_update": 4}
+    want = {"overruns": 4, "overruns_caused_by_erg": 3, "overruns_not_erg": 1, "overruns_during_an_update": 3,
+            "overruns_late_wakeup": 1, "ticks_overlapping_an_update": 4, "overruns_unscheduled_stall": None,
+            "overruns_preempted": None}
+    assert {k: thread[k] for k in want} == want
     process = realtime.overrun_attribution(*args, shares_gil=False)
     assert process["overruns_caused_by_erg"] == 2 and process["overruns_not_erg"] == 2
+    # measured switches: tick 1 was switched out (the ERG may have taken its CPU); the slow
+    # ticks 3 and 5 were not (stalls the kernel did not schedule: not the ERG's)
+    switched = [0, 1, 0, 0, 0, 0]
+    process = realtime.overrun_attribution(*args, shares_gil=False, switched=switched)
+    assert (process["overruns_caused_by_erg"], process["overruns_unscheduled_stall"], process["overruns_preempted"]) \
+        == (1, 2, 1)
+    assert realtime.overrun_attribution(*args, switched=switched)["overruns_caused_by_erg"] == 3, \
+        "sharing the GIL, a thread can be held up without a switch"
+    assert thread["erg_rate_test"]["overruns_during"] == 3 and thread["erg_rate_test"]["ticks_during"] == 4
     inline = realtime.overrun_attribution(start, end, deadline, [], [], ms, np.arange(6) % 3 == 0)
     assert inline["overruns_caused_by_erg"] == 1 and inline["overruns"] == 4  # tick 3 ran an update
+
+
+@pytest.mark.parametrize("x_in,n_in,x_out,n_out", [(6, 16176, 18, 43824), (9, 100, 1, 900), (0, 50, 3, 50)])
+def test_rate_test_against_the_binomial_sums(x_in, n_in, x_out, n_out):
+    """The p-value is the binomial tail summed term by term; the interval's ends are where
+    the one-sided tails are 2.5 % (Clopper–Pearson's definition), mapped to rate ratios."""
+    from math import comb
+
+    r = realtime.rate_test(x_in, n_in, x_out, n_out)
+    x, pi0 = x_in + x_out, n_in / (n_in + n_out)
+    tail = lambda p, ks: sum(comb(x, k) * p ** k * (1 - p) ** (x - k) for k in ks)  # noqa: E731
+    assert r["p_more_during_updates"] == pytest.approx(tail(pi0, range(x_in, x + 1)), rel=1e-9)
+    assert r["rate_ratio"] == pytest.approx((x_in / n_in) / (x_out / n_out), rel=1e-12)
+    to_p = lambda ratio: ratio * n_in / (ratio * n_in + n_out)  # noqa: E731  (the ratio's proportion)
+    lo, hi = r["rate_ratio_ci95"]
+    if x_in > 0:
+        assert tail(to_p(lo), range(x_in, x + 1)) == pytest.approx(0.025, rel=1e-6)
+    else:
+        assert lo == 0.0
+    assert tail(to_p(hi), range(x_in + 1)) == pytest.approx(0.025, rel=1e-6)
+    assert lo <= r["rate_ratio"] <= hi
+    assert realtime.rate_test(0, 10, 0, 10)["rate_ratio"] is None

@@ -62,7 +62,7 @@ import numpy as np
 from erg_jax import files
 from erg_jax.errors import InputError
 
-__all__ = ["drive", "TwoRate", "MODES", "AGE_BINS_MS", "overrun_attribution", "sleep_until",
+__all__ = ["drive", "TwoRate", "MODES", "AGE_BINS_MS", "overrun_attribution", "rate_test", "sleep_until",
            "synchronous_cpu_dispatch", "cpu_dispatch", "format_summary"]
 
 MODES = ("thread", "process", "inline", "deterministic")
@@ -513,7 +513,7 @@ def _hist(a_ms) -> dict:
 
 
 def overrun_attribution(tick_start, tick_end, deadline, upd_begin, upd_done, dt, update_tick=None,
-                        shares_gil: bool = True) -> dict:
+                        shares_gil: bool = True, switched=None) -> dict:
     """Which overrun ticks an ERG update can have caused.
 
     tick_start, tick_end, deadline: (N,) s, each tick's start (after its wake-up), the end
@@ -528,6 +528,18 @@ def overrun_attribution(tick_start, tick_end, deadline, upd_begin, upd_done, dt,
     / 2 into its slot). A tick that woke late with nothing shared (a process) while its work
     stayed short is a late wake-up: the OS's or the machine's. ``overruns_during_an_update``
     is the plain upper bound (any overlap).
+
+    switched: (N,) int or None, the torque thread's involuntary context switches during
+    each tick's work (``getrusage(RUSAGE_THREAD).ru_nivcsw``). An ERG in another process
+    shares no lock with the loop: it can take the loop's time only by taking its CPU,
+    which the kernel records as an involuntary switch of the loop's thread. So, not
+    sharing the GIL, a slow tick without one was stopped by something the kernel did not
+    schedule (the hypervisor taking the virtual CPU, an interrupt, a fault), not by the
+    ERG, and is counted in ``overruns_unscheduled_stall``. None: not measured, and every
+    slow overlapping tick is counted as the ERG's.
+
+    ``erg_rate_test`` compares the overrun rate of ticks overlapping an update with that
+    of the others, whatever the cause (:func:`rate_test`).
     """
     start, end, dl = (np.asarray(x, np.float64) for x in (tick_start, tick_end, deadline))
     over = end > dl
@@ -543,12 +555,43 @@ def overrun_attribution(tick_start, tick_end, deadline, upd_begin, upd_done, dt,
     overlap[has] = done_max[j[has] - 1] > np.minimum(start, slot)[has]
     slow = (end - start) >= dt / 2
     late = (start - slot) >= dt / 2
-    erg = over & overlap & (slow | (late & shares_gil))
+    stall = np.zeros_like(over)
+    if switched is not None and not shares_gil:
+        stall = over & slow & (np.asarray(switched) == 0)
+    erg = over & overlap & (slow | (late & shares_gil)) & ~stall
     if update_tick is not None:
         erg = erg | (over & np.asarray(update_tick, bool))
     return {"overruns": int(over.sum()), "overruns_caused_by_erg": int(erg.sum()),
             "overruns_not_erg": int((over & ~erg).sum()), "overruns_during_an_update": int((over & overlap).sum()),
-            "overruns_late_wakeup": int((over & late & ~slow).sum()), "ticks_overlapping_an_update": int(overlap.sum())}
+            "overruns_late_wakeup": int((over & late & ~slow).sum()),
+            "overruns_unscheduled_stall": int(stall.sum()) if switched is not None and not shares_gil else None,
+            "overruns_preempted": None if switched is None else int((over & (np.asarray(switched) > 0)).sum()),
+            "ticks_overlapping_an_update": int(overlap.sum()),
+            "erg_rate_test": rate_test(int((over & overlap).sum()), int(overlap.sum()), int((over & ~overlap).sum()),
+                                       int((~overlap).sum()))}
+
+
+def rate_test(x_in: int, n_in: int, x_out: int, n_out: int) -> dict:
+    """Are overruns more frequent on ticks overlapping an ERG update (x_in of n_in) than on
+    the others (x_out of n_out)? Given x = x_in + x_out overruns, x_in is binomial(x,
+    π0 = n_in / (n_in + n_out)) if the update changes nothing (rare events at one rate).
+    Returns the rate ratio (in / out) with its exact 95 % interval (Clopper–Pearson on
+    x_in / x, mapped to the ratio) and the one-sided p-value of "more overruns during
+    updates" (scipy's exact binomial test); None where there is nothing to compare."""
+    from scipy import stats
+
+    out = {"overruns_during": x_in, "ticks_during": n_in, "overruns_outside": x_out, "ticks_outside": n_out,
+           "rate_ratio": None, "rate_ratio_ci95": None, "p_more_during_updates": None}
+    x = x_in + x_out
+    if n_in == 0 or n_out == 0 or x == 0:
+        return out
+    pi0 = n_in / (n_in + n_out)
+    test = stats.binomtest(x_in, x, pi0, alternative="greater")
+    ci = stats.binomtest(x_in, x, pi0).proportion_ci(0.95, method="exact")
+    ratio = lambda p: float("inf") if p >= 1 else p / (1 - p) * n_out / n_in  # noqa: E731
+    out.update(rate_ratio=ratio(x_in / x), rate_ratio_ci95=[ratio(ci.low), ratio(ci.high)],
+               p_more_during_updates=float(test.pvalue))
+    return out
 
 
 def _realtime_priority(priority):
@@ -571,6 +614,26 @@ def _realtime_priority(priority):
 def _restore_priority(old) -> None:
     if old is not None:
         os.sched_setscheduler(0, old[0], old[1])
+
+
+def _involuntary_switches():
+    """A function returning the calling thread's involuntary context switches so far
+    (Linux's ``RUSAGE_THREAD``, ~1 µs a call), or None where the OS has no per-thread count."""
+    import resource
+
+    who = getattr(resource, "RUSAGE_THREAD", None)
+    return None if who is None else (lambda: resource.getrusage(who).ru_nivcsw)
+
+
+def cpu_steal_s() -> float | None:
+    """CPU time the hypervisor gave to others while this machine's CPUs wanted it, summed
+    over CPUs since boot (``steal`` of /proc/stat), s; None where it cannot be read."""
+    try:
+        with open("/proc/stat") as fh:
+            fields = fh.readline().split()
+        return int(fields[8]) / os.sysconf("SC_CLK_TCK") if fields[0] == "cpu" and len(fields) > 8 else None
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 def drive(ctl, step: Callable, state, references: Sequence, obstacles: Sequence, dt: float, substeps: int,
@@ -607,17 +670,23 @@ def drive(ctl, step: Callable, state, references: Sequence, obstacles: Sequence,
     np.asarray(step(state, ctl.torque(q0, qd0), loop.obs_at(0)).q)
 
     ends, periods, deadlines = np.zeros(n_ticks), np.zeros(n_ticks), np.zeros(n_ticks)
+    switched = np.zeros(n_ticks, np.int64)
+    nsw = _involuntary_switches()
     old_policy = _realtime_priority(priority)
     loop.start(q0, qd0)
+    steal0 = cpu_steal_s()
     start = time.perf_counter()
     last, deadline = start, start + dt
     try:
         for i in range(n_ticks):
+            c0 = nsw() if nsw else 0
             q, qd = np.asarray(state.q, np.float64), np.asarray(state.qd, np.float64)
             tau = loop.torque(i, q, qd)
             state = step(state, tau, loop.obs_at(i // substeps))
             np.asarray(state.q)  # wait for the step
             ends[i] = now = time.perf_counter()
+            if nsw:
+                switched[i] = nsw() - c0
             deadlines[i] = deadline
             if now > deadline:  # missed: as a robot, the next tick is the next slot (no catching up)
                 deadline += dt * np.ceil((now - deadline) / dt)
@@ -632,10 +701,11 @@ def drive(ctl, step: Callable, state, references: Sequence, obstacles: Sequence,
         finally:
             _restore_priority(old_policy)
     wall = time.perf_counter() - start
+    steal1 = cpu_steal_s()
     s = loop.summary()
     upd_tick = (np.arange(n_ticks) % substeps == 0) if mode == "inline" else None
     att = overrun_attribution(loop.tick_start, ends, deadlines, loop.upd_begin, loop.upd_done, dt, upd_tick,
-                              shares_gil=mode != "process")
+                              shares_gil=mode != "process", switched=switched if nsw else None)
     out = {
         "mode": mode, "ticks": n_ticks, "updates": s["updates"], "tick_s": dt, "wall_s": wall,
         "real_time_factor": n_ticks * dt / wall, **att, "overrun_fraction": att["overruns"] / n_ticks,
@@ -648,6 +718,7 @@ def drive(ctl, step: Callable, state, references: Sequence, obstacles: Sequence,
         "switch_interval_s": sys.getswitchinterval() if mode == "inline" or loop._switch is None else loop._switch,
         "cpu_dispatch": cpu_dispatch(), "torque_thread_priority": priority, "erg_thread_priority": loop._erg_priority,
         "cpus": os.cpu_count(), "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+        "cpu_steal_s": None if steal0 is None or steal1 is None else steal1 - steal0,
         "final_q": np.asarray(state.q).tolist(),
     }
     say(format_summary(out))
@@ -657,12 +728,25 @@ def drive(ctl, step: Callable, state, references: Sequence, obstacles: Sequence,
         files.write_text(log_dir / "timing.json", json.dumps(out, indent=2) + "\n")
         files.write_with(log_dir / "loop.npz", lambda fh: np.savez(
             fh, period_s=periods, tick_start_s=np.asarray(loop.tick_start) - start, tick_end_s=ends - start,
-            torque_s=np.asarray(loop.tick_torque), reference_age_s=np.asarray(loop.tick_age),
+            torque_s=np.asarray(loop.tick_torque), involuntary_switches=switched, reference_age_s=np.asarray(loop.tick_age),
             applied_update=np.asarray(loop.tick_k), update_k=np.asarray(loop.upd_k, int),
             update_tick=np.asarray(loop.upd_tick, int), update_read_s=np.asarray(loop.upd_read) - start,
             update_begin_s=np.asarray(loop.upd_begin) - start, update_done_s=np.asarray(loop.upd_done) - start,
             update_s=np.asarray(loop.upd_done) - np.asarray(loop.upd_begin), q=np.asarray(loop.upd_q).reshape(-1, 7)))
     return out
+
+
+def _stall_text(out: dict) -> str:
+    t = "" if out.get("overruns_unscheduled_stall") is None else \
+        f"; stalled without a context switch {out['overruns_unscheduled_stall']}"
+    r = out.get("erg_rate_test") or {}
+    if r.get("rate_ratio") is not None:
+        lo, hi = r["rate_ratio_ci95"]
+        t += (f"; overrun rate during updates / outside {r['rate_ratio']:.2f} (95 % CI {lo:.2f}–{hi:.2f}, "
+              f"p = {r['p_more_during_updates']:.2g})")
+    if out.get("cpu_steal_s") is not None:
+        t += f"; CPU steal {1e3 * out['cpu_steal_s']:.0f} ms"
+    return t
 
 
 def format_summary(out: dict) -> str:
@@ -673,7 +757,7 @@ def format_summary(out: dict) -> str:
         f"{out['real_time_factor']:.3f}), ERG {out['mode']}: {out['updates']} updates",
         f"  torque-tick overruns: {out['overruns']} ({100 * out['overrun_fraction']:.2f} %): caused by the ERG "
         f"{out['overruns_caused_by_erg']}, not {out['overruns_not_erg']} (late wake-ups {out['overruns_late_wakeup']}; "
-        f"during an update {out['overruns_during_an_update']}); tick work median "
+        f"during an update {out['overruns_during_an_update']}{_stall_text(out)}); tick work median "
         f"{f(out['tick_work_ms'])} ms, p99 {f(out['tick_work_ms'], 'p99')} ms, max {f(out['tick_work_ms'], 'max')} ms",
         f"  update median {f(out['update_ms'])} ms, p99 {f(out['update_ms'], 'p99')} ms, max "
         f"{f(out['update_ms'], 'max')} ms; late {out['late_updates']}, skipped {out['skipped_updates']}, "
