@@ -53,7 +53,8 @@ def hlo_loops(text: str) -> list[dict]:
     loops = []
     for cname, lines in comps.items():
         for ins in lines:
-            m = re.search(r"= [^=]*? while\(.*?body=%?([\w.\-]+)", ins)
+            # the result type may hold "=" (a tuple of six or more prints /*index=5*/)
+            m = re.search(r" = .*? while\(.*?body=%?([\w.\-]+)", ins)
             if not m:
                 continue
             trip = re.search(r'"known_trip_count":\{"n":"(\d+)"', ins)
