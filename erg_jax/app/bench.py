@@ -471,17 +471,89 @@ def controller_latency(repeats: int = 2000, dtype: str = "float64", margins_in_s
     }
 
 
+def mujoco_reference(repeats: int = 2000, n_steps: int = 100) -> dict:
+    """MuJoCo C stepping the controller's arm (the Exp 6 robot's MuJoCo model) ``n_steps``
+    times at the prediction's step (2 ms), contacts and constraints off as in the
+    prediction, under constant motor torques: ``mujoco.rollout`` (the loop in C) and a
+    Python loop of ``mj_step``. The yardstick of issue 15 for ``Controller.update``'s
+    100-step prediction (the same arm, the same number of steps)."""
+    import mujoco
+    from mujoco import rollout as mj_rollout
+
+    from erg_jax import config as config_lib
+    from erg_jax.law import robot
+    from erg_jax.law import settings as settings_lib
+
+    root = pathlib.Path(__file__).resolve().parents[2]
+    settings = config_lib.load(root / "configs" / "exp6.toml", []).controller
+    model = robot.load_mjmodel(settings_lib.robot_config(settings.robot), timestep=0.002)
+    model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT | mujoco.mjtDisableBit.mjDSBL_CONSTRAINT)
+    data = mujoco.MjData(model)
+    data.qpos[:] = [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]
+    mujoco.mj_forward(model, data)
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    state0 = np.empty(mujoco.mj_stateSize(model, spec))
+    mujoco.mj_getState(model, data, state0, spec)
+    ctrl = np.tile(data.qfrc_bias[:model.nu], (1, n_steps, 1))  # holds the arm against gravity
+    # skip_checks: the caller gives every array in its final shape (one rollout of n_steps)
+    args = dict(initial_state=state0[None], control=ctrl, skip_checks=True, nstep=n_steps,
+                state=np.empty((1, n_steps, state0.size)), sensordata=np.empty((1, n_steps, model.nsensordata)))
+    c_loop, py_loop = [], []
+    mj_rollout.rollout([model], [data], **args)  # first call allocates
+    for _ in range(repeats):
+        t = time.perf_counter()
+        mj_rollout.rollout([model], [data], **args)
+        c_loop.append(time.perf_counter() - t)
+        mujoco.mj_setState(model, data, state0, spec)
+        data.ctrl[:] = ctrl[0, 0]
+        t = time.perf_counter()
+        for _ in range(n_steps):
+            mujoco.mj_step(model, data)
+        py_loop.append(time.perf_counter() - t)
+    c_loop, py_loop = np.asarray(c_loop), np.asarray(py_loop)
+    return {"what": f"MuJoCo C: {n_steps} steps of the Exp 6 arm at 2 ms, contacts off, constant torques",
+            "mujoco": mujoco.__version__, "steps": n_steps, "repeats": repeats,
+            "rollout_median_ms": float(np.median(c_loop) * 1e3), "rollout_p99_ms": float(np.percentile(c_loop, 99) * 1e3),
+            "mj_step_loop_median_ms": float(np.median(py_loop) * 1e3),
+            "mj_step_loop_p99_ms": float(np.percentile(py_loop, 99) * 1e3)}
+
+
+def prediction_kernels(dtype: str = "float64", margins_in_scan: bool = False) -> dict:
+    """What XLA launches per predicted step in ``Controller.update`` (Exp 6 set) on this
+    backend: the 100-trip loop of its optimized HLO (:func:`erg_jax.app.profile.hlo_loops`)."""
+    from erg_jax import config as config_lib
+    from erg_jax.app.profile import hlo_loops
+    from erg_jax.deploy.controller import Controller
+
+    root = pathlib.Path(__file__).resolve().parents[2]
+    ctl = Controller(config_lib.load(root / "configs" / "exp6.toml", []).controller, dtype,
+                     margins_in_scan=margins_in_scan)
+    q0 = np.asarray([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785], ctl._np_dtype)
+    obs = ctl._obstacles({"spheres": [([0.55, 0.25, 0.80], 0.10)]})
+    text = ctl._update_static.lower(q0, q0 * 0, q0, q0, obs).compile().as_text()
+    loops = [lp for lp in hlo_loops(text) if lp["trip_count"] == ctl.structure.n_pred]
+    return loops[0] if loops else {"error": "no loop of n_pred trips in the compiled update"}
+
+
 def controller_main(out_dir: pathlib.Path = pathlib.Path("results/bench"), repeats: int = 2000) -> dict:
     from erg_jax import provenance
 
     dev = provenance.device_info()
     result = {"date": provenance.now_utc(), "device": dev, "versions": provenance.versions(),
-              "git": provenance.git_commit(), "rows": []}
-    # the two layouts of the margin computation side by side (LawStructure.margins_in_scan), interleaved
+              "git": provenance.git_commit(), "rows": [], "mujoco_reference": [], "prediction_loop": {}}
+    # the two layouts of the margin computation side by side (LawStructure.margins_in_scan), interleaved,
+    # each followed by MuJoCo C's 100 steps of the same arm (the issue's yardstick, the same minute)
     for dt in ("float64", "float32"):
         for in_scan in (False, True):
-            result["rows"].append(controller_latency(repeats, dt, in_scan))
-            print(json.dumps(result["rows"][-1]), flush=True)
+            row = controller_latency(repeats, dt, in_scan)
+            ref = mujoco_reference(max(200, repeats // 4))
+            row["update_median_over_mujoco_rollout"] = row["update_median_ms"] / ref["rollout_median_ms"]
+            result["rows"].append(row)
+            result["mujoco_reference"].append(ref)
+            print(json.dumps(row), flush=True)
+            print(json.dumps(ref), flush=True)
+        result["prediction_loop"][dt] = prediction_kernels(dt)
+        print(json.dumps({dt: result["prediction_loop"][dt]}), flush=True)
     out_dir.mkdir(parents=True, exist_ok=True)
     kind = re.sub(r"[^A-Za-z0-9]+", "-", dev["device_kind"]).strip("-").lower() or dev["backend"]
     path = out_dir / f"{result['date'][:10]}-{kind}-controller.json"
