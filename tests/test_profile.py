@@ -30,3 +30,14 @@ def test_hlo_loops_finds_the_scan_with_its_trip_count_and_body():
     if jax.default_backend() == "cpu":  # jnp.linalg.solve is LAPACK's LU + triangular solves there
         assert any("getrf" in k for k in lp["library_calls"]), lp
     assert hlo_loops("ENTRY %main () -> f32[] {\n  ROOT %c = f32[] constant(1)\n}\n") == []
+
+
+def test_the_mujoco_yardstick_steps_the_arm_in_both_loops_alike():
+    """bench.mujoco_reference times ``mujoco.rollout`` and a loop of ``mj_step`` on the same
+    work: their last states agree exactly and the arm moved (the steps did something)."""
+    from erg_jax.app import bench
+
+    ref = bench.mujoco_reference(repeats=2, n_steps=20)
+    assert ref["max_abs_difference_of_the_last_states"] == 0.0
+    assert ref["max_joint_motion_rad"] > 1e-4
+    assert ref["rollout_median_ms"] > 0 and ref["mj_step_loop_median_ms"] > 0

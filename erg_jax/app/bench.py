@@ -494,7 +494,7 @@ def mujoco_reference(repeats: int = 2000, n_steps: int = 100) -> dict:
     spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
     state0 = np.empty(mujoco.mj_stateSize(model, spec))
     mujoco.mj_getState(model, data, state0, spec)
-    ctrl = np.tile(data.qfrc_bias[:model.nu], (1, n_steps, 1))  # holds the arm against gravity
+    ctrl = np.tile(0.5 * data.qfrc_bias[:model.nu], (1, n_steps, 1))  # half the gravity hold: the arm sags
     # skip_checks: the caller gives every array in its final shape (one rollout of n_steps)
     args = dict(initial_state=state0[None], control=ctrl, skip_checks=True, nstep=n_steps,
                 state=np.empty((1, n_steps, state0.size)), sensordata=np.empty((1, n_steps, model.nsensordata)))
@@ -511,11 +511,18 @@ def mujoco_reference(repeats: int = 2000, n_steps: int = 100) -> dict:
             mujoco.mj_step(model, data)
         py_loop.append(time.perf_counter() - t)
     c_loop, py_loop = np.asarray(c_loop), np.asarray(py_loop)
-    return {"what": f"MuJoCo C: {n_steps} steps of the Exp 6 arm at 2 ms, contacts off, constant torques",
+    # both loops did the same work: the rollout's last state is the mj_step loop's
+    last = np.empty_like(state0)
+    mujoco.mj_getState(model, data, last, spec)
+    same = float(np.max(np.abs(args["state"][0, -1] - last)))
+    moved = float(np.max(np.abs(last[1:1 + model.nq] - state0[1:1 + model.nq])))  # state: time, qpos, ...
+    return {"what": f"MuJoCo C: {n_steps} steps of the Exp 6 arm at 2 ms, contacts off, constant torques "
+                    "(half the gravity hold at q0)",
             "mujoco": mujoco.__version__, "steps": n_steps, "repeats": repeats,
             "rollout_median_ms": float(np.median(c_loop) * 1e3), "rollout_p99_ms": float(np.percentile(c_loop, 99) * 1e3),
             "mj_step_loop_median_ms": float(np.median(py_loop) * 1e3),
-            "mj_step_loop_p99_ms": float(np.percentile(py_loop, 99) * 1e3)}
+            "mj_step_loop_p99_ms": float(np.percentile(py_loop, 99) * 1e3),
+            "max_abs_difference_of_the_last_states": same, "max_joint_motion_rad": moved}
 
 
 def prediction_kernels(dtype: str = "float64", margins_in_scan: bool = False) -> dict:
