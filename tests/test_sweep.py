@@ -340,3 +340,69 @@ def test_bad_mismatch_tables_are_named_before_compiling(tmp_path, table, message
         text = text.replace("[human]\ncount = 2\nseed = 7\nweights = {{ reach = 0.5, intrusion = 0.5 }}\n", "")
     with pytest.raises(ErgJaxError, match=message):
         sweep.load(_small(tmp_path, text))
+
+
+def test_processes_share_a_folder_and_the_last_one_merges_the_same_results(tmp_path):
+    """Issue 17's multi-host path on one CPU: the chunks split over processes (c mod N = I)
+    into one folder; a process that finds others' chunks missing writes none of the results;
+    the one that completes the folder merges them, equal bit for bit to one process's sweep.
+    Then two real processes at once, joined by jax.distributed (a coordinator on localhost)."""
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    path = _small(tmp_path)
+    sw = sweep.load(path)
+    whole = tmp_path / "whole"
+    sweep.run(sw, whole, quiet=True)
+    want = pq.read_table(whole / "metrics.parquet").to_pydict()
+
+    def same(folder):
+        got = pq.read_table(folder / "metrics.parquet").to_pydict()
+        assert got.keys() == want.keys()
+        for k in want:
+            np.testing.assert_array_equal(np.asarray(got[k], float), np.asarray(want[k], float), err_msg=k)
+
+    multi = tmp_path / "multi"
+    assert sweep.run(sw, multi, quiet=True, process=(1, 2)) is None  # 3 chunks: process 1 has chunk 1
+    assert sorted(p.name for p in (multi / "chunks").glob("*.npz")) == ["chunk-00001.npz"]
+    assert not (multi / "metrics.parquet").exists()
+    man = json.loads((multi / "manifest.json").read_text())
+    assert man["processes"] == 2 and man["fingerprint"] == json.loads((whole / "manifest.json").read_text())["fingerprint"]
+    assert json.loads((multi / "process-1-of-2.json").read_text())["chunks"] == [1]
+    summary = sweep.run(sw, multi, quiet=True, process=(0, 2))
+    assert summary is not None and len(summary) == 3
+    same(multi)
+    merged = json.loads((multi / "manifest.json").read_text())
+    assert merged["merged_by_process"] == 0 and set(merged["chunk_seconds"]) == {"0", "1", "2"}
+
+    for bad, match in (((2, 2), "--process = '2/2': must be I/N with N >= 1 and 0 <= I < N"),
+                       ((0, 0), "--process = '0/0'")):
+        with pytest.raises(ErgJaxError, match=match):
+            sweep.run(sw, tmp_path / "bad", quiet=True, process=bad)
+    with pytest.raises(ErgJaxError, match="--process = '1-2': must be I/N"):
+        sweep.parse_process("1-2")
+    with pytest.raises(ErgJaxError, match="--force = True: not with --process"):
+        sweep.run(sw, multi, quiet=True, force=True, process=(0, 2))
+    with pytest.raises(ErgJaxError, match="--coordinator = 'localhost:1': needs --process"):
+        sweep.run(sw, tmp_path / "bad", quiet=True, coordinator="localhost:1")
+    assert not (tmp_path / "bad").exists(), "refused before anything is written"
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    import jax
+
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    if jax.config.jax_compilation_cache_dir:  # the tests' compilation cache (conftest), for the children too
+        env.update(JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
+                   JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.2")
+    procs = [subprocess.Popen([sys.executable, "-m", "erg_jax", "sweep", str(path), "--out", str(tmp_path / "two"),
+                               "--process", f"{i}/2", "--coordinator", f"127.0.0.1:{port}"], env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for i in (0, 1)]
+    outs = [p.communicate(timeout=300)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    same(tmp_path / "two")
+    logs = [json.loads((tmp_path / "two" / f"process-{i}-of-2.json").read_text()) for i in (0, 1)]
+    assert [lg["chunks"] for lg in logs] == [[0, 2], [1]] and all(lg["coordinator"] for lg in logs)

@@ -1,7 +1,7 @@
 """``erg-jax``: simulate, sweep, tune, export and drive the ERG of a Franka Panda.
 
     erg-jax run CONFIG [--out DIR] [--set key=value ...] [--force]      one rollout → a run folder
-    erg-jax sweep SWEEP.toml [--out DIR] [--resume] [--force]          parameter sets × sampled people
+    erg-jax sweep SWEEP.toml [--out DIR] [--resume] [--force] [--process I/N [--coordinator H:P]]   parameter sets × sampled people
     erg-jax report DIR [--html] [--max-robot-moving-rate R] ...        best settings, worst rollouts
     erg-jax replay DIR --param-set P --scenario S [--out DIR]          one rollout of a sweep, alone
     erg-jax viz DIR [--worst K] [--by METRIC] [--spawn]                rerun recordings of the worst
@@ -194,10 +194,14 @@ def _cmd_sweep(args) -> int:
 
     sw = sweep.load(args.sweep)
     out = pathlib.Path(args.out) if args.out else pathlib.Path("results") / "sweeps" / sw.name
+    process = None if args.process is None else sweep.parse_process(args.process)
     try:
-        summary = sweep.run(sw, out, resume=args.resume, force=args.force, backend=args.backend)
+        summary = sweep.run(sw, out, resume=args.resume, force=args.force, backend=args.backend, process=process,
+                            coordinator=args.coordinator)
     except KeyboardInterrupt:
         return 130
+    if summary is None:  # a process of several; another one writes the results
+        return 0
     from erg_jax.batch import report
 
     best = [r for r in summary if r["rates"]["static_violation"]["count"] == 0]
@@ -379,6 +383,13 @@ def main(argv=None) -> int:
     sw.add_argument("--resume", action="store_true", help="complete an interrupted sweep, keeping its finished chunks")
     sw.add_argument("--force", action="store_true", help="replace an existing results folder")
     sw.add_argument("--backend", choices=["auto", "jax", "mjx"], default=None, help="override plant.backend")
+    sw.add_argument("--process", metavar="I/N", default=None,
+                    help="one of N processes writing into the same --out (e.g. one per GPU, with "
+                         "CUDA_VISIBLE_DEVICES=I): this one computes the chunks c with c mod N = I; the last to "
+                         "finish writes the results")
+    sw.add_argument("--coordinator", metavar="HOST:PORT", default=None,
+                    help="with --process: join the N processes into one JAX job first (jax.distributed.initialize; "
+                         "process 0 serves HOST:PORT)")
     sw.set_defaults(fn=_cmd_sweep)
     rp = sub.add_parser("report", help="summarize a sweep (or falsify) results folder (best settings, worst "
                                        "rollouts) as Markdown")

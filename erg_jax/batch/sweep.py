@@ -46,12 +46,26 @@ fingerprint, chunks) and, once every chunk is there, the tables and plots of
 :mod:`erg_jax.batch.report`. ``resume=True`` keeps the finished chunks of an
 interrupted sweep and computes only the rest, provided nothing that changes a
 result has changed since (:func:`erg_jax.batch.store.check_resume`).
+
+Several processes, one folder (``process=(i, n)``, ``erg-jax sweep --process i/n``): process
+i computes the chunks c with c mod n = i of the same plan into the same folder, e.g. one
+process per GPU of a host (``CUDA_VISIBLE_DEVICES=i``) or per host of a cluster (a shared
+file system). The first to start writes ``manifest.json``; the others check its fingerprint
+as a resume does (the plan must agree: the same chunk size, device count and kind) and never
+rewrite it. Each records its chunks and their seconds in ``process-<i>-of-<n>.json``. The merge
+is the last step of any run that finds every chunk on disk: the process that finishes last
+writes the tables and plots (``--resume`` on the folder does the same later). A chunk's
+results do not depend on which process or device computed it, so the merged folder equals a
+single process's run (tested bit for bit in float64). With ``coordinator="host:port"`` the
+processes first join one JAX job (``jax.distributed.initialize``), as on a cluster; nothing
+here needs collectives, so that is optional.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
 import math
 import pathlib
 import shutil
@@ -61,8 +75,9 @@ import tomllib
 
 import numpy as np
 
+from erg_jax import files
 from erg_jax.batch import knobs, store
-from erg_jax.errors import ErgJaxError
+from erg_jax.errors import ErgJaxError, InputError
 from erg_jax.fields import Checker, Field, Section, choice, integer, number, section, strings, table, text
 from erg_jax.sim import mismatch as mismatch_lib
 
@@ -320,19 +335,44 @@ class _Progress:
               end="" if self.done < self.total else "\n", file=self.stream, flush=True)
 
 
+def parse_process(text: str) -> tuple[int, int]:
+    """``"i/n"`` → (i, n) with 0 ≤ i < n; a named error otherwise."""
+    try:
+        i, n = (int(x) for x in str(text).split("/"))
+    except ValueError:
+        raise InputError("--process", text, "must be I/N: this process's index I of N processes, e.g. 0/4") from None
+    if not (n >= 1 and 0 <= i < n):
+        raise InputError("--process", text, "must be I/N with N >= 1 and 0 <= I < N")
+    return i, n
+
+
 def run(sw: Sweep, out: pathlib.Path, *, resume: bool = False, force: bool = False, quiet: bool = False,
-        backend: str | None = None) -> list[dict]:
+        backend: str | None = None, process: tuple[int, int] | None = None,
+        coordinator: str | None = None) -> list[dict] | None:
     """Evaluate the sweep into ``out`` (see the module docstring). Returns the summary
-    (:func:`erg_jax.batch.report.summarize`)."""
+    (:func:`erg_jax.batch.report.summarize`), or None for a process of several whose
+    folder still misses other processes' chunks."""
     from erg_jax import provenance
     from erg_jax.batch import evaluate, report
 
     out = pathlib.Path(out)
-    if out.exists() and not (resume or force):
+    if process is not None:
+        process = parse_process(f"{process[0]}/{process[1]}")
+        if force:
+            raise InputError("--force", True, "not with --process: one process would delete the others' chunks")
+    elif coordinator is not None:
+        raise InputError("--coordinator", coordinator, "needs --process I/N")
+    if coordinator is not None:
+        import jax
+
+        jax.distributed.initialize(coordinator_address=coordinator, num_processes=process[1], process_id=process[0])
+    if out.exists() and not (resume or force or process):
         raise ErgJaxError(f"{out}: results folder exists; pass --resume to complete it or --force to replace it")
     old = None
-    if resume and out.exists():
+    if (resume or process) and (out / store.MANIFEST).exists():
         old = store.manifest(out)  # a sweep's folder, or a named error
+    elif process and out.exists() and any(out.iterdir()):
+        store.manifest(out)  # a folder with files but no manifest: named, not written into
     vals = parameter_sets(sw)
     cfg, ex, params, tracks, keys = build(sw, vals, backend)
     drawn = mismatch_draws(sw.mismatch, sw.human, ex.t_erg)
@@ -352,7 +392,9 @@ def run(sw: Sweep, out: pathlib.Path, *, resume: bool = False, force: bool = Fal
         path = store.chunk_path(out, i)
         if path.exists():
             done[i] = store.read_chunk(path, min(pl.chunk, pl.n_pairs - i * pl.chunk))
-    manifest = {
+    if process is not None and old is not None:
+        manifest = old  # another process wrote it: never rewritten by a process of several
+    manifest_new = {
         "command": store.SWEEP,
         "sweep_file": sw.source,
         "sweep_digest": sw.digest,
@@ -378,14 +420,27 @@ def run(sw: Sweep, out: pathlib.Path, *, resume: bool = False, force: bool = Fal
         "chunk_seconds": {} if old is None else old.get("chunk_seconds", {}),
         "resumed_with": sorted(done),
     }
-    store.write_manifest(out, manifest)
+    if process is None or old is None:
+        manifest = manifest_new
+        if process is not None:
+            manifest["processes"] = process[1]
+        store.write_manifest(out, manifest)
+    mine = [i for i in range(pl.n_chunks) if process is None or i % process[1] == process[0]]
+    proc_log = None if process is None else {
+        "process": process[0], "processes": process[1], "coordinator": coordinator, "device": device,
+        "date": provenance.now_utc(), "chunks": mine, "chunk_seconds": {}}
+    proc_path = None if process is None else out / f"process-{process[0]}-of-{process[1]}.json"
+    if proc_path is not None:
+        files.write_json(proc_path, proc_log)
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, file=sys.stderr))  # noqa: E731
     say(f"erg-jax sweep {sw.name}: {n_params} parameter sets x {n_scen} scenarios"
         + ("" if drawn is None else f" (each with its draw of {', '.join(drawn)})")
         + f" = {pl.n_pairs} rollouts "
         f"of {cfg.scenario['duration']:g} s, {pl.n_chunks} chunks of {pl.chunk} on {len(pl.devices)} device(s) "
-        f"({ex.backend} plant); {len(done)} chunk(s) already done")
-    bar = _Progress(pl.n_chunks, len(done))
+        f"({ex.backend} plant); {len(done)} chunk(s) already done"
+        + ("" if process is None else f"; this is process {process[0]} of {process[1]}: chunks "
+           f"{', '.join(map(str, mine)) or 'none'}"))
+    bar = _Progress(len(mine), len([i for i in mine if i in done]))
 
     def on_chunk(i, res, seconds):
         start = i * pl.chunk
@@ -395,13 +450,17 @@ def run(sw: Sweep, out: pathlib.Path, *, resume: bool = False, force: bool = Fal
         data = {"pair": np.arange(start, start + rows), **res}
         store.write_chunk(out, i, data)
         done[i] = data
-        manifest["chunk_seconds"][str(i)] = seconds
-        store.write_manifest(out, manifest)
+        if proc_log is None:
+            manifest["chunk_seconds"][str(i)] = seconds
+            store.write_manifest(out, manifest)
+        else:
+            proc_log["chunk_seconds"][str(i)] = seconds
+            files.write_json(proc_path, proc_log)
         if not quiet:
             bar.step(seconds)
         _after_chunk(i)
 
-    todo = [i for i in range(pl.n_chunks) if i not in done]
+    todo = [i for i in mine if i not in done]
     try:
         if todo:
             evaluate.evaluate(ex, params, tracks, keys, mismatch=drawn, chunk=pl.chunk, chunks=todo,
@@ -410,6 +469,24 @@ def run(sw: Sweep, out: pathlib.Path, *, resume: bool = False, force: bool = Fal
         say(f"\ninterrupted: {len(done)} of {pl.n_chunks} chunks are kept in {out}; "
             f"`erg-jax sweep {sw.source} --out {out} --resume` completes it")
         raise
+    if process is not None:  # the other processes' chunks, as far as they are on disk
+        for i in range(pl.n_chunks):
+            if i not in done and store.chunk_path(out, i).exists():
+                done[i] = store.read_chunk(store.chunk_path(out, i), min(pl.chunk, pl.n_pairs - i * pl.chunk))
+        missing = [i for i in range(pl.n_chunks) if i not in done]
+        if missing:
+            say(f"  process {process[0]} of {process[1]}: its {len(mine)} chunk(s) are in {out}; "
+                f"{len(missing)} chunk(s) of other processes are not yet: the last process to finish writes the "
+                f"results (or `erg-jax sweep {sw.source} --out {out} --resume` once they are all there)")
+            return None
+        manifest = {**manifest, "merged_by_process": process[0]}
+    logs = sorted(out.glob("process-*-of-*.json"))
+    if logs:  # the seconds each process recorded for its chunks, in the folder's manifest
+        seconds = dict(manifest.get("chunk_seconds") or {})
+        for f in logs:
+            seconds.update(json.loads(f.read_text()).get("chunk_seconds", {}))
+        manifest = {**manifest, "chunk_seconds": seconds}
+        store.write_manifest(out, manifest)
     merged = {k: np.concatenate([done[i][k] for i in range(pl.n_chunks)]) for k in done[0]}
     summary = report.write_results(out, sw.name, vals, merged, n_scen, None if sw.human is None else sw.human["seed"],
                                    mismatch=drawn)
