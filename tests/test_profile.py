@@ -41,3 +41,12 @@ def test_the_mujoco_yardstick_steps_the_arm_in_both_loops_alike():
     assert ref["max_abs_difference_of_the_last_states"] == 0.0
     assert ref["max_joint_motion_rad"] > 1e-4
     assert ref["rollout_median_ms"] > 0 and ref["mj_step_loop_median_ms"] > 0
+
+
+def test_benchmark_files_name_the_card_and_the_number_of_cards():
+    from erg_jax.app.bench import device_tag
+
+    assert device_tag({"backend": "gpu", "device_kind": "NVIDIA H100 80GB HBM3", "device_count": 1}) \
+        == "nvidia-h100-80gb-hbm3"
+    assert device_tag({"backend": "gpu", "device_kind": "NVIDIA H200", "device_count": 4}) == "nvidia-h200x4"
+    assert device_tag({"backend": "cpu", "device_kind": "cpu", "device_count": 4}) == "cpu"

@@ -193,6 +193,15 @@ def _table(result: dict) -> str:
     return "\n".join(lines)
 
 
+def device_tag(dev: dict) -> str:
+    """The device part of a benchmark's file name: the device kind in lower case
+    (``nvidia-h100-80gb-hbm3``), with ``x<N>`` for N accelerators (issue 17's
+    ``<card>x<N>``; forced CPU devices are one CPU)."""
+    kind = re.sub(r"[^A-Za-z0-9]+", "-", dev["device_kind"]).strip("-").lower() or dev["backend"]
+    n = int(dev.get("device_count") or 1)
+    return f"{kind}x{n}" if dev["backend"] != "cpu" and n > 1 else kind
+
+
 def main(out_dir: pathlib.Path = pathlib.Path("results/bench"), quick: bool = False, batches=None,
          rollout_backends=("jax",), dtypes_batched=None, mjx_duration: float = 1.0) -> dict:
     import jax
@@ -219,7 +228,7 @@ def main(out_dir: pathlib.Path = pathlib.Path("results/bench"), quick: bool = Fa
         "rollout_batched": [],
     }
     out_dir.mkdir(parents=True, exist_ok=True)
-    kind = re.sub(r"[^A-Za-z0-9]+", "-", dev["device_kind"]).strip("-").lower() or dev["backend"]
+    kind = device_tag(dev)
     path = out_dir / f"{result['date'][:10]}-{kind}.json"
 
     def save():
@@ -387,7 +396,7 @@ def sweep_main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=No
         "rows": [],
     }
     out_dir.mkdir(parents=True, exist_ok=True)
-    kind = re.sub(r"[^A-Za-z0-9]+", "-", dev["device_kind"]).strip("-").lower() or dev["backend"]
+    kind = device_tag(dev)
     path = out_dir / f"{result['date'][:10]}-{kind}-sweep.json"
     for backend in backends:
         done = list(result["rows"])
@@ -562,7 +571,7 @@ def controller_main(out_dir: pathlib.Path = pathlib.Path("results/bench"), repea
         result["prediction_loop"][dt] = prediction_kernels(dt)
         print(json.dumps({dt: result["prediction_loop"][dt]}), flush=True)
     out_dir.mkdir(parents=True, exist_ok=True)
-    kind = re.sub(r"[^A-Za-z0-9]+", "-", dev["device_kind"]).strip("-").lower() or dev["backend"]
+    kind = device_tag(dev)
     path = out_dir / f"{result['date'][:10]}-{kind}-controller.json"
     files.write_json(path, result)
     print(f"wrote {path}")
@@ -588,7 +597,7 @@ def certification_main(out_dir: pathlib.Path = pathlib.Path("results/bench"), re
             result["rows"].append(row)
             print(json.dumps({k: row[k] for k in ("variant", "round", "update_median_ms", "update_p99_ms")}), flush=True)
     out_dir.mkdir(parents=True, exist_ok=True)
-    kind = re.sub(r"[^A-Za-z0-9]+", "-", dev["device_kind"]).strip("-").lower() or dev["backend"]
+    kind = device_tag(dev)
     path = out_dir / f"{result['date'][:10]}-{kind}-certification.json"
     files.write_json(path, result)
     print(f"wrote {path}")
@@ -660,7 +669,7 @@ def layout_main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=N
               "git": provenance.git_commit(), "layouts": {n: w for n, (w, _) in layouts.items()},
               "equality": None, "controller": [], "sweep": []}
     out_dir.mkdir(parents=True, exist_ok=True)
-    kind = re.sub(r"[^A-Za-z0-9]+", "-", dev["device_kind"]).strip("-").lower() or dev["backend"]
+    kind = device_tag(dev)
     path = out_dir / f"{result['date'][:10]}-{kind}-layout.json"
     result["equality"] = _rollout_difference(layouts, duration)
     print(json.dumps(result["equality"]), flush=True)
