@@ -14,6 +14,7 @@ control law, ``erg_jax.law`` (one arm, pure functions on frozen pytrees)
   ``settings``    every knob of the controller as one table; ControllerSettings → Params
   ``params``      the traced Params and Obstacles, the static LawStructure
   ``dynamics``    the controller's internal model: kinematics, Jacobians, M, C q̇, g
+  ``fused``       the prediction's closed-loop step in element-wise scalar form (one arm per lane)
   ``geometry``    closest points, signed distances, quaternions
   ``navigation``  the navigation field ρ (attraction and repulsion)
   ``certificate`` the certified terminal set Γ(q_v): levels of V inside the constraints
@@ -46,6 +47,7 @@ batch, ``erg_jax.batch`` (many rollouts)
   ``guide_page``  the guide's figures and its self-contained guide.html
 deployment, ``erg_jax.deploy`` (what runs next to a robot)
   ``export``      tuned.toml: write and load a chosen setting
+  ``mujoco_prediction``  the controller's prediction as a MuJoCo C rollout (its fast path on a CPU)
   ``controller``  the single-instance controller (torque at 1 kHz, update at 100 Hz)
   ``realtime``    the 1 kHz loop with the ERG beside it (thread or process), and its log
   ``franka``      a Panda through pylibfranka (and a simulated one), the ERG beside the torque loop

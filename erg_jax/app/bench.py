@@ -16,6 +16,7 @@ are what this machine did today.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import pathlib
 import re
@@ -274,6 +275,20 @@ SWEEP_OVERRIDES = [
 ]
 
 
+_EXTRA_OVERRIDES: list[str] = []
+
+
+@contextlib.contextmanager
+def _with_overrides(overrides):
+    """Build :func:`sweep_experiment` with these config overrides too, inside the block."""
+    before = list(_EXTRA_OVERRIDES)
+    _EXTRA_OVERRIDES[:] = before + list(overrides)
+    try:
+        yield
+    finally:
+        _EXTRA_OVERRIDES[:] = before
+
+
 def sweep_experiment(dtype: str, backend: str, duration: float = 10.0):
     """The evaluator's benchmark workload: Exp 6 (moving pose reference), 10 s, head sphere +
     two arm capsules (sampled people) + one wall, 7 link capsules, 100-step prediction."""
@@ -281,7 +296,7 @@ def sweep_experiment(dtype: str, backend: str, duration: float = 10.0):
 
     root = pathlib.Path(__file__).resolve().parents[2]
     over = [o for o in SWEEP_OVERRIDES if not o.startswith("scenario.duration")] + [
-        f"scenario.duration={duration}", f"plant.dtype='{dtype}'"]
+        f"scenario.duration={duration}", f"plant.dtype='{dtype}'"] + _EXTRA_OVERRIDES
     return config_lib.build(config_lib.load(root / "configs" / "exp6.toml", over), backend=backend)
 
 
@@ -425,7 +440,7 @@ def sweep_main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=No
 
 
 def controller_latency(repeats: int = 2000, dtype: str = "float64", margins_in_scan: bool = False,
-                       overrides: tuple[str, ...] = ()) -> dict:
+                       overrides: tuple[str, ...] = (), prediction: str = "jax") -> dict:
     """``Controller.update`` with the Exp 6 constraint set (head sphere, two arm capsules;
     torque, joint, joint-speed, Cartesian-speed and energy terms; 100-step prediction)
     and ``Controller.torque``, called as a robot loop calls them: numpy in, numpy out."""
@@ -440,7 +455,7 @@ def controller_latency(repeats: int = 2000, dtype: str = "float64", margins_in_s
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ErgJaxWarning)  # measured as given (the warning is for users, not timings)
         settings = config_lib.load(root / "configs" / "exp6.toml", list(overrides)).controller
-    ctl = Controller(settings, dtype=dtype, margins_in_scan=margins_in_scan)
+    ctl = Controller(settings, dtype=dtype, margins_in_scan=margins_in_scan, prediction=prediction)
     q0 = np.asarray([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
     q_r = q0 + np.asarray([0.3, 0.2, -0.1, 0.2, 0.0, -0.1, 0.1])
     obstacles = {"spheres": [([0.55, 0.25, 0.80], 0.10)],
@@ -471,7 +486,8 @@ def controller_latency(repeats: int = 2000, dtype: str = "float64", margins_in_s
     return {
         "what": "Controller.update (Exp 6 constraint set, 100-step prediction) and Controller.torque (ten per "
                 "update, as at 1 kHz), numpy in/out",
-        "dtype": dtype, "margins_in_scan": margins_in_scan, "overrides": list(overrides), "repeats": repeats,
+        "dtype": dtype, "margins_in_scan": margins_in_scan, "prediction": prediction, "overrides": list(overrides),
+        "repeats": repeats,
         "compile_s": compile_s,
         "update_median_ms": float(np.median(upd) * 1e3), "update_p99_ms": float(np.percentile(upd, 99) * 1e3),
         "update_mean_ms": float(upd.mean() * 1e3),
@@ -557,11 +573,12 @@ def controller_main(out_dir: pathlib.Path = pathlib.Path("results/bench"), repea
     dev = provenance.device_info()
     result = {"date": provenance.now_utc(), "device": dev, "versions": provenance.versions(),
               "git": provenance.git_commit(), "rows": [], "mujoco_reference": [], "prediction_loop": {}}
-    # the two layouts of the margin computation side by side (LawStructure.margins_in_scan), interleaved,
-    # each followed by MuJoCo C's 100 steps of the same arm (the issue's yardstick, the same minute)
+    # the two layouts of the margin computation side by side (LawStructure.margins_in_scan) and the
+    # prediction through MuJoCo C (Controller(prediction="mujoco"), float64 only), interleaved, each
+    # followed by MuJoCo C's 100 steps of the same arm (the issue's yardstick, the same minute)
     for dt in ("float64", "float32"):
-        for in_scan in (False, True):
-            row = controller_latency(repeats, dt, in_scan)
+        for in_scan, prediction in ((False, "jax"), (True, "jax")) + (((False, "mujoco"),) if dt == "float64" else ()):
+            row = controller_latency(repeats, dt, in_scan, (), prediction)
             ref = mujoco_reference(max(200, repeats // 4))
             row["update_median_over_mujoco_rollout"] = row["update_median_ms"] / ref["rollout_median_ms"]
             result["rows"].append(row)
@@ -616,7 +633,14 @@ def _layouts():
                "JAX plant and the contact's effective mass", lambda: dynamics.use_solver("lu")),
         "cholesky": ("dynamics.spd_solve: an unrolled Cholesky solve in element-wise operations",
                      lambda: dynamics.use_solver("cholesky")),
+        "elementwise": ("plant.prediction_form = 'elementwise': each predicted step in scalar form, one arm per "
+                        "lane (erg_jax.law.fused); the evaluator only (the controller is unchanged)",
+                        lambda: _with_overrides(["plant.prediction_form='elementwise'"])),
     }
+
+
+#: the layouts that change ``Controller.update`` (the others change only the evaluator)
+_CONTROLLER_LAYOUTS = ("lu", "cholesky")
 
 
 def _rollout_difference(layouts, duration: float) -> dict:
@@ -676,6 +700,8 @@ def layout_main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=N
     files.write_json(path, result)
     for r in range(rounds):
         for name, (_, ctx) in layouts.items():
+            if name not in _CONTROLLER_LAYOUTS:
+                continue
             with ctx():
                 row = controller_latency(repeats, "float64", False)
             row.update(layout=name, round=r)

@@ -45,9 +45,17 @@ def add_drive_arguments(dr) -> None:
                     help="the simulated arm: mujoco (default): MuJoCo C's step, ~15 µs and no JAX in the 1 kHz "
                          "path, as on a robot; jax: the evaluator's JAX plant (a jitted step, ~0.3 ms, whose XLA "
                          "work competes with the ERG's)")
+    _add_prediction_argument(dr)
     dr.add_argument("--priority", type=_priority, default="auto",
                     help="SCHED_FIFO priority of the 1 kHz loop (the ERG thread one below), as libfranka's "
                          "kEnforce does: auto (80 where the OS allows it, else normal), none, or 1..99")
+
+
+def _add_prediction_argument(parser) -> None:
+    parser.add_argument("--prediction", choices=["jax", "mujoco"], default="jax",
+                        help="where the ERG runs its 100-step prediction: jax (default): the law's own scan; mujoco: "
+                             "MuJoCo C's rollout of the same closed loop (the same updates to ~1e-9, tested; about "
+                             "1.5x faster on a 2-core CPU: README \"Speed\")")
 
 
 def _scene(cfg, ex):
@@ -80,7 +88,9 @@ def cmd_drive(args) -> int:
     if not args.duration > 0:
         raise InputError("--duration", args.duration, "must be > 0 s")
     cfg = config_lib.load(args.config, args.set or [])
-    ctl = Controller.from_file(args.tuned) if args.tuned else Controller(cfg.controller)
+    prediction = getattr(args, "prediction", "jax")
+    ctl = (Controller.from_file(args.tuned, prediction=prediction) if args.tuned
+           else Controller(cfg.controller, prediction=prediction))
     ex = config_lib.build(cfg, backend="jax")
     refs, obstacles = _scene(cfg, ex)
     which = getattr(args, "plant", "jax")
@@ -144,6 +154,7 @@ def add_franka_parser(sub) -> None:
                     help="process (default): the ERG in a child process beside the loop; thread: in a thread (it "
                          "shares the GIL, which pylibfranka's readOnce holds while it waits); inline: inside the "
                          "loop (overruns: for comparison only)")
+    _add_prediction_argument(fr)
     fr.add_argument("--priority", type=_priority, default="auto",
                     help="SCHED_FIFO priority of the torque loop: auto (80 where allowed), none, or 1..99")
     fr.add_argument("--log", help="folder for franka.json")
@@ -163,7 +174,7 @@ def cmd_franka(args) -> int:
         raise InputError("--duration", args.duration, "must be > 0 s")
     if args.target is not None and len(args.target) != 7:
         raise InputError("--target", args.target, "must be 7 joint angles (rad), comma-separated")
-    ctl = Controller.from_file(args.tuned)
+    ctl = Controller.from_file(args.tuned, prediction=getattr(args, "prediction", "jax"))
     refs = obstacles = simulated = None
     if args.config:
         from erg_jax import config as config_lib

@@ -132,7 +132,7 @@ def build(cfg: Config, backend: str | None = None):
         control_latency=jnp.asarray(cfg.plant["latency"], jnp.int32),
     )
     shape = simulate.RolloutShape(
-        structure=structure,
+        structure=dataclasses.replace(structure, elementwise=cfg.plant["prediction_form"] == "elementwise"),
         n_updates=n_updates,
         substeps=int(round(erg["t_erg"] / cfg.plant["dt"])),
         moving_obstacles=moving,

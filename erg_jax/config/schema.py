@@ -100,6 +100,10 @@ PLANT = Section("plant", "the simulated robot", [
     integer("erg_delay", 0, "ERG periods", "periods between the state an ERG update reads and the q_v it applies: "
             "0 applies it at once; 1 from the next update on, as an ERG beside the 1 kHz loop (erg-jax drive, "
             "erg-jax franka) does", ge=0, le=1),
+    choice("prediction_form", "array", ("array", "elementwise"),
+           "how the evaluator computes each predicted step of the ERG (the same values): array (small matrix "
+           "operations) or elementwise (every quantity a scalar, one arm per lane: several times faster for "
+           "batches on a CPU, compiles longer; README \"Speed\"). The exported controller is unaffected"),
     section(PLANT_ROBOT),
 ])
 

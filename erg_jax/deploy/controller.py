@@ -38,12 +38,16 @@ import numpy as np
 from erg_jax.errors import InputError, NotReadyError
 from erg_jax.law.settings import ControllerSettings
 
-__all__ = ["Controller", "OBSTACLE_KEYS"]
+__all__ = ["Controller", "OBSTACLE_KEYS", "PREDICTIONS"]
 
 #: Keys of an obstacles dict, and what each entry holds (m).
 OBSTACLE_KEYS = {"walls": ("normal (3,)", "offset"), "spheres": ("center (3,)", "radius"),
                  "capsules": ("start (3,)", "end (3,)", "radius")}
 _DTYPES = ("float32", "float64")
+#: Where ``Controller.update`` runs the 100-step prediction: "jax" (the law's own scan) or
+#: "mujoco" (MuJoCo C's rollout of the same closed loop, :mod:`erg_jax.deploy.mujoco_prediction`;
+#: float64; the margins, field and step check stay the law's JAX code).
+PREDICTIONS = ("jax", "mujoco")
 
 
 class Controller:
@@ -53,14 +57,21 @@ class Controller:
       (:class:`~erg_jax.law.settings.ControllerSettings`; a config's ``.controller``).
     dtype: "float64" or "float32", of the ERG update (the torque is float64).
     margins_in_scan: see :class:`~erg_jax.law.params.LawStructure` (same values).
+    prediction: one of :data:`PREDICTIONS`: "mujoco" computes the same update (to
+      ~1e-9, tested) in less than half the time on a CPU (README "Speed"); float64 only.
     """
 
-    def __init__(self, settings: ControllerSettings, dtype: str = "float64", margins_in_scan: bool = False):
+    def __init__(self, settings: ControllerSettings, dtype: str = "float64", margins_in_scan: bool = False,
+                 prediction: str = "jax"):
         if not isinstance(settings, ControllerSettings):
             raise InputError("Controller(settings)", type(settings).__name__,
                              "must be an erg_jax.law.settings.ControllerSettings (a validated config's .controller)")
         if dtype not in _DTYPES:
             raise InputError("Controller(dtype)", dtype, f"allowed: {', '.join(_DTYPES)}")
+        if prediction not in PREDICTIONS:
+            raise InputError("Controller(prediction)", prediction, f"allowed: {', '.join(PREDICTIONS)}")
+        if prediction == "mujoco" and dtype != "float64":
+            raise InputError("Controller(dtype)", dtype, 'prediction = "mujoco" computes in float64: use dtype "float64"')
         import jax
         import jax.numpy as jnp
         import mujoco
@@ -96,6 +107,10 @@ class Controller:
 
         self._update = jax.jit(tracked_update)
         self._update_static = jax.jit(lambda q, qd, qv, qr, obs: governor.update(p, s, q, qd, qv, qr, obs).q_v)
+        self.prediction = prediction
+        self._mj_prediction = None
+        if prediction == "mujoco":
+            self._setup_mujoco_prediction(settings_lib.robot_config(settings.robot))
         self._ik_first = jax.jit(lambda pos, rot, q: ik.solve_multi(
             p.model, pos, rot, ik.starts(q, p.q_min, p.q_max, jax.random.key(0)), p.q_min, p.q_max))
         self._ik = jax.jit(lambda pos, rot, q: ik.solve(p.model, pos, rot, q, p.q_min, p.q_max, iterations=30))
@@ -105,6 +120,49 @@ class Controller:
         self._track_counts = None
         self._tracking = tracking
         self.updates = 0
+
+    def _setup_mujoco_prediction(self, cfg) -> None:
+        """The update with the prediction in MuJoCo C: one jitted step from its samples, and
+        (step check) one for the candidates' margins (``governor.update``'s logic, shared)."""
+        import jax
+
+        from erg_jax.deploy.mujoco_prediction import MujocoPrediction
+        from erg_jax.law import dsm, governor, navigation, tracking
+
+        p, s = self.params, self.structure
+        self._mj_prediction = MujocoPrediction(cfg, p.kp, p.kd, float(p.dt_pred), s.n_pred,
+                                               max_rollouts=len(governor.STEP_FRACTIONS) if s.step_check else 1)
+        mj = self._mj_prediction
+
+        def step(q, qd, qv, qr, obs, states, sensors, track):
+            vel = None
+            if track is not None:
+                track = tracking.push(track, obs)
+                vel = tracking.velocity(track, s.t_erg)
+            nf = navigation.field(p, s, qv, qr, obs)
+            m = dsm.window_margin(p, s, qv, mj.window(q, qd, states[0], sensors[0]), obs, vel)
+            return p.update_dt * nf.rho * m.delta, track, vel
+
+        def accepted(q, qd, qv_candidates, states, sensors, obs, vel):
+            raw = jax.vmap(lambda qv, st, se: dsm.window_margin(p, s, qv, mj.window(q, qd, st, se), obs, vel).raw)(
+                qv_candidates, states, sensors)
+            return governor.accepted_fraction(raw)
+
+        self._mj_step = jax.jit(step)
+        self._mj_accepted = jax.jit(accepted)
+        self._fractions = np.asarray(governor.STEP_FRACTIONS)[:, None]
+
+    def _update_mujoco(self, q, dq, q_r, obs, track):
+        """(q_v, track): :func:`erg_jax.law.governor.update` with the prediction in MuJoCo C."""
+        states, sensors = self._mj_prediction.rollout(q, dq, self.q_v[None])
+        step, track, vel = self._mj_step(q, dq, self.q_v, q_r, obs, states, sensors, track)
+        step = np.asarray(step)
+        if not self.structure.step_check:
+            return self.q_v + step, track
+        candidates = self.q_v + self._fractions * step
+        states, sensors = self._mj_prediction.rollout(q, dq, candidates)
+        taken = float(self._mj_accepted(q, dq, candidates, states, sensors, obs, vel))
+        return self.q_v + taken * step, track
 
     @classmethod
     def from_file(cls, path, dtype: str = "float64", **kw) -> Controller:
@@ -224,9 +282,16 @@ class Controller:
         q, dq = self._arr(q, (7,), "q", "rad"), self._arr(dq, (7,), "dq", "rad/s")
         q_r = self._reference(reference)
         obs = self._obstacles(obstacles)
-        if self.structure.obstacle_motion == "velocity":
-            if self._track is None or self._track_counts != obs.counts:  # a new set of obstacles: no history
-                self._track, self._track_counts = self._tracking.init(obs), obs.counts
+        velocity = self.structure.obstacle_motion == "velocity"
+        if velocity and (self._track is None or self._track_counts != obs.counts):
+            # a new set of obstacles: no history
+            self._track, self._track_counts = self._tracking.init(obs), obs.counts
+        if self._mj_prediction is not None:
+            q_v, track = self._update_mujoco(q, dq, np.asarray(q_r, np.float64), obs, self._track if velocity else None)
+            if velocity:
+                self._track = track
+            self.q_v = np.asarray(q_v)
+        elif velocity:
             q_v, self._track = self._update(q, dq, self.q_v, q_r, obs, self._track)
             self.q_v = np.asarray(q_v)
         else:

@@ -399,8 +399,8 @@ class _ErgProcess:
         ctx = mp.get_context("spawn")  # not fork: JAX's threads do not survive a fork
         self._conn, child = ctx.Pipe()
         self._p = ctx.Process(target=_erg_child, name="erg-jax ERG", daemon=True, args=(
-            self._shm.name, ctl.settings, dtype, ctl.structure.margins_in_scan, list(references), list(obstacles),
-            substeps, erg_priority, child))
+            self._shm.name, ctl.settings, dtype, ctl.structure.margins_in_scan, ctl.prediction, list(references),
+            list(obstacles), substeps, erg_priority, child))
         self._p.start()
         self.skipped = 0
         deadline = time.perf_counter() + timeout_s
@@ -439,7 +439,8 @@ class _ErgProcess:
         return log, error
 
 
-def _erg_child(shm_name, settings, dtype, margins_in_scan, references, obstacles, substeps, erg_priority, conn):
+def _erg_child(shm_name, settings, dtype, margins_in_scan, prediction, references, obstacles, substeps, erg_priority,
+               conn):
     """The ERG process: compile, then update k on the state of tick k·substeps (or the
     freshest after it), publish, until the parent clears the running flag."""
     import traceback
@@ -457,7 +458,7 @@ def _erg_child(shm_name, settings, dtype, margins_in_scan, references, obstacles
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(erg_priority))
         from erg_jax.deploy.controller import Controller
 
-        ctl = Controller(settings, dtype, margins_in_scan=margins_in_scan)
+        ctl = Controller(settings, dtype, margins_in_scan=margins_in_scan, prediction=prediction)
         ref_at = lambda k: references[min(k, len(references) - 1)]  # noqa: E731
         obs_at = lambda k: obstacles[min(k, len(obstacles) - 1)]  # noqa: E731
         s = _read(buf, _S, 16)

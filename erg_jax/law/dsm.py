@@ -17,12 +17,12 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from erg_jax.law import certificate, dynamics, geometry
+from erg_jax.law import certificate, dynamics, fused, geometry
 from erg_jax.law.navigation import point_radii
 from erg_jax.law.params import DSM_TERMS, Obstacles, Params, LawStructure
 
-__all__ = ["Margin", "margin", "constraint_margins", "sample_slack", "obstacle_distances", "predict",
-           "predicted_trajectory", "terminal_level"]
+__all__ = ["Margin", "margin", "window_margin", "Window", "window_margins", "constraint_margins", "state_margins",
+           "sample_slack", "obstacle_distances", "predict", "predicted_trajectory", "terminal_level", "terminal_energy"]
 
 
 @jax.tree_util.register_dataclass
@@ -84,6 +84,15 @@ def constraint_margins(
     """(7,) unscaled margins (torque, joint, joint speed, ee speed, wall, sphere,
     cylinder) of one state; +inf where switched off or empty. Positive = inside.
     """
+    twist = dynamics.ee_jacobian(params.model, q, kin) @ qd if structure.has("ee_speed") else None
+    return state_margins(params, structure, q, qd, tau, kin.points, twist, obstacles)
+
+
+def state_margins(params: Params, structure: LawStructure, q, qd, tau, points, twist, obstacles: Obstacles):
+    """:func:`constraint_margins` from the state's joint points ``points`` (8, 3) m and
+    flange twist ``twist`` (6,) (ṗ, ω; only read with the ee_speed term, may be None
+    without it) instead of its kinematics: what a prediction outside JAX provides
+    (:mod:`erg_jax.deploy.mujoco_prediction`)."""
     inf = jnp.asarray(jnp.inf, q.dtype)
     out = [inf] * 7
     if structure.has("torque"):
@@ -93,14 +102,13 @@ def constraint_margins(
     if structure.has("joint_speed"):
         out[2] = jnp.min(params.qd_max - jnp.abs(qd))
     if structure.has("ee_speed"):
-        twist = dynamics.ee_jacobian(params.model, q, kin) @ qd
         out[3] = jnp.minimum(params.v_max - geometry.safe_norm(twist[:3]),
                              params.w_max - geometry.safe_norm(twist[3:]))
     n_wall, n_sphere, n_capsule = obstacles.counts
     if (structure.has("wall") and n_wall) or (structure.has("sphere") and n_sphere) or (
         structure.has("cylinder") and n_capsule
     ):
-        wall, sph, cap = obstacle_distances(params.link_radii, kin.points, obstacles)
+        wall, sph, cap = obstacle_distances(params.link_radii, points, obstacles)
         if structure.has("wall") and n_wall:
             out[4] = jnp.min(wall)
         if structure.has("sphere") and n_sphere:
@@ -108,6 +116,47 @@ def constraint_margins(
         if structure.has("cylinder") and n_capsule:
             out[6] = jnp.min(cap)
     return jnp.stack([jnp.asarray(x, q.dtype) for x in out])
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Window:
+    """The samples k = 0..n of one prediction, all the margins read of it.
+
+    q, qd, tau: (n+1, 7) rad, rad/s, N·m: q̂, q̂̇ and τ̂ = K_P (q_v − q̂) − K_D q̂̇ + g(q̂).
+    qdd: (n+1, 7) rad/s², q̂̈ (the last sample's is unused: no interval follows it).
+    points: (n+1, 8, 3) m, joint points p_1..p_7 and the flange.
+    twist: (n+1, 6), the flange's (ṗ, ω) in the base frame (zeros where the
+      ee_speed term is off and the prediction did not compute it).
+    """
+
+    q: jax.Array
+    qd: jax.Array
+    tau: jax.Array
+    qdd: jax.Array
+    points: jax.Array
+    twist: jax.Array
+
+
+def window_margins(params: Params, structure: LawStructure, window: Window, obstacles: Obstacles,
+                   velocities: Obstacles | None = None) -> jax.Array:
+    """(7,) the running minimum of :func:`state_margins` over a prediction's samples, in
+    one vectorised pass (``structure.sample_margin``: each sample but the last tightened
+    by :func:`sample_slack`; ``velocities``: as :func:`predict`)."""
+    if structure.obstacle_motion != "velocity":
+        velocities = None
+    n = window.q.shape[0] - 1
+    times = jnp.arange(n + 1, dtype=window.q.dtype) * params.dt_pred
+    interior = jnp.arange(n + 1) < n
+
+    def one(q_h, qd_h, tau, qdd_h, pts, twist, t, inner):
+        m = state_margins(params, structure, q_h, qd_h, tau, pts, twist, _moved(obstacles, velocities, t))
+        if structure.sample_margin:
+            m = m - jnp.where(inner, sample_slack(params, structure, qd_h, qdd_h), 0.0)
+        return m
+
+    w = window
+    return jnp.min(jax.vmap(one)(w.q, w.qd, w.tau, w.qdd, w.points, w.twist, times, interior), axis=0)
 
 
 def sample_slack(params: Params, structure: LawStructure, qd: jax.Array, qdd: jax.Array) -> jax.Array:
@@ -193,9 +242,13 @@ def predict(params: Params, structure: LawStructure, q, qd, q_v, obstacles: Obst
     if structure.margins_in_scan:
         def body(carry, j):
             q_h, qd_h, worst = carry
-            tau, qdd, _, kin = _closed_loop(params, q_h, qd_h, q_v)
             obs_j = _moved(obstacles, velocities, j * dt)
-            m = constraint_margins(params, structure, q_h, qd_h, tau, obs_j, kin)
+            if structure.elementwise:
+                tau, qdd, pts, twist = fused.closed_loop(params, q_h, qd_h, q_v)
+                m = state_margins(params, structure, q_h, qd_h, tau, pts, twist, obs_j)
+            else:
+                tau, qdd, _, kin = _closed_loop(params, q_h, qd_h, q_v)
+                m = constraint_margins(params, structure, q_h, qd_h, tau, obs_j, kin)
             if structure.sample_margin:
                 m = m - sample_slack(params, structure, qd_h, qdd)
             worst = jnp.minimum(worst, m)
@@ -213,35 +266,63 @@ def predict(params: Params, structure: LawStructure, q, qd, q_v, obstacles: Obst
     else:
         def body(carry, _):
             q_h, qd_h = carry
-            tau, qdd, _, kin = _closed_loop(params, q_h, qd_h, q_v)
+            if structure.elementwise:
+                tau, qdd, pts, twist = fused.closed_loop(params, q_h, qd_h, q_v)
+                geo = (pts, twist)
+            else:
+                tau, qdd, _, geo = _closed_loop(params, q_h, qd_h, q_v)
             qd_n = qd_h + dt * qdd
-            return (q_h + dt * qd_n, qd_n), (q_h, qd_h, tau, kin, qdd)
+            return (q_h + dt * qd_n, qd_n), (q_h, qd_h, tau, geo, qdd)
 
-        (q_e, qd_e), samples = jax.lax.scan(body, (q, qd), None, length=structure.n_pred, unroll=structure.unroll)
+        (q_e, qd_e), (qs, qds, taus, geo, qdds) = jax.lax.scan(body, (q, qd), None, length=structure.n_pred,
+                                                               unroll=structure.unroll)
         # the last sample t' = t + T
         mass, _, grav, kin = dynamics.dynamics_terms(params.model, q_e, qd_e)
         tau_e = params.kp * (q_v - q_e) - params.kd * qd_e + grav
-        # the last sample has no interval after it: no slack (zero rates)
-        samples = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]], axis=0), samples,
-                               (q_e, qd_e, tau_e, kin, jnp.zeros_like(qd_e)))
-        times = jnp.arange(structure.n_pred + 1, dtype=q.dtype) * dt
-        interior = jnp.arange(structure.n_pred + 1) < structure.n_pred
+        cat = lambda a, b: jnp.concatenate([a, b[None]], axis=0)  # noqa: E731
+        has_twist = structure.has("ee_speed")
+        if structure.elementwise:
+            pts, twist = geo
+            twist_e = dynamics.ee_jacobian(params.model, q_e, kin) @ qd_e if has_twist else jnp.zeros(6, q.dtype)
+            qs, qds = cat(qs, q_e), cat(qds, qd_e)
+            points, twist = cat(pts, kin.points), cat(twist, twist_e)
+        else:
+            qs, qds, kins = cat(qs, q_e), cat(qds, qd_e), jax.tree.map(cat, geo, kin)
+            points = kins.points
+            if has_twist:
+                twist = jax.vmap(lambda q_h, qd_h, k: dynamics.ee_jacobian(params.model, q_h, k) @ qd_h)(qs, qds, kins)
+            else:
+                twist = jnp.zeros((structure.n_pred + 1, 6), q.dtype)
+        window = Window(q=qs, qd=qds, tau=cat(taus, tau_e), qdd=cat(qdds, jnp.zeros_like(qd_e)),
+                        points=points, twist=twist)
+        worst = window_margins(params, structure, window, obstacles, velocities)
+    return worst, terminal_energy(params, q_v, q_e, qd_e, mass), (q_e, qd_e)
 
-        def one(q_h, qd_h, tau, kin_h, qdd_h, t, inner):
-            m = constraint_margins(params, structure, q_h, qd_h, tau, _moved(obstacles, velocities, t), kin_h)
-            if structure.sample_margin:
-                m = m - jnp.where(inner, sample_slack(params, structure, qd_h, qdd_h), 0.0)
-            return m
 
-        worst = jnp.min(jax.vmap(one)(*samples, times, interior), axis=0)
+def terminal_energy(params: Params, q_v, q_e, qd_e, mass) -> jax.Array:
+    """J, the Lyapunov function (11) at the last sample: ½ q̇ᵀ M q̇ + ½ (q_v − q)ᵀ K_P (q_v − q)
+    (``mass``: M(q_e))."""
     err = q_v - q_e
-    energy = 0.5 * qd_e @ (mass @ qd_e) + 0.5 * jnp.sum(params.kp * err * err)
-    return worst, energy, (q_e, qd_e)
+    return 0.5 * qd_e @ (mass @ qd_e) + 0.5 * jnp.sum(params.kp * err * err)
 
 
 def margin(params: Params, structure: LawStructure, q, qd, q_v, obstacles: Obstacles, velocities=None) -> Margin:
     """Δ(q, q̇, q_v) for one arm (eqs. 31–43 with errata 1–7); see :func:`predict`."""
     worst, energy, _ = predict(params, structure, q, qd, q_v, obstacles, velocities)
+    return _margin(params, structure, q_v, obstacles, worst, energy)
+
+
+def window_margin(params: Params, structure: LawStructure, q_v, window: Window, obstacles: Obstacles,
+                  velocities=None) -> Margin:
+    """Δ from a prediction made elsewhere (its samples ``window``, :class:`Window`): the same
+    margins, terminal energy and scaling as :func:`margin`."""
+    worst = window_margins(params, structure, window, obstacles, velocities)
+    q_e, qd_e = window.q[-1], window.qd[-1]
+    energy = terminal_energy(params, q_v, q_e, qd_e, dynamics.mass_matrix(params.model, q_e))
+    return _margin(params, structure, q_v, obstacles, worst, energy)
+
+
+def _margin(params, structure, q_v, obstacles, worst, energy) -> Margin:
     kappas = jnp.stack(
         [
             params.kappa_tau,
@@ -253,7 +334,7 @@ def margin(params: Params, structure: LawStructure, q, qd, q_v, obstacles: Obsta
             params.kappa_c,
         ]
     )
-    inf = jnp.asarray(jnp.inf, q.dtype)
+    inf = jnp.asarray(jnp.inf, q_v.dtype)
     # κ·(+inf) stays +inf for terms that are off
     scaled = jnp.where(jnp.isinf(worst) & (worst > 0), inf, kappas * worst)
     cap = terminal_level(params, structure, q_v, obstacles) if structure.has("energy") else inf
@@ -265,4 +346,4 @@ def margin(params: Params, structure: LawStructure, q, qd, q_v, obstacles: Obsta
     terms = jnp.concatenate([scaled, jnp.reshape(e_term, (1,))])
     raw = jnp.min(terms)
     assert len(DSM_TERMS) == terms.shape[0]
-    return Margin(delta=jnp.maximum(raw, 0.0), raw=raw, terms=terms, energy=energy, level=jnp.asarray(cap, q.dtype))
+    return Margin(delta=jnp.maximum(raw, 0.0), raw=raw, terms=terms, energy=energy, level=jnp.asarray(cap, q_v.dtype))

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 from erg_jax.law import dsm, dynamics, navigation
 from erg_jax.law.params import Obstacles, Params, LawStructure
 
-__all__ = ["pd_torque", "update", "ErgStep", "STEP_FRACTIONS"]
+__all__ = ["pd_torque", "update", "accepted_fraction", "ErgStep", "STEP_FRACTIONS"]
 
 #: The fractions of the step the step check tries, largest first.
 STEP_FRACTIONS = (1.0, 0.5)
@@ -64,6 +64,13 @@ def update(
         return ErgStep(q_v=q_v + step, nf=nf, margin=m, step=jnp.ones((), q.dtype))
     fractions = jnp.asarray(STEP_FRACTIONS, q.dtype)
     raw = jax.vmap(lambda a: dsm.margin(params, structure, q, qd, q_v + a * step, obstacles, velocities).raw)(fractions)
-    ok = raw >= 0.0
-    taken = jnp.where(jnp.any(ok), fractions[jnp.argmax(ok)], 0.0)
+    taken = accepted_fraction(raw)
     return ErgStep(q_v=q_v + taken * step, nf=nf, margin=m, step=taken)
+
+
+def accepted_fraction(raw: jax.Array) -> jax.Array:
+    """The step check's choice: the largest of :data:`STEP_FRACTIONS` whose raw margin
+    (``raw``, one per fraction, in that order) is ≥ 0, else 0 (hold q_v)."""
+    fractions = jnp.asarray(STEP_FRACTIONS, raw.dtype)
+    ok = raw >= 0.0
+    return jnp.where(jnp.any(ok), fractions[jnp.argmax(ok)], 0.0)

@@ -154,6 +154,10 @@ class LawStructure:
       try half the step, else hold q_v (:func:`erg_jax.law.governor.update`).
     sample_margin: tighten every sampled constraint margin of the prediction by
       its first-order change over half a prediction step (:func:`erg_jax.law.dsm.predict`).
+    elementwise: compute each predicted step's closed loop in element-wise scalar form
+      (:mod:`erg_jax.law.fused`; speed only, the values agree to ~1e-12 in float64):
+      faster for vmapped batches, slower for one arm and longer to compile
+      (README "Speed"). Set by the config's ``plant.prediction_form``.
     """
 
     dsm: tuple[str, ...] = DSM_TERMS
@@ -166,6 +170,7 @@ class LawStructure:
     terminal: str = "paper"
     step_check: bool = False
     sample_margin: bool = False
+    elementwise: bool = False
 
     def has(self, term: str) -> bool:
         return term in self.dsm

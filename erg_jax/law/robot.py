@@ -242,12 +242,74 @@ def load_mjmodel(cfg: RobotConfig = RobotConfig(), timestep: float = 0.001, *,
     """
     import mujoco  # deferred: the JAX-only paths need no MuJoCo
 
+    root = _panda_root(cfg, timestep, cfg.damping)
+    if people is not None:
+        _add_people(root, people, link_radii)
+    return mujoco.MjModel.from_xml_string(ET.tostring(root, encoding="unicode"))
+
+
+#: The sensors of :func:`prediction_mjmodel`, in the order of its ``sensordata``:
+#: (name, width). Points p_1..p_7 are the link frames' origins (MuJoCo's ``xpos``), p_8 the
+#: flange; the twist is the flange's, in the base frame; ``tau`` is each joint's actuator torque.
+PREDICTION_SENSORS = (("points", 3 * N_POINTS), ("flange_linvel", 3), ("flange_angvel", 3), ("tau", N_JOINTS))
+
+
+def prediction_mjmodel(cfg: RobotConfig, kp, kd, timestep: float):
+    """The MuJoCo model of the ERG's prediction (:mod:`erg_jax.deploy.mujoco_prediction`):
+    the controller's internal model of the arm under its own PD+g law.
+
+    The same arm as :func:`load_mjmodel` and :func:`erg_jax.law.dynamics.arm_model`
+    (payload merged, armature), without what the internal model leaves out: no joint
+    damping, no friction, no contacts or constraints, no actuator limits (the prediction's
+    torque is not saturated: its margin is what the torque term measures). Actuator i
+    is a general actuator with ``ctrl`` = q_v,i: force K_P,i (q_v,i − q_i) − K_D,i q̇_i; every
+    link carries ``gravcomp = 1`` with ``actuatorgravcomp``, so MuJoCo adds g(q) to that
+    force (the actuator torque sensors read τ̂ = K_P e − K_D q̇ + g(q), eq. 9) and gravity
+    and the compensation cancel in the dynamics, as g(q) does in the law's closed loop.
+    Euler integration at ``timestep`` (the prediction's dt_pred): q̇ ← q̇ + dt q̈, q ← q + dt q̇,
+    the law's symplectic Euler. Sensors: :data:`PREDICTION_SENSORS`.
+
+    kp, kd: (7,) N·m/rad and N·m·s/rad, the law's gains (floats, fixed in the model).
+    """
+    import mujoco
+
+    kp, kd = np.asarray(kp, np.float64), np.asarray(kd, np.float64)
+    if kp.shape != (N_JOINTS,) or kd.shape != (N_JOINTS,):
+        raise ErgJaxError(f"prediction_mjmodel: kp and kd must have shape ({N_JOINTS},), got {kp.shape}, {kd.shape}")
+    root = _panda_root(cfg, timestep, np.zeros(N_JOINTS))
+    ET.SubElement(root.find("option"), "flag", contact="disable", constraint="disable")
+    for i in range(N_JOINTS):
+        root.find(f".//joint[@name='joint{i + 1}']").set("actuatorgravcomp", "true")
+        root.find(f".//body[@name='link{i + 1}']").set("gravcomp", "1")
+    actuators = root.find("actuator")
+    for a in list(actuators):
+        actuators.remove(a)
+    for i in range(N_JOINTS):
+        ET.SubElement(actuators, "general", name=f"pd{i + 1}", joint=f"joint{i + 1}", ctrllimited="false",
+                      forcelimited="false", gainprm=repr(float(kp[i])), biastype="affine",
+                      biasprm=f"0 {-float(kp[i])!r} {-float(kd[i])!r}")
+    sensors = ET.SubElement(root, "sensor")
+    for i in range(N_JOINTS):
+        ET.SubElement(sensors, "framepos", objtype="xbody", objname=f"link{i + 1}")
+    ET.SubElement(sensors, "framepos", objtype="site", objname="flange")
+    ET.SubElement(sensors, "framelinvel", objtype="site", objname="flange")
+    ET.SubElement(sensors, "frameangvel", objtype="site", objname="flange")
+    for i in range(N_JOINTS):
+        ET.SubElement(sensors, "jointactuatorfrc", joint=f"joint{i + 1}")
+    model = mujoco.MjModel.from_xml_string(ET.tostring(root, encoding="unicode"))
+    assert model.nsensordata == sum(w for _, w in PREDICTION_SENSORS)
+    return model
+
+
+def _panda_root(cfg: RobotConfig, timestep: float, damping) -> ET.Element:
+    """The MJCF tree of the arm from the asset, with ``cfg``'s armature, ``damping`` (7,)
+    and payload (merged into link 7; a massless body ``payload`` shows it)."""
     root = ET.parse(ASSET_PATH).getroot()
     root.find("option").set("timestep", repr(float(timestep)))
     for i in range(N_JOINTS):
         joint = root.find(f".//joint[@name='joint{i + 1}']")
         joint.set("armature", repr(float(cfg.armature[i])))
-        joint.set("damping", repr(float(cfg.damping[i])))
+        joint.set("damping", repr(float(damping[i])))
     if cfg.payload_mass > 0.0:
         # The payload is welded to link 7: MuJoCo would merge the two bodies'
         # inertia anyway, and a point-mass payload (zero inertia) is not a
@@ -272,9 +334,7 @@ def load_mjmodel(cfg: RobotConfig = RobotConfig(), timestep: float = 0.001, *,
             mass="0",
             rgba="0.8 0.4 0.1 1",
         )
-    if people is not None:
-        _add_people(root, people, link_radii)
-    return mujoco.MjModel.from_xml_string(ET.tostring(root, encoding="unicode"))
+    return root
 
 
 def _add_people(root, people: PeopleGeometry, link_radii) -> None:

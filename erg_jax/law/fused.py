@@ -1,0 +1,197 @@
+"""The prediction's closed-loop step in element-wise form: one arm per lane.
+
+:func:`closed_loop` computes what :mod:`erg_jax.law.dsm`'s prediction needs of one
+sample (τ̂, q̂̈, the joint points and the flange twist) with every quantity a
+scalar: 3-vectors are tuples of three, matrices tuples of rows, and the only
+operations are element-wise (+, ×, ÷, √, sin, cos). Under the evaluator's
+``vmap`` each scalar becomes a (batch,) array, so a predicted step is a graph of
+element-wise operations over the batch that XLA fuses into a few loops, with no
+small matrix products, reductions, library calls (the 7×7 solve) or (7, 3)
+intermediates between them: the "one arm per thread, state in registers" layout
+of issue 15, written in plain JAX.
+
+The dynamics are Featherstone's in world coordinates (spatial vectors about the
+base origin, motion (ω, v), force (n, f)): forward kinematics; the composite
+rigid-body algorithm for M (M_ij = S_jᵀ I^c_i S_i, j ≤ i); the recursive
+Newton–Euler algorithm at q̈ = 0 without gravity for C q̇; g(q) from the composite
+masses and first moments; a Cholesky solve of M q̈ = K_P e − K_D q̇ − C q̇ (g cancels
+in the PD+g loop). Tested equal to :mod:`erg_jax.law.dynamics` (float64, ~1e-13)
+and to the array-form prediction through whole rollouts
+(``tests/test_fused.py``).
+
+Measured (``bench --workload layout``, README "Speed"): several times the
+array form's predicted steps per second for vmapped batches on a CPU, but slower
+for one arm (XLA recomputes shared scalars in each output's fusion), and its
+compilation takes longer; so it is a :class:`~erg_jax.law.params.LawStructure`
+choice (``elementwise``), off by default and for the single-instance controller.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from erg_jax.law import robot as robot_lib
+
+__all__ = ["closed_loop", "terms"]
+
+_N = robot_lib.N_JOINTS
+
+
+def _add(a, b):
+    return (a[0] + b[0], a[1] + b[1], a[2] + b[2])
+
+
+def _sub(a, b):
+    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
+
+
+def _scale(s, a):
+    return (s * a[0], s * a[1], s * a[2])
+
+
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _cross(a, b):
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _matvec(r, v):
+    return tuple(r[i][0] * v[0] + r[i][1] * v[1] + r[i][2] * v[2] for i in range(3))
+
+
+def _matmul(a, b):
+    return tuple(tuple(a[i][0] * b[0][j] + a[i][1] * b[1][j] + a[i][2] * b[2][j] for j in range(3)) for i in range(3))
+
+
+def _sym_matvec(s, v):
+    """(xx, yy, zz, xy, xz, yz) times v."""
+    xx, yy, zz, xy, xz, yz = s
+    return (xx * v[0] + xy * v[1] + xz * v[2], xy * v[0] + yy * v[1] + yz * v[2], xz * v[0] + yz * v[1] + zz * v[2])
+
+
+def _vec(a):
+    return tuple(a[k] for k in range(3))
+
+
+def _mat(a):
+    return tuple(tuple(a[r, c] for c in range(3)) for r in range(3))
+
+
+def _inertia_times(m, h, j, w, v):
+    """A body's spatial inertia about the origin (mass m, first moment h = m c, rotational
+    inertia j about the origin as (xx, yy, zz, xy, xz, yz)) times the motion (ω, v):
+    the momentum (L, p) = (J ω + h × v, m v − h × ω)."""
+    return _add(_sym_matvec(j, w), _cross(h, v)), _sub(_scale(m, v), _cross(h, w))
+
+
+def terms(model, q, qd):
+    """The scalar form of ``dynamics.dynamics_terms`` plus the flange twist, for one arm.
+
+    model: an :class:`~erg_jax.law.dynamics.ArmModel`; q, qd: (7,) (or 7 scalars).
+    Returns (M as nested lists, lower triangle filled, [i][j] for j ≤ i; C q̇ (7 scalars);
+    g (7 scalars); points: 8 3-tuples p_1..p_7 and the flange; twist: (ṗ_flange, ω_7)).
+    """
+    q = [q[i] for i in range(_N)]
+    qd = [qd[i] for i in range(_N)]
+    # forward kinematics: frame i = frame i−1 · (joint_pos_i, joint_rot_i · Rz(q_i))
+    rots, origins = [], []
+    rot, pos = None, None
+    for i in range(_N):
+        c, s = jnp.cos(q[i]), jnp.sin(q[i])
+        a = _mat(model.joint_rot[i])
+        local = tuple((a[r][0] * c + a[r][1] * s, a[r][1] * c - a[r][0] * s, a[r][2]) for r in range(3))
+        offset = _vec(model.joint_pos[i])
+        pos = offset if rot is None else _add(pos, _matvec(rot, offset))
+        rot = local if rot is None else _matmul(rot, local)
+        rots.append(rot)
+        origins.append(pos)
+    flange = _add(pos, _matvec(rot, _vec(model.flange_pos)))
+    axes = [tuple(r[k][2] for k in range(3)) for r in rots]
+    motion = [(axes[i], _cross(origins[i], axes[i])) for i in range(_N)]  # joint i's spatial axis S_i
+
+    # each body's spatial inertia about the origin: (m, h = m c, J = R I Rᵀ + m (|c|² 1 − c cᵀ))
+    bodies = []
+    for i in range(_N):
+        m, r = model.mass[i], rots[i]
+        com = _add(origins[i], _matvec(r, _vec(model.com[i])))
+        ri = _matmul(r, _mat(model.inertia[i]))
+        iw = [[ri[a][0] * r[b][0] + ri[a][1] * r[b][1] + ri[a][2] * r[b][2] for b in range(3)] for a in range(3)]
+        cc = _dot(com, com)
+        j = (iw[0][0] + m * (cc - com[0] * com[0]), iw[1][1] + m * (cc - com[1] * com[1]),
+             iw[2][2] + m * (cc - com[2] * com[2]), iw[0][1] - m * com[0] * com[1], iw[0][2] - m * com[0] * com[2],
+             iw[1][2] - m * com[1] * com[2])
+        bodies.append((m, _scale(m, com), j))
+    # composite inertias of the subtrees i..7 (a serial chain: suffix sums)
+    composite = [None] * _N
+    acc = None
+    for i in reversed(range(_N)):
+        b = bodies[i]
+        acc = b if acc is None else (acc[0] + b[0], _add(acc[1], b[1]), tuple(x + y for x, y in zip(acc[2], b[2])))
+        composite[i] = acc
+    mass = [[None] * _N for _ in range(_N)]
+    grav, g_down = [], _scale(-1.0, _vec(model.gravity))
+    for i in range(_N):
+        lin, mom = _inertia_times(*composite[i], *motion[i])
+        for j in range(i + 1):
+            mass[i][j] = _dot(motion[j][0], lin) + _dot(motion[j][1], mom)
+        mass[i][i] = mass[i][i] + model.armature[i]
+        m_c, h_c, _ = composite[i]  # g_i = S_i · (I^c_i (0, −g))
+        grav.append(_dot(motion[i][0], _cross(h_c, g_down)) + _dot(motion[i][1], _scale(m_c, g_down)))
+    # C q̇: RNEA at q̈ = 0, no gravity. v_i = v_{i−1} + S_i q̇_i, a_i = a_{i−1} + (v_i × S_i) q̇_i,
+    # f_i = I_i a_i + v_i ×* I_i v_i, τ_i = S_i · Σ_{b ≥ i} f_b
+    zero = (0.0 * qd[0],) * 3
+    vw, vv, aw, av = zero, zero, zero, zero
+    forces = []
+    for i in range(_N):
+        sw, sv = motion[i]
+        vw, vv = _add(vw, _scale(qd[i], sw)), _add(vv, _scale(qd[i], sv))
+        aw = _add(aw, _scale(qd[i], _cross(vw, sw)))
+        av = _add(av, _scale(qd[i], _add(_cross(vw, sv), _cross(vv, sw))))
+        ia_n, ia_f = _inertia_times(*bodies[i], aw, av)
+        iv_n, iv_f = _inertia_times(*bodies[i], vw, vv)
+        forces.append((_add(ia_n, _add(_cross(vw, iv_n), _cross(vv, iv_f))), _add(ia_f, _cross(vw, iv_f))))
+    coriolis = [None] * _N
+    fn = ff = None
+    for i in reversed(range(_N)):
+        fn = forces[i][0] if fn is None else _add(fn, forces[i][0])
+        ff = forces[i][1] if ff is None else _add(ff, forces[i][1])
+        coriolis[i] = _dot(motion[i][0], fn) + _dot(motion[i][1], ff)
+    twist = (_add(vv, _cross(vw, flange)), vw)  # the flange point's velocity, ω of link 7
+    return mass, coriolis, grav, origins + [flange], twist
+
+
+def _cholesky_solve(a, b):
+    """x with a x = b for an SPD matrix given by its lower triangle a[i][j], j ≤ i (scalars)."""
+    n = len(b)
+    low = [[None] * n for _ in range(n)]
+    inv = [None] * n
+    for j in range(n):
+        d = jnp.sqrt(a[j][j] - sum(low[j][k] * low[j][k] for k in range(j)))
+        low[j][j], inv[j] = d, 1.0 / d
+        for i in range(j + 1, n):
+            low[i][j] = (a[i][j] - sum(low[i][k] * low[j][k] for k in range(j))) * inv[j]
+    y = [None] * n
+    for i in range(n):
+        y[i] = (b[i] - sum(low[i][k] * y[k] for k in range(i))) * inv[i]
+    x = [None] * n
+    for i in reversed(range(n)):
+        x[i] = (y[i] - sum(low[k][i] * x[k] for k in range(i + 1, n))) * inv[i]
+    return x
+
+
+def closed_loop(params, q: jax.Array, qd: jax.Array, q_v: jax.Array):
+    """One sample of the PD+g closed loop on the internal model, element-wise.
+
+    Returns (τ̂ (7,) = K_P (q_v − q) − K_D q̇ + g(q), q̈ (7,), points (8, 3), twist (6,) =
+    (ṗ_flange, ω)), as ``dsm``'s array form computes them (``dsm._closed_loop``,
+    ``Kinematics.points``, ``dynamics.ee_jacobian(...) @ q̇``).
+    """
+    mass, coriolis, grav, points, twist = terms(params.model, q, qd)
+    kp, kd = params.kp, params.kd
+    tau = [kp[i] * (q_v[i] - q[i]) - kd[i] * qd[i] + grav[i] for i in range(_N)]
+    qdd = _cholesky_solve(mass, [tau[i] - coriolis[i] - grav[i] for i in range(_N)])
+    stack = jnp.stack
+    return (stack(tau), stack(qdd), stack([stack(p) for p in points]), stack(list(twist[0]) + list(twist[1])))

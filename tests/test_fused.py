@@ -1,0 +1,93 @@
+"""The element-wise closed-loop step (erg_jax.law.fused) against the array form:
+M, C q̇, g, the points and the flange twist (float64), the DSM of one arm in both
+margin layouts, and a vmapped rollout of the evaluator with sampled people."""
+
+import dataclasses
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from erg_jax import config
+from erg_jax.law import dsm, dynamics, fused, robot
+from erg_jax.law.params import Obstacles
+from erg_jax.law import settings as settings_lib
+from erg_jax.sim import rollout as simulate
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+
+
+@pytest.mark.parametrize("cfg", [
+    robot.RobotConfig(),
+    robot.RobotConfig(payload_mass=1.2, payload_com=(0.02, -0.01, 0.04), payload_inertia=(0.003, 0.002, 0.001, 0.0, 0.0, 0.0),
+                      armature=(0.2, 0.15, 0.1, 0.1, 0.05, 0.05, 0.02)),
+])
+def test_terms_equal_the_array_form(cfg):
+    jax.config.update("jax_enable_x64", True)
+    model = dynamics.arm_model(cfg, jnp.float64)
+    rng = np.random.default_rng(5)
+    run = jax.jit(fused.terms)  # the model traced: both robots share one compilation
+    for _ in range(4):
+        q, qd = jnp.asarray(rng.uniform(-2.5, 2.5, 7)), jnp.asarray(rng.uniform(-2.0, 2.0, 7))
+        mass, coriolis, grav, points, twist = run(model, q, qd)
+        m_ref, c_ref, g_ref, kin = dynamics.dynamics_terms(model, q, qd)
+        full = np.array([[mass[max(i, j)][min(i, j)] for j in range(7)] for i in range(7)])
+        np.testing.assert_allclose(full, m_ref, rtol=0, atol=1e-12, err_msg="M")
+        np.testing.assert_allclose(np.asarray(coriolis), c_ref, rtol=0, atol=1e-12, err_msg="C q̇")
+        np.testing.assert_allclose(np.asarray(grav), g_ref, rtol=0, atol=1e-11, err_msg="g")
+        np.testing.assert_allclose(np.asarray(points), kin.points, rtol=0, atol=1e-14, err_msg="points")
+        twist_ref = dynamics.ee_jacobian(model, q, kin) @ qd
+        np.testing.assert_allclose(np.concatenate([np.asarray(twist[0]), np.asarray(twist[1])]), twist_ref,
+                                   rtol=0, atol=1e-13, err_msg="twist")
+
+
+@pytest.mark.parametrize("margins_in_scan", [True, False])
+def test_margin_equals_the_array_form(margins_in_scan):
+    jax.config.update("jax_enable_x64", True)
+    cfg = config.load(ROOT / "configs" / "exp6.toml", [
+        "erg.sample_margin=true", "erg.obstacle_motion='velocity'",
+        "erg.dsm=['torque','joint','joint_speed','ee_speed','wall','sphere','cylinder','energy']",
+        "erg.link_radii=[0.135, 0.110, 0.110, 0.086, 0.086, 0.085, 0.112]"])
+    params, structure = settings_lib.law(cfg.controller, jnp.float64)
+    f = lambda x: jnp.asarray(x, jnp.float64)  # noqa: E731
+    obstacles = Obstacles(wall_normal=f([[-1.0, 0.0, 0.0]]), wall_offset=f([0.4]),
+                          sphere_center=f([[0.55, 0.25, 0.80]]), sphere_radius=f([0.10]),
+                          capsule_start=f([[0.80, 0.20, 0.55]]), capsule_end=f([[0.60, 0.15, 0.40]]),
+                          capsule_radius=f([0.05]))
+    velocities = jax.tree.map(lambda x: 0.3 * jnp.ones_like(x), obstacles)
+    rng = np.random.default_rng(2)
+    q = jnp.asarray([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]) + 0.2 * rng.standard_normal(7)
+    qd, q_v = jnp.asarray(0.5 * rng.standard_normal(7)), q + 0.3
+    out = {}
+    for form in (False, True):
+        s = dataclasses.replace(structure, margins_in_scan=margins_in_scan, elementwise=form)
+        out[form] = jax.jit(lambda q, qd, qv, s=s: dsm.margin(params, s, q, qd, qv, obstacles, velocities))(q, qd, q_v)
+    assert np.isfinite(np.asarray(out[False].terms)).any()
+    np.testing.assert_allclose(np.asarray(out[True].terms), np.asarray(out[False].terms), rtol=0, atol=1e-9,
+                               err_msg="DSM terms")
+    np.testing.assert_allclose(float(out[True].energy), float(out[False].energy), rtol=0, atol=1e-10)
+
+
+def test_vmapped_rollout_equals_the_array_form():
+    """The evaluator's workload (Exp 6, sampled people, float64), 0.3 s, two people vmapped:
+    q, q_v, Δ and the torques agree between the two forms."""
+    over = ["scenario.duration=0.3", "human.start=0.0", "plant.dtype='float64'"]
+    recs = {}
+    for form in ("array", "elementwise"):
+        base = config.build(config.load(ROOT / "configs" / "exp6.toml", over + [f"plant.prediction_form='{form}'"]),
+                            backend="jax")
+        assert base.shape.structure.elementwise == (form == "elementwise")
+        keys = jax.random.split(jax.random.key(3), 2)
+        ex, tracks = config.with_people(base, keys)
+
+        def one(obs, key, ex=ex):
+            world = dataclasses.replace(ex.world, obstacles=obs)
+            return simulate.rollout(ex.params, world, key, ex.shape)
+
+        rec = jax.jit(jax.vmap(one))(tracks, keys)
+        recs[form] = {f: np.asarray(getattr(rec, f)) for f in ("q", "q_v", "delta", "tau_cmd")}
+    assert np.abs(recs["array"]["q_v"][:, -1] - recs["array"]["q_v"][:, 0]).max() > 1e-3, "q_v must move"
+    for f, tol in (("q", 1e-10), ("q_v", 1e-10), ("delta", 1e-8), ("tau_cmd", 1e-8)):
+        np.testing.assert_allclose(recs["elementwise"][f], recs["array"][f], rtol=0, atol=tol, err_msg=f)
