@@ -244,8 +244,7 @@ def predict(params: Params, structure: LawStructure, q, qd, q_v, obstacles: Obst
             q_h, qd_h, worst = carry
             obs_j = _moved(obstacles, velocities, j * dt)
             if structure.elementwise:
-                tau, qdd, pts, twist = fused.closed_loop(params, q_h, qd_h, q_v)
-                m = state_margins(params, structure, q_h, qd_h, tau, pts, twist, obs_j)
+                tau, qdd, m = fused.closed_loop_margins(params, structure, q_h, qd_h, q_v, obs_j)
             else:
                 tau, qdd, _, kin = _closed_loop(params, q_h, qd_h, q_v)
                 m = constraint_margins(params, structure, q_h, qd_h, tau, obs_j, kin)

@@ -33,7 +33,8 @@ import jax.numpy as jnp
 
 from erg_jax.law import robot as robot_lib
 
-__all__ = ["closed_loop", "terms"]
+__all__ = ["closed_loop", "closed_loop_margins", "terms", "state_margins", "point_segment_distance",
+           "segment_segment_distance"]
 
 _N = robot_lib.N_JOINTS
 
@@ -195,3 +196,97 @@ def closed_loop(params, q: jax.Array, qd: jax.Array, q_v: jax.Array):
     qdd = _cholesky_solve(mass, [tau[i] - coriolis[i] - grav[i] for i in range(_N)])
     stack = jnp.stack
     return (stack(tau), stack(qdd), stack([stack(p) for p in points]), stack(list(twist[0]) + list(twist[1])))
+
+
+# ---------------------------------------------------------------- constraint margins, element-wise
+
+
+def _safe_div(num, den, tiny):
+    ok = den > tiny
+    return jnp.where(ok, num / jnp.where(ok, den, 1.0), 0.0)
+
+
+def _safe_norm(v):
+    n2 = _dot(v, v)
+    pos = n2 > 0.0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, n2, 1.0)), 0.0)
+
+
+def _clip01(x):
+    return jnp.clip(x, 0.0, 1.0)
+
+
+def point_segment_distance(p, a, b, tiny):
+    """:func:`erg_jax.law.geometry.point_segment_distance`'s distance, on 3-tuples."""
+    ab = _sub(b, a)
+    lam = _clip01(_safe_div(_dot(_sub(p, a), ab), _dot(ab, ab), tiny))
+    return _safe_norm(_sub(p, _add(a, _scale(lam, ab))))
+
+
+def segment_segment_distance(p0, p1, q0, q1, tiny, eps):
+    """:func:`erg_jax.law.geometry.segment_segment_distance`'s distance, on 3-tuples (the
+    same clamped minimiser: skew formula, the parallel case at the overlap's middle)."""
+    a, b, r = _sub(p1, p0), _sub(q1, q0), _sub(p0, q0)
+    aa, bb, ab = _dot(a, a), _dot(b, b), _dot(a, b)
+    ar, br = _dot(a, r), _dot(b, r)
+    denom = aa * bb - ab * ab
+    skew = denom > 16.0 * eps * aa * bb + tiny
+    lam_skew = _clip01(_safe_div(ab * br - bb * ar, denom, 0.0))
+    lam_par = _clip01(_safe_div(-(ar - 0.5 * ab), aa, tiny))
+    l0, l1 = _safe_div(-ar, aa, tiny), _safe_div(ab - ar, aa, tiny)
+    middle = 0.5 * (_clip01(jnp.minimum(l0, l1)) + _clip01(jnp.maximum(l0, l1)))
+    lam_par = jnp.where(bb > tiny, middle, lam_par)
+    lam = jnp.where(skew, lam_skew, lam_par)
+    mu = _clip01(_safe_div(ab * lam + br, bb, tiny))
+    lam = _clip01(_safe_div(ab * mu - ar, aa, tiny))
+    return _safe_norm(_sub(_add(p0, _scale(lam, a)), _add(q0, _scale(mu, b))))
+
+
+def _min(values):
+    out = values[0]
+    for v in values[1:]:
+        out = jnp.minimum(out, v)
+    return out
+
+
+def state_margins(params, structure, q, qd, tau, points, twist, obstacles):
+    """:func:`erg_jax.law.dsm.state_margins` element-wise: points as 8 3-tuples, twist as
+    (ṗ, ω) 3-tuples, q, qd, tau as (7,) (indexed). Returns the (7,) margins (+inf off/empty)."""
+    dtype = q.dtype
+    inf = jnp.asarray(jnp.inf, dtype)
+    out = [inf] * 7
+    n = range(_N)
+    if structure.has("torque"):
+        out[0] = _min([params.tau_max[i] - jnp.abs(tau[i]) for i in n])
+    if structure.has("joint"):
+        out[1] = _min([jnp.minimum(q[i] - params.q_min[i], params.q_max[i] - q[i]) for i in n])
+    if structure.has("joint_speed"):
+        out[2] = _min([params.qd_max[i] - jnp.abs(qd[i]) for i in n])
+    if structure.has("ee_speed"):
+        out[3] = jnp.minimum(params.v_max - _safe_norm(twist[0]), params.w_max - _safe_norm(twist[1]))
+    n_wall, n_sphere, n_capsule = obstacles.counts
+    r = [params.link_radii[i] for i in n]
+    tiny, eps = float(jnp.finfo(dtype).eps) ** 2, float(jnp.finfo(dtype).eps)
+    if structure.has("wall") and n_wall:
+        radii = [r[0]] + [jnp.maximum(r[i - 1], r[i]) for i in range(1, _N)] + [r[-1]]  # navigation.point_radii
+        out[4] = _min([obstacles.wall_offset[w] - _dot(_vec(obstacles.wall_normal[w]), p) - radius
+                       for w in range(n_wall) for p, radius in zip(points, radii)])
+    if structure.has("sphere") and n_sphere:
+        out[5] = _min([point_segment_distance(_vec(obstacles.sphere_center[j]), points[i], points[i + 1], tiny) - r[i]
+                       - obstacles.sphere_radius[j] for j in range(n_sphere) for i in n])
+    if structure.has("cylinder") and n_capsule:
+        out[6] = _min([segment_segment_distance(points[i], points[i + 1], _vec(obstacles.capsule_start[j]),
+                                                _vec(obstacles.capsule_end[j]), tiny, eps) - r[i]
+                       - obstacles.capsule_radius[j] for j in range(n_capsule) for i in n])
+    return jnp.stack([jnp.asarray(x, dtype) for x in out])
+
+
+def closed_loop_margins(params, structure, q, qd, q_v, obstacles):
+    """One predicted sample element-wise: (τ̂ (7,), q̈ (7,), its margins (7,) as
+    :func:`state_margins`): the in-scan layout's step without array intermediates."""
+    mass, coriolis, grav, points, twist = terms(params.model, q, qd)
+    kp, kd = params.kp, params.kd
+    tau = [kp[i] * (q_v[i] - q[i]) - kd[i] * qd[i] + grav[i] for i in range(_N)]
+    qdd = _cholesky_solve(mass, [tau[i] - coriolis[i] - grav[i] for i in range(_N)])
+    m = state_margins(params, structure, q, qd, tau, points, twist, obstacles)
+    return jnp.stack(tau), jnp.stack(qdd), m
