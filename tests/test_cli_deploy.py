@@ -48,6 +48,21 @@ def test_export_then_drive_with_the_tuned_file(tmp_path, capsys, monkeypatch):
     assert "20 ticks of 1 ms" in capsys.readouterr().out
 
 
+def test_drive_with_the_prediction_in_mujoco(tmp_path, capsys, monkeypatch):
+    """--prediction mujoco reaches the Controller, in the loop's thread and in the ERG process."""
+    built = []
+    init = controller_lib.Controller.__init__
+    monkeypatch.setattr(controller_lib.Controller, "__init__",
+                        lambda self, s, *a, **kw: (built.append(kw.get("prediction")), init(self, s, *a, **kw))[1])
+    assert cli.main(["drive", EXP1, *FAST, "--duration", "0.05", "--prediction", "mujoco", *THREAD]) == 0
+    assert built == ["mujoco"] and "50 ticks of 1 ms" in capsys.readouterr().out
+    log = tmp_path / "process"
+    assert cli.main(["drive", EXP1, *FAST, "--duration", "0.1", "--prediction", "mujoco", "--erg-mode", "process",
+                     "--priority", "none", "--log", str(log)]) == 0
+    timing = json.loads((log / "timing.json").read_text())
+    assert timing["mode"] == "process" and timing["prediction"] == "mujoco" and timing["updates"] >= 5
+
+
 def test_drive_inline_and_the_franka_dry_run(tmp_path, capsys, monkeypatch):
     """drive --erg-mode inline: the update inside the tick, applied at once (thread: above);
     franka --dry-run says it simulated and moves the simulated arm."""

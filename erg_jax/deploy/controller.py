@@ -71,7 +71,8 @@ class Controller:
         if prediction not in PREDICTIONS:
             raise InputError("Controller(prediction)", prediction, f"allowed: {', '.join(PREDICTIONS)}")
         if prediction == "mujoco" and dtype != "float64":
-            raise InputError("Controller(dtype)", dtype, 'prediction = "mujoco" computes in float64: use dtype "float64"')
+            raise InputError("Controller(dtype)", dtype,
+                             'prediction = "mujoco" computes in float64: use dtype "float64"')
         import jax
         import jax.numpy as jnp
         import mujoco

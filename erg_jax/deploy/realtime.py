@@ -399,8 +399,8 @@ class _ErgProcess:
         ctx = mp.get_context("spawn")  # not fork: JAX's threads do not survive a fork
         self._conn, child = ctx.Pipe()
         self._p = ctx.Process(target=_erg_child, name="erg-jax ERG", daemon=True, args=(
-            self._shm.name, ctl.settings, dtype, ctl.structure.margins_in_scan, ctl.prediction, list(references),
-            list(obstacles), substeps, erg_priority, child))
+            self._shm.name, ctl.settings, dtype, ctl.structure.margins_in_scan, getattr(ctl, "prediction", "jax"),
+            list(references), list(obstacles), substeps, erg_priority, child))
         self._p.start()
         self.skipped = 0
         deadline = time.perf_counter() + timeout_s
@@ -708,7 +708,8 @@ def drive(ctl, step: Callable, state, references: Sequence, obstacles: Sequence,
     att = overrun_attribution(loop.tick_start, ends, deadlines, loop.upd_begin, loop.upd_done, dt, upd_tick,
                               shares_gil=mode != "process", switched=switched if nsw else None)
     out = {
-        "mode": mode, "ticks": n_ticks, "updates": s["updates"], "tick_s": dt, "wall_s": wall,
+        "mode": mode, "prediction": getattr(ctl, "prediction", None), "ticks": n_ticks, "updates": s["updates"],
+        "tick_s": dt, "wall_s": wall,
         "real_time_factor": n_ticks * dt / wall, **att, "overrun_fraction": att["overruns"] / n_ticks,
         "late_updates": s["late_updates"], "skipped_updates": s["skipped_updates"], "stale_reads": s["stale_reads"],
         "period_ms": _pct(periods * 1e3), "tick_work_ms": _pct((ends - np.asarray(loop.tick_start)) * 1e3),
