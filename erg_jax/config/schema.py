@@ -102,8 +102,9 @@ PLANT = Section("plant", "the simulated robot", [
             "erg-jax franka) does", ge=0, le=1),
     choice("prediction_form", "array", ("array", "elementwise"),
            "how the evaluator computes each predicted step of the ERG (the same values): array (small matrix "
-           "operations) or elementwise (every quantity a scalar, one arm per lane: several times faster for "
-           "batches on a CPU, compiles longer; README \"Speed\"). The exported controller is unaffected"),
+           "operations) or elementwise (every quantity a scalar, one arm per lane, for accelerators; on a CPU "
+           "measured no faster and twice as long to compile: README \"Speed\"). The exported controller is "
+           "unaffected"),
     section(PLANT_ROBOT),
 ])
 

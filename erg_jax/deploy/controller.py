@@ -58,7 +58,7 @@ class Controller:
     dtype: "float64" or "float32", of the ERG update (the torque is float64).
     margins_in_scan: see :class:`~erg_jax.law.params.LawStructure` (same values).
     prediction: one of :data:`PREDICTIONS`: "mujoco" computes the same update (to
-      ~1e-9, tested) in less than half the time on a CPU (README "Speed"); float64 only.
+      ~1e-9, tested) ~1.4x faster on a 2-core CPU (README "Speed"); float64 only.
     """
 
     def __init__(self, settings: ControllerSettings, dtype: str = "float64", margins_in_scan: bool = False,

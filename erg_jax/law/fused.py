@@ -19,11 +19,14 @@ in the PD+g loop). Tested equal to :mod:`erg_jax.law.dynamics` (float64, ~1e-13)
 and to the array-form prediction through whole rollouts
 (``tests/test_fused.py``).
 
-Measured (``bench --workload layout``, README "Speed"): several times the
-array form's predicted steps per second for vmapped batches on a CPU, but slower
-for one arm (XLA recomputes shared scalars in each output's fusion), and its
-compilation takes longer; so it is a :class:`~erg_jax.law.params.LawStructure`
-choice (``elementwise``), off by default and for the single-instance controller.
+Measured on a 2-core CPU (``bench --workload layout``, README "Speed"): no faster
+than the array form for vmapped batches of 16–64 (XLA's CPU backend recomputes
+shared scalars in each output's fusion; the form pays only where the parameters
+are compile-time constants, which the evaluator's are not), slower for one arm,
+and twice as long to compile. It is meant for accelerators, where the question is
+the number of kernels per step; not measured there yet. So it is a
+:class:`~erg_jax.law.params.LawStructure` choice (``elementwise``), off by default and
+never used by the single-instance controller.
 """
 
 from __future__ import annotations

@@ -156,8 +156,9 @@ class LawStructure:
       its first-order change over half a prediction step (:func:`erg_jax.law.dsm.predict`).
     elementwise: compute each predicted step's closed loop in element-wise scalar form
       (:mod:`erg_jax.law.fused`; speed only, the values agree to ~1e-12 in float64):
-      faster for vmapped batches, slower for one arm and longer to compile
-      (README "Speed"). Set by the config's ``plant.prediction_form``.
+      one arm per lane under vmap, meant for accelerators; on a CPU measured no faster
+      for batches, slower for one arm, twice as long to compile (README "Speed").
+      Set by the config's ``plant.prediction_form``.
     """
 
     dsm: tuple[str, ...] = DSM_TERMS
