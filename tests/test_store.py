@@ -53,6 +53,11 @@ def test_resume_is_refused_across_any_change_and_the_change_is_named():
         store.check_resume("d", fp, other)
     with pytest.raises(ErgJaxError, match="no fingerprint"):
         store.check_resume("d", None, fp)
+    # a --process run joining a folder of other inputs: --force is refused there, so the advice differs
+    with pytest.raises(ErgJaxError, match=r"d: cannot join it as --process 1/2: .*kappa_q.*; give this run another "
+                                          r"--out \(every process of a folder runs the same sweep\)$"):
+        store.check_resume("d", fp, cases[0][0], "join it as --process 1/2",
+                           "give this run another --out (every process of a folder runs the same sweep)")
     assert set(fp["versions"]) == {"jax", "jaxlib", "mujoco", "mujoco-mjx", "erg_jax"}
 
 

@@ -109,12 +109,15 @@ def _flat(x, prefix=""):
     return {prefix: x}
 
 
-def check_resume(folder, old: dict, new: dict) -> None:
+def check_resume(folder, old: dict, new: dict, action: str = "--resume",
+                 remedy: str = "--force to start again") -> None:
     """Raise unless the fingerprint ``new`` equals the stored one ``old``; the message
-    names each part that changed and, for tables, the keys with old → new values."""
+    names each part that changed and, for tables, the keys with old → new values.
+    ``action``: what was refused ("--resume", or joining the folder as ``--process I/N``);
+    ``remedy``: what to do instead."""
     if old is None:
-        raise ErgJaxError(f"{folder}: cannot --resume: its manifest has no fingerprint (written by an older "
-                          f"erg_jax), so its chunks cannot be matched to this run; --force to start again")
+        raise ErgJaxError(f"{folder}: cannot {action}: its manifest has no fingerprint (written by an older "
+                          f"erg_jax), so its chunks cannot be matched to this run; {remedy}")
     changes = []
     for part in new.keys() | old.keys():
         a, b = old.get(part), new.get(part)
@@ -128,8 +131,8 @@ def check_resume(folder, old: dict, new: dict) -> None:
         else:
             changes.append(f"{part} changed: {a!r} -> {b!r}")
     if changes:
-        raise ErgJaxError(f"{folder}: cannot --resume: the stored chunks were made with other inputs: "
-                          + "; ".join(sorted(changes)) + ". Mixing them would mix two experiments; --force to start again")
+        raise ErgJaxError(f"{folder}: cannot {action}: the stored chunks were made with other inputs: "
+                          + "; ".join(sorted(changes)) + f". Mixing them would mix two experiments; {remedy}")
 
 
 def chunk_path(folder, i: int) -> pathlib.Path:

@@ -383,7 +383,11 @@ def run(sw: Sweep, out: pathlib.Path, *, resume: bool = False, force: bool = Fal
     device = provenance.device_info()
     fp = store.fingerprint(sw.text, cfg, pl, ex.backend, dtype, device["device_kind"], drawn)
     if old is not None:
-        store.check_resume(out, old.get("fingerprint"), fp)  # before any chunk is touched
+        if process is None:
+            store.check_resume(out, old.get("fingerprint"), fp)  # before any chunk is touched
+        else:  # --force is refused with --process: another folder is the way out
+            store.check_resume(out, old.get("fingerprint"), fp, f"join it as --process {process[0]}/{process[1]}",
+                               "give this run another --out (every process of a folder runs the same sweep)")
     elif out.exists() and force:
         shutil.rmtree(out)
     moving_target = cfg.pose_reference is not None and cfg.pose_reference["kind"] == "plate"
