@@ -385,6 +385,11 @@ def test_processes_share_a_folder_and_the_last_one_merges_the_same_results(tmp_p
         sweep.parse_process("1-2")
     with pytest.raises(ErgJaxError, match="--force = True: not with --process"):
         sweep.run(sw, multi, quiet=True, force=True, process=(0, 2))
+    other = tmp_path / "other"  # another sweep (seed 5) joining this folder: named, and the way out is another --out
+    other.mkdir()
+    edited = sweep.load(_small(other, SMALL.replace("seed = 4", "seed = 5")))
+    with pytest.raises(ErgJaxError, match=r"cannot join it as --process 0/2: .*sweep file changed.*another --out"):
+        sweep.run(edited, multi, quiet=True, process=(0, 2))
     with pytest.raises(ErgJaxError, match="--coordinator = 'localhost:1': needs --process"):
         sweep.run(sw, tmp_path / "bad", quiet=True, coordinator="localhost:1")
     assert not (tmp_path / "bad").exists(), "refused before anything is written"
