@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from erg_jax import config
-from erg_jax.law import dsm, dynamics, fused, robot
+from erg_jax.law import dsm, dynamics, fused, geometry, robot
 from erg_jax.law.params import Obstacles
 from erg_jax.law import settings as settings_lib
 from erg_jax.sim import rollout as simulate
@@ -41,6 +41,29 @@ def test_terms_equal_the_array_form(cfg):
         twist_ref = dynamics.ee_jacobian(model, q, kin) @ qd
         np.testing.assert_allclose(np.concatenate([np.asarray(twist[0]), np.asarray(twist[1])]), twist_ref,
                                    rtol=0, atol=1e-13, err_msg="twist")
+
+
+def test_segment_distances_equal_the_geometry_module_on_hard_cases():
+    """Random pairs, parallel and anti-parallel overlapping segments, a degenerate (point)
+    segment on either side, and touching ends: the same distances as erg_jax.law.geometry."""
+    jax.config.update("jax_enable_x64", True)
+    rng = np.random.default_rng(9)
+    a = rng.standard_normal((6, 4, 3))
+    a[0, 3] = a[0, 2] + 2.0 * (a[0, 1] - a[0, 0])  # parallel, overlapping
+    a[1, 3] = a[1, 2] - 0.5 * (a[1, 1] - a[1, 0])  # anti-parallel
+    a[2, 1] = a[2, 0]  # the first segment a point
+    a[3, 3] = a[3, 2]  # the second a point
+    a[4, 2] = a[4, 1]  # touching ends
+    a = jnp.asarray(a)
+    tiny, eps = float(jnp.finfo(jnp.float64).eps) ** 2, float(jnp.finfo(jnp.float64).eps)
+    vec = lambda v: (v[0], v[1], v[2])  # noqa: E731
+    ours = jax.vmap(lambda s: fused.segment_segment_distance(vec(s[0]), vec(s[1]), vec(s[2]), vec(s[3]), tiny, eps))(a)
+    want = jax.vmap(lambda s: geometry.segment_segment_distance(s[0], s[1], s[2], s[3])[0])(a)
+    np.testing.assert_allclose(np.asarray(ours), np.asarray(want), rtol=0, atol=1e-14, err_msg="segment-segment")
+    assert float(want[4]) < 1e-12 and float(want.min()) >= 0.0  # touching: 0 up to rounding
+    ours = jax.vmap(lambda s: fused.point_segment_distance(vec(s[0]), vec(s[1]), vec(s[2]), tiny))(a)
+    want = jax.vmap(lambda s: geometry.point_segment_distance(s[0], s[1], s[2])[0])(a)
+    np.testing.assert_allclose(np.asarray(ours), np.asarray(want), rtol=0, atol=1e-14, err_msg="point-segment")
 
 
 @pytest.mark.parametrize("margins_in_scan", [True, False])

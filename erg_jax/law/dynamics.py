@@ -37,6 +37,7 @@ __all__ = [
     "gravity",
     "dynamics_terms",
     "spd_solve",
+    "cholesky_solve_entries",
     "SOLVERS",
     "use_solver",
     "solver",
@@ -297,17 +298,26 @@ def spd_solve(a: jax.Array, b: jax.Array) -> jax.Array:
     if solver() == "lu":
         return jnp.linalg.solve(a, b)
     n = a.shape[-1]
+    return jnp.stack(cholesky_solve_entries(lambda i, j: a[i, j], [b[i] for i in range(n)]))
+
+
+def cholesky_solve_entries(entry, b: list) -> list:
+    """The unrolled Cholesky solve of :func:`spd_solve` on scalars: ``entry(i, j)`` gives
+    a[i, j] for j ≤ i (only the lower triangle is read), ``b`` is a list of n scalars;
+    returns x as a list (used as well by :mod:`erg_jax.law.fused`, whose matrices are
+    nested lists of scalars)."""
+    n = len(b)
     low = [[None] * n for _ in range(n)]
     inv_diag = [None] * n
     for j in range(n):
-        d = jnp.sqrt(a[j, j] - sum(low[j][k] * low[j][k] for k in range(j)))
+        d = jnp.sqrt(entry(j, j) - sum(low[j][k] * low[j][k] for k in range(j)))
         low[j][j], inv_diag[j] = d, 1.0 / d
         for i in range(j + 1, n):
-            low[i][j] = (a[i, j] - sum(low[i][k] * low[j][k] for k in range(j))) * inv_diag[j]
+            low[i][j] = (entry(i, j) - sum(low[i][k] * low[j][k] for k in range(j))) * inv_diag[j]
     y = [None] * n
     for i in range(n):  # L y = b
         y[i] = (b[i] - sum(low[i][k] * y[k] for k in range(i))) * inv_diag[i]
     x = [None] * n
     for i in reversed(range(n)):  # Lᵀ x = y
         x[i] = (y[i] - sum(low[k][i] * x[k] for k in range(i + 1, n))) * inv_diag[i]
-    return jnp.stack(x)
+    return x

@@ -34,6 +34,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from erg_jax.law import dynamics
 from erg_jax.law import robot as robot_lib
 
 __all__ = ["closed_loop", "closed_loop_margins", "terms", "state_margins", "point_segment_distance",
@@ -167,25 +168,6 @@ def terms(model, q, qd):
     return mass, coriolis, grav, origins + [flange], twist
 
 
-def _cholesky_solve(a, b):
-    """x with a x = b for an SPD matrix given by its lower triangle a[i][j], j ≤ i (scalars)."""
-    n = len(b)
-    low = [[None] * n for _ in range(n)]
-    inv = [None] * n
-    for j in range(n):
-        d = jnp.sqrt(a[j][j] - sum(low[j][k] * low[j][k] for k in range(j)))
-        low[j][j], inv[j] = d, 1.0 / d
-        for i in range(j + 1, n):
-            low[i][j] = (a[i][j] - sum(low[i][k] * low[j][k] for k in range(j))) * inv[j]
-    y = [None] * n
-    for i in range(n):
-        y[i] = (b[i] - sum(low[i][k] * y[k] for k in range(i))) * inv[i]
-    x = [None] * n
-    for i in reversed(range(n)):
-        x[i] = (y[i] - sum(low[k][i] * x[k] for k in range(i + 1, n))) * inv[i]
-    return x
-
-
 def closed_loop(params, q: jax.Array, qd: jax.Array, q_v: jax.Array):
     """One sample of the PD+g closed loop on the internal model, element-wise.
 
@@ -193,12 +175,19 @@ def closed_loop(params, q: jax.Array, qd: jax.Array, q_v: jax.Array):
     (ṗ_flange, ω)), as ``dsm``'s array form computes them (``dsm._closed_loop``,
     ``Kinematics.points``, ``dynamics.ee_jacobian(...) @ q̇``).
     """
+    tau, qdd, points, twist = _step(params, q, qd, q_v)
+    stack = jnp.stack
+    return (stack(tau), stack(qdd), stack([stack(p) for p in points]), stack(list(twist[0]) + list(twist[1])))
+
+
+def _step(params, q, qd, q_v):
+    """τ̂ and q̈ (lists of 7 scalars), the points and the twist of one sample."""
     mass, coriolis, grav, points, twist = terms(params.model, q, qd)
     kp, kd = params.kp, params.kd
     tau = [kp[i] * (q_v[i] - q[i]) - kd[i] * qd[i] + grav[i] for i in range(_N)]
-    qdd = _cholesky_solve(mass, [tau[i] - coriolis[i] - grav[i] for i in range(_N)])
-    stack = jnp.stack
-    return (stack(tau), stack(qdd), stack([stack(p) for p in points]), stack(list(twist[0]) + list(twist[1])))
+    rhs = [tau[i] - coriolis[i] - grav[i] for i in range(_N)]  # g cancels in the PD+g loop
+    qdd = dynamics.cholesky_solve_entries(lambda i, j: mass[i][j], rhs)
+    return tau, qdd, points, twist
 
 
 # ---------------------------------------------------------------- constraint margins, element-wise
@@ -287,9 +276,6 @@ def state_margins(params, structure, q, qd, tau, points, twist, obstacles):
 def closed_loop_margins(params, structure, q, qd, q_v, obstacles):
     """One predicted sample element-wise: (τ̂ (7,), q̈ (7,), its margins (7,) as
     :func:`state_margins`): the in-scan layout's step without array intermediates."""
-    mass, coriolis, grav, points, twist = terms(params.model, q, qd)
-    kp, kd = params.kp, params.kd
-    tau = [kp[i] * (q_v[i] - q[i]) - kd[i] * qd[i] + grav[i] for i in range(_N)]
-    qdd = _cholesky_solve(mass, [tau[i] - coriolis[i] - grav[i] for i in range(_N)])
+    tau, qdd, points, twist = _step(params, q, qd, q_v)
     m = state_margins(params, structure, q, qd, tau, points, twist, obstacles)
     return jnp.stack(tau), jnp.stack(qdd), m
