@@ -6,8 +6,7 @@ sampled people, one wall, link capsules, float32 on an accelerator) and writes
 ``DIR/<date>-<device>-profile.json`` after every figure:
 
 - ``hlo``: the compiled chunk function's loops (XLA's optimized HLO), per 7×7
-  solver layout (:data:`erg_jax.law.dynamics.SOLVERS`: "lu", the layout before,
-  and today's "cholesky"): for each ``while`` its trip count and what its body
+  layout of ``bench --workload layout`` ("lu", "cholesky", "elementwise"): for each ``while`` its trip count and what its body
   launches per iteration (fusions, library calls by target, other kernels). The loop of 100 iterations is the
   prediction, the one of 10 the plant's substeps.
 - ``step_cost``: XLA's ``cost_analysis()`` of one predicted step (closed-loop
@@ -118,7 +117,7 @@ def main(argv=None) -> dict:
     from erg_jax import config, files, provenance
     from erg_jax.app import bench
     from erg_jax.batch import evaluate
-    from erg_jax.law import dsm, dynamics
+    from erg_jax.law import dsm, fused
 
     dtype = args.dtype or ("float64" if jax.default_backend() == "cpu" else "float32")
     out_dir = pathlib.Path(args.out)
@@ -137,19 +136,21 @@ def main(argv=None) -> dict:
     base = bench.sweep_experiment(dtype, "jax", args.duration)
     n_upd, n_pred = base.shape.n_updates, base.shape.structure.n_pred
 
-    # 1. the chunk function's loops, from the optimized HLO
+    # 1. the chunk function's loops, from the optimized HLO, per layout (bench.layout_main's set)
     keys = jax.random.split(jax.random.key(0), 16)
-    ex, tracks = config.with_people(base, keys)
-    params = evaluate.stack_params(ex.params, {"kappa_s": np.linspace(100.0, 200.0, 4)})
     idx = jnp.zeros(64, jnp.int32)
     result["hlo"] = {}
-    for solver in ("lu", "cholesky"):  # the layout before beside the fused one
-        with dynamics.use_solver(solver):
+    for name, (_, ctx) in bench._layouts().items():
+        with ctx():
+            ex, tracks = config.with_people(bench.sweep_experiment(dtype, "jax", args.duration), keys)
+            params = evaluate.stack_params(ex.params, {"kappa_s": np.linspace(100.0, 200.0, 4)})
             fn = evaluate._make_chunk_fn(ex, tracks, None, 0.05, 0.02, tuple(jax.local_devices()[:1]))
             t0 = time.perf_counter()
             compiled = fn.lower(params, tracks, keys, {}, None, idx, idx).compile()  # no model error, no own worlds
-        result["hlo"][solver] = {"compile_s_batch64": time.perf_counter() - t0, "loops": hlo_loops(compiled.as_text())}
+        result["hlo"][name] = {"compile_s_batch64": time.perf_counter() - t0, "loops": hlo_loops(compiled.as_text())}
         save()
+    ex, tracks = config.with_people(base, keys)
+    params = evaluate.stack_params(ex.params, {"kappa_s": np.linspace(100.0, 200.0, 4)})
 
     # 2. one predicted step's cost per arm
     p0 = jax.tree.map(lambda x: x[0], params)
@@ -160,13 +161,26 @@ def main(argv=None) -> dict:
         tau, qdd, _, kin = dsm._closed_loop(p0, q, qd, q_v)
         return dsm.constraint_margins(p0, structure, q, qd, tau, obs0, kin), qdd
 
+    def step_elementwise(q, qd, q_v):  # the same step in erg_jax.law.fused's scalar form
+        _, qdd, m = fused.closed_loop_margins(p0, structure, q, qd, q_v, obs0)
+        return m, qdd
+
     b = 4096
     q = jnp.broadcast_to(ex.world.q0, (b, 7)) + 0.01
-    cost = jax.jit(jax.vmap(step)).lower(q, q * 0.1, q).compile().cost_analysis()
-    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-    result["step_cost"] = {"batch": b, "flops_per_arm": float(cost.get("flops", np.nan)) / b,
-                           "bytes_accessed_per_arm": float(cost.get("bytes accessed", np.nan)) / b,
-                           "transcendentals_per_arm": float(cost.get("transcendentals", np.nan)) / b}
+
+    def cost_of(fn):
+        cost = jax.jit(fn).lower(q, q * 0.1, q).compile().cost_analysis()
+        cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+        return {"batch": b, "flops_per_arm": float(cost.get("flops", np.nan)) / b,
+                "bytes_accessed_per_arm": float(cost.get("bytes accessed", np.nan)) / b,
+                "transcendentals_per_arm": float(cost.get("transcendentals", np.nan)) / b}
+
+    result["step_cost"] = cost_of(jax.vmap(step))
+    save()
+    try:
+        result["step_cost_elementwise"] = cost_of(jax.vmap(step_elementwise))
+    except Exception as e:  # noqa: BLE001 - the array form's figure stands without it
+        result["step_cost_elementwise"] = {"error": f"{type(e).__name__}: {e}"}
     save()
 
     # 3. the card's copy bandwidth, measured

@@ -1,0 +1,48 @@
+"""``bench --workload peers`` (issue 15 item 5): each implementation's q̈ against MuJoCo C
+(a loop of ``mj_forward``) on the same states, float64; the written file; an absent peer."""
+
+import json
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from erg_jax.app import peers
+
+
+def test_implementations_equal_mujoco_c():
+    jax.config.update("jax_enable_x64", True)
+    q, qd, tau = peers.inputs(3, "float64", seed=5)
+    ref = peers.mujoco_qacc(q, qd, tau)
+    # the reference itself: M q̈ + C q̇ + g = τ through MuJoCo's own functions, row by row
+    assert np.all(np.isfinite(ref)) and np.max(np.abs(ref)) > 1.0
+    impls = peers.implementations("float64", ("erg_jax", "erg_jax_constant", "erg_jax_elementwise", "mjx"))
+    for name, (fn, model, _) in impls.items():
+        got = np.asarray(fn(model, q, qd, tau))
+        assert got.shape == (3, 7)
+        np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-9 * np.max(np.abs(ref)), err_msg=name)
+        # vmapped == looped
+        for i in range(3):
+            one = np.asarray(fn(model, q[i:i + 1], qd[i:i + 1], tau[i:i + 1]))[0]
+            np.testing.assert_allclose(one, got[i], rtol=1e-12, atol=1e-12 * np.max(np.abs(ref)), err_msg=name)
+
+
+def test_main_writes_rows_and_names_an_absent_peer(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "frax", None)  # import frax → ImportError, as where it is not installed
+    monkeypatch.setitem(sys.modules, "frax.robots.franka_panda", None)
+    result = peers.main(tmp_path, batches=[3], repeats=2, names=("erg_jax", "frax"), check=3)
+    (path,) = tmp_path.glob("*-peers.json")
+    saved = json.loads(path.read_text())
+    assert saved["rows"] == result["rows"]
+    assert "frax not importable" in saved["implementations"]["frax"]["unavailable"]
+    (row,) = saved["rows"]
+    assert row["implementation"] == "erg_jax" and row["batch"] == 3 and row["time_ratio_to_erg_jax"] == 1.0
+    assert row["evaluations_per_s"] == pytest.approx(3 / row["median_s"])
+    agree = saved["agreement"]["erg_jax"]
+    assert agree["states"] == 3 and agree["max_abs_diff_qacc"] < 1e-9 * agree["max_abs_qacc"]
+
+
+def test_unknown_implementation_is_named():
+    with pytest.raises(Exception, match="'bogus'|bogus.*must be among"):
+        peers.implementations("float64", ("bogus",))
