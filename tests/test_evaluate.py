@@ -74,7 +74,7 @@ def test_evaluate_equals_a_loop_of_single_rollouts():
 
 def test_plan_refuses_a_rollout_that_cannot_fit():
     ex, params, tracks, keys = _setup()
-    with pytest.raises(evaluate.ChunkTooLarge, match="more than the memory budget of 0 MiB"):
+    with pytest.raises(evaluate.ChunkTooLarge, match="record alone needs .* more than the memory budget of 0.000954 MiB"):
         evaluate.plan(ex, 2, 3, tracks, budget=1000)
     pl = evaluate.plan(ex, 2, 3, tracks, chunk=100)
     assert pl.chunk == 6 and pl.n_chunks == 1
@@ -97,6 +97,25 @@ for k in one:
 np.savez({out!r}, **four)
 print("ok", evaluate.plan(ex, 2, 3, tracks, chunk=4, devices=jax.devices()).chunk)
 """
+
+
+def test_plan_measures_the_compiled_chunk_where_the_guess_binds():
+    ex, params, tracks, keys = _setup()
+    per = evaluate.record_bytes(ex, tracks)
+    assert evaluate.plan(ex, 2, 3, tracks).rule == "guess", "a small run under the default budget compiles nothing"
+    budget = int(7.5 * per)  # the guess (3 x the record) fits 2 of the 6 pairs
+    guess = evaluate.plan(ex, 2, 3, tracks, budget=budget, measure=False)
+    assert (guess.chunk, guess.rule, guess.measured_bytes_per_pair) == (2, "guess", None)
+    pl = evaluate.plan(ex, 2, 3, tracks, budget=budget)
+    assert pl.rule == "measured" and pl.measured_bytes_per_pair >= per, "the record itself is held"
+    assert pl.chunk == min(6, budget // pl.measured_bytes_per_pair) and pl.chunk > guess.chunk
+    assert pl.n_chunks == -(-6 // pl.chunk)
+    # XLA's own account of the chunk chosen (compiled at that size, not the probe's): it fits the budget
+    fn = evaluate._make_chunk_fn(ex, tracks, (), 0.05, 0.02, tuple(jax.local_devices()[:1]))
+    idx = jnp.zeros(pl.chunk, jnp.int32)
+    stats = fn.lower(params, tracks, keys, {}, None, idx, idx).compile().memory_analysis()
+    used = stats.argument_size_in_bytes + stats.output_size_in_bytes + stats.temp_size_in_bytes - stats.alias_size_in_bytes
+    assert per * pl.chunk <= used <= budget
 
 
 def test_sharded_over_four_cpu_devices_equals_unsharded(tmp_path):

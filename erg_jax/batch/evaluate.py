@@ -9,11 +9,18 @@ plant, static setup).
 
 Chunking: the P·S pairs are evaluated in chunks of a fixed size (one compiled
 shape; the last chunk is padded with repeats of its first pair and trimmed).
-The chunk size is the requested one, lowered to what fits the memory budget:
-a rollout's per-update record times its length, times a safety factor of 3
-for XLA's temporaries, against half the device's memory (``bytes_limit``) on
-an accelerator or a quarter of the machine's RAM on a CPU. If even one
-rollout does not fit, :class:`ChunkTooLarge` is raised before compiling.
+The chunk size is the requested one, lowered to what fits the memory budget
+(half the device's memory, ``bytes_limit``, on an accelerator; a quarter of the
+machine's RAM on a CPU). First guess: a rollout's per-update record times its
+length, times a safety factor of 3 for XLA's temporaries. Where that guess binds
+(the chunk is cut to fit) or the chunk would take over a quarter of the budget,
+the chunk function is compiled once at a probe of up to 1,024 pairs per device
+and XLA's buffer assignment (``memory_analysis()``: arguments + outputs +
+temporaries − aliased) divided by the probe's pairs gives the bytes per pair
+(the fixed part counted in: an upper bound), which then sets the chunk
+(``Plan.rule = "measured"``; remembered per experiment and input shapes). If
+even one rollout's record does not fit, :class:`ChunkTooLarge` is raised before
+compiling; if the measured pair does not, after the probe.
 
 Sharding: each chunk's pair indices are split over all local devices along a
 1-D mesh (``jax.sharding.NamedSharding``), the parameter and scenario arrays
@@ -71,7 +78,7 @@ from erg_jax.sim import rollout as simulate
 from erg_jax.errors import ErgJaxError
 
 __all__ = ["evaluate", "world_of", "true_robot", "Plan", "plan", "ChunkTooLarge", "record_bytes", "stack_params",
-           "set_params", "memory_budget", "WORLD_FIELDS", "check_worlds"]
+           "set_params", "memory_budget", "measured_pair_bytes", "WORLD_FIELDS", "check_worlds"]
 
 _SAFETY = 3.0
 
@@ -137,7 +144,10 @@ def memory_budget(device=None) -> int:
 
 @dataclasses.dataclass(frozen=True)
 class Plan:
-    """How P·S pairs are cut: ``chunk`` pairs per call, ``n_chunks`` calls, over ``devices``."""
+    """How P·S pairs are cut: ``chunk`` pairs per call, ``n_chunks`` calls, over ``devices``.
+    ``bytes_per_rollout``: one rollout's record; ``measured_bytes_per_pair``: XLA's bytes per
+    pair of a compiled probe chunk (None: not measured); ``rule``: what set the chunk ("guess":
+    the record × 3, "measured": the probe)."""
 
     n_params: int
     n_scenarios: int
@@ -146,6 +156,8 @@ class Plan:
     devices: tuple
     bytes_per_rollout: int
     budget: int
+    measured_bytes_per_pair: int | None = None
+    rule: str = "guess"
 
     @property
     def n_pairs(self) -> int:
@@ -153,26 +165,82 @@ class Plan:
 
 
 def plan(ex, n_params: int, n_scenarios: int, tracks=None, chunk: int | None = None, budget: int | None = None,
-         devices=None, worlds=None) -> Plan:
-    """Choose the chunk size (see the module docstring); raises before compiling."""
+         devices=None, worlds=None, measure: bool = True) -> Plan:
+    """Choose the chunk size (see the module docstring: the guess, then XLA's measured buffers
+    where the guess binds or the chunk is large; ``measure=False``: the guess only)."""
     devices = tuple(devices or jax.local_devices())
     n_dev = len(devices)
     per = record_bytes(ex, tracks, worlds)
     budget = memory_budget(devices[0]) if budget is None else int(budget)
-    fits = int(budget // (_SAFETY * per))  # per device
-    if fits < 1:
-        raise ChunkTooLarge(
-            f"one rollout needs about {_SAFETY * per / 2**20:.0f} MiB ({per / 2**20:.0f} MiB of record x {_SAFETY:g}), "
-            f"more than the memory budget of {budget / 2**20:.0f} MiB per device: shorten scenario.duration or use "
-            f"a device with more memory"
-        )
     n_pairs = n_params * n_scenarios
     want = n_pairs if chunk is None else int(chunk)
     if want < 1:
         raise ErgJaxError(f"chunk = {chunk!r}: must be a positive number of rollouts")
-    size = min(want, fits * n_dev, -(-n_pairs // n_dev) * n_dev)
-    size = max(n_dev, (size // n_dev) * n_dev)
-    return Plan(n_params, n_scenarios, size, -(-n_pairs // size), devices, per, budget)
+    if per > budget:
+        raise ChunkTooLarge(
+            f"one rollout's record alone needs {per / 2**20:.3g} MiB, more than the memory budget of "
+            f"{budget / 2**20:.3g} MiB per device: shorten scenario.duration or use a device with more memory")
+    cap = min(want, -(-n_pairs // n_dev) * n_dev)  # the most a chunk could hold
+
+    def sized(fits):
+        size = min(cap, fits * n_dev)
+        return max(n_dev, (size // n_dev) * n_dev)
+
+    fits = int(budget // (_SAFETY * per))  # per device
+    size = sized(fits)
+    if not measure or (fits * n_dev >= cap and _SAFETY * per * (size // n_dev) <= budget / 4):
+        if fits < 1:
+            raise ChunkTooLarge(
+                f"one rollout needs about {_SAFETY * per / 2**20:.0f} MiB ({per / 2**20:.0f} MiB of record x "
+                f"{_SAFETY:g}), more than the memory budget of {budget / 2**20:.0f} MiB per device: shorten "
+                f"scenario.duration or use a device with more memory")
+        return Plan(n_params, n_scenarios, size, -(-n_pairs // size), devices, per, budget)
+    pair = measured_pair_bytes(ex, tracks, worlds, devices[0], min(1024, max(1, size // n_dev)))
+    fits = int(budget // pair)
+    if fits < 1:
+        raise ChunkTooLarge(
+            f"one rollout needs {pair / 2**20:.3g} MiB as compiled (XLA's buffers per pair of a probe chunk), more "
+            f"than the memory budget of {budget / 2**20:.3g} MiB per device: shorten scenario.duration or use a "
+            f"device with more memory")
+    size = sized(fits)
+    return Plan(n_params, n_scenarios, size, -(-n_pairs // size), devices, per, budget, pair, "measured")
+
+
+_PAIR_BYTES: dict = {}  # id(ex), input shapes, device, probe → (ex, bytes per pair)
+
+
+def measured_pair_bytes(ex, tracks=None, worlds=None, device=None, probe: int = 1024) -> int:
+    """Bytes per pair of the chunk function compiled for ``probe`` pairs on one device:
+    XLA's buffer assignment (``memory_analysis()``: arguments + outputs + temporaries −
+    aliased) over ``probe``, rounded up. The fixed part (replicated inputs, code) is spread
+    over the probe's pairs, so this bounds a larger chunk's need per pair from above.
+    Compiles once per experiment, input shapes, device and probe (remembered)."""
+    device = device or jax.local_devices()[0]
+    key = (id(ex), _signature(tracks), tuple(sorted(worlds or ())), _signature(worlds), str(device), int(probe))
+    hit = _PAIR_BYTES.get(key)
+    if hit is not None and hit[0] is ex:
+        return hit[1]
+    n_scen = 1
+    for tree in (tracks, worlds):
+        if tree is not None:
+            n_scen = int(jax.tree.leaves(tree)[0].shape[0])
+    params = jax.tree.map(lambda x: jnp.asarray(x)[None], ex.params)
+    keys = jax.vmap(jax.random.key)(jnp.arange(n_scen))
+    idx = jnp.zeros(int(probe), jnp.int32)
+    worlds = check_worlds(ex, worlds, tracks)
+    fn = _make_chunk_fn(ex, tracks, (), ex.config.metrics["target_tolerance"], ex.config.metrics["moving_threshold"],
+                        (device,))
+    with jax.default_device(device):
+        stats = fn.lower(params, tracks, keys, {}, worlds, idx, idx).compile().memory_analysis()
+    if stats is None:  # a backend without buffer statistics: the guess stands
+        return int(math.ceil(_SAFETY * record_bytes(ex, tracks, worlds)))
+    used = (stats.argument_size_in_bytes + stats.output_size_in_bytes + stats.temp_size_in_bytes
+            - stats.alias_size_in_bytes)
+    pair = int(-(-used // int(probe)))
+    if len(_PAIR_BYTES) >= 16:
+        _PAIR_BYTES.pop(next(iter(_PAIR_BYTES)))
+    _PAIR_BYTES[key] = (ex, pair)
+    return pair
 
 
 _FNS: dict = {}  # id(ex), ... → (ex, jitted chunk function): compiled once per experiment
