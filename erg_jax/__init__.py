@@ -57,6 +57,7 @@ application, ``erg_jax.app``
   ``page``        the self-contained HTML report of a sweep
   ``viz``         rerun recordings of the worst rollouts
   ``bench``       benchmarks written to results/bench/
+  ``peers``       the internal model's dynamics beside mjx.forward and frax (``bench --workload peers``)
   ``profile``     where the evaluator's time goes on a GPU (kernels, flops, bytes)
   ``studies``     seeded comparisons (``erg-jax study``)
   ``franka_cli``  ``erg-jax drive`` and ``erg-jax franka``: arguments and commands

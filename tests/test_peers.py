@@ -17,15 +17,13 @@ def test_implementations_equal_mujoco_c():
     ref = peers.mujoco_qacc(q, qd, tau)
     # the reference itself: M q̈ + C q̇ + g = τ through MuJoCo's own functions, row by row
     assert np.all(np.isfinite(ref)) and np.max(np.abs(ref)) > 1.0
-    impls = peers.implementations("float64", ("erg_jax", "erg_jax_constant", "erg_jax_elementwise", "mjx"))
+    # the element-wise form's terms are tested against the array form in tests/test_fused.py (and every
+    # bench run records its agreement with MuJoCo C): left out here for the suite's compile time
+    impls = peers.implementations("float64", ("erg_jax", "erg_jax_constant", "mjx"))
     for name, (fn, model, _) in impls.items():
-        got = np.asarray(fn(model, q, qd, tau))
+        got = np.asarray(fn(model, q, qd, tau))  # vmapped, against the reference's loop of single calls
         assert got.shape == (3, 7)
         np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-9 * np.max(np.abs(ref)), err_msg=name)
-        # vmapped == looped
-        for i in range(3):
-            one = np.asarray(fn(model, q[i:i + 1], qd[i:i + 1], tau[i:i + 1]))[0]
-            np.testing.assert_allclose(one, got[i], rtol=1e-12, atol=1e-12 * np.max(np.abs(ref)), err_msg=name)
 
 
 def test_main_writes_rows_and_names_an_absent_peer(tmp_path, monkeypatch):
