@@ -65,6 +65,25 @@ def test_time_to_target_is_from_the_step_to_the_last_entry_into_the_band():
     np.testing.assert_allclose(_ttt(e, [10]), [0.51], rtol=1e-12)
 
 
+def test_time_to_target_equals_a_brute_force_over_random_steps():
+    """Per step, scan its rows by hand: random errors, ascending starts with repeats, a start at
+    row 0 and starts past the end (the evaluator's moving references step at every update)."""
+    rng = np.random.default_rng(3)
+    for trial in range(40):
+        n = int(rng.integers(1, 60))
+        err = np.where(rng.uniform(size=n) < rng.uniform(0.1, 0.9), 0.3, 0.01)
+        starts = np.sort(rng.integers(0, n + 3, size=int(rng.integers(1, 12))))
+        if trial % 4 == 0:
+            starts[0] = 0
+        want = []
+        for j, start in enumerate(starts):
+            end = starts[j + 1] if j + 1 < len(starts) else n
+            rows = [i for i in range(start, min(end, n)) if err[i] >= TOL]
+            settled = (rows[-1] + 1) if rows else start
+            want.append((settled - start) * T_ERG if settled < end and start < n else np.nan)
+        np.testing.assert_allclose(_ttt(err, starts), want, rtol=1e-12, atol=1e-15, err_msg=f"{trial}: {starts}")
+
+
 def test_leaving_the_band_again_resets_the_settling_time():
     # in the band at 30, out again at 50–55, in for good from 56: settled at 56
     bad = np.zeros(N, bool)

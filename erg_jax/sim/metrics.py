@@ -83,22 +83,23 @@ METRIC_DOCS = {
 def time_to_target(record: Record, ref_start: jax.Array, tolerance: float, t_erg: float) -> jax.Array:
     """(K,) s: per reference step, the time from its start after which
     ‖q_r − q‖ stays below ``tolerance`` until the next step (or the end);
-    NaN if it never does.
+    NaN if it never does. ``ref_start``: (K,) update indices, ascending.
     """
     err = safe_norm(record.q_r - record.q)  # (T,)
     n = err.shape[0]
+    k = ref_start.shape[0]
     idx = jnp.arange(n)
     ends = jnp.concatenate([ref_start[1:], jnp.array([n], ref_start.dtype)])
-
-    def one(start, end):
-        inside = (idx >= start) & (idx < end)
-        bad = inside & (err >= tolerance)
-        last_bad = jnp.max(jnp.where(bad, idx, start - 1))
-        settled = last_bad + 1
-        ok = (settled < end) & (start < n)
-        return jnp.where(ok, (settled - start) * t_erg, jnp.nan)
-
-    return jax.vmap(one)(ref_start, ends)
+    # O(T + K), not (K, T): a moving reference steps at every update (K = T: 4 MB a rollout of 10 s).
+    # Row i belongs to the last step started at or before it (the starts ascend; a step that
+    # a later one starts at the same row owns no row); each step's last row outside the band:
+    seg = jnp.searchsorted(ref_start, idx, side="right") - 1  # -1: before the first step
+    bad = (err >= tolerance) & (seg >= 0)
+    last_bad = jax.ops.segment_max(jnp.where(bad, idx, -1), jnp.maximum(seg, 0), num_segments=k,
+                                   indices_are_sorted=True)
+    settled = jnp.maximum(last_bad, ref_start - 1) + 1
+    ok = (settled < ends) & (ref_start < n)
+    return jnp.where(ok, (settled - ref_start) * t_erg, jnp.nan)
 
 
 def energy_ratio(v, robot_mass, body_mass, energy_limit):
