@@ -184,6 +184,10 @@ def test_random_mode_equals_a_loop_of_single_rollouts(small):
         assert got["plant_margins"].shape == (1, CHUNK, 7)
     with pytest.raises(ErgJaxError, match=r"worlds: 'plant' is not a World field a scenario may carry"):
         evaluate.evaluate(ex, jax.tree.map(lambda x: x[None], ex.params), worlds={"plant": 1})
+    two = np.concatenate([np.asarray(w["ref_q"][:3])] * 2, axis=1)  # two references per world
+    with pytest.raises(ErgJaxError, match=r"worlds\['ref_start'\]\[1\] = \[5, 2\]: the starts must not decrease"):
+        evaluate.evaluate(ex, jax.tree.map(lambda x: x[None], ex.params),
+                          worlds={"q0": w["q0"][:3], "ref_q": two, "ref_start": np.array([[0, 5], [5, 2], [1, 1]])})
     with pytest.raises(ErgJaxError, match=r"every field needs the same leading axis S"):
         evaluate.evaluate(ex, jax.tree.map(lambda x: x[None], ex.params),
                           worlds={"q0": w["q0"][:2], "ref_q": w["ref_q"][:3], "ref_start": w["ref_start"][:3]})

@@ -451,6 +451,11 @@ def check_worlds(ex, worlds: dict | None, tracks=None) -> dict | None:
             a = np.asarray(v)
             if a.ndim != 2 or a.shape[1] < 1 or a.dtype.kind not in "iu":
                 raise ErgJaxError(f"worlds['ref_start']: shape {a.shape} of {a.dtype}, must be (S, K) integers, K ≥ 1")
+            down = np.argwhere(np.diff(a, axis=1) < 0)
+            if down.size:
+                s_, j = (int(x) for x in down[0])
+                raise ErgJaxError(f"worlds['ref_start'][{s_}] = {a[s_].tolist()}: the starts must not decrease "
+                                  f"(reference {j + 1} starts before reference {j})")
             out[k] = jnp.asarray(a, jnp.int32)
         else:
             a = np.shape(v)
