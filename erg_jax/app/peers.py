@@ -149,7 +149,7 @@ def implementations(dtype: str, names=IMPLEMENTATIONS) -> dict:
             out[name] = (jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0))), None,
                          "frax.Manipulator.mass_matrix + nonlinear_bias + a Cholesky solve (frax's Panda URDF)")
         else:
-            raise InputError("--peers", name, f"must be among {list(IMPLEMENTATIONS)}")
+            raise InputError("implementation", name, f"must be among {list(IMPLEMENTATIONS)}")
     return out
 
 
