@@ -69,10 +69,10 @@ def test_time_to_target_equals_a_brute_force_over_random_steps():
     """Per step, scan its rows by hand: random errors, ascending starts with repeats, a start at
     row 0 and starts past the end (the evaluator's moving references step at every update)."""
     rng = np.random.default_rng(3)
+    n, k = 40, 8  # one shape for every trial: one compilation
     for trial in range(40):
-        n = int(rng.integers(1, 60))
         err = np.where(rng.uniform(size=n) < rng.uniform(0.1, 0.9), 0.3, 0.01)
-        starts = np.sort(rng.integers(0, n + 3, size=int(rng.integers(1, 12))))
+        starts = np.sort(rng.integers(0, n + 3 if trial % 2 else n // 3, size=k))
         if trial % 4 == 0:
             starts[0] = 0
         want = []
