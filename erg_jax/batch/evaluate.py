@@ -455,7 +455,7 @@ def check_worlds(ex, worlds: dict | None, tracks=None) -> dict | None:
             if down.size:
                 s_, j = (int(x) for x in down[0])
                 raise ErgJaxError(f"worlds['ref_start'][{s_}] = {a[s_].tolist()}: the starts must not decrease "
-                                  f"(reference {j + 1} starts before reference {j})")
+                                  f"(entry {j + 1} is below entry {j})")
             out[k] = jnp.asarray(a, jnp.int32)
         else:
             a = np.shape(v)
