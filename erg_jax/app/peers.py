@@ -179,6 +179,7 @@ def main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=None, re
     for name, impl in impls.items():
         if isinstance(impl, str):
             result["implementations"][name] = {"unavailable": impl}
+            print(f"{name:20s} not measured: {impl}", flush=True)
             continue
         fn, model, how = impl
         result["implementations"][name] = {"how": how}
