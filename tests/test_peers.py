@@ -9,14 +9,25 @@ import numpy as np
 import pytest
 
 from erg_jax.app import peers
+from erg_jax.errors import InputError
 
 
 def test_implementations_equal_mujoco_c():
     jax.config.update("jax_enable_x64", True)
     q, qd, tau = peers.inputs(3, "float64", seed=5)
     ref = peers.mujoco_qacc(q, qd, tau)
-    # the reference itself: M q̈ + C q̇ + g = τ through MuJoCo's own functions, row by row
-    assert np.all(np.isfinite(ref)) and np.max(np.abs(ref)) > 1.0
+    # the reference itself has only the rigid body in it: M q̈ + C q̇ + g = τ with MuJoCo's own M and bias
+    import mujoco
+
+    model = peers._mjmodel(peers._robot_config())
+    data = mujoco.MjData(model)
+    for i in range(3):
+        data.qpos[:], data.qvel[:] = q[i], qd[i]
+        mujoco.mj_forward(model, data)
+        m_qacc = np.zeros(model.nv)
+        mujoco.mj_mulM(model, data, m_qacc, ref[i])
+        np.testing.assert_allclose(m_qacc + data.qfrc_bias, tau[i], rtol=0, atol=1e-9)
+    assert np.max(np.abs(ref)) > 1.0
     # the element-wise form's terms are tested against the array form in tests/test_fused.py (and every
     # bench run records its agreement with MuJoCo C): left out here for the suite's compile time
     impls = peers.implementations("float64", ("erg_jax", "erg_jax_constant", "mjx"))
@@ -42,5 +53,5 @@ def test_main_writes_rows_and_names_an_absent_peer(tmp_path, monkeypatch):
 
 
 def test_unknown_implementation_is_named():
-    with pytest.raises(Exception, match="'bogus'|bogus.*must be among"):
+    with pytest.raises(InputError, match="implementation = 'bogus': must be among"):
         peers.implementations("float64", ("bogus",))
