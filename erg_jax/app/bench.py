@@ -636,6 +636,9 @@ def _layouts():
         "elementwise": ("plant.prediction_form = 'elementwise': each predicted step in scalar form, one arm per "
                         "lane (erg_jax.law.fused); the evaluator only (the controller is unchanged)",
                         lambda: _with_overrides(["plant.prediction_form='elementwise'"])),
+        "kernel": ("plant.prediction_form = 'kernel': the element-wise prediction scan as one Pallas kernel, a "
+                   "block of arms per program (erg_jax.law.kernel; Triton on a GPU, interpret mode elsewhere); "
+                   "the evaluator only", lambda: _with_overrides(["plant.prediction_form='kernel'"])),
     }
 
 
@@ -653,16 +656,20 @@ def _rollout_difference(layouts, duration: float) -> dict:
     from erg_jax import config
     from erg_jax.sim import rollout as simulate
 
-    recs = {}
+    recs, out = {}, {}
     for name, (_, ctx) in layouts.items():
-        with ctx():
-            base = sweep_experiment("float64", "jax", duration)
-            keys = jax.random.split(jax.random.key(7), 1)
-            ex, tracks = config.with_people(base, keys)
-            world = dataclasses.replace(ex.world, obstacles=jax.tree.map(lambda x: x[0], tracks))
-            rec = jax.jit(lambda p, w, k, ex=ex: simulate.rollout(p, w, k, ex.shape))(ex.params, world, keys[0])
-            recs[name] = {f: np.asarray(getattr(rec, f)) for f in ("q", "q_v", "tau_cmd", "delta", "contact_mass")}
-    first, out = next(iter(recs)), {}
+        try:
+            with ctx():
+                base = sweep_experiment("float64", "jax", duration)
+                keys = jax.random.split(jax.random.key(7), 1)
+                ex, tracks = config.with_people(base, keys)
+                world = dataclasses.replace(ex.world, obstacles=jax.tree.map(lambda x: x[0], tracks))
+                rec = jax.jit(lambda p, w, k, ex=ex: simulate.rollout(p, w, k, ex.shape))(ex.params, world, keys[0])
+                recs[name] = {f: np.asarray(getattr(rec, f)) for f in ("q", "q_v", "tau_cmd", "delta", "contact_mass")}
+        except Exception as e:  # noqa: BLE001  (a layout that cannot be built here is named, the others still run)
+            out[name] = {"error": f"{type(e).__name__}: {str(e)[:2000]}"}
+            print(f"layout {name}: {out[name]['error'][:300]}", flush=True)
+    first = next(iter(recs), None)
     for name, r in recs.items():
         out[name] = {f"max_abs_diff_{f}": float(np.max(np.abs(r[f] - recs[first][f]))) for f in r}
     return {"against": first, "duration_s": duration, "dtype": "float64", "layouts": out}
@@ -698,6 +705,8 @@ def layout_main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=N
     result["equality"] = _rollout_difference(layouts, duration)
     print(json.dumps(result["equality"]), flush=True)
     files.write_json(path, result)
+    if on_accel:  # the single-instance controller's latency is a CPU figure (issue 15 item 6)
+        rounds, result["controller"] = 0, "not measured on an accelerator"
     for r in range(rounds):
         for name, (_, ctx) in layouts.items():
             if name not in _CONTROLLER_LAYOUTS:
@@ -716,8 +725,15 @@ def layout_main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=N
             result["sweep"] = done + [dict(r, layout=name) for r in rows]
             files.write_json(path, result)
 
-        with ctx():
-            save(sweep_workload(dtype, "jax", batches, 1, duration, on_row=save))
+        if "error" in result["equality"]["layouts"].get(name, {}):
+            continue  # it could not be built: its error is in "equality"
+        try:
+            with ctx():
+                save(sweep_workload(dtype, "jax", batches, 1, duration, on_row=save))
+        except Exception as e:  # noqa: BLE001  (e.g. out of memory at the largest batch: the rows so far are kept)
+            result["sweep"].append({"layout": name, "error": f"{type(e).__name__}: {str(e)[:2000]}"})
+            print(f"layout {name}: {type(e).__name__}: {str(e)[:300]}", flush=True)
+            files.write_json(path, result)
     files.write_json(path, result)
     print(f"wrote {path}")
     return result

@@ -78,7 +78,7 @@ def _cmd_bench(args) -> int:
         return 0
     if args.workload == "layout":
         bench.layout_main(out_dir=pathlib.Path(args.out), batches=args.batch, repeats=200 if args.quick else 1000,
-                          duration=args.duration or 1.0)
+                          duration=args.duration or 1.0, names=args.layouts.split(",") if args.layouts else None)
         return 0
     if args.workload == "peers":
         from erg_jax.app import peers
@@ -365,6 +365,8 @@ def main(argv=None) -> int:
                         "setting beside the certified ones (step check, sample margin), interleaved; layout: the "
                         "compiled layouts of the prediction side by side (equality, update latency, throughput); peers: the "
                         "internal model's dynamics (M, C qd, g, solve) beside mjx.forward and frax (if installed)")
+    b.add_argument("--layouts", default=None,
+                   help="layout: comma-separated names among lu, cholesky, elementwise, kernel (default: all)")
     b.add_argument("--duration", type=float, default=None,
                    help="rollout length (s) for --workload sweep (default 10) and layout (default 1)")
     b.set_defaults(fn=_cmd_bench)

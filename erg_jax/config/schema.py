@@ -100,11 +100,12 @@ PLANT = Section("plant", "the simulated robot", [
     integer("erg_delay", 0, "ERG periods", "periods between the state an ERG update reads and the q_v it applies: "
             "0 applies it at once; 1 from the next update on, as an ERG beside the 1 kHz loop (erg-jax drive, "
             "erg-jax franka) does", ge=0, le=1),
-    choice("prediction_form", "array", ("array", "elementwise"),
+    choice("prediction_form", "array", ("array", "elementwise", "kernel"),
            "how the evaluator computes each predicted step of the ERG (the same values): array (small matrix "
-           "operations) or elementwise (every quantity a scalar, one arm per lane, for accelerators; on a CPU "
-           "measured no faster and twice as long to compile: README \"Speed\"). The exported controller is "
-           "unaffected"),
+           "operations), elementwise (every quantity a scalar, one arm per lane, for accelerators; on a CPU "
+           "measured no faster and twice as long to compile: README \"Speed\") or kernel (the element-wise "
+           "prediction scan as one Pallas kernel: Triton on a GPU, Pallas' slow interpret mode elsewhere; no "
+           "derivatives through it). The exported controller is unaffected"),
     section(PLANT_ROBOT),
 ])
 

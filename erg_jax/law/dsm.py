@@ -17,7 +17,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from erg_jax.law import certificate, dynamics, fused, geometry
+from erg_jax.law import certificate, dynamics, fused, geometry, kernel
 from erg_jax.law.navigation import point_radii
 from erg_jax.law.params import DSM_TERMS, Obstacles, Params, LawStructure
 
@@ -239,7 +239,9 @@ def predict(params: Params, structure: LawStructure, q, qd, q_v, obstacles: Obst
     if structure.obstacle_motion != "velocity":
         velocities = None
 
-    if structure.margins_in_scan:
+    if structure.kernel:
+        worst, q_e, qd_e = kernel.predict_scan(params, structure, q, qd, q_v, obstacles, velocities)
+    elif structure.margins_in_scan:
         def body(carry, j):
             q_h, qd_h, worst = carry
             obs_j = _moved(obstacles, velocities, j * dt)
@@ -257,6 +259,7 @@ def predict(params: Params, structure: LawStructure, q, qd, q_v, obstacles: Obst
         worst0 = jnp.full((7,), jnp.inf, q.dtype)
         steps = jnp.arange(structure.n_pred, dtype=q.dtype)
         (q_e, qd_e, worst), _ = jax.lax.scan(body, (q, qd, worst0), steps, unroll=structure.unroll)
+    if structure.kernel or structure.margins_in_scan:
         # the last sample t' = t + T
         mass, _, grav, kin = dynamics.dynamics_terms(params.model, q_e, qd_e)
         tau_e = params.kp * (q_v - q_e) - params.kd * qd_e + grav

@@ -37,8 +37,8 @@ import jax.numpy as jnp
 from erg_jax.law import dynamics
 from erg_jax.law import robot as robot_lib
 
-__all__ = ["closed_loop", "closed_loop_margins", "terms", "state_margins", "point_segment_distance",
-           "segment_segment_distance"]
+__all__ = ["closed_loop", "closed_loop_margins", "terms", "state_margins", "state_margin_list",
+           "sample_slack_list", "point_segment_distance", "segment_segment_distance"]
 
 _N = robot_lib.N_JOINTS
 
@@ -241,10 +241,24 @@ def _min(values):
     return out
 
 
+def _max(values):
+    out = values[0]
+    for v in values[1:]:
+        out = jnp.maximum(out, v)
+    return out
+
+
 def state_margins(params, structure, q, qd, tau, points, twist, obstacles):
     """:func:`erg_jax.law.dsm.state_margins` element-wise: points as 8 3-tuples, twist as
     (ṗ, ω) 3-tuples, q, qd, tau as (7,) (indexed). Returns the (7,) margins (+inf off/empty)."""
     dtype = q.dtype
+    out = state_margin_list(params, structure, q, qd, tau, points, twist, obstacles, dtype)
+    return jnp.stack([jnp.asarray(x, dtype) for x in out])
+
+
+def state_margin_list(params, structure, q, qd, tau, points, twist, obstacles, dtype):
+    """:func:`state_margins` as a list of 7 scalars (an absent term: the constant +inf),
+    for callers without arrays (:mod:`erg_jax.law.kernel`): every argument indexed only."""
     inf = jnp.asarray(jnp.inf, dtype)
     out = [inf] * 7
     n = range(_N)
@@ -270,7 +284,30 @@ def state_margins(params, structure, q, qd, tau, points, twist, obstacles):
         out[6] = _min([segment_segment_distance(points[i], points[i + 1], _vec(obstacles.capsule_start[j]),
                                                 _vec(obstacles.capsule_end[j]), tiny, eps) - r[i]
                        - obstacles.capsule_radius[j] for j in range(n_capsule) for i in n])
-    return jnp.stack([jnp.asarray(x, dtype) for x in out])
+    return out
+
+
+def sample_slack_list(params, qd, qdd):
+    """:func:`erg_jax.law.dsm.sample_slack` element-wise (qd, qdd: 7 scalars each; the
+    certificate's ``reach`` (7, 8) and ``dgrav`` (7, 7) indexed): a list of 7 scalars."""
+    cert = params.certificate
+    aqd, aqdd = [jnp.abs(x) for x in qd], [jnp.abs(x) for x in qdd]
+    n = range(_N)
+
+    def reach(v, k):  # (v @ reach)[k]
+        return sum(v[j] * cert.reach[j, k] for j in n)
+
+    point_speed = _max([reach(aqd, k) for k in range(_N + 1)])
+    rates = [
+        _max([jnp.abs(params.kp[i] * qd[i] + params.kd[i] * qdd[i]) + sum(cert.dgrav[i, j] * aqd[j] for j in n)
+              for i in n]),
+        _max(aqd),
+        _max(aqdd),
+        jnp.maximum(reach(aqdd, _N), sum(aqdd)),
+        point_speed, point_speed, point_speed,
+    ]
+    half = 0.5 * params.dt_pred
+    return [half * r for r in rates]
 
 
 def closed_loop_margins(params, structure, q, qd, q_v, obstacles):

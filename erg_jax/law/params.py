@@ -159,6 +159,11 @@ class LawStructure:
       one arm per lane under vmap, meant for accelerators; on a CPU measured no faster
       for batches, slower for one arm, twice as long to compile (README "Speed").
       Set by the config's ``plant.prediction_form``.
+    kernel: run each prediction scan as one Pallas kernel (:mod:`erg_jax.law.kernel`: the
+      element-wise step, a block of arms per program, the state in registers; compiled
+      with Triton on a GPU, Pallas' interpret mode elsewhere; forward only, no
+      derivatives). Either margin layout: its margins are always in the scan. Set by
+      ``plant.prediction_form = "kernel"``.
     """
 
     dsm: tuple[str, ...] = DSM_TERMS
@@ -172,6 +177,7 @@ class LawStructure:
     step_check: bool = False
     sample_margin: bool = False
     elementwise: bool = False
+    kernel: bool = False
 
     def has(self, term: str) -> bool:
         return term in self.dsm

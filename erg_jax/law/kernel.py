@@ -1,0 +1,208 @@
+"""The DSM's prediction scan as one Pallas kernel: a block of arms per program, one arm per lane.
+
+Issue 15's last resort for a prediction that keeps its state in registers: the whole
+``n_pred``-step scan of :func:`erg_jax.law.dsm.predict` (margins in the scan) is one
+``pallas_call``. Each program takes ``BLOCK`` arms; every quantity of
+:mod:`erg_jax.law.fused` (the element-wise step and margins) is then a ``(BLOCK,)``
+vector, the carried state (q̂, q̂̇, the running minimum of the seven margins) stays in
+registers across the ``fori_loop``, and the only memory traffic per predicted step is
+the per-arm parameters, reloaded from the (cached) input each step instead of held live.
+What the kernel returns is what the scan returns: the running minimum (7,), q̂ and q̂̇
+at t + T; the last sample's margins and the terminal energy stay in
+:func:`~erg_jax.law.dsm.predict` (once per update).
+
+The step is :mod:`erg_jax.law.fused`'s code itself, called on the kernel's vectors: the
+parameters are unpacked into numpy object arrays of ``(BLOCK,)`` vectors, which the
+fused code indexes as it indexes arrays. So the kernel cannot drift from the JAX law;
+``tests/test_kernel.py`` checks it against the element-wise and array forms (float64,
+1e-9) in Pallas' interpret mode, which is how it runs wherever the backend is not a GPU.
+
+Batching is the caller's ``vmap``: :func:`predict_scan` is written for one arm and
+carries a :func:`jax.custom_batching.custom_vmap` rule that folds every vmapped axis
+(pairs, the step check's fractions) into the kernel's one batch axis, so the evaluator's
+``vmap`` becomes one kernel launch per predicted horizon instead of a grid of one-arm
+programs. Forward only: no derivatives through it (``plant.prediction_form = "kernel"``
+is for throughput; the gradient tools use the array form).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import math
+import types
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from erg_jax.law import fused
+
+__all__ = ["predict_scan", "BLOCK", "use_block"]
+
+#: arms per program (one per lane: 128 = four warps of one arm per thread on a GPU)
+BLOCK = 128
+#: rows of the kernel's output: the running minimum (7), q̂ (7), q̂̇ (7), padded
+_OUT_ROWS = 32
+
+
+@contextlib.contextmanager
+def use_block(block: int):
+    """Trace kernels with ``block`` arms per program inside the block (a power of two)."""
+    global BLOCK
+    if block < 1 or block & (block - 1):
+        raise ValueError(f"block = {block!r}: must be a power of two")
+    before, BLOCK = BLOCK, block
+    try:
+        yield
+    finally:
+        BLOCK = before
+
+
+def _inputs(params, structure, q, qd, q_v, obstacles, velocities):
+    """What the kernel reads of one arm, as a pytree of arrays."""
+    p = {k: getattr(params, k) for k in ("kp", "kd", "dt_pred", "tau_max", "q_min", "q_max", "qd_max", "v_max",
+                                         "w_max", "link_radii")}
+    p["model"] = params.model
+    if structure.sample_margin:
+        p["reach"], p["dgrav"] = params.certificate.reach, params.certificate.dgrav
+    moving = velocities if structure.obstacle_motion == "velocity" else None
+    return {"params": p, "q": q, "qd": qd, "q_v": q_v, "obstacles": obstacles, "velocities": moving}
+
+
+def _as_params(p):
+    """The kernel's parameter dict as the attribute object :mod:`erg_jax.law.fused` reads."""
+    p = dict(p)
+    cert = types.SimpleNamespace(reach=p.pop("reach", None), dgrav=p.pop("dgrav", None))
+    return types.SimpleNamespace(certificate=cert, **p)
+
+
+def _objmap(fn, *trees):
+    """``fn`` on every (BLOCK,) vector of trees of object arrays (and bare vectors)."""
+    def one(*xs):
+        if isinstance(xs[0], np.ndarray) and xs[0].dtype == object:
+            out = np.empty(xs[0].shape, object)
+            for idx in np.ndindex(xs[0].shape):
+                out[idx] = fn(*(x[idx] for x in xs))
+            return out
+        return fn(*xs)
+
+    return jax.tree.map(one, *trees, is_leaf=lambda x: isinstance(x, np.ndarray))
+
+
+def _kernel(structure, treedef, shapes, offsets, block, dtype, x_ref, o_ref):
+    cols = _pallas().ds(_pallas().program_id(0) * block, block)
+
+    def tree():  # the inputs as (BLOCK,) vectors: numpy object arrays of them where a leaf has a shape
+        leaves = []
+        for shape, off in zip(shapes, offsets):
+            if shape == ():
+                leaves.append(x_ref[off, cols])
+                continue
+            arr = np.empty(math.prod(shape), object)
+            for k in range(arr.size):
+                arr[k] = x_ref[off + k, cols]
+            leaves.append(arr.reshape(shape))
+        return jax.tree.unflatten(treedef, leaves)
+
+    first = tree()
+    q0, qd0 = [first["q"][i] for i in range(7)], [first["qd"][i] for i in range(7)]
+    inf = jnp.full((block,), jnp.inf, dtype)
+
+    def body(j, carry):
+        q_h, qd_h, worst = carry
+        a = tree()  # reloaded each step: cached reads instead of ~300 live registers per arm
+        params, q_v, obstacles = _as_params(a["params"]), a["q_v"], a["obstacles"]
+        dt = params.dt_pred
+        if a["velocities"] is not None:
+            t = j.astype(dtype) * dt
+            obstacles = _objmap(lambda x, v: x + t * v, obstacles, a["velocities"])
+        tau, qdd, points, twist = fused._step(params, q_h, qd_h, q_v)
+        m = fused.state_margin_list(params, structure, q_h, qd_h, tau, points, twist, obstacles, dtype)
+        if structure.sample_margin:
+            m = [x - s for x, s in zip(m, fused.sample_slack_list(params, qd_h, qdd))]
+        worst = [jnp.minimum(w, x) for w, x in zip(worst, m)]
+        qd_n = [qd_h[i] + dt * qdd[i] for i in range(7)]
+        q_n = [q_h[i] + dt * qd_n[i] for i in range(7)]
+        return q_n, qd_n, worst
+
+    q_e, qd_e, worst = jax.lax.fori_loop(0, structure.n_pred, body, (q0, qd0, [inf] * 7))
+    for r, v in enumerate(worst + q_e + qd_e):
+        o_ref[r, cols] = jnp.broadcast_to(v, (block,)).astype(dtype)
+    zero = jnp.zeros((block,), dtype)
+    for r in range(21, _OUT_ROWS):
+        o_ref[r, cols] = zero
+
+
+def _pallas():
+    from jax.experimental import pallas
+
+    return pallas
+
+
+def _call(structure, treedef, leaves):
+    """The kernel over leaves with a leading batch axis N: (worst (N, 7), q̂ (N, 7), q̂̇ (N, 7))."""
+    n = leaves[0].shape[0]
+    dtype = leaves[0].dtype
+    shapes = [tuple(x.shape[1:]) for x in leaves]
+    sizes = [math.prod(s) for s in shapes]
+    offsets = list(np.cumsum([0] + sizes[:-1]))
+    rows = _pallas().next_power_of_2(max(sum(sizes), 1))
+    packed = jnp.concatenate([x.reshape(n, -1).astype(dtype) for x in leaves], axis=1).T  # (K, N)
+    block = min(BLOCK, _pallas().next_power_of_2(n))  # a small batch is not padded to a full block
+    n_pad = -(-n // block) * block
+    packed = jnp.pad(packed, ((0, rows - packed.shape[0]), (0, n_pad - n)), mode="edge")
+    on_gpu = jax.default_backend() == "gpu"
+    extra = {}
+    if on_gpu:
+        from jax.experimental.pallas import triton as pl_triton
+
+        extra["compiler_params"] = pl_triton.CompilerParams(num_warps=max(1, block // 32), num_stages=1)
+    out = _pallas().pallas_call(
+        functools.partial(_kernel, structure, treedef, shapes, [int(o) for o in offsets], block, dtype),
+        out_shape=jax.ShapeDtypeStruct((_OUT_ROWS, n_pad), dtype),
+        grid=(n_pad // block,),
+        interpret=not on_gpu,
+        name="erg_prediction",
+        **extra,
+    )(packed)
+    out = out[:21, :n].T
+    return out[:, :7], out[:, 7:14], out[:, 14:21]
+
+
+@functools.lru_cache(maxsize=None)
+def _functions(structure, treedef):
+    """(one arm, a batch) with custom vmap rules that fold every vmapped axis into the batch."""
+
+    def broadcast(axis_size, leaves, batched):
+        return [x if b else jnp.broadcast_to(x, (axis_size,) + x.shape) for x, b in zip(leaves, batched)]
+
+    @jax.custom_batching.custom_vmap
+    def many(leaves):
+        return _call(structure, treedef, leaves)
+
+    @many.def_vmap
+    def _many_rule(axis_size, in_batched, leaves):
+        leaves = broadcast(axis_size, leaves, in_batched[0])
+        n = leaves[0].shape[1]
+        out = many([x.reshape((axis_size * n,) + x.shape[2:]) for x in leaves])
+        return tuple(o.reshape((axis_size, n) + o.shape[1:]) for o in out), (True, True, True)
+
+    @jax.custom_batching.custom_vmap
+    def one(leaves):
+        return tuple(o[0] for o in many([x[None] for x in leaves]))
+
+    @one.def_vmap
+    def _one_rule(axis_size, in_batched, leaves):
+        return many(broadcast(axis_size, leaves, in_batched[0])), (True, True, True)
+
+    return one
+
+
+def predict_scan(params, structure, q, qd, q_v, obstacles, velocities=None):
+    """The prediction scan of one arm (:func:`erg_jax.law.dsm.predict`, margins in the scan):
+    (running-minimum margins (7,) over samples 0..n−1, q̂ (7,) and q̂̇ (7,) at t + T)."""
+    leaves, treedef = jax.tree.flatten(_inputs(params, structure, q, qd, q_v, obstacles, velocities))
+    dtype = jnp.result_type(q)
+    leaves = [jnp.asarray(x, dtype) for x in leaves]
+    return _functions(structure, treedef)(leaves)

@@ -1,0 +1,111 @@
+"""The prediction scan as one Pallas kernel (erg_jax.law.kernel), in Pallas' interpret mode
+on this CPU, against the array form of the law (float64): Δ's terms of one arm with every
+constraint class, moving obstacles and the sample margin; nested vmaps over a batch that
+fills several programs and a padded last one, against a loop of single calls; and the
+evaluator's workload vmapped over sampled people."""
+
+import dataclasses
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from erg_jax import config
+from erg_jax.law import dsm, kernel
+from erg_jax.law import settings as settings_lib
+from erg_jax.law.params import Obstacles
+from erg_jax.sim import rollout as simulate
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def law():
+    jax.config.update("jax_enable_x64", True)
+    cfg = config.load(ROOT / "configs" / "exp6.toml", [
+        "erg.sample_margin=true", "erg.obstacle_motion='velocity'",
+        "erg.dsm=['torque','joint','joint_speed','ee_speed','wall','sphere','cylinder','energy']",
+        "erg.link_radii=[0.135, 0.110, 0.110, 0.086, 0.086, 0.085, 0.112]"])
+    params, structure = settings_lib.law(cfg.controller, jnp.float64)
+    f = lambda x: jnp.asarray(x, jnp.float64)  # noqa: E731
+    obstacles = Obstacles(wall_normal=f([[-1.0, 0.0, 0.0]]), wall_offset=f([0.4]),
+                          sphere_center=f([[0.55, 0.25, 0.80]]), sphere_radius=f([0.10]),
+                          capsule_start=f([[0.80, 0.20, 0.55], [0.3, -0.4, 0.5]]),
+                          capsule_end=f([[0.60, 0.15, 0.40], [0.35, -0.2, 0.45]]), capsule_radius=f([0.05, 0.04]))
+    velocities = jax.tree.map(lambda x: 0.3 * jnp.ones_like(x), obstacles)
+    return params, structure, obstacles, velocities
+
+
+def _terms(params, structure, obstacles, velocities):
+    return lambda q, qd, q_v: dsm.margin(params, structure, q, qd, q_v, obstacles, velocities).terms
+
+
+def test_one_arm_equals_the_array_form(law):
+    params, structure, obstacles, velocities = law
+    rng = np.random.default_rng(2)
+    q = jnp.asarray([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]) + 0.2 * rng.standard_normal(7)
+    qd, q_v = jnp.asarray(0.5 * rng.standard_normal(7)), q + 0.3
+    ours_fn = _terms(params, dataclasses.replace(structure, kernel=True), obstacles, velocities)
+    assert "pallas_call" in str(jax.make_jaxpr(ours_fn)(q, qd, q_v)), "the kernel must be what runs"
+    ours = np.asarray(jax.jit(ours_fn)(q, qd, q_v))
+    want = np.asarray(jax.jit(_terms(params, structure, obstacles, velocities))(q, qd, q_v))
+    assert np.isfinite(want).all() and (want[:7] != 0).all()  # every class active: each is compared
+    np.testing.assert_allclose(ours, want, rtol=0, atol=1e-9, err_msg="DSM terms, one arm")
+
+
+def test_nested_vmaps_equal_a_loop_of_single_calls(law):
+    """3 x 5 arms (the pairs axis and an inner one, e.g. the step check's fractions) with
+    4 arms per program: 4 programs, the last padded; q_v shared by the inner axis only."""
+    params, structure, obstacles, velocities = law
+    rng = np.random.default_rng(4)
+    q0 = jnp.asarray([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
+    qs = q0[None, None] + 0.2 * jnp.asarray(rng.standard_normal((3, 5, 7)))
+    qds = jnp.asarray(0.5 * rng.standard_normal((3, 5, 7)))
+    q_vs = q0[None] + 0.3 * jnp.asarray(rng.standard_normal((3, 7)))
+    s_k = dataclasses.replace(structure, kernel=True)
+    one = _terms(params, s_k, obstacles, velocities)
+    with kernel.use_block(4):
+        batched = jax.jit(jax.vmap(jax.vmap(one, in_axes=(0, 0, None)), in_axes=(0, 0, 0)))
+        ours = np.asarray(batched(qs, qds, q_vs))
+    single = jax.jit(one)
+    want = _terms(params, structure, obstacles, velocities)
+    array_form = jax.jit(want)
+    for i in range(3):
+        for j in range(5):
+            looped = np.asarray(single(qs[i, j], qds[i, j], q_vs[i]))
+            np.testing.assert_allclose(ours[i, j], looped, rtol=0, atol=1e-12, err_msg=f"vmapped vs single [{i}, {j}]")
+            np.testing.assert_allclose(ours[i, j], np.asarray(array_form(qs[i, j], qds[i, j], q_vs[i])), rtol=0,
+                                       atol=1e-9, err_msg=f"kernel vs array form [{i}, {j}]")
+
+
+def test_the_evaluators_rollout_equals_the_array_form():
+    """The sweep workload (Exp 6, sampled people, a wall, link capsules; float64), 0.1 s,
+    two people vmapped: q, q_v, Δ and the torques agree with the array form."""
+    over = ["scenario.duration=0.1", "human.start=0.0", "plant.dtype='float64'",
+            "scenario.walls=[{normal=[-1.0, 0.0, 0.0], offset=0.4}]",
+            "erg.dsm=['torque','joint','joint_speed','ee_speed','wall','sphere','cylinder','energy']",
+            "erg.link_radii=[0.135, 0.110, 0.110, 0.086, 0.086, 0.085, 0.112]"]
+    recs = {}
+    for form in ("array", "kernel"):
+        base = config.build(config.load(ROOT / "configs" / "exp6.toml", over + [f"plant.prediction_form='{form}'"]),
+                            backend="jax")
+        assert base.shape.structure.kernel == (form == "kernel")
+        keys = jax.random.split(jax.random.key(3), 2)
+        ex, tracks = config.with_people(base, keys)
+
+        def one(obs, key, ex=ex):
+            return simulate.rollout(ex.params, dataclasses.replace(ex.world, obstacles=obs), key, ex.shape)
+
+        rec = jax.jit(jax.vmap(one))(tracks, keys)
+        recs[form] = {f: np.asarray(getattr(rec, f)) for f in ("q", "q_v", "delta", "tau_cmd")}
+    assert np.abs(recs["array"]["q_v"][:, -1] - recs["array"]["q_v"][:, 0]).max() > 1e-4, "q_v must move"
+    for f, tol in (("q", 1e-10), ("q_v", 1e-10), ("delta", 1e-8), ("tau_cmd", 1e-8)):
+        np.testing.assert_allclose(recs["kernel"][f], recs["array"][f], rtol=0, atol=tol, err_msg=f)
+
+
+def test_block_must_be_a_power_of_two():
+    with pytest.raises(ValueError, match=r"block = 12: must be a power of two"):
+        with kernel.use_block(12):
+            pass
