@@ -91,7 +91,7 @@ def _objmap(fn, *trees):
 
 
 def _kernel(structure, treedef, shapes, offsets, block, dtype, x_ref, o_ref):
-    cols = _pallas().ds(_pallas().program_id(0) * block, block)
+    cols = slice(None)  # the program's block of arms (the BlockSpecs select it)
 
     def tree():  # the inputs as (BLOCK,) vectors: numpy object arrays of them where a leaf has a shape
         leaves = []
@@ -162,6 +162,8 @@ def _call(structure, treedef, leaves):
         functools.partial(_kernel, structure, treedef, shapes, [int(o) for o in offsets], block, dtype),
         out_shape=jax.ShapeDtypeStruct((_OUT_ROWS, n_pad), dtype),
         grid=(n_pad // block,),
+        in_specs=[_pallas().BlockSpec((rows, block), lambda i: (0, i))],
+        out_specs=_pallas().BlockSpec((_OUT_ROWS, block), lambda i: (0, i)),
         interpret=not on_gpu,
         name="erg_prediction",
         **extra,
