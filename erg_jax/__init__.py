@@ -15,6 +15,7 @@ control law, ``erg_jax.law`` (one arm, pure functions on frozen pytrees)
   ``params``      the traced Params and Obstacles, the static LawStructure
   ``dynamics``    the controller's internal model: kinematics, Jacobians, M, C q̇, g
   ``fused``       the prediction's closed-loop step in element-wise scalar form (one arm per lane)
+  ``kernel``      the prediction scan as one Pallas kernel (a block of arms per program, state in registers)
   ``geometry``    closest points, signed distances, quaternions
   ``navigation``  the navigation field ρ (attraction and repulsion)
   ``certificate`` the certified terminal set Γ(q_v): levels of V inside the constraints

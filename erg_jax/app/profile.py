@@ -107,6 +107,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--trace-batch", type=int, default=16384)
     ap.add_argument("--duration", type=float, default=1.0, help="rollout length (s) of the throughput rows")
     ap.add_argument("--dtype", default=None, help="float32 (default on an accelerator) or float64")
+    ap.add_argument("--form", default="array", choices=["array", "elementwise", "kernel"],
+                    help="plant.prediction_form of the trace and the throughput rows (the loops list every layout)")
     args = ap.parse_args(argv)
 
     import dataclasses
@@ -133,7 +135,9 @@ def main(argv=None) -> dict:
         files.write_json(path, result, default=str)
         print(f"saved {path}", flush=True)
 
-    base = bench.sweep_experiment(dtype, "jax", args.duration)
+    with bench._with_overrides([f"plant.prediction_form='{args.form}'"]):
+        base = bench.sweep_experiment(dtype, "jax", args.duration)
+    result["form"] = args.form
     n_upd, n_pred = base.shape.n_updates, base.shape.structure.n_pred
 
     # 1. the chunk function's loops, from the optimized HLO, per layout (bench.layout_main's set)
