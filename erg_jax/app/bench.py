@@ -391,12 +391,21 @@ def sweep_workload(dtype: str, backend: str, batches, loop_n: int, duration: flo
 
 
 def sweep_main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=None, backends=("jax",),
-               dtype: str | None = None, duration: float = 10.0, loop_n: int | None = None) -> dict:
+               dtype: str | None = None, duration: float = 10.0, loop_n: int | None = None,
+               forms: tuple[str, ...] = ("array",)) -> dict:
+    """The evaluator's throughput on :func:`sweep_experiment` for each plant backend and each
+    ``plant.prediction_form`` in ``forms`` (the JAX plant only for forms other than array),
+    with a loop of single rollouts per row set; writes ``<date>-<device>-sweep.json`` after
+    every figure."""
     import jax
 
     from erg_jax import provenance
 
     backends = plant_backends(backends)
+    allowed = ("array", "elementwise", "kernel")
+    bad = [f for f in forms if f not in allowed]
+    if bad or not forms:
+        raise InputError("--forms", ",".join(forms), f"must be among {list(allowed)}, comma-separated")
     on_accel = jax.default_backend() != "cpu"
     batches = batches or ([256, 1024, 4096, 16384] if on_accel else [16, 64])
     dtype = dtype or ("float32" if on_accel else "float64")
@@ -413,22 +422,33 @@ def sweep_main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=No
     out_dir.mkdir(parents=True, exist_ok=True)
     kind = device_tag(dev)
     path = out_dir / f"{result['date'][:10]}-{kind}-sweep.json"
-    for backend in backends:
+    runs = [(b, "array") for b in backends if "array" in forms] + [("jax", f) for f in forms if f != "array"]
+    for backend, form in runs:
         done = list(result["rows"])
 
-        def save(rows, done=done):
-            files.write_json(path, {**result, "rows": done + rows})
+        def save(rows, done=done, form=form):
+            result["rows"] = done + [dict(r, prediction_form=form) for r in rows]
+            files.write_json(path, result)
 
-        result["rows"] = done + sweep_workload(dtype, backend, batches, loop_n, duration, on_row=save)
-        files.write_json(path, result)
-    best = max((r for r in result["rows"] if r["batch"] > 1), key=lambda r: r["rollouts_per_s"])
-    loop = [r for r in result["rows"] if r["batch"] == 1 and r["plant_backend"] == best["plant_backend"]][0]
+        try:
+            with _with_overrides([f"plant.prediction_form='{form}'"]):
+                save(sweep_workload(dtype, backend, batches, loop_n, duration, on_row=save))
+        except Exception as e:  # noqa: BLE001  (e.g. out of memory at the largest batch: the rows so far are kept)
+            result["rows"].append({"plant_backend": backend, "prediction_form": form, "batch": None,
+                                   "error": f"{type(e).__name__}: {str(e)[:2000]}"})
+            print(f"{backend}/{form}: {type(e).__name__}: {str(e)[:300]}", flush=True)
+            files.write_json(path, result)
+    good = [r for r in result["rows"] if "error" not in r]
+    best = max((r for r in good if r["batch"] > 1), key=lambda r: r["rollouts_per_s"])
+    loop = [r for r in good if r["batch"] == 1 and r["plant_backend"] == best["plant_backend"]
+            and r["prediction_form"] == best["prediction_form"]][0]
     result["best"] = {
-        "plant_backend": best["plant_backend"], "batch": best["batch"], "rollouts_per_s": best["rollouts_per_s"],
+        "plant_backend": best["plant_backend"], "prediction_form": best["prediction_form"], "batch": best["batch"],
+        "rollouts_per_s": best["rollouts_per_s"],
         "predicted_steps_per_s": best["predicted_steps_per_s"],
         "speedup_over_loop": best["rollouts_per_s"] / loop["rollouts_per_s"],
         "estimated_s_for_262144_rollouts": 262144 / best["rollouts_per_s"] * (10.0 / duration),
-        "target_predicted_steps_per_s": 1e8, "target_s_for_262144_rollouts": 600,
+        "target_predicted_steps_per_s": 1e9, "target_s_for_262144_rollouts": 120,  # issue 15
     }
     files.write_json(path, result)
     print(json.dumps(result["best"], indent=2))

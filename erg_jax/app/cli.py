@@ -90,7 +90,7 @@ def _cmd_bench(args) -> int:
         return 0
     if args.workload == "sweep":
         bench.sweep_main(out_dir=pathlib.Path(args.out), batches=args.batch, backends=backends,
-                         duration=args.duration or 10.0)
+                         duration=args.duration or 10.0, forms=tuple(args.forms.split(",")))
         return 0
     bench.main(
         out_dir=pathlib.Path(args.out),
@@ -367,6 +367,9 @@ def main(argv=None) -> int:
                         "internal model's dynamics (M, C qd, g, solve) beside mjx.forward and frax (if installed)")
     b.add_argument("--layouts", default=None,
                    help="layout: comma-separated names among lu, cholesky, elementwise, kernel (default: all)")
+    b.add_argument("--forms", default="array",
+                   help="sweep: comma-separated plant.prediction_form values measured one after the other "
+                        "(array, elementwise, kernel; default array)")
     b.add_argument("--duration", type=float, default=None,
                    help="rollout length (s) for --workload sweep (default 10) and layout (default 1)")
     b.set_defaults(fn=_cmd_bench)
