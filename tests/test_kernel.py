@@ -42,41 +42,44 @@ def _terms(params, structure, obstacles, velocities):
     return lambda q, qd, q_v: dsm.margin(params, structure, q, qd, q_v, obstacles, velocities).terms
 
 
-def test_one_arm_equals_the_array_form(law):
+@pytest.fixture(scope="module")
+def single(law):
+    """Δ's terms of one arm, jitted once for the module: (kernel, array form, the kernel's
+    unjitted function)."""
     params, structure, obstacles, velocities = law
+    ours = _terms(params, dataclasses.replace(structure, kernel=True), obstacles, velocities)
+    return jax.jit(ours), jax.jit(_terms(params, structure, obstacles, velocities)), ours
+
+
+def test_one_arm_equals_the_array_form(single):
+    kernel_fn, array_fn, ours_fn = single
     rng = np.random.default_rng(2)
     q = jnp.asarray([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]) + 0.2 * rng.standard_normal(7)
     qd, q_v = jnp.asarray(0.5 * rng.standard_normal(7)), q + 0.3
-    ours_fn = _terms(params, dataclasses.replace(structure, kernel=True), obstacles, velocities)
     assert "pallas_call" in str(jax.make_jaxpr(ours_fn)(q, qd, q_v)), "the kernel must be what runs"
-    ours = np.asarray(jax.jit(ours_fn)(q, qd, q_v))
-    want = np.asarray(jax.jit(_terms(params, structure, obstacles, velocities))(q, qd, q_v))
+    ours = np.asarray(kernel_fn(q, qd, q_v))
+    want = np.asarray(array_fn(q, qd, q_v))
     assert np.isfinite(want).all() and (want[:7] != 0).all()  # every class active: each is compared
     np.testing.assert_allclose(ours, want, rtol=0, atol=1e-9, err_msg="DSM terms, one arm")
 
 
-def test_nested_vmaps_equal_a_loop_of_single_calls(law):
+def test_nested_vmaps_equal_a_loop_of_single_calls(single):
     """3 x 5 arms (the pairs axis and an inner one, e.g. the step check's fractions) with
     4 arms per program: 4 programs, the last padded; q_v shared by the inner axis only."""
-    params, structure, obstacles, velocities = law
+    kernel_fn, array_fn, one = single
     rng = np.random.default_rng(4)
     q0 = jnp.asarray([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
     qs = q0[None, None] + 0.2 * jnp.asarray(rng.standard_normal((3, 5, 7)))
     qds = jnp.asarray(0.5 * rng.standard_normal((3, 5, 7)))
     q_vs = q0[None] + 0.3 * jnp.asarray(rng.standard_normal((3, 7)))
-    s_k = dataclasses.replace(structure, kernel=True)
-    one = _terms(params, s_k, obstacles, velocities)
     with kernel.use_block(4):
         batched = jax.jit(jax.vmap(jax.vmap(one, in_axes=(0, 0, None)), in_axes=(0, 0, 0)))
         ours = np.asarray(batched(qs, qds, q_vs))
-    single = jax.jit(one)
-    want = _terms(params, structure, obstacles, velocities)
-    array_form = jax.jit(want)
     for i in range(3):
         for j in range(5):
-            looped = np.asarray(single(qs[i, j], qds[i, j], q_vs[i]))
+            looped = np.asarray(kernel_fn(qs[i, j], qds[i, j], q_vs[i]))
             np.testing.assert_allclose(ours[i, j], looped, rtol=0, atol=1e-12, err_msg=f"vmapped vs single [{i}, {j}]")
-            np.testing.assert_allclose(ours[i, j], np.asarray(array_form(qs[i, j], qds[i, j], q_vs[i])), rtol=0,
+            np.testing.assert_allclose(ours[i, j], np.asarray(array_fn(qs[i, j], qds[i, j], q_vs[i])), rtol=0,
                                        atol=1e-9, err_msg=f"kernel vs array form [{i}, {j}]")
 
 
