@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from erg_jax import config
+from erg_jax.errors import InputError
 from erg_jax.law import dsm, kernel
 from erg_jax.law import settings as settings_lib
 from erg_jax.law.params import Obstacles
@@ -109,6 +110,6 @@ def test_the_evaluators_rollout_equals_the_array_form():
 
 
 def test_block_must_be_a_power_of_two():
-    with pytest.raises(ValueError, match=r"block = 12: must be a power of two"):
+    with pytest.raises(InputError, match=r"^block = 12: must be a power of two$"):
         with kernel.use_block(12):
             pass

@@ -571,6 +571,9 @@ def _refine(pb, ex, tracks, keys, names, best, evaluate_population, say, draws=N
         return {"skipped": f"the objective is the free parameter {pb.maximize} itself: nothing to follow"}
     if pb.objective in ("time_to_target", "time_to_target_mean", "contact_count", "contact_robot_moving"):
         return {"skipped": f"{pb.objective} is piecewise constant: no informative gradient"}
+    if ex.shape.structure.kernel:  # no derivatives pass through the kernel: the same law, element-wise, here
+        structure = dataclasses.replace(ex.shape.structure, kernel=False, elementwise=True)
+        ex = dataclasses.replace(ex, shape=dataclasses.replace(ex.shape, structure=structure))
     f = _smooth_objective(pb, ex, tracks, keys, names, draws)
     grad = jax.jit(jax.value_and_grad(f))
     u = jnp.asarray(knobs.to_unit(pb.free, {n: np.asarray([best[n]]) for n in names})[0])

@@ -14,15 +14,17 @@ at t + T; the last sample's margins and the terminal energy stay in
 The step is :mod:`erg_jax.law.fused`'s code itself, called on the kernel's vectors: the
 parameters are unpacked into numpy object arrays of ``(BLOCK,)`` vectors, which the
 fused code indexes as it indexes arrays. So the kernel cannot drift from the JAX law;
-``tests/test_kernel.py`` checks it against the element-wise and array forms (float64,
-1e-9) in Pallas' interpret mode, which is how it runs wherever the backend is not a GPU.
+``tests/test_kernel.py`` checks it against the array form (float64, 1e-9) and a loop of
+single calls in Pallas' interpret mode, which is how it runs wherever the backend is not
+a GPU.
 
 Batching is the caller's ``vmap``: :func:`predict_scan` is written for one arm and
 carries a :func:`jax.custom_batching.custom_vmap` rule that folds every vmapped axis
 (pairs, the step check's fractions) into the kernel's one batch axis, so the evaluator's
 ``vmap`` becomes one kernel launch per predicted horizon instead of a grid of one-arm
 programs. Forward only: no derivatives through it (``plant.prediction_form = "kernel"``
-is for throughput; the gradient tools use the array form).
+is for throughput; ``erg-jax tune``'s gradient refinement differentiates the same law in
+the element-wise form instead).
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from erg_jax.errors import InputError
 from erg_jax.law import fused
 
 __all__ = ["predict_scan", "BLOCK", "use_block"]
@@ -51,7 +54,7 @@ def use_block(block: int):
     """Trace kernels with ``block`` arms per program inside the block (a power of two)."""
     global BLOCK
     if block < 1 or block & (block - 1):
-        raise ValueError(f"block = {block!r}: must be a power of two")
+        raise InputError("block", block, "must be a power of two")
     before, BLOCK = BLOCK, block
     try:
         yield
