@@ -641,6 +641,102 @@ def certification_main(out_dir: pathlib.Path = pathlib.Path("results/bench"), re
     return result
 
 
+# --------------------------------------------------------------------------- issue 15: the prediction alone
+
+
+def prediction_main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=None, repeats: int = 5,
+                    equality_batch: int = 1024) -> dict:
+    """The DSM's prediction alone (``dsm.margin`` vmapped over random arms: the 100-step scan
+    and the last sample, the sweep workload's constraint set) in each ``plant.prediction_form``
+    side by side: the float64 terms' largest difference from the array form on
+    ``equality_batch`` arms, then predicted steps/s at each batch (float32 on an
+    accelerator). What the kernel changes, without the plant and the metrics around it.
+    Writes ``<date>-<device>-prediction.json`` after every figure."""
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+
+    from erg_jax import config as config_lib
+    from erg_jax import provenance
+    from erg_jax.law import dsm
+    from erg_jax.law import settings as settings_lib
+    from erg_jax.law.params import Obstacles
+
+    jax.config.update("jax_enable_x64", True)  # the equality rows are float64
+    on_accel = jax.default_backend() != "cpu"
+    batches = batches or ([65536, 262144] if on_accel else [64, 1024])
+    dtype = jnp.float32 if on_accel else jnp.float64
+    root = pathlib.Path(__file__).resolve().parents[2]
+    cfg = config_lib.load(root / "configs" / "exp6.toml", [o for o in SWEEP_OVERRIDES if o.startswith(("scenario.walls",
+                                                                                                        "erg."))])
+    forms = {"array": {}, "elementwise": {"elementwise": True}, "kernel": {"kernel": True}}
+    dev = provenance.device_info()
+    result = {"date": provenance.now_utc(), "device": dev, "versions": provenance.versions(), "git": provenance.git_commit(),
+              "workload": "dsm.margin vmapped over random arms (q ~ q0 + N(0, 0.2), q̇ ~ N(0, 0.5), q_v ~ q0 + N(0, 0.3)): "
+                          "the 100-step prediction with every margin in the scan and the last sample; Exp 6's constraint "
+                          "set with one wall, the head sphere, two arm capsules, link capsules",
+              "equality": [], "rows": []}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / f"{result['date'][:10]}-{device_tag(dev)}-prediction.json"
+
+    def setup(dt, b):
+        params, structure = settings_lib.law(cfg.controller, dt)
+        f = lambda x: jnp.asarray(x, dt)  # noqa: E731
+        obs = Obstacles(wall_normal=f([[-1.0, 0.0, 0.0]]), wall_offset=f([0.4]), sphere_center=f([[0.55, 0.25, 0.80]]),
+                        sphere_radius=f([0.10]), capsule_start=f([[0.80, 0.20, 0.55], [0.60, 0.15, 0.40]]),
+                        capsule_end=f([[0.60, 0.15, 0.40], [0.45, 0.05, 0.50]]), capsule_radius=f([0.05, 0.05]))
+        rng = np.random.default_rng(0)
+        q0 = np.asarray([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
+        states = [f(q0 + 0.2 * rng.standard_normal((b, 7))), f(0.5 * rng.standard_normal((b, 7))),
+                  f(q0 + 0.3 * rng.standard_normal((b, 7)))]
+        return params, structure, obs, states
+
+    def compiled(params, structure, obs, kw):
+        s = dataclasses.replace(structure, **kw)
+        return jax.jit(jax.vmap(lambda q, qd, qv: dsm.margin(params, s, q, qd, qv, obs).terms))
+
+    def record(key, row):
+        result[key].append(row)
+        print(json.dumps(row)[:400], flush=True)
+        files.write_json(path, result)
+
+    params, structure, obs, states = setup(jnp.float64, equality_batch)
+    terms = {}
+    for name, kw in forms.items():
+        try:
+            t0 = time.perf_counter()
+            terms[name] = np.asarray(compiled(params, structure, obs, kw)(*states))
+            row = {"form": name, "batch": equality_batch, "dtype": terms[name].dtype.name,
+                   "compile_plus_run_s": time.perf_counter() - t0,
+                   "max_abs_diff_from_array": float(np.max(np.abs(terms[name] - terms["array"]))),
+                   "max_abs_term": float(np.max(np.abs(terms["array"])))}
+        except Exception as e:  # noqa: BLE001  (a form that cannot be built here is named, the others still run)
+            row = {"form": name, "error": f"{type(e).__name__}: {str(e)[:2000]}"}
+        record("equality", row)
+    for b in batches:
+        params, structure, obs, states = setup(dtype, b)
+        for name, kw in forms.items():
+            try:
+                fn = compiled(params, structure, obs, kw)
+                t0 = time.perf_counter()
+                jax.block_until_ready(fn(*states))
+                first = time.perf_counter() - t0
+                times = []
+                for _ in range(repeats):
+                    t0 = time.perf_counter()
+                    jax.block_until_ready(fn(*states))
+                    times.append(time.perf_counter() - t0)
+                med = float(np.median(times))
+                row = {"form": name, "batch": b, "dtype": jnp.dtype(dtype).name, "compile_plus_first_s": first,
+                       "median_s": med, "repeats": repeats, "predicted_steps_per_s": b * structure.n_pred / med}
+            except Exception as e:  # noqa: BLE001  (e.g. out of memory at the largest batch)
+                row = {"form": name, "batch": b, "error": f"{type(e).__name__}: {str(e)[:2000]}"}
+            record("rows", row)
+    print(f"wrote {path}")
+    return result
+
+
 # --------------------------------------------------------------------------- issue 15: layouts side by side
 
 #: the compiled layouts measured against each other: name → (what it is, a context manager

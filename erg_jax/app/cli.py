@@ -17,7 +17,7 @@
                   [--erg-mode process|thread|inline|deterministic] [--priority auto|none|N]   the simulated arm in real time
     erg-jax franka --tuned FILE (--robot-ip IP | --dry-run) [--duration S] [--config CONFIG | --target Q]
                    [--erg-mode process|thread|inline] [--priority auto|none|N] [--log DIR]   a Panda through pylibfranka
-    erg-jax bench [--workload erg|sweep|controller|certification|layout|peers] [--out DIR]   benchmarks → results/bench/
+    erg-jax bench [--workload erg|sweep|controller|certification|layout|peers|prediction] [--out DIR]   benchmarks → results/bench/
     erg-jax study obstacle-motion [--n 32] [--seed 0] [--controller-radii zero|physical]   a seeded comparison
     erg-jax study exp2-mismatch [--quick] [--duration S]               Exp 2 on a mismatched robot
     erg-jax study certification [--n 16] [--seed 5001]                 what the certified terminal set costs
@@ -79,6 +79,9 @@ def _cmd_bench(args) -> int:
     if args.workload == "layout":
         bench.layout_main(out_dir=pathlib.Path(args.out), batches=args.batch, repeats=200 if args.quick else 1000,
                           duration=args.duration or 1.0, names=args.layouts.split(",") if args.layouts else None)
+        return 0
+    if args.workload == "prediction":
+        bench.prediction_main(out_dir=pathlib.Path(args.out), batches=args.batch, repeats=3 if args.quick else 5)
         return 0
     if args.workload == "peers":
         from erg_jax.app import peers
@@ -358,13 +361,14 @@ def main(argv=None) -> int:
                    help="plant backends for the batched rollouts, comma-separated: jax,mjx (mjx needs a GPU "
                         "to compile in reasonable time)")
     b.add_argument("--mjx-duration", type=float, default=1.0, help="rollout length (s) for the mjx backend")
-    b.add_argument("--workload", choices=["erg", "sweep", "controller", "certification", "layout", "peers"], default="erg",
+    b.add_argument("--workload", choices=["erg", "sweep", "controller", "certification", "layout", "peers", "prediction"], default="erg",
                    help="erg: the control law (ERG update, Exp 1 rollouts); sweep: the evaluator on the Exp 6-like "
                         "sweep workload against a loop of single rollouts; controller: the single-instance "
                         "controller's update and torque latency; certification: the update of the paper's "
                         "setting beside the certified ones (step check, sample margin), interleaved; layout: the "
                         "compiled layouts of the prediction side by side (equality, update latency, throughput); peers: the "
-                        "internal model's dynamics (M, C qd, g, solve) beside mjx.forward and frax (if installed)")
+                        "internal model's dynamics (M, C qd, g, solve) beside mjx.forward and frax (if installed); prediction: "
+                        "the DSM's prediction alone in each prediction form (equality, predicted steps/s)")
     b.add_argument("--layouts", default=None,
                    help="layout: comma-separated names among lu, cholesky, elementwise, kernel (default: all)")
     b.add_argument("--forms", default="array",
