@@ -89,7 +89,8 @@ def test_drive_inline_and_the_franka_dry_run(tmp_path, capsys, monkeypatch):
     out = capsys.readouterr().out
     assert "SIMULATED Panda (dry run, no robot)" in out and "simulated (dry run: no robot was driven): completed" in out
     rec = json.loads((tmp_path / "fr" / "franka.json").read_text())
-    assert rec["robot"].startswith("simulated") and rec["ticks"] == 600
+    # robot time: a slot the loaded machine missed advances it by two, so the last read can overshoot 600
+    assert rec["robot"].startswith("simulated") and 600 <= rec["ticks"] <= 600 + rec["simulated_missed_slots"], rec
     assert np.abs(np.asarray(rec["final_q"]) - robot.Q0).max() > 1e-3, "the simulated arm moved towards the target"
 
 
