@@ -25,6 +25,7 @@ control law, ``erg_jax.law`` (one arm, pure functions on frozen pytrees)
   ``ik``          flange-pose inverse kinematics
 simulation, ``erg_jax.sim`` (the world the law is judged in)
   ``plant``       the simulated robot: MuJoCo's step in JAX, or MJX
+  ``physics``     the rollout's 1 kHz plant step in element-wise scalar form (one arm per lane)
   ``human``       the person's body and its seeded motion sampler
   ``recorded``    motion files
   ``mismatch``    model error (payload, friction, latency, sensing) drawn per scenario

@@ -403,9 +403,14 @@ def sweep_main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=No
 
     backends = plant_backends(backends)
     allowed = ("array", "elementwise", "kernel")
-    bad = [f for f in forms if f not in allowed]
+    from erg_jax.sim import physics as physics_lib
+
+    bad = [f for f in forms if f.partition("/")[0] not in allowed
+           or f.partition("/")[2] not in ("",) + physics_lib.FORMS]
     if bad or not forms:
-        raise InputError("--forms", ",".join(forms), f"must be among {list(allowed)}, comma-separated")
+        raise InputError("--forms", ",".join(forms), f"must be among {list(allowed)} (plant.prediction_form), each "
+                         f"optionally with '/' and one of {list(physics_lib.FORMS)} (plant.physics_form, default "
+                         "array), comma-separated")
     on_accel = jax.default_backend() != "cpu"
     batches = batches or ([256, 1024, 4096, 16384] if on_accel else [16, 64])
     dtype = dtype or ("float32" if on_accel else "float64")
@@ -425,25 +430,28 @@ def sweep_main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=No
     runs = [(b, "array") for b in backends if "array" in forms] + [("jax", f) for f in forms if f != "array"]
     for backend, form in runs:
         done = list(result["rows"])
+        prediction, _, physics = form.partition("/")
+        physics = physics or "array"
 
-        def save(rows, done=done, form=form):
-            result["rows"] = done + [dict(r, prediction_form=form) for r in rows]
+        def save(rows, done=done, prediction=prediction, physics=physics):
+            result["rows"] = done + [dict(r, prediction_form=prediction, physics_form=physics) for r in rows]
             files.write_json(path, result)
 
         try:
-            with _with_overrides([f"plant.prediction_form='{form}'"]):
+            with _with_overrides([f"plant.prediction_form='{prediction}'", f"plant.physics_form='{physics}'"]):
                 save(sweep_workload(dtype, backend, batches, loop_n, duration, on_row=save))
         except Exception as e:  # noqa: BLE001  (e.g. out of memory at the largest batch: the rows so far are kept)
-            result["rows"].append({"plant_backend": backend, "prediction_form": form, "batch": None,
-                                   "error": f"{type(e).__name__}: {str(e)[:2000]}"})
+            result["rows"].append({"plant_backend": backend, "prediction_form": prediction, "physics_form": physics,
+                                   "batch": None, "error": f"{type(e).__name__}: {str(e)[:2000]}"})
             print(f"{backend}/{form}: {type(e).__name__}: {str(e)[:300]}", flush=True)
             files.write_json(path, result)
     good = [r for r in result["rows"] if "error" not in r]
     best = max((r for r in good if r["batch"] > 1), key=lambda r: r["rollouts_per_s"])
     loop = [r for r in good if r["batch"] == 1 and r["plant_backend"] == best["plant_backend"]
-            and r["prediction_form"] == best["prediction_form"]][0]
+            and r["prediction_form"] == best["prediction_form"] and r["physics_form"] == best["physics_form"]][0]
     result["best"] = {
-        "plant_backend": best["plant_backend"], "prediction_form": best["prediction_form"], "batch": best["batch"],
+        "plant_backend": best["plant_backend"], "prediction_form": best["prediction_form"],
+        "physics_form": best["physics_form"], "batch": best["batch"],
         "rollouts_per_s": best["rollouts_per_s"],
         "predicted_steps_per_s": best["predicted_steps_per_s"],
         "speedup_over_loop": best["rollouts_per_s"] / loop["rollouts_per_s"],
@@ -755,6 +763,14 @@ def _layouts():
         "kernel": ("plant.prediction_form = 'kernel': the element-wise prediction scan as one Pallas kernel, a "
                    "block of arms per program (erg_jax.law.kernel; Triton on a GPU, interpret mode elsewhere); "
                    "the evaluator only", lambda: _with_overrides(["plant.prediction_form='kernel'"])),
+        "physics": ("plant.physics_form = 'elementwise': each 1 kHz plant step and what it judges in scalar form "
+                    "(erg_jax.sim.physics; the JAX plant); the prediction in the array form",
+                    lambda: _with_overrides(["plant.physics_form='elementwise'"])),
+        "kernel/elementwise": ("the prediction as the Pallas kernel, the plant step element-wise",
+                               lambda: _with_overrides(["plant.prediction_form='kernel'",
+                                                        "plant.physics_form='elementwise'"])),
+        "kernel/kernel": ("the prediction as the Pallas kernel, each plant step as another (one launch per step)",
+                          lambda: _with_overrides(["plant.prediction_form='kernel'", "plant.physics_form='kernel'"])),
     }
 
 

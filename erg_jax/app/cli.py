@@ -370,10 +370,12 @@ def main(argv=None) -> int:
                         "internal model's dynamics (M, C qd, g, solve) beside mjx.forward and frax (if installed); prediction: "
                         "the DSM's prediction alone in each prediction form (equality, predicted steps/s)")
     b.add_argument("--layouts", default=None,
-                   help="layout: comma-separated names among lu, cholesky, elementwise, kernel (default: all)")
+                   help="layout: comma-separated names among lu, cholesky, elementwise, kernel, physics, "
+                        "kernel/elementwise, kernel/kernel (default: all)")
     b.add_argument("--forms", default="array",
                    help="sweep: comma-separated plant.prediction_form values measured one after the other "
-                        "(array, elementwise, kernel; default array)")
+                        "(array, elementwise, kernel; default array), each optionally with '/' and a "
+                        "plant.physics_form (array, elementwise, kernel), e.g. kernel/kernel")
     b.add_argument("--duration", type=float, default=None,
                    help="rollout length (s) for --workload sweep (default 10) and layout (default 1)")
     b.set_defaults(fn=_cmd_bench)

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from erg_jax.config.schema import Config
-from erg_jax.errors import ErgJaxError
+from erg_jax.errors import ConfigError, ErgJaxError
 from erg_jax.law import robot as robot_lib
 from erg_jax.law import settings
 
@@ -108,6 +108,10 @@ def build(cfg: Config, backend: str | None = None):
     backend = resolve_backend(backend or cfg.plant["backend"])
     true_robot = settings.robot_config(cfg.plant["robot"])
     true_radii = np.asarray(cfg.plant["robot"]["link_radii"], np.float64)  # the geometry that judges
+    if backend == "mjx" and cfg.plant["physics_form"] != "array":
+        raise ConfigError("plant.physics_form", cfg.plant["physics_form"],
+                         "the element-wise plant step is the JAX plant's: set plant.backend = 'jax' (the "
+                         "backend here is mjx)")
     if backend == "mjx":
         people = None
         if moving:  # the person's spheres and capsules (the last in the lists) collide with the arm
@@ -138,6 +142,7 @@ def build(cfg: Config, backend: str | None = None):
         substeps=int(round(erg["t_erg"] / cfg.plant["dt"])),
         moving_obstacles=moving,
         erg_delay=int(cfg.plant["erg_delay"]),
+        physics_form=cfg.plant["physics_form"],
     )
     body_mass, energy_limit = _regions(cfg, body)
     return Experiment(

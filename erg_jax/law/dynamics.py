@@ -38,6 +38,8 @@ __all__ = [
     "dynamics_terms",
     "spd_solve",
     "cholesky_solve_entries",
+    "cholesky_factor_entries",
+    "cholesky_forward",
     "SOLVERS",
     "use_solver",
     "solver",
@@ -307,6 +309,17 @@ def cholesky_solve_entries(entry, b: list) -> list:
     returns x as a list (used as well by :mod:`erg_jax.law.fused`, whose matrices are
     nested lists of scalars)."""
     n = len(b)
+    low, inv_diag = cholesky_factor_entries(entry, n)
+    y = cholesky_forward(low, inv_diag, b)
+    x = [None] * n
+    for i in reversed(range(n)):  # Lᵀ x = y
+        x[i] = (y[i] - sum(low[k][i] * x[k] for k in range(i + 1, n))) * inv_diag[i]
+    return x
+
+
+def cholesky_factor_entries(entry, n: int):
+    """The lower Cholesky factor L (nested lists, [i][j] for j ≤ i) of the n × n matrix
+    whose lower triangle ``entry(i, j)`` gives, and 1 / L_jj (a list)."""
     low = [[None] * n for _ in range(n)]
     inv_diag = [None] * n
     for j in range(n):
@@ -314,10 +327,13 @@ def cholesky_solve_entries(entry, b: list) -> list:
         low[j][j], inv_diag[j] = d, 1.0 / d
         for i in range(j + 1, n):
             low[i][j] = (entry(i, j) - sum(low[i][k] * low[j][k] for k in range(j))) * inv_diag[j]
-    y = [None] * n
-    for i in range(n):  # L y = b
+    return low, inv_diag
+
+
+def cholesky_forward(low, inv_diag, b: list) -> list:
+    """y with L y = b (L from :func:`cholesky_factor_entries`; b a list of scalars):
+    ‖y‖² = bᵀ A⁻¹ b."""
+    y = [None] * len(b)
+    for i in range(len(b)):
         y[i] = (b[i] - sum(low[i][k] * y[k] for k in range(i))) * inv_diag[i]
-    x = [None] * n
-    for i in reversed(range(n)):  # Lᵀ x = y
-        x[i] = (y[i] - sum(low[k][i] * x[k] for k in range(i + 1, n))) * inv_diag[i]
-    return x
+    return y

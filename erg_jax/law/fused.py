@@ -37,8 +37,9 @@ import jax.numpy as jnp
 from erg_jax.law import dynamics
 from erg_jax.law import robot as robot_lib
 
-__all__ = ["closed_loop", "closed_loop_margins", "terms", "state_margins", "state_margin_list",
-           "sample_slack_list", "point_segment_distance", "segment_segment_distance"]
+__all__ = ["closed_loop", "closed_loop_margins", "terms", "terms_and_axes", "frames", "gravity", "state_margins",
+           "state_margin_list", "sample_slack_list", "closest_on_segment", "closest_segment_segment",
+           "point_segment_distance", "segment_segment_distance"]
 
 _N = robot_lib.N_JOINTS
 
@@ -92,15 +93,11 @@ def _inertia_times(m, h, j, w, v):
     return _add(_sym_matvec(j, w), _cross(h, v)), _sub(_scale(m, v), _cross(h, w))
 
 
-def terms(model, q, qd):
-    """The scalar form of ``dynamics.dynamics_terms`` plus the flange twist, for one arm.
-
-    model: an :class:`~erg_jax.law.dynamics.ArmModel`; q, qd: (7,) (or 7 scalars).
-    Returns (M as nested lists, lower triangle filled, [i][j] for j ≤ i; C q̇ (7 scalars);
-    g (7 scalars); points: 8 3-tuples p_1..p_7 and the flange; twist: (ṗ_flange, ω_7)).
-    """
+def frames(model, q):
+    """Forward kinematics element-wise: (rotations R_i (7 3×3 tuples), origins o_i (7
+    3-tuples), the flange point, joint axes a_i (7 3-tuples), joint i's spatial axis
+    S_i = (a_i, o_i × a_i)); q: 7 indexable scalars."""
     q = [q[i] for i in range(_N)]
-    qd = [qd[i] for i in range(_N)]
     # forward kinematics: frame i = frame i−1 · (joint_pos_i, joint_rot_i · Rz(q_i))
     rots, origins = [], []
     rot, pos = None, None
@@ -116,8 +113,12 @@ def terms(model, q, qd):
     flange = _add(pos, _matvec(rot, _vec(model.flange_pos)))
     axes = [tuple(r[k][2] for k in range(3)) for r in rots]
     motion = [(axes[i], _cross(origins[i], axes[i])) for i in range(_N)]  # joint i's spatial axis S_i
+    return rots, origins, flange, axes, motion
 
-    # each body's spatial inertia about the origin: (m, h = m c, J = R I Rᵀ + m (|c|² 1 − c cᵀ))
+
+def _bodies(model, rots, origins):
+    """Each body's spatial inertia about the origin (m, h = m c, J = R I Rᵀ + m (|c|² 1 − c cᵀ)),
+    and the composite inertias of the subtrees i..7."""
     bodies = []
     for i in range(_N):
         m, r = model.mass[i], rots[i]
@@ -136,15 +137,46 @@ def terms(model, q, qd):
         b = bodies[i]
         acc = b if acc is None else (acc[0] + b[0], _add(acc[1], b[1]), tuple(x + y for x, y in zip(acc[2], b[2])))
         composite[i] = acc
+    return bodies, composite
+
+
+def _gravity_torque(model, motion, composite, i):
+    m_c, h_c, _ = composite[i]  # g_i = S_i · (I^c_i (0, −g))
+    g_down = _scale(-1.0, _vec(model.gravity))
+    return _dot(motion[i][0], _cross(h_c, g_down)) + _dot(motion[i][1], _scale(m_c, g_down))
+
+
+def gravity(model, q):
+    """g(q) (7 scalars): ``dynamics.gravity`` element-wise (the PD+g law's gravity term)."""
+    rots, origins, _, _, motion = frames(model, q)
+    _, composite = _bodies(model, rots, origins)
+    return [_gravity_torque(model, motion, composite, i) for i in range(_N)]
+
+
+def terms(model, q, qd):
+    """The scalar form of ``dynamics.dynamics_terms`` plus the flange twist, for one arm.
+
+    model: an :class:`~erg_jax.law.dynamics.ArmModel`; q, qd: (7,) (or 7 scalars).
+    Returns (M as nested lists, lower triangle filled, [i][j] for j ≤ i; C q̇ (7 scalars);
+    g (7 scalars); points: 8 3-tuples p_1..p_7 and the flange; twist: (ṗ_flange, ω_7)).
+    """
+    mass, coriolis, grav, points, twist, _ = terms_and_axes(model, q, qd)
+    return mass, coriolis, grav, points, twist
+
+
+def terms_and_axes(model, q, qd):
+    """:func:`terms` and the joint axes a_i (7 3-tuples, world frame) last."""
+    qd = [qd[i] for i in range(_N)]
+    rots, origins, flange, axes, motion = frames(model, q)
+    bodies, composite = _bodies(model, rots, origins)
     mass = [[None] * _N for _ in range(_N)]
-    grav, g_down = [], _scale(-1.0, _vec(model.gravity))
+    grav = []
     for i in range(_N):
         lin, mom = _inertia_times(*composite[i], *motion[i])
         for j in range(i + 1):
             mass[i][j] = _dot(motion[j][0], lin) + _dot(motion[j][1], mom)
         mass[i][i] = mass[i][i] + model.armature[i]
-        m_c, h_c, _ = composite[i]  # g_i = S_i · (I^c_i (0, −g))
-        grav.append(_dot(motion[i][0], _cross(h_c, g_down)) + _dot(motion[i][1], _scale(m_c, g_down)))
+        grav.append(_gravity_torque(model, motion, composite, i))
     # C q̇: RNEA at q̈ = 0, no gravity. v_i = v_{i−1} + S_i q̇_i, a_i = a_{i−1} + (v_i × S_i) q̇_i,
     # f_i = I_i a_i + v_i ×* I_i v_i, τ_i = S_i · Σ_{b ≥ i} f_b
     zero = (0.0 * qd[0],) * 3
@@ -165,7 +197,7 @@ def terms(model, q, qd):
         ff = forces[i][1] if ff is None else _add(ff, forces[i][1])
         coriolis[i] = _dot(motion[i][0], fn) + _dot(motion[i][1], ff)
     twist = (_add(vv, _cross(vw, flange)), vw)  # the flange point's velocity, ω of link 7
-    return mass, coriolis, grav, origins + [flange], twist
+    return mass, coriolis, grav, origins + [flange], twist, axes
 
 
 def closed_loop(params, q: jax.Array, qd: jax.Array, q_v: jax.Array):
@@ -208,16 +240,22 @@ def _clip01(x):
     return jnp.clip(x, 0.0, 1.0)
 
 
-def point_segment_distance(p, a, b, tiny):
-    """:func:`erg_jax.law.geometry.point_segment_distance`'s distance, on 3-tuples."""
+def closest_on_segment(p, a, b, tiny):
+    """:func:`erg_jax.law.geometry.closest_on_segment` on 3-tuples: (λ, the point)."""
     ab = _sub(b, a)
     lam = _clip01(_safe_div(_dot(_sub(p, a), ab), _dot(ab, ab), tiny))
-    return _safe_norm(_sub(p, _add(a, _scale(lam, ab))))
+    return lam, _add(a, _scale(lam, ab))
 
 
-def segment_segment_distance(p0, p1, q0, q1, tiny, eps):
-    """:func:`erg_jax.law.geometry.segment_segment_distance`'s distance, on 3-tuples (the
-    same clamped minimiser: skew formula, the parallel case at the overlap's middle)."""
+def point_segment_distance(p, a, b, tiny):
+    """:func:`erg_jax.law.geometry.point_segment_distance`'s distance, on 3-tuples."""
+    return _safe_norm(_sub(p, closest_on_segment(p, a, b, tiny)[1]))
+
+
+def closest_segment_segment(p0, p1, q0, q1, tiny, eps):
+    """:func:`erg_jax.law.geometry.closest_segment_segment` on 3-tuples (the same clamped
+    minimiser: skew formula, the parallel case at the overlap's middle): (λ, μ, the point on
+    [p0, p1], the point on [q0, q1])."""
     a, b, r = _sub(p1, p0), _sub(q1, q0), _sub(p0, q0)
     aa, bb, ab = _dot(a, a), _dot(b, b), _dot(a, b)
     ar, br = _dot(a, r), _dot(b, r)
@@ -231,7 +269,13 @@ def segment_segment_distance(p0, p1, q0, q1, tiny, eps):
     lam = jnp.where(skew, lam_skew, lam_par)
     mu = _clip01(_safe_div(ab * lam + br, bb, tiny))
     lam = _clip01(_safe_div(ab * mu - ar, aa, tiny))
-    return _safe_norm(_sub(_add(p0, _scale(lam, a)), _add(q0, _scale(mu, b))))
+    return lam, mu, _add(p0, _scale(lam, a)), _add(q0, _scale(mu, b))
+
+
+def segment_segment_distance(p0, p1, q0, q1, tiny, eps):
+    """:func:`erg_jax.law.geometry.segment_segment_distance`'s distance, on 3-tuples."""
+    _, _, pc, qc = closest_segment_segment(p0, p1, q0, q1, tiny, eps)
+    return _safe_norm(_sub(pc, qc))
 
 
 def _min(values):

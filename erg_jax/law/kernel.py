@@ -41,12 +41,10 @@ import numpy as np
 from erg_jax.errors import InputError
 from erg_jax.law import fused
 
-__all__ = ["predict_scan", "BLOCK", "use_block"]
+__all__ = ["predict_scan", "lanes", "BLOCK", "use_block"]
 
 #: arms per program (one per lane: 128 = four warps of one arm per thread on a GPU)
 BLOCK = 128
-#: rows of the kernel's output: the running minimum (7), q̂ (7), q̂̇ (7), padded
-_OUT_ROWS = 32
 
 
 @contextlib.contextmanager
@@ -93,10 +91,12 @@ def _objmap(fn, *trees):
     return jax.tree.map(one, *trees, is_leaf=lambda x: isinstance(x, np.ndarray))
 
 
-def _kernel(structure, treedef, shapes, offsets, block, dtype, x_ref, o_ref):
+def _reader(treedef, shapes, offsets, x_ref):
+    """A function that reads one input group of the program's block of arms as a tree of
+    (BLOCK,) vectors: numpy object arrays of them where a leaf has a shape."""
     cols = slice(None)  # the program's block of arms (the BlockSpecs select it)
 
-    def tree():  # the inputs as (BLOCK,) vectors: numpy object arrays of them where a leaf has a shape
+    def tree():
         leaves = []
         for shape, off in zip(shapes, offsets):
             if shape == ():
@@ -108,13 +108,18 @@ def _kernel(structure, treedef, shapes, offsets, block, dtype, x_ref, o_ref):
             leaves.append(arr.reshape(shape))
         return jax.tree.unflatten(treedef, leaves)
 
-    first = tree()
+    return tree
+
+
+def _prediction_body(structure, read, block, dtype):
+    """The prediction scan of a block of arms: (worst (7), q̂ (7), q̂̇ (7)) as 21 vectors."""
+    first = {**read[0](), **read[1]()}
     q0, qd0 = [first["q"][i] for i in range(7)], [first["qd"][i] for i in range(7)]
     inf = jnp.full((block,), jnp.inf, dtype)
 
     def body(j, carry):
         q_h, qd_h, worst = carry
-        a = tree()  # reloaded each step: cached reads instead of ~300 live registers per arm
+        a = {**read[0](), **read[1]()}  # reloaded each step: cached reads instead of ~300 live registers per arm
         params, q_v, obstacles = _as_params(a["params"]), a["q_v"], a["obstacles"]
         dt = params.dt_pred
         if a["velocities"] is not None:
@@ -130,11 +135,7 @@ def _kernel(structure, treedef, shapes, offsets, block, dtype, x_ref, o_ref):
         return q_n, qd_n, worst
 
     q_e, qd_e, worst = jax.lax.fori_loop(0, structure.n_pred, body, (q0, qd0, [inf] * 7))
-    for r, v in enumerate(worst + q_e + qd_e):
-        o_ref[r, cols] = jnp.broadcast_to(v, (block,)).astype(dtype)
-    zero = jnp.zeros((block,), dtype)
-    for r in range(21, _OUT_ROWS):
-        o_ref[r, cols] = zero
+    return worst + q_e + qd_e
 
 
 def _pallas():
@@ -143,18 +144,39 @@ def _pallas():
     return pallas
 
 
-def _call(structure, treedef, leaves):
-    """The kernel over leaves with a leading batch axis N: (worst (N, 7), q̂ (N, 7), q̂̇ (N, 7))."""
-    n = leaves[0].shape[0]
-    dtype = leaves[0].dtype
+def _pack(leaves, n, n_pad, dtype):
+    """One input group's leaves (leading axis N) as a (K, N_pad) array (K a power of two),
+    with each leaf's trailing shape and first row."""
     shapes = [tuple(x.shape[1:]) for x in leaves]
     sizes = [math.prod(s) for s in shapes]
-    offsets = list(np.cumsum([0] + sizes[:-1]))
+    offsets = [int(o) for o in np.cumsum([0] + sizes[:-1])]
     rows = _pallas().next_power_of_2(max(sum(sizes), 1))
     packed = jnp.concatenate([x.reshape(n, -1).astype(dtype) for x in leaves], axis=1).T  # (K, N)
+    packed = jnp.pad(packed, ((0, rows - packed.shape[0]), (0, n_pad - n)), mode="edge")
+    return packed, shapes, offsets, rows
+
+
+def _call(key, treedefs, groups):
+    """The kernel ``key`` = (body, static, number of outputs, name) over the two input groups
+    (each a list of leaves with a leading batch axis N): its outputs as (N, number of outputs)."""
+    body, static, n_out, name = key
+    n = groups[1][0].shape[0]
+    dtype = groups[1][0].dtype
     block = min(BLOCK, _pallas().next_power_of_2(n))  # a small batch is not padded to a full block
     n_pad = -(-n // block) * block
-    packed = jnp.pad(packed, ((0, rows - packed.shape[0]), (0, n_pad - n)), mode="edge")
+    packed = [_pack(g, n, n_pad, dtype) for g in groups]
+    out_rows = _pallas().next_power_of_2(n_out)
+
+    def kernel(*refs):
+        readers = [_reader(t, shapes, offsets, ref) for t, (_, shapes, offsets, _), ref in zip(treedefs, packed, refs)]
+        outs = body(static, readers, block, dtype)
+        o_ref = refs[-1]
+        for r, v in enumerate(outs):
+            o_ref[r, :] = jnp.broadcast_to(v, (block,)).astype(dtype)
+        zero = jnp.zeros((block,), dtype)
+        for r in range(len(outs), out_rows):
+            o_ref[r, :] = zero
+
     on_gpu = jax.default_backend() == "gpu"
     extra = {}
     if on_gpu:
@@ -162,52 +184,72 @@ def _call(structure, treedef, leaves):
 
         extra["compiler_params"] = pl_triton.CompilerParams(num_warps=max(1, block // 32), num_stages=1)
     out = _pallas().pallas_call(
-        functools.partial(_kernel, structure, treedef, shapes, [int(o) for o in offsets], block, dtype),
-        out_shape=jax.ShapeDtypeStruct((_OUT_ROWS, n_pad), dtype),
+        kernel,
+        out_shape=jax.ShapeDtypeStruct((out_rows, n_pad), dtype),
         grid=(n_pad // block,),
-        in_specs=[_pallas().BlockSpec((rows, block), lambda i: (0, i))],
-        out_specs=_pallas().BlockSpec((_OUT_ROWS, block), lambda i: (0, i)),
+        in_specs=[_pallas().BlockSpec((rows, block), lambda i: (0, i)) for _, _, _, rows in packed],
+        out_specs=_pallas().BlockSpec((out_rows, block), lambda i: (0, i)),
         interpret=not on_gpu,
-        name="erg_prediction",
+        name=name,
         **extra,
-    )(packed)
-    out = out[:21, :n].T
-    return out[:, :7], out[:, 7:14], out[:, 14:21]
+    )(*(p for p, _, _, _ in packed))
+    return out[:n_out, :n].T
 
 
 @functools.lru_cache(maxsize=None)
-def _functions(structure, treedef):
-    """(one arm, a batch) with custom vmap rules that fold every vmapped axis into the batch."""
+def _functions(key, treedefs):
+    """(one arm) with custom vmap rules that fold every vmapped axis into the kernel's batch."""
 
-    def broadcast(axis_size, leaves, batched):
-        return [x if b else jnp.broadcast_to(x, (axis_size,) + x.shape) for x, b in zip(leaves, batched)]
+    def broadcast(axis_size, groups, batched):
+        return tuple([x if b else jnp.broadcast_to(x, (axis_size,) + x.shape) for x, b in zip(g, bg)]
+                     for g, bg in zip(groups, batched))
 
     @jax.custom_batching.custom_vmap
-    def many(leaves):
-        return _call(structure, treedef, leaves)
+    def many(groups):
+        return _call(key, treedefs, groups)
 
     @many.def_vmap
-    def _many_rule(axis_size, in_batched, leaves):
-        leaves = broadcast(axis_size, leaves, in_batched[0])
-        n = leaves[0].shape[1]
-        out = many([x.reshape((axis_size * n,) + x.shape[2:]) for x in leaves])
-        return tuple(o.reshape((axis_size, n) + o.shape[1:]) for o in out), (True, True, True)
+    def _many_rule(axis_size, in_batched, groups):
+        groups = broadcast(axis_size, groups, in_batched[0])
+        n = groups[1][0].shape[1]
+        out = many(tuple([x.reshape((axis_size * n,) + x.shape[2:]) for x in g] for g in groups))
+        return out.reshape((axis_size, n) + out.shape[1:]), True
 
     @jax.custom_batching.custom_vmap
-    def one(leaves):
-        return tuple(o[0] for o in many([x[None] for x in leaves]))
+    def one(groups):
+        return many(tuple([x[None] for x in g] for g in groups))[0]
 
     @one.def_vmap
-    def _one_rule(axis_size, in_batched, leaves):
-        return many(broadcast(axis_size, leaves, in_batched[0])), (True, True, True)
+    def _one_rule(axis_size, in_batched, groups):
+        return many(broadcast(axis_size, groups, in_batched[0])), True
 
     return one
+
+
+def lanes(body, static, n_out: int, name: str, invariant, varying, dtype):
+    """One arm's element-wise computation as a Pallas kernel over whatever batch the caller
+    vmaps it over (one arm per lane, ``BLOCK`` arms per program).
+
+    ``body(static, (read_invariant, read_varying), block, dtype)`` runs inside the kernel:
+    each ``read`` returns its input tree as (block,) vectors (numpy object arrays of them
+    for leaves with a shape; call it again to re-read), and ``body`` returns ``n_out``
+    vectors. ``invariant`` and ``varying`` are pytrees of one arm's arrays, packed apart:
+    the first (parameters) is meant to be the same through the caller's loops, so that XLA
+    can hoist its packing out of them. ``body`` must be a module-level function and
+    ``static`` hashable (the vmap rules are cached on them). Returns the (n_out,) outputs.
+    """
+    leaves, treedefs = [], []
+    for tree in (invariant, varying):
+        lv, td = jax.tree.flatten(tree)
+        leaves.append([jnp.asarray(x, dtype) for x in lv])
+        treedefs.append(td)
+    return _functions((body, static, n_out, name), tuple(treedefs))(tuple(leaves))
 
 
 def predict_scan(params, structure, q, qd, q_v, obstacles, velocities=None):
     """The prediction scan of one arm (:func:`erg_jax.law.dsm.predict`, margins in the scan):
     (running-minimum margins (7,) over samples 0..n−1, q̂ (7,) and q̂̇ (7,) at t + T)."""
-    leaves, treedef = jax.tree.flatten(_inputs(params, structure, q, qd, q_v, obstacles, velocities))
-    dtype = jnp.result_type(q)
-    leaves = [jnp.asarray(x, dtype) for x in leaves]
-    return _functions(structure, treedef)(leaves)
+    inputs = _inputs(params, structure, q, qd, q_v, obstacles, velocities)
+    invariant = {"params": inputs.pop("params")}
+    out = lanes(_prediction_body, structure, 21, "erg_prediction", invariant, inputs, jnp.result_type(q))
+    return out[:7], out[7:14], out[14:21]

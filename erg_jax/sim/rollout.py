@@ -53,6 +53,8 @@ from erg_jax.law import dynamics, geometry, governor, robot, tracking
 from erg_jax.law.dsm import obstacle_distances
 from erg_jax.law.navigation import link_point_jacobian
 from erg_jax.law.params import Obstacles, Params, LawStructure
+from erg_jax.sim import physics as physics_lib
+from erg_jax.sim.plant import JaxPlant, PlantState
 
 __all__ = [
     "World", "RolloutShape", "Record", "rollout", "reference_at", "sensed", "perceived", "VIOLATIONS", "plant_violations",
@@ -124,6 +126,8 @@ class RolloutShape:
       computes being applied. 0: at once (the update runs inside the control loop);
       1: from the next update instant on (the ERG runs in its own thread beside a
       1 kHz loop, :mod:`erg_jax.deploy.realtime`), the previous q_v held meanwhile.
+    physics_form: how each 1 kHz plant step is computed (the same values): "array",
+      "elementwise" or "kernel" (:mod:`erg_jax.sim.physics`; the JAX plant only).
     """
 
     structure: LawStructure
@@ -131,11 +135,14 @@ class RolloutShape:
     substeps: int = 10
     moving_obstacles: bool = False
     erg_delay: int = 0
+    physics_form: str = "array"
 
     def __post_init__(self):
         if self.erg_delay not in (0, 1) or isinstance(self.erg_delay, bool):
             raise InputError("RolloutShape.erg_delay", self.erg_delay,
                              "allowed: 0 (q_v applied at once) or 1 (from the next ERG update on)")
+        if self.physics_form not in physics_lib.FORMS:
+            raise InputError("RolloutShape.physics_form", self.physics_form, f"allowed: {list(physics_lib.FORMS)}")
 
 
 @jax.tree_util.register_dataclass
@@ -372,6 +379,10 @@ def rollout(params: Params, world: World, key: jax.Array, shape: RolloutShape) -
     t_erg = structure.t_erg
     dt = t_erg / shape.substeps
     lagged = jnp.asarray(world.control_latency) > 0
+    elementwise = shape.physics_form != "array"
+    if elementwise and not isinstance(plant, JaxPlant):
+        raise InputError("physics_form", shape.physics_form,
+                         f"the element-wise plant step is the JAX plant's; this plant is {type(plant).__name__}")
 
     def period(carry, k):
         state, q_v, track, tau_prev, inside_prev = carry
@@ -394,12 +405,18 @@ def rollout(params: Params, world: World, key: jax.Array, shape: RolloutShape) -
         def physics(c, j):
             st, worst, low, low_scaled, prev = c
             truth = between(tracks, k, j.astype(dtype) / shape.substeps) if shape.moving_obstacles else obstacles
-            tau_cmd = governor.pd_torque(params, st.q, st.qd, q_v_applied)
-            tau_in = jnp.where(lagged, prev, tau_cmd)  # what reaches the joints this step
-            st_next, tau_app, kin = plant.step(st, tau_in, truth)
-            wall = obstacle_distances(radii, kin.points, truth)[0]
-            dist, speed, mass = contact_kinematics(arm, radii, st.q, st.qd, kin, truth)
-            twist = _twist(arm, st.q, st.qd, kin)
+            if elementwise:
+                step = physics_lib.step_kernel if shape.physics_form == "kernel" else physics_lib.step
+                q_n, qd_n, tau_cmd, tau_in, tau_app, twist, wall, dist, speed, mass = step(
+                    plant, params, st.q, st.qd, q_v_applied, prev, lagged, truth)
+                st_next = PlantState(q=q_n, qd=qd_n)
+            else:
+                tau_cmd = governor.pd_torque(params, st.q, st.qd, q_v_applied)
+                tau_in = jnp.where(lagged, prev, tau_cmd)  # what reaches the joints this step
+                st_next, tau_app, kin = plant.step(st, tau_in, truth)
+                wall = obstacle_distances(radii, kin.points, truth)[0]
+                dist, speed, mass = contact_kinematics(arm, radii, st.q, st.qd, kin, truth)
+                twist = _twist(arm, st.q, st.qd, kin)
             excess = plant_excess(st.q, st.qd, tau_in, twist, wall, dist)
             viol = jnp.maximum(excess, 0.0)  # = plant_violations
             scaled = plant_margins(st.q, st.qd, tau_in, twist, wall, dist)

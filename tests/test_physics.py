@@ -1,0 +1,145 @@
+"""The rollout's plant step in element-wise form (erg_jax.sim.physics), and the same as a
+Pallas kernel (interpret mode on this CPU), against the array form (float64): one 1 kHz step
+of a mismatched, frictional plant with walls, spheres and capsules (the PD+g command, the
+step, the twist, every distance, approach speed and effective mass), over random states
+whose closest links differ; whole rollouts of the sweep workload with sampled people and a
+lagged torque, every Record field; bad forms named."""
+
+import dataclasses
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from erg_jax import config
+from erg_jax.errors import ConfigError, InputError
+from erg_jax.law import dynamics, geometry, governor, robot
+from erg_jax.law import settings as settings_lib
+from erg_jax.law.dsm import obstacle_distances
+from erg_jax.law.params import Obstacles
+from erg_jax.sim import physics
+from erg_jax.sim import plant as plant_lib
+from erg_jax.sim import rollout as simulate
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+Q0 = np.asarray([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
+
+
+def _world():
+    jax.config.update("jax_enable_x64", True)
+    cfg = config.load(ROOT / "configs" / "exp6.toml", [])
+    params, _ = settings_lib.law(cfg.controller, jnp.float64)
+    # the true robot differs from the controller's model: heavier payload, friction, damping, armature
+    true = robot.RobotConfig(payload_mass=3.1, payload_com=(0.01, 0.0, 0.04), armature=(0.1,) * 7,
+                             damping=(0.5,) * 7, friction_scale=1.0)
+    plant = plant_lib.jax_plant(true, jnp.float64)
+    f = lambda x: jnp.asarray(x, jnp.float64)  # noqa: E731
+    obstacles = Obstacles(wall_normal=f([[-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]), wall_offset=f([0.4, 1.1]),
+                          sphere_center=f([[0.55, 0.25, 0.80], [0.3, 0.0, 0.3]]), sphere_radius=f([0.10, 0.12]),
+                          capsule_start=f([[0.80, 0.20, 0.55], [0.3, -0.4, 0.5]]),
+                          capsule_end=f([[0.60, 0.15, 0.40], [0.35, -0.2, 0.45]]), capsule_radius=f([0.05, 0.04]))
+    return params, plant, obstacles
+
+
+def _array_step(plant, params, q, qd, q_v, prev, lagged, truth):
+    """The array form's step as the rollout composes it (governor, JaxPlant, dsm, rollout)."""
+    tau_cmd = governor.pd_torque(params, q, qd, q_v)
+    tau_in = jnp.where(lagged, prev, tau_cmd)
+    st, tau_app, kin = plant.step(plant_lib.PlantState(q=q, qd=qd), tau_in, truth)
+    wall = obstacle_distances(plant.link_radii, kin.points, truth)[0]
+    dist, speed, mass = simulate.contact_kinematics(plant.arm, plant.link_radii, q, qd, kin, truth)
+    twist = dynamics.ee_jacobian(plant.arm, q, kin) @ qd
+    return st.q, st.qd, tau_cmd, tau_in, tau_app, twist, wall, dist, speed, mass
+
+
+NAMES = ("q_next", "qd_next", "tau_cmd", "tau_in", "tau_applied", "twist", "wall", "dist", "speed", "mass")
+
+
+@pytest.fixture(scope="module")
+def one_step():
+    """32 random states of a mismatched plant, and the array form's step of them."""
+    params, plant, obstacles = _world()
+    rng = np.random.default_rng(7)
+    n = 32
+    q = jnp.asarray(Q0 + 0.6 * rng.standard_normal((n, 7)))
+    qd = jnp.asarray(1.0 * rng.standard_normal((n, 7)))
+    q_v = q + 0.3 * jnp.asarray(rng.standard_normal((n, 7)))
+    prev = jnp.asarray(20.0 * rng.standard_normal((n, 7)))  # some beyond τ_max (joints 5-7): saturated
+    lagged = jnp.asarray(np.arange(n) % 2 == 0)
+
+    def run(fn):
+        return jax.jit(jax.vmap(lambda *a: fn(plant, params, *a, obstacles)))(q, qd, q_v, prev, lagged)
+
+    return run, run(_array_step), (params, plant, obstacles, q)
+
+
+@pytest.mark.parametrize("form", ["elementwise", "kernel"])
+def test_one_step_equals_the_array_form(one_step, form):
+    """The element-wise step, and the same as a Pallas kernel (interpret mode here)."""
+    run, want, (params, plant, obstacles, q) = one_step
+    fn = physics.step_kernel if form == "kernel" else physics.step
+    if form == "kernel":
+        jaxpr = str(jax.make_jaxpr(lambda *a: fn(plant, params, *a, obstacles))(q[0], q[0], q[0], q[0], True))
+        assert "pallas_call" in jaxpr, "the kernel must be what runs"
+    ours = run(fn)
+    for name, a, b in zip(NAMES, ours, want):
+        a, b = np.asarray(a), np.asarray(b)
+        assert a.shape == b.shape and np.isfinite(b).all(), name
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-10, err_msg=name)
+    assert np.asarray(want[8]).std() > 0.1 and np.asarray(want[9]).min() > 0.0  # speeds of both signs, masses
+
+
+def test_the_states_cover_most_closest_links(one_step):
+    """The step tests reach most links as the closest one (the Jacobian's masked columns)."""
+    _, _, (params, plant, obstacles, q) = one_step
+    points = jax.vmap(lambda x: dynamics.kinematics(plant.arm, x).points)(q)
+    closest = set()
+    r = plant.link_radii
+    for p in points:
+        for c in obstacles.sphere_center:
+            closest.add(int(np.argmin([geometry.point_segment_distance(c, p[i], p[i + 1])[0] - r[i] for i in range(7)])))
+        for a, b in zip(obstacles.capsule_start, obstacles.capsule_end):
+            closest.add(int(np.argmin([geometry.segment_segment_distance(p[i], p[i + 1], a, b)[0] - r[i]
+                                       for i in range(7)])))
+    assert len(closest) >= 5, closest
+
+
+def test_rollout_equals_the_array_form():
+    """The sweep workload (Exp 6, sampled people, a wall, link capsules; float64), 0.1 s, two
+    people, the torque lagged one step: every Record field agrees with the array form."""
+    over = ["scenario.duration=0.1", "human.start=0.0", "plant.dtype='float64'", "plant.latency=1",
+            "scenario.walls=[{normal=[-1.0, 0.0, 0.0], offset=0.4}]",
+            "erg.dsm=['torque','joint','joint_speed','ee_speed','wall','sphere','cylinder','energy']",
+            "erg.link_radii=[0.135, 0.110, 0.110, 0.086, 0.086, 0.085, 0.112]"]
+    recs = {}
+    for form in ("array", "elementwise"):  # the kernel runs the same step_lists (one step: above)
+        base = config.build(config.load(ROOT / "configs" / "exp6.toml", over + [f"plant.physics_form='{form}'"]),
+                            backend="jax")
+        assert base.shape.physics_form == form
+        keys = jax.random.split(jax.random.key(3), 2)
+        ex, tracks = config.with_people(base, keys)
+
+        def one(obs, key, ex=ex):
+            return simulate.rollout(ex.params, dataclasses.replace(ex.world, obstacles=obs), key, ex.shape)
+
+        recs[form] = jax.tree.map(np.asarray, jax.jit(jax.vmap(one))(tracks, keys))
+    want, ours = recs["array"], recs["elementwise"]
+    assert np.abs(want.q_v[:, -1] - want.q_v[:, 0]).max() > 1e-4, "q_v must move"
+    for field in dataclasses.fields(simulate.Record):
+        a, b = getattr(ours, field.name), getattr(want, field.name)
+        if b.dtype == bool or np.issubdtype(b.dtype, np.integer):
+            np.testing.assert_array_equal(a, b, err_msg=field.name)
+        else:
+            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9, equal_nan=True, err_msg=field.name)
+
+
+def test_bad_forms_are_named():
+    with pytest.raises(InputError, match=r"^RolloutShape.physics_form = 'fused': allowed: \['array', 'elementwise', 'kernel'\]$"):
+        simulate.RolloutShape(structure=None, n_updates=1, physics_form="fused")
+    cfg = config.load(ROOT / "configs" / "exp1.toml", ["plant.physics_form='elementwise'"])
+    with pytest.raises(ConfigError, match="plant.physics_form.*JAX plant"):
+        config.build(cfg, backend="mjx")
+    with pytest.raises(ConfigError, match="physics_form"):
+        config.load(ROOT / "configs" / "exp1.toml", ["plant.physics_form='fused'"])
