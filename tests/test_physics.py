@@ -143,3 +143,33 @@ def test_bad_forms_are_named():
         config.build(cfg, backend="mjx")
     with pytest.raises(ConfigError, match="physics_form"):
         config.load(ROOT / "configs" / "exp1.toml", ["plant.physics_form='fused'"])
+
+
+def test_gradient_refinement_differentiates_the_element_wise_forms(one_step):
+    """No derivatives pass through a Pallas kernel, so erg-jax tune's gradient refinement
+    swaps both kernels for the element-wise forms they run; the element-wise step's jitted
+    gradient equals central differences of the array form."""
+    from erg_jax.batch import tune
+
+    cfg = config.load(ROOT / "configs" / "exp1.toml", ["plant.prediction_form='kernel'", "plant.physics_form='kernel'"])
+    ex = config.build(cfg, backend="jax")
+    shape = tune._differentiable(ex).shape
+    assert (shape.structure.kernel, shape.structure.elementwise, shape.physics_form) == (False, True, "elementwise")
+    _, _, (params, plant, obstacles, q) = one_step
+
+    def loss(fn):
+        def f(x):
+            out = fn(plant, params, x, 0.5 * x, x + 0.2, x, False, obstacles)
+            return sum(jnp.sum(jnp.sin(o)) for o in out)
+        return f
+
+    with pytest.raises(Exception, match="[Ll]inearization|differentiat|JVP|jvp"):
+        jax.grad(loss(physics.step_kernel))(q[0])
+    # jit matters: jnp.minimum's derivative (an equality test) was lost here under jit (fused.minimum)
+    ours = np.asarray(jax.jit(jax.grad(loss(physics.step)))(q[0]))
+    eps = 1e-6  # central differences of the array form, the 14 evaluations in one vmapped call
+    xs = q[0][None] + eps * jnp.concatenate([jnp.eye(7), -jnp.eye(7)])
+    values = np.asarray(jax.jit(jax.vmap(loss(_array_step)))(xs))
+    want = (values[:7] - values[7:]) / (2 * eps)
+    assert np.abs(want).max() > 1.0
+    np.testing.assert_allclose(ours, want, rtol=1e-6, atol=1e-6)

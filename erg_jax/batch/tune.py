@@ -559,6 +559,18 @@ def _smooth_objective(pb, ex, tracks, keys, names, draws=None):
     return f
 
 
+def _differentiable(ex):
+    """The experiment with its Pallas kernels (no derivatives pass through them) replaced by
+    the element-wise forms they run: the same law and plant step, the same values."""
+    shape = ex.shape
+    if shape.structure.kernel:
+        shape = dataclasses.replace(shape, structure=dataclasses.replace(shape.structure, kernel=False,
+                                                                         elementwise=True))
+    if shape.physics_form == "kernel":
+        shape = dataclasses.replace(shape, physics_form="elementwise")
+    return dataclasses.replace(ex, shape=shape)
+
+
 def _refine(pb, ex, tracks, keys, names, best, evaluate_population, say, draws=None) -> dict:
     """Adam (optax) on the mean training objective from the best feasible candidate;
     every step is re-evaluated by the batched evaluator and only a feasible, better
@@ -571,9 +583,7 @@ def _refine(pb, ex, tracks, keys, names, best, evaluate_population, say, draws=N
         return {"skipped": f"the objective is the free parameter {pb.maximize} itself: nothing to follow"}
     if pb.objective in ("time_to_target", "time_to_target_mean", "contact_count", "contact_robot_moving"):
         return {"skipped": f"{pb.objective} is piecewise constant: no informative gradient"}
-    if ex.shape.structure.kernel:  # no derivatives pass through the kernel: the same law, element-wise, here
-        structure = dataclasses.replace(ex.shape.structure, kernel=False, elementwise=True)
-        ex = dataclasses.replace(ex, shape=dataclasses.replace(ex.shape, structure=structure))
+    ex = _differentiable(ex)
     f = _smooth_objective(pb, ex, tracks, keys, names, draws)
     grad = jax.jit(jax.value_and_grad(f))
     u = jnp.asarray(knobs.to_unit(pb.free, {n: np.asarray([best[n]]) for n in names})[0])

@@ -37,11 +37,33 @@ import jax.numpy as jnp
 from erg_jax.law import dynamics
 from erg_jax.law import robot as robot_lib
 
-__all__ = ["closed_loop", "closed_loop_margins", "terms", "terms_and_axes", "frames", "gravity", "state_margins",
+__all__ = ["minimum", "maximum", "clip", "closed_loop", "closed_loop_margins", "terms", "terms_and_axes", "frames", "gravity", "state_margins",
            "state_margin_list", "sample_slack_list", "closest_on_segment", "closest_segment_segment",
            "point_segment_distance", "segment_segment_distance"]
 
 _N = robot_lib.N_JOINTS
+
+
+def minimum(a, b):
+    """min(a, b), element-wise, with its derivative chosen by a comparison.
+
+    ``jnp.minimum``'s derivative tests each operand for equality with the result; under
+    ``jit`` XLA may recompute an operand of a large element-wise graph with other rounding
+    (fused multiply-adds contracted in one copy and not in the other), so that neither
+    equals the result and the derivative is 0 (found on a CPU: the gradient of a clipped
+    torque through the element-wise plant step was wrong by 30 % under jit, right without).
+    A select on a <= b cannot lose it. Values are jnp.minimum's, NaN propagated."""
+    return jnp.where((a <= b) | (a != a), a, b)
+
+
+def maximum(a, b):
+    """max(a, b) as :func:`minimum` (a derivative that cannot be lost under jit)."""
+    return jnp.where((a >= b) | (a != a), a, b)
+
+
+def clip(x, lo, hi):
+    """jnp.clip(x, lo, hi) from :func:`minimum` and :func:`maximum`."""
+    return minimum(maximum(x, lo), hi)
 
 
 def _add(a, b):
@@ -237,7 +259,7 @@ def _safe_norm(v):
 
 
 def _clip01(x):
-    return jnp.clip(x, 0.0, 1.0)
+    return clip(x, 0.0, 1.0)
 
 
 def closest_on_segment(p, a, b, tiny):
@@ -264,7 +286,7 @@ def closest_segment_segment(p0, p1, q0, q1, tiny, eps):
     lam_skew = _clip01(_safe_div(ab * br - bb * ar, denom, 0.0))
     lam_par = _clip01(_safe_div(-(ar - 0.5 * ab), aa, tiny))
     l0, l1 = _safe_div(-ar, aa, tiny), _safe_div(ab - ar, aa, tiny)
-    middle = 0.5 * (_clip01(jnp.minimum(l0, l1)) + _clip01(jnp.maximum(l0, l1)))
+    middle = 0.5 * (_clip01(minimum(l0, l1)) + _clip01(maximum(l0, l1)))
     lam_par = jnp.where(bb > tiny, middle, lam_par)
     lam = jnp.where(skew, lam_skew, lam_par)
     mu = _clip01(_safe_div(ab * lam + br, bb, tiny))
@@ -281,14 +303,14 @@ def segment_segment_distance(p0, p1, q0, q1, tiny, eps):
 def _min(values):
     out = values[0]
     for v in values[1:]:
-        out = jnp.minimum(out, v)
+        out = minimum(out, v)
     return out
 
 
 def _max(values):
     out = values[0]
     for v in values[1:]:
-        out = jnp.maximum(out, v)
+        out = maximum(out, v)
     return out
 
 
@@ -309,16 +331,16 @@ def state_margin_list(params, structure, q, qd, tau, points, twist, obstacles, d
     if structure.has("torque"):
         out[0] = _min([params.tau_max[i] - jnp.abs(tau[i]) for i in n])
     if structure.has("joint"):
-        out[1] = _min([jnp.minimum(q[i] - params.q_min[i], params.q_max[i] - q[i]) for i in n])
+        out[1] = _min([minimum(q[i] - params.q_min[i], params.q_max[i] - q[i]) for i in n])
     if structure.has("joint_speed"):
         out[2] = _min([params.qd_max[i] - jnp.abs(qd[i]) for i in n])
     if structure.has("ee_speed"):
-        out[3] = jnp.minimum(params.v_max - _safe_norm(twist[0]), params.w_max - _safe_norm(twist[1]))
+        out[3] = minimum(params.v_max - _safe_norm(twist[0]), params.w_max - _safe_norm(twist[1]))
     n_wall, n_sphere, n_capsule = obstacles.counts
     r = [params.link_radii[i] for i in n]
     tiny, eps = float(jnp.finfo(dtype).eps) ** 2, float(jnp.finfo(dtype).eps)
     if structure.has("wall") and n_wall:
-        radii = [r[0]] + [jnp.maximum(r[i - 1], r[i]) for i in range(1, _N)] + [r[-1]]  # navigation.point_radii
+        radii = [r[0]] + [maximum(r[i - 1], r[i]) for i in range(1, _N)] + [r[-1]]  # navigation.point_radii
         out[4] = _min([obstacles.wall_offset[w] - _dot(_vec(obstacles.wall_normal[w]), p) - radius
                        for w in range(n_wall) for p, radius in zip(points, radii)])
     if structure.has("sphere") and n_sphere:
@@ -347,7 +369,7 @@ def sample_slack_list(params, qd, qdd):
               for i in n]),
         _max(aqd),
         _max(aqdd),
-        jnp.maximum(reach(aqdd, _N), sum(aqdd)),
+        maximum(reach(aqdd, _N), sum(aqdd)),
         point_speed, point_speed, point_speed,
     ]
     half = 0.5 * params.dt_pred

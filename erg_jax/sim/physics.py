@@ -56,7 +56,7 @@ def _vec(a):
 def _min(values):
     out = values[0]
     for v in values[1:]:
-        out = jnp.minimum(out, v)
+        out = fused.minimum(out, v)
     return out
 
 
@@ -110,7 +110,7 @@ def step_lists(plant, params, q, qd, q_v, tau_prev, lagged, truth, dtype):
     tau_cmd = [params.kp[i] * (q_v[i] - q[i]) - params.kd[i] * qd[i] + g_ctrl[i] for i in range(_N)]
     tau_in = [jnp.where(lagged, tau_prev[i], tau_cmd[i]) for i in range(_N)]
     mass, coriolis, grav, points, twist, axes = fused.terms_and_axes(plant.model, q, qd)
-    tau_app = [jnp.clip(tau_in[i], -plant.tau_max[i], plant.tau_max[i]) for i in range(_N)]
+    tau_app = [fused.clip(tau_in[i], -plant.tau_max[i], plant.tau_max[i]) for i in range(_N)]
     phi, scale = plant.friction_phi, plant.friction_scale
     force = []
     for i in range(_N):
@@ -122,7 +122,7 @@ def step_lists(plant, params, q, qd, q_v, tau_prev, lagged, truth, dtype):
     q_next = [q[i] + h * qd_next[i] for i in range(_N)]
 
     radii = [plant.link_radii[i] for i in range(_N)]
-    point_r = [radii[0]] + [jnp.maximum(radii[i - 1], radii[i]) for i in range(1, _N)] + [radii[-1]]
+    point_r = [radii[0]] + [fused.maximum(radii[i - 1], radii[i]) for i in range(1, _N)] + [radii[-1]]
     n_wall = truth.wall_offset.shape[0]
     wall = [_min([truth.wall_offset[w] - _dot(_vec(truth.wall_normal[w]), p) - r
                         for p, r in zip(points, point_r)]) for w in range(n_wall)]
@@ -135,11 +135,11 @@ def step_lists(plant, params, q, qd, q_v, tau_prev, lagged, truth, dtype):
         """(distance, approach speed, effective mass) at the closest link point p (link i) to t."""
         u = _sub(t, p)
         norm = jnp.sqrt(_dot(u, u))
-        u = tuple(x / jnp.maximum(norm, 1e-9) for x in u)
+        u = tuple(x / fused.maximum(norm, 1e-9) for x in u)
         w = [jnp.where(j <= i, _dot(u, _cross(axes[j], _sub(p, origins[j]))), 0.0) for j in range(_N)]
         speed = sum(w[j] * qd[j] for j in range(_N))
         y = dynamics.cholesky_forward(low, inv_diag, w)
-        m_r = 1.0 / jnp.maximum(sum(x * x for x in y), 1e-12)
+        m_r = 1.0 / fused.maximum(sum(x * x for x in y), 1e-12)
         return d - radius, speed, m_r
 
     out = []
