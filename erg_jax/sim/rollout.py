@@ -381,7 +381,7 @@ def rollout(params: Params, world: World, key: jax.Array, shape: RolloutShape) -
     lagged = jnp.asarray(world.control_latency) > 0
     elementwise = shape.physics_form != "array"
     if elementwise and not isinstance(plant, JaxPlant):
-        raise InputError("physics_form", shape.physics_form,
+        raise InputError("RolloutShape.physics_form", shape.physics_form,
                          f"the element-wise plant step is the JAX plant's; this plant is {type(plant).__name__}")
 
     def period(carry, k):
