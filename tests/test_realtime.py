@@ -147,7 +147,13 @@ def test_a_slow_update_delays_the_torque_only_inline(mode, tmp_path):
                          mode=mode)
     log = np.load(tmp_path / "loop.npz")
     if mode == "thread":
-        assert log["torque_s"].max() < 0.005, f"a torque callback took {log['torque_s'].max() * 1e3:.1f} ms"
+        # Not the slowest callback: on a loaded 2-core machine the OS can preempt any one
+        # of them for 15 ms or more (CI saw 15.6 ms). A loop that waited for the updates
+        # would spend most of their ~200 ms inside its callbacks, every period.
+        torque_s = log["torque_s"]
+        assert np.median(torque_s) < 0.001, f"median torque callback {np.median(torque_s) * 1e3:.2f} ms"
+        assert torque_s.sum() < 0.05, f"torque callbacks took {torque_s.sum() * 1e3:.0f} ms in all"
+        assert np.sum(torque_s >= 0.005) <= 3, np.sort(torque_s)[-6:]
         assert out["late_updates"] >= 5 and out["skipped_updates"] >= 5, out
         assert out["updates"] <= 9, "a 25 ms update can run at most 8 times in 0.2 s (+1 running at the end)"
         assert np.all(log["applied_update"] <= np.arange(200) // 10 - 1), "never applied before the next period"
