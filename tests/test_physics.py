@@ -57,10 +57,10 @@ def _array_step(plant, params, q, qd, q_v, prev, lagged, truth):
 NAMES = ("q_next", "qd_next", "tau_cmd", "tau_in", "tau_applied", "twist", "wall", "dist", "speed", "mass")
 
 
-@pytest.fixture(scope="module")
-def one_step():
-    """32 random states of a mismatched plant, and the array form's step of them."""
+def _one_step(first_only):
     params, plant, obstacles = _world()
+    if first_only:  # one wall, sphere and capsule: a graph half the size (compile time)
+        obstacles = jax.tree.map(lambda x: x[:1], obstacles)
     rng = np.random.default_rng(7)
     n = 32
     q = jnp.asarray(Q0 + 0.6 * rng.standard_normal((n, 7)))
@@ -75,10 +75,26 @@ def one_step():
     return run, run(_array_step), (params, plant, obstacles, q)
 
 
+@pytest.fixture(scope="module")
+def one_step():
+    """32 random states of a mismatched plant (two walls, spheres and capsules), and the
+    array form's step of them."""
+    return _one_step(False)
+
+
+@pytest.fixture(scope="module")
+def small_step():
+    """The same states with one wall, sphere and capsule (for the kernel and the gradient,
+    whose compiles are the suite's slowest: the element-wise step's loops over several
+    obstacles are tested on ``one_step``)."""
+    return _one_step(True)
+
+
 @pytest.mark.parametrize("form", ["elementwise", "kernel"])
-def test_one_step_equals_the_array_form(one_step, form):
-    """The element-wise step, and the same as a Pallas kernel (interpret mode here)."""
-    run, want, (params, plant, obstacles, q) = one_step
+def test_one_step_equals_the_array_form(request, form):
+    """The element-wise step (two of each obstacle), and the same as a Pallas kernel
+    (interpret mode here; one of each, the same ``step_lists`` inside)."""
+    run, want, (params, plant, obstacles, q) = request.getfixturevalue("small_step" if form == "kernel" else "one_step")
     fn = physics.step_kernel if form == "kernel" else physics.step
     if form == "kernel":
         jaxpr = str(jax.make_jaxpr(lambda *a: fn(plant, params, *a, obstacles))(q[0], q[0], q[0], q[0], True))
@@ -145,7 +161,7 @@ def test_bad_forms_are_named():
         config.load(ROOT / "configs" / "exp1.toml", ["plant.physics_form='fused'"])
 
 
-def test_gradient_refinement_differentiates_the_element_wise_forms(one_step):
+def test_gradient_refinement_differentiates_the_element_wise_forms(small_step):
     """No derivatives pass through a Pallas kernel, so erg-jax tune's gradient refinement
     swaps both kernels for the element-wise forms they run; the element-wise step's jitted
     gradient equals central differences of the array form."""
@@ -155,7 +171,7 @@ def test_gradient_refinement_differentiates_the_element_wise_forms(one_step):
     ex = config.build(cfg, backend="jax")
     shape = tune._differentiable(ex).shape
     assert (shape.structure.kernel, shape.structure.elementwise, shape.physics_form) == (False, True, "elementwise")
-    _, _, (params, plant, obstacles, q) = one_step
+    _, _, (params, plant, obstacles, q) = small_step
 
     def loss(fn):
         def f(x):
