@@ -776,6 +776,24 @@ def _layouts():
 
 #: the layouts that change ``Controller.update`` (the others change only the evaluator)
 _CONTROLLER_LAYOUTS = ("lu", "cholesky")
+#: the layouts with a Pallas kernel: left out of the default on a CPU (interpret mode)
+_INTERPRETED_LAYOUTS = ("kernel", "kernel/elementwise", "kernel/kernel")
+
+
+def chosen_layouts(names, on_accel: bool) -> tuple[dict, list]:
+    """(name → layout, names left out) for ``--layouts``: the names given (checked), or by
+    default all, except on a CPU the Pallas kernels' (interpret mode: minutes to compile,
+    no figure of a kernel's speed)."""
+    layouts = _layouts()
+    if names:
+        bad = [n for n in names if n not in layouts]
+        if bad:
+            raise InputError("--layouts", ",".join(bad), f"must be among {list(layouts)}")
+        return {n: layouts[n] for n in names}, []
+    if on_accel:
+        return layouts, []
+    left_out = [n for n in layouts if n in _INTERPRETED_LAYOUTS]
+    return {n: v for n, v in layouts.items() if n not in left_out}, left_out
 
 
 def _rollout_difference(layouts, duration: float) -> dict:
@@ -818,18 +836,17 @@ def layout_main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=N
 
     from erg_jax import provenance
 
-    layouts = _layouts()
-    if names:
-        bad = [n for n in names if n not in layouts]
-        if bad:
-            raise InputError("--layouts", ",".join(bad), f"must be among {list(layouts)}")
-        layouts = {n: layouts[n] for n in names}
     on_accel = jax.default_backend() != "cpu"
+    layouts, left_out = chosen_layouts(names, on_accel)
+    if left_out:
+        print(f"layouts {', '.join(left_out)} left out on a CPU (Pallas interpret mode); name them with --layouts",
+              flush=True)
     batches = batches or ([1024, 16384, 65536] if on_accel else [16])
     dtype = "float32" if on_accel else "float64"
     dev = provenance.device_info()
     result = {"date": provenance.now_utc(), "device": dev, "versions": provenance.versions(),
               "git": provenance.git_commit(), "layouts": {n: w for n, (w, _) in layouts.items()},
+              "left_out": {n: "a Pallas kernel: interpret mode on a CPU (--layouts names it)" for n in left_out},
               "equality": None, "controller": [], "sweep": []}
     out_dir.mkdir(parents=True, exist_ok=True)
     kind = device_tag(dev)

@@ -371,7 +371,8 @@ def main(argv=None) -> int:
                         "the DSM's prediction alone in each prediction form (equality, predicted steps/s)")
     b.add_argument("--layouts", default=None,
                    help="layout: comma-separated names among lu, cholesky, elementwise, kernel, physics, "
-                        "kernel/elementwise, kernel/kernel (default: all)")
+                        "kernel/elementwise, kernel/kernel (default: all; on a CPU all but the Pallas kernels' three, which "
+                        "run in interpret mode there)")
     b.add_argument("--forms", default="array",
                    help="sweep: comma-separated plant.prediction_form values measured one after the other "
                         "(array, elementwise, kernel; default array), each optionally with '/' and a "
