@@ -33,6 +33,20 @@ chunk = 2
 """
 
 
+def _child_env() -> dict:
+    """The environment of an ``erg-jax`` child process: this checkout on its path, and the
+    tests' compilation cache (conftest) for it too (it compiles what this process did)."""
+    import os
+
+    import jax
+
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    if jax.config.jax_compilation_cache_dir:
+        env.update(JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
+                   JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.2")
+    return env
+
+
 def _small(tmp_path, text=SMALL):
     path = tmp_path / "small.toml"
     path.write_text(text.format(base=ROOT / "configs" / "exp5.toml"))
@@ -185,7 +199,8 @@ def test_a_killed_sweep_resumes_to_the_same_results(tmp_path):
     path = _small(tmp_path)
     killed = tmp_path / "killed"
     proc = subprocess.Popen([sys.executable, "-m", "erg_jax", "sweep", str(path), "--out", str(killed)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+                            env=_child_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
     first = killed / "chunks" / "chunk-00000.npz"
     deadline = time.time() + 300
     while not first.exists() and proc.poll() is None and time.time() < deadline:
@@ -347,7 +362,6 @@ def test_processes_share_a_folder_and_the_last_one_merges_the_same_results(tmp_p
     into one folder; a process that finds others' chunks missing writes none of the results;
     the one that completes the folder merges them, equal bit for bit to one process's sweep.
     Then two real processes at once, joined by jax.distributed (a coordinator on localhost)."""
-    import os
     import socket
     import subprocess
     import sys
@@ -397,14 +411,8 @@ def test_processes_share_a_folder_and_the_last_one_merges_the_same_results(tmp_p
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    import jax
-
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    if jax.config.jax_compilation_cache_dir:  # the tests' compilation cache (conftest), for the children too
-        env.update(JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
-                   JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.2")
     procs = [subprocess.Popen([sys.executable, "-m", "erg_jax", "sweep", str(path), "--out", str(tmp_path / "two"),
-                               "--process", f"{i}/2", "--coordinator", f"127.0.0.1:{port}"], env=env,
+                               "--process", f"{i}/2", "--coordinator", f"127.0.0.1:{port}"], env=_child_env(),
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for i in (0, 1)]
     outs = [p.communicate(timeout=300)[0] for p in procs]
     assert [p.returncode for p in procs] == [0, 0], outs
