@@ -722,6 +722,20 @@ def prediction_main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batch
         except Exception as e:  # noqa: BLE001  (a form that cannot be built here is named, the others still run)
             row = {"form": name, "error": f"{type(e).__name__}: {str(e)[:2000]}"}
         record("equality", row)
+    if on_accel and "array" in terms:  # each form in float32 (what the accelerator runs) against the float64 law
+        params32, structure32, obs32, states32 = setup(jnp.float32, equality_batch)
+        scale = np.maximum(np.abs(terms["array"]), 1.0)
+        for name, kw in forms.items():
+            try:
+                t0 = time.perf_counter()
+                t32 = np.asarray(compiled(params32, structure32, obs32, kw)(*states32), np.float64)
+                rel = np.abs(t32 - terms["array"]) / scale
+                row = {"form": name, "batch": equality_batch, "dtype": "float32", "against": "array, float64",
+                       "compile_plus_run_s": time.perf_counter() - t0, "max_rel_diff": float(np.max(rel)),
+                       "p99_rel_diff": float(np.quantile(rel, 0.99)), "relative_to": "max(|term|, 1)"}
+            except Exception as e:  # noqa: BLE001
+                row = {"form": name, "dtype": "float32", "error": f"{type(e).__name__}: {str(e)[:2000]}"}
+            record("equality", row)
     for b in batches:
         params, structure, obs, states = setup(dtype, b)
         for name, kw in forms.items():

@@ -46,6 +46,10 @@ __all__ = ["predict_scan", "lanes", "BLOCK", "use_block"]
 #: arms per program (one per lane: 128 = four warps of one arm per thread on a GPU)
 BLOCK = 128
 
+#: read the parameters again at every predicted step (True), or once before the loop
+#: (False: ~300 values live across it, which the GPU compiler spills)
+RELOAD = True
+
 
 @contextlib.contextmanager
 def use_block(block: int):
@@ -91,20 +95,41 @@ def _objmap(fn, *trees):
     return jax.tree.map(one, *trees, is_leaf=lambda x: isinstance(x, np.ndarray))
 
 
+def _columns(x):
+    """The columns of a (block, K) array (K a power of two) as K (block,) vectors, by
+    halving splits (what Triton lowers: reshape, transpose, split; no loads)."""
+    parts = jnp.split(x, x.shape[1], axis=1)
+    return [p.reshape(p.shape[:1]) for p in parts]
+
+
+def _stack_columns(vs):
+    """(block, len(vs)) from (block,) vectors (a power of two of them) by pairwise stacks
+    (Triton's join), column c = vs[c]."""
+    if len(vs) == 1:
+        return vs[0].reshape(vs[0].shape + (1,))
+    if len(vs) == 2:
+        return jnp.stack(vs, axis=-1)
+    a, b = _stack_columns(vs[0::2]), _stack_columns(vs[1::2])
+    return jnp.stack([a, b], axis=-1).reshape(a.shape[0], 2 * a.shape[1])
+
+
 def _reader(treedef, shapes, offsets, x_ref):
     """A function that reads one input group of the program's block of arms as a tree of
-    (BLOCK,) vectors: numpy object arrays of them where a leaf has a shape."""
-    cols = slice(None)  # the program's block of arms (the BlockSpecs select it)
+    (BLOCK,) vectors: numpy object arrays of them where a leaf has a shape. Each call is
+    one load of the block (block, K), split into its columns in registers: Triton's
+    coalescing pass costs each memory operation a walk of the whole kernel, so 300 row
+    loads took it minutes (issue 31) where one load per group takes seconds."""
 
     def tree():
+        cols = _columns(x_ref[...])
         leaves = []
         for shape, off in zip(shapes, offsets):
             if shape == ():
-                leaves.append(x_ref[off, cols])
+                leaves.append(cols[off])
                 continue
             arr = np.empty(math.prod(shape), object)
             for k in range(arr.size):
-                arr[k] = x_ref[off + k, cols]
+                arr[k] = cols[off + k]
             leaves.append(arr.reshape(shape))
         return jax.tree.unflatten(treedef, leaves)
 
@@ -119,7 +144,7 @@ def _prediction_body(structure, read, block, dtype):
 
     def body(j, carry):
         q_h, qd_h, worst = carry
-        a = {**read[0](), **read[1]()}  # reloaded each step: cached reads instead of ~300 live registers per arm
+        a = {**read[0](), **read[1]()} if RELOAD else first  # cached reads instead of ~300 live registers
         params, q_v, obstacles = _as_params(a["params"]), a["q_v"], a["obstacles"]
         dt = params.dt_pred
         if a["velocities"] is not None:
@@ -145,15 +170,33 @@ def _pallas():
 
 
 def _pack(leaves, n, n_pad, dtype):
-    """One input group's leaves (leading axis N) as a (K, N_pad) array (K a power of two),
-    with each leaf's trailing shape and first row."""
+    """One input group's leaves (leading axis N) as an (N_pad, K) array (K a power of two),
+    with each leaf's trailing shape and first column."""
     shapes = [tuple(x.shape[1:]) for x in leaves]
     sizes = [math.prod(s) for s in shapes]
     offsets = [int(o) for o in np.cumsum([0] + sizes[:-1])]
     rows = _pallas().next_power_of_2(max(sum(sizes), 1))
-    packed = jnp.concatenate([x.reshape(n, -1).astype(dtype) for x in leaves], axis=1).T  # (K, N)
-    packed = jnp.pad(packed, ((0, rows - packed.shape[0]), (0, n_pad - n)), mode="edge")
+    packed = jnp.concatenate([x.reshape(n, -1).astype(dtype) for x in leaves], axis=1)  # (N, K)
+    packed = jnp.pad(packed, ((0, n_pad - n), (0, rows - packed.shape[1])), mode="edge")
     return packed, shapes, offsets, rows
+
+
+#: shared memory a program's largest input block may take when Triton re-lays it out for
+#: the column splits (the H100/H200 allow 227 KiB a block; 128 KiB leaves room)
+_SHARED_BYTES = 128 * 1024
+
+
+def _block(n: int, widths, itemsize: int, on_gpu: bool) -> int:
+    """Arms per program: ``BLOCK``, no more than the batch needs; on a GPU at least one warp
+    (32: Triton's smaller blocks crashed the compiler, issue 31) and at most what keeps the
+    widest input block (``widths`` values per arm) within :data:`_SHARED_BYTES` (a float64
+    block of 128 arms asked for 256 KiB)."""
+    block = min(BLOCK, _pallas().next_power_of_2(n))  # a small batch is not padded to a full block
+    if on_gpu:
+        widest = _pallas().next_power_of_2(max(max(widths), 1))
+        cap = 1 << max(int(_SHARED_BYTES // (widest * itemsize)).bit_length() - 1, 0)
+        block = max(32, min(block, cap))
+    return block
 
 
 def _call(key, treedefs, groups):
@@ -162,7 +205,8 @@ def _call(key, treedefs, groups):
     body, static, n_out, name = key
     n = groups[1][0].shape[0]
     dtype = groups[1][0].dtype
-    block = min(BLOCK, _pallas().next_power_of_2(n))  # a small batch is not padded to a full block
+    on_gpu = jax.default_backend() == "gpu"
+    block = _block(n, [sum(math.prod(x.shape[1:]) for x in g) for g in groups], jnp.dtype(dtype).itemsize, on_gpu)
     n_pad = -(-n // block) * block
     packed = [_pack(g, n, n_pad, dtype) for g in groups]
     out_rows = _pallas().next_power_of_2(n_out)
@@ -170,14 +214,10 @@ def _call(key, treedefs, groups):
     def kernel(*refs):
         readers = [_reader(t, shapes, offsets, ref) for t, (_, shapes, offsets, _), ref in zip(treedefs, packed, refs)]
         outs = body(static, readers, block, dtype)
-        o_ref = refs[-1]
-        for r, v in enumerate(outs):
-            o_ref[r, :] = jnp.broadcast_to(v, (block,)).astype(dtype)
-        zero = jnp.zeros((block,), dtype)
-        for r in range(len(outs), out_rows):
-            o_ref[r, :] = zero
+        vs = [jnp.broadcast_to(v, (block,)).astype(dtype) for v in outs]
+        vs += [jnp.zeros((block,), dtype)] * (out_rows - len(vs))
+        refs[-1][...] = _stack_columns(vs)  # one store (each memory operation costs Triton a walk)
 
-    on_gpu = jax.default_backend() == "gpu"
     extra = {}
     if on_gpu:
         from jax.experimental.pallas import triton as pl_triton
@@ -185,15 +225,15 @@ def _call(key, treedefs, groups):
         extra["compiler_params"] = pl_triton.CompilerParams(num_warps=max(1, block // 32), num_stages=1)
     out = _pallas().pallas_call(
         kernel,
-        out_shape=jax.ShapeDtypeStruct((out_rows, n_pad), dtype),
+        out_shape=jax.ShapeDtypeStruct((n_pad, out_rows), dtype),
         grid=(n_pad // block,),
-        in_specs=[_pallas().BlockSpec((rows, block), lambda i: (0, i)) for _, _, _, rows in packed],
-        out_specs=_pallas().BlockSpec((out_rows, block), lambda i: (0, i)),
+        in_specs=[_pallas().BlockSpec((block, rows), lambda i: (i, 0)) for _, _, _, rows in packed],
+        out_specs=_pallas().BlockSpec((block, out_rows), lambda i: (i, 0)),
         interpret=not on_gpu,
         name=name,
         **extra,
     )(*(p for p, _, _, _ in packed))
-    return out[:n_out, :n].T
+    return out[:n, :n_out]
 
 
 @functools.lru_cache(maxsize=None)
