@@ -9,12 +9,12 @@ import platform
 import subprocess
 import sys
 
-__all__ = ["versions", "git_commit", "device_info", "now_utc"]
+__all__ = ["PACKAGES", "versions", "git_commit", "device_info", "now_utc"]
 
-_PACKAGES = ("erg_jax", "jax", "jaxlib", "mujoco", "mujoco-mjx", "numpy", "optax", "rerun-sdk")
+PACKAGES = ("erg_jax", "jax", "jaxlib", "mujoco", "mujoco-mjx", "numpy", "optax", "rerun-sdk")
 
 
-def versions(packages=_PACKAGES) -> dict:
+def versions(packages=PACKAGES) -> dict:
     """Python, the platform and the installed version of each of ``packages`` (None if absent)."""
     out = {"python": sys.version.split()[0], "platform": platform.platform()}
     for name in packages:

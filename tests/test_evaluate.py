@@ -111,7 +111,7 @@ def test_plan_measures_the_compiled_chunk_where_the_guess_binds():
     assert pl.chunk == min(6, budget // pl.measured_bytes_per_pair) and pl.chunk > guess.chunk
     assert pl.n_chunks == -(-6 // pl.chunk)
     # XLA's own account of the chunk chosen (compiled at that size, not the probe's): it fits the budget
-    fn = evaluate._make_chunk_fn(ex, tracks, (), 0.05, 0.02, tuple(jax.local_devices()[:1]))
+    fn = evaluate.make_chunk_fn(ex, tracks, (), 0.05, 0.02, tuple(jax.local_devices()[:1]))
     idx = jnp.zeros(pl.chunk, jnp.int32)
     stats = fn.lower(params, tracks, keys, {}, None, idx, idx).compile().memory_analysis()
     used = stats.argument_size_in_bytes + stats.output_size_in_bytes + stats.temp_size_in_bytes - stats.alias_size_in_bytes

@@ -23,11 +23,11 @@ Q0 = np.asarray([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
 
 def _jax_window(params, n, q, qd, q_v):
     """The law's own samples: its integrator (dsm.predicted_trajectory), kinematics and
-    closed-loop acceleration (dsm._closed_loop), evaluated sample by sample."""
+    closed-loop acceleration (dsm.closed_loop), evaluated sample by sample."""
     qs, qds, taus = dsm.predicted_trajectory(params, n, jnp.asarray(q), jnp.asarray(qd), jnp.asarray(q_v))
     kin = jax.vmap(lambda x: dynamics.kinematics(params.model, x))(qs)
     twist = jax.vmap(lambda x, v, k: dynamics.ee_jacobian(params.model, x, k) @ v)(qs, qds, kin)
-    qdd = jax.vmap(lambda x, v: dsm._closed_loop(params, x, v, jnp.asarray(q_v))[1])(qs, qds)
+    qdd = jax.vmap(lambda x, v: dsm.closed_loop(params, x, v, jnp.asarray(q_v))[1])(qs, qds)
     return dict(q=qs, qd=qds, tau=taus, qdd=qdd.at[-1].set(0.0), points=kin.points, twist=twist)
 
 

@@ -588,9 +588,9 @@ def prediction_kernels(dtype: str = "float64", margins_in_scan: bool = False) ->
     root = pathlib.Path(__file__).resolve().parents[2]
     ctl = Controller(config_lib.load(root / "configs" / "exp6.toml", []).controller, dtype,
                      margins_in_scan=margins_in_scan)
-    q0 = np.asarray([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785], ctl._np_dtype)
-    obs = ctl._obstacles({"spheres": [([0.55, 0.25, 0.80], 0.10)]})
-    text = ctl._update_static.lower(q0, q0 * 0, q0, q0, obs).compile().as_text()
+    q0 = np.asarray([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785], ctl.np_dtype)
+    obs = ctl.checked_obstacles({"spheres": [([0.55, 0.25, 0.80], 0.10)]})
+    text = ctl.static_update.lower(q0, q0 * 0, q0, q0, obs).compile().as_text()
     loops = [lp for lp in hlo_loops(text) if lp["trip_count"] == ctl.structure.n_pred]
     return loops[0] if loops else {"error": "no loop of n_pred trips in the compiled update"}
 

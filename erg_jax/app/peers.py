@@ -168,7 +168,7 @@ def main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=None, re
     batches = list(batches or ([1024, 16384, 65536, 262144] if on_accel else [1, 64, 1024]))
     dev = provenance.device_info()
     result = {"command": "erg-jax bench --workload peers", "date": provenance.now_utc(), "device": dev,
-              "versions": provenance.versions(provenance._PACKAGES + ("frax",)), "git": provenance.git_commit(), "dtype": dtype,
+              "versions": provenance.versions(provenance.PACKAGES + ("frax",)), "git": provenance.git_commit(), "dtype": dtype,
               "what": __doc__.split("\n\n")[1].replace("\n", " "), "repeats": repeats,
               "implementations": {}, "agreement": {}, "rows": []}
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -148,7 +148,7 @@ def main(argv=None) -> dict:
         with ctx():
             ex, tracks = config.with_people(bench.sweep_experiment(dtype, "jax", args.duration), keys)
             params = evaluate.stack_params(ex.params, {"kappa_s": np.linspace(100.0, 200.0, 4)})
-            fn = evaluate._make_chunk_fn(ex, tracks, None, 0.05, 0.02, tuple(jax.local_devices()[:1]))
+            fn = evaluate.make_chunk_fn(ex, tracks, None, 0.05, 0.02, tuple(jax.local_devices()[:1]))
             t0 = time.perf_counter()
             compiled = fn.lower(params, tracks, keys, {}, None, idx, idx).compile()  # no model error, no own worlds
         result["hlo"][name] = {"compile_s_batch64": time.perf_counter() - t0, "loops": hlo_loops(compiled.as_text())}
@@ -162,7 +162,7 @@ def main(argv=None) -> dict:
     structure = ex.shape.structure
 
     def step(q, qd, q_v):
-        tau, qdd, _, kin = dsm._closed_loop(p0, q, qd, q_v)
+        tau, qdd, _, kin = dsm.closed_loop(p0, q, qd, q_v)
         return dsm.constraint_margins(p0, structure, q, qd, tau, obs0, kin), qdd
 
     def step_elementwise(q, qd, q_v):  # the same step in erg_jax.law.fused's scalar form

@@ -77,7 +77,7 @@ from erg_jax.sim import mismatch as mismatch_lib
 from erg_jax.sim import rollout as simulate
 from erg_jax.errors import ErgJaxError
 
-__all__ = ["evaluate", "world_of", "true_robot", "Plan", "plan", "ChunkTooLarge", "record_bytes", "stack_params",
+__all__ = ["evaluate", "make_chunk_fn", "world_of", "true_robot", "Plan", "plan", "ChunkTooLarge", "record_bytes", "stack_params",
            "set_params", "memory_budget", "measured_pair_bytes", "WORLD_FIELDS", "check_worlds"]
 
 _SAFETY = 3.0
@@ -228,7 +228,7 @@ def measured_pair_bytes(ex, tracks=None, worlds=None, device=None, probe: int = 
     keys = jax.vmap(jax.random.key)(jnp.arange(n_scen))
     idx = jnp.zeros(int(probe), jnp.int32)
     worlds = check_worlds(ex, worlds, tracks)
-    fn = _make_chunk_fn(ex, tracks, (), ex.config.metrics["target_tolerance"], ex.config.metrics["moving_threshold"],
+    fn = make_chunk_fn(ex, tracks, (), ex.config.metrics["target_tolerance"], ex.config.metrics["moving_threshold"],
                         (device,))
     with jax.default_device(device):
         stats = fn.lower(params, tracks, keys, {}, worlds, idx, idx).compile().memory_analysis()
@@ -255,7 +255,7 @@ def _chunk_fn(ex, tracks, drawn, tolerance, moving_threshold, devices, own=(), e
     hit = _FNS.get(key)
     if hit is not None and hit[0] is ex and hit[2] is extra:
         return hit[1]
-    fn = _make_chunk_fn(ex, tracks, drawn, tolerance, moving_threshold, devices, extra)
+    fn = make_chunk_fn(ex, tracks, drawn, tolerance, moving_threshold, devices, extra)
     if len(_FNS) >= 8:
         _FNS.pop(next(iter(_FNS)))
     _FNS[key] = (ex, fn, extra)  # holds ex and extra, so their ids are not reused while cached
@@ -281,7 +281,10 @@ def true_robot(ex):
     return settings.robot_config(ex.config.plant["robot"])
 
 
-def _make_chunk_fn(ex, tracks, drawn, tolerance, moving_threshold, devices, extra=None):
+def make_chunk_fn(ex, tracks, drawn, tolerance, moving_threshold, devices, extra=None):
+    """A new jitted chunk function of ``ex`` (what :func:`evaluate` compiles and caches):
+    ``fn(params_batch, tracks, keys, values, worlds, p_idx, s_idx)`` → metrics per pair.
+    ``drawn``: the names of the mismatch fields drawn; ``extra(rec, world)``: more metrics."""
     setup = _setup(ex, tracks)
     body_mass = jnp.asarray(ex.body_mass, ex.dtype)
     energy_limit = jnp.asarray(ex.energy_limit, ex.dtype)

@@ -83,7 +83,8 @@ class Controller:
         if dtype == "float64" and not jax.config.jax_enable_x64:
             jax.config.update("jax_enable_x64", True)
         self.dtype = jnp.float64 if dtype == "float64" else jnp.float32
-        self._np_dtype = np.float64 if dtype == "float64" else np.float32
+        #: the numpy dtype of the arrays the controller takes and returns
+        self.np_dtype = np.float64 if dtype == "float64" else np.float32
         self.settings = settings
         self.params, structure = settings_lib.law(settings, self.dtype)
         # one arm: the margins of all predicted samples in one vectorised pass after the
@@ -107,7 +108,8 @@ class Controller:
             return governor.update(p, s, q, qd, qv, qr, obs, vel).q_v, track
 
         self._update = jax.jit(tracked_update)
-        self._update_static = jax.jit(lambda q, qd, qv, qr, obs: governor.update(p, s, q, qd, qv, qr, obs).q_v)
+        #: the jitted q_v update without obstacle tracking: (q, q̇, q_v, q_r, Obstacles) → q_v⁺
+        self.static_update = jax.jit(lambda q, qd, qv, qr, obs: governor.update(p, s, q, qd, qv, qr, obs).q_v)
         self.prediction = prediction
         self._mj_prediction = None
         if prediction == "mujoco":
@@ -177,7 +179,7 @@ class Controller:
         """Checked numpy input in the controller's dtype (jit converts numpy arguments
         more cheaply than a separate ``jnp.asarray`` per array)."""
         try:
-            a = np.asarray(x, self._np_dtype)
+            a = np.asarray(x, self.np_dtype)
         except (TypeError, ValueError):
             raise InputError(name, x, f"must be an array of shape {shape} ({unit})") from None
         if a.shape != shape:
@@ -238,12 +240,15 @@ class Controller:
             return self._q_ref
         return self._arr(reference, (7,), "reference", "rad, or a pose (position (3,), rotation (3, 3))")
 
-    def _obstacles(self, obstacles):
+    def checked_obstacles(self, obstacles):
+        """``obstacles`` (an :class:`~erg_jax.law.params.Obstacles`, a dict of lists or None) as the
+        Obstacles of arrays in this controller's dtype that :meth:`update` takes; a bad entry is an
+        :class:`~erg_jax.errors.InputError` naming it."""
         from erg_jax.law.params import Obstacles
 
         if obstacles is None:
             obstacles = {}
-        dt = self._np_dtype
+        dt = self.np_dtype
         if isinstance(obstacles, Obstacles):
             return Obstacles(*(np.asarray(getattr(obstacles, f.name), dt) for f in dataclasses.fields(Obstacles)))
         if not isinstance(obstacles, dict):
@@ -282,7 +287,7 @@ class Controller:
             raise NotReadyError("Controller.update before Controller.reset(q): reset with the measured q first")
         q, dq = self._arr(q, (7,), "q", "rad"), self._arr(dq, (7,), "dq", "rad/s")
         q_r = self._reference(reference)
-        obs = self._obstacles(obstacles)
+        obs = self.checked_obstacles(obstacles)
         velocity = self.structure.obstacle_motion == "velocity"
         if velocity and (self._track is None or self._track_counts != obs.counts):
             # a new set of obstacles: no history
@@ -296,7 +301,7 @@ class Controller:
             q_v, self._track = self._update(q, dq, self.q_v, q_r, obs, self._track)
             self.q_v = np.asarray(q_v)
         else:
-            self.q_v = np.asarray(self._update_static(q, dq, self.q_v, q_r, obs))
+            self.q_v = np.asarray(self.static_update(q, dq, self.q_v, q_r, obs))
         self.updates += 1
         self._q_v_np = np.asarray(self.q_v, np.float64)
         return self.q_v

@@ -395,7 +395,7 @@ class _ErgProcess:
         _write(self.buf, _S, np.concatenate([[-1.0, now], q0, qd0]))
         _write(self.buf, _R, np.concatenate([[-1.0, 0.0, now, now], q0]))
         self.buf[_F] = 1.0  # running
-        dtype = "float64" if ctl._np_dtype == np.float64 else "float32"
+        dtype = "float64" if ctl.np_dtype == np.float64 else "float32"
         ctx = mp.get_context("spawn")  # not fork: JAX's threads do not survive a fork
         self._conn, child = ctx.Pipe()
         self._p = ctx.Process(target=_erg_child, name="erg-jax ERG", daemon=True, args=(

@@ -21,7 +21,7 @@ from erg_jax.law import certificate, dynamics, fused, geometry, kernel
 from erg_jax.law.navigation import point_radii
 from erg_jax.law.params import DSM_TERMS, Obstacles, Params, LawStructure
 
-__all__ = ["Margin", "margin", "window_margin", "Window", "window_margins", "constraint_margins", "state_margins",
+__all__ = ["Margin", "margin", "closed_loop", "window_margin", "Window", "window_margins", "constraint_margins", "state_margins",
            "sample_slack", "obstacle_distances", "predict", "predicted_trajectory", "terminal_level", "terminal_energy"]
 
 
@@ -193,7 +193,7 @@ def terminal_level(params: Params, structure: LawStructure, q_v, obstacles: Obst
     return params.e_term
 
 
-def _closed_loop(params, q, qd, q_v):
+def closed_loop(params, q, qd, q_v):
     """τ̂, q̈ and kinematics of the PD+g closed loop at (q, q̇), internal model."""
     mass, coriolis, grav, kin = dynamics.dynamics_terms(params.model, q, qd)
     tau = params.kp * (q_v - q) - params.kd * qd + grav
@@ -210,12 +210,12 @@ def predicted_trajectory(params: Params, n_pred: int, q, qd, q_v):
 
     def body(carry, _):
         q_h, qd_h = carry
-        tau, qdd, _, _ = _closed_loop(params, q_h, qd_h, q_v)
+        tau, qdd, _, _ = closed_loop(params, q_h, qd_h, q_v)
         qd_n = qd_h + dt * qdd
         return (q_h + dt * qd_n, qd_n), (q_h, qd_h, tau)
 
     (q_e, qd_e), (qs, qds, taus) = jax.lax.scan(body, (q, qd), None, length=n_pred)
-    tau_e, _, _, _ = _closed_loop(params, q_e, qd_e, q_v)
+    tau_e, _, _, _ = closed_loop(params, q_e, qd_e, q_v)
     cat = lambda a, b: jnp.concatenate([a, b[None]], axis=0)  # noqa: E731
     return cat(qs, q_e), cat(qds, qd_e), cat(taus, tau_e)
 
@@ -248,7 +248,7 @@ def predict(params: Params, structure: LawStructure, q, qd, q_v, obstacles: Obst
             if structure.elementwise:
                 tau, qdd, m = fused.closed_loop_margins(params, structure, q_h, qd_h, q_v, obs_j)
             else:
-                tau, qdd, _, kin = _closed_loop(params, q_h, qd_h, q_v)
+                tau, qdd, _, kin = closed_loop(params, q_h, qd_h, q_v)
                 m = constraint_margins(params, structure, q_h, qd_h, tau, obs_j, kin)
             if structure.sample_margin:
                 m = m - sample_slack(params, structure, qd_h, qdd)
@@ -272,7 +272,7 @@ def predict(params: Params, structure: LawStructure, q, qd, q_v, obstacles: Obst
                 tau, qdd, pts, twist = fused.closed_loop(params, q_h, qd_h, q_v)
                 geo = (pts, twist)
             else:
-                tau, qdd, _, geo = _closed_loop(params, q_h, qd_h, q_v)
+                tau, qdd, _, geo = closed_loop(params, q_h, qd_h, q_v)
             qd_n = qd_h + dt * qdd
             return (q_h + dt * qd_n, qd_n), (q_h, qd_h, tau, geo, qdd)
 

@@ -37,7 +37,7 @@ import jax.numpy as jnp
 from erg_jax.law import dynamics
 from erg_jax.law import robot as robot_lib
 
-__all__ = ["minimum", "maximum", "clip", "closed_loop", "closed_loop_margins", "terms", "terms_and_axes", "frames", "gravity", "state_margins",
+__all__ = ["minimum", "maximum", "clip", "closed_loop", "step_lists", "closed_loop_margins", "terms", "terms_and_axes", "frames", "gravity", "state_margins",
            "state_margin_list", "sample_slack_list", "closest_on_segment", "closest_segment_segment",
            "point_segment_distance", "segment_segment_distance"]
 
@@ -226,15 +226,15 @@ def closed_loop(params, q: jax.Array, qd: jax.Array, q_v: jax.Array):
     """One sample of the PD+g closed loop on the internal model, element-wise.
 
     Returns (τ̂ (7,) = K_P (q_v − q) − K_D q̇ + g(q), q̈ (7,), points (8, 3), twist (6,) =
-    (ṗ_flange, ω)), as ``dsm``'s array form computes them (``dsm._closed_loop``,
+    (ṗ_flange, ω)), as ``dsm``'s array form computes them (``dsm.closed_loop``,
     ``Kinematics.points``, ``dynamics.ee_jacobian(...) @ q̇``).
     """
-    tau, qdd, points, twist = _step(params, q, qd, q_v)
+    tau, qdd, points, twist = step_lists(params, q, qd, q_v)
     stack = jnp.stack
     return (stack(tau), stack(qdd), stack([stack(p) for p in points]), stack(list(twist[0]) + list(twist[1])))
 
 
-def _step(params, q, qd, q_v):
+def step_lists(params, q, qd, q_v):
     """τ̂ and q̈ (lists of 7 scalars), the points and the twist of one sample."""
     mass, coriolis, grav, points, twist = terms(params.model, q, qd)
     kp, kd = params.kp, params.kd
@@ -379,6 +379,6 @@ def sample_slack_list(params, qd, qdd):
 def closed_loop_margins(params, structure, q, qd, q_v, obstacles):
     """One predicted sample element-wise: (τ̂ (7,), q̈ (7,), its margins (7,) as
     :func:`state_margins`): the in-scan layout's step without array intermediates."""
-    tau, qdd, points, twist = _step(params, q, qd, q_v)
+    tau, qdd, points, twist = step_lists(params, q, qd, q_v)
     m = state_margins(params, structure, q, qd, tau, points, twist, obstacles)
     return jnp.stack(tau), jnp.stack(qdd), m

@@ -150,7 +150,7 @@ def _prediction_body(structure, read, block, dtype):
         if a["velocities"] is not None:
             t = j.astype(dtype) * dt
             obstacles = _objmap(lambda x, v: x + t * v, obstacles, a["velocities"])
-        tau, qdd, points, twist = fused._step(params, q_h, qd_h, q_v)
+        tau, qdd, points, twist = fused.step_lists(params, q_h, qd_h, q_v)
         m = fused.state_margin_list(params, structure, q_h, qd_h, tau, points, twist, obstacles, dtype)
         if structure.sample_margin:
             m = [x - s for x, s in zip(m, fused.sample_slack_list(params, qd_h, qdd))]

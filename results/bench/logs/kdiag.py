@@ -34,7 +34,7 @@ def step_body(static, read, blk, dt):
         q_h, qd_h = carry
         a = {**read[0](), **read[1]()}
         params = kernel._as_params(a["params"])
-        _, qdd, _, _ = fused._step(params, q_h, qd_h, a["q_v"])
+        _, qdd, _, _ = fused.step_lists(params, q_h, qd_h, a["q_v"])
         qd_n = [qd_h[i] + params.dt_pred * qdd[i] for i in range(7)]
         return [q_h[i] + params.dt_pred * qd_n[i] for i in range(7)], qd_n
 
