@@ -51,7 +51,11 @@ deployment, ``erg_jax.deploy`` (what runs next to a robot)
   ``export``      tuned.toml: write and load a chosen setting
   ``mujoco_prediction``  the controller's prediction as a MuJoCo C rollout (its fast path on a CPU)
   ``controller``  the single-instance controller (torque at 1 kHz, update at 100 Hz)
-  ``realtime``    the 1 kHz loop with the ERG beside it (thread or process), and its log
+  ``scheduling``  the loop's OS facts: SCHED_FIFO priority, JAX's CPU dispatch, context switches, CPU steal
+  ``timing``      a run's timing statistics: percentiles, histograms, overruns the ERG caused, their rate test
+  ``erg_process`` the ERG in a child process, handed over through shared memory (a sequence lock)
+  ``realtime``    the 1 kHz torque loop with the 100 Hz ERG beside it (thread, process, inline, deterministic)
+  ``drive``       ``erg-jax drive``: a plant in wall-clock time through that loop, and its timing log
   ``franka``      a Panda through pylibfranka (and a simulated one), the ERG beside the torque loop
 application, ``erg_jax.app``
   ``cli``         the ``erg-jax`` command

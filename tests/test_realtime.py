@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from erg_jax import config
-from erg_jax.deploy import realtime
+from erg_jax.deploy import drive, timing
 from erg_jax.deploy.controller import Controller
 from erg_jax.errors import ErgJaxError, InputError
 from erg_jax.sim import rollout as simulate
@@ -71,8 +71,8 @@ def test_threaded_drive_matches_the_evaluator_with_one_period_of_erg_delay(exp1,
     loop that applies each q_v one period late; a loop without the delay differs."""
     cfg, ex, step, refs = exp1
     ctl = controller()
-    out = realtime.drive(ctl, step, ex.world.plant.init(ex.world.q0), refs, [ex.world.obstacles], cfg.plant["dt"],
-                         ex.shape.substeps, 0.3, tmp_path, say=lambda *a: None, mode="deterministic")
+    out = drive.drive(ctl, step, ex.world.plant.init(ex.world.q0), refs, [ex.world.obstacles], cfg.plant["dt"],
+                      ex.shape.substeps, 0.3, tmp_path, say=lambda *a: None, mode="deterministic")
     log = np.load(tmp_path / "loop.npz")
     ours = log["q"]
     assert out["updates"] == ex.shape.n_updates == 30 and out["stale_reads"] == 0 and out["late_updates"] == 0
@@ -143,8 +143,8 @@ def test_a_slow_update_delays_the_torque_only_inline(mode, tmp_path):
     overruns by the update."""
     state = _State(np.zeros(7), np.zeros(7))
     ctl = _SlowErg(0.025)
-    out = realtime.drive(ctl, _step, state, [np.zeros(7)], [None], 0.001, 10, 0.2, tmp_path, say=lambda *a: None,
-                         mode=mode)
+    out = drive.drive(ctl, _step, state, [np.zeros(7)], [None], 0.001, 10, 0.2, tmp_path, say=lambda *a: None,
+                      mode=mode)
     log = np.load(tmp_path / "loop.npz")
     if mode == "thread":
         # Not the slowest callback: on a loaded 2-core machine the OS can preempt any one
@@ -168,8 +168,8 @@ def test_on_time_updates_are_applied_exactly_one_period_later(tmp_path):
     an update was late: counted), never a newer one; the age of the applied reference is
     the time since the state it came from was read: never under one period."""
     state = _State(np.zeros(7), np.zeros(7))
-    out = realtime.drive(_SlowErg(0.002), _step, state, [np.zeros(7)], [None], 0.001, 10, 0.2, tmp_path,
-                         say=lambda *a: None)
+    out = drive.drive(_SlowErg(0.002), _step, state, [np.zeros(7)], [None], 0.001, 10, 0.2, tmp_path,
+                      say=lambda *a: None)
     log = np.load(tmp_path / "loop.npz")
     want = np.arange(200) // 10 - 1
     assert np.all(log["applied_update"] <= want)
@@ -195,7 +195,7 @@ def test_bad_modes_and_settings_are_named():
         ({"priority": 0}, "priority = 0: must be a SCHED_FIFO priority, an integer in 1..99, or None"),
     ]:
         with pytest.raises(InputError, match="^" + re.escape(message) + "$"):
-            realtime.drive(_SlowErg(0.0), _step, state, [np.zeros(7)], [None], 0.001, 10, 0.01, **kw)
+            drive.drive(_SlowErg(0.0), _step, state, [np.zeros(7)], [None], 0.001, 10, 0.01, **kw)
     assert not [t for t in threading.enumerate() if t.name == "erg-jax ERG"], "no ERG thread left behind"
 
 
@@ -208,23 +208,23 @@ def test_overrun_attribution():
     end = start + np.asarray([0.5, 1.5, 0.5, 1.2, 0.4, 1.1]) * ms
     deadline = np.arange(1, 7) * ms
     args = (start, end, deadline, [1.2 * ms, 4.9 * ms], [2.4 * ms, 6.5 * ms], ms)
-    thread = realtime.overrun_attribution(*args)
+    thread = timing.overrun_attribution(*args)
     want = {"overruns": 4, "overruns_caused_by_erg": 3, "overruns_not_erg": 1, "overruns_during_an_update": 3,
             "overruns_late_wakeup": 1, "ticks_overlapping_an_update": 4, "overruns_unscheduled_stall": None,
             "overruns_preempted": None}
     assert {k: thread[k] for k in want} == want
-    process = realtime.overrun_attribution(*args, shares_gil=False)
+    process = timing.overrun_attribution(*args, shares_gil=False)
     assert process["overruns_caused_by_erg"] == 2 and process["overruns_not_erg"] == 2
     # measured switches: tick 1 was switched out (the ERG may have taken its CPU); the slow
     # ticks 3 and 5 were not (stalls the kernel did not schedule: not the ERG's)
     switched = [0, 1, 0, 0, 0, 0]
-    process = realtime.overrun_attribution(*args, shares_gil=False, switched=switched)
+    process = timing.overrun_attribution(*args, shares_gil=False, switched=switched)
     assert (process["overruns_caused_by_erg"], process["overruns_unscheduled_stall"], process["overruns_preempted"]) \
         == (1, 2, 1)
-    assert realtime.overrun_attribution(*args, switched=switched)["overruns_caused_by_erg"] == 3, \
+    assert timing.overrun_attribution(*args, switched=switched)["overruns_caused_by_erg"] == 3, \
         "sharing the GIL, a thread can be held up without a switch"
     assert thread["erg_rate_test"]["overruns_during"] == 3 and thread["erg_rate_test"]["ticks_during"] == 4
-    inline = realtime.overrun_attribution(start, end, deadline, [], [], ms, np.arange(6) % 3 == 0)
+    inline = timing.overrun_attribution(start, end, deadline, [], [], ms, np.arange(6) % 3 == 0)
     assert inline["overruns_caused_by_erg"] == 1 and inline["overruns"] == 4  # tick 3 ran an update
 
 
@@ -234,7 +234,7 @@ def test_rate_test_against_the_binomial_sums(x_in, n_in, x_out, n_out):
     the one-sided tails are 2.5 % (Clopper–Pearson's definition), mapped to rate ratios."""
     from math import comb
 
-    r = realtime.rate_test(x_in, n_in, x_out, n_out)
+    r = timing.rate_test(x_in, n_in, x_out, n_out)
     x, pi0 = x_in + x_out, n_in / (n_in + n_out)
     tail = lambda p, ks: sum(comb(x, k) * p ** k * (1 - p) ** (x - k) for k in ks)  # noqa: E731
     assert r["p_more_during_updates"] == pytest.approx(tail(pi0, range(x_in, x + 1)), rel=1e-9)
@@ -247,4 +247,5 @@ def test_rate_test_against_the_binomial_sums(x_in, n_in, x_out, n_out):
         assert lo == 0.0
     assert tail(to_p(hi), range(x_in + 1)) == pytest.approx(0.025, rel=1e-6)
     assert lo <= r["rate_ratio"] <= hi
-    assert realtime.rate_test(0, 10, 0, 10)["rate_ratio"] is None
+    assert timing.rate_test(0, 10, 0, 10)["rate_ratio"] is None
+

@@ -75,15 +75,16 @@ def _scene(cfg, ex):
 
 
 def cmd_drive(args) -> int:
-    from erg_jax.deploy import realtime
+    from erg_jax.deploy import scheduling
 
-    realtime.synchronous_cpu_dispatch()  # before JAX's first computation (see its docstring)
+    scheduling.synchronous_cpu_dispatch()  # before JAX's first computation (see its docstring)
     import jax
     import jax.numpy as jnp
     import numpy as np
 
     from erg_jax import config as config_lib
     from erg_jax.deploy.controller import Controller
+    from erg_jax.deploy.drive import drive
 
     if not args.duration > 0:
         raise InputError("--duration", args.duration, "must be > 0 s")
@@ -109,29 +110,15 @@ def cmd_drive(args) -> int:
           f"controller from {args.tuned or args.config}, ERG {getattr(args, 'erg_mode', 'process')}, plant {which}")
     priority = getattr(args, "priority", None)
     if priority == "auto":
-        priority = 80 if _fifo_allowed(80) else None
+        priority = 80 if scheduling.fifo_allowed(80) else None
         if priority is None:
             print("  SCHED_FIFO refused by the OS: normal scheduling (other programs can delay the loop)")
-    realtime.drive(ctl, step, state0, refs, obstacles, float(cfg.plant["dt"]), ex.shape.substeps,
-                   args.duration, pathlib.Path(args.log) if args.log else None, mode=getattr(args, "erg_mode", "process"),
-                   priority=priority)
+    drive(ctl, step, state0, refs, obstacles, float(cfg.plant["dt"]), ex.shape.substeps,
+          args.duration, pathlib.Path(args.log) if args.log else None, mode=getattr(args, "erg_mode", "process"),
+          priority=priority)
     if args.log:
         print(f"wrote {args.log}/timing.json, loop.npz")
     return 0
-
-
-def _fifo_allowed(priority: int) -> bool:
-    import os
-
-    if not hasattr(os, "sched_setscheduler"):
-        return False
-    old = (os.sched_getscheduler(0), os.sched_getparam(0))
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except PermissionError:
-        return False
-    os.sched_setscheduler(0, old[0], old[1])
-    return True
 
 
 def add_franka_parser(sub) -> None:
@@ -162,9 +149,9 @@ def add_franka_parser(sub) -> None:
 
 
 def cmd_franka(args) -> int:
-    from erg_jax.deploy import realtime
+    from erg_jax.deploy import scheduling
 
-    realtime.synchronous_cpu_dispatch()
+    scheduling.synchronous_cpu_dispatch()
     import numpy as np
 
     from erg_jax.deploy import franka

@@ -11,7 +11,7 @@ control starts (a compile inside the loop would stop the robot), then runs
 pylibfranka's torque loop: ``readOnce`` → :meth:`TwoRate.torque
 <erg_jax.deploy.realtime.TwoRate.torque>` → ``writeOnce(Torques)``, with the
 ERG of :mod:`erg_jax.deploy.realtime` beside it, in a child process by default
-(its result applied one ERG period after the state it read, as
+(:mod:`erg_jax.deploy.erg_process`; its result applied one ERG period after the state it read, as
 ``RolloutShape.erg_delay = 1`` models).
 
 libfranka's torques are "without gravity": the robot compensates gravity (of
@@ -48,7 +48,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from erg_jax import files
-from erg_jax.deploy import realtime
+from erg_jax.deploy import realtime, scheduling, timing
 from erg_jax.errors import InputError
 
 __all__ = ["run", "SimulatedPanda", "MujocoArm", "ArmState", "COLLISION", "load_arguments", "pylibfranka_or_none", "TICK_S"]
@@ -193,7 +193,7 @@ class MujocoArm:
         return self.state
 
     def drive_step(self, state, tau, obstacles=None) -> ArmState:
-        """``step(state, tau, obstacles) -> state`` as :func:`erg_jax.deploy.realtime.drive`
+        """``step(state, tau, obstacles) -> state`` as :func:`erg_jax.deploy.drive.drive`
         calls it: from ``state`` (q, qd), a pure function of its arguments like a JAX plant's."""
         self.data.qpos[:] = state.q
         self.data.qvel[:] = state.qd
@@ -354,8 +354,8 @@ def run(ctl, robot_ip: str | None = None, dry_run: bool = False, duration: float
 
     if not isinstance(ctl, Controller):
         ctl = Controller.from_file(ctl)
-    if mode not in ("thread", "process", "inline", "deterministic"):
-        raise InputError("mode", mode, "allowed: thread, process, inline, deterministic")
+    if mode not in realtime.MODES:
+        raise InputError("mode", mode, f"allowed: {', '.join(realtime.MODES)}")
     if not (duration > 0):
         raise InputError("duration", duration, "must be > 0 s")
     if not (0.0 <= gil_yield < 1.0):
@@ -456,13 +456,13 @@ def run(ctl, robot_ip: str | None = None, dry_run: bool = False, duration: float
                 status, error = f"stopped by an ERG error: {e!r}", e
         finally:
             if old_priority is not None:
-                _restore(old_priority)
+                scheduling.restore_priority(old_priority)
     s = loop.summary()
     tt = np.asarray(tick_times) * 1e3
     out = {
         "robot": "simulated (dry run: no robot was driven)" if dry_run else f"Panda at {robot_ip}",
         "status": status, "ticks": i + 1, "duration_s": (i + 1) * TICK_S,
-        "commands_late": late_cmd, "callback_ms": realtime._pct(tt), **{k: s[k] for k in (
+        "commands_late": late_cmd, "callback_ms": timing.percentiles(tt), **{k: s[k] for k in (
             "mode", "updates", "late_updates", "skipped_updates", "stale_reads", "update_ms", "update_latency_ms",
             "reference_age_ms", "reference_age_histogram")},
         "collision_thresholds": {k: list(v) for k, v in thresholds.items()}, "load": load,
@@ -491,7 +491,8 @@ def _f(d, k="median"):
 
 
 def _priority(priority):
-    """(what to restore + the priority set, a note) for the torque loop's thread."""
+    """(what to restore (:func:`~erg_jax.deploy.scheduling.restore_priority` takes it) + the
+    priority set, a note) for the torque loop's thread."""
     import os
 
     if priority is None:
@@ -508,12 +509,6 @@ def _priority(priority):
         raise InputError("priority", priority, "refused by the OS: SCHED_FIFO needs CAP_SYS_NICE or an rtprio "
                          "limit (ulimit -r)") from None
     return (old[0], old[1], want), f"; torque loop SCHED_FIFO {want}, ERG {max(want - 1, 0)}"
-
-
-def _restore(old) -> None:
-    import os
-
-    os.sched_setscheduler(0, old[0], old[1])
 
 
 def _on_sigint(event: threading.Event):
