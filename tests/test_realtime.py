@@ -249,3 +249,15 @@ def test_rate_test_against_the_binomial_sums(x_in, n_in, x_out, n_out):
     assert lo <= r["rate_ratio"] <= hi
     assert timing.rate_test(0, 10, 0, 10)["rate_ratio"] is None
 
+
+def test_percentiles_and_histogram_of_a_run():
+    """The summaries the drive and franka logs hold: NumPy's percentiles, None when nothing
+    was measured; one count per bin of AGE_BINS_MS, the last bin open above."""
+    a = np.arange(1, 1001, dtype=np.float64) / 10  # 0.1 .. 100 ms
+    p = timing.percentiles(a)
+    assert p == {"median": float(np.median(a)), "p99": float(np.percentile(a, 99)),
+                 "p999": float(np.percentile(a, 99.9)), "max": 100.0}
+    assert timing.percentiles([]) == {"median": None, "p99": None, "p999": None, "max": None}
+    h = timing.histogram_ms([0.0, 0.5, 1.0, 39.9, 40.0, 59.9, 60.0, 1e6])
+    assert h["edges_ms"][-4:] == [40.0, 60.0, 100.0, "inf"] and len(h["counts"]) == len(timing.AGE_BINS_MS) - 1
+    assert h["counts"][:2] == [2, 1] and h["counts"][39] == 1 and h["counts"][-3:] == [2, 1, 1]
