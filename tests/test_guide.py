@@ -16,13 +16,14 @@ import subprocess
 import numpy as np
 import pytest
 
-from erg_jax.batch import evaluate, guide
+from erg_jax.app import cli
+from erg_jax.batch import evaluate, guide, guide_budget, guide_context, guide_measure, guide_steps
 from erg_jax.batch.limits import FAIL_SAFE, guarded
 from erg_jax.errors import InputError
 
 CONFIG = pathlib.Path(__file__).resolve().parent.parent / "configs" / "guide" / "tiny.toml"
 S = 2
-TINY = guide.Budget("tiny", duration=0.5, people=S, fast_people=S, worlds=0, draws=S, validation_people=S,
+TINY = guide_budget.Budget("tiny", duration=0.5, people=S, fast_people=S, worlds=0, draws=S, validation_people=S,
                     validation_draws=S, chunk=S, batch=2, latency_repeats=0, pd_step=0.2, pd_duration=0.8,
                     pd_scales=(0.5, 1.0, 2.0), horizons=((10, 0.002), (10, 0.004)), etas=(0.005, 0.05),
                     eta_obstacles=(1e-4, 1e-2), kappa_scales=(1.0, 3.0), e_terms=(0.5, 12.0), zetas=(0.3, 0.5),
@@ -34,13 +35,13 @@ def _context():
     from erg_jax import config
     from erg_jax.sim import mismatch
 
-    ctx = guide.Context(CONFIG, TINY, mismatch="realistic", quiet=True)
+    ctx = guide_context.Context(CONFIG, TINY, mismatch="realistic", quiet=True)
     ex = config.build(ctx.cfg)
     draws = mismatch.draw(ctx.mismatch, S, 1, ex.t_erg)
     import jax
     import jax.numpy as jnp
 
-    sc = guide.Scenario(ex, None, jax.vmap(jax.random.key)(jnp.arange(S)), draws, label="tiny")
+    sc = guide_context.Scenario(ex, None, jax.vmap(jax.random.key)(jnp.arange(S)), draws, label="tiny")
     for role in ("free", "people", "fast", "validation", "validation_free"):
         ctx.use(role, sc, n_pred=10)
     return ctx, sc
@@ -54,7 +55,7 @@ def guided(tmp_path_factory):
 
     def stop(name):
         started.append(name)
-        if name == guide.STEPS[INTERRUPT_AT].name:
+        if name == guide_steps.STEPS[INTERRUPT_AT].name:
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
@@ -69,7 +70,7 @@ def guided(tmp_path_factory):
 
 
 def test_resume_after_an_interrupt_in_step_k_starts_at_k(guided):
-    names = [s.name for s in guide.STEPS]
+    names = [s.name for s in guide_steps.STEPS]
     assert guided["first"] == names[:INTERRUPT_AT + 1]
     assert guided["second"] == names[INTERRUPT_AT:]
     assert guided["state"]["resumed"][0]["at"] == names[INTERRUPT_AT]
@@ -79,7 +80,7 @@ def test_resume_after_an_interrupt_in_step_k_starts_at_k(guided):
 def _fixed_before(state, k):
     """The knobs the steps before k fixed (Params fields), from the stored results."""
     fixed = {}
-    for s in guide.STEPS[:k]:
+    for s in guide_steps.STEPS[:k]:
         fixed.update({n: v for n, v in state["steps"][s.name]["choice"].items() if not n.startswith("_")
                       and n != "n_pred"})
     return fixed
@@ -93,7 +94,7 @@ def _plain(sc, fixed, cand):
 
     # the candidate twice: the batch shape of the guide's calls (TINY.batch), so nothing compiles again
     m = evaluate.evaluate(sc.ex, jax.tree.map(lambda x: jax.numpy.stack([x, x]), p), sc.tracks, sc.keys,
-                          mismatch=sc.draws, chunk=S, extra=guide.guide_metrics)
+                          mismatch=sc.draws, chunk=S, extra=guide_measure.guide_metrics)
     return {k: np.asarray(v)[0] for k, v in m.items()}
 
 
@@ -104,7 +105,7 @@ def _feasible(m, dsm):
 
 
 def _step(state, name):
-    k = [s.name for s in guide.STEPS].index(name)
+    k = [s.name for s in guide_steps.STEPS].index(name)
     return k, state["steps"][name]
 
 
@@ -115,20 +116,20 @@ def test_pd_step_picks_the_brute_force_choice(guided):
     rows = []
     n = len(r["candidates"])
     for c in r["candidates"]:  # each alone (repeated to the step's batch shape: nothing compiles again)
-        over, settle, fin = guide.pd_responses(ex.world.plant, ex.params, ex.world.q0, np.asarray([c["kp"]] * n),
-                                               np.asarray([c["kd"]] * n), TINY.pd_step,
-                                               int(round(TINY.pd_duration / 0.001)))
+        over, settle, fin = guide_measure.pd_responses(ex.world.plant, ex.params, ex.world.q0,
+                                                       np.asarray([c["kp"]] * n), np.asarray([c["kd"]] * n),
+                                                       TINY.pd_step, int(round(TINY.pd_duration / 0.001)))
         over, settle, fin = over[:1], settle[:1], fin[:1]
         t = np.inf if np.isnan(settle).any() else float(settle.max())
-        k = float(guide.flange_stiffness(ex.params.model, ex.world.q0, np.asarray([c["kp"]]))[0])
+        k = float(guide_measure.flange_stiffness(ex.params.model, ex.world.q0, np.asarray([c["kp"]]))[0])
         rows.append((t, float(over.max()), k, bool(fin[0])))
-    feas = [i for i, (t, o, k, f) in enumerate(rows) if np.isfinite(t) and o <= guide.MAX_OVERSHOOT and f]
+    feas = [i for i, (t, o, k, f) in enumerate(rows) if np.isfinite(t) and o <= guide_steps.MAX_OVERSHOOT and f]
     assert feas, rows
     front = [i for i in feas if not any(rows[j][0] <= rows[i][0] and rows[j][2] <= rows[i][2]
                                         and (rows[j][0], rows[j][2]) != (rows[i][0], rows[i][2]) for j in feas)]
     ts, ks = np.array([rows[i][0] for i in front]), np.array([rows[i][2] for i in front])
     norm = lambda x: (x - x.min()) / (x.max() - x.min()) if x.max() > x.min() else 0 * x  # noqa: E731
-    w = guide.PREFER["balanced"]
+    w = guide_steps.PREFER["balanced"]
     want = front[int(np.argmin(w * norm(ts) + (1 - w) * norm(ks)))]
     assert r["index"] == want, (rows, r["reason"])
 
@@ -156,7 +157,7 @@ def test_smoothing_steps_pick_the_brute_force_choice(guided, name, metric):
     quiet = []
     for c in r["candidates"]:
         m = _plain(sc, fixed, c)
-        ok = m[metric].max() <= guide.CHATTER_MAX and not m["nonfinite"].any()
+        ok = m[metric].max() <= guide_steps.CHATTER_MAX and not m["nonfinite"].any()
         if name == "eta":
             ok = ok and not np.isnan(m["qv_converge_time"]).any()
         quiet.append(ok)
@@ -178,7 +179,7 @@ def test_kappa_step_picks_the_brute_force_choice(guided):
     feas = [i for i in np.argsort(scales) if res[i][0]]
     if feas:
         best = min(res[i][1] for i in feas)
-        want = next(i for i in feas if res[i][1] <= best + guide.NO_FURTHER_GAIN * abs(best))
+        want = next(i for i in feas if res[i][1] <= best + guide_steps.NO_FURTHER_GAIN * abs(best))
     else:
         want = int(np.argmin(scales))
     assert r["index"] == want, (res, r["reason"])
@@ -233,15 +234,15 @@ def test_the_guide_writes_its_page_and_a_loadable_tuned_toml(guided, browser_or_
     assert tuned.pd["kp"] == pytest.approx(state["steps"]["pd"]["choice"]["kp"])
     assert export.provenance_of(out / "tuned.toml")["command"] == "erg-jax guide"
     text = (out / "guide.html").read_text()
-    assert len(re.findall(r'<img[^>]* src="data:image/png;base64,', text)) == len(guide.STEPS)
-    for s in guide.STEPS:
+    assert len(re.findall(r'<img[^>]* src="data:image/png;base64,', text)) == len(guide_steps.STEPS)
+    for s in guide_steps.STEPS:
         assert f"Guideline {s.guideline}:" in text and s.knobs[0] in text
-    assert len(state["summary"]) == len(guide.STEPS)
+    assert len(state["summary"]) == len(guide_steps.STEPS)
     if browser_or_none:
         p = subprocess.run([browser_or_none, "--headless", "--no-sandbox", "--disable-gpu", "--virtual-time-budget=5000",
                             "--dump-dom", (out / "guide.html").resolve().as_uri()], capture_output=True, text=True,
                            timeout=120)
-        assert f'data-images-loaded="{len(guide.STEPS)}/{len(guide.STEPS)}"' in p.stdout
+        assert f'data-images-loaded="{len(guide_steps.STEPS)}/{len(guide_steps.STEPS)}"' in p.stdout
 
 
 @pytest.fixture
@@ -266,6 +267,6 @@ def test_bad_input_is_named_before_anything_compiles(tmp_path):
                             ("prefer", "quick", "--prefer = 'quick': must be one of"),
                             ("sensing_range", -1.0, "--sensing-range = -1.0: must be a positive distance")):
         with pytest.raises(InputError) as e:
-            guide.cmd_guide(argparse.Namespace(**{**base, key: value}))
+            cli._cmd_guide(argparse.Namespace(**{**base, key: value}))
         assert str(e.value).startswith(msg), str(e.value)
     assert not (tmp_path / "g").exists()

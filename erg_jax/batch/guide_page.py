@@ -1,5 +1,9 @@
 """The guide's figures and its one self-contained page, ``DIR/guide.html`` (:mod:`erg_jax.batch.guide`).
 
+The steps come in as an argument (:class:`erg_jax.batch.guide_steps.Step`: name, guideline,
+title, knobs and the columns a figure plots): this module imports nothing of the guide's
+(the guide imports it).
+
 Each step's figure is a response curve over its candidates (intervals where the step
 measures a mean over people: Student-t 95 %), the chosen candidate marked; step 1's is the
 front of settling time against flange stiffness. The page embeds every figure as PNG data,
@@ -111,9 +115,11 @@ def _img(path: pathlib.Path, alt: str) -> str:
     return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{data}">'
 
 
-def render(out, state: dict, ctx, results: dict) -> str:
+def render(out, state: dict, ctx, steps, results: dict) -> str:
+    """The page's HTML: ``state`` (the guide's state.json, with its summary, validation and
+    manifest), ``ctx`` (the run's :class:`~erg_jax.batch.guide_context.Context`), and each of
+    ``steps`` that has an entry in ``results`` (step name → its stored result), in order."""
     from erg_jax.batch import stats
-    from erg_jax.batch.guide import STEPS
 
     out = pathlib.Path(out)
     e = html.escape
@@ -148,7 +154,7 @@ def render(out, state: dict, ctx, results: dict) -> str:
                      f"{stats.RATE_METHOD}; means: {stats.MEAN_METHOD}.</p>")
         parts.append(_table(["setting", "tracking error (rad·s)", "unsafe", "robot-moving contact", "min distance (m)",
                              "obstacle-free: fail-safe", "obstacle-free: time to target (s)"], vrows))
-    for step in STEPS:
+    for step in steps:
         if step.name not in results:
             continue
         r = results[step.name]
@@ -169,6 +175,7 @@ def render(out, state: dict, ctx, results: dict) -> str:
     return "\n".join(parts)
 
 
-def write(out, state: dict, ctx, results: dict) -> pathlib.Path:
+def write(out, state: dict, ctx, steps, results: dict) -> pathlib.Path:
+    """Write :func:`render`'s page to ``out/guide.html``; returns its path."""
     out = pathlib.Path(out)
-    return files.write_text(out / "guide.html", render(out, state, ctx, results))
+    return files.write_text(out / "guide.html", render(out, state, ctx, steps, results))
