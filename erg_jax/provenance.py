@@ -1,4 +1,4 @@
-"""Where a result came from: versions, git commit, device, date."""
+"""Where a result came from: versions, git commit, device (and its tag in file names), date."""
 
 from __future__ import annotations
 
@@ -6,10 +6,11 @@ import datetime
 import importlib.metadata
 import pathlib
 import platform
+import re
 import subprocess
 import sys
 
-__all__ = ["PACKAGES", "versions", "git_commit", "device_info", "now_utc"]
+__all__ = ["PACKAGES", "versions", "git_commit", "device_info", "device_tag", "now_utc"]
 
 PACKAGES = ("erg_jax", "jax", "jaxlib", "mujoco", "mujoco-mjx", "numpy", "optax", "rerun-sdk")
 
@@ -66,6 +67,15 @@ def device_info() -> dict:
         "cpu": cpu,
         "cpu_count": os.cpu_count(),
     }
+
+
+def device_tag(dev: dict) -> str:
+    """The device part of a result's file name, from :func:`device_info`'s dict: the device
+    kind in lower case (``nvidia-h100-80gb-hbm3``), with ``x<N>`` for N accelerators (issue
+    17's ``<card>x<N>``; forced CPU devices are one CPU)."""
+    kind = re.sub(r"[^A-Za-z0-9]+", "-", dev["device_kind"]).strip("-").lower() or dev["backend"]
+    n = int(dev.get("device_count") or 1)
+    return f"{kind}x{n}" if dev["backend"] != "cpu" and n > 1 else kind
 
 
 def now_utc() -> str:
