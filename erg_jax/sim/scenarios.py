@@ -16,7 +16,11 @@ import numpy as np
 
 from erg_jax.law import dynamics, ik
 
-__all__ = ["plate_track", "ik_track", "pick_and_place", "ik_sequence", "WAYPOINTS_PER_CYCLE"]
+__all__ = ["EXP1_STEPS", "plate_track", "ik_track", "pick_and_place", "ik_sequence", "WAYPOINTS_PER_CYCLE"]
+
+#: the paper's Exp 1 step targets (rad, joints 1-7): its first two joint references, at 0.5 s and
+#: 3.5 s (Sec. 5.3, Fig. 4-5; also configs/exp1.toml), before the step back to the start q0
+EXP1_STEPS = ([0.72, 0.21, 0.05, -2.47, -0.07, 2.69, 0.75], [0.18, 0.24, -0.85, -1.64, 0.14, 1.81, 0.85])
 
 
 def plate_track(n_steps: int, dt: float, center, amplitude, period: float, offset: float, rot0, yaw_amplitude: float,
