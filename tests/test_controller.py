@@ -159,7 +159,7 @@ def test_torque_equals_the_laws_pd_torque(payload):
 def test_drive_runs_the_loop_and_logs_every_tick(tmp_path):
     """Structure, not speed: every tick is logged, an update every 10th, and before the
     first reference step (t = 0.5 s) the arm holds q0."""
-    from erg_jax.deploy import realtime
+    from erg_jax.deploy.drive import drive
 
     cfg = config.load(CONFIGS / "exp1.toml", ["scenario.duration=1.0",
                                               "scenario.references=[{time=0.5,q=[0.72,0.21,0.05,-2.47,-0.07,2.69,0.75]}]"])
@@ -167,7 +167,7 @@ def test_drive_runs_the_loop_and_logs_every_tick(tmp_path):
     plant = ex.world.plant
     step = jax.jit(lambda st, tau, obs: plant.step(st, jnp.asarray(tau), obs)[0])
     refs = [np.asarray(simulate.reference_at(ex.world, k)) for k in range(ex.shape.n_updates)]
-    out = realtime.drive(Controller(cfg.controller), step, plant.init(ex.world.q0), refs, [ex.world.obstacles],
+    out = drive(Controller(cfg.controller), step, plant.init(ex.world.q0), refs, [ex.world.obstacles],
                          cfg.plant["dt"], ex.shape.substeps, 0.3, tmp_path, say=lambda *a: None)
     assert out["ticks"] == 300 and out["updates"] == 30
     log = np.load(tmp_path / "loop.npz")
@@ -176,5 +176,5 @@ def test_drive_runs_the_loop_and_logs_every_tick(tmp_path):
     assert json.loads((tmp_path / "timing.json").read_text())["ticks"] == 300
     np.testing.assert_allclose(out["final_q"], np.asarray(ex.world.q0), atol=1e-3)
     with pytest.raises(InputError, match=re.escape("substeps = 0: must be an integer ≥ 1 (plant ticks per ERG update)")):
-        realtime.drive(Controller(cfg.controller), step, plant.init(ex.world.q0), refs, [ex.world.obstacles],
+        drive(Controller(cfg.controller), step, plant.init(ex.world.q0), refs, [ex.world.obstacles],
                        cfg.plant["dt"], 0, 0.3)

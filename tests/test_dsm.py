@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from erg_jax.law import dsm, robot
-from erg_jax.law.params import DSM_TERMS, Obstacles, LawStructure, default_params
+from erg_jax.law.params import DSM_TERMS, Obstacles, LawStructure
+from erg_jax.law.settings import default_params
 
 from mj_reference import gravity
 

@@ -17,7 +17,7 @@ import pytest
 
 from erg_jax import config
 from erg_jax.app import cli, viz
-from erg_jax.batch import evaluate, falsify, report, store
+from erg_jax.batch import cube, evaluate, falsify, report, store, worlds
 from erg_jax.errors import ConfigError, ErgJaxError, InputError
 from erg_jax.law import dynamics, robot, settings
 from erg_jax.sim import metrics, rollout as simulate
@@ -57,9 +57,9 @@ def _setup(rng):
     """What the falsifier builds (the nominal robot: the plant is the controller's model)."""
     cfg = config.load(CONFIG, list(falsify.CLEARED) + OVERRIDES)
     cfg = config.load(CONFIG, list(falsify.CLEARED) + OVERRIDES + falsify.nominal_overrides(cfg))
-    ranges, _ = falsify.load_ranges(rng)
-    layout = falsify.check_config(cfg, ranges)
-    return cfg, ranges, layout, falsify._experiment(cfg, None)
+    ranges, _ = worlds.load_ranges(rng)
+    layout = worlds.check_config(cfg, ranges)
+    return cfg, ranges, layout, config.experiment(cfg, None)
 
 
 def _world(ex, w, s):
@@ -89,12 +89,12 @@ def test_worlds_are_admissible_reproducible_and_independent_of_n(small):
     cfg, ranges, layout, ex = _setup(rng)
     assert (layout.references, layout.walls, layout.spheres, layout.capsules) == (1, 1, 1, 1)
     assert layout.dim == len(layout.coordinates) == 7 + 8 + 3 + 5 + 8
-    u = falsify.unit_points(SEED, range(37), layout.dim)
-    np.testing.assert_array_equal(falsify.unit_points(SEED, [17, 3], layout.dim), u[[17, 3]])  # (seed, i) only
-    assert not np.array_equal(falsify.unit_points(SEED + 1, [3], layout.dim), u[[3]])
+    u = cube.streams(SEED, range(37), layout.dim)
+    np.testing.assert_array_equal(cube.streams(SEED, [17, 3], layout.dim), u[[17, 3]])  # (seed, i) only
+    assert not np.array_equal(cube.streams(SEED + 1, [3], layout.dim), u[[3]])
     corners = np.stack([np.zeros(layout.dim), np.ones(layout.dim), np.full(layout.dim, 0.5)])
     u = np.concatenate([u, corners])  # 40 points, generated in batches of CHUNK (the runs' compiled shape)
-    gen = falsify.generator(ex, ranges, layout)
+    gen = worlds.generator(ex, ranges, layout)
     parts = [gen(u[i:i + CHUNK]) for i in range(0, len(u), CHUNK)]
     w = jax.tree.map(lambda *x: np.concatenate(x), *parts)
     again = gen(u[[5, 39, 0, 17]])
@@ -105,7 +105,7 @@ def test_worlds_are_admissible_reproducible_and_independent_of_n(small):
 
     # brute force, independent of the generator: each start at rest is inside every limit
     q0 = np.asarray(w["q0"])
-    lo, hi = falsify.joint_range(cfg)
+    lo, hi = worlds.joint_range(cfg)
     assert (q0 > lo).all() and (q0 < hi).all()
     steps = np.asarray(w["ref_start"])
     n_up = ex.shape.n_updates
@@ -136,10 +136,10 @@ def test_worlds_are_admissible_reproducible_and_independent_of_n(small):
 
     # a low holding-torque cap pulls starts towards the config's q0, still admissible
     low = {**ranges, "hold_torque": 0.4}  # the config's q0 needs 0.35 x tau_max on joint 4 (payload 2.5 kg)
-    falsify._home_check(ex, low)
+    worlds.check_home(ex, low)
     with pytest.raises(ConfigError, match=r"scenario.q0\[3\] = .*holding torque there is 30.1 N·m, over"):
-        falsify._home_check(ex, {**ranges, "hold_torque": 0.3})
-    w2 = falsify.generator(ex, low, layout)(u[:CHUNK])
+        worlds.check_home(ex, {**ranges, "hold_torque": 0.3})
+    w2 = worlds.generator(ex, low, layout)(u[:CHUNK])
     pull = np.asarray(w2["columns"]["world.q0_pull"])
     assert np.asarray(w2["admissible"]).all() and pull.max() > 0
     m, d = _mujoco(cfg.robot)
@@ -152,8 +152,8 @@ def test_random_mode_equals_a_loop_of_single_rollouts(small):
     cfg, ranges, layout, ex = _setup(rng)
     table = pq.read_table(out / "metrics.parquet").to_pydict()
     assert table["scenario"] == list(range(N)) and set(table["param_set"]) == {0}
-    u = falsify.unit_points(SEED, range(N), layout.dim)
-    w = falsify.generator(ex, ranges, layout)(u)
+    u = cube.streams(SEED, range(N), layout.dim)
+    w = worlds.generator(ex, ranges, layout)(u)
     single = jax.jit(simulate.rollout, static_argnums=3)
     guarded = [simulate.VIOLATIONS.index(k) for k in res["guarded"]]
     for s in range(N):
@@ -172,10 +172,10 @@ def test_random_mode_equals_a_loop_of_single_rollouts(small):
     assert np.ptp(table["plant_margin"]) > 1e-3, "the worlds must differ"
 
     # evaluate(worlds=) itself, on the same compiled shape: each scenario's own ref_start times its steps
-    worlds = {k: w[k][:CHUNK] for k in ("q0", "ref_q", "ref_start")}
-    worlds["obstacles"] = jax.tree.map(lambda x: x[:CHUNK], w["obstacles"])
+    own = {k: w[k][:CHUNK] for k in ("q0", "ref_q", "ref_start")}
+    own["obstacles"] = jax.tree.map(lambda x: x[:CHUNK], w["obstacles"])
     keys = jax.vmap(jax.random.key)(jnp.arange(CHUNK))
-    got = evaluate.evaluate(ex, jax.tree.map(lambda x: x[None], ex.params), keys=keys, worlds=worlds, chunk=CHUNK)
+    got = evaluate.evaluate(ex, jax.tree.map(lambda x: x[None], ex.params), keys=keys, worlds=own, chunk=CHUNK)
     for s in range(CHUNK):
         world = _world(ex, w, s)
         rec = single(ex.params, world, keys[s], ex.shape)
@@ -306,23 +306,23 @@ def test_bad_inputs_are_named_before_compiling(tmp_path, capsys):
         path = tmp_path / "bad.toml"
         path.write_text(text)
         with pytest.raises(ConfigError, match=message):
-            falsify.load_ranges(path)
-    ranges, _ = falsify.load_ranges(None)
+            worlds.load_ranges(path)
+    ranges, _ = worlds.load_ranges(None)
     with pytest.raises(ConfigError, match=r"ranges.q0_margin = 1.6: must leave room in joint 3's range"):
-        falsify.check_config(cfg, {**ranges, "q0_margin": 1.6})
+        worlds.check_config(cfg, {**ranges, "q0_margin": 1.6})
     with pytest.raises(ConfigError, match=r"ranges.references = 8: must be at most 7: the ERG updates"):
-        falsify.check_config(config.load(CONFIG, list(falsify.CLEARED) + ["scenario.duration=0.12"]),
+        worlds.check_config(config.load(CONFIG, list(falsify.CLEARED) + ["scenario.duration=0.12"]),
                              {**ranges, "references": 8})
     exp3 = config.load(CONFIG, list(falsify.CLEARED))  # its DSM guards walls, not spheres
-    assert dataclasses.astuple(falsify.check_config(exp3, ranges)) == (2, 1, 0, 0)
+    assert dataclasses.astuple(worlds.check_config(exp3, ranges)) == (2, 1, 0, 0)
     with pytest.raises(ConfigError, match=r"ranges.spheres = 1: must be 0: the config's DSM does not guard them"):
-        falsify.check_config(exp3, {**ranges, "spheres": 1})
+        worlds.check_config(exp3, {**ranges, "spheres": 1})
     with pytest.raises(ConfigError, match=r"human = 'reach': falsify searches static worlds"):
-        falsify.check_config(config.load(ROOT / "configs" / "exp5.toml"), ranges)
+        worlds.check_config(config.load(ROOT / "configs" / "exp5.toml"), ranges)
     with pytest.raises(InputError, match=r"--n = 0: must be a positive number of rollouts"):
         falsify.run(CONFIG, OVERRIDES, n=0, out=tmp_path / "x")
-    shipped, _ = falsify.load_ranges(ROOT / "configs" / "falsify" / "ranges.toml")  # the example file
-    assert shipped["step_max"] == 1.5 and falsify.check_config(exp3, shipped).walls == 1
+    shipped, _ = worlds.load_ranges(ROOT / "configs" / "falsify" / "ranges.toml")  # the example file
+    assert shipped["step_max"] == 1.5 and worlds.check_config(exp3, shipped).walls == 1
     # through the CLI: status 2, the message, no folder
     bad = tmp_path / "bad.toml"
     bad.write_text("walls = -1")

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from erg_jax.law import dynamics, navigation, robot
-from erg_jax.law.params import Obstacles, LawStructure, default_params
+from erg_jax.law.params import Obstacles, LawStructure
+from erg_jax.law.settings import default_params
 
 P = default_params(dtype=jnp.float64)
 Q0 = jnp.asarray(robot.Q0)

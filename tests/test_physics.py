@@ -165,11 +165,11 @@ def test_gradient_refinement_differentiates_the_element_wise_forms(small_step):
     """No derivatives pass through a Pallas kernel, so erg-jax tune's gradient refinement
     swaps both kernels for the element-wise forms they run; the element-wise step's jitted
     gradient equals central differences of the array form."""
-    from erg_jax.batch import tune
+    from erg_jax.batch import refine
 
     cfg = config.load(ROOT / "configs" / "exp1.toml", ["plant.prediction_form='kernel'", "plant.physics_form='kernel'"])
     ex = config.build(cfg, backend="jax")
-    shape = tune._differentiable(ex).shape
+    shape = refine.differentiable(ex).shape
     assert (shape.structure.kernel, shape.structure.elementwise, shape.physics_form) == (False, True, "elementwise")
     _, _, (params, plant, obstacles, q) = small_step
 

@@ -8,7 +8,7 @@ import pytest
 
 from erg_jax.law import governor, robot
 from erg_jax.sim import plant
-from erg_jax.law.params import default_params
+from erg_jax.law.settings import default_params
 
 from mj_reference import pd_closed_loop
 

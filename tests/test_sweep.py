@@ -9,7 +9,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from erg_jax.app import cli
-from erg_jax.batch import report, store, sweep
+from erg_jax.batch import replay, report, sweep
 from erg_jax.errors import ErgJaxError
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -182,7 +182,7 @@ def test_replay_through_the_cli_reproduces_the_stored_metrics_and_report_names_i
     assert "erg-jax replay DIR" in text and "Clopper–Pearson" in text
     assert (out / "report.md").read_text() == text
     with pytest.raises(ErgJaxError, match="param_set = 3: must be in 0..2"):
-        store.replay(out, 3, 0)
+        replay.replay(out, 3, 0)
     assert cli.main(["rerun", str(out), "--param-set", "0", "--scenario", "2"]) == 2  # the alias, refused before compiling
     assert "scenario = 2: must be in 0..1" in capsys.readouterr().err
 
@@ -266,7 +266,7 @@ def test_a_mismatch_sweep_resumes_and_stores_each_rollouts_draw(tmp_path, monkey
     # a row from before the interruption and one after: each equals its pair re-simulated alone
     for p, s in ((0, 0), (2, 1)):
         row = [i for i in range(len(table["param_set"])) if table["param_set"][i] == p and table["scenario"][i] == s][0]
-        _, world, _, _, m = store.replay(out, p, s)
+        _, world, _, _, m = replay.replay(out, p, s)
         assert float(world.plant.model.mass[6]) > want["payload_mass"][s], "link 7 carries the drawn payload"
         for k in ("min_distance", "tracking_error_integral", "min_dsm", "contact_count"):
             w = table[k][row]

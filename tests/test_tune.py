@@ -9,8 +9,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from erg_jax.deploy import export
-from erg_jax.batch import tune
-from erg_jax.errors import ErgJaxError
+from erg_jax.batch import cmaes, ranking, refine, tune
+from erg_jax.errors import ErgJaxError, InputError
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 
@@ -25,13 +25,17 @@ def test_cmaes_finds_the_minimum_of_a_rotated_ellipsoid():
         d = (x - target) @ rot
         return np.einsum("ni,ij,nj->n", d, scale, d)
 
-    state = tune.cmaes_init(4, np.full(4, 0.5), 0.3, 12)
-    key = jax.random.key(1)
+    search = cmaes.Search(4, np.full(4, 0.5), 0.3, 12, seed=1)
     for _ in range(80):
-        key, sub = jax.random.split(key)
-        x = np.asarray(tune.cmaes_ask(state, sub, 12))
-        state = tune.cmaes_step(state, x, np.argsort(f(x)))
-    np.testing.assert_allclose(np.asarray(state["mean"]), target, atol=1e-4)
+        x = search.ask()
+        assert ((0.0 <= x) & (x <= 1.0)).all()  # every candidate inside the cube
+        search.tell(x, np.argsort(f(x)))
+    np.testing.assert_allclose(search.mean, target, atol=1e-4)
+    # the same seed and rankings draw the same candidates; a ranking that is no permutation is refused
+    a, b = cmaes.Search(4, np.full(4, 0.5), 0.3, 12, seed=7), cmaes.Search(4, np.full(4, 0.5), 0.3, 12, seed=7)
+    np.testing.assert_array_equal(a.ask(), b.ask())
+    with pytest.raises(InputError, match="must rank all 12 candidates"):
+        a.tell(a.ask(), [0, 0, 1])
 
 
 def test_ranking_is_debs_order_by_brute_force():
@@ -49,7 +53,7 @@ def test_ranking_is_debs_order_by_brute_force():
             o = np.inf if np.isnan(obj[i]) else obj[i]
             return (0, o, 0.0, i) if excess[i] == 0 else (1, excess[i], o, i)
 
-        assert tune.rank(obj, excess).tolist() == sorted(range(n), key=deb), trial
+        assert ranking.rank(obj, excess).tolist() == sorted(range(n), key=deb), trial
 
 
 PROBLEM = """
@@ -199,7 +203,7 @@ def test_maximising_a_free_parameter_picks_the_largest_feasible_value(tmp_path):
     assert feas and res["best_on_training"]["erg.kappa_s"] == max(feas)
     assert res["validation"]["tuned"]["objective_mean"] == pytest.approx(-max(feas))
     # nothing to follow by gradient when the objective is the knob itself
-    assert "nothing to follow" in tune._refine(pb, None, None, None, [], None, None, print)["skipped"]
+    assert "nothing to follow" in refine.refine(pb, None, None, None, [], None, None, print)["skipped"]
 
     for bad, match in (('maximize = "erg.kappa_c"', r"objective.maximize = 'erg.kappa_c': must be one of the free"),
                        ('maximize = "erg.kappa_s"\nmetric = "min_dsm"', "either metric = METRIC .* or maximize")):

@@ -18,7 +18,7 @@ from rerun.chunk import RrdReader
 
 from erg_jax.app import cli, viz
 from erg_jax.law import dsm, dynamics, robot, settings
-from erg_jax.batch import report, store, sweep
+from erg_jax.batch import replay, report, sweep
 from erg_jax.errors import ErgJaxError
 from erg_jax.law.params import DSM_TERMS
 
@@ -116,7 +116,7 @@ def test_a_recording_holds_the_scene_and_equals_the_rollout_record(results):
     out, entries = results
     assert [e["match"] for e in entries] == [True, True]
     e = entries[0]
-    ex, sc, _, rec, m = store.replay(out, e["param_set"], e["scenario"])  # the reference: a separate re-simulation
+    ex, sc, _, rec, m = replay.replay(out, e["param_set"], e["scenario"])  # the reference: a separate re-simulation
     r = {k: np.asarray(v, np.float64) for k, v in vars(rec).items()}
     path = out / "viz" / e["file"]
     reader = RrdReader(str(path))

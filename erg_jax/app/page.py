@@ -101,7 +101,7 @@ def render(folder, **constraints) -> str:
         for r in w["rollouts"]:
             links = " ".join(f'<a href="viz/{e(x["file"])}">{e(x["file"])}</a>'
                              for x in by_pair.get((r["param_set"], r["scenario"]), []))
-            rows.append([e(w["metric"]), e(w["which"]), str(r["param_set"]), str(r["scenario"]), f"{r['value']:.4g}",
+            rows.append([e(w["metric"]), e(w["which"]), str(r["param_set"]), str(r["scenario"]), e(report.worst_value(r)),
                          f"<code>erg-jax replay {e(str(folder))} --param-set {r['param_set']} --scenario {r['scenario']}</code>",
                          links or "—"])
     parts.append(_table(["metric", "worst is", "set", "scenario", "value", "re-run", "recording"], rows, left=2)

@@ -150,8 +150,7 @@ def run_experiment(cfg, out: pathlib.Path, *, overrides=(), force: bool = False,
         files.write_json(tmp / "metrics.json", m, allow_nan=False)
         files.write_json(tmp / "manifest.json", {
             "command": "erg-jax run", "config_file": cfg.source, "overrides": list(overrides), "config": cfg.as_dict(),
-            "backend": ex.backend, "dtype": cfg.plant["dtype"], "versions": provenance.versions(),
-            "git": provenance.git_commit(), "device": provenance.device_info(), "date": provenance.now_utc(),
+            "backend": ex.backend, "dtype": cfg.plant["dtype"], **provenance.stamp(),
             "wall_time_s": {"compile": t_compile, "run": t_run}, "units": metrics.METRIC_UNITS,
             "geometry": m["geometry"],
             "files": ["metrics.json", "timeseries.npz", "timeseries.csv", "plot.png"],

@@ -173,7 +173,7 @@ def exp2_variants(ends: bool = True, corners: bool = True) -> dict[str, dict]:
 def _wall_row(rec, m: dict, arm, radii, walls, t_erg: float) -> dict:
     """One rollout's wall table row (numpy): ``rec`` its record, ``m`` its metrics (jnp)."""
     from erg_jax.law import dynamics
-    from erg_jax.law.navigation import point_radii
+    from erg_jax.law.geometry import point_radii
     from erg_jax.law.robot import QD_MAX
     from erg_jax.sim import metrics
 

@@ -3,7 +3,7 @@
 
 ``viz(folder, by, worst)`` ranks the rollouts of ``folder/metrics.parquet`` by
 one metric, re-simulates each of the ``worst`` alone from its setting and seed
-(:func:`erg_jax.batch.store.replay`), checks the result against the stored metrics and
+(:func:`erg_jax.batch.replay.replay`), checks the result against the stored metrics and
 writes one ``.rrd`` per rollout plus ``index.json``:
 
 - ``world/robot``: the arm as link capsules in a transform hierarchy driven by
@@ -35,8 +35,9 @@ import pathlib
 import numpy as np
 
 from erg_jax import files
+from erg_jax.batch import report
 from erg_jax.errors import ErgJaxError
-from erg_jax.law import dynamics, geometry, navigation
+from erg_jax.law import dynamics, geometry
 from erg_jax.law.params import DSM_TERMS
 from erg_jax.sim import metrics
 
@@ -46,7 +47,7 @@ TIMELINE = "time"
 #: Metrics for which the smallest value is the worst; the others rank highest first.
 LOWEST = ("min_distance", "min_wall_distance", "min_dsm", "plant_margin", "guarded_margin")
 #: Metrics for which "never" (NaN) is the worst value rather than no value.
-NAN_IS_WORST = ("time_to_target", "time_to_target_mean", "time_to_target_max")
+NAN_IS_WORST = report.NAN_IS_WORST
 #: Columns of metrics.parquet that identify a rollout rather than measure it.
 _ID_COLUMNS = ("param_set", "scenario", "human_seed")
 
@@ -174,7 +175,7 @@ def quaternions_xyzw(v: np.ndarray) -> np.ndarray:
 
 def wall_lines(pts: np.ndarray, radii: np.ndarray, normal: np.ndarray, offset: np.ndarray):
     """For each time, the line from the arm's joint point nearest the wall c·x ≤ d (by
-    surface distance: the point's radius is :func:`erg_jax.law.navigation.point_radii` of
+    surface distance: the point's radius is :func:`erg_jax.law.geometry.point_radii` of
     the link radii ``radii`` (7,), as in the DSM's wall margin) to its foot on the wall.
 
     pts: (T, 8, 3) m; normal c: (T, 3); offset d: (T,) m.
@@ -183,7 +184,7 @@ def wall_lines(pts: np.ndarray, radii: np.ndarray, normal: np.ndarray, offset: n
     """
     import jax.numpy as jnp
 
-    r_pt = np.asarray(navigation.point_radii(jnp.asarray(np.asarray(radii, np.float64))), np.float64)
+    r_pt = np.asarray(geometry.point_radii(jnp.asarray(np.asarray(radii, np.float64))), np.float64)
     plane = offset[:, None] - np.einsum("tpa,ta->tp", pts, normal)  # (T, 8) m, point to wall
     i = np.argmin(plane - r_pt[None, :], axis=1)
     t = np.arange(pts.shape[0])
@@ -466,7 +467,7 @@ def viz(folder, by: str, worst: int = 3, out=None, spawn: bool = False, quiet: b
     ``index.json``; returns the index entries (with ``match``: whether the
     re-simulation reproduced the stored metrics)."""
     from erg_jax import provenance
-    from erg_jax.batch import store
+    from erg_jax.batch import replay
 
     folder = pathlib.Path(folder)
     picks = worst_rollouts(folder, by, worst)  # validates before any compilation
@@ -476,7 +477,7 @@ def viz(folder, by: str, worst: int = 3, out=None, spawn: bool = False, quiet: b
     values = man["parameters"]
     entries = []
     for e in picks:
-        ex, sc, key, rec, recomputed = store.replay(folder, e["param_set"], e["scenario"])
+        ex, sc, key, rec, recomputed = replay.replay(folder, e["param_set"], e["scenario"])
         stored = _stored_metrics(folder, e["param_set"], e["scenario"])
         mismatch = compare(stored, recomputed)
         params = {k: float(v[e["param_set"]]) for k, v in values.items()}

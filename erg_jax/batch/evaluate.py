@@ -163,6 +163,13 @@ class Plan:
     def n_pairs(self) -> int:
         return self.n_params * self.n_scenarios
 
+    def record(self) -> dict:
+        """The plan as a results manifest records it."""
+        return {"pairs": self.n_pairs, "parameter_sets": self.n_params, "scenarios": self.n_scenarios,
+                "chunk": self.chunk, "chunks": self.n_chunks, "devices": [str(d) for d in self.devices],
+                "record_bytes_per_rollout": self.bytes_per_rollout, "memory_budget_bytes": self.budget,
+                "measured_bytes_per_pair": self.measured_bytes_per_pair, "chunk_rule": self.rule}
+
 
 def plan(ex, n_params: int, n_scenarios: int, tracks=None, chunk: int | None = None, budget: int | None = None,
          devices=None, worlds=None, measure: bool = True) -> Plan:

@@ -57,12 +57,17 @@ window.addEventListener("load", function () {
 });
 """
 
-__all__ = ["PERFORMANCE", "WORST", "RANK_RULE", "columns", "summarize", "write_results", "plots", "rank_key",
-           "report_data", "best_rows", "markdown", "mismatch_influence", "influence_text", "INFLUENCE_RULE",
+__all__ = ["PERFORMANCE", "WORST", "RANK_RULE", "columns", "summarize", "write_table", "write_summary", "write_results",
+           "plots", "rank_key",
+           "report_data", "best_rows", "worst_value", "NAN_IS_WORST", "NEVER", "markdown", "mismatch_influence", "influence_text", "INFLUENCE_RULE",
            "UNSAFE", "BINS", "falsify_text", "IMAGE_CHECK_JS"]
 
 PERFORMANCE = ("time_to_target_mean", "tracking_error_integral", "min_distance", "standstill_fraction",
                "final_error", "contact_energy_ratio_max")
+#: metrics whose NaN means the event never happened (a step that never settled): the worst value of all
+NAN_IS_WORST = ("time_to_target", "time_to_target_mean", "time_to_target_max")
+#: what a worst rollout's value says where it is NaN for a metric of NAN_IS_WORST
+NEVER = "never settled"
 WORST = (("min_distance", "lowest"), ("contact_energy_ratio_max", "highest"), ("violation_wall", "highest"),
          ("violation_torque", "highest"), ("time_to_target_mean", "highest"), ("tracking_error_integral", "highest"))
 BINS = 5
@@ -128,26 +133,40 @@ def summarize(cols: dict, vals: dict) -> list[dict]:
     return out
 
 
-def write_results(out: pathlib.Path, name: str, vals: dict, merged: dict, n_scen: int, human_seed,
-                  mismatch: dict | None = None) -> list[dict]:
-    """metrics.parquet, summary.json and the plots of a finished sweep; returns the summary.
-    ``mismatch``: the drawn model errors (name → (S,) values), or None."""
+def write_table(out: pathlib.Path, vals: dict, merged: dict, n_scen: int, human_seed,
+                mismatch: dict | None = None) -> dict:
+    """metrics.parquet of a finished run (one row per rollout: :func:`columns`); returns the columns."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    out = pathlib.Path(out)
     cols = columns(vals, merged, n_scen, human_seed, mismatch)
     table = pa.table({k: pa.array(np.asarray(v)) for k, v in cols.items()})
-    files.write_with(out / "metrics.parquet", lambda fh: pq.write_table(table, fh))
+    files.write_with(pathlib.Path(out) / "metrics.parquet", lambda fh: pq.write_table(table, fh))
+    return cols
+
+
+def write_summary(out: pathlib.Path, cols: dict, vals: dict, head: dict) -> list[dict]:
+    """summary.json (``head`` first: what the run was, e.g. ``{"sweep": name}``; then the
+    rate and mean methods, the ranking rule, every parameter set's summary and, where model
+    error was drawn, its influence) and the plots; returns the parameter sets' summary."""
+    out = pathlib.Path(out)
     summary = summarize(cols, vals)
     influence = mismatch_influence(cols)
-    files.write_json(out / "summary.json", {"sweep": name, "rates": stats.RATE_METHOD, "means": stats.MEAN_METHOD,
+    files.write_json(out / "summary.json", {**head, "rates": stats.RATE_METHOD, "means": stats.MEAN_METHOD,
                                             "ranking": RANK_RULE, "parameter_sets": summary,
                                             **({} if influence is None else {"mismatch_influence": influence})})
     plots(out, cols, vals)
     if influence is not None:
         _influence_plot(out, influence)
     return summary
+
+
+def write_results(out: pathlib.Path, name: str, vals: dict, merged: dict, n_scen: int, human_seed,
+                  mismatch: dict | None = None) -> list[dict]:
+    """metrics.parquet, summary.json and the plots of a finished sweep; returns the summary.
+    ``mismatch``: the drawn model errors (name → (S,) values), or None."""
+    cols = write_table(out, vals, merged, n_scen, human_seed, mismatch)
+    return write_summary(out, cols, vals, {"sweep": name})
 
 
 def _unsafe(cols: dict) -> np.ndarray:
@@ -321,13 +340,16 @@ def report_data(folder, *, max_robot_moving_rate: float = 0.0, max_energy_rate: 
         fin = np.isfinite(x)
         if metric.startswith("violation") or metric == "contact_energy_ratio_max":
             fin &= x > 0
-        if not fin.any():
+        never = np.isnan(x) if metric in NAN_IS_WORST else np.zeros(x.shape, bool)  # the worst of all: first
+        if not (fin.any() or never.any()):
             continue
-        order = np.argsort(np.where(fin, x, np.inf) if which == "lowest" else np.where(fin, -x, np.inf))
-        order = order[:min(top, int(fin.sum()))]
+        key = np.where(fin, x if which == "lowest" else -x, np.inf)
+        order = np.concatenate([np.flatnonzero(never), [i for i in np.argsort(key, kind="stable") if fin[i]]])
+        order = order[:top].astype(int)
         worst.append({"metric": metric, "which": which, "rollouts": [
-            {"param_set": int(cols["param_set"][i]), "scenario": int(cols["scenario"][i]), "value": float(x[i])}
-            for i in order]})
+            {"param_set": int(cols["param_set"][i]), "scenario": int(cols["scenario"][i]),
+             "value": None if never[i] else float(x[i]), **({"note": NEVER} if never[i] else {})} for i in order],
+            **({"note": f"a rollout in which a step {NEVER} (NaN) is the worst: listed first"} if never.any() else {})})
     guards = "" if all_kinds else " (the limits the base config's DSM guards; `--all-kinds` for every limit)"
     inf = whole.get("mismatch_influence")
     return {
@@ -381,6 +403,11 @@ def influence_text(inf: dict) -> str:
             f"n = {inf['n']} rollouts). Rule: {inf['rule']}. Per bin: {per}.")
 
 
+def worst_value(r: dict) -> str:
+    """A worst rollout's value as the reports print it ("never settled" for NaN)."""
+    return r.get("note", "—") if r["value"] is None else f"{r['value']:.4g}"
+
+
 def best_rows(d: dict) -> tuple[list[str], list[list[str]]]:
     """(header, rows) of the best-settings table of :func:`report_data`'s ``d``, as strings."""
     perf = d["perf"]
@@ -424,8 +451,8 @@ def markdown(folder, *, max_robot_moving_rate: float = 0.0, max_energy_rate: flo
     lines += ["", "## Worst rollouts", "",
               "Re-simulate one alone: `erg-jax replay DIR --param-set P --scenario S` (same setting, same seed).", ""]
     for w in d["worst"]:
-        lines.append(f"**{w['metric']}** ({w['which']}): " + "; ".join(
-            f"P {r['param_set']} S {r['scenario']} → {r['value']:.4g}" for r in w["rollouts"]))
+        lines.append(f"**{w['metric']}** ({w['which']}" + (f"; {w['note']}" if "note" in w else "") + "): " + "; ".join(
+            f"P {r['param_set']} S {r['scenario']} → {worst_value(r)}" for r in w["rollouts"]))
         lines.append("")
     text = "\n".join(lines) + "\n"
     files.write_text(folder / "report.md", text)

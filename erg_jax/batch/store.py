@@ -1,9 +1,9 @@
-"""The results store of a sweep: its manifest, fingerprint and chunk files, and the
-re-simulation of one stored rollout.
+"""The results store of a sweep: its manifest, fingerprint and chunk files, and the one
+runner that writes such folders chunk by chunk (:class:`ChunkedRun`).
 
 A falsifier's folder (``erg-jax falsify``, :mod:`erg_jax.batch.falsify`) is laid out the
 same way (one parameter set, the config's own, against its drawn worlds), so the
-readers of results (:data:`RESULTS`: reports, recordings, :func:`replay`) take both.
+readers of results (:data:`RESULTS`: reports, recordings, :func:`erg_jax.batch.replay.replay`) take both.
 
 A sweep folder holds ``manifest.json`` (the sweep, the resolved base config,
 the plan, versions, device, chunk timings and the :func:`fingerprint`) and
@@ -12,8 +12,7 @@ as its chunk finishes, so an interrupted sweep leaves only whole chunks.
 
 Resuming is allowed only where every input that changes a result is the
 same as when the chunks were written (:func:`check_resume`): otherwise old and
-new chunks would be mixed in one table. :func:`replay` re-simulates one
-(parameter set, scenario) pair from the manifest alone.
+new chunks would be mixed in one table.
 """
 
 from __future__ import annotations
@@ -21,14 +20,17 @@ from __future__ import annotations
 import hashlib
 import json
 import pathlib
+import shutil
+import sys
 
 import numpy as np
 
 from erg_jax import files
+from erg_jax.batch.progress import Progress
 from erg_jax.errors import ErgJaxError
 
 __all__ = ["MANIFEST", "manifest", "write_manifest", "fingerprint", "check_resume", "chunk_path", "write_chunk",
-           "read_chunk", "replay", "SWEEP", "FALSIFY", "RESULTS"]
+           "read_chunk", "ChunkedRun", "jsonable", "SWEEP", "FALSIFY", "RESULTS"]
 
 MANIFEST = "manifest.json"
 SWEEP = "erg-jax sweep"
@@ -59,7 +61,8 @@ def write_manifest(folder, man: dict) -> None:
     files.write_json(pathlib.Path(folder) / MANIFEST, man, default=str)
 
 
-def _jsonable(x):
+def jsonable(x):
+    """``x`` as JSON would read it back (tuples as lists, numpy and paths as their str)."""
     return json.loads(json.dumps(x, default=str))
 
 
@@ -87,7 +90,7 @@ def fingerprint(sweep_text: str, cfg, plan, backend: str, dtype: str, device_kin
             h.update(k.encode())
             h.update(np.ascontiguousarray(np.asarray(mismatch[k], np.float64)).tobytes())
         extra["mismatch draws"] = h.hexdigest()[:16]
-    return _jsonable({
+    return jsonable({
         source: hashlib.sha256(sweep_text.encode()).hexdigest()[:16],
         "base config": cfg.as_dict(),
         "chunk plan": {"chunk": plan.chunk, "chunks": plan.n_chunks, "pairs": plan.n_pairs,
@@ -162,40 +165,116 @@ def read_chunk(path, rows: int) -> dict:
     return data
 
 
-def replay(folder, param_set: int, scenario: int, backend=None):
-    """Re-simulate one rollout of a sweep (or of a falsifier's run:
-    :func:`erg_jax.batch.falsify.replay`) alone, from its folder's manifest:
-    (experiment with this rollout's parameters, world (its drawn model error applied),
-    key, record, metrics as JSON). The same setting and seed give the stored metrics (tested)."""
-    import dataclasses
+class ChunkedRun:
+    """A results folder written chunk by chunk, that an interrupted run resumes: the one
+    runner of ``erg-jax sweep`` and ``erg-jax falsify``.
 
-    import jax
+    1. ``ChunkedRun(out, command, resume=, force=, process=)``: refuses an existing folder
+       unless ``resume`` (complete it) or ``force`` (replace it) or ``process`` (one of
+       several processes sharing it); reads the stored manifest where there is one to
+       resume or join (:attr:`old`, of ``command`` or a named error).
+    2. :meth:`start` with the run's fingerprint (:func:`fingerprint`) and manifest: checks
+       the fingerprint against the stored one before any chunk is touched
+       (:func:`check_resume`), or clears the folder (``force``); loads the finished chunks;
+       writes the manifest (a process of several never rewrites another's).
+    3. :meth:`keep` each chunk as it finishes (written atomically; its seconds in the manifest,
+       or in ``process-<i>-of-<n>.json``); :meth:`merged` concatenates them, in order.
+    """
 
-    from erg_jax.batch import evaluate, sweep
-    from erg_jax.sim import metrics, rollout
+    def __init__(self, out, command: str, *, resume: bool = False, force: bool = False,
+                 process: tuple[int, int] | None = None, coordinator: str | None = None):
+        out = pathlib.Path(out)
+        if out.exists() and not (resume or force or process):
+            raise ErgJaxError(f"{out}: results folder exists; pass --resume to complete it or --force to replace it")
+        self.out, self.command, self.force, self.process, self.coordinator = out, command, force, process, coordinator
+        self.old = None
+        if (resume or process) and (out / MANIFEST).exists():
+            self.old = manifest(out, command)  # a folder of this command, or a named error
+        elif out.exists() and any(out.iterdir()) and (resume or process):
+            manifest(out, command)  # files but no manifest: named, not written into
+        self.done: dict[int, dict] = {}
 
-    folder = pathlib.Path(folder)
-    man = manifest(folder, RESULTS)
-    if man["command"] == FALSIFY:
-        from erg_jax.batch import falsify
+    def start(self, fp: dict, man: dict, n_chunks: int, rows: int, total: int, *, quiet: bool = False,
+              after_chunk=None) -> None:
+        """Check or clear the folder, load the finished chunks and write the manifest ``man``
+        (with ``fingerprint``, ``chunk_seconds`` and ``resumed_with`` added): chunk i holds
+        rows i·rows .. min(total, (i + 1)·rows) − 1. ``after_chunk(i)`` is called after each
+        :meth:`keep` (tests interrupt a run there)."""
+        out, old, process = self.out, self.old, self.process
+        if old is not None:
+            if process is None:
+                check_resume(out, old.get("fingerprint"), fp)
+            else:  # --force is refused with --process: another folder is the way out
+                check_resume(out, old.get("fingerprint"), fp, f"join it as --process {process[0]}/{process[1]}",
+                             "give this run another --out (every process of a folder runs the same experiment)")
+        elif out.exists() and self.force:
+            shutil.rmtree(out)
+        self.n_chunks, self.rows, self.total = int(n_chunks), int(rows), int(total)
+        for i in range(self.n_chunks):
+            path = chunk_path(out, i)
+            if path.exists():
+                self.done[i] = read_chunk(path, self.rows_of(i))
+        new = {**man, "fingerprint": fp, "chunk_seconds": {} if old is None else old.get("chunk_seconds", {}),
+               "resumed_with": sorted(self.done)}
+        if process is not None and old is not None:
+            self.manifest = old  # another process wrote it: never rewritten by a process of several
+        else:
+            self.manifest = new
+            if process is not None:
+                self.manifest["processes"] = process[1]
+            write_manifest(out, self.manifest)
+        self.mine = [i for i in range(self.n_chunks) if process is None or i % process[1] == process[0]]
+        self._proc_path = None if process is None else out / f"process-{process[0]}-of-{process[1]}.json"
+        if self._proc_path is not None:
+            from erg_jax import provenance
 
-        return falsify.replay(folder, param_set, scenario, backend)
-    sw = sweep.loads(man["sweep"], man["sweep_file"])
-    vals = {k: np.asarray(v) for k, v in man["parameters"].items()}
-    n_params = len(next(iter(vals.values())))
-    n_scen = man["plan"]["scenarios"]
-    if not 0 <= param_set < n_params:
-        raise ErgJaxError(f"param_set = {param_set}: must be in 0..{n_params - 1}")
-    if not 0 <= scenario < n_scen:
-        raise ErgJaxError(f"scenario = {scenario}: must be in 0..{n_scen - 1}")
-    one = {k: v[param_set:param_set + 1] for k, v in vals.items()}
-    cfg, ex, params, tracks, keys = sweep.build(sw, one, backend or man.get("backend"))
-    p = jax.tree.map(lambda x: x[0], params)
-    drawn = sweep.mismatch_draws(sw.mismatch, sw.human, ex.t_erg) or {}
-    world = evaluate.world_of(ex, tracks, {k: jax.numpy.asarray(v) for k, v in drawn.items()},
-                              evaluate.true_robot(ex) if drawn else None, scenario)
-    key = jax.random.key(scenario) if keys is None else keys[scenario]
-    rec = jax.jit(rollout.rollout, static_argnums=3)(p, world, key, ex.shape)
-    m = metrics.to_json(metrics.summarize(rec, ex.ref_start, cfg.metrics["target_tolerance"], ex.t_erg,
-                                          ex.body_mass, ex.energy_limit, cfg.metrics["moving_threshold"]))
-    return dataclasses.replace(ex, params=p), world, key, rec, m
+            self._proc_log = {"process": process[0], "processes": process[1], "coordinator": self.coordinator,
+                              "device": provenance.device_info(), "date": provenance.now_utc(), "chunks": self.mine,
+                              "chunk_seconds": {}}
+            files.write_json(self._proc_path, self._proc_log, default=str)
+        self._bar = None if quiet else Progress(len(self.mine), len([i for i in self.mine if i in self.done]))
+        self._after = after_chunk
+
+    def rows_of(self, i: int) -> int:
+        """Rows of chunk ``i`` (the last may be short)."""
+        return min(self.rows, self.total - i * self.rows)
+
+    @property
+    def todo(self) -> list[int]:
+        """This process's chunks not yet on disk, in order."""
+        return [i for i in self.mine if i not in self.done]
+
+    def keep(self, i: int, data: dict, seconds: float) -> None:
+        """Chunk ``i``'s arrays (each with :meth:`rows_of` rows; ``pair`` added: their row
+        indices), written atomically, and its seconds recorded."""
+        start = i * self.rows
+        data = {"pair": np.arange(start, start + self.rows_of(i)), **data}
+        write_chunk(self.out, i, data)
+        self.done[i] = data
+        if self._proc_path is None:
+            self.manifest["chunk_seconds"][str(i)] = seconds
+            write_manifest(self.out, self.manifest)
+        else:
+            self._proc_log["chunk_seconds"][str(i)] = seconds
+            files.write_json(self._proc_path, self._proc_log, default=str)
+        if self._bar is not None:
+            self._bar.step(seconds)
+        if self._after is not None:
+            self._after(i)
+
+    def load_others(self) -> list[int]:
+        """Read the other processes' chunks as far as they are on disk; the chunk numbers
+        still missing."""
+        for i in range(self.n_chunks):
+            if i not in self.done and chunk_path(self.out, i).exists():
+                self.done[i] = read_chunk(chunk_path(self.out, i), self.rows_of(i))
+        return [i for i in range(self.n_chunks) if i not in self.done]
+
+    def merged(self) -> dict:
+        """Every chunk's arrays concatenated in chunk order (all chunks must be there)."""
+        return {k: np.concatenate([self.done[i][k] for i in range(self.n_chunks)]) for k in self.done[0]}
+
+    def interrupted(self, hint: str, say=None) -> None:
+        """Say what an interrupt kept and how to go on (``hint``: the command to resume)."""
+        say = say or (lambda *a: print(*a, file=sys.stderr))
+        say(f"\ninterrupted: {len(self.done)} of {self.n_chunks} chunks are kept in {self.out}; {hint} completes it")

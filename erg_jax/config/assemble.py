@@ -20,8 +20,11 @@ from erg_jax.errors import ConfigError, ErgJaxError
 from erg_jax.law import robot as robot_lib
 from erg_jax.law import settings
 
-__all__ = ["Experiment", "build", "resolve_backend", "human_body", "static_obstacles", "with_people",
-           "sample_people", "geometry"]
+__all__ = ["Experiment", "build", "experiment", "resolve_backend", "human_body", "static_obstacles", "with_people",
+           "sample_people", "geometry", "CACHED"]
+
+#: experiments (and their sampled people) kept per process by :func:`experiment` and :func:`sample_people`
+CACHED = 8
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,6 +54,31 @@ def resolve_backend(name: str) -> str:
     import jax
 
     return "mjx" if jax.default_backend() in ("gpu", "cuda", "rocm", "tpu") else "jax"
+
+
+_EXPERIMENTS: dict = {}  # (resolved config, backend) → Experiment
+_PEOPLE: dict = {}  # (id(ex), people spec) → (ex, (experiment with people, tracks, keys))
+
+
+def _remember(cache: dict, key, value):
+    if len(cache) >= CACHED:
+        cache.pop(next(iter(cache)))
+    cache[key] = value
+    return value
+
+
+def experiment(cfg: Config, backend: str | None = None):
+    """:func:`build` of ``cfg``, built once per resolved config and backend in a process.
+
+    The evaluator compiles its chunk function once per Experiment object
+    (:func:`erg_jax.batch.evaluate.evaluate`), so every runner that asks here for the same
+    resolved config (a sweep and its replay, a tuner's search and its validation, a resume,
+    the tests) compiles nothing again. The :data:`CACHED` most recent are kept."""
+    import json
+
+    key = (json.dumps(cfg.as_dict(), sort_keys=True, default=str), cfg.source, backend)
+    hit = _EXPERIMENTS.get(key)
+    return hit if hit is not None else _remember(_EXPERIMENTS, key, build(cfg, backend=backend))
 
 
 def build(cfg: Config, backend: str | None = None):
@@ -288,20 +316,28 @@ def with_people(ex: Experiment, keys, hp=None, body=None):
 def sample_people(ex: Experiment, spec: dict | None):
     """(experiment, tracks, keys) with the people of a sampled-people spec ``{count, seed,
     weights (4,)}`` (sweep files' ``[human]``, tuning problems' ``[train]``/``[validation]``),
-    or ``(ex, None, None)`` for None."""
+    or ``(ex, None, None)`` for None. Made once per experiment object and spec (the
+    :data:`CACHED` most recent): the same experiment asked for the same people gets the same
+    objects back, so nothing compiles again."""
     import jax
     import jax.numpy as jnp
 
     from erg_jax.law import dynamics
     from erg_jax.sim import human
 
+    import json
+
     if spec is None:
         return ex, None, None
+    key = (id(ex), json.dumps(spec, sort_keys=True, default=str))
+    hit = _PEOPLE.get(key)
+    if hit is not None and hit[0] is ex:  # the same experiment object: its compiled functions are reused
+        return hit[1]
     hp = human.default_human(np.asarray(dynamics.points(ex.params.model, ex.world.q0)), ex.dtype)
     hp = dataclasses.replace(hp, weights=jnp.asarray(spec["weights"], ex.dtype))
     keys = jax.random.split(jax.random.key(spec["seed"]), spec["count"])
     ex2, tracks = with_people(ex, keys, hp)
-    return ex2, tracks, keys
+    return _remember(_PEOPLE, key, (ex, (ex2, tracks, keys)))[1]
 
 
 def _regions(cfg: Config, body):

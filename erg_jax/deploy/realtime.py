@@ -305,14 +305,3 @@ class TwoRate:
             "reference_age_histogram": timing.histogram_ms(age), "update_latency_histogram": timing.histogram_ms(lat),
             "torque_us": {k: v * 1e3 for k, v in timing.percentiles(np.asarray(self.tick_torque) * 1e3).items()},
         }
-
-
-def __getattr__(name):
-    """``realtime.drive`` moved to :func:`erg_jax.deploy.drive.drive`; the old name is
-    kept for callers outside this layer's files until they import it from there (the
-    import is made on use: :mod:`erg_jax.deploy.drive` builds on this module)."""
-    if name == "drive":
-        from erg_jax.deploy.drive import drive
-
-        return drive
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

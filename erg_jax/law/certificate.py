@@ -206,7 +206,6 @@ def levels(params, structure, q_v: jax.Array, obstacles) -> jax.Array:
       minus the larger endpoint bound max(L_k, L_k+1) √(2Γ) ≥ 0 (every point of the
       moved segment is within it of the held one).
     """
-    from erg_jax.law.navigation import point_radii  # navigation imports params, which imports this module
 
     cert = params.certificate
     dtype = q_v.dtype
@@ -229,7 +228,7 @@ def levels(params, structure, q_v: jax.Array, obstacles) -> jax.Array:
         pts = dynamics.points(params.model, q_v)
         gain = point_gains(params)  # (8,)
         if structure.has("wall") and n_wall:
-            gap = obstacles.wall_offset[:, None] - obstacles.wall_normal @ pts.T - point_radii(params.link_radii)[None]
+            gap = obstacles.wall_offset[:, None] - obstacles.wall_normal @ pts.T - geometry.point_radii(params.link_radii)[None]
             out["wall"] = jnp.min(_sq_over(gap, gain[None, :]))
         seg_gain = jnp.maximum(gain[:-1], gain[1:])  # (7,)
 

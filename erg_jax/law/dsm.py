@@ -18,7 +18,6 @@ import jax
 import jax.numpy as jnp
 
 from erg_jax.law import certificate, dynamics, fused, geometry, kernel
-from erg_jax.law.navigation import point_radii
 from erg_jax.law.params import DSM_TERMS, Obstacles, Params, LawStructure
 
 __all__ = ["Margin", "margin", "closed_loop", "window_margin", "Window", "window_margins", "constraint_margins", "state_margins",
@@ -54,7 +53,7 @@ def obstacle_distances(link_radii: jax.Array, pts: jax.Array, obstacles: Obstacl
     spheres and capsules: eqs. (39)–(40), the closest link.
     """
     wall = jnp.min(
-        obstacles.wall_offset[:, None] - obstacles.wall_normal @ pts.T - point_radii(link_radii)[None, :],
+        obstacles.wall_offset[:, None] - obstacles.wall_normal @ pts.T - geometry.point_radii(link_radii)[None, :],
         axis=1,
         initial=jnp.inf,
     )

@@ -340,7 +340,7 @@ def state_margin_list(params, structure, q, qd, tau, points, twist, obstacles, d
     r = [params.link_radii[i] for i in n]
     tiny, eps = float(jnp.finfo(dtype).eps) ** 2, float(jnp.finfo(dtype).eps)
     if structure.has("wall") and n_wall:
-        radii = [r[0]] + [maximum(r[i - 1], r[i]) for i in range(1, _N)] + [r[-1]]  # navigation.point_radii
+        radii = [r[0]] + [maximum(r[i - 1], r[i]) for i in range(1, _N)] + [r[-1]]  # geometry.point_radii
         out[4] = _min([obstacles.wall_offset[w] - _dot(_vec(obstacles.wall_normal[w]), p) - radius
                        for w in range(n_wall) for p, radius in zip(points, radii)])
     if structure.has("sphere") and n_sphere:

@@ -21,7 +21,18 @@ __all__ = [
     "point_segment_distance",
     "segment_segment_distance",
     "quat_z_to",
+    "point_radii",
 ]
+
+
+def point_radii(link_radii: jax.Array) -> jax.Array:
+    """(8,) radius at each joint point: the larger of its two links' radii (links 1..7, (7,)).
+
+    The capsule union's distance to a plane is attained at a joint point, with
+    the radius of the thicker adjacent link.
+    """
+    r = link_radii
+    return jnp.concatenate([r[:1], jnp.maximum(r[:-1], r[1:]), r[-1:]])
 
 
 def safe_norm(x: jax.Array, axis: int = -1) -> jax.Array:

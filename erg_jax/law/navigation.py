@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from erg_jax.law import dynamics, geometry
 from erg_jax.law.params import Obstacles, Params, LawStructure
 
-__all__ = ["NavigationField", "field", "point_radii", "damped_pinv_apply", "link_point_jacobian"]
+__all__ = ["NavigationField", "field", "damped_pinv_apply", "link_point_jacobian"]
 
 
 @jax.tree_util.register_dataclass
@@ -32,16 +32,6 @@ class NavigationField:
     wall: jax.Array
     sphere: jax.Array
     cylinder: jax.Array
-
-
-def point_radii(link_radii: jax.Array) -> jax.Array:
-    """(8,) radius at each joint point: the larger of its two links' radii.
-
-    The capsule union's distance to a plane is attained at a joint point, with
-    the radius of the thicker adjacent link.
-    """
-    r = link_radii
-    return jnp.concatenate([r[:1], jnp.maximum(r[:-1], r[1:]), r[-1:]])
 
 
 def _solve_sym3(a: jax.Array, b: jax.Array) -> jax.Array:
@@ -112,7 +102,7 @@ def field(
         links = jnp.arange(pts.shape[0] - 1)
 
         if "wall" in structure.nf and n_wall:
-            r_pt = point_radii(params.link_radii)
+            r_pt = geometry.point_radii(params.link_radii)
 
             def wall_term(c, d):
                 def per_point(p, jac, r):

@@ -15,9 +15,9 @@ import jax
 import jax.numpy as jnp
 
 from erg_jax.law import certificate as certificate_lib
-from erg_jax.law import dynamics, robot
+from erg_jax.law import dynamics
 
-__all__ = ["Params", "Obstacles", "LawStructure", "DSM_TERMS", "NF_TERMS", "default_params", "no_obstacles",
+__all__ = ["Params", "Obstacles", "LawStructure", "DSM_TERMS", "NF_TERMS", "no_obstacles",
            "with_moving"]
 
 #: Order of the DSM components everywhere they are stacked (records, plots).
@@ -181,11 +181,3 @@ class LawStructure:
 
     def has(self, term: str) -> bool:
         return term in self.dsm
-
-
-def default_params(cfg: robot.RobotConfig = robot.RobotConfig(), dtype=jnp.float32) -> Params:
-    """The paper's values (Sec. 5.2–5.5; the rows of :mod:`erg_jax.law.settings`) for the
-    robot ``cfg``."""
-    from erg_jax.law import settings
-
-    return settings.law(settings.defaults(), dtype, model=dynamics.arm_model(cfg, dtype))[0]

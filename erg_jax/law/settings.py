@@ -3,7 +3,7 @@
 Each row (:mod:`erg_jax.fields`) is the single definition of a knob: its
 default (the paper's value, Sec. 5.2–5.5, with errata 17 for ``update_dt``),
 its bounds, its unit and what it does. Scenario configs (``[robot]``, ``[pd]``,
-``[erg]``), tuned controller files and :func:`erg_jax.law.params.default_params`
+``[erg]``), tuned controller files and :func:`default_params`
 all read these rows, so the paper defaults exist once.
 
 :class:`ControllerSettings` is what a robot integration needs (the sections
@@ -22,8 +22,8 @@ from erg_jax.fields import Checker, Section, choice, flag, integer, names, numbe
 from erg_jax.law import robot as robot_lib
 from erg_jax.law.params import DSM_TERMS, NF_TERMS
 
-__all__ = ["ROBOT", "PD", "ERG", "ControllerSettings", "validate", "law", "robot_config", "PARAM_FIELDS",
-           "STRUCTURE_FIELDS", "discrete_update_ratio", "warn_discrete_update"]
+__all__ = ["ROBOT", "PD", "ERG", "ControllerSettings", "validate", "law", "default_params", "robot_config",
+           "PARAM_FIELDS", "STRUCTURE_FIELDS", "discrete_update_ratio", "warn_discrete_update"]
 
 N = robot_lib.N_JOINTS
 
@@ -206,3 +206,14 @@ def law(settings: ControllerSettings, dtype, model=None):
                              obstacle_motion=erg["obstacle_motion"], terminal=erg["terminal"],
                              step_check=erg["step_check"], sample_margin=erg["sample_margin"])
     return params, structure
+
+
+def default_params(cfg: robot_lib.RobotConfig = robot_lib.RobotConfig(), dtype=None):
+    """The paper's values (Sec. 5.2–5.5; the rows of this module) as Params for the robot
+    ``cfg`` (float32 unless ``dtype``): ``law(defaults(), dtype, model=arm_model(cfg))``."""
+    import jax.numpy as jnp
+
+    from erg_jax.law import dynamics
+
+    dtype = jnp.float32 if dtype is None else dtype
+    return law(defaults(), dtype, model=dynamics.arm_model(cfg, dtype))[0]

@@ -1,0 +1,104 @@
+"""Re-simulation of one stored rollout from a results folder's manifest alone.
+
+It reads folders, so it sits above the runners that write them: a sweep's
+(:mod:`erg_jax.batch.sweep`) and a falsifier's (:mod:`erg_jax.batch.falsify`). ``erg-jax replay`` and the
+recordings of ``erg-jax viz`` call :func:`replay`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+
+import numpy as np
+
+from erg_jax.batch import store
+from erg_jax.errors import ErgJaxError
+from erg_jax.fields import Checker
+
+__all__ = ["replay"]
+
+
+def replay(folder, param_set: int, scenario: int, backend=None):
+    """Re-simulate one rollout of a sweep's or a falsifier's folder alone, from
+    its manifest: (experiment with this rollout's parameters, world (its drawn model error
+    applied), key, record, metrics as JSON). The same setting and seed give the stored
+    metrics (tested)."""
+    import jax
+
+    from erg_jax.batch import evaluate, sections, sweep
+    from erg_jax.sim import metrics, rollout
+
+    folder = pathlib.Path(folder)
+    man = store.manifest(folder, store.RESULTS)
+    if man["command"] == store.FALSIFY:
+        return _falsify(folder, man, param_set, scenario, backend)
+    sw = sweep.loads(man["sweep"], man["sweep_file"])
+    vals = {k: np.asarray(v) for k, v in man["parameters"].items()}
+    n_params = len(next(iter(vals.values())))
+    n_scen = man["plan"]["scenarios"]
+    if not 0 <= param_set < n_params:
+        raise ErgJaxError(f"param_set = {param_set}: must be in 0..{n_params - 1}")
+    if not 0 <= scenario < n_scen:
+        raise ErgJaxError(f"scenario = {scenario}: must be in 0..{n_scen - 1}")
+    one = {k: v[param_set:param_set + 1] for k, v in vals.items()}
+    cfg, ex, params, tracks, keys = sweep.build(sw, one, backend or man.get("backend"))
+    p = jax.tree.map(lambda x: x[0], params)
+    drawn = sections.mismatch_draws(sw.mismatch, sw.human, ex.t_erg) or {}
+    world = evaluate.world_of(ex, tracks, {k: jax.numpy.asarray(v) for k, v in drawn.items()},
+                              evaluate.true_robot(ex) if drawn else None, scenario)
+    key = jax.random.key(scenario) if keys is None else keys[scenario]
+    rec = jax.jit(rollout.rollout, static_argnums=3)(p, world, key, ex.shape)
+    m = metrics.to_json(metrics.summarize(rec, ex.ref_start, cfg.metrics["target_tolerance"], ex.t_erg,
+                                          ex.body_mass, ex.energy_limit, cfg.metrics["moving_threshold"]))
+    return dataclasses.replace(ex, params=p), world, key, rec, m
+
+
+def _falsify(folder, man, param_set: int, scenario: int, backend=None):
+    """World ``scenario`` of a falsifier's folder (``param_set`` must be 0: the config's own
+    setting): as :func:`replay`, the metrics with the world's guarded_margin and violation.
+    The config file must still resolve to the recorded config."""
+    import jax
+
+    from erg_jax import config
+    from erg_jax.batch import evaluate, worlds
+    from erg_jax.sim import metrics, rollout
+    from erg_jax.sim.rollout import VIOLATIONS
+
+    n = man["n"]
+    if param_set != 0:
+        raise ErgJaxError(f"param_set = {param_set}: must be in 0..0 (a falsifier's run has the config's own setting)")
+    if not 0 <= scenario < n:
+        raise ErgJaxError(f"scenario = {scenario}: must be in 0..{n - 1}")
+    cfg = config.load(man["config"], man["cleared"] + man["overrides"])
+    if json.loads(json.dumps(cfg.as_dict(), default=str)) != man["resolved_base"]:
+        raise ErgJaxError(f"{folder}: {man['config']} with {man['overrides']} no longer resolves to the config the run "
+                          f"recorded (manifest.json's resolved_base): it was edited since")
+    rng = worlds.RANGES.validate({k: v for k, v in man["ranges"].items() if v is not None}, Checker(f"{folder}/manifest.json"))
+    layout = worlds.Layout(**{k: man["layout"][k] for k in ("references", "walls", "spheres", "capsules")})
+    ex = config.experiment(cfg, backend or man["backend"])
+    rows = man["plan"]["chunk"]
+    i = scenario // rows
+    path = store.chunk_path(folder, i)
+    if not path.is_file():
+        raise ErgJaxError(f"{path}: missing: world {scenario}'s chunk is not there; --resume the run")
+    data = store.read_chunk(path, min(rows, n - i * rows))
+    u = np.asarray(data["u"], np.float64)
+    u = np.concatenate([u, np.repeat(u[:1], rows - u.shape[0], axis=0)])  # the chunk as it was generated
+    w = worlds.generator(ex, rng, layout)(u)
+    j = scenario - i * rows
+    worlds = {k: w[k] for k in ("q0", "ref_q", "ref_start", "obstacles")}
+    world = evaluate.world_of(ex, None, {}, None, j, worlds)
+    key = jax.random.key(scenario)
+    rec = jax.jit(rollout.rollout, static_argnums=3)(ex.params, world, key, ex.shape)
+    s = metrics.summarize(rec, w["ref_start"][j], cfg.metrics["target_tolerance"], ex.t_erg, None, None,
+                          cfg.metrics["moving_threshold"])  # static obstacles: no body regions (as evaluate)
+    m = metrics.to_json(s)
+    guarded = man["guarded"]
+    margins = np.asarray(s["plant_margins"])
+    m["guarded_margin"] = float(min(margins[VIOLATIONS.index(k)] for k in guarded))
+    m["violation"] = bool(any(m[k] > 0 for k in guarded) or m["nonfinite"])
+    k = int(np.shape(world.obstacles.sphere_radius)[0] + np.shape(world.obstacles.capsule_radius)[0])
+    inanimate = np.full(k, np.inf)  # the world's own obstacles: no body regions (as the evaluator judges them)
+    return dataclasses.replace(ex, body_mass=inanimate, energy_limit=inanimate), world, key, rec, m
