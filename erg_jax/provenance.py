@@ -10,7 +10,7 @@ import re
 import subprocess
 import sys
 
-__all__ = ["PACKAGES", "versions", "git_commit", "device_info", "device_tag", "now_utc"]
+__all__ = ["PACKAGES", "versions", "git_commit", "device_info", "device_tag", "now_utc", "stamp"]
 
 PACKAGES = ("erg_jax", "jax", "jaxlib", "mujoco", "mujoco-mjx", "numpy", "optax", "rerun-sdk")
 
@@ -80,3 +80,9 @@ def device_tag(dev: dict) -> str:
 
 def now_utc() -> str:
     return datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+def stamp() -> dict:
+    """How a result was obtained, as every results file of every command records it:
+    ``versions``, ``git`` (commit, and whether the tree was dirty), ``device``, ``date`` (UTC)."""
+    return {"versions": versions(), "git": git_commit(), "device": device_info(), "date": now_utc()}
