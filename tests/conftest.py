@@ -41,3 +41,47 @@ def browser() -> str:
             return exe
     pytest.skip(f"no headless Chromium on PATH (looked for {', '.join(BROWSERS)}; on Debian: "
                 f"apt-get install chromium, or set ERG_JAX_BROWSER)")
+
+
+# ---------------------------------------------------------------- the suite's compilations, counted
+# Every distinct compiled program costs this 2-core suite seconds (XLA's CPU compiles are single-
+# threaded): the summary at the end says how many there were and what they cost, so a change that
+# adds compiles is seen. Counted per xdist worker (jax.monitoring) and summed by the controller.
+_COMPILES = {"compiles": 0, "compile_s": 0.0, "cache_hits": 0, "trace_s": 0.0, "lower_s": 0.0}
+
+
+def _on_duration(event: str, seconds: float, **_) -> None:
+    if event == "/jax/core/compile/backend_compile_duration":
+        _COMPILES["compiles"] += 1
+        _COMPILES["compile_s"] += seconds
+    elif event == "/jax/core/compile/jaxpr_trace_duration":
+        _COMPILES["trace_s"] += seconds
+    elif event == "/jax/core/compile/jaxpr_to_mlir_module_duration":
+        _COMPILES["lower_s"] += seconds
+
+
+def _on_event(event: str, **_) -> None:
+    if event == "/jax/compilation_cache/cache_hits":
+        _COMPILES["cache_hits"] += 1
+
+
+jax.monitoring.register_event_duration_secs_listener(_on_duration)
+jax.monitoring.register_event_listener(_on_event)
+_TOTALS = dict.fromkeys(_COMPILES, 0)
+
+
+def pytest_sessionfinish(session):
+    if hasattr(session.config, "workeroutput"):  # an xdist worker: hand the counts to the controller
+        session.config.workeroutput["compiles"] = dict(_COMPILES)
+
+
+def pytest_testnodedown(node, error):
+    for k, v in getattr(node, "workeroutput", {}).get("compiles", {}).items():
+        _TOTALS[k] += v
+
+
+def pytest_terminal_summary(terminalreporter):
+    t = _TOTALS if any(_TOTALS.values()) else _COMPILES  # with -n 0 the counts are this process's
+    terminalreporter.write_line(
+        f"XLA: {t['compiles']} compilations ({t['cache_hits']} of them from the persistent cache) taking "
+        f"{t['compile_s']:.0f} s; tracing {t['trace_s']:.0f} s, lowering {t['lower_s']:.0f} s (summed over workers)")

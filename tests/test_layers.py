@@ -93,6 +93,99 @@ def test_the_check_catches_an_upward_import(tmp_path):
     assert _layer("erg_jax.batch.sweep") not in ALLOWED["law"] | {"law"}
 
 
+def _graph(sources: dict[str, pathlib.Path]) -> dict[str, set[str]]:
+    """module → the package modules it imports (at module level or inside functions)."""
+    return {name: {m for _, m in _imports(name, path) if m in sources and m != name} for name, path in sources.items()}
+
+
+def _circles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The import circles: strongly connected components of more than one module (Tarjan)."""
+    index, low, stack, on, found = {}, {}, [], set(), []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                found.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return found
+
+
+def _private_uses(name: str, path: pathlib.Path, modules: set[str]) -> list[str]:
+    """Another package module's ``_private`` names used by module ``name``: ``from m import _x``
+    and ``alias._x`` where ``alias`` names a package module (``from erg_jax.a import m``,
+    ``import erg_jax.a.m as m``)."""
+    tree = ast.parse(path.read_text())
+    package = name if path.name == "__init__.py" else name.rsplit(".", 1)[0]
+    aliases, bad = {}, []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom):
+            mod = node.module or ""
+            if node.level:
+                base = package.split(".")
+                mod = ".".join(base[: len(base) - node.level + 1] + ([node.module] if node.module else []))
+            if not mod.startswith("erg_jax"):
+                continue
+            for a in node.names:
+                if f"{mod}.{a.name}" in modules:
+                    aliases[a.asname or a.name] = f"{mod}.{a.name}"
+                elif a.name.startswith("_") and not a.name.startswith("__") and mod != name:
+                    bad.append(f"{path.name}:{node.lineno}: from {mod} import {a.name}")
+        elif isinstance(node, ast.Import):
+            for a in node.names:
+                if a.name in modules and a.asname:
+                    aliases[a.asname] = a.name
+    for node in ast.walk(tree):
+        if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in aliases
+                and node.attr.startswith("_") and not node.attr.startswith("__") and aliases[node.value.id] != name):
+            bad.append(f"{path.name}:{node.lineno}: {aliases[node.value.id]}.{node.attr}")
+    return bad
+
+
+def test_no_import_circle_inside_the_package():
+    circles = _circles(_graph(dict(_modules())))
+    assert not circles, "import circles (each module imports, directly or not, the others):\n" + "\n".join(
+        " <-> ".join(c) for c in circles)
+
+
+def test_no_module_uses_another_modules_private_name():
+    sources = dict(_modules())
+    bad = [b for name, path in sources.items() for b in _private_uses(name, path, set(sources))]
+    assert not bad, "private names used across modules (make the seam public or remove it):\n" + "\n".join(bad)
+
+
+def test_the_checks_catch_a_planted_circle_and_a_planted_private(tmp_path):
+    """The readers themselves: a circle of two modules inside a layer, and a private name
+    imported from another module or read through its module alias, are found."""
+    (tmp_path / "a.py").write_text("from erg_jax.batch import b\n")
+    (tmp_path / "b.py").write_text("def f():\n    from erg_jax.batch import a\n")
+    (tmp_path / "c.py").write_text("from erg_jax.batch import b\n")
+    planted = {f"erg_jax.batch.{m}": tmp_path / f"{m}.py" for m in "abc"}
+    assert _circles(_graph(planted)) == [["erg_jax.batch.a", "erg_jax.batch.b"]]
+    (tmp_path / "d.py").write_text("from erg_jax.batch.sweep import _Progress\nfrom erg_jax.batch import tune\n"
+                                   "def f():\n    return tune._scores, tune.run, _own\n")
+    found = _private_uses("erg_jax.batch.d", tmp_path / "d.py", {"erg_jax.batch.tune", "erg_jax.batch.d"})
+    assert found == ["d.py:1: from erg_jax.batch.sweep import _Progress", "d.py:4: erg_jax.batch.tune._scores"]
+
+
 def test_every_module_is_listed_in_the_package_docstring():
     import erg_jax
 
