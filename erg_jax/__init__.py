@@ -62,8 +62,15 @@ application, ``erg_jax.app``
   ``runs``        ``erg-jax run``: one rollout's results folder, time series and plot
   ``page``        the self-contained HTML report of a sweep
   ``viz``         rerun recordings of the worst rollouts
-  ``bench``       benchmarks written to results/bench/
+  ``bench``       the benchmarks' harness: timing, peak memory, a result's header and its file in results/bench/
+  ``workloads``   the benchmarks' data: Exp 6's config, start pose and person, the sweep workload, the layouts
+  ``bench_erg``   ``bench --workload erg``: the ERG update and Exp 1 rollouts, single and vmapped
+  ``bench_sweep`` ``bench --workload sweep``: the evaluator's throughput against a loop of single rollouts
+  ``bench_controller``  ``bench --workload controller`` and ``certification``: the single-instance controller
+  ``bench_layout``  ``bench --workload layout``: the compiled layouts side by side
+  ``bench_prediction``  ``bench --workload prediction``: the DSM's prediction alone, in each form
   ``peers``       the internal model's dynamics beside mjx.forward and frax (``bench --workload peers``)
+  ``hlo``         XLA's optimized HLO read as a table of its loops (kernels per iteration)
   ``profile``     where the evaluator's time goes on a GPU (kernels, flops, bytes)
   ``studies``     seeded comparisons (``erg-jax study``)
   ``franka_cli``  ``erg-jax drive`` and ``erg-jax franka``: arguments and commands

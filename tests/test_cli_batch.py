@@ -173,16 +173,16 @@ def test_bench_batch_sizes_are_checked_before_anything_compiles(capsys):
 def test_layout_names_are_checked_and_a_cpu_leaves_the_interpreted_kernels_out():
     """``bench --workload layout``: names given are measured as given (and checked before
     anything compiles); by default all, except on a CPU the Pallas kernels (interpret mode)."""
-    from erg_jax.app import bench
+    from erg_jax.app import bench_layout, workloads
     from erg_jax.errors import InputError
 
-    every = list(bench._layouts())
-    on_gpu, none_out = bench.chosen_layouts(None, on_accel=True)
+    every = list(workloads.LAYOUTS)
+    on_gpu, none_out = bench_layout.chosen_layouts(None, on_accel=True)
     assert list(on_gpu) == every and none_out == []
-    on_cpu, left_out = bench.chosen_layouts(None, on_accel=False)
+    on_cpu, left_out = bench_layout.chosen_layouts(None, on_accel=False)
     assert left_out == ["kernel", "kernel/elementwise", "kernel/kernel"]
     assert list(on_cpu) == [n for n in every if n not in left_out] and "physics" in on_cpu
-    named, _ = bench.chosen_layouts(["kernel/kernel", "lu"], on_accel=False)
+    named, _ = bench_layout.chosen_layouts(["kernel/kernel", "lu"], on_accel=False)
     assert list(named) == ["kernel/kernel", "lu"], "a layout named is measured, kernel or not"
     with pytest.raises(InputError, match=r"^--layouts = 'bogus': must be among \['lu'"):
-        bench.chosen_layouts(["lu", "bogus"], on_accel=False)
+        bench_layout.chosen_layouts(["lu", "bogus"], on_accel=False)

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from erg_jax.app import bench, cli
+from erg_jax.app import bench, bench_controller, bench_erg, bench_sweep, cli
 from erg_jax.deploy import controller as controller_lib, export
 from erg_jax.errors import InputError
 from erg_jax.law import governor, robot, settings, tracking
@@ -126,8 +126,10 @@ def test_bench_with_an_unknown_backend_exits_2_before_compiling(workload, capsys
     def compiled(*a, **kw):
         raise AssertionError("the bench started although --backends is wrong")
 
-    for name in ("erg_update_latency", "erg_update_batched", "rollout_batched", "sweep_workload", "controller_latency"):
-        monkeypatch.setattr(bench, name, compiled)
+    for module, name in ((bench_erg, "erg_update_latency"), (bench_erg, "erg_update_batched"),
+                         (bench_erg, "rollout_batched"), (bench_sweep, "sweep_workload"),
+                         (bench_controller, "controller_latency")):
+        monkeypatch.setattr(module, name, compiled)
     assert cli.main(["bench", "--workload", workload, "--backends", "jax,foo"]) == 2
     assert capsys.readouterr().err == "erg-jax: --backends = 'foo': not a plant backend; allowed: jax, mjx\n"
     assert bench.plant_backends("jax, mjx") == ("jax", "mjx")

@@ -1,4 +1,4 @@
-"""The profiler's HLO reading (``erg_jax.app.profile.hlo_loops``) on a compiled loop whose
+"""The profiler's HLO reading (``erg_jax.app.hlo.hlo_loops``) on a compiled loop whose
 trip count and body are known: a scan of 13 steps with a six-element carry (XLA prints
 ``/*index=5*/`` inside such a tuple type) and a 7×7 solve in its body."""
 
@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from erg_jax.app.profile import hlo_loops
+from erg_jax.app.hlo import hlo_loops
 
 
 def test_hlo_loops_finds_the_scan_with_its_trip_count_and_body():
@@ -33,18 +33,18 @@ def test_hlo_loops_finds_the_scan_with_its_trip_count_and_body():
 
 
 def test_the_mujoco_yardstick_steps_the_arm_in_both_loops_alike():
-    """bench.mujoco_reference times ``mujoco.rollout`` and a loop of ``mj_step`` on the same
-    work: their last states agree exactly and the arm moved (the steps did something)."""
-    from erg_jax.app import bench
+    """bench_controller.mujoco_reference times ``mujoco.rollout`` and a loop of ``mj_step`` on the
+    same work: their last states agree exactly and the arm moved (the steps did something)."""
+    from erg_jax.app import bench_controller
 
-    ref = bench.mujoco_reference(repeats=2, n_steps=20)
+    ref = bench_controller.mujoco_reference(repeats=2, n_steps=20)
     assert ref["max_abs_difference_of_the_last_states"] == 0.0
     assert ref["max_joint_motion_rad"] > 1e-4
     assert ref["rollout_median_ms"] > 0 and ref["mj_step_loop_median_ms"] > 0
 
 
 def test_benchmark_files_name_the_card_and_the_number_of_cards():
-    from erg_jax.app.bench import device_tag
+    from erg_jax.provenance import device_tag
 
     assert device_tag({"backend": "gpu", "device_kind": "NVIDIA H100 80GB HBM3", "device_count": 1}) \
         == "nvidia-h100-80gb-hbm3"

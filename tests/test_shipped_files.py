@@ -30,8 +30,8 @@ def test_shipped_sweep_or_problem_loads(path):
 def test_the_262k_sweep_is_the_sweep_benchmarks_workload():
     """sweeps/gpu-262k.toml (issue 15 item 4) runs what ``erg-jax bench --workload sweep``
     measures, at 4,096 settings × 64 people, float32 on the JAX plant."""
-    from erg_jax.app import bench
+    from erg_jax.app import workloads
 
     sw = sweep.load(ROOT / "sweeps" / "gpu-262k.toml")
     assert sw.count * sw.n_scenarios == 262_144
-    assert list(sw.overrides) == bench.SWEEP_OVERRIDES + ["plant.dtype='float32'", "plant.backend='jax'"]
+    assert list(sw.overrides) == workloads.SWEEP_OVERRIDES + ["plant.dtype='float32'", "plant.backend='jax'"]

@@ -68,34 +68,32 @@ def _cmd_run(args) -> int:
 
 
 def _cmd_bench(args) -> int:
-    from erg_jax.app import bench
+    from erg_jax.app import bench, bench_controller, bench_erg, bench_layout, bench_prediction, bench_sweep, peers
 
     backends = bench.plant_backends(args.backends)  # a named error before anything compiles
     if args.batch is not None and any(b < 1 for b in args.batch):
         raise InputError("--batch", ",".join(map(str, args.batch)), "must be positive batch sizes, comma-separated")
     if args.workload == "certification":
-        bench.certification_main(out_dir=pathlib.Path(args.out), repeats=200 if args.quick else 1000)
+        bench_controller.certification_main(out_dir=pathlib.Path(args.out), repeats=200 if args.quick else 1000)
         return 0
     if args.workload == "layout":
-        bench.layout_main(out_dir=pathlib.Path(args.out), batches=args.batch, repeats=200 if args.quick else 1000,
+        bench_layout.main(out_dir=pathlib.Path(args.out), batches=args.batch, repeats=200 if args.quick else 1000,
                           duration=args.duration or 1.0, names=args.layouts.split(",") if args.layouts else None)
         return 0
     if args.workload == "prediction":
-        bench.prediction_main(out_dir=pathlib.Path(args.out), batches=args.batch, repeats=3 if args.quick else 5)
+        bench_prediction.main(out_dir=pathlib.Path(args.out), batches=args.batch, repeats=3 if args.quick else 5)
         return 0
     if args.workload == "peers":
-        from erg_jax.app import peers
-
         peers.main(out_dir=pathlib.Path(args.out), batches=args.batch, repeats=5 if args.quick else 20)
         return 0
     if args.workload == "controller":
-        bench.controller_main(out_dir=pathlib.Path(args.out), repeats=200 if args.quick else 2000)
+        bench_controller.main(out_dir=pathlib.Path(args.out), repeats=200 if args.quick else 2000)
         return 0
     if args.workload == "sweep":
-        bench.sweep_main(out_dir=pathlib.Path(args.out), batches=args.batch, backends=backends,
+        bench_sweep.main(out_dir=pathlib.Path(args.out), batches=args.batch, backends=backends,
                          duration=args.duration or 10.0, forms=tuple(args.forms.split(",")))
         return 0
-    bench.main(
+    bench_erg.main(
         out_dir=pathlib.Path(args.out),
         quick=args.quick,
         batches=args.batch,

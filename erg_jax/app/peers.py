@@ -31,7 +31,8 @@ import time
 
 import numpy as np
 
-from erg_jax import files
+from erg_jax import files, provenance
+from erg_jax.app import workloads
 from erg_jax.errors import InputError
 
 __all__ = ["IMPLEMENTATIONS", "inputs", "implementations", "mujoco_qacc", "main"]
@@ -43,8 +44,7 @@ def _robot_config():
     from erg_jax import config as config_lib
     from erg_jax.law import settings as settings_lib
 
-    root = pathlib.Path(__file__).resolve().parents[2]
-    return settings_lib.robot_config(config_lib.load(root / "configs" / "exp6.toml", []).controller.robot)
+    return settings_lib.robot_config(config_lib.load(workloads.EXP6_CONFIG, []).controller.robot)
 
 
 def inputs(batch: int, dtype: str, seed: int = 0):
@@ -158,7 +158,6 @@ def main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=None, re
     """Time each implementation at each batch (see the module docstring); returns the result dict."""
     import jax
 
-    from erg_jax import provenance
     from erg_jax.app import bench
 
     on_accel = jax.default_backend() != "cpu"
@@ -166,13 +165,10 @@ def main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=None, re
     if dtype == "float64":
         jax.config.update("jax_enable_x64", True)
     batches = list(batches or ([1024, 16384, 65536, 262144] if on_accel else [1, 64, 1024]))
-    dev = provenance.device_info()
-    result = {"command": "erg-jax bench --workload peers", "date": provenance.now_utc(), "device": dev,
-              "versions": provenance.versions(provenance.PACKAGES + ("frax",)), "git": provenance.git_commit(), "dtype": dtype,
-              "what": __doc__.split("\n\n")[1].replace("\n", " "), "repeats": repeats,
+    result = {"command": "erg-jax bench --workload peers", **bench.header(provenance.PACKAGES + ("frax",)),
+              "dtype": dtype, "what": __doc__.split("\n\n")[1].replace("\n", " "), "repeats": repeats,
               "implementations": {}, "agreement": {}, "rows": []}
-    out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / f"{result['date'][:10]}-{bench.device_tag(dev)}-peers.json"
+    path = bench.result_path(out_dir, result, "-peers")
     impls = implementations(dtype, names)
     q, qd, tau = inputs(check, "float64", seed=1)
     ref = mujoco_qacc(q, qd, tau)
@@ -199,7 +195,7 @@ def main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=None, re
             t0 = time.perf_counter()
             jax.block_until_ready(fn(model, *args))
             compile_s = time.perf_counter() - t0
-            times = bench._timeit(fn, model, *args, repeats=repeats, warmup=2)
+            times = bench.timeit(fn, model, *args, repeats=repeats, warmup=2)
             med = float(np.median(times))
             row = {"implementation": name, "batch": batch, "compile_plus_first_s": compile_s, "median_s": med,
                    "p90_s": float(np.percentile(times, 90)), "evaluations_per_s": batch / med}

@@ -1,12 +1,13 @@
 """Where the evaluator's time goes: kernels, flops and bytes per predicted step, top kernels.
 
 ``python -m erg_jax.app.profile --out DIR [--batches 1024,16384,65536] [--trace-batch 16384]``
-measures the sweep workload of :func:`erg_jax.app.bench.sweep_experiment` (Exp 6 with
+measures the sweep workload of :func:`erg_jax.app.workloads.sweep_experiment` (Exp 6 with
 sampled people, one wall, link capsules, float32 on an accelerator) and writes
 ``DIR/<date>-<device>-profile.json`` after every figure:
 
-- ``hlo``: the compiled chunk function's loops (XLA's optimized HLO), per 7×7
-  layout of ``bench --workload layout`` ("lu", "cholesky", "elementwise"): for each ``while`` its trip count and what its body
+- ``hlo``: the compiled chunk function's loops (XLA's optimized HLO read by
+  :func:`erg_jax.app.hlo.hlo_loops`), per layout of ``bench --workload layout``
+  (:data:`erg_jax.app.workloads.LAYOUTS`): for each ``while`` its trip count and what its body
   launches per iteration (fusions, library calls by target, other kernels). The loop of 100 iterations is the
   prediction, the one of 10 the plant's substeps.
 - ``step_cost``: XLA's ``cost_analysis()`` of one predicted step (closed-loop
@@ -27,53 +28,11 @@ import collections
 import gzip
 import json
 import pathlib
-import re
 import time
 
 import numpy as np
 
-__all__ = ["hlo_loops", "main"]
-
-_FREE = {"parameter", "constant", "get-tuple-element", "tuple", "bitcast", "while", "after-all", "partition-id",
-         "replica-id", "copy-start", "copy-done", "opt-barrier", "conditional", "call"}
-
-
-def hlo_loops(text: str) -> list[dict]:
-    """Per ``while`` loop of an optimized HLO module: trip count (if XLA knows it) and the
-    instructions its body computation runs per iteration (not those of nested loops)."""
-    comps, name, body = {}, None, []
-    for line in text.splitlines():
-        head = re.match(r"^(?:ENTRY )?%?([\w.\-]+) .*\{\s*$", line)
-        if head and not line.startswith(" "):
-            name, body = head.group(1), []
-            comps[name] = body
-        elif name is not None and line.strip() and line.strip() != "}":
-            body.append(line.strip())
-    loops = []
-    for cname, lines in comps.items():
-        for ins in lines:
-            # the result type may hold "=" (a tuple of six or more prints /*index=5*/)
-            m = re.search(r" = .*? while\(.*?body=%?([\w.\-]+)", ins)
-            if not m:
-                continue
-            trip = re.search(r'"known_trip_count":\{"n":"(\d+)"', ins)
-            ops = collections.Counter()
-            calls = collections.Counter()
-            for b in comps.get(m.group(1), []):
-                op = re.search(r"= [^ ]+ ([\w\-]+)\(", b) or re.search(r"= \([^)]*\) ([\w\-]+)\(", b)
-                if not op:
-                    continue
-                kind = op.group(1)
-                if kind == "custom-call":
-                    tgt = re.search(r'custom_call_target="([^"]+)"', b)
-                    calls[tgt.group(1) if tgt else "?"] += 1
-                elif kind not in _FREE:
-                    ops[kind] += 1
-            loops.append({"in": cname, "body": m.group(1), "trip_count": int(trip.group(1)) if trip else None,
-                          "kernels_per_iteration": sum(ops.values()) + sum(calls.values()),
-                          "fusions": ops.get("fusion", 0), "library_calls": dict(calls),
-                          "other": {k: v for k, v in ops.items() if k != "fusion"}})
-    return loops
+__all__ = ["main"]
 
 
 def _top_kernels(trace_dir: pathlib.Path, top: int = 15) -> dict:
@@ -116,37 +75,35 @@ def main(argv=None) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from erg_jax import config, files, provenance
-    from erg_jax.app import bench
+    from erg_jax import config, files
+    from erg_jax.app import bench, workloads
+    from erg_jax.app.hlo import hlo_loops
     from erg_jax.batch import evaluate
     from erg_jax.law import dsm, fused
 
     dtype = args.dtype or ("float64" if jax.default_backend() == "cpu" else "float32")
-    out_dir = pathlib.Path(args.out)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    dev = jax.devices()[0]
-    path = out_dir / f"{provenance.now_utc()[:10]}-{re.sub(r'[^a-z0-9]+', '-', dev.device_kind.lower()).strip('-')}-profile.json"
-    result = {"command": "python -m erg_jax.app.profile", "date": provenance.now_utc(), "device": provenance.device_info(),
-              "versions": provenance.versions(), "git": provenance.git_commit(), "dtype": dtype,
-              "workload": "bench.sweep_experiment: Exp 6 plate, sampled people (head sphere, 2 arm capsules), one "
+    result = {"command": "python -m erg_jax.app.profile", **bench.header(), "dtype": dtype,
+              "workload": "workloads.sweep_experiment: Exp 6 plate, sampled people (head sphere, 2 arm capsules), one "
                           "wall, link capsules, 100-step prediction, jax plant"}
+    out_dir = pathlib.Path(args.out)
+    path = bench.result_path(out_dir, result, "-profile")
 
     def save():
         files.write_json(path, result, default=str)
         print(f"saved {path}", flush=True)
 
-    with bench._with_overrides([f"plant.prediction_form='{args.form}'"]):
-        base = bench.sweep_experiment(dtype, "jax", args.duration)
+    base = workloads.sweep_experiment(dtype, "jax", args.duration, [f"plant.prediction_form='{args.form}'"])
     result["form"] = args.form
     n_upd, n_pred = base.shape.n_updates, base.shape.structure.n_pred
 
-    # 1. the chunk function's loops, from the optimized HLO, per layout (bench.layout_main's set)
+    # 1. the chunk function's loops, from the optimized HLO, per layout (bench --workload layout's set)
     keys = jax.random.split(jax.random.key(0), 16)
     idx = jnp.zeros(64, jnp.int32)
     result["hlo"] = {}
-    for name, (_, ctx) in bench._layouts().items():
-        with ctx():
-            ex, tracks = config.with_people(bench.sweep_experiment(dtype, "jax", args.duration), keys)
+    for name, layout in workloads.LAYOUTS.items():
+        with layout.tracing():
+            ex, tracks = config.with_people(workloads.sweep_experiment(dtype, "jax", args.duration, layout.overrides),
+                                            keys)
             params = evaluate.stack_params(ex.params, {"kappa_s": np.linspace(100.0, 200.0, 4)})
             fn = evaluate.make_chunk_fn(ex, tracks, None, 0.05, 0.02, tuple(jax.local_devices()[:1]))
             t0 = time.perf_counter()
@@ -191,12 +148,7 @@ def main(argv=None) -> dict:
     if jax.default_backend() != "cpu":
         x = jnp.ones((1 << 28,), jnp.float32)  # 1 GiB
         cp = jax.jit(lambda a: a * 1.0000001)
-        jax.block_until_ready(cp(x))
-        ts = []
-        for _ in range(5):
-            t0 = time.perf_counter()
-            jax.block_until_ready(cp(x))
-            ts.append(time.perf_counter() - t0)
+        ts = bench.timeit(cp, x, repeats=5, warmup=1)
         result["device_bandwidth_GBps"] = 2 * x.nbytes / float(np.median(ts)) / 1e9
         del x
         save()
