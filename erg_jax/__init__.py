@@ -40,13 +40,27 @@ batch, ``erg_jax.batch`` (many rollouts)
   ``knobs``       the knobs a sweep or a tuning problem may vary
   ``limits``      which violation columns a constraint set counts
   ``stats``       rates with exact intervals, means with t-intervals
-  ``store``       a sweep's results folder: manifest, fingerprint, chunks, replay
+  ``cube``        points of the unit cube (uniform, Sobol, per-index streams) every search draws
+  ``sections``    the file sections sweeps, tuning problems and falsifier runs share
+  ``progress``    the progress line of a long run
+  ``cmaes``       CMA-ES on the unit cube (the cmaes library), a population per batched call
+  ``ranking``     constraints first (Deb's rules), then the objective
+  ``store``       a results folder: manifest, fingerprint, chunks, and the one resumable runner
   ``report``      a sweep's plots, best settings and worst rollouts
-  ``sweep``       sweep files and the resumable runner
-  ``tune``        tuning problems, CMA-ES / Sobol search, validation, export
+  ``worlds``      static worlds as points of the unit cube: layout, ranges, admissible generator
+  ``sweep``       sweep files and their run
   ``falsify``     static worlds searched (random, CMA-ES) for a violation of the guarded limits
-  ``guide``       erg-jax guide: the paper's eight tuning guidelines as measurements, resumable
+  ``replay``      one stored rollout of a results folder re-simulated from its manifest
+  ``problem``     tuning problems: the file format and its validation
+  ``refine``      gradient refinement of a tuning result (Adam through the rollouts)
+  ``tune``        tuning problems searched (CMA-ES / Sobol), validated, exported
+  ``guide_budget``  how much the guide measures: candidates, people, draws and worlds per ``--budget``
+  ``guide_measure``  the steps' shared measurements: q_v's chattering, PD step responses, flange stiffness, update time
+  ``guide_context``  the guide's scenarios per role and the knobs fixed so far; candidates evaluated there
+  ``guide_steps`` the paper's eight tuning guidelines as steps: candidates, measurement, selection rule
+  ``guide_validate``  the guide's choice against the config's, on unseen people and model error; the summary rows
   ``guide_page``  the guide's figures and its self-contained guide.html
+  ``guide``       ``erg-jax guide``: the steps in order, resumable from state.json, then validation and outputs
 deployment, ``erg_jax.deploy`` (what runs next to a robot)
   ``export``      tuned.toml: write and load a chosen setting
   ``mujoco_prediction``  the controller's prediction as a MuJoCo C rollout (its fast path on a CPU)

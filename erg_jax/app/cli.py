@@ -152,8 +152,7 @@ def _cmd_study(args) -> int:
         args.n = 16 if args.n is None else args.n
         args.seed = 5001 if args.seed is None else args.seed
         table = studies.certification(people=args.n, seed=args.seed)
-        table.update(date=provenance.now_utc(), versions=provenance.versions(), device=provenance.device_info(),
-                     git=provenance.git_commit())
+        table.update(provenance.stamp())
         out = pathlib.Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         path = out / f"certification-n{args.n}-seed{args.seed}.json"
@@ -163,8 +162,7 @@ def _cmd_study(args) -> int:
         return 0
     if args.which == "exp2-mismatch":
         table = studies.exp2_mismatch(duration=args.duration, ends=not args.quick, corners=not args.quick)
-        table.update(date=provenance.now_utc(), versions=provenance.versions(), device=provenance.device_info(),
-                     git=provenance.git_commit())
+        table.update(provenance.stamp())
         out = pathlib.Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         path = out / "exp2-mismatch.json"
@@ -175,8 +173,7 @@ def _cmd_study(args) -> int:
     args.n = 32 if args.n is None else args.n
     args.seed = 0 if args.seed is None else args.seed
     table = studies.obstacle_motion(n=args.n, seed=args.seed, controller_radii=args.controller_radii)
-    table.update(date=provenance.now_utc(), versions=provenance.versions(), device=provenance.device_info(),
-                 git=provenance.git_commit())
+    table.update(provenance.stamp())
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / f"obstacle-motion-n{args.n}-seed{args.seed}-controller-{args.controller_radii}.json"
@@ -256,14 +253,14 @@ def _cmd_viz(args) -> int:
 
 def _cmd_replay(args) -> int:
     from erg_jax.app import runs as report
-    from erg_jax.batch import store
+    from erg_jax.batch import replay
 
     out = pathlib.Path(args.out) if args.out else pathlib.Path(args.dir) / "replays" / f"p{args.param_set}-s{args.scenario}"
     if out.exists() and not args.force:  # before simulating
         raise ErgJaxError(f"results folder {str(out)!r} exists: choose another --out or pass --force to replace it")
     from erg_jax import config as config_lib
 
-    ex, sc, key, rec, m = store.replay(args.dir, args.param_set, args.scenario)
+    ex, sc, key, rec, m = replay.replay(args.dir, args.param_set, args.scenario)
     m = {**m, "geometry": config_lib.geometry(ex.config)}  # which robot judged
     with files.replace_folder(out) as tmp:
         report.write_timeseries(rec, tmp)
@@ -338,6 +335,62 @@ def _cmd_export(args) -> int:
     path = export.export(cfg.controller, args.out, {"source": str(args.config), "overrides": list(args.set or []),
                                                     "git": provenance.git_commit(), "date": provenance.now_utc()})
     print(f"wrote {path}")
+    return 0
+
+
+def _guide_prefer(text: str) -> float:
+    """``--prefer``: a name of :data:`erg_jax.batch.guide_steps.PREFER` or a weight w in [0, 1]."""
+    from erg_jax.batch.guide_steps import PREFER
+
+    if text in PREFER:
+        return PREFER[text]
+    try:
+        w = float(text)
+    except ValueError:
+        raise InputError("--prefer", text, f"must be one of {sorted(PREFER)} or a weight in [0, 1]") from None
+    if not 0.0 <= w <= 1.0:
+        raise InputError("--prefer", text, "a weight must be in [0, 1] (1 = fast, 0 = soft)")
+    return w
+
+
+def _check_guide_args(args) -> None:
+    """Every ``guide`` input checked before anything compiles (InputError: name, value, allowed)."""
+    import math
+
+    from erg_jax.batch.guide_budget import BUDGETS
+
+    if args.budget not in BUDGETS:
+        raise InputError("--budget", args.budget, f"allowed: {', '.join(BUDGETS)}")
+    if args.mismatch not in ("realistic", "none"):
+        raise InputError("--mismatch", args.mismatch, "allowed: realistic, none")
+    if args.people is not None and (isinstance(args.people, bool) or args.people < 2):
+        raise InputError("--people", args.people, "must be an integer ≥ 2 (intervals need two people)")
+    if not (args.sensing_range > 0 and math.isfinite(args.sensing_range)):
+        raise InputError("--sensing-range", args.sensing_range, "must be a positive distance in m")
+    if not pathlib.Path(args.config).is_file():
+        raise InputError("config", args.config, "must be an existing scenario TOML file")
+
+
+def _cmd_guide(args) -> int:
+    from erg_jax.batch import guide
+    from erg_jax.batch.guide_budget import BUDGETS
+    from erg_jax.batch.guide_context import Context
+
+    _check_guide_args(args)
+    w = _guide_prefer(args.prefer)
+    ctx = Context(args.config, BUDGETS[args.budget], overrides=args.set or [], mismatch=args.mismatch,
+                  people=args.people, prefer=w, sensing_range=args.sensing_range, backend=args.backend)
+    out = pathlib.Path(args.out) if args.out else pathlib.Path("results") / "guide" / f"{ctx.cfg.name}-{args.budget}"
+    t0 = time.perf_counter()
+    try:
+        state = guide.run(ctx, out, force=args.force)
+    except KeyboardInterrupt:
+        print(f"erg-jax guide: interrupted; run the same command again to resume at the step in {out}/state.json",
+              file=sys.stderr)
+        return 130
+    print(f"erg-jax guide: {time.perf_counter() - t0:.0f} s; wrote {out}/guide.html, tuned.toml, state.json")
+    for r in state["summary"]:
+        print(f"  {r['guideline']} {r['step']}: {r['guide']}   (config: {r['paper']})   validation: {r['effect']}")
     return 0
 
 
@@ -476,9 +529,24 @@ def main(argv=None) -> int:
     ex_.add_argument("--out", required=True)
     ex_.add_argument("--set", action="append", metavar="KEY=VALUE")
     ex_.set_defaults(fn=_cmd_export)
-    from erg_jax.batch.guide import add_guide_parser
+    from erg_jax.batch.guide_context import SENSING_RANGE
 
-    add_guide_parser(sub)
+    gd = sub.add_parser("guide", help="the paper's eight tuning guidelines as measurements, in order: guide.html and "
+                                      "tuned.toml (resumes an interrupted run in --out)")
+    gd.add_argument("config", help="scenario TOML, e.g. configs/exp6.toml (a [human] section for the obstacle steps)")
+    gd.add_argument("--people", type=int, default=None, help="training people per measurement (default: the budget's)")
+    gd.add_argument("--mismatch", default="realistic", help="model-error preset of the measurements and the "
+                                                           "validation: realistic (erg_jax.sim.mismatch.REALISTIC) or none")
+    gd.add_argument("--budget", default="small", help="small (this CPU, ≤ 20 min) or full (a GPU)")
+    gd.add_argument("--prefer", default="balanced", help="step 1: fast, balanced (default), soft, or a weight w in "
+                                                        "[0, 1] of settling time against flange stiffness")
+    gd.add_argument("--sensing-range", type=float, default=SENSING_RANGE,
+                    help=f"step 7: the stated sensing range, m (default {SENSING_RANGE}): a larger ζ is refused")
+    gd.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config value")
+    gd.add_argument("--out", help="results folder (default results/guide/<config name>-<budget>)")
+    gd.add_argument("--force", action="store_true", help="start again in a folder that holds another guide run")
+    gd.add_argument("--backend", choices=["auto", "jax", "mjx"], default=None)
+    gd.set_defaults(fn=_cmd_guide)
     args = parser.parse_args(argv)
     try:
         return args.fn(args)
