@@ -201,7 +201,7 @@ def run(config_path, overrides=(), *, n: int = DEFAULT_N, method: str = "random"
     device = provenance.device_info()
     spec = {"method": method, "seed": seed, "n": n, "robot": robot, "ranges": rng, "layout": dataclasses.asdict(layout),
             "population": lam if method == "cmaes" else None, "sigma0": SIGMA0 if method == "cmaes" else None,
-            "search": cmaes.ENGINE if method == "cmaes" else None, "generator": worlds.GENERATOR}
+            "generator": worlds.GENERATOR, **({"search": cmaes.ENGINE} if method == "cmaes" else {})}
     fp = store.fingerprint(json.dumps(spec, sort_keys=True), cfg, store_plan, ex.backend, dtype,
                            device["device_kind"], source="falsify spec", extra={"world draws": draws})
     folder.start(fp, {
