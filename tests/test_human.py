@@ -105,3 +105,108 @@ def test_a_bad_body_size_is_a_named_error():
     for name, value in (("hand_radius", -0.1), ("torso_length", float("nan")), ("hand_offset", "9 cm")):
         with pytest.raises(InputError, match="^" + re.escape(f"Body.{name} = {value!r}: must be a positive length in m") + "$"):
             human.Body(**{name: value})
+
+
+# ---------------------------------------------------------------- the person's unit cube
+
+
+def test_sample_is_the_cube_map_at_the_keys_point_and_the_draws_as_before():
+    """sample(key) = from_unit(point(key)); the motions are the sampler's of before the cube
+    (tests/human_reference.py): family, shoulder and head exactly, elbow and wrist to rounding."""
+    from human_reference import sample_before_the_cube
+
+    keys = jax.random.split(jax.random.key(11), 600)
+    now = jax.jit(jax.vmap(lambda k: human.sample(k, HP, 400, DT)))(keys)
+    before = jax.jit(jax.vmap(lambda k: sample_before_the_cube(k, HP, 400, DT)))(keys)
+    via = jax.jit(jax.vmap(lambda k: human.from_unit(human.point(k, HP), HP, 400, DT)))(keys)
+    for name in ("family", "shoulder", "head"):
+        np.testing.assert_array_equal(np.asarray(getattr(now, name)), np.asarray(getattr(before, name)), err_msg=name)
+    for name in ("elbow", "wrist"):  # XLA fuses the two graphs differently: last-digit differences
+        np.testing.assert_allclose(np.asarray(getattr(now, name)), np.asarray(getattr(before, name)), rtol=0,
+                                   atol=1e-12, err_msg=name)
+    for name in ("family", "shoulder", "head", "elbow", "wrist"):
+        np.testing.assert_array_equal(np.asarray(getattr(via, name)), np.asarray(getattr(now, name)), err_msg=name)
+
+
+def test_uniform_points_give_the_sampler_distribution_on_every_parameter():
+    """Numpy's uniform points of the cube, mapped (human.draws), against what the sampler of
+    before drew from random keys: Kolmogorov–Smirnov on every continuous parameter (within its
+    family where it belongs to one), χ² on the family and on the aimed segment; and the keys'
+    own points are uniform on every coordinate."""
+    from scipy import stats
+
+    from human_reference import draws_before_the_cube
+
+    n, steps = 8000, 300
+    u = np.random.default_rng(5).random((n, human.DIM))
+    a = jax.jit(jax.vmap(lambda x: human.draws(x, HP, steps, 0.01)))(jnp.asarray(u))
+    keys = jax.random.split(jax.random.key(6), n)
+    b = jax.jit(jax.vmap(lambda k: draws_before_the_cube(k, HP, steps, 0.01)))(keys)
+    a, b = ({k: np.asarray(v) for k, v in d.items()} for d in (a, b))
+    fam_a, fam_b = a["family"], b["family"]
+    table = np.stack([np.bincount(fam_a, minlength=4), np.bincount(fam_b, minlength=4)])
+    assert stats.chi2_contingency(table).pvalue > 1e-3, table
+
+    def ks(x, y, what):
+        p = stats.ks_2samp(x, y).pvalue
+        assert p > 1e-3, f"{what}: KS p = {p:.2g}"
+
+    for j in range(3):
+        ks(a["shoulder"][:, j], b["shoulder"][:, j], f"shoulder[{j}]")
+        ks(a["target"][fam_a == 0, j], b["target"][fam_b == 0, j], f"reach target[{j}]")
+        ks(a["target"][fam_a == 1, j], b["target"][fam_b == 1, j], f"intrusion aim[{j}]")
+    for fam in (0, 1):
+        ks(a["peak"][fam_a == fam], b["peak"][fam_b == fam], f"peak speed of family {fam}")
+    for name in ("start", "dwell"):
+        ks(a[name], b[name], name)
+    ks(a["lean"][:, 0], b["lean"][:, 0], "lean")
+    # the aim of an intrusion: its segment of robot_points (χ²) and its fraction along it (KS), read back
+    pts = np.asarray(HP.robot_points)
+
+    def on_segment(d, f):
+        rest = d["shoulder"][f == 1] + np.asarray([-0.12, 0.0, -0.48])
+        tgt = d["target"][f == 1]
+        best = np.full(len(tgt), np.inf), np.zeros(len(tgt), int), np.zeros(len(tgt))
+        lam = np.linspace(0.0, 1.0, 2001)
+        for i in range(len(pts) - 1):  # the aim is 10 cm beyond a segment point p, along p − rest: brute force
+            p = pts[i] + lam[:, None] * (pts[i + 1] - pts[i])
+            away = p[None] - rest[:, None]
+            err = np.linalg.norm(p[None] + 0.1 * away / np.linalg.norm(away, axis=-1, keepdims=True) - tgt[:, None],
+                                 axis=-1)
+            j = np.argmin(err, axis=1)
+            e = err[np.arange(len(tgt)), j]
+            better = e < best[0]
+            best = np.where(better, e, best[0]), np.where(better, i, best[1]), np.where(better, lam[j], best[2])
+        assert best[0].max() < 1e-3, "every aim lies 10 cm beyond a point of robot_points' segments"
+        return best[1], best[2]
+
+    (seg_a, frac_a), (seg_b, frac_b) = on_segment(a, fam_a), on_segment(b, fam_b)
+    ks(frac_a, frac_b, "the aim's fraction along its segment")
+    seg = np.stack([np.bincount(x, minlength=len(pts) - 1) for x in (seg_a, seg_b)])
+    seg = seg[:, seg.sum(axis=0) > 0]
+    assert stats.chi2_contingency(seg).pvalue > 1e-3, seg
+    own = np.asarray(jax.vmap(lambda k: human.point(k, HP))(keys))
+    for j in range(human.DIM):
+        p = stats.kstest(own[:, j], "uniform").pvalue
+        assert p > 1e-3, f"coordinate {j} of the keys' points: KS p = {p:.2g}"
+
+
+def test_the_speed_caps_hold_at_every_point_of_the_cube_by_construction():
+    """ISO 13855's caps at random points, at the cube's corners of the speed-setting coordinates
+    and at its faces (u = 0 or 1 in every coordinate), for each family."""
+    rng = np.random.default_rng(2)
+    u = rng.random((400, human.DIM))
+    corners = rng.random((256, human.DIM))
+    corners[:, [9, 10, 12]] = rng.integers(0, 2, (256, 3))  # peak speed, lean, dwell at their ends
+    faces = rng.integers(0, 2, (128, human.DIM)).astype(float)
+    fams = np.repeat(np.asarray([0.1, 0.6, 0.77, 0.95]), 32)  # every family's bin (weights 0.5/0.2/0.15/0.15)
+    forced = rng.random((128, human.DIM))
+    forced[:, 3] = fams
+    forced[:, 9] = 1.0  # the fastest peak speed asked for
+    pts = jnp.asarray(np.concatenate([u, corners, faces, forced]))
+    m = jax.jit(jax.vmap(lambda x: human.from_unit(x, HP, N_STEPS, DT, human.Body(hand=True))))(pts)
+    speed = lambda x: np.linalg.norm(np.diff(np.asarray(x), axis=1), axis=-1) / DT  # noqa: E731
+    hand = human.parts(m, HP, human.Body(hand=True))["hand"]  # held to the arm's cap too
+    assert max(speed(m.wrist).max(), speed(m.elbow).max(), speed(hand).max()) <= 2.0
+    assert speed(m.head).max() <= 1.6
+    assert set(np.unique(np.asarray(m.family[-128:]))) == {0, 1, 2, 3}

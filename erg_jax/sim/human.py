@@ -22,7 +22,9 @@ the head (by half the head's lean, rotated about the hips, so its length is
 fixed and its speed is at most half the head's).
 
 ``sample(key, params, n_steps, dt)`` is pure: the same key gives the same
-motion; ``vmap`` over keys gives thousands of them.
+motion; ``vmap`` over keys gives thousands of them. Every motion is the image of a point of
+the unit cube [0, 1]^13 (:data:`COORDINATES`, :func:`from_unit`): uniform points give the
+sampler's distribution, and a search or an importance-sampling proposal works on the points.
 """
 
 from __future__ import annotations
@@ -37,7 +39,7 @@ from erg_jax.errors import InputError
 from erg_jax.law.params import Obstacles
 
 __all__ = [
-    "HumanParams", "Motion", "default_human", "sample", "scripted_reach", "to_obstacles", "elbow_position",
+    "HumanParams", "Motion", "default_human", "sample", "from_unit", "draws", "point", "COORDINATES", "DIM", "scripted_reach", "to_obstacles", "elbow_position",
     "min_jerk", "FAMILIES", "REGION_MASS", "REGION_ENERGY_LIMIT", "Body", "regions", "parts",
 ]
 
@@ -222,43 +224,112 @@ def scripted_reach(hp: HumanParams, shoulder, target, peak_speed, start, dwell, 
     return _assemble(hp, t, shoulder, wrist_target, jnp.zeros_like(t), jnp.zeros(3, dtype), jnp.asarray(0))
 
 
-def sample(key: jax.Array, hp: HumanParams, n_steps: int, dt: float, body: Body = Body()) -> Motion:
-    """One random motion, ``n_steps`` samples ``dt`` apart. With ``body.hand`` the
-    hand sphere is held to the arm's speed cap too."""
+#: The person's unit cube [0, 1]^DIM: coordinate name → (first index, count, what it sets). Every
+#: sampled person is the image of one point (:func:`from_unit`); :func:`unit` gives the point of a
+#: key's own draws, so ``sample(key) == from_unit(unit(key))`` and uniform points give the
+#: sampler's distribution. Ranges are those of :class:`HumanParams` (its boxes, speeds, weights).
+COORDINATES = {
+    "shoulder": (0, 3, "shoulder position: shoulder_center + shoulder_half (2u − 1), per axis (m)"),
+    "family": (3, 1, "motion family: the inverse CDF of weights/Σweights over FAMILIES (reach, intrusion, lean, idle)"),
+    "target": (4, 3, "reach target: target_center + target_half (2u − 1), per axis (m)"),
+    "aim_link": (7, 1, "intrusion: which segment of robot_points is aimed at, ⌊u (P − 1)⌋"),
+    "aim_along": (8, 1, "intrusion: the aim's fraction along that segment"),
+    "peak_speed": (9, 1, "wrist peak speed: peak_speed_min + u (peak_speed_max − peak_speed_min) (m/s; intrusions ≥ 1 "
+                         "m/s), lowered where an arm point would exceed hand_speed_cap"),
+    "lean": (10, 1, "lean: the head moves 0.25 (0.5 + u) m towards the robot (−x)"),
+    "start": (11, 1, "start time: u · 0.5 · horizon (s)"),
+    "dwell": (12, 1, "dwell at the target: 0.2 + 1.3 u (s)"),
+}
+#: the dimension of the person's cube
+DIM = 13
+#: the two discrete draws' randomised coordinates stay this far inside their bin (unit: a bin's width)
+_INSIDE = 1e-3
+
+
+def point(key: jax.Array, hp: HumanParams) -> jax.Array:
+    """(DIM,) the cube point whose image (:func:`from_unit`) is the motion ``key`` draws:
+    ``sample(key, hp, ...) == from_unit(point(key, hp), hp, ...)``, bit for bit.
+
+    The continuous coordinates are the sampler's own uniforms (``jax.random.uniform`` of its
+    nine subkeys). The two discrete choices (the family, a Gumbel-max draw from the weights;
+    the aimed segment, ``randint``) are placed by the randomised probability integral
+    transform: choice i of probability p_i is put at F_i + v p_i, F_i the probability of the
+    choices below it and v uniform from a key folded out of the choice's (kept ``_INSIDE`` of
+    a bin's width from its edges). So the point is uniform on the cube when the key is random
+    (up to randint's 2⁻³² bias), and the motion is the one the key always drew."""
     dtype = hp.shoulder_center.dtype
     k = jax.random.split(key, 9)
     u = lambda kk, shape=(): jax.random.uniform(kk, shape, dtype)  # noqa: E731
-    horizon = n_steps * dt
-    t = jnp.arange(n_steps, dtype=dtype) * dt
-
-    shoulder = hp.shoulder_center + hp.shoulder_half * (2.0 * u(k[0], (3,)) - 1.0)
-    rest = _rest(shoulder)
+    v = lambda kk: _INSIDE + (1.0 - 2.0 * _INSIDE) * u(jax.random.fold_in(kk, 1))  # noqa: E731
+    p = hp.weights / jnp.sum(hp.weights)
+    below = jnp.concatenate([jnp.zeros(1, p.dtype), jnp.cumsum(p)[:-1]])
     family = jax.random.categorical(k[1], jnp.log(hp.weights))
+    n_seg = hp.robot_points.shape[0] - 1
+    idx = jax.random.randint(k[3], (), 0, n_seg)
+    u_family = (below[family] + v(k[1]) * p[family]).astype(dtype)
+    u_aim = ((idx + v(k[3])) / n_seg).astype(dtype)
+    return jnp.concatenate([u(k[0], (3,)), u_family[None], u(k[2], (3,)),
+                            jnp.stack([u_aim, u(k[4]), u(k[5]), u(k[6]), u(k[7]), u(k[8])])])
 
-    reach_target = hp.target_center + hp.target_half * (2.0 * u(k[2], (3,)) - 1.0)
-    idx = jax.random.randint(k[3], (), 0, hp.robot_points.shape[0] - 1)
-    lam = u(k[4])
+
+def draws(u: jax.Array, hp: HumanParams, n_steps: int, dt: float, body: Body = Body()) -> dict:
+    """What cube point ``u`` (DIM,) (:data:`COORDINATES`) draws: ``shoulder`` (3,) m, ``family``
+    (index into FAMILIES), ``target`` (3,) m (the reach target, or the aim of an intrusion: a point
+    of robot_points' segment, 10 cm beyond it), ``peak`` m/s (asked for; intrusions at least 1),
+    ``lean`` (3,) m, ``start`` and ``dwell`` s, and the durations ``arm`` and ``head`` s the caps set.
+    Coordinates outside [0, 1] are clipped."""
+    dtype = hp.shoulder_center.dtype
+    u = jnp.clip(jnp.asarray(u, dtype), 0.0, 1.0)
+    horizon = n_steps * dt
+    shoulder = hp.shoulder_center + hp.shoulder_half * (2.0 * u[0:3] - 1.0)
+    rest = _rest(shoulder)
+    p = hp.weights / jnp.sum(hp.weights)
+    last = len(FAMILIES) - 1 - jnp.argmax(p[::-1] > 0)  # the last family that can be drawn
+    family = jnp.minimum(jnp.sum(jnp.cumsum(p)[:-1] <= u[3]), last)  # inverse CDF (zero-weight bins are empty)
+
+    reach_target = hp.target_center + hp.target_half * (2.0 * u[4:7] - 1.0)
+    n_seg = hp.robot_points.shape[0] - 1
+    idx = jnp.clip(jnp.floor(u[7] * n_seg).astype(jnp.int32), 0, n_seg - 1)
+    lam = u[8]
     aim = (1.0 - lam) * hp.robot_points[idx] + lam * hp.robot_points[idx + 1]
     aim = aim + 0.1 * (aim - rest) / jnp.maximum(jnp.linalg.norm(aim - rest), 1e-9)  # go through it
     target = jnp.where(family == 1, aim, reach_target)
-    peak = hp.peak_speed_min + (hp.peak_speed_max - hp.peak_speed_min) * u(k[5])
+    peak = hp.peak_speed_min + (hp.peak_speed_max - hp.peak_speed_min) * u[9]
     peak = jnp.where(family == 1, jnp.maximum(peak, 1.0), peak)
-    dur_arm = _arm_duration(hp, shoulder, rest, target, peak, body)
+    lean_to = jnp.asarray([-0.25, 0.0, 0.0], dtype) * (0.5 + u[10])  # towards the robot (−x)
+    return {
+        "shoulder": shoulder, "family": family, "target": target, "peak": peak, "lean": lean_to,
+        "start": u[11] * 0.5 * horizon, "dwell": 0.2 + 1.3 * u[12],
+        "arm": _arm_duration(hp, shoulder, rest, target, peak, body),
+        "head": _duration_for_cap(lambda s: s * lean_to, 1.875 * jnp.linalg.norm(lean_to) / hp.body_speed_cap,
+                                  hp.body_speed_cap),
+    }
 
-    lean_to = jnp.asarray([-0.25, 0.0, 0.0], dtype) * (0.5 + u(k[6]))  # towards the robot (−x)
-    dur_head = _duration_for_cap(lambda s: s * lean_to, 1.875 * jnp.linalg.norm(lean_to) / hp.body_speed_cap,
-                                 hp.body_speed_cap)
 
-    t0 = u(k[7]) * 0.5 * horizon
-    dwell = 0.2 + 1.3 * u(k[8])
-    s_arm = jnp.where((family == 0) | (family == 1), _phase(t, t0, dur_arm, dwell), 0.0)
-    s_head = jnp.where(family == 2, _phase(t, t0, dur_head, dwell), 0.0)
-
+def from_unit(u: jax.Array, hp: HumanParams, n_steps: int, dt: float, body: Body = Body()) -> Motion:
+    """The motion at cube point ``u`` (DIM,) (:data:`COORDINATES`, :func:`draws`), ``n_steps``
+    samples ``dt`` apart. Every point gives an admissible person: the arm's and head's speeds are
+    held to ``hand_speed_cap`` and ``body_speed_cap`` by the motion's duration (with ``body.hand``
+    the hand sphere too), whatever u; coordinates outside [0, 1] are clipped."""
+    dtype = hp.shoulder_center.dtype
+    d = draws(u, hp, n_steps, dt, body)
+    t = jnp.arange(n_steps, dtype=dtype) * dt
+    family, t0, dwell = d["family"], d["start"], d["dwell"]
+    rest = _rest(d["shoulder"])
+    s_arm = jnp.where((family == 0) | (family == 1), _phase(t, t0, d["arm"], dwell), 0.0)
+    s_head = jnp.where(family == 2, _phase(t, t0, d["head"], dwell), 0.0)
     # idle: a slow 2 cm wobble of the wrist (peak speed 2π·0.02·0.5 ≈ 0.06 m/s)
     wobble = 0.02 * jnp.stack([jnp.sin(np.pi * t + 3.0 * t0), jnp.cos(0.8 * np.pi * t), 0.0 * t], axis=-1)
     wobble = jnp.where(family == 3, 1.0, 0.0) * wobble
-    wrist_target = rest[None] + s_arm[:, None] * (target - rest)[None] + wobble
-    return _assemble(hp, t, shoulder, wrist_target, s_head, lean_to, family)
+    wrist_target = rest[None] + s_arm[:, None] * (d["target"] - rest)[None] + wobble
+    return _assemble(hp, t, d["shoulder"], wrist_target, s_head, d["lean"], family)
+
+
+def sample(key: jax.Array, hp: HumanParams, n_steps: int, dt: float, body: Body = Body()) -> Motion:
+    """One random motion, ``n_steps`` samples ``dt`` apart: :func:`from_unit` at the key's point
+    (:func:`point`), the same motion for the same key as ever. With ``body.hand`` the hand
+    sphere is held to the arm's speed cap too."""
+    return from_unit(point(key, hp), hp, n_steps, dt, body)
 
 
 #: ISO/TS 15066 (shared/hrc/facts.md): effective mass (kg) and transferable energy (J)

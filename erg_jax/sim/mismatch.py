@@ -17,6 +17,7 @@ The steps, each a plain function (the sweep, the tuner and the evaluator chain t
   spec   = MISMATCH.validate(raw, checker)       # the table, checked (ConfigError)
   check_config(spec, cfg, checker)               # against the base config (t_erg)
   values = draw(spec, n, stream, t_erg)          # (n,) float64 per drawn field
+         = from_unit(spec, unit(spec, n, stream), t_erg)   # the same: points of the cube [0, 1)^F
   world  = apply(world, {k: v[s]}, robot_cfg, t_erg=t_erg)   # traced, one scenario
   columns(values)                                # metrics.parquet columns
 
@@ -49,7 +50,8 @@ from erg_jax.law import dynamics
 from erg_jax.law import robot as robot_lib
 from erg_jax.sim.plant import MjxPlant
 
-__all__ = ["MismatchField", "FIELDS", "REALISTIC", "MISMATCH", "check_config", "draw", "apply", "columns"]
+__all__ = ["MismatchField", "FIELDS", "REALISTIC", "MISMATCH", "check_config", "drawn", "unit", "from_unit", "draw",
+           "apply", "columns"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -210,23 +212,30 @@ def _bits(seed, stream, fields, scenarios):
     return jax.vmap(scenario)(scenarios)
 
 
-def draw(spec: dict, n: int, stream: int, t_erg: float) -> dict[str, np.ndarray]:
-    """(n,) float64 values of every field of ``spec["ranges"]`` for scenarios 0..n-1.
+def drawn(spec: dict) -> list[str]:
+    """The fields a spec draws, in the order of the cube's coordinates (:func:`from_unit`)."""
+    return list(spec["ranges"])
 
-    "real": uniform in [lo, hi); "period": uniform among the whole multiples of ``t_erg``
-    (s) in [lo, hi]; "steps": uniform among the integers in [lo, hi]. A fixed value
-    (lo == hi) is drawn as itself. ``stream``: the sampled people's seed (0 without).
-    """
-    names = list(spec["ranges"])
-    if not names:
-        return {}
-    words = np.zeros((0, len(names)), np.uint32) if n == 0 else np.asarray(_bits(
-        jnp.asarray(spec["seed"], jnp.uint32), jnp.asarray(stream, jnp.uint32),
-        jnp.asarray([_INDEX[k] for k in names], jnp.uint32), jnp.arange(n, dtype=jnp.uint32)))
-    # uniform in [0, 1) from 32 bits, in float64 whatever JAX's precision
-    u = words.astype(np.float64) / 2.0**32
+
+def unit(spec: dict, n: int, stream: int) -> np.ndarray:
+    """(n, F) float64 points of the model-error cube [0, 1)^F, F = ``len(drawn(spec))``: scenario
+    s's coordinate of field f is the uniform of its key (the module docstring), 32 bits."""
+    names = drawn(spec)
+    if not names or n == 0:
+        return np.zeros((n, len(names)))
+    words = np.asarray(_bits(jnp.asarray(spec["seed"], jnp.uint32), jnp.asarray(stream, jnp.uint32),
+                             jnp.asarray([_INDEX[k] for k in names], jnp.uint32), jnp.arange(n, dtype=jnp.uint32)))
+    return words.astype(np.float64) / 2.0**32  # uniform in [0, 1) from 32 bits, in float64 whatever JAX's precision
+
+
+def from_unit(spec: dict, u: np.ndarray, t_erg: float) -> dict[str, np.ndarray]:
+    """The drawn values of cube points ``u`` (n, F) (columns in :func:`drawn`'s order): per field,
+    "real": lo + (hi − lo) u; "period": the whole multiple of ``t_erg`` (s) in [lo, hi] of bin
+    ⌊u (m + 1)⌋ of its m + 1 multiples; "steps": the integer of bin ⌊u (hi − lo + 1)⌋. A fixed
+    value (lo == hi) is itself. Points outside [0, 1] are clipped (searches)."""
+    u = np.clip(np.asarray(u, np.float64), 0.0, 1.0)
     out = {}
-    for j, name in enumerate(names):
+    for j, name in enumerate(drawn(spec)):
         kind = FIELDS[_INDEX[name]].kind
         lo, hi = spec["ranges"][name]
         if kind == "real":
@@ -239,6 +248,17 @@ def draw(spec: dict, n: int, stream: int, t_erg: float) -> dict[str, np.ndarray]
         else:  # steps
             out[name] = (lo + np.minimum(np.floor(u[:, j] * (hi - lo + 1)), hi - lo)).astype(np.float64)
     return out
+
+
+def draw(spec: dict, n: int, stream: int, t_erg: float) -> dict[str, np.ndarray]:
+    """(n,) float64 values of every field of ``spec["ranges"]`` for scenarios 0..n-1:
+    :func:`from_unit` of :func:`unit` (uniform points of the model-error cube).
+
+    "real": uniform in [lo, hi); "period": uniform among the whole multiples of ``t_erg``
+    (s) in [lo, hi]; "steps": uniform among the integers in [lo, hi]. A fixed value
+    (lo == hi) is drawn as itself. ``stream``: the sampled people's seed (0 without).
+    """
+    return from_unit(spec, unit(spec, n, stream), t_erg) if drawn(spec) else {}
 
 
 def columns(values: dict) -> dict[str, np.ndarray]:
