@@ -49,7 +49,10 @@ batch, ``erg_jax.batch`` (many rollouts)
   ``report``      a sweep's plots, best settings and worst rollouts
   ``worlds``      static worlds as points of the unit cube: layout, ranges, admissible generator
   ``sweep``       sweep files and their run
-  ``falsify``     static worlds searched (random, CMA-ES) for a violation of the guarded limits
+  ``people``      people and model error as points of one unit cube, and the harms' scores there
+  ``falsify``     static worlds, or people and model error, searched (random, CMA-ES) for a harm
+  ``importance``  rare rates on the cube: adaptive importance sampling by the cross-entropy method
+  ``estimate``    erg-jax estimate: how often a setting harms someone, with its interval
   ``replay``      one stored rollout of a results folder re-simulated from its manifest
   ``problem``     tuning problems: the file format and its validation
   ``refine``      gradient refinement of a tuning result (Adam through the rollouts)

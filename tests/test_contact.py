@@ -77,6 +77,7 @@ def test_energy_ratio_follows_iso_ts_15066():
                            "contact_time": jnp.asarray([0.0, 0.008, 0.01, 0.0]),
                            "contact_speed": jnp.asarray([[0.0, 0.0], [0.3, 0.5], [0.4, 0.1], [0.0, 0.0]]),
                            "contact_mass": jnp.asarray(np.full((4, 2), 8.0)),
+                           "moving_margin": jnp.asarray(np.full((4, 2), 0.1)),
                            "contact_force": jnp.asarray([0.0, 0.0, 31.5, 2.0])})
     out = metrics.contact_metrics(rec, jnp.asarray([4.4, 2.0]), jnp.asarray([0.11, 1.3]), 0.02)
     # onsets: capsule at row 1 (v 0.5, forearm), sphere at row 2 (v 0.4, head)
@@ -128,6 +129,10 @@ def test_a_controller_that_assumes_thin_links_is_still_moving_at_contact():
     k = int(np.argmax(np.asarray(rec.contact_onsets).any(axis=1)))
     assert int(m["contact_count"]) > 0 and float(rec.delta[k]) > 10.0, float(rec.delta[k])
     assert float(rec_known.delta[k]) < 1.0
+    # the harm score: < 0 exactly where a contact onset had the robot moving towards the person
+    for r, mm in ((rec, m), (rec_known, m_known)) + tuple(_intrusion(x, x, sx) for x, sx in ((POINTS, 0.45),
+                                                                                          (PHYSICAL, 0.60))):
+        assert (mm["moving_contact_margin"] < 0) == (mm["contact_robot_moving"] > 0), mm
 
 
 @functools.lru_cache(maxsize=None)

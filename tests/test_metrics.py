@@ -36,7 +36,8 @@ def _record(err, q_v_gap=None, delta=None, delta_raw=None, violation=None, wall=
         wall_min=f(np.zeros((n, 0)) if wall is None else wall),
         sphere_dist=f(np.zeros((n, 0))), capsule_dist=f(np.zeros((n, 0))), contact_dist_min=f(np.zeros((n, 0))),
         contact_onsets=f(np.zeros((n, 0), np.int32)), contact_onset_time=f(np.zeros((n, 0))),
-        contact_speed=f(np.zeros((n, 0))), contact_mass=f(np.zeros((n, 0))), contact_time=f(np.zeros(n)),
+        contact_speed=f(np.zeros((n, 0))), contact_mass=f(np.zeros((n, 0))), moving_margin=f(np.zeros((n, 0))),
+        contact_time=f(np.zeros(n)),
         contact_force=f(np.full(n, np.nan)),
         nonfinite=f(np.zeros(n, bool) if nonfinite is None else nonfinite),
     )
@@ -149,3 +150,60 @@ def test_summary_scalars_mean_what_the_units_say():
     nonfinite[77] = True
     m1 = metrics.to_json(metrics.summarize(_record(e, nonfinite=nonfinite), jnp.asarray([0]), TOL, T_ERG))
     assert m1["nonfinite"] is True
+
+
+def test_moving_margin_is_negative_exactly_at_a_robot_moving_onset_by_brute_force():
+    """rollout.moving_margins against a step-by-step walk of random periods (distances near 0,
+    speeds either side of the threshold, primitives already inside at the period's start): its
+    value, and that it is < 0 exactly where the period's first onset had the robot moving
+    towards the person faster than the threshold (what contact_robot_moving counts)."""
+    from erg_jax.sim.rollout import MOVING_SCALE, moving_margins
+
+    rng = np.random.default_rng(0)
+    thr = 0.02
+    sign_checked = 0
+    for trial in range(300):
+        sub, k = 10, 3
+        dist = rng.choice([-0.02, -0.003, 0.0, 0.002, 0.05, 0.3], (sub, k)) * (0.5 + rng.random((sub, k)))
+        speed = rng.choice([-0.2, 0.0, 0.019, 0.021, 0.3], (sub, k)) + 1e-4 * rng.standard_normal((sub, k))
+        inside_prev = rng.random(k) < 0.3
+        inside = dist < 0.0
+        onset = inside & ~np.concatenate([inside_prev[None], inside[:-1]], axis=0)
+        first = np.argmax(onset, axis=0)
+        got = np.asarray(moving_margins(jnp.asarray(dist), jnp.asarray(speed), jnp.asarray(onset), jnp.asarray(first),
+                                        thr))
+        for j in range(k):
+            values, seen, prev = [], False, bool(inside_prev[j])
+            moving = False
+            for i in range(sub):
+                d, v = dist[i, j], speed[i, j]
+                if d < 0.0 and not prev and not seen:  # the period's first onset
+                    values.append(MOVING_SCALE * (thr - v))
+                    seen, moving = True, v > thr
+                elif d >= 0.0:
+                    values.append(max(d, MOVING_SCALE * (thr - v)))
+                else:
+                    values.append(-d)
+                prev = d < 0.0
+            assert got[j] == pytest.approx(min(values), abs=1e-15), (trial, j)
+            assert (got[j] < 0) == moving, (trial, j, got[j])
+            sign_checked += moving
+    assert sign_checked > 50, "the trials must hold robot-moving onsets"
+
+
+def test_the_harm_scores_of_summarize():
+    """moving_contact_margin is the record's smallest moving_margin; energy_margin 1 − the largest
+    onset energy ratio (1 without contact)."""
+    rec = _record(np.zeros(4))
+    out = metrics.summarize(rec, jnp.asarray([0]), TOL, T_ERG)
+    assert float(out["moving_contact_margin"]) == math.inf and float(out["energy_margin"]) == 1.0
+    f = jnp.asarray
+    rec = Record(**{**vars(rec), "moving_margin": f([[0.3, 0.2], [0.05, -0.001], [0.4, 0.4], [0.1, 0.2]]),
+                    "contact_dist_min": f(np.zeros((4, 2))), "contact_onsets": f(np.asarray([[0, 0], [0, 1], [0, 0],
+                                                                                             [0, 0]], np.int32)),
+                    "contact_onset_time": f(np.zeros((4, 2))), "contact_speed": f(np.full((4, 2), 0.5)),
+                    "contact_mass": f(np.full((4, 2), 8.0))})
+    out = metrics.summarize(rec, jnp.asarray([0]), TOL, T_ERG, np.asarray([4.4, 2.0]), np.asarray([0.11, 1.3]))
+    assert float(out["moving_contact_margin"]) == -0.001 and int(out["contact_robot_moving"]) == 1
+    mu = 1 / (1 / 2.0 + 1 / 8.0)
+    np.testing.assert_allclose(float(out["energy_margin"]), 1.0 - 0.5 * mu * 0.25 / 1.3, rtol=1e-12)

@@ -19,7 +19,7 @@ def test_params_fields_are_the_rows_of_the_table():
 
 
 def test_default_params_are_the_paper_values_of_the_table():
-    p = params.default_params(dtype=jnp.float64)
+    p = settings.default_params(dtype=jnp.float64)
     erg, pd = settings.ERG.defaults(), settings.PD.defaults()
     for k in settings.PARAM_FIELDS:
         np.testing.assert_array_equal(np.asarray(getattr(p, k)), np.asarray(erg[k], np.float64), err_msg=k)

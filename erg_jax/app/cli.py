@@ -6,8 +6,13 @@
     erg-jax replay DIR --param-set P --scenario S [--out DIR]          one rollout of a sweep, alone
     erg-jax viz DIR [--worst K] [--by METRIC] [--spawn]                rerun recordings of the worst
     erg-jax falsify CONFIG [--n N] [--method random|cmaes] [--seed S] [--robot nominal|true]
-                    [--ranges FILE] [--population P] [--set key=value ...] [--chunk C] [--out DIR] [--resume] [--force]
-                                                                       static worlds that break the guarded limits
+                    [--ranges FILE] [--population P] [--set key=value ...] [--tuned FILE] [--chunk C] [--out DIR]
+                    [--resume] [--force]                               static worlds that break the guarded limits
+    erg-jax falsify CONFIG --people [--event robot_moving_contact|energy|static] [--mismatch realistic|none] ...
+                                                                       people and model error searched for a harm
+    erg-jax estimate CONFIG --event robot_moving_contact|energy|static [--method ce|mc] [--n N] [--stages K]
+                     [--seed S] [--mismatch realistic|none] [--tuned FILE] [--set key=value ...] [--out DIR]
+                                                                       how often it harms someone: the rate, its interval
     erg-jax tune PROBLEM.toml [--out DIR] [--force]                    search the knobs, export tuned.toml
     erg-jax tune [PROBLEM.toml] --revalidate DIR                       measure a tuning result again
     erg-jax export CONFIG --out tuned.toml [--set key=value ...]       a config's controller as tuned.toml
@@ -275,13 +280,39 @@ def _cmd_replay(args) -> int:
 def _cmd_falsify(args) -> int:
     from erg_jax.batch import falsify
 
+    from erg_jax.batch import knobs
+
+    overrides = (knobs.tuned_overrides(args.tuned) if args.tuned else []) + (args.set or [])
     try:
-        f = falsify.run(args.config, args.set or [], n=args.n, method=args.method, seed=args.seed, ranges=args.ranges,
-                        chunk=args.chunk, out=args.out, resume=args.resume, force=args.force, robot=args.robot,
-                        population=args.population)
+        if args.people:
+            if args.ranges or args.robot == "nominal":
+                raise InputError("--ranges" if args.ranges else "--robot", args.ranges or args.robot,
+                                 "not with --people: people are judged on the config's true robot, in its own scene")
+            f = falsify.run_people(args.config, overrides, n=args.n, method=args.method, seed=args.seed,
+                                   event=args.event, mismatch=args.mismatch, mismatch_seed=args.mismatch_seed,
+                                   chunk=args.chunk, out=args.out, resume=args.resume, force=args.force,
+                                   population=args.population)
+        else:
+            f = falsify.run(args.config, overrides, n=args.n, method=args.method, seed=args.seed, ranges=args.ranges,
+                            chunk=args.chunk, out=args.out, resume=args.resume, force=args.force,
+                            robot=args.robot or "nominal", population=args.population)
     except KeyboardInterrupt:
         return 130
     print("\n".join(falsify.summary_lines(f)))
+    return 0
+
+
+def _cmd_estimate(args) -> int:
+    from erg_jax.batch import estimate, knobs
+
+    overrides = (knobs.tuned_overrides(args.tuned) if args.tuned else []) + (args.set or [])
+    try:
+        r = estimate.run(args.config, overrides, event=args.event, method=args.method, n=args.n, stages=args.stages,
+                         seed=args.seed, mismatch=args.mismatch, mismatch_seed=args.mismatch_seed, chunk=args.chunk,
+                         out=args.out, resume=args.resume, force=args.force)
+    except KeyboardInterrupt:
+        return 130
+    print("\n".join(estimate.summary_lines(r)))
     return 0
 
 
@@ -500,13 +531,45 @@ def main(argv=None) -> int:
                                           "cmaes: one population)")
     fz.add_argument("--population", type=int, help="cmaes: worlds per generation (default Hansen's 4 + 3 ln d; "
                                                    "a wide one suits an accelerator)")
-    fz.add_argument("--robot", choices=["nominal", "true"], default="nominal",
-                    help="nominal: the plant is the robot the controller models (its link radii, no latency), what "
-                         "a guarantee is about; true: the config's [plant.robot] (physical capsules, friction)")
+    fz.add_argument("--robot", choices=["nominal", "true"], default=None,
+                    help="nominal (the default for static worlds): the plant is the robot the controller models (its "
+                         "link radii, no latency), what a guarantee is about; true (always with --people): the "
+                         "config's [plant.robot] (physical capsules, friction)")
+    fz.add_argument("--people", action="store_true",
+                    help="search people and model error (the person's 13 coordinates and the [mismatch] draws) "
+                         "instead of static worlds, on the config's own scene, for --event")
+    fz.add_argument("--event", choices=["robot_moving_contact", "energy", "static"], default="robot_moving_contact",
+                    help="with --people: the harm searched for (its score is minimised; default robot_moving_contact)")
+    fz.add_argument("--mismatch", choices=["realistic", "none"], default="realistic",
+                    help="with --people: the model error drawn (the REALISTIC preset, or none)")
+    fz.add_argument("--mismatch-seed", type=int, default=0, help="with --people: the seed of the model-error draws")
+    fz.add_argument("--tuned", metavar="FILE", help="control with this tuned.toml's setting (before any --set)")
     fz.add_argument("--out", help="results folder (default: results/falsify/<name>-<method>-seed<S>-n<N>)")
     fz.add_argument("--resume", action="store_true", help="complete an interrupted run, keeping its finished chunks")
     fz.add_argument("--force", action="store_true", help="replace an existing results folder")
     fz.set_defaults(fn=_cmd_falsify)
+    es = sub.add_parser("estimate", help="estimate how often a setting harms a person drawn with realistic model error "
+                                         "(adaptive importance sampling, or plain Monte Carlo), with an interval")
+    es.add_argument("config", help="scenario TOML file, e.g. configs/exp6.toml (its scene and controller; its scripted "
+                                   "person replaced by sampled people)")
+    es.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config value")
+    es.add_argument("--tuned", metavar="FILE", help="control with this tuned.toml's setting (before any --set)")
+    es.add_argument("--event", required=True, choices=["robot_moving_contact", "energy", "static"],
+                    help="the harm whose probability is estimated")
+    es.add_argument("--method", choices=["ce", "mc"], default="ce",
+                    help="ce: adaptive importance sampling by the cross-entropy method (unbiased, with its effective "
+                         "sample size); mc: plain Monte Carlo (exact Clopper-Pearson interval)")
+    es.add_argument("--n", type=int, default=256, help="rollouts per stage (ce) or in all (mc); default 256")
+    es.add_argument("--stages", type=int, default=4, help="ce: adaptation stages at most before the final one")
+    es.add_argument("--seed", type=int, default=0)
+    es.add_argument("--mismatch", choices=["realistic", "none"], default="realistic",
+                    help="the model error drawn with each person (default: the REALISTIC preset)")
+    es.add_argument("--mismatch-seed", type=int, default=0, help="the seed of the model-error draws")
+    es.add_argument("--chunk", type=int, help="rollouts per compiled call (default 16 on a CPU)")
+    es.add_argument("--out", help="results folder (default: results/estimate/<name>-<event>-<method>-seed<S>-n<N>)")
+    es.add_argument("--resume", action="store_true", help="complete an interrupted run, keeping its finished stages")
+    es.add_argument("--force", action="store_true", help="replace an existing results folder")
+    es.set_defaults(fn=_cmd_estimate)
     tu = sub.add_parser("tune", help="search the controller's knobs for a tuning problem and export the result")
     tu.add_argument("problem", nargs="?", help="tuning problem TOML, e.g. sweeps/exp6-tune.toml")
     tu.add_argument("--revalidate", metavar="DIR",

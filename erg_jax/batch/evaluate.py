@@ -75,7 +75,7 @@ from erg_jax.law import settings
 from erg_jax.sim import metrics as metrics_lib
 from erg_jax.sim import mismatch as mismatch_lib
 from erg_jax.sim import rollout as simulate
-from erg_jax.errors import ErgJaxError
+from erg_jax.errors import ErgJaxError, InputError
 
 __all__ = ["evaluate", "make_chunk_fn", "world_of", "true_robot", "Plan", "plan", "ChunkTooLarge", "record_bytes", "stack_params",
            "set_params", "memory_budget", "measured_pair_bytes", "WORLD_FIELDS", "check_worlds"]
@@ -387,7 +387,11 @@ def evaluate(
     keys = jax.vmap(jax.random.key)(jnp.arange(n_scen)) if keys is None else keys
     pl = plan(ex, n_params, n_scen, tracks, chunk, budget, devices, worlds)
     tol = ex.config.metrics["target_tolerance"] if tolerance is None else tolerance
-    thr = ex.config.metrics["moving_threshold"] if moving_threshold is None else moving_threshold
+    thr = ex.shape.moving_threshold if moving_threshold is None else moving_threshold
+    if thr != ex.shape.moving_threshold:  # the record's moving_margin is measured against the shape's
+        raise InputError("moving_threshold", thr, f"must be the experiment's metrics.moving_threshold = "
+                         f"{ex.shape.moving_threshold} m/s (the rollout measures moving_margin against it): "
+                         "set it in the config")
     drawn = tuple(f.name for f in mismatch_lib.FIELDS if f.name in mismatch)  # FIELDS order: one key per set
     values = {k: jnp.asarray(np.asarray(mismatch[k], np.float64)) for k in drawn}
     fn = _chunk_fn(ex, tracks, drawn, tol, thr, pl.devices, () if worlds is None else tuple(sorted(worlds)), extra)

@@ -60,7 +60,7 @@ from erg_jax.errors import ErgJaxError, InputError
 from erg_jax.sim.rollout import VIOLATIONS
 
 __all__ = ["METHODS", "CLEARED", "ROBOTS", "DEFAULT_N", "run", "summary_lines", "nominal_overrides", "default_out",
-           "evaluate_worlds", "SIGMA0", "NONFINITE_RANK"]
+           "evaluate_worlds", "search", "run_people", "SIGMA0", "NONFINITE_RANK"]
 
 METHODS = ("random", "cmaes")
 #: Overrides applied before the user's: the drawn worlds replace these.
@@ -236,42 +236,10 @@ def run(config_path, overrides=(), *, n: int = DEFAULT_N, method: str = "random"
         f"{cfg.scenario['duration']:g} s, {n_chunks} chunk(s) of {rows} ({ex.backend} plant); guarded: "
         f"{', '.join(k.removeprefix('violation_') for k in guarded)}; {len(folder.done)} chunk(s) already done")
 
-    def keep(i, m, extra, rows_i, seconds, more=None):
-        folder.keep(i, {**{k: v[:rows_i] for k, v in m.items()}, **{k: v[:rows_i] for k, v in extra.items()},
-                        **(more or {})}, seconds)
+    def evaluate_at(u, idx):
+        return evaluate_worlds(ex, gen, u, idx, inner, guarded_idx)
 
-    try:
-        if method == "random":
-            for i in folder.todo:
-                t0 = time.perf_counter()
-                idx = np.arange(i * rows, min(n, (i + 1) * rows))
-                full = np.concatenate([idx, np.full(rows - idx.size, idx[0])])  # pad with the chunk's first world
-                m, extra = evaluate_worlds(ex, gen, cube.streams(seed, full, d), full, inner, guarded_idx)
-                keep(i, m, extra, idx.size, time.perf_counter() - t0)
-        else:
-            search = cmaes.Search(d, np.full(d, 0.5), SIGMA0, lam, seed)
-            for g in range(n_chunks):
-                x = search.ask()
-                kept = min(lam, n - g * lam)
-                if g in folder.done:
-                    if not np.array_equal(folder.done[g]["x"], x[:kept]):
-                        raise ErgJaxError(f"{out}: cannot --resume: generation {g}'s stored candidates differ from "
-                                          f"those CMA-ES draws again here; --force to start again")
-                    margin = np.asarray(folder.done[g]["guarded_margin"], np.float64)
-                else:
-                    t0 = time.perf_counter()
-                    m, extra = evaluate_worlds(ex, gen, x, np.arange(g * lam, (g + 1) * lam), inner, guarded_idx)
-                    margin = extra["guarded_margin"]
-                    keep(g, m, extra, kept, time.perf_counter() - t0,
-                         {"x": x[:kept], "search.generation": np.full(kept, g)})
-                if g < n_chunks - 1:  # the last generation's ranking would feed no one
-                    objective = np.where(np.isfinite(margin), margin, NONFINITE_RANK)
-                    if margin.size < lam:  # a resumed last-but-one generation is whole: never short
-                        raise ErgJaxError(f"{out}: generation {g} holds {margin.size} of {lam} candidates")
-                    search.tell(x, ranking.rank(objective, np.zeros(lam)))
-    except KeyboardInterrupt:
-        folder.interrupted("the same command with --resume", say)
-        raise
+    search(folder, method, n, rows, lam, d, seed, evaluate_at, "guarded_margin", say)
     result = _write_results(out, folder.manifest, folder.merged(), guarded)
     folder.manifest["timings"] = {"this_call_s": time.perf_counter() - t_start,
                                   "chunks_s": float(sum(folder.manifest["chunk_seconds"].values())),
@@ -281,8 +249,174 @@ def run(config_path, overrides=(), *, n: int = DEFAULT_N, method: str = "random"
     return {**result, "out": str(out)}
 
 
+def run_people(config_path, overrides=(), *, n: int = DEFAULT_N, method: str = "random", seed: int = 0,
+               event: str = "robot_moving_contact", mismatch: str | dict | None = "realistic", mismatch_seed: int = 0,
+               weights=None, chunk: int | None = None, out=None, resume: bool = False, force: bool = False,
+               quiet: bool = False, population: int | None = None, backend: str | None = None) -> dict:
+    """Search the people and the model error (:mod:`erg_jax.batch.people`'s cube) for ``event``
+    on the config ``config_path`` as it is (its references, static obstacles and controller;
+    ``overrides`` as --set; its scripted ``[human]`` replaced by the searched person), judged on
+    its true robot (``[plant.robot]``) with the model error drawn from ``mismatch``
+    ("realistic": the REALISTIC preset, its fixed fields included, draws seeded by
+    ``mismatch_seed``; "none"; or a spec). ``random`` draws point i from (seed, i); ``cmaes``
+    minimises the event's harm score; both with N rollouts. The folder is a falsifier's (one
+    parameter set, the config's own), so report, replay and viz read it. Returns the summary's
+    ``falsify`` part with ``out``."""
+    import jax
+
+    from erg_jax import config
+    from erg_jax.batch import evaluate, people
+
+    _check_inputs(n, method, seed, chunk, population)
+    if event not in people.EVENTS:
+        raise InputError("--event", event, f"must be one of {list(people.EVENTS)}")
+    overrides = list(overrides)
+    cfg = config.load(config_path, overrides)
+    guarded = limits.guarded(cfg.erg["dsm"])
+    space = people.space(cfg, weights=weights, mismatch=mismatch, mismatch_seed=mismatch_seed, backend=backend)
+    out = (pathlib.Path("results") / "falsify" / f"{cfg.name}-people-{event}-{method}-seed{seed}-n{n}" if out is None
+           else pathlib.Path(out))
+    folder = store.ChunkedRun(out, store.FALSIFY, resume=resume, force=force)
+    ex, d = space.ex, space.dim
+    lam = population or cmaes.default_population(d)
+    t_start = time.perf_counter()
+    params = jax.tree.map(lambda x: x[None], ex.params)
+    rows = lam if method == "cmaes" else min(DEFAULT_CPU_CHUNK, n) if jax.default_backend() == "cpu" else n
+    rows = chunk if (chunk and method == "random") else rows
+    n_chunks = -(-n // rows)
+    probe = space.tracks(np.full((1, d), 0.5))
+    pl = evaluate.plan(ex, 1, rows, jax.tree.map(lambda x: np.repeat(np.asarray(x), rows, axis=0), probe),
+                       chunk=chunk or rows)
+    inner = pl.chunk
+    first = cube.streams(seed, range(min(rows, n)), d) if method == "random" else \
+        cmaes.Search(d, np.full(d, 0.5), SIGMA0, lam, seed).ask()
+    draws = _digest(first, np.asarray(jax.tree.leaves(space.tracks(first[:1]))[0]))
+    dtype = str(np.dtype(ex.dtype))
+    from erg_jax import provenance
+
+    device = provenance.device_info()
+    spec = {"people": True, "event": event, "method": method, "seed": seed, "n": n, "mismatch": space.mismatch,
+            "weights": list(space.weights), "coordinates": space.coordinates,
+            "population": lam if method == "cmaes" else None, "sigma0": SIGMA0 if method == "cmaes" else None,
+            **({"search": cmaes.ENGINE} if method == "cmaes" else {})}
+    store_plan = evaluate.Plan(1, n, rows, n_chunks, pl.devices, pl.bytes_per_rollout, pl.budget)
+    fp = store.fingerprint(json.dumps(spec, sort_keys=True, default=str), cfg, store_plan, ex.backend, dtype,
+                           device["device_kind"], source="falsify spec", extra={"first points": draws})
+    score = "harm_margin"
+    folder.start(fp, {
+        "command": store.FALSIFY,
+        "config": cfg.source,
+        "overrides": overrides,
+        "cleared": [],
+        "resolved_base": cfg.as_dict(),
+        "method": method,
+        "seed": seed,
+        "n": n,
+        "people": {"event": event, "rule": people.EVENTS[event][1], "score": people.EVENTS[event][0],
+                   "weights": list(space.weights), "mismatch": space.mismatch, "mismatch_seed": mismatch_seed,
+                   "dimension": d, "coordinates": space.coordinates},
+        "search": {"population": lam, "generations": n_chunks, "sigma0": SIGMA0, "mean0": 0.5, "engine": cmaes.ENGINE,
+                   "last_generation_kept": n - (n_chunks - 1) * lam} if method == "cmaes" else None,
+        "guarded": guarded,
+        "parameters": {},
+        "human": None,
+        "backend": ex.backend,
+        "dtype": dtype,
+        "plan": {**store_plan.record(), "evaluate_chunk": inner},
+        **provenance.stamp(),
+    }, n_chunks, rows, n, quiet=quiet, after_chunk=lambda i: _after_chunk(i))
+    say = (lambda *a: None) if quiet else (lambda *a: print(*a, file=sys.stderr))  # noqa: E731
+    say(f"erg-jax falsify {cfg.name} --people: {method}, {n} people x model error (d = {d}) of "
+        f"{cfg.scenario['duration']:g} s for {event} ({people.EVENTS[event][0]} < 0), {n_chunks} chunk(s) of {rows} "
+        f"({ex.backend} plant, the config's true robot); {len(folder.done)} chunk(s) already done")
+
+    def evaluate_at(u, idx):
+        m = space.evaluate(params, u, idx, chunk=inner)
+        m = {k: np.asarray(v)[0] for k, v in m.items()}
+        extra = {"u": np.asarray(u, np.float64), score: people.scores(m, event, guarded),
+                 "violation": people.harmed(m, event, guarded), **space.columns(u)}
+        return m, extra
+
+    search(folder, method, n, rows, lam, d, seed, evaluate_at, score, say)
+    merged = folder.merged()
+    cols = report.write_table(out, {}, merged, n, None)
+    margin = np.asarray(merged[score], np.float64)
+    viol = np.asarray(merged["violation"], bool)
+    worst = int(np.argmin(np.where(np.isnan(margin), -np.inf, margin)))
+    hits = np.flatnonzero(viol)
+    f = {"config": cfg.source, "overrides": overrides, "method": method, "seed": seed, "n": n, "people": True,
+         "event": event, "rule": people.EVENTS[event][1], "score": people.EVENTS[event][0],
+         "space": {"dimension": d, "weights": list(space.weights), "mismatch": space.mismatch},
+         "search": folder.manifest["search"], "guarded": guarded,
+         "violation": stats.rate(int(viol.sum()), n),
+         "worst": {"harm_margin": float(margin[worst]), "scenario": worst,
+                   "point": {k.removeprefix("u."): float(np.asarray(v)[worst]) for k, v in cols.items()
+                             if k.startswith("u.")}},
+         "first_violation_after": int(hits[0]) + 1 if hits.size else None,
+         "first_violation_rule": "rollouts evaluated until the first harmed one (its index in evaluation order + 1; for "
+                                 "cmaes the order of the generations), None without one",
+         "nonfinite": int(np.asarray(merged["nonfinite"], bool).sum())}
+    report.write_summary(out, cols, {}, {"falsify": f})
+    _plot(out, margin, viol, method, f"{people.EVENTS[event][0]} (< 0: {event})", f"people harmed ({event})")
+    folder.manifest["timings"] = {"this_call_s": time.perf_counter() - t_start,
+                                  "chunks_s": float(sum(folder.manifest["chunk_seconds"].values())),
+                                  "note": "chunk seconds include each chunk's compilation on first use"}
+    store.write_manifest(out, folder.manifest)
+    say(f"  wrote {out}/ (manifest.json, metrics.parquet, summary.json, plots)")
+    return {**f, "out": str(out)}
+
+
 def _after_chunk(i: int) -> None:
     """Hook called after each chunk is on disk (tests interrupt a run here)."""
+
+
+def search(folder, method: str, n: int, rows: int, lam: int, d: int, seed: int, evaluate_at, score: str, say) -> None:
+    """The falsifiers' search on the unit cube [0, 1]^d, into the started ``folder``
+    (:class:`erg_jax.batch.store.ChunkedRun`): ``random``, chunk i the points of rows i·rows ..
+    from the per-index streams (seed, i) (:func:`erg_jax.batch.cube.streams`; a short last
+    chunk padded with its first point, kept short); ``cmaes``, chunk g generation g of λ = ``lam``
+    candidates (:class:`erg_jax.batch.cmaes.Search` from the centre, σ = :data:`SIGMA0`), ranked by
+    the chunk column ``score`` (minimised; non-finite: :data:`NONFINITE_RANK`). A resumed CMA-ES
+    replays its stored generations (refused if CMA-ES would draw other candidates).
+    ``evaluate_at(u, idx)`` → (metrics, extra columns) of points u with global indices idx,
+    one batched evaluation."""
+
+    def keep(i, m, extra, rows_i, seconds, more=None):
+        folder.keep(i, {**{k: v[:rows_i] for k, v in m.items()}, **{k: v[:rows_i] for k, v in extra.items()},
+                        **(more or {})}, seconds)
+
+    try:
+        if method == "random":
+            for i in folder.todo:
+                t0 = time.perf_counter()
+                idx = np.arange(i * rows, min(n, (i + 1) * rows))
+                full = np.concatenate([idx, np.full(rows - idx.size, idx[0])])  # pad with the chunk's first point
+                m, extra = evaluate_at(cube.streams(seed, full, d), full)
+                keep(i, m, extra, idx.size, time.perf_counter() - t0)
+            return
+        n_chunks = -(-n // lam)
+        cma = cmaes.Search(d, np.full(d, 0.5), SIGMA0, lam, seed)
+        for g in range(n_chunks):
+            x = cma.ask()
+            kept = min(lam, n - g * lam)
+            if g in folder.done:
+                if not np.array_equal(folder.done[g]["x"], x[:kept]):
+                    raise ErgJaxError(f"{folder.out}: cannot --resume: generation {g}'s stored candidates differ from "
+                                      f"those CMA-ES draws again here; --force to start again")
+                margin = np.asarray(folder.done[g][score], np.float64)
+            else:
+                t0 = time.perf_counter()
+                m, extra = evaluate_at(x, np.arange(g * lam, (g + 1) * lam))
+                margin = np.asarray(extra[score], np.float64)
+                keep(g, m, extra, kept, time.perf_counter() - t0, {"x": x[:kept], "search.generation": np.full(kept, g)})
+            if g < n_chunks - 1:  # the last generation's ranking would feed no one
+                if margin.size < lam:  # a resumed last-but-one generation is whole: never short
+                    raise ErgJaxError(f"{folder.out}: generation {g} holds {margin.size} of {lam} candidates")
+                objective = np.where(np.isnan(margin) | (margin == -np.inf), NONFINITE_RANK, margin)  # +inf: never near
+                cma.tell(x, ranking.rank(objective, np.zeros(lam)))
+    except KeyboardInterrupt:
+        folder.interrupted("the same command with --resume", say)
+        raise
 
 
 def _write_results(out: pathlib.Path, man: dict, merged: dict, guarded: list[str]) -> dict:
@@ -317,7 +451,8 @@ def _write_results(out: pathlib.Path, man: dict, merged: dict, guarded: list[str
     return f
 
 
-def _plot(out: pathlib.Path, margin: np.ndarray, viol: np.ndarray, method: str) -> None:
+def _plot(out: pathlib.Path, margin: np.ndarray, viol: np.ndarray, method: str,
+          label: str = "guarded plant margin (1; < 0: violation)", what: str = "worlds violate") -> None:
     """falsify.png: the guarded margin's distribution, and against the rollout's index with its
     running minimum (how fast the search closed in)."""
     import matplotlib
@@ -330,15 +465,15 @@ def _plot(out: pathlib.Path, margin: np.ndarray, viol: np.ndarray, method: str) 
     v = margin[fin]
     axes[0].hist(v, bins=30 if v.size and np.ptp(v) > 1e-12 else 1)
     axes[0].axvline(0.0, color="r", lw=1)
-    axes[0].set_xlabel("guarded plant margin (1; < 0: violation)")
-    axes[0].set_title(f"{int(viol.sum())} of {viol.size} worlds violate", fontsize=9)
+    axes[0].set_xlabel(label)
+    axes[0].set_title(f"{int(viol.sum())} of {viol.size} {what}", fontsize=9)
     idx = np.arange(1, margin.size + 1)
     axes[1].scatter(idx[fin], v, s=4, alpha=0.5, c=np.where(viol[fin], "r", "C0"))
     running = np.minimum.accumulate(np.where(fin, margin, -np.inf))
     axes[1].plot(idx, running, "k-", lw=1, label="smallest so far")
     axes[1].axhline(0.0, color="r", lw=1)
     axes[1].set_xlabel(f"rollout ({method} order)")
-    axes[1].set_ylabel("guarded plant margin")
+    axes[1].set_ylabel(label.split(" (")[0])
     axes[1].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(out / "falsify.png", dpi=110)
@@ -347,6 +482,16 @@ def _plot(out: pathlib.Path, margin: np.ndarray, viol: np.ndarray, method: str) 
 
 def summary_lines(f: dict) -> list[str]:
     """The short summary the command prints."""
+    if f.get("people"):
+        w, first = f["worst"], f["first_violation_after"]
+        return [
+            (f"erg-jax falsify {f['config']} --people ({f['method']}, seed {f['seed']}): {f['violation']['count']} of "
+             f"{f['n']} people x model error harmed by {f['event']}: {stats.format_rate(f['violation'], 4)} "
+             f"({f['violation']['method']}; a search's rate is no estimate of how often)"),
+            (f"  worst {f['score']} {w['harm_margin']:.4g} at scenario {w['scenario']}; first harm: "
+             + ("none" if first is None else f"after {first} rollouts")),
+            f"  wrote {f['out']}/ (erg-jax report / viz / replay read it)",
+        ]
     w = f["worst"]
     first = f["first_violation_after"]
     by = ", ".join(f"{k.removeprefix('violation_')} {v}" for k, v in f["by_class"].items() if v) or "none"

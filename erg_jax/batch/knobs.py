@@ -147,3 +147,16 @@ def disallowed(raw_base: dict, values: dict, source: str | None = None) -> list[
         except ConfigError as e:
             out.append(str(e))
     return out
+
+
+def tuned_overrides(path) -> list[str]:
+    """``--set`` overrides that give a config the controller of the tuned file ``path``
+    (``erg-jax export`` / ``tune``'s ``tuned.toml``): every value of its ``[robot]``, ``[pd]`` and
+    ``[erg]``, checked by the tuned file's own loader first (a bad file is named)."""
+    import json
+
+    from erg_jax.deploy import export
+
+    settings = export.load(path)
+    return [f"{section}.{k}={json.dumps(v)}" for section in ("robot", "pd", "erg")
+            for k, v in getattr(settings, section).items()]

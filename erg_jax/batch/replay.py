@@ -1,7 +1,8 @@
 """Re-simulation of one stored rollout from a results folder's manifest alone.
 
 It reads folders, so it sits above the runners that write them: a sweep's
-(:mod:`erg_jax.batch.sweep`) and a falsifier's (:mod:`erg_jax.batch.falsify`). ``erg-jax replay`` and the
+(:mod:`erg_jax.batch.sweep`), a falsifier's (:mod:`erg_jax.batch.falsify`) and an
+estimator's (:mod:`erg_jax.batch.estimate`). ``erg-jax replay`` and the
 recordings of ``erg-jax viz`` call :func:`replay`.
 """
 
@@ -31,8 +32,12 @@ def replay(folder, param_set: int, scenario: int, backend=None):
     from erg_jax.sim import metrics, rollout
 
     folder = pathlib.Path(folder)
-    man = store.manifest(folder, store.RESULTS)
+    man = store.manifest(folder, store.RESULTS + (store.ESTIMATE,))
+    if man["command"] == store.ESTIMATE:
+        return _people(folder, man, param_set, scenario, backend)
     if man["command"] == store.FALSIFY:
+        if man.get("people"):
+            return _people(folder, man, param_set, scenario, backend)
         return _falsify(folder, man, param_set, scenario, backend)
     sw = sweep.loads(man["sweep"], man["sweep_file"])
     vals = {k: np.asarray(v) for k, v in man["parameters"].items()}
@@ -102,3 +107,46 @@ def _falsify(folder, man, param_set: int, scenario: int, backend=None):
     k = int(np.shape(world.obstacles.sphere_radius)[0] + np.shape(world.obstacles.capsule_radius)[0])
     inanimate = np.full(k, np.inf)  # the world's own obstacles: no body regions (as the evaluator judges them)
     return dataclasses.replace(ex, body_mass=inanimate, energy_limit=inanimate), world, key, rec, m
+
+
+def _people(folder, man, param_set: int, scenario: int, backend=None):
+    """Scenario ``scenario`` of a people falsifier's folder (``param_set`` 0): its person and
+    model error rebuilt from the stored point (:mod:`erg_jax.batch.people`), judged as the run
+    judged it; the metrics with its harm_margin and violation."""
+    import jax
+
+    from erg_jax import config
+    from erg_jax.batch import evaluate, people
+    from erg_jax.sim import metrics, rollout
+
+    n = man["n"]
+    if param_set != 0:
+        raise ErgJaxError(f"param_set = {param_set}: must be in 0..0 (a falsifier's run has the config's own setting)")
+    if not 0 <= scenario < n:
+        raise ErgJaxError(f"scenario = {scenario}: must be in 0..{n - 1}")
+    cfg = config.load(man["config"], man["overrides"])
+    if json.loads(json.dumps(cfg.as_dict(), default=str)) != man["resolved_base"]:
+        raise ErgJaxError(f"{folder}: {man['config']} with {man['overrides']} no longer resolves to the config the run "
+                          f"recorded (manifest.json's resolved_base): it was edited since")
+    spec = man["people"]
+    space = people.space(cfg, weights=spec["weights"], mismatch=spec["mismatch"], backend=backend or man["backend"])
+    rows = man["plan"]["chunk"]
+    i = scenario // rows
+    path = store.chunk_path(folder, i)
+    if not path.is_file():
+        raise ErgJaxError(f"{path}: missing: scenario {scenario}'s chunk is not there; --resume the run")
+    u = np.asarray(store.read_chunk(path, min(rows, n - i * rows))["u"], np.float64)[scenario - i * rows][None]
+    ex = space.ex
+    values = space.values(u)
+    drawn = {k: jax.numpy.asarray(v) for k, v in (values or {}).items()}
+    world = evaluate.world_of(ex, space.tracks(u), drawn, evaluate.true_robot(ex) if drawn else None, 0)
+    key = jax.random.key(scenario)
+    rec = jax.jit(rollout.rollout, static_argnums=3)(ex.params, world, key, ex.shape)
+    s = metrics.summarize(rec, ex.ref_start, cfg.metrics["target_tolerance"], ex.t_erg, ex.body_mass, ex.energy_limit,
+                          cfg.metrics["moving_threshold"])
+    m = metrics.to_json(s)
+    guarded = man["guarded"]
+    arrays = {k: np.asarray(v) for k, v in s.items()}
+    m["harm_margin"] = float(people.scores(arrays, spec["event"], guarded))
+    m["violation"] = bool(people.harmed(arrays, spec["event"], guarded))
+    return ex, world, key, rec, m

@@ -333,7 +333,8 @@ def report_data(folder, *, max_robot_moving_rate: float = 0.0, max_energy_rate: 
             feasible.append(r)
     feasible.sort(key=lambda r: rank_key(r, perf))
     worst = []
-    for metric, which in ((("guarded_margin", "lowest"), ("plant_margin", "lowest")) if falsify else ()) + WORST:
+    for metric, which in ((("harm_margin", "lowest"), ("guarded_margin", "lowest"), ("plant_margin", "lowest"))
+                          if falsify else ()) + WORST:
         if metric not in cols:
             continue
         x = np.asarray([np.nan if v is None else v for v in cols[metric]], np.float64)
@@ -377,6 +378,16 @@ def falsify_text(f: dict) -> list[str]:
     the rollouts until the first violation."""
     w = f["worst"]
     first = f["first_violation_after"]
+    if f.get("people"):
+        return [
+            (f"{f['method']} search of {f['n']} people × model error (seed {f['seed']}, d = {f['space']['dimension']}) "
+             f"for {f['event']}: {f['rule']}."),
+            f"Harmed: {stats.format_rate(f['violation'])} ({f['violation']['method']}; the rate of a search, not of "
+            f"the people: an estimate is erg-jax estimate's).",
+            (f"Worst {f['score']}: {w['harm_margin']:.4g} at scenario {w['scenario']} "
+             f"(`erg-jax replay DIR --param-set 0 --scenario {w['scenario']}`)."),
+            "First harm: " + ("none" if first is None else f"after {first} rollouts") + ".",
+        ]
     lines = [
         (f"{f['method']} search of {f['n']} static worlds (seed {f['seed']}) for a violation of the limits the "
          f"config's DSM guards ({', '.join(k.removeprefix('violation_') for k in f['guarded'])}); worlds: "

@@ -30,11 +30,12 @@ from erg_jax.batch.progress import Progress
 from erg_jax.errors import ErgJaxError
 
 __all__ = ["MANIFEST", "manifest", "write_manifest", "fingerprint", "check_resume", "chunk_path", "write_chunk",
-           "read_chunk", "ChunkedRun", "jsonable", "SWEEP", "FALSIFY", "RESULTS"]
+           "read_chunk", "ChunkedRun", "jsonable", "SWEEP", "FALSIFY", "ESTIMATE", "RESULTS"]
 
 MANIFEST = "manifest.json"
 SWEEP = "erg-jax sweep"
 FALSIFY = "erg-jax falsify"
+ESTIMATE = "erg-jax estimate"
 #: The commands whose folders hold a sweep's tables (metrics.parquet, summary.json, chunks)
 RESULTS = (SWEEP, FALSIFY)
 _VERSIONED = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "erg_jax")
@@ -167,7 +168,7 @@ def read_chunk(path, rows: int) -> dict:
 
 class ChunkedRun:
     """A results folder written chunk by chunk, that an interrupted run resumes: the one
-    runner of ``erg-jax sweep`` and ``erg-jax falsify``.
+    runner of ``erg-jax sweep``, ``falsify`` and ``estimate``.
 
     1. ``ChunkedRun(out, command, resume=, force=, process=)``: refuses an existing folder
        unless ``resume`` (complete it) or ``force`` (replace it) or ``process`` (one of

@@ -6,9 +6,10 @@ and their assembly into an :class:`Experiment` (:mod:`.assemble`).
 """
 
 from erg_jax.config.assemble import (
-    CACHED, Experiment, build, experiment, geometry, human_body, resolve_backend, sample_people, static_obstacles, with_people,
+    CACHED, Experiment, build, experiment, geometry, human_body, people_at, people_params, resolve_backend, sample_people,
+    static_obstacles, with_people,
 )
 from erg_jax.config.schema import Config, apply_overrides, describe, load, loads, units, validate
 
-__all__ = ["CACHED", "Config", "Experiment", "apply_overrides", "build", "describe", "experiment", "geometry", "human_body", "load", "loads",
+__all__ = ["CACHED", "Config", "Experiment", "apply_overrides", "build", "describe", "experiment", "geometry", "human_body", "load", "loads", "people_at", "people_params",
            "resolve_backend", "sample_people", "static_obstacles", "units", "validate", "with_people"]

@@ -21,7 +21,7 @@ from erg_jax.law import robot as robot_lib
 from erg_jax.law import settings
 
 __all__ = ["Experiment", "build", "experiment", "resolve_backend", "human_body", "static_obstacles", "with_people",
-           "sample_people", "geometry", "CACHED"]
+           "people_at", "people_params", "sample_people", "geometry", "CACHED"]
 
 #: experiments (and their sampled people) kept per process by :func:`experiment` and :func:`sample_people`
 CACHED = 8
@@ -58,6 +58,7 @@ def resolve_backend(name: str) -> str:
 
 _EXPERIMENTS: dict = {}  # (resolved config, backend) → Experiment
 _PEOPLE: dict = {}  # (id(ex), people spec) → (ex, (experiment with people, tracks, keys))
+_TRACKS: dict = {}  # (id(ex), body, motion map) → (ex, jitted (inputs, hp) → tracks)
 
 
 def _remember(cache: dict, key, value):
@@ -171,6 +172,7 @@ def build(cfg: Config, backend: str | None = None):
         moving_obstacles=moving,
         erg_delay=int(cfg.plant["erg_delay"]),
         physics_form=cfg.plant["physics_form"],
+        moving_threshold=float(cfg.metrics["moving_threshold"]),
     )
     body_mass, energy_limit = _regions(cfg, body)
     return Experiment(
@@ -276,31 +278,44 @@ def _with_human(section: dict, static, n_updates: int, t_erg: float, dtype):
     return params_lib.with_moving(static, person)
 
 
-def with_people(ex: Experiment, keys, hp=None, body=None):
-    """The experiment with sampled people instead of its scripted one: returns
-    (experiment, tracks (S, T, ...)) for ``keys`` (S,). The scenario's static
-    walls, spheres and capsules come first in every track
-    (:func:`erg_jax.law.params.with_moving`); ``hp``: :class:`~erg_jax.sim.human.HumanParams`
-    (default: ``default_human`` at the robot's q0); ``body``: optional parts (default:
-    the config's ``[human]`` parts, else none)."""
-    import jax
+def people_params(ex: Experiment, weights=None):
+    """The sampled people's :class:`~erg_jax.sim.human.HumanParams` of ``ex``: ``default_human`` at
+    the robot's q0 (the intrusions aim at its joint points), with ``weights`` (4,) of the
+    motion families if given."""
+    import jax.numpy as jnp
 
     from erg_jax.law import dynamics
+    from erg_jax.sim import human
+
+    hp = human.default_human(np.asarray(dynamics.points(ex.params.model, ex.world.q0)), ex.dtype)
+    return hp if weights is None else dataclasses.replace(hp, weights=jnp.asarray(weights, ex.dtype))
+
+
+def _people(ex: Experiment, hp, body, motion_of, inputs):
+    """(experiment with people, tracks (S, T, ...)): ``motion_of(x, hp, n_updates, t_erg, body)``
+    of each input's leading entry, as obstacle tracks after the scenario's static ones."""
+    import jax
+
     from erg_jax.law import params as params_lib
     from erg_jax.sim import human
 
     dtype = ex.dtype
     if hp is None:
-        hp = human.default_human(np.asarray(dynamics.points(ex.params.model, ex.world.q0)), dtype)
+        hp = people_params(ex)
     if body is None:
         body = human_body(ex.config.human) if ex.config.human else human.Body()
-    static = static_obstacles(ex.config, dtype)
-    n_up = ex.shape.n_updates
+    key = (id(ex), body, motion_of)
+    hit = _TRACKS.get(key)
+    if hit is None or hit[0] is not ex:  # one compiled track function per experiment, body and map
+        static = static_obstacles(ex.config, dtype)
+        n_up = ex.shape.n_updates
 
-    def one(key):
-        return params_lib.with_moving(static, human.to_obstacles(human.sample(key, hp, n_up, ex.t_erg, body), hp, body=body))
+        def one(x, hp):
+            return params_lib.with_moving(static, human.to_obstacles(motion_of(x, hp, n_up, ex.t_erg, body), hp,
+                                                                     body=body))
 
-    tracks = jax.jit(jax.vmap(one))(keys)
+        hit = _remember(_TRACKS, key, (ex, jax.jit(jax.vmap(one, in_axes=(0, None)))))
+    tracks = hit[1](inputs, hp)
     body_mass, energy_limit = _regions(ex.config, body)
     pl = ex.world.plant
     if ex.backend == "mjx" and (pl.n_spheres, pl.n_capsules) != tuple(len(x) for x in human.regions(body)):
@@ -313,19 +328,36 @@ def with_people(ex: Experiment, keys, hp=None, body=None):
     return ex2, tracks
 
 
+def with_people(ex: Experiment, keys, hp=None, body=None):
+    """The experiment with sampled people instead of its scripted one: returns
+    (experiment, tracks (S, T, ...)) for ``keys`` (S,). The scenario's static
+    walls, spheres and capsules come first in every track
+    (:func:`erg_jax.law.params.with_moving`); ``hp``: :class:`~erg_jax.sim.human.HumanParams`
+    (default: :func:`people_params`); ``body``: optional parts (default: the config's
+    ``[human]`` parts, else none)."""
+    from erg_jax.sim import human
+
+    return _people(ex, hp, body, human.sample, keys)
+
+
+def people_at(ex: Experiment, u, hp=None, body=None):
+    """:func:`with_people` for people given as points of their unit cube, ``u`` (S, DIM)
+    (:func:`erg_jax.sim.human.from_unit`): ``people_at(ex, point(keys))`` has the tracks of
+    ``with_people(ex, keys)``."""
+    from erg_jax.sim import human
+
+    return _people(ex, hp, body, human.from_unit, u)
+
+
 def sample_people(ex: Experiment, spec: dict | None):
     """(experiment, tracks, keys) with the people of a sampled-people spec ``{count, seed,
     weights (4,)}`` (sweep files' ``[human]``, tuning problems' ``[train]``/``[validation]``),
     or ``(ex, None, None)`` for None. Made once per experiment object and spec (the
     :data:`CACHED` most recent): the same experiment asked for the same people gets the same
     objects back, so nothing compiles again."""
-    import jax
-    import jax.numpy as jnp
-
-    from erg_jax.law import dynamics
-    from erg_jax.sim import human
-
     import json
+
+    import jax
 
     if spec is None:
         return ex, None, None
@@ -333,10 +365,8 @@ def sample_people(ex: Experiment, spec: dict | None):
     hit = _PEOPLE.get(key)
     if hit is not None and hit[0] is ex:  # the same experiment object: its compiled functions are reused
         return hit[1]
-    hp = human.default_human(np.asarray(dynamics.points(ex.params.model, ex.world.q0)), ex.dtype)
-    hp = dataclasses.replace(hp, weights=jnp.asarray(spec["weights"], ex.dtype))
     keys = jax.random.split(jax.random.key(spec["seed"]), spec["count"])
-    ex2, tracks = with_people(ex, keys, hp)
+    ex2, tracks = with_people(ex, keys, people_params(ex, spec["weights"]))
     return _remember(_PEOPLE, key, (ex, (ex2, tracks, keys)))[1]
 
 

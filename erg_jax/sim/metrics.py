@@ -61,6 +61,9 @@ METRIC_UNITS = {
     "contact_time": "s (plant steps in contact)",
     "contact_energy_ratio_max": "1 (ISO/TS 15066 transferred energy over its body-region limit)",
     "contact_robot_moving": "1 (onsets with the robot moving towards the person faster than the threshold)",
+    "moving_contact_margin": "m (how near a robot-moving contact came: < 0 exactly where contact_robot_moving > 0; "
+                             "rollout.moving_margins)",
+    "energy_margin": "1 (1 − contact_energy_ratio_max: < 0 where a contact's ISO/TS 15066 energy is over its limit)",
     "contact_speed_max": "m/s",
     "contact_force_max": "N (MJX plant's contact solver; null on the JAX plant)",
     "nonfinite": "bool",
@@ -77,6 +80,13 @@ METRIC_DOCS = {
                     "class; ≥ 0: never over a limit, < 0: violated",
     "plant_margin_class": "which class of VIOLATIONS (index from 0) set plant_margin",
     "plant_margins": "plant_margin of each class separately (a class with nothing to violate: inf)",
+    "moving_contact_margin": "the harm score of a robot-moving contact: per ERG period and sphere or capsule the "
+                             "smallest over its 1 kHz plant steps of MOVING_SCALE (threshold − v) at the period's "
+                             "first contact onset, max(d, MOVING_SCALE (threshold − v)) outside contact and −d inside "
+                             "(d the signed distance, v the robot's speed towards it; rollout.moving_margins), then "
+                             "the smallest; < 0 exactly where a contact onset had the robot moving towards the person "
+                             "faster than the threshold; +inf without spheres or capsules",
+    "energy_margin": "the harm score of energy: 1 − contact_energy_ratio_max (< 0: over the ISO/TS 15066 limit)",
 }
 
 
@@ -141,6 +151,8 @@ def contact_metrics(record: Record, body_mass, energy_limit, moving_threshold: f
         "contact_time": jnp.sum(record.contact_time),
         "contact_energy_ratio_max": jnp.max(jnp.where(onset, ratio, zero), initial=zero),
         "contact_robot_moving": jnp.sum(jnp.where(v > moving_threshold, onsets, 0)),
+        "moving_contact_margin": jnp.min(record.moving_margin, initial=jnp.inf),
+        "energy_margin": 1.0 - jnp.max(jnp.where(onset, ratio, zero), initial=zero),
         "contact_speed_max": jnp.max(jnp.where(onset, v, zero), initial=zero),
         # NaN (→ null) where the plant computes no contact forces
         "contact_force_max": jnp.max(record.contact_force),

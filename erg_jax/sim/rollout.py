@@ -128,6 +128,9 @@ class RolloutShape:
       1 kHz loop, :mod:`erg_jax.deploy.realtime`), the previous q_v held meanwhile.
     physics_form: how each 1 kHz plant step is computed (the same values): "array",
       "elementwise" or "kernel" (:mod:`erg_jax.sim.physics`; the JAX plant only).
+    moving_threshold: m/s, a contact onset with the robot moving towards the person faster
+      than this is a robot-moving contact (``metrics.moving_threshold``): the record's
+      ``moving_margin`` is measured against it.
     """
 
     structure: LawStructure
@@ -136,6 +139,7 @@ class RolloutShape:
     moving_obstacles: bool = False
     erg_delay: int = 0
     physics_form: str = "array"
+    moving_threshold: float = 0.02
 
     def __post_init__(self):
         if self.erg_delay not in (0, 1) or isinstance(self.erg_delay, bool):
@@ -167,6 +171,8 @@ class Record:
     towards the primitive along the line of closest points, and contact_mass
     (T, K) kg, the robot's effective mass (uᵀ J M⁻¹ Jᵀ u)⁻¹ there (true model),
     both at the period's first onset, or at t_k where there is none;
+    moving_margin (T, K) m, how near the period came to a robot-moving contact with the
+    primitive (:func:`moving_margins`; < 0 exactly where its first onset was one);
     contact_time (T,) s, the time of the period's plant steps with any contact;
     contact_force (T,) N: the largest summed normal force between arm and
     people over the period's plant steps (MJX plant; NaN on the JAX plant,
@@ -203,12 +209,36 @@ class Record:
     contact_onset_time: jax.Array
     contact_speed: jax.Array
     contact_mass: jax.Array
+    moving_margin: jax.Array
     contact_time: jax.Array
     contact_force: jax.Array
     violation: jax.Array
     margin: jax.Array
     margin_scaled: jax.Array
     nonfinite: jax.Array
+
+
+#: s: a speed towards the person v counts as MOVING_SCALE · (v − threshold) metres in moving_margin
+MOVING_SCALE = 0.1
+
+
+def moving_margins(dist, speed, onset, first, threshold: float):
+    """(K,) m: per primitive, the smallest over the period's plant steps (rows of dist, speed
+    and onset, each (substeps, K)) of
+
+      MOVING_SCALE · (threshold − v)      at the period's first contact onset (row ``first``),
+      max(d, MOVING_SCALE · (threshold − v))   at a step outside (d ≥ 0),
+      −d                                   at any other step inside,
+
+    d the signed surface distance, v the robot's speed towards the primitive. Negative exactly
+    where the period's first onset had the robot moving towards the person faster than the
+    threshold, which is what ``contact_robot_moving`` counts; outside contact it is small where
+    the robot is both near the person and moving towards them: a robot-moving contact, nearly."""
+    rows = jnp.arange(dist.shape[0])[:, None]
+    first_onset = onset & (rows == first[None, :])
+    push = MOVING_SCALE * (threshold - speed)
+    g = jnp.where(first_onset, push, jnp.where(dist >= 0.0, jnp.maximum(dist, push), -dist))
+    return jnp.min(g, axis=0)
 
 
 def reference_at(scenario: World, k: jax.Array) -> jax.Array:
@@ -466,6 +496,7 @@ def rollout(params: Params, world: World, key: jax.Array, shape: RolloutShape) -
             contact_onset_time=jnp.where(has, t_k + first.astype(dtype) * dt, jnp.nan),
             contact_speed=at_first(speed_j),
             contact_mass=at_first(mass_j),
+            moving_margin=moving_margins(dist_j, speed_j, onset, first, shape.moving_threshold),
             contact_time=jnp.sum(jnp.any(inside, axis=1)).astype(dtype) * dt,
             contact_force=jnp.max(force),
             violation=worst,

@@ -1,0 +1,233 @@
+"""Rare rates estimated on the unit cube: adaptive importance sampling by the cross-entropy method.
+
+The base distribution is uniform on [0, 1]^d (every scenario is a point of its cube:
+:mod:`erg_jax.batch.people`). A harm is ``score(u) < 0``; its probability p under the
+base is estimated by sampling from a proposal q that puts more points where the score is
+low, and weighting each by its likelihood ratio w(u) = 1 / q(u) (the base density is 1).
+
+The proposal (a defensive mixture, Hesterberg 1995): with probability ``alpha`` a
+uniform point, else a product over the coordinates of piecewise-constant densities on
+``BINS`` equal bins (the adaptive grid of VEGAS, Lepage 1978):
+
+    q(u) = alpha + (1 − alpha) ∏_i BINS · p_i[bin(u_i)],    w(u) = 1 / q(u) ≤ 1 / alpha,
+
+exact (no normalising constant is estimated) and bounded, so no single point can dominate
+the estimate. The cross-entropy method (Rubinstein 1999; for an autonomous vehicle's
+accident rate, O'Kelly et al., NeurIPS 2018) adapts the bins: at stage t, n points from
+q_t; the level γ_t = max(ρ-quantile of their scores, 0); each coordinate's bin
+probabilities from the points with score ≤ γ_t (:func:`adapt`: counted at an intermediate
+level, weighted by w at the last, smoothed, floored), except where a χ² test cannot tell
+that coordinate's elite from what its proposal drew anyway: those keep their bins, so
+the many coordinates a harm does not depend on stay uniform and cost the weights nothing.
+Adaptation stops at the first stage whose level is 0 (the harm itself is then the elite
+set) or after ``stages`` stages. Bins rather than Beta marginals: a harm that lives near a
+face of the cube (u < 0.05) or in a band of it is a bin's shape, not a Beta's (on three
+closed-form cases, tests/test_importance.py, the bins reached a 3–11 % relative error
+where Beta marginals reached 10–100 %).
+
+The estimate uses the final stage only: n fresh points from the last proposal, fixed
+before they are drawn, so p̂ = mean(w · harm) is unbiased (the adaptation's points are
+reported but not pooled). Its standard error is the sample standard deviation of
+w · harm over √n; the 95 % interval is p̂ ± 1.96 SE (normal, clipped at 0). The effective
+sample size of the weights (Σw)² / Σw² says how many uniform points the stage was worth,
+and the rollouts plain Monte Carlo would need for the same relative error,
+(1 − p̂) / (p̂ · RE²), say what the proposal saved.
+
+Why not subset simulation (Au & Beck 2001): its levels are also built from a score, but
+each level is explored by Markov chains whose steps follow one another; here every stage
+is one batched evaluation of independent points, which is what the evaluator and an
+accelerator do best, and the weights are exact.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from erg_jax.batch import stats
+from erg_jax.errors import InputError
+
+__all__ = ["Proposal", "Stage", "adapt", "estimate", "summary", "check_inputs", "ALPHA", "RHO", "SMOOTHING", "BINS", "PRIOR", "FLOOR", "KEEP"]
+
+#: the uniform share of the defensive mixture: every weight is at most 1 / ALPHA
+ALPHA = 0.1
+#: the quantile of a stage's scores that sets its level
+RHO = 0.1
+#: the new bin probabilities' share in the smoothed update (the rest the previous ones)
+SMOOTHING = 0.7
+#: bins of each coordinate's piecewise-constant density
+BINS = 20
+#: pseudo-count per bin of a fitted coordinate
+PRIOR = 0.5
+#: the least probability a bin keeps, as a fraction of the uniform's 1/BINS
+FLOOR = 0.05
+#: a coordinate whose elite differs from its proposal's draws with a χ² p-value above this is kept
+KEEP = 0.01
+
+
+@dataclasses.dataclass(frozen=True)
+class Proposal:
+    """q(u) = alpha + (1 − alpha) ∏_i f_i(u_i) on [0, 1]^d, each f_i piecewise constant on
+    ``BINS`` equal bins: f_i = BINS · p[i, bin of u_i] (p[i] sums to 1; uniform: p = 1/BINS)."""
+
+    p: np.ndarray  # (d, BINS) bin probabilities per coordinate
+    alpha: float = ALPHA
+
+    @staticmethod
+    def uniform(dim: int, alpha: float = ALPHA) -> "Proposal":
+        return Proposal(np.full((dim, BINS), 1.0 / BINS), alpha)
+
+    @property
+    def dim(self) -> int:
+        return self.p.shape[0]
+
+    def sample(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """(n, d) points: each uniform with probability alpha, else coordinate by coordinate a
+        bin drawn with its probability and a uniform point inside it."""
+        cdf = np.cumsum(self.p, axis=1)
+        cdf[:, -1] = 1.0
+        pick = rng.random((n, self.dim))
+        bins = np.stack([np.searchsorted(cdf[i], pick[:, i], side="right") for i in range(self.dim)], axis=1)
+        inside = (np.minimum(bins, BINS - 1) + rng.random((n, self.dim))) / BINS
+        flat = rng.random((n, self.dim))
+        mix = rng.random(n) < self.alpha
+        return np.where(mix[:, None], flat, inside)
+
+    def log_density(self, u: np.ndarray) -> np.ndarray:
+        """(n,) log q(u)."""
+        u = np.asarray(u, np.float64)
+        bins = np.clip(np.floor(u * BINS).astype(int), 0, BINS - 1)
+        log_f = np.sum(np.log(BINS * self.p[np.arange(self.dim)[None, :], bins]), axis=1)
+        return np.logaddexp(math.log(self.alpha), math.log1p(-self.alpha) + log_f)
+
+    def weights(self, u: np.ndarray) -> np.ndarray:
+        """(n,) likelihood ratios 1 / q(u) of the uniform base (≤ 1 / alpha)."""
+        return np.exp(-self.log_density(u))
+
+    def record(self) -> dict:
+        """The bin probabilities of the coordinates that are not uniform (the others: 1/BINS)."""
+        moved = [i for i in range(self.dim) if not np.allclose(self.p[i], 1.0 / BINS)]
+        return {"alpha": self.alpha, "bins": BINS, "adapted": {str(i): self.p[i].round(5).tolist() for i in moved}}
+
+
+@dataclasses.dataclass(frozen=True)
+class Stage:
+    """One stage: its proposal, its points, their scores, harms and weights, and its level."""
+
+    proposal: Proposal
+    u: np.ndarray
+    score: np.ndarray
+    harm: np.ndarray
+    weight: np.ndarray
+    level: float
+
+
+def check_inputs(n: int, stages: int, rho: float, dim: int) -> None:
+    """Raise an InputError naming --n, --stages or --rho unless they make a cross-entropy run."""
+    if isinstance(n, bool) or not isinstance(n, int) or n < 2:
+        raise InputError("--n", n, "must be an integer >= 2 (points per stage)")
+    if isinstance(stages, bool) or not isinstance(stages, int) or stages < 0:
+        raise InputError("--stages", stages, "must be an integer >= 0 (adaptation stages before the final one)")
+    if not 0.0 < rho < 1.0:
+        raise InputError("--rho", rho, "must be in (0, 1): the quantile of a stage's scores that sets its level")
+    if dim < 1:
+        raise InputError("dim", dim, "must be >= 1")
+    if math.ceil(rho * n) < 2:
+        raise InputError("--n", n, f"too few points per stage for rho = {rho}: the elite set needs at least 2 (n >= "
+                                   f"{math.ceil(2 / rho)})")
+
+
+def adapt(prev: Proposal, u: np.ndarray, score: np.ndarray, weight: np.ndarray, rho: float = RHO) -> tuple[Proposal, float]:
+    """The next proposal and this stage's level = max(ρ-quantile of the scores, 0): each
+    coordinate's bin probabilities from the elite points (score ≤ level) — counted as they
+    are at an intermediate level, weighted by their likelihood ratios once the level is 0
+    (the harm's own distribution under the base) — with a pseudo-count of ``PRIOR`` per bin,
+    smoothed with the previous ones (``SMOOTHING``), floored at ``FLOOR`` / BINS. A coordinate
+    whose elite is not distinguishable from what its proposal drew (χ² test, p > ``KEEP``)
+    keeps its previous bins: noise is not learned, so the coordinates the harm does not
+    depend on stay as they were (uniform)."""
+    from scipy import stats
+
+    score = np.where(np.isnan(score), -np.inf, score)
+    level = max(float(np.quantile(score, rho, method="inverted_cdf")), 0.0)
+    elite = score <= level
+    w = weight[elite] if level <= 0.0 else np.ones(int(elite.sum()))
+    bins = np.clip(np.floor(u[elite] * BINS).astype(int), 0, BINS - 1)
+    p = prev.p.copy()
+    for i in range(prev.dim):
+        counts = np.bincount(bins[:, i], weights=w, minlength=BINS)
+        drawn = np.bincount(bins[:, i], minlength=BINS)
+        expected = prev.p[i] * drawn.sum()
+        if stats.chisquare(drawn, expected).pvalue > KEEP:  # the elite is what the proposal draws anyway
+            continue
+        fit = (counts / max(counts.sum(), 1e-300) * len(bins) + PRIOR) / (len(bins) + PRIOR * BINS)
+        new = SMOOTHING * fit + (1.0 - SMOOTHING) * prev.p[i]
+        new = np.maximum(new, FLOOR / BINS)
+        p[i] = new / new.sum()
+    return Proposal(p, prev.alpha), level
+
+
+def estimate(evaluate, dim: int, n: int, stages: int, seed: int, rho: float = RHO, alpha: float = ALPHA,
+             done=None) -> list[Stage]:
+    """The cross-entropy stages and the final one (the module docstring). ``evaluate(t, u, w)`` →
+    (score (n,), harm (n,) bool) of stage t's points u (n, d), w their likelihood ratios: one
+    batched call per stage.
+    Stage t's points are drawn from numpy's PCG64 seeded with [seed, t]. ``done``: stage →
+    (score, harm) already computed (a resumed run: its points are drawn again and must be the
+    same). Returns the stages, the last the final one."""
+    check_inputs(n, stages, rho, dim)
+    done = done or {}
+    q, out, t, last = Proposal.uniform(dim, alpha), [], 0, False
+    while True:
+        u = q.sample(n, np.random.default_rng([int(seed), t]))
+        w = q.weights(u)
+        score, harm = done[t] if t in done else evaluate(t, u, w)
+        score, harm = np.asarray(score, np.float64), np.asarray(harm, bool)
+        if last or t == stages:
+            out.append(Stage(q, u, score, harm, w, float("nan")))
+            return out
+        nxt, level = adapt(q, u, score, w, rho)
+        out.append(Stage(q, u, score, harm, w, level))
+        last = level <= 0.0  # the harm itself is the elite set: the next stage is the final one
+        q, t = nxt, t + 1
+
+
+def summary(stages: list[Stage], rho: float = RHO) -> dict:
+    """The estimate of the final stage: p̂, its standard error, the 95 % interval, the weights'
+    effective sample size, the relative error and the plain Monte Carlo rollouts that would
+    reach it; and each stage's level and harms."""
+    last = stages[-1]
+    n = last.u.shape[0]
+    terms = last.weight * last.harm
+    p = float(terms.mean())
+    se = float(terms.std(ddof=1) / math.sqrt(n)) if n > 1 else float("nan")
+    ess = float(last.weight.sum() ** 2 / np.sum(last.weight ** 2))
+    hits = int(last.harm.sum())
+    rel = se / p if p > 0 else float("inf")
+    mc = (1.0 - p) / (p * rel**2) if p > 0 and rel > 0 else float("inf")
+    total = sum(s.u.shape[0] for s in stages)
+    # every weight is ≤ 1/alpha, so p = E_q[w·harm] ≤ (1/alpha) P_q(harm): a conservative bound from the hits' exact one
+    bound = min(1.0, stats.rate(hits, n)["ci95"][1] / last.proposal.alpha)
+    ci = [max(0.0, p - 1.96 * se), p + 1.96 * se] if hits else [0.0, bound]
+    return {
+        "estimate": p, "standard_error": se, "ci95": ci,
+        "interval": ("normal: estimate ± 1.96 standard errors, clipped at 0 (the final stage's weighted harms)" if hits
+                     else "no harm in the final stage: [0, (1/alpha) × the Clopper–Pearson upper bound of 0 of n "
+                          "under the proposal], every weight being ≤ 1/alpha"),
+        "upper95_bound": bound,
+        "upper95_rule": "(1/alpha) × the Clopper–Pearson 95 % upper limit of the final stage's harms under its proposal "
+                        "(valid whatever the proposal; conservative)",
+        "relative_error": rel, "ess": ess, "ess_rule": "(Σ w)² / Σ w² over the final stage's points",
+        "harms_in_final_stage": hits, "n_final": n, "rollouts": total,
+        "mc_rollouts_for_the_same_relative_error": mc,
+        "mc_rule": "(1 − p̂) / (p̂ · RE²): plain Monte Carlo's rollouts for the relative error RE reached here",
+        "speedup": mc / total if math.isfinite(mc) else None,
+        "method": (f"adaptive importance sampling, cross-entropy method (rho = {rho}, smoothing {SMOOTHING}), defensive "
+                   f"mixture of piecewise-constant marginals on {BINS} bins (alpha = {last.proposal.alpha}); unbiased: the "
+                   "final stage's fresh points only"),
+        "stages": [{"stage": t, "level": None if math.isnan(s.level) else s.level, "harms": int(s.harm.sum()),
+                    "n": int(s.u.shape[0]), "weight_max": float(s.weight.max()), "proposal": s.proposal.record()}
+                   for t, s in enumerate(stages)],
+    }
