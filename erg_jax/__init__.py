@@ -56,6 +56,7 @@ batch, ``erg_jax.batch`` (many rollouts)
   ``replay``      one stored rollout of a results folder re-simulated from its manifest
   ``problem``     tuning problems: the file format and its validation
   ``refine``      gradient refinement of a tuning result (Adam through the rollouts)
+  ``racing``      a candidate's evidence grown only while it can still win: exact bounds, F-Race elimination
   ``tune``        tuning problems searched (CMA-ES / Sobol), validated, exported
   ``guide_budget``  how much the guide measures: candidates, people, draws and worlds per ``--budget``
   ``guide_measure``  the steps' shared measurements: q_v's chattering, PD step responses, flange stiffness, update time

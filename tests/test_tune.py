@@ -314,3 +314,57 @@ def test_bad_mismatch_in_a_tuning_problem_is_named(tmp_path):
     path.write_text(text.replace("[search]", "[mismatch]\nsensing_delay = { min = 0.0, max = 0.025 }\n[search]"))
     with pytest.raises(ErgJaxError, match=r"mismatch.sensing_delay.max = 0.025: must be a whole multiple"):
         tune.load(path)
+
+
+RACING = """
+name = "tiny-race"
+base = "{base}"
+overrides = ["scenario.duration=0.6", "human.start=0.0", "human.peak_speed=2.0"]
+[free]
+"erg.kappa_s" = {{ min = 40.0, max = 400.0, scale = "log" }}
+"erg.zeta_s" = {{ min = 0.2, max = 0.6 }}
+[objective]
+metric = "tracking_error_integral"
+[constraints]
+max_robot_moving_rate = 0.5
+max_static_rate = 0.5
+[train]
+count = 8
+seed = 3
+[validation]
+count = 2
+seed = 1003
+[search]
+method = "cmaes"
+population = 4
+generations = 1
+racing = true
+race_start = 4
+"""
+
+
+def test_a_racing_tuner_bounds_its_rates_and_counts_its_rollouts(tmp_path):
+    """The race's record against candidates.parquet: each candidate's scenarios and exact upper
+    bounds (Clopper–Pearson one-sided 95 % of its harms), the winner certified (every bound within
+    its maximum), the rollouts spent at most the exhaustive ones."""
+    from erg_jax.batch import stats
+
+    path = tmp_path / "p.toml"
+    path.write_text(RACING.format(base=ROOT / "configs" / "exp5.toml"))
+    pb = tune.load(path)
+    assert pb.racing and pb.rates(["violation_torque"]).max_robot_moving == 0.5
+    res = tune.run(pb, tmp_path / "out", quiet=True)
+    race = res["racing"]
+    cands = pq.read_table(tmp_path / "out" / "candidates.parquet").to_pydict()
+    assert race["rollouts"] == sum(int(s) for s in cands["scenarios_seen"]) <= race["exhaustive_rollouts"] == 4 * 8
+    for i in range(4):
+        n = int(cands["scenarios_seen"][i])
+        assert cands["robot_moving_upper95"][i] >= stats.one_sided(0, n)[1] - 1e-12
+    best = res["best_on_training"]
+    assert best["feasible"] and best["scenarios_seen"] == 8
+    assert best["robot_moving_upper95"] <= 0.5 and best["static_upper95"] <= 0.5
+    text = RACING.format(base=ROOT / "configs" / "exp5.toml")
+    with pytest.raises(ErgJaxError, match=r"search.race_start = 40: must be at most train.count = 8"):
+        tune.loads(text.replace("race_start = 4", "race_start = 40"), str(path))
+    with pytest.raises(ErgJaxError, match=r"search.adversary = 5: needs racing = true"):
+        tune.loads(text.replace("racing = true", "adversary = 5"), str(path))

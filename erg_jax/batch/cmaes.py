@@ -47,8 +47,8 @@ class Search:
     def __init__(self, dim: int, mean, sigma: float, population: int, seed: int):
         from cmaes import CMA
 
-        if isinstance(population, bool) or not isinstance(population, int) or population < 2:
-            raise InputError("population", population, "must be an integer >= 2")
+        if isinstance(population, bool) or not isinstance(population, int) or population < 4:
+            raise InputError("population", population, "must be an integer >= 4 (the cmaes library's weights need at least 4)")
         mean = np.clip(np.asarray(mean, np.float64).reshape(dim), 0.0, 1.0)
         self.dim, self.population = int(dim), int(population)
         self._cma = CMA(mean=mean, sigma=float(sigma), bounds=np.tile([0.0, 1.0], (self.dim, 1)),

@@ -85,8 +85,8 @@ def _check_inputs(n, method, seed, chunk, population) -> None:
         raise InputError("--seed", seed, "must be an integer >= 0")
     if chunk is not None and (isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1):
         raise InputError("--chunk", chunk, "must be a positive number of rollouts")
-    if population is not None and (isinstance(population, bool) or not isinstance(population, int) or population < 2):
-        raise InputError("population", population, "must be an integer >= 2")
+    if population is not None and (isinstance(population, bool) or not isinstance(population, int) or population < 4):
+        raise InputError("population", population, "must be an integer >= 4 (CMA-ES: the cmaes library's weights need at least 4)")
 
 
 def _digest(*arrays) -> str:

@@ -156,16 +156,18 @@ class Space:
             out.update({f"mismatch.{k}": np.asarray(v) for k, v in values.items()})
         return out
 
-    def evaluate(self, params, u: np.ndarray, idx, chunk: int | None = None) -> dict:
+    def evaluate(self, params, u: np.ndarray, idx=None, chunk: int | None = None, keys=None) -> dict:
         """Metrics [P, S] of the parameter sets ``params`` (a leading axis P) on the scenarios
         of points ``u`` (S, dim): one batched :func:`erg_jax.batch.evaluate.evaluate` call;
-        ``idx`` (S,) the scenarios' global indices (their rollout keys: ``key(i)``)."""
+        ``idx`` (S,) the scenarios' global indices (their rollout keys: ``key(i)``), or the
+        ``keys`` themselves (a sampled set's: ``split(key(seed), count)``)."""
         import jax
         import jax.numpy as jnp
 
         from erg_jax.batch import evaluate
 
-        keys = jax.vmap(jax.random.key)(jnp.asarray(np.asarray(idx, np.int64)))
+        if keys is None:
+            keys = jax.vmap(jax.random.key)(jnp.asarray(np.asarray(idx, np.int64)))
         return evaluate.evaluate(self.ex, params, self.tracks(u), keys, mismatch=self.values(u), chunk=chunk)
 
 

@@ -16,7 +16,7 @@ import tomllib
 from erg_jax.batch import knobs, ranking, sections
 from erg_jax.batch.limits import FAIL_SAFE, STATIC
 from erg_jax.errors import ErgJaxError
-from erg_jax.fields import Checker, Field, Section, integer, number, section, table, text
+from erg_jax.fields import Checker, Field, Section, flag, integer, number, section, table, text
 from erg_jax.sim import mismatch as mismatch_lib
 
 __all__ = ["Problem", "load", "loads", "raw_base", "STATIC_SETS", "TRAIN", "OBJECTIVE", "CONSTRAINTS", "SEARCH"]
@@ -50,6 +50,20 @@ def _check_constraints(o: dict, c: Checker, prefix: str) -> None:
 def _check_search(o: dict, c: Checker, prefix: str) -> None:
     if o["method"] not in ("cmaes", "sobol"):
         c.fail(f"{prefix}.method", o["method"], "must be 'cmaes' or 'sobol'")
+    from erg_jax.batch import people
+
+    if o["adversary_event"] not in people.EVENTS:
+        c.fail(f"{prefix}.adversary_event", o["adversary_event"], f"must be one of {list(people.EVENTS)}")
+    if o["adversary"] and not o["racing"]:
+        c.fail(f"{prefix}.adversary", o["adversary"], "needs racing = true (the adversary's people are the race's "
+               "hard scenarios)")
+
+
+def _check_estimate(o: dict, c: Checker, prefix: str) -> None:
+    from erg_jax.batch import people
+
+    if o["event"] not in people.EVENTS:
+        c.fail(f"{prefix}.event", o["event"], f"must be one of {list(people.EVENTS)}")
 
 
 OBJECTIVE = Section("objective", "what the search minimises (a mean over the training motions)", [
@@ -62,16 +76,33 @@ CONSTRAINTS = Section("constraints", "what makes a candidate feasible (Deb's rul
     number("max_robot_moving_rate", 0.0, "1", "largest allowed rate of contacts with the robot moving", ge=0.0, le=1.0),
     number("max_energy_over_limit_rate", 0.0, "1", "largest allowed rate of contacts over the ISO/TS 15066 energy",
            ge=0.0, le=1.0),
+    number("max_static_rate", 0.0, "1", "with racing: largest allowed rate of scenarios with a static violation",
+           ge=0.0, le=1.0),
 ], check=_check_constraints)
 
 SEARCH = Section("search", "how the free parameters are searched", [
     text("method", "cmaes", "cmaes (CMA-ES) or sobol (space-filling baseline)"),
-    integer("population", 16, "candidates", "candidates per generation", ge=2),
+    integer("population", 16, "candidates", "candidates per generation (CMA-ES: at least 4)", ge=4),
     integer("generations", 8, "", "generations", ge=1),
     integer("seed", 0, "", "seed of the search", ge=0),
     integer("refine_steps", 0, "steps", "Adam steps on the gradient from the best feasible candidate", ge=0),
     number("refine_lr", 0.02, "unit-cube units", "Adam step size", gt=0.0, le=1.0),
+    flag("racing", False, "race each generation over the training people (erg_jax.batch.racing): the constraints' "
+         "rates bounded by their exact upper 95 % bounds, evidence added only to candidates still in contention"),
+    integer("race_start", 8, "scenarios", "racing: the training scenarios of the first round (then doubled)", ge=2),
+    integer("adversary", 0, "rollouts", "racing: a people adversary's budget per generation against the best so "
+            "far (CMA-ES on the people x model-error cube); 0: none", ge=0),
+    integer("adversary_keep", 2, "people", "racing: the adversary's worst people that join the race's hard "
+            "scenarios (never to be harmed) each generation", ge=1),
+    text("adversary_event", "robot_moving_contact", "racing: the harm the adversary searches for"),
 ], check=_check_search)
+
+ESTIMATE = Section("estimate", "the chosen setting's harm rate estimated (erg-jax estimate's importance sampling)", [
+    text("event", "robot_moving_contact", "the harm"),
+    integer("n", 256, "rollouts", "points per stage", ge=20),
+    integer("stages", 4, "stages", "adaptation stages at most", ge=0),
+    integer("seed", 0, "", "seed of the estimate's points", ge=0),
+], check=_check_estimate)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,6 +126,7 @@ def _top() -> Section:
         _PeopleOrTrain("validation", None, "table", "", "the validation motions, never seen by the search"),
         section(mismatch_lib.MISMATCH, "model error, one draw per motion (absent: the base config's plant and sensing)"),
         Field("search", {}, "section", "", SEARCH.doc, sub=SEARCH),
+        Field("estimate", None, "section", "", ESTIMATE.doc + " (absent: not run)", sub=ESTIMATE),
         Field("run", {}, "section", "", sections.RUN.doc, sub=sections.RUN),
     ])
 
@@ -122,6 +154,13 @@ class Problem:
     maximize: str = ""  # a free parameter to maximise instead of a metric to minimise (guideline 6)
     mismatch: dict | None = None  # checked [mismatch] spec (mismatch.MISMATCH), or None
     chunk: int | None = None  # [run] chunk: rollouts per compiled call (None: as many as fit)
+    max_static_rate: float = 0.0  # with racing: the largest allowed rate of scenarios with a static violation
+    racing: bool = False  # [search] racing (erg_jax.batch.racing)
+    race_start: int = 8
+    adversary: int = 0  # [search] adversary: rollouts per generation of a people adversary (racing)
+    adversary_keep: int = 2
+    adversary_event: str = "robot_moving_contact"
+    estimate: dict | None = None  # [estimate]: the chosen setting's harm rate by importance sampling, or None
 
     @property
     def validation_people(self) -> dict | None:
@@ -132,6 +171,13 @@ class Problem:
         """The problem's constraints, ``guarded`` being the limits its base config's DSM guards."""
         static = {"all": list(STATIC), "fail_safe": list(FAIL_SAFE)}.get(self.static, guarded)
         return ranking.Constraints(tuple(static), self.max_robot_moving_rate, self.max_energy_rate)
+
+    def rates(self, guarded: list[str]):
+        """The racing constraints: each harm's largest allowed rate (bounded by exact upper 95 % bounds)."""
+        from erg_jax.batch import racing
+
+        return racing.Rates(self.constraints(guarded).static, self.max_static_rate, self.max_robot_moving_rate,
+                            self.max_energy_rate)
 
 
 def raw_base(base, overrides) -> dict:
@@ -176,13 +222,24 @@ def loads(text_: str, source: str = "<problem>") -> Problem:
         people["validation"] = v["validation"]
     sections.check_mismatch(v["mismatch"], people, cfg, c)
     con, search = v["constraints"], v["search"]
+    if search["racing"] and v["train"] is None:
+        c.fail("search.racing", True, "needs [train] people: racing adds training scenarios to the candidates still "
+               "in contention")
+    if search["racing"] and maximize:
+        c.fail("search.racing", True, "not with objective.maximize: a knob's own value needs no scenarios to race on")
+    if search["racing"] and search["race_start"] > v["train"]["count"]:
+        c.fail("search.race_start", search["race_start"], f"must be at most train.count = {v['train']['count']}")
+    if v["estimate"] is not None and v["train"] is None:
+        c.fail("estimate", v["estimate"], "needs [train] people (the estimate is over people and model error)")
     return Problem(
         name=v["name"], source=source, text=text_, base=base, overrides=overrides, free=checked, objective=metric,
         static=con["static"], max_robot_moving_rate=con["max_robot_moving_rate"],
         max_energy_rate=con["max_energy_over_limit_rate"], train=v["train"], validation=v["validation"],
         method=search["method"], population=search["population"], generations=search["generations"],
         seed=search["seed"], refine_steps=search["refine_steps"], refine_lr=search["refine_lr"], maximize=maximize,
-        mismatch=v["mismatch"], chunk=v["run"]["chunk"],
+        mismatch=v["mismatch"], chunk=v["run"]["chunk"], max_static_rate=con["max_static_rate"],
+        racing=search["racing"], race_start=search["race_start"], adversary=search["adversary"],
+        adversary_keep=search["adversary_keep"], adversary_event=search["adversary_event"], estimate=v["estimate"],
     )
 
 

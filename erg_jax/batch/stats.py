@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-__all__ = ["LEVEL", "RATE_METHOD", "MEAN_METHOD", "rate", "rate_of", "mean", "format_rate", "format_mean"]
+__all__ = ["LEVEL", "RATE_METHOD", "MEAN_METHOD", "rate", "rate_of", "one_sided", "mean", "format_rate", "format_mean"]
 
 LEVEL = 0.95
 RATE_METHOD = "Clopper–Pearson exact 95 %"
@@ -39,6 +39,20 @@ def rate(k: int, n: int) -> dict:
     if k == 0:
         out["upper95_one_sided"] = 1.0 - (1.0 - LEVEL) ** (1.0 / n)
     return out
+
+
+def one_sided(k: int, n: int) -> tuple[float, float]:
+    """The exact (Clopper–Pearson) one-sided 95 % bounds of a rate, ``k`` events in ``n`` trials:
+    (lower: the rate is above it with 95 % confidence, 0 for k = 0; upper: below it with 95 %,
+    1 − 0.05^(1/n) for k = 0, 1 for k = n)."""
+    from scipy import stats
+
+    k, n = int(k), int(n)
+    if n < 1 or not 0 <= k <= n:
+        raise ValueError(f"one_sided: need 0 <= k <= n and n >= 1, got k = {k}, n = {n}")
+    lower = 0.0 if k == 0 else float(stats.beta.ppf(1.0 - LEVEL, k, n - k + 1))
+    upper = 1.0 if k == n else float(stats.beta.ppf(LEVEL, k + 1, n - k))
+    return lower, upper
 
 
 def rate_of(events) -> dict:

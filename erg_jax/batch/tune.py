@@ -127,6 +127,7 @@ def run(pb: Problem, out, *, force: bool = False, quiet: bool = False, backend=N
     raw = raw_base(pb.base, pb.overrides)
     rows, t0 = [], time.perf_counter()
     best = None
+    race = _Race(pb, cfg, ex, keys, guarded, backend) if pb.racing else None
 
     def evaluate_population(u, gen):
         nonlocal best
@@ -136,13 +137,16 @@ def run(pb: Problem, out, *, force: bool = False, quiet: bool = False, backend=N
         rejected = np.array([w is not None for w in why])
         if rejected.all():  # nothing to simulate
             obj, excess = np.full(len(why), np.nan), np.full(len(why), np.inf)
-            detail = {k: obj for k in ranking.DETAILS}
+            detail = {k: obj for k in (ranking.DETAILS if race is None else race.DETAILS)}
         else:
             # a refused candidate is simulated as the base setting (same compiled shape), then ranked infeasible
             sim = {n: np.where(rejected, base_vals[n], v) for n, v in vals.items()}
             params = evaluate.stack_params(ex.params, {knobs.knob_field(n): v for n, v in sim.items()})
-            m = evaluate.evaluate(ex, params, tracks, keys, mismatch=draws, chunk=pb.chunk)
-            obj, excess, detail = ranking.scores(m, pb.constraints(guarded), pb.objective, vals, rejected)
+            if race is not None:
+                obj, excess, detail = race.generation(params, vals, rejected)
+            else:
+                m = evaluate.evaluate(ex, params, tracks, keys, mismatch=draws, chunk=pb.chunk)
+                obj, excess, detail = ranking.scores(m, pb.constraints(guarded), pb.objective, vals, rejected)
         for i in range(u.shape[0]):
             row = {"generation": gen, "candidate": len(rows), **{n: float(vals[n][i]) for n in names},
                    "objective": float(obj[i]), "constraint_excess": float(excess[i]), "feasible": bool(excess[i] <= 0),
@@ -152,9 +156,14 @@ def run(pb: Problem, out, *, force: bool = False, quiet: bool = False, backend=N
             if row["feasible"] and np.isfinite(row["objective"]) and (best is None or row["objective"] < best["objective"]):
                 best = row
         so_far = "none" if best is None else f"{best['objective']:.4f}"
-        say(f"  generation {gen + 1}: {int((excess <= 0).sum())}/{u.shape[0]} feasible"
+        say(f"  generation {gen + 1}: {int((excess <= 0).sum())}/{u.shape[0]} " + ("feasible" if race is None else
+            f"certified feasible ({race.last_rollouts} rollouts, {race.hard} hard people)")
             + (f" ({int(rejected.sum())} refused by the base config)" if rejected.any() else "")
             + f"; best feasible {pb.objective} so far: {so_far} ({time.perf_counter() - t0:.0f} s)")
+        if race is not None and best is not None and pb.adversary and gen < pb.generations - 1:
+            found = race.adversary({n: best[n] for n in names}, gen)
+            say(f"    adversary: {found['rollouts']} rollouts against the best, {found['harmed']} harmed; its "
+                f"{found['kept']} worst join the hard people (now {race.hard})")
         return obj, excess
 
     say(f"erg-jax tune {pb.name}: {pb.method}, {pb.generations} x {pb.population} candidates x "
@@ -179,6 +188,8 @@ def run(pb: Problem, out, *, force: bool = False, quiet: bool = False, backend=N
               "evaluated": len(rows), "feasible": sum(r["feasible"] for r in rows),
               "search_seconds": time.perf_counter() - t0, "best_on_training": best, "refinement": refinement,
               "validation_set": _validation_label(pb), "mismatch": _mismatch_record(pb), "exported": None}
+    if race is not None:
+        result["racing"] = race.record()
     with files.replace_folder(out) as tmp:
         table = {k: [r[k] for r in rows] for k in rows[0]}
         files.write_with(tmp / "candidates.parquet", lambda fh: pq.write_table(pa.table(table), fh))
@@ -188,11 +199,17 @@ def run(pb: Problem, out, *, force: bool = False, quiet: bool = False, backend=N
         else:
             chosen = {n: best[n] for n in names}
             result["validation"] = _validate(pb, cfg, base_ex, chosen, guarded)
+            if pb.estimate is not None:
+                result["estimate"] = _estimate(pb, cfg, ex, chosen, guarded, backend, say)
             tuned = config.load(pb.base, list(pb.overrides) + knobs.knob_overrides(cfg, chosen))
             export.export(tuned.controller, tmp / "tuned.toml", {
                 "tuning_problem": pb.source, "method": pb.method, "search_seed": pb.seed,
                 "train": json.dumps(pb.train), "validation_set": result["validation_set"],
                 "validation": json.dumps(result["validation"]), "mismatch": json.dumps(result["mismatch"]),
+                **({"racing": json.dumps({k: v for k, v in result["racing"].items() if k != "generations"})}
+                   if race is not None else {}),
+                **({"estimate": json.dumps({k: v for k, v in result["estimate"].items() if k != "stages"})}
+                   if "estimate" in result else {}),
                 "git": json.dumps(provenance.git_commit()), "date": provenance.now_utc()})
             result["exported"] = "tuned.toml"
         files.write_json(tmp / "best.json", result, default=float)
@@ -202,6 +219,150 @@ def run(pb: Problem, out, *, force: bool = False, quiet: bool = False, backend=N
     say(f"  wrote {out}/ (candidates.parquet, pareto.csv/png, best.json, "
         + ("tuned.toml, " if result["exported"] else "") + "manifest.json)")
     return result
+
+
+class _Race:
+    """A racing tuner's state: the training people as cube points (:mod:`erg_jax.batch.people`),
+    the hard people an adversary added, and each generation's race (:mod:`erg_jax.batch.racing`)."""
+
+    DETAILS = ("scenarios_seen", "static_upper95", "robot_moving_upper95", "energy_upper95", "min_distance_mean",
+               "min_dsm_mean")
+
+    def __init__(self, pb, cfg, ex, keys, guarded, backend):
+        import jax
+
+        from erg_jax.batch import people
+
+        self.pb, self.ex, self.guarded = pb, ex, guarded
+        self.space = people.space(cfg, weights=pb.train["weights"], mismatch=pb.mismatch, backend=backend)
+        self.train = self.space.points(pb.train["count"], pb.train["seed"])
+        self.train_keys = np.asarray(jax.random.key_data(keys))  # the training people's own rollout keys
+        self.hard_u = np.zeros((0, self.space.dim))
+        self.hard_keys = np.zeros((0,) + self.train_keys.shape[1:], self.train_keys.dtype)
+        self.rates = pb.rates(guarded)
+        self.generations, self.last_rollouts, self.adversaries = [], 0, []
+
+    @property
+    def hard(self) -> int:
+        return int(self.hard_u.shape[0])
+
+    def generation(self, params, vals, rejected):
+        """(objective, excess, detail) of a generation, raced: Deb's ranking of them is the race's
+        outcome (certified feasible first by the objective, then the uncertified finishers, then
+        those put out as worse, then the infeasible; later out before earlier)."""
+        import jax
+
+        from erg_jax.batch import racing
+
+        allowed = np.flatnonzero(~rejected)
+        u_all = np.concatenate([self.hard_u, self.train])
+        key_all = np.concatenate([self.hard_keys, self.train_keys])
+
+        def evaluate(cands, lo, hi):
+            sub = jax.tree.map(lambda x: x[allowed[np.asarray(cands)]], params)
+            return self.space.evaluate(sub, u_all[lo:hi], keys=jax.random.wrap_key_data(key_all[lo:hi]),
+                                       chunk=self.pb.chunk)
+
+        sub_vals = {k: np.asarray(v)[allowed] for k, v in vals.items()}
+        r = racing.race(len(allowed), u_all.shape[0], evaluate, self.pb.objective, self.rates,
+                        start=min(self.pb.race_start, self.train.shape[0]), hard=self.hard, values=sub_vals)
+        self.last_rollouts = r.rollouts
+        n = len(rejected)
+        obj = np.full(n, np.nan)
+        excess = np.full(n, np.inf)
+        detail = {k: np.full(n, np.nan) for k in self.DETAILS}
+        total = u_all.shape[0]
+        for j, i in enumerate(allowed):
+            st, b = r.status[j], r.bounds[j]
+            obj[i] = r.objective[j]
+            seen = r.seen[j] / total
+            over = sum(max(0.0, b[k]["upper95"] - b[k]["max"]) for k in racing.RATES) if b else 0.0
+            excess[i] = {"certified feasible": 0.0, "not certified": 1.0 + over, "out: worse": 3.0 - seen,
+                         "out: infeasible": 5.0 - seen}[st]
+            detail["scenarios_seen"][i] = r.seen[j]
+            for k in racing.RATES:
+                detail[f"{k}_upper95"][i] = b[k]["upper95"] if b else np.nan
+            m = r.metrics[j]
+            if m:
+                detail["min_distance_mean"][i] = float(np.mean(m["min_distance"]))
+                detail["min_dsm_mean"][i] = float(np.mean(m["min_dsm"]))
+        self.generations.append({"rollouts": r.rollouts, "scenarios": total, "hard": self.hard,
+                                 "status": {str(int(i)): r.status[j] for j, i in enumerate(allowed)},
+                                 "rounds": r.rounds})
+        return obj, excess, detail
+
+    def adversary(self, chosen: dict, gen: int) -> dict:
+        """CMA-ES over the people × model-error cube against the setting ``chosen`` (knob →
+        value), ``pb.adversary`` rollouts; its ``adversary_keep`` lowest harm scores join the hard
+        people (never to be harmed by a later candidate)."""
+        import jax
+
+        from erg_jax.batch import cmaes, evaluate, falsify, knobs, people
+
+        pb, space = self.pb, self.space
+        params = evaluate.stack_params(self.ex.params, {knobs.knob_field(n): np.asarray([v]) for n, v in chosen.items()})
+        lam = min(cmaes.default_population(space.dim), pb.adversary)
+        search = cmaes.Search(space.dim, np.full(space.dim, 0.5), falsify.SIGMA0, lam, pb.seed * 1000 + gen)
+        us, scores, harmed = [], [], 0
+        while len(scores) + lam <= pb.adversary:
+            x = search.ask()
+            idx = 10**7 + gen * 10**4 + len(scores) + np.arange(lam)
+            m = {k: np.asarray(v)[0] for k, v in space.evaluate(params, x, idx, chunk=pb.chunk).items()}
+            s = people.scores(m, pb.adversary_event, self.guarded)
+            harmed += int(people.harmed(m, pb.adversary_event, self.guarded).sum())
+            us.append(x)
+            scores.append(s)
+            search.tell(x, np.argsort(np.where(np.isnan(s), -np.inf, s), kind="stable"))
+        if not us:
+            return {"rollouts": 0, "harmed": 0, "kept": 0}
+        u, s = np.concatenate(us), np.concatenate(scores)
+        worst = np.argsort(np.where(np.isnan(s), -np.inf, s), kind="stable")[:pb.adversary_keep]
+        self.hard_u = np.concatenate([self.hard_u, u[worst]])
+        first = 10**6 + self.hard_keys.shape[0]
+        new_keys = jax.random.key_data(jax.vmap(jax.random.key)(jax.numpy.arange(first, first + worst.size)))
+        self.hard_keys = np.concatenate([self.hard_keys, np.asarray(new_keys)])
+        found = {"generation": gen, "rollouts": int(s.size), "harmed": harmed, "kept": int(worst.size),
+                 "scores": s[worst].tolist(), "setting": chosen}
+        self.adversaries.append(found)
+        return found
+
+    def record(self) -> dict:
+        """What best.json says of the racing: the rule, the rollouts of each generation, the
+        adversaries, the hard people's points."""
+        from erg_jax.batch import racing
+
+        return {"rule": racing.__doc__.strip().split("\n\n")[1].replace("\n", " "),
+                "rates": {"max_static_rate": self.pb.max_static_rate,
+                          "max_robot_moving_rate": self.pb.max_robot_moving_rate,
+                          "max_energy_over_limit_rate": self.pb.max_energy_rate,
+                          "bound": "exact one-sided 95 % (Clopper–Pearson) upper bounds over the training people x "
+                                   "model error; a maximum of 0 allows no harm"},
+                "training_scenarios": int(self.train.shape[0]), "race_start": self.pb.race_start,
+                "rollouts": int(sum(g["rollouts"] for g in self.generations)),
+                "exhaustive_rollouts": int(sum(len(g["status"]) * g["scenarios"] for g in self.generations)),
+                "generations": self.generations, "adversaries": self.adversaries,
+                "hard_people": self.hard_u.tolist(), "coordinates": self.space.coordinates}
+
+
+def _estimate(pb, cfg, ex, chosen: dict, guarded, backend, say) -> dict:
+    """The chosen setting's harm rate by importance sampling over the training people's cube
+    (``[estimate]``: :mod:`erg_jax.batch.importance`; every stage one batched call)."""
+    from erg_jax.batch import evaluate, importance, knobs, people
+
+    spec = pb.estimate
+    space = people.space(cfg, weights=pb.train["weights"], mismatch=pb.mismatch, backend=backend)
+    params = evaluate.stack_params(space.ex.params, {knobs.knob_field(n): np.asarray([v]) for n, v in chosen.items()})
+
+    def stage(t, u, w):
+        m = {k: np.asarray(v)[0] for k, v in space.evaluate(params, u, 2 * 10**7 + t * spec["n"] + np.arange(len(u)),
+                                                             chunk=pb.chunk).items()}
+        return people.scores(m, spec["event"], guarded), people.harmed(m, spec["event"], guarded)
+
+    stages = importance.estimate(stage, space.dim, spec["n"], spec["stages"], spec["seed"])
+    out = {**importance.summary(stages), "event": spec["event"], "rule": people.EVENTS[spec["event"]][1]}
+    say(f"  estimate: P({spec['event']}) ≈ {out['estimate']:.4g} [{out['ci95'][0]:.4g}, {out['ci95'][1]:.4g}] "
+        f"(importance sampling, {out['rollouts']} rollouts, ESS {out['ess']:.0f})")
+    return out
 
 
 def _mismatch_record(pb: Problem) -> dict | None:
