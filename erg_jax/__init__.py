@@ -8,6 +8,7 @@ base (any layer may use them)
   ``errors``      the root exception ErgJaxError and its kinds
   ``fields``      declarative tables of settings: default, bounds, unit, doc per key
   ``files``       atomic writes of files and folders
+  ``memo``        values made once per key and kept: the one cache of experiments and compiled functions
   ``provenance``  versions, git commit, device, date of a result
 control law, ``erg_jax.law`` (one arm, pure functions on frozen pytrees)
   ``robot``       the Panda's published numbers and its MuJoCo model

@@ -19,7 +19,7 @@ import tempfile
 from collections.abc import Callable, Iterator
 from typing import IO
 
-__all__ = ["write_bytes", "write_text", "write_json", "write_with", "replace_folder"]
+__all__ = ["write_bytes", "write_text", "write_json", "write_with", "replace_folder", "jsonable"]
 
 
 def write_with(path, write: Callable[[IO[bytes]], None]) -> pathlib.Path:
@@ -80,3 +80,28 @@ def replace_folder(path) -> Iterator[pathlib.Path]:
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def jsonable(x):
+    """``x`` as its JSON file reads back: dicts and lists of plain values (numpy arrays, scalars and
+    tuples converted; a non-finite float as None; anything else by its str)."""
+    import json
+
+    import numpy as np
+
+    def plain(v):
+        if isinstance(v, dict):
+            return {k: plain(w) for k, w in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [plain(w) for w in v]
+        if isinstance(v, np.ndarray):
+            return plain(v.tolist())
+        if isinstance(v, (np.floating, float)):
+            return None if not np.isfinite(v) else float(v)
+        if isinstance(v, np.integer):
+            return int(v)
+        if isinstance(v, np.bool_):
+            return bool(v)
+        return v
+
+    return json.loads(json.dumps(plain(x), default=str))

@@ -19,7 +19,7 @@ ALLOWED = {
     "deploy": {"base", "law"},  # a robot integration needs the law only, not the config or the simulator
     "app": {"base", "law", "sim", "config", "batch", "deploy"},
 }
-BASE = {"errors", "files", "fields", "provenance"}
+BASE = {"errors", "files", "fields", "memo", "provenance"}
 SUBPACKAGES = {"law", "sim", "config", "batch", "deploy", "app"}
 
 

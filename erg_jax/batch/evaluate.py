@@ -76,6 +76,7 @@ from erg_jax.sim import metrics as metrics_lib
 from erg_jax.sim import mismatch as mismatch_lib
 from erg_jax.sim import rollout as simulate
 from erg_jax.errors import ErgJaxError, InputError
+from erg_jax.memo import Memo
 
 __all__ = ["evaluate", "make_chunk_fn", "world_of", "true_robot", "Plan", "plan", "ChunkTooLarge", "record_bytes", "stack_params",
            "set_params", "memory_budget", "measured_pair_bytes", "WORLD_FIELDS", "check_worlds"]
@@ -213,7 +214,7 @@ def plan(ex, n_params: int, n_scenarios: int, tracks=None, chunk: int | None = N
     return Plan(n_params, n_scenarios, size, -(-n_pairs // size), devices, per, budget, pair, "measured")
 
 
-_PAIR_BYTES: dict = {}  # id(ex), input shapes, device, probe → (ex, bytes per pair)
+_PAIR_BYTES = Memo(16)  # id(ex), input shapes, device, probe → bytes per pair
 
 
 def measured_pair_bytes(ex, tracks=None, worlds=None, device=None, probe: int = 1024) -> int:
@@ -224,9 +225,10 @@ def measured_pair_bytes(ex, tracks=None, worlds=None, device=None, probe: int = 
     Compiles once per experiment, input shapes, device and probe (remembered)."""
     device = device or jax.local_devices()[0]
     key = (id(ex), _signature(tracks), tuple(sorted(worlds or ())), _signature(worlds), str(device), int(probe))
-    hit = _PAIR_BYTES.get(key)
-    if hit is not None and hit[0] is ex:
-        return hit[1]
+    return _PAIR_BYTES.get(key, lambda: _pair_bytes(ex, tracks, worlds, device, probe), ex)
+
+
+def _pair_bytes(ex, tracks, worlds, device, probe: int) -> int:
     n_scen = 1
     for tree in (tracks, worlds):
         if tree is not None:
@@ -243,14 +245,10 @@ def measured_pair_bytes(ex, tracks=None, worlds=None, device=None, probe: int = 
         return int(math.ceil(_SAFETY * record_bytes(ex, tracks, worlds)))
     used = (stats.argument_size_in_bytes + stats.output_size_in_bytes + stats.temp_size_in_bytes
             - stats.alias_size_in_bytes)
-    pair = int(-(-used // int(probe)))
-    if len(_PAIR_BYTES) >= 16:
-        _PAIR_BYTES.pop(next(iter(_PAIR_BYTES)))
-    _PAIR_BYTES[key] = (ex, pair)
-    return pair
+    return int(-(-used // int(probe)))
 
 
-_FNS: dict = {}  # id(ex), ... → (ex, jitted chunk function): compiled once per experiment
+_FNS = Memo(8)  # id(ex), ... → jitted chunk function: compiled once per experiment
 
 
 def _chunk_fn(ex, tracks, drawn, tolerance, moving_threshold, devices, own=(), extra=None):
@@ -259,14 +257,8 @@ def _chunk_fn(ex, tracks, drawn, tolerance, moving_threshold, devices, own=(), e
     ``drawn``: the names of the mismatch fields drawn (a different set is another function);
     ``own``: the World fields the scenarios carry of their own (``worlds``)."""
     key = (id(ex), tracks is None, drawn, float(tolerance), float(moving_threshold), tuple(devices), own, id(extra))
-    hit = _FNS.get(key)
-    if hit is not None and hit[0] is ex and hit[2] is extra:
-        return hit[1]
-    fn = make_chunk_fn(ex, tracks, drawn, tolerance, moving_threshold, devices, extra)
-    if len(_FNS) >= 8:
-        _FNS.pop(next(iter(_FNS)))
-    _FNS[key] = (ex, fn, extra)  # holds ex and extra, so their ids are not reused while cached
-    return fn
+    return _FNS.get(key, lambda: make_chunk_fn(ex, tracks, drawn, tolerance, moving_threshold, devices, extra),
+                    ex, extra)
 
 
 def world_of(ex, tracks, values, robot_cfg, s, worlds=None):

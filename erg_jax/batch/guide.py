@@ -32,7 +32,6 @@ import pathlib
 import time
 from collections.abc import Callable
 
-import numpy as np
 
 from erg_jax import files
 from erg_jax.batch.guide_context import Context
@@ -50,23 +49,7 @@ def _args_record(ctx: Context) -> dict:
     rec = {"config": str(ctx.path), "config_text": ctx.path.read_text(), "overrides": list(ctx.overrides),
            "budget": dataclasses.asdict(ctx.budget), "mismatch": ctx.mismatch_name, "prefer": ctx.prefer,
            "sensing_range": ctx.sensing_range, "realtime_fraction": ctx.realtime_fraction}
-    return json.loads(json.dumps(_jsonable(rec)))  # as stored in state.json (tuples as lists)
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, (np.floating, float)):
-        return None if not np.isfinite(x) else float(x)
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, np.bool_):
-        return bool(x)
-    return x
+    return files.jsonable(rec)  # as stored in state.json (tuples as lists)
 
 
 def run(ctx: Context, out, *, force: bool = False, steps: tuple[Step, ...] = STEPS, validate_result: bool = True,
@@ -100,7 +83,7 @@ def run(ctx: Context, out, *, force: bool = False, steps: tuple[Step, ...] = STE
             apply_choice(ctx, step.name, state["steps"][step.name]["choice"])
             continue
         state["current"] = step.name
-        files.write_json(state_path, _jsonable(state))
+        files.write_json(state_path, files.jsonable(state))
         if on_step is not None:
             on_step(step.name)
         ctx.say(f"erg-jax guide: step {step.guideline} ({step.name}): {step.title}")
@@ -112,20 +95,20 @@ def run(ctx: Context, out, *, force: bool = False, steps: tuple[Step, ...] = STE
         i, reason = step.choose(ctx, cands, table)
         choice = cands[i]
         apply_choice(ctx, step.name, choice)
-        result = {"candidates": _jsonable(cands), "table": _jsonable(table), "index": int(i), "choice": _jsonable(choice),
+        result = {"candidates": files.jsonable(cands), "table": files.jsonable(table), "index": int(i), "choice": files.jsonable(choice),
                   "reason": reason, "seconds": time.perf_counter() - t0, "date": provenance.now_utc()}
         from erg_jax.batch import guide_page
 
         result["figure"] = guide_page.plot_step(step, result, out / "figures" / f"{step.name}.png")
         state["steps"][step.name] = result
         state["current"] = None
-        files.write_json(state_path, _jsonable(state))
+        files.write_json(state_path, files.jsonable(state))
         ctx.say(f"  chose {format_values({k: v for k, v in choice.items() if not k.startswith('_')})}: {reason} "
                 f"({result['seconds']:.0f} s)")
     state["steps_seconds"] = time.perf_counter() - t_all
     if validate_result:
         _finish(ctx, out, state, steps, {s.name: state["steps"][s.name] for s in steps})
-    files.write_json(state_path, _jsonable(state))
+    files.write_json(state_path, files.jsonable(state))
     return state
 
 
@@ -139,16 +122,16 @@ def _finish(ctx, out, state, steps, results) -> None:
     t0 = time.perf_counter()
     if "validation" not in state:
         ctx.say("erg-jax guide: validation on unseen people and model error")
-        state["validation"] = _jsonable(validate(ctx, results))
+        state["validation"] = files.jsonable(validate(ctx, results))
         state["validation_seconds"] = time.perf_counter() - t0
-        files.write_json(out / "state.json", _jsonable(state))
+        files.write_json(out / "state.json", files.jsonable(state))
     summary = summary_rows(ctx, steps, results, state["validation"])
     state["summary"] = summary
     tuned = ctx.settings()
     prov = {"command": "erg-jax guide", "config": str(ctx.path), "overrides": list(ctx.overrides),
             "budget": ctx.budget.name, "mismatch": ctx.mismatch_name, "prefer": ctx.prefer,
             "sensing_range": ctx.sensing_range,
-            "choices": json.dumps({k: _jsonable(v["choice"]) for k, v in results.items()}),
+            "choices": json.dumps({k: files.jsonable(v["choice"]) for k, v in results.items()}),
             "validation": json.dumps({k: {kk: vv for kk, vv in v.items() if kk in ("tracking_error", "unsafe",
                                                                                      "fail_safe")}
                                       for k, v in state["validation"]["variants"].items()
@@ -156,8 +139,7 @@ def _finish(ctx, out, state, steps, results) -> None:
             "git": json.dumps(provenance.git_commit()), "date": provenance.now_utc()}
     export.export(tuned.controller, out / "tuned.toml", prov)
     files.write_json(out / "validation.json", state["validation"])
-    manifest = {"command": "erg-jax guide", "args": state["args"], "versions": provenance.versions(),
-                "git": provenance.git_commit(), "device": provenance.device_info(), "date": provenance.now_utc(),
+    manifest = {"command": "erg-jax guide", "args": state["args"], **provenance.stamp(),
                 "steps_seconds": state.get("steps_seconds"), "validation_seconds": state.get("validation_seconds"),
                 "resumed": state.get("resumed", [])}
     files.write_json(out / "manifest.json", manifest, default=str)

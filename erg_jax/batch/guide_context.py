@@ -18,7 +18,6 @@ import dataclasses
 import json
 import pathlib
 import sys
-import tomllib
 
 import numpy as np
 
@@ -57,7 +56,7 @@ def _raw_config(path, overrides) -> dict:
     from erg_jax import config
 
     path = pathlib.Path(path)
-    return config.apply_overrides(tomllib.loads(path.read_text()), list(overrides), str(path))
+    return config.raw(path.read_text(), list(overrides), str(path))
 
 
 def obstacle_free(raw: dict, duration: float) -> dict:

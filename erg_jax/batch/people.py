@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from erg_jax.errors import InputError
+from erg_jax.memo import Memo
 
 __all__ = ["Space", "space", "mismatch_spec", "EVENTS", "scores", "harmed", "MISMATCH_CHOICES"]
 
@@ -212,7 +213,7 @@ def space(cfg, *, weights=None, mismatch: str | dict | None = "realistic", misma
     return Space(base=base, ex=ex, hp=hp, mismatch=spec, varying=varying, weights=tuple(w))
 
 
-_PEOPLE_EX: dict = {}  # id(base), weights → (base, the experiment with people)
+_PEOPLE_EX = Memo(8)  # id(base), weights → the experiment with people
 
 
 def _with_people(base, hp):
@@ -222,10 +223,5 @@ def _with_people(base, hp):
     from erg_jax.sim import human
 
     key = (id(base), tuple(np.asarray(hp.weights, np.float64).tolist()))
-    hit = _PEOPLE_EX.get(key)
-    if hit is None or hit[0] is not base:
-        ex, _ = config.people_at(base, np.full((1, human.DIM), 0.5, np.dtype(base.dtype)), hp)
-        if len(_PEOPLE_EX) >= 8:
-            _PEOPLE_EX.pop(next(iter(_PEOPLE_EX)))
-        hit = _PEOPLE_EX[key] = (base, ex)
-    return hit[1]
+    return _PEOPLE_EX.get(key, lambda: config.people_at(base, np.full((1, human.DIM), 0.5, np.dtype(base.dtype)),
+                                                        hp)[0], base)

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import pathlib
-import tomllib
 
 from erg_jax.batch import knobs, ranking, sections
 from erg_jax.batch.limits import FAIL_SAFE, STATIC
@@ -184,7 +183,7 @@ def raw_base(base, overrides) -> dict:
     """The base config's raw table with the overrides applied (what the knobs' checks read)."""
     from erg_jax import config
 
-    return config.apply_overrides(tomllib.loads(pathlib.Path(base).read_text()), list(overrides), str(base))
+    return config.raw(pathlib.Path(base).read_text(), list(overrides), str(base))
 
 
 def loads(text_: str, source: str = "<problem>") -> Problem:

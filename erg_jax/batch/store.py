@@ -30,7 +30,7 @@ from erg_jax.batch.progress import Progress
 from erg_jax.errors import ErgJaxError
 
 __all__ = ["MANIFEST", "manifest", "write_manifest", "fingerprint", "check_resume", "chunk_path", "write_chunk",
-           "read_chunk", "ChunkedRun", "jsonable", "SWEEP", "FALSIFY", "ESTIMATE", "RESULTS"]
+           "read_chunk", "ChunkedRun", "SWEEP", "FALSIFY", "ESTIMATE", "RESULTS"]
 
 MANIFEST = "manifest.json"
 SWEEP = "erg-jax sweep"
@@ -62,11 +62,6 @@ def write_manifest(folder, man: dict) -> None:
     files.write_json(pathlib.Path(folder) / MANIFEST, man, default=str)
 
 
-def jsonable(x):
-    """``x`` as JSON would read it back (tuples as lists, numpy and paths as their str)."""
-    return json.loads(json.dumps(x, default=str))
-
-
 def _versions() -> dict:
     from erg_jax import provenance
 
@@ -91,7 +86,7 @@ def fingerprint(sweep_text: str, cfg, plan, backend: str, dtype: str, device_kin
             h.update(k.encode())
             h.update(np.ascontiguousarray(np.asarray(mismatch[k], np.float64)).tobytes())
         extra["mismatch draws"] = h.hexdigest()[:16]
-    return jsonable({
+    return files.jsonable({
         source: hashlib.sha256(sweep_text.encode()).hexdigest()[:16],
         "base config": cfg.as_dict(),
         "chunk plan": {"chunk": plan.chunk, "chunks": plan.n_chunks, "pairs": plan.n_pairs,

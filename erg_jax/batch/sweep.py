@@ -70,7 +70,6 @@ import json
 import math
 import pathlib
 import sys
-import tomllib
 
 import numpy as np
 
@@ -192,7 +191,7 @@ def parameter_sets(sw: Sweep) -> dict[str, np.ndarray]:
     from erg_jax import config
 
     vals = _values(sw)
-    raw = config.apply_overrides(tomllib.loads(sw.base.read_text()), list(sw.overrides), str(sw.base))
+    raw = config.raw(sw.base.read_text(), list(sw.overrides), str(sw.base))
     for i, why in enumerate(knobs.disallowed(raw, vals, str(sw.base))):
         if why is not None:
             setting = ", ".join(f"{k}={vals[k][i]:.6g}" for k in vals)

@@ -56,6 +56,7 @@ from erg_jax.batch import limits
 from erg_jax.errors import ConfigError
 from erg_jax.fields import Checker, Section, integer, number, vector
 from erg_jax.law import robot as robot_lib
+from erg_jax.memo import Memo
 
 __all__ = ["RANGES", "Layout", "load_ranges", "joint_range", "check_config", "check_home", "generator",
            "make_generator", "GENERATOR", "PULL_STEPS", "RAY", "GRID", "BISECT"]
@@ -255,20 +256,14 @@ def check_home(ex, ranges) -> None:
                                   f"scenario.q0)", ex.config.source)
 
 
-_GENERATORS: dict = {}  # id(ex), ranges, layout → (ex, jitted generator): compiled once per shape
+_GENERATORS = Memo(8)  # id(ex), ranges, layout → jitted generator: compiled once per shape
 
 
 def generator(ex, ranges: dict, layout: Layout):
     """:func:`make_generator`'s function, made once per experiment, ranges and layout (a
     new jitted function would compile again)."""
     key = (id(ex), json.dumps(ranges, sort_keys=True), layout)
-    hit = _GENERATORS.get(key)
-    if hit is not None and hit[0] is ex:
-        return hit[1]
-    if len(_GENERATORS) >= 8:
-        _GENERATORS.pop(next(iter(_GENERATORS)))
-    _GENERATORS[key] = (ex, make_generator(ex, ranges, layout))
-    return _GENERATORS[key][1]
+    return _GENERATORS.get(key, lambda: make_generator(ex, ranges, layout), ex)
 
 
 def make_generator(ex, ranges: dict, layout: Layout):

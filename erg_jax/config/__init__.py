@@ -9,7 +9,7 @@ from erg_jax.config.assemble import (
     CACHED, Experiment, build, experiment, geometry, human_body, people_at, people_params, resolve_backend, sample_people,
     static_obstacles, with_people,
 )
-from erg_jax.config.schema import Config, apply_overrides, describe, load, loads, units, validate
+from erg_jax.config.schema import Config, apply_overrides, describe, load, loads, raw, units, validate
 
-__all__ = ["CACHED", "Config", "Experiment", "apply_overrides", "build", "describe", "experiment", "geometry", "human_body", "load", "loads", "people_at", "people_params",
+__all__ = ["CACHED", "Config", "Experiment", "apply_overrides", "build", "describe", "experiment", "geometry", "human_body", "load", "loads", "people_at", "people_params", "raw",
            "resolve_backend", "sample_people", "static_obstacles", "units", "validate", "with_people"]

@@ -19,6 +19,7 @@ from erg_jax.config.schema import Config
 from erg_jax.errors import ConfigError, ErgJaxError
 from erg_jax.law import robot as robot_lib
 from erg_jax.law import settings
+from erg_jax.memo import Memo
 
 __all__ = ["Experiment", "build", "experiment", "resolve_backend", "human_body", "static_obstacles", "with_people",
            "people_at", "people_params", "sample_people", "geometry", "CACHED"]
@@ -56,16 +57,9 @@ def resolve_backend(name: str) -> str:
     return "mjx" if jax.default_backend() in ("gpu", "cuda", "rocm", "tpu") else "jax"
 
 
-_EXPERIMENTS: dict = {}  # (resolved config, backend) → Experiment
-_PEOPLE: dict = {}  # (id(ex), people spec) → (ex, (experiment with people, tracks, keys))
-_TRACKS: dict = {}  # (id(ex), body, motion map) → (ex, jitted (inputs, hp) → tracks)
-
-
-def _remember(cache: dict, key, value):
-    if len(cache) >= CACHED:
-        cache.pop(next(iter(cache)))
-    cache[key] = value
-    return value
+_EXPERIMENTS = Memo(CACHED)  # (resolved config, source, backend) → Experiment
+_PEOPLE = Memo(CACHED)  # (id(ex), people spec) → (experiment with people, tracks, keys)
+_TRACKS = Memo(CACHED)  # (id(ex), body, motion map) → jitted (inputs, hp) → tracks
 
 
 def experiment(cfg: Config, backend: str | None = None):
@@ -78,8 +72,7 @@ def experiment(cfg: Config, backend: str | None = None):
     import json
 
     key = (json.dumps(cfg.as_dict(), sort_keys=True, default=str), cfg.source, backend)
-    hit = _EXPERIMENTS.get(key)
-    return hit if hit is not None else _remember(_EXPERIMENTS, key, build(cfg, backend=backend))
+    return _EXPERIMENTS.get(key, lambda: build(cfg, backend=backend))
 
 
 def build(cfg: Config, backend: str | None = None):
@@ -304,9 +297,7 @@ def _people(ex: Experiment, hp, body, motion_of, inputs):
         hp = people_params(ex)
     if body is None:
         body = human_body(ex.config.human) if ex.config.human else human.Body()
-    key = (id(ex), body, motion_of)
-    hit = _TRACKS.get(key)
-    if hit is None or hit[0] is not ex:  # one compiled track function per experiment, body and map
+    def make():  # one compiled track function per experiment, body and map
         static = static_obstacles(ex.config, dtype)
         n_up = ex.shape.n_updates
 
@@ -314,8 +305,9 @@ def _people(ex: Experiment, hp, body, motion_of, inputs):
             return params_lib.with_moving(static, human.to_obstacles(motion_of(x, hp, n_up, ex.t_erg, body), hp,
                                                                      body=body))
 
-        hit = _remember(_TRACKS, key, (ex, jax.jit(jax.vmap(one, in_axes=(0, None)))))
-    tracks = hit[1](inputs, hp)
+        return jax.jit(jax.vmap(one, in_axes=(0, None)))
+
+    tracks = _TRACKS.get((id(ex), body, motion_of), make, ex)(inputs, hp)
     body_mass, energy_limit = _regions(ex.config, body)
     pl = ex.world.plant
     if ex.backend == "mjx" and (pl.n_spheres, pl.n_capsules) != tuple(len(x) for x in human.regions(body)):
@@ -361,13 +353,12 @@ def sample_people(ex: Experiment, spec: dict | None):
 
     if spec is None:
         return ex, None, None
-    key = (id(ex), json.dumps(spec, sort_keys=True, default=str))
-    hit = _PEOPLE.get(key)
-    if hit is not None and hit[0] is ex:  # the same experiment object: its compiled functions are reused
-        return hit[1]
-    keys = jax.random.split(jax.random.key(spec["seed"]), spec["count"])
-    ex2, tracks = with_people(ex, keys, people_params(ex, spec["weights"]))
-    return _remember(_PEOPLE, key, (ex, (ex2, tracks, keys)))[1]
+    def make():  # the same experiment object gets the same objects back: its compiled functions are reused
+        keys = jax.random.split(jax.random.key(spec["seed"]), spec["count"])
+        ex2, tracks = with_people(ex, keys, people_params(ex, spec["weights"]))
+        return ex2, tracks, keys
+
+    return _PEOPLE.get((id(ex), json.dumps(spec, sort_keys=True, default=str)), make, ex)
 
 
 def _regions(cfg: Config, body):

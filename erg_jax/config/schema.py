@@ -31,7 +31,7 @@ from erg_jax.law import robot as robot_lib
 from erg_jax.law import settings
 
 __all__ = ["Config", "SCENARIO", "PLANT", "METRICS", "SENSING", "POSE_REFERENCE", "HUMAN", "TOP", "validate",
-           "apply_overrides", "loads", "load", "describe", "units"]
+           "apply_overrides", "raw", "loads", "load", "describe", "units"]
 
 N = robot_lib.N_JOINTS
 
@@ -310,12 +310,18 @@ def apply_overrides(raw: dict, overrides, source: str | None = None) -> dict:
     return out
 
 
-def loads(text_: str, overrides=(), source: str | None = None) -> Config:
+def raw(text_: str, overrides=(), source: str | None = None) -> dict:
+    """A config file's text as its raw table with ``overrides`` applied, before validation (what
+    the knobs' checks and the guide's scenario edits start from); invalid TOML is a ConfigError."""
     try:
-        raw = tomllib.loads(text_)
+        table = tomllib.loads(text_)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError("<file>", source, f"is not valid TOML: {e}", source) from None
-    return validate(apply_overrides(raw, list(overrides), source), source)
+    return apply_overrides(table, list(overrides), source)
+
+
+def loads(text_: str, overrides=(), source: str | None = None) -> Config:
+    return validate(raw(text_, overrides, source), source)
 
 
 def load(path, overrides=()) -> Config:
