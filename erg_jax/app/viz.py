@@ -45,7 +45,8 @@ __all__ = ["viz", "worst_rollouts", "record", "LOWEST", "TIMELINE"]
 
 TIMELINE = "time"
 #: Metrics for which the smallest value is the worst; the others rank highest first.
-LOWEST = ("min_distance", "min_wall_distance", "min_dsm", "plant_margin", "guarded_margin")
+LOWEST = ("min_distance", "min_wall_distance", "min_dsm", "plant_margin", "guarded_margin", "harm_margin",
+          "moving_contact_margin", "energy_margin")
 #: Metrics for which "never" (NaN) is the worst value rather than no value.
 NAN_IS_WORST = report.NAN_IS_WORST
 #: Columns of metrics.parquet that identify a rollout rather than measure it.
