@@ -148,3 +148,19 @@ def test_bad_estimate_inputs_are_named_before_anything_compiles(kw, match, tmp_p
     with pytest.raises(InputError, match=match):
         estimate.run(EXP5, EXP5_TINY, out=tmp_path / "x", quiet=True, **args)
     assert not (tmp_path / "x").exists()
+
+
+def test_a_pools_pairs_equal_the_full_grid(space):
+    """evaluate_pairs through people.pool: chosen (set, scenario) pairs against evaluate's grid."""
+    import jax
+
+    from erg_jax.batch import knobs
+
+    u = space.points(4, 9)
+    keys = jax.vmap(jax.random.key)(jnp.arange(4))
+    params = evaluate.stack_params(space.ex.params, {knobs.knob_field("erg.kappa_s"): np.asarray([60.0, 150.0, 300.0])})
+    grid = space.evaluate(params, u, keys=keys)
+    p, s = np.asarray([2, 0, 1, 2, 0]), np.asarray([3, 1, 0, 0, 3])
+    got = people.pool(space, u, keys)(params, p, s, chunk=2)
+    for name, v in grid.items():
+        np.testing.assert_array_equal(got[name], np.asarray(v)[p, s], err_msg=name)

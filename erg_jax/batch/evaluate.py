@@ -78,7 +78,7 @@ from erg_jax.sim import rollout as simulate
 from erg_jax.errors import ErgJaxError, InputError
 from erg_jax.memo import Memo
 
-__all__ = ["evaluate", "make_chunk_fn", "world_of", "true_robot", "Plan", "plan", "ChunkTooLarge", "record_bytes", "stack_params",
+__all__ = ["evaluate", "evaluate_pairs", "make_chunk_fn", "world_of", "true_robot", "Plan", "plan", "ChunkTooLarge", "record_bytes", "stack_params",
            "set_params", "memory_budget", "measured_pair_bytes", "WORLD_FIELDS", "check_worlds"]
 
 _SAFETY = 3.0
@@ -416,6 +416,39 @@ def evaluate(
     if out is None:
         return {}
     return {k: v.reshape((n_params, n_scen) + v.shape[1:]) for k, v in out.items()}
+
+
+def evaluate_pairs(ex, params, tracks, keys, p_idx, s_idx, *, mismatch: dict | None = None,
+                   chunk: int | None = None) -> dict:
+    """Metrics of the given (parameter set, scenario) pairs only: ``p_idx`` and ``s_idx`` (n,)
+    into ``params`` (leading axis P) and ``tracks`` / ``keys`` / ``mismatch`` (leading axis S);
+    each metric (n, ...), numpy. Chunks of ``chunk`` pairs (the last padded with its first
+    pair). With P and S fixed, any subset of pairs runs one compiled chunk function: what a
+    race asks for (:mod:`erg_jax.batch.racing`), round after round, without a compile each."""
+    p_idx, s_idx = np.asarray(p_idx, np.int64), np.asarray(s_idx, np.int64)
+    if p_idx.shape != s_idx.shape or p_idx.ndim != 1 or p_idx.size == 0:
+        raise ErgJaxError(f"evaluate_pairs: p_idx and s_idx must be non-empty and of one length, got "
+                          f"{p_idx.shape} and {s_idx.shape}")
+    mismatch = mismatch or {}
+    drawn = tuple(f.name for f in mismatch_lib.FIELDS if f.name in mismatch)
+    values = {k: jnp.asarray(np.asarray(mismatch[k], np.float64)) for k in drawn}
+    n_scen = jax.tree.leaves(tracks)[0].shape[0]
+    size = int(chunk or p_idx.size)
+    pl = plan(ex, jax.tree.leaves(params)[0].shape[0], n_scen, tracks, size)
+    fn = _chunk_fn(ex, tracks, drawn, ex.config.metrics["target_tolerance"], ex.shape.moving_threshold, pl.devices)
+    out = None
+    for start in range(0, p_idx.size, pl.chunk):
+        p, sc = p_idx[start:start + pl.chunk], s_idx[start:start + pl.chunk]
+        valid = p.size
+        p = np.concatenate([p, np.full(pl.chunk - valid, p[0])])
+        sc = np.concatenate([sc, np.full(pl.chunk - valid, sc[0])])
+        res = fn(params, tracks, keys, values, None, jnp.asarray(p), jnp.asarray(sc))
+        res = jax.tree.map(lambda x: np.asarray(x)[:valid], res)
+        if out is None:
+            out = {k: np.empty((p_idx.size,) + v.shape[1:], v.dtype) for k, v in res.items()}
+        for k, v in res.items():
+            out[k][start:start + valid] = v
+    return out
 
 
 def check_worlds(ex, worlds: dict | None, tracks=None) -> dict | None:

@@ -33,7 +33,7 @@ import numpy as np
 from erg_jax.errors import InputError
 from erg_jax.memo import Memo
 
-__all__ = ["Space", "space", "mismatch_spec", "EVENTS", "scores", "harmed", "MISMATCH_CHOICES"]
+__all__ = ["Space", "space", "pool", "mismatch_spec", "EVENTS", "scores", "harmed", "MISMATCH_CHOICES"]
 
 #: harm → the metric that scores it (< 0: the harm) and what the harm is
 EVENTS = {
@@ -170,6 +170,20 @@ class Space:
         if keys is None:
             keys = jax.vmap(jax.random.key)(jnp.asarray(np.asarray(idx, np.int64)))
         return evaluate.evaluate(self.ex, params, self.tracks(u), keys, mismatch=self.values(u), chunk=chunk)
+
+
+def pool(space: "Space", u: np.ndarray, keys):
+    """A fixed pool of scenarios (points ``u`` (S, dim), their rollout ``keys``) of which any
+    (parameter set, scenario) pairs are evaluated by one compiled function: a function
+    ``(params, p_idx, s_idx, chunk)`` → metrics (n, ...) (:func:`erg_jax.batch.evaluate.evaluate_pairs`)."""
+    from erg_jax.batch import evaluate
+
+    tracks, values = space.tracks(u), space.values(u)
+
+    def pairs(params, p_idx, s_idx, chunk=None):
+        return evaluate.evaluate_pairs(space.ex, params, tracks, keys, p_idx, s_idx, mismatch=values, chunk=chunk)
+
+    return pairs
 
 
 def mismatch_spec(which: str | dict | None, seed: int = 0) -> dict | None:

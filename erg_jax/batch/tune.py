@@ -241,6 +241,7 @@ class _Race:
         self.hard_keys = np.zeros((0,) + self.train_keys.shape[1:], self.train_keys.dtype)
         self.rates = pb.rates(guarded)
         self.generations, self.last_rollouts, self.adversaries = [], 0, []
+        self._pool = None
 
     @property
     def hard(self) -> int:
@@ -252,26 +253,29 @@ class _Race:
         those put out as worse, then the infeasible; later out before earlier)."""
         import jax
 
-        from erg_jax.batch import racing
+        from erg_jax.batch import people, racing
 
         allowed = np.flatnonzero(~rejected)
-        u_all = np.concatenate([self.hard_u, self.train])
-        key_all = np.concatenate([self.hard_keys, self.train_keys])
+        if self._pool is None or self._pool[0] != self.hard:  # one pool (one compiled function) per hard set
+            u_all = np.concatenate([self.hard_u, self.train])
+            key_all = np.concatenate([self.hard_keys, self.train_keys])
+            self._pool = (self.hard, people.pool(self.space, u_all, jax.random.wrap_key_data(key_all)), u_all.shape[0])
+        pairs, total = self._pool[1], self._pool[2]
 
         def evaluate(cands, lo, hi):
-            sub = jax.tree.map(lambda x: x[allowed[np.asarray(cands)]], params)
-            return self.space.evaluate(sub, u_all[lo:hi], keys=jax.random.wrap_key_data(key_all[lo:hi]),
-                                       chunk=self.pb.chunk)
+            p = np.repeat(allowed[np.asarray(cands)], hi - lo)
+            s_ = np.tile(np.arange(lo, hi), len(cands))
+            m = pairs(params, p, s_, self.pb.chunk)
+            return {k: v.reshape((len(cands), hi - lo) + v.shape[1:]) for k, v in m.items()}
 
         sub_vals = {k: np.asarray(v)[allowed] for k, v in vals.items()}
-        r = racing.race(len(allowed), u_all.shape[0], evaluate, self.pb.objective, self.rates,
+        r = racing.race(len(allowed), total, evaluate, self.pb.objective, self.rates,
                         start=min(self.pb.race_start, self.train.shape[0]), hard=self.hard, values=sub_vals)
         self.last_rollouts = r.rollouts
         n = len(rejected)
         obj = np.full(n, np.nan)
         excess = np.full(n, np.inf)
         detail = {k: np.full(n, np.nan) for k in self.DETAILS}
-        total = u_all.shape[0]
         for j, i in enumerate(allowed):
             st, b = r.status[j], r.bounds[j]
             obj[i] = r.objective[j]
