@@ -162,5 +162,9 @@ def test_a_pools_pairs_equal_the_full_grid(space):
     grid = space.evaluate(params, u, keys=keys)
     p, s = np.asarray([2, 0, 1, 2, 0]), np.asarray([3, 1, 0, 0, 3])
     got = people.pool(space, u, keys)(params, p, s, chunk=2)
-    for name, v in grid.items():
-        np.testing.assert_array_equal(got[name], np.asarray(v)[p, s], err_msg=name)
+    for name, v in grid.items():  # other chunk sizes compile other programs: rounding may differ
+        want = np.asarray(v)[p, s]
+        if want.dtype.kind == "f":
+            np.testing.assert_allclose(got[name], want, rtol=1e-12, atol=1e-15, err_msg=name)
+        else:
+            np.testing.assert_array_equal(got[name], want, err_msg=name)
