@@ -89,8 +89,11 @@ def test_the_summary_says_how_it_was_obtained():
     # the plain Monte Carlo equivalent is (1 - p) / (p RE²)
     p, re = r["estimate"], r["relative_error"]
     assert r["mc_rollouts_for_the_same_relative_error"] == pytest.approx((1 - p) / (p * re**2))
-    # the χ² gate of adapt keeps a coordinate whose elite looks like the proposal: the band's other ones
-    assert stats.chisquare([1] * 20).pvalue > imp.KEEP
+    # the proposal's marginal distribution is its points' (the gate of adapt tests the elite against it)
+    q = _run("band", 1)[-1].proposal
+    x = q.sample(20000, np.random.default_rng(3))
+    for i in (3, 0):
+        assert stats.kstest(x[:, i], lambda v, i=i: q.marginal_cdf(i, v)).pvalue > 1e-3
 
 
 @pytest.mark.parametrize("kw,match", [({"n": 1}, "--n = 1"), ({"stages": -1}, "--stages = -1"),

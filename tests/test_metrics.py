@@ -183,7 +183,7 @@ def test_moving_margin_is_negative_exactly_at_a_robot_moving_onset_by_brute_forc
                 elif d >= 0.0:
                     values.append(max(d, MOVING_SCALE * (thr - v)))
                 else:
-                    values.append(-d)
+                    values.append(math.inf)
                 prev = d < 0.0
             assert got[j] == pytest.approx(min(values), abs=1e-15), (trial, j)
             assert (got[j] < 0) == moving, (trial, j, got[j])

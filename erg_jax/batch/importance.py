@@ -16,7 +16,7 @@ the estimate. The cross-entropy method (Rubinstein 1999; for an autonomous vehic
 accident rate, O'Kelly et al., NeurIPS 2018) adapts the bins: at stage t, n points from
 q_t; the level γ_t = max(ρ-quantile of their scores, 0); each coordinate's bin
 probabilities from the points with score ≤ γ_t (:func:`adapt`: counted at an intermediate
-level, weighted by w at the last, smoothed, floored), except where a χ² test cannot tell
+level, weighted by w at the last, smoothed, floored), except where a Kolmogorov–Smirnov test cannot tell
 that coordinate's elite from what its proposal drew anyway: those keep their bins, so
 the many coordinates a harm does not depend on stay uniform and cost the weights nothing.
 Adaptation stops at the first stage whose level is 0 (the harm itself is then the elite
@@ -106,6 +106,14 @@ class Proposal:
         """(n,) likelihood ratios 1 / q(u) of the uniform base (≤ 1 / alpha)."""
         return np.exp(-self.log_density(u))
 
+    def marginal_cdf(self, i: int, x) -> np.ndarray:
+        """The cumulative distribution of coordinate ``i`` of a point drawn from q, at ``x``."""
+        x = np.clip(np.asarray(x, np.float64), 0.0, 1.0)
+        edges = np.concatenate([[0.0], np.cumsum(self.p[i])])
+        k = np.clip(np.floor(x * BINS).astype(int), 0, BINS - 1)
+        hist = edges[k] + (x * BINS - k) * self.p[i][k]
+        return self.alpha * x + (1.0 - self.alpha) * hist
+
     def record(self) -> dict:
         """The bin probabilities of the coordinates that are not uniform (the others: 1/BINS)."""
         moved = [i for i in range(self.dim) if not np.allclose(self.p[i], 1.0 / BINS)]
@@ -145,9 +153,11 @@ def adapt(prev: Proposal, u: np.ndarray, score: np.ndarray, weight: np.ndarray, 
     are at an intermediate level, weighted by their likelihood ratios once the level is 0
     (the harm's own distribution under the base) — with a pseudo-count of ``PRIOR`` per bin,
     smoothed with the previous ones (``SMOOTHING``), floored at ``FLOOR`` / BINS. A coordinate
-    whose elite is not distinguishable from what its proposal drew (χ² test, p > ``KEEP``)
-    keeps its previous bins: noise is not learned, so the coordinates the harm does not
-    depend on stay as they were (uniform)."""
+    whose elite is not distinguishable from what its proposal drew (Kolmogorov–Smirnov against
+    the proposal's own marginal, p > ``KEEP``) keeps its previous bins: noise is not learned, so
+    the coordinates the harm does not depend on stay as they were (uniform). (A χ² test on the
+    bins was used first; with a stage's 26 elite points in 20 bins it saw almost nothing, and
+    the first cross-entropy run of Exp 6 adapted one coordinate of 22.)"""
     from scipy import stats
 
     score = np.where(np.isnan(score), -np.inf, score)
@@ -158,10 +168,8 @@ def adapt(prev: Proposal, u: np.ndarray, score: np.ndarray, weight: np.ndarray, 
     p = prev.p.copy()
     for i in range(prev.dim):
         counts = np.bincount(bins[:, i], weights=w, minlength=BINS)
-        drawn = np.bincount(bins[:, i], minlength=BINS)
-        expected = prev.p[i] * drawn.sum()
-        if stats.chisquare(drawn, expected).pvalue > KEEP:  # the elite is what the proposal draws anyway
-            continue
+        if stats.kstest(u[elite, i], lambda x, i=i: prev.marginal_cdf(i, x)).pvalue > KEEP:
+            continue  # the elite is what the proposal draws anyway
         fit = (counts / max(counts.sum(), 1e-300) * len(bins) + PRIOR) / (len(bins) + PRIOR * BINS)
         new = SMOOTHING * fit + (1.0 - SMOOTHING) * prev.p[i]
         new = np.maximum(new, FLOOR / BINS)

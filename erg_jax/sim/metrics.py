@@ -82,7 +82,7 @@ METRIC_DOCS = {
     "plant_margins": "plant_margin of each class separately (a class with nothing to violate: inf)",
     "moving_contact_margin": "the harm score of a robot-moving contact: per ERG period and sphere or capsule the "
                              "smallest over its 1 kHz plant steps of MOVING_SCALE (threshold − v) at the period's "
-                             "first contact onset, max(d, MOVING_SCALE (threshold − v)) outside contact and −d inside "
+                             "first contact onset, max(d, MOVING_SCALE (threshold − v)) outside contact and +inf inside "
                              "(d the signed distance, v the robot's speed towards it; rollout.moving_margins), then "
                              "the smallest; < 0 exactly where a contact onset had the robot moving towards the person "
                              "faster than the threshold; +inf without spheres or capsules",

@@ -219,7 +219,7 @@ class Record:
 
 
 #: s: a speed towards the person v counts as MOVING_SCALE · (v − threshold) metres in moving_margin
-MOVING_SCALE = 0.1
+MOVING_SCALE = 1.0
 
 
 def moving_margins(dist, speed, onset, first, threshold: float):
@@ -228,16 +228,19 @@ def moving_margins(dist, speed, onset, first, threshold: float):
 
       MOVING_SCALE · (threshold − v)      at the period's first contact onset (row ``first``),
       max(d, MOVING_SCALE · (threshold − v))   at a step outside (d ≥ 0),
-      −d                                   at any other step inside,
+      +inf                                 at any other step inside (after an onset: no new one),
 
     d the signed surface distance, v the robot's speed towards the primitive. Negative exactly
     where the period's first onset had the robot moving towards the person faster than the
-    threshold, which is what ``contact_robot_moving`` counts; outside contact it is small where
-    the robot is both near the person and moving towards them: a robot-moving contact, nearly."""
+    threshold, which is what ``contact_robot_moving`` counts; outside contact it is small only
+    where the robot is both near the person and moving towards them: a robot-moving contact,
+    nearly. A person walking into a robot at rest scores MOVING_SCALE · threshold (2 cm at the
+    defaults), not 0: being touched is not the robot's harm, and a search must not take it
+    for nearly one (with 0.1 s and −d inside, the first cross-entropy runs of Exp 6 did)."""
     rows = jnp.arange(dist.shape[0])[:, None]
     first_onset = onset & (rows == first[None, :])
     push = MOVING_SCALE * (threshold - speed)
-    g = jnp.where(first_onset, push, jnp.where(dist >= 0.0, jnp.maximum(dist, push), -dist))
+    g = jnp.where(first_onset, push, jnp.where(dist >= 0.0, jnp.maximum(dist, push), jnp.inf))
     return jnp.min(g, axis=0)
 
 
