@@ -14,10 +14,11 @@ uniform point, else a product over the coordinates of piecewise-constant densiti
 exact (no normalising constant is estimated) and bounded, so no single point can dominate
 the estimate. The cross-entropy method (Rubinstein 1999; for an autonomous vehicle's
 accident rate, O'Kelly et al., NeurIPS 2018) adapts the bins: at stage t, n points from
-q_t; the level γ_t = max(ρ-quantile of their scores, 0); each coordinate's bin
-probabilities from the points with score ≤ γ_t (:func:`adapt`: counted at an intermediate
-level, weighted by w at the last, smoothed, floored), except where a Kolmogorov–Smirnov test cannot tell
-that coordinate's elite from what its proposal drew anyway: those keep their bins, so
+q_t; the level γ_t = max(ρ-quantile of the score under the base, 0), estimated from every
+point drawn so far with its weight; each coordinate's bin probabilities from the weighted
+points with score ≤ γ_t (:func:`adapt`: smoothed, floored), except where a
+Kolmogorov–Smirnov test cannot tell that coordinate's weighted elite from the base's
+uniform: those keep their bins, so
 the many coordinates a harm does not depend on stay uniform and cost the weights nothing.
 Adaptation stops at the first stage whose level is 0 (the harm itself is then the elite
 set) or after ``stages`` stages. Bins rather than Beta marginals: a harm that lives near a
@@ -49,7 +50,7 @@ import numpy as np
 from erg_jax.batch import stats
 from erg_jax.errors import InputError
 
-__all__ = ["Proposal", "Stage", "adapt", "estimate", "summary", "check_inputs", "ALPHA", "RHO", "SMOOTHING", "BINS", "PRIOR", "FLOOR", "KEEP"]
+__all__ = ["Proposal", "Stage", "adapt", "estimate", "summary", "check_inputs", "weighted_quantile", "ALPHA", "RHO", "SMOOTHING", "BINS", "PRIOR", "FLOOR", "KEEP"]
 
 #: the uniform share of the defensive mixture: every weight is at most 1 / ALPHA
 ALPHA = 0.1
@@ -147,32 +148,51 @@ def check_inputs(n: int, stages: int, rho: float, dim: int) -> None:
                                    f"{math.ceil(2 / rho)})")
 
 
-def adapt(prev: Proposal, u: np.ndarray, score: np.ndarray, weight: np.ndarray, rho: float = RHO) -> tuple[Proposal, float]:
-    """The next proposal and this stage's level = max(ρ-quantile of the scores, 0): each
-    coordinate's bin probabilities from the elite points (score ≤ level) — counted as they
-    are at an intermediate level, weighted by their likelihood ratios once the level is 0
-    (the harm's own distribution under the base) — with a pseudo-count of ``PRIOR`` per bin,
-    smoothed with the previous ones (``SMOOTHING``), floored at ``FLOOR`` / BINS. A coordinate
-    whose elite is not distinguishable from what its proposal drew (Kolmogorov–Smirnov against
-    the proposal's own marginal, p > ``KEEP``) keeps its previous bins: noise is not learned, so
-    the coordinates the harm does not depend on stay as they were (uniform). (A χ² test on the
-    bins was used first; with a stage's 26 elite points in 20 bins it saw almost nothing, and
-    the first cross-entropy run of Exp 6 adapted one coordinate of 22.)"""
+def weighted_quantile(x: np.ndarray, w: np.ndarray, q: float) -> float:
+    """The q-quantile of values ``x`` under weights ``w`` (the smallest x with weighted share ≥ q)."""
+    order = np.argsort(x, kind="stable")
+    c = np.cumsum(w[order])
+    return float(x[order][min(int(np.searchsorted(c, q * c[-1])), x.size - 1)])
+
+
+def adapt(prev: Proposal, u: np.ndarray, score: np.ndarray, weight: np.ndarray, last: np.ndarray,
+          rho: float = RHO) -> tuple[Proposal, float]:
+    """The next proposal and this stage's level, from every point drawn so far (``u``, ``score``,
+    ``weight``: the stages pooled, each point with its likelihood ratio to the uniform base;
+    ``last``: the scores of the stage just drawn).
+
+    The level is max(0, the ρ-quantile of the last stage's scores), so it falls stage by stage
+    as the proposal moves; the elite, every point so far with score ≤ level, weighted,
+    estimates the base's points given a score that low, whose marginals are the
+    cross-entropy method's target. Each
+    coordinate's bins are fitted to the elite's weighted histogram (a pseudo-count of
+    ``PRIOR`` per bin, smoothed with the previous ones by ``SMOOTHING``, floored at ``FLOOR`` /
+    BINS), unless its weighted marginal is not distinguishable from uniform, the base's
+    (Kolmogorov–Smirnov, the weights' effective sample size as n, p > ``KEEP``): then it keeps
+    its bins, so the coordinates the harm does not depend on stay as they were. (First tried:
+    the last stage's elite alone, unweighted, gated by χ² on the bins; on Exp 6, with 26
+    elite points per stage of which 2 or 3 harms, it adapted 1 to 5 coordinates of 22 and its
+    levels fell by 15 % a stage.)"""
     from scipy import stats
 
     score = np.where(np.isnan(score), -np.inf, score)
-    level = max(float(np.quantile(score, rho, method="inverted_cdf")), 0.0)
+    last = np.where(np.isnan(last), -np.inf, last)
+    level = max(float(np.quantile(last, rho, method="inverted_cdf")), 0.0)
     elite = score <= level
-    w = weight[elite] if level <= 0.0 else np.ones(int(elite.sum()))
+    w = weight[elite]
+    ess = float(w.sum() ** 2 / np.sum(w**2))
     bins = np.clip(np.floor(u[elite] * BINS).astype(int), 0, BINS - 1)
     p = prev.p.copy()
     for i in range(prev.dim):
+        x = u[elite, i]
+        order = np.argsort(x)
+        cdf = np.cumsum(w[order]) / w.sum()
+        d = max(np.max(np.abs(cdf - x[order])), np.max(np.abs(cdf - w[order] / w.sum() - x[order])))
+        if stats.kstwo.sf(d, max(int(round(ess)), 1)) > KEEP:
+            continue  # the elite's marginal is the base's: nothing to learn here
         counts = np.bincount(bins[:, i], weights=w, minlength=BINS)
-        if stats.kstest(u[elite, i], lambda x, i=i: prev.marginal_cdf(i, x)).pvalue > KEEP:
-            continue  # the elite is what the proposal draws anyway
-        fit = (counts / max(counts.sum(), 1e-300) * len(bins) + PRIOR) / (len(bins) + PRIOR * BINS)
-        new = SMOOTHING * fit + (1.0 - SMOOTHING) * prev.p[i]
-        new = np.maximum(new, FLOOR / BINS)
+        fit = (counts / counts.sum() * ess + PRIOR) / (ess + PRIOR * BINS)
+        new = np.maximum(SMOOTHING * fit + (1.0 - SMOOTHING) * prev.p[i], FLOOR / BINS)
         p[i] = new / new.sum()
     return Proposal(p, prev.alpha), level
 
@@ -196,7 +216,8 @@ def estimate(evaluate, dim: int, n: int, stages: int, seed: int, rho: float = RH
         if last or t == stages:
             out.append(Stage(q, u, score, harm, w, float("nan")))
             return out
-        nxt, level = adapt(q, u, score, w, rho)
+        pooled = [np.concatenate(x) for x in zip(*[(s.u, s.score, s.weight) for s in out] + [(u, score, w)])]
+        nxt, level = adapt(q, *pooled, score, rho)
         out.append(Stage(q, u, score, harm, w, level))
         last = level <= 0.0  # the harm itself is the elite set: the next stage is the final one
         q, t = nxt, t + 1
