@@ -55,6 +55,7 @@ SCALES = {
     "min_distance": 1.0,  # m: the arm's reach
     "min_dsm": 100.0,  # Δ up to ~70 here
     "contact_energy_ratio_max": 1.0,
+    "energy_margin": 1.0,  # 1 − contact_energy_ratio_max
     "contact_speed_max": 1.0,  # m/s
     "contact_time": 0.1,  # s: ~100 float32 plant steps summed
     # excess over a limit, in the limit's units
@@ -120,6 +121,13 @@ def test_float32_evaluate_matches_float64_on_sampled_people():
     assert np.abs(m32[np.isfinite(m32)] - m64[np.isfinite(m64)]).max() <= 10 * bound
     assert np.abs(np.asarray(lo["plant_margin"], np.float64) - np.asarray(hi["plant_margin"])).max() <= 10 * bound
     np.testing.assert_array_equal(lo["plant_margin_class"], hi["plant_margin_class"])
+    # the harm score of a robot-moving contact, m: +inf (no sphere or capsule) in both at once, and with
+    # the onsets on the same plant step (above) a max/min of metre-scale values: within the bound
+    h32, h64 = np.asarray(lo["moving_contact_margin"], np.float64), np.asarray(hi["moving_contact_margin"], np.float64)
+    np.testing.assert_array_equal(np.isinf(h32), np.isinf(h64))
+    assert np.isfinite(h64).any(), "the people must be seen by the harm score"
+    assert np.abs(h32[np.isfinite(h32)] - h64[np.isfinite(h64)]).max() <= bound
     checked = set(SCALES) | set(COUNTED) | {"time_to_target", "min_wall_distance", "contact_force_max",
-                                            "first_contact_time", "plant_margins", "plant_margin", "plant_margin_class"}
+                                            "first_contact_time", "plant_margins", "plant_margin", "plant_margin_class",
+                                            "moving_contact_margin"}
     assert checked == set(hi), f"metrics not compared: {sorted(set(hi) ^ checked)}"
