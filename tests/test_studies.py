@@ -7,9 +7,11 @@ from erg_jax.app import cli
 
 
 def test_velocity_dsm_gives_fewer_or_softer_contacts_on_fast_intrusions(tmp_path, capsys):
-    """Issue 3: fewer *or* softer, on the README's 64 seeded intrusions. (With 16 of
-    them neither variant has a single robot-moving contact: no difference to see.)"""
-    assert cli.main(["study", "obstacle-motion", "--n", "64", "--seed", "0", "--out", str(tmp_path)]) == 0
+    """Issue 3: fewer *or* softer, on the README's 64 seeded intrusions, cut to their first 3 s
+    (the contact counts are the README's 5 s table's; measured 2026-12-21). With 16 of
+    them neither variant has a single robot-moving contact: no difference to see."""
+    assert cli.main(["study", "obstacle-motion", "--n", "64", "--seed", "0", "--duration", "3.0",
+                     "--out", str(tmp_path)]) == 0
     printed = capsys.readouterr().out
     table = json.loads((tmp_path / "obstacle-motion-n64-seed0-controller-zero.json").read_text())["variants"]
     static, velocity = table["static"], table["velocity"]

@@ -177,7 +177,8 @@ def _cmd_study(args) -> int:
         return 0
     args.n = 32 if args.n is None else args.n
     args.seed = 0 if args.seed is None else args.seed
-    table = studies.obstacle_motion(n=args.n, seed=args.seed, controller_radii=args.controller_radii)
+    table = studies.obstacle_motion(n=args.n, seed=args.seed, controller_radii=args.controller_radii,
+                                    **({} if args.duration is None else {"duration": args.duration}))
     table.update(provenance.stamp())
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -468,7 +469,8 @@ def main(argv=None) -> int:
     st.add_argument("--quick", action="store_true",
                     help="exp2-mismatch: the nominal values only (no range ends, no corners of the ranges)")
     st.add_argument("--duration", type=float, default=None,
-                    help="exp2-mismatch: shorten the rollouts (s, past the last reference; default: the config's)")
+                    help="exp2-mismatch: shorten the rollouts (s, past the last reference; default: the config's); "
+                         "obstacle-motion: the rollout length (s, default 5)")
     st.add_argument("--n", type=int, default=None,
                     help="number of seeded intrusions (obstacle-motion, default 32) or Exp 6 people (certification, "
                          "default 16)")
