@@ -65,6 +65,33 @@ def _on_event(event: str, **_) -> None:
         _COMPILES["cache_hits"] += 1
 
 
+# ERG_JAX_COMPILE_LOG=FOLDER: one line per traced or compiled program (test, stage, program,
+# seconds) in FOLDER/compiles-<pid>.tsv, to find which tests pay for which compiles.
+if os.environ.get("ERG_JAX_COMPILE_LOG"):
+    import logging
+    import re
+
+    class _CompileLog(logging.Handler):
+        _PATTERN = re.compile(r"Finished (tracing|jaxpr to MLIR module conversion|XLA compilation)(?: of)? "
+                              r"(.*?)(?: for jit)? in ([0-9.]+) sec")
+
+        def __init__(self, folder: str):
+            super().__init__(logging.DEBUG)
+            os.makedirs(folder, exist_ok=True)
+            self._file = open(os.path.join(folder, f"compiles-{os.getpid()}.tsv"), "a", buffering=1)
+
+        def emit(self, record):
+            m = self._PATTERN.search(record.getMessage())
+            if m:
+                test = os.environ.get("PYTEST_CURRENT_TEST", "-").rsplit(" ", 1)[0]
+                self._file.write(f"{test}\t{m.group(1).split()[0]}\t{m.group(2)}\t{m.group(3)}\n")
+
+    _handler = _CompileLog(os.environ["ERG_JAX_COMPILE_LOG"])
+    for _name in ("jax._src.dispatch", "jax._src.interpreters.pxla", "jax._src.pjit"):
+        logging.getLogger(_name).setLevel(logging.DEBUG)
+        logging.getLogger(_name).addHandler(_handler)
+        logging.getLogger(_name).propagate = False
+
 jax.monitoring.register_event_duration_secs_listener(_on_duration)
 jax.monitoring.register_event_listener(_on_event)
 _TOTALS = dict.fromkeys(_COMPILES, 0)
