@@ -128,52 +128,37 @@ def test_bad_problems_are_named(tmp_path):
         tune.load(path)
 
 
-def test_gradient_through_a_rollout_is_finite_and_matches_finite_differences():
-    """Gradient-based refinement needs d(objective)/d(knob) through the whole closed
-    loop: zero vectors (q_v = q_r, an arm at rest, the zero-length links) must not
-    turn it into NaN (geometry.safe_norm)."""
-    import dataclasses
-
-    import jax.numpy as jnp
-
-    from erg_jax import config
-    from erg_jax.sim import rollout as simulate
-
-    cfg = config.load(ROOT / "configs" / "exp6.toml", ["scenario.duration=1.5"])
-    ex = config.build(cfg, backend="jax")
-    keys = jax.random.split(jax.random.key(1), 2)
-    ex, tracks = config.with_people(ex, keys)
-
-    def objective(theta):
-        p = dataclasses.replace(ex.params, zeta_s=theta[0], zeta_c=theta[1])
-
-        def one(obs, key):
-            rec = simulate.rollout(p, dataclasses.replace(ex.world, obstacles=obs), key, ex.shape)
-            return jnp.sum(jnp.sqrt(jnp.sum((rec.q_r - rec.q) ** 2, axis=-1) + 1e-30)) * ex.t_erg
-
-        return jnp.mean(jax.vmap(one)(tracks, keys))
-
-    theta = jnp.asarray([0.4, 0.4])
-    grad = np.asarray(jax.jit(jax.grad(objective))(theta))
-    f = jax.jit(objective)
-    h = 1e-3
-    fd = np.array([(float(f(theta.at[i].add(h))) - float(f(theta.at[i].add(-h)))) / (2 * h) for i in range(2)])
-    assert np.all(np.isfinite(grad)), grad
-    assert np.abs(fd).max() > 1e-3, f"the margins must matter here: {fd}"
-    # piecewise smooth (max, clip in the law): central differences agree to ~1e-3 of |∇|
-    np.testing.assert_allclose(grad, fd, rtol=0.02, atol=1e-3 * np.abs(fd).max())
-
-
-def test_gradient_refinement_runs_and_reports_whether_it_helped(tmp_path):
-    """With model error drawn (one compiled gradient for both checks): the gradient path runs
-    the same scenarios, people and draws, as the batch: its value at the start is the search's
-    best training objective."""
+def test_gradient_refinement_follows_a_finite_difference_checked_gradient(tmp_path, monkeypatch):
+    """With model error drawn (one compiled value-and-gradient for every check): the gradient
+    through the whole closed loop is finite (zero vectors, q_v = q_r and an arm at rest, must not
+    make it NaN: geometry.safe_norm) and agrees with central differences of the same program's
+    values; the gradient path runs the same scenarios, people and draws as the batch (its value
+    at the start is the search's best training objective); a step is kept only if it helps."""
     path = tmp_path / "p.toml"
     text = PROBLEM.format(base=ROOT / "configs" / "exp5.toml", method="cmaes").replace("[search]", MISMATCH).replace(
         "generations = 2", "generations = 1\nrefine_steps = 2\nrefine_lr = 0.05")
     path.write_text(text)
-    res = tune.run(tune.load(path), tmp_path / "out", quiet=True)
+    compiled, starts = [], []
+
+    def spied(f, _orig=refine.gradient_of):
+        compiled.append(_orig(f))
+        return lambda u: starts.append(u) or compiled[-1](u)
+
+    monkeypatch.setattr(refine, "gradient_of", spied)
+    pb = tune.load(path)
+    res = tune.run(pb, tmp_path / "out", quiet=True)
     ref = res["refinement"]
+
+    (vg,), u = compiled, starts[0]  # one compiled program; the refinement's start point
+    value, grad = vg(u)
+    grad = np.asarray(grad)
+    h = 1e-3
+    fd = np.array([(float(vg(u.at[i].add(h))[0]) - float(vg(u.at[i].add(-h))[0])) / (2 * h) for i in range(u.shape[0])])
+    assert np.all(np.isfinite(grad)), grad
+    assert float(value) == pytest.approx(ref["start_objective"], rel=1e-9)
+    assert np.abs(fd).max() > 1e-3, f"the knobs must matter here: {fd}"
+    # piecewise smooth (max, clip in the law): central differences agree to ~1e-3 of |∇|
+    np.testing.assert_allclose(grad, fd, rtol=0.02, atol=1e-3 * np.abs(fd).max())
     assert len(ref["steps"]) == 2 and all(np.isfinite(s["gradient_norm"]) for s in ref["steps"])
     assert ref["steps"][0]["objective_before"] == pytest.approx(ref["start_objective"], rel=1e-9), \
         "the gradient path must evaluate the same scenarios (people and draws) as the search"

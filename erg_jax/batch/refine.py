@@ -14,7 +14,7 @@ import numpy as np
 
 from erg_jax.batch import knobs
 
-__all__ = ["smooth_objective", "differentiable", "refine", "PIECEWISE_CONSTANT"]
+__all__ = ["smooth_objective", "differentiable", "gradient_of", "refine", "PIECEWISE_CONSTANT"]
 
 #: objectives without an informative gradient
 PIECEWISE_CONSTANT = ("time_to_target", "time_to_target_mean", "contact_count", "contact_robot_moving")
@@ -68,6 +68,14 @@ def differentiable(ex):
     return dataclasses.replace(ex, shape=shape)
 
 
+def gradient_of(f):
+    """The compiled value and gradient of ``f`` (one program for both: a test that checks
+    the gradient by finite differences evaluates the values with it too)."""
+    import jax
+
+    return jax.jit(jax.value_and_grad(f))
+
+
 def refine(pb, ex, tracks, keys, names, best, evaluate_population, say, draws=None) -> dict:
     """Adam (optax) on the mean training objective from the best feasible candidate;
     every step is re-evaluated by the batched evaluator and only a feasible, better
@@ -82,7 +90,7 @@ def refine(pb, ex, tracks, keys, names, best, evaluate_population, say, draws=No
         return {"skipped": f"{pb.objective} is piecewise constant: no informative gradient"}
     ex = differentiable(ex)
     f = smooth_objective(pb, ex, tracks, keys, names, draws)
-    grad = jax.jit(jax.value_and_grad(f))
+    grad = gradient_of(f)
     u = jnp.asarray(knobs.to_unit(pb.free, {n: np.asarray([best[n]]) for n in names})[0])
     opt = optax.adam(pb.refine_lr)
     state = opt.init(u)
