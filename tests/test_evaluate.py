@@ -76,8 +76,13 @@ def test_plan_refuses_a_rollout_that_cannot_fit():
     ex, params, tracks, keys = _setup()
     with pytest.raises(evaluate.ChunkTooLarge, match="record alone needs .* more than the memory budget of 0.000954 MiB"):
         evaluate.plan(ex, 2, 3, tracks, budget=1000)
-    pl = evaluate.plan(ex, 2, 3, tracks, chunk=100)
-    assert pl.chunk == 6 and pl.n_chunks == 1
+    # fewer pairs than the chunk asked for: the power of two at or above them (one program for
+    # runs of 5 to 8 pairs), never above the chunk asked for
+    sizes = {(p, s, c): evaluate.plan(ex, p, s, tracks, chunk=c).chunk
+             for p, s, c in ((2, 3, 100), (2, 3, None), (1, 5, None), (2, 4, None), (3, 3, None), (3, 3, 12), (3, 3, 4))}
+    assert sizes == {(2, 3, 100): 8, (2, 3, None): 8, (1, 5, None): 8, (2, 4, None): 8, (3, 3, None): 16,
+                     (3, 3, 12): 12, (3, 3, 4): 4}
+    assert evaluate.plan(ex, 2, 3, tracks, chunk=100).n_chunks == 1
     with pytest.raises(ErgJaxError, match="chunk = 0"):
         evaluate.plan(ex, 2, 3, tracks, chunk=0)
 
@@ -108,7 +113,7 @@ def test_plan_measures_the_compiled_chunk_where_the_guess_binds():
     assert (guess.chunk, guess.rule, guess.measured_bytes_per_pair) == (2, "guess", None)
     pl = evaluate.plan(ex, 2, 3, tracks, budget=budget)
     assert pl.rule == "measured" and pl.measured_bytes_per_pair > 0
-    assert pl.chunk == min(6, budget // pl.measured_bytes_per_pair) and pl.chunk > guess.chunk
+    assert pl.chunk == min(8, budget // pl.measured_bytes_per_pair) and pl.chunk > guess.chunk
     assert pl.n_chunks == -(-6 // pl.chunk)
     # XLA's own account of the chunk chosen (compiled at that size, not the probe's): it fits the budget
     fn = evaluate.make_chunk_fn(ex, tracks, (), 0.05, 0.02, tuple(jax.local_devices()[:1]))

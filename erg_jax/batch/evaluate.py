@@ -9,7 +9,10 @@ plant, static setup).
 
 Chunking: the P·S pairs are evaluated in chunks of a fixed size (one compiled
 shape; the last chunk is padded with repeats of its first pair and trimmed).
-The chunk size is the requested one, lowered to what fits the memory budget
+The chunk size is the requested one (default: all pairs), where the pairs are fewer the
+power of two at or above their number (so that runs of a few different sizes on one
+experiment share one compiled program: the chunk's shape is all the rollout program sees,
+each pair's inputs being gathered before it), lowered to what fits the memory budget
 (half the device's memory, ``bytes_limit``, on an accelerator; a quarter of the
 machine's RAM on a CPU). First guess: a rollout's per-update record times its
 length, times a safety factor of 3 for XLA's temporaries. Where that guess binds
@@ -22,9 +25,9 @@ temporaries − aliased) divided by the probe's pairs gives the bytes per pair
 even one rollout's record does not fit, :class:`ChunkTooLarge` is raised before
 compiling; if the measured pair does not, after the probe.
 
-Sharding: each chunk's pair indices are split over all local devices along a
-1-D mesh (``jax.sharding.NamedSharding``), the parameter and scenario arrays
-replicated; the chunk size is a multiple of the device count. On several
+Sharding: each chunk's pairs (their gathered parameter sets, tracks, keys, drawn
+values and worlds) are split over all local devices along a 1-D mesh
+(``jax.sharding.NamedSharding``); the chunk size is a multiple of the device count. On several
 hosts, call ``jax.distributed.initialize()`` first and give each process its
 own ``chunks`` (e.g. ``range(jax.process_index(), n_chunks, jax.process_count())``)
 and output folder: chunks are independent and results are per chunk.
@@ -78,7 +81,7 @@ from erg_jax.sim import rollout as simulate
 from erg_jax.errors import ErgJaxError, InputError
 from erg_jax.memo import Memo
 
-__all__ = ["evaluate", "evaluate_pairs", "make_chunk_fn", "world_of", "true_robot", "Plan", "plan", "ChunkTooLarge", "record_bytes", "stack_params",
+__all__ = ["evaluate", "evaluate_pairs", "make_chunk_fn", "ChunkFn", "world_of", "world_with", "true_robot", "Plan", "plan", "ChunkTooLarge", "record_bytes", "stack_params",
            "set_params", "memory_budget", "measured_pair_bytes", "WORLD_FIELDS", "check_worlds"]
 
 _SAFETY = 3.0
@@ -181,14 +184,17 @@ def plan(ex, n_params: int, n_scenarios: int, tracks=None, chunk: int | None = N
     per = record_bytes(ex, tracks, worlds)
     budget = memory_budget(devices[0]) if budget is None else int(budget)
     n_pairs = n_params * n_scenarios
-    want = n_pairs if chunk is None else int(chunk)
+    # fewer pairs than a chunk: the power of two at or above them (per device), so that the runs
+    # of a few sizes one tool makes (generations, validation, race rounds) share one program
+    round_up = (1 << (-(-n_pairs // n_dev) - 1).bit_length()) * n_dev
+    want = round_up if chunk is None else int(chunk)
     if want < 1:
         raise ErgJaxError(f"chunk = {chunk!r}: must be a positive number of rollouts")
     if per > budget:
         raise ChunkTooLarge(
             f"one rollout's record alone needs {per / 2**20:.3g} MiB, more than the memory budget of "
             f"{budget / 2**20:.3g} MiB per device: shorten scenario.duration or use a device with more memory")
-    cap = min(want, -(-n_pairs // n_dev) * n_dev)  # the most a chunk could hold
+    cap = min(want, round_up)  # the most a chunk needs to hold
 
     def sized(fits):
         size = min(cap, fits * n_dev)
@@ -266,12 +272,19 @@ def world_of(ex, tracks, values, robot_cfg, s, worlds=None):
     base obstacles), its own fields ``worlds[name][s]`` (:data:`WORLD_FIELDS`; None or
     empty: the base world's) and its drawn model errors ``values[name][s]`` applied
     (empty: none). Traced; shared by the chunk function and the tuner's gradient path."""
-    world = ex.world if tracks is None else dataclasses.replace(
-        ex.world, obstacles=jax.tree.map(lambda x: x[s], tracks))
-    if worlds:
-        world = dataclasses.replace(world, **{k: jax.tree.map(lambda x: x[s], v) for k, v in worlds.items()})
-    if values:
-        world = mismatch_lib.apply(world, {k: v[s] for k, v in values.items()}, robot_cfg, t_erg=ex.t_erg)
+    at = lambda tree: None if tree is None else jax.tree.map(lambda x: x[s], tree)  # noqa: E731
+    return world_with(ex, at(tracks), {k: v[s] for k, v in (values or {}).items()}, robot_cfg,
+                      None if not worlds else {k: at(v) for k, v in worlds.items()})
+
+
+def world_with(ex, track, value, robot_cfg, own=None):
+    """One scenario's world from its own entries (:func:`world_of` after the indexing): its
+    obstacle track (None: the base obstacles), its World fields ``own`` and its drawn values."""
+    world = ex.world if track is None else dataclasses.replace(ex.world, obstacles=track)
+    if own:
+        world = dataclasses.replace(world, **own)
+    if value:
+        world = mismatch_lib.apply(world, value, robot_cfg, t_erg=ex.t_erg)
     return world
 
 
@@ -280,10 +293,35 @@ def true_robot(ex):
     return settings.robot_config(ex.config.plant["robot"])
 
 
-def make_chunk_fn(ex, tracks, drawn, tolerance, moving_threshold, devices, extra=None):
+class ChunkFn:
+    """A compiled chunk: ``fn(params, tracks, keys, values, worlds, p_idx, s_idx)`` → metrics of
+    the pairs ``(p_idx[i], s_idx[i])``. Two programs: a gather of each pair's parameter set,
+    track, key, drawn values and world (small, one per input shape), and the rollouts of the
+    gathered pairs, whose shapes are the chunk's alone: P and S do not enter it, so a tuner's
+    generations, its validation and a race's rounds of one experiment run one compiled
+    rollout program (at one chunk size, :func:`plan`)."""
+
+    def __init__(self, pairs, take):
+        self._pairs, self._take = pairs, take
+
+    def gathered(self, params, tracks, keys, values, worlds, p_idx, s_idx) -> tuple:
+        """The chunk's per-pair inputs (leading axis: the chunk)."""
+        return (self._take(params, p_idx),) + self._take((tracks, keys, values, worlds), s_idx)
+
+    def __call__(self, *args):
+        return self._pairs(*self.gathered(*args))
+
+    def lower(self, *args):
+        """The rollout program lowered for these inputs' chunk (``.compile().memory_analysis()``:
+        what a chunk of this size needs: its gathered inputs, outputs and temporaries)."""
+        return self._pairs.lower(*self.gathered(*args))
+
+
+def make_chunk_fn(ex, tracks, drawn, tolerance, moving_threshold, devices, extra=None) -> ChunkFn:
     """A new jitted chunk function of ``ex`` (what :func:`evaluate` compiles and caches):
-    ``fn(params_batch, tracks, keys, values, worlds, p_idx, s_idx)`` → metrics per pair.
-    ``drawn``: the names of the mismatch fields drawn; ``extra(rec, world)``: more metrics."""
+    ``fn(params_batch, tracks, keys, values, worlds, p_idx, s_idx)`` → metrics per pair
+    (:class:`ChunkFn`). ``drawn``: the names of the mismatch fields drawn; ``extra(rec, world)``:
+    more metrics."""
     setup = _setup(ex, tracks)
     body_mass = jnp.asarray(ex.body_mass, ex.dtype)
     energy_limit = jnp.asarray(ex.energy_limit, ex.dtype)
@@ -291,13 +329,12 @@ def make_chunk_fn(ex, tracks, drawn, tolerance, moving_threshold, devices, extra
     robot_cfg = true_robot(ex) if drawn else None  # static: the payload fields not drawn
     # ex.world is closed over (in world_of): an mjx.Model as a jit argument costs ~1 s per call
 
-    def one(params_batch, tracks_b, keys_b, values_b, worlds_b, p_idx, s_idx):
-        p = jax.tree.map(lambda x: x[p_idx], params_batch)
-        sc = world_of(ex, tracks_b, values_b, robot_cfg, s_idx, worlds_b)
-        rec = simulate.rollout(p, sc, keys_b[s_idx], setup)
-        starts = ref_start if not worlds_b or "ref_start" not in worlds_b else worlds_b["ref_start"][s_idx]
+    def one(p, track, key, value, own):
+        sc = world_with(ex, track, value, robot_cfg, own)
+        rec = simulate.rollout(p, sc, key, setup)
+        starts = ref_start if not own or "ref_start" not in own else own["ref_start"]
         bm, el = body_mass, energy_limit
-        if worlds_b and "obstacles" in worlds_b:  # a world's own static obstacles are inanimate: no body region
+        if own and "obstacles" in own:  # a world's own static obstacles are inanimate: no body region
             bm = el = None
         out = metrics_lib.summarize(rec, starts, tolerance, ex.t_erg, bm, el, moving_threshold)
         if extra is not None:
@@ -308,16 +345,18 @@ def make_chunk_fn(ex, tracks, drawn, tolerance, moving_threshold, devices, extra
             out = {**out, **more}
         return out
 
-    batched = jax.vmap(one, in_axes=(None, None, None, None, None, 0, 0))
+    def take(tree, idx):
+        return jax.tree.map(lambda x: x[idx], tree)
+
+    batched = jax.vmap(one)
     if len(devices) > 1:
         from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
         mesh = Mesh(np.asarray(devices), ("pairs",))
-        split, whole = NamedSharding(mesh, PartitionSpec("pairs")), NamedSharding(mesh, PartitionSpec())
-        fn = jax.jit(batched, in_shardings=(whole, whole, whole, whole, whole, split, split), out_shardings=split)
-    else:
-        fn = jax.jit(batched)
-    return fn
+        split = NamedSharding(mesh, PartitionSpec("pairs"))
+        return ChunkFn(jax.jit(batched, in_shardings=split, out_shardings=split),
+                       jax.jit(take, out_shardings=split))
+    return ChunkFn(jax.jit(batched), jax.jit(take))
 
 
 def evaluate(
@@ -433,7 +472,7 @@ def evaluate_pairs(ex, params, tracks, keys, p_idx, s_idx, *, mismatch: dict | N
     drawn = tuple(f.name for f in mismatch_lib.FIELDS if f.name in mismatch)
     values = {k: jnp.asarray(np.asarray(mismatch[k], np.float64)) for k in drawn}
     n_scen = jax.tree.leaves(tracks)[0].shape[0]
-    size = int(chunk or p_idx.size)
+    size = int(chunk) if chunk else 1 << (p_idx.size - 1).bit_length()  # as plan rounds: one program
     pl = plan(ex, jax.tree.leaves(params)[0].shape[0], n_scen, tracks, size)
     fn = _chunk_fn(ex, tracks, drawn, ex.config.metrics["target_tolerance"], ex.shape.moving_threshold, pl.devices)
     out = None
