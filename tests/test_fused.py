@@ -1,6 +1,6 @@
 """The element-wise closed-loop step (erg_jax.law.fused) against the array form:
-M, C q̇, g, the points and the flange twist (float64), the DSM of one arm in both
-margin layouts, and a vmapped rollout of the evaluator with sampled people."""
+M, C q̇, g, the points and the flange twist (float64) and the DSM of one arm in both
+margin layouts. A vmapped rollout of the evaluator's workload in this form: tests/test_physics.py."""
 
 import dataclasses
 import pathlib
@@ -14,7 +14,6 @@ from erg_jax import config
 from erg_jax.law import dsm, dynamics, fused, geometry, robot
 from erg_jax.law.params import Obstacles
 from erg_jax.law import settings as settings_lib
-from erg_jax.sim import rollout as simulate
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 
@@ -91,26 +90,3 @@ def test_margin_equals_the_array_form(margins_in_scan):
     np.testing.assert_allclose(np.asarray(out[True].terms), np.asarray(out[False].terms), rtol=0, atol=1e-9,
                                err_msg="DSM terms")
     np.testing.assert_allclose(float(out[True].energy), float(out[False].energy), rtol=0, atol=1e-10)
-
-
-def test_vmapped_rollout_equals_the_array_form():
-    """The evaluator's workload (Exp 6, sampled people, float64), 0.3 s, two people vmapped:
-    q, q_v, Δ and the torques agree between the two forms."""
-    over = ["scenario.duration=0.3", "human.start=0.0", "plant.dtype='float64'"]
-    recs = {}
-    for form in ("array", "elementwise"):
-        base = config.build(config.load(ROOT / "configs" / "exp6.toml", over + [f"plant.prediction_form='{form}'"]),
-                            backend="jax")
-        assert base.shape.structure.elementwise == (form == "elementwise")
-        keys = jax.random.split(jax.random.key(3), 2)
-        ex, tracks = config.with_people(base, keys)
-
-        def one(obs, key, ex=ex):
-            world = dataclasses.replace(ex.world, obstacles=obs)
-            return simulate.rollout(ex.params, world, key, ex.shape)
-
-        rec = jax.jit(jax.vmap(one))(tracks, keys)
-        recs[form] = {f: np.asarray(getattr(rec, f)) for f in ("q", "q_v", "delta", "tau_cmd")}
-    assert np.abs(recs["array"]["q_v"][:, -1] - recs["array"]["q_v"][:, 0]).max() > 1e-3, "q_v must move"
-    for f, tol in (("q", 1e-10), ("q_v", 1e-10), ("delta", 1e-8), ("tau_cmd", 1e-8)):
-        np.testing.assert_allclose(recs["elementwise"][f], recs["array"][f], rtol=0, atol=tol, err_msg=f)

@@ -1,9 +1,9 @@
 """The prediction scan as one Pallas kernel (erg_jax.law.kernel), in Pallas' interpret mode
 on this CPU, against the array form of the law (float64): Δ's terms of one arm with every
 constraint class, moving obstacles and the sample margin; nested vmaps over a batch that
-fills several programs and a padded last one, against a loop of single calls; the
-evaluator's workload vmapped over sampled people; and the float32 kernel (a GPU's) against
-the float64 law."""
+fills several programs and a padded last one, against a loop of single calls; and the
+float32 kernel (a GPU's) against the float64 law. The evaluator's workload with the kernel:
+tests/test_physics.py (one array-form reference for every form)."""
 
 import dataclasses
 import pathlib
@@ -18,7 +18,6 @@ from erg_jax.errors import InputError
 from erg_jax.law import dsm, kernel
 from erg_jax.law import settings as settings_lib
 from erg_jax.law.params import Obstacles
-from erg_jax.sim import rollout as simulate
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 
@@ -83,31 +82,6 @@ def test_nested_vmaps_equal_a_loop_of_single_calls(single):
             np.testing.assert_allclose(ours[i, j], looped, rtol=0, atol=1e-12, err_msg=f"vmapped vs single [{i}, {j}]")
             np.testing.assert_allclose(ours[i, j], np.asarray(array_fn(qs[i, j], qds[i, j], q_vs[i])), rtol=0,
                                        atol=1e-9, err_msg=f"kernel vs array form [{i}, {j}]")
-
-
-def test_the_evaluators_rollout_equals_the_array_form():
-    """The sweep workload (Exp 6, sampled people, a wall, link capsules; float64), 0.1 s,
-    two people vmapped: q, q_v, Δ and the torques agree with the array form."""
-    over = ["scenario.duration=0.1", "human.start=0.0", "plant.dtype='float64'",
-            "scenario.walls=[{normal=[-1.0, 0.0, 0.0], offset=0.4}]",
-            "erg.dsm=['torque','joint','joint_speed','ee_speed','wall','sphere','cylinder','energy']",
-            "erg.link_radii=[0.135, 0.110, 0.110, 0.086, 0.086, 0.085, 0.112]"]
-    recs = {}
-    for form in ("array", "kernel"):
-        base = config.build(config.load(ROOT / "configs" / "exp6.toml", over + [f"plant.prediction_form='{form}'"]),
-                            backend="jax")
-        assert base.shape.structure.kernel == (form == "kernel")
-        keys = jax.random.split(jax.random.key(3), 2)
-        ex, tracks = config.with_people(base, keys)
-
-        def one(obs, key, ex=ex):
-            return simulate.rollout(ex.params, dataclasses.replace(ex.world, obstacles=obs), key, ex.shape)
-
-        rec = jax.jit(jax.vmap(one))(tracks, keys)
-        recs[form] = {f: np.asarray(getattr(rec, f)) for f in ("q", "q_v", "delta", "tau_cmd")}
-    assert np.abs(recs["array"]["q_v"][:, -1] - recs["array"]["q_v"][:, 0]).max() > 1e-4, "q_v must move"
-    for f, tol in (("q", 1e-10), ("q_v", 1e-10), ("delta", 1e-8), ("tau_cmd", 1e-8)):
-        np.testing.assert_allclose(recs["kernel"][f], recs["array"][f], rtol=0, atol=tol, err_msg=f)
 
 
 def test_block_must_be_a_power_of_two():

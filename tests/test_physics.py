@@ -3,7 +3,8 @@ Pallas kernel (interpret mode on this CPU), against the array form (float64): on
 of a mismatched, frictional plant with walls, spheres and capsules (the PD+g command, the
 step, the twist, every distance, approach speed and effective mass), over random states
 whose closest links differ; whole rollouts of the sweep workload with sampled people and a
-lagged torque, every Record field; bad forms named."""
+lagged torque in this form, the Pallas prediction kernel and the element-wise prediction, each
+against one array-form reference; bad forms named."""
 
 import dataclasses
 import pathlib
@@ -122,33 +123,63 @@ def test_the_states_cover_most_closest_links(one_step):
     assert len(closest) >= 5, closest
 
 
-def test_rollout_equals_the_array_form():
-    """The sweep workload (Exp 6, sampled people, a wall, link capsules; float64), 0.1 s, two
-    people, the torque lagged one step: every Record field agrees with the array form."""
-    over = ["scenario.duration=0.1", "human.start=0.0", "plant.dtype='float64'", "plant.latency=1",
-            "scenario.walls=[{normal=[-1.0, 0.0, 0.0], offset=0.4}]",
-            "erg.dsm=['torque','joint','joint_speed','ee_speed','wall','sphere','cylinder','energy']",
-            "erg.link_radii=[0.135, 0.110, 0.110, 0.086, 0.086, 0.085, 0.112]"]
-    recs = {}
-    for form in ("array", "elementwise"):  # the kernel runs the same step_lists (one step: above)
-        base = config.build(config.load(ROOT / "configs" / "exp6.toml", over + [f"plant.physics_form='{form}'"]),
-                            backend="jax")
-        assert base.shape.physics_form == form
-        keys = jax.random.split(jax.random.key(3), 2)
-        ex, tracks = config.with_people(base, keys)
+#: the sweep workload (Exp 6, sampled people, a wall, link capsules, every constraint class;
+#: float64), 0.1 s, the torque lagged one step
+SWEEP_WORKLOAD = ["scenario.duration=0.1", "human.start=0.0", "plant.dtype='float64'", "plant.latency=1",
+                  "scenario.walls=[{normal=[-1.0, 0.0, 0.0], offset=0.4}]",
+                  "erg.dsm=['torque','joint','joint_speed','ee_speed','wall','sphere','cylinder','energy']",
+                  "erg.link_radii=[0.135, 0.110, 0.110, 0.086, 0.086, 0.085, 0.112]"]
+#: each form against the array form: the overrides that select it, and the Record fields compared
+#: with their absolute tolerance (None: every field, rtol = atol = 1e-9)
+FORMS = {
+    "physics-elementwise": ("plant.physics_form='elementwise'", None),  # the kernel runs the same step_lists
+    "prediction-kernel": ("plant.prediction_form='kernel'", {"q": 1e-10, "q_v": 1e-10, "delta": 1e-8, "tau_cmd": 1e-8}),
+    "prediction-elementwise": ("plant.prediction_form='elementwise'",
+                               {"q": 1e-10, "q_v": 1e-10, "delta": 1e-8, "tau_cmd": 1e-8}),
+}
 
-        def one(obs, key, ex=ex):
-            return simulate.rollout(ex.params, dataclasses.replace(ex.world, obstacles=obs), key, ex.shape)
 
-        recs[form] = jax.tree.map(np.asarray, jax.jit(jax.vmap(one))(tracks, keys))
-    want, ours = recs["array"], recs["elementwise"]
+def _workload_rollouts(extra: list[str]):
+    base = config.build(config.load(ROOT / "configs" / "exp6.toml", SWEEP_WORKLOAD + extra), backend="jax")
+    keys = jax.random.split(jax.random.key(3), 2)
+    ex, tracks = config.with_people(base, keys)
+
+    def one(obs, key):
+        return simulate.rollout(ex.params, dataclasses.replace(ex.world, obstacles=obs), key, ex.shape)
+
+    return base, jax.tree.map(np.asarray, jax.jit(jax.vmap(one))(tracks, keys))
+
+
+@pytest.fixture(scope="module")
+def array_rollouts():
+    """The array form's rollouts of two sampled people on the sweep workload (compiled once
+    for the three forms compared with it)."""
+    return _workload_rollouts([])[1]
+
+
+@pytest.mark.parametrize("form", FORMS)
+def test_rollout_equals_the_array_form(array_rollouts, form):
+    """The evaluator's workload vmapped over two sampled people, in the element-wise plant
+    step, the Pallas prediction kernel and the element-wise (fused) prediction: the Record
+    agrees with the array form's."""
+    override, fields = FORMS[form]
+    base, ours = _workload_rollouts([override])
+    selected = {"physics-elementwise": base.shape.physics_form == "elementwise",
+                "prediction-kernel": base.shape.structure.kernel,
+                "prediction-elementwise": base.shape.structure.elementwise}
+    assert selected[form] and sum(selected.values()) == 1, selected
+    want = array_rollouts
     assert np.abs(want.q_v[:, -1] - want.q_v[:, 0]).max() > 1e-4, "q_v must move"
-    for field in dataclasses.fields(simulate.Record):
-        a, b = getattr(ours, field.name), getattr(want, field.name)
-        if b.dtype == bool or np.issubdtype(b.dtype, np.integer):
-            np.testing.assert_array_equal(a, b, err_msg=field.name)
-        else:
-            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9, equal_nan=True, err_msg=field.name)
+    if fields is None:
+        for field in dataclasses.fields(simulate.Record):
+            a, b = getattr(ours, field.name), getattr(want, field.name)
+            if b.dtype == bool or np.issubdtype(b.dtype, np.integer):
+                np.testing.assert_array_equal(a, b, err_msg=field.name)
+            else:
+                np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9, equal_nan=True, err_msg=field.name)
+    else:
+        for f, tol in fields.items():
+            np.testing.assert_allclose(getattr(ours, f), getattr(want, f), rtol=0, atol=tol, err_msg=f)
 
 
 def test_bad_forms_are_named():

@@ -80,7 +80,6 @@ def refine(pb, ex, tracks, keys, names, best, evaluate_population, say, draws=No
     """Adam (optax) on the mean training objective from the best feasible candidate;
     every step is re-evaluated by the batched evaluator and only a feasible, better
     point replaces the best (feasibility first, as in the search)."""
-    import jax
     import jax.numpy as jnp
     import optax
 
