@@ -10,10 +10,11 @@ cube), for the config's setting (with ``--tuned``, a tuned file's; with ``--set`
 
 - ``ce`` (default): adaptive importance sampling by the cross-entropy method
   (:mod:`erg_jax.batch.importance`): up to ``--stages`` stages of N points that move the
-  proposal towards the harm by its score, then a final stage of N fresh points whose
-  weighted harms give an unbiased estimate, its standard error and 95 % interval, the
-  weights' effective sample size and the plain Monte Carlo rollouts that would give the
-  same relative error. Every stage is one batched evaluation.
+  proposal towards the harm by its score, then a final stage of N fresh points; every
+  stage's harms, each weighted by its own proposal's likelihood ratio, give an unbiased
+  estimate, its standard error and 95 % interval, the weights' effective sample size and
+  the plain Monte Carlo rollouts that would give the same relative error (the final stage's
+  own estimate beside it). Every stage is one batched evaluation.
 - ``mc``: plain Monte Carlo, N uniform points (point i from the stream (seed, i)), the
   rate with its exact Clopper–Pearson interval: the reference the estimate is checked
   against.
@@ -186,9 +187,9 @@ def summary_lines(r: dict) -> list[str]:
     return [
         (f"erg-jax estimate: P({r['event']}) ≈ {r['estimate']:.4g} [{lo:.4g}, {hi:.4g}] (95 %, normal; importance "
          f"sampling, unbiased), relative error {r['relative_error']:.2f}, effective sample size {r['ess']:.0f} of "
-         f"{r['n_final']}"),
-        (f"  {r['rollouts']} rollouts in {len(r['stages'])} stages ({r['harms_in_final_stage']} harms in the final "
-         f"one); plain Monte Carlo would need {r['mc_rollouts_for_the_same_relative_error']:.0f} for the same relative "
+         f"{r['rollouts']}"),
+        (f"  {r['rollouts']} rollouts in {len(r['stages'])} stages ({r['harms']} harms, {r['harms_in_final_stage']} "
+         f"in the final one); plain Monte Carlo would need {r['mc_rollouts_for_the_same_relative_error']:.0f} for the same relative "
          f"error{speed}"),
         f"  wrote {r['out']}/",
     ]

@@ -26,13 +26,19 @@ face of the cube (u < 0.05) or in a band of it is a bin's shape, not a Beta's (o
 closed-form cases, tests/test_importance.py, the bins reached a 3–11 % relative error
 where Beta marginals reached 10–100 %).
 
-The estimate uses the final stage only: n fresh points from the last proposal, fixed
-before they are drawn, so p̂ = mean(w · harm) is unbiased (the adaptation's points are
-reported but not pooled). Its standard error is the sample standard deviation of
-w · harm over √n; the 95 % interval is p̂ ± 1.96 SE (normal, clipped at 0). The effective
-sample size of the weights (Σw)² / Σw² says how many uniform points the stage was worth,
-and the rollouts plain Monte Carlo would need for the same relative error,
-(1 − p̂) / (p̂ · RE²), say what the proposal saved.
+The estimate pools every stage, each point with its own stage's likelihood ratio (population
+Monte Carlo, Cappé, Guillin, Marin and Robert 2004): stage t's proposal is fixed before its
+points are drawn, so each stage mean p̂_t = mean(w · harm) is unbiased given the stages
+before it, their average weighted by the stages' sizes (fixed in advance) is unbiased, and
+as martingale increments their variances add: SE² = Σ_t (n_t / N)² s_t² / n_t, s_t the
+sample standard deviation of stage t's w · harm. The 95 % interval is p̂ ± 1.96 SE (normal,
+clipped at 0). (First used: the final stage alone. On Exp 6 with zero radii its proposal had
+moved to near-misses the harm does not share: 3 harms in 256 with weights ~0.2 gave
+0.22 % [0, 0.48 %] where 2,048 plain rollouts give 1.32 % [0.87, 1.91]; the uniform first
+stages, whose points are plain Monte Carlo, were thrown away.) The final stage's own estimate
+is reported beside it. The effective sample size of the weights (Σw)² / Σw² says how many
+uniform points the run was worth, and the rollouts plain Monte Carlo would need for the same
+relative error, (1 − p̂) / (p̂ · RE²), say what the proposals saved.
 
 Why not subset simulation (Au & Beck 2001): its levels are also built from a score, but
 each level is explored by Markov chains whose steps follow one another; here every stage
@@ -224,39 +230,54 @@ def estimate(evaluate, dim: int, n: int, stages: int, seed: int, rho: float = RH
 
 
 def summary(stages: list[Stage], rho: float = RHO) -> dict:
-    """The estimate of the final stage: p̂, its standard error, the 95 % interval, the weights'
-    effective sample size, the relative error and the plain Monte Carlo rollouts that would
-    reach it; and each stage's level and harms."""
+    """The estimate pooled over every stage (the module docstring): p̂, its standard error, the
+    95 % interval, the weights' effective sample size, the relative error and the plain Monte
+    Carlo rollouts that would reach it; the final stage's own estimate; each stage's level and
+    harms."""
     last = stages[-1]
     n = last.u.shape[0]
-    terms = last.weight * last.harm
-    p = float(terms.mean())
-    se = float(terms.std(ddof=1) / math.sqrt(n)) if n > 1 else float("nan")
-    ess = float(last.weight.sum() ** 2 / np.sum(last.weight ** 2))
-    hits = int(last.harm.sum())
+    sizes = np.asarray([s.u.shape[0] for s in stages], np.float64)
+    total = int(sizes.sum())
+    terms = [s.weight * s.harm for s in stages]
+    means = np.asarray([t.mean() for t in terms])
+    var = np.asarray([t.var(ddof=1) / t.size if t.size > 1 else np.nan for t in terms])
+    share = sizes / sizes.sum()
+    p = float(np.sum(share * means))
+    se = float(math.sqrt(np.sum(share**2 * var)))
+    w_all = np.concatenate([s.weight for s in stages])
+    ess = float(w_all.sum() ** 2 / np.sum(w_all ** 2))
+    hits = int(sum(int(s.harm.sum()) for s in stages))
+    final_hits = int(last.harm.sum())
     rel = se / p if p > 0 else float("inf")
     mc = (1.0 - p) / (p * rel**2) if p > 0 and rel > 0 else float("inf")
-    total = sum(s.u.shape[0] for s in stages)
     # every weight is ≤ 1/alpha, so p = E_q[w·harm] ≤ (1/alpha) P_q(harm): a conservative bound from the hits' exact one
-    bound = min(1.0, stats.rate(hits, n)["ci95"][1] / last.proposal.alpha)
+    bound = min(1.0, stats.rate(final_hits, n)["ci95"][1] / last.proposal.alpha)
     ci = [max(0.0, p - 1.96 * se), p + 1.96 * se] if hits else [0.0, bound]
+    final = float(terms[-1].mean())
+    final_se = float(math.sqrt(var[-1])) if np.isfinite(var[-1]) else float("nan")
     return {
         "estimate": p, "standard_error": se, "ci95": ci,
-        "interval": ("normal: estimate ± 1.96 standard errors, clipped at 0 (the final stage's weighted harms)" if hits
-                     else "no harm in the final stage: [0, (1/alpha) × the Clopper–Pearson upper bound of 0 of n "
-                          "under the proposal], every weight being ≤ 1/alpha"),
+        "interval": ("normal: estimate ± 1.96 standard errors, clipped at 0 (every stage's weighted harms; the "
+                     "stages' variances added)" if hits
+                     else "no harm in any stage: [0, (1/alpha) × the Clopper–Pearson upper bound of 0 of n "
+                          "under the final proposal], every weight being ≤ 1/alpha"),
         "upper95_bound": bound,
         "upper95_rule": "(1/alpha) × the Clopper–Pearson 95 % upper limit of the final stage's harms under its proposal "
                         "(valid whatever the proposal; conservative)",
-        "relative_error": rel, "ess": ess, "ess_rule": "(Σ w)² / Σ w² over the final stage's points",
-        "harms_in_final_stage": hits, "n_final": n, "rollouts": total,
+        "relative_error": rel, "ess": ess, "ess_rule": "(Σ w)² / Σ w² over every stage's points",
+        "harms": hits, "harms_in_final_stage": final_hits, "n_final": n, "rollouts": total,
+        "final_stage": {"estimate": final, "standard_error": final_se,
+                        "ci95": [max(0.0, final - 1.96 * final_se), final + 1.96 * final_se] if final_hits else None,
+                        "ess": float(last.weight.sum() ** 2 / np.sum(last.weight ** 2)), "harms": final_hits},
         "mc_rollouts_for_the_same_relative_error": mc,
         "mc_rule": "(1 − p̂) / (p̂ · RE²): plain Monte Carlo's rollouts for the relative error RE reached here",
         "speedup": mc / total if math.isfinite(mc) else None,
         "method": (f"adaptive importance sampling, cross-entropy method (rho = {rho}, smoothing {SMOOTHING}), defensive "
-                   f"mixture of piecewise-constant marginals on {BINS} bins (alpha = {last.proposal.alpha}); unbiased: the "
-                   "final stage's fresh points only"),
+                   f"mixture of piecewise-constant marginals on {BINS} bins (alpha = {last.proposal.alpha}); unbiased: "
+                   "every stage's points with their own proposal's weights, pooled by the stages' sizes (population "
+                   "Monte Carlo)"),
         "stages": [{"stage": t, "level": None if math.isnan(s.level) else s.level, "harms": int(s.harm.sum()),
-                    "n": int(s.u.shape[0]), "weight_max": float(s.weight.max()), "proposal": s.proposal.record()}
+                    "n": int(s.u.shape[0]), "estimate": float(means[t]), "weight_max": float(s.weight.max()),
+                    "proposal": s.proposal.record()}
                    for t, s in enumerate(stages)],
     }
