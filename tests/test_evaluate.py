@@ -87,6 +87,20 @@ def test_plan_refuses_a_rollout_that_cannot_fit():
         evaluate.plan(ex, 2, 3, tracks, chunk=0)
 
 
+def test_plan_rounds_small_runs_up_to_the_floor_asked_for(monkeypatch):
+    ex, params, tracks, keys = _setup()
+    monkeypatch.setenv("ERG_JAX_MIN_CHUNK", "32")
+    sizes = {(p, s, c): evaluate.plan(ex, p, s, tracks, chunk=c, measure=False).chunk
+             for p, s, c in ((2, 3, 100), (2, 3, None), (5, 10, None), (3, 3, 12))}
+    # the floor, never above the chunk asked for; a run over the floor as before
+    assert sizes == {(2, 3, 100): 32, (2, 3, None): 32, (5, 10, None): 64, (3, 3, 12): 12}
+    assert evaluate.plan(ex, 2, 3, tracks, chunk=100, measure=False).record()["min_chunk"] == 32
+    for bad in ("0", "many"):
+        monkeypatch.setenv("ERG_JAX_MIN_CHUNK", bad)
+        with pytest.raises(ErgJaxError, match=f"ERG_JAX_MIN_CHUNK = '{bad}': must be a positive number"):
+            evaluate.plan(ex, 2, 3, tracks, measure=False)
+
+
 SHARDED = """
 import os, sys, pathlib, numpy as np, jax
 jax.config.update("jax_enable_x64", True)

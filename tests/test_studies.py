@@ -92,3 +92,34 @@ def test_exp2_mismatch_plants_carry_the_preset_and_paper_matches_a_plain_run(tmp
     for v in variants.values():
         assert v["physical"]["min_wall_distance_m"] <= v["points"]["min_wall_distance_m"] - 0.085 + 1e-12
     assert f"| paper | none | {d['paper'] * 100:.2f} cm |" in printed
+
+
+def test_horizon_variants_load_on_every_experiment_and_exp1_windows_hold_each_reference(capsys):
+    from erg_jax import config
+    from erg_jax.app import studies
+
+    base = config.load("configs/exp1.toml")
+    over = studies.exp1_windows(base, 10.0)
+    long = config.load("configs/exp1.toml", over)
+    assert [r["time"] for r in long.scenario["references"]] == [0.5, 10.5, 20.5]
+    assert long.scenario["duration"] == 30.5
+    for a, b in zip(long.scenario["references"], base.scenario["references"]):
+        assert a["q"] == b["q"]
+    import warnings
+
+    from erg_jax.errors import ErgJaxWarning
+
+    seen = set()
+    for name, over in studies.HORIZON_VARIANTS.items():
+        for e in ("exp1", "exp3", "exp6"):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", ErgJaxWarning)  # certified without the step check: warned, on purpose
+                cfg = config.load(f"configs/{e}.toml", over)
+            if name != "paper":
+                assert cfg.erg["terminal"] == "certified"
+                seen.add(round(cfg.erg["n_pred"] * cfg.erg["dt_pred"], 9))
+    assert seen == {0.2, 0.4, 0.6}
+    assert cli.main(["study", "certification", "--exp1-window", "-1"]) == 2
+    assert "--exp1-window = -1.0: must be a positive number of seconds" in capsys.readouterr().err
+    assert cli.main(["study", "certification", "--update-repeats", "-2"]) == 2
+    assert "--update-repeats = -2: must be a number of calls >= 0" in capsys.readouterr().err

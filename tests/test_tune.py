@@ -99,6 +99,14 @@ def test_a_tiny_tuning_run_writes_everything_and_validates_on_unseen_motions(tmp
     assert stored["tuned"] == json.loads(json.dumps(val["tuned"])), "the export carries the validation statistics"
     for f in ("pareto.csv", "pareto.png", "best.json", "manifest.json"):
         assert (tmp_path / "out" / f).stat().st_size > 0
+    assert res["generations"] == {"run": 2, "planned": 2, "stopped": "completed"}
+    # a time limit already passed after generation 1: the search stops there, validated and exported all the same
+    path.write_text(PROBLEM.format(base=ROOT / "configs" / "exp5.toml", method=method).replace(
+        "generations = 2", "generations = 2\nmax_seconds = 1e-9"))
+    res = tune.run(tune.load(path), tmp_path / "out", force=True, quiet=True)
+    assert res["generations"] == {"run": 1, "planned": 2, "stopped": "max_seconds"}
+    assert set(pq.read_table(tmp_path / "out" / "candidates.parquet").to_pydict()["generation"]) == {0}
+    assert (tmp_path / "out" / "tuned.toml").is_file() and "validation" in res
 
 
 def test_bad_problems_are_named(tmp_path):

@@ -25,7 +25,8 @@
     erg-jax bench [--workload erg|sweep|controller|certification|layout|peers|prediction] [--out DIR]   benchmarks → results/bench/
     erg-jax study obstacle-motion [--n 32] [--seed 0] [--controller-radii zero|physical]   a seeded comparison
     erg-jax study exp2-mismatch [--quick] [--duration S]               Exp 2 on a mismatched robot
-    erg-jax study certification [--n 16] [--seed 5001]                 what the certified terminal set costs
+    erg-jax study certification [--n 16] [--seed 5001] [--variants default|horizon] [--exp1-window S]
+                  [--update-repeats N]                                 what the certified terminal set costs
 
 (``rerun`` is an alias of ``replay``.) Configs are validated before anything
 is compiled; a bad value exits with status 2 and a message naming the key,
@@ -139,14 +140,16 @@ def _print_certification(table: dict) -> None:
     from erg_jax.batch.stats import format_rate
 
     fmt = lambda xs: ", ".join("—" if x is None else f"{x:.2f}" for x in xs)  # noqa: E731
+    timed = all("update" in r for r in table["variants"].values())
     print("| variant | Exp 1 time to target (s) | Exp 1 violations | Exp 3 reference gap (rad) | Exp 3 min wall "
-          "distance | Exp 6 tracking error (rad·s) | Exp 6 contact |")
-    print("|---|---|---|---|---|---|---|")
+          "distance | Exp 6 tracking error (rad·s) | Exp 6 contact |" + (" update median / p99 (ms) |" if timed else ""))
+    print("|---|---|---|---|---|---|---|" + ("---|" if timed else ""))
     for name, r in table["variants"].items():
         te = r["exp6"]["tracking_error_integral"]
         print(f"| {name} | {fmt(r['exp1']['time_to_target_s'])} | {r['exp1']['violations'] or 'none'} | "
               f"{fmt(r['exp3']['reference_gap_rad'])} | {r['exp3']['min_wall_distance_m'] * 100:.1f} cm | "
-              f"{te['mean']:.3f} [{te['ci95'][0]:.3f}, {te['ci95'][1]:.3f}] | {format_rate(r['exp6']['contact'])} |")
+              f"{te['mean']:.3f} [{te['ci95'][0]:.3f}, {te['ci95'][1]:.3f}] | {format_rate(r['exp6']['contact'])} |"
+              + (f" {r['update']['update_median_ms']:.2f} / {r['update']['update_p99_ms']:.2f} |" if timed else ""))
 
 
 def _cmd_study(args) -> int:
@@ -156,11 +159,26 @@ def _cmd_study(args) -> int:
     if args.which == "certification":
         args.n = 16 if args.n is None else args.n
         args.seed = 5001 if args.seed is None else args.seed
-        table = studies.certification(people=args.n, seed=args.seed)
+        if args.update_repeats < 0:
+            raise InputError("--update-repeats", args.update_repeats, "must be a number of calls >= 0")
+        if args.exp1_window is not None and not args.exp1_window > 0:
+            raise InputError("--exp1-window", args.exp1_window, "must be a positive number of seconds")
+        variants = studies.VARIANT_SETS[args.variants]
+        table = studies.certification(people=args.n, seed=args.seed, variants=variants, exp1_window=args.exp1_window)
+        if args.update_repeats:  # the update's time beside each variant, in the same run
+            from erg_jax.app import bench_controller
+
+            for name, over in variants.items():
+                row = bench_controller.controller_latency(args.update_repeats, "float64", False, tuple(over))
+                table["variants"][name]["update"] = {k: row[k] for k in ("update_median_ms", "update_p99_ms")}
+            table["update_timing"] = {"repeats": args.update_repeats, "what": "Controller.update, Exp 6 constraint "
+                                      "set, float64, this machine (erg-jax bench --workload certification)"}
         table.update(provenance.stamp())
         out = pathlib.Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
-        path = out / f"certification-n{args.n}-seed{args.seed}.json"
+        suffix = "" if args.variants == "default" else f"-{args.variants}"
+        suffix += "" if args.exp1_window is None else f"-window{args.exp1_window:g}"
+        path = out / f"certification{suffix}-n{args.n}-seed{args.seed}.json"
         _write_json(path, table)
         _print_certification(table)
         print(f"wrote {path}")
@@ -477,6 +495,13 @@ def main(argv=None) -> int:
     st.add_argument("--controller-radii", choices=["zero", "physical"], default="zero",
                     help="obstacle-motion: the link radii the controller assumes (the physical capsules judge)")
     st.add_argument("--seed", type=int, default=None, help="obstacle-motion: default 0; certification: the Exp 6 people's seed, default 5001")
+    st.add_argument("--variants", choices=["default", "horizon"], default="default",
+                    help="certification: the variants measured (default: paper, certified, + step check, + sample "
+                         "margin; horizon: certified and + step check at horizons 0.2/0.4/0.6 s, studies.HORIZONS)")
+    st.add_argument("--exp1-window", type=float, default=None,
+                    help="certification: hold each Exp 1 reference this many seconds (default: the paper's 3 s)")
+    st.add_argument("--update-repeats", type=int, default=0,
+                    help="certification: also time each variant's controller update over this many calls (0: not)")
     st.add_argument("--out", default="results/studies")
     st.set_defaults(fn=_cmd_study)
     sw = sub.add_parser("sweep", help="evaluate parameter sets x sampled people from a sweep file")

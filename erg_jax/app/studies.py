@@ -22,7 +22,8 @@ import numpy as np
 
 from erg_jax.errors import ErgJaxError
 
-__all__ = ["obstacle_motion", "exp2_mismatch", "exp2_variants", "exp2_overrides", "EXP2_FACTORS", "EXP2_GEOMETRIES"]
+__all__ = ["obstacle_motion", "exp2_mismatch", "certification", "exp1_windows", "CERTIFICATION_VARIANTS",
+           "HORIZON_VARIANTS", "VARIANT_SETS", "exp2_variants", "exp2_overrides", "EXP2_FACTORS", "EXP2_GEOMETRIES"]
 
 
 #: what the controller may assume about the robot's thickness in a study (the plant's physical capsules judge)
@@ -294,6 +295,29 @@ CERTIFICATION_VARIANTS = {
                                                "erg.sample_margin=true"],
 }
 
+#: Issue 30, the horizon as the lever: the terminal set only has to hold at the prediction's end, so
+#: a longer horizon may let the arm move faster and still arrive there slowly. Horizons of 0.2 (the
+#: paper's), 0.4 and 0.6 s at the paper's 2 ms samples, and 0.6 s at 6 ms samples (the horizon's
+#: length and the prediction's step as separate knobs: a third of the samples).
+HORIZONS = (("0.2 s = 100 x 2 ms", 100, 0.002), ("0.4 s = 200 x 2 ms", 200, 0.002),
+            ("0.6 s = 300 x 2 ms", 300, 0.002), ("0.6 s = 100 x 6 ms", 100, 0.006))
+HORIZON_VARIANTS = {"paper": [], **{
+    f"{name}, horizon {label}": [*over, f"erg.n_pred={n}", f"erg.dt_pred={dt}"]
+    for label, n, dt in HORIZONS
+    for name, over in (("certified", CERTIFICATION_VARIANTS["certified"]),
+                       ("certified + step check", CERTIFICATION_VARIANTS["certified + step check"]))}}
+
+#: ``erg-jax study certification --variants NAME``
+VARIANT_SETS = {"default": CERTIFICATION_VARIANTS, "horizon": HORIZON_VARIANTS}
+
+
+def exp1_windows(config, window: float) -> list[str]:
+    """Overrides that give each of Exp 1's references ``window`` seconds (the paper: 3 s), so a
+    slow variant's time to each step is measured whatever it is, up to ``window``."""
+    refs = [{"time": 0.5 + i * window, "q": [float(x) for x in r["q"]]} for i, r in enumerate(config.scenario["references"])]
+    text = ", ".join(f"{{time = {r['time']!r}, q = {r['q']!r}}}" for r in refs)
+    return [f"scenario.references=[{text}]", f"scenario.duration={0.5 + len(refs) * window!r}"]
+
 
 def _segments(ref_start: np.ndarray, n: int) -> list[tuple[int, int]]:
     """(first, last) update index of each reference's segment."""
@@ -301,7 +325,8 @@ def _segments(ref_start: np.ndarray, n: int) -> list[tuple[int, int]]:
     return [(s, (starts[i + 1] if i + 1 < len(starts) else n) - 1) for i, s in enumerate(starts)]
 
 
-def certification(people: int = 16, seed: int = 5001, variants: dict | None = None) -> dict:
+def certification(people: int = 16, seed: int = 5001, variants: dict | None = None,
+                  exp1_window: float | None = None) -> dict:
     """What the certified terminal set and the discrete-time safeguards cost, per variant of
     :data:`CERTIFICATION_VARIANTS`, on the paper's scenarios (JAX plant, the configs' dtype,
     the true robot's capsules judging as everywhere):
@@ -312,6 +337,9 @@ def certification(people: int = 16, seed: int = 5001, variants: dict | None = No
       the smallest wall distance (m);
     * Exp 6: the tracking error integral (rad·s, mean with its t-interval) and the contact
       rate (k/n, Clopper–Pearson) over ``people`` sampled people (``seed``).
+
+    ``exp1_window``: each Exp 1 reference held that many seconds (:func:`exp1_windows`; None:
+    the paper's 3 s).
     """
     import warnings
 
@@ -323,14 +351,16 @@ def certification(people: int = 16, seed: int = 5001, variants: dict | None = No
     variants = CERTIFICATION_VARIANTS if variants is None else variants
     out = {"question": "What do the certified terminal set, the step check and the sample margin cost in "
                        "performance on the paper's scenarios, and do they remove the violations?",
-           "plant": "jax", "people": {"count": people, "seed": seed}, "variants": {}}
+           "plant": "jax", "people": {"count": people, "seed": seed}, "exp1_window_s": exp1_window or 3.0,
+           "variants": {}}
+    windows = [] if exp1_window is None else exp1_windows(config_lib.load("configs/exp1.toml"), exp1_window)
     run = jax.jit(simulate.rollout, static_argnums=3)
     for name, over in variants.items():
         row = {"overrides": over}
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ErgJaxWarning)  # the certified-without-check warning is the point here
-            cfgs = {e: config_lib.load(f"configs/{e}.toml", ["plant.backend=jax", *over]) for e in ("exp1", "exp3",
-                                                                                                   "exp6")}
+            cfgs = {e: config_lib.load(f"configs/{e}.toml", ["plant.backend=jax", *(windows if e == "exp1" else []),
+                                                              *over]) for e in ("exp1", "exp3", "exp6")}
         for e in ("exp1", "exp3"):
             ex = config_lib.build(cfgs[e], backend="jax")
             rec = run(ex.params, ex.world, jax.random.key(0), ex.shape)

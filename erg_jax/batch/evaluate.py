@@ -10,7 +10,7 @@ plant, static setup).
 Chunking: the P·S pairs are evaluated in chunks of a fixed size (one compiled
 shape; the last chunk is padded with repeats of its first pair and trimmed).
 The chunk size is the requested one (default: all pairs), where the pairs are fewer the
-power of two at or above their number (so that runs of a few different sizes on one
+power of two at or above their number (at least ``ERG_JAX_MIN_CHUNK``, default 1) (so that runs of a few different sizes on one
 experiment share one compiled program: the chunk's shape is all the rollout program sees,
 each pair's inputs being gathered before it), lowered to what fits the memory budget
 (half the device's memory, ``bytes_limit``, on an accelerator; a quarter of the
@@ -172,7 +172,22 @@ class Plan:
         return {"pairs": self.n_pairs, "parameter_sets": self.n_params, "scenarios": self.n_scenarios,
                 "chunk": self.chunk, "chunks": self.n_chunks, "devices": [str(d) for d in self.devices],
                 "record_bytes_per_rollout": self.bytes_per_rollout, "memory_budget_bytes": self.budget,
-                "measured_bytes_per_pair": self.measured_bytes_per_pair, "chunk_rule": self.rule}
+                "measured_bytes_per_pair": self.measured_bytes_per_pair, "chunk_rule": self.rule,
+                "min_chunk": min_chunk()}
+
+
+def min_chunk() -> int:
+    """The smallest chunk per device a run is rounded up to: ``ERG_JAX_MIN_CHUNK`` (default 1).
+    On a GPU, where a batch of 16 rollouts takes about the time of 512, a floor of 512 leaves a
+    tuner's race rounds a few compiled sizes (512, 1024, ...) instead of one per power of two."""
+    raw = os.environ.get("ERG_JAX_MIN_CHUNK", "1")
+    try:
+        value = int(raw)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise ErgJaxError(f"ERG_JAX_MIN_CHUNK = {raw!r}: must be a positive number of rollouts")
+    return value
 
 
 def plan(ex, n_params: int, n_scenarios: int, tracks=None, chunk: int | None = None, budget: int | None = None,
@@ -185,8 +200,9 @@ def plan(ex, n_params: int, n_scenarios: int, tracks=None, chunk: int | None = N
     budget = memory_budget(devices[0]) if budget is None else int(budget)
     n_pairs = n_params * n_scenarios
     # fewer pairs than a chunk: the power of two at or above them (per device), so that the runs
-    # of a few sizes one tool makes (generations, validation, race rounds) share one program
-    round_up = (1 << (-(-n_pairs // n_dev) - 1).bit_length()) * n_dev
+    # of a few sizes one tool makes (generations, validation, race rounds) share one program;
+    # ERG_JAX_MIN_CHUNK raises that floor (a GPU runs a small batch in about a large one's time)
+    round_up = max((1 << (-(-n_pairs // n_dev) - 1).bit_length()) * n_dev, min_chunk() * n_dev)
     want = round_up if chunk is None else int(chunk)
     if want < 1:
         raise ErgJaxError(f"chunk = {chunk!r}: must be a positive number of rollouts")

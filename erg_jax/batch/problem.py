@@ -83,6 +83,8 @@ SEARCH = Section("search", "how the free parameters are searched", [
     text("method", "cmaes", "cmaes (CMA-ES) or sobol (space-filling baseline)"),
     integer("population", 16, "candidates", "candidates per generation (CMA-ES: at least 4)", ge=4),
     integer("generations", 8, "", "generations", ge=1),
+    number("max_seconds", 0.0, "s", "stop after the first generation that ends past this many seconds of search "
+           "(0: no limit); best.json says where it stopped", ge=0.0),
     integer("seed", 0, "", "seed of the search", ge=0),
     integer("refine_steps", 0, "steps", "Adam steps on the gradient from the best feasible candidate", ge=0),
     number("refine_lr", 0.02, "unit-cube units", "Adam step size", gt=0.0, le=1.0),
@@ -159,6 +161,7 @@ class Problem:
     adversary: int = 0  # [search] adversary: rollouts per generation of a people adversary (racing)
     adversary_keep: int = 2
     adversary_event: str = "robot_moving_contact"
+    max_seconds: float = 0.0  # [search] max_seconds: the search's time limit (0: none)
     estimate: dict | None = None  # [estimate]: the chosen setting's harm rate by importance sampling, or None
 
     @property
@@ -239,6 +242,7 @@ def loads(text_: str, source: str = "<problem>") -> Problem:
         mismatch=v["mismatch"], chunk=v["run"]["chunk"], max_static_rate=con["max_static_rate"],
         racing=search["racing"], race_start=search["race_start"], adversary=search["adversary"],
         adversary_keep=search["adversary_keep"], adversary_event=search["adversary_event"], estimate=v["estimate"],
+        max_seconds=search["max_seconds"],
     )
 
 

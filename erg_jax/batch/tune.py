@@ -30,6 +30,7 @@ A tuning problem (TOML)::
     method = "cmaes"                           # or "sobol"
     population = 16
     generations = 8
+    max_seconds = 0                            # stop after the generation that passes it (0: no limit)
     seed = 0
     refine_steps = 0                           # Adam steps (optax) on the gradient afterwards
     refine_lr = 0.02                           # in unit-cube units
@@ -129,6 +130,9 @@ def run(pb: Problem, out, *, force: bool = False, quiet: bool = False, backend=N
     best = None
     race = _Race(pb, cfg, ex, keys, guarded, backend) if pb.racing else None
 
+    def last_generation(g):  # no generation follows g: the planned last, or past the time limit
+        return g >= pb.generations - 1 or bool(pb.max_seconds and time.perf_counter() - t0 > pb.max_seconds)
+
     def evaluate_population(u, gen):
         nonlocal best
         u = np.asarray(u, np.float64)
@@ -160,7 +164,7 @@ def run(pb: Problem, out, *, force: bool = False, quiet: bool = False, backend=N
             f"certified feasible ({race.last_rollouts} rollouts, {race.hard} hard people)")
             + (f" ({int(rejected.sum())} refused by the base config)" if rejected.any() else "")
             + f"; best feasible {pb.objective} so far: {so_far} ({time.perf_counter() - t0:.0f} s)")
-        if race is not None and best is not None and pb.adversary and gen < pb.generations - 1:
+        if race is not None and best is not None and pb.adversary and not last_generation(gen):
             found = race.adversary({n: best[n] for n in names}, gen)
             say(f"    adversary: {found['rollouts']} rollouts against the best, {found['harmed']} harmed; its "
                 f"{found['kept']} worst join the hard people (now {race.hard})")
@@ -169,10 +173,18 @@ def run(pb: Problem, out, *, force: bool = False, quiet: bool = False, backend=N
     say(f"erg-jax tune {pb.name}: {pb.method}, {pb.generations} x {pb.population} candidates x "
         f"{n_train} training scenarios" + ("" if draws is None else f" (each with its draw of {', '.join(draws)})")
         + f"; objective mean {pb.objective}")
+    def out_of_time(g):  # after generation g: the time limit passed with generations left
+        if last_generation(g) and g < pb.generations - 1:
+            say(f"  search stopped after generation {g + 1} of {pb.generations}: past max_seconds = {pb.max_seconds:g}")
+            return True
+        return False
+
     if pb.method == "sobol":
         u_all = cube.points("sobol", pb.population * pb.generations, dim, pb.seed)
         for g in range(pb.generations):
             evaluate_population(u_all[g * pb.population:(g + 1) * pb.population], g)
+            if out_of_time(g):
+                break
     else:
         start = knobs.to_unit(pb.free, {n: np.asarray([base_vals[n]]) for n in names})[0]
         search = cmaes.Search(dim, np.clip(start, 0.05, 0.95), 0.25, pb.population, pb.seed)
@@ -180,13 +192,19 @@ def run(pb: Problem, out, *, force: bool = False, quiet: bool = False, backend=N
             x = search.ask()  # inside the cube: the library resamples (bounds)
             obj, excess = evaluate_population(x, g)
             search.tell(x, ranking.rank(obj, excess))
+            if out_of_time(g):
+                break
+    generations_run = 1 + max(r["generation"] for r in rows)
 
     refinement = None
     if pb.refine_steps and best is not None:
         refinement = refine.refine(pb, ex, tracks, keys, names, best, evaluate_population, say, draws)
     result = {"problem": pb.name, "problem_file": pb.source, "objective": pb.objective, "method": pb.method,
               "evaluated": len(rows), "feasible": sum(r["feasible"] for r in rows),
-              "search_seconds": time.perf_counter() - t0, "best_on_training": best, "refinement": refinement,
+              "search_seconds": time.perf_counter() - t0,
+              "generations": {"run": generations_run, "planned": pb.generations,
+                              "stopped": "max_seconds" if generations_run < pb.generations else "completed"},
+              "best_on_training": best, "refinement": refinement,
               "validation_set": _validation_label(pb), "mismatch": _mismatch_record(pb), "exported": None}
     if race is not None:
         result["racing"] = race.record()
