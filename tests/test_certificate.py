@@ -212,6 +212,12 @@ def test_step_check_keeps_the_raw_margin_of_the_applied_reference_non_negative(l
             assert float(safe.step) < 1.0
             np.testing.assert_allclose(np.asarray(safe.q_v), np.asarray(q_v + safe.step * (free.q_v - q_v)), atol=1e-15)
     assert found >= 1, "the case must overshoot without the check"
+    # a state the prediction cannot integrate (NaN speed: Δ is not finite) holds q_v, with and without the check
+    bad_qd = jnp.full(7, jnp.nan)
+    for s in (structure, checked):
+        held = upd(params, s, q0, bad_qd, q_v, q_r, obs)
+        assert not np.isfinite(float(held.margin.delta))
+        np.testing.assert_array_equal(np.asarray(held.q_v), np.asarray(q_v))
 
 
 def test_sample_margin_covers_what_happens_between_prediction_samples(law):

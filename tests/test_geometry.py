@@ -96,3 +96,15 @@ def test_wall_distance_is_signed():
     n = jnp.array([1.0, 0.0, 0.0])
     assert float(geometry.wall_distance(n, 0.5, jnp.array([0.2, 0.0, 0.0]))) == pytest.approx(0.3)
     assert float(geometry.wall_distance(n, 0.5, jnp.array([0.7, 0.0, 0.0]))) == pytest.approx(-0.2)
+
+
+def test_safe_norm_equals_the_norm_nan_and_inf_included_with_a_zero_gradient_at_zero():
+    from erg_jax.law.geometry import safe_norm
+
+    rng = np.random.default_rng(0)
+    xs = np.concatenate([rng.normal(size=(16, 3)), np.zeros((1, 3)), [[np.nan, 0.0, 1.0], [np.inf, 0.0, 0.0]]])
+    np.testing.assert_array_equal(np.asarray(safe_norm(jnp.asarray(xs))), np.linalg.norm(xs, axis=-1))
+    g = jax.grad(lambda v: safe_norm(v))(jnp.zeros(3))
+    np.testing.assert_array_equal(np.asarray(g), np.zeros(3))
+    x = jnp.asarray(xs[0])
+    np.testing.assert_allclose(np.asarray(jax.grad(safe_norm)(x)), xs[0] / np.linalg.norm(xs[0]), rtol=1e-12)

@@ -98,6 +98,10 @@ def test_a_step_that_never_settles_is_nan():
     assert np.isnan(_ttt(_err(np.array([5, N - 1])), [10])).all()
     # a step after the end of the record has no settling time either
     assert np.isnan(_ttt(_err(np.arange(0, 20)), [N + 5])).all()
+    # a rollout gone non-finite (NaN from update 30 on) never settles: NaN is outside the band
+    e = _err(np.arange(0, 20))
+    e[30:] = np.nan
+    assert np.isnan(_ttt(e, [10])).all()
 
 
 def test_two_steps_each_timed_from_its_own_start_until_the_next_one():

@@ -144,11 +144,16 @@ def _print_certification(table: dict) -> None:
     print("| variant | Exp 1 time to target (s) | Exp 1 violations | Exp 3 reference gap (rad) | Exp 3 min wall "
           "distance | Exp 6 tracking error (rad·s) | Exp 6 contact |" + (" update median / p99 (ms) |" if timed else ""))
     print("|---|---|---|---|---|---|---|" + ("---|" if timed else ""))
+    gone = lambda r: ("; non-finite: " + ", ".join(  # noqa: E731
+        e for e in ("exp1", "exp3") if r[e].get("nonfinite")) if any(r[e].get("nonfinite") for e in ("exp1", "exp3"))
+        else "")
     for name, r in table["variants"].items():
         te = r["exp6"]["tracking_error_integral"]
-        print(f"| {name} | {fmt(r['exp1']['time_to_target_s'])} | {r['exp1']['violations'] or 'none'} | "
+        print(f"| {name} | {fmt(r['exp1']['time_to_target_s'])} | {r['exp1']['violations'] or 'none'}{gone(r)} | "
               f"{fmt(r['exp3']['reference_gap_rad'])} | {r['exp3']['min_wall_distance_m'] * 100:.1f} cm | "
-              f"{te['mean']:.3f} [{te['ci95'][0]:.3f}, {te['ci95'][1]:.3f}] | {format_rate(r['exp6']['contact'])} |"
+              f"{te['mean']:.3f} [{te['ci95'][0]:.3f}, {te['ci95'][1]:.3f}] | {format_rate(r['exp6']['contact'])}"
+              + (f", non-finite {format_rate(r['exp6']['nonfinite'])}" if r["exp6"].get("nonfinite", {}).get("count") else "")
+              + " |"
               + (f" {r['update']['update_median_ms']:.2f} / {r['update']['update_p99_ms']:.2f} |" if timed else ""))
 
 
@@ -495,9 +500,9 @@ def main(argv=None) -> int:
     st.add_argument("--controller-radii", choices=["zero", "physical"], default="zero",
                     help="obstacle-motion: the link radii the controller assumes (the physical capsules judge)")
     st.add_argument("--seed", type=int, default=None, help="obstacle-motion: default 0; certification: the Exp 6 people's seed, default 5001")
-    st.add_argument("--variants", choices=["default", "horizon"], default="default",
+    st.add_argument("--variants", choices=["default", "horizon", "coarse"], default="default",
                     help="certification: the variants measured (default: paper, certified, + step check, + sample "
-                         "margin; horizon: certified and + step check at horizons 0.2/0.4/0.6 s, studies.HORIZONS)")
+                         "margin; horizon: certified and + step check at horizons 0.2/0.4/0.6 s, studies.HORIZONS; coarse: its 6 ms rows)")
     st.add_argument("--exp1-window", type=float, default=None,
                     help="certification: hold each Exp 1 reference this many seconds (default: the paper's 3 s)")
     st.add_argument("--update-repeats", type=int, default=0,

@@ -307,8 +307,9 @@ HORIZON_VARIANTS = {"paper": [], **{
     for name, over in (("certified", CERTIFICATION_VARIANTS["certified"]),
                        ("certified + step check", CERTIFICATION_VARIANTS["certified + step check"]))}}
 
-#: ``erg-jax study certification --variants NAME``
-VARIANT_SETS = {"default": CERTIFICATION_VARIANTS, "horizon": HORIZON_VARIANTS}
+#: ``erg-jax study certification --variants NAME`` (coarse: the horizon variants at 6 ms samples alone)
+VARIANT_SETS = {"default": CERTIFICATION_VARIANTS, "horizon": HORIZON_VARIANTS,
+                "coarse": {k: v for k, v in HORIZON_VARIANTS.items() if "6 ms" in k}}
 
 
 def exp1_windows(config, window: float) -> list[str]:
@@ -369,12 +370,12 @@ def certification(people: int = 16, seed: int = 5001, variants: dict | None = No
             worst = {k: m[k] for k in m if k.startswith("violation_") and m[k] > 0}
             if e == "exp1":
                 row["exp1"] = {"time_to_target_s": m["time_to_target"], "violations": worst,
-                               "tracking_error_integral": m["tracking_error_integral"]}
+                               "tracking_error_integral": m["tracking_error_integral"], "nonfinite": m["nonfinite"]}
             else:
                 q_v, q_r = np.asarray(rec.q_v), np.asarray(rec.q_r)
                 gaps = [float(np.linalg.norm(q_v[b] - q_r[b])) for _, b in _segments(ex.ref_start, q_v.shape[0])]
                 row["exp3"] = {"reference_gap_rad": gaps, "min_wall_distance_m": float(np.asarray(rec.wall_min).min()),
-                               "violations": worst}
+                               "violations": worst, "nonfinite": m["nonfinite"]}
         ex = config_lib.build(cfgs["exp6"], backend="jax")
         ex, tracks, keys = config_lib.sample_people(ex, {"count": people, "seed": seed,
                                                          "weights": [0.5, 0.2, 0.15, 0.15]})
@@ -383,6 +384,7 @@ def certification(people: int = 16, seed: int = 5001, variants: dict | None = No
         track = np.asarray(res["tracking_error_integral"])[0]
         contact = np.asarray(res["contact_time"])[0] > 0
         row["exp6"] = {"tracking_error_integral": stats.mean(track), "contact": stats.rate(int(contact.sum()), people),
+                       "nonfinite": stats.rate(int(np.asarray(res["nonfinite"])[0].sum()), people),
                        "violations": {k: float(np.asarray(v).max()) for k, v in res.items()
                                       if k.startswith("violation_") and float(np.asarray(v).max()) > 0}}
         out["variants"][name] = row

@@ -144,7 +144,7 @@ class Controller:
                 vel = tracking.velocity(track, s.t_erg)
             nf = navigation.field(p, s, qv, qr, obs)
             m = dsm.window_margin(p, s, qv, mj.window(q, qd, states[0], sensors[0]), obs, vel)
-            return p.update_dt * nf.rho * m.delta, track, vel
+            return governor.finite_step(p.update_dt * nf.rho * m.delta), track, vel
 
         def accepted(q, qd, qv_candidates, states, sensors, obs, vel):
             raw = jax.vmap(lambda qv, st, se: dsm.window_margin(p, s, qv, mj.window(q, qd, st, se), obs, vel).raw)(

@@ -41,10 +41,11 @@ def safe_norm(x: jax.Array, axis: int = -1) -> jax.Array:
     ``jnp.linalg.norm`` has a NaN gradient at the zero vector, and the control
     law meets zero vectors all the time (q_v = q_r, an arm at rest, the
     Panda's zero-length links p_1p_2 and p_5p_6 whose Jacobians vanish), so a
-    gradient through a rollout would be NaN. Forward values are identical."""
+    gradient through a rollout would be NaN. Forward values are identical, NaN included: a
+    non-finite vector's norm is NaN (or inf), never 0."""
     n2 = jnp.sum(x * x, axis=axis)
-    pos = n2 > 0.0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, n2, 1.0)), 0.0)
+    zero = n2 == 0.0
+    return jnp.where(zero, 0.0, jnp.sqrt(jnp.where(zero, 1.0, n2)))
 
 
 def _tiny(dtype) -> float:

@@ -12,6 +12,11 @@ gain K_P, so a step with h·κ^τ·K_P,i·|ρ_i| > 1 can carry Δ below zero (er
 margin at the new q_v stays ≥ 0 — tried at the full step and at half of it
 (one batched prediction of both), else q_v is held: holding is safe, since the
 current q_v's own prediction was accepted when it was applied.
+
+A step that is not finite (a prediction that diverged, e.g. sampled too coarsely for the
+closed loop's fastest pole) holds q_v (:func:`finite_step`): a NaN must never reach the
+applied reference and through it the torque; the rollout's record still flags the update
+(``nonfinite``: Δ is not finite).
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ import jax.numpy as jnp
 from erg_jax.law import dsm, dynamics, navigation
 from erg_jax.law.params import Obstacles, Params, LawStructure
 
-__all__ = ["pd_torque", "update", "accepted_fraction", "ErgStep", "STEP_FRACTIONS"]
+__all__ = ["pd_torque", "update", "accepted_fraction", "finite_step", "ErgStep", "STEP_FRACTIONS"]
 
 #: The fractions of the step the step check tries, largest first.
 STEP_FRACTIONS = (1.0, 0.5)
@@ -59,13 +64,18 @@ def update(
     """One trajectory-based ERG step for one arm (``velocities``: see :func:`dsm.predict`)."""
     nf = navigation.field(params, structure, q_v, q_r, obstacles)
     m = dsm.margin(params, structure, q, qd, q_v, obstacles, velocities)
-    step = params.update_dt * nf.rho * m.delta
+    step = finite_step(params.update_dt * nf.rho * m.delta)
     if not structure.step_check:
         return ErgStep(q_v=q_v + step, nf=nf, margin=m, step=jnp.ones((), q.dtype))
     fractions = jnp.asarray(STEP_FRACTIONS, q.dtype)
     raw = jax.vmap(lambda a: dsm.margin(params, structure, q, qd, q_v + a * step, obstacles, velocities).raw)(fractions)
     taken = accepted_fraction(raw)
     return ErgStep(q_v=q_v + taken * step, nf=nf, margin=m, step=taken)
+
+
+def finite_step(step: jax.Array) -> jax.Array:
+    """``step`` where every entry is finite, else zeros: hold q_v rather than apply a NaN."""
+    return jnp.where(jnp.all(jnp.isfinite(step)), step, jnp.zeros_like(step))
 
 
 def accepted_fraction(raw: jax.Array) -> jax.Array:

@@ -93,7 +93,8 @@ METRIC_DOCS = {
 def time_to_target(record: Record, ref_start: jax.Array, tolerance: float, t_erg: float) -> jax.Array:
     """(K,) s: per reference step, the time from its start after which
     ‖q_r − q‖ stays below ``tolerance`` until the next step (or the end);
-    NaN if it never does. ``ref_start``: (K,) update indices, ascending.
+    NaN if it never does (a non-finite q never counts as inside). ``ref_start``: (K,) update
+    indices, ascending.
     """
     err = safe_norm(record.q_r - record.q)  # (T,)
     n = err.shape[0]
@@ -104,7 +105,7 @@ def time_to_target(record: Record, ref_start: jax.Array, tolerance: float, t_erg
     # Row i belongs to the last step started at or before it (the starts ascend; a step that
     # a later one starts at the same row owns no row); each step's last row outside the band:
     seg = jnp.searchsorted(ref_start, idx, side="right") - 1  # -1: before the first step
-    bad = (err >= tolerance) & (seg >= 0)
+    bad = ~(err < tolerance) & (seg >= 0)  # a non-finite error is outside the band, never settled
     last_bad = jax.ops.segment_max(jnp.where(bad, idx, -1), jnp.maximum(seg, 0), num_segments=k,
                                    indices_are_sorted=True)
     settled = jnp.maximum(last_bad, ref_start - 1) + 1
