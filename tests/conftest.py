@@ -4,20 +4,8 @@ test dependencies that are not Python packages."""
 import os
 import shutil
 
-# XLA:CPU's backend (LLVM) at optimisation level 0 for the tests: the suite is bound by XLA's
-# compiles, and the tests check what the programs compute, not how fast. Measured on 2 loaded
-# cores, tests/test_physics.py without the persistent cache: 234 s at the default level (180 s
-# compiling), 140 s at level 0 (89 s compiling); the HLO passes are the same at either level.
-# ERG_JAX_TEST_XLA_OPT=default keeps XLA's default; a number sets that level. Set before JAX
-# starts, so child processes inherit it.
-_OPT = os.environ.get("ERG_JAX_TEST_XLA_OPT", "0")
-if _OPT != "default" and not _OPT.isdigit():
-    raise SystemExit(f"ERG_JAX_TEST_XLA_OPT = {_OPT!r}: must be 'default' or an optimisation level 0-3")
-if _OPT != "default" and "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level={_OPT}".strip()
-
-import erg_jax  # noqa: E402,F401  (first: sets XLA's CPU flags before JAX starts)
-import jax  # noqa: E402
+import erg_jax  # noqa: F401  (first: sets XLA's CPU flags before JAX starts)
+import jax
 import pytest
 
 jax.config.update("jax_enable_x64", True)

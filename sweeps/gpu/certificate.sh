@@ -9,7 +9,7 @@ C="--set erg.terminal=\"certified\" --set erg.step_check=true"
 L="--set erg.n_pred=300"
 run() {  # name, then falsify arguments
   local name=$1; shift; local s=$(date +%s)
-  python3 -m erg_jax falsify configs/exp3.toml --n 2048 --seed 1 "$@" --out /tmp/f/$name 2>&1 | tail -4 | tee -a $OUT/log.txt
+  python3 -m erg_jax falsify configs/exp3.toml --n 2048 --seed 1 --set scenario.duration=4.0 "$@" --out /tmp/f/$name 2>&1 | tail -4 | tee -a $OUT/log.txt
   echo "$name: $(( $(date +%s) - s )) s" | tee -a $OUT/log.txt
   tar czf $OUT/falsify.tgz --exclude=chunks -C /tmp f
 }
