@@ -25,7 +25,7 @@
     erg-jax bench [--workload erg|sweep|controller|certification|layout|peers|prediction] [--out DIR]   benchmarks → results/bench/
     erg-jax study obstacle-motion [--n 32] [--seed 0] [--controller-radii zero|physical]   a seeded comparison
     erg-jax study exp2-mismatch [--quick] [--duration S]               Exp 2 on a mismatched robot
-    erg-jax study certification [--n 16] [--seed 5001] [--variants default|horizon] [--exp1-window S]
+    erg-jax study certification [--n 16] [--seed 5001] [--variants default|horizon|coarse] [--exp1-window S]
                   [--update-repeats N]                                 what the certified terminal set costs
 
 (``rerun`` is an alias of ``replay``.) Configs are validated before anything

@@ -10,9 +10,10 @@ plant, static setup).
 Chunking: the P·S pairs are evaluated in chunks of a fixed size (one compiled
 shape; the last chunk is padded with repeats of its first pair and trimmed).
 The chunk size is the requested one (default: all pairs), where the pairs are fewer the
-power of two at or above their number (at least ``ERG_JAX_MIN_CHUNK``, default 1) (so that runs of a few different sizes on one
-experiment share one compiled program: the chunk's shape is all the rollout program sees,
-each pair's inputs being gathered before it), lowered to what fits the memory budget
+power of two at or above their number and at least ``ERG_JAX_MIN_CHUNK`` (default 1), so
+that runs of a few different sizes on one experiment share one compiled program (the
+chunk's shape is all the rollout program sees, each pair's inputs being gathered before
+it); lowered to what fits the memory budget
 (half the device's memory, ``bytes_limit``, on an accelerator; a quarter of the
 machine's RAM on a CPU). First guess: a rollout's per-update record times its
 length, times a safety factor of 3 for XLA's temporaries. Where that guess binds
