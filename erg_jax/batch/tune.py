@@ -516,8 +516,14 @@ def _pareto(out: pathlib.Path, rows: list[dict], objective: str) -> None:
     inf = [r for r in rows if not r["feasible"]]
     if inf:
         ax.scatter([sign * r["objective"] for r in inf], [r[safety] for r in inf], s=8, c="0.7", label="infeasible")
-    ax.scatter([sign * r["objective"] for r in feas], [r[safety] for r in feas], s=10, label="feasible")
-    ax.plot([sign * r["objective"] for r in front], [r[safety] for r in front], "r.-", label="Pareto front")
+    if front:  # the front under the feasible points, so each feasible candidate stays visible
+        ax.plot([sign * r["objective"] for r in front], [r[safety] for r in front], "r-", lw=1, zorder=2,
+                label="Pareto front")
+    if feas:
+        ax.scatter([sign * r["objective"] for r in feas], [r[safety] for r in feas], s=14, zorder=3,
+                   edgecolors=["r" if any(r is f for f in front) else "none" for r in feas], label="feasible")
+    else:
+        ax.set_title(f"no feasible candidate among {len(rows)}", fontsize=8)
     ax.set_xlabel(xlabel)
     ax.set_ylabel("mean minimum distance (m)" if safety == "min_distance_mean" else "mean smallest DSM Δ")
     ax.legend(fontsize=7)
