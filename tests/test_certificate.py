@@ -262,3 +262,42 @@ def test_certified_without_the_step_check_warns_with_the_ratio_and_the_fixes():
         config.load(CONFIGS / "exp1.toml", ["erg.terminal='certified'", "erg.step_check=true"])
         config.load(CONFIGS / "exp1.toml", ["erg.terminal='certified'", "erg.kappa_tau=8.0"])
         config.load(CONFIGS / "exp1.toml")  # the paper's setting claims no certificate: no warning
+
+
+def test_damping_for_level_holds_the_torque_level_and_is_the_largest_that_does(law):
+    """K_D lowered to hold a torque level γ at every q_v of a set: brute-force torques of states
+    with V = γ (random splits of the energy, and all of it in one joint) stay within τ_max at
+    each q_v; 1 % more damping on a joint it lowered drops that joint's level below γ."""
+    import dataclasses
+
+    params, _ = law
+    rng = np.random.default_rng(3)
+    lo, hi = np.asarray(params.q_min) + 0.15, np.asarray(params.q_max) - 0.15
+    q_vs = rng.uniform(lo, hi, size=(12, 7))
+    kp, kd0 = np.asarray(params.kp), np.asarray(params.kd)
+    torque_levels = jax.jit(jax.vmap(certificate.torque_levels, in_axes=(None, 0)))
+    mass_grav = jax.jit(lambda q: (dynamics.mass_matrix(params.model, q), dynamics.gravity(params.model, q)))
+    for gamma in (0.2, 0.3):
+        kd = certificate.damping_for_level(params, q_vs, gamma)
+        assert np.all(kd <= kd0) and np.any(kd < kd0), (gamma, kd)
+        lowered = dataclasses.replace(params, kd=jnp.asarray(kd))
+        lv = np.asarray(torque_levels(lowered, jnp.asarray(q_vs))).min(axis=0)
+        assert np.all(lv >= gamma * (1 - 1e-9)), (gamma, lv)
+        for j in np.flatnonzero((kd < kd0) & (kd > 0)):
+            more = dataclasses.replace(params, kd=jnp.asarray(kd).at[j].multiply(1.01))
+            assert np.asarray(torque_levels(more, jnp.asarray(q_vs)))[:, j].min() < gamma, (gamma, j)
+        for q_v in q_vs[:3]:
+            for trial in range(30):
+                if trial < 14:
+                    j, in_pos = trial % 7, trial < 7
+                    de, dv, lam = np.eye(7)[j] * in_pos, np.eye(7)[j] * (not in_pos), float(in_pos)
+                else:
+                    de, dv, lam = rng.normal(size=7), rng.normal(size=7), rng.uniform()
+                e = de * np.sqrt(2 * lam * gamma / max(de @ (kp * de), 1e-300))
+                mass, grav = (np.asarray(x) for x in mass_grav(jnp.asarray(q_v - e)))
+                qd = dv * np.sqrt(2 * (1 - lam) * gamma / max(dv @ mass @ dv, 1e-300))
+                for sign in (1.0, -1.0):  # the damping's torque with and against the stiffness's
+                    tau = kp * e - kd * (sign * qd) + grav
+                    assert np.all(np.abs(tau) <= np.asarray(params.tau_max) + 1e-9), (gamma, q_v, tau)
+    with pytest.raises(ValueError, match="gamma = 0.0: the level must be a positive number of joules"):
+        certificate.damping_for_level(params, q_vs, 0.0)

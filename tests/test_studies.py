@@ -3,6 +3,8 @@ tests/test_stats.py) and Exp 2 on a mismatched robot."""
 
 import json
 
+import numpy as np
+
 from erg_jax.app import cli
 
 
@@ -119,6 +121,18 @@ def test_horizon_variants_load_on_every_experiment_and_exp1_windows_hold_each_re
                 assert cfg.erg["terminal"] == "certified"
                 seen.add(round(cfg.erg["n_pred"] * cfg.erg["dt_pred"], 9))
     assert seen == {0.2, 0.4, 0.6}
+    gains = studies.gains_variants()  # the K_D of each level on Exp 1's path, beside the paper's K_D
+    assert len(gains) == 3 * (1 + len(studies.GAIN_LEVELS))
+    paper_kd = np.asarray(base.pd["kd"])
+    for name, over in gains.items():
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ErgJaxWarning)
+            kd = {e: np.asarray(config.load(f"configs/{e}.toml", over).pd["kd"]) for e in ("exp1", "exp3", "exp6")}
+        assert all(np.array_equal(v, kd["exp1"]) for v in kd.values())
+        if "paper K_D" in name:
+            np.testing.assert_array_equal(kd["exp1"], paper_kd)
+        else:
+            assert np.all(kd["exp1"] <= paper_kd) and kd["exp1"][5] < paper_kd[5], (name, kd["exp1"])
     assert cli.main(["study", "certification", "--exp1-window", "-1"]) == 2
     assert "--exp1-window = -1.0: must be a positive number of seconds" in capsys.readouterr().err
     assert cli.main(["study", "certification", "--update-repeats", "-2"]) == 2

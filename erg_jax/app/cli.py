@@ -25,7 +25,7 @@
     erg-jax bench [--workload erg|sweep|controller|certification|layout|peers|prediction] [--out DIR]   benchmarks → results/bench/
     erg-jax study obstacle-motion [--n 32] [--seed 0] [--controller-radii zero|physical]   a seeded comparison
     erg-jax study exp2-mismatch [--quick] [--duration S]               Exp 2 on a mismatched robot
-    erg-jax study certification [--n 16] [--seed 5001] [--variants default|horizon|coarse] [--exp1-window S]
+    erg-jax study certification [--n 16] [--seed 5001] [--variants default|horizon|coarse|gains] [--exp1-window S]
                   [--update-repeats N]                                 what the certified terminal set costs
 
 (``rerun`` is an alias of ``replay``.) Configs are validated before anything
@@ -169,6 +169,7 @@ def _cmd_study(args) -> int:
         if args.exp1_window is not None and not args.exp1_window > 0:
             raise InputError("--exp1-window", args.exp1_window, "must be a positive number of seconds")
         variants = studies.VARIANT_SETS[args.variants]
+        variants = variants() if callable(variants) else variants
         table = studies.certification(people=args.n, seed=args.seed, variants=variants, exp1_window=args.exp1_window)
         if args.update_repeats:  # the update's time beside each variant, in the same run
             from erg_jax.app import bench_controller
@@ -500,9 +501,10 @@ def main(argv=None) -> int:
     st.add_argument("--controller-radii", choices=["zero", "physical"], default="zero",
                     help="obstacle-motion: the link radii the controller assumes (the physical capsules judge)")
     st.add_argument("--seed", type=int, default=None, help="obstacle-motion: default 0; certification: the Exp 6 people's seed, default 5001")
-    st.add_argument("--variants", choices=["default", "horizon", "coarse"], default="default",
+    st.add_argument("--variants", choices=["default", "horizon", "coarse", "gains"], default="default",
                     help="certification: the variants measured (default: paper, certified, + step check, + sample "
-                         "margin; horizon: certified and + step check at horizons 0.2/0.4/0.6 s, studies.HORIZONS; coarse: its 6 ms rows)")
+                         "margin; horizon: certified and + step check at horizons 0.2/0.4/0.6 s, studies.HORIZONS; coarse: its 6 ms rows; gains: the paper's law and certified + step check at 0.2/0.6 s "
+                         "with the paper's K_D and with the K_D that raises the torque level to 0.2 and 0.3 J)")
     st.add_argument("--exp1-window", type=float, default=None,
                     help="certification: hold each Exp 1 reference this many seconds (default: the paper's 3 s)")
     st.add_argument("--update-repeats", type=int, default=0,

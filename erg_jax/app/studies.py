@@ -23,7 +23,7 @@ import numpy as np
 from erg_jax.errors import ErgJaxError
 
 __all__ = ["obstacle_motion", "exp2_mismatch", "certification", "exp1_windows", "CERTIFICATION_VARIANTS",
-           "HORIZON_VARIANTS", "VARIANT_SETS", "exp2_variants", "exp2_overrides", "EXP2_FACTORS", "EXP2_GEOMETRIES"]
+           "HORIZON_VARIANTS", "VARIANT_SETS", "GAIN_LEVELS", "gains_variants", "exp1_q_v_path", "exp2_variants", "exp2_overrides", "EXP2_FACTORS", "EXP2_GEOMETRIES"]
 
 
 #: what the controller may assume about the robot's thickness in a study (the plant's physical capsules judge)
@@ -307,9 +307,57 @@ HORIZON_VARIANTS = {"paper": [], **{
     for name, over in (("certified", CERTIFICATION_VARIANTS["certified"]),
                        ("certified + step check", CERTIFICATION_VARIANTS["certified + step check"]))}}
 
-#: ``erg-jax study certification --variants NAME`` (coarse: the horizon variants at 6 ms samples alone)
+#: Issue 30 item 4, Exp 1 with other gains: the torque level that K_D's damping term caps (joints 5
+#: and 6 near 0.12 J with the paper's K_D), raised to each of these by lowering K_D alone.
+GAIN_LEVELS = (0.2, 0.3)
+
+
+def exp1_q_v_path(config, per_segment: int = 101) -> np.ndarray:
+    """(n, 7) held references along Exp 1's straight joint-space steps q0 → r1 → r2 → r3, the q_v
+    the ERG moves through (its navigation field is the straight attraction away from the joint
+    limits' influence, ζ_q): where :func:`gains_variants` asks the torque level to hold."""
+    pts = [np.asarray(config.scenario["q0"], np.float64)]
+    pts += [np.asarray(r["q"], np.float64) for r in config.scenario["references"]]
+    s = np.linspace(0.0, 1.0, per_segment)[:, None]
+    return np.concatenate([a + (b - a) * s for a, b in zip(pts[:-1], pts[1:])])
+
+
+def gains_variants(levels=GAIN_LEVELS) -> dict[str, list[str]]:
+    """The paper's law, certified + step check at 0.2 s and at 0.6 s, each with the paper's gains
+    and with the K_D of :func:`erg_jax.law.certificate.damping_for_level` for each level of
+    ``levels`` along Exp 1's path (K_P unchanged): what lower damping buys the certified law, and
+    what it costs the paper's behaviour, side by side (issue 30 item 4)."""
+    import math
+    import warnings
+
+    from erg_jax import config as config_lib
+    from erg_jax.errors import ErgJaxWarning
+    from erg_jax.law import certificate
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ErgJaxWarning)
+        base = config_lib.load("configs/exp1.toml", CERTIFICATION_VARIANTS["certified"])
+    params = config_lib.build(base, backend="jax").params  # the experiment's own (float64, as the config says)
+    path = exp1_q_v_path(base)
+    laws = {"paper": [], "certified + step check, horizon 0.2 s": CERTIFICATION_VARIANTS["certified + step check"],
+            "certified + step check, horizon 0.6 s": [*CERTIFICATION_VARIANTS["certified + step check"], "erg.n_pred=300"]}
+    out = {}
+    for level in (None, *levels):
+        if level is None:
+            gains, tag = [], "paper K_D"
+        else:
+            kd = certificate.damping_for_level(params, path, level)
+            # floored to 0.1 mN·m·s/rad: a printed K_D never above the one that holds the level
+            gains, tag = [f"pd.kd={[math.floor(float(x) * 1e4) / 1e4 for x in kd]!r}"], f"K_D for {level:g} J"
+        for name, over in laws.items():
+            out[f"{name}, {tag}"] = [*over, *gains]
+    return out
+
+
+#: ``erg-jax study certification --variants NAME`` (coarse: the horizon variants at 6 ms samples
+#: alone; gains: :func:`gains_variants`, computed when asked for)
 VARIANT_SETS = {"default": CERTIFICATION_VARIANTS, "horizon": HORIZON_VARIANTS,
-                "coarse": {k: v for k, v in HORIZON_VARIANTS.items() if "6 ms" in k}}
+                "coarse": {k: v for k, v in HORIZON_VARIANTS.items() if "6 ms" in k}, "gains": gains_variants}
 
 
 def exp1_windows(config, window: float) -> list[str]:

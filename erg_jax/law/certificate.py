@@ -54,7 +54,7 @@ from erg_jax.law import dynamics, geometry
 from erg_jax.law import robot as robot_lib
 
 __all__ = ["Certificate", "LEVELS", "SAFETY", "SAMPLES", "reach", "constants", "unknown", "point_gains", "levels", "level",
-           "torque_levels"]
+           "torque_levels", "damping_for_level"]
 
 #: Order of the components of :func:`levels`.
 LEVELS = ("e_term", "joint", "joint_speed", "ee_speed", "torque", "wall", "sphere", "cylinder")
@@ -187,6 +187,29 @@ def torque_levels(params, q_v: jax.Array) -> jax.Array:
     a = jnp.sqrt(params.kp) + jnp.sqrt(jnp.sum(jnp.square(cert.dgrav) / params.kp[None, :], axis=1))
     b = params.kd * jnp.sqrt(cert.minv)
     return _sq_over(params.tau_max - jnp.abs(grav), jnp.sqrt(a * a + b * b))
+
+
+def damping_for_level(params, q_vs, gamma: float) -> np.ndarray:
+    """(7,) N·m·s/rad: per joint, the largest K_D,i ≤ the params' own with every torque level
+    (:func:`torque_levels`) ≥ ``gamma`` J at each held q_v of ``q_vs`` (n, 7); 0 where no damping
+    gives it (the stiffness and gravity terms alone already exceed the torque room).
+
+    Inverted from :func:`torque_levels`: the level is room²/(2(a_i² + b_i²)) with
+    b_i = K_D,i √sup(M⁻¹)_ii and a_i, sup(M⁻¹)_ii independent of K_D, so the level ≥ γ at
+    every q_v exactly where b_i ≤ √(room_min²/(2γ) − a_i²), room_min the smallest
+    τ_max,i − |g_i(q_v)| over ``q_vs``. Lower damping slows the decay of V (V̇ = −q̇ᵀK_D q̇)
+    but leaves the set invariant (V̇ ≤ 0 for any K_D ⪰ 0): what it buys is torque room, what it
+    costs is settling, which the DSM's prediction sees (issue 30 item 4)."""
+    if not gamma > 0:
+        raise ValueError(f"gamma = {gamma!r}: the level must be a positive number of joules")
+    cert = params.certificate
+    kp, kd = np.asarray(params.kp, np.float64), np.asarray(params.kd, np.float64)
+    grav = np.asarray(jax.vmap(lambda q: dynamics.gravity(params.model, q))(jnp.asarray(q_vs, params.kp.dtype)))
+    room = np.min(np.asarray(params.tau_max, np.float64)[None] - np.abs(grav), axis=0)
+    dgrav = np.asarray(cert.dgrav, np.float64)
+    a = np.sqrt(kp) + np.sqrt(np.sum(np.square(dgrav) / kp[None, :], axis=1))
+    b2 = np.square(np.maximum(room, 0.0)) / (2.0 * gamma) - np.square(a)
+    return np.minimum(kd, np.sqrt(np.maximum(b2, 0.0) / np.asarray(cert.minv, np.float64)))
 
 
 def levels(params, structure, q_v: jax.Array, obstacles) -> jax.Array:
