@@ -360,3 +360,87 @@ def test_a_racing_tuner_bounds_its_rates_and_counts_its_rollouts(tmp_path):
         tune.loads(text.replace("race_start = 4", "race_start = 40"), str(path))
     with pytest.raises(ErgJaxError, match=r"search.adversary = 5: needs racing = true"):
         tune.loads(text.replace("racing = true", "adversary = 5"), str(path))
+
+
+def test_an_interrupted_tuning_run_resumes_without_evaluating_its_finished_generations(tmp_path, monkeypatch):
+    """Generation 3 of 3 interrupted: the checkpoint holds generations 1-2, a plain rerun is
+    refused (its checkpoint is named), and --resume evaluates only what was left and writes
+    the candidates, best and validation of an uninterrupted run, bit for bit."""
+    from erg_jax.batch import evaluate
+
+    path = tmp_path / "p.toml"
+    path.write_text(PROBLEM.format(base=ROOT / "configs" / "exp5.toml", method="cmaes").replace(
+        "generations = 2", "generations = 3"))
+    pb = tune.load(path)
+    calls, real = [], evaluate.evaluate
+
+    def counted(*a, **k):
+        calls.append(1)
+        if stop_at and len(calls) == stop_at:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    monkeypatch.setattr(evaluate, "evaluate", counted)
+    stop_at = 0
+    whole = tune.run(pb, tmp_path / "whole", quiet=True)
+    n_whole = len(calls)
+    calls.clear()
+    stop_at = 3  # one batched evaluation a generation: the third is generation 3's
+    with pytest.raises(KeyboardInterrupt):
+        tune.run(pb, tmp_path / "cut", quiet=True)
+    partial = tune.checkpoint_path(tmp_path / "cut")
+    assert partial == tmp_path / "cut.partial" and not (tmp_path / "cut").exists()
+    state = json.loads((partial / "state.json").read_text())
+    assert state["generations_done"] == 2 and not state["search_complete"] and len(state["rows"]) == 8
+    with pytest.raises(ErgJaxError, match=r"cut.partial: an interrupted run of this folder left its checkpoint; pass --resume"):
+        tune.run(pb, tmp_path / "cut", quiet=True)
+    other = tune.loads(pb.text.replace("seed = 3", "seed = 4"), pb.source)
+    with pytest.raises(ErgJaxError, match="was written for another tuning problem"):
+        tune.run(other, tmp_path / "cut", resume=True, quiet=True)
+    with pytest.raises(ErgJaxError, match="no interrupted run of this folder to complete"):
+        tune.run(pb, tmp_path / "never", resume=True, quiet=True)
+    calls.clear()
+    stop_at = 0
+    resumed = tune.run(pb, tmp_path / "cut", resume=True, quiet=True)
+    assert len(calls) == n_whole - 2, "generations 1-2 must not be evaluated again"
+    assert not partial.exists()
+    a = pq.read_table(tmp_path / "whole" / "candidates.parquet").to_pydict()
+    b = pq.read_table(tmp_path / "cut" / "candidates.parquet").to_pydict()
+    assert a == b
+    assert resumed["best_on_training"] == whole["best_on_training"]
+    assert resumed["validation"] == whole["validation"]
+    assert resumed["generations"] == whole["generations"] == {"run": 3, "planned": 3, "stopped": "completed"}
+
+
+def test_a_raced_run_with_its_adversary_resumes_with_the_hard_people_it_had_found(tmp_path, monkeypatch):
+    """Racing with a people adversary after generation 1 (its worst person joins the hard people),
+    interrupted in generation 2: resumed, the race goes on with that hard person (restored from the
+    checkpoint, not searched again) and writes the uninterrupted run's candidates and race record."""
+    path = tmp_path / "p.toml"
+    path.write_text(RACING.format(base=ROOT / "configs" / "exp5.toml").replace(
+        "generations = 1", "generations = 2\nadversary = 4\nadversary_keep = 1"))
+    pb = tune.load(path)
+    whole = tune.run(pb, tmp_path / "whole", quiet=True)
+    race = whole["racing"]
+    assert [a["generation"] for a in race["adversaries"]] == [0] and race["adversaries"][0]["rollouts"] == 4
+    assert len(race["hard_people"]) == 1 and race["generations"][1]["hard"] == 1
+    calls, real, searched = [], tune._Race.generation, []
+
+    def cut(self, *a):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(self, *a)
+
+    monkeypatch.setattr(tune._Race, "generation", cut)
+    with pytest.raises(KeyboardInterrupt):
+        tune.run(pb, tmp_path / "cut", quiet=True)
+    monkeypatch.setattr(tune._Race, "generation", real)
+    adversary = tune._Race.adversary
+    monkeypatch.setattr(tune._Race, "adversary", lambda self, *a: searched.append(1) or adversary(self, *a))
+    resumed = tune.run(pb, tmp_path / "cut", resume=True, quiet=True)
+    assert not searched, "the adversary of generation 1 must not run again"
+    a = pq.read_table(tmp_path / "whole" / "candidates.parquet").to_pydict()
+    assert a == pq.read_table(tmp_path / "cut" / "candidates.parquet").to_pydict()
+    assert json.loads(json.dumps(resumed["racing"], default=float)) == json.loads(json.dumps(race, default=float))
+    assert resumed["best_on_training"] == whole["best_on_training"]

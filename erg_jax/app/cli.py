@@ -13,7 +13,7 @@
     erg-jax estimate CONFIG --event robot_moving_contact|energy|static [--method ce|mc] [--n N] [--stages K]
                      [--seed S] [--mismatch realistic|none] [--tuned FILE] [--set key=value ...] [--out DIR]
                                                                        how often it harms someone: the rate, its interval
-    erg-jax tune PROBLEM.toml [--out DIR] [--force]                    search the knobs, export tuned.toml
+    erg-jax tune PROBLEM.toml [--out DIR] [--force | --resume]         search the knobs, export tuned.toml
     erg-jax tune [PROBLEM.toml] --revalidate DIR                       measure a tuning result again
     erg-jax export CONFIG --out tuned.toml [--set key=value ...]       a config's controller as tuned.toml
     erg-jax guide CONFIG [--people N] [--mismatch realistic|none] [--budget small|full] [--prefer fast|balanced|soft|W]
@@ -356,7 +356,7 @@ def _cmd_tune(args) -> int:
             raise ErgJaxError("tune: give a tuning problem (PROBLEM.toml), or --revalidate DIR")
         pb = tune.load(args.problem)
         out = pathlib.Path(args.out) if args.out else pathlib.Path("results") / "tune" / pb.name
-        res = tune.run(pb, out, force=args.force, backend=args.backend)
+        res = tune.run(pb, out, force=args.force, resume=args.resume, backend=args.backend)
     if res.get("exported", "tuned.toml") is None:
         print(f"erg-jax tune: no feasible candidate among {res['evaluated']}: nothing exported "
               f"(every candidate is in {out / 'candidates.parquet'})", file=sys.stderr)
@@ -611,7 +611,10 @@ def main(argv=None) -> int:
                          "motions again (this erg_jax's metrics and statistics; PROBLEM.toml's motions if given, "
                          "else the folder's own problem); rewrites DIR/best.json and tuned.toml")
     tu.add_argument("--out", help="results folder (default: results/tune/<name>)")
-    tu.add_argument("--force", action="store_true")
+    tu.add_argument("--force", action="store_true", help="replace the results folder (and start an interrupted run again)")
+    tu.add_argument("--resume", action="store_true",
+                    help="complete an interrupted run from its checkpoint (<out>.partial/): the finished generations "
+                         "are not evaluated again")
     tu.add_argument("--backend", choices=["auto", "jax", "mjx"], default=None)
     tu.set_defaults(fn=_cmd_tune)
     from erg_jax.app import franka_cli

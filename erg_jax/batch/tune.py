@@ -91,17 +91,36 @@ from erg_jax.batch.problem import TRAIN, Problem, load, loads, raw_base
 from erg_jax.batch.limits import guarded as guarded_by
 from erg_jax.errors import ErgJaxError
 
-__all__ = ["revalidate", "Problem", "load", "loads", "run", "TRAIN"]
+__all__ = ["revalidate", "Problem", "load", "loads", "run", "TRAIN", "checkpoint_path", "CHECKPOINT_FORMAT"]
+
+#: the layout of a checkpoint's state.json (a checkpoint of another format is refused)
+CHECKPOINT_FORMAT = 1
+
+
+def checkpoint_path(out) -> pathlib.Path:
+    """The folder an unfinished run of ``out`` keeps its checkpoint in: ``<out>.partial/``
+    (beside ``out``, which is written whole only at the end)."""
+    out = pathlib.Path(out)
+    return out.with_name(out.name + ".partial")
 
 # --------------------------------------------------------------------------- running
 
 
-def run(pb: Problem, out, *, force: bool = False, quiet: bool = False, backend=None) -> dict:
+def run(pb: Problem, out, *, force: bool = False, resume: bool = False, quiet: bool = False, backend=None) -> dict:
     """Search, validate the chosen setting on the validation motions, export it.
 
     ``out`` is written whole: into a temporary folder that replaces an existing one
     (``force``) only when the run completes. Without a feasible candidate nothing is
-    exported (no tuned.toml) and ``result["exported"]`` is None."""
+    exported (no tuned.toml) and ``result["exported"]`` is None.
+
+    Nothing is lost when a run is interrupted: after every generation the search's state
+    (every candidate's row, the racing tuner's hard people and records, the seconds spent) is
+    written to :func:`checkpoint_path` (``<out>.partial/state.json``), which the finished
+    run removes. ``resume`` completes such a run: the finished generations are not evaluated
+    again; CMA-ES is replayed from its seed with their stored rankings (each replayed
+    generation must draw exactly its stored candidates, else the resume is refused), and the
+    search goes on from the next, so a resumed run writes what an uninterrupted one would
+    have. The refinement, validation and estimate after the search are run again."""
     import jax
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -110,11 +129,23 @@ def run(pb: Problem, out, *, force: bool = False, quiet: bool = False, backend=N
     from erg_jax.batch import evaluate
     from erg_jax.deploy import export
 
+    import shutil
+
     out = pathlib.Path(out)
-    if out.exists() and not force:
+    partial = checkpoint_path(out)
+    if resume and force:
+        raise ErgJaxError("tune: --resume completes an interrupted run and --force starts again: give one of them")
+    if not resume and out.exists() and not force:
         raise ErgJaxError(f"{out}: results folder exists; pass --force to replace it")
+    if not resume and partial.exists() and not force:
+        raise ErgJaxError(f"{partial}: an interrupted run of this folder left its checkpoint; pass --resume to "
+                          "complete it, or --force to start again")
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, file=sys.stderr, flush=True))  # noqa: E731
     cfg = config.load(pb.base, list(pb.overrides))
+    resolved = json.dumps(cfg.as_dict(), sort_keys=True, default=str)
+    state = _load_checkpoint(partial, pb, resolved) if resume else None
+    if not resume and partial.exists():
+        shutil.rmtree(partial)
     base_ex = config.experiment(cfg, backend)
     ex, tracks, keys = config.sample_people(base_ex, pb.train)
     draws = sections.mismatch_draws(pb.mismatch, pb.train, ex.t_erg)  # one per training motion
@@ -129,6 +160,29 @@ def run(pb: Problem, out, *, force: bool = False, quiet: bool = False, backend=N
     rows, t0 = [], time.perf_counter()
     best = None
     race = _Race(pb, cfg, ex, keys, guarded, backend) if pb.racing else None
+    done, complete, stored_u = 0, False, []
+    if state is not None:  # the finished generations, as they were
+        rows, stored_u, done, complete = state["rows"], state["u"], state["generations_done"], state["search_complete"]
+        t0 -= state["seconds"]
+        for row in rows:
+            if row["feasible"] and np.isfinite(row["objective"]) and (best is None or row["objective"] < best["objective"]):
+                best = row
+        if race is not None:
+            race.restore(state["race"])
+        say(f"erg-jax tune {pb.name}: resuming {partial}/ after generation {done} ({len(rows)} candidates kept"
+            + (", the search complete" if complete else "") + ")")
+
+    def checkpoint(u, gen, search_complete=False):  # after generation gen: what a resume needs
+        if u is not None:
+            stored_u.append(np.asarray(u, np.float64).tolist())
+        files.write_json(partial / "state.json", {
+            "format": CHECKPOINT_FORMAT, "command": "erg-jax tune", "problem": pb.text, "resolved_base": resolved,
+            "generations_done": gen + 1, "search_complete": search_complete, "seconds": time.perf_counter() - t0,
+            "u": stored_u, "rows": rows, "race": None if race is None else race.state()}, default=float)
+
+    def replayed(g):  # generation g's stored objective and excess, in candidate order
+        got = [r for r in rows if r["generation"] == g]
+        return np.array([r["objective"] for r in got]), np.array([r["constraint_excess"] for r in got])
 
     def last_generation(g):  # no generation follows g: the planned last, or past the time limit
         return g >= pb.generations - 1 or bool(pb.max_seconds and time.perf_counter() - t0 > pb.max_seconds)
@@ -179,10 +233,14 @@ def run(pb: Problem, out, *, force: bool = False, quiet: bool = False, backend=N
             return True
         return False
 
-    if pb.method == "sobol":
+    if complete:
+        pass  # the search had ended: its rows are all that follows needs
+    elif pb.method == "sobol":
         u_all = cube.points("sobol", pb.population * pb.generations, dim, pb.seed)
-        for g in range(pb.generations):
-            evaluate_population(u_all[g * pb.population:(g + 1) * pb.population], g)
+        for g in range(done, pb.generations):
+            u = u_all[g * pb.population:(g + 1) * pb.population]
+            evaluate_population(u, g)
+            checkpoint(u, g)
             if out_of_time(g):
                 break
     else:
@@ -190,10 +248,19 @@ def run(pb: Problem, out, *, force: bool = False, quiet: bool = False, backend=N
         search = cmaes.Search(dim, np.clip(start, 0.05, 0.95), 0.25, pb.population, pb.seed)
         for g in range(pb.generations):
             x = search.ask()  # inside the cube: the library resamples (bounds)
+            if g < done:  # replayed: the same seed and rankings must draw the same candidates
+                if not np.array_equal(x, np.asarray(stored_u[g])):
+                    raise ErgJaxError(f"tune --resume: CMA-ES drew other candidates for generation {g + 1} than "
+                                      f"{partial}/state.json holds ({cmaes.ENGINE}); start again with --force")
+                search.tell(x, ranking.rank(*replayed(g)))
+                continue
             obj, excess = evaluate_population(x, g)
             search.tell(x, ranking.rank(obj, excess))
+            checkpoint(x, g)
             if out_of_time(g):
                 break
+    if not complete and rows:
+        checkpoint(None, max(r["generation"] for r in rows), search_complete=True)
     generations_run = 1 + max(r["generation"] for r in rows)
 
     refinement = None
@@ -234,9 +301,30 @@ def run(pb: Problem, out, *, force: bool = False, quiet: bool = False, backend=N
         files.write_json(tmp / "manifest.json", {
             "command": "erg-jax tune", "problem": pb.text, "mismatch": result["mismatch"], **provenance.stamp()},
             default=str)
+    if partial.exists():
+        shutil.rmtree(partial)
     say(f"  wrote {out}/ (candidates.parquet, pareto.csv/png, best.json, "
         + ("tuned.toml, " if result["exported"] else "") + "manifest.json)")
     return result
+
+
+def _load_checkpoint(partial: pathlib.Path, pb: Problem, resolved: str) -> dict:
+    """The state.json of an interrupted run, checked to be this problem's on this base config."""
+    path = partial / "state.json"
+    if not path.is_file():
+        raise ErgJaxError(f"tune --resume: {path} does not exist: no interrupted run of this folder to complete")
+    try:
+        state = json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        raise ErgJaxError(f"tune --resume: {path} cannot be read ({err}); start again with --force") from None
+    if state.get("format") != CHECKPOINT_FORMAT:
+        raise ErgJaxError(f"tune --resume: {path} has format {state.get('format')!r}, this erg-jax reads "
+                          f"{CHECKPOINT_FORMAT}; start again with --force")
+    for key, now, what in (("problem", pb.text, "tuning problem"), ("resolved_base", resolved, "base config (resolved)")):
+        if state.get(key) != now:
+            raise ErgJaxError(f"tune --resume: {path} was written for another {what} than this one; "
+                              "start again with --force, or give the problem it was run with")
+    return state
 
 
 class _Race:
@@ -347,6 +435,19 @@ class _Race:
                  "scores": s[worst].tolist(), "setting": chosen}
         self.adversaries.append(found)
         return found
+
+    def state(self) -> dict:
+        """What a checkpoint keeps of the race (:func:`run`): the hard people (points and rollout
+        keys), each generation's record and the adversaries'; the pool is rebuilt from them."""
+        return {"hard_u": self.hard_u.tolist(), "hard_keys": self.hard_keys.tolist(),
+                "generations": self.generations, "adversaries": self.adversaries, "last_rollouts": self.last_rollouts}
+
+    def restore(self, state: dict) -> None:
+        """The race of a checkpoint's :meth:`state`."""
+        self.hard_u = np.asarray(state["hard_u"], np.float64).reshape((-1, self.space.dim))
+        self.hard_keys = np.asarray(state["hard_keys"], self.train_keys.dtype).reshape((-1,) + self.train_keys.shape[1:])
+        self.generations, self.adversaries = list(state["generations"]), list(state["adversaries"])
+        self.last_rollouts, self._pool = int(state["last_rollouts"]), None
 
     def record(self) -> dict:
         """What best.json says of the racing: the rule, the rollouts of each generation, the
