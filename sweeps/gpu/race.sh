@@ -7,9 +7,17 @@ export PYTHONPATH=$PWD:/tmp/site PYTHONUNBUFFERED=1 ERG_JAX_MIN_CHUNK=512
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee $OUT/log.txt
 python3 -c "import jax; print(jax.__version__, jax.devices())" 2>&1 | tee -a $OUT/log.txt
 S=$(date +%s)
-python3 -m erg_jax tune sweeps/exp6-tune-race-gpu.toml --out /tmp/race 2>&1 | tee -a $OUT/log.txt
+# Cumulative over calls: a checkpoint brought back by an earlier call (unpacked to results/tune/race-gpu.partial/,
+# committed or carried) is resumed; this call's checkpoint is packed every 20 s, so a machine taken back mid-run
+# loses at most the generation in progress.
+R=""
+if [ -f results/tune/race-gpu.partial/state.json ]; then cp -r results/tune/race-gpu.partial /tmp/race.partial; R=--resume; fi
+( while sleep 20; do [ -d /tmp/race.partial ] && tar czf $OUT/race-partial.tgz.tmp -C /tmp race.partial && mv $OUT/race-partial.tgz.tmp $OUT/race-partial.tgz; done ) &
+PACKER=$!
+python3 -m erg_jax tune sweeps/exp6-tune-race-gpu.toml --out /tmp/race $R 2>&1 | tee -a $OUT/log.txt
+kill $PACKER
 echo "tune: $(( $(date +%s) - S )) s" | tee -a $OUT/log.txt
-tar czf $OUT/race.tgz -C /tmp race
+[ -d /tmp/race ] && tar czf $OUT/race.tgz -C /tmp race
 T=/tmp/race/tuned.toml
 if [ -f $T ]; then
   for m in cmaes random; do
