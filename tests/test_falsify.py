@@ -367,3 +367,43 @@ def test_the_nominal_robot_is_the_controllers_model_and_true_keeps_the_plant():
     assert cfg.plant["robot"]["link_radii"] == [0.135, 0.110, 0.110, 0.086, 0.086, 0.085, 0.112]  # true: physical
     with pytest.raises(ErgJaxError, match=r"robot = 'ideal': must be one of \['nominal', 'true'\]"):
         falsify.run(CONFIG, OVERRIDES, n=4, robot="ideal")
+
+
+def test_true_robot_worlds_with_drawn_model_error_equal_a_loop_of_single_rollouts(small, tmp_path):
+    """--robot true --mismatch realistic: world i carries the preset's draw i (the same values
+    mismatch.draw gives scenario i), and each world's metrics are a single rollout of that world
+    with its draw applied by mismatch.apply; model error on the nominal robot is refused."""
+    from erg_jax.batch import people
+    from erg_jax.sim import mismatch
+
+    rng, _, _ = small
+    n = 2
+    res = falsify.run(CONFIG, OVERRIDES, n=n, method="random", seed=SEED, ranges=rng, chunk=n, out=tmp_path / "true",
+                      quiet=True, robot="true", mismatch="realistic", mismatch_seed=5)
+    spec = people.mismatch_spec("realistic", 5)
+    assert res["robot"] == "true" and res["mismatch"] == spec
+    cfg = config.load(CONFIG, list(falsify.CLEARED) + OVERRIDES)
+    ex = config.experiment(cfg, None)
+    values = mismatch.draw(spec, n, 0, ex.t_erg)
+    table = pq.read_table(tmp_path / "true" / "metrics.parquet").to_pydict()
+    for k, v in values.items():
+        np.testing.assert_array_equal(table[f"mismatch.{k}"], v)
+    ranges, _ = worlds.load_ranges(rng)
+    layout = worlds.check_config(cfg, ranges)
+    w = worlds.generator(ex, ranges, layout)(cube.streams(SEED, range(n), layout.dim))
+    robot_cfg = settings.robot_config(cfg.plant["robot"])
+    single = jax.jit(simulate.rollout, static_argnums=3)
+    changed = []
+    for s in range(n):
+        world = mismatch.apply(_world(ex, w, s), {k: jnp.asarray(v[s]) for k, v in values.items()}, robot_cfg,
+                               t_erg=ex.t_erg)
+        rec = single(ex.params, world, jax.random.key(s), ex.shape)
+        want = metrics.summarize(rec, world.ref_start, cfg.metrics["target_tolerance"], ex.t_erg, None, None,
+                                 cfg.metrics["moving_threshold"])
+        for name in ("plant_margin", "tracking_error_integral", "min_wall_distance", "violation_torque"):
+            np.testing.assert_allclose(table[name][s], float(want[name]), rtol=1e-9, atol=1e-12, err_msg=f"{name}, {s}")
+        plain = single(ex.params, _world(ex, w, s), jax.random.key(s), ex.shape)
+        changed.append(abs(float(np.asarray(plain.q)[-1, 1]) - float(np.asarray(rec.q)[-1, 1])))
+    assert max(changed) > 1e-6, f"the drawn model error must change the rollouts: {changed}"
+    with pytest.raises(InputError, match=r"--mismatch = 'realistic': needs --robot true"):
+        falsify.run(CONFIG, OVERRIDES, n=2, out=tmp_path / "x", mismatch="realistic")

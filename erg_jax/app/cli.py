@@ -5,7 +5,7 @@
     erg-jax report DIR [--html] [--max-robot-moving-rate R] ...        best settings, worst rollouts
     erg-jax replay DIR --param-set P --scenario S [--out DIR]          one rollout of a sweep, alone
     erg-jax viz DIR [--worst K] [--by METRIC] [--spawn]                rerun recordings of the worst
-    erg-jax falsify CONFIG [--n N] [--method random|cmaes] [--seed S] [--robot nominal|true]
+    erg-jax falsify CONFIG [--n N] [--method random|cmaes] [--seed S] [--robot nominal|true [--mismatch realistic]]
                     [--ranges FILE] [--population P] [--set key=value ...] [--tuned FILE] [--chunk C] [--out DIR]
                     [--resume] [--force]                               static worlds that break the guarded limits
     erg-jax falsify CONFIG --people [--event robot_moving_contact|energy|static] [--mismatch realistic|none] ...
@@ -314,13 +314,14 @@ def _cmd_falsify(args) -> int:
                 raise InputError("--ranges" if args.ranges else "--robot", args.ranges or args.robot,
                                  "not with --people: people are judged on the config's true robot, in its own scene")
             f = falsify.run_people(args.config, overrides, n=args.n, method=args.method, seed=args.seed,
-                                   event=args.event, mismatch=args.mismatch, mismatch_seed=args.mismatch_seed,
+                                   event=args.event, mismatch=args.mismatch or "realistic", mismatch_seed=args.mismatch_seed,
                                    chunk=args.chunk, out=args.out, resume=args.resume, force=args.force,
                                    population=args.population)
         else:
             f = falsify.run(args.config, overrides, n=args.n, method=args.method, seed=args.seed, ranges=args.ranges,
                             chunk=args.chunk, out=args.out, resume=args.resume, force=args.force,
-                            robot=args.robot or "nominal", population=args.population)
+                            robot=args.robot or "nominal", population=args.population,
+                            mismatch=args.mismatch or "none", mismatch_seed=args.mismatch_seed)
     except KeyboardInterrupt:
         return 130
     print("\n".join(falsify.summary_lines(f)))
@@ -574,9 +575,10 @@ def main(argv=None) -> int:
                          "instead of static worlds, on the config's own scene, for --event")
     fz.add_argument("--event", choices=["robot_moving_contact", "energy", "static"], default="robot_moving_contact",
                     help="with --people: the harm searched for (its score is minimised; default robot_moving_contact)")
-    fz.add_argument("--mismatch", choices=["realistic", "none"], default="realistic",
-                    help="with --people: the model error drawn (the REALISTIC preset, or none)")
-    fz.add_argument("--mismatch-seed", type=int, default=0, help="with --people: the seed of the model-error draws")
+    fz.add_argument("--mismatch", choices=["realistic", "none"], default=None,
+                    help="the model error drawn with each person or world (the REALISTIC preset, or none; default: "
+                         "realistic with --people, none for static worlds, where it needs --robot true)")
+    fz.add_argument("--mismatch-seed", type=int, default=0, help="the seed of the model-error draws")
     fz.add_argument("--tuned", metavar="FILE", help="control with this tuned.toml's setting (before any --set)")
     fz.add_argument("--out", help="results folder (default: results/falsify/<name>-<method>-seed<S>-n<N>)")
     fz.add_argument("--resume", action="store_true", help="complete an interrupted run, keeping its finished chunks")

@@ -96,11 +96,12 @@ def _digest(*arrays) -> str:
     return h.hexdigest()[:16]
 
 
-def evaluate_worlds(ex, gen, u, idx, chunk, guarded_idx):
+def evaluate_worlds(ex, gen, u, idx, chunk, guarded_idx, mismatch: dict | None = None):
     """Metrics (rows, ...) of the static worlds of the unit points ``u`` (rows, d) (``gen``:
     :func:`erg_jax.batch.worlds.generator`) with global indices ``idx`` (their keys), and
     their chunk arrays (world columns, u, guarded margin, violation); one batched
-    :func:`erg_jax.batch.evaluate.evaluate` call."""
+    :func:`erg_jax.batch.evaluate.evaluate` call. ``mismatch``: a checked ``[mismatch]`` spec,
+    world i with the spec's draw i (:func:`erg_jax.sim.mismatch.unit_at`, stream 0), or None."""
     import jax
     import jax.numpy as jnp
 
@@ -115,7 +116,12 @@ def evaluate_worlds(ex, gen, u, idx, chunk, guarded_idx):
     worlds = {k: w[k] for k in ("q0", "ref_q", "ref_start", "obstacles")}
     params = jax.tree.map(lambda x: x[None], ex.params)
     keys = jax.vmap(jax.random.key)(jnp.asarray(np.asarray(idx)))
-    m = evaluate.evaluate(ex, params, keys=keys, worlds=worlds, chunk=chunk)
+    values = None
+    if mismatch is not None:
+        from erg_jax.sim import mismatch as mismatch_lib
+
+        values = mismatch_lib.from_unit(mismatch, mismatch_lib.unit_at(mismatch, idx, 0), ex.t_erg)
+    m = evaluate.evaluate(ex, params, keys=keys, worlds=worlds, mismatch=values, chunk=chunk)
     m = {k: np.asarray(v)[0] for k, v in m.items()}
     g = np.min(m["plant_margins"][:, guarded_idx], axis=1)
     viol = np.asarray(m["nonfinite"], bool).copy()
@@ -123,6 +129,10 @@ def evaluate_worlds(ex, gen, u, idx, chunk, guarded_idx):
         viol |= np.asarray(m[VIOLATIONS[k]]) > 0
     extra = {"u": np.asarray(u, np.float64), "guarded_margin": g, "violation": viol,
              **{k: np.asarray(v) for k, v in w["columns"].items()}}
+    if values:
+        from erg_jax.sim import mismatch as mismatch_lib
+
+        extra.update({k: np.asarray(v) for k, v in mismatch_lib.columns(values).items()})
     return m, extra
 
 
@@ -145,14 +155,19 @@ ROBOTS = ("nominal", "true")
 
 def run(config_path, overrides=(), *, n: int = DEFAULT_N, method: str = "random", seed: int = 0, ranges=None,
         chunk: int | None = None, out=None, resume: bool = False, force: bool = False, quiet: bool = False,
-        population: int | None = None, backend: str | None = None, robot: str = "nominal") -> dict:
+        population: int | None = None, backend: str | None = None, robot: str = "nominal",
+        mismatch: str | dict | None = None, mismatch_seed: int = 0) -> dict:
     """Falsify the config ``config_path`` (with ``overrides``, as --set) on N static worlds
     into the results folder ``out`` (default results/falsify/<name>-<method>-seed<S>-n<N>);
     see the module docstring. ``ranges``: a ranges TOML file or None (the defaults);
     ``population``: CMA-ES population (default Hansen's); ``robot``: "nominal" (default:
     the plant is the controller's model, :func:`nominal_overrides`, appended after
     ``overrides``) or "true" (the config's ``[plant.robot]``: the physical capsules,
-    friction, latency). Returns the summary's ``falsify`` part with ``out``."""
+    friction, latency); ``mismatch`` (with robot "true" only): "realistic" gives world i the
+    realistic preset's model-error draw i from ``mismatch_seed`` (payload, friction, damping,
+    armature, sensing and control delays: :data:`erg_jax.sim.mismatch.REALISTIC`), drawn, not
+    searched, also by CMA-ES; None or "none": none. Returns the summary's ``falsify`` part with
+    ``out``."""
     import jax
 
     from erg_jax import config, provenance
@@ -161,11 +176,21 @@ def run(config_path, overrides=(), *, n: int = DEFAULT_N, method: str = "random"
     _check_inputs(n, method, seed, chunk, population)
     if robot not in ROBOTS:
         raise ErgJaxError(f"robot = {robot!r}: must be one of {list(ROBOTS)}")
+    from erg_jax.batch import people as people_lib
+    from erg_jax.fields import Checker
+    from erg_jax.sim import mismatch as mismatch_lib
+
+    spec = people_lib.mismatch_spec(mismatch, mismatch_seed)
+    if spec is not None and robot == "nominal":
+        raise InputError("--mismatch", mismatch if isinstance(mismatch, str) else "a spec",
+                         "needs --robot true: the nominal robot is the controller's own model, without model error")
     overrides = list(overrides)
     cfg = config.load(config_path, list(CLEARED) + overrides)
     if robot == "nominal":
         overrides = overrides + nominal_overrides(cfg)
         cfg = config.load(config_path, list(CLEARED) + overrides)
+    if spec is not None:
+        mismatch_lib.check_config(spec, cfg, Checker(cfg.source))
     rng, ranges_text = worlds.load_ranges(ranges)
     layout = worlds.check_config(cfg, rng, str(ranges) if ranges else None)
     out = default_out(cfg, method, seed, n, robot) if out is None else pathlib.Path(out)
@@ -199,10 +224,11 @@ def run(config_path, overrides=(), *, n: int = DEFAULT_N, method: str = "random"
     store_plan = evaluate.Plan(1, n, rows, n_chunks, pl.devices, pl.bytes_per_rollout, pl.budget)
     dtype = str(np.dtype(ex.dtype))
     device = provenance.device_info()
-    spec = {"method": method, "seed": seed, "n": n, "robot": robot, "ranges": rng, "layout": dataclasses.asdict(layout),
+    run_spec = {"method": method, "seed": seed, "n": n, "robot": robot, **({"mismatch": spec} if spec else {}),
+                "ranges": rng, "layout": dataclasses.asdict(layout),
             "population": lam if method == "cmaes" else None, "sigma0": SIGMA0 if method == "cmaes" else None,
             "generator": worlds.GENERATOR, **({"search": cmaes.ENGINE} if method == "cmaes" else {})}
-    fp = store.fingerprint(json.dumps(spec, sort_keys=True), cfg, store_plan, ex.backend, dtype,
+    fp = store.fingerprint(json.dumps(run_spec, sort_keys=True), cfg, store_plan, ex.backend, dtype,
                            device["device_kind"], source="falsify spec", extra={"world draws": draws})
     folder.start(fp, {
         "command": store.FALSIFY,
@@ -213,6 +239,8 @@ def run(config_path, overrides=(), *, n: int = DEFAULT_N, method: str = "random"
         "method": method,
         "seed": seed,
         "n": n,
+        "robot": robot,
+        "mismatch": spec,
         "ranges": rng,
         "ranges_file": None if ranges is None else str(ranges),
         "ranges_text": ranges_text,
@@ -237,7 +265,7 @@ def run(config_path, overrides=(), *, n: int = DEFAULT_N, method: str = "random"
         f"{', '.join(k.removeprefix('violation_') for k in guarded)}; {len(folder.done)} chunk(s) already done")
 
     def evaluate_at(u, idx):
-        return evaluate_worlds(ex, gen, u, idx, inner, guarded_idx)
+        return evaluate_worlds(ex, gen, u, idx, inner, guarded_idx, spec)
 
     search(folder, method, n, rows, lam, d, seed, evaluate_at, "guarded_margin", say)
     result = _write_results(out, folder.manifest, folder.merged(), guarded)
@@ -441,7 +469,11 @@ def _write_results(out: pathlib.Path, man: dict, merged: dict, guarded: list[str
         "by_class": {k: int((np.asarray(merged[k]) > 0).sum()) for k in guarded},
         "unguarded_by_class": {k: int((np.asarray(merged[k]) > 0).sum()) for k in VIOLATIONS if k not in guarded},
         "nonfinite": int(np.asarray(merged["nonfinite"], bool).sum()),
-        "worst": {"guarded_margin": float(margin[worst]), "class": binding, "scenario": worst, "world": world},
+        **({"robot": man["robot"]} if "robot" in man else {}),
+        **({"mismatch": man["mismatch"]} if man.get("mismatch") else {}),
+        "worst": {"guarded_margin": float(margin[worst]), "class": binding, "scenario": worst, "world": world,
+                  **({"mismatch": {k.removeprefix("mismatch."): float(np.asarray(v)[worst]) for k, v in cols.items()
+                                   if k.startswith("mismatch.")}} if man.get("mismatch") else {})},
         "first_violation_after": int(first[0]) + 1 if first.size else None,
         "first_violation_rule": "rollouts evaluated until the first violating one (its index in evaluation order + 1; "
                                 "for cmaes the order of the generations), None without a violation",

@@ -50,7 +50,7 @@ from erg_jax.law import dynamics
 from erg_jax.law import robot as robot_lib
 from erg_jax.sim.plant import MjxPlant
 
-__all__ = ["MismatchField", "FIELDS", "REALISTIC", "MISMATCH", "check_config", "drawn", "unit", "from_unit", "draw",
+__all__ = ["MismatchField", "FIELDS", "REALISTIC", "MISMATCH", "check_config", "drawn", "unit", "unit_at", "from_unit", "draw",
            "apply", "columns"]
 
 
@@ -220,11 +220,18 @@ def drawn(spec: dict) -> list[str]:
 def unit(spec: dict, n: int, stream: int) -> np.ndarray:
     """(n, F) float64 points of the model-error cube [0, 1)^F, F = ``len(drawn(spec))``: scenario
     s's coordinate of field f is the uniform of its key (the module docstring), 32 bits."""
+    return unit_at(spec, np.arange(n), stream)
+
+
+def unit_at(spec: dict, scenarios, stream: int) -> np.ndarray:
+    """(n, F) :func:`unit`'s rows of the given scenario indices (n,): scenario s's draw is
+    its own key's, whatever else is drawn (a falsifier's world i gets draw i)."""
     names = drawn(spec)
-    if not names or n == 0:
-        return np.zeros((n, len(names)))
+    scenarios = np.asarray(scenarios, np.int64).reshape(-1)
+    if not names or scenarios.size == 0:
+        return np.zeros((scenarios.size, len(names)))
     words = np.asarray(_bits(jnp.asarray(spec["seed"], jnp.uint32), jnp.asarray(stream, jnp.uint32),
-                             jnp.asarray([_INDEX[k] for k in names], jnp.uint32), jnp.arange(n, dtype=jnp.uint32)))
+                             jnp.asarray([_INDEX[k] for k in names], jnp.uint32), jnp.asarray(scenarios, jnp.uint32)))
     return words.astype(np.float64) / 2.0**32  # uniform in [0, 1) from 32 bits, in float64 whatever JAX's precision
 
 
