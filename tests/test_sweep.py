@@ -419,3 +419,38 @@ def test_processes_share_a_folder_and_the_last_one_merges_the_same_results(tmp_p
     same(tmp_path / "two")
     logs = [json.loads((tmp_path / "two" / f"process-{i}-of-2.json").read_text()) for i in (0, 1)]
     assert [lg["chunks"] for lg in logs] == [[0, 2], [1]] and all(lg["coordinator"] for lg in logs)
+
+
+def test_a_sweep_builds_the_cached_experiment_which_equals_an_uncached_build(tmp_path):
+    """sweep.build takes its experiment from config.experiment (so a resume, a second run and a
+    replay in one process reuse its compiled chunk function): the cached experiment equals a
+    fresh config.build of the same resolved config leaf for leaf, and another config (one
+    override changed) is another experiment."""
+    import dataclasses
+
+    import jax
+
+    from erg_jax import config
+
+    sw = sweep.load(_small(tmp_path))
+    vals = sweep.parameter_sets(sw)
+    cfg, _, params, _, _ = sweep.build(sw, vals)
+    cached = config.experiment(cfg, None)
+    assert sweep.build(sw, vals)[0].as_dict() == cfg.as_dict()
+    _, again, _, _, _ = sweep.build(sw, vals)
+    assert again is config.sample_people(cached, sw.human)[0], "the same experiment (and people) come back"
+    fresh = config.build(cfg)
+    assert fresh is not cached
+    for field in dataclasses.fields(cached):
+        a, b = getattr(cached, field.name), getattr(fresh, field.name)
+        if field.name == "config":
+            assert a.as_dict() == b.as_dict()
+            continue
+        la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+        assert jax.tree.structure(a) == jax.tree.structure(b), field.name
+        for x, y in zip(la, lb):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=field.name)
+    other = config.load(sw.base, [*sw.overrides[:-1], "human.peak_speed=1.5"])
+    assert config.experiment(other, None) is not cached
+    assert float(config.experiment(other, None).config.human["peak_speed"]) == 1.5
+    assert params.kappa_s.shape == (3,)

@@ -205,7 +205,7 @@ def build(sw: Sweep, vals: dict, backend=None):
     from erg_jax.batch import evaluate
 
     cfg = config.load(sw.base, list(sw.overrides))
-    ex = config.build(cfg, backend=backend)
+    ex = config.experiment(cfg, backend)  # built once per resolved config: a resume or a replay compiles nothing again
     params = evaluate.stack_params(ex.params, {knobs.knob_field(n): v for n, v in vals.items()})
     ex, tracks, keys = config.sample_people(ex, sw.human)
     return cfg, ex, params, tracks, keys
