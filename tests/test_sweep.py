@@ -53,10 +53,18 @@ def _small(tmp_path, text=SMALL):
     return path
 
 
-def test_resume_after_an_interruption_equals_an_uninterrupted_sweep(tmp_path, monkeypatch):
+@pytest.fixture(scope="module")
+def whole(tmp_path_factory):
+    """One uninterrupted run of the small sweep, the reference the resumed, killed, replayed and
+    multi-process runs are compared with (read only: the tests write into folders of their own)."""
+    tmp = tmp_path_factory.mktemp("whole")
+    out = tmp / "whole"
+    sweep.run(sweep.load(_small(tmp)), out, quiet=True)
+    return out
+
+
+def test_resume_after_an_interruption_equals_an_uninterrupted_sweep(tmp_path, monkeypatch, whole):
     sw = sweep.load(_small(tmp_path))
-    whole = tmp_path / "whole"
-    sweep.run(sw, whole, quiet=True)
 
     cut = tmp_path / "cut"
     calls = []
@@ -165,10 +173,11 @@ def test_cli_sweep_refuses_bad_file_before_compiling(tmp_path, capsys):
     assert "no such sweep file" in capsys.readouterr().err
 
 
-def test_replay_through_the_cli_reproduces_the_stored_metrics_and_report_names_it(tmp_path, capsys):
-    sw = sweep.load(_small(tmp_path))
+def test_replay_through_the_cli_reproduces_the_stored_metrics_and_report_names_it(tmp_path, capsys, whole):
+    import shutil
+
     out = tmp_path / "res"
-    sweep.run(sw, out, quiet=True)
+    shutil.copytree(whole, out)  # this test writes report.md into its folder
     table = pq.read_table(out / "metrics.parquet").to_pydict()
     row = [i for i in range(len(table["param_set"])) if table["param_set"][i] == 2 and table["scenario"][i] == 1][0]
     assert cli.main(["replay", str(out), "--param-set", "2", "--scenario", "1", "--out", str(tmp_path / "one")]) == 0
@@ -187,7 +196,7 @@ def test_replay_through_the_cli_reproduces_the_stored_metrics_and_report_names_i
     assert "scenario = 2: must be in 0..1" in capsys.readouterr().err
 
 
-def test_a_killed_sweep_resumes_to_the_same_results(tmp_path):
+def test_a_killed_sweep_resumes_to_the_same_results(tmp_path, whole):
     """SIGKILL in the middle (no handler runs): finished chunks are whole files, and
     --resume completes the sweep to the same metrics.parquet."""
     import os
@@ -213,8 +222,6 @@ def test_a_killed_sweep_resumes_to_the_same_results(tmp_path):
             assert "pair" in z.files
     sw = sweep.load(path)
     sweep.run(sw, killed, resume=True, quiet=True)
-    whole = tmp_path / "whole"
-    sweep.run(sw, whole, quiet=True)
     a, b = pq.read_table(whole / "metrics.parquet").to_pydict(), pq.read_table(killed / "metrics.parquet").to_pydict()
     for k in a:
         np.testing.assert_array_equal(np.asarray(a[k], float), np.asarray(b[k], float), err_msg=k)
@@ -357,7 +364,7 @@ def test_bad_mismatch_tables_are_named_before_compiling(tmp_path, table, message
         sweep.load(_small(tmp_path, text))
 
 
-def test_processes_share_a_folder_and_the_last_one_merges_the_same_results(tmp_path):
+def test_processes_share_a_folder_and_the_last_one_merges_the_same_results(tmp_path, whole):
     """Issue 17's multi-host path on one CPU: the chunks split over processes (c mod N = I)
     into one folder; a process that finds others' chunks missing writes none of the results;
     the one that completes the folder merges them, equal bit for bit to one process's sweep.
@@ -368,8 +375,6 @@ def test_processes_share_a_folder_and_the_last_one_merges_the_same_results(tmp_p
 
     path = _small(tmp_path)
     sw = sweep.load(path)
-    whole = tmp_path / "whole"
-    sweep.run(sw, whole, quiet=True)
     want = pq.read_table(whole / "metrics.parquet").to_pydict()
 
     def same(folder):
