@@ -20,6 +20,24 @@ if _CACHE != "off":
     jax.config.update("jax_compilation_cache_dir", os.path.abspath(_CACHE))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
 
+#: The files that take longest from an empty compilation cache, longest first (measured: the
+#: compile log, ERG_JAX_COMPILE_LOG, and --durations of a whole run). xdist's loadfile hands a
+#: worker its next file when its current one is nearly done; by default it takes the files with
+#: the most tests first, which left the long ones with few tests (test_studies, test_mjx_contact)
+#: for the end, one worker running them while the other idled. Longest first, the two finish
+#: together (pyproject: --no-loadscope-reorder keeps this order). The other files follow in
+#: their usual order.
+SLOWEST_FIRST = ("test_physics.py", "test_studies.py", "test_tune.py", "test_kernel.py", "test_evaluate.py",
+                 "test_people.py", "test_sweep.py", "test_precision.py", "test_mjx_contact.py", "test_human.py",
+                 "test_simulate.py", "test_falsify.py", "test_plant.py", "test_mjx_batch.py", "test_certificate.py",
+                 "test_controller.py", "test_viz.py", "test_fused.py", "test_mujoco_prediction.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(SLOWEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: a file's tests keep their order
+
+
 #: Headless browsers the HTML report's test can drive (Debian's package `chromium`;
 #: ERG_JAX_BROWSER names another executable).
 BROWSERS = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
