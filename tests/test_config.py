@@ -137,3 +137,37 @@ def test_pick_and_place_needs_time_for_every_waypoint():
     ex = config.build(config.load(CONFIGS / "pick_place.toml"), backend="jax")
     assert ex.ik_failures == 0
     np.testing.assert_array_equal(ex.ref_start, 50 + 200 * np.arange(12))
+
+
+def test_people_of_two_specs_share_one_experiment_which_equals_an_uncached_one():
+    """sample_people: the experiment with people is made once per base experiment and body
+    regions, so a tuner's training and validation people (other seeds and counts) share its
+    compiled chunk function; it equals the experiment written out by hand, its tracks are each
+    spec's own, and another body (a person with a hand: other regions) is another experiment."""
+    import dataclasses
+
+    import jax
+
+    from erg_jax.sim import human
+
+    ex = config.experiment(config.load(CONFIGS / "exp5.toml", ["scenario.duration=0.3"]))
+    w = [0.5, 0.5, 0.0, 0.0]
+    a, ta, _ = config.sample_people(ex, {"count": 2, "seed": 3, "weights": w})
+    b, tb, _ = config.sample_people(ex, {"count": 3, "seed": 1003, "weights": w})
+    assert a is b, "one experiment with people for both specs"
+    assert jax.tree.leaves(ta)[0].shape[0] == 2 and jax.tree.leaves(tb)[0].shape[0] == 3
+    assert not np.array_equal(np.asarray(ta.capsule_start[0]), np.asarray(tb.capsule_start[0]))
+    body = config.assemble.human_body(ex.config.human) if ex.config.human else human.Body()
+    assert not body.hand
+    body_mass, energy_limit = config.assemble._regions(ex.config, body)
+    by_hand = dataclasses.replace(ex, shape=dataclasses.replace(ex.shape, moving_obstacles=True),
+                                  body_mass=body_mass, energy_limit=energy_limit)
+    for f in dataclasses.fields(by_hand):
+        x, y = getattr(a, f.name), getattr(by_hand, f.name)
+        assert jax.tree.structure(x) == jax.tree.structure(y), f.name
+        for u, v in zip(jax.tree.leaves(x), jax.tree.leaves(y)):
+            np.testing.assert_array_equal(np.asarray(u), np.asarray(v), err_msg=f.name)
+    assert a.shape.moving_obstacles
+    keys = jax.random.split(jax.random.key(0), 2)
+    headed, _ = config.with_people(ex, keys, body=dataclasses.replace(body, hand=True))
+    assert headed is not a and len(headed.body_mass) != len(a.body_mass)

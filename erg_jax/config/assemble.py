@@ -60,6 +60,7 @@ def resolve_backend(name: str) -> str:
 _EXPERIMENTS = Memo(CACHED)  # (resolved config, source, backend) → Experiment
 _PEOPLE = Memo(CACHED)  # (id(ex), people spec) → (experiment with people, tracks, keys)
 _TRACKS = Memo(CACHED)  # (id(ex), body, motion map) → jitted (inputs, hp) → tracks
+_WITH_PEOPLE = Memo(CACHED)  # (id(ex), body regions) → the experiment with moving people
 
 
 def experiment(cfg: Config, backend: str | None = None):
@@ -315,8 +316,12 @@ def _people(ex: Experiment, hp, body, motion_of, inputs):
         raise ErgJaxError(
             f"with_people: the MJX plant holds {pl.n_spheres} sphere(s) and {pl.n_capsules} capsule(s) of people, "
             f"the sampled person has {n_s} and {n_c}: give the base config a [human] section with the same parts")
-    ex2 = dataclasses.replace(ex, shape=dataclasses.replace(ex.shape, moving_obstacles=True),
-                              body_mass=body_mass, energy_limit=energy_limit)
+    # one object per experiment and regions (its every field is given by those), so the people of
+    # another spec or seed (a tuner's training and validation sets) reuse its compiled chunk function
+    key = (id(ex), str(body_mass.dtype), body_mass.tobytes(), energy_limit.tobytes())
+    ex2 = _WITH_PEOPLE.get(key, lambda: dataclasses.replace(
+        ex, shape=dataclasses.replace(ex.shape, moving_obstacles=True), body_mass=body_mass,
+        energy_limit=energy_limit), ex)
     return ex2, tracks
 
 
