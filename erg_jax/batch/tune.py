@@ -79,6 +79,7 @@ from __future__ import annotations
 
 import json
 import pathlib
+import shutil
 import sys
 import time
 import tomllib
@@ -128,8 +129,6 @@ def run(pb: Problem, out, *, force: bool = False, resume: bool = False, quiet: b
     from erg_jax import config, provenance
     from erg_jax.batch import evaluate
     from erg_jax.deploy import export
-
-    import shutil
 
     out = pathlib.Path(out)
     partial = checkpoint_path(out)
