@@ -334,10 +334,10 @@ def gains_variants(levels=GAIN_LEVELS) -> dict[str, list[str]]:
     from erg_jax.errors import ErgJaxWarning
     from erg_jax.law import certificate
 
-    with warnings.catch_warnings():
+    with warnings.catch_warnings():  # certified without the step check: the point of the study, not a slip
         warnings.simplefilter("ignore", ErgJaxWarning)
         base = config_lib.load("configs/exp1.toml", CERTIFICATION_VARIANTS["certified"])
-    params = config_lib.build(base, backend="jax").params  # the experiment's own (float64, as the config says)
+        params = config_lib.build(base, backend="jax").params  # the experiment's own (float64, as the config says)
     path = exp1_q_v_path(base)
     laws = {"paper": [], "certified + step check, horizon 0.2 s": CERTIFICATION_VARIANTS["certified + step check"],
             "certified + step check, horizon 0.6 s": [*CERTIFICATION_VARIANTS["certified + step check"], "erg.n_pred=300"]}
