@@ -19,10 +19,28 @@ run() {  # name, then falsify arguments
   echo "$name: $(( $(date +%s) - s )) s" | tee -a $OUT/log.txt
   tar czf $OUT/falsify.tgz --exclude=chunks -C /tmp f
 }
-run cert-check-h06-nominal $C $L
-run cert-check-h06-true --robot true $C $L
-run paper-true --robot true
-run cert-check-h06-true-radii --robot true $C $L $R
-run cert-check-h06-cmaes-nominal --method cmaes --population 256 $C $L
-run paper-nominal
-run paper-cmaes-nominal --method cmaes --population 256
+K='--set pd.kd=[8,8,8,5,1.078,0.8608,0.8276]'  # K_D,5..7 for a 0.3 J torque level on Exp 1's path (damping_for_level)
+M="--mismatch realistic --mismatch-seed 7"
+# ROWS picks a set (default: the one no lease has run yet). paper-kd: the law with the paper's K_D, run 2026-12-24
+# on an H200 (results/studies/falsify-exp3/*-2048-h200). kd03: the best certified combination of README "A static
+# guarantee" (0.6 s, the step check, K_D for 0.3 J), then the realistic model error, then 0.2 s with the same K_D.
+case ${ROWS:-kd03} in
+paper-kd)
+  run cert-check-h06-nominal $C $L
+  run cert-check-h06-true --robot true $C $L
+  run paper-true --robot true
+  run cert-check-h06-true-radii --robot true $C $L $R
+  run cert-check-h06-cmaes-nominal --method cmaes --population 256 $C $L
+  run paper-nominal
+  run paper-cmaes-nominal --method cmaes --population 256 ;;
+kd03)
+  run cert-check-h06-kd03-nominal $C $L $K
+  run cert-check-h06-kd03-cmaes-nominal --method cmaes --population 256 $C $L $K
+  run cert-check-h06-kd03-true --robot true $C $L $K
+  run cert-check-h06-kd03-true-radii --robot true $C $L $K $R
+  run cert-check-h06-kd03-true-radii-realistic --robot true $M $C $L $K $R
+  run paper-true-realistic --robot true $M
+  run cert-check-kd03-nominal $C $K
+  run cert-check-kd03-cmaes-nominal --method cmaes --population 256 $C $K ;;
+*) echo "ROWS=$ROWS: not a row set (allowed: kd03, paper-kd)" | tee -a $OUT/log.txt; exit 2 ;;
+esac
