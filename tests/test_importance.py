@@ -102,3 +102,38 @@ def test_bad_inputs_are_named_before_anything_runs(kw, match):
     args = {"n": 400, "stages": 3, "rho": 0.1, **kw}
     with pytest.raises(InputError, match=match):
         imp.estimate(lambda t, u, w: pytest.fail("evaluated"), DIM, args["n"], args["stages"], 0, rho=args["rho"])
+
+
+def test_efficiency_read_off_plain_points_matches_the_exact_variance_of_a_proposal():
+    # harm = u0 < 0.1; a proposal putting 0.4 on each of coordinate 0's first two bins. Exact:
+    # E_p[harm / q] = sum over those bins of (1/BINS) / (alpha + (1 - alpha) BINS 0.4).
+    B, a = imp.BINS, imp.ALPHA
+    p = np.full((3, B), 1.0 / B)
+    p[0] = np.r_[0.4, 0.4, np.full(B - 2, 0.2 / (B - 2))]
+    q = imp.Proposal(p, a)
+    second = 2 * (1.0 / B) / (a + (1 - a) * B * 0.4)
+    exact = 0.1 * 0.9 / (second - 0.01)
+    u = np.random.default_rng(3).random((200_000, 3))
+    harm = u[:, 0] < 0.1
+    e = imp.efficiency(q, u, harm)
+    se = np.std(harm * q.weights(u)) / math.sqrt(u.shape[0])
+    assert abs(e["second_moment"] - second) < 3 * se
+    assert e["ratio"] == pytest.approx(exact, rel=0.1)
+    assert exact > 5  # the case is one importance sampling pays on
+
+
+def test_the_ceiling_sees_a_harm_in_a_corner_and_none_in_a_harm_the_point_does_not_decide():
+    rng = np.random.default_rng(4)
+    u = rng.random((4000, 6))
+    corner = imp.ceiling(u, u[:, 2] < 0.05)
+    for r in corner["by_rounds"].values():
+        assert r["ratio_cross_validated"] > 5
+        assert all(2 in fold for fold in r["adapted_coordinates_per_fold"])
+    coin = imp.ceiling(u, rng.random(4000) < 0.05)  # independent of the point: nothing to aim at
+    for r in coin["by_rounds"].values():
+        assert r["ratio_cross_validated"] < 1.1
+        assert r["ratio_in_sample"] >= r["ratio_cross_validated"]  # in-sample is the optimistic one
+    with pytest.raises(InputError, match="folds"):
+        imp.ceiling(u, u[:, 2] < 0.05, folds=1)
+    with pytest.raises(InputError, match="harm"):
+        imp.ceiling(u, np.zeros(3, bool))

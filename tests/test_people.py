@@ -117,6 +117,10 @@ def test_plain_monte_carlo_estimate_is_the_falsifiers_random_rate(random_run, tm
     b = pq.read_table(out / "metrics.parquet").to_pydict()
     np.testing.assert_array_equal(a["harm_margin"], b["harm_margin"])
     assert set(a["weight"]) == {1.0}
+    # the importance-sampling ceiling of the run, in its summary and read back from its folder alike
+    c = estimate.ceiling_of(tmp_path / "mc")
+    assert c["ratio_cross_validated"] == r["ceiling"]["ratio_cross_validated"]
+    assert (c["ratio_cross_validated"] is None) == (r["rate"]["count"] < estimate.CEILING_FOLDS)
 
 
 def test_importance_sampling_estimate_writes_its_stages_and_resumes(tmp_path, monkeypatch):
@@ -134,6 +138,8 @@ def test_importance_sampling_estimate_writes_its_stages_and_resumes(tmp_path, mo
     whole = estimate.run(EXP5, EXP5_TINY, out=tmp_path / "whole", **kw)
     for k in ("estimate", "standard_error", "ess", "rollouts"):
         assert r[k] == whole[k], k
+    with pytest.raises(InputError, match="method mc"):  # its points are not the base's: no ceiling from them
+        estimate.ceiling_of(tmp_path / "ce")
     table = pq.read_table(tmp_path / "ce" / "metrics.parquet").to_pydict()
     assert len(table["stage"]) == r["rollouts"] == 40 and set(table["stage"]) == {0, 1}
     assert all(w == 1.0 for w, s in zip(table["weight"], table["stage"]) if s == 0)  # stage 0 is the uniform

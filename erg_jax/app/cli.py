@@ -25,6 +25,7 @@
     erg-jax bench [--workload erg|sweep|controller|certification|layout|peers|prediction] [--out DIR]   benchmarks → results/bench/
     erg-jax study obstacle-motion [--n 32] [--seed 0] [--controller-radii zero|physical]   a seeded comparison
     erg-jax study exp2-mismatch [--quick] [--duration S]               Exp 2 on a mismatched robot
+    erg-jax study importance-ceiling --folder F                     what importance sampling could save (from plain runs)
     erg-jax study certification [--n 16] [--seed 5001] [--variants default|horizon|coarse|gains] [--exp1-window S]
                   [--update-repeats N]                                 what the certified terminal set costs
 
@@ -187,6 +188,28 @@ def _cmd_study(args) -> int:
         path = out / f"certification{suffix}-n{args.n}-seed{args.seed}.json"
         _write_json(path, table)
         _print_certification(table)
+        print(f"wrote {path}")
+        return 0
+    if args.which == "importance-ceiling":
+        from erg_jax.batch import estimate
+
+        if not args.folder:
+            raise InputError("--folder", args.folder, "must name a finished erg-jax estimate --method mc folder")
+        table = {**estimate.ceiling_of(args.folder), **provenance.stamp()}
+        out = pathlib.Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        path = out / f"importance-ceiling-{pathlib.Path(args.folder).resolve().name}.json"
+        _write_json(path, table)
+        if table["ratio_cross_validated"] is None:
+            print(f"importance-ceiling {args.folder}: {table['why']}")
+        else:
+            print(f"importance-ceiling {args.folder}: {table['harms']} harms in {table['n']} plain rollouts "
+                  f"(p = {table['p']:.4f}); the cross-entropy proposal fitted to them saves "
+                  f"{table['ratio_cross_validated']:.2f}x per rollout on held-out points "
+                  f"({table['ratio_in_sample']:.2f}x in-sample, optimistic)")
+            for r, v in table["by_rounds"].items():
+                print(f"  {r} adaptation round(s): {v['ratio_cross_validated']:.2f}x cross-validated, "
+                      f"{v['ratio_in_sample']:.2f}x in-sample; coordinates adapted per fold {v['adapted_coordinates_per_fold']}")
         print(f"wrote {path}")
         return 0
     if args.which == "exp2-mismatch":
@@ -490,7 +513,7 @@ def main(argv=None) -> int:
     b.set_defaults(fn=_cmd_bench)
     st = sub.add_parser("study", help="obstacle-motion: the static and velocity obstacle models of the DSM on seeded "
                                       "intrusions; exp2-mismatch: Exp 2's wall on a realistically mismatched robot")
-    st.add_argument("which", choices=["obstacle-motion", "exp2-mismatch", "certification"])
+    st.add_argument("which", choices=["obstacle-motion", "exp2-mismatch", "certification", "importance-ceiling"])
     st.add_argument("--quick", action="store_true",
                     help="exp2-mismatch: the nominal values only (no range ends, no corners of the ranges)")
     st.add_argument("--duration", type=float, default=None,
@@ -510,6 +533,7 @@ def main(argv=None) -> int:
                     help="certification: hold each Exp 1 reference this many seconds (default: the paper's 3 s)")
     st.add_argument("--update-repeats", type=int, default=0,
                     help="certification: also time each variant's controller update over this many calls (0: not)")
+    st.add_argument("--folder", help="importance-ceiling: a finished erg-jax estimate --method mc folder")
     st.add_argument("--out", default="results/studies")
     st.set_defaults(fn=_cmd_study)
     sw = sub.add_parser("sweep", help="evaluate parameter sets x sampled people from a sweep file")

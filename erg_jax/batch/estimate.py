@@ -17,7 +17,11 @@ cube), for the config's setting (with ``--tuned``, a tuned file's; with ``--set`
   own estimate beside it). Every stage is one batched evaluation.
 - ``mc``: plain Monte Carlo, N uniform points (point i from the stream (seed, i)), the
   rate with its exact Clopper–Pearson interval: the reference the estimate is checked
-  against.
+  against. Its summary also says what ``ce`` could have saved on the case
+  (``ceiling``: :func:`erg_jax.batch.importance.ceiling`, the family's proposal fitted to
+  these harms and measured on held-out points of the same run; no rollout more), so a plain
+  run tells whether importance sampling pays before one is spent on it. ``erg-jax study
+  importance-ceiling --folder F`` computes it for a finished plain folder.
 
 The results folder is written chunk by chunk and resumes (:class:`erg_jax.batch.store.ChunkedRun`;
 one chunk per stage, or per chunk of plain points): ``manifest.json``, ``metrics.parquet``
@@ -39,7 +43,8 @@ from erg_jax import files
 from erg_jax.batch import cube, importance, limits, people, stats, store
 from erg_jax.errors import InputError
 
-__all__ = ["run", "METHODS", "DEFAULT_N", "DEFAULT_STAGES", "summary_lines"]
+__all__ = ["run", "METHODS", "DEFAULT_N", "DEFAULT_STAGES", "summary_lines", "ceiling_of", "ceiling_of_points",
+           "CEILING_FOLDS"]
 
 METHODS = ("ce", "mc")
 DEFAULT_N = 256
@@ -134,7 +139,9 @@ def run(config_path, overrides=(), *, event: str, method: str = "ce", n: int = D
             data = {k: np.concatenate([folder.done[i][k] for i in range(n_chunks)]) for k in ("harm", score_key)}
             harm = np.asarray(data["harm"], bool)
             result = {"method": "plain Monte Carlo: uniform points of the cube, point i from the stream (seed, i)",
-                      "rate": stats.rate(int(harm.sum()), total), "rollouts": total, "harms": int(harm.sum())}
+                      "rate": stats.rate(int(harm.sum()), total), "rollouts": total, "harms": int(harm.sum()),
+                      "ceiling": ceiling_of_points(
+                          np.concatenate([folder.done[i]["u"] for i in range(n_chunks)]), harm)}
         else:
             done = {t: (np.asarray(v[score_key], np.float64), np.asarray(v["harm"], bool))
                     for t, v in folder.done.items()}
@@ -160,6 +167,49 @@ def run(config_path, overrides=(), *, event: str, method: str = "ce", n: int = D
     return {**result, "event": event, "out": str(out)}
 
 
+#: folds of the cross-validated ceiling (importance.ceiling); it needs this many harms at least
+CEILING_FOLDS = 5
+
+
+def ceiling_of_points(u: np.ndarray, harm: np.ndarray, seed: int = 0) -> dict:
+    """What importance sampling of :mod:`erg_jax.batch.importance`'s family could save on this
+    case, measured on plain Monte Carlo points (:func:`importance.ceiling`); with fewer harms
+    than folds, nothing to fit: says so."""
+    if int(np.sum(harm)) < CEILING_FOLDS:
+        return {"ratio_cross_validated": None, "why": f"{int(np.sum(harm))} harm(s): the {CEILING_FOLDS}-fold fit needs "
+                                                      f"{CEILING_FOLDS} at least"}
+    c = importance.ceiling(u, harm, folds=CEILING_FOLDS, seed=seed)
+    best = max(c["by_rounds"].values(), key=lambda r: r["ratio_cross_validated"] or 0.0)
+    return {"ratio_cross_validated": best["ratio_cross_validated"], "ratio_in_sample": best["ratio_in_sample"],
+            **c}
+
+
+def ceiling_of(folder) -> dict:
+    """:func:`ceiling_of_points` of a finished ``--method mc`` folder, read from its metrics.parquet
+    (the points ``u.*`` and ``harm``); an InputError names a folder that is not one."""
+    import pyarrow.parquet as pq
+
+    folder = pathlib.Path(folder)
+    path = folder / "metrics.parquet"
+    if not path.is_file():
+        raise InputError("--folder", str(folder), "must be a finished erg-jax estimate folder (no metrics.parquet)")
+    t = pq.read_table(path)
+    cols = [c for c in t.column_names if c.startswith("u.")]
+    if not cols or "harm" not in t.column_names:
+        raise InputError("--folder", str(folder), "must be an erg-jax estimate folder (metrics.parquet has no u.* or "
+                                                 "harm columns)")
+    method = json.loads((folder / "manifest.json").read_text()).get("method") if (folder / "manifest.json").is_file() \
+        else None
+    if method != "mc":
+        raise InputError("--folder", str(folder), f"must be a --method mc folder (its manifest says method {method!r}: "
+                                                 "its points were not all drawn uniformly)")
+    u = np.stack([t.column(c).to_numpy() for c in cols], axis=1)
+    c = ceiling_of_points(u, t.column("harm").to_numpy().astype(bool))
+    for r in c.get("by_rounds", {}).values():  # the adapted coordinates by name (u.person.start, ...)
+        r["adapted_coordinates_per_fold"] = [[cols[i][2:] for i in fold] for fold in r["adapted_coordinates_per_fold"]]
+    return {"folder": str(folder), **c}
+
+
 def _write(out: pathlib.Path, merged: dict, summary: dict) -> None:
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -180,8 +230,13 @@ def summary_lines(r: dict) -> list[str]:
     """What the command prints."""
     if "rate" in r:
         rate = r["rate"]
+        c = r.get("ceiling") or {}
+        gain = (f"  importance sampling (this project's proposal family, fitted to these harms) would save "
+                f"{c['ratio_cross_validated']:.2f}x per rollout, cross-validated on these points "
+                f"({c['ratio_in_sample']:.2f}x in-sample, optimistic)" if c.get("ratio_cross_validated")
+                else f"  importance sampling's ceiling: not measured ({c.get('why', 'no harm')})")
         return [f"erg-jax estimate: P({r['event']}) = {stats.format_rate(rate, 4)} ({rate['method']}; plain Monte "
-                f"Carlo, {r['rollouts']} rollouts)", f"  wrote {r['out']}/"]
+                f"Carlo, {r['rollouts']} rollouts)", gain, f"  wrote {r['out']}/"]
     lo, hi = r["ci95"]
     speed = "" if r["speedup"] is None else f", {r['speedup']:.1f}x fewer rollouts than plain Monte Carlo would need"
     return [

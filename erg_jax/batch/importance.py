@@ -56,7 +56,7 @@ import numpy as np
 from erg_jax.batch import stats
 from erg_jax.errors import InputError
 
-__all__ = ["Proposal", "Stage", "adapt", "estimate", "summary", "check_inputs", "weighted_quantile", "ALPHA", "RHO", "SMOOTHING", "BINS", "PRIOR", "FLOOR", "KEEP"]
+__all__ = ["Proposal", "Stage", "adapt", "estimate", "summary", "efficiency", "ceiling", "check_inputs", "weighted_quantile", "ALPHA", "RHO", "SMOOTHING", "BINS", "PRIOR", "FLOOR", "KEEP"]
 
 #: the uniform share of the defensive mixture: every weight is at most 1 / ALPHA
 ALPHA = 0.1
@@ -281,3 +281,70 @@ def summary(stages: list[Stage], rho: float = RHO) -> dict:
                     "proposal": s.proposal.record()}
                    for t, s in enumerate(stages)],
     }
+
+
+def efficiency(proposal: Proposal, u: np.ndarray, harm: np.ndarray) -> dict:
+    """What ``proposal`` would buy, read off plain Monte Carlo points: u (n, d) uniform on the cube,
+    ``harm`` (n,) their outcomes. Importance sampling from q has per-point variance
+    E_p[harm / q] − p² (E_q[(w·harm)²] with w = 1/q), plain Monte Carlo p(1 − p); the ratio is
+    how many plain rollouts one rollout drawn from q is worth. E_p[harm / q] is estimated without
+    bias by the mean of harm / q(u) over the plain points, p by their rate."""
+    harm = np.asarray(harm, bool)
+    p = float(harm.mean())
+    second = float(np.mean(harm * proposal.weights(u)))
+    var_is = second - p * p
+    return {"p": p, "second_moment": second, "variance_plain": p * (1.0 - p), "variance_proposal": var_is,
+            "ratio": p * (1.0 - p) / var_is if var_is > 0 else float("inf") if p > 0 else None,
+            "harms": int(harm.sum()), "n": int(harm.size)}
+
+
+def ceiling(u: np.ndarray, harm: np.ndarray, folds: int = 5, seed: int = 0, rounds=(1, 4)) -> dict:
+    """How much this module's proposal family could save on a case at all, measured on plain Monte
+    Carlo points (``u`` uniform, ``harm`` their outcomes) instead of new rollouts.
+
+    The cross-entropy method aims its proposal at the base's points given the harm; the best it
+    can reach is a proposal fitted to the harms themselves. Here that proposal is built by
+    :func:`adapt` from the harms of ``folds − 1`` folds (level 0: the elite is the harm; applied
+    ``r`` times for each r of ``rounds``, so the smoothing has converged at the larger), and its
+    :func:`efficiency` is measured on the held-out fold: cross-validated, so a proposal that
+    only memorises the harms it was fitted to gains nothing. Also reported, in-sample (fitted and
+    measured on every point: optimistic). A ratio near 1 says no proposal of this family — product
+    marginals on bins, fitted by a KS-gated cross-entropy step — can make this harm cheaper to
+    estimate: the harm is spread over the cube, not in a corner of a few coordinates."""
+    u = np.asarray(u, np.float64)
+    harm = np.asarray(harm, bool)
+    n, dim = u.shape
+    if harm.shape != (n,):
+        raise InputError("harm", harm.shape, f"must hold one outcome per point ({n})")
+    if not (isinstance(folds, int) and 2 <= folds <= n):
+        raise InputError("folds", folds, f"must be an integer in [2, {n}]")
+    fold = np.random.default_rng(seed).permutation(n) % folds
+    score = np.where(harm, -1.0, 1.0)
+
+    def fitted(mask, r):
+        q = Proposal.uniform(dim)
+        if not harm[mask].any():
+            return q
+        one = np.ones(int(mask.sum()))
+        for _ in range(r):
+            q, _ = adapt(q, u[mask], score[mask], one, score[mask], rho=min(RHO, 0.5 * float(harm[mask].mean())))
+        return q
+
+    out = {"rule": ("Var_plain / Var_q per rollout: p(1 − p) / (E_p[harm / q] − p²), E_p[harm / q] the mean of harm / q "
+                    "over held-out plain points; q fitted by importance.adapt to the other folds' harms (level 0)"),
+           "folds": folds, "seed": seed, "n": n, "harms": int(harm.sum()), "p": float(harm.mean()), "by_rounds": {}}
+    for r in rounds:
+        second = np.zeros(n)
+        adapted = []
+        for k in range(folds):
+            q = fitted(fold != k, r)
+            held = fold == k
+            second[held] = harm[held] * q.weights(u[held])
+            adapted.append(sorted(int(i) for i in q.record()["adapted"]))
+        p = float(harm.mean())
+        var_cv = float(second.mean()) - p * p
+        inside = efficiency(fitted(np.ones(n, bool), r), u, harm)
+        out["by_rounds"][str(r)] = {
+            "ratio_cross_validated": p * (1.0 - p) / var_cv if var_cv > 0 else None,
+            "ratio_in_sample": inside["ratio"], "adapted_coordinates_per_fold": adapted}
+    return out
