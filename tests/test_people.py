@@ -9,7 +9,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from erg_jax import config
-from erg_jax.batch import estimate, evaluate, falsify, people, replay, sections
+from erg_jax.batch import estimate, evaluate, falsify, limits, people, replay, sections
 from erg_jax.errors import InputError
 from erg_jax.sim import metrics, rollout as simulate
 
@@ -117,6 +117,12 @@ def test_plain_monte_carlo_estimate_is_the_falsifiers_random_rate(random_run, tm
     b = pq.read_table(out / "metrics.parquet").to_pydict()
     np.testing.assert_array_equal(a["harm_margin"], b["harm_margin"])
     assert set(a["weight"]) == {1.0}
+    # the same rollouts validate the setting: every harm's rate and the tracking error, as the table has them
+    assert r["events"]["robot_moving_contact"] == r["rate"]
+    assert r["events"]["static"]["count"] == int(np.sum(people.harmed(
+        {k: np.asarray(v) for k, v in a.items()}, "static", limits.guarded(config.load(EXP5, EXP5_TINY).erg["dsm"]))))
+    x = np.asarray(a["tracking_error_integral"])
+    assert r["performance"]["tracking_error_integral"]["mean"] == pytest.approx(x.mean(), rel=1e-12)
     # the importance-sampling ceiling of the run, in its summary and read back from its folder alike
     c = estimate.ceiling_of(tmp_path / "mc")
     assert c["ratio_cross_validated"] == r["ceiling"]["ratio_cross_validated"]

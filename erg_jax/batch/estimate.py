@@ -17,7 +17,9 @@ cube), for the config's setting (with ``--tuned``, a tuned file's; with ``--set`
   own estimate beside it). Every stage is one batched evaluation.
 - ``mc``: plain Monte Carlo, N uniform points (point i from the stream (seed, i)), the
   rate with its exact Clopper–Pearson interval: the reference the estimate is checked
-  against. Its summary also says what ``ce`` could have saved on the case
+  against; the same rollouts give every other harm's rate (``events``) and the
+  performance (``performance``: tracking error, distance, time to target, t intervals), so
+  a plain run is a setting's validation. Its summary also says what ``ce`` could have saved on the case
   (``ceiling``: :func:`erg_jax.batch.importance.ceiling`, the family's proposal fitted to
   these harms and measured on held-out points of the same run; no rollout more), so a plain
   run tells whether importance sampling pays before one is spent on it. ``erg-jax study
@@ -138,8 +140,12 @@ def run(config_path, overrides=(), *, event: str, method: str = "ce", n: int = D
                 evaluate_at(i, cube.streams(seed, idx, d), idx)
             data = {k: np.concatenate([folder.done[i][k] for i in range(n_chunks)]) for k in ("harm", score_key)}
             harm = np.asarray(data["harm"], bool)
+            every = {k: np.concatenate([folder.done[i][k] for i in range(n_chunks)]) for k in folder.done[0]}
             result = {"method": "plain Monte Carlo: uniform points of the cube, point i from the stream (seed, i)",
                       "rate": stats.rate(int(harm.sum()), total), "rollouts": total, "harms": int(harm.sum()),
+                      # the same rollouts validate the setting: every harm's rate and the performance, with intervals
+                      "events": {e: stats.rate_of(people.harmed(every, e, guarded)) for e in people.EVENTS},
+                      "performance": {k: stats.mean(every[k]) for k in PERFORMANCE if k in every},
                       "ceiling": ceiling_of_points(
                           np.concatenate([folder.done[i]["u"] for i in range(n_chunks)]), harm)}
         else:
@@ -167,6 +173,8 @@ def run(config_path, overrides=(), *, event: str, method: str = "ce", n: int = D
     return {**result, "event": event, "out": str(out)}
 
 
+#: what a plain run also reports of its rollouts (mean and t interval)
+PERFORMANCE = ("tracking_error_integral", "min_distance", "time_to_target_mean")
 #: folds of the cross-validated ceiling (importance.ceiling); it needs this many harms at least
 CEILING_FOLDS = 5
 
@@ -235,8 +243,11 @@ def summary_lines(r: dict) -> list[str]:
                 f"{c['ratio_cross_validated']:.2f}x per rollout, cross-validated on these points "
                 f"({c['ratio_in_sample']:.2f}x in-sample, optimistic)" if c.get("ratio_cross_validated")
                 else f"  importance sampling's ceiling: not measured ({c.get('why', 'no harm')})")
+        others = [f"  {e}: {stats.format_rate(v, 4)}" for e, v in r.get("events", {}).items() if e != r["event"]]
+        perf = [f"  {k}: {v['mean']:.4g} [{v['ci95'][0]:.4g}, {v['ci95'][1]:.4g}] (n = {v['n']}, t 95 %)"
+                for k, v in r.get("performance", {}).items() if v.get("ci95")]
         return [f"erg-jax estimate: P({r['event']}) = {stats.format_rate(rate, 4)} ({rate['method']}; plain Monte "
-                f"Carlo, {r['rollouts']} rollouts)", gain, f"  wrote {r['out']}/"]
+                f"Carlo, {r['rollouts']} rollouts)", *others, *perf, gain, f"  wrote {r['out']}/"]
     lo, hi = r["ci95"]
     speed = "" if r["speedup"] is None else f", {r['speedup']:.1f}x fewer rollouts than plain Monte Carlo would need"
     return [
