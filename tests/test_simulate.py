@@ -1,5 +1,6 @@
 """Closed-loop rollouts: batch equals loop, the paper's Exp 1–3, static safety beyond them."""
 
+import contextlib
 import functools
 import pathlib
 
@@ -9,6 +10,7 @@ import numpy as np
 import pytest
 
 from erg_jax import config
+from erg_jax.errors import ErgJaxWarning
 from erg_jax.law import dynamics
 from erg_jax.sim import metrics, rollout as simulate
 
@@ -133,16 +135,21 @@ def test_static_safety_random_references_and_walls(overrides):
     zero violations of the plant's trajectory (vmapped over scenarios)."""
     n = 12
     rng = np.random.default_rng(2026)
-    cfg = config.load(
-        CONFIGS / "exp3.toml",
-        [
-            "scenario.duration=4.0",
-            "scenario.references=[{time=0.2,q=[0.72,0.21,0.05,-2.47,-0.07,2.69,0.75]}]",
-            "erg.dsm=['torque','joint','joint_speed','ee_speed','wall','energy']",
-            *PAPER_GEOMETRY,  # the paper's guarantee is for its point robot
-            *overrides,
-        ],
-    )
+    # certified without the step check is this case's point (the step check's cost is the falsifier's): the
+    # config check says so, and this asserts it does rather than printing it at the suite's end
+    said = (pytest.warns(ErgJaxWarning, match="step_check") if "erg.terminal='certified'" in overrides
+            else contextlib.nullcontext())
+    with said:
+        cfg = config.load(
+            CONFIGS / "exp3.toml",
+            [
+                "scenario.duration=4.0",
+                "scenario.references=[{time=0.2,q=[0.72,0.21,0.05,-2.47,-0.07,2.69,0.75]}]",
+                "erg.dsm=['torque','joint','joint_speed','ee_speed','wall','energy']",
+                *PAPER_GEOMETRY,  # the paper's guarantee is for its point robot
+                *overrides,
+            ],
+        )
     ex = config.build(cfg, backend="jax")
     lo, hi = np.asarray(ex.params.q_min), np.asarray(ex.params.q_max)
     q0 = np.asarray(ex.world.q0)
