@@ -2,8 +2,10 @@
 tests/test_stats.py) and Exp 2 on a mismatched robot."""
 
 import json
+import pathlib
 
 import numpy as np
+import pytest
 
 from erg_jax.app import cli
 
@@ -137,3 +139,49 @@ def test_horizon_variants_load_on_every_experiment_and_exp1_windows_hold_each_re
     assert "--exp1-window = -1.0: must be a positive number of seconds" in capsys.readouterr().err
     assert cli.main(["study", "certification", "--update-repeats", "-2"]) == 2
     assert "--update-repeats = -2: must be a number of calls >= 0" in capsys.readouterr().err
+
+
+def test_an_interrupted_certification_study_resumes_from_its_file(tmp_path, monkeypatch, capsys):
+    """The study saves after every variant; --resume keeps the rows measured (the real
+    studies.certification skips a kept row whose overrides are the variant's, and measures one
+    whose overrides changed); an unfinished file is not overwritten without --resume."""
+    from erg_jax.app import studies
+
+    published = json.loads((pathlib.Path(__file__).parent.parent / "results" / "studies" /
+                            "certification-n16-seed5001.json").read_text())
+    rows = published["variants"]
+    variants = {name: list(r["overrides"]) for name, r in list(rows.items())[:3]}
+    kept = studies.certification(people=16, variants=variants, done=rows, on_variant=lambda t: None)
+    assert kept["variants"] == {n: rows[n] for n in variants}  # nothing measured: every row kept
+
+    measured, stop = [], {"after": 1}
+
+    def measure(people, seed, variants, exp1_window, done, on_variant):  # the real loop over variants, rows read back
+        out = {"people": {"count": people, "seed": seed}, "exp1_window_s": exp1_window or 3.0, "variants": {}}
+        for name, over in variants.items():
+            if done and name in done:
+                out["variants"][name] = done[name]
+                continue
+            if len(measured) == stop["after"]:
+                raise KeyboardInterrupt
+            measured.append(name)
+            out["variants"][name] = rows[name]
+            on_variant(out)
+        return out
+
+    monkeypatch.setitem(studies.VARIANT_SETS, "default", variants)
+    monkeypatch.setattr(studies, "certification", measure)
+    args = ["study", "certification", "--n", "16", "--out", str(tmp_path)]
+    with pytest.raises(KeyboardInterrupt):
+        cli.main(args)
+    path = tmp_path / "certification-n16-seed5001.json"
+    partial = json.loads(path.read_text())
+    assert partial["complete"] is False and list(partial["variants"]) == list(variants)[:1]
+    assert cli.main(args) == 2 and "--resume continues it" in capsys.readouterr().err
+    stop["after"] = None
+    assert cli.main([*args, "--resume"]) == 0
+    assert measured == list(variants)  # the first once, then the other two
+    whole = json.loads(path.read_text())
+    assert whole["complete"] is True and whole["variants"] == {n: rows[n] for n in variants}
+    assert cli.main(["study", "certification", "--n", "8", "--out", str(tmp_path), "--resume"]) == 2
+    assert "nothing to resume" in capsys.readouterr().err

@@ -158,6 +158,26 @@ def _print_certification(table: dict) -> None:
               + (f" {r['update']['update_median_ms']:.2f} / {r['update']['update_p99_ms']:.2f} |" if timed else ""))
 
 
+def _certification_done(path: pathlib.Path, args) -> dict:
+    """The variants an interrupted ``study certification`` already measured (``--resume``), or {}.
+    An unfinished file without ``--resume``, or one of other people, seed or window, is refused."""
+    if not path.is_file():
+        if args.resume:
+            raise InputError("--resume", True, f"nothing to resume: {path} does not exist")
+        return {}
+    old = json.loads(path.read_text())
+    if not args.resume:
+        if old.get("complete") is False:
+            raise InputError("--resume", False, f"{path} holds an interrupted study ({len(old['variants'])} variant(s) "
+                                                f"done): --resume continues it; delete the file to start again")
+        return {}
+    same = {"people": {"count": args.n, "seed": args.seed}, "exp1_window_s": args.exp1_window or 3.0}
+    for k, v in same.items():
+        if old.get(k) != v:
+            raise InputError("--resume", True, f"{path} was measured with {k} = {old.get(k)!r}, not {v!r}")
+    return old["variants"]
+
+
 def _cmd_study(args) -> int:
     from erg_jax import provenance
     from erg_jax.app import studies
@@ -171,22 +191,31 @@ def _cmd_study(args) -> int:
             raise InputError("--exp1-window", args.exp1_window, "must be a positive number of seconds")
         variants = studies.VARIANT_SETS[args.variants]
         variants = variants() if callable(variants) else variants
-        table = studies.certification(people=args.n, seed=args.seed, variants=variants, exp1_window=args.exp1_window)
-        if args.update_repeats:  # the update's time beside each variant, in the same run
-            from erg_jax.app import bench_controller
-
-            for name, over in variants.items():
-                row = bench_controller.controller_latency(args.update_repeats, "float64", False, tuple(over))
-                table["variants"][name]["update"] = {k: row[k] for k in ("update_median_ms", "update_p99_ms")}
-            table["update_timing"] = {"repeats": args.update_repeats, "what": "Controller.update, Exp 6 constraint "
-                                      "set, float64, this machine (erg-jax bench --workload certification)"}
-        table.update(provenance.stamp())
         out = pathlib.Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         suffix = "" if args.variants == "default" else f"-{args.variants}"
         suffix += "" if args.exp1_window is None else f"-window{args.exp1_window:g}"
         path = out / f"certification{suffix}-n{args.n}-seed{args.seed}.json"
-        _write_json(path, table)
+        done = _certification_done(path, args)
+
+        def save(table, complete=False):  # after every variant: an interrupted study loses one at most
+            _write_json(path, {**table, "complete": complete, **provenance.stamp()})
+
+        table = studies.certification(people=args.n, seed=args.seed, variants=variants, exp1_window=args.exp1_window,
+                                      done=done, on_variant=save)
+        if args.update_repeats:  # the update's time beside each variant, in the same run
+            from erg_jax.app import bench_controller
+
+            for name, over in variants.items():
+                if "update" in table["variants"][name]:
+                    continue  # kept from the interrupted run
+                row = bench_controller.controller_latency(args.update_repeats, "float64", False, tuple(over))
+                table["variants"][name]["update"] = {k: row[k] for k in ("update_median_ms", "update_p99_ms")}
+                save(table)
+            table["update_timing"] = {"repeats": args.update_repeats, "what": "Controller.update, Exp 6 constraint "
+                                      "set, float64, this machine (erg-jax bench --workload certification)"}
+        table.update(provenance.stamp())
+        save(table, complete=True)
         _print_certification(table)
         print(f"wrote {path}")
         return 0
@@ -534,6 +563,8 @@ def main(argv=None) -> int:
     st.add_argument("--update-repeats", type=int, default=0,
                     help="certification: also time each variant's controller update over this many calls (0: not)")
     st.add_argument("--folder", help="importance-ceiling: a finished erg-jax estimate --method mc folder")
+    st.add_argument("--resume", action="store_true",
+                    help="certification: continue an interrupted study from its file (saved after every variant)")
     st.add_argument("--out", default="results/studies")
     st.set_defaults(fn=_cmd_study)
     sw = sub.add_parser("sweep", help="evaluate parameter sets x sampled people from a sweep file")

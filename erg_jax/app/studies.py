@@ -375,7 +375,7 @@ def _segments(ref_start: np.ndarray, n: int) -> list[tuple[int, int]]:
 
 
 def certification(people: int = 16, seed: int = 5001, variants: dict | None = None,
-                  exp1_window: float | None = None) -> dict:
+                  exp1_window: float | None = None, done: dict | None = None, on_variant=None) -> dict:
     """What the certified terminal set and the discrete-time safeguards cost, per variant of
     :data:`CERTIFICATION_VARIANTS`, on the paper's scenarios (JAX plant, the configs' dtype,
     the true robot's capsules judging as everywhere):
@@ -388,7 +388,9 @@ def certification(people: int = 16, seed: int = 5001, variants: dict | None = No
       rate (k/n, Clopper–Pearson) over ``people`` sampled people (``seed``).
 
     ``exp1_window``: each Exp 1 reference held that many seconds (:func:`exp1_windows`; None:
-    the paper's 3 s).
+    the paper's 3 s). ``done``: rows of variants already measured (an interrupted run's, by
+    name), kept where their overrides are the variant's; ``on_variant(table)`` is called after
+    each variant (the CLI saves there, so an interrupted study loses one variant at most).
     """
     import warnings
 
@@ -405,7 +407,10 @@ def certification(people: int = 16, seed: int = 5001, variants: dict | None = No
     windows = [] if exp1_window is None else exp1_windows(config_lib.load("configs/exp1.toml"), exp1_window)
     run = jax.jit(simulate.rollout, static_argnums=3)
     for name, over in variants.items():
-        row = {"overrides": over}
+        if done and name in done and done[name].get("overrides") == list(over):
+            out["variants"][name] = done[name]
+            continue
+        row = {"overrides": list(over)}
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ErgJaxWarning)  # the certified-without-check warning is the point here
             cfgs = {e: config_lib.load(f"configs/{e}.toml", ["plant.backend=jax", *(windows if e == "exp1" else []),
@@ -436,4 +441,6 @@ def certification(people: int = 16, seed: int = 5001, variants: dict | None = No
                        "violations": {k: float(np.asarray(v).max()) for k, v in res.items()
                                       if k.startswith("violation_") and float(np.asarray(v).max()) > 0}}
         out["variants"][name] = row
+        if on_variant is not None:
+            on_variant(out)
     return out
