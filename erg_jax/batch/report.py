@@ -151,7 +151,7 @@ def write_summary(out: pathlib.Path, cols: dict, vals: dict, head: dict) -> list
     error was drawn, its influence) and the plots; returns the parameter sets' summary."""
     out = pathlib.Path(out)
     summary = summarize(cols, vals)
-    influence = mismatch_influence(cols)
+    influence = mismatch_influence(cols, (head.get("falsify") or {}).get("guarded"))
     files.write_json(out / "summary.json", {**head, "rates": stats.RATE_METHOD, "means": stats.MEAN_METHOD,
                                             "ranking": RANK_RULE, "parameter_sets": summary,
                                             **({} if influence is None else {"mismatch_influence": influence})})
@@ -190,12 +190,20 @@ def _bins(x: np.ndarray) -> list[tuple[float, float, np.ndarray]]:
     return [(float(edges[i]), float(edges[i + 1]), idx == i) for i in range(edges.size - 1) if np.any(idx == i)]
 
 
-def mismatch_influence(cols: dict) -> dict | None:
+def mismatch_influence(cols: dict, guarded: list[str] | None = None) -> dict | None:
     """The drawn mismatch value the unsafe rate depends on most, by :data:`INFLUENCE_RULE`:
     ``{column, event, rule, spread: {column: spread}, bins: [{lo, hi, mean, rate...}]}``
     (rates: :func:`erg_jax.batch.stats.rate`), or None where no ``mismatch.*`` column
-    varies."""
-    bad = _unsafe(cols)
+    varies. ``guarded`` (a falsifier's folder): the event is the falsifier's own, a violation
+    of one of those classes, so the section counts what its summary counts (a sweep's event,
+    any static violation or contact, put 37 of 256 beside a falsifier's 0 of 256)."""
+    if guarded:
+        bad = np.zeros(np.asarray(cols["contact_count"]).shape, bool)
+        for k in guarded:
+            bad = bad | (np.asarray(cols[k]) > 0)
+        event = f"guarded violation ({', '.join(k.removeprefix('violation_') for k in guarded)})"
+    else:
+        bad, event = _unsafe(cols), UNSAFE
     order = [k for k in mismatch_lib.columns({f.name: np.zeros(1) for f in mismatch_lib.FIELDS}) if k in cols]
     best, spread, found = None, {}, {}
     for k in order:
@@ -210,7 +218,8 @@ def mismatch_influence(cols: dict) -> dict | None:
             best = k
     if best is None:
         return None
-    return {"column": best, "event": UNSAFE, "rule": INFLUENCE_RULE, "n": int(bad.size), "spread": spread,
+    return {"column": best, "event": event, "rule": INFLUENCE_RULE.replace(UNSAFE, event), "n": int(bad.size),
+            "spread": spread,
             "bins": found[best]}
 
 
@@ -235,7 +244,7 @@ def _influence_plot(out: pathlib.Path, inf: dict) -> None:
     ax.set_ylim(-0.02, 1.02)
     ax.set_xlabel(f"{inf['column']} ({unit}), mean of each bin")
     ax.set_ylabel(f"rate ({stats.RATE_METHOD})")
-    ax.set_title(f"{UNSAFE} rate against {inf['column']} (n = {inf['n']})", fontsize=8)
+    ax.set_title(f"{inf['event']} rate against {inf['column']} (n = {inf['n']})", fontsize=8)
     fig.tight_layout()
     fig.savefig(out / "mismatch.png", dpi=110)
     plt.close(fig)
