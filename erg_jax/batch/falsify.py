@@ -106,6 +106,7 @@ def evaluate_worlds(ex, gen, u, idx, chunk, guarded_idx, mismatch: dict | None =
     import jax.numpy as jnp
 
     from erg_jax.batch import evaluate
+    from erg_jax.sim import mismatch as mismatch_lib
 
     w = gen(jnp.asarray(u))
     bad = np.flatnonzero(~np.asarray(w["admissible"]))
@@ -118,8 +119,6 @@ def evaluate_worlds(ex, gen, u, idx, chunk, guarded_idx, mismatch: dict | None =
     keys = jax.vmap(jax.random.key)(jnp.asarray(np.asarray(idx)))
     values = None
     if mismatch is not None:
-        from erg_jax.sim import mismatch as mismatch_lib
-
         values = mismatch_lib.from_unit(mismatch, mismatch_lib.unit_at(mismatch, idx, 0), ex.t_erg)
     m = evaluate.evaluate(ex, params, keys=keys, worlds=worlds, mismatch=values, chunk=chunk)
     m = {k: np.asarray(v)[0] for k, v in m.items()}
@@ -130,8 +129,6 @@ def evaluate_worlds(ex, gen, u, idx, chunk, guarded_idx, mismatch: dict | None =
     extra = {"u": np.asarray(u, np.float64), "guarded_margin": g, "violation": viol,
              **{k: np.asarray(v) for k, v in w["columns"].items()}}
     if values:
-        from erg_jax.sim import mismatch as mismatch_lib
-
         extra.update({k: np.asarray(v) for k, v in mismatch_lib.columns(values).items()})
     return m, extra
 
