@@ -118,7 +118,11 @@ def test_plain_monte_carlo_estimate_is_the_falsifiers_random_rate(random_run, tm
     np.testing.assert_array_equal(a["harm_margin"], b["harm_margin"])
     assert set(a["weight"]) == {1.0}
     # the same rollouts validate the setting: every harm's rate and the tracking error, as the table has them
-    assert r["events"]["robot_moving_contact"] == r["rate"]
+    rm = r["events"]["robot_moving_contact"]
+    assert {k: rm[k] for k in r["rate"]} == r["rate"]
+    from scipy import stats as sp  # the tuner's bound, from scipy's beta directly (k = 0: 1 − 0.05^(1/n))
+    k = rm["count"]
+    assert rm["upper95_one_sided"] == pytest.approx(sp.beta.ppf(0.95, k + 1, N - k) if k else 1 - 0.05 ** (1 / N))
     assert r["events"]["static"]["count"] == int(np.sum(people.harmed(
         {k: np.asarray(v) for k, v in a.items()}, "static", limits.guarded(config.load(EXP5, EXP5_TINY).erg["dsm"]))))
     x = np.asarray(a["tracking_error_integral"])

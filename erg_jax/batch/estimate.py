@@ -144,7 +144,7 @@ def run(config_path, overrides=(), *, event: str, method: str = "ce", n: int = D
             result = {"method": "plain Monte Carlo: uniform points of the cube, point i from the stream (seed, i)",
                       "rate": stats.rate(int(harm.sum()), total), "rollouts": total, "harms": int(harm.sum()),
                       # the same rollouts validate the setting: every harm's rate and the performance, with intervals
-                      "events": {e: stats.rate_of(people.harmed(every, e, guarded)) for e in people.EVENTS},
+                      "events": {e: _with_bound(people.harmed(every, e, guarded)) for e in people.EVENTS},
                       "performance": {k: stats.mean(every[k]) for k in PERFORMANCE if k in every},
                       "ceiling": ceiling_of_points(
                           np.concatenate([folder.done[i]["u"] for i in range(n_chunks)]), harm)}
@@ -177,6 +177,13 @@ def run(config_path, overrides=(), *, event: str, method: str = "ce", n: int = D
 PERFORMANCE = ("tracking_error_integral", "min_distance", "time_to_target_mean")
 #: folds of the cross-validated ceiling (importance.ceiling); it needs this many harms at least
 CEILING_FOLDS = 5
+
+
+def _with_bound(events) -> dict:
+    """:func:`stats.rate_of` with the exact one-sided upper 95 % bound for any count (the bound the tuner's
+    constraints use: :func:`stats.one_sided`)."""
+    r = stats.rate_of(events)
+    return {**r, "upper95_one_sided": stats.one_sided(r["count"], r["n"])[1]}
 
 
 def ceiling_of_points(u: np.ndarray, harm: np.ndarray, seed: int = 0) -> dict:
@@ -243,7 +250,8 @@ def summary_lines(r: dict) -> list[str]:
                 f"{c['ratio_cross_validated']:.2f}x per rollout, cross-validated on these points "
                 f"({c['ratio_in_sample']:.2f}x in-sample, optimistic)" if c.get("ratio_cross_validated")
                 else f"  importance sampling's ceiling: not measured ({c.get('why', 'no harm')})")
-        others = [f"  {e}: {stats.format_rate(v, 4)}" for e, v in r.get("events", {}).items() if e != r["event"]]
+        others = [f"  {e}: {v['count']}/{v['n']}, exact one-sided upper 95 % {v['upper95_one_sided']:.4f}"
+                  for e, v in r.get("events", {}).items()]
         perf = [f"  {k}: {v['mean']:.4g} [{v['ci95'][0]:.4g}, {v['ci95'][1]:.4g}] (n = {v['n']}, t 95 %)"
                 for k, v in r.get("performance", {}).items() if v.get("ci95")]
         return [f"erg-jax estimate: P({r['event']}) = {stats.format_rate(rate, 4)} ({rate['method']}; plain Monte "
