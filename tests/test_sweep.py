@@ -314,10 +314,13 @@ def test_mismatch_influence_picks_the_column_with_the_largest_binned_spread():
                                                                 "mismatch.friction_scale": np.zeros(n)})["bins"]}
     assert lat == {0.0: int((cols["mismatch.control_latency"] == 0).sum()), 1.0: int(cols["mismatch.control_latency"].sum())}
     assert report.mismatch_influence({**cols, **{k: np.zeros(n) for k in cols if k.startswith("mismatch.")}}) is None
-    # a falsifier's folder: its own event, the guarded classes only (here the one torque violation, no contact)
-    own = report.mismatch_influence(cols, guarded=["violation_torque"])
+    # a falsifier's folder: its own event, the rollouts it counted (here the one torque violation, no contact)
+    world = {"guarded": ["violation_torque"]}
+    own = report.mismatch_influence(cols, report.falsifier_event(world, {**cols, "violation": cols["violation_torque"] > 0}))
     assert own["event"] == "guarded violation (torque)" and sum(b["count"] for b in own["bins"]) == 1
     assert "The guarded violation (torque) rate depends most on" in report.influence_text(own)
+    people = {"people": True, "event": "robot_moving_contact", "guarded": ["violation_torque"]}
+    assert report.falsifier_event(people, {"violation": np.zeros(n)})[0] == "robot moving contact"
 
 
 def test_a_mismatch_sweep_without_people_draws_count_scenarios(tmp_path, monkeypatch):

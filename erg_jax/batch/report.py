@@ -60,7 +60,7 @@ window.addEventListener("load", function () {
 __all__ = ["PERFORMANCE", "WORST", "RANK_RULE", "columns", "summarize", "write_table", "write_summary", "write_results",
            "plots", "rank_key",
            "report_data", "best_rows", "worst_value", "NAN_IS_WORST", "NEVER", "markdown", "mismatch_influence", "influence_text", "INFLUENCE_RULE",
-           "UNSAFE", "BINS", "falsify_text", "IMAGE_CHECK_JS"]
+           "UNSAFE", "BINS", "falsify_text", "falsifier_event", "IMAGE_CHECK_JS"]
 
 PERFORMANCE = ("time_to_target_mean", "tracking_error_integral", "min_distance", "standstill_fraction",
                "final_error", "contact_energy_ratio_max")
@@ -151,7 +151,7 @@ def write_summary(out: pathlib.Path, cols: dict, vals: dict, head: dict) -> list
     error was drawn, its influence) and the plots; returns the parameter sets' summary."""
     out = pathlib.Path(out)
     summary = summarize(cols, vals)
-    influence = mismatch_influence(cols, (head.get("falsify") or {}).get("guarded"))
+    influence = mismatch_influence(cols, falsifier_event(head["falsify"], cols) if "falsify" in head else None)
     files.write_json(out / "summary.json", {**head, "rates": stats.RATE_METHOD, "means": stats.MEAN_METHOD,
                                             "ranking": RANK_RULE, "parameter_sets": summary,
                                             **({} if influence is None else {"mismatch_influence": influence})})
@@ -190,20 +190,22 @@ def _bins(x: np.ndarray) -> list[tuple[float, float, np.ndarray]]:
     return [(float(edges[i]), float(edges[i + 1]), idx == i) for i in range(edges.size - 1) if np.any(idx == i)]
 
 
-def mismatch_influence(cols: dict, guarded: list[str] | None = None) -> dict | None:
+def falsifier_event(f: dict, cols: dict) -> tuple[str, np.ndarray]:
+    """A falsifier's own event (summary.json's ``falsify``) and the rollouts it counted (the
+    ``violation`` column): a people search's harm, or a world search's guarded classes."""
+    name = (f["event"].replace("_", " ") if f.get("people") else
+            f"guarded violation ({', '.join(k.removeprefix('violation_') for k in f['guarded'])})")
+    return name, np.asarray(cols["violation"], bool)
+
+
+def mismatch_influence(cols: dict, own: tuple[str, np.ndarray] | None = None) -> dict | None:
     """The drawn mismatch value the unsafe rate depends on most, by :data:`INFLUENCE_RULE`:
     ``{column, event, rule, spread: {column: spread}, bins: [{lo, hi, mean, rate...}]}``
     (rates: :func:`erg_jax.batch.stats.rate`), or None where no ``mismatch.*`` column
-    varies. ``guarded`` (a falsifier's folder): the event is the falsifier's own, a violation
-    of one of those classes, so the section counts what its summary counts (a sweep's event,
-    any static violation or contact, put 37 of 256 beside a falsifier's 0 of 256)."""
-    if guarded:
-        bad = np.zeros(np.asarray(cols["contact_count"]).shape, bool)
-        for k in guarded:
-            bad = bad | (np.asarray(cols[k]) > 0)
-        event = f"guarded violation ({', '.join(k.removeprefix('violation_') for k in guarded)})"
-    else:
-        bad, event = _unsafe(cols), UNSAFE
+    varies. ``own`` (a falsifier's folder): (its event's name, the rollouts it counted), so
+    the section counts what the falsifier's summary counts (a sweep's event, any static
+    violation or contact, put 37 of 256 beside a falsifier's 0 of 256)."""
+    bad, event = (_unsafe(cols), UNSAFE) if own is None else (np.asarray(own[1], bool), own[0])
     order = [k for k in mismatch_lib.columns({f.name: np.zeros(1) for f in mismatch_lib.FIELDS}) if k in cols]
     best, spread, found = None, {}, {}
     for k in order:
