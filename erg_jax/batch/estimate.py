@@ -138,16 +138,14 @@ def run(config_path, overrides=(), *, event: str, method: str = "ce", n: int = D
             for i in folder.todo:
                 idx = np.arange(i * rows, min(total, (i + 1) * rows))
                 evaluate_at(i, cube.streams(seed, idx, d), idx)
-            data = {k: np.concatenate([folder.done[i][k] for i in range(n_chunks)]) for k in ("harm", score_key)}
-            harm = np.asarray(data["harm"], bool)
             every = {k: np.concatenate([folder.done[i][k] for i in range(n_chunks)]) for k in folder.done[0]}
+            harm = np.asarray(every["harm"], bool)
             result = {"method": "plain Monte Carlo: uniform points of the cube, point i from the stream (seed, i)",
                       "rate": stats.rate(int(harm.sum()), total), "rollouts": total, "harms": int(harm.sum()),
                       # the same rollouts validate the setting: every harm's rate and the performance, with intervals
                       "events": {e: _with_bound(people.harmed(every, e, guarded)) for e in people.EVENTS},
                       "performance": {k: stats.mean(every[k]) for k in PERFORMANCE if k in every},
-                      "ceiling": ceiling_of_points(
-                          np.concatenate([folder.done[i]["u"] for i in range(n_chunks)]), harm)}
+                      "ceiling": ceiling_of_points(every["u"], harm)}
         else:
             done = {t: (np.asarray(v[score_key], np.float64), np.asarray(v["harm"], bool))
                     for t, v in folder.done.items()}
