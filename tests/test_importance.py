@@ -133,6 +133,13 @@ def test_the_ceiling_sees_a_harm_in_a_corner_and_none_in_a_harm_the_point_does_n
     for r in coin["by_rounds"].values():
         assert r["ratio_cross_validated"] < 1.1
         assert r["ratio_in_sample"] >= r["ratio_cross_validated"]  # in-sample is the optimistic one
+    # a harm that does not generalise: each fold's harms in a bin of their own (the folds as ceiling draws
+    # them, seed 0). Fitted on every point the proposal covers them all; fitted on the other folds it misses
+    # the held-out fold's bin, and the cross-validated figure must say so
+    fold = np.random.default_rng(0).permutation(4000) % 5
+    own_bin = np.floor(u[:, 0] * imp.BINS).astype(int) == 3 * fold
+    memorised = imp.ceiling(u, own_bin)["by_rounds"]["4"]
+    assert memorised["ratio_in_sample"] > 2 and memorised["ratio_cross_validated"] < 1
     with pytest.raises(InputError, match="folds"):
         imp.ceiling(u, u[:, 2] < 0.05, folds=1)
     with pytest.raises(InputError, match="harm"):

@@ -143,8 +143,9 @@ def test_horizon_variants_load_on_every_experiment_and_exp1_windows_hold_each_re
 
 def test_an_interrupted_certification_study_resumes_from_its_file(tmp_path, monkeypatch, capsys):
     """The study saves after every variant; --resume keeps the rows measured (the real
-    studies.certification skips a kept row whose overrides are the variant's, and measures one
-    whose overrides changed); an unfinished file is not overwritten without --resume."""
+    studies.certification skips a kept row whose overrides are the variant's, and starts measuring
+    one whose overrides changed); an unfinished file is not overwritten without --resume."""
+    from erg_jax import config as config_lib
     from erg_jax.app import studies
 
     published = json.loads((pathlib.Path(__file__).parent.parent / "results" / "studies" /
@@ -153,6 +154,18 @@ def test_an_interrupted_certification_study_resumes_from_its_file(tmp_path, monk
     variants = {name: list(r["overrides"]) for name, r in list(rows.items())[:3]}
     kept = studies.certification(people=16, variants=variants, done=rows, on_variant=lambda t: None)
     assert kept["variants"] == {n: rows[n] for n in variants}  # nothing measured: every row kept
+
+    class Measuring(Exception):
+        pass
+
+    def loading(*a, **k):
+        raise Measuring(a)
+
+    first = next(iter(variants))
+    with monkeypatch.context() as m:  # a kept row of other overrides is measured again: its configs are loaded
+        m.setattr(config_lib, "load", loading)
+        with pytest.raises(Measuring):
+            studies.certification(people=16, variants={first: [*variants[first], "erg.eta=0.04"]}, done=rows)
 
     measured, stop = [], {"after": 1}
 
