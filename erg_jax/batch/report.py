@@ -20,7 +20,8 @@ Model error (sweeps with ``[mismatch]``): each drawn value is a column
 the most influential one by :data:`INFLUENCE_RULE`; ``summary.json`` records
 it (``mismatch_influence``) and ``mismatch.png`` plots the unsafe rate (a
 static violation or a contact, as in the summary's ``static_violation`` and
-``contact``) against it, per bin with its Clopper–Pearson 95 % interval.
+``contact``; in a falsifier's folder the rollouts the falsifier counted, :func:`falsifier_event`)
+against it, per bin with its Clopper–Pearson 95 % interval.
 
 A falsifier's folder (``erg-jax falsify``, :mod:`erg_jax.batch.falsify`) is read the
 same way: one parameter set (the config's own, no swept knob) against its drawn
