@@ -15,6 +15,8 @@ from erg_jax.law import dsm, dynamics, fused, geometry, robot
 from erg_jax.law.params import Obstacles
 from erg_jax.law import settings as settings_lib
 
+import quick
+
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 
@@ -27,7 +29,7 @@ def test_terms_equal_the_array_form(cfg):
     jax.config.update("jax_enable_x64", True)
     model = dynamics.arm_model(cfg, jnp.float64)
     rng = np.random.default_rng(5)
-    run = jax.jit(fused.terms)  # the model traced: both robots share one compilation
+    run = quick.jit(fused.terms)  # the model traced: both robots share one compilation
     for _ in range(4):
         q, qd = jnp.asarray(rng.uniform(-2.5, 2.5, 7)), jnp.asarray(rng.uniform(-2.0, 2.0, 7))
         mass, coriolis, grav, points, twist = run(model, q, qd)
@@ -85,8 +87,34 @@ def test_margin_equals_the_array_form(margins_in_scan):
     out = {}
     for form in (False, True):
         s = dataclasses.replace(structure, margins_in_scan=margins_in_scan, elementwise=form)
-        out[form] = jax.jit(lambda q, qd, qv, s=s: dsm.margin(params, s, q, qd, qv, obstacles, velocities))(q, qd, q_v)
+        out[form] = quick.jit(lambda q, qd, qv, s=s: dsm.margin(params, s, q, qd, qv, obstacles, velocities))(q, qd, q_v)
     assert np.isfinite(np.asarray(out[False].terms)).any()
     np.testing.assert_allclose(np.asarray(out[True].terms), np.asarray(out[False].terms), rtol=0, atol=1e-9,
                                err_msg="DSM terms")
     np.testing.assert_allclose(float(out[True].energy), float(out[False].energy), rtol=0, atol=1e-10)
+
+
+def test_min_of_and_max_of_are_jnp_min_and_max_with_a_one_hot_derivative():
+    """Values equal jnp.min / jnp.max on random arrays along either axis (ties and NaN
+    included), and the derivative is 1 at the first extreme element and 0 elsewhere, ties too
+    (jnp.min's shares a tie: 1/count, the division that rounding under jit can make 0/0), also
+    under jit and vmap."""
+    jax.config.update("jax_enable_x64", True)
+    rng = np.random.default_rng(5)
+    x = jnp.asarray(rng.integers(-3, 4, size=(6, 5)).astype(np.float64))  # many ties
+    for axis in (0, 1, -1):
+        np.testing.assert_array_equal(fused.min_of(x, axis), jnp.min(x, axis=axis))
+        np.testing.assert_array_equal(fused.max_of(x, axis), jnp.max(x, axis=axis))
+    with_nan = x.at[2, 3].set(jnp.nan)
+    assert np.isnan(fused.min_of(with_nan, -1)[2]) and np.isnan(fused.max_of(with_nan, -1)[2])
+    np.testing.assert_array_equal(np.delete(np.asarray(fused.min_of(with_nan, -1)), 2), np.delete(np.asarray(jnp.min(x, -1)), 2))
+    row = jnp.asarray([2.0, -1.0, 4.0, -1.0, 0.5])
+    g_min = np.asarray(jax.grad(fused.min_of)(row))
+    g_max = np.asarray(jax.grad(fused.max_of)(row))
+    np.testing.assert_array_equal(g_min, [0.0, 1.0, 0.0, 0.0, 0.0])  # the first of the tied minima
+    np.testing.assert_array_equal(g_max, [0.0, 0.0, 1.0, 0.0, 0.0])
+    np.testing.assert_array_equal(np.asarray(jax.grad(jnp.min)(row)), [0.0, 0.5, 0.0, 0.5, 0.0])  # what it replaces
+    rows = jnp.stack([row, -row])
+    np.testing.assert_array_equal(jax.jit(jax.vmap(jax.grad(fused.min_of)))(rows), [g_min, [0.0, 0.0, 1.0, 0.0, 0.0]])
+    np.testing.assert_array_equal(jax.jacfwd(lambda a: fused.min_of(a, 0))(x)[0], np.eye(6)[int(np.argmin(x[:, 0]))][:, None]
+                                  * np.eye(5)[0][None, :])

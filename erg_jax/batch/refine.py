@@ -68,12 +68,13 @@ def differentiable(ex):
     return dataclasses.replace(ex, shape=shape)
 
 
-def gradient_of(f):
+def gradient_of(f, compiler_options: dict | None = None):
     """The compiled value and gradient of ``f`` (one program for both: a test that checks
-    the gradient by finite differences evaluates the values with it too)."""
+    the gradient by finite differences evaluates the values with it too); ``compiler_options``:
+    XLA's options for its compile (``jax.jit``'s; None: the defaults)."""
     import jax
 
-    return jax.jit(jax.value_and_grad(f))
+    return jax.jit(jax.value_and_grad(f), compiler_options=compiler_options)
 
 
 def refine(pb, ex, tracks, keys, names, best, evaluate_population, say, draws=None) -> dict:

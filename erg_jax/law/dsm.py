@@ -94,26 +94,27 @@ def state_margins(params: Params, structure: LawStructure, q, qd, tau, points, t
     (:mod:`erg_jax.deploy.mujoco_prediction`)."""
     inf = jnp.asarray(jnp.inf, q.dtype)
     out = [inf] * 7
+    # min_of, fused.minimum: derivatives that rounding under jit cannot make NaN or lose
     if structure.has("torque"):
-        out[0] = jnp.min(params.tau_max - jnp.abs(tau))
+        out[0] = fused.min_of(params.tau_max - jnp.abs(tau))
     if structure.has("joint"):
-        out[1] = jnp.minimum(jnp.min(q - params.q_min), jnp.min(params.q_max - q))
+        out[1] = fused.minimum(fused.min_of(q - params.q_min), fused.min_of(params.q_max - q))
     if structure.has("joint_speed"):
-        out[2] = jnp.min(params.qd_max - jnp.abs(qd))
+        out[2] = fused.min_of(params.qd_max - jnp.abs(qd))
     if structure.has("ee_speed"):
-        out[3] = jnp.minimum(params.v_max - geometry.safe_norm(twist[:3]),
-                             params.w_max - geometry.safe_norm(twist[3:]))
+        out[3] = fused.minimum(params.v_max - geometry.safe_norm(twist[:3]),
+                               params.w_max - geometry.safe_norm(twist[3:]))
     n_wall, n_sphere, n_capsule = obstacles.counts
     if (structure.has("wall") and n_wall) or (structure.has("sphere") and n_sphere) or (
         structure.has("cylinder") and n_capsule
     ):
         wall, sph, cap = obstacle_distances(params.link_radii, points, obstacles)
         if structure.has("wall") and n_wall:
-            out[4] = jnp.min(wall)
+            out[4] = fused.min_of(wall)
         if structure.has("sphere") and n_sphere:
-            out[5] = jnp.min(sph)
+            out[5] = fused.min_of(sph)
         if structure.has("cylinder") and n_capsule:
-            out[6] = jnp.min(cap)
+            out[6] = fused.min_of(cap)
     return jnp.stack([jnp.asarray(x, q.dtype) for x in out])
 
 
@@ -336,8 +337,10 @@ def _margin(params, structure, q_v, obstacles, worst, energy) -> Margin:
         ]
     )
     inf = jnp.asarray(jnp.inf, q_v.dtype)
-    # κ·(+inf) stays +inf for terms that are off
-    scaled = jnp.where(jnp.isinf(worst) & (worst > 0), inf, kappas * worst)
+    # κ·(+inf) stays +inf for terms that are off; the inner where keeps +inf out of the product,
+    # whose derivative in κ (the worst margin) would otherwise be 0·inf = NaN for a tuned κ
+    off = jnp.isinf(worst) & (worst > 0)
+    scaled = jnp.where(off, inf, kappas * jnp.where(off, 0.0, worst))
     cap = terminal_level(params, structure, q_v, obstacles) if structure.has("energy") else inf
     if structure.has("energy") and structure.terminal != "paper":
         # κ_E E_term (1 − V/Γ): zero at the same V as κ_E (Γ − V), as steep as the paper's term at Γ = E_term
@@ -345,6 +348,6 @@ def _margin(params, structure, q_v, obstacles, worst, energy) -> Margin:
     else:
         e_term = params.kappa_e * (cap - energy) if structure.has("energy") else inf
     terms = jnp.concatenate([scaled, jnp.reshape(e_term, (1,))])
-    raw = jnp.min(terms)
+    raw = fused.min_of(terms)
     assert len(DSM_TERMS) == terms.shape[0]
     return Margin(delta=jnp.maximum(raw, 0.0), raw=raw, terms=terms, energy=energy, level=jnp.asarray(cap, q_v.dtype))

@@ -31,6 +31,8 @@ never used by the single-instance controller.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
@@ -59,6 +61,39 @@ def minimum(a, b):
 def maximum(a, b):
     """max(a, b) as :func:`minimum` (a derivative that cannot be lost under jit)."""
     return jnp.where((a >= b) | (a != a), a, b)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
+def min_of(x, axis: int = -1):
+    """``jnp.min(x, axis)`` (the same program without derivatives) whose derivative is the
+    tangent of the (first) smallest element, chosen by argmin.
+
+    ``jnp.min``'s derivative divides by the number of elements equal to the result. Under
+    ``jit`` an element may be recomputed with other rounding (as in :func:`minimum`), so that
+    none equals the result and the derivative is 0/0 = NaN (found on a CPU: the tuner's
+    refinement gradient through the DSM's torque margin, compiled without LLVM's optimisation).
+    Ties: the first element takes it all (jnp.min shares it). ``x`` must not be empty."""
+    return jnp.min(x, axis=axis)
+
+
+@min_of.defjvp
+def _min_of_jvp(axis, primals, tangents):
+    (x,), (t,) = primals, tangents
+    i = jnp.argmin(x, axis=axis, keepdims=True)
+    return jnp.min(x, axis=axis), jnp.squeeze(jnp.take_along_axis(t, i, axis=axis), axis)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
+def max_of(x, axis: int = -1):
+    """``jnp.max(x, axis)`` as :func:`min_of` (a derivative that cannot be 0/0)."""
+    return jnp.max(x, axis=axis)
+
+
+@max_of.defjvp
+def _max_of_jvp(axis, primals, tangents):
+    (x,), (t,) = primals, tangents
+    i = jnp.argmax(x, axis=axis, keepdims=True)
+    return jnp.max(x, axis=axis), jnp.squeeze(jnp.take_along_axis(t, i, axis=axis), axis)
 
 
 def clip(x, lo, hi):

@@ -262,8 +262,8 @@ def plant_excess(q, qd, tau_cmd, twist, wall, dist) -> jax.Array:
             jnp.max(jnp.abs(tau_cmd) - jnp.asarray(robot.TAU_MAX, dt)),
             jnp.max(jnp.maximum(jnp.asarray(robot.Q_MIN, dt) - q, q - jnp.asarray(robot.Q_MAX, dt))),
             jnp.max(jnp.abs(qd) - jnp.asarray(robot.QD_MAX, dt)),
-            jnp.linalg.norm(twist[:3]) - robot.V_MAX,
-            jnp.linalg.norm(twist[3:]) - robot.W_MAX,
+            geometry.safe_norm(twist[:3]) - robot.V_MAX,
+            geometry.safe_norm(twist[3:]) - robot.W_MAX,
             -jnp.min(wall, initial=jnp.inf),
             -jnp.min(dist, initial=jnp.inf),
         ]
@@ -290,8 +290,8 @@ def plant_margins(q, qd, tau_cmd, twist, wall, dist) -> jax.Array:
             rel(jnp.asarray(robot.TAU_MAX, dt) - jnp.abs(tau_cmd), s["violation_torque"]),
             rel(jnp.minimum(q - q_lo, q_hi - q), s["violation_joint"]),
             rel(jnp.asarray(robot.QD_MAX, dt) - jnp.abs(qd), s["violation_joint_speed"]),
-            (robot.V_MAX - jnp.linalg.norm(twist[:3])) / s["violation_ee_linear_speed"],
-            (robot.W_MAX - jnp.linalg.norm(twist[3:])) / s["violation_ee_angular_speed"],
+            (robot.V_MAX - geometry.safe_norm(twist[:3])) / s["violation_ee_linear_speed"],
+            (robot.W_MAX - geometry.safe_norm(twist[3:])) / s["violation_ee_angular_speed"],
             rel(wall, s["violation_wall"]),
             rel(dist, s["violation_obstacle"]),
         ]
@@ -357,7 +357,7 @@ def contact_kinematics(arm: dynamics.ArmModel, link_radii, q, qd, kin, obstacles
         i, lam, p, t = link_lam_p_t
         jac = link_point_jacobian(jacs, i, lam)
         u = t - p
-        u = u / jnp.maximum(jnp.linalg.norm(u), 1e-9)
+        u = u / jnp.maximum(geometry.safe_norm(u), 1e-9)
         w = jac.T @ u
         m_r = 1.0 / jnp.maximum(w @ dynamics.spd_solve(mass, w), 1e-12)
         return u @ (jac @ qd), m_r
