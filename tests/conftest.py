@@ -19,6 +19,9 @@ _CACHE = os.environ.get("ERG_JAX_TEST_CACHE", os.path.join(os.path.dirname(__fil
 if _CACHE != "off":
     jax.config.update("jax_compilation_cache_dir", os.path.abspath(_CACHE))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+    # and in the environment, so the tests' child processes (erg-jax sweeps, the sharded
+    # evaluator on four host devices) share it: they compile what their test's process did
+    os.environ.update(JAX_COMPILATION_CACHE_DIR=os.path.abspath(_CACHE), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.2")
 
 #: The files that take longest from an empty compilation cache, longest first (measured: the
 #: compile log, ERG_JAX_COMPILE_LOG, and --durations of a whole run). xdist's loadfile hands a

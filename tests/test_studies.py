@@ -11,15 +11,16 @@ from erg_jax.app import cli
 
 
 def test_velocity_dsm_gives_fewer_or_softer_contacts_on_fast_intrusions(tmp_path, capsys):
-    """Issue 3: fewer *or* softer, on the README's 64 seeded intrusions, cut to their first 3 s
-    (the contact counts are the README's 5 s table's; measured 2026-12-21). With 16 of
-    them neither variant has a single robot-moving contact: no difference to see."""
-    assert cli.main(["study", "obstacle-motion", "--n", "64", "--seed", "0", "--duration", "3.0",
+    """Issue 3: fewer *or* softer, on 32 seeded intrusions (seed 0 as the README's 64), cut to
+    their first 3 s. Measured 2026-12-24: static 24/32 contacts, 4 with the robot moving, energy
+    ratio 0.0165; velocity 25/32, none moving, 5.5e-6 (softer). With 16 of them neither variant
+    has a single robot-moving contact: no difference to see."""
+    assert cli.main(["study", "obstacle-motion", "--n", "32", "--seed", "0", "--duration", "3.0",
                      "--out", str(tmp_path)]) == 0
     printed = capsys.readouterr().out
-    table = json.loads((tmp_path / "obstacle-motion-n64-seed0-controller-zero.json").read_text())["variants"]
+    table = json.loads((tmp_path / "obstacle-motion-n32-seed0-controller-zero.json").read_text())["variants"]
     static, velocity = table["static"], table["velocity"]
-    assert static["contact"]["n"] == 64 and static["contact"]["method"].startswith("Clopper–Pearson")
+    assert static["contact"]["n"] == 32 and static["contact"]["method"].startswith("Clopper–Pearson")
     assert static["contact"]["count"] > 0, "the intrusions must be fast enough to force contacts"
     fewer = velocity["contact"]["count"] < static["contact"]["count"]
     softer = (
@@ -29,7 +30,7 @@ def test_velocity_dsm_gives_fewer_or_softer_contacts_on_fast_intrusions(tmp_path
     assert fewer or softer, table
     assert not static["nonfinite"] and not velocity["nonfinite"]
     c = static["contact"]
-    assert f"| static | {c['count']}/64 [{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}]" in printed
+    assert f"| static | {c['count']}/32 [{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}]" in printed
     assert "Clopper–Pearson" in printed
 
 

@@ -34,17 +34,11 @@ chunk = 2
 
 
 def _child_env() -> dict:
-    """The environment of an ``erg-jax`` child process: this checkout on its path, and the
-    tests' compilation cache (conftest) for it too (it compiles what this process did)."""
+    """The environment of an ``erg-jax`` child process: this checkout on its path (and, from
+    conftest's environment, the tests' compilation cache: it compiles what this process did)."""
     import os
 
-    import jax
-
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    if jax.config.jax_compilation_cache_dir:
-        env.update(JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
-                   JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.2")
-    return env
+    return {**os.environ, "PYTHONPATH": str(ROOT)}
 
 
 def _small(tmp_path, text=SMALL):
