@@ -4,9 +4,21 @@ test dependencies that are not Python packages."""
 import os
 import shutil
 
-import erg_jax  # noqa: F401  (first: sets XLA's CPU flags before JAX starts)
-import jax
-import pytest
+# XLA:CPU's backend code generation without LLVM's optimisation, for the whole suite and its child
+# processes (``ERG_JAX_TEST_XLA_OPT=default`` keeps XLA's default). The HLO is the product's,
+# optimised by XLA's passes as always; only LLVM's optimisation of the generated code is off, as
+# flax does for its slow tests. The suite is bound by compiling (three quarters of the workers'
+# time) and runs most programs once on a few states: measured 2026-12-24 on this 2-core machine,
+# the Exp 5 evaluator's chunk compiles in 4.9 s instead of 10.6 s and runs about 4x slower.
+# IEEE arithmetic at either level (no fast-math); results may differ in the last bits where LLVM
+# contracts a multiply-add, which is what exposed two derivatives that were NaN by rounding
+# (dsm._margin, fused.min_of) and are now fixed at both levels.
+if os.environ.get("ERG_JAX_TEST_XLA_OPT", "0") != "default" and "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+
+import erg_jax  # noqa: E402, F401  (first: sets XLA's CPU flags before JAX starts)
+import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")

@@ -15,8 +15,6 @@ from erg_jax.errors import ErgJaxWarning
 from erg_jax.law import certificate, dsm, dynamics, governor, robot
 from erg_jax.law.params import Obstacles
 
-import quick
-
 CONFIGS = __import__("pathlib").Path(__file__).parent.parent / "configs"
 ALL = "erg.dsm=['torque','joint','joint_speed','ee_speed','wall','sphere','cylinder','energy']"
 
@@ -81,9 +79,9 @@ def test_boundary_states_of_every_level_satisfy_their_constraint(law):
     kp, kd = np.asarray(params.kp), np.asarray(params.kd)
     radii = np.asarray(params.link_radii)
     pr = np.concatenate([radii[:1], np.maximum(radii[:-1], radii[1:]), radii[-1:]])
-    lv_fn = quick.jit(lambda qv, obs: certificate.levels(params, structure, qv, obs))
+    lv_fn = jax.jit(lambda qv, obs: certificate.levels(params, structure, qv, obs))
 
-    @quick.jit
+    @jax.jit
     def state_terms(q, qd):
         kin = dynamics.kinematics(params.model, q)
         return (dynamics.mass_matrix(params.model, q), dynamics.gravity(params.model, q), kin.points,
@@ -161,14 +159,14 @@ def test_sampled_constants_bound_a_denser_independent_search(law):
 
     # blocks of 500, each fetched before the next: 2,000 configurations' batched 7x7 inverses in one
     # call wait forever on jaxlib 0.10.2's CPU runtime here (measured; 512 do not)
-    fn = quick.jit(jax.vmap(terms))
+    fn = jax.jit(jax.vmap(terms))
     parts = [[np.asarray(x) for x in fn(qs[i:i + 500])] for i in range(0, qs.shape[0], 500)]
     minv, dg, ee, dist = (np.concatenate(xs) for xs in zip(*parts))
     worst = np.asarray(minv).max(0)
     # gradient ascent on each diagonal entry from its worst sample, inside the box
     for i in range(7):
         q = qs[int(np.argmax(np.asarray(minv)[:, i]))]
-        f = quick.jit(jax.value_and_grad(lambda x: jnp.linalg.inv(dynamics.mass_matrix(model, x))[i, i]))
+        f = jax.jit(jax.value_and_grad(lambda x: jnp.linalg.inv(dynamics.mass_matrix(model, x))[i, i]))
         for _ in range(30):
             val, g = f(q)
             worst[i] = max(worst[i], float(val))
@@ -198,8 +196,8 @@ def test_step_check_keeps_the_raw_margin_of_the_applied_reference_non_negative(l
     q0 = jnp.asarray([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
     obs = Obstacles(*(jnp.zeros(s) for s in ((0, 3), (0,), (0, 3), (0,), (0, 3), (0, 3), (0,))))
     checked = dataclasses.replace(structure, step_check=True)
-    upd = quick.jit(governor.update, static_argnums=1)
-    raw_of = quick.jit(lambda qv: dsm.margin(params, structure, q0, jnp.zeros(7), qv, obs).raw)
+    upd = jax.jit(governor.update, static_argnums=1)
+    raw_of = jax.jit(lambda qv: dsm.margin(params, structure, q0, jnp.zeros(7), qv, obs).raw)
     q_r = q0 + jnp.asarray([0.7, 1.0, 0.05, -0.1, -0.07, 1.1, 0.0])
     found = 0
     for lead in (0.02, 0.05, 0.07):  # q_v already ahead of the arm: the energy term binds
@@ -240,7 +238,7 @@ def test_sample_margin_covers_what_happens_between_prediction_samples(law):
     coarse = dataclasses.replace(st, sample_margin=True)
     fine_p = dataclasses.replace(params, dt_pred=params.dt_pred / 10)
     fine = dataclasses.replace(st, n_pred=500)
-    run = quick.jit(lambda p, s, qd, qv: dsm.predict(p, s, q, qd, qv, obs)[0], static_argnums=1)
+    run = jax.jit(lambda p, s, qd, qv: dsm.predict(p, s, q, qd, qv, obs)[0], static_argnums=1)
     bigger = 0
     for _ in range(4):
         qd = jnp.asarray(rng.normal(size=7) * 0.8)
@@ -277,8 +275,8 @@ def test_damping_for_level_holds_the_torque_level_and_is_the_largest_that_does(l
     lo, hi = np.asarray(params.q_min) + 0.15, np.asarray(params.q_max) - 0.15
     q_vs = rng.uniform(lo, hi, size=(12, 7))
     kp, kd0 = np.asarray(params.kp), np.asarray(params.kd)
-    torque_levels = quick.jit(jax.vmap(certificate.torque_levels, in_axes=(None, 0)))
-    mass_grav = quick.jit(lambda q: (dynamics.mass_matrix(params.model, q), dynamics.gravity(params.model, q)))
+    torque_levels = jax.jit(jax.vmap(certificate.torque_levels, in_axes=(None, 0)))
+    mass_grav = jax.jit(lambda q: (dynamics.mass_matrix(params.model, q), dynamics.gravity(params.model, q)))
     for gamma in (0.2, 0.3):
         kd = certificate.damping_for_level(params, q_vs, gamma)
         assert np.all(kd <= kd0) and np.any(kd < kd0), (gamma, kd)

@@ -12,8 +12,6 @@ from erg_jax.law.settings import default_params
 
 from mj_reference import gravity
 
-import quick
-
 CFG = robot.RobotConfig()
 P = default_params(CFG, jnp.float64)
 N_PRED = 100
@@ -57,7 +55,7 @@ def _state():
 def test_prediction_matches_mujoco_euler():
     q, qd, q_v = _state()
     ref_q, ref_qd, ref_tau, _, _ = _mujoco_prediction(q, qd, q_v)
-    ours = quick.jit(dsm.predicted_trajectory, static_argnums=1)(P, N_PRED, jnp.asarray(q), jnp.asarray(qd), jnp.asarray(q_v))
+    ours = jax.jit(dsm.predicted_trajectory, static_argnums=1)(P, N_PRED, jnp.asarray(q), jnp.asarray(qd), jnp.asarray(q_v))
     np.testing.assert_allclose(ours[0], ref_q, atol=1e-9, err_msg="q̂")
     np.testing.assert_allclose(ours[1], ref_qd, atol=1e-8, err_msg="q̂̇")
     np.testing.assert_allclose(ours[2], ref_tau, atol=1e-7, err_msg="τ̂")

@@ -10,8 +10,6 @@ from erg_jax.law import dynamics, robot
 
 from mj_reference import full_mass, separate_payload_model
 
-import quick
-
 CONFIGS = {
     "paper_point_payload": robot.RobotConfig(),
     "bare_arm": robot.RobotConfig(payload_mass=0.0),
@@ -43,7 +41,7 @@ def test_mass_bias_gravity_match_mujoco_float64(name):
     m = _mj_model(cfg)
     d = mujoco.MjData(m)
     model = dynamics.arm_model(cfg, jnp.float64)
-    terms = quick.jit(dynamics.dynamics_terms)
+    terms = jax.jit(dynamics.dynamics_terms)
     rng = np.random.default_rng(0)
     for q, qd in zip(*_random_states(rng, 20)):
         d.qpos[:], d.qvel[:] = q, qd
@@ -155,7 +153,7 @@ def test_spd_solve_matches_lapack_on_mass_matrices_and_random_spd():
     b = rng.normal(size=(len(a), 7)) * 10.0
     with dynamics.use_solver("cholesky"):
         assert dynamics.solver() == "cholesky"
-        x = np.asarray(quick.jit(jax.vmap(dynamics.spd_solve))(jnp.asarray(a), jnp.asarray(b)))
+        x = np.asarray(jax.jit(jax.vmap(dynamics.spd_solve))(jnp.asarray(a), jnp.asarray(b)))
         bad = np.diag([1.0, 1.0, -1.0, 1.0, 1.0, 1.0, 1.0])
         assert np.isnan(np.asarray(dynamics.spd_solve(jnp.asarray(bad), jnp.ones(7)))).any()
     ref = np.linalg.solve(a, b[..., None])[..., 0]
@@ -163,7 +161,7 @@ def test_spd_solve_matches_lapack_on_mass_matrices_and_random_spd():
     err = np.linalg.norm(x - ref, axis=1) / np.linalg.norm(ref, axis=1)
     assert np.all(err <= 1e-13 * cond + 1e-14), (err / cond).max()
     with dynamics.use_solver("lu"):
-        x_lu = np.asarray(quick.jit(jax.vmap(dynamics.spd_solve))(jnp.asarray(a), jnp.asarray(b)))
+        x_lu = np.asarray(jax.jit(jax.vmap(dynamics.spd_solve))(jnp.asarray(a), jnp.asarray(b)))
     np.testing.assert_allclose(x_lu, ref, rtol=1e-6)
     assert dynamics.solver() == ("lu" if jax.default_backend() == "cpu" else "cholesky")  # "auto"
     with pytest.raises(Exception, match="solver"):
@@ -191,7 +189,7 @@ def test_the_solvers_give_the_same_prediction_and_plant_steps_in_float64():
     out = {}
     for name in ("lu", "cholesky"):
         with dynamics.use_solver(name):
-            pred = quick.jit(lambda q, qd: dsm.predicted_trajectory(params, 100, q, qd, q_v))(q0, 0.1 * q0)
-            out[name] = (*pred, quick.jit(plant_run)(q0))
+            pred = jax.jit(lambda q, qd: dsm.predicted_trajectory(params, 100, q, qd, q_v))(q0, 0.1 * q0)
+            out[name] = (*pred, jax.jit(plant_run)(q0))
     for a, b in zip(out["lu"], out["cholesky"]):
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=0, atol=1e-9)

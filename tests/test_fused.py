@@ -15,8 +15,6 @@ from erg_jax.law import dsm, dynamics, fused, geometry, robot
 from erg_jax.law.params import Obstacles
 from erg_jax.law import settings as settings_lib
 
-import quick
-
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 
@@ -29,7 +27,7 @@ def test_terms_equal_the_array_form(cfg):
     jax.config.update("jax_enable_x64", True)
     model = dynamics.arm_model(cfg, jnp.float64)
     rng = np.random.default_rng(5)
-    run = quick.jit(fused.terms)  # the model traced: both robots share one compilation
+    run = jax.jit(fused.terms)  # the model traced: both robots share one compilation
     for _ in range(4):
         q, qd = jnp.asarray(rng.uniform(-2.5, 2.5, 7)), jnp.asarray(rng.uniform(-2.0, 2.0, 7))
         mass, coriolis, grav, points, twist = run(model, q, qd)
@@ -87,7 +85,7 @@ def test_margin_equals_the_array_form(margins_in_scan):
     out = {}
     for form in (False, True):
         s = dataclasses.replace(structure, margins_in_scan=margins_in_scan, elementwise=form)
-        out[form] = quick.jit(lambda q, qd, qv, s=s: dsm.margin(params, s, q, qd, qv, obstacles, velocities))(q, qd, q_v)
+        out[form] = jax.jit(lambda q, qd, qv, s=s: dsm.margin(params, s, q, qd, qv, obstacles, velocities))(q, qd, q_v)
     assert np.isfinite(np.asarray(out[False].terms)).any()
     np.testing.assert_allclose(np.asarray(out[True].terms), np.asarray(out[False].terms), rtol=0, atol=1e-9,
                                err_msg="DSM terms")

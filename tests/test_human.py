@@ -7,8 +7,6 @@ import numpy as np
 from erg_jax.law import dynamics, robot
 from erg_jax.sim import human
 
-import quick
-
 ROBOT_POINTS = np.asarray(dynamics.points(dynamics.arm_model(robot.RobotConfig(), jnp.float64), jnp.asarray(robot.Q0)))
 HP = human.default_human(ROBOT_POINTS, jnp.float64)
 DT = 0.002  # finer than the 100 Hz the controller sees, so speed peaks are not missed
@@ -17,7 +15,7 @@ N_STEPS = 2500  # 5 s
 
 def _batch(n, seed=0):
     keys = jax.random.split(jax.random.key(seed), n)
-    return quick.jit(jax.vmap(lambda k: human.sample(k, HP, N_STEPS, DT)))(keys)
+    return jax.jit(jax.vmap(lambda k: human.sample(k, HP, N_STEPS, DT)))(keys)
 
 
 def test_speed_caps_hold_over_thousands_of_samples():
@@ -67,7 +65,7 @@ def test_optional_parts_keep_caps_and_lengths():
         m = human.sample(k, HP, N_STEPS, DT, FULL)
         return m, human.parts(m, HP, FULL)
 
-    m, extra = quick.jit(jax.vmap(one))(keys)
+    m, extra = jax.jit(jax.vmap(one))(keys)
     speed = lambda x: np.linalg.norm(np.diff(np.asarray(x), axis=1), axis=-1) / DT  # noqa: E731
     hand = speed(extra["hand"]).max()
     assert hand <= 2.0, f"hand at {hand:.3f} m/s"
@@ -118,9 +116,9 @@ def test_sample_is_the_cube_map_at_the_keys_point_and_the_draws_as_before():
     from human_reference import sample_before_the_cube
 
     keys = jax.random.split(jax.random.key(11), 600)
-    now = quick.jit(jax.vmap(lambda k: human.sample(k, HP, 400, DT)))(keys)
-    before = quick.jit(jax.vmap(lambda k: sample_before_the_cube(k, HP, 400, DT)))(keys)
-    via = quick.jit(jax.vmap(lambda k: human.from_unit(human.point(k, HP), HP, 400, DT)))(keys)
+    now = jax.jit(jax.vmap(lambda k: human.sample(k, HP, 400, DT)))(keys)
+    before = jax.jit(jax.vmap(lambda k: sample_before_the_cube(k, HP, 400, DT)))(keys)
+    via = jax.jit(jax.vmap(lambda k: human.from_unit(human.point(k, HP), HP, 400, DT)))(keys)
     for name in ("family", "shoulder", "head"):
         np.testing.assert_array_equal(np.asarray(getattr(now, name)), np.asarray(getattr(before, name)), err_msg=name)
     for name in ("elbow", "wrist"):  # XLA fuses the two graphs differently: last-digit differences
@@ -141,9 +139,9 @@ def test_uniform_points_give_the_sampler_distribution_on_every_parameter():
 
     n, steps = 8000, 300
     u = np.random.default_rng(5).random((n, human.DIM))
-    a = quick.jit(jax.vmap(lambda x: human.draws(x, HP, steps, 0.01)))(jnp.asarray(u))
+    a = jax.jit(jax.vmap(lambda x: human.draws(x, HP, steps, 0.01)))(jnp.asarray(u))
     keys = jax.random.split(jax.random.key(6), n)
-    b = quick.jit(jax.vmap(lambda k: draws_before_the_cube(k, HP, steps, 0.01)))(keys)
+    b = jax.jit(jax.vmap(lambda k: draws_before_the_cube(k, HP, steps, 0.01)))(keys)
     a, b = ({k: np.asarray(v) for k, v in d.items()} for d in (a, b))
     fam_a, fam_b = a["family"], b["family"]
     table = np.stack([np.bincount(fam_a, minlength=4), np.bincount(fam_b, minlength=4)])
@@ -206,7 +204,7 @@ def test_the_speed_caps_hold_at_every_point_of_the_cube_by_construction():
     forced[:, 3] = fams
     forced[:, 9] = 1.0  # the fastest peak speed asked for
     pts = jnp.asarray(np.concatenate([u, corners, faces, forced]))
-    m = quick.jit(jax.vmap(lambda x: human.from_unit(x, HP, N_STEPS, DT, human.Body(hand=True))))(pts)
+    m = jax.jit(jax.vmap(lambda x: human.from_unit(x, HP, N_STEPS, DT, human.Body(hand=True))))(pts)
     speed = lambda x: np.linalg.norm(np.diff(np.asarray(x), axis=1), axis=-1) / DT  # noqa: E731
     hand = human.parts(m, HP, human.Body(hand=True))["hand"]  # held to the arm's cap too
     assert max(speed(m.wrist).max(), speed(m.elbow).max(), speed(hand).max()) <= 2.0

@@ -6,8 +6,6 @@ import numpy as np
 
 from erg_jax.law import dynamics, ik, robot
 
-import quick
-
 MODEL = dynamics.arm_model(robot.RobotConfig(), jnp.float64)
 LO, HI = jnp.asarray(robot.Q_MIN), jnp.asarray(robot.Q_MAX)
 
@@ -22,7 +20,7 @@ def _targets(seed, n):
 def test_random_reachable_poses_are_solved_and_failures_reported():
     pos, rot = _targets(seed=1, n=400)  # not the seed the defaults were chosen on
     inits = ik.starts(jnp.asarray(robot.Q0), LO, HI, jax.random.key(7))
-    res = quick.jit(jax.vmap(lambda p, r: ik.solve_multi(MODEL, p, r, inits, LO, HI)))(pos, rot)
+    res = jax.jit(jax.vmap(lambda p, r: ik.solve_multi(MODEL, p, r, inits, LO, HI)))(pos, rot)
     ok = np.asarray(res.success)
     # independent check of every claimed success and failure by forward kinematics
     kin = jax.vmap(lambda q: dynamics.kinematics(MODEL, q))(res.q)
@@ -41,7 +39,7 @@ def test_warm_start_tracks_a_moving_pose():
     q = jnp.asarray(robot.Q0)
     kin = dynamics.kinematics(MODEL, q)
     p, r = kin.flange, kin.rot[-1]
-    step = quick.jit(lambda q, p, r: ik.solve(MODEL, p, r, q, LO, HI, iterations=20))
+    step = jax.jit(lambda q, p, r: ik.solve(MODEL, p, r, q, LO, HI, iterations=20))
     for k in range(30):
         c, s = np.cos(0.02 * k), np.sin(0.02 * k)
         rz = jnp.asarray([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -63,7 +61,7 @@ def test_pick_and_place_sequences_are_seeded_in_their_boxes_and_solved():
     rot0 = dynamics.kinematics(MODEL, q0).rot[-1]
     f = jnp.asarray
     box = (f([0.45, -0.25, 0.25]), f([0.08, 0.08, 0.0]), f([0.45, 0.25, 0.25]), f([0.08, 0.08, 0.0]))
-    sample = quick.jit(jax.vmap(lambda k: scenarios.pick_and_place(k, 2, *box, 0.15, rot0, 0.5)))
+    sample = jax.jit(jax.vmap(lambda k: scenarios.pick_and_place(k, 2, *box, 0.15, rot0, 0.5)))
     pos, rot = sample(jax.random.split(jax.random.key(3), 8))
     again, _ = sample(jax.random.split(jax.random.key(3), 8))
     np.testing.assert_array_equal(np.asarray(pos), np.asarray(again))
@@ -78,7 +76,7 @@ def test_pick_and_place_sequences_are_seeded_in_their_boxes_and_solved():
     yaw = np.asarray(jax.vmap(jax.vmap(lambda r: ik.rotation_angle(r, rot0)))(rot))
     assert yaw.max() <= 0.5 + 1e-9
 
-    solve = quick.jit(jax.vmap(lambda p, r: scenarios.ik_sequence(MODEL, p, r, q0, LO, HI)))
+    solve = jax.jit(jax.vmap(lambda p, r: scenarios.ik_sequence(MODEL, p, r, q0, LO, HI)))
     qs, ok = solve(pos, rot)
     kin = jax.vmap(jax.vmap(lambda q: dynamics.kinematics(MODEL, q)))(qs)
     pos_err = np.linalg.norm(np.asarray(kin.flange - pos), axis=-1)
@@ -98,7 +96,7 @@ def test_an_unreachable_pose_in_a_plate_track_holds_the_previous_target():
     pos, rot = scenarios.plate_track(24, 0.01, [0.45, 0.0, 0.30], [0.10, 0.25, 0.05], 0.5, 0.25, rot0, 0.3)
     bad = 12
     pos[bad] = [2.0, 0.0, 0.5]  # 2 m away: beyond the arm's reach
-    qs, ok = quick.jit(scenarios.ik_track)(MODEL, jnp.asarray(pos), jnp.asarray(rot), q0, LO, HI)
+    qs, ok = jax.jit(scenarios.ik_track)(MODEL, jnp.asarray(pos), jnp.asarray(rot), q0, LO, HI)
     qs, ok = np.asarray(qs), np.asarray(ok)
     assert not ok[bad] and ok[:bad].all() and ok[bad + 1:].all(), ok
     np.testing.assert_array_equal(qs[bad], qs[bad - 1], err_msg="the unsolved pose keeps the previous target")

@@ -19,8 +19,6 @@ from erg_jax.law import dsm, kernel
 from erg_jax.law import settings as settings_lib
 from erg_jax.law.params import Obstacles
 
-import quick
-
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 
@@ -51,7 +49,7 @@ def single(law):
     unjitted function)."""
     params, structure, obstacles, velocities = law
     ours = _terms(params, dataclasses.replace(structure, kernel=True), obstacles, velocities)
-    return quick.jit(ours), quick.jit(_terms(params, structure, obstacles, velocities)), ours
+    return jax.jit(ours), jax.jit(_terms(params, structure, obstacles, velocities)), ours
 
 
 def test_one_arm_equals_the_array_form(single):
@@ -76,7 +74,7 @@ def test_nested_vmaps_equal_a_loop_of_single_calls(single):
     qds = jnp.asarray(0.5 * rng.standard_normal((3, 5, 7)))
     q_vs = q0[None] + 0.3 * jnp.asarray(rng.standard_normal((3, 7)))
     with kernel.use_block(4):
-        batched = quick.jit(jax.vmap(jax.vmap(one, in_axes=(0, 0, None)), in_axes=(0, 0, 0)))
+        batched = jax.jit(jax.vmap(jax.vmap(one, in_axes=(0, 0, None)), in_axes=(0, 0, 0)))
         ours = np.asarray(batched(qs, qds, q_vs))
     for i in range(3):
         for j in range(5):
@@ -113,7 +111,7 @@ def test_float32_kernel_stays_near_the_float64_law():
                               capsule_end=f([[0.60, 0.15, 0.40], [0.35, -0.2, 0.45]]), capsule_radius=f([0.05, 0.04]))
         velocities = jax.tree.map(lambda x: 0.3 * jnp.ones_like(x), obstacles)
         s = dataclasses.replace(structure, kernel=use_kernel)
-        fn = quick.jit(jax.vmap(_terms(params, s, obstacles, velocities)))
+        fn = jax.jit(jax.vmap(_terms(params, s, obstacles, velocities)))
         out[use_kernel] = np.asarray(fn(*(f(x) for x in states)), np.float64)
     assert np.isfinite(out[False]).all()
     np.testing.assert_allclose(out[True], out[False], rtol=1e-3, atol=1e-6, err_msg="float32 kernel vs float64")

@@ -20,8 +20,6 @@ from erg_jax.sim import rollout as simulate
 
 from mj_reference import full_mass, gaz_friction_np, gravity
 
-import quick
-
 T_ERG = 0.01
 EXP1 = pathlib.Path(__file__).resolve().parent.parent / "configs" / "exp1.toml"
 #: the base true robot: its payload (and payload inertia) differ from what is drawn
@@ -209,7 +207,7 @@ def _plant_steps(the_plant, step, n: int):
     return np.array(qs), np.array(qds)
 
 
-_step = quick.jit(lambda p, state, tau: p.step(state, tau)[0])
+_step = jax.jit(lambda p, state, tau: p.step(state, tau)[0])
 
 
 def _draws():
@@ -276,7 +274,7 @@ def test_apply_vmapped_equals_a_loop_and_jits():
     world = _world(plant.jax_plant(BASE, jnp.float64))
     one = lambda v: mismatch.apply(world, v, BASE, t_erg=T_ERG)  # noqa: E731
     batch = jax.vmap(one)({k: jnp.asarray(v) for k, v in values.items()})
-    jitted = quick.jit(one)
+    jitted = jax.jit(one)
     for s in range(3):
         single = one(_scenario(values, s))
         for (path, a), b, c in zip(jax.tree_util.tree_leaves_with_path(single), jax.tree.leaves(batch),

@@ -10,8 +10,6 @@ from erg_jax.law import dynamics, robot
 from erg_jax.sim import plant
 from erg_jax.law.params import Obstacles
 
-import quick
-
 PEOPLE = robot.PeopleGeometry(sphere_radius=(0.10,), capsule_radius=(0.05, 0.05), capsule_length=(0.29, 0.27))
 RADII = robot.SAFETY_SHIELD_RADII
 
@@ -51,9 +49,9 @@ def test_people_collide_and_forces_match_mujoco_c():
 
     state0 = the_plant.init(q0)
     assert len(the_plant.touch_adr) == 3
-    step = quick.jit(lambda s: the_plant.step(s, tau, obs))
+    step = jax.jit(lambda s: the_plant.step(s, tau, obs))
     state1, _, _ = step(state0)
-    ours = float(quick.jit(the_plant.contact_force)(state1))
+    ours = float(jax.jit(the_plant.contact_force)(state1))
 
     m = robot.load_mjmodel(robot.RobotConfig(), people=PEOPLE, link_radii=RADII)
     d = mujoco.MjData(m)
@@ -88,8 +86,8 @@ def test_people_collide_and_forces_match_mujoco_c():
 
     # moved away: no contact, zero force
     far = _obstacles([2.0, 0.0, 0.0], [[[2.0, 0.5, 0.0], [2.0, 0.5, 0.29]], [[2.0, 1.0, 0.0], [2.0, 1.27, 0.0]]])
-    state2, _, _ = quick.jit(lambda s: the_plant.step(s, tau, far))(state1)
-    assert float(quick.jit(the_plant.contact_force)(state2)) == 0.0
+    state2, _, _ = jax.jit(lambda s: the_plant.step(s, tau, far))(state1)
+    assert float(jax.jit(the_plant.contact_force)(state2)) == 0.0
 
 
 def test_quaternion_takes_z_onto_any_direction():

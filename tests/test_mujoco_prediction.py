@@ -17,8 +17,6 @@ from erg_jax.law import dsm, dynamics, robot
 from erg_jax.law import settings as settings_lib
 from erg_jax.sim import rollout as simulate
 
-import quick
-
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 Q0 = np.asarray([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
 
@@ -73,7 +71,7 @@ def test_every_update_equals_the_jax_prediction(overrides):
     ex = config.build(cfg, backend="jax")
     ref_ctl, mj_ctl = Controller(cfg.controller), Controller(cfg.controller, prediction="mujoco")
     plant, setup = ex.world.plant, ex.shape
-    step = quick.jit(lambda st, tau, obs: plant.step(st, jnp.asarray(tau), obs)[0])
+    step = jax.jit(lambda st, tau, obs: plant.step(st, jnp.asarray(tau), obs)[0])
     state = plant.init(ex.world.q0)
     for c in (ref_ctl, mj_ctl):
         c.reset(np.asarray(ex.world.q0))

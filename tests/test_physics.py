@@ -24,8 +24,6 @@ from erg_jax.sim import physics
 from erg_jax.sim import plant as plant_lib
 from erg_jax.sim import rollout as simulate
 
-import quick
-
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 Q0 = np.asarray([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
 
@@ -73,7 +71,7 @@ def _one_step(first_only):
     lagged = jnp.asarray(np.arange(n) % 2 == 0)
 
     def run(fn):
-        return quick.jit(jax.vmap(lambda *a: fn(plant, params, *a, obstacles)))(q, qd, q_v, prev, lagged)
+        return jax.jit(jax.vmap(lambda *a: fn(plant, params, *a, obstacles)))(q, qd, q_v, prev, lagged)
 
     return run, run(_array_step), (params, plant, obstacles, q)
 
@@ -149,7 +147,7 @@ def _workload_rollouts(extra: list[str]):
     def one(obs, key):
         return simulate.rollout(ex.params, dataclasses.replace(ex.world, obstacles=obs), key, ex.shape)
 
-    return base, jax.tree.map(np.asarray, quick.jit(jax.vmap(one))(tracks, keys))
+    return base, jax.tree.map(np.asarray, jax.jit(jax.vmap(one))(tracks, keys))
 
 
 @pytest.fixture(scope="module")
@@ -215,10 +213,10 @@ def test_gradient_refinement_differentiates_the_element_wise_forms(small_step):
     with pytest.raises(Exception, match="[Ll]inearization|differentiat|JVP|jvp"):
         jax.grad(loss(physics.step_kernel))(q[0])
     # jit matters: jnp.minimum's derivative (an equality test) was lost here under jit (fused.minimum)
-    ours = np.asarray(quick.jit(jax.grad(loss(physics.step)))(q[0]))
+    ours = np.asarray(jax.jit(jax.grad(loss(physics.step)))(q[0]))
     eps = 1e-6  # central differences of the array form, the 14 evaluations in one vmapped call
     xs = q[0][None] + eps * jnp.concatenate([jnp.eye(7), -jnp.eye(7)])
-    values = np.asarray(quick.jit(jax.vmap(loss(_array_step)))(xs))
+    values = np.asarray(jax.jit(jax.vmap(loss(_array_step)))(xs))
     want = (values[:7] - values[7:]) / (2 * eps)
     assert np.abs(want).max() > 1.0
     np.testing.assert_allclose(ours, want, rtol=1e-6, atol=1e-6)

@@ -12,8 +12,6 @@ from erg_jax.law.settings import default_params
 
 from mj_reference import pd_closed_loop
 
-import quick
-
 # q_v schedule at 100 Hz: two steps that saturate J6 for a while (τ demand > 12 N·m)
 Q_TARGET = np.array([0.72, 0.21, 0.05, -2.47, -0.07, 2.69, 0.75])
 N_STEPS = 1000  # 1 s at 1 kHz
@@ -42,7 +40,7 @@ CASES = {
 def _drive(the_plant, params, qv_schedule):
     # plant and params are closed over: flattening an mjx.Model on every call
     # of a jitted function costs ~1 s on a CPU, stepping it ~10 ms
-    step_fn = quick.jit(lambda state, q_v: _step(the_plant, params, state, q_v))
+    step_fn = jax.jit(lambda state, q_v: _step(the_plant, params, state, q_v))
     state = the_plant.init(jnp.asarray(robot.Q0))
     qs = [np.asarray(state.q)]
     saturated = False

@@ -11,8 +11,6 @@ from erg_jax.law import tracking
 from erg_jax.law.params import Obstacles
 from erg_jax.sim.rollout import perceived
 
-import quick
-
 T_ERG = 0.01
 
 
@@ -20,8 +18,8 @@ def test_velocity_is_numpys_least_squares_slope_over_the_last_window():
     rng = np.random.default_rng(0)
     xs = rng.normal(size=(14, 2, 3))
     state = tracking.init(jnp.zeros((2, 3)))
-    push = quick.jit(tracking.push)
-    vel = quick.jit(tracking.velocity, static_argnums=1)
+    push = jax.jit(tracking.push)
+    vel = jax.jit(tracking.velocity, static_argnums=1)
     for k in range(xs.shape[0]):
         state = push(state, jnp.asarray(xs[k]))
         got = np.asarray(vel(state, T_ERG))
@@ -53,7 +51,7 @@ def _tracks(n, v_sphere, v_cap):
 V_SPHERE, V_CAP = np.array([0.3, -0.2, 0.1]), np.array([-0.5, 0.4, 0.0])
 POSITIONS = ("sphere_center", "capsule_start", "capsule_end")
 RATES = (V_SPHERE, V_CAP, V_CAP)
-FIT = quick.jit(perceived, static_argnums=(3, 4, 5))
+FIT = jax.jit(perceived, static_argnums=(3, 4, 5))
 
 
 @pytest.mark.parametrize("delay", [0, 3])

@@ -11,8 +11,6 @@ from erg_jax.deploy import export
 from erg_jax.batch import cmaes, ranking, refine, tune
 from erg_jax.errors import ErgJaxError, InputError
 
-import quick
-
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 
@@ -141,8 +139,8 @@ def test_gradient_refinement_follows_a_finite_difference_checked_gradient(tmp_pa
     """With model error drawn (one compiled value-and-gradient for every check): the gradient
     through the whole closed loop is finite (zero vectors, q_v = q_r and an arm at rest, must not
     make it NaN: geometry.safe_norm; nor a switched-off DSM term's +inf, nor a torque margin
-    recomputed with other rounding: both were NaN compiled without LLVM's optimisation, as here,
-    before dsm._margin's inner where and fused.min_of) and agrees with central differences of the same program's
+    recomputed with other rounding: both made it NaN with the suite's unoptimised backend, see
+    conftest, until dsm._margin's inner where and fused.min_of) and agrees with central differences of the same program's
     values; the gradient path runs the same scenarios, people and draws as the batch (its value
     at the start is the search's best training objective); a step is kept only if it helps."""
     path = tmp_path / "p.toml"
@@ -151,8 +149,8 @@ def test_gradient_refinement_follows_a_finite_difference_checked_gradient(tmp_pa
     path.write_text(text)
     compiled, starts = [], []
 
-    def spied(f, _orig=refine.gradient_of):  # compiled as tests/quick.py says: a third of the compile time
-        compiled.append(_orig(f, quick.QUICK))
+    def spied(f, _orig=refine.gradient_of):
+        compiled.append(_orig(f))
         return lambda u: starts.append(u) or compiled[-1](u)
 
     monkeypatch.setattr(refine, "gradient_of", spied)

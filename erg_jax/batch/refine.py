@@ -68,13 +68,12 @@ def differentiable(ex):
     return dataclasses.replace(ex, shape=shape)
 
 
-def gradient_of(f, compiler_options: dict | None = None):
+def gradient_of(f):
     """The compiled value and gradient of ``f`` (one program for both: a test that checks
-    the gradient by finite differences evaluates the values with it too); ``compiler_options``:
-    XLA's options for its compile (``jax.jit``'s; None: the defaults)."""
+    the gradient by finite differences evaluates the values with it too)."""
     import jax
 
-    return jax.jit(jax.value_and_grad(f), compiler_options=compiler_options)
+    return jax.jit(jax.value_and_grad(f))
 
 
 def refine(pb, ex, tracks, keys, names, best, evaluate_population, say, draws=None) -> dict:
