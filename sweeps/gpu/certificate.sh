@@ -15,9 +15,11 @@ run() {  # name, then falsify arguments: into /tmp/falsify/<name>, packed as $OU
 }
 K='--set pd.kd=[8,8,8,5,1.078,0.8608,0.8276]'  # K_D,5..7 for a 0.3 J torque level on Exp 1's path (damping_for_level)
 M="--mismatch realistic --mismatch-seed 7"
-# ROWS picks a set (default: the one no lease has run yet). paper-kd: the law with the paper's K_D, run 2026-12-24
-# on an H200 (results/studies/falsify-exp3/*-2048-h200). kd03: the best certified combination of README "A static
-# guarantee" (0.6 s, the step check, K_D for 0.3 J), then the realistic model error, then 0.2 s with the same K_D.
+# ROWS picks a set. paper-kd: the law with the paper's K_D, run 2026-12-24 on an H200
+# (results/studies/falsify-exp3/*-2048-h200). kd03 (default): the best certified combination of README "A static
+# guarantee" (0.6 s, the step check, K_D for 0.3 J), then the realistic model error, then 0.2 s with the same K_D;
+# run 2026-12-24 on an H100 in three calls (the deadline cut the last two rows, rerun with --resume:
+# results/studies/falsify-exp3/*-2048-h100, gpu-2026-12-24-h100-log.txt).
 case ${ROWS:-kd03} in
 paper-kd)
   run cert-check-h06-nominal $C $L
