@@ -39,7 +39,7 @@ import jax.numpy as jnp
 from erg_jax.law import dynamics
 from erg_jax.law import robot as robot_lib
 
-__all__ = ["minimum", "maximum", "clip", "closed_loop", "step_lists", "closed_loop_margins", "terms", "terms_and_axes", "frames", "gravity", "state_margins",
+__all__ = ["minimum", "maximum", "min_of", "max_of", "clip", "closed_loop", "step_lists", "closed_loop_margins", "terms", "terms_and_axes", "frames", "gravity", "state_margins",
            "state_margin_list", "sample_slack_list", "closest_on_segment", "closest_segment_segment",
            "point_segment_distance", "segment_segment_distance"]
 
@@ -76,11 +76,15 @@ def min_of(x, axis: int = -1):
     return jnp.min(x, axis=axis)
 
 
+def _tangent_at(choose, x, t, axis):
+    """The tangent ``t`` at the element of ``x`` that ``choose`` (argmin, argmax) picks."""
+    return jnp.squeeze(jnp.take_along_axis(t, choose(x, axis=axis, keepdims=True), axis=axis), axis)
+
+
 @min_of.defjvp
 def _min_of_jvp(axis, primals, tangents):
     (x,), (t,) = primals, tangents
-    i = jnp.argmin(x, axis=axis, keepdims=True)
-    return jnp.min(x, axis=axis), jnp.squeeze(jnp.take_along_axis(t, i, axis=axis), axis)
+    return jnp.min(x, axis=axis), _tangent_at(jnp.argmin, x, t, axis)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
@@ -92,8 +96,7 @@ def max_of(x, axis: int = -1):
 @max_of.defjvp
 def _max_of_jvp(axis, primals, tangents):
     (x,), (t,) = primals, tangents
-    i = jnp.argmax(x, axis=axis, keepdims=True)
-    return jnp.max(x, axis=axis), jnp.squeeze(jnp.take_along_axis(t, i, axis=axis), axis)
+    return jnp.max(x, axis=axis), _tangent_at(jnp.argmax, x, t, axis)
 
 
 def clip(x, lo, hi):
