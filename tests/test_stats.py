@@ -32,6 +32,11 @@ def test_zero_of_32_by_hand():
     assert r["upper95_one_sided"] == pytest.approx(1 - 0.05 ** (1 / 32), rel=1e-12)
     assert abs(r["upper95_one_sided"] - 3 / 32) < 0.01
     assert stats.format_rate(r) == "0/32 [0.00, 0.11], ≤ 0.09"
+    # a rare rate keeps two significant digits of its upper end (the H100's 2/2048 printed [0.00, 0.00])
+    lo, hi = sp.beta.ppf(0.025, 2, 2047), sp.beta.ppf(0.975, 3, 2046)
+    assert stats.format_rate(stats.rate(2, 2048)) == f"2/2048 [{lo:.4f}, {hi:.4f}]" == "2/2048 [0.0001, 0.0035]"
+    assert stats.format_rate(stats.rate(0, 2048)) == "0/2048 [0.0000, 0.0018], ≤ 0.0015"
+    assert stats.format_rate(stats.rate(0, 10 ** 6)) == "0/1000000 [0.0000000, 0.0000037], ≤ 0.0000030"
     assert "upper95_one_sided" not in stats.rate(1, 32)
     with pytest.raises(ValueError, match="k = 3, n = 2"):
         stats.rate(3, 2)

@@ -83,8 +83,12 @@ def mean(x) -> dict:
 
 
 def format_rate(r: dict, digits: int = 2) -> str:
-    """``"3/32 [0.02, 0.25]"``; zero events add the one-sided bound: ``"0/32 [0.00, 0.11], ≤ 0.09"``."""
+    """``"3/32 [0.02, 0.25]"``; zero events add the one-sided bound: ``"0/32 [0.00, 0.11], ≤ 0.09"``.
+    An interval whose upper end would print as 0 at ``digits`` decimals gets the decimals that show
+    it to two significant digits: ``"2/2048 [0.0001, 0.0035]"``, not ``"[0.00, 0.00]"``."""
     lo, hi = r["ci95"]
+    if 0.0 < hi < 10.0 ** -digits:
+        digits = 1 - math.floor(math.log10(hi))
     s = f"{r['count']}/{r['n']} [{lo:.{digits}f}, {hi:.{digits}f}]"
     if r["count"] == 0 and "upper95_one_sided" in r:
         s += f", ≤ {r['upper95_one_sided']:.{digits}f}"
