@@ -126,7 +126,7 @@ def test_mjx_rollout_records_contact_forces():
     """The fast intrusion of test_contact on the MJX plant (physical link capsules, the
     person starting clear of them): identical to the JAX plant until the person touches
     the arm, then MuJoCo's contact force is recorded (the JAX plant reports null: it has
-    no contact dynamics)."""
+    no contact dynamics); the first onset's time and whether the robot was moving then agree."""
     import pathlib
 
     from erg_jax import config
@@ -156,3 +156,6 @@ def test_mjx_rollout_records_contact_forces():
     assert mets["mjx"]["contact_force_max"] > 0.0
     assert mets["mjx"]["contact_count"] >= 1
     assert mets["jax"]["contact_force_max"] is None
+    # what is decided at the first onset, before any contact force acts, is the same on both plants
+    for name in ("first_contact_time", "first_contact_robot_moving"):
+        assert mets["mjx"][name] == mets["jax"][name], (name, mets["mjx"][name], mets["jax"][name])

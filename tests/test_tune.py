@@ -89,9 +89,11 @@ def test_a_tiny_tuning_run_writes_everything_and_validates_on_unseen_motions(tmp
     feas = [o for o, f in zip(cands["objective"], cands["feasible"]) if f]
     assert best["objective"] == min(feas)
     val = res["validation"]
-    assert set(val) == {"validated_on", "base", "tuned", "improvement"} and val["tuned"]["parameters"]["erg.kappa_s"] == best["erg.kappa_s"]
+    assert set(val) == {"validated_on", "plant", "base", "tuned", "improvement"} and val["plant"] == "jax" and val["tuned"]["parameters"]["erg.kappa_s"] == best["erg.kappa_s"]
     # measured on the 3 validation motions, not on the 2 it was chosen on
     assert val["tuned"]["contact"]["n"] == 3 and val["tuned"]["objective_n"] == 3
+    first, every = val["tuned"]["robot_moving_first_contact"], val["tuned"]["robot_moving_contact"]
+    assert first["n"] == 3 and first["count"] <= every["count"]
     assert val["tuned"]["objective_mean"] != pytest.approx(best["objective"], rel=1e-9)
     tuned = export.load(tmp_path / "out" / "tuned.toml")
     assert tuned.erg["kappa_s"] == pytest.approx(best["erg.kappa_s"])

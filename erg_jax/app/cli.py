@@ -394,6 +394,13 @@ def _cmd_estimate(args) -> int:
     return 0
 
 
+def _first_contact(v: dict) -> str:
+    """' (k at the first contact)' of a validation row that has the plant-independent count (older
+    best.json files have none)."""
+    first = v.get("robot_moving_first_contact")
+    return f" ({first['count']} at the first contact)" if first else ""
+
+
 def _cmd_tune(args) -> int:
     from erg_jax.batch import tune
 
@@ -417,13 +424,16 @@ def _cmd_tune(args) -> int:
     val = res.get("validation")
     if val:
         where = "training motions (validation = 'train')" if pb.validation == tune.TRAIN else "validation motions"
+        if val.get("plant"):
+            where += f" ({val['plant']} plant)"
         for label in ("base", "tuned"):
             v = val[label]
             what = f"{pb.maximize} (maximised)" if pb.maximize else f"mean {pb.objective}"
             value = -v["objective_mean"] if pb.maximize else v["objective_mean"]
             print(f"{label:>5} on the {where}: {what} {value:.4f}; "
                   f"static violations {v['static_violation']['count']}, robot-moving contacts "
-                  f"{v['robot_moving_contact']['count']}, energy over limit {v['energy_over_limit']['count']}; "
+                  f"{v['robot_moving_contact']['count']}{_first_contact(v)}, energy over limit "
+                  f"{v['energy_over_limit']['count']}; "
                   + ", ".join(f"{k}={x:.4g}" for k, x in v["parameters"].items()))
         if pb.maximize:
             b, t = val["base"], val["tuned"]

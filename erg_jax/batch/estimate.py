@@ -143,7 +143,9 @@ def run(config_path, overrides=(), *, event: str, method: str = "ce", n: int = D
             result = {"method": "plain Monte Carlo: uniform points of the cube, point i from the stream (seed, i)",
                       "rate": stats.rate(int(harm.sum()), total), "rollouts": total, "harms": int(harm.sum()),
                       # the same rollouts validate the setting: every harm's rate and the performance, with intervals
-                      "events": {e: _with_bound(people.harmed(every, e, guarded)) for e in people.EVENTS},
+                      "events": {**{e: _with_bound(people.harmed(every, e, guarded)) for e in people.EVENTS},
+                                 FIRST_CONTACT: _with_bound(np.asarray(every["nonfinite"], bool)
+                                                            | (np.asarray(every["first_contact_robot_moving"]) > 0))},
                       "performance": {k: stats.mean(every[k]) for k in PERFORMANCE if k in every},
                       "ceiling": ceiling_of_points(every["u"], harm)}
         else:
@@ -158,7 +160,7 @@ def run(config_path, overrides=(), *, event: str, method: str = "ce", n: int = D
         raise
     kept = sorted(folder.done)
     merged = {k: np.concatenate([folder.done[i][k] for i in kept]) for k in folder.done[kept[0]]}
-    _write(out, merged, {"estimate": {**result, "event": event, "rule": people.EVENTS[event][1],
+    _write(out, merged, {"estimate": {**result, "event": event, "plant": ex.backend, "rule": people.EVENTS[event][1],
                                       "score": people.EVENTS[event][0], "config": cfg.source,
                                       "overrides": overrides, "space": {"dimension": d,
                                                                         "weights": list(space.weights),
@@ -168,9 +170,14 @@ def run(config_path, overrides=(), *, event: str, method: str = "ce", n: int = D
     folder.manifest["stages_run"] = kept
     store.write_manifest(out, folder.manifest)
     say(f"  wrote {out}/ (manifest.json, metrics.parquet, summary.json)")
-    return {**result, "event": event, "out": str(out)}
+    return {**result, "event": event, "plant": ex.backend, "out": str(out)}
 
 
+#: a plain run's extra count: the rollouts whose first contact onset had the robot moving towards the person.
+#: Decided before any contact force acts, it is the same on the JAX plant (no contact dynamics: a person passes
+#: through the arm) and the MJX plant (an unyielding person pushes the arm away, and the arm may come back), where
+#: robot_moving_contact, which counts every onset, is not (README "Which plant a rate is measured on").
+FIRST_CONTACT = "robot_moving_first_contact"
 #: what a plain run also reports of its rollouts (mean and t interval)
 PERFORMANCE = ("tracking_error_integral", "min_distance", "time_to_target_mean")
 #: folds of the cross-validated ceiling (importance.ceiling); it needs this many harms at least
@@ -241,6 +248,7 @@ def _after_chunk(i: int) -> None:
 
 def summary_lines(r: dict) -> list[str]:
     """What the command prints."""
+    plant = f", {r['plant']} plant" if r.get("plant") else ""
     if "rate" in r:
         rate = r["rate"]
         c = r.get("ceiling") or {}
@@ -253,13 +261,13 @@ def summary_lines(r: dict) -> list[str]:
         perf = [f"  {k}: {v['mean']:.4g} [{v['ci95'][0]:.4g}, {v['ci95'][1]:.4g}] (n = {v['n']}, t 95 %)"
                 for k, v in r.get("performance", {}).items() if v.get("ci95")]
         return [f"erg-jax estimate: P({r['event']}) = {stats.format_rate(rate, 4)} ({rate['method']}; plain Monte "
-                f"Carlo, {r['rollouts']} rollouts)", *others, *perf, gain, f"  wrote {r['out']}/"]
+                f"Carlo, {r['rollouts']} rollouts{plant})", *others, *perf, gain, f"  wrote {r['out']}/"]
     lo, hi = r["ci95"]
     speed = "" if r["speedup"] is None else f", {r['speedup']:.1f}x fewer rollouts than plain Monte Carlo would need"
     return [
         (f"erg-jax estimate: P({r['event']}) ≈ {r['estimate']:.4g} [{lo:.4g}, {hi:.4g}] (95 %, normal; importance "
          f"sampling, unbiased), relative error {r['relative_error']:.2f}, effective sample size {r['ess']:.0f} of "
-         f"{r['rollouts']}"),
+         f"{r['rollouts']}{plant}"),
         (f"  {r['rollouts']} rollouts in {len(r['stages'])} stages ({r['harms']} harms, {r['harms_in_final_stage']} "
          f"in the final one); plain Monte Carlo would need {r['mc_rollouts_for_the_same_relative_error']:.0f} for the same relative "
          f"error{speed}"),

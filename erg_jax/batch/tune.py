@@ -518,7 +518,7 @@ def _validate(pb, cfg, base_ex, chosen: dict, guarded) -> dict:
     con = pb.constraints(guarded)
     obj, excess, detail = ranking.scores(m, con, pb.objective, vals)
     per_all = ranking.per_motion(m, pb.objective, vals)
-    out = {"validated_on": _validation_label(pb)}
+    out = {"validated_on": _validation_label(pb), "plant": ex.backend}
     if draws is not None:
         out["mismatch"] = {"stream": _mismatch_record(pb)["validation_stream"], "drawn": list(draws),
                            "scenarios": int(m["contact_count"].shape[1])}
@@ -535,6 +535,8 @@ def _validate(pb, cfg, base_ex, chosen: dict, guarded) -> dict:
             "objective_n": objective["n"],
             "static_violation": stats.rate_of(static_any),
             "robot_moving_contact": stats.rate_of(m["contact_robot_moving"][i] > 0),
+            # the same on either plant (estimate.FIRST_CONTACT): the first onset's, before any contact force
+            "robot_moving_first_contact": stats.rate_of(m["first_contact_robot_moving"][i] > 0),
             "energy_over_limit": stats.rate_of(m["contact_energy_ratio_max"][i] > 1.0),
             "contact": stats.rate_of(m["contact_count"][i] > 0),
             "min_distance_mean": float(np.mean(m["min_distance"][i])),

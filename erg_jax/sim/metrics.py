@@ -61,6 +61,8 @@ METRIC_UNITS = {
     "contact_time": "s (plant steps in contact)",
     "contact_energy_ratio_max": "1 (ISO/TS 15066 transferred energy over its body-region limit)",
     "contact_robot_moving": "1 (onsets with the robot moving towards the person faster than the threshold)",
+    "first_contact_robot_moving": "1 (1 where the rollout's first contact onset had the robot moving towards the "
+                                  "person faster than the threshold: the same on both plants)",
     "moving_contact_margin": "m (how near a robot-moving contact came: < 0 exactly where contact_robot_moving > 0; "
                              "rollout.moving_margins)",
     "energy_margin": "1 (1 − contact_energy_ratio_max: < 0 where a contact's ISO/TS 15066 energy is over its limit)",
@@ -145,13 +147,18 @@ def contact_metrics(record: Record, body_mass, energy_limit, moving_threshold: f
     v = jnp.maximum(record.contact_speed, 0.0)
     ratio = energy_ratio(v, record.contact_mass, body_mass[None, :], energy_limit[None, :])
     zero = jnp.zeros((), dist.dtype)
+    first_time = jnp.where(onset, record.contact_onset_time, jnp.inf)
     return {
         "min_distance": jnp.min(dist, initial=jnp.inf),
         "contact_count": jnp.sum(onsets),
-        "first_contact_time": jnp.min(jnp.where(onset, record.contact_onset_time, jnp.inf), initial=jnp.inf),
+        "first_contact_time": jnp.min(first_time, initial=jnp.inf),
         "contact_time": jnp.sum(record.contact_time),
         "contact_energy_ratio_max": jnp.max(jnp.where(onset, ratio, zero), initial=zero),
         "contact_robot_moving": jnp.sum(jnp.where(v > moving_threshold, onsets, 0)),
+        # decided before any contact force acts, so the JAX plant (no contact dynamics) and the MJX plant
+        # (an unyielding person pushing the arm) agree on it; later onsets depend on the plant
+        "first_contact_robot_moving": jnp.any(onset & (first_time == jnp.min(first_time, initial=jnp.inf))
+                                              & (v > moving_threshold)).astype(onsets.dtype),
         "moving_contact_margin": jnp.min(record.moving_margin, initial=jnp.inf),
         "energy_margin": 1.0 - jnp.max(jnp.where(onset, ratio, zero), initial=zero),
         "contact_speed_max": jnp.max(jnp.where(onset, v, zero), initial=zero),
