@@ -135,6 +135,36 @@ def test_bad_problems_are_named(tmp_path):
     path.write_text(text.replace("count = 3", "count = 0"))
     with pytest.raises(ErgJaxError, match="validation.count = 0: must be a positive integer"):
         tune.load(path)
+    path.write_text(text.replace("[search]", '[constraints]\nrobot_moving = "first_onset"\n[search]'))
+    with pytest.raises(ErgJaxError, match=r"constraints.robot_moving = 'first_onset': must be one of "
+                                          r"\['every_onset', 'first_contact'\]"):
+        tune.load(path)
+
+
+def test_the_robot_moving_constraint_counts_the_onsets_it_names(tmp_path):
+    """[constraints] robot_moving: every_onset bounds the rate of scenarios with any robot-moving
+    onset, first_contact that of scenarios whose first onset was one, in ranking (the plain tuner)
+    and in racing's per-scenario harms alike; counted by hand on metrics where the two differ."""
+    from erg_jax.batch import racing
+
+    text = PROBLEM.format(base=ROOT / "configs" / "exp5.toml", method="cmaes")
+    every = np.array([[0, 2, 1, 0], [3, 0, 0, 0]])  # (P = 2 candidates, S = 4 scenarios)
+    first = np.array([[0, 1, 0, 0], [0, 0, 0, 0]])  # candidate 1's onset is a re-contact only
+    zeros = np.zeros((2, 4))
+    m = {"contact_count": every + 1, "contact_robot_moving": every, "first_contact_robot_moving": first,
+         "contact_energy_ratio_max": zeros, "nonfinite": zeros.astype(bool)}
+    for mode, want in (("every_onset", [[0.5, 0.25], [0.25, 0.0]]), ("first_contact", [[0.25, 0.0], [0.0, 0.0]])):
+        path = tmp_path / f"{mode}.toml"
+        path.write_text(text.replace("[search]", f'[constraints]\nrobot_moving = "{mode}"\nmax_robot_moving_rate = '
+                                                 f'0.25\n[search]'))
+        pb = tune.load(path)
+        assert pb.robot_moving == mode
+        total, parts = ranking.excess(m, pb.constraints([]))
+        rate, over = want
+        np.testing.assert_allclose(parts["robot_moving_rate"], rate)
+        np.testing.assert_allclose(total, over)
+        harmed = racing.rates_of(m, pb.rates([]))["robot_moving"]
+        np.testing.assert_array_equal(harmed, (every if mode == "every_onset" else first) > 0)
 
 
 def test_gradient_refinement_follows_a_finite_difference_checked_gradient(tmp_path, monkeypatch):

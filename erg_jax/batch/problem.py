@@ -15,7 +15,7 @@ import pathlib
 from erg_jax.batch import knobs, ranking, sections
 from erg_jax.batch.limits import FAIL_SAFE, STATIC
 from erg_jax.errors import ErgJaxError
-from erg_jax.fields import Checker, Field, Section, flag, integer, number, section, table, text
+from erg_jax.fields import Checker, Field, Section, choice, flag, integer, number, section, table, text
 from erg_jax.sim import mismatch as mismatch_lib
 
 __all__ = ["Problem", "load", "loads", "raw_base", "STATIC_SETS", "TRAIN", "OBJECTIVE", "CONSTRAINTS", "SEARCH"]
@@ -73,6 +73,10 @@ OBJECTIVE = Section("objective", "what the search minimises (a mean over the tra
 CONSTRAINTS = Section("constraints", "what makes a candidate feasible (Deb's rules: feasible first)", [
     text("static", "guarded", "guarded: the limits the DSM guards; fail_safe: the robot's reflex limits; all"),
     number("max_robot_moving_rate", 0.0, "1", "largest allowed rate of contacts with the robot moving", ge=0.0, le=1.0),
+    choice("robot_moving", "every_onset", tuple(ranking.ROBOT_MOVING),
+           "what counts as a robot-moving contact: every_onset (contact_robot_moving: any onset, re-contacts after "
+           "the person pushed the arm on the MJX plant included) or first_contact (first_contact_robot_moving: the "
+           "first onset only, the same on both plants; README \"Which plant a rate is measured on\")"),
     number("max_energy_over_limit_rate", 0.0, "1", "largest allowed rate of contacts over the ISO/TS 15066 energy",
            ge=0.0, le=1.0),
     number("max_static_rate", 0.0, "1", "with racing: largest allowed rate of scenarios with a static violation",
@@ -162,6 +166,7 @@ class Problem:
     adversary_keep: int = 2
     adversary_event: str = "robot_moving_contact"
     max_seconds: float = 0.0  # [search] max_seconds: the search's time limit (0: none)
+    robot_moving: str = "every_onset"  # [constraints] robot_moving: which onsets the robot-moving rate counts
     estimate: dict | None = None  # [estimate]: the chosen setting's harm rate by importance sampling, or None
 
     @property
@@ -172,14 +177,15 @@ class Problem:
     def constraints(self, guarded: list[str]) -> ranking.Constraints:
         """The problem's constraints, ``guarded`` being the limits its base config's DSM guards."""
         static = {"all": list(STATIC), "fail_safe": list(FAIL_SAFE)}.get(self.static, guarded)
-        return ranking.Constraints(tuple(static), self.max_robot_moving_rate, self.max_energy_rate)
+        return ranking.Constraints(tuple(static), self.max_robot_moving_rate, self.max_energy_rate,
+                                   ranking.ROBOT_MOVING[self.robot_moving])
 
     def rates(self, guarded: list[str]):
         """The racing constraints: each harm's largest allowed rate (bounded by exact upper 95 % bounds)."""
         from erg_jax.batch import racing
 
         return racing.Rates(self.constraints(guarded).static, self.max_static_rate, self.max_robot_moving_rate,
-                            self.max_energy_rate)
+                            self.max_energy_rate, ranking.ROBOT_MOVING[self.robot_moving])
 
 
 def raw_base(base, overrides) -> dict:
@@ -242,7 +248,7 @@ def loads(text_: str, source: str = "<problem>") -> Problem:
         mismatch=v["mismatch"], chunk=v["run"]["chunk"], max_static_rate=con["max_static_rate"],
         racing=search["racing"], race_start=search["race_start"], adversary=search["adversary"],
         adversary_keep=search["adversary_keep"], adversary_event=search["adversary_event"], estimate=v["estimate"],
-        max_seconds=search["max_seconds"],
+        max_seconds=search["max_seconds"], robot_moving=con["robot_moving"],
     )
 
 

@@ -59,6 +59,7 @@ class Rates:
     max_static: float = 0.0
     max_robot_moving: float = 0.0
     max_energy: float = 0.0
+    moving_metric: str = "contact_robot_moving"  # the metric that counts robot-moving contacts (ranking.ROBOT_MOVING)
 
     def maxima(self) -> dict[str, float]:
         return {"static": self.max_static, "robot_moving": self.max_robot_moving, "energy": self.max_energy}
@@ -70,7 +71,7 @@ def rates_of(m: dict, rates: Rates) -> dict[str, np.ndarray]:
     bad = np.asarray(m["nonfinite"], bool).copy()
     for k in rates.static:
         bad |= np.asarray(m[k]) > 0
-    return {"static": bad, "robot_moving": np.asarray(m["contact_robot_moving"]) > 0,
+    return {"static": bad, "robot_moving": np.asarray(m[rates.moving_metric]) > 0,
             "energy": np.asarray(m["contact_energy_ratio_max"]) > 1.0}
 
 

@@ -19,18 +19,24 @@ __all__ = ["Constraints", "rank", "excess", "per_motion", "scores", "DETAILS"]
 DETAILS = ("static_violations", "robot_moving_rate", "energy_over_limit_rate", "min_distance_mean", "min_dsm_mean")
 
 
+#: [constraints] robot_moving → the metric whose count > 0 is a robot-moving contact
+ROBOT_MOVING = {"every_onset": "contact_robot_moving", "first_contact": "first_contact_robot_moving"}
+
+
 @dataclasses.dataclass(frozen=True)
 class Constraints:
     """What makes a candidate feasible on its scenarios.
 
     static: the violation columns (``violation_*``) that must be 0 on every scenario;
     max_robot_moving_rate / max_energy_rate: the largest allowed fraction of scenarios with a
-    contact while the robot moves towards the person / over the ISO/TS 15066 energy limit.
+    contact while the robot moves towards the person / over the ISO/TS 15066 energy limit;
+    moving_metric: the metric that counts robot-moving contacts (a value of ROBOT_MOVING).
     A non-finite rollout always counts against its candidate."""
 
     static: tuple[str, ...]
     max_robot_moving_rate: float = 0.0
     max_energy_rate: float = 0.0
+    moving_metric: str = "contact_robot_moving"
 
 
 def rank(objective: np.ndarray, excess_: np.ndarray) -> np.ndarray:
@@ -48,7 +54,7 @@ def excess(m: dict, con: Constraints) -> tuple[np.ndarray, dict]:
     their bounds."""
     n = m["contact_count"].shape[0]
     static = sum(np.sum(m[k] > 0, axis=1) for k in con.static) if con.static else np.zeros(n)
-    moving = np.mean(m["contact_robot_moving"] > 0, axis=1)
+    moving = np.mean(m[con.moving_metric] > 0, axis=1)
     energy = np.mean(m["contact_energy_ratio_max"] > 1.0, axis=1)
     nonfinite = np.sum(m["nonfinite"], axis=1)
     total = (static + nonfinite + np.maximum(moving - con.max_robot_moving_rate, 0.0)

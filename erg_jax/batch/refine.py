@@ -17,7 +17,8 @@ from erg_jax.batch import knobs
 __all__ = ["smooth_objective", "differentiable", "gradient_of", "refine", "PIECEWISE_CONSTANT"]
 
 #: objectives without an informative gradient
-PIECEWISE_CONSTANT = ("time_to_target", "time_to_target_mean", "contact_count", "contact_robot_moving")
+PIECEWISE_CONSTANT = ("time_to_target", "time_to_target_mean", "contact_count", "contact_robot_moving",
+                      "first_contact_robot_moving")
 
 
 def smooth_objective(pb, ex, tracks, keys, names, draws=None):

@@ -456,6 +456,7 @@ class _Race:
         return {"rule": racing.__doc__.strip().split("\n\n")[1].replace("\n", " "),
                 "rates": {"max_static_rate": self.pb.max_static_rate,
                           "max_robot_moving_rate": self.pb.max_robot_moving_rate,
+                          "robot_moving": self.pb.robot_moving,
                           "max_energy_over_limit_rate": self.pb.max_energy_rate,
                           "bound": "exact one-sided 95 % (Clopper–Pearson) upper bounds over the training people x "
                                    "model error; a maximum of 0 allows no harm"},
