@@ -214,33 +214,47 @@ def test_the_harm_scores_of_summarize():
     np.testing.assert_allclose(float(out["energy_margin"]), 1.0 - 0.5 * mu * 0.25 / 1.3, rtol=1e-12)
 
 
-def test_first_contact_robot_moving_by_brute_force():
+def test_first_contact_robot_moving_and_its_margin_by_brute_force():
     """first_contact_robot_moving against a walk over hand-made records: 1 exactly where an onset
     at the earliest onset time (any primitive; ties included) had the robot moving towards the
-    person faster than the threshold; later robot-moving onsets do not count, and no contact is 0."""
+    person faster than the threshold; later robot-moving onsets do not count, and no contact is 0.
+    first_contact_moving_margin: the records' moving margins before the first onset's period and,
+    in it, of the first onsets (the others' clipped at 0); < 0 exactly where the first is 1 when
+    the margins are as rollout.moving_margins makes them (1 s · (threshold − v) at an onset, ≥ 0
+    outside)."""
+    from erg_jax.sim.rollout import MOVING_SCALE
+
     rng = np.random.default_rng(1)
     thr = 0.02
     n, k = 6, 3
     base = _record(np.zeros(n))
-    first = jax.jit(lambda rec: metrics.summarize(rec, jnp.asarray([0]), TOL, T_ERG)["first_contact_robot_moving"])
+    first = jax.jit(lambda rec: (lambda o: (o["first_contact_robot_moving"], o["first_contact_moving_margin"]))(
+        metrics.summarize(rec, jnp.asarray([0]), TOL, T_ERG)))
     ones = later = 0
     for trial in range(200):
         onsets = (rng.random((n, k)) < 0.25).astype(np.int32) * rng.integers(1, 3, (n, k))
         # onset times inside their period, on a coarse grid so that ties across primitives occur
         times = (np.arange(n)[:, None] + rng.integers(0, 3, (n, k)) / 3.0) * T_ERG
         speed = rng.choice([-0.1, 0.0, 0.019, 0.021, 0.3], (n, k))
+        margin = np.where(onsets > 0, MOVING_SCALE * (thr - speed), rng.choice([0.0, 0.003, 0.05, np.inf], (n, k)))
         f = jnp.asarray
         rec = Record(**{**vars(base), "contact_onsets": f(onsets), "contact_onset_time": f(times),
                         "contact_speed": f(speed), "contact_dist_min": f(np.zeros((n, k))),
-                        "contact_mass": f(np.full((n, k), 8.0)), "moving_margin": f(np.ones((n, k)))})
-        got = int(first(rec))
+                        "contact_mass": f(np.full((n, k), 8.0)), "moving_margin": f(margin)})
+        got, got_margin = (float(x) for x in first(rec))
         cells = [(times[i, j], speed[i, j]) for i in range(n) for j in range(k) if onsets[i, j] > 0]
         if not cells:
-            want = 0
+            want, want_margin = 0, margin.min()
         else:
             t0 = min(t for t, _ in cells)
             want = int(any(v > thr for t, v in cells if t == t0))
             later += int(not want and any(v > thr for _, v in cells))
+            p0 = min(i for i in range(n) for j in range(k) if onsets[i, j] > 0)
+            values = [margin[i, j] for i in range(p0) for j in range(k)]
+            values += [margin[p0, j] if onsets[p0, j] > 0 and times[p0, j] == t0 else max(margin[p0, j], 0.0)
+                       for j in range(k)]
+            want_margin = min(values)
         assert got == want, (trial, got, want)
+        assert got_margin == want_margin and (got_margin < 0) == bool(want), (trial, got_margin, want_margin)
         ones += want
     assert ones > 20 and later > 20, "the records must hold both kinds of first onset"

@@ -159,3 +159,4 @@ def test_mjx_rollout_records_contact_forces():
     # what is decided at the first onset, before any contact force acts, is the same on both plants
     for name in ("first_contact_time", "first_contact_robot_moving"):
         assert mets["mjx"][name] == mets["jax"][name], (name, mets["mjx"][name], mets["jax"][name])
+    assert (mets["mjx"]["first_contact_moving_margin"] < 0) == (mets["jax"]["first_contact_moving_margin"] < 0)

@@ -125,7 +125,7 @@ def test_plain_monte_carlo_estimate_is_the_falsifiers_random_rate(random_run, tm
     assert rm["upper95_one_sided"] == pytest.approx(sp.beta.ppf(0.95, k + 1, N - k) if k else 1 - 0.05 ** (1 / N))
     assert r["events"]["static"]["count"] == int(np.sum(people.harmed(
         {k: np.asarray(v) for k, v in a.items()}, "static", limits.guarded(config.load(EXP5, EXP5_TINY).erg["dsm"]))))
-    first = r["events"][estimate.FIRST_CONTACT]  # the plant-independent count, from the table's own column
+    first = r["events"]["robot_moving_first_contact"]  # the plant-independent count, from the table's own column
     assert first["count"] == int(np.sum(np.asarray(a["first_contact_robot_moving"]) > 0)) <= rm["count"]
     assert r["plant"] == "jax"
     x = np.asarray(a["tracking_error_integral"])

@@ -68,7 +68,8 @@ SCALES = {
     "violation_obstacle": 1.0,  # m
 }
 #: metrics that count updates: the same, but for one or two updates at a threshold
-COUNTED = {"standstill_fraction": 2 / 100, "contact_count": 0, "contact_robot_moving": 0, "nonfinite": 0}
+COUNTED = {"standstill_fraction": 2 / 100, "contact_count": 0, "contact_robot_moving": 0,
+           "first_contact_robot_moving": 0, "nonfinite": 0}
 
 
 def test_float32_evaluate_matches_float64_on_sampled_people():
@@ -123,11 +124,12 @@ def test_float32_evaluate_matches_float64_on_sampled_people():
     np.testing.assert_array_equal(lo["plant_margin_class"], hi["plant_margin_class"])
     # the harm score of a robot-moving contact, m: +inf (no sphere or capsule) in both at once, and with
     # the onsets on the same plant step (above) a max/min of metre-scale values: within the bound
-    h32, h64 = np.asarray(lo["moving_contact_margin"], np.float64), np.asarray(hi["moving_contact_margin"], np.float64)
-    np.testing.assert_array_equal(np.isinf(h32), np.isinf(h64))
-    assert np.isfinite(h64).any(), "the people must be seen by the harm score"
-    assert np.abs(h32[np.isfinite(h32)] - h64[np.isfinite(h64)]).max() <= bound
+    for score in ("moving_contact_margin", "first_contact_moving_margin"):
+        h32, h64 = np.asarray(lo[score], np.float64), np.asarray(hi[score], np.float64)
+        np.testing.assert_array_equal(np.isinf(h32), np.isinf(h64))
+        assert np.isfinite(h64).any(), f"the people must be seen by the harm score {score}"
+        assert np.abs(h32[np.isfinite(h32)] - h64[np.isfinite(h64)]).max() <= bound, score
     checked = set(SCALES) | set(COUNTED) | {"time_to_target", "min_wall_distance", "contact_force_max",
                                             "first_contact_time", "plant_margins", "plant_margin", "plant_margin_class",
-                                            "moving_contact_margin"}
+                                            "moving_contact_margin", "first_contact_moving_margin"}
     assert checked == set(hi), f"metrics not compared: {sorted(set(hi) ^ checked)}"

@@ -8,9 +8,9 @@
     erg-jax falsify CONFIG [--n N] [--method random|cmaes] [--seed S] [--robot nominal|true [--mismatch realistic]]
                     [--ranges FILE] [--population P] [--set key=value ...] [--tuned FILE] [--chunk C] [--out DIR]
                     [--resume] [--force]                               static worlds that break the guarded limits
-    erg-jax falsify CONFIG --people [--event robot_moving_contact|energy|static] [--mismatch realistic|none] ...
+    erg-jax falsify CONFIG --people [--event robot_moving_contact|robot_moving_first_contact|energy|static] [--mismatch realistic|none] ...
                                                                        people and model error searched for a harm
-    erg-jax estimate CONFIG --event robot_moving_contact|energy|static [--method ce|mc] [--n N] [--stages K]
+    erg-jax estimate CONFIG --event robot_moving_contact|robot_moving_first_contact|energy|static [--method ce|mc] [--n N] [--stages K]
                      [--seed S] [--mismatch realistic|none] [--tuned FILE] [--set key=value ...] [--out DIR]
                                                                        how often it harms someone: the rate, its interval
     erg-jax tune PROBLEM.toml [--out DIR] [--force | --resume]         search the knobs, export tuned.toml
@@ -46,6 +46,7 @@ import time
 
 from erg_jax import files
 from erg_jax.errors import ConfigError, ErgJaxError, InputError
+from erg_jax.batch.people import EVENTS as _EVENTS  # the harms (a light module: numpy only)
 
 __all__ = ["main"]
 
@@ -638,7 +639,7 @@ def main(argv=None) -> int:
     fz.add_argument("--people", action="store_true",
                     help="search people and model error (the person's 13 coordinates and the [mismatch] draws) "
                          "instead of static worlds, on the config's own scene, for --event")
-    fz.add_argument("--event", choices=["robot_moving_contact", "energy", "static"], default="robot_moving_contact",
+    fz.add_argument("--event", choices=list(_EVENTS), default="robot_moving_contact",
                     help="with --people: the harm searched for (its score is minimised; default robot_moving_contact)")
     fz.add_argument("--mismatch", choices=["realistic", "none"], default=None,
                     help="the model error drawn with each person or world (the REALISTIC preset, or none; default: "
@@ -655,7 +656,7 @@ def main(argv=None) -> int:
                                    "person replaced by sampled people)")
     es.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config value")
     es.add_argument("--tuned", metavar="FILE", help="control with this tuned.toml's setting (before any --set)")
-    es.add_argument("--event", required=True, choices=["robot_moving_contact", "energy", "static"],
+    es.add_argument("--event", required=True, choices=list(_EVENTS),
                     help="the harm whose probability is estimated")
     es.add_argument("--method", choices=["ce", "mc"], default="ce",
                     help="ce: adaptive importance sampling by the cross-entropy method (unbiased, with its effective "

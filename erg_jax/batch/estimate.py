@@ -143,9 +143,7 @@ def run(config_path, overrides=(), *, event: str, method: str = "ce", n: int = D
             result = {"method": "plain Monte Carlo: uniform points of the cube, point i from the stream (seed, i)",
                       "rate": stats.rate(int(harm.sum()), total), "rollouts": total, "harms": int(harm.sum()),
                       # the same rollouts validate the setting: every harm's rate and the performance, with intervals
-                      "events": {**{e: _with_bound(people.harmed(every, e, guarded)) for e in people.EVENTS},
-                                 FIRST_CONTACT: _with_bound(np.asarray(every["nonfinite"], bool)
-                                                            | (np.asarray(every["first_contact_robot_moving"]) > 0))},
+                      "events": {e: _with_bound(people.harmed(every, e, guarded)) for e in people.EVENTS},
                       "performance": {k: stats.mean(every[k]) for k in PERFORMANCE if k in every},
                       "ceiling": ceiling_of_points(every["u"], harm)}
         else:
@@ -173,11 +171,6 @@ def run(config_path, overrides=(), *, event: str, method: str = "ce", n: int = D
     return {**result, "event": event, "plant": ex.backend, "out": str(out)}
 
 
-#: a plain run's extra count: the rollouts whose first contact onset had the robot moving towards the person.
-#: Decided before any contact force acts, it is the same on the JAX plant (no contact dynamics: a person passes
-#: through the arm) and the MJX plant (an unyielding person pushes the arm away, and the arm may come back), where
-#: robot_moving_contact, which counts every onset, is not (README "Which plant a rate is measured on").
-FIRST_CONTACT = "robot_moving_first_contact"
 #: what a plain run also reports of its rollouts (mean and t interval)
 PERFORMANCE = ("tracking_error_integral", "min_distance", "time_to_target_mean")
 #: folds of the cross-validated ceiling (importance.ceiling); it needs this many harms at least

@@ -15,6 +15,11 @@ Each harm has a continuous score, < 0 exactly where the harm happened (:data:`EV
   robot_moving_contact  ``moving_contact_margin`` (m): a contact onset with the robot moving
                         towards the person faster than ``metrics.moving_threshold``
                         (``contact_robot_moving`` > 0; :func:`erg_jax.sim.rollout.moving_margins`)
+  robot_moving_first_contact
+                        ``first_contact_moving_margin`` (m): the same at the first onset only
+                        (``first_contact_robot_moving`` > 0), which is decided before any contact
+                        force acts and so is the same on both plants; later onsets depend on the
+                        plant (README "Which plant a rate is measured on")
   energy                ``energy_margin`` (1): an onset's ISO/TS 15066 energy over its limit
   static                ``guarded_margin`` (1): any limit the DSM guards exceeded on the plant
                         (contact with a person included where spheres or capsules are guarded),
@@ -39,6 +44,9 @@ __all__ = ["Space", "space", "pool", "mismatch_spec", "EVENTS", "scores", "harme
 EVENTS = {
     "robot_moving_contact": ("moving_contact_margin", "a contact onset with the robot moving towards the person faster "
                                                       "than metrics.moving_threshold (contact_robot_moving > 0)"),
+    "robot_moving_first_contact": ("first_contact_moving_margin", "the first contact onset with the robot moving "
+                                   "towards the person faster than metrics.moving_threshold "
+                                   "(first_contact_robot_moving > 0: the same on the JAX and MJX plants)"),
     "energy": ("energy_margin", "a contact onset whose ISO/TS 15066 energy is over its body region's limit "
                                 "(contact_energy_ratio_max > 1)"),
     "static": ("guarded_margin", "a limit the config's DSM guards exceeded at a 1 kHz plant step (contact with a "
@@ -68,6 +76,8 @@ def harmed(m: dict, event: str, guarded: list[str]) -> np.ndarray:
     bad = np.asarray(m["nonfinite"], bool).copy()
     if event == "robot_moving_contact":
         return bad | (np.asarray(m["contact_robot_moving"]) > 0)
+    if event == "robot_moving_first_contact":
+        return bad | (np.asarray(m["first_contact_robot_moving"]) > 0)
     if event == "energy":
         return bad | (np.asarray(m["contact_energy_ratio_max"]) > 1.0)
     for k in guarded:

@@ -65,6 +65,9 @@ METRIC_UNITS = {
                                   "person faster than the threshold: the same on both plants)",
     "moving_contact_margin": "m (how near a robot-moving contact came: < 0 exactly where contact_robot_moving > 0; "
                              "rollout.moving_margins)",
+    "first_contact_moving_margin": "m (moving_contact_margin up to and including the first contact onset's ERG period: "
+                                   "< 0 exactly where first_contact_robot_moving > 0, a sign the same on both plants; "
+                                   "its value may differ by the plant steps after the onset in that 10 ms period)",
     "energy_margin": "1 (1 − contact_energy_ratio_max: < 0 where a contact's ISO/TS 15066 energy is over its limit)",
     "contact_speed_max": "m/s",
     "contact_force_max": "N (MJX plant's contact solver; null on the JAX plant)",
@@ -148,17 +151,27 @@ def contact_metrics(record: Record, body_mass, energy_limit, moving_threshold: f
     ratio = energy_ratio(v, record.contact_mass, body_mass[None, :], energy_limit[None, :])
     zero = jnp.zeros((), dist.dtype)
     first_time = jnp.where(onset, record.contact_onset_time, jnp.inf)
+    t_first = jnp.min(first_time, initial=jnp.inf)
+    at_first = onset & (first_time == t_first)  # (T, K): the first onset (ties across primitives included)
+    # the moving margin before the first onset and at it: the periods before the first onset's, then in
+    # that period each primitive's own margin where its onset is a first one, else ≥ 0 (a later onset in the
+    # same 10 ms is no first contact; its steps before it were outside, d ≥ 0)
+    rows = jnp.arange(onset.shape[0])[:, None]
+    period = jnp.min(jnp.where(onset, rows, onset.shape[0]), initial=onset.shape[0])
+    mm = record.moving_margin
+    before = jnp.where(rows < period, mm, jnp.where((rows == period) & at_first, mm,
+                                                    jnp.where(rows == period, jnp.maximum(mm, 0.0), jnp.inf)))
     return {
         "min_distance": jnp.min(dist, initial=jnp.inf),
         "contact_count": jnp.sum(onsets),
-        "first_contact_time": jnp.min(first_time, initial=jnp.inf),
+        "first_contact_time": t_first,
         "contact_time": jnp.sum(record.contact_time),
         "contact_energy_ratio_max": jnp.max(jnp.where(onset, ratio, zero), initial=zero),
         "contact_robot_moving": jnp.sum(jnp.where(v > moving_threshold, onsets, 0)),
         # decided before any contact force acts, so the JAX plant (no contact dynamics) and the MJX plant
         # (an unyielding person pushing the arm) agree on it; later onsets depend on the plant
-        "first_contact_robot_moving": jnp.any(onset & (first_time == jnp.min(first_time, initial=jnp.inf))
-                                              & (v > moving_threshold)).astype(onsets.dtype),
+        "first_contact_robot_moving": jnp.any(at_first & (v > moving_threshold)).astype(onsets.dtype),
+        "first_contact_moving_margin": jnp.min(before, initial=jnp.inf),
         "moving_contact_margin": jnp.min(record.moving_margin, initial=jnp.inf),
         "energy_margin": 1.0 - jnp.max(jnp.where(onset, ratio, zero), initial=zero),
         "contact_speed_max": jnp.max(jnp.where(onset, v, zero), initial=zero),
