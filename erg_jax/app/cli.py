@@ -8,9 +8,9 @@
     erg-jax falsify CONFIG [--n N] [--method random|cmaes] [--seed S] [--robot nominal|true [--mismatch realistic]]
                     [--ranges FILE] [--population P] [--set key=value ...] [--tuned FILE] [--chunk C] [--out DIR]
                     [--resume] [--force]                               static worlds that break the guarded limits
-    erg-jax falsify CONFIG --people [--event robot_moving_contact|robot_moving_first_contact|energy|static] [--mismatch realistic|none] ...
+    erg-jax falsify CONFIG --people [--event EVENT] [--mismatch realistic|none] ...
                                                                        people and model error searched for a harm
-    erg-jax estimate CONFIG --event robot_moving_contact|robot_moving_first_contact|energy|static [--method ce|mc] [--n N] [--stages K]
+    erg-jax estimate CONFIG --event EVENT [--method ce|mc] [--n N] [--stages K]
                      [--seed S] [--mismatch realistic|none] [--tuned FILE] [--set key=value ...] [--out DIR]
                                                                        how often it harms someone: the rate, its interval
     erg-jax tune PROBLEM.toml [--out DIR] [--force | --resume]         search the knobs, export tuned.toml
@@ -29,7 +29,9 @@
     erg-jax study certification [--n 16] [--seed 5001] [--variants default|horizon|coarse|gains] [--exp1-window S]
                   [--update-repeats N]                                 what the certified terminal set costs
 
-(``rerun`` is an alias of ``replay``.) Configs are validated before anything
+(``rerun`` is an alias of ``replay``.) EVENT: robot_moving_contact (every onset),
+robot_moving_first_contact (the first onset only, the same on both plants), energy or
+static (:data:`erg_jax.batch.people.EVENTS`). Configs are validated before anything
 is compiled; a bad value exits with status 2 and a message naming the key,
 the value and what is allowed, and no results folder is written. Results
 are written to a temporary folder that is renamed into place only when
