@@ -53,6 +53,17 @@ def pytest_collection_modifyitems(config, items):
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: a file's tests keep their order
 
 
+@pytest.fixture
+def default_opt_env() -> dict:
+    """The environment of a child process that compiles at XLA's default optimisation level: for
+    the few tests whose programs run long rather than compile (a study of many rollouts runs about
+    4x slower at level 0), and that compare nothing bit for bit with the tests' own level-0 programs.
+    This checkout on its path; the compilation cache as the tests'."""
+    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if "xla_backend_optimization_level" not in f)
+    return {**os.environ, "XLA_FLAGS": flags, "ERG_JAX_TEST_XLA_OPT": "default",
+            "PYTHONPATH": os.path.dirname(os.path.dirname(os.path.abspath(__file__)))}
+
+
 #: Headless browsers the HTML report's test can drive (Debian's package `chromium`;
 #: ERG_JAX_BROWSER names another executable).
 BROWSERS = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")

@@ -10,14 +10,20 @@ import pytest
 from erg_jax.app import cli
 
 
-def test_velocity_dsm_gives_fewer_or_softer_contacts_on_fast_intrusions(tmp_path, capsys):
+def test_velocity_dsm_gives_fewer_or_softer_contacts_on_fast_intrusions(tmp_path, default_opt_env):
     """Issue 3: fewer *or* softer, on 32 seeded intrusions (seed 0 as the README's 64), cut to
     their first 3 s. Measured 2026-12-24: static 24/32 contacts, 4 with the robot moving, energy
     ratio 0.0165; velocity 25/32, none moving, 5.5e-6 (softer). With 16 of them neither variant
-    has a single robot-moving contact: no difference to see."""
-    assert cli.main(["study", "obstacle-motion", "--n", "32", "--seed", "0", "--duration", "3.0",
-                     "--out", str(tmp_path)]) == 0
-    printed = capsys.readouterr().out
+    has a single robot-moving contact: no difference to see. The command runs as a user runs it,
+    in its own process at XLA's default optimisation level (its 64 rollouts run long, not compile)."""
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-m", "erg_jax", "study", "obstacle-motion", "--n", "32", "--seed", "0",
+                           "--duration", "3.0", "--out", str(tmp_path)], env=default_opt_env, capture_output=True,
+                          text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    printed = done.stdout
     table = json.loads((tmp_path / "obstacle-motion-n32-seed0-controller-zero.json").read_text())["variants"]
     static, velocity = table["static"], table["velocity"]
     assert static["contact"]["n"] == 32 and static["contact"]["method"].startswith("Clopper–Pearson")
@@ -34,10 +40,15 @@ def test_velocity_dsm_gives_fewer_or_softer_contacts_on_fast_intrusions(tmp_path
     assert "Clopper–Pearson" in printed
 
 
-def test_exp2_mismatch_plants_carry_the_preset_and_paper_matches_a_plain_run(tmp_path, capsys):
+def test_exp2_mismatch_plants_carry_the_preset_and_paper_matches_a_plain_run(tmp_path, default_opt_env):
     """Issue 12 item 4, the plumbing (shortened to 3.6 s, nominal values only): each variant's
     true robot has its factor at the REALISTIC nominal value and nothing else changed (the
-    controller is the paper's), and the batched paper variant is a plain ``erg-jax run``."""
+    controller is the paper's), and the batched paper variant is a plain ``erg-jax run``. The
+    study runs in its own process at XLA's default optimisation level, the plain run in this one
+    at the tests' level 0: the same to 1e-9 m across the levels too."""
+    import subprocess
+    import sys
+
     import jax
     import numpy as np
 
@@ -46,8 +57,11 @@ def test_exp2_mismatch_plants_carry_the_preset_and_paper_matches_a_plain_run(tmp
     from erg_jax.law import robot
     from erg_jax.sim.mismatch import REALISTIC
 
-    assert cli.main(["study", "exp2-mismatch", "--quick", "--duration", "3.6", "--out", str(tmp_path / "s")]) == 0
-    printed = capsys.readouterr().out
+    done = subprocess.run([sys.executable, "-m", "erg_jax", "study", "exp2-mismatch", "--quick", "--duration", "3.6",
+                           "--out", str(tmp_path / "s")], env=default_opt_env, capture_output=True, text=True,
+                          timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    printed = done.stdout
     table = json.loads((tmp_path / "s" / "exp2-mismatch.json").read_text())
     variants = table["variants"]
     assert set(variants) == {"paper", "all nominal", *EXP2_FACTORS}
