@@ -452,11 +452,17 @@ def test_a_raced_run_with_its_adversary_resumes_with_the_hard_people_it_had_foun
     checkpoint, not searched again) and writes the uninterrupted run's candidates and race record."""
     path = tmp_path / "p.toml"
     path.write_text(RACING.format(base=ROOT / "configs" / "exp5.toml").replace(
-        "generations = 1", "generations = 2\nadversary = 4\nadversary_keep = 1"))
+        "generations = 1", "generations = 2\nadversary = 23\nadversary_keep = 1"))
     pb = tune.load(path)
     whole = tune.run(pb, tmp_path / "whole", quiet=True)
     race = whole["racing"]
-    assert [a["generation"] for a in race["adversaries"]] == [0] and race["adversaries"][0]["rollouts"] == 4
+    # the budget in rollouts: whole CMA-ES generations (the library's default population, 11 for the 13
+    # coordinates of a person) within 23
+    from erg_jax.batch import cmaes
+
+    lam = cmaes.default_population(13)
+    assert lam == 11 and [a["generation"] for a in race["adversaries"]] == [0]
+    assert race["adversaries"][0]["rollouts"] == 2 * lam
     assert len(race["hard_people"]) == 1 and race["generations"][1]["hard"] == 1
     calls, real, searched = [], tune._Race.generation, []
 

@@ -412,10 +412,11 @@ class _Race:
         params = evaluate.stack_params(self.ex.params, {knobs.knob_field(n): np.asarray([v]) for n, v in chosen.items()})
         lam = min(cmaes.default_population(space.dim), pb.adversary)
         search = cmaes.Search(space.dim, np.full(space.dim, 0.5), falsify.SIGMA0, lam, pb.seed * 1000 + gen)
-        us, scores, harmed = [], [], 0
-        while len(scores) + lam <= pb.adversary:
+        us, scores, harmed, spent = [], [], 0, 0
+        while spent + lam <= pb.adversary:  # whole CMA-ES generations within the budget of rollouts
             x = search.ask()
-            idx = 10**7 + gen * 10**4 + len(scores) + np.arange(lam)
+            idx = 10**7 + gen * 10**4 + spent + np.arange(lam)  # each rollout its own stream
+            spent += lam
             m = {k: np.asarray(v)[0] for k, v in space.evaluate(params, x, idx, chunk=pb.chunk).items()}
             s = people.scores(m, pb.adversary_event, self.guarded)
             harmed += int(people.harmed(m, pb.adversary_event, self.guarded).sum())
