@@ -256,6 +256,10 @@ def summary_lines(r: dict) -> list[str]:
         return [f"erg-jax estimate: P({r['event']}) = {stats.format_rate(rate, 4)} ({rate['method']}; plain Monte "
                 f"Carlo, {r['rollouts']} rollouts{plant})", *others, *perf, gain, f"  wrote {r['out']}/"]
     lo, hi = r["ci95"]
+    if not r["harms"]:  # no estimate to state: only the conservative bound, which at a small n says little
+        return [f"erg-jax estimate: P({r['event']}): no harm in {r['rollouts']} importance-sampled rollouts "
+                f"(effective sample size {r['ess']:.0f}{plant}); its conservative upper 95 % bound is {hi:.4g}",
+                f"  wrote {r['out']}/"]
     speed = "" if r["speedup"] is None else f", {r['speedup']:.1f}x fewer rollouts than plain Monte Carlo would need"
     return [
         (f"erg-jax estimate: P({r['event']}) ≈ {r['estimate']:.4g} [{lo:.4g}, {hi:.4g}] (95 %, normal; importance "

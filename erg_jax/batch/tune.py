@@ -484,8 +484,12 @@ def _estimate(pb, cfg, ex, chosen: dict, guarded, backend, say) -> dict:
 
     stages = importance.estimate(stage, space.dim, spec["n"], spec["stages"], spec["seed"])
     out = {**importance.summary(stages), "event": spec["event"], "rule": people.EVENTS[spec["event"]][1]}
-    say(f"  estimate: P({spec['event']}) ≈ {out['estimate']:.4g} [{out['ci95'][0]:.4g}, {out['ci95'][1]:.4g}] "
-        f"(importance sampling, {out['rollouts']} rollouts, ESS {out['ess']:.0f})")
+    if out["harms"]:
+        say(f"  estimate: P({spec['event']}) ≈ {out['estimate']:.4g} [{out['ci95'][0]:.4g}, {out['ci95'][1]:.4g}] "
+            f"(importance sampling, {out['rollouts']} rollouts, ESS {out['ess']:.0f})")
+    else:  # no estimate to state: only the conservative bound, which at a small n says little
+        say(f"  estimate: P({spec['event']}): no harm in {out['rollouts']} importance-sampled rollouts (ESS "
+            f"{out['ess']:.0f}); its conservative upper 95 % bound is {out['ci95'][1]:.4g}")
     return out
 
 
