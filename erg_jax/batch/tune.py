@@ -541,7 +541,7 @@ def _validate(pb, cfg, base_ex, chosen: dict, guarded) -> dict:
             "objective_n": objective["n"],
             "static_violation": stats.rate_of(static_any),
             "robot_moving_contact": stats.rate_of(m["contact_robot_moving"][i] > 0),
-            # the same on either plant (estimate.FIRST_CONTACT): the first onset's, before any contact force
+            # the same on either plant (people.EVENTS["robot_moving_first_contact"]): decided before any contact force
             "robot_moving_first_contact": stats.rate_of(m["first_contact_robot_moving"][i] > 0),
             "energy_over_limit": stats.rate_of(m["contact_energy_ratio_max"][i] > 1.0),
             "contact": stats.rate_of(m["contact_count"][i] > 0),
