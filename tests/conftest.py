@@ -156,3 +156,16 @@ def pytest_terminal_summary(terminalreporter):
     terminalreporter.write_line(
         f"XLA: {t['compiles']} compilations ({t['cache_hits']} of them from the persistent cache) taking "
         f"{t['compile_s']:.0f} s; tracing {t['trace_s']:.0f} s, lowering {t['lower_s']:.0f} s (summed over workers)")
+
+
+# ERG_JAX_TIMELINE=FILE: each test's worker, start and end (seconds since the epoch), one line each, to see how the
+# two workers' files line up and how long one idles at the end (SLOWEST_FIRST's order).
+if os.environ.get("ERG_JAX_TIMELINE"):
+    import time as _time
+
+    @pytest.hookimpl(hookwrapper=True)
+    def pytest_runtest_protocol(item, nextitem):
+        start = _time.time()
+        yield
+        with open(os.environ["ERG_JAX_TIMELINE"], "a") as f:
+            f.write(f"{os.environ.get('PYTEST_XDIST_WORKER', 'main')}\t{start:.2f}\t{_time.time():.2f}\t{item.nodeid}\n")
