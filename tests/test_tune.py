@@ -102,13 +102,23 @@ def test_a_tiny_tuning_run_writes_everything_and_validates_on_unseen_motions(tmp
     for f in ("pareto.csv", "pareto.png", "best.json", "manifest.json"):
         assert (tmp_path / "out" / f).stat().st_size > 0
     assert res["generations"] == {"run": 2, "planned": 2, "stopped": "completed"}
-    # a time limit already passed after generation 1: the search stops there, validated and exported all the same
+    assert not tune.checkpoint_path(tmp_path / "out").exists(), "a completed run removes its checkpoint"
+    uninterrupted = pq.read_table(tmp_path / "out" / "candidates.parquet").to_pydict()
+    # a time limit already passed after generation 1: the search stops there, validated and exported all the same,
+    # and its checkpoint stays, so --resume searches on (the limit counts each call's search) to the same candidates
     path.write_text(PROBLEM.format(base=ROOT / "configs" / "exp5.toml", method=method).replace(
         "generations = 2", "generations = 2\nmax_seconds = 1e-9"))
-    res = tune.run(tune.load(path), tmp_path / "out", force=True, quiet=True)
+    limited = tune.load(path)
+    res = tune.run(limited, tmp_path / "out", force=True, quiet=True)
     assert res["generations"] == {"run": 1, "planned": 2, "stopped": "max_seconds"}
     assert set(pq.read_table(tmp_path / "out" / "candidates.parquet").to_pydict()["generation"]) == {0}
     assert (tmp_path / "out" / "tuned.toml").is_file() and "validation" in res
+    state = json.loads((tune.checkpoint_path(tmp_path / "out") / "state.json").read_text())
+    assert state["generations_done"] == 1 and not state["search_complete"]
+    res = tune.run(limited, tmp_path / "out", resume=True, quiet=True)
+    assert res["generations"] == {"run": 2, "planned": 2, "stopped": "completed"}
+    assert pq.read_table(tmp_path / "out" / "candidates.parquet").to_pydict() == uninterrupted
+    assert not tune.checkpoint_path(tmp_path / "out").exists()
 
 
 def test_bad_problems_are_named(tmp_path):

@@ -87,8 +87,9 @@ SEARCH = Section("search", "how the free parameters are searched", [
     text("method", "cmaes", "cmaes (CMA-ES) or sobol (space-filling baseline)"),
     integer("population", 16, "candidates", "candidates per generation (CMA-ES: at least 4)", ge=4),
     integer("generations", 8, "", "generations", ge=1),
-    number("max_seconds", 0.0, "s", "stop after the first generation that ends past this many seconds of search "
-           "(0: no limit); best.json says where it stopped", ge=0.0),
+    number("max_seconds", 0.0, "s", "stop after the first generation that ends past this many seconds of this "
+           "call's search (0: no limit); best.json says where it stopped, and the checkpoint stays so that --resume "
+           "searches on", ge=0.0),
     integer("seed", 0, "", "seed of the search", ge=0),
     integer("refine_steps", 0, "steps", "Adam steps on the gradient from the best feasible candidate", ge=0),
     number("refine_lr", 0.02, "unit-cube units", "Adam step size", gt=0.0, le=1.0),
@@ -165,7 +166,7 @@ class Problem:
     adversary: int = 0  # [search] adversary: rollouts per generation of a people adversary (racing)
     adversary_keep: int = 2
     adversary_event: str = "robot_moving_contact"
-    max_seconds: float = 0.0  # [search] max_seconds: the search's time limit (0: none)
+    max_seconds: float = 0.0  # [search] max_seconds: each call's search time limit (0: none)
     robot_moving: str = "every_onset"  # [constraints] robot_moving: which onsets the robot-moving rate counts
     estimate: dict | None = None  # [estimate]: the chosen setting's harm rate by importance sampling, or None
 

@@ -121,7 +121,9 @@ def run(pb: Problem, out, *, force: bool = False, resume: bool = False, quiet: b
     again; CMA-ES is replayed from its seed with their stored rankings (each replayed
     generation must draw exactly its stored candidates, else the resume is refused), and the
     search goes on from the next, so a resumed run writes what an uninterrupted one would
-    have. The refinement, validation and estimate after the search are run again."""
+    have. The refinement, validation and estimate after the search are run again. A search
+    that ``max_seconds`` (this call's search time) stopped with generations left keeps its
+    checkpoint after writing ``out``, so ``resume`` searches on from the next generation."""
     import jax
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -157,6 +159,7 @@ def run(pb: Problem, out, *, force: bool = False, resume: bool = False, quiet: b
     base_vals = {n: knobs.knob_value(cfg, n) for n in names}
     raw = raw_base(pb.base, pb.overrides)
     rows, t0 = [], time.perf_counter()
+    t_call = t0  # max_seconds counts this call's search: a resumed run gets it again
     best = None
     race = _Race(pb, cfg, ex, keys, guarded, backend) if pb.racing else None
     done, complete, stored_u = 0, False, []
@@ -184,7 +187,7 @@ def run(pb: Problem, out, *, force: bool = False, resume: bool = False, quiet: b
         return np.array([r["objective"] for r in got]), np.array([r["constraint_excess"] for r in got])
 
     def last_generation(g):  # no generation follows g: the planned last, or past the time limit
-        return g >= pb.generations - 1 or bool(pb.max_seconds and time.perf_counter() - t0 > pb.max_seconds)
+        return g >= pb.generations - 1 or bool(pb.max_seconds and time.perf_counter() - t_call > pb.max_seconds)
 
     def evaluate_population(u, gen):
         nonlocal best
@@ -228,7 +231,8 @@ def run(pb: Problem, out, *, force: bool = False, resume: bool = False, quiet: b
         + f"; objective mean {pb.objective}")
     def out_of_time(g):  # after generation g: the time limit passed with generations left
         if last_generation(g) and g < pb.generations - 1:
-            say(f"  search stopped after generation {g + 1} of {pb.generations}: past max_seconds = {pb.max_seconds:g}")
+            say(f"  search stopped after generation {g + 1} of {pb.generations}: past max_seconds = {pb.max_seconds:g}; "
+                f"its checkpoint stays in {partial}/ (--resume searches on from generation {g + 2})")
             return True
         return False
 
@@ -258,9 +262,12 @@ def run(pb: Problem, out, *, force: bool = False, resume: bool = False, quiet: b
             checkpoint(x, g)
             if out_of_time(g):
                 break
-    if not complete and rows:
-        checkpoint(None, max(r["generation"] for r in rows), search_complete=True)
-    generations_run = 1 + max(r["generation"] for r in rows)
+    generations_run = 1 + max(r["generation"] for r in rows) if rows else 0
+    # stopped by the time limit with generations left, the search is not complete: its checkpoint stays after the
+    # results are written, so that --resume can search on (another max_seconds) and validate again
+    extendable = generations_run < pb.generations
+    if not complete and rows and not extendable:
+        checkpoint(None, generations_run - 1, search_complete=True)
 
     refinement = None
     if pb.refine_steps and best is not None:
@@ -300,10 +307,11 @@ def run(pb: Problem, out, *, force: bool = False, resume: bool = False, quiet: b
         files.write_json(tmp / "manifest.json", {
             "command": "erg-jax tune", "problem": pb.text, "mismatch": result["mismatch"], **provenance.stamp()},
             default=str)
-    if partial.exists():
+    if partial.exists() and not extendable:
         shutil.rmtree(partial)
     say(f"  wrote {out}/ (candidates.parquet, pareto.csv/png, best.json, "
-        + ("tuned.toml, " if result["exported"] else "") + "manifest.json)")
+        + ("tuned.toml, " if result["exported"] else "") + "manifest.json)"
+        + (f"; {partial}/ kept: --resume searches on" if extendable else ""))
     return result
 
 
