@@ -7,6 +7,7 @@ One small config and one compiled shape (chunks of 4 rollouts of 0.3 s) serve ev
 import dataclasses
 import json
 import pathlib
+import shutil
 
 import jax
 import jax.numpy as jnp
@@ -17,7 +18,7 @@ import pytest
 
 from erg_jax import config
 from erg_jax.app import cli, viz
-from erg_jax.batch import cube, evaluate, falsify, report, store, worlds
+from erg_jax.batch import cube, evaluate, falsify, replay, report, store, worlds
 from erg_jax.errors import ConfigError, ErgJaxError, InputError
 from erg_jax.law import dynamics, robot, settings
 from erg_jax.sim import metrics, rollout as simulate
@@ -405,5 +406,22 @@ def test_true_robot_worlds_with_drawn_model_error_equal_a_loop_of_single_rollout
         plain = single(ex.params, _world(ex, w, s), jax.random.key(s), ex.shape)
         changed.append(abs(float(np.asarray(plain.q)[-1, 1]) - float(np.asarray(rec.q)[-1, 1])))
     assert max(changed) > 1e-6, f"the drawn model error must change the rollouts: {changed}"
+    # replay as results folders are kept, without their chunks: world 1 rebuilt from its stream, its draw applied
+    shutil.rmtree(tmp_path / "true" / "chunks")
+    _, _, _, _, m = replay.replay(tmp_path / "true", 0, 1)
+    for name in ("plant_margin", "tracking_error_integral", "min_wall_distance"):
+        assert m[name] == pytest.approx(table[name][1], rel=1e-9, abs=1e-12), name
+    # the same world under another setting (a softer K_D): equal to that setting's own run of these worlds
+    kd = ["pd.kd=[4.0, 4.0, 4.0, 3.0, 1.0, 1.0, 0.5]"]
+    other = falsify.run(CONFIG, OVERRIDES + kd, n=n, method="random", seed=SEED, ranges=rng, chunk=n,
+                        out=tmp_path / "kd", quiet=True, robot="true", mismatch="realistic", mismatch_seed=5)
+    assert other["robot"] == "true"
+    want = pq.read_table(tmp_path / "kd" / "metrics.parquet").to_pydict()
+    _, _, _, _, m = replay.replay(tmp_path / "true", 0, 1, overrides=kd)
+    for name in ("plant_margin", "tracking_error_integral", "min_wall_distance"):
+        assert m[name] == pytest.approx(want[name][1], rel=1e-9, abs=1e-12), name
+    assert m["tracking_error_integral"] != pytest.approx(table["tracking_error_integral"][1], rel=1e-6)
+    with pytest.raises(ConfigError, match=r"erg.kappa_xx = 1.0: unknown key"):  # a bad key is named before anything is built
+        replay.replay(tmp_path / "true", 0, 1, overrides=["erg.kappa_xx=1.0"])
     with pytest.raises(InputError, match=r"--mismatch = 'realistic': needs --robot true"):
         falsify.run(CONFIG, OVERRIDES, n=2, out=tmp_path / "x", mismatch="realistic")

@@ -82,6 +82,8 @@ def test_random_mode_equals_a_loop_of_single_rollouts(cfg, space, random_run):
     _, _, _, _, m = replay.replay(out, 0, 5)
     assert m["min_distance"] == pytest.approx(table["min_distance"][5], rel=1e-9)
     assert m["harm_margin"] == pytest.approx(table["harm_margin"][5], rel=1e-9)
+    with pytest.raises(InputError, match=r"^--set = \['pd.kd=1'\]: .*not a falsifier's run of static worlds"):
+        replay.replay(out, 0, 5, overrides=["pd.kd=1"])
 
 
 def test_cmaes_people_search_stores_its_generations_and_resumes(tmp_path, monkeypatch):

@@ -4,6 +4,7 @@
     erg-jax sweep SWEEP.toml [--out DIR] [--resume] [--force] [--process I/N [--coordinator H:P]]   parameter sets × sampled people
     erg-jax report DIR [--html] [--max-robot-moving-rate R] ...        best settings, worst rollouts
     erg-jax replay DIR --param-set P --scenario S [--out DIR]          one rollout of a sweep, alone
+                   [--set key=value ...]                             (a falsifier's world under another setting)
     erg-jax viz DIR [--worst K] [--by METRIC] [--spawn]                rerun recordings of the worst
     erg-jax falsify CONFIG [--n N] [--method random|cmaes] [--seed S] [--robot nominal|true [--mismatch realistic]]
                     [--ranges FILE] [--population P] [--set key=value ...] [--tuned FILE] [--chunk C] [--out DIR]
@@ -345,7 +346,9 @@ def _cmd_replay(args) -> int:
         raise ErgJaxError(f"results folder {str(out)!r} exists: choose another --out or pass --force to replace it")
     from erg_jax import config as config_lib
 
-    ex, sc, key, rec, m = replay.replay(args.dir, args.param_set, args.scenario)
+    ex, sc, key, rec, m = replay.replay(args.dir, args.param_set, args.scenario, overrides=args.set or ())
+    if args.set:
+        m = {**m, "replayed_with": list(args.set)}  # not the run's own setting
     m = {**m, "geometry": config_lib.geometry(ex.config)}  # which robot judged
     with files.replace_folder(out) as tmp:
         report.write_timeseries(rec, tmp)
@@ -617,6 +620,9 @@ def main(argv=None) -> int:
     rr.add_argument("dir")
     rr.add_argument("--param-set", type=int, required=True)
     rr.add_argument("--scenario", type=int, required=True)
+    rr.add_argument("--set", action="append", metavar="KEY=VALUE",
+                    help="a falsifier's static world under another setting (repeatable), e.g. a margin: the same "
+                         "world and model error, judged as the run judged it")
     rr.add_argument("--out")
     rr.add_argument("--force", action="store_true")
     rr.set_defaults(fn=_cmd_replay)

@@ -15,17 +15,19 @@ import pathlib
 import numpy as np
 
 from erg_jax.batch import store
-from erg_jax.errors import ErgJaxError
+from erg_jax.errors import ErgJaxError, InputError
 from erg_jax.fields import Checker
 
 __all__ = ["replay"]
 
 
-def replay(folder, param_set: int, scenario: int, backend=None):
+def replay(folder, param_set: int, scenario: int, backend=None, overrides=()):
     """Re-simulate one rollout of a sweep's or a falsifier's folder alone, from
     its manifest: (experiment with this rollout's parameters, world (its drawn model error
     applied), key, record, metrics as JSON). The same setting and seed give the stored
-    metrics (tested)."""
+    metrics (tested). ``overrides`` (``--set`` strings; a falsifier's static worlds only):
+    the same world, start, references, obstacles and model error under another setting,
+    judged as the run judged it (what a margin does to a stored worst case)."""
     import jax
 
     from erg_jax.batch import evaluate, sections, sweep
@@ -33,12 +35,16 @@ def replay(folder, param_set: int, scenario: int, backend=None):
 
     folder = pathlib.Path(folder)
     man = store.manifest(folder, store.RESULTS + (store.ESTIMATE,))
+    overrides = list(overrides)
+    if overrides and not (man["command"] == store.FALSIFY and not man.get("people")):
+        raise InputError("--set", overrides, f"{folder} is not a falsifier's run of static worlds: replay under "
+                         "another setting is for those only (a sweep's setting is its parameter set)")
     if man["command"] == store.ESTIMATE:
         return _people(folder, man, param_set, scenario, backend)
     if man["command"] == store.FALSIFY:
         if man.get("people"):
             return _people(folder, man, param_set, scenario, backend)
-        return _falsify(folder, man, param_set, scenario, backend)
+        return _falsify(folder, man, param_set, scenario, backend, overrides)
     sw = sweep.loads(man["sweep"], man["sweep_file"])
     vals = {k: np.asarray(v) for k, v in man["parameters"].items()}
     n_params = len(next(iter(vals.values())))
@@ -60,15 +66,18 @@ def replay(folder, param_set: int, scenario: int, backend=None):
     return dataclasses.replace(ex, params=p), world, key, rec, m
 
 
-def _falsify(folder, man, param_set: int, scenario: int, backend=None):
+def _falsify(folder, man, param_set: int, scenario: int, backend=None, overrides=()):
     """World ``scenario`` of a falsifier's folder (``param_set`` must be 0: the config's own
     setting): as :func:`replay`, the metrics with the world's guarded_margin and violation.
-    The config file must still resolve to the recorded config."""
+    The config file must still resolve to the recorded config. A random run's world is
+    rebuilt from its stream where the chunk is gone (results folders are kept without their
+    chunks); ``overrides`` simulate it under another setting (the world built as the run built it)."""
     import jax
 
     from erg_jax import config
-    from erg_jax.batch import evaluate, worlds
+    from erg_jax.batch import cube, evaluate, worlds
     from erg_jax.sim import metrics, rollout
+    from erg_jax.sim import mismatch as mismatch_lib
     from erg_jax.sim.rollout import VIOLATIONS
 
     n = man["n"]
@@ -83,19 +92,30 @@ def _falsify(folder, man, param_set: int, scenario: int, backend=None):
     rng = worlds.RANGES.validate({k: v for k, v in man["ranges"].items() if v is not None}, Checker(f"{folder}/manifest.json"))
     layout = worlds.Layout(**{k: man["layout"][k] for k in ("references", "walls", "spheres", "capsules")})
     ex = config.experiment(cfg, backend or man["backend"])
+    sim = ex if not overrides else config.experiment(
+        config.load(man["config"], man["cleared"] + man["overrides"] + list(overrides)), backend or man["backend"])
     rows = man["plan"]["chunk"]
     i = scenario // rows
     path = store.chunk_path(folder, i)
-    if not path.is_file():
-        raise ErgJaxError(f"{path}: missing: world {scenario}'s chunk is not there; --resume the run")
-    data = store.read_chunk(path, min(rows, n - i * rows))
-    u = np.asarray(data["u"], np.float64)
+    if path.is_file():
+        u = np.asarray(store.read_chunk(path, min(rows, n - i * rows))["u"], np.float64)
+    elif man["method"] == "random":  # world k's point is the stream (seed, k)'s alone: no chunk needed
+        u = cube.streams(man["seed"], range(i * rows, min(n, (i + 1) * rows)), man["layout"]["dimension"])
+    else:
+        raise ErgJaxError(f"{path}: missing: world {scenario}'s chunk is not there (a CMA-ES run's worlds are kept "
+                          f"in its chunks only); --resume the run")
     u = np.concatenate([u, np.repeat(u[:1], rows - u.shape[0], axis=0)])  # the chunk as it was generated
     w = worlds.generator(ex, rng, layout)(u)
     j = scenario - i * rows
-    worlds = {k: w[k] for k in ("q0", "ref_q", "ref_start", "obstacles")}
-    world = evaluate.world_of(ex, None, {}, None, j, worlds)
+    own = {k: jax.tree.map(lambda x: x[j], w[k]) for k in ("q0", "ref_q", "ref_start", "obstacles")}
+    spec = man.get("mismatch")
+    drawn = {}
+    if spec:  # the world's model-error draw, as falsify.evaluate_worlds gives world k draw k (stream 0)
+        drawn = {k: jax.numpy.asarray(v)[0] for k, v in
+                 mismatch_lib.from_unit(spec, mismatch_lib.unit_at(spec, np.asarray([scenario]), 0), ex.t_erg).items()}
+    world = evaluate.world_with(sim, None, drawn, evaluate.true_robot(sim) if drawn else None, own)
     key = jax.random.key(scenario)
+    ex = sim
     rec = jax.jit(rollout.rollout, static_argnums=3)(ex.params, world, key, ex.shape)
     s = metrics.summarize(rec, w["ref_start"][j], cfg.metrics["target_tolerance"], ex.t_erg, None, None,
                           cfg.metrics["moving_threshold"])  # static obstacles: no body regions (as evaluate)
