@@ -45,6 +45,7 @@ class Margin:
     level: jax.Array
 
 
+@jax.jit  # traced once per input shapes: dynamics.kinematics says why
 def obstacle_distances(link_radii: jax.Array, pts: jax.Array, obstacles: Obstacles):
     """Signed surface distances of the arm (joint points ``pts`` (8, 3), link
     capsules of ``link_radii``) to each wall (Nw,), sphere (Ns,) and capsule (Nc,).

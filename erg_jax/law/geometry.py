@@ -69,6 +69,7 @@ def closest_on_segment(p: jax.Array, a: jax.Array, b: jax.Array) -> tuple[jax.Ar
     return lam, a + lam * ab
 
 
+@jax.jit  # traced once per input shapes: dynamics.kinematics says why
 def closest_segment_segment(
     p0: jax.Array, p1: jax.Array, q0: jax.Array, q1: jax.Array
 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:

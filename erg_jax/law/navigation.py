@@ -47,6 +47,7 @@ def _solve_sym3(a: jax.Array, b: jax.Array) -> jax.Array:
     return jnp.sum(adj * b[None, :], axis=-1) / det
 
 
+@jax.jit  # traced once per input shapes: dynamics.kinematics says why
 def damped_pinv_apply(jac: jax.Array, v: jax.Array, damping: jax.Array) -> jax.Array:
     """J† v with J† = Jᵀ (J Jᵀ + λ² I)⁻¹ for a (3, n) Jacobian; → 0 as J → 0."""
     jjt = jnp.sum(jac[:, None, :] * jac[None, :, :], axis=-1) + (damping**2) * jnp.eye(3, dtype=jac.dtype)
