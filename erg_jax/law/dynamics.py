@@ -126,8 +126,10 @@ class Kinematics:
 
 # Jitted, as are _body_terms, _velocity_product, geometry.closest_segment_segment, dsm.obstacle_distances and
 # navigation.damped_pinv_apply: pure functions that a rollout's trace calls many times (kinematics 8 times),
-# so each is traced once per input shapes and its jaxpr reused; XLA inlines the calls. Measured 2026-12-24 on
-# this 2-core CPU, Exp 6's rollout: tracing 1.3-2.0 s instead of 2.5-3.4 s, the results the same bits.
+# so each is traced once per input shapes and its jaxpr reused; XLA inlines the calls. Measured by hand on
+# 2026-12-24 on this 2-core CPU (three interleaved rounds with and without, Exp 6's 0.3 s rollout vmapped over
+# two people; no bench workload times tracing): tracing 1.3-2.0 s instead of 2.5-3.4 s, lowering and
+# compiling within the machine's noise, the rollout the same bits.
 @jax.jit
 def kinematics(model: ArmModel, q: jax.Array) -> Kinematics:
     """Forward kinematics. q: (7,) rad."""
