@@ -24,6 +24,7 @@ control law, ``erg_jax.law`` (one arm, pure functions on frozen pytrees)
   ``governor``    PD+g and the discrete q_v update
   ``tracking``    obstacle velocity from sensed positions
   ``ik``          flange-pose inverse kinematics
+  ``tracing``     the law's pure helpers jitted, so a trace reuses their jaxprs
 simulation, ``erg_jax.sim`` (the world the law is judged in)
   ``plant``       the simulated robot: MuJoCo's step in JAX, or MJX
   ``physics``     the rollout's 1 kHz plant step in element-wise scalar form (one arm per lane)
@@ -88,6 +89,7 @@ application, ``erg_jax.app``
   ``bench_controller``  ``bench --workload controller`` and ``certification``: the single-instance controller
   ``bench_layout``  ``bench --workload layout``: the compiled layouts side by side
   ``bench_prediction``  ``bench --workload prediction``: the DSM's prediction alone, in each form
+  ``bench_compile``  ``bench --workload compile``: a first call's trace, lowering and compile, side by side
   ``peers``       the internal model's dynamics beside mjx.forward and frax (``bench --workload peers``)
   ``hlo``         XLA's optimized HLO read as a table of its loops (kernels per iteration)
   ``profile``     where the evaluator's time goes on a GPU (kernels, flops, bytes)

@@ -211,3 +211,25 @@ def test_a_changing_number_of_obstacles_compiles_each_count_once(monkeypatch):
         np.testing.assert_array_equal(ctl.update(q, qd, q_r, _scene(kind, k)[0]),
                                       fresh.update(q, qd, q_r, _scene(kind, k)[0]))
     assert traced[(0, 2, 0)] == 2, "the fresh controller compiles for itself; the first one did not again"
+
+
+def test_the_compile_benchmarks_summary_is_each_variants_median_and_compares_bits_at_one_level():
+    """``bench --workload compile``'s summary of hand-made rows: medians by numpy, errors left out,
+    and the jitted rows' bits checked against the inlined rows of the same level only."""
+    from erg_jax.app import bench_compile
+
+    names = list(bench_compile.VARIANTS)
+    rows = []
+    for r, t in enumerate([1.0, 3.0, 2.0]):
+        for i, name in enumerate(names):
+            rows.append({"variant": name, "round": r, "trace_s": t + i, "lower_s": 0.5 * t, "compile_s": 10 * t,
+                         "run_s": t, "first_call_s": 12 * t, "q_end": 0.25 if name.startswith("default") else 0.5})
+    rows.append({"variant": names[0], "round": 3, "error": "killed"})
+    got = bench_compile.summarize(rows)
+    for i, name in enumerate(names):
+        assert got[name]["trace_s"] == 2.0 + i and got[name]["first_call_s"] == 24.0 and got[name]["rounds"] == 3
+    jitted = [n for n in names if "jitted" in n]
+    assert jitted and all(got[n]["same_bits_as_inlined"] for n in jitted)
+    assert all("same_bits_as_inlined" not in got[n] for n in names if n not in jitted)
+    rows[0]["q_end"] = 0.5  # the default level's jitted rollout differs from the default level's inlined one
+    assert not bench_compile.summarize(rows)[names[0]]["same_bits_as_inlined"]

@@ -5,7 +5,8 @@ dispatches): ``erg`` :mod:`~erg_jax.app.bench_erg` (the control law), ``sweep``
 :mod:`~erg_jax.app.bench_sweep` (the evaluator), ``controller`` and ``certification``
 :mod:`~erg_jax.app.bench_controller` (the single-instance controller), ``layout``
 :mod:`~erg_jax.app.bench_layout` (compiled layouts side by side), ``prediction``
-:mod:`~erg_jax.app.bench_prediction` (the DSM's prediction alone), ``peers``
+:mod:`~erg_jax.app.bench_prediction` (the DSM's prediction alone), ``compile``
+:mod:`~erg_jax.app.bench_compile` (a first call's trace, lowering and compile), ``peers``
 :mod:`~erg_jax.app.peers` (the dynamics beside other JAX codes); the data they run on is
 :mod:`~erg_jax.app.workloads`. Each writes ``results/bench/<date>-<device>[-<workload>].json``
 (:func:`result_path`), headed by where it came from (:func:`header`), after every figure.

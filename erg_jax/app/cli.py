@@ -23,7 +23,7 @@
                   [--erg-mode process|thread|inline|deterministic] [--priority auto|none|N]   the simulated arm in real time
     erg-jax franka --tuned FILE (--robot-ip IP | --dry-run) [--duration S] [--config CONFIG | --target Q]
                    [--erg-mode process|thread|inline] [--priority auto|none|N] [--log DIR]   a Panda through pylibfranka
-    erg-jax bench [--workload erg|sweep|controller|certification|layout|peers|prediction] [--out DIR]   benchmarks → results/bench/
+    erg-jax bench [--workload erg|sweep|controller|certification|layout|peers|prediction|compile] [--out DIR]   benchmarks → results/bench/
     erg-jax study obstacle-motion [--n 32] [--seed 0] [--controller-radii zero|physical]   a seeded comparison
     erg-jax study exp2-mismatch [--quick] [--duration S]               Exp 2 on a mismatched robot
     erg-jax study importance-ceiling --folder F                     what importance sampling could save (from plain runs)
@@ -79,11 +79,14 @@ def _cmd_run(args) -> int:
 
 
 def _cmd_bench(args) -> int:
-    from erg_jax.app import bench, bench_controller, bench_erg, bench_layout, bench_prediction, bench_sweep, peers
+    from erg_jax.app import bench, bench_compile, bench_controller, bench_erg, bench_layout, bench_prediction, bench_sweep, peers
 
     backends = bench.plant_backends(args.backends)  # a named error before anything compiles
     if args.batch is not None and any(b < 1 for b in args.batch):
         raise InputError("--batch", ",".join(map(str, args.batch)), "must be positive batch sizes, comma-separated")
+    if args.workload == "compile":
+        bench_compile.main(out_dir=pathlib.Path(args.out), rounds=2 if args.quick else 3, duration=args.duration or 0.3)
+        return 0
     if args.workload == "certification":
         bench_controller.certification_main(out_dir=pathlib.Path(args.out), repeats=200 if args.quick else 1000)
         return 0
@@ -537,14 +540,16 @@ def main(argv=None) -> int:
                    help="plant backends for the batched rollouts, comma-separated: jax,mjx (mjx needs a GPU "
                         "to compile in reasonable time)")
     b.add_argument("--mjx-duration", type=float, default=1.0, help="rollout length (s) for the mjx backend")
-    b.add_argument("--workload", choices=["erg", "sweep", "controller", "certification", "layout", "peers", "prediction"], default="erg",
+    b.add_argument("--workload", choices=["erg", "sweep", "controller", "certification", "layout", "peers", "prediction", "compile"], default="erg",
                    help="erg: the control law (ERG update, Exp 1 rollouts); sweep: the evaluator on the Exp 6-like "
                         "sweep workload against a loop of single rollouts; controller: the single-instance "
                         "controller's update and torque latency; certification: the update of the paper's "
                         "setting beside the certified ones (step check, sample margin), interleaved; layout: the "
                         "compiled layouts of the prediction side by side (equality, update latency, throughput); peers: the "
                         "internal model's dynamics (M, C qd, g, solve) beside mjx.forward and frax (if installed); prediction: "
-                        "the DSM's prediction alone in each prediction form (equality, predicted steps/s)")
+                        "the DSM's prediction alone in each prediction form (equality, predicted steps/s); compile: "
+                        "a first call's trace, lowering, compile and run, at XLA's default level and level 0, the "
+                        "law's helpers jitted and inlined, a fresh process per row")
     b.add_argument("--layouts", default=None,
                    help="layout: comma-separated names among lu, cholesky, elementwise, kernel, physics, "
                         "kernel/elementwise, kernel/kernel (default: all; on a CPU all but the Pallas kernels' three, which "
@@ -554,7 +559,7 @@ def main(argv=None) -> int:
                         "(array, elementwise, kernel; default array), each optionally with '/' and a "
                         "plant.physics_form (array, elementwise, kernel), e.g. kernel/kernel")
     b.add_argument("--duration", type=float, default=None,
-                   help="rollout length (s) for --workload sweep (default 10) and layout (default 1)")
+                   help="rollout length (s) for --workload sweep (default 10), layout (default 1) and compile (default 0.3)")
     b.set_defaults(fn=_cmd_bench)
     st = sub.add_parser("study", help="obstacle-motion: the static and velocity obstacle models of the DSM on seeded "
                                       "intrusions; exp2-mismatch: Exp 2's wall on a realistically mismatched robot")

@@ -17,7 +17,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from erg_jax.law import certificate, dynamics, fused, geometry, kernel
+from erg_jax.law import certificate, dynamics, fused, geometry, kernel, tracing
 from erg_jax.law.params import DSM_TERMS, Obstacles, Params, LawStructure
 
 __all__ = ["Margin", "margin", "closed_loop", "window_margin", "Window", "window_margins", "constraint_margins", "state_margins",
@@ -45,7 +45,7 @@ class Margin:
     level: jax.Array
 
 
-@jax.jit  # traced once per input shapes: dynamics.kinematics says why
+@tracing.once
 def obstacle_distances(link_radii: jax.Array, pts: jax.Array, obstacles: Obstacles):
     """Signed surface distances of the arm (joint points ``pts`` (8, 3), link
     capsules of ``link_radii``) to each wall (Nw,), sphere (Ns,) and capsule (Nc,).

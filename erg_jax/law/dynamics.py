@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from erg_jax.law import robot as robot_lib
+from erg_jax.law import tracing
 
 __all__ = [
     "ArmModel",
@@ -124,13 +125,7 @@ class Kinematics:
         return jnp.concatenate([self.origin, self.flange[..., None, :]], axis=-2)
 
 
-# Jitted, as are _body_terms, _velocity_product, geometry.closest_segment_segment, dsm.obstacle_distances and
-# navigation.damped_pinv_apply: pure functions that a rollout's trace calls many times (kinematics 8 times),
-# so each is traced once per input shapes and its jaxpr reused; XLA inlines the calls. Measured by hand on
-# 2026-12-24 on this 2-core CPU (three interleaved rounds with and without, Exp 6's 0.3 s rollout vmapped over
-# two people; no bench workload times tracing): tracing 1.3-2.0 s instead of 2.5-3.4 s, lowering and
-# compiling within the machine's noise, the rollout the same bits.
-@jax.jit
+@tracing.once  # traced once per input shapes, its jaxpr reused: erg_jax.law.tracing
 def kinematics(model: ArmModel, q: jax.Array) -> Kinematics:
     """Forward kinematics. q: (7,) rad."""
     c, s = jnp.cos(q), jnp.sin(q)
@@ -187,7 +182,7 @@ def ee_jacobian(model: ArmModel, q: jax.Array, kin: Kinematics | None = None) ->
     return jnp.concatenate([lin, kin.axes.T], axis=0)
 
 
-@jax.jit  # traced once per input shapes: dynamics.kinematics says why
+@tracing.once
 def _body_terms(model: ArmModel, kin: Kinematics):
     mask = jnp.asarray(_BODY_MASK, kin.rot.dtype)
     com_w = kin.origin + _mv(kin.rot, model.com)  # (7, 3)
@@ -208,7 +203,7 @@ def _gravity(model, jv):
     return -jnp.einsum("b,bki,k->i", model.mass, jv, model.gravity)
 
 
-@jax.jit  # traced once per input shapes: dynamics.kinematics says why
+@tracing.once
 def _velocity_product(model, kin, com_w, jv, jw, inertia_w, mask, qd):
     axes, origin = kin.axes, kin.origin
     omega = jnp.cumsum(axes * qd[:, None], axis=0)  # (7, 3): ω of bodies 1..7

@@ -13,6 +13,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from erg_jax.law import tracing
+
 __all__ = [
     "safe_norm",
     "closest_on_segment",
@@ -69,7 +71,7 @@ def closest_on_segment(p: jax.Array, a: jax.Array, b: jax.Array) -> tuple[jax.Ar
     return lam, a + lam * ab
 
 
-@jax.jit  # traced once per input shapes: dynamics.kinematics says why
+@tracing.once
 def closest_segment_segment(
     p0: jax.Array, p1: jax.Array, q0: jax.Array, q1: jax.Array
 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
