@@ -233,3 +233,11 @@ def test_the_compile_benchmarks_summary_is_each_variants_median_and_compares_bit
     assert all("same_bits_as_inlined" not in got[n] for n in names if n not in jitted)
     rows[0]["q_end"] = 0.5  # the default level's jitted rollout differs from the default level's inlined one
     assert not bench_compile.summarize(rows)[names[0]]["same_bits_as_inlined"]
+
+
+def test_the_compile_benchmark_names_a_bad_duration_before_it_starts_a_process(capsys, monkeypatch):
+    import subprocess
+
+    monkeypatch.setattr(subprocess, "run", lambda *a, **k: pytest.fail("a process was started"))
+    assert cli.main(["bench", "--workload", "compile", "--duration", "-1"]) == 2
+    assert "--duration = -1.0: must be a positive rollout length in seconds" in capsys.readouterr().err

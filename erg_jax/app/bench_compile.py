@@ -67,7 +67,16 @@ def child(duration: float) -> dict:
 
 
 def main(out_dir: pathlib.Path = pathlib.Path("results/bench"), rounds: int = 3, duration: float = 0.3) -> dict:
-    """``rounds`` interleaved rounds of every variant, each row a fresh process."""
+    """``rounds`` interleaved rounds of every variant, each row a fresh process. A bad ``rounds`` or
+    ``duration`` is named before any process starts."""
+    from erg_jax.app import workloads
+    from erg_jax.errors import InputError
+
+    if not (isinstance(rounds, int) and rounds >= 1):
+        raise InputError("rounds", rounds, "must be a whole number of rounds, at least 1")
+    if not duration > 0:
+        raise InputError("--duration", duration, "must be a positive rollout length in seconds")
+    workloads.sweep_config("float64", duration)  # the workload's config checked here, before any process starts
     result = {**bench.header(),
               "workload": f"the sweep workload's rollout ({duration:g} s, float64, JAX plant, 8 DSM terms, a wall, the "
                           f"head sphere, two arm capsules, link capsules) vmapped over 2 sampled people: its first "

@@ -11,7 +11,7 @@ import contextlib
 import dataclasses
 import pathlib
 
-__all__ = ["EXP6_CONFIG", "START_Q", "HEAD", "ARMS", "WALL", "SWEEP_OVERRIDES", "sweep_experiment", "Layout",
+__all__ = ["EXP6_CONFIG", "START_Q", "HEAD", "ARMS", "WALL", "SWEEP_OVERRIDES", "sweep_experiment", "sweep_config", "Layout",
            "LAYOUTS"]
 
 #: the config every Exp 6 workload reads (the controller's settings, the sweep's base)
@@ -45,9 +45,17 @@ def sweep_experiment(dtype: str, backend: str, duration: float = 10.0, overrides
     :data:`SWEEP_OVERRIDES`, e.g. a :class:`Layout`'s."""
     from erg_jax import config as config_lib
 
+    return config_lib.build(sweep_config(dtype, duration, overrides), backend=backend)
+
+
+def sweep_config(dtype: str, duration: float = 10.0, overrides=()):
+    """The config of :func:`sweep_experiment`, loaded and checked (a bad value is named here, before
+    anything is built or compiled)."""
+    from erg_jax import config as config_lib
+
     over = [o for o in SWEEP_OVERRIDES if not o.startswith("scenario.duration")] + [
         f"scenario.duration={duration}", f"plant.dtype='{dtype}'", *overrides]
-    return config_lib.build(config_lib.load(EXP6_CONFIG, over), backend=backend)
+    return config_lib.load(EXP6_CONFIG, over)
 
 
 @dataclasses.dataclass(frozen=True)
