@@ -41,13 +41,12 @@ def child(duration: float) -> dict:
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    from erg_jax import config as config_lib
     from erg_jax.app import workloads
     from erg_jax.sim import rollout as simulate
 
     t0 = time.perf_counter()
     ex = workloads.sweep_experiment("float64", "jax", duration=duration)
-    from erg_jax import config as config_lib
-
     keys = jax.random.split(jax.random.key(3), 2)
     ex, tracks = config_lib.with_people(ex, keys)
     built = time.perf_counter()

@@ -356,7 +356,9 @@ def _cmd_replay(args) -> int:
     with files.replace_folder(out) as tmp:
         report.write_timeseries(rec, tmp)
         report.plot_rollout(rec, tmp / "plot.png",
-                            title=f"{args.dir}: parameter set {args.param_set}, scenario {args.scenario}")
+                            title=f"{args.dir}: parameter set {args.param_set}, scenario {args.scenario}"
+                            + (f"\nreplayed with --set {', '.join(x.split('=', 1)[0] for x in args.set)} (values: "
+                               "metrics.json, replayed_with)" if args.set else ""))
         _write_json(tmp / "metrics.json", m)
     _print_metrics(m)
     print(f"wrote {out}/")
