@@ -69,6 +69,40 @@ def _point_capsule(x, a, b, r):
     return np.linalg.norm(x - (a + t[:, None] * ab), axis=1) - r
 
 
+def _class_margin(name, params, obs, q, qd, e, mass, grav, pts, jac):
+    """Brute force: how far the state (q, q̇) is inside class ``name``'s constraint (< 0: violated)."""
+    kp, kd, radii = np.asarray(params.kp), np.asarray(params.kd), np.asarray(params.link_radii)
+    if name == "joint":
+        return min((q - np.asarray(params.q_min)).min(), (np.asarray(params.q_max) - q).min())
+    if name == "joint_speed":
+        return (np.asarray(params.qd_max) - np.abs(qd)).min()
+    if name == "ee_speed":
+        tw = jac @ qd
+        return min(float(params.v_max) - np.linalg.norm(tw[:3]), float(params.w_max) - np.linalg.norm(tw[3:]))
+    if name == "torque":
+        tau = kp * e - kd * qd + grav
+        return (np.asarray(params.tau_max) - np.abs(tau)).min()
+    if name == "wall":
+        pr = np.concatenate([radii[:1], np.maximum(radii[:-1], radii[1:]), radii[-1:]])
+        n, d = np.asarray(obs.wall_normal)[0], float(obs.wall_offset[0])
+        return (d - pts @ n - pr).min()
+    if name == "sphere":
+        c, r = np.asarray(obs.sphere_center)[0], float(obs.sphere_radius[0])
+        return _segment_clearance(pts, radii, lambda x: np.linalg.norm(x - c, axis=1) - r)
+    a, b = np.asarray(obs.capsule_start)[0], np.asarray(obs.capsule_end)[0]
+    return _segment_clearance(pts, radii, lambda x: _point_capsule(x, a, b, float(obs.capsule_radius[0])))
+
+
+def _state_terms(params):
+    @jax.jit
+    def terms(q):
+        kin = dynamics.kinematics(params.model, q)
+        return (dynamics.mass_matrix(params.model, q), dynamics.gravity(params.model, q), kin.points,
+                dynamics.ee_jacobian(params.model, q, kin))
+
+    return lambda q: tuple(np.asarray(x) for x in terms(jnp.asarray(q)))
+
+
 def test_boundary_states_of_every_level_satisfy_their_constraint(law):
     """Random q_v and obstacles; states with V exactly at each class's level, energy
     split at random between e and q̇ (and all of it in one joint, the extreme cases):
@@ -76,24 +110,17 @@ def test_boundary_states_of_every_level_satisfy_their_constraint(law):
     params, structure = law
     rng = np.random.default_rng(7)
     lo, hi = np.asarray(params.q_min) + 0.15, np.asarray(params.q_max) - 0.15
-    kp, kd = np.asarray(params.kp), np.asarray(params.kd)
-    radii = np.asarray(params.link_radii)
-    pr = np.concatenate([radii[:1], np.maximum(radii[:-1], radii[1:]), radii[-1:]])
+    kp = np.asarray(params.kp)
     lv_fn = jax.jit(lambda qv, obs: certificate.levels(params, structure, qv, obs))
-
-    @jax.jit
-    def state_terms(q, qd):
-        kin = dynamics.kinematics(params.model, q)
-        return (dynamics.mass_matrix(params.model, q), dynamics.gravity(params.model, q), kin.points,
-                dynamics.ee_jacobian(params.model, q, kin))
-
-    checked = {name: 0 for name in certificate.LEVELS[1:]}
+    state_terms = _state_terms(params)
+    checked = {name: 0 for name in certificate.CLASSES}
     for _ in range(6):
         q_v = rng.uniform(lo, hi)
         pts_v = np.asarray(dynamics.points(params.model, jnp.asarray(q_v)))
         obs = _obstacles(pts_v, rng)
         levels = dict(zip(certificate.LEVELS, np.asarray(lv_fn(jnp.asarray(q_v), obs))))
-        for name in certificate.LEVELS[1:]:
+        assert levels["invariance"] == np.inf  # V's set is invariant at every level
+        for name in certificate.CLASSES:
             gamma = levels[name]
             assert 0.0 < gamma < np.inf, (name, gamma)
             for trial in range(40):
@@ -105,29 +132,11 @@ def test_boundary_states_of_every_level_satisfy_their_constraint(law):
                     de, dv, lam = rng.normal(size=7), rng.normal(size=7), rng.uniform()
                 e = de * np.sqrt(2 * lam * gamma / max(de @ (kp * de), 1e-300))
                 q = q_v - e
-                mass, grav, pts, jac = (np.asarray(x) for x in state_terms(jnp.asarray(q), None))
+                mass, grav, pts, jac = state_terms(q)
                 qd = dv * np.sqrt(2 * (1 - lam) * gamma / max(dv @ mass @ dv, 1e-300))
                 v = 0.5 * qd @ mass @ qd + 0.5 * e @ (kp * e)
                 np.testing.assert_allclose(v, gamma, rtol=1e-9)
-                if name == "joint":
-                    margin = min((q - np.asarray(params.q_min)).min(), (np.asarray(params.q_max) - q).min())
-                elif name == "joint_speed":
-                    margin = (np.asarray(params.qd_max) - np.abs(qd)).min()
-                elif name == "ee_speed":
-                    tw = jac @ qd
-                    margin = min(float(params.v_max) - np.linalg.norm(tw[:3]), float(params.w_max) - np.linalg.norm(tw[3:]))
-                elif name == "torque":
-                    tau = kp * e - kd * qd + grav
-                    margin = (np.asarray(params.tau_max) - np.abs(tau)).min()
-                elif name == "wall":
-                    n, d = np.asarray(obs.wall_normal)[0], float(obs.wall_offset[0])
-                    margin = (d - pts @ n - pr).min()
-                elif name == "sphere":
-                    c, r = np.asarray(obs.sphere_center)[0], float(obs.sphere_radius[0])
-                    margin = _segment_clearance(pts, radii, lambda x: np.linalg.norm(x - c, axis=1) - r)
-                else:
-                    a, b = np.asarray(obs.capsule_start)[0], np.asarray(obs.capsule_end)[0]
-                    margin = _segment_clearance(pts, radii, lambda x: _point_capsule(x, a, b, float(obs.capsule_radius[0])))
+                margin = _class_margin(name, params, obs, q, qd, e, mass, grav, pts, jac)
                 assert margin >= -1e-9, f"{name}: level {gamma:.4g} J, state with V = level violates by {-margin:.3g}"
                 checked[name] += 1
     assert all(n == 240 for n in checked.values()), checked
@@ -301,3 +310,182 @@ def test_damping_for_level_holds_the_torque_level_and_is_the_largest_that_does(l
                     assert np.all(np.abs(tau) <= np.asarray(params.tau_max) + 1e-9), (gamma, q_v, tau)
     with pytest.raises(ValueError, match="gamma = 0.0: the level must be a positive number of joules"):
         certificate.damping_for_level(params, q_vs, 0.0)
+
+
+#: the wrist tilt that studies.tilt_variants measures (0.3 of the torque strip's slope K_P,i/K_D,i on joints 5–7)
+TILT = [0.0, 0.0, 0.0, 0.0, 7.5, 6.75, 4.5]
+
+
+@pytest.fixture(scope="module")
+def tilted():
+    """The ``law`` fixture's config with the tilted set W = V − eᵀ diag(TILT) M q̇."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ErgJaxWarning)
+        cfg = config.load(CONFIGS / "exp1.toml", ["erg.terminal='certified_all'", ALL, f"erg.tilt={TILT}",
+                                                  "erg.link_radii=[0.06,0.06,0.06,0.06,0.06,0.06,0.06]"])
+    ex = config.build(cfg, backend="jax")
+    assert ex.shape.structure.tilted
+    from erg_jax.app import studies
+
+    assert f"erg.tilt={TILT!r}" in studies.tilt_variants()["certified + step check, horizon 0.2 s, tilted"]
+    return ex.params, ex.shape.structure
+
+
+def _w(params, q_v, q, qd, mass):
+    """W = ½ q̇ᵀM q̇ + ½ eᵀK_P e − eᵀ diag(tilt) M q̇, e = q_v − q, written out here."""
+    e = q_v - q
+    return 0.5 * qd @ mass @ qd + 0.5 * e @ (np.asarray(params.kp) * e) - (np.asarray(params.tilt) * e) @ (mass @ qd)
+
+
+def _w_state(params, mass_of, q_v, de, dv, lam, gamma):
+    """(q, q̇) with W exactly ``gamma``: e along ``de`` with ½ eᵀ(K_P − E M(q) E) e = lam·gamma
+    (bisection on its length), the rest in v = q̇ − E e along ``dv``."""
+    kp, eps = np.asarray(params.kp), np.asarray(params.tilt)
+    def pos(s):  # ½ eᵀ(K_P − E M(q) E) e at e = s·de
+        e = s * de
+        return 0.5 * e @ (kp * e) - 0.5 * (eps * e) @ mass_of(q_v - e) @ (eps * e)
+
+    if lam > 0:
+        lo, hi = 0.0, np.sqrt(2 * lam * gamma / ((1 - float(params.certificate.theta)) * (de @ (kp * de))))
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if pos(mid) < lam * gamma else (lo, mid)
+        e = hi * de
+    else:
+        e = np.zeros(7)
+    q = q_v - e
+    mass = mass_of(q)
+    rest = gamma - pos(hi) if lam > 0 else gamma
+    v = dv * np.sqrt(2 * max(rest, 0.0) / max(dv @ mass @ dv, 1e-300)) if dv.any() else np.zeros(7)
+    return q, v + eps * e, e
+
+
+def test_boundary_states_of_every_tilted_level_satisfy_their_constraint(tilted):
+    """The tilted set's levels (W's geometry): random q_v and obstacles, states with W exactly
+    at each class's level, W's energy split at random between e and v = q̇ − E e, all of it in
+    one joint's e (moving at q̇ = E e: along the torque strip) or one joint's v: the class's
+    constraint holds at every one (brute force); W itself is certificate.terminal_function's."""
+    params, structure = tilted
+    rng = np.random.default_rng(11)
+    lo, hi = np.asarray(params.q_min) + 0.15, np.asarray(params.q_max) - 0.15
+    lv_fn = jax.jit(lambda qv, obs: certificate.levels(params, structure, qv, obs))
+    w_fn = jax.jit(lambda qv, q, qd, m: certificate.terminal_function(params, qv, q, qd, m, True))
+    state_terms = _state_terms(params)
+    mass_of = lambda q: state_terms(q)[0]  # noqa: E731
+    checked = {name: 0 for name in certificate.CLASSES}
+    for _ in range(4):
+        q_v = rng.uniform(lo, hi)
+        obs = _obstacles(np.asarray(dynamics.points(params.model, jnp.asarray(q_v))), rng)
+        levels = dict(zip(certificate.LEVELS, np.asarray(lv_fn(jnp.asarray(q_v), obs))))
+        assert 0.0 < levels["invariance"] < np.inf
+        for name in certificate.CLASSES:
+            gamma = levels[name]
+            assert 0.0 < gamma < np.inf, (name, gamma)
+            for trial in range(24):
+                if trial < 14:
+                    j, in_pos = trial % 7, trial < 7
+                    de, dv, lam = np.eye(7)[j] * in_pos, np.eye(7)[j] * (not in_pos), float(in_pos)
+                else:
+                    de, dv, lam = rng.normal(size=7), rng.normal(size=7), rng.uniform()
+                q, qd, e = _w_state(params, mass_of, q_v, de, dv, lam, gamma)
+                mass, grav, pts, jac = state_terms(q)
+                np.testing.assert_allclose(_w(params, q_v, q, qd, mass), gamma, rtol=1e-7)
+                np.testing.assert_allclose(float(w_fn(jnp.asarray(q_v), jnp.asarray(q), jnp.asarray(qd),
+                                                      jnp.asarray(mass))), gamma, rtol=1e-7)
+                margin = _class_margin(name, params, obs, q, qd, e, mass, grav, pts, jac)
+                assert margin >= -1e-9, f"{name}: level {gamma:.4g} J, state with W = level violates by {-margin:.3g}"
+                checked[name] += 1
+    assert all(n == 96 for n in checked.values()), checked
+
+
+def test_tilted_set_derivative_is_non_positive_and_its_constants_bound_a_denser_search(tilted):
+    """Ẇ along the closed loop (q̇, q̈ = M⁻¹(K_P e − K_D q̇ − C q̇), the PD + exact gravity loop with
+    q_v held), by forward-mode autodiff of W, is ≤ 0 at states on W's boundary at the certified
+    level Γ(q_v) and at the invariance level c_inv (random splits and single joints); θ and the
+    derivative condition hold at 4,000 other configurations; and the same Ẇ goes positive
+    where the tilt is too large for the damping (so the check can fail)."""
+    params, structure = tilted
+    kp, kd, eps = np.asarray(params.kp), np.asarray(params.kd), np.asarray(params.tilt)
+    theta, c_inv = float(params.certificate.theta), float(params.certificate.inv_level)
+    model = params.model
+
+    def w_dot(p, q_v, q, qd):
+        def w(q_, qd_):
+            mass = dynamics.mass_matrix(model, q_)
+            e = q_v - q_
+            return 0.5 * qd_ @ mass @ qd_ + 0.5 * jnp.sum(p.kp * e * e) - jnp.sum(p.tilt * e * (mass @ qd_))
+        mass, cq, _, _ = dynamics.dynamics_terms(model, q, qd)
+        qdd = jnp.linalg.solve(mass, p.kp * (q_v - q) - p.kd * qd - cq)
+        return jax.jvp(w, (q, qd), (qd, qdd))[1]
+
+    wd = jax.jit(w_dot)
+    lv_fn = jax.jit(lambda qv, obs: certificate.level(params, structure, qv, obs))
+    mass_of = jax.jit(lambda q: dynamics.mass_matrix(model, q))
+    mass_np = lambda q: np.asarray(mass_of(jnp.asarray(q)))  # noqa: E731
+    rng = np.random.default_rng(5)
+    lo, hi = np.asarray(params.q_min) + 0.15, np.asarray(params.q_max) - 0.15
+    worst, n = -np.inf, 0
+    for _ in range(4):
+        q_v = rng.uniform(lo, hi)
+        obs = _obstacles(np.asarray(dynamics.points(model, jnp.asarray(q_v))), rng)
+        for gamma in (float(lv_fn(jnp.asarray(q_v), obs)), c_inv):
+            for trial in range(24):
+                if trial < 14:
+                    j, in_pos = trial % 7, trial < 7
+                    de, dv, lam = np.eye(7)[j] * in_pos, np.eye(7)[j] * (not in_pos), float(in_pos)
+                else:
+                    de, dv, lam = rng.normal(size=7), rng.normal(size=7), rng.uniform()
+                q, qd, _ = _w_state(params, mass_np, q_v, de, dv, lam, gamma)
+                if ((q < robot.Q_MIN) | (q > robot.Q_MAX)).any():
+                    continue  # the constants hold over the joint box; Γ(q_v) keeps the set inside it
+                worst = max(worst, float(wd(params, jnp.asarray(q_v), jnp.asarray(q), jnp.asarray(qd))))
+                n += 1
+    assert n >= 150, n
+    assert worst <= 1e-9, f"Ẇ = {worst:.3g} J/s > 0 inside the certified tilted set"
+    # θ and the derivative condition at other configurations (exact eigenvalues, no SAFETY)
+    qs = np.random.default_rng(321).uniform(robot.Q_MIN, robot.Q_MAX, size=(4000, 7))
+    both = jax.jit(jax.vmap(lambda q: (dynamics.mass_matrix(model, q),
+                                       jnp.moveaxis(jax.jacfwd(lambda x: dynamics.mass_matrix(model, x))(q), -1, 0))))
+    mass, dmass = (np.concatenate(xs) for xs in zip(*[[np.asarray(x) for x in both(jnp.asarray(qs[i:i + 500]))]
+                                                      for i in range(0, 4000, 500)]))
+    sc = eps / np.sqrt(kp)
+    found = np.linalg.eigvalsh(sc[None, :, None] * mass * sc[None, None, :])[:, -1].max()
+    assert found <= theta and theta <= certificate.SAFETY * found * 1.05, (found, theta)
+    dm = 1 / np.sqrt(kd * (1 - eps * kd / (4 * kp)))
+    p0 = dm[None, :, None] * 0.5 * (eps[None, :, None] + eps[None, None, :]) * mass * dm[None, None, :]
+    ebar = np.sqrt(2 * c_inv / ((1 - theta) * kp))
+    on = np.flatnonzero(eps > 0)
+    for signs in np.array(np.meshgrid(*[[-1.0, 1.0]] * len(on))).reshape(len(on), -1).T:
+        s = np.zeros(7)
+        s[on] = signs
+        p1 = dm[None, :, None] * 0.5 * np.einsum("j,sjik->sik", s * eps * ebar, dmass) * dm[None, None, :]
+        assert np.linalg.eigvalsh(p0 + p1)[:, -1].max() <= 1.0
+    # a tilt the damping cannot pay for: at e = 0, Ẇ = −q̇ᵀ(K_D − sym(E M))q̇, positive along the worst direction
+    import dataclasses
+
+    big = dataclasses.replace(params, tilt=jnp.asarray(3.0 * eps))
+    k = int(np.argmax(np.linalg.eigvalsh(3.0 * p0)[:, -1]))
+    _, vecs = np.linalg.eigh(3.0 * p0[k] - np.eye(7))
+    q_v = qs[k]
+    assert float(wd(big, jnp.asarray(q_v), jnp.asarray(q_v), jnp.asarray(dm * vecs[:, -1]))) > 0
+
+
+def test_a_tilt_that_is_no_certificate_is_refused_before_compiling(tilted):
+    """Named errors: a tilt with the paper's terminal, one past 4 K_P/K_D, one that breaks W's
+    positivity or Ẇ ≤ 0 for these gains; a knob over pd.kd of a tilted law."""
+    from erg_jax.batch import evaluate
+    from erg_jax.errors import ConfigError, ErgJaxError
+
+    with pytest.raises(ConfigError, match=r"erg.tilt = .*tilts the certified terminal set only"):
+        config.load(CONFIGS / "exp1.toml", [f"erg.tilt={TILT}"])
+    cert = ["erg.terminal='certified'", "erg.step_check=true"]
+    with pytest.raises(ConfigError, match=r"erg.tilt = .*tilt\[5\] must be < 4·pd.kp\[5\]/pd.kd\[5\] = 90 1/s"):
+        config.build(config.load(CONFIGS / "exp1.toml", [*cert, "erg.tilt=[0,0,0,0,0,95,0]"]), backend="jax")
+    with pytest.raises(ConfigError, match=r"erg.tilt = .*(not positive definite|Ẇ ≤ 0 fails even at e = 0)"):
+        config.build(config.load(CONFIGS / "exp1.toml", [*cert, "erg.tilt=[0,0,0,0,25,22.5,15]"]), backend="jax")
+    with pytest.raises(ConfigError, match=r"erg.tilt = .*Ẇ ≤ 0 fails even at e = 0.*lower the tilt or raise pd.kd"):
+        config.build(config.load(CONFIGS / "exp1.toml", [*cert, "erg.tilt=[2,0,0,0,0,0,0]"]), backend="jax")
+    params, _ = tilted
+    with pytest.raises(ErgJaxError, match=r"knob 'kd\[5\]': the tilted terminal set"):
+        evaluate.stack_params(params, {"kd[5]": np.array([1.5, 2.0])})
+    evaluate.stack_params(params, {"kappa_e": np.array([7.0, 8.0])})  # other knobs are fine

@@ -27,7 +27,7 @@
     erg-jax study obstacle-motion [--n 32] [--seed 0] [--controller-radii zero|physical]   a seeded comparison
     erg-jax study exp2-mismatch [--quick] [--duration S]               Exp 2 on a mismatched robot
     erg-jax study importance-ceiling --folder F                     what importance sampling could save (from plain runs)
-    erg-jax study certification [--n 16] [--seed 5001] [--variants default|horizon|coarse|gains] [--exp1-window S]
+    erg-jax study certification [--n 16] [--seed 5001] [--variants default|horizon|coarse|gains|tilt] [--exp1-window S]
                   [--update-repeats N]                                 what the certified terminal set costs
 
 (``rerun`` is an alias of ``replay``.) EVENT: robot_moving_contact (every onset),
@@ -577,10 +577,12 @@ def main(argv=None) -> int:
     st.add_argument("--controller-radii", choices=["zero", "physical"], default="zero",
                     help="obstacle-motion: the link radii the controller assumes (the physical capsules judge)")
     st.add_argument("--seed", type=int, default=None, help="obstacle-motion: default 0; certification: the Exp 6 people's seed, default 5001")
-    st.add_argument("--variants", choices=["default", "horizon", "coarse", "gains"], default="default",
+    st.add_argument("--variants", choices=["default", "horizon", "coarse", "gains", "tilt"], default="default",
                     help="certification: the variants measured (default: paper, certified, + step check, + sample "
                          "margin; horizon: certified and + step check at horizons 0.2/0.4/0.6 s, studies.HORIZONS; coarse: its 6 ms rows; gains: the paper's law and certified + step check at 0.2/0.6 s "
-                         "with the paper's K_D and with the K_D that raises the torque level to 0.2 and 0.3 J)")
+                         "with the paper's K_D and with the K_D that raises the torque level to 0.2 and 0.3 J; tilt: certified + "
+                         "step check with V's set at 0.2 s and the tilted set erg.tilt at 0.2 and 0.6 s, "
+                         "studies.tilt_variants)")
     st.add_argument("--exp1-window", type=float, default=None,
                     help="certification: hold each Exp 1 reference this many seconds (default: the paper's 3 s)")
     st.add_argument("--update-repeats", type=int, default=0,

@@ -23,7 +23,8 @@ import numpy as np
 from erg_jax.errors import ErgJaxError
 
 __all__ = ["obstacle_motion", "exp2_mismatch", "certification", "exp1_windows", "CERTIFICATION_VARIANTS",
-           "HORIZON_VARIANTS", "VARIANT_SETS", "GAIN_LEVELS", "gains_variants", "exp1_q_v_path", "exp2_variants", "exp2_overrides", "EXP2_FACTORS", "EXP2_GEOMETRIES"]
+           "HORIZON_VARIANTS", "VARIANT_SETS", "GAIN_LEVELS", "gains_variants", "TILT_FRACTION",
+           "TILT_JOINTS", "tilt_variants", "exp1_q_v_path", "exp2_variants", "exp2_overrides", "EXP2_FACTORS", "EXP2_GEOMETRIES"]
 
 
 #: what the controller may assume about the robot's thickness in a study (the plant's physical capsules judge)
@@ -354,10 +355,34 @@ def gains_variants(levels=GAIN_LEVELS) -> dict[str, list[str]]:
     return out
 
 
+#: Issue 30 item 2, the tilted set W = V − eᵀ diag(ε) M q̇: ε = TILT_FRACTION · K_P,i/K_D,i on the wrist
+#: joints 5–7 (0 elsewhere), the fraction of the torque strip's slope that the paper's gains allow. Measured
+#: with :func:`erg_jax.law.certificate.tilt_constants` on Exp 1's path (README "A static guarantee"): 0.3 gives
+#: θ = 0.12, the invariance level 2.9 J and the smallest level along the path 0.127 J against V's 0.116;
+#: 0.35 drops the invariance level to 0.11 J (the Coriolis term), and tilting joint 4 breaks Ẇ ≤ 0 at e = 0.
+TILT_FRACTION = 0.3
+TILT_JOINTS = (4, 5, 6)
+
+
+def tilt_variants(fraction: float = TILT_FRACTION) -> dict[str, list[str]]:
+    """Certified + step check at 0.2 s with V's set (the reference: its rows must repeat the gains
+    study's), and at 0.2 s and 0.6 s with the tilted set, the paper's gains (issue 30 item 2)."""
+    from erg_jax.law import settings as settings_lib
+
+    pd = settings_lib.PD
+    kp, kd = np.asarray(pd["kp"].default), np.asarray(pd["kd"].default)
+    tilt = [round(float(fraction * kp[i] / kd[i]), 4) if i in TILT_JOINTS else 0.0 for i in range(len(kp))]
+    check = CERTIFICATION_VARIANTS["certified + step check"]
+    return {"certified + step check, horizon 0.2 s": check,
+            "certified + step check, horizon 0.2 s, tilted": [*check, f"erg.tilt={tilt!r}"],
+            "certified + step check, horizon 0.6 s, tilted": [*check, "erg.n_pred=300", f"erg.tilt={tilt!r}"]}
+
+
 #: ``erg-jax study certification --variants NAME`` (coarse: the horizon variants at 6 ms samples
-#: alone; gains: :func:`gains_variants`, computed when asked for)
+#: alone; gains: :func:`gains_variants`, computed when asked for; tilt: :func:`tilt_variants`)
 VARIANT_SETS = {"default": CERTIFICATION_VARIANTS, "horizon": HORIZON_VARIANTS,
-                "coarse": {k: v for k, v in HORIZON_VARIANTS.items() if "6 ms" in k}, "gains": gains_variants}
+                "coarse": {k: v for k, v in HORIZON_VARIANTS.items() if "6 ms" in k}, "gains": gains_variants,
+                "tilt": tilt_variants}
 
 
 def exp1_windows(config, window: float) -> list[str]:

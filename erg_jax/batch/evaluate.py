@@ -75,7 +75,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from erg_jax.law import settings
+from erg_jax.law import certificate, settings
 from erg_jax.sim import metrics as metrics_lib
 from erg_jax.sim import mismatch as mismatch_lib
 from erg_jax.sim import rollout as simulate
@@ -591,6 +591,7 @@ def stack_params(base, values: dict) -> object:
     sizes = {len(np.asarray(v)) for v in values.values()}
     if len(sizes) != 1:
         raise ErgJaxError(f"stack_params: every value list needs the same length, got {sorted(sizes)}")
+    certificate.check_knobs(base, values)
     n = sizes.pop()
     batch = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), base)
     fields = {}
@@ -613,6 +614,7 @@ def stack_params(base, values: dict) -> object:
 def set_params(base, values: dict) -> object:
     """One Params with the named knobs (as for :func:`stack_params`) set to scalars
     (traced values allowed: used to differentiate through a rollout)."""
+    certificate.check_knobs(base, values)
     fields = {}
     for name, v in values.items():
         field, index = field_of(name)

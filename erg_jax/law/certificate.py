@@ -39,25 +39,59 @@ Assumptions, and what covers each in discrete time:
 The model constants are a :class:`Certificate` in :class:`~erg_jax.law.params.Params`
 (traced, computed once per robot model by :func:`constants`); the levels are
 computed per update from q_v (:func:`levels`).
+
+**The tilted set** (``erg.tilt`` = ε ≠ 0, E = diag(ε); issue 30 item 2). W = V − eᵀE M q̇
+= ½ vᵀM v + ½ eᵀ(K_P − E M E) e with v = q̇ − E e leans V's ellipse along the torque
+strip (q̇_i = (K_P,i/K_D,i) e_i, where K_P,i e_i − K_D,i q̇_i = 0): with ε_i = K_P,i/K_D,i
+joint i's PD torque −K_D,i v_i + (K_P,i − ε_i K_D,i) e_i loses its stiffness part. Proof
+of its conditions (q_v held, PD + exact gravity, Ṁ = C + Cᵀ, ė = −q̇):
+
+* *positive definite*: E M E ⪯ θ K_P with θ = sup_q λ_max(S M S), S = E K_P^-½, so
+  W ≥ ½ (1 − θ) u² + ½ w_v², u = √(eᵀK_P e), w_v = √(vᵀM v); θ < 1 is required;
+* *invariant*: Ẇ = −q̇ᵀ(K_D − sym(EM)) q̇ − eᵀE K_P e + eᵀE K_D q̇ − ½ Σ_j ε_j e_j q̇ᵀ ∂M/∂q_j q̇
+  (the last term is q̇ᵀC(q, q̇)Ee, from the Christoffel symbols). Completing the square in e
+  (Schur complement of E K_P) leaves Ẇ ≤ −q̇ᵀ(D − sym(EM) − ½ Σ_j ε_j e_j ∂_jM) q̇ with
+  D = diag(K_D,i (1 − ε_i K_D,i / (4 K_P,i))), so Ẇ ≤ 0 wherever that matrix is ⪰ 0. In
+  the set |e_j| ≤ ē_j = √(2c/((1 − θ) K_P,j)); the matrix is affine in e, so its least
+  eigenvalue over the box of e is at a vertex: the *invariance level* c_inv is the largest c
+  with λ_max(D^-½ (sym(EM) + ½ Σ_j s_j ε_j ē_j ∂_jM) D^-½) ≤ 1 at every sampled q and sign
+  vector s (:func:`tilt_constants`, bisection, suprema × SAFETY). Γ_W ≤ c_inv.
+* *the levels* in W's geometry: (1 − θ) u² + w_v² ≤ 2c, and each class bounds a linear
+  form α w_v + β u, whose largest value there is √(2c (α² + β²/(1 − θ))): joint ranges
+  and obstacle distances (β only) get the factor 1 − θ; torque τ_i = g_i(q) +
+  (K_P,i − ε_i K_D,i) e_i − K_D,i v_i gives α = K_D,i √sup(M⁻¹)_ii, β = |K_P,i − ε_i K_D,i|/√K_P,i
+  + the gravity change; joint speed q̇_i = v_i + ε_i e_i gives α = √sup(M⁻¹)_ii, β = ε_i/√K_P,i;
+  the flange's linear (angular) speed adds β = √(Σ_j ℓ_j,flange² ε_j²/K_P,j) (√(Σ_j ε_j²/K_P,j)).
+
+θ and c_inv depend on the gains, so they are computed for the configured K_P, K_D and ε
+(:func:`tilt_constants`, once, before any compilation) and a tilted law refuses knobs over
+pd.kp or pd.kd (:func:`check_knobs`). The Panda's wrist couples to the shoulder through M
+(M_5j, M_6j up to 0.55 kg·m² for shoulder joints j), which caps ε: README "A static
+guarantee" measures what the tilt buys.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import itertools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from erg_jax.errors import ConfigError
 from erg_jax.law import dynamics, geometry
 from erg_jax.law import robot as robot_lib
 
-__all__ = ["Certificate", "LEVELS", "SAFETY", "SAMPLES", "reach", "constants", "unknown", "point_gains", "levels", "level",
-           "torque_levels", "damping_for_level"]
+__all__ = ["Certificate", "LEVELS", "CLASSES", "SAFETY", "SAMPLES", "reach", "constants", "unknown", "tilt_constants",
+           "with_tilt", "check_knobs", "terminal_function", "point_gains", "levels", "level", "torque_levels",
+           "damping_for_level"]
 
-#: Order of the components of :func:`levels`.
-LEVELS = ("e_term", "joint", "joint_speed", "ee_speed", "torque", "wall", "sphere", "cylinder")
+#: Order of the components of :func:`levels`: the cap, the constraint classes, W's invariance level.
+LEVELS = ("e_term", "joint", "joint_speed", "ee_speed", "torque", "wall", "sphere", "cylinder", "invariance")
+#: The constraint classes among :data:`LEVELS` (each the largest level whose set keeps that class).
+CLASSES = LEVELS[1:-1]
 #: Factor on every sampled supremum (M⁻¹ diagonal, gravity Jacobian, flange gains).
 SAFETY = 1.25
 #: Configurations sampled (uniformly in the joint box, seed 0) for the suprema.
@@ -76,14 +110,19 @@ class Certificate:
     dgrav: (7, 7) N·m/rad, SAFETY × sup_q |∂g_i/∂q_j|.
     ee_gain: (2,) SAFETY × sup_q λ_max(J_v M⁻¹ J_vᵀ) (m²/(kg·m²)) and
       λ_max(J_ω M⁻¹ J_ωᵀ) (1/(kg·m²)), J_v, J_ω the flange's linear and angular rows.
+    theta: (), the tilted set's θ = SAFETY × sup_q λ_max(E K_P^-½ M E K_P^-½) < 1.
+    inv_level: (), J, the tilted set's invariance level c_inv (module docstring).
     Dynamic constants are NaN where the law does not need them (terminal = "paper",
-    no sample margin): a use by mistake shows as NaN, never as a silent bound.
+    no sample margin; theta and inv_level without a tilt): a use by mistake shows as
+    NaN, never as a silent bound.
     """
 
     reach: jax.Array
     minv: jax.Array
     dgrav: jax.Array
     ee_gain: jax.Array
+    theta: jax.Array
+    inv_level: jax.Array
 
 
 def reach(joint_pos: np.ndarray, flange_pos: np.ndarray) -> np.ndarray:
@@ -106,7 +145,8 @@ def unknown(model: dynamics.ArmModel, dtype) -> Certificate:
     """The geometric constants only (dynamic ones NaN): what a law that needs none gets."""
     nan = lambda *s: jnp.full(s, jnp.nan, dtype)  # noqa: E731
     r = reach(np.asarray(model.joint_pos), np.asarray(model.flange_pos))
-    return Certificate(reach=jnp.asarray(r, dtype), minv=nan(7), dgrav=nan(7, 7), ee_gain=nan(2))
+    return Certificate(reach=jnp.asarray(r, dtype), minv=nan(7), dgrav=nan(7, 7), ee_gain=nan(2), theta=nan(),
+                       inv_level=nan())
 
 
 @functools.cache
@@ -154,7 +194,122 @@ def constants(model: dynamics.ArmModel, q_lo, q_hi, dtype) -> Certificate:
         hit = (r, *(SAFETY * np.asarray(x, np.float64) for x in sups))
         _CACHE[key] = hit
     r, minv, dgrav, ee = (jnp.asarray(x, dtype) for x in hit)
-    return Certificate(reach=r, minv=minv, dgrav=dgrav, ee_gain=ee)
+    nan = jnp.asarray(jnp.nan, dtype)
+    return Certificate(reach=r, minv=minv, dgrav=dgrav, ee_gain=ee, theta=nan, inv_level=nan)
+
+
+@functools.cache
+def _mass_sampler():
+    def one(model, q):
+        mass = dynamics.mass_matrix(model, q)
+        dmass = jax.jacfwd(lambda x: dynamics.mass_matrix(model, x))(q)  # (7, 7, 7): [i, k, j] = ∂M_ik/∂q_j
+        return mass, jnp.moveaxis(dmass, -1, 0)
+
+    return jax.jit(jax.vmap(one, in_axes=(None, 0)))
+
+
+_TILT_CACHE: dict = {}
+
+
+def _lam_max(a: np.ndarray) -> float:
+    """The largest eigenvalue over a stack of symmetric matrices."""
+    return float(np.max(np.linalg.eigvalsh(0.5 * (a + np.swapaxes(a, -1, -2)))[..., -1]))
+
+
+def tilt_constants(model: dynamics.ArmModel, q_lo, q_hi, kp, kd, tilt) -> tuple[float, float]:
+    """(θ, c_inv) of the tilted set W = V − eᵀ diag(tilt) M q̇ for these gains over the joint
+    box (module docstring): sampled on the SAMPLES configurations of :func:`constants`, each
+    supremum × SAFETY, c_inv by bisection on √c over the sign vertices of the tilted joints.
+
+    Raises ConfigError (key ``erg.tilt``) where W is not a certificate for these gains: a
+    tilt_i ≥ 4 K_P,i/K_D,i, θ ≥ 1 (W not positive definite), or Ẇ ≤ 0 failing even at
+    e = 0 (the tilt's q̇ᵀ sym(EM) q̇ exceeds the damping)."""
+    kp, kd, eps = (np.asarray(x, np.float64) for x in (kp, kd, tilt))
+    leaves = [np.asarray(x, np.float64) for x in jax.tree.leaves(model)]
+    key = (tuple(x.tobytes() for x in leaves), np.asarray(q_lo, np.float64).tobytes(),
+           np.asarray(q_hi, np.float64).tobytes(), kp.tobytes(), kd.tobytes(), eps.tobytes())
+    if key in _TILT_CACHE:
+        return _TILT_CACHE[key]
+    listed = [round(float(x), 6) for x in eps]
+    cap = 4.0 * kp / kd
+    if (eps >= cap).any():
+        i = int(np.argmax(eps >= cap))
+        raise ConfigError("erg.tilt", listed, f"tilt[{i}] must be < 4·pd.kp[{i}]/pd.kd[{i}] = {cap[i]:.4g} 1/s "
+                                              f"(the damping left after the tilt's cross term)")
+    rng = np.random.default_rng(0)  # the configurations of constants()
+    qs = rng.uniform(np.asarray(q_lo, np.float64), np.asarray(q_hi, np.float64), size=(SAMPLES, 7))
+    fn, dt = _mass_sampler(), jax.tree.leaves(model)[0].dtype
+    parts = [[np.asarray(x, np.float64) for x in fn(model, jnp.asarray(qs[i:i + _BLOCK], dt))]
+             for i in range(0, SAMPLES, _BLOCK)]
+    mass, dmass = (np.concatenate(xs) for xs in zip(*parts))  # (S, 7, 7), (S, 7 [j], 7, 7)
+    sc = eps / np.sqrt(kp)
+    theta = SAFETY * _lam_max(sc[None, :, None] * mass * sc[None, None, :])
+    if not theta < 1.0:
+        raise ConfigError("erg.tilt", listed, f"W is not positive definite over the joint box: SAFETY·sup λ_max("
+                                              f"E K_P^-1/2 M E K_P^-1/2) = {theta:.3g} must be < 1; lower the tilt")
+    dm = 1.0 / np.sqrt(kd * (1.0 - eps * kd / (4.0 * kp)))
+    p0 = dm[None, :, None] * (0.5 * (eps[None, :, None] + eps[None, None, :]) * mass) * dm[None, None, :]
+    r0 = SAFETY * _lam_max(p0)
+    if not r0 < 1.0:
+        raise ConfigError("erg.tilt", listed, f"Ẇ ≤ 0 fails even at e = 0 over the joint box: SAFETY·sup λ_max(D^-1/2 "
+                                              f"sym(E M) D^-1/2) = {r0:.3g} must be < 1 (the tilt's q̇ᵀ sym(E M) q̇ "
+                                              f"exceeds the damping); lower the tilt or raise pd.kd")
+    on = np.flatnonzero(eps > 0)
+    per = eps * np.sqrt(2.0 / ((1.0 - theta) * kp))  # ē_j ε_j per √J
+    p1s = [dm[None, :, None] * (0.5 * np.einsum("j,sjik->sik", np.where(eps > 0, per, 0.0) * _signs(s, on), dmass))
+           * dm[None, None, :] for s in itertools.product((-1.0, 1.0), repeat=len(on))]
+
+    def ok(t):
+        return all(SAFETY * _lam_max(p0 + t * p1) <= 1.0 for p1 in p1s)
+
+    lo, hi = 0.0, 1.0
+    while ok(hi) and hi < 1e4:
+        lo, hi = hi, 2.0 * hi
+    if hi >= 1e4:
+        out = (theta, float("inf"))
+    else:
+        for _ in range(40):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if ok(mid) else (lo, mid)
+        out = (theta, lo * lo)
+    _TILT_CACHE[key] = out
+    return out
+
+
+def _signs(s, on) -> np.ndarray:
+    out = np.zeros(7)
+    out[on] = s
+    return out
+
+
+def with_tilt(cert: Certificate, model, q_lo, q_hi, kp, kd, tilt, dtype) -> Certificate:
+    """``cert`` with the tilted set's θ and c_inv for these gains (:func:`tilt_constants`)."""
+    theta, inv = tilt_constants(model, q_lo, q_hi, kp, kd, tilt)
+    return dataclasses.replace(cert, theta=jnp.asarray(theta, dtype), inv_level=jnp.asarray(inv, dtype))
+
+
+def check_knobs(base, names) -> None:
+    """Refuse knobs over pd.kp / pd.kd of a tilted law (``base``: Params): its θ and c_inv were
+    computed for the configured gains, so a batch that varied them would carry a stale proof."""
+    if not np.isfinite(np.asarray(base.certificate.theta)).all():
+        return
+    for name in names:
+        if name.split("[")[0] in ("kp", "kd"):
+            from erg_jax.errors import ErgJaxError
+
+            raise ErgJaxError(f"knob {name!r}: the tilted terminal set (erg.tilt) is certified for the configured "
+                              f"pd.kp and pd.kd (its θ and invariance level are computed for them before "
+                              f"compiling); vary the gains as separate configs (--set pd.kd=[...]), or set "
+                              f"erg.tilt to zeros")
+
+
+def terminal_function(params, q_v, q, qd, mass, tilted: bool) -> jax.Array:
+    """J: V = ½ q̇ᵀM q̇ + ½ eᵀK_P e (e = q_v − q), or W = V − eᵀ diag(tilt) M q̇ where ``tilted``
+    (``mass``: M(q))."""
+    err = q_v - q
+    mqd = mass @ qd
+    v = 0.5 * qd @ mqd + 0.5 * jnp.sum(params.kp * err * err)
+    return v - jnp.sum(params.tilt * err * mqd) if tilted else v
 
 
 def _sq_over(gap, gain):
@@ -170,13 +325,15 @@ def point_gains(params) -> jax.Array:
     return jnp.sqrt(jnp.sum(jnp.square(params.certificate.reach) / params.kp[:, None], axis=0))
 
 
-def torque_levels(params, q_v: jax.Array) -> jax.Array:
+def torque_levels(params, q_v: jax.Array, tilted: bool = False) -> jax.Array:
     """(7,) J: per joint, the largest Γ with every torque in S(Γ) within ±τ_max,i.
 
     |τ_i| ≤ |g_i(q_v)| + a_i u + b_i w with u = √(eᵀK_P e), w = √(q̇ᵀMq̇), u² + w² ≤ 2Γ,
     a_i = √K_P,i + √(Σ_j sup|∂g_i/∂q_j|²/K_P,j) (K_P,i|e_i| ≤ √K_P,i u; the gravity
     change along the path from q_v), b_i = K_D,i √sup(M⁻¹)_ii (|q̇_i| ≤ √((M⁻¹)_ii) w).
     By Cauchy–Schwarz |τ_i| ≤ |g_i(q_v)| + √(a_i² + b_i²) √(2Γ) ≤ τ_max,i.
+    ``tilted``: the same for W's set (module docstring): a_i's stiffness part is
+    |K_P,i − ε_i K_D,i|/√K_P,i, w = √(vᵀMv), (1 − θ) u² + w² ≤ 2Γ, so a_i² counts /(1 − θ).
 
     M⁻¹'s supremum over the whole joint box, not near q_v: a local value plus a sampled
     Lipschitz bound of (M⁻¹)_ii gave levels 50 % higher, but its slopes are heavy-tailed
@@ -184,9 +341,13 @@ def torque_levels(params, q_v: jax.Array) -> jax.Array:
     """
     cert = params.certificate
     grav = dynamics.gravity(params.model, q_v)
-    a = jnp.sqrt(params.kp) + jnp.sqrt(jnp.sum(jnp.square(cert.dgrav) / params.kp[None, :], axis=1))
+    dg = jnp.sqrt(jnp.sum(jnp.square(cert.dgrav) / params.kp[None, :], axis=1))
     b = params.kd * jnp.sqrt(cert.minv)
-    return _sq_over(params.tau_max - jnp.abs(grav), jnp.sqrt(a * a + b * b))
+    if not tilted:
+        a = jnp.sqrt(params.kp) + dg
+        return _sq_over(params.tau_max - jnp.abs(grav), jnp.sqrt(a * a + b * b))
+    a = jnp.abs(params.kp - params.tilt * params.kd) / jnp.sqrt(params.kp) + dg
+    return _sq_over(params.tau_max - jnp.abs(grav), jnp.sqrt(a * a / (1.0 - cert.theta) + b * b))
 
 
 def damping_for_level(params, q_vs, gamma: float) -> np.ndarray:
@@ -213,7 +374,7 @@ def damping_for_level(params, q_vs, gamma: float) -> np.ndarray:
 
 
 def levels(params, structure, q_v: jax.Array, obstacles) -> jax.Array:
-    """(8,) J: the level of each class (order :data:`LEVELS`) at the held q_v; +inf for a
+    """(9,) J: the level of each class (order :data:`LEVELS`) at the held q_v; +inf for a
     class the DSM does not guard (torque is always certified: invariance needs no saturation).
     Joint and flange speeds count only with ``terminal = "certified_all"``: on the Panda's
     light wrist (M₇₇ ≈ 0.005 kg·m²) 0.01 J of kinetic energy is already joint 7's speed
@@ -227,24 +388,41 @@ def levels(params, structure, q_v: jax.Array, obstacles) -> jax.Array:
     * walls: each point's signed distance at q_v minus L_k √(2Γ) ≥ 0;
     * spheres, capsules: each link segment's distance at q_v (surface to surface)
       minus the larger endpoint bound max(L_k, L_k+1) √(2Γ) ≥ 0 (every point of the
-      moved segment is within it of the held one).
+      moved segment is within it of the held one);
+    * invariance: +inf for V (V̇ ≤ 0 everywhere); c_inv for the tilted W.
+
+    With ``structure.tilted`` every level is W's (module docstring): u ≤ √(2Γ/(1 − θ)), so
+    joints and obstacles get the factor 1 − θ, the speeds and torques their β terms.
     """
 
     cert = params.certificate
     dtype = q_v.dtype
     inf = jnp.asarray(jnp.inf, dtype)
+    tilted = structure.tilted
+    shrink = (1.0 - cert.theta) if tilted else 1.0  # u² ≤ 2Γ / shrink
     out = {name: inf for name in LEVELS}
     out["e_term"] = params.e_term
+    if tilted:
+        out["invariance"] = cert.inv_level
     if structure.has("joint"):
         room = jnp.minimum(q_v - params.q_min, params.q_max - q_v)
-        out["joint"] = jnp.min(0.5 * params.kp * jnp.square(jnp.maximum(room, 0.0)))
+        out["joint"] = shrink * jnp.min(0.5 * params.kp * jnp.square(jnp.maximum(room, 0.0)))
     speeds = structure.terminal == "certified_all"
     if speeds and structure.has("joint_speed"):
-        out["joint_speed"] = jnp.min(jnp.square(params.qd_max) / (2.0 * cert.minv))
+        if tilted:
+            out["joint_speed"] = jnp.min(jnp.square(params.qd_max) / (
+                2.0 * (cert.minv + jnp.square(params.tilt) / (shrink * params.kp))))
+        else:
+            out["joint_speed"] = jnp.min(jnp.square(params.qd_max) / (2.0 * cert.minv))
     if speeds and structure.has("ee_speed"):
-        out["ee_speed"] = jnp.minimum(jnp.square(params.v_max) / (2.0 * cert.ee_gain[0]),
-                                      jnp.square(params.w_max) / (2.0 * cert.ee_gain[1]))
-    out["torque"] = jnp.min(torque_levels(params, q_v))
+        if tilted:
+            lin = jnp.sum(jnp.square(cert.reach[:, -1] * params.tilt) / params.kp) / shrink
+            ang = jnp.sum(jnp.square(params.tilt) / params.kp) / shrink
+        else:
+            lin = ang = 0.0
+        out["ee_speed"] = jnp.minimum(jnp.square(params.v_max) / (2.0 * (cert.ee_gain[0] + lin)),
+                                      jnp.square(params.w_max) / (2.0 * (cert.ee_gain[1] + ang)))
+    out["torque"] = jnp.min(torque_levels(params, q_v, tilted))
     n_wall, n_sphere, n_capsule = obstacles.counts
     guards = {"wall": n_wall, "sphere": n_sphere, "cylinder": n_capsule}
     if any(structure.has(k) and n for k, n in guards.items()):
@@ -252,7 +430,7 @@ def levels(params, structure, q_v: jax.Array, obstacles) -> jax.Array:
         gain = point_gains(params)  # (8,)
         if structure.has("wall") and n_wall:
             gap = obstacles.wall_offset[:, None] - obstacles.wall_normal @ pts.T - geometry.point_radii(params.link_radii)[None]
-            out["wall"] = jnp.min(_sq_over(gap, gain[None, :]))
+            out["wall"] = shrink * jnp.min(_sq_over(gap, gain[None, :]))
         seg_gain = jnp.maximum(gain[:-1], gain[1:])  # (7,)
 
         def seg_level(dist_fn, radius):
@@ -260,11 +438,11 @@ def levels(params, structure, q_v: jax.Array, obstacles) -> jax.Array:
             return jnp.min(_sq_over(d, seg_gain))
 
         if structure.has("sphere") and n_sphere:
-            out["sphere"] = jnp.min(jax.vmap(
+            out["sphere"] = shrink * jnp.min(jax.vmap(
                 lambda c, r: seg_level(lambda a_, b_: geometry.point_segment_distance(c, a_, b_)[0], r)
             )(obstacles.sphere_center, obstacles.sphere_radius))
         if structure.has("cylinder") and n_capsule:
-            out["cylinder"] = jnp.min(jax.vmap(
+            out["cylinder"] = shrink * jnp.min(jax.vmap(
                 lambda s, e, r: seg_level(lambda a_, b_: geometry.segment_segment_distance(a_, b_, s, e)[0], r)
             )(obstacles.capsule_start, obstacles.capsule_end, obstacles.capsule_radius))
     return jnp.stack([jnp.asarray(out[k], dtype) for k in LEVELS])

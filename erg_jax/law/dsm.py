@@ -299,12 +299,15 @@ def predict(params: Params, structure: LawStructure, q, qd, q_v, obstacles: Obst
         window = Window(q=qs, qd=qds, tau=cat(taus, tau_e), qdd=cat(qdds, jnp.zeros_like(qd_e)),
                         points=points, twist=twist)
         worst = window_margins(params, structure, window, obstacles, velocities)
-    return worst, terminal_energy(params, q_v, q_e, qd_e, mass), (q_e, qd_e)
+    return worst, terminal_energy(params, q_v, q_e, qd_e, mass, structure.tilted), (q_e, qd_e)
 
 
-def terminal_energy(params: Params, q_v, q_e, qd_e, mass) -> jax.Array:
+def terminal_energy(params: Params, q_v, q_e, qd_e, mass, tilted: bool = False) -> jax.Array:
     """J, the Lyapunov function (11) at the last sample: ½ q̇ᵀ M q̇ + ½ (q_v − q)ᵀ K_P (q_v − q)
-    (``mass``: M(q_e))."""
+    (``mass``: M(q_e)); the tilted W = V − eᵀ diag(tilt) M q̇ where ``tilted``
+    (:func:`erg_jax.law.certificate.terminal_function`)."""
+    if tilted:
+        return certificate.terminal_function(params, q_v, q_e, qd_e, mass, True)
     err = q_v - q_e
     return 0.5 * qd_e @ (mass @ qd_e) + 0.5 * jnp.sum(params.kp * err * err)
 
@@ -321,7 +324,7 @@ def window_margin(params: Params, structure: LawStructure, q_v, window: Window, 
     margins, terminal energy and scaling as :func:`margin`."""
     worst = window_margins(params, structure, window, obstacles, velocities)
     q_e, qd_e = window.q[-1], window.qd[-1]
-    energy = terminal_energy(params, q_v, q_e, qd_e, dynamics.mass_matrix(params.model, q_e))
+    energy = terminal_energy(params, q_v, q_e, qd_e, dynamics.mass_matrix(params.model, q_e), structure.tilted)
     return _margin(params, structure, q_v, obstacles, worst, energy)
 
 

@@ -42,7 +42,8 @@ class Params:
     energy (eqs. 31–43; larger κ = faster near that constraint, less margin against the
     discrete update); prediction step ``dt_pred``; the update step ``update_dt`` of
     q_v ← q_v + update_dt · ρ · Δ (errata 17; only update_dt · κ matters); the limits
-    the DSM enforces; link capsule radii.
+    the DSM enforces; link capsule radii; the tilt of the certified terminal set
+    (:mod:`erg_jax.law.certificate`).
     """
 
     kp: jax.Array
@@ -78,6 +79,7 @@ class Params:
     v_max: jax.Array
     w_max: jax.Array
     link_radii: jax.Array
+    tilt: jax.Array
     model: dynamics.ArmModel
     certificate: certificate_lib.Certificate
 
@@ -150,6 +152,8 @@ class LawStructure:
       batches (the evaluator).
     terminal: "paper" (Δ_V = κ_E (E_term − V(t + T)), eq. 41), "certified" or
       "certified_all" (Δ_V = κ_E E_term (1 − V(t + T)/Γ(q_v)), :mod:`erg_jax.law.certificate`).
+    tilted: the certified terminal function is W = V − eᵀ diag(tilt) M q̇ (``erg.tilt`` ≠ 0)
+      in place of V, with W's levels (:mod:`erg_jax.law.certificate`).
     step_check: accept an update only where Δ at the new q_v stays ≥ 0, else
       try half the step, else hold q_v (:func:`erg_jax.law.governor.update`).
     sample_margin: tighten every sampled constraint margin of the prediction by
@@ -174,6 +178,7 @@ class LawStructure:
     obstacle_motion: str = "static"
     margins_in_scan: bool = True
     terminal: str = "paper"
+    tilted: bool = False
     step_check: bool = False
     sample_margin: bool = False
     elementwise: bool = False

@@ -87,6 +87,9 @@ def _check_erg(e: dict, c: Checker, prefix: str) -> None:
         if not e[f"zeta_{cls}"] > e[f"delta_{cls}"]:
             c.fail(f"{prefix}.zeta_{cls}", e[f"zeta_{cls}"],
                    f"must be > {prefix}.delta_{cls} = {e[f'delta_{cls}']} (influence margin beyond the safety margin)")
+    if e["terminal"] == "paper" and any(x > 0 for x in e["tilt"]):
+        c.fail(f"{prefix}.tilt", e["tilt"], f"tilts the certified terminal set only: set {prefix}.terminal = "
+                                            f"'certified' (or 'certified_all'), or the tilt to zeros")
     for i in range(N):
         if not e["q_min"][i] < e["q_max"][i]:
             c.fail(f"{prefix}.q_min[{i}]", e["q_min"][i], f"must be < {prefix}.q_max[{i}] = {e['q_max'][i]}")
@@ -104,6 +107,9 @@ ERG = Section("erg", "the explicit reference governor: navigation field × dynam
            "terminal set of the energy term: paper = V ≤ e_term (eq. 41, not inside the constraints); certified = "
            "V ≤ Γ(q_v) ≤ e_term, the largest level whose set provably keeps the joint ranges, walls, spheres, "
            "capsules and torques; certified_all = the speeds too (far slower on a Panda)"),
+    vector("tilt", [0.0] * N, N, "1/s", "ε of the tilted certified set W = V − eᵀ diag(ε) M q̇ (certified terminals; "
+           "0 = V's set): leans the set along the torque strip q̇_i = (K_P,i/K_D,i) e_i; θ and the invariance level "
+           "are computed for the configured gains", ge=0.0),
     flag("step_check", False, "accept an update only where Δ at the new q_v stays ≥ 0, else half the step, else hold "
          "q_v (one prediction more per update, of two candidates)"),
     flag("sample_margin", False, "tighten each predicted sample's margins by their first-order change over half a "
@@ -194,16 +200,19 @@ def law(settings: ControllerSettings, dtype, model=None):
     f = lambda x: jnp.asarray(np.asarray(x, dtype=np.float64), dtype)  # noqa: E731
     erg, pd = settings.erg, settings.pd
     model = dynamics.arm_model(robot_config(settings.robot), dtype) if model is None else model
+    tilted = erg["terminal"] != "paper" and any(x > 0 for x in erg["tilt"])
     if erg["terminal"] != "paper" or erg["sample_margin"]:
         lo = np.minimum(erg["q_min"], robot_lib.Q_MIN)  # the box q can reach: the DSM's limits or the robot's
         hi = np.maximum(erg["q_max"], robot_lib.Q_MAX)
         cert = certificate.constants(model, lo, hi, dtype)
+        if tilted:
+            cert = certificate.with_tilt(cert, model, lo, hi, pd["kp"], pd["kd"], erg["tilt"], dtype)
     else:
         cert = certificate.unknown(model, dtype)
     params = Params(kp=f(pd["kp"]), kd=f(pd["kd"]), **{k: f(erg[k]) for k in PARAM_FIELDS}, model=model,
                     certificate=cert)
     structure = LawStructure(dsm=tuple(erg["dsm"]), nf=tuple(erg["nf"]), n_pred=erg["n_pred"], t_erg=erg["t_erg"],
-                             obstacle_motion=erg["obstacle_motion"], terminal=erg["terminal"],
+                             obstacle_motion=erg["obstacle_motion"], terminal=erg["terminal"], tilted=tilted,
                              step_check=erg["step_check"], sample_margin=erg["sample_margin"])
     return params, structure
 
