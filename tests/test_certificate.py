@@ -347,7 +347,7 @@ def _w_state(params, mass_of, q_v, de, dv, lam, gamma):
 
     if lam > 0:
         lo, hi = 0.0, np.sqrt(2 * lam * gamma / ((1 - float(params.certificate.theta)) * (de @ (kp * de))))
-        for _ in range(60):
+        for _ in range(34):  # to 2⁻³⁴ of the length: W within ~1e-10 of gamma
             mid = 0.5 * (lo + hi)
             lo, hi = (mid, hi) if pos(mid) < lam * gamma else (lo, mid)
         e = hi * de
