@@ -66,7 +66,7 @@ of its conditions (q_v held, PD + exact gravity, Ṁ = C + Cᵀ, ė = −q̇):
 θ and c_inv depend on the gains, so they are computed for the configured K_P, K_D and ε
 (:func:`tilt_constants`, once, before any compilation) and a tilted law refuses knobs over
 pd.kp or pd.kd (:func:`check_knobs`). The Panda's wrist couples to the shoulder through M
-(M_5j, M_6j up to 0.55 kg·m² for shoulder joints j), which caps ε: README "A static
+(|M_5j|, |M_6j| up to 0.44 kg·m² for shoulder joints j), which caps ε: README "A static
 guarantee" measures what the tilt buys.
 """
 
@@ -389,7 +389,8 @@ def levels(params, structure, q_v: jax.Array, obstacles) -> jax.Array:
     * spheres, capsules: each link segment's distance at q_v (surface to surface)
       minus the larger endpoint bound max(L_k, L_k+1) √(2Γ) ≥ 0 (every point of the
       moved segment is within it of the held one);
-    * invariance: +inf for V (V̇ ≤ 0 everywhere); c_inv for the tilted W.
+    * invariance: +inf for V (V̇ ≤ 0 everywhere); for the tilted W, c_inv and the joint-range
+      level (its constants are suprema over the joint box, so its set must stay inside it).
 
     With ``structure.tilted`` every level is W's (module docstring): u ≤ √(2Γ/(1 − θ)), so
     joints and obstacles get the factor 1 − θ, the speeds and torques their β terms.
@@ -402,11 +403,12 @@ def levels(params, structure, q_v: jax.Array, obstacles) -> jax.Array:
     shrink = (1.0 - cert.theta) if tilted else 1.0  # u² ≤ 2Γ / shrink
     out = {name: inf for name in LEVELS}
     out["e_term"] = params.e_term
-    if tilted:
-        out["invariance"] = cert.inv_level
+    room = jnp.minimum(q_v - params.q_min, params.q_max - q_v)
+    joint = shrink * jnp.min(0.5 * params.kp * jnp.square(jnp.maximum(room, 0.0)))
+    if tilted:  # W's constants hold over the joint box: its set stays inside it whether or not the DSM guards joints
+        out["invariance"] = jnp.minimum(cert.inv_level, joint)
     if structure.has("joint"):
-        room = jnp.minimum(q_v - params.q_min, params.q_max - q_v)
-        out["joint"] = shrink * jnp.min(0.5 * params.kp * jnp.square(jnp.maximum(room, 0.0)))
+        out["joint"] = joint
     speeds = structure.terminal == "certified_all"
     if speeds and structure.has("joint_speed"):
         if tilted:
