@@ -290,8 +290,14 @@ def with_tilt(cert: Certificate, model, q_lo, q_hi, kp, kd, tilt, dtype) -> Cert
 
 def check_knobs(base, names) -> None:
     """Refuse knobs over pd.kp / pd.kd of a tilted law (``base``: Params): its θ and c_inv were
-    computed for the configured gains, so a batch that varied them would carry a stale proof."""
-    if not np.isfinite(np.asarray(base.certificate.theta)).all():
+    computed for the configured gains, so a batch that varied them would carry a stale proof.
+    Checked where ``base`` is concrete (every batch a sweep, tuner or guide builds before it
+    compiles); a traced ``base`` (set inside a differentiated rollout) is the caller's."""
+    try:
+        theta = np.asarray(base.certificate.theta)
+    except jax.errors.TracerArrayConversionError:
+        return
+    if not np.isfinite(theta).all():
         return
     for name in names:
         if name.split("[")[0] in ("kp", "kd"):
