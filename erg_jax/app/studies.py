@@ -359,7 +359,7 @@ def gains_variants(levels=GAIN_LEVELS) -> dict[str, list[str]]:
 #: joints 5–7 (0 elsewhere), the fraction of the torque strip's slope that the paper's gains allow. Measured
 #: with :func:`erg_jax.law.certificate.tilt_constants` on Exp 1's path (README "A static guarantee"): 0.3 gives
 #: θ = 0.12, the invariance level 2.9 J and the smallest level along the path 0.127 J against V's 0.116;
-#: 0.35 drops the invariance level to 0.11 J (the Coriolis term), and tilting joint 4 breaks Ẇ ≤ 0 at e = 0.
+#: 0.35 drops the invariance level to 0.11 J (the Coriolis term), and tilting joint 4 too (0.25 of its slope) breaks Ẇ ≤ 0 at e = 0.
 TILT_FRACTION = 0.3
 TILT_JOINTS = (4, 5, 6)
 
