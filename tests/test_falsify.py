@@ -282,6 +282,16 @@ def test_cmaes_evaluates_each_population_in_one_call_and_resumes(small, tmp_path
     assert res["first_violation_after"] == (int(np.argmax(viol)) + 1 if viol.any() else None)
     assert res["worst"]["guarded_margin"] == pytest.approx(min(t["guarded_margin"]))
     assert all(0.0 <= x <= 1.0 for x in t["world.q0_pull"])
+    # a searched world replays without its chunk (results folders drop them): from metrics.parquet's u.* columns
+    shutil.copytree(tmp_path / "whole", tmp_path / "kept", ignore=shutil.ignore_patterns("chunks"))
+    for s in (5, 9):  # generation 1, and the last (partial) population's
+        _, _, _, _, m = replay.replay(tmp_path / "kept", 0, s)
+        for name in ("guarded_margin", "plant_margin", "tracking_error_integral"):
+            assert m[name] == pytest.approx(t[name][s], rel=1e-9, abs=1e-12), (name, s)
+    old = pq.read_table(tmp_path / "kept" / "metrics.parquet")  # a folder written before the u.* columns
+    pq.write_table(old.select([c for c in old.column_names if not c.startswith("u.")]), tmp_path / "kept" / "metrics.parquet")
+    with pytest.raises(ErgJaxError, match=r"chunk-00001.npz: missing: .*has no u.\* columns.*--resume the run"):
+        replay.replay(tmp_path / "kept", 0, 5)
 
     monkeypatch.setattr(falsify, "_after_chunk", lambda i: (_ for _ in ()).throw(KeyboardInterrupt))
     with pytest.raises(KeyboardInterrupt):
@@ -353,7 +363,7 @@ def test_report_replay_and_viz_read_the_folder(small, tmp_path, capsys):
     assert "param_set = 1: must be in 0..0" in capsys.readouterr().err
     with pytest.raises(ErgJaxError, match=r"--by = 'plant_margn': .*allowed: .*guarded_margin"):
         viz.worst_rollouts(out, "plant_margn", 1)
-    assert not any(c.startswith("world.") for c in viz._metric_columns(want))
+    assert not any(c.startswith(("world.", "u.")) for c in viz._metric_columns(want))
 
 
 def test_the_nominal_robot_is_the_controllers_model_and_true_keeps_the_plant():

@@ -67,8 +67,8 @@ _MIN_VISUAL_RADIUS = 0.012  # m: links of zero radius are drawn as thin capsules
 def _metric_columns(cols: dict) -> list[str]:
     out = []
     for k, v in cols.items():
-        # ids, swept knobs, a falsifier's world parameters and search bookkeeping
-        if k in _ID_COLUMNS or k.startswith(("erg.", "pd.", "robot.", "human.", "world.", "search.")):
+        # ids, swept knobs, a falsifier's world parameters and unit-cube points, search bookkeeping
+        if k in _ID_COLUMNS or k.startswith(("erg.", "pd.", "robot.", "human.", "world.", "u.", "search.")):
             continue
         if len(v) and all(x is None or isinstance(x, (int, float, bool, np.integer, np.floating)) for x in v[:1]):
             out.append(k)

@@ -127,10 +127,18 @@ def evaluate_worlds(ex, gen, u, idx, chunk, guarded_idx, mismatch: dict | None =
     for k in guarded_idx:
         viol |= np.asarray(m[VIOLATIONS[k]]) > 0
     extra = {"u": np.asarray(u, np.float64), "guarded_margin": g, "violation": viol,
-             **{k: np.asarray(v) for k, v in w["columns"].items()}}
+             **{k: np.asarray(v) for k, v in w["columns"].items()}, **unit_columns(u)}
     if values:
         extra.update({k: np.asarray(v) for k, v in mismatch_lib.columns(values).items()})
     return m, extra
+
+
+def unit_columns(u) -> dict[str, np.ndarray]:
+    """The worlds' unit-cube points as ``u.00`` … columns of metrics.parquet: a CMA-ES world is
+    its point (the searched one, no stream), so a folder kept without its chunks replays from
+    these (:func:`erg_jax.batch.replay.replay`)."""
+    u = np.asarray(u, np.float64)
+    return {f"u.{j:02d}": u[:, j] for j in range(u.shape[1])}
 
 
 def default_out(cfg, method: str, seed: int, n: int, robot: str = "nominal") -> pathlib.Path:

@@ -101,9 +101,8 @@ def _falsify(folder, man, param_set: int, scenario: int, backend=None, overrides
         u = np.asarray(store.read_chunk(path, min(rows, n - i * rows))["u"], np.float64)
     elif man["method"] == "random":  # world k's point is the stream (seed, k)'s alone: no chunk needed
         u = cube.streams(man["seed"], range(i * rows, min(n, (i + 1) * rows)), man["layout"]["dimension"])
-    else:
-        raise ErgJaxError(f"{path}: missing: world {scenario}'s chunk is not there (a CMA-ES run's worlds are kept "
-                          f"in its chunks only); --resume the run")
+    else:  # a searched world is its point: metrics.parquet's u.* columns (falsify.unit_columns)
+        u = _stored_points(folder, path, scenario, range(i * rows, min(n, (i + 1) * rows)), man["layout"]["dimension"])
     u = np.concatenate([u, np.repeat(u[:1], rows - u.shape[0], axis=0)])  # the chunk as it was generated
     w = worlds.generator(ex, rng, layout)(u)
     j = scenario - i * rows
@@ -127,6 +126,22 @@ def _falsify(folder, man, param_set: int, scenario: int, backend=None, overrides
     k = int(np.shape(world.obstacles.sphere_radius)[0] + np.shape(world.obstacles.capsule_radius)[0])
     inanimate = np.full(k, np.inf)  # the world's own obstacles: no body regions (as the evaluator judges them)
     return dataclasses.replace(ex, body_mass=inanimate, energy_limit=inanimate), world, key, rec, m
+
+
+def _stored_points(folder, chunk_path, scenario: int, rows, dimension: int) -> np.ndarray:
+    """(len(rows), d) unit-cube points of the worlds ``rows`` from metrics.parquet's ``u.*`` columns."""
+    import pyarrow.parquet as pq
+
+    names = [f"u.{j:02d}" for j in range(dimension)]
+    table = pathlib.Path(folder) / "metrics.parquet"
+    have = pq.read_schema(table).names if table.is_file() else []
+    if not set(names) <= set(have):
+        raise ErgJaxError(f"{chunk_path}: missing: world {scenario}'s chunk is not there and {table} has no u.* "
+                          f"columns (a CMA-ES run before they were written keeps its worlds in its chunks only); "
+                          f"--resume the run")
+    t = pq.read_table(table, columns=["scenario", *names]).to_pydict()
+    at = {int(s): k for k, s in enumerate(t["scenario"])}
+    return np.asarray([[t[c][at[r]] for c in names] for r in rows], np.float64)
 
 
 def _people(folder, man, param_set: int, scenario: int, backend=None):
