@@ -93,7 +93,12 @@ def build(cfg: Config, backend: str | None = None):
     f = lambda x: jnp.asarray(np.asarray(x, dtype=np.float64), dtype)  # noqa: E731
     erg, sc = cfg.erg, cfg.scenario
 
-    params, structure = settings.law(cfg.controller, dtype)
+    try:  # a law whose certificate fails for these gains (erg.tilt) is named with the config that asked for it
+        params, structure = settings.law(cfg.controller, dtype)
+    except ConfigError as e:
+        if e.source is not None or cfg.source is None:
+            raise
+        raise ConfigError(e.key, e.value, e.allowed, cfg.source) from None
 
     obstacles = static_obstacles(cfg, dtype)
     n_updates = int(round(sc["duration"] / erg["t_erg"]))
