@@ -69,6 +69,15 @@ def _point_capsule(x, a, b, r):
     return np.linalg.norm(x - (a + t[:, None] * ab), axis=1) - r
 
 
+def _split(trial: int, rng):
+    """(e's direction, q̇'s (or v's) direction, e's share of the level) of boundary state ``trial``:
+    all of it in one joint's position (trials 0-6) or speed (7-13), else random."""
+    if trial < 14:
+        j, in_pos = trial % 7, trial < 7
+        return np.eye(7)[j] * in_pos, np.eye(7)[j] * (not in_pos), float(in_pos)
+    return rng.normal(size=7), rng.normal(size=7), rng.uniform()
+
+
 def _class_margin(name, params, obs, q, qd, e, mass, grav, pts, jac):
     """Brute force: how far the state (q, q̇) is inside class ``name``'s constraint (< 0: violated)."""
     kp, kd, radii = np.asarray(params.kp), np.asarray(params.kd), np.asarray(params.link_radii)
@@ -124,12 +133,7 @@ def test_boundary_states_of_every_level_satisfy_their_constraint(law):
             gamma = levels[name]
             assert 0.0 < gamma < np.inf, (name, gamma)
             for trial in range(40):
-                if trial < 14:  # all energy in one joint's position (0-6) or speed (7-13)
-                    j, in_pos = trial % 7, trial < 7
-                    de, dv = np.eye(7)[j] * in_pos, np.eye(7)[j] * (not in_pos)
-                    lam = 1.0 if in_pos else 0.0
-                else:
-                    de, dv, lam = rng.normal(size=7), rng.normal(size=7), rng.uniform()
+                de, dv, lam = _split(trial, rng)
                 e = de * np.sqrt(2 * lam * gamma / max(de @ (kp * de), 1e-300))
                 q = q_v - e
                 mass, grav, pts, jac = state_terms(q)
@@ -297,11 +301,7 @@ def test_damping_for_level_holds_the_torque_level_and_is_the_largest_that_does(l
             assert np.asarray(torque_levels(more, jnp.asarray(q_vs)))[:, j].min() < gamma, (gamma, j)
         for q_v in q_vs[:3]:
             for trial in range(30):
-                if trial < 14:
-                    j, in_pos = trial % 7, trial < 7
-                    de, dv, lam = np.eye(7)[j] * in_pos, np.eye(7)[j] * (not in_pos), float(in_pos)
-                else:
-                    de, dv, lam = rng.normal(size=7), rng.normal(size=7), rng.uniform()
+                de, dv, lam = _split(trial, rng)
                 e = de * np.sqrt(2 * lam * gamma / max(de @ (kp * de), 1e-300))
                 mass, grav = (np.asarray(x) for x in mass_grav(jnp.asarray(q_v - e)))
                 qd = dv * np.sqrt(2 * (1 - lam) * gamma / max(dv @ mass @ dv, 1e-300))
@@ -382,11 +382,7 @@ def test_boundary_states_of_every_tilted_level_satisfy_their_constraint(tilted):
             gamma = levels[name]
             assert 0.0 < gamma < np.inf, (name, gamma)
             for trial in range(24):
-                if trial < 14:
-                    j, in_pos = trial % 7, trial < 7
-                    de, dv, lam = np.eye(7)[j] * in_pos, np.eye(7)[j] * (not in_pos), float(in_pos)
-                else:
-                    de, dv, lam = rng.normal(size=7), rng.normal(size=7), rng.uniform()
+                de, dv, lam = _split(trial, rng)
                 q, qd, e = _w_state(params, mass_of, q_v, de, dv, lam, gamma)
                 mass, grav, pts, jac = state_terms(q)
                 np.testing.assert_allclose(_w(params, q_v, q, qd, mass), gamma, rtol=1e-7)
@@ -430,11 +426,7 @@ def test_tilted_set_derivative_is_non_positive_and_its_constants_bound_a_denser_
         obs = _obstacles(np.asarray(dynamics.points(model, jnp.asarray(q_v))), rng)
         for gamma in (float(lv_fn(jnp.asarray(q_v), obs)), c_inv):
             for trial in range(24):
-                if trial < 14:
-                    j, in_pos = trial % 7, trial < 7
-                    de, dv, lam = np.eye(7)[j] * in_pos, np.eye(7)[j] * (not in_pos), float(in_pos)
-                else:
-                    de, dv, lam = rng.normal(size=7), rng.normal(size=7), rng.uniform()
+                de, dv, lam = _split(trial, rng)
                 q, qd, _ = _w_state(params, mass_np, q_v, de, dv, lam, gamma)
                 if ((q < robot.Q_MIN) | (q > robot.Q_MAX)).any():
                     continue  # the constants hold over the joint box; Γ(q_v) keeps the set inside it
