@@ -341,6 +341,7 @@ def _w_state(params, mass_of, q_v, de, dv, lam, gamma):
     """(q, q̇) with W exactly ``gamma``: e along ``de`` with ½ eᵀ(K_P − E M(q) E) e = lam·gamma
     (bisection on its length), the rest in v = q̇ − E e along ``dv``."""
     kp, eps = np.asarray(params.kp), np.asarray(params.tilt)
+
     def pos(s):  # ½ eᵀ(K_P − E M(q) E) e at e = s·de
         e = s * de
         return 0.5 * e @ (kp * e) - 0.5 * (eps * e) @ mass_of(q_v - e) @ (eps * e)
