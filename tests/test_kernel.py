@@ -1,7 +1,7 @@
 """The prediction scan as one Pallas kernel (erg_jax.law.kernel), in Pallas' interpret mode
-on this CPU, against the array form of the law (float64): Δ's terms of one arm with every
-constraint class, moving obstacles and the sample margin; nested vmaps over a batch that
-fills several programs and a padded last one, against a loop of single calls; and the
+on this CPU, against the array form of the law (float64): Δ's terms with every constraint
+class, moving obstacles and the sample margin, in nested vmaps over a batch that fills several
+programs and a padded last one, against a loop of single array-form calls; and the
 float32 kernel (a GPU's) against the float64 law. The evaluator's workload with the kernel:
 tests/test_physics.py (one array-form reference for every form)."""
 
@@ -43,45 +43,30 @@ def _terms(params, structure, obstacles, velocities):
     return lambda q, qd, q_v: dsm.margin(params, structure, q, qd, q_v, obstacles, velocities).terms
 
 
-@pytest.fixture(scope="module")
-def single(law):
-    """Δ's terms of one arm, jitted once for the module: (kernel, array form, the kernel's
-    unjitted function)."""
-    params, structure, obstacles, velocities = law
-    ours = _terms(params, dataclasses.replace(structure, kernel=True), obstacles, velocities)
-    return jax.jit(ours), jax.jit(_terms(params, structure, obstacles, velocities)), ours
-
-
-def test_one_arm_equals_the_array_form(single):
-    kernel_fn, array_fn, ours_fn = single
-    rng = np.random.default_rng(2)
-    q = jnp.asarray([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]) + 0.2 * rng.standard_normal(7)
-    qd, q_v = jnp.asarray(0.5 * rng.standard_normal(7)), q + 0.3
-    assert "pallas_call" in str(jax.make_jaxpr(ours_fn)(q, qd, q_v)), "the kernel must be what runs"
-    ours = np.asarray(kernel_fn(q, qd, q_v))
-    want = np.asarray(array_fn(q, qd, q_v))
-    assert np.isfinite(want).all() and (want[:7] != 0).all()  # every class active: each is compared
-    np.testing.assert_allclose(ours, want, rtol=0, atol=1e-9, err_msg="DSM terms, one arm")
-
-
-def test_nested_vmaps_equal_a_loop_of_single_calls(single):
+def test_nested_vmaps_equal_a_loop_of_single_calls(law):
     """3 x 5 arms (the pairs axis and an inner one, e.g. the step check's fractions) with
-    4 arms per program: 4 programs, the last padded; q_v shared by the inner axis only."""
-    kernel_fn, array_fn, one = single
+    4 arms per program: 4 programs, the last padded; q_v shared by the inner axis only. Each
+    arm against the array form's Δ terms of it alone (every class active, so each is compared).
+    One kernel program, not also the unbatched one (12 s of compile here): an unbatched call is
+    the same ``_call`` on a batch of one (block 1, nothing padded), and the evaluator's workload
+    runs the kernel vmapped too (tests/test_physics.py)."""
+    params, structure, obstacles, velocities = law
+    one = _terms(params, dataclasses.replace(structure, kernel=True), obstacles, velocities)
+    array_fn = jax.jit(_terms(params, structure, obstacles, velocities))
     rng = np.random.default_rng(4)
     q0 = jnp.asarray([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
     qs = q0[None, None] + 0.2 * jnp.asarray(rng.standard_normal((3, 5, 7)))
     qds = jnp.asarray(0.5 * rng.standard_normal((3, 5, 7)))
     q_vs = q0[None] + 0.3 * jnp.asarray(rng.standard_normal((3, 7)))
+    assert "pallas_call" in str(jax.make_jaxpr(one)(qs[0, 0], qds[0, 0], q_vs[0])), "the kernel must be what runs"
     with kernel.use_block(4):
         batched = jax.jit(jax.vmap(jax.vmap(one, in_axes=(0, 0, None)), in_axes=(0, 0, 0)))
         ours = np.asarray(batched(qs, qds, q_vs))
     for i in range(3):
         for j in range(5):
-            looped = np.asarray(kernel_fn(qs[i, j], qds[i, j], q_vs[i]))
-            np.testing.assert_allclose(ours[i, j], looped, rtol=0, atol=1e-12, err_msg=f"vmapped vs single [{i}, {j}]")
-            np.testing.assert_allclose(ours[i, j], np.asarray(array_fn(qs[i, j], qds[i, j], q_vs[i])), rtol=0,
-                                       atol=1e-9, err_msg=f"kernel vs array form [{i}, {j}]")
+            want = np.asarray(array_fn(qs[i, j], qds[i, j], q_vs[i]))
+            assert np.isfinite(want).all() and (want[:7] != 0).all(), (i, j)
+            np.testing.assert_allclose(ours[i, j], want, rtol=0, atol=1e-9, err_msg=f"kernel vs array form [{i}, {j}]")
 
 
 def test_block_must_be_a_power_of_two():

@@ -1,6 +1,6 @@
 """The rollout's plant step in element-wise form (erg_jax.sim.physics), and the same as a
 Pallas kernel (interpret mode on this CPU), against the array form (float64): one 1 kHz step
-of a mismatched, frictional plant with walls, spheres and capsules (the PD+g command, the
+of a mismatched, frictional plant with a wall, a sphere and a capsule (the PD+g command, the
 step, the twist, every distance, approach speed and effective mass), over random states
 whose closest links differ; whole rollouts of the sweep workload with sampled people and a
 lagged torque in this form, the Pallas prediction kernel and the element-wise prediction, each
@@ -37,10 +37,13 @@ def _world():
                              damping=(0.5,) * 7, friction_scale=1.0)
     plant = plant_lib.jax_plant(true, jnp.float64)
     f = lambda x: jnp.asarray(x, jnp.float64)  # noqa: E731
-    obstacles = Obstacles(wall_normal=f([[-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]), wall_offset=f([0.4, 1.1]),
-                          sphere_center=f([[0.55, 0.25, 0.80], [0.3, 0.0, 0.3]]), sphere_radius=f([0.10, 0.12]),
-                          capsule_start=f([[0.80, 0.20, 0.55], [0.3, -0.4, 0.5]]),
-                          capsule_end=f([[0.60, 0.15, 0.40], [0.35, -0.2, 0.45]]), capsule_radius=f([0.05, 0.04]))
+    # one of each: the element-wise step's compile grows with every obstacle (two of each: 20 s
+    # here, one: 10 s); its loops over several (the person's capsules and spheres, a wall) are
+    # compared, every Record field, in test_rollout_equals_the_array_form[physics-elementwise]
+    obstacles = Obstacles(wall_normal=f([[-1.0, 0.0, 0.0]]), wall_offset=f([0.4]),
+                          sphere_center=f([[0.55, 0.25, 0.80]]), sphere_radius=f([0.10]),
+                          capsule_start=f([[0.80, 0.20, 0.55]]), capsule_end=f([[0.60, 0.15, 0.40]]),
+                          capsule_radius=f([0.05]))
     return params, plant, obstacles
 
 
@@ -58,10 +61,8 @@ def _array_step(plant, params, q, qd, q_v, prev, lagged, truth):
 NAMES = ("q_next", "qd_next", "tau_cmd", "tau_in", "tau_applied", "twist", "wall", "dist", "speed", "mass")
 
 
-def _one_step(first_only):
+def _one_step():
     params, plant, obstacles = _world()
-    if first_only:  # one wall, sphere and capsule: a graph half the size (compile time)
-        obstacles = jax.tree.map(lambda x: x[:1], obstacles)
     rng = np.random.default_rng(7)
     n = 32
     q = jnp.asarray(Q0 + 0.6 * rng.standard_normal((n, 7)))
@@ -77,25 +78,17 @@ def _one_step(first_only):
 
 
 @pytest.fixture(scope="module")
-def one_step():
-    """32 random states of a mismatched plant (two walls, spheres and capsules), and the
-    array form's step of them."""
-    return _one_step(False)
-
-
-@pytest.fixture(scope="module")
 def small_step():
-    """The same states with one wall, sphere and capsule (for the kernel and the gradient,
-    whose compiles are the suite's slowest: the element-wise step's loops over several
-    obstacles are tested on ``one_step``)."""
-    return _one_step(True)
+    """32 random states of a mismatched plant with a wall, a sphere and a capsule (``_world``),
+    and the array form's step of them."""
+    return _one_step()
 
 
 @pytest.mark.parametrize("form", ["elementwise", "kernel"])
-def test_one_step_equals_the_array_form(request, form):
-    """The element-wise step (two of each obstacle), and the same as a Pallas kernel
-    (interpret mode here; one of each, the same ``step_lists`` inside)."""
-    run, want, (params, plant, obstacles, q) = request.getfixturevalue("small_step" if form == "kernel" else "one_step")
+def test_one_step_equals_the_array_form(small_step, form):
+    """The element-wise step, and the same as a Pallas kernel (interpret mode here; the same
+    ``step_lists`` inside)."""
+    run, want, (params, plant, obstacles, q) = small_step
     fn = physics.step_kernel if form == "kernel" else physics.step
     if form == "kernel":
         jaxpr = str(jax.make_jaxpr(lambda *a: fn(plant, params, *a, obstacles))(q[0], q[0], q[0], q[0], True))
@@ -108,9 +101,9 @@ def test_one_step_equals_the_array_form(request, form):
     assert np.asarray(want[8]).std() > 0.1 and np.asarray(want[9]).min() > 0.0  # speeds of both signs, masses
 
 
-def test_the_states_cover_most_closest_links(one_step):
+def test_the_states_cover_most_closest_links(small_step):
     """The step tests reach most links as the closest one (the Jacobian's masked columns)."""
-    _, _, (params, plant, obstacles, q) = one_step
+    _, _, (params, plant, obstacles, q) = small_step
     points = jax.vmap(lambda x: dynamics.kinematics(plant.arm, x).points)(q)
     closest = set()
     r = plant.link_radii
@@ -123,10 +116,11 @@ def test_the_states_cover_most_closest_links(one_step):
     assert len(closest) >= 5, closest
 
 
-#: the sweep workload (Exp 6, sampled people, a wall, link capsules, every constraint class;
-#: float64), 0.1 s, the torque lagged one step
+#: the sweep workload (Exp 6, sampled people, link capsules, every constraint class; float64),
+#: 0.1 s, the torque lagged one step; a second wall (a ceiling) so that the forms' loops over
+#: several walls and capsules (the person's two) are compared here
 SWEEP_WORKLOAD = ["scenario.duration=0.1", "human.start=0.0", "plant.dtype='float64'", "plant.latency=1",
-                  "scenario.walls=[{normal=[-1.0, 0.0, 0.0], offset=0.4}]",
+                  "scenario.walls=[{normal=[-1.0, 0.0, 0.0], offset=0.4}, {normal=[0.0, 0.0, 1.0], offset=1.3}]",
                   "erg.dsm=['torque','joint','joint_speed','ee_speed','wall','sphere','cylinder','energy']",
                   "erg.link_radii=[0.135, 0.110, 0.110, 0.086, 0.086, 0.085, 0.112]"]
 #: each form against the array form: the overrides that select it, and the Record fields compared
