@@ -47,10 +47,10 @@ def test_people_collide_and_forces_match_mujoco_c():
     obs = _obstacles(sphere, caps)
     tau = dynamics.gravity(arm, q0)
 
-    state0 = the_plant.init(q0)
+    state0 = jax.device_put(the_plant.init(q0), jax.devices()[0])  # committed, as step's outputs are: one compile (test_plant._drive)
     assert len(the_plant.touch_adr) == 3
-    step = jax.jit(lambda s: the_plant.step(s, tau, obs))
-    state1, _, _ = step(state0)
+    step = jax.jit(lambda s, o: the_plant.step(s, tau, o))  # the people an argument: one compile for both placings
+    state1, _, _ = step(state0, obs)
     ours = float(jax.jit(the_plant.contact_force)(state1))
 
     m = robot.load_mjmodel(robot.RobotConfig(), people=PEOPLE, link_radii=RADII)
@@ -86,7 +86,7 @@ def test_people_collide_and_forces_match_mujoco_c():
 
     # moved away: no contact, zero force
     far = _obstacles([2.0, 0.0, 0.0], [[[2.0, 0.5, 0.0], [2.0, 0.5, 0.29]], [[2.0, 1.0, 0.0], [2.0, 1.27, 0.0]]])
-    state2, _, _ = jax.jit(lambda s: the_plant.step(s, tau, far))(state1)
+    state2, _, _ = step(state1, far)
     assert float(jax.jit(the_plant.contact_force)(state2)) == 0.0
 
 

@@ -41,7 +41,9 @@ def _drive(the_plant, params, qv_schedule):
     # plant and params are closed over: flattening an mjx.Model on every call
     # of a jitted function costs ~1 s on a CPU, stepping it ~10 ms
     step_fn = jax.jit(lambda state, q_v: _step(the_plant, params, state, q_v))
-    state = the_plant.init(jnp.asarray(robot.Q0))
+    # committed to the device as step_fn's outputs are: a state of uncommitted leaves (eager
+    # ops' results) is another input sharding to jit, and its first call would compile twice
+    state = jax.device_put(the_plant.init(jnp.asarray(robot.Q0)), jax.devices()[0])
     qs = [np.asarray(state.q)]
     saturated = False
     for k in range(N_STEPS):
