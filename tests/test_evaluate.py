@@ -139,6 +139,7 @@ def test_plan_measures_the_compiled_chunk_where_the_guess_binds():
     assert per * pl.chunk <= used <= budget
 
 
+@pytest.mark.subprocess
 def test_sharded_over_four_cpu_devices_equals_unsharded(tmp_path):
     out = tmp_path / "four.npz"
     env = dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4")

@@ -222,6 +222,7 @@ def test_margin_steps_pick_the_brute_force_choice(guided, name):
             assert r["index"] == min(feas, key=lambda i: values[i]), (res, r["reason"])
 
 
+@pytest.mark.subprocess
 def test_the_guide_writes_its_page_and_a_loadable_tuned_toml(guided, browser_or_none):
     from erg_jax.deploy import export
 

@@ -7,6 +7,8 @@ functions), not from what happens to be imported at run time.
 import ast
 import pathlib
 
+import pytest
+
 ROOT = pathlib.Path(__file__).resolve().parent.parent / "erg_jax"
 
 #: layer → the layers it may import (besides itself)
@@ -229,6 +231,7 @@ def test_every_command_is_listed_in_the_cli_docstring():
     assert not missing, f"commands not in erg_jax/app/cli.py's docstring: {missing}"
 
 
+@pytest.mark.subprocess
 def test_the_public_api_resolves_without_starting_jax():
     import subprocess
     import sys

@@ -35,6 +35,7 @@ def _run(name: str, overrides: tuple = PAPER_GEOMETRY):
 VIOLATION_KEYS = [k for k in simulate.VIOLATIONS]
 
 
+@pytest.mark.paper
 def test_exp1_reaches_every_reference_safely():
     _, rec, m = _run("exp1")
     assert m["final_error"] < 0.01, m
@@ -45,6 +46,7 @@ def test_exp1_reaches_every_reference_safely():
     assert not m["nonfinite"]
 
 
+@pytest.mark.paper
 def test_exp2_without_wall_dsm_transient_overshoots_the_applied_reference():
     """Paper: without the wall DSM the wall is crossed by almost 2 cm. This
     simulation (nominal model, no sensing delay) does not cross the paper's
@@ -60,6 +62,7 @@ def test_exp2_without_wall_dsm_transient_overshoots_the_applied_reference():
     assert m["violation_wall"] == pytest.approx(max(0.0, -wall.min()), abs=2e-3)
 
 
+@pytest.mark.paper
 def test_exp3_with_wall_dsm_never_crosses_and_settles_short_of_the_reference():
     _, rec, m = _run("exp3")
     assert m["violation_wall"] == 0.0, m
@@ -180,6 +183,7 @@ def test_static_safety_random_references_and_walls(overrides):
     assert not bool(np.asarray(rec.nonfinite).any())
 
 
+@pytest.mark.paper
 def test_exp5_slow_approach_no_contact_robot_yields_and_returns():
     """Paper Exp 5 (Sec. 5.5.1): the person's arm approaches at 0.3 m/s; the robot
     moves away, never touches it, and goes back to q0 once the arm retreats."""
@@ -248,6 +252,7 @@ def test_sensing_delay_and_noise_reach_the_controller_not_the_metrics():
     assert np.abs(sph_seen - sph).max() > 5e-3 and np.abs(cap_seen - cap).max() > 5e-3
 
 
+@pytest.mark.paper
 def test_exp4_follows_the_plate_and_never_crosses_the_virtual_wall():
     ex, rec, m = _run("exp4")
     assert ex.ik_failures == 0
@@ -263,6 +268,7 @@ def test_exp4_follows_the_plate_and_never_crosses_the_virtual_wall():
     assert free.any() and np.median(err[free]) < 0.1
 
 
+@pytest.mark.paper
 def test_exp6_follows_the_plate_around_the_person():
     ex, rec, m = _run("exp6")
     assert ex.ik_failures == 0

@@ -10,6 +10,7 @@ import pytest
 from erg_jax.app import cli
 
 
+@pytest.mark.subprocess
 def test_velocity_dsm_gives_fewer_or_softer_contacts_on_fast_intrusions(tmp_path, default_opt_env):
     """Issue 3: fewer *or* softer, on 32 seeded intrusions (seed 0 as the README's 64), cut to
     their first 2 s. Measured 2026-12-24: static 24/32 contacts, 4 with the robot moving, energy
@@ -41,6 +42,7 @@ def test_velocity_dsm_gives_fewer_or_softer_contacts_on_fast_intrusions(tmp_path
     assert "Clopper–Pearson" in printed
 
 
+@pytest.mark.subprocess
 def test_exp2_mismatch_plants_carry_the_preset_and_paper_matches_a_plain_run(tmp_path, default_opt_env):
     """Issue 12 item 4, the plumbing (shortened to 3.6 s, nominal values only): each variant's
     true robot has its factor at the REALISTIC nominal value and nothing else changed (the

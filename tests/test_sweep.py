@@ -192,6 +192,7 @@ def test_replay_through_the_cli_reproduces_the_stored_metrics_and_report_names_i
     assert "scenario = 2: must be in 0..1" in capsys.readouterr().err
 
 
+@pytest.mark.subprocess
 def test_a_killed_sweep_resumes_to_the_same_results(tmp_path, whole):
     """SIGKILL in the middle (no handler runs): finished chunks are whole files, and
     --resume completes the sweep to the same metrics.parquet."""
@@ -367,6 +368,7 @@ def test_bad_mismatch_tables_are_named_before_compiling(tmp_path, table, message
         sweep.load(_small(tmp_path, text))
 
 
+@pytest.mark.subprocess
 def test_processes_share_a_folder_and_the_last_one_merges_the_same_results(tmp_path, whole):
     """Issue 17's multi-host path on one CPU: the chunks split over processes (c mod N = I)
     into one folder; a process that finds others' chunks missing writes none of the results;

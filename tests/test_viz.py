@@ -303,6 +303,7 @@ def _render(exe, html_path):
     return p.stdout
 
 
+@pytest.mark.subprocess
 def test_the_html_report_is_self_contained_and_its_images_load_in_chromium(results, tmp_path, browser):
     out, entries = results
     assert cli.main(["report", str(out), "--html"]) == 0
