@@ -1,5 +1,6 @@
 """The batch evaluator against a loop of single rollouts, and sharded against unsharded."""
 
+import functools
 import os
 import pathlib
 import subprocess
@@ -21,7 +22,10 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 OVERRIDES = EXP5_TINY
 
 
+@functools.lru_cache(maxsize=None)
 def _setup():
+    """One experiment for the file (its chunk functions are cached on it: a test that runs a
+    chunk size another ran reuses the compiled program), its people, keys and two settings."""
     ex = config.build(config.load(ROOT / "configs" / "exp5.toml", OVERRIDES), backend="jax")
     keys = jax.random.split(jax.random.key(11), 3)
     ex, tracks = config.with_people(ex, keys)
