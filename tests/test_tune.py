@@ -370,7 +370,7 @@ max_static_rate = 0.5
 count = 8
 seed = 3
 [validation]
-count = 2
+count = 8  # the tuned and the base setting on 8 people: 16 pairs, the race rounds' chunk (one compiled program)
 seed = 1003
 [search]
 method = "cmaes"
