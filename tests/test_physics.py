@@ -38,8 +38,8 @@ def _world():
     plant = plant_lib.jax_plant(true, jnp.float64)
     f = lambda x: jnp.asarray(x, jnp.float64)  # noqa: E731
     # one of each: the element-wise step's compile grows with every obstacle (two of each: 20 s
-    # here, one: 10 s); its loops over several (the person's capsules and spheres, a wall) are
-    # compared, every Record field, in test_rollout_equals_the_array_form[physics-elementwise]
+    # here, one: 10 s); its loops over two of each are compared, every Record field, in
+    # test_rollout_equals_the_array_form[physics-elementwise] (SWEEP_WORKLOAD)
     obstacles = Obstacles(wall_normal=f([[-1.0, 0.0, 0.0]]), wall_offset=f([0.4]),
                           sphere_center=f([[0.55, 0.25, 0.80]]), sphere_radius=f([0.10]),
                           capsule_start=f([[0.80, 0.20, 0.55]]), capsule_end=f([[0.60, 0.15, 0.40]]),
@@ -117,9 +117,10 @@ def test_the_states_cover_most_closest_links(small_step):
 
 
 #: the sweep workload (Exp 6, sampled people, link capsules, every constraint class; float64),
-#: 0.1 s, the torque lagged one step; a second wall (a ceiling) so that the forms' loops over
-#: several walls and capsules (the person's two) are compared here
-SWEEP_WORKLOAD = ["scenario.duration=0.1", "human.start=0.0", "plant.dtype='float64'", "plant.latency=1",
+#: 0.1 s, the torque lagged one step; a second wall (a ceiling) and the person's hand, so that the
+#: forms' loops over several of each obstacle (two walls, the head and the hand, the two arm
+#: capsules) are compared here
+SWEEP_WORKLOAD = ["scenario.duration=0.1", "human.start=0.0", "human.hand=true", "plant.dtype='float64'", "plant.latency=1",
                   "scenario.walls=[{normal=[-1.0, 0.0, 0.0], offset=0.4}, {normal=[0.0, 0.0, 1.0], offset=1.3}]",
                   "erg.dsm=['torque','joint','joint_speed','ee_speed','wall','sphere','cylinder','energy']",
                   "erg.link_radii=[0.135, 0.110, 0.110, 0.086, 0.086, 0.085, 0.112]"]
