@@ -1,9 +1,9 @@
-"""The rollout's plant step in element-wise form (erg_jax.sim.physics), and the same as a
-Pallas kernel (interpret mode on this CPU), against the array form (float64): one 1 kHz step
-of a mismatched, frictional plant with a wall, a sphere and a capsule (the PD+g command, the
-step, the twist, every distance, approach speed and effective mass), over random states
-whose closest links differ; whole rollouts of the sweep workload with sampled people and a
-lagged torque in this form, the Pallas prediction kernel and the element-wise prediction, each
+"""The rollout's plant step in element-wise form (erg_jax.sim.physics), as a Pallas kernel
+(interpret mode on this CPU) of the same element-wise lists, against the array form (float64):
+one 1 kHz step of a mismatched, frictional plant with a wall, a sphere and a capsule (the PD+g
+command, the step, the twist, every distance, approach speed and effective mass), over random
+states whose closest links differ; whole rollouts of the sweep workload with sampled people and
+a lagged torque in this form, the Pallas prediction kernel and the element-wise prediction, each
 against one array-form reference; bad forms named."""
 
 import dataclasses
@@ -84,15 +84,15 @@ def small_step():
     return _one_step()
 
 
-@pytest.mark.parametrize("form", ["elementwise", "kernel"])
-def test_one_step_equals_the_array_form(small_step, form):
-    """The element-wise step, and the same as a Pallas kernel (interpret mode here; the same
-    ``step_lists`` inside)."""
+def test_one_step_equals_the_array_form(small_step):
+    """The plant step as a Pallas kernel (interpret mode here) on 32 random states: the kernel
+    runs ``step_lists``, the element-wise step itself, so this compares that too, every output to
+    1e-10; ``physics.step`` (``step_lists`` stacked, the form the rollout and the gradient use) is
+    compared in the rollout, every Record field (one program less to compile: 17 s here)."""
     run, want, (params, plant, obstacles, q) = small_step
-    fn = physics.step_kernel if form == "kernel" else physics.step
-    if form == "kernel":
-        jaxpr = str(jax.make_jaxpr(lambda *a: fn(plant, params, *a, obstacles))(q[0], q[0], q[0], q[0], True))
-        assert "pallas_call" in jaxpr, "the kernel must be what runs"
+    fn = physics.step_kernel
+    jaxpr = str(jax.make_jaxpr(lambda *a: fn(plant, params, *a, obstacles))(q[0], q[0], q[0], q[0], True))
+    assert "pallas_call" in jaxpr, "the kernel must be what runs"
     ours = run(fn)
     for name, a, b in zip(NAMES, ours, want):
         a, b = np.asarray(a), np.asarray(b)
