@@ -180,8 +180,8 @@ def test_a_pools_pairs_equal_the_full_grid(space):
     u = space.points(4, 9)
     keys = jax.vmap(jax.random.key)(jnp.arange(4))
     params = evaluate.stack_params(space.ex.params, {knobs.knob_field("erg.kappa_s"): np.asarray([60.0, 150.0, 300.0])})
-    grid = space.evaluate(params, u, keys=keys, chunk=2)  # 12 pairs in 6 chunks: the pool's compiled program
+    grid = space.evaluate(params, u, keys=keys, chunk=4)  # 12 pairs in 3 chunks: the falsifier's program (random_run)
     p, s = np.asarray([2, 0, 1, 2, 0]), np.asarray([3, 1, 0, 0, 3])
-    got = people.pool(space, u, keys)(params, p, s, chunk=2)  # 3 chunks, the last padded
+    got = people.pool(space, u, keys)(params, p, s, chunk=4)  # 2 chunks, the last padded
     for name, v in grid.items():  # the same program on the same pairs: equal bit for bit
         np.testing.assert_array_equal(got[name], np.asarray(v)[p, s], err_msg=name)
