@@ -292,13 +292,15 @@ seed = 2
 payload_mass = { min = 0.0, max = 6.0 }
 friction_scale = { min = 0.5, max = 1.5 }
 control_latency = { min = 0, max = 1 }
+[run]
+chunk = 2  # generations (8 pairs), validation (6) and a refinement step (2) in one compiled program
 [search]"""
 
 
 def test_tuning_with_mismatch_validates_on_draws_it_never_saw(tmp_path, monkeypatch):
     """Training scenarios draw with the training seed as stream, validation ones with the
     validation seed; revalidate uses the validation draws; best.json and the manifest record
-    the spec. (The gradient path's scenarios: test_gradient_refinement_runs_and_reports_whether_it_helped.)"""
+    the spec. (The gradient path's scenarios: test_gradient_refinement_follows_a_finite_difference_checked_gradient.)"""
     from erg_jax.batch import evaluate
     from erg_jax.sim import mismatch
 
