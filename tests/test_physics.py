@@ -3,8 +3,8 @@
 one 1 kHz step of a mismatched, frictional plant with a wall, a sphere and a capsule (the PD+g
 command, the step, the twist, every distance, approach speed and effective mass), over random
 states whose closest links differ; whole rollouts of the sweep workload with sampled people and
-a lagged torque in this form, the Pallas prediction kernel and the element-wise prediction, each
-against one array-form reference; bad forms named."""
+a lagged torque in this form and in the Pallas prediction kernel, each against one array-form
+reference; bad forms named."""
 
 import dataclasses
 import pathlib
@@ -129,9 +129,10 @@ SWEEP_WORKLOAD = ["scenario.duration=0.1", "human.start=0.0", "human.hand=true",
 FORMS = {
     "physics-elementwise": ("plant.physics_form='elementwise'", None),  # the kernel runs the same step_lists
     "prediction-kernel": ("plant.prediction_form='kernel'", {"q": 1e-10, "q_v": 1e-10, "delta": 1e-8, "tau_cmd": 1e-8}),
-    "prediction-elementwise": ("plant.prediction_form='elementwise'",
-                               {"q": 1e-10, "q_v": 1e-10, "delta": 1e-8, "tau_cmd": 1e-8}),
 }
+# The element-wise prediction (plant.prediction_form='elementwise') is not rolled out here: the Pallas
+# kernel above runs its code (fused.state_margin_list, over the workload's two walls, spheres and capsules),
+# and dsm.margin in that form is compared with the array form, both layouts, in test_fused (14 s less)
 
 
 def _workload_rollouts(extra: list[str]):
@@ -148,20 +149,19 @@ def _workload_rollouts(extra: list[str]):
 @pytest.fixture(scope="module")
 def array_rollouts():
     """The array form's rollouts of two sampled people on the sweep workload (compiled once
-    for the three forms compared with it)."""
+    for the two forms compared with it)."""
     return _workload_rollouts([])[1]
 
 
 @pytest.mark.parametrize("form", FORMS)
 def test_rollout_equals_the_array_form(array_rollouts, form):
     """The evaluator's workload vmapped over two sampled people, in the element-wise plant
-    step, the Pallas prediction kernel and the element-wise (fused) prediction: the Record
-    agrees with the array form's."""
+    step and in the Pallas prediction kernel: the Record agrees with the array form's."""
     override, fields = FORMS[form]
     base, ours = _workload_rollouts([override])
     selected = {"physics-elementwise": base.shape.physics_form == "elementwise",
                 "prediction-kernel": base.shape.structure.kernel,
-                "prediction-elementwise": base.shape.structure.elementwise}
+                "elementwise prediction": base.shape.structure.elementwise}
     assert selected[form] and sum(selected.values()) == 1, selected
     want = array_rollouts
     assert np.abs(want.q_v[:, -1] - want.q_v[:, 0]).max() > 1e-4, "q_v must move"
