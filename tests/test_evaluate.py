@@ -115,10 +115,7 @@ import test_evaluate as T
 from erg_jax.batch import evaluate
 assert len(jax.devices()) == 4, jax.devices()
 ex, params, tracks, keys = T._setup()
-one = evaluate.evaluate(ex, params, tracks, keys, chunk=4, devices=jax.devices()[:1])
 four = evaluate.evaluate(ex, params, tracks, keys, chunk=4, devices=jax.devices())
-for k in one:
-    np.testing.assert_array_equal(one[k], four[k], err_msg=k)
 np.savez({out!r}, **four)
 print("ok", evaluate.plan(ex, 2, 3, tracks, chunk=4, devices=jax.devices()).chunk)
 """
@@ -154,8 +151,9 @@ def test_sharded_over_four_cpu_devices_equals_unsharded(tmp_path):
     ex, params, tracks, keys = _setup()
     here = evaluate.evaluate(ex, params, tracks, keys, chunk=4)
     four = np.load(out)
-    for k in here:
-        np.testing.assert_allclose(four[k], here[k], rtol=1e-12, err_msg=k)
+    assert sorted(four.files) == sorted(here)
+    for k in here:  # the same program on one device, in this process: the same bits
+        np.testing.assert_array_equal(four[k], here[k], err_msg=k)
 
 
 def _mismatch_spec(**ranges):
