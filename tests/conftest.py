@@ -3,6 +3,7 @@ test dependencies that are not Python packages."""
 
 import os
 import shutil
+import sys
 
 # XLA:CPU's backend code generation without LLVM's optimisation, for the whole suite and its child
 # processes (``ERG_JAX_TEST_XLA_OPT=default`` keeps XLA's default). The HLO is the product's,
@@ -149,6 +150,19 @@ def pytest_sessionfinish(session):
 def pytest_testnodedown(node, error):
     for k, v in getattr(node, "workeroutput", {}).get("compiles", {}).items():
         _TOTALS[k] += v
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_unconfigure(config):
+    """An xdist worker ends here, without the interpreter's teardown: its results, exit status
+    and compile counts are with the controller already (the "workerfinished" event is sent in
+    pytest_sessionfinish), and freeing the ~1,800 programs a worker compiled took 10 s of the
+    suite's end (measured 2026-12-25: workers finished 10.5 s before the controller). The
+    controller waits for its workers' processes to exit; with -n 0 nothing changes."""
+    if hasattr(config, "workerinput"):
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)
 
 
 def pytest_terminal_summary(terminalreporter):
