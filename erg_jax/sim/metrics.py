@@ -180,6 +180,7 @@ def contact_metrics(record: Record, body_mass, energy_limit, moving_threshold: f
     }
 
 
+@jax.jit
 def summarize(
     record: Record,
     ref_start: jax.Array,
@@ -189,7 +190,13 @@ def summarize(
     energy_limit=None,
     moving_threshold: float = 0.02,
 ) -> dict:
-    """Scalar (and per-step) metrics of one rollout, as jnp arrays."""
+    """Scalar (and per-step) metrics of one rollout, as jnp arrays.
+
+    Jitted: one compiled program per record shape, inlined where the caller is traced (the
+    evaluator's chunk, a vmap). Called eagerly (``erg-jax run``, replay, a test's loop of single
+    rollouts) its ~60 operations were ~60 small programs, each traced, lowered and compiled at the
+    first call: 3.5 s against 0.6 s for an Exp 5 record on a 2-core CPU (measured 2026-12-25, the
+    values bit for bit the same)."""
     worst = jnp.max(record.violation, axis=0)
     out = {name: worst[i] for i, name in enumerate(VIOLATIONS)}
     out["final_error"] = safe_norm(record.q_r[-1] - record.q[-1])
