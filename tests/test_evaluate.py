@@ -40,9 +40,9 @@ def test_evaluate_equals_a_loop_of_single_rollouts():
     assert chunks == [0, 1], "6 pairs in chunks of 4: the last one padded"
     single = jax.jit(simulate.rollout, static_argnums=3)
     for p in range(2):
-        for s in range(3):
-            pp = jax.tree.map(lambda x: x[p], params)
-            sc = ex.world.__class__(**{**vars(ex.world), "obstacles": jax.tree.map(lambda x: x[s], tracks)})
+        for s in range(3):  # indexed in numpy: eagerly, each jnp index is a small program to compile
+            pp = jax.tree.map(lambda x: np.asarray(x)[p], params)
+            sc = ex.world.__class__(**{**vars(ex.world), "obstacles": jax.tree.map(lambda x: np.asarray(x)[s], tracks)})
             rec = single(pp, sc, keys[s], ex.shape)
             want = metrics.summarize(rec, jnp.asarray(ex.ref_start), 0.05, ex.t_erg, ex.body_mass, ex.energy_limit,
                                      0.02)
@@ -178,6 +178,7 @@ def test_evaluate_with_mismatch_equals_a_loop_of_single_rollouts_with_applied_wo
     got = evaluate.evaluate(ex, params, tracks, keys, mismatch=values, chunk=4)
     robot_cfg = settings.robot_config(ex.config.plant["robot"])
     single = jax.jit(simulate.rollout, static_argnums=3)
+    apply = jax.jit(lambda world, v: mismatch.apply(world, v, robot_cfg, t_erg=ex.t_erg))  # one program, not ~100
 
     def summary(pp, world, key):
         rec = single(pp, world, key, ex.shape)
@@ -185,15 +186,15 @@ def test_evaluate_with_mismatch_equals_a_loop_of_single_rollouts_with_applied_wo
 
     changed = []
     for s in range(3):
-        plain = ex.world.__class__(**{**vars(ex.world), "obstacles": jax.tree.map(lambda x: x[s], tracks)})
-        world = mismatch.apply(plain, {k: jnp.asarray(v[s]) for k, v in values.items()}, robot_cfg, t_erg=ex.t_erg)
+        plain = ex.world.__class__(**{**vars(ex.world), "obstacles": jax.tree.map(lambda x: np.asarray(x)[s], tracks)})
+        world = apply(plain, {k: jnp.asarray(v[s]) for k, v in values.items()})
         for p in range(2):
-            pp = jax.tree.map(lambda x: x[p], params)
+            pp = jax.tree.map(lambda x: np.asarray(x)[p], params)
             want = summary(pp, world, keys[s])
             for name, w in want.items():
                 np.testing.assert_allclose(got[name][p, s], np.asarray(w), rtol=1e-9, atol=1e-12,
                                            err_msg=f"{name} (p {p}, s {s})")
-        exact = summary(jax.tree.map(lambda x: x[0], params), plain, keys[s])
+        exact = summary(jax.tree.map(lambda x: np.asarray(x)[0], params), plain, keys[s])
         changed.append(abs(float(exact["tracking_error_integral"]) - got["tracking_error_integral"][0, s]))
     assert max(changed) > 1e-4, f"the drawn model error must change the rollouts: {changed}"
 

@@ -64,9 +64,11 @@ def _setup(rng):
 
 
 def _world(ex, w, s):
-    """Scenario s of generated worlds ``w`` as a World, by hand (not through world_of)."""
-    obs = jax.tree.map(lambda x: x[s], w["obstacles"])
-    return dataclasses.replace(ex.world, q0=w["q0"][s], ref_q=w["ref_q"][s], ref_start=w["ref_start"][s], obstacles=obs)
+    """Scenario s of generated worlds ``w`` as a World, by hand (not through world_of; indexed in
+    numpy: eagerly, each jnp index is a small program to compile)."""
+    at = lambda x: np.asarray(x)[s]  # noqa: E731
+    return dataclasses.replace(ex.world, q0=at(w["q0"]), ref_q=at(w["ref_q"]), ref_start=at(w["ref_start"]),
+                               obstacles=jax.tree.map(at, w["obstacles"]))
 
 
 def _mujoco(robot_section):
@@ -404,10 +406,10 @@ def test_true_robot_worlds_with_drawn_model_error_equal_a_loop_of_single_rollout
     w = worlds.generator(ex, ranges, layout)(cube.streams(SEED, range(n), layout.dim))
     robot_cfg = settings.robot_config(cfg.plant["robot"])
     single = jax.jit(simulate.rollout, static_argnums=3)
+    apply = jax.jit(lambda world, v: mismatch.apply(world, v, robot_cfg, t_erg=ex.t_erg))  # one program, not ~100
     changed = []
     for s in range(n):
-        world = mismatch.apply(_world(ex, w, s), {k: jnp.asarray(v[s]) for k, v in values.items()}, robot_cfg,
-                               t_erg=ex.t_erg)
+        world = apply(_world(ex, w, s), {k: jnp.asarray(v[s]) for k, v in values.items()})
         rec = single(ex.params, world, jax.random.key(s), ex.shape)
         want = metrics.summarize(rec, world.ref_start, cfg.metrics["target_tolerance"], ex.t_erg, None, None,
                                  cfg.metrics["moving_threshold"])

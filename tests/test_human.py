@@ -13,6 +13,11 @@ DT = 0.002  # finer than the 100 Hz the controller sees, so speed peaks are not 
 N_STEPS = 2500  # 5 s
 
 
+#: one motion, jitted: eagerly each of the sampler's ~150 operations is a program of its own to compile
+_sample = jax.jit(human.sample, static_argnums=(2, 3, 4))
+_obstacles = jax.jit(human.to_obstacles, static_argnames=("body",))
+
+
 def _batch(n, seed=0):
     keys = jax.random.split(jax.random.key(seed), n)
     return jax.jit(jax.vmap(lambda k: human.sample(k, HP, N_STEPS, DT)))(keys)
@@ -40,17 +45,17 @@ def test_segment_lengths_stay_fixed():
 
 
 def test_same_key_same_motion_different_keys_differ():
-    a = human.sample(jax.random.key(5), HP, 500, 0.01)
-    b = human.sample(jax.random.key(5), HP, 500, 0.01)
-    c = human.sample(jax.random.key(6), HP, 500, 0.01)
+    a = _sample(jax.random.key(5), HP, 500, 0.01, human.Body())
+    b = _sample(jax.random.key(5), HP, 500, 0.01, human.Body())
+    c = _sample(jax.random.key(6), HP, 500, 0.01, human.Body())
     for f in ("head", "shoulder", "elbow", "wrist"):
         np.testing.assert_array_equal(np.asarray(getattr(a, f)), np.asarray(getattr(b, f)))
     assert np.abs(np.asarray(a.shoulder - c.shoulder)).max() > 1e-3
 
 
 def test_obstacle_tracks_have_one_entry_per_step():
-    m = human.sample(jax.random.key(0), HP, 300, 0.01)
-    obs = human.to_obstacles(m, HP)
+    m = _sample(jax.random.key(0), HP, 300, 0.01, human.Body())
+    obs = _obstacles(m, HP)
     assert obs.sphere_center.shape == (300, 1, 3) and obs.capsule_start.shape == (300, 2, 3)
     np.testing.assert_array_equal(np.asarray(obs.capsule_end[:, 0]), np.asarray(obs.capsule_start[:, 1]))
 
@@ -84,8 +89,8 @@ def test_optional_parts_keep_caps_and_lengths():
 
 
 def test_obstacles_follow_the_region_order():
-    m = human.sample(jax.random.key(1), HP, 50, 0.01, FULL)
-    obs = human.to_obstacles(m, HP, body=FULL)
+    m = _sample(jax.random.key(1), HP, 50, 0.01, FULL)
+    obs = _obstacles(m, HP, body=FULL)
     spheres, capsules = human.regions(FULL)
     assert obs.sphere_center.shape == (50, len(spheres), 3) and obs.capsule_start.shape == (50, len(capsules), 3)
     np.testing.assert_allclose(np.asarray(obs.sphere_radius[0]), [0.10, FULL.hand_radius])
@@ -204,9 +209,12 @@ def test_the_speed_caps_hold_at_every_point_of_the_cube_by_construction():
     forced[:, 3] = fams
     forced[:, 9] = 1.0  # the fastest peak speed asked for
     pts = jnp.asarray(np.concatenate([u, corners, faces, forced]))
-    m = jax.jit(jax.vmap(lambda x: human.from_unit(x, HP, N_STEPS, DT, human.Body(hand=True))))(pts)
+    def one(x):
+        m = human.from_unit(x, HP, N_STEPS, DT, human.Body(hand=True))
+        return m, human.parts(m, HP, human.Body(hand=True))["hand"]  # held to the arm's cap too
+
+    m, hand = jax.jit(jax.vmap(one))(pts)
     speed = lambda x: np.linalg.norm(np.diff(np.asarray(x), axis=1), axis=-1) / DT  # noqa: E731
-    hand = human.parts(m, HP, human.Body(hand=True))["hand"]  # held to the arm's cap too
     assert max(speed(m.wrist).max(), speed(m.elbow).max(), speed(hand).max()) <= 2.0
     assert speed(m.head).max() <= 1.6
     assert set(np.unique(np.asarray(m.family[-128:]))) == {0, 1, 2, 3}

@@ -293,10 +293,12 @@ def test_apply_to_mjx_with_people_vmaps():
     people = robot.PeopleGeometry(sphere_radius=(0.1,), capsule_radius=(0.05,), capsule_length=(0.3,))
     values = {k: jnp.asarray(v) for k, v in _draws().items()}
     world = _world(plant.mjx_plant(BASE, jnp.float64, people=people))
-    batch = jax.vmap(lambda v: mismatch.apply(world, v, BASE))(values).plant
+    # jitted, both: eagerly each of apply's ~100 operations is a program of its own to compile
+    batch = jax.jit(jax.vmap(lambda v: mismatch.apply(world, v, BASE)))(values).plant
     names = ("body_mass", "body_ipos", "body_subtreemass", "dof_damping", "dof_armature", "dof_invweight0")
+    one = jax.jit(lambda v: mismatch.apply(world, v, BASE).plant)
     for s in range(2):
-        single = mismatch.apply(world, _scenario(values, s), BASE).plant
+        single = one(_scenario(values, s))
         for name in names + ("body_inertia", "body_iquat", "body_invweight0"):
             np.testing.assert_allclose(np.asarray(getattr(batch.mjx_model, name))[s],
                                        getattr(single.mjx_model, name), atol=1e-15, err_msg=name)

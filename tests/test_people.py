@@ -65,9 +65,11 @@ def test_random_mode_equals_a_loop_of_single_rollouts(cfg, space, random_run):
     ex = space.ex
     tracks, values = space.tracks(u), space.values(u)
     single = jax.jit(simulate.rollout, static_argnums=3)
+    drawn = {k: jnp.asarray(v) for k, v in values.items()}
+    robot_cfg = evaluate.true_robot(ex)
+    world_of = jax.jit(lambda s: evaluate.world_of(ex, tracks, drawn, robot_cfg, s))  # one program, not ~150
     for s in range(N):
-        drawn = {k: jnp.asarray(v) for k, v in values.items()}
-        world = evaluate.world_of(ex, tracks, drawn, evaluate.true_robot(ex), s)
+        world = world_of(s)
         rec = single(ex.params, world, jax.random.key(s), ex.shape)
         want = metrics.summarize(rec, ex.ref_start, cfg.metrics["target_tolerance"], ex.t_erg, ex.body_mass,
                                  ex.energy_limit, cfg.metrics["moving_threshold"])
