@@ -31,17 +31,22 @@ def test_speed_towards_and_effective_mass_match_references():
     d = mujoco.MjData(m)
     rng = np.random.default_rng(4)
     radii = jnp.zeros(7)
+    # jitted, each: eagerly every operation is a small program to compile
+    kinematics, kinematics_of = jax.jit(dynamics.kinematics), jax.jit(simulate.contact_kinematics)
+    points = jax.jit(dynamics.points)
+    segment = jax.jit(jax.vmap(geometry.point_segment_distance, in_axes=(None, 0, 0)))
+    on_segment = jax.jit(jax.vmap(geometry.closest_on_segment, in_axes=(None, 0, 0)))
     for _ in range(5):
         q = robot.Q0 + rng.normal(scale=0.3, size=7)
         qd = rng.normal(scale=0.5, size=7)
-        kin = dynamics.kinematics(ARM, jnp.asarray(q))
+        kin = kinematics(ARM, jnp.asarray(q))
         center = np.asarray(kin.flange) + rng.normal(scale=0.15, size=3)
         obs = _obstacles(center)
-        d_sig, speed, m_r = simulate.contact_kinematics(ARM, radii, jnp.asarray(q), jnp.asarray(qd), kin, obs)
+        d_sig, speed, m_r = kinematics_of(ARM, radii, jnp.asarray(q), jnp.asarray(qd), kin, obs)
 
         def dist(qq):
-            pts = dynamics.points(ARM, jnp.asarray(qq))
-            return min(float(geometry.point_segment_distance(jnp.asarray(center), pts[i], pts[i + 1])[0]) for i in range(7))
+            pts = points(ARM, jnp.asarray(qq))
+            return float(np.min(np.asarray(segment(jnp.asarray(center), pts[:-1], pts[1:])[0])))
 
         np.testing.assert_allclose(float(d_sig[0]), dist(q) - 0.1, atol=1e-12, err_msg="signed surface distance")
 
@@ -51,9 +56,9 @@ def test_speed_towards_and_effective_mass_match_references():
 
         # MuJoCo: Jacobian of the same robot point, mass matrix, u^T J M^-1 J^T u
         pts = np.asarray(kin.points)
-        cands = [geometry.closest_on_segment(jnp.asarray(center), pts[i], pts[i + 1]) for i in range(7)]
-        i = int(np.argmin([np.linalg.norm(np.asarray(c[1]) - center) for c in cands]))
-        p = np.asarray(cands[i][1])
+        closest = np.asarray(on_segment(jnp.asarray(center), pts[:-1], pts[1:])[1])  # (7, 3)
+        i = int(np.argmin(np.linalg.norm(closest - center, axis=-1)))
+        p = closest[i]
         d.qpos[:], d.qvel[:] = q, qd
         mujoco.mj_forward(m, d)
         body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"link{i + 1}")

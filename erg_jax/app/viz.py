@@ -28,6 +28,7 @@ One timeline, ``time``, in seconds. A blueprint lays the views out.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import pathlib
@@ -144,11 +145,9 @@ def arm_frames(model, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The controller's forward kinematics (:func:`erg_jax.law.dynamics.kinematics`) over
     time: (T, 8, 3) m joint points p1..p7 and the flange, (T, 7, 3, 3) link orientations
     in the base frame, at q (T, 7) rad."""
-    import jax
     import jax.numpy as jnp
 
-    fk = jax.jit(jax.vmap(dynamics.kinematics, in_axes=(None, 0)))
-    kin = fk(model, jnp.asarray(q, np.asarray(model.joint_pos).dtype))
+    kin = _compiled().frames(model, jnp.asarray(q, np.asarray(model.joint_pos).dtype))
     return np.asarray(kin.points, np.float64), np.asarray(kin.rot, np.float64)
 
 
@@ -163,14 +162,13 @@ def quaternions_xyzw(v: np.ndarray) -> np.ndarray:
     """(..., 4) quaternions taking +z onto each direction v (..., 3), in rerun's
     (x, y, z, w) order: :func:`erg_jax.law.geometry.quat_z_to` gives MuJoCo's
     (w, x, y, z), rolled by one."""
-    import jax
     import jax.numpy as jnp
 
     v = np.asarray(v, np.float64)
     flat = v.reshape(-1, 3)
     if flat.shape[0] == 0:
         return np.zeros(v.shape[:-1] + (4,))
-    wxyz = np.asarray(jax.jit(jax.vmap(geometry.quat_z_to))(jnp.asarray(flat)), np.float64)
+    wxyz = np.asarray(_compiled().quaternions(jnp.asarray(flat)), np.float64)
     return np.roll(wxyz, -1, axis=-1).reshape(v.shape[:-1] + (4,))
 
 
@@ -197,20 +195,33 @@ def closest_points(pts, radii, start, end) -> np.ndarray:
     """(T, K, 2, 3): for each time and obstacle segment ``start``–``end`` (T, K, 3) (a
     sphere: start = end), the closest points on the arm's nearest link (by surface
     distance, link radii ``radii`` (7,)) and on the obstacle's axis; ``pts`` (T, 8, 3)."""
+    import jax.numpy as jnp
+
+    if start.shape[1] == 0:
+        return np.zeros(start.shape[:2] + (2, 3))
+    f = _compiled().closest
+    return np.asarray(f(jnp.asarray(pts), jnp.asarray(start), jnp.asarray(end), jnp.asarray(radii)), np.float64)
+
+
+@functools.cache
+def _compiled():
+    """The scene's geometry functions, jitted once per process: a ``jax.jit`` of a fresh ``vmap``
+    (or closure) is traced and compiled again at every call, and a recording calls these for
+    each of its rollouts."""
+    import types
+
     import jax
     import jax.numpy as jnp
 
-    from erg_jax.law import geometry
-
-    def one(p8, a, b):
+    def one(p8, a, b, radii):
         _, _, pa, pb = jax.vmap(lambda s0, s1: geometry.closest_segment_segment(s0, s1, a, b))(p8[:-1], p8[1:])
         k = jnp.argmin(jnp.linalg.norm(pa - pb, axis=-1) - radii)
         return jnp.stack([pa[k], pb[k]])
 
-    if start.shape[1] == 0:
-        return np.zeros(start.shape[:2] + (2, 3))
-    f = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0, 0))))
-    return np.asarray(f(jnp.asarray(pts), jnp.asarray(start), jnp.asarray(end)), np.float64)
+    return types.SimpleNamespace(
+        frames=jax.jit(jax.vmap(dynamics.kinematics, in_axes=(None, 0))),
+        quaternions=jax.jit(jax.vmap(geometry.quat_z_to)),
+        closest=jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0, 0, None)), in_axes=(0, 0, 0, None))))
 
 
 def _margin_color(d: float, zeta: float, delta: float):
