@@ -209,6 +209,7 @@ def test_the_speed_caps_hold_at_every_point_of_the_cube_by_construction():
     forced[:, 3] = fams
     forced[:, 9] = 1.0  # the fastest peak speed asked for
     pts = jnp.asarray(np.concatenate([u, corners, faces, forced]))
+
     def one(x):
         m = human.from_unit(x, HP, N_STEPS, DT, human.Body(hand=True))
         return m, human.parts(m, HP, human.Body(hand=True))["hand"]  # held to the arm's cap too
