@@ -17,7 +17,10 @@ import sys
 if os.environ.get("ERG_JAX_TEST_XLA_OPT", "0") != "default" and "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
 
-import erg_jax  # noqa: E402, F401  (first: sets XLA's CPU flags before JAX starts)
+from erg_jax.runtime import xla_flags  # noqa: E402
+
+xla_flags()  # as the erg-jax command does at its entry: before JAX starts
+
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
@@ -25,7 +28,7 @@ jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 # JAX's persistent compilation cache, shared by the xdist workers: many tests build the same
 # experiment (same config, same shapes) again, and XLA compiles dominate the suite. Measured on
-# 2 loaded cores, tests/test_tune.py alone: 892 s without it, 464 s starting empty, 238 s warm.
+# 2 loaded cores, tests/batch/search/test_tune.py alone: 892 s without it, 464 s starting empty, 238 s warm.
 # Keyed by the computation and the versions, so it cannot serve a stale executable;
 # ERG_JAX_TEST_CACHE=off turns it off, another value is the folder.
 _CACHE = os.environ.get("ERG_JAX_TEST_CACHE", os.path.join(os.path.dirname(__file__), "..", ".pytest_cache", "jax"))

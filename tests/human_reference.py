@@ -1,5 +1,5 @@
 """The person sampler as it was before its unit cube (erg_jax 2026-12-21, ``human.sample``):
-the reference the cube map is tested against (tests/test_human.py). Draws from nine subkeys;
+the reference the cube map is tested against (tests/sim/test_human.py). Draws from nine subkeys;
 the motion's geometry is the module's own (its helpers are unchanged)."""
 
 import jax

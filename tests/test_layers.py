@@ -21,7 +21,7 @@ ALLOWED = {
     "deploy": {"base", "law"},  # a robot integration needs the law only, not the config or the simulator
     "app": {"base", "law", "sim", "config", "batch", "deploy"},
 }
-BASE = {"errors", "files", "fields", "memo", "provenance"}
+BASE = {"errors", "files", "fields", "memo", "provenance", "runtime"}
 SUBPACKAGES = {"law", "sim", "config", "batch", "deploy", "app"}
 
 
@@ -182,27 +182,102 @@ def test_the_checks_catch_a_planted_circle_and_a_planted_private(tmp_path):
     (tmp_path / "c.py").write_text("from erg_jax.batch import b\n")
     planted = {f"erg_jax.batch.{m}": tmp_path / f"{m}.py" for m in "abc"}
     assert _circles(_graph(planted)) == [["erg_jax.batch.a", "erg_jax.batch.b"]]
-    (tmp_path / "d.py").write_text("from erg_jax.batch.sweep import _Progress\nfrom erg_jax.batch import tune\n"
+    (tmp_path / "d.py").write_text("from erg_jax.batch.sweep import _Progress\nfrom erg_jax.batch.search import tune\n"
                                    "def f():\n    return tune._scores, tune.run, _own\n")
-    found = _private_uses("erg_jax.batch.d", tmp_path / "d.py", {"erg_jax.batch.tune", "erg_jax.batch.d"})
-    assert found == ["d.py:1: from erg_jax.batch.sweep import _Progress", "d.py:4: erg_jax.batch.tune._scores"]
+    found = _private_uses("erg_jax.batch.d", tmp_path / "d.py", {"erg_jax.batch.search.tune", "erg_jax.batch.d"})
+    assert found == ["d.py:1: from erg_jax.batch.sweep import _Progress", "d.py:4: erg_jax.batch.search.tune._scores"]
 
 
-def test_every_module_is_listed_in_the_package_docstring():
-    import erg_jax
+#: inside a layer, its floors from the bottom: a module may import modules of its own floor and of
+#: those below it, never of a floor above. A floor is named by folders (``batch.adversary``: every
+#: module in it) or single modules (``law.dsm``); a module belongs to the longest name that holds it.
+FLOORS = {
+    "law": [("law",), ("law.predict",), ("law.dsm", "law.governor")],
+    "sim": [("sim",), ("sim.step",), ("sim.rollout", "sim.metrics")],
+    "batch": [("batch",), ("batch.results",), ("batch.adversary", "batch.sweep"),
+              ("batch.search", "batch.guide", "batch.replay")],
+    "app": [("app",), ("app.bench",), ("app.cli",)],
+}
+#: the most modules one folder of the package may hold (its __init__ not counted)
+MAX_MODULES = 12
+
+
+def _floor(module: str) -> tuple[str, int] | None:
+    """(layer, floor index) of a package module, by the longest floor name that holds it."""
+    parts = module.split(".")
+    if len(parts) < 3 or parts[1] not in FLOORS:
+        return None
+    rel = ".".join(parts[1:])
+    best = None
+    for i, names in enumerate(FLOORS[parts[1]]):
+        for n in names:
+            if (rel == n or rel.startswith(n + ".")) and (best is None or len(n) > len(best[0])):
+                best = (n, i)
+    return None if best is None else (parts[1], best[1])
+
+
+def _floor_violations(sources) -> list[str]:
+    bad = []
+    for name, path in sources.items():
+        own = _floor(name)
+        if own is None:
+            continue
+        for line, mod in _imports(name, path):
+            other = _floor(mod) if mod in sources else None
+            if other is not None and other[0] == own[0] and other[1] > own[1]:
+                bad.append(f"{path.name}:{line}: {name} (floor {own[1]}) imports {mod} (floor {other[1]})")
+    return bad
+
+
+def test_inside_a_layer_no_import_runs_up_a_floor():
+    bad = _floor_violations(dict(_modules()))
+    assert not bad, "imports up a floor:\n" + "\n".join(bad)
+
+
+def test_every_module_of_a_layer_with_floors_is_on_one():
+    lost = [n for n, _ in _modules() if n.split(".")[1:2] and n.split(".")[1] in FLOORS
+            and n.count(".") >= 2 and _floor(n) is None]
+    assert not lost, lost
+
+
+def test_the_floor_check_catches_a_planted_upward_import(tmp_path):
+    """The core of the batch layer importing the tuner (floor 0 -> 3), and the law's geometry
+    importing the DSM, are found; the tuner importing the evaluator is not a violation."""
+    (tmp_path / "evaluate.py").write_text("def f():\n    from erg_jax.batch.search import tune\n")
+    (tmp_path / "geometry.py").write_text("from erg_jax.law import dsm\n")
+    (tmp_path / "tune.py").write_text("from erg_jax.batch import evaluate\n")
+    (tmp_path / "dsm.py").write_text("")
+    planted = {f"erg_jax.{m}": tmp_path / f"{m.rsplit('.', 1)[1]}.py"
+               for m in ("batch.evaluate", "law.geometry", "batch.search.tune", "law.dsm")}
+    found = _floor_violations(planted)
+    assert found == ["evaluate.py:2: erg_jax.batch.evaluate (floor 0) imports erg_jax.batch.search.tune (floor 3)",
+                     "geometry.py:1: erg_jax.law.geometry (floor 0) imports erg_jax.law.dsm (floor 2)"], found
+
+
+def test_no_folder_holds_more_than_a_dozen_modules():
+    big = {}
+    for folder in [ROOT, *(p for p in ROOT.rglob("*") if p.is_dir() and p.name != "__pycache__")]:
+        n = len([p for p in folder.glob("*.py") if p.name != "__init__.py"])
+        if n > MAX_MODULES:
+            big[str(folder.relative_to(ROOT.parent))] = n
+    assert not big, f"folders of more than {MAX_MODULES} modules (split them by role): {big}"
+
+
+def test_every_module_is_described_in_its_folders_docstring():
+    """Each subpackage's ``__init__`` says what the folder is for and names each of its modules
+    and subfolders (the package's own docstring names the layers)."""
+    import importlib
 
     missing = []
     for name, path in _modules():
-        parts = name.split(".")
         if name in ("erg_jax", "erg_jax.__main__"):
             continue
-        if path.name == "__init__.py":  # a subpackage: named as erg_jax.law
-            wanted = f"``{name}``"
-        else:
-            wanted = f"``{parts[-1]}``"
-        if wanted not in erg_jax.__doc__:
+        parent = name.rsplit(".", 1)[0]
+        doc = importlib.import_module(parent).__doc__ or ""
+        leaf = name.rsplit(".", 1)[1]
+        if f"``{leaf}``" not in doc and f"``{leaf}/``" not in doc:
             missing.append(name)
-    assert not missing, f"modules not described in erg_jax/__init__.py: {missing}"
+    assert not missing, f"modules not described in their folder's __init__ docstring: {missing}"
 
 
 def test_every_command_is_listed_in_the_cli_docstring():
@@ -228,7 +303,7 @@ def test_every_command_is_listed_in_the_cli_docstring():
         argparse.ArgumentParser.parse_args = real
     assert parser_commands, "no sub-commands found"
     missing = [c for c in parser_commands if f"erg-jax {c}" not in cli.__doc__ and f"``{c}``" not in cli.__doc__]
-    assert not missing, f"commands not in erg_jax/app/cli.py's docstring: {missing}"
+    assert not missing, f"commands not in erg_jax/app/cli/__init__.py's docstring: {missing}"
 
 
 @pytest.mark.subprocess

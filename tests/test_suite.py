@@ -27,9 +27,9 @@ def unmarked_starters(source: str) -> list[str]:
 
 
 def test_every_test_that_starts_a_process_is_marked_subprocess():
-    offenders = {p.name: unmarked_starters(p.read_text()) for p in sorted(TESTS.glob("test_*.py"))}
+    offenders = {p.name: unmarked_starters(p.read_text()) for p in sorted(TESTS.rglob("test_*.py"))}
     assert not {k: v for k, v in offenders.items() if v}, offenders
-    assert sum("pytest.mark.subprocess" in p.read_text() for p in TESTS.glob("test_*.py")) >= 5
+    assert sum("pytest.mark.subprocess" in p.read_text() for p in TESTS.rglob("test_*.py")) >= 5
 
 
 def test_the_rule_finds_a_planted_unmarked_test():

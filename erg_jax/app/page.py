@@ -9,7 +9,7 @@ rerun recordings of ``erg-jax viz`` (``DIR/viz/index.json``), relative so the
 folder can be moved. A small script marks any image that fails to load, on
 the page and in ``<body data-images-loaded="N/M">``. A sweep with ``[mismatch]``
 also gets its unsafe rate against the most influential drawn model error, with
-the rule that chose it (:func:`erg_jax.batch.report.mismatch_influence`).
+the rule that chose it (:func:`erg_jax.batch.results.report.mismatch_influence`).
 """
 
 from __future__ import annotations
@@ -21,7 +21,8 @@ import pathlib
 import re
 
 from erg_jax import files
-from erg_jax.batch import report, stats
+from erg_jax.batch import stats
+from erg_jax.batch.results import report
 
 __all__ = ["write", "render", "PLOTS"]
 
@@ -63,7 +64,7 @@ def _recordings(folder: pathlib.Path) -> list[dict]:
 
 def render(folder, **constraints) -> str:
     """The page as a string (see the module docstring); ``constraints`` as for
-    :func:`erg_jax.batch.report.report_data`."""
+    :func:`erg_jax.batch.results.report.report_data`."""
     folder = pathlib.Path(folder)
     d = report.report_data(folder, **constraints)
     summary = json.loads((folder / "summary.json").read_text())["parameter_sets"]

@@ -36,7 +36,7 @@ import pathlib
 import numpy as np
 
 from erg_jax import files
-from erg_jax.batch import report
+from erg_jax.batch.results import report
 from erg_jax.errors import ErgJaxError
 from erg_jax.law import dynamics, geometry
 from erg_jax.law.params import DSM_TERMS
@@ -81,7 +81,7 @@ def worst_rollouts(folder, by: str, worst: int) -> list[dict]:
     param_set, scenario and value, worst first."""
     import pyarrow.parquet as pq
 
-    from erg_jax.batch import store
+    from erg_jax.batch.results import store
 
     folder = pathlib.Path(folder)
     if not isinstance(worst, int) or isinstance(worst, bool) or worst < 1:

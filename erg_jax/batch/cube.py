@@ -2,7 +2,7 @@
 
 A scenario, a static world and a parameter set are each the image of such a point under an
 explicit, documented map (:func:`erg_jax.batch.knobs.from_unit` for knobs, the world layout of
-:mod:`erg_jax.batch.worlds`), so random sampling, Sobol sweeps, CMA-ES and importance sampling
+:mod:`erg_jax.batch.adversary.worlds`), so random sampling, Sobol sweeps, CMA-ES and importance sampling
 share one space.
 
 - :func:`points`: ``count`` points at once, uniform (numpy's PCG64 seeded with ``seed``) or

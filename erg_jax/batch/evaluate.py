@@ -43,7 +43,7 @@ nothing).
 Per-scenario static worlds (``worlds``): each scenario s may also carry its own
 start, references and static obstacles, ``{"q0": (S, 7), "ref_q": (S, K, 7),
 "ref_start": (S, K) int, "obstacles": Obstacles with a leading axis S and no time
-axis}`` (any subset; the falsifier, :mod:`erg_jax.batch.falsify`, gives them all).
+axis}`` (any subset; the falsifier, :mod:`erg_jax.batch.adversary.falsify`, gives them all).
 Scenario s's world is the base world with those fields replaced by entry s
 (:func:`world_of`), and the metrics that time reference steps (time to target)
 use the scenario's own ``ref_start``; a world's own obstacles are inanimate (no
@@ -480,7 +480,7 @@ def evaluate_pairs(ex, params, tracks, keys, p_idx, s_idx, *, mismatch: dict | N
     into ``params`` (leading axis P) and ``tracks`` / ``keys`` / ``mismatch`` (leading axis S);
     each metric (n, ...), numpy. Chunks of ``chunk`` pairs (the last padded with its first
     pair). With P and S fixed, any subset of pairs runs one compiled chunk function: what a
-    race asks for (:mod:`erg_jax.batch.racing`), round after round, without a compile each."""
+    race asks for (:mod:`erg_jax.batch.search.racing`), round after round, without a compile each."""
     p_idx, s_idx = np.asarray(p_idx, np.int64), np.asarray(s_idx, np.int64)
     if p_idx.shape != s_idx.shape or p_idx.ndim != 1 or p_idx.size == 0:
         raise ErgJaxError(f"evaluate_pairs: p_idx and s_idx must be non-empty and of one length, got "

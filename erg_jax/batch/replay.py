@@ -1,8 +1,8 @@
 """Re-simulation of one stored rollout from a results folder's manifest alone.
 
 It reads folders, so it sits above the runners that write them: a sweep's
-(:mod:`erg_jax.batch.sweep`), a falsifier's (:mod:`erg_jax.batch.falsify`) and an
-estimator's (:mod:`erg_jax.batch.estimate`). ``erg-jax replay`` and the
+(:mod:`erg_jax.batch.sweep`), a falsifier's (:mod:`erg_jax.batch.adversary.falsify`) and an
+estimator's (:mod:`erg_jax.batch.adversary.estimate`). ``erg-jax replay`` and the
 recordings of ``erg-jax viz`` call :func:`replay`.
 """
 
@@ -14,7 +14,7 @@ import pathlib
 
 import numpy as np
 
-from erg_jax.batch import store
+from erg_jax.batch.results import store
 from erg_jax.errors import ErgJaxError, InputError
 from erg_jax.fields import Checker
 
@@ -75,7 +75,8 @@ def _falsify(folder, man, param_set: int, scenario: int, backend=None, overrides
     import jax
 
     from erg_jax import config
-    from erg_jax.batch import cube, evaluate, worlds
+    from erg_jax.batch import cube, evaluate
+    from erg_jax.batch.adversary import worlds
     from erg_jax.sim import metrics, rollout
     from erg_jax.sim import mismatch as mismatch_lib
     from erg_jax.sim.rollout import VIOLATIONS
@@ -146,12 +147,13 @@ def _stored_points(folder, chunk_path, scenario: int, rows, dimension: int) -> n
 
 def _people(folder, man, param_set: int, scenario: int, backend=None):
     """Scenario ``scenario`` of a people falsifier's folder (``param_set`` 0): its person and
-    model error rebuilt from the stored point (:mod:`erg_jax.batch.people`), judged as the run
+    model error rebuilt from the stored point (:mod:`erg_jax.batch.adversary.people`), judged as the run
     judged it; the metrics with its harm_margin and violation."""
     import jax
 
     from erg_jax import config
-    from erg_jax.batch import evaluate, people
+    from erg_jax.batch import evaluate
+    from erg_jax.batch.adversary import people
     from erg_jax.sim import metrics, rollout
 
     n = man["n"]

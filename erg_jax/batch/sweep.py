@@ -25,7 +25,7 @@ A sweep file (see ``sweeps/README.md``)::
 
 Every key is a row of the tables below (:mod:`erg_jax.fields`); the header
 (name, description, base, overrides) and the sampled-people table are shared
-with tuning problems (:mod:`erg_jax.batch.tune`). Every parameter set is
+with tuning problems (:mod:`erg_jax.batch.search.tune`). Every parameter set is
 validated by the base config's own checks (ranges, margins ζ > δ, ...) before
 anything compiles; an error names the set.
 
@@ -42,11 +42,11 @@ the base config (:func:`erg_jax.sim.mismatch.check_config`) before anything
 compiles, recorded in the manifest, and each rollout's values are columns
 ``mismatch.<name>`` of metrics.parquet.
 
-The run writes a results folder (:mod:`erg_jax.batch.store`: manifest,
+The run writes a results folder (:mod:`erg_jax.batch.results.store`: manifest,
 fingerprint, chunks) and, once every chunk is there, the tables and plots of
-:mod:`erg_jax.batch.report`. ``resume=True`` keeps the finished chunks of an
+:mod:`erg_jax.batch.results.report`. ``resume=True`` keeps the finished chunks of an
 interrupted sweep and computes only the rest, provided nothing that changes a
-result has changed since (:func:`erg_jax.batch.store.check_resume`).
+result has changed since (:func:`erg_jax.batch.results.store.check_resume`).
 
 Several processes, one folder (``process=(i, n)``, ``erg-jax sweep --process i/n``): process
 i computes the chunks c with c mod n = i of the same plan into the same folder, e.g. one
@@ -73,7 +73,8 @@ import sys
 
 import numpy as np
 
-from erg_jax.batch import cube, knobs, sections, store
+from erg_jax.batch import cube, knobs, sections
+from erg_jax.batch.results import store
 from erg_jax.batch.sections import HEADER, RUN, people
 from erg_jax.errors import ErgJaxError, InputError
 from erg_jax.fields import Checker, Field, Section, choice, integer, section, table
@@ -229,10 +230,11 @@ def run(sw: Sweep, out: pathlib.Path, *, resume: bool = False, force: bool = Fal
         backend: str | None = None, process: tuple[int, int] | None = None,
         coordinator: str | None = None) -> list[dict] | None:
     """Evaluate the sweep into ``out`` (see the module docstring). Returns the summary
-    (:func:`erg_jax.batch.report.summarize`), or None for a process of several whose
+    (:func:`erg_jax.batch.results.report.summarize`), or None for a process of several whose
     folder still misses other processes' chunks."""
     from erg_jax import provenance
-    from erg_jax.batch import evaluate, report
+    from erg_jax.batch import evaluate
+    from erg_jax.batch.results import report
 
     out = pathlib.Path(out)
     if process is not None:

@@ -1,5 +1,8 @@
-"""The config layer: TOML files checked against one declarative schema (:mod:`.schema`),
-and their assembly into an :class:`Experiment` (:mod:`.assemble`).
+"""Config files: TOML checked against one declarative schema, and assembled into an
+experiment. Imports the base modules, the law and the simulation.
+
+  ``schema``    the config file's sections as tables; Config, load, validate
+  ``assemble``  a Config made into an Experiment (people, references, plant)
 
     cfg = config.load("configs/exp1.toml", ["erg.kappa_q=100"])   # validated, or ConfigError
     ex = config.build(cfg)                                         # params, world, shape, regions

@@ -109,7 +109,7 @@ PLANT = Section("plant", "the simulated robot", [
     choice("physics_form", "array", ("array", "elementwise", "kernel"),
            "how the evaluator computes each 1 kHz plant step and what it judges there (the same values): array "
            "(small matrix operations), elementwise (every quantity a scalar, one arm per lane, for "
-           "accelerators: erg_jax.sim.physics) or kernel (the element-wise step as one Pallas kernel: Triton on "
+           "accelerators: erg_jax.sim.step.elementwise) or kernel (the element-wise step as one Pallas kernel: Triton on "
            "a GPU, Pallas' slow interpret mode elsewhere; no derivatives through it); elementwise and kernel "
            "need the JAX plant (plant.backend = 'jax', or 'auto' where it picks the JAX plant)"),
     section(PLANT_ROBOT),

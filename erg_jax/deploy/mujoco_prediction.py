@@ -13,7 +13,7 @@ code the evaluator runs. Only q̂, q̂̇, τ̂, the joint points and the flange 
 each sample come from MuJoCo (its sensors); q̂̈ is recovered from the velocity
 increments (exact for the Euler step up to rounding).
 
-Tested against the JAX prediction (``tests/test_controller.py``): the same
+Tested against the JAX prediction (``tests/deploy/test_controller.py``): the same
 samples to ~1e-12 and the same updates to 1e-9 in float64 over a drive with a
 moving person, and the step check's candidates. float64 only (MuJoCo computes in
 float64).

@@ -33,7 +33,7 @@ Assumptions, and what covers each in discrete time:
   sampled margin by its first-order change over half a step (:mod:`erg_jax.law.dsm`);
 * sup (M⁻¹)_ii, sup |∂g_i/∂q_j| and sup λ_max(J M⁻¹ Jᵀ) over the joint box are
   estimated by sampling (:func:`constants`, ``SAMPLES`` configurations) and
-  multiplied by ``SAFETY``; tests/test_certificate.py searches densely (and by
+  multiplied by ``SAFETY``; tests/law/test_certificate.py searches densely (and by
   gradient ascent) for a configuration above them.
 
 The model constants are a :class:`Certificate` in :class:`~erg_jax.law.params.Params`

@@ -17,7 +17,9 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from erg_jax.law import certificate, dynamics, fused, geometry, kernel, tracing
+from erg_jax.law import certificate, dynamics, geometry
+from erg_jax.law.predict import elementwise, kernel
+from erg_jax.law import jitted
 from erg_jax.law.params import DSM_TERMS, Obstacles, Params, LawStructure
 
 __all__ = ["Margin", "margin", "closed_loop", "window_margin", "Window", "window_margins", "constraint_margins", "state_margins",
@@ -45,7 +47,7 @@ class Margin:
     level: jax.Array
 
 
-@tracing.once
+@jitted.once
 def obstacle_distances(link_radii: jax.Array, pts: jax.Array, obstacles: Obstacles):
     """Signed surface distances of the arm (joint points ``pts`` (8, 3), link
     capsules of ``link_radii``) to each wall (Nw,), sphere (Ns,) and capsule (Nc,).
@@ -95,15 +97,15 @@ def state_margins(params: Params, structure: LawStructure, q, qd, tau, points, t
     (:mod:`erg_jax.deploy.mujoco_prediction`)."""
     inf = jnp.asarray(jnp.inf, q.dtype)
     out = [inf] * 7
-    # min_of, fused.minimum: derivatives that rounding under jit cannot make NaN or lose
+    # min_of, elementwise.minimum: derivatives that rounding under jit cannot make NaN or lose
     if structure.has("torque"):
-        out[0] = fused.min_of(params.tau_max - jnp.abs(tau))
+        out[0] = elementwise.min_of(params.tau_max - jnp.abs(tau))
     if structure.has("joint"):
-        out[1] = fused.minimum(fused.min_of(q - params.q_min), fused.min_of(params.q_max - q))
+        out[1] = elementwise.minimum(elementwise.min_of(q - params.q_min), elementwise.min_of(params.q_max - q))
     if structure.has("joint_speed"):
-        out[2] = fused.min_of(params.qd_max - jnp.abs(qd))
+        out[2] = elementwise.min_of(params.qd_max - jnp.abs(qd))
     if structure.has("ee_speed"):
-        out[3] = fused.minimum(params.v_max - geometry.safe_norm(twist[:3]),
+        out[3] = elementwise.minimum(params.v_max - geometry.safe_norm(twist[:3]),
                                params.w_max - geometry.safe_norm(twist[3:]))
     n_wall, n_sphere, n_capsule = obstacles.counts
     if (structure.has("wall") and n_wall) or (structure.has("sphere") and n_sphere) or (
@@ -111,11 +113,11 @@ def state_margins(params: Params, structure: LawStructure, q, qd, tau, points, t
     ):
         wall, sph, cap = obstacle_distances(params.link_radii, points, obstacles)
         if structure.has("wall") and n_wall:
-            out[4] = fused.min_of(wall)
+            out[4] = elementwise.min_of(wall)
         if structure.has("sphere") and n_sphere:
-            out[5] = fused.min_of(sph)
+            out[5] = elementwise.min_of(sph)
         if structure.has("cylinder") and n_capsule:
-            out[6] = fused.min_of(cap)
+            out[6] = elementwise.min_of(cap)
     return jnp.stack([jnp.asarray(x, q.dtype) for x in out])
 
 
@@ -247,7 +249,7 @@ def predict(params: Params, structure: LawStructure, q, qd, q_v, obstacles: Obst
             q_h, qd_h, worst = carry
             obs_j = _moved(obstacles, velocities, j * dt)
             if structure.elementwise:
-                tau, qdd, m = fused.closed_loop_margins(params, structure, q_h, qd_h, q_v, obs_j)
+                tau, qdd, m = elementwise.closed_loop_margins(params, structure, q_h, qd_h, q_v, obs_j)
             else:
                 tau, qdd, _, kin = closed_loop(params, q_h, qd_h, q_v)
                 m = constraint_margins(params, structure, q_h, qd_h, tau, obs_j, kin)
@@ -270,7 +272,7 @@ def predict(params: Params, structure: LawStructure, q, qd, q_v, obstacles: Obst
         def body(carry, _):
             q_h, qd_h = carry
             if structure.elementwise:
-                tau, qdd, pts, twist = fused.closed_loop(params, q_h, qd_h, q_v)
+                tau, qdd, pts, twist = elementwise.closed_loop(params, q_h, qd_h, q_v)
                 geo = (pts, twist)
             else:
                 tau, qdd, _, geo = closed_loop(params, q_h, qd_h, q_v)
@@ -352,6 +354,6 @@ def _margin(params, structure, q_v, obstacles, worst, energy) -> Margin:
     else:
         e_term = params.kappa_e * (cap - energy) if structure.has("energy") else inf
     terms = jnp.concatenate([scaled, jnp.reshape(e_term, (1,))])
-    raw = fused.min_of(terms)
+    raw = elementwise.min_of(terms)
     assert len(DSM_TERMS) == terms.shape[0]
     return Margin(delta=jnp.maximum(raw, 0.0), raw=raw, terms=terms, energy=energy, level=jnp.asarray(cap, q_v.dtype))

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from erg_jax.law import robot as robot_lib
-from erg_jax.law import tracing
+from erg_jax.law import jitted
 
 __all__ = [
     "ArmModel",
@@ -125,7 +125,7 @@ class Kinematics:
         return jnp.concatenate([self.origin, self.flange[..., None, :]], axis=-2)
 
 
-@tracing.once  # traced once per input shapes, its jaxpr reused: erg_jax.law.tracing
+@jitted.once  # traced once per input shapes, its jaxpr reused: erg_jax.law.jitted
 def kinematics(model: ArmModel, q: jax.Array) -> Kinematics:
     """Forward kinematics. q: (7,) rad."""
     c, s = jnp.cos(q), jnp.sin(q)
@@ -182,7 +182,7 @@ def ee_jacobian(model: ArmModel, q: jax.Array, kin: Kinematics | None = None) ->
     return jnp.concatenate([lin, kin.axes.T], axis=0)
 
 
-@tracing.once
+@jitted.once
 def _body_terms(model: ArmModel, kin: Kinematics):
     mask = jnp.asarray(_BODY_MASK, kin.rot.dtype)
     com_w = kin.origin + _mv(kin.rot, model.com)  # (7, 3)
@@ -203,7 +203,7 @@ def _gravity(model, jv):
     return -jnp.einsum("b,bki,k->i", model.mass, jv, model.gravity)
 
 
-@tracing.once
+@jitted.once
 def _velocity_product(model, kin, com_w, jv, jw, inertia_w, mask, qd):
     axes, origin = kin.axes, kin.origin
     omega = jnp.cumsum(axes * qd[:, None], axis=0)  # (7, 3): ω of bodies 1..7
@@ -310,7 +310,7 @@ def spd_solve(a: jax.Array, b: jax.Array) -> jax.Array:
 def cholesky_solve_entries(entry, b: list) -> list:
     """The unrolled Cholesky solve of :func:`spd_solve` on scalars: ``entry(i, j)`` gives
     a[i, j] for j ≤ i (only the lower triangle is read), ``b`` is a list of n scalars;
-    returns x as a list (used as well by :mod:`erg_jax.law.fused`, whose matrices are
+    returns x as a list (used as well by :mod:`erg_jax.law.predict.elementwise`, whose matrices are
     nested lists of scalars)."""
     n = len(b)
     low, inv_diag = cholesky_factor_entries(entry, n)

@@ -13,7 +13,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from erg_jax.law import tracing
+from erg_jax.law import jitted
 
 __all__ = [
     "safe_norm",
@@ -71,7 +71,7 @@ def closest_on_segment(p: jax.Array, a: jax.Array, b: jax.Array) -> tuple[jax.Ar
     return lam, a + lam * ab
 
 
-@tracing.once
+@jitted.once
 def closest_segment_segment(
     p0: jax.Array, p1: jax.Array, q0: jax.Array, q1: jax.Array
 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:

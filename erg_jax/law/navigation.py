@@ -15,7 +15,8 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from erg_jax.law import dynamics, geometry, tracing
+from erg_jax.law import dynamics, geometry
+from erg_jax.law import jitted
 from erg_jax.law.params import Obstacles, Params, LawStructure
 
 __all__ = ["NavigationField", "field", "damped_pinv_apply", "link_point_jacobian"]
@@ -47,7 +48,7 @@ def _solve_sym3(a: jax.Array, b: jax.Array) -> jax.Array:
     return jnp.sum(adj * b[None, :], axis=-1) / det
 
 
-@tracing.once
+@jitted.once
 def damped_pinv_apply(jac: jax.Array, v: jax.Array, damping: jax.Array) -> jax.Array:
     """J† v with J† = Jᵀ (J Jᵀ + λ² I)⁻¹ for a (3, n) Jacobian; → 0 as J → 0."""
     jjt = jnp.sum(jac[:, None, :] * jac[None, :, :], axis=-1) + (damping**2) * jnp.eye(3, dtype=jac.dtype)

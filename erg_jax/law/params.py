@@ -159,11 +159,11 @@ class LawStructure:
     sample_margin: tighten every sampled constraint margin of the prediction by
       its first-order change over half a prediction step (:func:`erg_jax.law.dsm.predict`).
     elementwise: compute each predicted step's closed loop in element-wise scalar form
-      (:mod:`erg_jax.law.fused`; speed only, the values agree to ~1e-12 in float64):
+      (:mod:`erg_jax.law.predict.elementwise`; speed only, the values agree to ~1e-12 in float64):
       one arm per lane under vmap, meant for accelerators; on a CPU measured no faster
       for batches, slower for one arm, twice as long to compile (README "Speed").
       Set by the config's ``plant.prediction_form``.
-    kernel: run each prediction scan as one Pallas kernel (:mod:`erg_jax.law.kernel`: the
+    kernel: run each prediction scan as one Pallas kernel (:mod:`erg_jax.law.predict.kernel`: the
       element-wise step, a block of arms per program, the state in registers; compiled
       with Triton on a GPU, Pallas' interpret mode elsewhere; forward only, no
       derivatives). Either margin layout: its margins are always in the scan. Set by

@@ -53,7 +53,7 @@ from erg_jax.law import dynamics, geometry, governor, robot, tracking
 from erg_jax.law.dsm import obstacle_distances
 from erg_jax.law.navigation import link_point_jacobian
 from erg_jax.law.params import Obstacles, Params, LawStructure
-from erg_jax.sim import physics as physics_lib
+from erg_jax.sim.step import elementwise as physics_lib
 from erg_jax.sim.plant import JaxPlant, PlantState
 
 __all__ = [
@@ -127,7 +127,7 @@ class RolloutShape:
       1: from the next update instant on (the ERG runs in its own thread beside a
       1 kHz loop, :mod:`erg_jax.deploy.realtime`), the previous q_v held meanwhile.
     physics_form: how each 1 kHz plant step is computed (the same values): "array",
-      "elementwise" or "kernel" (:mod:`erg_jax.sim.physics`; the JAX plant only).
+      "elementwise" or "kernel" (:mod:`erg_jax.sim.step.elementwise`; the JAX plant only).
     moving_threshold: m/s, a contact onset with the robot moving towards the person faster
       than this is a robot-moving contact (``metrics.moving_threshold``): the record's
       ``moving_margin`` is measured against it.

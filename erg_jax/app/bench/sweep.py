@@ -1,0 +1,170 @@
+"""``erg-jax bench --workload sweep``: the evaluator's throughput on the sweep workload (issue 4).
+
+Rollouts/s and predicted steps/s of :func:`erg_jax.batch.evaluate.evaluate` (metrics
+included) against batch size on :func:`erg_jax.app.bench.workloads.sweep_experiment`, beside a
+Python loop of single jitted rollouts (what a user without the evaluator does), for each
+plant backend and each prediction / physics form. Writes ``<date>-<device>-sweep.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import time
+
+import numpy as np
+
+from erg_jax import files
+from erg_jax.app.bench import harness as bench, workloads
+from erg_jax.errors import InputError
+
+__all__ = ["sweep_workload", "main"]
+
+#: the plant.prediction_form values a row set may name
+_PREDICTION_FORMS = ("array", "elementwise", "kernel")
+
+
+def sweep_workload(dtype: str, backend: str, batches, loop_n: int, duration: float = 10.0, on_row=None,
+                   overrides=()) -> list[dict]:
+    """Rollouts/s and predicted steps/s of ``evaluate`` (metrics included) against batch
+    size, and the same rollouts as a Python loop of single jitted rollouts, on the sweep
+    workload with config ``overrides`` too. ``on_row(rows)`` after each figure (the caller
+    saves them: a run cut short keeps what it measured)."""
+    on_row = on_row or (lambda rows: None)
+    import jax
+    import jax.numpy as jnp
+
+    from erg_jax import config
+    from erg_jax.batch import evaluate
+    from erg_jax.sim import metrics, rollout as simulate
+
+    base = workloads.sweep_experiment(dtype, backend, duration, overrides)
+    rows = []
+    n_upd, n_pred = base.shape.n_updates, base.shape.structure.n_pred
+    for b in batches:
+        s = min(b, 16)
+        p = b // s
+        keys = jax.random.split(jax.random.key(b), s)
+        ex, tracks = config.with_people(base, keys)
+        params = evaluate.stack_params(ex.params, {"kappa_s": np.linspace(100.0, 200.0, p),
+                                                   "zeta_c": np.linspace(0.3, 0.5, p)})
+        times = []
+
+        def timed(i, res, sec):
+            times.append(sec)
+
+        t0 = time.perf_counter()
+        out = evaluate.evaluate(ex, params, tracks, keys, chunk=p * s, on_chunk=timed)
+        first = time.perf_counter() - t0
+        runs = []
+        for _ in range(2):
+            times.clear()
+            evaluate.evaluate(ex, params, tracks, keys, chunk=p * s, on_chunk=timed)
+            runs.append(times[0])
+        med = float(np.median(runs))
+        rows.append({
+            "what": f"evaluate: {p} parameter sets x {s} sampled people, rollouts of {duration:g} s with metrics",
+            "plant_backend": backend, "dtype": dtype, "batch": p * s, "compile_plus_first_run_s": first,
+            "median_s": med, "rollouts_per_s": p * s / med, "predicted_steps_per_s": p * s * n_upd * n_pred / med,
+            "all_finite": not bool(np.asarray(out["nonfinite"]).any()), **bench.peak_bytes(),
+        })
+        print(json.dumps(rows[-1]), flush=True)
+        on_row(rows)
+
+    # what a user without the evaluator does: one jitted single rollout, called in a loop
+    keys = jax.random.split(jax.random.key(0), loop_n)
+    ex, tracks = config.with_people(base, keys)
+    body_mass, energy_limit = jnp.asarray(ex.body_mass, ex.dtype), jnp.asarray(ex.energy_limit, ex.dtype)
+    sc0 = ex.world
+
+    def single(params, obstacles, key):
+        import dataclasses
+
+        rec = simulate.rollout(params, dataclasses.replace(sc0, obstacles=obstacles), key, ex.shape)
+        return metrics.summarize(rec, jnp.asarray(ex.ref_start), 0.05, ex.t_erg, body_mass, energy_limit, 0.02)
+
+    fn = jax.jit(single)
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(ex.params, jax.tree.map(lambda x: x[0], tracks), keys[0]))
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for i in range(loop_n):
+        jax.block_until_ready(fn(ex.params, jax.tree.map(lambda x, i=i: x[i], tracks), keys[i]))
+    sec = time.perf_counter() - t0
+    rows.append({
+        "what": f"loop of {loop_n} single jitted rollouts of {duration:g} s with metrics (no evaluator)",
+        "plant_backend": backend, "dtype": dtype, "batch": 1, "loop_n": loop_n, "compile_plus_first_run_s": first,
+        "median_s": sec / loop_n, "rollouts_per_s": loop_n / sec,
+        "predicted_steps_per_s": loop_n * n_upd * n_pred / sec, **bench.peak_bytes(),
+    })
+    print(json.dumps(rows[-1]), flush=True)
+    on_row(rows)
+    return rows
+
+
+def main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=None, backends=("jax",),
+         dtype: str | None = None, duration: float = 10.0, loop_n: int | None = None,
+         forms: tuple[str, ...] = ("array",)) -> dict:
+    """The evaluator's throughput on the sweep workload for each plant backend and each
+    ``plant.prediction_form`` in ``forms`` (the JAX plant only for forms other than array),
+    with a loop of single rollouts per row set; writes ``<date>-<device>-sweep.json`` after
+    every figure."""
+    import jax
+
+    from erg_jax.sim.step import elementwise as physics_lib
+
+    backends = bench.plant_backends(backends)
+    bad = [f for f in forms if f.partition("/")[0] not in _PREDICTION_FORMS
+           or f.partition("/")[2] not in ("",) + physics_lib.FORMS]
+    if bad or not forms:
+        raise InputError("--forms", ",".join(forms), f"must be among {list(_PREDICTION_FORMS)} (plant.prediction_form), "
+                         f"each optionally with '/' and one of {list(physics_lib.FORMS)} (plant.physics_form, default "
+                         "array), comma-separated")
+    on_accel = jax.default_backend() != "cpu"
+    batches = batches or ([256, 1024, 4096, 16384] if on_accel else [16, 64])
+    dtype = dtype or ("float32" if on_accel else "float64")
+    loop_n = loop_n or (16 if on_accel else 4)
+    result = {
+        **bench.header(),
+        "workload": "Exp 6-like: moving pose reference (plate), sampled people (head sphere + upper-arm and forearm "
+                    "capsules) + one wall, 7 link capsules, 1 kHz plant, 100 Hz ERG, n_pred = 100, dt_pred = 2 ms; "
+                    f"{duration:g} s rollouts; metrics included",
+        "overrides_on_configs_exp6": workloads.SWEEP_OVERRIDES,
+        "rows": [],
+    }
+    path = bench.result_path(out_dir, result, "-sweep")
+    runs = [(b, "array") for b in backends if "array" in forms] + [("jax", f) for f in forms if f != "array"]
+    for backend, form in runs:
+        done = list(result["rows"])
+        prediction, _, physics = form.partition("/")
+        physics = physics or "array"
+
+        def save(rows, done=done, prediction=prediction, physics=physics):
+            result["rows"] = done + [dict(r, prediction_form=prediction, physics_form=physics) for r in rows]
+            files.write_json(path, result)
+
+        try:
+            save(sweep_workload(dtype, backend, batches, loop_n, duration, on_row=save,
+                                overrides=(f"plant.prediction_form='{prediction}'", f"plant.physics_form='{physics}'")))
+        except Exception as e:  # noqa: BLE001  (e.g. out of memory at the largest batch: the rows so far are kept)
+            result["rows"].append({"plant_backend": backend, "prediction_form": prediction, "physics_form": physics,
+                                   "batch": None, "error": f"{type(e).__name__}: {str(e)[:2000]}"})
+            print(f"{backend}/{form}: {type(e).__name__}: {str(e)[:300]}", flush=True)
+            files.write_json(path, result)
+    good = [r for r in result["rows"] if "error" not in r]
+    best = max((r for r in good if r["batch"] > 1), key=lambda r: r["rollouts_per_s"])
+    loop = [r for r in good if r["batch"] == 1 and r["plant_backend"] == best["plant_backend"]
+            and r["prediction_form"] == best["prediction_form"] and r["physics_form"] == best["physics_form"]][0]
+    result["best"] = {
+        "plant_backend": best["plant_backend"], "prediction_form": best["prediction_form"],
+        "physics_form": best["physics_form"], "batch": best["batch"],
+        "rollouts_per_s": best["rollouts_per_s"],
+        "predicted_steps_per_s": best["predicted_steps_per_s"],
+        "speedup_over_loop": best["rollouts_per_s"] / loop["rollouts_per_s"],
+        "estimated_s_for_262144_rollouts": 262144 / best["rollouts_per_s"] * (10.0 / duration),
+        "target_predicted_steps_per_s": 1e9, "target_s_for_262144_rollouts": 120,  # issue 15
+    }
+    files.write_json(path, result)
+    print(json.dumps(result["best"], indent=2))
+    print(f"wrote {path}")
+    return result
