@@ -171,6 +171,8 @@ HUMAN = Section("human", "a scripted or recorded person (head sphere, arm capsul
 #: The top level: every section of a config (the controller's three from law.settings).
 TOP = Section("", "a scenario config", [
     text("name", "experiment", "used for the results folder"),
+    text("base", "", "another config file (or a list of them) this one starts from, relative to this file; "
+         "this file's keys replace theirs, tables merged key by key"),
     text("description", "", "one line shown on plots"),
     section(SCENARIO, required=True), section(settings.ROBOT, required=True), section(settings.PD, required=True),
     section(settings.ERG, required=True), section(PLANT, required=True), section(METRICS, required=True),
@@ -310,13 +312,56 @@ def apply_overrides(raw: dict, overrides, source: str | None = None) -> dict:
     return out
 
 
-def raw(text_: str, overrides=(), source: str | None = None) -> dict:
-    """A config file's text as its raw table with ``overrides`` applied, before validation (what
-    the knobs' checks and the guide's scenario edits start from); invalid TOML is a ConfigError."""
+def _parse(text_: str, source: str | None) -> dict:
     try:
-        table = tomllib.loads(text_)
+        return tomllib.loads(text_)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError("<file>", source, f"is not valid TOML: {e}", source) from None
+
+
+def _merged(under: dict, over: dict) -> dict:
+    """``over``'s keys replacing ``under``'s; tables merged key by key, any other value replaced."""
+    out = dict(under)
+    for k, v in over.items():
+        out[k] = _merged(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _inherit(table: dict, source: str | None, seen: tuple = ()) -> dict:
+    """A config's table with its ``base`` files under it: ``base = "exp6.toml"`` or a list of files
+    (relative to this one), merged in order, then this file's own keys over them."""
+    if "base" not in table:
+        return table
+    table = dict(table)
+    bases = table.pop("base")
+    names = [bases] if isinstance(bases, str) else bases
+    if not isinstance(names, list) or not names or not all(isinstance(n, str) and n for n in names):
+        raise ConfigError("base", bases, "must name another config file, or a list of them, relative to this one",
+                          source)
+    out: dict = {}
+    for name in names:
+        path = pathlib.Path(name)
+        if not path.is_absolute() and source:
+            path = pathlib.Path(source).parent / path
+        if not path.is_file():
+            raise ConfigError("base", name, f"must be an existing TOML file (looked for {path})", source)
+        key = path.resolve()
+        if key in seen:
+            raise ConfigError("base", name, "leads back to a file that includes it: "
+                              + " -> ".join(str(s) for s in (*seen, key)), source)
+        under = _inherit(_parse(path.read_text(), str(path)), str(path), (*seen, key))
+        human = under.get("human")
+        if isinstance(human, dict) and isinstance(human.get("file"), str) and not pathlib.Path(human["file"]).is_absolute():
+            under["human"] = {**human, "file": str(path.parent / human["file"])}  # relative to the file that names it
+        out = _merged(out, under)
+    return _merged(out, table)
+
+
+def raw(text_: str, overrides=(), source: str | None = None) -> dict:
+    """A config file's text as its raw table (its ``base`` files merged under it) with
+    ``overrides`` applied, before validation (what the knobs' checks and the guide's scenario edits
+    start from); invalid TOML is a ConfigError."""
+    table = _inherit(_parse(text_, source), source, () if source is None else (pathlib.Path(source).resolve(),))
     return apply_overrides(table, list(overrides), source)
 
 

@@ -172,3 +172,50 @@ def test_people_of_two_specs_share_one_experiment_which_equals_an_uncached_one()
     keys = jax.random.split(jax.random.key(0), 2)
     headed, _ = config.with_people(ex, keys, body=dataclasses.replace(body, hand=True))
     assert headed is not a and len(headed.body_mass) != len(a.body_mass)
+
+
+def test_a_config_starts_from_its_base_files_in_order(tmp_path):
+    """``base`` merges other files under this one: tables key by key, later files over earlier ones,
+    this file's keys over all (planted bug it catches: a merge that replaces a whole table, which
+    would drop exp1's [erg] keys that the preset leaves alone)."""
+    (tmp_path / "gains.toml").write_text("[erg]\nkappa_q = 77.0\nkappa_tau = 5.0\n")
+    (tmp_path / "more.toml").write_text("base = 'gains.toml'\n[erg]\nkappa_tau = 6.0\n")
+    child = tmp_path / "child.toml"
+    child.write_text(f"base = [{str(EXP1)!r}, 'more.toml']\nname = 'child'\n[erg]\nkappa_qd = 3.0\n")
+    got, exp1 = config.load(child), config.load(EXP1)
+    assert got.name == "child" and got.scenario == exp1.scenario
+    assert (got.erg["kappa_q"], got.erg["kappa_tau"], got.erg["kappa_qd"]) == (77.0, 6.0, 3.0)
+    assert {k: v for k, v in got.erg.items() if k not in ("kappa_q", "kappa_tau", "kappa_qd")} == \
+        {k: v for k, v in exp1.erg.items() if k not in ("kappa_q", "kappa_tau", "kappa_qd")}
+    # --set still comes last
+    assert config.load(child, ["erg.kappa_tau=4.0"]).erg["kappa_tau"] == 4.0
+
+
+@pytest.mark.parametrize("text, message", [
+    ("base = 'nowhere.toml'\n", "base = 'nowhere.toml': must be an existing TOML file (looked for "),
+    ("base = 3\n", "base = 3: must name another config file, or a list of them, relative to this one"),
+    ("base = 'loop.toml'\n", "base = 'loop.toml': leads back to a file that includes it: "),
+])
+def test_a_bad_base_is_named(tmp_path, text, message):
+    path = tmp_path / "loop.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError) as e:
+        config.load(path)
+    assert message in str(e.value)
+
+
+def test_each_preset_is_a_base_of_a_shipped_config_that_sets_what_it_says():
+    """configs/presets/*.toml are partial (controller settings only): each is the base of some shipped
+    config, and that config's controller carries the preset's values."""
+    import tomllib
+
+    shipped = {p.name: config.load(p) for p in CONFIGS.glob("*.toml")}
+    for preset in sorted((CONFIGS / "presets").glob("*.toml")):
+        users = [n for n in shipped if preset.name in (CONFIGS / n).read_text()]
+        assert users, f"{preset.name} is the base of no shipped config"
+        own = tomllib.loads(preset.read_text())
+        for n in users:
+            cfg = shipped[n]
+            for section in ("erg", "pd"):
+                for k, v in own.get(section, {}).items():
+                    assert getattr(cfg, section)[k] == v, (n, section, k)
