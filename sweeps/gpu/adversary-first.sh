@@ -1,5 +1,5 @@
 #!/bin/bash
-# Issue 29, beside confirm.sh: the 512-rollout people adversary for the first-contact harm on the paper's setting
+# Beside confirm.sh: the 512-rollout people adversary for the first-contact harm on the paper's setting
 # (CMA-ES: is the condition "no harm found" one that the paper's own setting meets?), then random sampling against
 # the candidate of confirm.sh (rollouts to the first harm, CMA-ES against random). Same world as confirm.sh.
 source sweeps/gpu/common.sh

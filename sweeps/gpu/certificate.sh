@@ -1,9 +1,9 @@
 #!/bin/bash
-# Issue 30 on one GPU: the certificate against the nominal robot and the physical capsules (--robot true), Exp 3's 4 s static
+# On one GPU: the certificate against the nominal robot and the physical capsules (--robot true), Exp 3's 4 s static
 # worlds, --n 2048 --seed 1 (random and CMA-ES). The must-show rows first (the 0.6 s certified law with the step check,
 # then the paper's setting on the true robot); each folder packed as soon as it is written, and no run started that the
 # call's 600 s could not finish (a run is cut at the deadline: its folder then holds no summary and is left out).
-# Run from the repository root on the GPU machine, carrying .whl (the wheels of README "GPU").
+# Run from the repository root on the GPU machine, carrying .whl (the wheels of docs/speed.md, "Setting up a GPU machine").
 source sweeps/gpu/common.sh
 C="--set erg.terminal=\"certified\" --set erg.step_check=true"
 L="--set erg.n_pred=300"
@@ -16,8 +16,8 @@ run() {  # name, then falsify arguments: into /tmp/falsify/<name>, packed as $OU
 K='--set pd.kd=[8,8,8,5,1.078,0.8608,0.8276]'  # K_D,5..7 for a 0.3 J torque level on Exp 1's path (damping_for_level)
 M="--mismatch realistic --mismatch-seed 7"
 # ROWS picks a set. paper-kd: the law with the paper's K_D, run 2026-12-24 on an H200
-# (results/studies/falsify-exp3/*-2048-h200). kd03 (default): the best certified combination of README "A static
-# guarantee" (0.6 s, the step check, K_D for 0.3 J), then the realistic model error, then 0.2 s with the same K_D;
+# (results/studies/falsify-exp3/*-2048-h200). kd03 (default): the certified preset of docs/certified.md
+# (0.6 s, the step check, K_D for 0.3 J), then the realistic model error, then 0.2 s with the same K_D;
 # run 2026-12-24 on an H100 in three calls (the deadline cut the last two rows, rerun with --resume:
 # results/studies/falsify-exp3/*-2048-h100, gpu-2026-12-24-h100-log.txt).
 case ${ROWS:-kd03} in

@@ -1,12 +1,12 @@
 #!/bin/bash
-# Issue 29's third must-show on one GPU, as a confirmation: the one candidate named before this call (the CPU race's
+# The front's question on one GPU, as a confirmation: the one candidate named before this call (the CPU race's
 # generation 1 candidate 3, the best tracker of the MJX front whose first-contact bound missed 0.5 % by 0.01 point on
 # the 2,048 people of --seed 5001) measured on 4,096 fresh people (--seed 9001, which no search and no earlier
 # validation saw), the paper's setting on the same people (paired), then the 512-rollout people adversary (CMA-ES)
 # against the candidate for the first-contact harm. The count is whatever these people give: n is fixed here,
 # before any of them is drawn, so the bound is honest. Exp 6, 8 s, the true robot on the MJX plant, the controller
 # told the physical radii, the realistic model error (seed 7).
-# Run from the repository root on the GPU machine, carrying .whl (the wheels of README "GPU").
+# Run from the repository root on the GPU machine, carrying .whl (the wheels of docs/speed.md, "Setting up a GPU machine").
 source sweeps/gpu/common.sh
 R='--set erg.link_radii=[0.135,0.110,0.110,0.086,0.086,0.085,0.112]'
 E="--set scenario.duration=8.0 --set human.start=0.0"

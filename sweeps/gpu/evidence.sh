@@ -1,10 +1,10 @@
 #!/bin/bash
-# Issue 29's third must-show on one GPU: the front of tracking against the robot-moving contact rate, validated on
-# 2,048 people no search saw (plain Monte Carlo, --seed 5001: the first 1,024 are the CPU's points of README
-# "Validated on people no search saw", so the rows extend that table), then the people adversary against the
+# The front's question on one GPU: the front of tracking against the robot-moving contact rate, validated on
+# 2,048 people no search saw (plain Monte Carlo, --seed 5001: the first 1,024 are the CPU's points of
+# docs/evidence.md, "The front", so the rows extend that table), then the people adversary against the
 # paper's setting. Exp 6, 8 s, the true robot, the controller told the physical radii, the realistic model error
 # (seed 7). Each folder packed as soon as it is written; no run started that the call's deadline could not finish.
-# Run from the repository root on the GPU machine, carrying .whl (the wheels of README "GPU").
+# Run from the repository root on the GPU machine, carrying .whl (the wheels of docs/speed.md, "Setting up a GPU machine").
 source sweeps/gpu/common.sh
 R='--set erg.link_radii=[0.135,0.110,0.110,0.086,0.086,0.085,0.112]'
 E="--set scenario.duration=8.0 --set human.start=0.0"

@@ -1,7 +1,7 @@
 #!/bin/bash
-# Issue 30 item 3 on one GPU: what margin restores zero under the realistic model error. The best certified
+# On one GPU: what margin restores zero under the realistic model error. The best certified
 # combination (0.6 s, the step check, K_D for 0.3 J) on the true robot with the realistic preset crossed 2 of
-# 2,048 of Exp 3's 4 s worlds (README "A static guarantee": a wall by 1.4 mm, a joint speed by 0.14 %). The
+# 2,048 of Exp 3's 4 s worlds (docs/certified.md, "Model error": a wall by 1.4 mm, a joint speed by 0.14 %). The
 # judge keeps the Panda's published limits and the physical capsules; the controller is given margins inside
 # them: its capsules 5 mm thicker than the physical ones and its joint-speed limits at 98 % of the Panda's.
 # ROWS: margins (random), margins-cmaes (CMA-ES, 256 a generation), physical (the same combination without the

@@ -1,9 +1,9 @@
 #!/bin/bash
-# Issue 29 on one GPU: the raced tuner, then the people adversary on its choice. Everything under $OUT,
+# On one GPU: the raced tuner, then the people adversary on its choice. Everything under $OUT,
 # packed after each step so a killed call still returns what finished.
-# Run from the repository root on the GPU machine, carrying .whl (the wheels of README "GPU").
+# Run from the repository root on the GPU machine, carrying .whl (the wheels of docs/speed.md, "Setting up a GPU machine").
 # PROBLEM names the tuning problem (default: sweeps/exp6-tune-race-rm-gpu.toml, robot-moving and energy bounded,
-# the fail-safe limits free, as issue 29's condition is; sweeps/exp6-tune-race-gpu.toml also bounds them at 1 %).
+# the fail-safe limits free; sweeps/exp6-tune-race-gpu.toml also bounds them at 1 %).
 PROBLEM=${PROBLEM:-sweeps/exp6-tune-race-rm-gpu.toml}
 source sweeps/gpu/common.sh
 export ERG_JAX_MIN_CHUNK=512
