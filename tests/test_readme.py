@@ -12,12 +12,12 @@ The workflow test runs the README's code blocks in a temporary copy of ``configs
   ``--worst 3``): they cost about 40 CPU-seconds more and test nothing the first command did not;
 - not ``rerun`` (the viewer, a GUI) and not step 4's ``erg-jax tune``: the tune alone costs about
   70 CPU-seconds, over the suite's budget for this test. Its problem file is loaded and validated
-  instead, and the ``tuned.toml`` that steps 5 and 6 read is written from the tune's base config
-  (``erg-jax export``); ``tests/batch/search/test_tune.py`` and ``tests/app/test_cli_batch.py`` test
+  instead, and the ``tuned.toml`` that steps 5 and 6 read is the tune's base config's controller
+  (``erg_jax.export_tuned``, as ``erg-jax export configs/exp6.toml`` writes it); ``tests/batch/search/test_tune.py`` and ``tests/app/test_cli_batch.py`` test
   the tuner itself.
 
-The whole workflow, every step, measured 146 CPU-seconds from an empty compilation cache on the
-2-core machine; this test's part about 100.
+The whole workflow, every step, took 146 CPU-seconds from an empty compilation cache on the 2-core
+machine (2026-12-25, the machine shared); this test about 95.
 
 The test command (the second block) is the suite itself: it is checked to be the line ``.ci/run``
 runs. Planted to see these fail: a flag the CLI does not have in the first command (the sweep exits
@@ -106,9 +106,10 @@ def test_the_readme_workflow_runs_as_written(workspace):
                 from erg_jax.batch.search import problem
 
                 problem.load(root / words[2])  # checked, not run (see the module docstring)
-                dest = pathlib.Path(words[words.index("--out") + 1])
-                run([sys.executable, "-m", "erg_jax", "export", "configs/exp6.toml", "--out", str(dest / "tuned.toml")],
-                    root, env)
+                import erg_jax
+
+                dest = root / words[words.index("--out") + 1] / "tuned.toml"
+                erg_jax.export_tuned(erg_jax.load_config(root / "configs" / "exp6.toml").controller, dest)
                 continue
             ran.append(run(erg_jax_argv(line), root, env))
     assert "applied reference" in ran[-2], "the Controller block printed its result"
