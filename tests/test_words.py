@@ -12,7 +12,9 @@ literals of erg_jax/ and tests/ (this file excepted: it spells the words it look
   allowed, because it is the tool's own term (a racing tuner's rounds, a CMA-ES generation, the
   interleaved rounds of a benchmark); only the phrases that date a piece of work are hits. Dates are
   allowed (a measured figure carries its date);
-- a path outside the repository: "shared/", "/work/", ".library".
+- a path outside the repository: "shared/", "/work/", ".library";
+- a pointer to a README section by name (README "Speed") that is no heading of README.md: the
+  measured detail lives in docs/, and a pointer should name the page.
 
 In Python files only comments and string literals are read, and a string that is one bare word is
 skipped (``scope="session"`` is pytest's API, not a work log). Planted to see it fail: each pattern
@@ -37,12 +39,24 @@ PATTERNS = {
 }
 
 
-def hits(text: str) -> list[tuple[int, str, str]]:
-    """(line, kind, the matched words) of every hit in ``text``."""
+#: a pointer into the README by section name (README "Speed"), and the README's sections
+_README_SECTION = re.compile(r'README \\?"([^"\\]+)\\?"')
+
+
+def readme_sections() -> set[str]:
+    return {h.strip() for h in re.findall(r"^#+ (.*)$", (REPO / "README.md").read_text(), flags=re.M)}
+
+
+def hits(text: str, sections: set[str] | None = None) -> list[tuple[int, str, str]]:
+    """(line, kind, the matched words) of every hit in ``text``; ``sections``: the README's section
+    names, against which a pointer like README "Speed" is checked (the guide's pages moved out of it)."""
+    sections = readme_sections() if sections is None else sections
     out = []
     for i, line in enumerate(text.splitlines(), 1):
         for kind, pattern in PATTERNS.items():
             out += [(i, kind, m.group(0).strip()) for m in pattern.finditer(line)]
+        out += [(i, "a README section that does not exist", m.group(0)) for m in _README_SECTION.finditer(line)
+                if m.group(1) not in sections]
     return out
 
 
@@ -97,5 +111,7 @@ def test_the_check_finds_planted_words():
              "The shared memory of a kernel; the results are shared by the workers.\nrelease the lock; silent.\n"
              "Measured 2026-12-24 on one H100.\ncolor: #222; background: #1f77b4\n")
     assert hits(legit) == []
+    assert [k for _, k, _ in hits('see README "Speed" and README "Set up"', {"Set up"})] == \
+        ["a README section that does not exist"]
     source = 'import pytest\n\n\n@pytest.fixture(scope="session")\ndef f(session):  # issue 7\n    return "a session"\n'
     assert [(line, words) for line, _, words in hits(python_prose(source))] == [(5, "issue 7"), (6, "session")]
