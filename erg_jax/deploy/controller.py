@@ -111,9 +111,11 @@ class Controller:
         #: the jitted q_v update without obstacle tracking: (q, q̇, q_v, q_r, Obstacles) → q_v⁺
         self.static_update = jax.jit(lambda q, qd, qv, qr, obs: governor.update(p, s, q, qd, qv, qr, obs).q_v)
         self.prediction = prediction
-        self._mj_prediction = None
+        self._mj_update = None
         if prediction == "mujoco":
-            self._setup_mujoco_prediction(settings_lib.robot_config(settings.robot))
+            from erg_jax.deploy.mujoco_prediction import MujocoUpdate
+
+            self._mj_update = MujocoUpdate(p, s, settings_lib.robot_config(settings.robot))
         self._ik_first = jax.jit(lambda pos, rot, q: ik.solve_multi(
             p.model, pos, rot, ik.starts(q, p.q_min, p.q_max, jax.random.key(0)), p.q_min, p.q_max))
         self._ik = jax.jit(lambda pos, rot, q: ik.solve(p.model, pos, rot, q, p.q_min, p.q_max, iterations=30))
@@ -123,49 +125,6 @@ class Controller:
         self._track_counts = None
         self._tracking = tracking
         self.updates = 0
-
-    def _setup_mujoco_prediction(self, cfg) -> None:
-        """The update with the prediction in MuJoCo C: one jitted step from its samples, and
-        (step check) one for the candidates' margins (``governor.update``'s logic, shared)."""
-        import jax
-
-        from erg_jax.deploy.mujoco_prediction import MujocoPrediction
-        from erg_jax.law import dsm, governor, navigation, tracking
-
-        p, s = self.params, self.structure
-        self._mj_prediction = MujocoPrediction(cfg, p.kp, p.kd, float(p.dt_pred), s.n_pred,
-                                               max_rollouts=len(governor.STEP_FRACTIONS) if s.step_check else 1)
-        mj = self._mj_prediction
-
-        def step(q, qd, qv, qr, obs, states, sensors, track):
-            vel = None
-            if track is not None:
-                track = tracking.push(track, obs)
-                vel = tracking.velocity(track, s.t_erg)
-            nf = navigation.field(p, s, qv, qr, obs)
-            m = dsm.window_margin(p, s, qv, mj.window(q, qd, states[0], sensors[0]), obs, vel)
-            return governor.finite_step(p.update_dt * nf.rho * m.delta), track, vel
-
-        def accepted(q, qd, qv_candidates, states, sensors, obs, vel):
-            raw = jax.vmap(lambda qv, st, se: dsm.window_margin(p, s, qv, mj.window(q, qd, st, se), obs, vel).raw)(
-                qv_candidates, states, sensors)
-            return governor.accepted_fraction(raw)
-
-        self._mj_step = jax.jit(step)
-        self._mj_accepted = jax.jit(accepted)
-        self._fractions = np.asarray(governor.STEP_FRACTIONS)[:, None]
-
-    def _update_mujoco(self, q, dq, q_r, obs, track):
-        """(q_v, track): :func:`erg_jax.law.governor.update` with the prediction in MuJoCo C."""
-        states, sensors = self._mj_prediction.rollout(q, dq, self.q_v[None])
-        step, track, vel = self._mj_step(q, dq, self.q_v, q_r, obs, states, sensors, track)
-        step = np.asarray(step)
-        if not self.structure.step_check:
-            return self.q_v + step, track
-        candidates = self.q_v + self._fractions * step
-        states, sensors = self._mj_prediction.rollout(q, dq, candidates)
-        taken = float(self._mj_accepted(q, dq, candidates, states, sensors, obs, vel))
-        return self.q_v + taken * step, track
 
     @classmethod
     def from_file(cls, path, dtype: str = "float64", **kw) -> Controller:
@@ -292,8 +251,9 @@ class Controller:
         if velocity and (self._track is None or self._track_counts != obs.counts):
             # a new set of obstacles: no history
             self._track, self._track_counts = self._tracking.init(obs), obs.counts
-        if self._mj_prediction is not None:
-            q_v, track = self._update_mujoco(q, dq, np.asarray(q_r, np.float64), obs, self._track if velocity else None)
+        if self._mj_update is not None:
+            q_v, track = self._mj_update(q, dq, self.q_v, np.asarray(q_r, np.float64), obs,
+                                         self._track if velocity else None)
             if velocity:
                 self._track = track
             self.q_v = np.asarray(q_v)

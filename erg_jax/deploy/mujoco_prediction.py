@@ -25,7 +25,7 @@ import numpy as np
 
 from erg_jax.law import robot
 
-__all__ = ["MujocoPrediction"]
+__all__ = ["MujocoPrediction", "MujocoUpdate"]
 
 
 class MujocoPrediction:
@@ -92,3 +92,73 @@ class MujocoPrediction:
         qdd = jnp.concatenate([(qds[1:] - qds[:-1]) / self.dt, jnp.zeros_like(qd)[None]], axis=0)
         return Window(q=qs, qd=qds, tau=sensors[:, self._tau], qdd=qdd,
                       points=sensors[:, self._points].reshape(n + 1, robot.N_POINTS, 3), twist=sensors[:, self._twist])
+
+
+class MujocoUpdate:
+    """``update(q, qd, q_v, q_r, obstacles, track)``: :func:`erg_jax.law.governor.update` with
+    its predictions rolled in MuJoCo C (:class:`MujocoPrediction`); the navigation field, the
+    margins, the certificate's level and the step check's rule are the law's JAX code.
+
+    The same decision as the law's update (tested to 1e-9 in float64, the step check's accept
+    or reject included), with less work in the step check:
+
+    * its candidates are tried one at a time, largest fraction first (one prediction each),
+      and the first whose raw margin is ≥ 0 is taken: the law takes the largest such
+      fraction, so the rest need not be predicted. The full step is the one taken in nearly
+      every update, so the check costs one prediction, not one per fraction;
+    * a zero step (Δ = 0, or a non-finite step held by :func:`~erg_jax.law.governor.finite_step`)
+      needs no check: every candidate is q_v itself, and so is the result.
+
+    params, structure: the law's (float64); cfg: the controller's
+    :class:`~erg_jax.law.robot.RobotConfig` (its internal model).
+
+    ``rollouts``: predictions rolled by the last call (1, 2 or, after a rejected full step, 3).
+    Not thread-safe (the buffers of its :class:`MujocoPrediction`).
+    """
+
+    def __init__(self, params, structure, cfg: robot.RobotConfig):
+        import jax
+
+        from erg_jax.law import dsm, governor, navigation, tracking
+
+        p, s = params, structure
+        self.structure = s
+        self.prediction = MujocoPrediction(cfg, p.kp, p.kd, float(p.dt_pred), s.n_pred, max_rollouts=1)
+        mj = self.prediction
+        self._fractions = tuple(float(a) for a in governor.STEP_FRACTIONS)
+        self.rollouts = 0
+
+        def first(q, qd, qv, qr, obs, states, sensors, track):
+            vel = None
+            if track is not None:
+                track = tracking.push(track, obs)
+                vel = tracking.velocity(track, s.t_erg)
+            nf = navigation.field(p, s, qv, qr, obs)
+            m = dsm.window_margin(p, s, qv, mj.window(q, qd, states[0], sensors[0]), obs, vel)
+            return governor.finite_step(p.update_dt * nf.rho * m.delta), track, vel
+
+        def candidate_raw(q, qd, qv, states, sensors, obs, vel):
+            return dsm.window_margin(p, s, qv, mj.window(q, qd, states[0], sensors[0]), obs, vel).raw
+
+        self._first = jax.jit(first)
+        self._candidate_raw = jax.jit(candidate_raw)
+
+    def __call__(self, q: np.ndarray, qd: np.ndarray, q_v: np.ndarray, q_r: np.ndarray, obstacles, track=None):
+        """(q_v⁺ (7,) rad, the obstacle tracker's state) from the measured q (7,) rad, qd (7,)
+        rad/s, the applied q_v (7,) and the target q_r (7,) (float64 numpy), ``obstacles`` an
+        :class:`~erg_jax.law.params.Obstacles` of arrays, ``track`` the tracker's state or
+        None (``obstacle_motion`` "static")."""
+        pred = self.prediction
+        states, sensors = pred.rollout(q, qd, q_v[None])
+        step, track, vel = self._first(q, qd, q_v, q_r, obstacles, states, sensors, track)
+        step = np.asarray(step)
+        self.rollouts = 1
+        if not self.structure.step_check or not step.any():
+            return q_v + step, track
+        for a in self._fractions:
+            candidate = q_v + a * step
+            states, sensors = pred.rollout(q, qd, candidate[None])
+            self.rollouts += 1
+            if float(self._candidate_raw(q, qd, candidate, states, sensors, obstacles, vel)) >= 0.0:
+                return candidate, track
+        return q_v + 0.0 * step, track
