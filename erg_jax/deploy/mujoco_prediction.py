@@ -122,7 +122,7 @@ class MujocoUpdate:
         from erg_jax.law import dsm, governor, navigation, tracking
 
         p, s = params, structure
-        self.structure = s
+        self.params, self.structure = p, s
         self.prediction = MujocoPrediction(cfg, p.kp, p.kd, float(p.dt_pred), s.n_pred, max_rollouts=1)
         mj = self.prediction
         self._fractions = tuple(float(a) for a in governor.STEP_FRACTIONS)
