@@ -1,9 +1,9 @@
 """The ERG's prediction through MuJoCo C: the single-instance controller's fast path on a CPU.
 
 On a CPU the JAX prediction is bound by XLA's per-kernel dispatch, not by its
-flops: ~60 small kernels per predicted step, ~15 µs a step (issue 15; README
-"Speed"). MuJoCo C integrates the same closed loop at a few µs a step. This
-module runs the 100-step prediction of one update as a ``mujoco.rollout`` of
+flops: ~60 small kernels per predicted step, ~15 µs a step (README "Speed").
+MuJoCo C integrates the same closed loop at ~4 µs a step. :class:`MujocoPrediction`
+runs the n_pred-step prediction of one update as a ``mujoco.rollout`` of
 :func:`erg_jax.law.robot.prediction_mjmodel` (the controller's internal model
 of the arm under its own PD+g law, Euler at dt_pred: the law's symplectic Euler)
 and hands its samples to the law's own margins
@@ -11,12 +11,28 @@ and hands its samples to the law's own margins
 energy, the κ scaling, the navigation field and the step check stay the JAX
 code the evaluator runs. Only q̂, q̂̇, τ̂, the joint points and the flange twist of
 each sample come from MuJoCo (its sensors); q̂̈ is recovered from the velocity
-increments (exact for the Euler step up to rounding).
+increments (exact for the Euler step up to rounding). :class:`MujocoUpdate` is the
+whole ERG step on it (``Controller(prediction="mujoco")``), its step check trying one
+candidate at a time.
 
-Tested against the JAX prediction (``tests/deploy/test_controller.py``): the same
-samples to ~1e-12 and the same updates to 1e-9 in float64 over a drive with a
-moving person, and the step check's candidates. float64 only (MuJoCo computes in
-float64).
+Where an update's time goes (the certified preset, 300 samples, this project's 2-core
+CPU): each prediction is ~1.3 ms of MuJoCo and ~0.2–0.3 ms of the law's margins, and
+an update needs two in turn (the applied q_v's, then the full step's candidate, which
+depends on the first's Δ), so the MuJoCo rollouts are most of it. What does not pay,
+measured: a model without gravity (its compensation cancels it; 13 % faster a step) needs
+g(q̂) for τ̂ from JAX, which costs more than it saves; float32 margins are no faster;
+stopping a prediction where the certificate proves the rest cannot lower the margin
+(the terminal set's invariance bounds every later sample by V at the stop) never
+triggers for Exp 6's constraint set: Δ's value needs V at the horizon's end wherever
+the energy term is the smallest (most updates), and a candidate's sign needs the
+joint- and flange-speed terms, which the "certified" terminal set does not bound
+(README "A static guarantee"); a rejected candidate fails on its terminal energy, at
+the horizon's end, so it cannot be rejected early either.
+
+Tested against the JAX prediction (``tests/deploy/test_mujoco_prediction.py``): the
+same samples to ~1e-12 and the same updates to 1e-9 in float64 over a drive with a
+moving person; and the update against the law's ``governor.update`` on recorded states
+(``tests/deploy/test_mujoco_update.py``). float64 only (MuJoCo computes in float64).
 """
 
 from __future__ import annotations

@@ -351,7 +351,12 @@ def main(out_dir: pathlib.Path = pathlib.Path("results/bench"), repeats: int = 2
     """The paper's setting beside the certified preset (:func:`preset_latency`), then the
     controller's latency in each margin layout and prediction (interleaved, each beside MuJoCo C's
     100 steps) and its prediction loop's kernels, per dtype; writes
-    ``<date>-<device>-controller.json`` at the end."""
+    ``<date>-<device>-controller.json`` at the end. JAX dispatches on the calling thread, as in
+    the robot loop (:func:`erg_jax.deploy.scheduling.synchronous_cpu_dispatch`, asked before
+    anything starts JAX; the result's ``presets.cpu_dispatch`` says whether it was in time)."""
+    from erg_jax.deploy import scheduling
+
+    scheduling.synchronous_cpu_dispatch()
     result = {**bench.header(), "rows": [], "mujoco_reference": [], "prediction_loop": {}}
     result["presets"] = preset_latency(rounds=5, per_round=max(40, repeats // 10))
     print(format_preset_table(result["presets"]), flush=True)
