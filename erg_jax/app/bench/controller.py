@@ -169,9 +169,12 @@ def preset_latency(rounds: int = 5, per_round: int = 200, rows: dict | None = No
     (field, margins, certificate level), the candidates' rollouts and their margins, and the rest
     (the controller's input checks and conversions, Python), with the predictions rolled per
     update. JAX dispatches on the calling thread (as in the robot loop), so the update's CPU time
-    is all its work: a figure the machine's other load does not inflate, beside the wall-clock one."""
+    is all its work: time the other programs on a shared machine take from it does not count
+    (their contention for the caches still does), beside the wall-clock figure that a robot loop sees."""
     import os
     import warnings
+
+    import jax
 
     from erg_jax import config as config_lib
     from erg_jax.deploy import scheduling
@@ -180,7 +183,8 @@ def preset_latency(rounds: int = 5, per_round: int = 200, rows: dict | None = No
     from erg_jax.errors import ErgJaxWarning
     from erg_jax.law import settings as settings_lib
 
-    scheduling.synchronous_cpu_dispatch()  # as the robot loop runs it: the update's work on its own thread
+    if scheduling.cpu_dispatch() != "calling thread":
+        scheduling.synchronous_cpu_dispatch()  # as the robot loop runs it: the update's work on its own thread
     rows = PRESET_ROWS if rows is None else rows
     configs = workloads.EXP6_CONFIG.parent
     obstacles = {"spheres": [workloads.HEAD], "capsules": list(workloads.ARMS)}
@@ -241,8 +245,8 @@ def preset_latency(rounds: int = 5, per_round: int = 200, rows: dict | None = No
     out = {"what": "Controller.update (float64) of the paper's setting and the certified preset, Exp 6's constraint "
                    "set, closed loop on a MuJoCo arm toward joint targets, interleaved rounds; numpy in/out. update_* "
                    "wall-clock; update_cpu_* and parts_ms the updating thread's CPU time (what the update itself "
-                   "computed, whatever else the machine ran: with JAX's dispatch on the calling thread, all of it)",
-           "cpu_dispatch": scheduling.cpu_dispatch(),
+                   "computed, with JAX's dispatch on the calling thread: preemption by other programs does not count)",
+           "cpu_dispatch": "asynchronous" if jax.config.jax_cpu_enable_async_dispatch else "calling thread",
            "rounds": rounds, "per_round": per_round, "load_average_after_each_round": loads,
            "targets": {"update_median_ms": 2.5, "update_p99_ms": 5.0}, "rows": []}
     for name, run in runs.items():
