@@ -246,7 +246,7 @@ def preset_latency(rounds: int = 5, per_round: int = 200, rows: dict | None = No
                    "set, closed loop on a MuJoCo arm toward joint targets, interleaved rounds; numpy in/out. update_* "
                    "wall-clock; update_cpu_* and parts_ms the updating thread's CPU time (what the update itself "
                    "computed, with JAX's dispatch on the calling thread: preemption by other programs does not count)",
-           "cpu_dispatch": "asynchronous" if jax.config.jax_cpu_enable_async_dispatch else "calling thread",
+           "cpu_dispatch": "asynchronous" if jax.config.read("jax_cpu_enable_async_dispatch") else "calling thread",
            "rounds": rounds, "per_round": per_round, "load_average_after_each_round": loads,
            "targets": {"update_median_ms": 2.5, "update_p99_ms": 5.0}, "rows": []}
     for name, run in runs.items():
