@@ -168,9 +168,11 @@ def preset_latency(rounds: int = 5, per_round: int = 200, rows: dict | None = No
     the run, CPU time): the rollout of the applied q_v's prediction, the law's JAX step from it
     (field, margins, certificate level), the candidates' rollouts and their margins, and the rest
     (the controller's input checks and conversions, Python), with the predictions rolled per
-    update. JAX dispatches on the calling thread (as in the robot loop), so the update's CPU time
-    is all its work: time the other programs on a shared machine take from it does not count
-    (their contention for the caches still does), beside the wall-clock figure that a robot loop sees."""
+    update. JAX dispatches on the calling thread (as in the robot loop); the CPU time leaves out
+    the time other programs on a shared machine take from the update (their contention for the
+    caches still counts), beside the wall-clock figure that a robot loop sees. XLA:CPU may run
+    parts of a computation on its own threads, so the CPU time of a jitted call is a lower
+    bound: of the jax rows' 300-step scan, much less than its wall-clock time."""
     import os
     import warnings
 
@@ -245,7 +247,8 @@ def preset_latency(rounds: int = 5, per_round: int = 200, rows: dict | None = No
     out = {"what": "Controller.update (float64) of the paper's setting and the certified preset, Exp 6's constraint "
                    "set, closed loop on a MuJoCo arm toward joint targets, interleaved rounds; numpy in/out. update_* "
                    "wall-clock; update_cpu_* and parts_ms the updating thread's CPU time (what the update itself "
-                   "computed, with JAX's dispatch on the calling thread: preemption by other programs does not count)",
+                   "computed, with JAX's dispatch on the calling thread: preemption by other programs does not count; "
+                   "a lower bound where XLA runs parts of a computation on its own threads, as in the jax rows)",
            "cpu_dispatch": "asynchronous" if jax.config.read("jax_cpu_enable_async_dispatch") else "calling thread",
            "rounds": rounds, "per_round": per_round, "load_average_after_each_round": loads,
            "targets": {"update_median_ms": 2.5, "update_p99_ms": 5.0}, "rows": []}
