@@ -15,12 +15,15 @@ increments (exact for the Euler step up to rounding). :class:`MujocoUpdate` is t
 whole ERG step on it (``Controller(prediction="mujoco")``), its step check trying one
 candidate at a time.
 
-Where an update's time goes (the certified preset, 300 samples, this project's 2-core
-CPU): each prediction is ~1.3 ms of MuJoCo and ~0.2–0.3 ms of the law's margins, and
-an update needs two in turn (the applied q_v's, then the full step's candidate, which
-depends on the first's Δ), so the MuJoCo rollouts are most of it. What does not pay,
-measured: a model without gravity (its compensation cancels it; 13 % faster a step) needs
-g(q̂) for τ̂ from JAX, which costs more than it saves; float32 margins are no faster;
+Where an update's time goes (the certified preset, 301 MuJoCo steps a prediction, this
+project's 2-core CPU; ``erg-jax bench --workload controller``): each prediction is
+1.3–1.7 ms of MuJoCo (~4.3 µs a step) and 0.2–1 ms of the law's margins (a quiet to a
+loaded machine), and an update needs two in turn (the applied q_v's, then the full step's
+candidate, which depends on the first's Δ), so the MuJoCo rollouts are most of it. What
+does not pay, measured: a model without gravity (its compensation cancels it; 13 % faster
+a step) needs g(q̂) for τ̂ from JAX, which costs more than it saves; float32 margins are
+no faster; rolling a prediction in chunks in a second thread while the margins of the
+chunk before are computed was slower under load (the threads' hand-overs cost more than the overlap);
 stopping a prediction where the certificate proves the rest cannot lower the margin
 (the terminal set's invariance bounds every later sample by V at the stop) never
 triggers for Exp 6's constraint set: Δ's value needs V at the horizon's end wherever
