@@ -6,9 +6,10 @@ the rules, also the floors inside a layer that each subpackage's docstring names
 
   base modules (any layer may use them):
     ``errors``      the root exception ErgJaxError and its kinds
-    ``fields``      declarative tables of settings: default, bounds, unit, doc per key
-    ``files``       atomic writes of files and folders
+    ``fields``      declarative tables of settings: default, bounds, unit, doc per key; the key syntax
+    ``files``       TOML read with a named error; atomic writes of files and folders
     ``memo``        values made once per key and kept: the one cache of experiments and compiled functions
+    ``output``      where a command's output goes: its default results folder, its progress messages
     ``provenance``  versions, git commit, device, date of a result
     ``runtime``     process settings a command applies at its entry (XLA's flags, the compilation cache)
   ``law``      the control law for one arm

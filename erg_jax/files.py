@@ -1,4 +1,9 @@
-"""Atomic writes: a file or a folder appears complete or not at all.
+"""The files erg_jax reads and writes: TOML read with a named error, and atomic writes (a
+file or a folder appears complete or not at all).
+
+Every TOML file erg_jax reads (configs, sweep files, tuning problems, tuned controllers,
+ranges) is parsed by :func:`parse_toml` (or read by :func:`read_toml`): invalid TOML is a
+:class:`~erg_jax.errors.ConfigError` naming the file and what the parser found.
 
 Every result erg_jax writes goes through these, so an interrupted run never
 leaves a half-written file where a complete one is expected. A file is
@@ -19,7 +24,32 @@ import tempfile
 from collections.abc import Callable, Iterator
 from typing import IO
 
-__all__ = ["write_bytes", "write_text", "write_json", "write_with", "replace_folder", "jsonable"]
+__all__ = ["parse_toml", "read_toml", "write_bytes", "write_text", "write_json", "write_with", "replace_folder", "jsonable"]
+
+
+def parse_toml(text: str, source: str | None = None) -> dict:
+    """The table of TOML ``text`` read from ``source`` (a file name, for the message); invalid
+    TOML raises :class:`~erg_jax.errors.ConfigError` naming the file and the parser's finding."""
+    import tomllib
+
+    from erg_jax.errors import ConfigError
+
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError("<file>", source, f"is not valid TOML: {e}", source) from None
+
+
+def read_toml(path, what: str = "TOML file", key: str = "FILE") -> tuple[dict, str]:
+    """(table, text) of the TOML file ``path``; a missing file is a ConfigError of ``key``
+    (the argument that named it) saying it must be an existing ``what``."""
+    from erg_jax.errors import ConfigError
+
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise ConfigError(key, str(path), f"must be an existing {what}")
+    text = path.read_text()
+    return parse_toml(text, str(path)), text
 
 
 def write_with(path, write: Callable[[IO[bytes]], None]) -> pathlib.Path:

@@ -38,6 +38,9 @@ if _CACHE != "off":
     # and in the environment, so the tests' child processes (erg-jax sweeps, the sharded
     # evaluator on four host devices) share it: they compile what their test's process did
     os.environ.update(JAX_COMPILATION_CACHE_DIR=os.path.abspath(_CACHE), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.2")
+# the erg-jax command's own cache (erg_jax.runtime.compilation_cache), in this process (cli.main) and
+# in the commands the tests start: the suite's folder, or off with it; never the user's
+os.environ["ERG_JAX_CACHE"] = os.path.abspath(_CACHE) if _CACHE != "off" else "off"
 
 #: The files that take longest from an empty compilation cache, longest first (measured: the
 #: compile log, ERG_JAX_COMPILE_LOG, and --durations of a whole run). xdist's loadfile hands a

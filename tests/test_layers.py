@@ -21,7 +21,7 @@ ALLOWED = {
     "deploy": {"base", "law"},  # a robot integration needs the law only, not the config or the simulator
     "app": {"base", "law", "sim", "config", "batch", "deploy"},
 }
-BASE = {"errors", "files", "fields", "memo", "provenance", "runtime"}
+BASE = {"errors", "files", "fields", "memo", "output", "provenance", "runtime"}
 SUBPACKAGES = {"law", "sim", "config", "batch", "deploy", "app"}
 
 
