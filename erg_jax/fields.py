@@ -16,6 +16,10 @@ code after the rows, in the module that owns the section.
         vector("q_min", Q_MIN, 7, "rad", "lower joint limits"),
     ])
     erg = KNOBS.validate(raw.get("erg", {}), Checker("exp1.toml"))
+
+A key is written as in messages and on the command line: dotted names, each optionally
+followed by indices, ``erg.kappa_q``, ``pd.kp[0]``, ``scenario.references[1].time``
+(:func:`parse_key`).
 """
 
 from __future__ import annotations
@@ -24,13 +28,142 @@ import copy
 import dataclasses
 import difflib
 import math
+import re
 from collections.abc import Callable, Sequence
 from typing import Any
 
 from erg_jax.errors import ConfigError
 
-__all__ = ["Checker", "Field", "Section", "REQUIRED", "number", "integer", "vector", "flag", "choice", "names",
+__all__ = ["Checker", "Field", "Section", "REQUIRED", "parse_key", "format_key", "parse_override", "set_value",
+           "bounds_text", "number", "integer", "vector", "flag", "choice", "names",
            "text", "strings", "table", "section", "rows"]
+
+
+_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
+_PART = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)((?:\[[0-9]+\])*)")
+
+
+def parse_key(key: str, source: str | None = None) -> list[str | int]:
+    """The parts of a key: names and indices, ``"pd.kp[0]"`` → ``["pd", "kp", 0]``,
+    ``"scenario.references[1].time"`` → ``["scenario", "references", 1, "time"]``. A
+    malformed key raises :class:`ConfigError` naming it and the syntax allowed."""
+    parts: list[str | int] = []
+    for piece in str(key).strip().split("."):
+        m = _PART.fullmatch(piece)
+        if m is None:
+            raise ConfigError("key", key, "must be dotted names, each optionally with an index from 0, e.g. "
+                              "erg.kappa_q or pd.kp[0]", source)
+        parts.append(m[1])
+        parts += [int(i) for i in re.findall(r"\[([0-9]+)\]", m[2])]
+    return parts
+
+
+def format_key(parts) -> str:
+    """The inverse of :func:`parse_key`: ``["pd", "kp", 0]`` → ``"pd.kp[0]"``."""
+    out = ""
+    for p in parts:
+        out += f"[{p}]" if isinstance(p, int) else (f".{p}" if out else p)
+    return out
+
+
+def parse_override(item, source: str | None = None) -> tuple[str, Any]:
+    """``"KEY=VALUE"`` (``--set``) → (key, value): the value in TOML syntax (``100``, ``[1, 2]``,
+    ``true``, ``"a"``; a bare word is a string), the key as :func:`parse_key` reads it; a
+    malformed item raises :class:`ConfigError` naming it and the syntax allowed."""
+    import tomllib
+
+    if not isinstance(item, str) or "=" not in item:
+        raise ConfigError("--set", item, "must look like section.key=value (value in TOML syntax; an index sets one "
+                          "element of a vector: pd.kp[0]=500)", source)
+    key, text_ = item.split("=", 1)
+    try:
+        parse_key(key)
+    except ConfigError:
+        raise ConfigError("--set", item, "key must be dotted names, each optionally with an index from 0, e.g. "
+                          "erg.kappa_q=100 or pd.kp[0]=500", source) from None
+    try:
+        value = tomllib.loads(f"v = {text_.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = text_.strip()
+    return key.strip(), value
+
+
+def set_value(top: Section, raw: dict, key: str, value, source: str | None = None, start=None) -> None:
+    """Set ``key`` to ``value`` in ``raw``, an unvalidated table of ``top``, in place. ``key``:
+    dotted names, each optionally indexed (:func:`parse_key`): ``erg.kappa_q``, ``pd.kp[0]``
+    (one element of a vector; a vector the table leaves out starts from its row's default, or
+    from ``start(raw, path)`` where that is not None), ``scenario.references[1].time``. An
+    unknown name (with the nearest known one), an index out of range or an index into a value
+    that has none raises :class:`ConfigError` naming the key, the value and what is allowed;
+    values themselves are checked when the table is validated."""
+    parts = parse_key(key, source)
+    c = Checker(source)
+    node, sec, path = raw, top, []
+    for i, p in enumerate(parts):
+        last = i == len(parts) - 1
+        indexed = not last and isinstance(parts[i + 1], int)
+        if isinstance(p, str):
+            if isinstance(node, list):
+                c.fail(format_key(path), node, f"is a list: give an index, e.g. {format_key(path)}[0]")
+            field = None
+            if sec is not None:
+                c.keys(format_key(path), {p: value} if p not in sec.fields else {}, sec.fields)  # unknown: named
+                field = sec.fields[p]
+            path.append(p)
+            if last:
+                node[p] = value
+                return
+            if indexed and field is not None and field.kind not in ("vector", "rows", "strings", "names"):
+                c.fail(format_key(parts), value, f"{format_key(path)} is not a vector, so it has no index")
+            if p not in node:
+                first = None if start is None or not indexed else start(raw, path)
+                if first is None and indexed and field is not None:
+                    first = (list(field.default) if field.kind == "vector" and isinstance(field.default, list)
+                             else [] if field.kind == "rows" else None)
+                if first is None and indexed:
+                    c.fail(format_key(path), None, "has no default to index: set the whole value, e.g. "
+                           f"{format_key(path)}=[...]")
+                node[p] = first if indexed else {}
+            node = node[p]
+            if indexed and not isinstance(node, list):
+                c.fail(format_key(path), node, "is not a list, so it has no index")
+            if not indexed and not isinstance(node, dict):
+                c.fail(format_key(parts), value, f"{format_key(path)} is not a table, so it has no keys")
+            sec = field.sub if field is not None and field.kind in ("section", "rows") else None
+        else:
+            if p >= len(node):
+                c.fail(format_key(path + [p]), value, f"index out of range: {format_key(path)} has {len(node)} "
+                       f"entries" + (f" (indices 0..{len(node) - 1})" if node else ""))
+            path.append(p)
+            if last:
+                node[p] = value
+                return
+            node = node[p]
+            if not indexed and not isinstance(node, dict):
+                c.fail(format_key(path), node, "is not a table, so it has no keys")
+
+
+def bounds_text(f: Field) -> str:
+    """What values a row allows, in words: ``> 0``, ``>= 0, <= 1``, ``one of a, b``, ``7 numbers``."""
+    sym = {"gt": ">", "ge": ">=", "le": "<=", "lt": "<"}
+    b = ", ".join(f"{sym[k]} {v:g}" for k, v in f.bounds.items())
+    if f.kind == "vector":
+        return f"{f.size} numbers" + (f", each {b}" if b else "")
+    if f.kind == "integer":
+        return "an integer" + (f" {b}" if b else "")
+    if f.kind == "number":
+        return b or "a number"
+    if f.kind == "choice":
+        return "one of " + ", ".join(f.choices)
+    if f.kind == "names":
+        return "names from " + ", ".join(f.choices)
+    if f.kind == "flag":
+        return "true or false"
+    if f.kind == "strings":
+        return "a list of strings"
+    if f.kind == "table":
+        return "a table"
+    return "a string" if f.kind == "text" else ""
 
 
 class _Required:
@@ -291,15 +424,25 @@ class Section:
                 out[key] = f.unit
         return out
 
-    def describe(self, prefix: str | None = None) -> list[str]:
-        """One line per key: ``section.key = default  # unit: doc`` (for docs and ``--help``)."""
+    def rows(self, prefix: str | None = None) -> list[tuple[str, Field]]:
+        """``(key, row)`` of every key, nested sections' too (a list of tables' rows as ``key[].field``)."""
         prefix = self.name if prefix is None else prefix
-        lines = []
+        out = []
         for k, f in self.fields.items():
             key = f"{prefix}.{k}" if prefix else k
             if f.kind in ("section", "rows"):
-                lines += f.sub.describe(key if f.kind == "section" else f"{key}[]")
-                continue
+                out += f.sub.rows(key if f.kind == "section" else f"{key}[]")
+            else:
+                out.append((key, f))
+        return out
+
+    def describe(self, prefix: str | None = None) -> list[str]:
+        """One line per key: ``section.key = default [unit] (allowed): doc`` (for docs,
+        ``erg-jax describe`` and ``--help``)."""
+        lines = []
+        for key, f in self.rows(prefix):
             unit = f" [{f.unit}]" if f.unit and f.unit != "names" else ""
-            lines.append(f"{key} = {f.default!r}{unit}: {f.doc}".rstrip(": "))
+            allowed = bounds_text(f)
+            lines.append(f"{key} = {f.default!r}{unit}" + (f" ({allowed})" if allowed else "")
+                         + (f": {f.doc}" if f.doc else ""))
         return lines

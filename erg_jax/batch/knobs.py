@@ -1,6 +1,7 @@
 """Sweepable knobs: the controller settings a sweep or a tuning problem may vary.
 
-A knob is named as in a scenario config: ``erg.kappa_s`` (an ERG scalar) or
+A knob is named as a key of a scenario config is on the command line
+(``--set``, :func:`erg_jax.fields.parse_key`): ``erg.kappa_s`` (an ERG scalar) or
 ``pd.kp[3]`` (one joint's gain, indices from 0 as in the config's arrays and
 its error messages). This module checks knob names and their ranges, maps the
 unit cube onto ranges (linear or log), sets knobs in a raw config, reads them
@@ -14,7 +15,6 @@ from __future__ import annotations
 import copy
 import dataclasses
 import difflib
-import re
 
 import numpy as np
 
@@ -24,7 +24,6 @@ from erg_jax.fields import Checker
 __all__ = ["sweepable", "knob_field", "set_knob", "knob_value", "knob_overrides", "check_parameter", "check_range",
            "from_unit", "to_unit", "disallowed"]
 
-_PD_KNOB = re.compile(r"pd\.(kp|kd)\[([0-6])\]")
 _NOT_SWEPT = ("update_dt", "dt_pred")  # periods: they change the compiled discretisation, not a gain
 
 
@@ -48,37 +47,27 @@ def knob_field(name: str) -> str:
 
 
 def set_knob(raw: dict, name: str, value: float) -> None:
-    """Set knob ``name`` in a raw (unvalidated) config dict, in place."""
-    from erg_jax.law import settings
+    """Set knob ``name`` in a raw (unvalidated) config dict, in place (as ``--set name=value``
+    does: :func:`erg_jax.config.schema.set_value`)."""
+    from erg_jax.config import schema
 
-    m = _PD_KNOB.fullmatch(name)
-    if m:
-        pd = raw.setdefault("pd", {})
-        vec = list(pd.get(m[1], settings.PD[m[1]].default))
-        vec[int(m[2])] = float(value)
-        pd[m[1]] = vec
-    else:
-        sec, key = name.split(".", 1)
-        raw.setdefault(sec, {})[key] = float(value)
+    schema.set_value(raw, name, float(value))
 
 
 def knob_value(cfg, name: str) -> float:
     """The knob's value in a validated config."""
-    m = _PD_KNOB.fullmatch(name)
-    return float(cfg.pd[m[1]][int(m[2])]) if m else float(cfg.erg[name.split(".", 1)[1]])
+    from erg_jax.fields import parse_key
+
+    value = cfg.as_dict()
+    for part in parse_key(name):
+        value = value[part]
+    return float(value)
 
 
 def knob_overrides(cfg, values: dict) -> list[str]:
-    """``--set`` overrides that give ``cfg`` the knob values ``values`` (name → number)."""
-    out, pd = [], {}
-    for name, v in values.items():
-        m = _PD_KNOB.fullmatch(name)
-        if m:
-            vec = pd.setdefault(m[1], [float(x) for x in cfg.pd[m[1]]])
-            vec[int(m[2])] = float(v)
-        else:
-            out.append(f"{name}={float(v)!r}")
-    return out + [f"pd.{g}={vec!r}" for g, vec in pd.items()]
+    """``--set`` overrides that give ``cfg`` the knob values ``values`` (name → number):
+    ``name=value`` each (a joint's gain by its index, ``pd.kp[3]=…``)."""
+    return [f"{name}={float(v)!r}" for name, v in values.items()]
 
 
 def check_parameter(c: Checker, key: str, name: str) -> None:

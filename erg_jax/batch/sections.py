@@ -8,9 +8,8 @@ Every key is a row of a table (:mod:`erg_jax.fields`): default, bounds, unit, do
 from __future__ import annotations
 
 import pathlib
-import tomllib
 
-from erg_jax.errors import ErgJaxError
+from erg_jax import files
 from erg_jax.fields import Checker, Field, Section, integer, number, section, strings, text
 from erg_jax.sim import mismatch as mismatch_lib
 
@@ -65,15 +64,16 @@ RUN = Section("run", "how the rollouts are cut", [
 ], check=lambda r, c, prefix: r["chunk"] is None or positive(c, f"{prefix}.chunk", r["chunk"]))
 
 
-def read_header(text_: str, source: str, top: Section) -> tuple[dict, pathlib.Path, list]:
+def read_header(text_: str, source: str, top: Section, overrides=(), edit=None) -> tuple[dict, pathlib.Path, list]:
     """Parse and validate a sweep or tuning-problem file against ``top``: (validated
-    table, base config path, overrides); the base config must be valid on its own."""
+    table, base config path, overrides: the file's, then ``overrides``, e.g. the command
+    line's ``--set``); the base config must be valid with them. ``edit(raw)``: a change of the
+    file's own table before it is validated (the command line's ``--people``)."""
     from erg_jax import config
 
-    try:
-        raw = tomllib.loads(text_)
-    except tomllib.TOMLDecodeError as e:
-        raise ErgJaxError(f"{source}: not valid TOML: {e}") from None
+    raw = files.parse_toml(text_, source)
+    if edit is not None:
+        edit(raw)
     c = Checker(source)
     v = top.validate(raw, c)
     for k in ("name", "base"):
@@ -84,8 +84,9 @@ def read_header(text_: str, source: str, top: Section) -> tuple[dict, pathlib.Pa
         base = pathlib.Path(source).parent / base
     if not base.is_file():
         c.fail("base", v["base"], f"must name an existing config file (looked for {base})")
-    config.load(base, v["overrides"])
-    return v, base, v["overrides"]
+    overrides = list(v["overrides"]) + list(overrides)
+    config.load(base, overrides)
+    return v, base, overrides
 
 
 def check_mismatch(spec: dict | None, people: dict[str, dict | None], cfg, c: Checker) -> None:

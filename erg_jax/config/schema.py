@@ -19,10 +19,12 @@ import copy
 import dataclasses
 import math
 import pathlib
+import re
 import tomllib
 
 import numpy as np
 
+from erg_jax import fields as fields_lib
 from erg_jax.errors import ConfigError
 from erg_jax.fields import (
     REQUIRED, Checker, Section, choice, flag, integer, number, rows, section, text, vector,
@@ -31,7 +33,7 @@ from erg_jax.law import robot as robot_lib
 from erg_jax.law import settings
 
 __all__ = ["Config", "SCENARIO", "PLANT", "METRICS", "SENSING", "POSE_REFERENCE", "HUMAN", "TOP", "validate",
-           "apply_overrides", "raw", "loads", "load", "describe", "units"]
+           "apply_overrides", "set_value", "raw", "loads", "load", "describe", "describe_key", "units"]
 
 N = robot_lib.N_JOINTS
 
@@ -285,28 +287,30 @@ def _check_scenario(sc: dict, erg: dict, c: Checker, raw: dict) -> None:
         last = ref["time"]
 
 
+def _start_from(raw: dict, path: list):
+    """An index into ``plant.robot.<key>`` (absent from ``raw``) starts from the config's
+    ``[robot]`` value, as the validation's default does; None: the row's own default."""
+    if path[:2] == ["plant", "robot"] and len(path) == 3 and isinstance(raw.get("robot"), dict) \
+            and isinstance(raw["robot"].get(path[2]), list):
+        return list(raw["robot"][path[2]])
+    return None
+
+
+def set_value(raw: dict, key: str, value, source: str | None = None) -> None:
+    """Set ``key`` to ``value`` in the raw (unvalidated) config ``raw``, in place
+    (:func:`erg_jax.fields.set_value` on :data:`TOP`: ``erg.kappa_q``, ``pd.kp[0]``,
+    ``scenario.references[1].time``; an unknown name or an index out of range is a named
+    ConfigError)."""
+    fields_lib.set_value(TOP, raw, key, value, source, _start_from)
+
+
 def apply_overrides(raw: dict, overrides, source: str | None = None) -> dict:
-    """Apply ``--set key=value`` overrides (value in TOML syntax; a bare word is a string) to a raw dict."""
+    """Apply ``--set KEY=VALUE`` overrides (:func:`set_value`; value in TOML syntax, a bare word
+    is a string) to a copy of a raw dict."""
     out = copy.deepcopy(raw)
     for item in overrides:
-        if "=" not in item:
-            raise ConfigError("--set", item, "must look like section.key=value (value in TOML syntax)", source)
-        key, text_ = item.split("=", 1)
-        key = key.strip()
-        try:
-            value = tomllib.loads(f"v = {text_.strip()}")["v"]
-        except tomllib.TOMLDecodeError:
-            value = text_.strip()
-        parts = key.split(".")
-        if not all(parts):
-            raise ConfigError("--set", item, "key must be dotted names, e.g. erg.kappa_q=100", source)
-        node = out
-        for p in parts[:-1]:
-            nxt = node.setdefault(p, {})
-            if not isinstance(nxt, dict):
-                raise ConfigError(key, value, f"{p!r} is not a table, so it has no keys", source)
-            node = nxt
-        node[parts[-1]] = value
+        key, value = fields_lib.parse_override(item, source)
+        set_value(out, key, value, source)
     return out
 
 
@@ -332,9 +336,32 @@ def load(path, overrides=()) -> Config:
     return loads(path.read_text(), overrides, str(path))
 
 
-def describe() -> str:
-    """Every key of a config, one line each: ``section.key = default [unit]: what it does``."""
-    return "\n".join(TOP.describe())
+def describe(key: str | None = None) -> str:
+    """Every key of a config, one line each: ``section.key = default [unit] (allowed): what it
+    does``; with ``key``, that key's line, or every key of a section (``erg``,
+    ``plant.robot``); an unknown one raises :class:`ConfigError` naming the nearest keys."""
+    if key is None:
+        return "\n".join(TOP.describe())
+    return "\n".join(describe_key(key))
+
+
+def describe_key(key: str) -> list[str]:
+    """The lines of :func:`describe` for one key (``erg.kappa_q``; an index is dropped:
+    ``pd.kp[0]`` is ``pd.kp``'s row) or a section prefix (``erg``, ``scenario.walls``)."""
+    import difflib
+
+    lines = TOP.describe()
+    keys = [line.split(" = ", 1)[0] for line in lines]
+    want = re.sub(r"\[[0-9]*\]", "[]", key.strip())
+    if want.endswith("[]") and want not in keys:
+        want = want[:-2]  # pd.kp[0]: the vector's row
+    hits = [ln for k, ln in zip(keys, lines) if k == want or k.startswith(want + ".") or k.startswith(want + "[].")]
+    if hits:
+        return hits
+    sections = sorted({k.rsplit(".", 1)[0] for k in keys if "." in k})
+    near = difflib.get_close_matches(want, keys + sections, n=3, cutoff=0.5)
+    raise ConfigError("describe", key, "unknown key" + (f"; nearest: {', '.join(near)}" if near else "")
+                      + f"; sections: {', '.join(s for s in sections if '.' not in s)}")
 
 
 def units() -> dict[str, str]:

@@ -15,7 +15,9 @@ Layout (schema ``erg_jax.tuned/1``)::
 ``load(path)`` checks the schema version and the robot identity and passes
 every value through the same validation as a scenario config (ranges, ζ > δ,
 joint limits), so an error names the file, the field, its value and what is
-allowed.
+allowed. ``load(path, overrides)`` changes values first, as ``--set`` changes a
+config's (``erg.kappa_s=80``, ``pd.kp[0]=500``): what ``erg-jax export`` does to a
+tuned file.
 """
 
 from __future__ import annotations
@@ -24,18 +26,22 @@ import json
 import math
 import pathlib
 
-from erg_jax import files
+from erg_jax import fields, files
 from erg_jax.errors import ConfigError, ErgJaxError
 from erg_jax.law import settings as settings_lib
 from erg_jax.law.settings import ControllerSettings
 
-__all__ = ["SCHEMA", "ROBOT_MODEL", "UNITS", "export", "load", "dumps", "provenance_of"]
+__all__ = ["SCHEMA", "ROBOT_MODEL", "UNITS", "CONTROLLER", "export", "load", "loads", "is_tuned", "dumps",
+           "provenance_of"]
 
 SCHEMA = "erg_jax.tuned/1"
 ROBOT_MODEL = "franka_panda/craig-dh/gaz2019"
 
 #: The unit of every value a tuned file holds, from the rows of :mod:`erg_jax.law.settings`.
 UNITS = {**settings_lib.PD.units(), **settings_lib.ERG.units(), **settings_lib.ROBOT.units()}
+#: The controller's sections of a tuned file: what an override may change
+CONTROLLER = fields.Section("", "a tuned file's controller", [
+    fields.section(settings_lib.ROBOT), fields.section(settings_lib.PD), fields.section(settings_lib.ERG)])
 
 
 def _value(v) -> str:
@@ -88,22 +94,27 @@ def export(cfg: ControllerSettings, path, provenance: dict | None = None) -> pat
     return files.write_text(path, text)
 
 
-def load(path) -> ControllerSettings:
+def load(path, overrides=()) -> ControllerSettings:
     """The validated controller of a tuned file (every value through the rows of
-    :mod:`erg_jax.law.settings`, as a scenario config's)."""
+    :mod:`erg_jax.law.settings`, as a scenario config's), with ``overrides`` (``--set``
+    strings of its [robot], [pd] and [erg] keys) applied first."""
     path = pathlib.Path(path)
     if not path.is_file():
         raise ErgJaxError(f"{path}: no such tuned-controller file")
-    return loads(path.read_text(), str(path))
+    return loads(path.read_text(), str(path), overrides)
 
 
-def loads(text: str, source: str = "<tuned>") -> ControllerSettings:
-    import tomllib
+def is_tuned(path) -> bool:
+    """Whether ``path`` is a tuned file (its ``schema`` is a tuned file's), not a scenario config."""
+    path = pathlib.Path(path)
+    return path.is_file() and files.parse_toml(path.read_text(), str(path)).get("schema") == SCHEMA
 
-    try:
-        raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise ErgJaxError(f"{source}: not valid TOML: {e}") from None
+
+def loads(text: str, source: str = "<tuned>", overrides=()) -> ControllerSettings:
+    raw = files.parse_toml(text, source)
+    for item in overrides:
+        key, value = fields.parse_override(item, source)
+        fields.set_value(CONTROLLER, raw, key, value, source)
     if raw.get("schema") != SCHEMA:
         raise ConfigError("schema", raw.get("schema"), f"must be {SCHEMA!r} (this erg_jax reads that version)", source)
     if raw.get("robot_model") != ROBOT_MODEL:
@@ -122,6 +133,4 @@ def loads(text: str, source: str = "<tuned>") -> ControllerSettings:
 
 def provenance_of(path) -> dict:
     """The [provenance] table of a tuned file."""
-    import tomllib
-
-    return tomllib.loads(pathlib.Path(path).read_text()).get("provenance", {})
+    return files.parse_toml(pathlib.Path(path).read_text(), str(path)).get("provenance", {})

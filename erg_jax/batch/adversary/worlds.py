@@ -48,10 +48,10 @@ import dataclasses
 import json
 import math
 import pathlib
-import tomllib
 
 import numpy as np
 
+from erg_jax import files
 from erg_jax.batch import limits
 from erg_jax.errors import ConfigError
 from erg_jax.fields import Checker, Section, integer, number, vector
@@ -141,13 +141,7 @@ def load_ranges(path=None) -> tuple[dict, str | None]:
     if path is None:
         return RANGES.validate({}, Checker("<default ranges>")), None
     path = pathlib.Path(path)
-    if not path.is_file():
-        raise ConfigError("--ranges", str(path), "must be an existing TOML file of ranges")
-    text = path.read_text()
-    try:
-        raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError("<file>", str(path), f"is not valid TOML: {e}", str(path)) from None
+    raw, text = files.read_toml(path, "TOML file of ranges", "--ranges")
     return RANGES.validate(raw, Checker(str(path))), text
 
 

@@ -196,10 +196,12 @@ def raw_base(base, overrides) -> dict:
     return config.raw(pathlib.Path(base).read_text(), list(overrides), str(base))
 
 
-def loads(text_: str, source: str = "<problem>") -> Problem:
+def loads(text_: str, source: str = "<problem>", overrides=()) -> Problem:
+    """Validate a tuning problem's text (paths relative to ``source``); ``overrides``: ``--set``
+    strings applied to the base config after the problem's own ``overrides``."""
     from erg_jax import config
 
-    v, base, overrides = sections.read_header(text_, source, _top())
+    v, base, overrides = sections.read_header(text_, source, _top(), overrides)
     c = Checker(source)
     overrides = tuple(overrides)
     cfg = config.load(base, list(overrides))
@@ -253,8 +255,8 @@ def loads(text_: str, source: str = "<problem>") -> Problem:
     )
 
 
-def load(path) -> Problem:
+def load(path, overrides=()) -> Problem:
     path = pathlib.Path(path)
     if not path.is_file():
         raise ErgJaxError(f"{path}: no such tuning problem")
-    return loads(path.read_text(), str(path))
+    return loads(path.read_text(), str(path), overrides)
