@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import csv
 import pathlib
+import sys
 
 import numpy as np
 
 from erg_jax.law.params import DSM_TERMS
+from erg_jax.output import printer
 from erg_jax.sim.rollout import VIOLATIONS
 
 __all__ = ["run_experiment", "plot_rollout", "write_timeseries"]
@@ -115,15 +117,14 @@ def run_experiment(cfg, out: pathlib.Path, *, overrides=(), force: bool = False,
 
     from erg_jax import config as config_lib
     from erg_jax import files, provenance
-    from erg_jax.errors import ErgJaxError
+    from erg_jax.batch.results import store
     from erg_jax.sim import metrics
     from erg_jax.sim import rollout as rollout_lib
 
     out = pathlib.Path(out)
-    if out.exists() and not force:
-        raise ErgJaxError(f"results folder {str(out)!r} exists: choose another --out or pass --force to replace it")
+    store.check_folder(out, store.COMPLETE if out.exists() else None, force=force)  # written whole: complete or absent
     ex = config_lib.build(cfg)
-    say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))  # noqa: E731
+    say = printer(quiet, sys.stdout)
     say(f"erg-jax run {cfg.name}: {cfg.scenario['duration']} s, backend {ex.backend}, {cfg.plant['dtype']}, "
         f"device {jax.devices()[0].device_kind}")
     fn = jax.jit(rollout_lib.rollout, static_argnums=3)

@@ -45,7 +45,8 @@ def replay(folder, param_set: int, scenario: int, backend=None, overrides=()):
         if man.get("people"):
             return _people(folder, man, param_set, scenario, backend)
         return _falsify(folder, man, param_set, scenario, backend, overrides)
-    sw = sweep.loads(man["sweep"], man["sweep_file"])
+    given = man.get("command_line") or {}  # the sweep's --set and --people, as it was run
+    sw = sweep.loads(man["sweep"], man["sweep_file"], given.get("overrides", ()), given.get("people"))
     vals = {k: np.asarray(v) for k, v in man["parameters"].items()}
     n_params = len(next(iter(vals.values())))
     n_scen = man["plan"]["scenarios"]

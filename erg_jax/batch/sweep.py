@@ -69,7 +69,6 @@ import hashlib
 import json
 import math
 import pathlib
-import sys
 
 import numpy as np
 
@@ -78,6 +77,7 @@ from erg_jax.batch.results import store
 from erg_jax.batch.sections import HEADER, RUN, people
 from erg_jax.errors import ErgJaxError, InputError
 from erg_jax.fields import Checker, Field, Section, choice, integer, section, table
+from erg_jax.output import printer
 from erg_jax.sim import mismatch as mismatch_lib
 
 __all__ = ["Sweep", "load", "loads", "parameter_sets", "run", "build", "parse_process", "METHODS"]
@@ -143,6 +143,7 @@ class Sweep:
     human: dict | None
     chunk: int | None
     mismatch: dict | None = None  # checked [mismatch] spec (mismatch.MISMATCH), or None
+    given: dict = dataclasses.field(default_factory=dict)  # the command line's {"overrides", "people"} (loads)
 
     @property
     def n_scenarios(self) -> int:
@@ -156,27 +157,39 @@ class Sweep:
         return hashlib.sha256(self.text.encode()).hexdigest()[:16]
 
 
-def loads(text_: str, source: str = "<sweep>") -> Sweep:
-    """Validate a sweep file's text (paths relative to ``source``)."""
+def loads(text_: str, source: str = "<sweep>", overrides=(), people: int | None = None) -> Sweep:
+    """Validate a sweep file's text (paths relative to ``source``). ``overrides``: ``--set``
+    strings applied to the base config after the file's own ``overrides``; ``people``: the
+    number of sampled people instead of the file's ``[human] count`` (``--people``)."""
     from erg_jax import config
 
-    v, base, overrides = sections.read_header(text_, source, TOP)
+    def edit(raw):
+        if people is None:
+            return
+        if not isinstance(raw.get("human"), dict):
+            Checker(source).fail("human.count", people, "--people: this sweep samples no people (no [human] table); "
+                                 "add one to the sweep file")
+        raw["human"]["count"] = people
+
+    v, base, overrides_all = sections.read_header(text_, source, TOP, overrides, edit)
     par = v["parameters"]
     if par is None:
         Checker(source).fail("parameters", None, "must be a table with method, ranges (and count, seed)")
-    sections.check_mismatch(v["mismatch"], {"human": v["human"]}, config.load(base, overrides), Checker(source))
+    sections.check_mismatch(v["mismatch"], {"human": v["human"]}, config.load(base, overrides_all), Checker(source))
+    given = {**({"overrides": list(overrides)} if overrides else {}), **({"people": people} if people is not None else {})}
     sw = Sweep(name=v["name"], description=v["description"], source=source, text=text_, base=base,
-               overrides=tuple(overrides), method=par["method"], count=par["count"], seed=par["seed"],
-               ranges=par["ranges"], human=v["human"], chunk=v["run"]["chunk"], mismatch=v["mismatch"])
+               overrides=tuple(overrides_all), method=par["method"], count=par["count"], seed=par["seed"],
+               ranges=par["ranges"], human=v["human"], chunk=v["run"]["chunk"], mismatch=v["mismatch"], given=given)
     parameter_sets(sw)  # every set is validated here, before anything compiles
     return sw
 
 
-def load(path) -> Sweep:
+def load(path, overrides=(), people: int | None = None) -> Sweep:
+    """:func:`loads` of the sweep file ``path``."""
     path = pathlib.Path(path)
     if not path.is_file():
         raise ErgJaxError(f"{path}: no such sweep file")
-    return loads(path.read_text(), str(path))
+    return loads(path.read_text(), str(path), overrides, people)
 
 
 def _values(sw: Sweep) -> dict[str, np.ndarray]:
@@ -256,7 +269,8 @@ def run(sw: Sweep, out: pathlib.Path, *, resume: bool = False, force: bool = Fal
     pl = evaluate.plan(ex, n_params, n_scen, tracks, sw.chunk)
     dtype = str(np.dtype(ex.dtype))
     device = provenance.device_info()
-    fp = store.fingerprint(sw.text, cfg, pl, ex.backend, dtype, device["device_kind"], drawn)
+    fp = store.fingerprint(sw.text, cfg, pl, ex.backend, dtype, device["device_kind"], drawn,
+                           extra={"command line": sw.given} if sw.given else None)
     moving_target = cfg.pose_reference is not None and cfg.pose_reference["kind"] == "plate"
     folder.start(fp, {
         "command": store.SWEEP,
@@ -265,6 +279,7 @@ def run(sw: Sweep, out: pathlib.Path, *, resume: bool = False, force: bool = Fal
         "sweep": sw.text,
         "base_config": cfg.source,
         "overrides": list(sw.overrides),
+        "command_line": sw.given,
         "resolved_base": cfg.as_dict(),
         "parameters": {k: v.tolist() for k, v in vals.items()},
         "human": sw.human,
@@ -276,7 +291,7 @@ def run(sw: Sweep, out: pathlib.Path, *, resume: bool = False, force: bool = Fal
         "plan": pl.record(),
         **provenance.stamp(),
     }, pl.n_chunks, pl.chunk, pl.n_pairs, quiet=quiet, after_chunk=lambda i: _after_chunk(i))
-    say = (lambda *a: None) if quiet else (lambda *a: print(*a, file=sys.stderr))  # noqa: E731
+    say = printer(quiet)
     say(f"erg-jax sweep {sw.name}: {n_params} parameter sets x {n_scen} scenarios"
         + ("" if drawn is None else f" (each with its draw of {', '.join(drawn)})")
         + f" = {pl.n_pairs} rollouts "
@@ -290,12 +305,14 @@ def run(sw: Sweep, out: pathlib.Path, *, resume: bool = False, force: bool = Fal
             res = {k: v for k, v in res.items() if k != "time_to_target"}
         folder.keep(i, res, seconds)
 
+    again = (f"erg-jax sweep {sw.source} --out {out}" + "".join(f" --set '{x}'" for x in sw.given.get("overrides", ()))
+             + (f" --people {sw.given['people']}" if "people" in sw.given else "") + " --resume")
     try:
         if folder.todo:
             evaluate.evaluate(ex, params, tracks, keys, mismatch=drawn, chunk=pl.chunk, chunks=folder.todo,
                               on_chunk=on_chunk)
     except KeyboardInterrupt:
-        folder.interrupted(f"`erg-jax sweep {sw.source} --out {out} --resume`", say)
+        folder.interrupted(f"`{again}`", say)
         raise
     manifest = folder.manifest
     if process is not None:  # the other processes' chunks, as far as they are on disk
@@ -303,7 +320,7 @@ def run(sw: Sweep, out: pathlib.Path, *, resume: bool = False, force: bool = Fal
         if missing:
             say(f"  process {process[0]} of {process[1]}: its {len(folder.mine)} chunk(s) are in {out}; "
                 f"{len(missing)} chunk(s) of other processes are not yet: the last process to finish writes the "
-                f"results (or `erg-jax sweep {sw.source} --out {out} --resume` once they are all there)")
+                f"results (or `{again}` once they are all there)")
             return None
         manifest = {**manifest, "merged_by_process": process[0]}
     logs = sorted(out.glob("process-*-of-*.json"))
@@ -316,6 +333,7 @@ def run(sw: Sweep, out: pathlib.Path, *, resume: bool = False, force: bool = Fal
     merged = folder.merged()
     summary = report.write_results(out, sw.name, vals, merged, n_scen, None if sw.human is None else sw.human["seed"],
                                    mismatch=drawn)
+    folder.finish(manifest)
     say(f"  wrote {out}/ (manifest.json, metrics.parquet, summary.json, plots)")
     return summary
 

@@ -76,6 +76,17 @@ def test_resume_after_an_interruption_equals_an_uninterrupted_sweep(tmp_path, mo
         sweep.run(sw, cut, quiet=True)
     assert sorted(p.name for p in (cut / "chunks").glob("chunk-*.npz")) == ["chunk-00000.npz", "chunk-00001.npz"]
     assert not (cut / "metrics.parquet").exists()
+    # a corrupted chunk is named on resume (before anything is evaluated); an interrupted folder needs
+    # --resume or --force
+    chunk = cut / "chunks" / "chunk-00001.npz"
+    kept = chunk.read_bytes()
+    chunk.write_bytes(b"not a zip")
+    with pytest.raises(ErgJaxError, match="chunk-00001.npz: corrupted chunk"):
+        sweep.run(sw, cut, resume=True, quiet=True)
+    chunk.write_bytes(kept)
+    with pytest.raises(ErgJaxError, match=r"cut: results folder exists and holds an interrupted run \(2 of 3 chunks on "
+                                          r"disk\); pass --resume to continue it or --force to start again"):
+        sweep.run(sw, cut, quiet=True)
     monkeypatch.setattr(sweep, "_after_chunk", lambda i: calls.append(("resumed", i)))
     sweep.run(sw, cut, resume=True, quiet=True)
     assert calls[2:] == [("resumed", 2)], "only the missing chunk is computed"
@@ -90,11 +101,11 @@ def test_resume_after_an_interruption_equals_an_uninterrupted_sweep(tmp_path, mo
     manifest = json.loads((cut / "manifest.json").read_text())
     assert manifest["resumed_with"] == [0, 1] and set(manifest["chunk_seconds"]) == {"0", "1", "2"}
 
-    # a corrupted chunk is named on resume; an existing folder needs --resume or --force
-    (cut / "chunks" / "chunk-00001.npz").write_bytes(b"not a zip")
-    with pytest.raises(ErgJaxError, match="chunk-00001.npz: corrupted chunk"):
+    # a complete folder is refused unless --force, --resume included (nothing is left to compute)
+    assert manifest["complete"] is True
+    with pytest.raises(ErgJaxError, match=r"cut: cannot --resume: the run there is complete .*pass --force"):
         sweep.run(sw, cut, resume=True, quiet=True)
-    with pytest.raises(ErgJaxError, match="results folder exists; pass --resume"):
+    with pytest.raises(ErgJaxError, match="results folder exists and holds a complete run .*; pass --force"):
         sweep.run(sw, whole, quiet=True)
 
 

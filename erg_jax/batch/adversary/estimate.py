@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import json
 import pathlib
-import sys
 import time
 
 import numpy as np
@@ -46,6 +45,7 @@ from erg_jax.batch import cube, limits, stats
 from erg_jax.batch.adversary import importance, people
 from erg_jax.batch.results import store
 from erg_jax.errors import InputError
+from erg_jax.output import printer, results_folder
 
 __all__ = ["run", "METHODS", "DEFAULT_N", "DEFAULT_STAGES", "summary_lines", "ceiling_of", "ceiling_of_points",
            "CEILING_FOLDS"]
@@ -86,7 +86,7 @@ def run(config_path, overrides=(), *, event: str, method: str = "ce", n: int = D
     cfg = config.load(config_path, overrides)
     guarded = limits.guarded(cfg.erg["dsm"])
     space = people.space(cfg, weights=weights, mismatch=mismatch, mismatch_seed=mismatch_seed, backend=backend)
-    out = (pathlib.Path("results") / "estimate" / f"{cfg.name}-{event}-{method}-seed{seed}-n{n}" if out is None
+    out = (results_folder("estimate", f"{cfg.name}-{event}-{method}-seed{seed}-n{n}") if out is None
            else pathlib.Path(out))
     folder = store.ChunkedRun(out, store.ESTIMATE, resume=resume, force=force)
     ex, d = space.ex, space.dim
@@ -106,7 +106,7 @@ def run(config_path, overrides=(), *, event: str, method: str = "ce", n: int = D
                            "bins": importance.BINS, "prior": importance.PRIOR, "floor": importance.FLOOR,
                            "keep": importance.KEEP} if method == "ce" else None}
     store_plan = evaluate.Plan(1, total, rows, n_chunks, pl.devices, pl.bytes_per_rollout, pl.budget)
-    fp = store.fingerprint(json.dumps(spec, sort_keys=True, default=str), cfg, store_plan, ex.backend, dtype,
+    fp = store.fingerprint(files.jsonable(spec), cfg, store_plan, ex.backend, dtype,
                            device["device_kind"], source="estimate spec")
     folder.start(fp, {
         "command": store.ESTIMATE, "config": cfg.source, "overrides": overrides, "resolved_base": cfg.as_dict(),
@@ -117,7 +117,7 @@ def run(config_path, overrides=(), *, event: str, method: str = "ce", n: int = D
         "spec": spec, "guarded": guarded, "parameters": {}, "human": None, "backend": ex.backend, "dtype": dtype,
         "plan": {**store_plan.record(), "evaluate_chunk": pl.chunk}, **provenance.stamp(),
     }, n_chunks, rows, total, quiet=quiet, after_chunk=lambda i: _after_chunk(i))
-    say = (lambda *a: None) if quiet else (lambda *a: print(*a, file=sys.stderr))  # noqa: E731
+    say = printer(quiet)
     say(f"erg-jax estimate {cfg.name}: P({event}) by {method} over people x model error (d = {d}), "
         + (f"up to {stages} adaptation stage(s) and a final one of {n} rollouts" if method == "ce" else
            f"{n} uniform points") + f" of {cfg.scenario['duration']:g} s ({ex.backend} plant, the config's true robot)"
@@ -168,7 +168,7 @@ def run(config_path, overrides=(), *, event: str, method: str = "ce", n: int = D
     folder.manifest["timings"] = {"this_call_s": time.perf_counter() - t_start,
                                   "chunks_s": float(sum(folder.manifest["chunk_seconds"].values()))}
     folder.manifest["stages_run"] = kept
-    store.write_manifest(out, folder.manifest)
+    folder.finish()
     say(f"  wrote {out}/ (manifest.json, metrics.parquet, summary.json)")
     return {**result, "event": event, "plant": ex.backend, "out": str(out)}
 

@@ -50,15 +50,16 @@ import dataclasses
 import hashlib
 import json
 import pathlib
-import sys
 import time
 
 import numpy as np
 
+from erg_jax import files
 from erg_jax.batch import cmaes, cube, limits, ranking, stats
 from erg_jax.batch.results import report, store
 from erg_jax.batch.adversary import worlds
 from erg_jax.errors import ErgJaxError, InputError
+from erg_jax.output import printer, results_folder
 from erg_jax.sim.rollout import VIOLATIONS
 
 __all__ = ["METHODS", "CLEARED", "ROBOTS", "DEFAULT_N", "run", "summary_lines", "nominal_overrides", "default_out",
@@ -145,7 +146,7 @@ def unit_columns(u) -> dict[str, np.ndarray]:
 
 def default_out(cfg, method: str, seed: int, n: int, robot: str = "nominal") -> pathlib.Path:
     tail = "" if robot == "nominal" else f"-{robot}-robot"
-    return pathlib.Path("results") / "falsify" / f"{cfg.name}-{method}-seed{seed}-n{n}{tail}"
+    return results_folder("falsify", f"{cfg.name}-{method}-seed{seed}-n{n}{tail}")
 
 
 def nominal_overrides(cfg) -> list[str]:
@@ -235,7 +236,7 @@ def run(config_path, overrides=(), *, n: int = DEFAULT_N, method: str = "random"
                 "ranges": rng, "layout": dataclasses.asdict(layout),
             "population": lam if method == "cmaes" else None, "sigma0": SIGMA0 if method == "cmaes" else None,
             "generator": worlds.GENERATOR, **({"search": cmaes.ENGINE} if method == "cmaes" else {})}
-    fp = store.fingerprint(json.dumps(run_spec, sort_keys=True), cfg, store_plan, ex.backend, dtype,
+    fp = store.fingerprint(files.jsonable(run_spec), cfg, store_plan, ex.backend, dtype,
                            device["device_kind"], source="falsify spec", extra={"world draws": draws})
     folder.start(fp, {
         "command": store.FALSIFY,
@@ -265,7 +266,7 @@ def run(config_path, overrides=(), *, n: int = DEFAULT_N, method: str = "random"
                  "measured_bytes_per_pair": pl.measured_bytes_per_pair, "chunk_rule": pl.rule},
         **provenance.stamp(),
     }, n_chunks, rows, n, quiet=quiet, after_chunk=lambda i: _after_chunk(i))
-    say = (lambda *a: None) if quiet else (lambda *a: print(*a, file=sys.stderr))  # noqa: E731
+    say = printer(quiet)
     say(f"erg-jax falsify {cfg.name}: {method}, {n} static worlds ({layout.references} reference step(s), "
         f"{layout.walls} wall(s), {layout.spheres} sphere(s), {layout.capsules} capsule(s); d = {d}) of "
         f"{cfg.scenario['duration']:g} s, {n_chunks} chunk(s) of {rows} ({ex.backend} plant); guarded: "
@@ -279,7 +280,7 @@ def run(config_path, overrides=(), *, n: int = DEFAULT_N, method: str = "random"
     folder.manifest["timings"] = {"this_call_s": time.perf_counter() - t_start,
                                   "chunks_s": float(sum(folder.manifest["chunk_seconds"].values())),
                                   "note": "chunk seconds include each chunk's compilation on first use"}
-    store.write_manifest(out, folder.manifest)
+    folder.finish()
     say(f"  wrote {out}/ (manifest.json, metrics.parquet, summary.json, plots)")
     return {**result, "out": str(out)}
 
@@ -310,7 +311,7 @@ def run_people(config_path, overrides=(), *, n: int = DEFAULT_N, method: str = "
     cfg = config.load(config_path, overrides)
     guarded = limits.guarded(cfg.erg["dsm"])
     space = people.space(cfg, weights=weights, mismatch=mismatch, mismatch_seed=mismatch_seed, backend=backend)
-    out = (pathlib.Path("results") / "falsify" / f"{cfg.name}-people-{event}-{method}-seed{seed}-n{n}" if out is None
+    out = (results_folder("falsify", f"{cfg.name}-people-{event}-{method}-seed{seed}-n{n}") if out is None
            else pathlib.Path(out))
     folder = store.ChunkedRun(out, store.FALSIFY, resume=resume, force=force)
     ex, d = space.ex, space.dim
@@ -336,7 +337,7 @@ def run_people(config_path, overrides=(), *, n: int = DEFAULT_N, method: str = "
             "population": lam if method == "cmaes" else None, "sigma0": SIGMA0 if method == "cmaes" else None,
             **({"search": cmaes.ENGINE} if method == "cmaes" else {})}
     store_plan = evaluate.Plan(1, n, rows, n_chunks, pl.devices, pl.bytes_per_rollout, pl.budget)
-    fp = store.fingerprint(json.dumps(spec, sort_keys=True, default=str), cfg, store_plan, ex.backend, dtype,
+    fp = store.fingerprint(files.jsonable(spec), cfg, store_plan, ex.backend, dtype,
                            device["device_kind"], source="falsify spec", extra={"first points": draws})
     score = "harm_margin"
     folder.start(fp, {
@@ -361,7 +362,7 @@ def run_people(config_path, overrides=(), *, n: int = DEFAULT_N, method: str = "
         "plan": {**store_plan.record(), "evaluate_chunk": inner},
         **provenance.stamp(),
     }, n_chunks, rows, n, quiet=quiet, after_chunk=lambda i: _after_chunk(i))
-    say = (lambda *a: None) if quiet else (lambda *a: print(*a, file=sys.stderr))  # noqa: E731
+    say = printer(quiet)
     say(f"erg-jax falsify {cfg.name} --people: {method}, {n} people x model error (d = {d}) of "
         f"{cfg.scenario['duration']:g} s for {event} ({people.EVENTS[event][0]} < 0), {n_chunks} chunk(s) of {rows} "
         f"({ex.backend} plant, the config's true robot); {len(folder.done)} chunk(s) already done")
@@ -397,7 +398,7 @@ def run_people(config_path, overrides=(), *, n: int = DEFAULT_N, method: str = "
     folder.manifest["timings"] = {"this_call_s": time.perf_counter() - t_start,
                                   "chunks_s": float(sum(folder.manifest["chunk_seconds"].values())),
                                   "note": "chunk seconds include each chunk's compilation on first use"}
-    store.write_manifest(out, folder.manifest)
+    folder.finish()
     say(f"  wrote {out}/ (manifest.json, metrics.parquet, summary.json, plots)")
     return {**f, "out": str(out)}
 

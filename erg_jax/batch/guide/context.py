@@ -17,13 +17,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import pathlib
-import sys
 
 import numpy as np
 
 from erg_jax.batch.guide.budget import Budget
 from erg_jax.batch.guide.measure import guide_metrics
 from erg_jax.errors import ErgJaxError, InputError
+from erg_jax.output import printer
 
 __all__ = ["Scenario", "Context", "obstacle_free", "config_key", "overrides_of", "SENSING_RANGE", "REALTIME_FRACTION",
            "TRAIN_SEED", "FAST_SEED", "WORLD_SEED", "VALIDATION_SEED", "STEP_TARGETS"]
@@ -98,7 +98,7 @@ class Context:
         self.sensing_range = sensing_range
         self.realtime_fraction = realtime_fraction
         self.backend = backend
-        self.say = (lambda *a: None) if quiet else (lambda *a: print(*a, file=sys.stderr, flush=True))  # noqa: E731
+        self.say = printer(quiet)
         self.mismatch_name = mismatch
         self.mismatch = None if mismatch == "none" else mismatch_lib.MISMATCH.validate(
             {"preset": mismatch}, Checker("--mismatch"))

@@ -1,7 +1,7 @@
 """The paper's eight tuning guidelines (Sec. 5.2) as one measured, resumable procedure: ``erg-jax guide``.
 
     erg-jax guide CONFIG [--people N] [--mismatch realistic|none] [--budget small|full]
-                  [--prefer fast|balanced|soft|W] [--sensing-range R] [--out DIR] [--force]
+                  [--prefer fast|balanced|soft|W] [--sensing-range R] [--out DIR] [--resume | --force]
 
 (the command line: :mod:`erg_jax.app.cli`). :func:`run` takes the steps in the paper's
 order, each a measurement that fixes its knobs before the next one starts, then validates
@@ -21,7 +21,15 @@ the finished steps fixing their knobs again in order), ``figures/<step>.png``,
 ``guide.html`` (one self-contained page: the summary, every step's figure, table, choice
 and reason, the validation, provenance), ``tuned.toml`` (the chosen controller,
 :mod:`erg_jax.deploy.export`, loadable by ``erg-jax drive --tuned``), ``validation.json``,
-``manifest.json``. A folder holding a run with other arguments is refused unless ``force``.
+``manifest.json``.
+
+The folder follows the rule of every results folder
+(:func:`erg_jax.batch.results.store.check_folder`): a complete guide is refused unless
+``force``, an interrupted one unless ``resume`` (go on at the step it was in) or ``force``
+(start again); a resume with other arguments is refused naming each argument that changed,
+with its stored and its new value. Its state is the one ``state.json``, not the store's
+chunks: a step's result is a table of candidates with its choice and reason (JSON), not
+rows of arrays of one shape, and each step needs the choices of all before it.
 """
 
 from __future__ import annotations
@@ -34,6 +42,7 @@ from collections.abc import Callable
 
 
 from erg_jax import files
+from erg_jax.batch.results import store
 from erg_jax.batch.guide.context import Context
 from erg_jax.batch.guide.steps import STEPS, Step, apply_choice
 from erg_jax.batch.guide.validate import format_values, summary_rows, validate
@@ -52,24 +61,45 @@ def _args_record(ctx: Context) -> dict:
     return files.jsonable(rec)  # as stored in state.json (tuples as lists)
 
 
-def run(ctx: Context, out, *, force: bool = False, steps: tuple[Step, ...] = STEPS, validate_result: bool = True,
-        on_step: Callable[[str], None] | None = None) -> dict:
-    """Run the guide's steps into ``out`` (see the module docstring), resuming where
-    ``out/state.json`` says; returns the state. ``on_step(name)`` is called as each step
-    starts (tests use it to interrupt)."""
+def folder_state(out) -> tuple[str | None, str]:
+    """(state, detail) of a guide's folder for :func:`erg_jax.batch.results.store.check_folder`."""
+    out = pathlib.Path(out)
+    path = out / "state.json"
+    if not out.exists() or (out.is_dir() and not any(out.iterdir())):
+        return None, ""
+    if not path.is_file():
+        return store.FOREIGN, "no state.json"
+    state = json.loads(path.read_text())
+    done = f"{len(state.get('steps', {}))} of {len(STEPS)} steps done"
+    if state.get("complete") or ("complete" not in state and (out / "guide.html").is_file()):
+        return store.COMPLETE, done
+    return store.INTERRUPTED, done + (f", interrupted in {state['current']}" if state.get("current") else "")
+
+
+def run(ctx: Context, out, *, force: bool = False, resume: bool = False, steps: tuple[Step, ...] = STEPS,
+        validate_result: bool = True, on_step: Callable[[str], None] | None = None) -> dict:
+    """Run the guide's steps into ``out`` (see the module docstring): ``resume`` goes on where
+    ``out/state.json`` says, ``force`` starts again; returns the state. ``on_step(name)`` is
+    called as each step starts (tests use it to interrupt)."""
     from erg_jax import provenance
 
     out = pathlib.Path(out)
     state_path = out / "state.json"
     args = _args_record(ctx)
+    held, detail = folder_state(out)
+    store.check_folder(out, held, resume=resume, force=force, detail=detail)
     state = None
-    if state_path.is_file() and not force:
+    if resume:
         state = json.loads(state_path.read_text())
-        if state.get("version") != STATE_VERSION or state.get("args") != args:
-            old = state.get("args", {})
-            diff = sorted(k for k in set(old) | set(args) if old.get(k) != args.get(k))
-            raise InputError("--out", str(out), f"holds a guide run with other arguments ({', '.join(diff)}); "
-                             f"pass --force to start again there, or another --out")
+        old = state.get("args", {})
+        if state.get("version") != STATE_VERSION:
+            raise InputError("--resume", True, f"{state_path} has layout {state.get('version')!r}, this erg-jax "
+                             f"reads {STATE_VERSION}; pass --force to start again")
+        diff = [k for k in sorted(set(old) | set(args)) if old.get(k) != args.get(k)]
+        if diff:
+            shown = "; ".join(f"{k} {_short(old.get(k, 'absent'))} -> {_short(args.get(k, 'absent'))}" for k in diff[:3])
+            raise InputError("--resume", True, f"{out} holds a guide run with other arguments: {shown}; pass --force "
+                             f"to start again there, or give another --out")
     if state is None:
         state = {"version": STATE_VERSION, "args": args, "steps": {}, "current": None, "started": provenance.now_utc(),
                  "resumed": []}
@@ -108,8 +138,15 @@ def run(ctx: Context, out, *, force: bool = False, steps: tuple[Step, ...] = STE
     state["steps_seconds"] = time.perf_counter() - t_all
     if validate_result:
         _finish(ctx, out, state, steps, {s.name: state["steps"][s.name] for s in steps})
+        state["complete"] = True
     files.write_json(state_path, files.jsonable(state))
     return state
+
+
+def _short(v) -> str:
+    """A stored argument as a refusal shows it (a config's text by its length)."""
+    text = repr(v)
+    return text if len(text) <= 80 else f"{text[:60]}… ({len(text)} characters)"
 
 
 def _finish(ctx, out, state, steps, results) -> None:

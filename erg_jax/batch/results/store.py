@@ -10,9 +10,16 @@ the plan, versions, device, chunk timings and the :func:`fingerprint`) and
 ``chunks/chunk-NNNNN.npz``, each written atomically (:mod:`erg_jax.files`)
 as its chunk finishes, so an interrupted sweep leaves only whole chunks.
 
+One rule for every command that writes a results folder (:func:`check_folder`): a folder
+holding a complete run is refused unless ``--force`` (compute it again); one holding an
+interrupted run is refused unless ``--resume`` (continue it) or ``--force`` (start again);
+``--resume`` where there is nothing to resume, or with ``--force``, is refused. A run is
+complete once its results are written (the manifest's ``complete``, :meth:`ChunkedRun.finish`).
+
 Resuming is allowed only where every input that changes a result is the
 same as when the chunks were written (:func:`check_resume`): otherwise old and
-new chunks would be mixed in one table.
+new chunks would be mixed in one table. A refusal names each key that changed
+with its stored and its new value.
 """
 
 from __future__ import annotations
@@ -21,16 +28,17 @@ import hashlib
 import json
 import pathlib
 import shutil
-import sys
 
 import numpy as np
 
 from erg_jax import files
+from erg_jax.output import printer
 from erg_jax.batch.results.progress import Progress
-from erg_jax.errors import ErgJaxError
+from erg_jax.errors import ErgJaxError, InputError
 
-__all__ = ["MANIFEST", "manifest", "write_manifest", "fingerprint", "check_resume", "chunk_path", "write_chunk",
-           "read_chunk", "ChunkedRun", "SWEEP", "FALSIFY", "ESTIMATE", "RESULTS"]
+__all__ = ["MANIFEST", "manifest", "write_manifest", "fingerprint", "check_resume", "check_folder", "folder_state",
+           "chunk_path", "write_chunk", "read_chunk", "ChunkedRun", "SWEEP", "FALSIFY", "ESTIMATE", "RESULTS",
+           "COMPLETE", "INTERRUPTED", "FOREIGN"]
 
 MANIFEST = "manifest.json"
 SWEEP = "erg-jax sweep"
@@ -39,6 +47,61 @@ ESTIMATE = "erg-jax estimate"
 #: The commands whose folders hold a sweep's tables (metrics.parquet, summary.json, chunks)
 RESULTS = (SWEEP, FALSIFY)
 _VERSIONED = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "erg_jax")
+#: what a results folder holds (:func:`folder_state`; None: nothing)
+COMPLETE, INTERRUPTED, FOREIGN = "complete", "interrupted", "foreign"
+
+
+def check_folder(out, state: str | None, *, resume: bool = False, force: bool = False, detail: str = "") -> None:
+    """The one rule of results folders (module docstring), for a folder ``out`` whose
+    ``state`` is None (absent or empty), :data:`COMPLETE`, :data:`INTERRUPTED` or
+    :data:`FOREIGN` (files of something else); ``detail`` says what it holds. Raises
+    :class:`~erg_jax.errors.ErgJaxError` naming the folder, what it holds and the option to
+    pass; returns where the run may go on (resume: continue; force: start again)."""
+    if resume and force:
+        raise InputError("--resume", True, "not with --force: --resume continues an interrupted run, --force starts "
+                         "again; give one of them")
+    what = f" ({detail})" if detail else ""
+    if state is None:
+        if resume:
+            raise ErgJaxError(f"{out}: cannot --resume: no interrupted run there; run without --resume to start it")
+        return
+    if state == COMPLETE:
+        if force:
+            return
+        if resume:
+            raise ErgJaxError(f"{out}: cannot --resume: the run there is complete{what}, nothing is left to compute; "
+                              f"pass --force to compute it again")
+        raise ErgJaxError(f"{out}: results folder exists and holds a complete run{what}; pass --force to compute it "
+                          f"again, or give another --out")
+    if state == INTERRUPTED:
+        if resume or force:
+            return
+        raise ErgJaxError(f"{out}: results folder exists and holds an interrupted run{what}; pass --resume to "
+                          f"continue it or --force to start again")
+    if not force:
+        raise ErgJaxError(f"{out}: exists and is not a results folder of this command{what}; pass --force to "
+                          f"replace it, or give another --out")
+
+
+def folder_state(out, command: str) -> tuple[str | None, str]:
+    """(state, detail) of a chunked results folder of ``command`` for :func:`check_folder`:
+    complete once its manifest says so (a folder written before that mark: once its
+    summary.json is there), interrupted otherwise (detail: its chunks on disk)."""
+    out = pathlib.Path(out)
+    if not out.exists() or (out.is_dir() and not any(out.iterdir())):
+        return None, ""
+    path = out / MANIFEST
+    if not path.is_file():
+        return FOREIGN, f"no {MANIFEST}"
+    man = json.loads(path.read_text())
+    if man.get("command") != command:
+        return FOREIGN, f"a results folder of {man.get('command')!r}"
+    chunks = len(list((out / "chunks").glob("chunk-*.npz")))
+    total = (man.get("plan") or {}).get("chunks")
+    detail = f"{chunks} of {total} chunks on disk" if total is not None else f"{chunks} chunk(s) on disk"
+    if man.get("complete", (out / "summary.json").is_file() and "complete" not in man):
+        return COMPLETE, detail
+    return INTERRUPTED, detail
 
 
 def manifest(folder, command: str | tuple[str, ...] = SWEEP) -> dict:
@@ -69,10 +132,11 @@ def _versions() -> dict:
     return {k: v[k] for k in _VERSIONED}
 
 
-def fingerprint(sweep_text: str, cfg, plan, backend: str, dtype: str, device_kind: str,
+def fingerprint(sweep_text: str | dict, cfg, plan, backend: str, dtype: str, device_kind: str,
                 mismatch: dict | None = None, *, source: str = "sweep file", extra: dict | None = None) -> dict:
-    """Every input that changes a stored result: the sweep file's text (digest), the
-    resolved base config (its file and overrides applied), the chunk plan, plant
+    """Every input that changes a stored result: the sweep file's values (its TOML text
+    parsed, so a refused resume names the key that changed; or a dict of the run's own
+    spec), the resolved base config (its file and overrides applied), the chunk plan, plant
     backend and dtype, the versions of jax, jaxlib, mujoco, mujoco-mjx and erg_jax,
     the device kind and, where model error is drawn, a digest of the drawn values
     (``mismatch``: name → (S,) values; a change of how they are drawn is caught
@@ -86,8 +150,9 @@ def fingerprint(sweep_text: str, cfg, plan, backend: str, dtype: str, device_kin
             h.update(k.encode())
             h.update(np.ascontiguousarray(np.asarray(mismatch[k], np.float64)).tobytes())
         extra["mismatch draws"] = h.hexdigest()[:16]
+    values = files.parse_toml(sweep_text, source) if isinstance(sweep_text, str) else sweep_text
     return files.jsonable({
-        source: hashlib.sha256(sweep_text.encode()).hexdigest()[:16],
+        source: values,
         "base config": cfg.as_dict(),
         "chunk plan": {"chunk": plan.chunk, "chunks": plan.n_chunks, "pairs": plan.n_pairs,
                        "parameter_sets": plan.n_params, "scenarios": plan.n_scenarios, "devices": len(plan.devices)},
@@ -165,23 +230,27 @@ class ChunkedRun:
     """A results folder written chunk by chunk, that an interrupted run resumes: the one
     runner of ``erg-jax sweep``, ``falsify`` and ``estimate``.
 
-    1. ``ChunkedRun(out, command, resume=, force=, process=)``: refuses an existing folder
-       unless ``resume`` (complete it) or ``force`` (replace it) or ``process`` (one of
-       several processes sharing it); reads the stored manifest where there is one to
-       resume or join (:attr:`old`, of ``command`` or a named error).
+    1. ``ChunkedRun(out, command, resume=, force=, process=)``: applies the rule of
+       :func:`check_folder` (a process of several shares the folder with the others, so it
+       joins one that exists); reads the stored manifest where there is one to resume or
+       join (:attr:`old`, of ``command`` or a named error).
     2. :meth:`start` with the run's fingerprint (:func:`fingerprint`) and manifest: checks
        the fingerprint against the stored one before any chunk is touched
        (:func:`check_resume`), or clears the folder (``force``); loads the finished chunks;
        writes the manifest (a process of several never rewrites another's).
     3. :meth:`keep` each chunk as it finishes (written atomically; its seconds in the manifest,
        or in ``process-<i>-of-<n>.json``); :meth:`merged` concatenates them, in order.
+    4. :meth:`finish` once the results are written: the manifest marks the run complete.
     """
 
     def __init__(self, out, command: str, *, resume: bool = False, force: bool = False,
                  process: tuple[int, int] | None = None, coordinator: str | None = None):
         out = pathlib.Path(out)
-        if out.exists() and not (resume or force or process):
-            raise ErgJaxError(f"{out}: results folder exists; pass --resume to complete it or --force to replace it")
+        if process is None:
+            state, detail = folder_state(out, command)
+            if state == FOREIGN and resume:
+                manifest(out, command)  # another command's folder, or files without a manifest: named
+            check_folder(out, state, resume=resume, force=force, detail=detail)
         self.out, self.command, self.force, self.process, self.coordinator = out, command, force, process, coordinator
         self.old = None
         if (resume or process) and (out / MANIFEST).exists():
@@ -210,7 +279,7 @@ class ChunkedRun:
             path = chunk_path(out, i)
             if path.exists():
                 self.done[i] = read_chunk(path, self.rows_of(i))
-        new = {**man, "fingerprint": fp, "chunk_seconds": {} if old is None else old.get("chunk_seconds", {}),
+        new = {**man, "complete": False, "fingerprint": fp, "chunk_seconds": {} if old is None else old.get("chunk_seconds", {}),
                "resumed_with": sorted(self.done)}
         if process is not None and old is not None:
             self.manifest = old  # another process wrote it: never rewritten by a process of several
@@ -270,7 +339,14 @@ class ChunkedRun:
         """Every chunk's arrays concatenated in chunk order (all chunks must be there)."""
         return {k: np.concatenate([self.done[i][k] for i in range(self.n_chunks)]) for k in self.done[0]}
 
+    def finish(self, man: dict | None = None) -> None:
+        """Mark the run complete once its results are written: ``man`` (default: the
+        manifest as started) is written with ``complete = true``."""
+        self.manifest = self.manifest if man is None else man
+        self.manifest["complete"] = True
+        write_manifest(self.out, self.manifest)
+
     def interrupted(self, hint: str, say=None) -> None:
         """Say what an interrupt kept and how to go on (``hint``: the command to resume)."""
-        say = say or (lambda *a: print(*a, file=sys.stderr))
+        say = say or printer()
         say(f"\ninterrupted: {len(self.done)} of {self.n_chunks} chunks are kept in {self.out}; {hint} completes it")

@@ -80,9 +80,7 @@ from __future__ import annotations
 import json
 import pathlib
 import shutil
-import sys
 import time
-import tomllib
 
 import numpy as np
 
@@ -93,6 +91,7 @@ from erg_jax.batch.results import store
 from erg_jax.batch.search.problem import TRAIN, Problem, load, loads, raw_base
 from erg_jax.batch.limits import guarded as guarded_by
 from erg_jax.errors import ErgJaxError
+from erg_jax.output import printer
 
 __all__ = ["revalidate", "Problem", "load", "loads", "run", "TRAIN", "checkpoint_path", "CHECKPOINT_FORMAT"]
 
@@ -143,7 +142,7 @@ def run(pb: Problem, out, *, force: bool = False, resume: bool = False, quiet: b
     if not resume and partial.exists() and not force:
         raise ErgJaxError(f"{partial}: an interrupted run of this folder left its checkpoint; pass --resume to "
                           "complete it, or --force to start again")
-    say = (lambda *a: None) if quiet else (lambda *a: print(*a, file=sys.stderr, flush=True))  # noqa: E731
+    say = printer(quiet)
     cfg = config.load(pb.base, list(pb.overrides))
     resolved = json.dumps(cfg.as_dict(), sort_keys=True, default=str)
     state = _load_checkpoint(partial, pb, resolved) if resume else None
@@ -592,7 +591,7 @@ def revalidate(folder, pb: Problem | None = None, *, quiet: bool = False, backen
     tuned_knobs = sorted(k for k in result["best_on_training"] if "." in k)
     if sorted(pb.free) != tuned_knobs:
         raise ErgJaxError(f"{pb.source}: frees {sorted(pb.free)}, but {folder} tuned {tuned_knobs}")
-    say = (lambda *a: None) if quiet else (lambda *a: print(*a, file=sys.stderr, flush=True))  # noqa: E731
+    say = printer(quiet)
     cfg = config.load(pb.base, list(pb.overrides))
     base_ex = config.experiment(cfg, backend)
     chosen = {n: float(result["best_on_training"][n]) for n in pb.free}
@@ -602,7 +601,7 @@ def revalidate(folder, pb: Problem | None = None, *, quiet: bool = False, backen
     stamp = {**provenance.stamp(), "problem_file": pb.source}
     result.update(validation=validation, validation_set=_validation_label(pb), mismatch=_mismatch_record(pb),
                   revalidated=stamp)
-    prov = tomllib.loads((folder / "tuned.toml").read_text()).get("provenance", {})
+    prov = export.provenance_of(folder / "tuned.toml")
     prov.update(validation=json.dumps(validation), validation_set=_validation_label(pb),
                 revalidated=json.dumps(stamp))
     tuned = config.load(pb.base, list(pb.overrides) + knobs.knob_overrides(cfg, chosen))

@@ -260,7 +260,7 @@ def test_resume_after_an_interruption_gives_the_same_table(small, tmp_path, monk
     assert json.loads((cut / "manifest.json").read_text())["resumed_with"] == [0]
     with pytest.raises(ErgJaxError, match=r"cannot --resume: .*falsify spec changed.*world draws changed"):
         falsify.run(CONFIG, OVERRIDES, n=N, seed=SEED + 1, ranges=rng, chunk=CHUNK, out=cut, resume=True, quiet=True)
-    with pytest.raises(ErgJaxError, match="results folder exists; pass --resume"):
+    with pytest.raises(ErgJaxError, match="results folder exists and holds a complete run .*; pass --force"):
         falsify.run(CONFIG, OVERRIDES, n=N, seed=SEED, ranges=rng, chunk=CHUNK, out=cut, quiet=True)
     with pytest.raises(ErgJaxError, match="a results folder of 'erg-jax falsify', not of 'erg-jax sweep'"):
         store.manifest(cut)  # a sweep's resume refuses it

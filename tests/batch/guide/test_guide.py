@@ -16,7 +16,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from erg_jax.app import cli
+from erg_jax.app.cli import guide as guide_cli
 from erg_jax.batch import evaluate
 from erg_jax.batch.guide import procedure as guide, budget as guide_budget, context as guide_context, measure as guide_measure, steps as guide_steps
 from erg_jax.batch.limits import FAIL_SAFE, guarded
@@ -67,7 +67,7 @@ def guided(tmp_path_factory):
     ctx2._scen, ctx2._built = ctx._scen, ctx._built  # the same compiled scenario (a fresh process builds its own)
     ctx2.horizon = None
     started.clear()
-    state = guide.run(ctx2, out, on_step=started.append)
+    state = guide.run(ctx2, out, resume=True, on_step=started.append)
     return {"out": out, "state": state, "first": first, "second": list(started), "sc": sc, "ctx": ctx2}
 
 
@@ -263,13 +263,13 @@ def test_bad_input_is_named_before_anything_compiles(tmp_path):
     import argparse
 
     base = dict(config=str(CONFIG), people=None, mismatch="realistic", budget="small", prefer="balanced",
-                sensing_range=0.6, set=None, out=str(tmp_path / "g"), force=False, backend=None)
+                sensing_range=0.6, set=None, out=str(tmp_path / "g"), force=False, resume=False, backend=None)
     for key, value, msg in (("budget", "huge", "--budget = 'huge': allowed: small, full"),
                             ("mismatch", "wild", "--mismatch = 'wild': allowed: realistic, none"),
                             ("people", 1, "--people = 1: must be an integer ≥ 2"),
                             ("prefer", "quick", "--prefer = 'quick': must be one of"),
                             ("sensing_range", -1.0, "--sensing-range = -1.0: must be a positive distance")):
         with pytest.raises(InputError) as e:
-            cli._cmd_guide(argparse.Namespace(**{**base, key: value}))
+            guide_cli.cmd_guide(argparse.Namespace(**{**base, key: value}))
         assert str(e.value).startswith(msg), str(e.value)
     assert not (tmp_path / "g").exists()

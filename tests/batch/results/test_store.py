@@ -36,13 +36,17 @@ def test_resume_is_refused_across_any_change_and_the_change_is_named():
     cfg = config.load(ROOT / "configs" / "exp1.toml")
     fp = store.fingerprint("name = 'x'", cfg, _plan(), "jax", "float64", "cpu")
     store.check_resume("d", fp, json.loads(json.dumps(fp)))  # the same inputs: no error
+    # the sweep file's values are compared, not its text: a comment or a blank line changes nothing
+    store.check_resume("d", fp, store.fingerprint("# a note\nname = 'x'\n", cfg, _plan(), "jax", "float64", "cpu"))
     edited = config.load(ROOT / "configs" / "exp1.toml", ["erg.kappa_q=120.0"])
     cases = [
         (store.fingerprint("name = 'x'", edited, _plan(), "jax", "float64", "cpu"),
          r"base config changed: erg.kappa_q 115.0 -> 120.0"),
         (store.fingerprint("name = 'x'", cfg, _plan(chunk=2, n_chunks=3), "jax", "float64", "cpu"),
          r"chunk plan changed: chunk 4 -> 2; chunks 2 -> 3"),
-        (store.fingerprint("name = 'y'", cfg, _plan(), "jax", "float64", "cpu"), r"sweep file changed: '"),
+        (store.fingerprint("name = 'y'", cfg, _plan(), "jax", "float64", "cpu"), r"sweep file changed: name 'x' -> 'y'"),
+        (store.fingerprint("name = 'x'\n[parameters]\ncount = 8", cfg, _plan(), "jax", "float64", "cpu"),
+         r"sweep file changed: parameters.count 'absent' -> 8"),
         (store.fingerprint("name = 'x'", cfg, _plan(), "mjx", "float32", "NVIDIA H100"),
          r"backend changed: 'jax' -> 'mjx'; device kind changed: 'cpu' -> 'NVIDIA H100'; dtype changed"),
     ]
