@@ -24,7 +24,7 @@ from erg_jax import files
 from erg_jax.batch import stats
 from erg_jax.batch.results import report
 
-__all__ = ["write", "render", "PLOTS"]
+__all__ = ["write", "render", "refresh", "PLOTS"]
 
 #: The sweep's plots, in the order shown (those that exist).
 PLOTS = (("safety_performance.png", "Safety against performance"), ("response.png", "Response to each swept parameter"),
@@ -55,13 +55,6 @@ def _code(text: str) -> str:
     return re.sub(r"`([^`]+)`", r"<code>\1</code>", text)
 
 
-def _recordings(folder: pathlib.Path) -> list[dict]:
-    index = folder / "viz" / "index.json"
-    if not index.is_file():
-        return []
-    return [r for r in json.loads(index.read_text())["recordings"] if (folder / "viz" / r["file"]).is_file()]
-
-
 def render(folder, **constraints) -> str:
     """The page as a string (see the module docstring); ``constraints`` as for
     :func:`erg_jax.batch.results.report.report_data`."""
@@ -69,7 +62,7 @@ def render(folder, **constraints) -> str:
     d = report.report_data(folder, **constraints)
     summary = json.loads((folder / "summary.json").read_text())["parameter_sets"]
     e = html.escape
-    recs = _recordings(folder)
+    recs = report.recordings(folder)
     by_pair = {}
     for r in recs:
         by_pair.setdefault((r["param_set"], r["scenario"]), []).append(r)
@@ -130,16 +123,36 @@ def render(folder, **constraints) -> str:
                      *(e(stats.format_rate(rates[k])) for k in ("static_violation", "contact", "robot_moving_contact",
                                                                 "energy_over_limit")),
                      *([e(stats.format_rate(rates["never_settled"]))] if never else []),
-                     e(stats.format_mean(r["means"][perf])) if perf in r["means"] else "—"])
+                     e(stats.format_mean(r["means"][perf])) if perf in r["means"] else "—",
+                     *report.distance_cells(d, r["param_set"])])
     parts.append(_table(["set", *names, "static violation (Clopper–Pearson 95 %)", "contact", "robot-moving contact",
-                         "energy over limit", *(["never settled"] if never else []), f"mean {perf} (95 % CI, n)"], rows))
+                         "energy over limit", *(["never settled"] if never else []), f"mean {perf} (95 % CI, n)",
+                         *report.DISTANCE_COLUMNS], rows))
     body = "\n".join(parts)
+    options = html.escape(json.dumps(constraints, sort_keys=True), quote=False)
     return (f"<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>{e(d['title'])}</title>"
-            f"<style>{_STYLE}</style><script>{report.IMAGE_CHECK_JS}</script></head>\n<body>\n{body}\n</body></html>\n")
+            f"<style>{_STYLE}</style><script>{report.IMAGE_CHECK_JS}</script></head>\n<body>\n{body}\n"
+            f"<!-- {report.OPTIONS_MARK} {options} -->\n</body></html>\n")
 
 
 def write(folder, **constraints) -> pathlib.Path:
-    """Write ``folder/report.html`` atomically; returns its path."""
+    """Write ``folder/report.html`` atomically (recording ``constraints``, so :func:`refresh`
+    writes it again as it was asked for); returns its path."""
     folder = pathlib.Path(folder)
     text = render(folder, **constraints)
     return files.write_text(folder / "report.html", text)
+
+
+def refresh(folder) -> list[pathlib.Path]:
+    """Write a results folder's report.md and report.html again, those that exist, with the
+    options each was written with (``erg-jax viz`` after new recordings); returns those written."""
+    folder = pathlib.Path(folder)
+    done = []
+    md = folder / "report.md"
+    if md.is_file():
+        report.markdown(folder, **(report.written_options(md) or {}))
+        done.append(md)
+    page = folder / "report.html"
+    if page.is_file():
+        done.append(write(folder, **(report.written_options(page) or {})))
+    return done

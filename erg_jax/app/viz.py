@@ -477,7 +477,9 @@ def viz(folder, by: str, worst: int = 3, out=None, spawn: bool = False, quiet: b
 
     Writes ``out`` (default ``folder/viz``)/``<by>-<rank>-p<P>-s<S>.rrd`` and
     ``index.json``; returns the index entries (with ``match``: whether the
-    re-simulation reproduced the stored metrics)."""
+    re-simulation reproduced the stored metrics). Recordings in ``folder/viz`` are linked
+    from the folder's reports: its report.md and report.html, where they exist, are
+    written again (:func:`erg_jax.app.page.refresh`)."""
     from erg_jax import provenance
     from erg_jax.batch import replay
 
@@ -508,6 +510,12 @@ def viz(folder, by: str, worst: int = 3, out=None, spawn: bool = False, quiet: b
     index = {"folder": str(folder), "date": provenance.now_utc(),
              "recordings": [x for x in old if x["file"] not in names] + entries}
     files.write_json(index_path, index)
+    if out.resolve() == (folder / "viz").resolve():  # the folder's reports link its recordings: written again
+        from erg_jax.app import page
+
+        for path in page.refresh(folder):
+            if not quiet:
+                print(f"refreshed {path}", flush=True)
     if spawn and entries:
         import shutil
         import subprocess

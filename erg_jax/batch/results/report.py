@@ -61,8 +61,8 @@ window.addEventListener("load", function () {
 
 __all__ = ["PERFORMANCE", "WORST", "RANK_RULE", "columns", "summarize", "write_table", "write_summary", "write_results",
            "plots", "rank_key",
-           "report_data", "best_rows", "worst_value", "NAN_IS_WORST", "NEVER", "markdown", "mismatch_influence", "influence_text", "INFLUENCE_RULE",
-           "UNSAFE", "BINS", "falsify_text", "falsifier_event", "IMAGE_CHECK_JS"]
+           "report_data", "best_rows", "distance_cells", "DISTANCE_COLUMNS", "worst_value", "NAN_IS_WORST", "NEVER", "markdown", "mismatch_influence", "influence_text", "INFLUENCE_RULE",
+           "UNSAFE", "BINS", "recordings", "written_options", "OPTIONS_MARK", "falsify_text", "falsifier_event", "IMAGE_CHECK_JS"]
 
 PERFORMANCE = ("time_to_target_mean", "tracking_error_integral", "min_distance", "standstill_fraction",
                "final_error", "contact_energy_ratio_max")
@@ -364,6 +364,15 @@ def report_data(folder, *, max_robot_moving_rate: float = 0.0, max_energy_rate: 
             {"param_set": int(cols["param_set"][i]), "scenario": int(cols["scenario"][i]),
              "value": None if never[i] else float(x[i]), **({"note": NEVER} if never[i] else {})} for i in order],
             **({"note": f"a rollout in which a step {NEVER} (NaN) is the worst: listed first"} if never.any() else {})})
+    distance = {}  # per parameter set: its rollouts' per-rollout minimum distances, their smallest and mean
+    if "min_distance" in cols:
+        dist = np.asarray([np.nan if v is None else v for v in cols["min_distance"]], np.float64)
+        sets = np.asarray(cols["param_set"])
+        for r in summary:
+            x = dist[sets == r["param_set"]]
+            x = x[np.isfinite(x)]
+            distance[r["param_set"]] = {"worst": float(x.min()) if x.size else None,
+                                        "mean": float(x.mean()) if x.size else None}
     guards = "" if all_kinds else " (the limits the base config's DSM guards; `--all-kinds` for every limit)"
     inf = whole.get("mismatch_influence")
     return {
@@ -380,6 +389,7 @@ def report_data(folder, *, max_robot_moving_rate: float = 0.0, max_energy_rate: 
         "intervals": f"rates: {stats.RATE_METHOD} (count/n [low, high]; 0 of n also gives the one-sided 95 % "
                      f"upper bound after ≤); means: {stats.MEAN_METHOD} over n rollouts",
         "perf": perf, "n_sets": len(summary), "feasible": feasible[:top], "n_feasible": len(feasible), "worst": worst,
+        "distance": distance,
         "mismatch": None if inf is None else influence_text(inf),
         "falsify": falsify_text(whole["falsify"]) if falsify and "falsify" in whole else None,
     }
@@ -437,16 +447,27 @@ def best_rows(d: dict) -> tuple[list[str], list[list[str]]]:
     perf = d["perf"]
     names = list(d["feasible"][0]["parameters"]) if d["feasible"] else []
     never = perf == "time_to_target_mean"
-    head = ["set", *names, f"{perf} (95 % CI, n)", *(["never settled"] if never else []), "min distance (m)",
+    head = ["set", *names, f"{perf} (95 % CI, n)", *(["never settled"] if never else []), *DISTANCE_COLUMNS,
             "contact rate (Clopper–Pearson 95 %)"]
     out = []
     for r in d["feasible"]:
-        md = r["means"].get("min_distance", {}).get("mean")
         out.append([str(r["param_set"]), *(f"{r['parameters'][n]:.4g}" for n in names),
                     stats.format_mean(r["means"][perf]),
                     *([stats.format_rate(r["rates"]["never_settled"])] if never else []),
-                    "—" if md is None else f"{md:.3f}", stats.format_rate(r["rates"]["contact"])])
+                    *distance_cells(d, r["param_set"]), stats.format_rate(r["rates"]["contact"])])
     return head, out
+
+
+#: the two distance columns of a report: the smallest of a set's per-rollout minima, and their mean
+DISTANCE_COLUMNS = ("worst min distance (m)", "mean min distance (m)")
+
+
+def distance_cells(d: dict, param_set: int) -> list[str]:
+    """The :data:`DISTANCE_COLUMNS` cells of one parameter set of :func:`report_data`'s ``d``:
+    the smallest robot–human distance any of its rollouts came to, and the mean over its
+    rollouts of each rollout's smallest distance ("—" where there is none)."""
+    row = d.get("distance", {}).get(param_set, {})
+    return ["—" if row.get(k) is None else f"{row[k]:.3f}" for k in ("worst", "mean")]
 
 
 def markdown(folder, *, max_robot_moving_rate: float = 0.0, max_energy_rate: float = 0.0, all_kinds: bool = False,
@@ -478,6 +499,39 @@ def markdown(folder, *, max_robot_moving_rate: float = 0.0, max_energy_rate: flo
         lines.append(f"**{w['metric']}** ({w['which']}" + (f"; {w['note']}" if "note" in w else "") + "): " + "; ".join(
             f"P {r['param_set']} S {r['scenario']} → {worst_value(r)}" for r in w["rollouts"]))
         lines.append("")
+    lines += ["## Recordings", ""]
+    recs = recordings(folder)
+    if recs:
+        lines += ["Open with the rerun viewer (`rerun FILE.rrd`).", ""]
+        lines += [f"- [viz/{r['file']}](viz/{r['file']}): {r['by']} rank {r['rank']}, P {r['param_set']} "
+                  f"S {r['scenario']}" + ("" if r["match"] else " (its re-simulation differs from the stored metrics)")
+                  for r in recs]
+    else:
+        lines.append("None yet: `erg-jax viz DIR --worst 3 --by min_distance` writes them (and refreshes this report).")
+    options = {"max_robot_moving_rate": max_robot_moving_rate, "max_energy_rate": max_energy_rate,
+               "all_kinds": all_kinds, "top": top}
     text = "\n".join(lines) + "\n"
-    files.write_text(folder / "report.md", text)
+    files.write_text(folder / "report.md", text + f"\n<!-- {OPTIONS_MARK} {json.dumps(options)} -->\n")
     return text
+
+
+#: how report.md and report.html record the options they were written with (``erg-jax viz`` rewrites them)
+OPTIONS_MARK = "erg-jax report options:"
+
+
+def written_options(path) -> dict | None:
+    """The options a report file (report.md or report.html) was written with, or None if it
+    records none."""
+    import re
+
+    m = re.search(re.escape(OPTIONS_MARK) + r" (\{.*?\})", pathlib.Path(path).read_text())
+    return None if m is None else json.loads(m[1])
+
+
+def recordings(folder) -> list[dict]:
+    """The recordings of ``folder/viz/index.json`` (``erg-jax viz``) whose files exist, as
+    listed there (file, by, rank, param_set, scenario, value, match, ...)."""
+    index = pathlib.Path(folder) / "viz" / "index.json"
+    if not index.is_file():
+        return []
+    return [r for r in json.loads(index.read_text())["recordings"] if (index.parent / r["file"]).is_file()]
