@@ -5,13 +5,15 @@
   :mod:`erg_jax.deploy.franka`).
 - :func:`overrun_attribution`: which late ticks an ERG update can have caused, and
   :func:`rate_test`: whether ticks overlapping an update overrun more often than the others.
+- :func:`controller_latency`: the controller's update (and torque) time, called as a robot
+  loop calls them: the one measurement of the benchmarks and of the guide.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["AGE_BINS_MS", "percentiles", "histogram_ms", "overrun_attribution", "rate_test"]
+__all__ = ["AGE_BINS_MS", "percentiles", "histogram_ms", "overrun_attribution", "rate_test", "controller_latency"]
 
 #: Edges (ms) of the histograms of reference age and update latency in the drive log;
 #: the last bin holds everything above its lower edge.
@@ -117,3 +119,39 @@ def rate_test(x_in: int, n_in: int, x_out: int, n_out: int) -> dict:
     out.update(rate_ratio=ratio(x_in / x), rate_ratio_ci95=[ratio(ci.low), ratio(ci.high)],
                p_more_during_updates=float(test.pvalue))
     return out
+
+
+def controller_latency(ctl, q0, q_r, obstacles, repeats: int, warmup: int, torques_per_update: int = 0,
+                       seed: int = 0) -> dict:
+    """Time a :class:`~erg_jax.deploy.controller.Controller` called as a robot loop calls it
+    (numpy in, numpy out): after a first call (it compiles; ``compile_s``) and ``warmup``
+    calls, ``repeats`` calls of ``ctl.update(q0, dq, q_r, obstacles)`` with a fresh random
+    joint velocity dq (0.1 rad/s standard deviation, numpy's PCG64 from ``seed``), each
+    followed by ``torques_per_update`` calls of ``ctl.torque(q0, dq)`` (ten: the 1 kHz
+    pattern of a 10 ms ERG period). Returns ``{"compile_s", "update_s": (repeats,),
+    "torque_s": (repeats · torques_per_update,)}``, times in s."""
+    import time
+
+    q0 = np.asarray(q0, np.float64)
+    ctl.reset(q0)
+    rng = np.random.default_rng(seed)
+    t0 = time.perf_counter()
+    ctl.update(q0, np.zeros(q0.shape), q_r, obstacles)
+    if torques_per_update:
+        ctl.torque(q0, np.zeros(q0.shape))
+    compile_s = time.perf_counter() - t0
+    update, torque = [], []
+    for i in range(repeats + warmup):
+        dq = 0.1 * rng.standard_normal(q0.shape)
+        t = time.perf_counter()
+        ctl.update(q0, dq, q_r, obstacles)
+        t1 = time.perf_counter()
+        ticks = []
+        for _ in range(torques_per_update):
+            t2 = time.perf_counter()
+            ctl.torque(q0, dq)
+            ticks.append(time.perf_counter() - t2)
+        if i >= warmup:
+            update.append(t1 - t)
+            torque.extend(ticks)
+    return {"compile_s": compile_s, "update_s": np.asarray(update), "torque_s": np.asarray(torque)}

@@ -19,6 +19,7 @@ import numpy as np
 from erg_jax import files
 from erg_jax.app.bench import harness as bench, workloads
 from erg_jax.app.bench.hlo import hlo_loops
+from erg_jax.deploy import timing
 
 __all__ = ["controller_latency", "mujoco_reference", "prediction_kernels", "main", "certification_main"]
 
@@ -41,28 +42,8 @@ def controller_latency(repeats: int = 2000, dtype: str = "float64", margins_in_s
     q0 = np.asarray(workloads.START_Q)
     q_r = q0 + np.asarray([0.3, 0.2, -0.1, 0.2, 0.0, -0.1, 0.1])
     obstacles = {"spheres": [workloads.HEAD], "capsules": list(workloads.ARMS)}
-    rng = np.random.default_rng(0)
-    ctl.reset(q0)
-    t0 = time.perf_counter()
-    ctl.update(q0, np.zeros(7), q_r, obstacles)
-    ctl.torque(q0, np.zeros(7))
-    compile_s = time.perf_counter() - t0
-    upd, tor = [], []
-    q = q0.copy()
-    for i in range(repeats + 50):
-        dq = 0.1 * rng.standard_normal(7)
-        t = time.perf_counter()
-        ctl.update(q, dq, q_r, obstacles)
-        t1 = time.perf_counter()
-        ticks = []
-        for _ in range(10):  # the 1 kHz pattern: ten torque calls per update
-            t2 = time.perf_counter()
-            ctl.torque(q, dq)
-            ticks.append(time.perf_counter() - t2)
-        if i >= 50:
-            upd.append(t1 - t)
-            tor.extend(ticks)
-    upd, tor = np.asarray(upd), np.asarray(tor)
+    timed = timing.controller_latency(ctl, q0, q_r, obstacles, repeats, warmup=50, torques_per_update=10)
+    upd, tor, compile_s = timed["update_s"], timed["torque_s"], timed["compile_s"]
     return {
         "what": "Controller.update (Exp 6 constraint set, 100-step prediction) and Controller.torque (ten per "
                 "update, as at 1 kHz), numpy in/out",

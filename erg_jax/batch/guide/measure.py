@@ -10,7 +10,6 @@
 from __future__ import annotations
 
 import dataclasses
-import time
 
 import numpy as np
 
@@ -134,21 +133,10 @@ def flange_stiffness(model, q0, kp) -> np.ndarray:
 def update_latency(settings, q0, q_r, obstacles, repeats: int) -> dict:
     """``Controller.update`` on one arm, as a robot loop calls it (numpy in, numpy out):
     p50, p99 and max over ``repeats`` calls after 20 warm-up calls, in s."""
+    from erg_jax.deploy import timing
     from erg_jax.deploy.controller import Controller
 
-    ctl = Controller(settings)
-    ctl.reset(q0)
-    rng = np.random.default_rng(0)
-    t0 = time.perf_counter()
-    ctl.update(q0, np.zeros(7), q_r, obstacles)
-    compile_s = time.perf_counter() - t0
-    times = []
-    for i in range(repeats + 20):
-        dq = 0.1 * rng.standard_normal(7)
-        t = time.perf_counter()
-        ctl.update(q0, dq, q_r, obstacles)
-        if i >= 20:
-            times.append(time.perf_counter() - t)
-    t = np.asarray(times)
+    timed = timing.controller_latency(Controller(settings), q0, q_r, obstacles, repeats, warmup=20)
+    t = timed["update_s"]
     return {"p50": float(np.percentile(t, 50)), "p99": float(np.percentile(t, 99)), "max": float(t.max()),
-            "n": int(t.size), "compile_s": compile_s}
+            "n": int(t.size), "compile_s": timed["compile_s"]}
