@@ -13,9 +13,19 @@ from __future__ import annotations
 import argparse
 import pathlib
 
+import erg_jax.app.cli.options as options
 from erg_jax.errors import InputError
 
-__all__ = ["add_drive_arguments", "cmd_drive", "add_franka_parser", "cmd_franka"]
+__all__ = ["add_parser", "add_drive_arguments", "cmd_drive", "add_franka_parser", "cmd_franka"]
+
+
+def add_parser(sub) -> None:
+    """Add ``erg-jax drive`` and ``erg-jax franka`` to the subcommands ``sub``."""
+    dr = sub.add_parser("drive", help="run the simulated arm in real time through the single-instance controller, "
+                                      "the ERG beside the 1 kHz loop")
+    add_drive_arguments(dr)
+    dr.set_defaults(fn=cmd_drive)
+    add_franka_parser(sub)
 
 
 def _priority(text: str):
@@ -32,8 +42,8 @@ def add_drive_arguments(dr) -> None:
     dr.add_argument("config", help="scenario TOML (plant, references, obstacles; and the controller unless --tuned)")
     dr.add_argument("--tuned", help="an exported tuned.toml to control with")
     dr.add_argument("--duration", type=float, default=3.0, help="seconds of wall-clock time")
-    dr.add_argument("--log", help="folder for timing.json and loop.npz")
-    dr.add_argument("--set", action="append", metavar="KEY=VALUE")
+    dr.add_argument("--log", metavar="DIR", help="folder for timing.json and loop.npz (default: none written)")
+    options.add_set(dr)
     dr.add_argument("--erg-mode", choices=["process", "thread", "inline", "deterministic"], default="process",
                     help="process (default): the ERG in a child process (no GIL shared with the 1 kHz loop; it "
                          "compiles there first), its result applied one ERG period after the state it read, never "
@@ -144,7 +154,7 @@ def add_franka_parser(sub) -> None:
     _add_prediction_argument(fr)
     fr.add_argument("--priority", type=_priority, default="auto",
                     help="SCHED_FIFO priority of the torque loop: auto (80 where allowed), none, or 1..99")
-    fr.add_argument("--log", help="folder for franka.json")
+    fr.add_argument("--log", metavar="DIR", help="folder for franka.json (default: none written)")
     fr.set_defaults(fn=cmd_franka)
 
 
