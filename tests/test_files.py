@@ -42,3 +42,17 @@ def test_a_folder_is_replaced_whole_or_not_at_all(tmp_path):
     assert sorted(p.name for p in out.iterdir()) == ["new.txt"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
     assert stat.S_IMODE(os.stat(out).st_mode) == 0o777 & ~_umask()
+
+
+def test_a_toml_file_is_read_with_a_named_error(tmp_path):
+    """The one TOML read: invalid TOML and a missing file are ConfigErrors naming the file."""
+    from erg_jax.errors import ConfigError
+
+    path = tmp_path / "x.toml"
+    path.write_text("a = 1\n")
+    assert files.read_toml(path) == ({"a": 1}, "a = 1\n")
+    path.write_text("a = \n")
+    with pytest.raises(ConfigError, match=rf"^{path}: <file> = '{path}': is not valid TOML: "):
+        files.read_toml(path)
+    with pytest.raises(ConfigError, match=r"^--ranges = '.*nope.toml': must be an existing TOML file of ranges$"):
+        files.read_toml(tmp_path / "nope.toml", "TOML file of ranges", "--ranges")

@@ -88,14 +88,14 @@ def _falsify(folder, man, param_set: int, scenario: int, backend=None, overrides
     if not 0 <= scenario < n:
         raise ErgJaxError(f"scenario = {scenario}: must be in 0..{n - 1}")
     cfg = config.load(man["config"], man["cleared"] + man["overrides"])
+    sim_cfg = cfg if not overrides else config.load(man["config"], man["cleared"] + man["overrides"] + list(overrides))
     if json.loads(json.dumps(cfg.as_dict(), default=str)) != man["resolved_base"]:
         raise ErgJaxError(f"{folder}: {man['config']} with {man['overrides']} no longer resolves to the config the run "
                           f"recorded (manifest.json's resolved_base): it was edited since")
     rng = worlds.RANGES.validate({k: v for k, v in man["ranges"].items() if v is not None}, Checker(f"{folder}/manifest.json"))
     layout = worlds.Layout(**{k: man["layout"][k] for k in ("references", "walls", "spheres", "capsules")})
     ex = config.experiment(cfg, backend or man["backend"])
-    sim = ex if not overrides else config.experiment(
-        config.load(man["config"], man["cleared"] + man["overrides"] + list(overrides)), backend or man["backend"])
+    sim = ex if not overrides else config.experiment(sim_cfg, backend or man["backend"])
     rows = man["plan"]["chunk"]
     i = scenario // rows
     path = store.chunk_path(folder, i)

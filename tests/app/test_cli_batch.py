@@ -188,3 +188,56 @@ def test_layout_names_are_checked_and_a_cpu_leaves_the_interpreted_kernels_out()
     assert list(named) == ["kernel/kernel", "lu"], "a layout named is measured, kernel or not"
     with pytest.raises(InputError, match=r"^--layouts = 'bogus': must be among \['lu'"):
         bench_layout.chosen_layouts(["lu", "bogus"], on_accel=False)
+
+
+def test_the_report_shows_the_worst_and_the_mean_minimum_distance_of_each_set(tmp_path, capsys):
+    """Both columns against the per-rollout minima in metrics.parquet: the smallest of a set's
+    rollouts' minima and their mean (the report used to show only the mean, headed "min
+    distance"; a report that showed the mean as the worst, or the set's first rollout, fails)."""
+    out = tmp_path / "hand"
+    _hand_made_sweep(out)
+    table = pq.read_table(out / "metrics.parquet").to_pydict()
+    want = {}
+    for p in range(len(KAPPA)):
+        d = [x for s, x in zip(table["param_set"], table["min_distance"]) if s == p]
+        want[p] = (f"{min(d):.3f}", f"{float(np.mean(d)):.3f}")
+    assert want[2][0] != want[2][1], "the hand-made sets' rollouts differ in distance"
+    assert cli.main(["report", str(out), "--max-robot-moving-rate", "0.25", "--max-energy-rate", "0.25"]) == 0
+    text = capsys.readouterr().out
+    head = next(line for line in text.splitlines() if line.startswith("| set |"))
+    cols = [c.strip() for c in head.strip("|").split("|")]
+    worst, mean = cols.index("worst min distance (m)"), cols.index("mean min distance (m)")
+    rows = [[c.strip() for c in line.strip("|").split("|")] for line in text.splitlines()
+            if line.startswith("| ") and line[2].isdigit()]
+    assert sorted(int(r[0]) for r in rows) == [0, 1, 2, 3]
+    for r in rows:
+        assert (r[worst], r[mean]) == want[int(r[0])], r
+    html = page.render(out)
+    assert "worst min distance (m)" in html and "mean min distance (m)" in html
+    assert all(f"<td>{w}</td><td>{m}</td>" in html for w, m in want.values())
+
+
+def test_the_reports_link_recordings_whenever_they_exist_and_viz_writes_them_again(tmp_path, capsys):
+    """report.md and report.html list the recordings of DIR/viz/index.json that exist; refresh
+    (what `erg-jax viz` calls after recording) writes both again with the options they were
+    written with (an older report listing no recordings, or rewritten with the default options,
+    fails)."""
+    out = tmp_path / "hand"
+    _hand_made_sweep(out)
+    assert cli.main(["report", str(out), "--html", "--max-energy-rate", "0.25", "--top", "2"]) == 0
+    capsys.readouterr()
+    assert "None yet" in (out / "report.md").read_text() and "None yet" in (out / "report.html").read_text()
+    (out / "viz").mkdir()
+    (out / "viz" / "min_distance-1-p2-s0.rrd").write_bytes(b"rrd")
+    rec = {"file": "min_distance-1-p2-s0.rrd", "by": "min_distance", "rank": 1, "param_set": 2, "scenario": 0,
+           "value": 0.1, "match": True, "mismatch": []}
+    gone = {**rec, "file": "min_distance-2-p3-s0.rrd", "rank": 2}  # listed, but its file is not there
+    (out / "viz" / "index.json").write_text(json.dumps({"recordings": [rec, gone]}))
+    assert [p.name for p in page.refresh(out)] == ["report.md", "report.html"]
+    md, html = (out / "report.md").read_text(), (out / "report.html").read_text()
+    assert "[viz/min_distance-1-p2-s0.rrd](viz/min_distance-1-p2-s0.rrd)" in md and "p3-s0" not in md
+    assert 'href="viz/min_distance-1-p2-s0.rrd"' in html and "p3-s0" not in html
+    for name in ("report.md", "report.html"):
+        assert report.written_options(out / name) == {"max_robot_moving_rate": 0.0, "max_energy_rate": 0.25,
+                                                      "all_kinds": False, "top": 2}, name
+    assert _best_sets(md) == [1, 2], "the options kept: energy rate 0.25, top 2"

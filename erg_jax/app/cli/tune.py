@@ -72,7 +72,10 @@ def cmd_tune(args) -> int:
             raise ErgJaxError("tune: give a tuning problem (PROBLEM.toml), or --revalidate DIR")
         pb = tune.load(args.problem, args.set or [])
         out = options.out_folder(args.out, "tune", pb.name)
-        res = tune.run(pb, out, force=args.force, resume=args.resume, backend=args.backend)
+        try:
+            res = tune.run(pb, out, force=args.force, resume=args.resume, backend=args.backend)
+        except KeyboardInterrupt:
+            return 130
     if res.get("exported", "tuned.toml") is None:
         print(f"erg-jax tune: no feasible candidate among {res['evaluated']}: nothing exported "
               f"(every candidate is in {out / 'candidates.parquet'})", file=sys.stderr)

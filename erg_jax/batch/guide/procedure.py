@@ -48,13 +48,13 @@ from erg_jax.batch.guide.steps import STEPS, Step, apply_choice
 from erg_jax.batch.guide.validate import format_values, summary_rows, validate
 from erg_jax.errors import ErgJaxError, InputError
 
-__all__ = ["run", "STATE_VERSION"]
+__all__ = ["run", "folder_state", "args_record", "STATE_VERSION"]
 
 #: the layout of state.json; a folder whose state has another version is not resumed
 STATE_VERSION = 1
 
 
-def _args_record(ctx: Context) -> dict:
+def args_record(ctx: Context) -> dict:
     rec = {"config": str(ctx.path), "config_text": ctx.path.read_text(), "overrides": list(ctx.overrides),
            "budget": dataclasses.asdict(ctx.budget), "mismatch": ctx.mismatch_name, "prefer": ctx.prefer,
            "sensing_range": ctx.sensing_range, "realtime_fraction": ctx.realtime_fraction}
@@ -85,7 +85,7 @@ def run(ctx: Context, out, *, force: bool = False, resume: bool = False, steps: 
 
     out = pathlib.Path(out)
     state_path = out / "state.json"
-    args = _args_record(ctx)
+    args = args_record(ctx)
     held, detail = folder_state(out)
     store.check_folder(out, held, resume=resume, force=force, detail=detail)
     state = None

@@ -510,8 +510,9 @@ def markdown(folder, *, max_robot_moving_rate: float = 0.0, max_energy_rate: flo
         lines.append("None yet: `erg-jax viz DIR --worst 3 --by min_distance` writes them (and refreshes this report).")
     options = {"max_robot_moving_rate": max_robot_moving_rate, "max_energy_rate": max_energy_rate,
                "all_kinds": all_kinds, "top": top}
+    lines += ["", f"<!-- {OPTIONS_MARK} {json.dumps(options)} -->"]  # what `erg-jax viz` writes it again with
     text = "\n".join(lines) + "\n"
-    files.write_text(folder / "report.md", text + f"\n<!-- {OPTIONS_MARK} {json.dumps(options)} -->\n")
+    files.write_text(folder / "report.md", text)
     return text
 
 
