@@ -200,7 +200,7 @@ def test_replay_through_the_cli_reproduces_the_stored_metrics_and_report_names_i
     assert (out / "report.md").read_text() == text
     with pytest.raises(ErgJaxError, match="param_set = 3: must be in 0..2"):
         replay.replay(out, 3, 0)
-    assert cli.main(["rerun", str(out), "--param-set", "0", "--scenario", "2"]) == 2  # the alias, refused before compiling
+    assert cli.main(["replay", str(out), "--param-set", "0", "--scenario", "2"]) == 2  # refused before compiling
     assert "scenario = 2: must be in 0..1" in capsys.readouterr().err
 
 

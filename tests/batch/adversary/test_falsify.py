@@ -249,6 +249,9 @@ def test_resume_after_an_interruption_gives_the_same_table(small, tmp_path, monk
     with pytest.raises(KeyboardInterrupt):
         falsify.run(CONFIG, OVERRIDES, n=N, seed=SEED, ranges=rng, chunk=CHUNK, out=cut, quiet=True)
     assert [p.name for p in (cut / "chunks").glob("*.npz")] == ["chunk-00000.npz"]
+    with pytest.raises(ErgJaxError, match=rf"cannot --resume: .*falsify spec changed: seed {SEED} -> {SEED + 1}.*world "
+                                          r"draws changed"):  # the key that changed, with both values
+        falsify.run(CONFIG, OVERRIDES, n=N, seed=SEED + 1, ranges=rng, chunk=CHUNK, out=cut, resume=True, quiet=True)
     calls = []
     monkeypatch.setattr(falsify, "_after_chunk", calls.append)
     falsify.run(CONFIG, OVERRIDES, n=N, seed=SEED, ranges=rng, chunk=CHUNK, out=cut, resume=True, quiet=True)
@@ -258,8 +261,6 @@ def test_resume_after_an_interruption_gives_the_same_table(small, tmp_path, monk
     for k in a:
         np.testing.assert_array_equal(np.asarray(a[k], float), np.asarray(b[k], float), err_msg=k)
     assert json.loads((cut / "manifest.json").read_text())["resumed_with"] == [0]
-    with pytest.raises(ErgJaxError, match=r"cannot --resume: .*falsify spec changed.*world draws changed"):
-        falsify.run(CONFIG, OVERRIDES, n=N, seed=SEED + 1, ranges=rng, chunk=CHUNK, out=cut, resume=True, quiet=True)
     with pytest.raises(ErgJaxError, match="results folder exists and holds a complete run .*; pass --force"):
         falsify.run(CONFIG, OVERRIDES, n=N, seed=SEED, ranges=rng, chunk=CHUNK, out=cut, quiet=True)
     with pytest.raises(ErgJaxError, match="a results folder of 'erg-jax falsify', not of 'erg-jax sweep'"):
