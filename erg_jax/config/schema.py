@@ -5,8 +5,9 @@ A config (TOML) has the controller's sections ``[robot]``, ``[pd]``, ``[erg]``
 (with ``[plant.robot]``, the true robot), ``[metrics]``, ``[sensing]``,
 ``[pose_reference]`` and ``[human]`` (both optional), plus ``name`` and
 ``description``. Every key is a row of one table below or in
-:mod:`erg_jax.law.settings` (default, bounds, unit, doc); ``erg-jax run --help``
-and :func:`describe` list them all. Every value is checked before anything is
+:mod:`erg_jax.law.settings` (default, bounds, unit, doc); ``erg-jax describe [KEY]``
+(:func:`describe`) lists them, and ``--set KEY=VALUE`` sets one (:func:`set_value`:
+``pd.kp[0]=500`` sets one element of a vector). Every value is checked before anything is
 compiled: unknown keys (with a suggestion), wrong types and lengths, bounds,
 ζ ≤ δ, q_min ≥ q_max, references outside the joint range, periods that do not
 divide; each error is a :class:`~erg_jax.errors.ConfigError` naming the file,

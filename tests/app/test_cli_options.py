@@ -213,8 +213,9 @@ def test_the_results_folder_rule_is_one_for_every_command(tmp_path, capsys):
 
 def test_the_guide_follows_the_rule_on_its_state_and_names_a_changed_argument(tmp_path):
     """An interrupted guide is refused without --resume (it used to resume silently); a resume
-    with another --prefer names it with both values; a complete one is refused unless --force.
-    All before anything is measured."""
+    with another --prefer and an edited config names each changed argument (the config by its
+    key) with both values; a complete one is refused unless --force. All before anything is
+    measured."""
     from erg_jax.batch.guide import budget, context
     from erg_jax.errors import ErgJaxError, InputError
 
@@ -222,12 +223,15 @@ def test_the_guide_follows_the_rule_on_its_state_and_names_a_changed_argument(tm
     out = tmp_path / "g"
     out.mkdir()
     args = procedure.args_record(ctx)
-    state = {"version": procedure.STATE_VERSION, "args": {**args, "prefer": 0.9}, "steps": {}, "current": "pd"}
+    edited = args["config_text"].replace('name = "exp6"', 'name = "exp6-edited"')
+    state = {"version": procedure.STATE_VERSION, "args": {**args, "prefer": 0.9, "config_text": edited}, "steps": {},
+             "current": "pd"}
     (out / "state.json").write_text(json.dumps(state))
     assert procedure.folder_state(out) == ("interrupted", f"0 of {len(procedure.STEPS)} steps done, interrupted in pd")
     with pytest.raises(ErgJaxError, match="holds an interrupted run .*; pass --resume to continue it"):
         procedure.run(ctx, out)
-    with pytest.raises(InputError, match=r"holds a guide run with other arguments: prefer 0.9 -> 0.5; pass --force"):
+    with pytest.raises(InputError, match=r"holds a guide run with other arguments: prefer 0.9 -> 0.5; config name "
+                                         r"'exp6-edited' -> 'exp6'; pass --force"):
         procedure.run(ctx, out, resume=True)
     (out / "state.json").write_text(json.dumps({**state, "complete": True}))
     with pytest.raises(ErgJaxError, match="holds a complete run"):

@@ -95,11 +95,10 @@ def run(ctx: Context, out, *, force: bool = False, resume: bool = False, steps: 
         if state.get("version") != STATE_VERSION:
             raise InputError("--resume", True, f"{state_path} has layout {state.get('version')!r}, this erg-jax "
                              f"reads {STATE_VERSION}; pass --force to start again")
-        diff = [k for k in sorted(set(old) | set(args)) if old.get(k) != args.get(k)]
-        if diff:
-            shown = "; ".join(f"{k} {_short(old.get(k, 'absent'))} -> {_short(args.get(k, 'absent'))}" for k in diff[:3])
-            raise InputError("--resume", True, f"{out} holds a guide run with other arguments: {shown}; pass --force "
-                             f"to start again there, or give another --out")
+        if old != args:
+            raise InputError("--resume", True, f"{out} holds a guide run with other arguments: "
+                             f"{'; '.join(_changes(old, args)[:3])}; pass --force to start again there, or give "
+                             f"another --out")
     if state is None:
         state = {"version": STATE_VERSION, "args": args, "steps": {}, "current": None, "started": provenance.now_utc(),
                  "resumed": []}
@@ -143,10 +142,21 @@ def run(ctx: Context, out, *, force: bool = False, resume: bool = False, steps: 
     return state
 
 
-def _short(v) -> str:
-    """A stored argument as a refusal shows it (a config's text by its length)."""
-    text = repr(v)
-    return text if len(text) <= 80 else f"{text[:60]}… ({len(text)} characters)"
+def _changes(old: dict, new: dict) -> list[str]:
+    """``key old -> new`` of each argument that changed; the config's text by the config keys
+    that changed in it."""
+    out = []
+    for k, a, b in store.changed_keys({k: v for k, v in old.items() if k != "config_text"},
+                                      {k: v for k, v in new.items() if k != "config_text"}):
+        out.append(f"{k} {a!r} -> {b!r}")
+    if old.get("config_text") != new.get("config_text"):
+        try:
+            keys = store.changed_keys(files.parse_toml(old.get("config_text", ""), "the stored config"),
+                                      files.parse_toml(new.get("config_text", ""), str(new.get("config"))))
+        except ErgJaxError:
+            keys = []
+        out += [f"config {k} {a!r} -> {b!r}" for k, a, b in keys] or ["config text (comments or layout only)"]
+    return out
 
 
 def _finish(ctx, out, state, steps, results) -> None:

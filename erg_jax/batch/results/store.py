@@ -36,7 +36,8 @@ from erg_jax.output import printer
 from erg_jax.batch.results.progress import Progress
 from erg_jax.errors import ErgJaxError, InputError
 
-__all__ = ["MANIFEST", "manifest", "write_manifest", "fingerprint", "check_resume", "check_folder", "folder_state",
+__all__ = ["MANIFEST", "manifest", "write_manifest", "fingerprint", "check_resume", "changed_keys", "check_folder",
+           "folder_state",
            "chunk_path", "write_chunk", "read_chunk", "ChunkedRun", "SWEEP", "FALSIFY", "ESTIMATE", "RESULTS",
            "COMPLETE", "INTERRUPTED", "FOREIGN"]
 
@@ -173,6 +174,14 @@ def _flat(x, prefix=""):
     return {prefix: x}
 
 
+def changed_keys(old: dict, new: dict) -> list[tuple[str, object, object]]:
+    """(dotted key, old value, new value) of every leaf that differs between two nested
+    tables, sorted by key ("absent" where a table lacks it)."""
+    fa, fb = _flat(old), _flat(new)
+    return [(k, fa.get(k, "absent"), fb.get(k, "absent")) for k in sorted(fa.keys() | fb.keys())
+            if fa.get(k, "absent") != fb.get(k, "absent")]
+
+
 def check_resume(folder, old: dict, new: dict, action: str = "--resume",
                  remedy: str = "--force to start again") -> None:
     """Raise unless the fingerprint ``new`` equals the stored one ``old``; the message
@@ -188,9 +197,8 @@ def check_resume(folder, old: dict, new: dict, action: str = "--resume",
         if a == b:
             continue
         if isinstance(a, dict) and isinstance(b, dict):
-            fa, fb = _flat(a), _flat(b)
-            keys = sorted(k for k in fa.keys() | fb.keys() if fa.get(k, "absent") != fb.get(k, "absent"))
-            shown = "; ".join(f"{k} {fa.get(k, 'absent')!r} -> {fb.get(k, 'absent')!r}" for k in keys[:4])
+            keys = changed_keys(a, b)
+            shown = "; ".join(f"{k} {x!r} -> {y!r}" for k, x, y in keys[:4])
             changes.append(f"{part} changed: {shown}" + (f" (and {len(keys) - 4} more)" if len(keys) > 4 else ""))
         else:
             changes.append(f"{part} changed: {a!r} -> {b!r}")
