@@ -192,8 +192,8 @@ def test_layout_names_are_checked_and_a_cpu_leaves_the_interpreted_kernels_out()
 
 def test_the_report_shows_the_worst_and_the_mean_minimum_distance_of_each_set(tmp_path, capsys):
     """Both columns against the per-rollout minima in metrics.parquet: the smallest of a set's
-    rollouts' minima and their mean (the report used to show only the mean, headed "min
-    distance"; a report that showed the mean as the worst, or the set's first rollout, fails)."""
+    rollouts' minima and their mean (a report that showed only the mean, or the mean as the
+    worst, or the set's first rollout, fails)."""
     out = tmp_path / "hand"
     _hand_made_sweep(out)
     table = pq.read_table(out / "metrics.parquet").to_pydict()

@@ -212,7 +212,7 @@ def test_the_results_folder_rule_is_one_for_every_command(tmp_path, capsys):
 
 
 def test_the_guide_follows_the_rule_on_its_state_and_names_a_changed_argument(tmp_path):
-    """An interrupted guide is refused without --resume (it used to resume silently); a resume
+    """An interrupted guide is refused without --resume (a guide that resumed silently fails); a resume
     with another --prefer and an edited config names each changed argument (the config by its
     key) with both values; a complete one is refused unless --force. All before anything is
     measured."""
@@ -264,7 +264,7 @@ def test_describe_a_key_a_section_and_an_unknown_key(capsys):
 def test_export_takes_a_tuned_file_or_a_folder_holding_one(tmp_path, capsys):
     """A tuned file (or its folder) with no --set is not written again: the command says where
     it is; with --set it is re-exported with the change (the rest kept, its provenance beside
-    the new one). Before the change, `export results/tune/x/tuned.toml` failed with
+    the new one). An export that read a tuned file as a scenario config fails here with
     "schema = 'erg_jax.tuned/1': unknown key"."""
     folder = tmp_path / "tune"
     tuned = folder / "tuned.toml"
