@@ -21,11 +21,10 @@ import dataclasses
 import math
 import pathlib
 import re
-import tomllib
 
 import numpy as np
 
-from erg_jax import fields as fields_lib
+from erg_jax import fields as fields_lib, files
 from erg_jax.errors import ConfigError
 from erg_jax.fields import (
     REQUIRED, Checker, Section, choice, flag, integer, number, rows, section, text, vector,
@@ -317,13 +316,6 @@ def apply_overrides(raw: dict, overrides, source: str | None = None) -> dict:
     return out
 
 
-def _parse(text_: str, source: str | None) -> dict:
-    try:
-        return tomllib.loads(text_)
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError("<file>", source, f"is not valid TOML: {e}", source) from None
-
-
 def _merged(under: dict, over: dict) -> dict:
     """``over``'s keys replacing ``under``'s; tables merged key by key, any other value replaced."""
     out = dict(under)
@@ -354,7 +346,7 @@ def _inherit(table: dict, source: str | None, seen: tuple = ()) -> dict:
         if key in seen:
             raise ConfigError("base", name, "leads back to a file that includes it: "
                               + " -> ".join(str(s) for s in (*seen, key)), source)
-        under = _inherit(_parse(path.read_text(), str(path)), str(path), (*seen, key))
+        under = _inherit(files.parse_toml(path.read_text(), str(path)), str(path), (*seen, key))
         human = under.get("human")
         if isinstance(human, dict) and isinstance(human.get("file"), str) and not pathlib.Path(human["file"]).is_absolute():
             under["human"] = {**human, "file": str(path.parent / human["file"])}  # relative to the file that names it
@@ -366,7 +358,7 @@ def raw(text_: str, overrides=(), source: str | None = None) -> dict:
     """A config file's text as its raw table (its ``base`` files merged under it) with
     ``overrides`` applied, before validation (what the knobs' checks and the guide's scenario edits
     start from); invalid TOML is a ConfigError."""
-    table = _inherit(_parse(text_, source), source, () if source is None else (pathlib.Path(source).resolve(),))
+    table = _inherit(files.parse_toml(text_, source), source, () if source is None else (pathlib.Path(source).resolve(),))
     return apply_overrides(table, list(overrides), source)
 
 
