@@ -25,6 +25,32 @@ def test_rate_is_the_exact_clopper_pearson_interval(k, n):
     assert r["count"] == k and r["n"] == n and r["rate"] == k / n and lo <= k / n <= hi
 
 
+@pytest.mark.parametrize("k,n", [(0, 1), (0, 32), (1, 32), (5, 32), (31, 32), (32, 32), (3, 600), (250, 1000)])
+def test_one_sided_bounds_are_the_exact_clopper_pearson_bounds(k, n):
+    """The one-sided 95 % bounds the racing tuner certifies with, against their definition: the
+    upper bound is the rate at which seeing k or fewer events has probability 5 % (binomial CDF),
+    the lower the one at which k or more has 5 % (and the beta quantiles of Clopper & Pearson);
+    0 and n events by hand. Fails on the two-sided level in a one-sided bound (the 97.5 % quantile:
+    0/32 would bound the rate by 0.109, not 0.089) and on beta shapes swapped between the ends."""
+    lo, hi = stats.one_sided(k, n)
+    if k < n:
+        assert sp.binom.cdf(k, n, hi) == pytest.approx(0.05, abs=1e-9)
+        assert hi == pytest.approx(sp.beta.ppf(0.95, k + 1, n - k), abs=1e-10)
+    else:
+        assert hi == 1.0
+    if k > 0:
+        assert sp.binom.sf(k - 1, n, lo) == pytest.approx(0.05, abs=1e-9)
+        assert lo == pytest.approx(sp.beta.ppf(0.05, k, n - k + 1), abs=1e-10)
+    else:
+        assert lo == 0.0 and hi == pytest.approx(1.0 - 0.05 ** (1.0 / n), rel=1e-12)  # the rule of three's exact form
+    assert lo <= k / n <= hi
+    # one-sided at 95 % is tighter than the two-sided 95 % interval's end (its 97.5 % quantile)
+    two = stats.rate(k, n)["ci95"]
+    assert two[0] <= lo and hi <= two[1]
+    with pytest.raises(ValueError, match=f"k = {n + 1}, n = {n}"):
+        stats.one_sided(n + 1, n)
+
+
 def test_zero_of_32_by_hand():
     r = stats.rate(0, 32)
     # two-sided upper end: 1 - 0.025^(1/32); one-sided 95 % bound 1 - 0.05^(1/32) ≈ 3/n
