@@ -30,12 +30,19 @@ The estimate pools every stage, each point with its own stage's likelihood ratio
 Monte Carlo, Cappé, Guillin, Marin and Robert 2004): stage t's proposal is fixed before its
 points are drawn, so each stage mean p̂_t = mean(w · harm) is unbiased given the stages
 before it, their average weighted by the stages' sizes (fixed in advance) is unbiased, and
-as martingale increments their variances add: SE² = Σ_t (n_t / N)² s_t² / n_t, s_t the
-sample standard deviation of stage t's w · harm. The 95 % interval is p̂ ± 1.96 SE (normal,
-clipped at 0). (First used: the final stage alone. On Exp 6 with zero radii its proposal had
-moved to near-misses the harm does not share: 3 harms in 256 with weights ~0.2 gave
-0.22 % [0, 0.48 %] where 2,048 plain rollouts give 1.32 % [0.87, 1.91]; the uniform first
-stages, whose points are plain Monte Carlo, were thrown away.) The final stage's own estimate
+as martingale increments their variances add: SE² = Σ_t (n_t / N)² V_t / n_t, V_t the variance
+of stage t's w · harm. V_t = E_qt[w_t² harm] − p², and E_qt[w_t² harm] = E_base[w_t harm] is
+estimated from every stage's points, each with its own weight (Σ_s (n_s / N) mean(w_s w_t
+harm)), p by p̂: a stage with few harms (the uniform first ones) gets its variance from the
+stages that found many. (Each stage's own sample variance was used first: a uniform stage with
+no harm, or one, then said its mean was exact, or far too precise, and on two of the three
+closed-form cases of tests/batch/adversary/test_importance.py the 95 % interval covered the
+truth 86 % of the time, 200 to 300 seeds each; with the pooled second moment, 93–96 % on all
+three.) The 95 % interval is p̂ ± 1.96 SE (normal, clipped at 0). (First used: the final
+stage alone. On Exp 6 with zero radii its proposal had moved to near-misses the harm does not
+share: 3 harms in 256 with weights ~0.2 gave 0.22 % [0, 0.48 %] where 2,048 plain rollouts give
+1.32 % [0.87, 1.91]; the uniform first stages, whose points are plain Monte Carlo, were thrown
+away.) The final stage's own estimate
 is reported beside it. The effective sample size of the weights (Σw)² / Σw² says how many
 uniform points the run was worth, and the rollouts plain Monte Carlo would need for the same
 relative error, (1 − p̂) / (p̂ · RE²), say what the proposals saved.
@@ -240,9 +247,14 @@ def summary(stages: list[Stage], rho: float = RHO) -> dict:
     total = int(sizes.sum())
     terms = [s.weight * s.harm for s in stages]
     means = np.asarray([t.mean() for t in terms])
-    var = np.asarray([t.var(ddof=1) / t.size if t.size > 1 else np.nan for t in terms])
+    own = np.asarray([t.var(ddof=1) / t.size if t.size > 1 else np.nan for t in terms])  # each stage's own
     share = sizes / sizes.sum()
     p = float(np.sum(share * means))
+    # stage t's variance E_qt[(w_t h)²] − p², its second moment E_qt[w_t² h] = E_base[w_t h] estimated from
+    # every stage's points (each with its own weight) and p by the pooled estimate (the module docstring)
+    second = np.asarray([np.sum([sh * np.mean(o.weight * s.proposal.weights(o.u) * o.harm)
+                                 for sh, o in zip(share, stages)]) for s in stages])
+    var = np.maximum(second - p * p, 0.0) / sizes
     se = float(math.sqrt(np.sum(share**2 * var)))
     w_all = np.concatenate([s.weight for s in stages])
     ess = float(w_all.sum() ** 2 / np.sum(w_all ** 2))
@@ -254,7 +266,7 @@ def summary(stages: list[Stage], rho: float = RHO) -> dict:
     bound = min(1.0, stats.rate(final_hits, n)["ci95"][1] / last.proposal.alpha)
     ci = [max(0.0, p - 1.96 * se), p + 1.96 * se] if hits else [0.0, bound]
     final = float(terms[-1].mean())
-    final_se = float(math.sqrt(var[-1])) if np.isfinite(var[-1]) else float("nan")
+    final_se = float(math.sqrt(own[-1])) if np.isfinite(own[-1]) else float("nan")
     return {
         "estimate": p, "standard_error": se, "ci95": ci,
         "interval": ("normal: estimate ± 1.96 standard errors, clipped at 0 (every stage's weighted harms; the "

@@ -42,22 +42,34 @@ def test_the_weights_are_exact_likelihood_ratios():
     assert np.mean(np.exp(two.log_density(grid))) == pytest.approx(1.0, abs=1e-9)
 
 
+#: seeds of the coverage test, and the false-alarm rate of its binomial test: a method whose intervals
+#: cover 95 % fails it with probability ≤ 1 % (seen: k ≤ 52 of 60), one that covers 80 % passes it with
+#: probability 7 %, 86 % with 39 %
+COVERAGE_SEEDS, FALSE_ALARM = 60, 0.01
+COVERAGE_DIM = 4  # the cases use coordinates 0-3; each run costs a third less than at DIM = 8
+
+
 @pytest.mark.parametrize("case", sorted(CASES))
 def test_the_estimate_is_unbiased_and_its_interval_covers_the_truth(case):
-    """Over 16 seeds: the mean estimate within 3 standard errors of the closed-form
-    probability, the 95 % intervals cover it at least 12 times of 16, and the error is
-    below plain Monte Carlo's with the same number of rollouts."""
-    _, truth = CASES[case]
+    """Over 60 seeds: the mean estimate within 3 standard errors of the closed-form probability,
+    the 95 % intervals' coverage not below 95 % by a one-sided exact binomial test at a 1 %
+    false-alarm rate, and the error below plain Monte Carlo's with the same number of rollouts.
+    Covered here: 57, 57, 56 of 60 (band, corner, simplex). Fails on the stages' own sample
+    variances in the pooled standard error (the summary before its pooled second moment: 50 and
+    48 of 60 on the corner and the simplex), on an 80 % interval given as a 95 % one (1.28 for
+    1.96: 49, 49, 45) and, on the simplex, on a 90 % one (1.645: 55, 54, 51)."""
+    f, truth = CASES[case]
     est, covered, total = [], 0, []
-    for seed in range(16):
-        r = imp.summary(_run(case, seed))
+    for seed in range(COVERAGE_SEEDS):
+        r = imp.summary(imp.estimate(lambda t, u, w: (f(u), f(u) < 0), COVERAGE_DIM, 400, 5, seed))
         est.append(r["estimate"])
         covered += r["ci95"][0] <= truth <= r["ci95"][1]
         total.append(r["rollouts"])
         assert r["ess"] > 0 and r["n_final"] == 400
     est = np.asarray(est)
     assert abs(est.mean() - truth) < 3 * est.std(ddof=1) / math.sqrt(est.size) + 1e-12, (est.mean(), truth)
-    assert covered >= 12, covered
+    p = stats.binomtest(covered, COVERAGE_SEEDS, 0.95, alternative="less").pvalue
+    assert p >= FALSE_ALARM, f"{covered} of {COVERAGE_SEEDS} 95 % intervals cover the truth (binomial p = {p:.2g})"
     rmse = math.sqrt(np.mean((est - truth) ** 2))
     mc = math.sqrt(truth * (1 - truth) / np.mean(total))  # plain Monte Carlo's error with these rollouts
     assert rmse < mc, (rmse, mc)
