@@ -11,6 +11,7 @@ from erg_jax.law.params import DSM_TERMS, Obstacles, LawStructure
 from erg_jax.law.settings import default_params
 
 from mj_reference import gravity
+from scipy.optimize import minimize_scalar
 
 CFG = robot.RobotConfig()
 P = default_params(CFG, jnp.float64)
@@ -44,6 +45,22 @@ def _mujoco_prediction(q, qd, q_v):
     return tuple(np.array(x) for x in (qs, qds, taus, twists, pts))
 
 
+def _point_segment(c, a, b):
+    """Distance from point c (3,) to the segment a -> b (closed form: the clamped projection)."""
+    ab = b - a
+    s = np.clip(np.dot(c - a, ab) / max(np.dot(ab, ab), 1e-300), 0.0, 1.0)
+    return float(np.linalg.norm(a + s * ab - c))
+
+
+def _segment_segment(a, b, c0, c1):
+    """Distance between the segments a -> b and c0 -> c1: the least over a -> b of the distance to
+    c0 -> c1, a convex function of the position along a -> b, minimised by Brent's bounded method
+    to 1e-12 of the segment (no closed form shared with erg_jax.law.geometry)."""
+    f = lambda s: _point_segment(a + s * (b - a), c0, c1)  # noqa: E731
+    r = minimize_scalar(f, bounds=(0.0, 1.0), method="bounded", options={"xatol": 1e-12})
+    return min(r.fun, f(0.0), f(1.0))
+
+
 def _state():
     rng = np.random.default_rng(3)
     q = robot.Q0 + rng.normal(scale=0.2, size=7)
@@ -64,7 +81,11 @@ def test_prediction_matches_mujoco_euler():
 
 @pytest.mark.parametrize("in_scan", [True, False], ids=["margins-in-scan", "margins-after-scan"])
 def test_margins_match_brute_force_over_the_window(in_scan):
-    """Both layouts of the margin computation (LawStructure.margins_in_scan) against brute force."""
+    """Both layouts of the margin computation (LawStructure.margins_in_scan) against brute force
+    on MuJoCo's trajectory: every term to 1e-6 of its value (the obstacle distances in closed form
+    or by a bounded 1-d minimisation, agreeing to 1e-13 m). Fails on a sphere distance 1 mm short
+    (``- 1e-3`` in dsm.obstacle_distances), which a sampled reference at 1 mm spacing, needing a
+    2 mm tolerance, passed."""
     q, qd, q_v = _state()
     ref_q, ref_qd, ref_tau, twist, pts = _mujoco_prediction(q, qd, q_v)
     flange = pts[0, -1]
@@ -86,8 +107,7 @@ def test_margins_match_brute_force_over_the_window(in_scan):
     m = dsm.margin(params, LawStructure(n_pred=N_PRED, margins_in_scan=in_scan), jnp.asarray(q), jnp.asarray(qd),
                    jnp.asarray(q_v), obs)
 
-    # brute force on MuJoCo's trajectory; obstacle distances by dense sampling of each link
-    s = np.linspace(0, 1, 2001)
+    # brute force on MuJoCo's trajectory; obstacle distances of every link at every sample
     tau_m = (P.tau_max[None] - np.abs(ref_tau)).min()
     q_m = min((ref_q - np.asarray(P.q_min)).min(), (np.asarray(P.q_max) - ref_q).min())
     qd_m = (np.asarray(P.qd_max)[None] - np.abs(ref_qd)).min()
@@ -95,13 +115,10 @@ def test_margins_match_brute_force_over_the_window(in_scan):
     r_pt = np.concatenate([radii[:1], np.maximum(radii[:-1], radii[1:]), radii[-1:]])
     w_m = (offset - pts @ normal - r_pt[None]).min()
     sph, cyl = np.inf, np.inf
-    cs = cap[0][None] + s[:, None] * (cap[1] - cap[0])[None]
     for k in range(N_PRED + 1):
         for i in range(7):
-            seg = pts[k, i][None] + s[:, None] * (pts[k, i + 1] - pts[k, i])[None]
-            sph = min(sph, np.linalg.norm(seg - center, axis=1).min() - 0.1 - radii[i])
-            dmin = np.sqrt(((seg[::4, None, :] - cs[None, ::4, :]) ** 2).sum(-1).min())
-            cyl = min(cyl, dmin - 0.05 - radii[i])
+            sph = min(sph, _point_segment(center, pts[k, i], pts[k, i + 1]) - 0.1 - radii[i])
+            cyl = min(cyl, _segment_segment(pts[k, i], pts[k, i + 1], cap[0], cap[1]) - 0.05 - radii[i])
     kp = np.asarray(P.kp)
     e = q_v - ref_q[-1]
     mm = robot.load_mjmodel(CFG)
@@ -117,11 +134,9 @@ def test_margins_match_brute_force_over_the_window(in_scan):
     got = np.asarray(m.terms)
     for i, name in enumerate(DSM_TERMS):
         tol = 1e-6 * abs(expect[i]) + 1e-6
-        if name in ("sphere", "cylinder"):  # sampling error of the brute force (spacing ≤ 1 mm)
-            tol = float(kap[i]) * 2e-3
         np.testing.assert_allclose(got[i], expect[i], atol=tol, err_msg=f"DSM term {name}")
     np.testing.assert_allclose(float(m.energy), energy, rtol=1e-9)
-    np.testing.assert_allclose(float(m.delta), max(min(expect), 0.0), atol=float(P.kappa_s) * 2e-3, err_msg="Δ")
+    np.testing.assert_allclose(float(m.delta), max(min(expect), 0.0), atol=1e-6, err_msg="Δ")
 
 
 def test_switched_off_terms_are_inf_and_delta_is_clipped():
@@ -145,7 +160,9 @@ def test_switched_off_terms_are_inf_and_delta_is_clipped():
 def test_velocity_variant_meets_moving_obstacles_where_they_will_be(in_scan):
     """obstacle_motion = "velocity": the sphere margin is the brute-force minimum over
     the window of the distance to the sphere *moved* at its velocity; "static"
-    (the paper) holds it still."""
+    (the paper) holds it still. To 10 nm (the closed-form reference agrees to 1e-15 m): fails
+    on the sphere moved 1 ms too far (``x + (t + 0.001) · v`` in dsm._moved: 1.5 mm nearer,
+    which the 2 mm tolerance of a sampled reference let pass)."""
     q, qd, q_v = _state()
     ref_q, _, _, _, pts = _mujoco_prediction(q, qd, q_v)
     flange = pts[0, -1]
@@ -154,7 +171,6 @@ def test_velocity_variant_meets_moving_obstacles_where_they_will_be(in_scan):
     z3, z = jnp.zeros((0, 3)), jnp.zeros((0,))
     obs = Obstacles(z3, z, jnp.asarray([center0]), jnp.asarray([0.1]), z3, z3, z)
     vels = Obstacles(z3, z, jnp.asarray([vel]), jnp.asarray([0.0]), z3, z3, z)
-    s = np.linspace(0, 1, 2001)
     dt = float(P.dt_pred)
 
     def brute(moving):
@@ -162,13 +178,13 @@ def test_velocity_variant_meets_moving_obstacles_where_they_will_be(in_scan):
         for k in range(N_PRED + 1):
             c = center0 + (vel * k * dt if moving else 0.0)
             for i in range(7):
-                seg = pts[k, i][None] + s[:, None] * (pts[k, i + 1] - pts[k, i])[None]
-                best = min(best, np.linalg.norm(seg - c, axis=1).min() - 0.1)
+                best = min(best, _point_segment(c, pts[k, i], pts[k, i + 1]) - 0.1)
         return best
 
     idx = DSM_TERMS.index("sphere")
     for motion, moving in (("velocity", True), ("static", False)):
         st = LawStructure(dsm=("sphere",), n_pred=N_PRED, obstacle_motion=motion, margins_in_scan=in_scan)
         m = dsm.margin(P, st, jnp.asarray(q), jnp.asarray(qd), jnp.asarray(q_v), obs, vels)
-        np.testing.assert_allclose(float(m.terms[idx]) / float(P.kappa_s), brute(moving), atol=2e-3, err_msg=motion)
+        np.testing.assert_allclose(float(m.terms[idx]) / float(P.kappa_s), brute(moving), rtol=0, atol=1e-8,
+                                   err_msg=motion)
     assert brute(True) < brute(False) - 0.2, "the moving sphere comes much nearer within the horizon"
