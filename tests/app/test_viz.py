@@ -113,6 +113,41 @@ def test_worst_rollouts_rank_as_a_brute_force_sort_and_bad_requests_are_named(re
     assert cli.main(["viz", str(out), "--by", "nonsense"]) == 2
 
 
+def test_worst_rollouts_rank_every_row_with_ties_and_nan_as_a_brute_force_sort(tmp_path):
+    """48 rows (12 parameter sets x 4 scenarios) of values from a few levels, so that most values
+    tie, with NaN among them: every row's rank against sorted() by (value, row), highest or
+    lowest first by the metric, NaN left out or (time to target: never settled) worst first.
+    Fails on an unstable sort of the ties (``np.argsort(key)`` without ``kind="stable"``, which
+    numpy keeps stable only below 17 elements) and on ties ranked in reverse row order (the
+    ascending order reversed for "highest first": ``np.argsort(x, kind="stable")[::-1]``), neither
+    of which two rows can show."""
+    rng = np.random.default_rng(7)
+    n = 48
+    levels = np.array([0.1, 0.2, 0.3, np.nan])
+    cols = {"param_set": np.repeat(np.arange(12), 4).tolist(), "scenario": np.tile(np.arange(4), 12).tolist()}
+    for name in ("min_distance", "contact_energy_ratio_max", "time_to_target_mean"):
+        cols[name] = levels[rng.integers(0, 4, n)].tolist()
+    folder = tmp_path / "ranked"
+    folder.mkdir()
+    pq.write_table(pa.table(cols), folder / "metrics.parquet")
+    (folder / "manifest.json").write_text(json.dumps({"command": "erg-jax sweep"}))
+    for by, lowest, nan_first in (("min_distance", True, False), ("contact_energy_ratio_max", False, False),
+                                  ("time_to_target_mean", False, True)):
+        x = np.asarray(cols[by])
+        finite = [i for i in range(n) if not np.isnan(x[i])]
+        assert len(finite) > len({x[i] for i in finite}) + 10, "the values must tie"
+        want = sorted(finite, key=lambda i: (x[i] if lowest else -x[i], i))
+        if nan_first:
+            want = [i for i in range(n) if np.isnan(x[i])] + want
+        got = viz.worst_rollouts(folder, by, n)
+        assert [(g["param_set"], g["scenario"]) for g in got] == [(cols["param_set"][i], cols["scenario"][i])
+                                                                  for i in want], by
+        assert [g["rank"] for g in got] == list(range(1, len(want) + 1))
+        assert [g["value"] for g in got] == [None if np.isnan(x[i]) else float(x[i]) for i in want], by
+        assert {g["direction"] for g in got} == {"lowest" if lowest else "highest"}
+        assert viz.worst_rollouts(folder, by, 5) == got[:5], "the first k of the ranking"
+
+
 def test_a_recording_holds_the_scene_and_equals_the_rollout_record(results):
     out, entries = results
     assert [e["match"] for e in entries] == [True, True]
