@@ -116,19 +116,23 @@ def test_a_bad_body_size_is_a_named_error():
 
 
 def test_sample_is_the_cube_map_at_the_keys_point_and_the_draws_as_before():
-    """sample(key) = from_unit(point(key)); the motions are the sampler's of before the cube
-    (tests/human_reference.py): family, shoulder and head exactly, elbow and wrist to rounding."""
+    """sample(key) = from_unit(point(key)); the motions are the sampler's of before the cube, as
+    tests/human_reference.py computes them apart from the module (numpy, from the documented
+    formulas): family exactly, every track to 1e-12 m (the two do their arithmetic in other orders).
+    Fails on a fault in the module's helpers that the reference used to import and so repeated:
+    the way back of the phase starting before the dwell (``t0 + dur`` for ``t0 + dur + dwell`` in
+    human._phase), the rest pose 1 cm higher (human._rest), the speed bound's share of the cap
+    (0.97 in human._duration_for_cap), the elbow bent upwards (human.elbow_position)."""
     from human_reference import sample_before_the_cube
 
     keys = jax.random.split(jax.random.key(11), 600)
     now = jax.jit(jax.vmap(lambda k: human.sample(k, HP, 400, DT)))(keys)
-    before = jax.jit(jax.vmap(lambda k: sample_before_the_cube(k, HP, 400, DT)))(keys)
+    before = sample_before_the_cube(keys, HP, 400, DT)
     via = jax.jit(jax.vmap(lambda k: human.from_unit(human.point(k, HP), HP, 400, DT)))(keys)
-    for name in ("family", "shoulder", "head"):
-        np.testing.assert_array_equal(np.asarray(getattr(now, name)), np.asarray(getattr(before, name)), err_msg=name)
-    for name in ("elbow", "wrist"):  # XLA fuses the two graphs differently: last-digit differences
-        np.testing.assert_allclose(np.asarray(getattr(now, name)), np.asarray(getattr(before, name)), rtol=0,
-                                   atol=1e-12, err_msg=name)
+    np.testing.assert_array_equal(np.asarray(now.family), before["family"], err_msg="family")
+    assert set(before["family"].tolist()) == {0, 1, 2, 3}, "every family compared"
+    for name in ("shoulder", "head", "elbow", "wrist"):
+        np.testing.assert_allclose(np.asarray(getattr(now, name)), before[name], rtol=0, atol=1e-12, err_msg=name)
     for name in ("family", "shoulder", "head", "elbow", "wrist"):
         np.testing.assert_array_equal(np.asarray(getattr(via, name)), np.asarray(getattr(now, name)), err_msg=name)
 
@@ -146,8 +150,8 @@ def test_uniform_points_give_the_sampler_distribution_on_every_parameter():
     u = np.random.default_rng(5).random((n, human.DIM))
     a = jax.jit(jax.vmap(lambda x: human.draws(x, HP, steps, 0.01)))(jnp.asarray(u))
     keys = jax.random.split(jax.random.key(6), n)
-    b = jax.jit(jax.vmap(lambda k: draws_before_the_cube(k, HP, steps, 0.01)))(keys)
-    a, b = ({k: np.asarray(v) for k, v in d.items()} for d in (a, b))
+    b = draws_before_the_cube(keys, HP, steps, 0.01)
+    a = {k: np.asarray(v) for k, v in a.items()}
     fam_a, fam_b = a["family"], b["family"]
     table = np.stack([np.bincount(fam_a, minlength=4), np.bincount(fam_b, minlength=4)])
     assert stats.chi2_contingency(table).pvalue > 1e-3, table
