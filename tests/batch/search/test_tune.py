@@ -12,7 +12,7 @@ from erg_jax.batch import cmaes, ranking
 from erg_jax.batch.search import refine, tune
 from erg_jax.errors import ErgJaxError, InputError
 
-from problems import EXP5_TINY_TOML
+from problems import EXP5_TINY, EXP5_TINY_TOML
 from paths import REPO as ROOT
 
 
@@ -80,11 +80,63 @@ generations = 2
 """
 
 
+def _clopper_pearson(k, n):
+    """The exact two-sided 95 % interval of k events in n, from scipy's beta quantiles."""
+    from scipy import stats as sp
+
+    return [0.0 if k == 0 else float(sp.beta.ppf(0.025, k, n - k + 1)),
+            1.0 if k == n else float(sp.beta.ppf(0.975, k + 1, n - k))]
+
+
 @pytest.mark.parametrize("method", ["cmaes"])  # sobol: tests/app/test_cli_batch.py, through the CLI
-def test_a_tiny_tuning_run_writes_everything_and_validates_on_unseen_motions(tmp_path, method):
+def test_a_tiny_tuning_run_writes_everything_and_validates_on_unseen_motions(tmp_path, method, monkeypatch):
+    """Everything written, the search stopped by its time limit and resumed; the validation's
+    statistics are those of its rollouts: every rate's count, n and
+    exact interval recomputed by hand from the validation's per-scenario metrics (scipy's beta
+    quantiles), the means too, for the base setting (row 0) and the tuned one (row 1). The tiny
+    problem's people never reach the robot in 0.6 s, so harms are planted in the validation's
+    metrics (a different pattern per row and per harm) before tune reads them. Fails on the base's
+    row counted for the tuned setting (``m[k][0]`` for ``m[k][i]`` in tune._validate) and on a rate
+    of another metric (first_contact_robot_moving for contact_robot_moving)."""
+    from erg_jax import config
+    from erg_jax.batch import evaluate
+    from erg_jax.batch.limits import guarded
+
+    static = guarded(config.load(ROOT / "configs" / "exp5.toml", EXP5_TINY).erg["dsm"])
+    planted = {"contact_robot_moving": [[1, 0, 0], [1, 1, 0]], "first_contact_robot_moving": [[0, 0, 0], [1, 0, 0]],
+               "contact_energy_ratio_max": [[0.0, 0.0, 2.0], [0.0, 1.0, 0.0]], "contact_count": [[1, 0, 1], [1, 1, 1]],
+               static[0]: [[0.0, 0.1, 0.0], [0.0, 0.0, 0.0]], static[-1]: [[0.0, 0.0, 0.0], [0.3, 0.0, 0.2]]}
     path = tmp_path / "p.toml"
     path.write_text(PROBLEM.format(base=ROOT / "configs" / "exp5.toml", method=method))
-    res = tune.run(tune.load(path), tmp_path / "out", quiet=True)
+    calls, real = [], evaluate.evaluate
+
+    def spy(*a, **k):
+        m = {key: np.array(v) for key, v in real(*a, **k).items()}
+        if len(calls) == 2:  # after the two generations: the validation (base, tuned) x 3 people
+            for key, v in planted.items():
+                m[key] = m[key] + np.asarray(v, m[key].dtype)
+        calls.append(m)
+        return m
+
+    with monkeypatch.context() as mp:
+        mp.setattr(evaluate, "evaluate", spy)
+        res = tune.run(tune.load(path), tmp_path / "out", quiet=True)
+    assert len(calls) == 2 + 1, "two generations, then the validation"
+    m = calls[-1]
+    harms = {"robot_moving_contact": m["contact_robot_moving"] > 0,
+             "robot_moving_first_contact": m["first_contact_robot_moving"] > 0,
+             "energy_over_limit": m["contact_energy_ratio_max"] > 1.0, "contact": m["contact_count"] > 0,
+             "static_violation": np.any([m[key] > 0 for key in static], axis=0)}
+    for i, label in enumerate(("base", "tuned")):
+        got = res["validation"][label]
+        for name, h in harms.items():
+            k, n = int(h[i].sum()), h.shape[1]
+            assert (got[name]["count"], got[name]["n"], got[name]["rate"]) == (k, 3, k / 3), (label, name, got[name])
+            np.testing.assert_allclose(got[name]["ci95"], _clopper_pearson(k, n), rtol=0, atol=1e-12,
+                                       err_msg=f"{label} {name}")
+        assert got["objective_mean"] == pytest.approx(np.mean(m["tracking_error_integral"][i]), rel=1e-12, abs=1e-15)
+        assert got["min_distance_mean"] == pytest.approx(np.mean(m["min_distance"][i]), rel=1e-12)
+    assert [int(harms[k][0].sum()) for k in harms] != [int(harms[k][1].sum()) for k in harms]
     cands = pq.read_table(tmp_path / "out" / "candidates.parquet").to_pydict()
     assert len(cands["candidate"]) == 8 and set(cands["generation"]) == {0, 1}
     best = res["best_on_training"]
@@ -95,8 +147,6 @@ def test_a_tiny_tuning_run_writes_everything_and_validates_on_unseen_motions(tmp
     assert set(val) == {"validated_on", "plant", "base", "tuned", "improvement"} and val["plant"] == "jax" and val["tuned"]["parameters"]["erg.kappa_s"] == best["erg.kappa_s"]
     # measured on the 3 validation motions, not on the 2 it was chosen on
     assert val["tuned"]["contact"]["n"] == 3 and val["tuned"]["objective_n"] == 3
-    first, every = val["tuned"]["robot_moving_first_contact"], val["tuned"]["robot_moving_contact"]
-    assert first["n"] == 3 and first["count"] <= every["count"]
     assert val["tuned"]["objective_mean"] != pytest.approx(best["objective"], rel=1e-9)
     tuned = export.load(tmp_path / "out" / "tuned.toml")
     assert tuned.erg["kappa_s"] == pytest.approx(best["erg.kappa_s"])
@@ -384,23 +434,66 @@ race_start = 4
 """
 
 
-def test_a_racing_tuner_bounds_its_rates_and_counts_its_rollouts(tmp_path):
+def test_a_racing_tuner_bounds_its_rates_and_counts_its_rollouts(tmp_path, monkeypatch):
     """The race's record against candidates.parquet: each candidate's scenarios and exact upper
-    bounds (Clopper–Pearson one-sided 95 % of its harms), the winner certified (every bound within
-    its maximum), the rollouts spent at most the exhaustive ones."""
-    from erg_jax.batch import stats
+    bounds (Clopper–Pearson one-sided 95 %) recomputed by hand from the per-scenario metrics the
+    race was given (its harms counted here, the bounds from scipy's beta), the winner certified
+    (every bound within its maximum), the rollouts spent at most the exhaustive ones. The tiny
+    problem's people never reach the robot in 0.6 s, so harms of each kind are planted in the
+    metrics the race is given. Fails on a non-finite rollout not counted as a static harm
+    (racing.rates_of) and on the robot-moving harm read from first_contact_robot_moving where the
+    problem counts every onset."""
+    from scipy import stats as sp
+
+    from erg_jax import config
+    from erg_jax.batch.limits import guarded
+    from erg_jax.batch.search import racing
 
     path = tmp_path / "p.toml"
     path.write_text(RACING.format(base=ROOT / "configs" / "exp5.toml"))
     pb = tune.load(path)
     assert pb.racing and pb.rates(["violation_torque"]).max_robot_moving == 0.5
+    blocks, real_race = [], racing.race
+
+    static = guarded(config.load(ROOT / "configs" / "exp5.toml", EXP5_TINY).erg["dsm"])
+    # (race candidate, scenario) → the harm planted there: the people never reach the robot in 0.6 s
+    planted = {(0, 1): ("contact_robot_moving", 1), (1, 2): ("contact_energy_ratio_max", 2.0),
+               (1, 5): (static[0], 0.1), (2, 0): ("contact_robot_moving", 1), (2, 3): ("contact_robot_moving", 2),
+               (3, 6): ("nonfinite", True)}
+
+    def spied(n, scenarios, evaluate, *a, **k):  # what each candidate's scenarios gave, block by block
+        def recorded(cands, lo, hi):
+            m = {key: np.array(v) for key, v in evaluate(cands, lo, hi).items()}
+            for (c, sc), (key, value) in planted.items():
+                if c in cands and lo <= sc < hi:
+                    m[key][list(cands).index(c), sc - lo] = value
+            blocks.append((list(cands), lo, hi, m))
+            return m
+        return real_race(n, scenarios, recorded, *a, **k)
+
+    monkeypatch.setattr(racing, "race", spied)
     res = tune.run(pb, tmp_path / "out", quiet=True)
     race = res["racing"]
     cands = pq.read_table(tmp_path / "out" / "candidates.parquet").to_pydict()
     assert race["rollouts"] == sum(int(s) for s in cands["scenarios_seen"]) <= race["exhaustive_rollouts"] == 4 * 8
-    for i in range(4):
-        n = int(cands["scenarios_seen"][i])
-        assert cands["robot_moving_upper95"][i] >= stats.one_sided(0, n)[1] - 1e-12
+    allowed = [i for i in range(4) if not cands["rejected"][i]]
+    counted = 0
+    for j, i in enumerate(allowed):
+        rows = sorted(((lo, hi, {key: v[c.index(j)] for key, v in m.items()}) for c, lo, hi, m in blocks if j in c),
+                      key=lambda r: r[0])
+        assert [lo for lo, _, _ in rows] == [0] + [hi for _, hi, _ in rows[:-1]], "contiguous from scenario 0"
+        n = rows[-1][1]
+        assert int(cands["scenarios_seen"][i]) == n
+        m = {key: np.concatenate([r[2][key] for r in rows]) for key in rows[0][2]}
+        harms = {"robot_moving": m["contact_robot_moving"] > 0, "energy": m["contact_energy_ratio_max"] > 1.0,
+                 "static": m["nonfinite"].astype(bool) | np.any([m[key] > 0 for key in static], axis=0)}
+        for name, h in harms.items():
+            k = int(h.sum())
+            counted += k
+            want = 1.0 if k == n else float(sp.beta.ppf(0.95, k + 1, n - k))
+            assert cands[f"{name}_upper95"][i] == pytest.approx(want, abs=1e-12), (i, name, k, n)
+        assert cands["min_distance_mean"][i] == pytest.approx(np.mean(m["min_distance"]), rel=1e-12)
+    assert counted >= 4, "the bounds must be checked where the counts are not 0"
     best = res["best_on_training"]
     assert best["feasible"] and best["scenarios_seen"] == 8
     assert best["robot_moving_upper95"] <= 0.5 and best["static_upper95"] <= 0.5
