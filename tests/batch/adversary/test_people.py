@@ -131,7 +131,8 @@ def test_plain_monte_carlo_estimate_is_the_falsifiers_random_rate(random_run, tm
     assert r["events"]["static"]["count"] == int(np.sum(people.harmed(
         {k: np.asarray(v) for k, v in a.items()}, "static", limits.guarded(config.load(EXP5, EXP5_TINY).erg["dsm"]))))
     first = r["events"]["robot_moving_first_contact"]  # the plant-independent count, from the table's own column
-    assert first["count"] == int(np.sum(np.asarray(a["first_contact_robot_moving"]) > 0)) <= rm["count"]
+    assert first["count"] == int(np.sum(np.asarray(a["first_contact_robot_moving"]) > 0))
+    assert rm["count"] == int(np.sum(np.asarray(a["contact_robot_moving"]) > 0))  # every onset: its own column
     assert r["plant"] == "jax"
     x = np.asarray(a["tracking_error_integral"])
     assert r["performance"]["tracking_error_integral"]["mean"] == pytest.approx(x.mean(), rel=1e-12)
