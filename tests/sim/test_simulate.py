@@ -36,6 +36,38 @@ def _run(name: str, overrides: tuple = PAPER_GEOMETRY):
 VIOLATION_KEYS = [k for k in simulate.VIOLATIONS]
 
 
+def _wall_at_1khz(ex, rec, wall: int = 0) -> np.ndarray:
+    """Reference, MuJoCo C: the closed loop replayed at the plant rate (PD+g on MuJoCo's own
+    dynamics, q_v held over each ERG period as the record says it was applied, the plant's
+    friction), and the signed distance of the true robot's link capsules to ``wall`` at the state
+    of every plant step (link origins and the flange from MuJoCo's kinematics; a point's radius the
+    larger of its two links'): (T · substeps,) m. Checked to replay the rollout's q at the updates."""
+    import mujoco
+
+    from erg_jax.law import robot, settings
+    from mj_reference import pd_closed_loop
+
+    rc = settings.robot_config(ex.config.plant["robot"])
+    m = robot.load_mjmodel(rc, ex.config.plant["dt"])
+    sub = ex.shape.substeps
+    q_v = np.asarray(rec.q_v)
+    qs = pd_closed_loop(m, np.asarray(ex.world.q0), q_v, np.asarray(ex.config.pd["kp"]), np.asarray(ex.config.pd["kd"]),
+                        q_v.shape[0] * sub, friction_scale=rc.friction_scale, substeps=sub)[:-1]
+    np.testing.assert_allclose(qs[::sub], np.asarray(rec.q), rtol=0, atol=1e-8, err_msg="the replay's q at the updates")
+    d = mujoco.MjData(m)
+    bodies = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"link{i}") for i in range(1, 8)]
+    flange = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "flange")
+    pts = []
+    for q in qs:
+        d.qpos[:] = q
+        mujoco.mj_kinematics(m, d)
+        pts.append(np.concatenate([d.xpos[bodies], d.site_xpos[[flange]]]))
+    radii = np.asarray(ex.world.plant.link_radii)
+    point_r = np.concatenate([radii[:1], np.maximum(radii[:-1], radii[1:]), radii[-1:]])
+    c, off = np.asarray(ex.world.obstacles.wall_normal[wall]), float(ex.world.obstacles.wall_offset[wall])
+    return np.min(off - np.asarray(pts) @ c - point_r[None], axis=1)
+
+
 @pytest.mark.paper
 def test_exp1_reaches_every_reference_safely():
     _, rec, m = _run("exp1")
@@ -54,13 +86,19 @@ def test_exp2_without_wall_dsm_transient_overshoots_the_applied_reference():
     wall: the closest approach is ~5.6 cm at t ≈ 4.2 s while q_v itself stays
     ~13 cm away (README, "Exp 2"). What the paper's point rests on does hold:
     the arm's transient overshoots q_v towards the wall by several cm, which
-    nothing in the navigation field accounts for."""
+    nothing in the navigation field accounts for. The closest approach is MuJoCo C's
+    replay at 1 kHz (to 1e-9 m: a minimum of the update instants alone is 3.4 µm off)."""
     ex, rec, m = _run("exp2")
     wall = np.asarray(rec.wall_dist[:, 0])
     c, d = ex.world.obstacles.wall_normal[0], ex.world.obstacles.wall_offset[0]
     wall_qv = np.asarray(jax.vmap(lambda qv: jnp.min(d - dynamics.points(ex.params.model, qv) @ c))(rec.q_v))
     assert wall.min() < wall_qv.min() - 0.05, (wall.min(), wall_qv.min())
-    assert m["violation_wall"] == pytest.approx(max(0.0, -wall.min()), abs=2e-3)
+    # the closest approach as MuJoCo C replays it at 1 kHz: ~5.6 cm at t ≈ 4.2 s, no crossing
+    ref = _wall_at_1khz(ex, rec)
+    t_min = np.argmin(ref) * ex.config.plant["dt"]
+    assert 0.05 < ref.min() < 0.06 and 4.0 < t_min < 4.4, (ref.min(), t_min)
+    np.testing.assert_allclose(m["min_wall_distance"], ref.min(), rtol=0, atol=1e-9, err_msg="min_wall_distance")
+    assert m["violation_wall"] == 0.0
 
 
 @pytest.mark.paper
@@ -77,7 +115,10 @@ def test_the_true_geometry_judges_and_does_not_act():
     """Exp 3 with the physical link capsules (the default): the same trajectory as with the
     paper's points (the JAX plant has no contact, the controller assumes 0 either way), but
     the distances are the capsules' (brute force here), so the thick arm is found inside the
-    wall the point-robot never crosses."""
+    wall the point-robot never crosses. Its 1 kHz minimum against MuJoCo C's replay of every
+    plant step, which dips 20 µm below the 100 Hz rows: fails on a minimum of the update
+    instants alone (``wall_min=wall_j[0]`` in rollout.rollout), which the 100 Hz rows'
+    ``min <= their minimum`` check could not see."""
     ex0, rec0, m0 = _run("exp3")
     ex, rec, m = _run("exp3", ())
     np.testing.assert_array_equal(np.asarray(rec.q), np.asarray(rec0.q))
@@ -89,7 +130,11 @@ def test_the_true_geometry_judges_and_does_not_act():
     want = np.min(d - pts @ c - point_r[None], axis=1)
     np.testing.assert_allclose(np.asarray(rec.wall_dist[:, 0]), want, atol=1e-12)
     assert m0["violation_wall"] == 0.0 and m["violation_wall"] > 0.01, (m0["violation_wall"], m["violation_wall"])
-    assert m["min_wall_distance"] <= want.min() + 1e-12  # the 1 kHz minimum is no larger than the 100 Hz one
+    # the 1 kHz minimum against MuJoCo C's replay at every plant step (the record's 100 Hz rows are a tenth of them)
+    ref = _wall_at_1khz(ex, rec)
+    np.testing.assert_allclose(m["min_wall_distance"], ref.min(), rtol=0, atol=1e-9, err_msg="min_wall_distance")
+    assert m["violation_wall"] == pytest.approx(-ref.min(), abs=1e-9)
+    assert ref.min() < want.min() - 1e-5, "the 1 kHz minimum falls between two updates here (by 20 µm)"
 
 
 def test_vmapped_parameter_batch_equals_loop_of_single_rollouts():
@@ -116,28 +161,30 @@ def test_vmapped_parameter_batch_equals_loop_of_single_rollouts():
     assert np.abs(q_end[0] - q_end[2]).max() > 1e-3, "different parameters must give different rollouts"
 
 
-PAPER_SETTINGS_REASON = (
-    "measured: with the paper's horizon (100 x 2 ms) and E_term = 12 J, 1 of these 12 seeded "
-    "scenarios crosses its wall by 5.3 mm at t = 2.74 s: q_v is held 20 cm from the wall from "
-    "t = 2.50 s (Delta = 0), but the arm's transient already carries it 20 cm towards the wall. The "
-    "0.2 s prediction sees the crossing too late and the terminal set V <= 12 J is not inside the "
-    "wall constraint. Same scenarios, the certified terminal set: no violation (measured also: a 0.4 s "
-    "horizon, E_term = 3 J)."
-)
+#: The paper's settings are not safe on these scenarios, measured: with its horizon (100 x 2 ms) and
+#: E_term = 12 J, scenario 9 of the 12 crosses its wall by 5.28 mm at t = 2.73 s: q_v is held 20 cm
+#: from the wall from t = 2.50 s (Delta = 0), but the arm's transient already carries it 20 cm towards
+#: the wall. The 0.2 s prediction sees the crossing too late and the terminal set V <= 12 J is not
+#: inside the wall constraint. The same scenarios with the certified terminal set: no violation
+#: (measured also: a 0.4 s horizon, E_term = 3 J). (scenario: {class: m}, to 0.1 mm)
+PAPER_SETTINGS_VIOLATE = {9: {"violation_wall": 5.28e-3}}
 
 
 @pytest.mark.parametrize(
-    "overrides",
+    "overrides,violations",
     [
-        pytest.param((), id="paper", marks=pytest.mark.xfail(strict=True, reason=PAPER_SETTINGS_REASON)),
+        pytest.param((), PAPER_SETTINGS_VIOLATE, id="paper"),
         # the certified terminal set (law/certificate.py) is inside every guarded constraint (with the
         # paper's h·κ^τ·K_P = 1.08 and no step check: the step check's cost is measured by the falsifier)
-        pytest.param(("erg.terminal='certified'",), id="certified"),
+        pytest.param(("erg.terminal='certified'",), {}, id="certified"),
     ],
 )
-def test_static_safety_random_references_and_walls(overrides):
-    """Seeded random joint references and walls, every constraint class on:
-    zero violations of the plant's trajectory (vmapped over scenarios)."""
+def test_static_safety_random_references_and_walls(overrides, violations):
+    """Seeded random joint references and walls, every constraint class on: the violations of the
+    plant's trajectory (vmapped over scenarios) are exactly those measured, none with the
+    certified terminal set, the paper's one wall crossing with its (PAPER_SETTINGS_VIOLATE). Was a
+    strict xfail of "no violation" for the paper's settings, which any exception (a crash, a
+    typo in an override) passed as the expected failure, and any failed precondition too."""
     n = 12
     rng = np.random.default_rng(2026)
     # certified without the step check is this case's point (the step check's cost is the falsifier's): the
@@ -179,8 +226,13 @@ def test_static_safety_random_references_and_walls(overrides):
     worst = np.asarray(rec.violation).max(axis=1)  # (n, 7)
     moved = np.abs(np.asarray(rec.q[:, -1]) - q0).max(axis=1)
     assert (moved > 0.05).sum() >= n // 2, "most references must make the arm move"
-    bad = {simulate.VIOLATIONS[j]: float(worst[:, j].max()) for j in range(7) if worst[:, j].max() > 1e-6}
-    assert not bad, f"violations over {n} random scenarios: {bad}"
+    bad = {int(i): {simulate.VIOLATIONS[j]: float(worst[i, j]) for j in range(7) if worst[i, j] > 1e-6}
+           for i in range(n) if worst[i].max() > 1e-6}
+    assert {i: set(v) for i, v in bad.items()} == {i: set(v) for i, v in violations.items()}, \
+        f"violations over {n} random scenarios: {bad}"
+    for i, v in violations.items():
+        for k, depth in v.items():
+            assert bad[i][k] == pytest.approx(depth, abs=1e-4), (i, k, bad[i][k])
     assert not bool(np.asarray(rec.nonfinite).any())
 
 
