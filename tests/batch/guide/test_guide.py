@@ -25,11 +25,14 @@ from paths import REPO
 
 CONFIG = REPO / "configs" / "guide" / "tiny.toml"
 S = 2
+# The candidates in an order that puts every step's choice after its first candidate (measured:
+# pd 3 of 6, every other step 1 of 2), so that a step choosing its first candidate whatever it
+# measured fails here (test_no_step_chooses_its_first_candidate_here).
 TINY = guide_budget.Budget("tiny", duration=0.5, people=S, fast_people=S, worlds=0, draws=S, validation_people=S,
                     validation_draws=S, chunk=S, batch=2, latency_repeats=0, pd_step=0.2, pd_duration=0.8,
-                    pd_scales=(0.5, 1.0, 2.0), horizons=((10, 0.002), (10, 0.004)), etas=(0.005, 0.05),
-                    eta_obstacles=(1e-4, 1e-2), kappa_scales=(1.0, 3.0), e_terms=(0.5, 12.0), zetas=(0.3, 0.5),
-                    deltas=(0.01, 0.03))
+                    pd_scales=(0.5, 1.0, 2.0), horizons=((10, 0.004), (10, 0.002)), etas=(0.005, 0.05),
+                    eta_obstacles=(1e-2, 1e-4), kappa_scales=(1.0, 3.0), e_terms=(0.5, 12.0), zetas=(0.5, 0.3),
+                    deltas=(0.03, 0.01))
 INTERRUPT_AT = 4  # "kappa"
 
 
@@ -104,6 +107,15 @@ def _feasible(m, dsm):
     static = sum(int(np.sum(m[k] > 0)) for k in guarded(dsm))
     return static == 0 and not m["nonfinite"].any() and not (m["contact_robot_moving"] > 0).any() \
         and not (m["contact_energy_ratio_max"] > 1.0).any()
+
+
+def _excess(m, dsm):
+    """The constraint excess as ``erg-jax tune`` counts it, written out: each scenario's violated
+    guarded class and each non-finite rollout count 1, the rates of robot-moving contacts and of
+    onsets over the energy limit (none allowed) add their value."""
+    static = sum(int(np.sum(m[k] > 0)) for k in guarded(dsm))
+    return (static + int(np.sum(m["nonfinite"])) + float(np.mean(m["contact_robot_moving"] > 0))
+            + float(np.mean(m["contact_energy_ratio_max"] > 1.0)))
 
 
 def _step(state, name):
@@ -218,10 +230,121 @@ def test_margin_steps_pick_the_brute_force_choice(guided, name):
     if name == "zeta":
         feas = [i for i in feas if values[i] <= ctx.sensing_range]
         want = min(feas, key=lambda i: (res[i][1], values[i])) if feas else int(np.argmax(values))
-        assert r["index"] == want, (res, r["reason"])
-    else:
-        if feas:
-            assert r["index"] == min(feas, key=lambda i: values[i]), (res, r["reason"])
+    elif feas:  # the smallest feasible δ
+        want = min(feas, key=lambda i: values[i])
+    else:  # none feasible: the least excess, then the largest δ
+        excess = [_excess(_plain(sc, fixed, c), ctx.cfg.erg["dsm"]) for c in r["candidates"]]
+        want = min(range(len(values)), key=lambda i: (excess[i], -values[i]))
+    assert r["index"] == want, (res, r["reason"])
+
+
+def test_no_step_chooses_its_first_candidate_here(guided):
+    """The tiny budget's candidates are ordered so that every step's brute-force choice is not its
+    first candidate: the step tests above then fail on a step that takes its first candidate
+    whatever it measured (``i = 0`` in procedure.run, or a rule returning its first feasible
+    candidate unsorted), which they could not see while most choices were the first."""
+    state = guided["state"]
+    assert all(state["steps"][s.name]["index"] != 0 for s in guide_steps.STEPS), \
+        {s.name: state["steps"][s.name]["index"] for s in guide_steps.STEPS}
+
+
+def test_every_selection_rule_picks_what_the_rule_written_out_picks_on_random_tables():
+    """Each step's rule (steps.pd_rule ... steps.smallest_feasible) on 400 random tables of 1-6
+    candidates (ties, none feasible, NaN objectives, a choice at any position) against the rule
+    written out again. Fails on a rule that returns its first feasible candidate in the order
+    given rather than by value (``idx[0]`` unsorted in smallest_feasible), on a fallback taking the
+    smallest instead of the largest (best_feasible, smallest_quiet), and on a tie broken the other
+    way (horizon_rule's shortest horizon)."""
+    rng = np.random.default_rng(0)
+    picked = {name: set() for name in ("pd", "horizon", "quiet", "kappa", "eterm", "best", "smallest")}
+    for trial in range(400):
+        n = int(rng.integers(1, 7))
+        values = rng.permutation(np.round(rng.uniform(0.01, 1.0, 32), 3))[:n]  # distinct, in random order
+        feasible = rng.random(n) < (0.0 if trial % 7 == 0 else 0.6)
+        objective = rng.choice([0.1, 0.2, 0.2, 0.5, np.nan], n) * (1 + 0.001 * rng.integers(0, 3, n))
+
+        # step 1: feasible = settles, overshoot ≤ MAX_OVERSHOOT, finite; the non-dominated (time, stiffness)
+        # front; the least w·T̂ + (1 − w)·k̂ over the front, each scaled to [0, 1] over it
+        t = np.where(feasible, rng.choice([0.2, 0.3, 0.3, 0.5], n), np.where(rng.random(n) < 0.5, np.inf, 0.4))
+        k = rng.choice([100.0, 200.0, 200.0, 400.0], n)
+        over = np.where(rng.random(n) < 0.8, 0.01, 1.0) * rng.random(n)
+        fin = rng.random(n) < 0.9
+        w = float(rng.choice([0.0, 0.5, 1.0]))
+        table = {"settling_s": t.tolist(), "stiffness_n_per_m": k.tolist(), "overshoot": over.tolist(),
+                 "finite": fin.tolist(), "kp_scale": values.tolist()}
+        ok = [i for i in range(n) if np.isfinite(t[i]) and over[i] <= guide_steps.MAX_OVERSHOOT and fin[i]]
+        if not ok:
+            want = int(np.argmin(over))
+        else:
+            front = [i for i in ok if not any(t[j] <= t[i] and k[j] <= k[i] and (t[j], k[j]) != (t[i], k[i]) for j in ok)]
+            sc = lambda x: (x - x.min()) / (x.max() - x.min()) if x.max() > x.min() else 0 * x  # noqa: E731
+            score = w * sc(t[front]) + (1 - w) * sc(k[front])
+            want = front[int(np.argmin(score))]
+        assert guide_steps.pd_rule(table, w)[0] == want, (trial, table, w)
+        picked["pd"].add(want)
+
+        # step 2: within the budget and free of violations; the fewest (robot-moving, all) fast contacts; the
+        # shortest horizon of those (then the fewest samples); none feasible: the fewest violations
+        n_pred = rng.choice([10, 20, 40], n)
+        dt = rng.choice([0.002, 0.004], n)
+        lat = [None if rng.random() < 0.2 else float(x) for x in rng.choice([1.0, 3.0], n)]
+        budget = None if trial % 5 == 0 else 2.0
+        table = {"n_pred": n_pred.tolist(), "dt_pred": dt.tolist(), "horizon_s": (n_pred * dt).tolist(),
+                 "latency_p50_ms": lat, "world_violations": rng.choice([0, 0, 1, 2], n).tolist(),
+                 "nonfinite": rng.choice([0, 0, 0, 1], n).tolist(), "fast_robot_moving": rng.choice([0, 1], n).tolist(),
+                 "fast_contacts": rng.choice([0, 1, 2], n).tolist(), "worlds": [4] * n, "fast_people": [8] * n}
+        rt = [budget is None or lat[i] is None or lat[i] <= budget for i in range(n)]
+        ok = [i for i in range(n) if rt[i] and table["world_violations"][i] == 0 and table["nonfinite"][i] == 0]
+        if not ok:
+            want = sorted(range(n), key=lambda i: (table["world_violations"][i] + table["nonfinite"][i], not rt[i],
+                                                   table["horizon_s"][i], i))[0]
+        else:
+            best = min((table["fast_robot_moving"][i], table["fast_contacts"][i]) for i in ok)
+            ties = [i for i in ok if (table["fast_robot_moving"][i], table["fast_contacts"][i]) == best]
+            want = sorted(ties, key=lambda i: (table["horizon_s"][i], table["n_pred"][i], i))[0]
+        assert guide_steps.horizon_rule(table, budget)[0] == want, (trial, table, budget)
+        picked["horizon"].add(want)
+
+        # steps 3-4: the smallest value that does not chatter (and converges, and stays finite); else the largest
+        chatter = rng.choice([0.1, 0.4, 0.6, 0.9], n)
+        converge = np.where(rng.random(n) < 0.8, 1.0, np.inf)
+        nonfinite = rng.choice([0, 0, 0, 1], n)
+        quiet = [i for i in np.argsort(values) if chatter[i] <= guide_steps.CHATTER_MAX and np.isfinite(converge[i])
+                 and nonfinite[i] == 0]
+        want = int(quiet[0]) if quiet else int(np.argmax(values))
+        assert guide_steps.smallest_quiet(values, chatter, converge, nonfinite)[0] == want, trial
+        picked["quiet"].add(want)
+
+        # step 5: the smallest feasible scale within NO_FURTHER_GAIN of the best feasible objective; else the smallest
+        ok = [i for i in range(n) if feasible[i] and np.isfinite(objective[i])]
+        if ok:
+            best = min(objective[i] for i in ok)
+            want = min((i for i in ok if objective[i] <= best + guide_steps.NO_FURTHER_GAIN * abs(best)),
+                       key=lambda i: values[i])
+        else:
+            want = int(np.argmin(values))
+        assert guide_steps.kappa_rule(values, feasible, objective)[0] == want, trial
+        picked["kappa"].add(want)
+
+        # step 6: increasing E_term, the largest before the first that reaches a fail-safe limit; else the smallest
+        hits = rng.choice([0, 0, 0, 1, 2], n)
+        below = [i for i in range(n) if all(hits[j] == 0 for j in range(n) if values[j] <= values[i])]
+        want = max(below, key=lambda i: values[i]) if below else int(np.argmin(values))
+        assert guide_steps.eterm_rule(values, hits)[0] == want, trial
+        picked["eterm"].add(want)
+
+        # step 7: the feasible one of least objective (ties: the smaller value); else the largest
+        want = min(ok, key=lambda i: (objective[i], values[i])) if ok else int(np.argmax(values))
+        assert guide_steps.best_feasible(values, feasible, objective)[0] == want, trial
+        picked["best"].add(want)
+
+        # step 8: the smallest feasible value; else the least excess, then the largest value
+        excess = rng.choice([0.25, 1.0, 1.0, 3.0], n)
+        want = (min((i for i in range(n) if feasible[i]), key=lambda i: values[i]) if feasible.any()
+                else min(range(n), key=lambda i: (excess[i], -values[i])))
+        assert guide_steps.smallest_feasible(values, feasible, excess)[0] == want, trial
+        picked["smallest"].add(want)
+    assert all(len(v) >= 4 for v in picked.values()), "every rule's choice must fall at many positions"
 
 
 @pytest.mark.subprocess
@@ -273,3 +396,4 @@ def test_bad_input_is_named_before_anything_compiles(tmp_path):
             cli._cmd_guide(argparse.Namespace(**{**base, key: value}))
         assert str(e.value).startswith(msg), str(e.value)
     assert not (tmp_path / "g").exists()
+
