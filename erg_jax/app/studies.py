@@ -417,12 +417,8 @@ def certification(people: int = 16, seed: int = 5001, variants: dict | None = No
     name), kept where their overrides are the variant's; ``on_variant(table)`` is called after
     each variant (the CLI saves there, so an interrupted study loses one variant at most).
     """
-    import warnings
-
     from erg_jax import config as config_lib
-    from erg_jax.batch import evaluate, stats
-    from erg_jax.errors import ErgJaxWarning
-    from erg_jax.sim import metrics, rollout as simulate
+    from erg_jax.sim import rollout as simulate
 
     variants = CERTIFICATION_VARIANTS if variants is None else variants
     out = {"question": "What do the certified terminal set, the step check and the sample margin cost in "
@@ -435,37 +431,50 @@ def certification(people: int = 16, seed: int = 5001, variants: dict | None = No
         if done and name in done and done[name].get("overrides") == list(over):
             out["variants"][name] = done[name]
             continue
-        row = {"overrides": list(over)}
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", ErgJaxWarning)  # the certified-without-check warning is the point here
-            cfgs = {e: config_lib.load(f"configs/{e}.toml", ["plant.backend=jax", *(windows if e == "exp1" else []),
-                                                              *over]) for e in ("exp1", "exp3", "exp6")}
-        for e in ("exp1", "exp3"):
-            ex = config_lib.build(cfgs[e], backend="jax")
-            rec = run(ex.params, ex.world, jax.random.key(0), ex.shape)
-            m = metrics.to_json(metrics.summarize(rec, ex.ref_start, cfgs[e].metrics["target_tolerance"], ex.t_erg,
-                                                  ex.body_mass, ex.energy_limit, cfgs[e].metrics["moving_threshold"]))
-            worst = {k: m[k] for k in m if k.startswith("violation_") and m[k] > 0}
-            if e == "exp1":
-                row["exp1"] = {"time_to_target_s": m["time_to_target"], "violations": worst,
-                               "tracking_error_integral": m["tracking_error_integral"], "nonfinite": m["nonfinite"]}
-            else:
-                q_v, q_r = np.asarray(rec.q_v), np.asarray(rec.q_r)
-                gaps = [float(np.linalg.norm(q_v[b] - q_r[b])) for _, b in _segments(ex.ref_start, q_v.shape[0])]
-                row["exp3"] = {"reference_gap_rad": gaps, "min_wall_distance_m": float(np.asarray(rec.wall_min).min()),
-                               "violations": worst, "nonfinite": m["nonfinite"]}
-        ex = config_lib.build(cfgs["exp6"], backend="jax")
-        ex, tracks, keys = config_lib.sample_people(ex, {"count": people, "seed": seed,
-                                                         "weights": [0.5, 0.2, 0.15, 0.15]})
-        params = jax.tree.map(lambda x: x[None], ex.params)
-        res = evaluate.evaluate(ex, params, tracks, keys, chunk=min(people, 16))
-        track = np.asarray(res["tracking_error_integral"])[0]
-        contact = np.asarray(res["contact_time"])[0] > 0
-        row["exp6"] = {"tracking_error_integral": stats.mean(track), "contact": stats.rate(int(contact.sum()), people),
-                       "nonfinite": stats.rate(int(np.asarray(res["nonfinite"])[0].sum()), people),
-                       "violations": {k: float(np.asarray(v).max()) for k, v in res.items()
-                                      if k.startswith("violation_") and float(np.asarray(v).max()) > 0}}
-        out["variants"][name] = row
+        out["variants"][name] = _certification_row(over, windows, people, seed, run)
         if on_variant is not None:
             on_variant(out)
     return out
+
+
+def _certification_row(over, windows: list, people: int, seed: int, run) -> dict:
+    """One variant of :func:`certification` (its overrides ``over``) measured: its row. ``run``:
+    the jitted rollout the variants share."""
+    import warnings
+
+    from erg_jax import config as config_lib
+    from erg_jax.batch import evaluate, stats
+    from erg_jax.errors import ErgJaxWarning
+    from erg_jax.sim import metrics
+
+    row = {"overrides": list(over)}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ErgJaxWarning)  # the certified-without-check warning is the point here
+        cfgs = {e: config_lib.load(f"configs/{e}.toml", ["plant.backend=jax", *(windows if e == "exp1" else []),
+                                                          *over]) for e in ("exp1", "exp3", "exp6")}
+    for e in ("exp1", "exp3"):
+        ex = config_lib.build(cfgs[e], backend="jax")
+        rec = run(ex.params, ex.world, jax.random.key(0), ex.shape)
+        m = metrics.to_json(metrics.summarize(rec, ex.ref_start, cfgs[e].metrics["target_tolerance"], ex.t_erg,
+                                              ex.body_mass, ex.energy_limit, cfgs[e].metrics["moving_threshold"]))
+        worst = {k: m[k] for k in m if k.startswith("violation_") and m[k] > 0}
+        if e == "exp1":
+            row["exp1"] = {"time_to_target_s": m["time_to_target"], "violations": worst,
+                           "tracking_error_integral": m["tracking_error_integral"], "nonfinite": m["nonfinite"]}
+        else:
+            q_v, q_r = np.asarray(rec.q_v), np.asarray(rec.q_r)
+            gaps = [float(np.linalg.norm(q_v[b] - q_r[b])) for _, b in _segments(ex.ref_start, q_v.shape[0])]
+            row["exp3"] = {"reference_gap_rad": gaps, "min_wall_distance_m": float(np.asarray(rec.wall_min).min()),
+                           "violations": worst, "nonfinite": m["nonfinite"]}
+    ex = config_lib.build(cfgs["exp6"], backend="jax")
+    ex, tracks, keys = config_lib.sample_people(ex, {"count": people, "seed": seed,
+                                                     "weights": [0.5, 0.2, 0.15, 0.15]})
+    params = jax.tree.map(lambda x: x[None], ex.params)
+    res = evaluate.evaluate(ex, params, tracks, keys, chunk=min(people, 16))
+    track = np.asarray(res["tracking_error_integral"])[0]
+    contact = np.asarray(res["contact_time"])[0] > 0
+    row["exp6"] = {"tracking_error_integral": stats.mean(track), "contact": stats.rate(int(contact.sum()), people),
+                   "nonfinite": stats.rate(int(np.asarray(res["nonfinite"])[0].sum()), people),
+                   "violations": {k: float(np.asarray(v).max()) for k, v in res.items()
+                                  if k.startswith("violation_") and float(np.asarray(v).max()) > 0}}
+    return row

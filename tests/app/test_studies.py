@@ -161,58 +161,49 @@ def test_horizon_variants_load_on_every_experiment_and_exp1_windows_hold_each_re
 
 
 def test_an_interrupted_certification_study_resumes_from_its_file(tmp_path, monkeypatch, capsys):
-    """The study saves after every variant; --resume keeps the rows measured (the real
-    studies.certification skips a kept row whose overrides are the variant's, and starts measuring
-    one whose overrides changed); an unfinished file is not overwritten without --resume."""
-    from erg_jax import config as config_lib
+    """The study saves after every variant; --resume keeps the rows measured (a kept row whose
+    overrides are the variant's is not measured again, one whose overrides changed is); an
+    unfinished file is not overwritten without --resume. Through the command line and the real
+    loop of studies.certification, only the measurement of a variant (studies._certification_row,
+    its rollouts) replaced by the published rows. Fails on a study that saves only at its end
+    (``on_variant`` after the loop: the interrupted file is empty), on a kept row measured again
+    and on a row kept though its overrides changed — none of which a stand-in loop could show."""
     from erg_jax.app import studies
 
     published = json.loads((REPO / "results" / "studies" /
                             "certification-n16-seed5001.json").read_text())
     rows = published["variants"]
     variants = {name: list(r["overrides"]) for name, r in list(rows.items())[:3]}
+    by_overrides = {json.dumps(r["overrides"]): r for r in rows.values()}
+    measured, stop = [], {"after": None}
+
+    def measure(over, windows, people, seed, run):  # a variant's rollouts: its published row
+        if len(measured) == stop["after"]:
+            raise KeyboardInterrupt
+        measured.append(list(over))
+        return by_overrides.get(json.dumps(list(over)), {"overrides": list(over)})
+
+    monkeypatch.setattr(studies, "_certification_row", measure)
     kept = studies.certification(people=16, variants=variants, done=rows, on_variant=lambda t: None)
-    assert kept["variants"] == {n: rows[n] for n in variants}  # nothing measured: every row kept
-
-    class Measuring(Exception):
-        pass
-
-    def loading(*a, **k):
-        raise Measuring(a)
-
+    assert kept["variants"] == {n: rows[n] for n in variants} and not measured  # every row kept
     first = next(iter(variants))
-    with monkeypatch.context() as m:  # a kept row of other overrides is measured again: its configs are loaded
-        m.setattr(config_lib, "load", loading)
-        with pytest.raises(Measuring):
-            studies.certification(people=16, variants={first: [*variants[first], "erg.eta=0.04"]}, done=rows)
+    changed = [*variants[first], "erg.eta=0.04"]
+    again = studies.certification(people=16, variants={first: changed}, done=rows)
+    assert measured == [changed] and again["variants"][first] == {"overrides": changed}  # measured again
+    measured.clear()
 
-    measured, stop = [], {"after": 1}
-
-    def measure(people, seed, variants, exp1_window, done, on_variant):  # the real loop over variants, rows read back
-        out = {"people": {"count": people, "seed": seed}, "exp1_window_s": exp1_window or 3.0, "variants": {}}
-        for name, over in variants.items():
-            if done and name in done:
-                out["variants"][name] = done[name]
-                continue
-            if len(measured) == stop["after"]:
-                raise KeyboardInterrupt
-            measured.append(name)
-            out["variants"][name] = rows[name]
-            on_variant(out)
-        return out
-
+    stop["after"] = 1
     monkeypatch.setitem(studies.VARIANT_SETS, "default", variants)
-    monkeypatch.setattr(studies, "certification", measure)
     args = ["study", "certification", "--n", "16", "--out", str(tmp_path)]
     with pytest.raises(KeyboardInterrupt):
         cli.main(args)
     path = tmp_path / "certification-n16-seed5001.json"
     partial = json.loads(path.read_text())
-    assert partial["complete"] is False and list(partial["variants"]) == list(variants)[:1]
+    assert partial["complete"] is False and partial["variants"] == {first: rows[first]}
     assert cli.main(args) == 2 and "--resume continues it" in capsys.readouterr().err
     stop["after"] = None
     assert cli.main([*args, "--resume"]) == 0
-    assert measured == list(variants)  # the first once, then the other two
+    assert measured == [variants[n] for n in variants]  # the first once, then the other two
     whole = json.loads(path.read_text())
     assert whole["complete"] is True and whole["variants"] == {n: rows[n] for n in variants}
     assert cli.main(["study", "certification", "--n", "8", "--out", str(tmp_path), "--resume"]) == 2
