@@ -113,7 +113,10 @@ def test_cmaes_people_search_stores_its_generations_and_resumes(tmp_path, monkey
 
 def test_plain_monte_carlo_estimate_is_the_falsifiers_random_rate(random_run, tmp_path):
     """estimate --method mc on the same points (seed, N) as the random falsifier: the same harms,
-    and the rate with its exact interval."""
+    and the rate with its exact interval; every harm's count as the table's own columns give it
+    (here 0 of 8: these people do not reach the robot in 0.6 s). Fails on a robot-moving harm
+    read off its score rather than its count (``moving_contact_margin < 0.3`` in people.harmed:
+    1 of 8), which the falsifier shares and ``first <= every`` passed."""
     out, f = random_run
     r = estimate.run(EXP5, EXP5_TINY, event="robot_moving_contact", method="mc", n=N, seed=3, mismatch="realistic",
                      mismatch_seed=7, chunk=4, out=tmp_path / "mc", quiet=True)
@@ -132,7 +135,8 @@ def test_plain_monte_carlo_estimate_is_the_falsifiers_random_rate(random_run, tm
         {k: np.asarray(v) for k, v in a.items()}, "static", limits.guarded(config.load(EXP5, EXP5_TINY).erg["dsm"]))))
     first = r["events"]["robot_moving_first_contact"]  # the plant-independent count, from the table's own column
     assert first["count"] == int(np.sum(np.asarray(a["first_contact_robot_moving"]) > 0))
-    assert rm["count"] == int(np.sum(np.asarray(a["contact_robot_moving"]) > 0))  # every onset: its own column
+    every = (np.asarray(a["contact_robot_moving"]) > 0) | np.asarray(a["nonfinite"], bool)  # its own column
+    assert rm["count"] == int(every.sum())
     assert r["plant"] == "jax"
     x = np.asarray(a["tracking_error_integral"])
     assert r["performance"]["tracking_error_integral"]["mean"] == pytest.approx(x.mean(), rel=1e-12)

@@ -51,12 +51,11 @@ def _exhaustive_winner(m):
 
 
 def test_racing_picks_the_exhaustive_winner_with_fewer_rollouts():
-    """The winner of an exhaustive evaluation, for fewer rollouts; every candidate's bounds
-    recomputed from the metrics of the scenarios it saw (counts by hand, scipy's beta). Fails on
-    bounds of a count that includes another candidate's or a scenario it never saw, on the wrong
-    n, on the two-sided level in a one-sided bound, and on a candidate put out as infeasible by its
-point rate rather than by its lower bound (``c / n > max`` in racing._judge: candidate 0 is out at
-1 harm in 32, the winner the same)."""
+    """The winner of an exhaustive evaluation, for fewer rollouts; every candidate's count, n and
+    bounds recomputed from the metrics of the scenarios it saw (counts by hand, scipy's beta).
+    Fails on a candidate put out as infeasible by its point rate rather than by its lower bound
+    (``c / n > max`` in racing._judge: candidate 0 is out at 1 harm in 32, the winner the same),
+    which the winner's clean record alone could not show."""
     calls = []
 
     def evaluate(cands, lo, hi):
