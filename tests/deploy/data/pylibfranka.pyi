@@ -1,7 +1,8 @@
 # pylibfranka 0.21.2 (libfranka 0.21.2): the part of its Python API for torque control, the robot's
 # state and its errors, written by hand from the bindings (pylibfranka/src/pylibfranka.cpp of
-# https://github.com/frankarobotics/libfranka at commit 6474466b, tag 0.21.2) and the C++ headers
-# they bind (include/franka/robot.h, robot_state.h, control_types.h).
+# https://github.com/frankarobotics/libfranka at tag 0.21.2, commit 9f9304ec; unchanged at 6474466b,
+# the next commit) and the C++ headers they bind (include/franka/robot.h, robot_state.h,
+# control_types.h).
 #
 # Test data: tests/deploy/test_franka.py checks every pylibfranka call and attribute of
 # erg_jax/deploy/franka.py against these signatures, without pylibfranka installed (and this
