@@ -348,19 +348,20 @@ def make_chunk_fn(ex, tracks, drawn, tolerance, moving_threshold, devices, extra
 
     def one(p, track, key, value, own):
         sc = world_with(ex, track, value, robot_cfg, own)
-        rec = simulate.rollout(p, sc, key, setup)
         starts = ref_start if not own or "ref_start" not in own else own["ref_start"]
         bm, el = body_mass, energy_limit
         if own and "obstacles" in own:  # a world's own static obstacles are inanimate: no body region
             bm = el = None
-        out = metrics_lib.summarize(rec, starts, tolerance, ex.t_erg, bm, el, moving_threshold)
-        if extra is not None:
-            more = extra(rec, sc)
-            clash = sorted(set(more) & set(out))
-            if clash:
-                raise ErgJaxError(f"extra: {clash[0]!r} is already a metric of summarize; name it otherwise")
-            out = {**out, **more}
-        return out
+        if extra is None:  # the metrics as running reductions: no record is stacked
+            return simulate.rollout(p, sc, key, setup, metrics_lib.Running(starts, tolerance, ex.t_erg, bm, el,
+                                                                           moving_threshold))
+        rec = simulate.rollout(p, sc, key, setup)
+        out = metrics_lib.as_running(metrics_lib.summarize(rec, starts, tolerance, ex.t_erg, bm, el, moving_threshold))
+        more = extra(rec, sc)
+        clash = sorted(set(more) & set(out))
+        if clash:
+            raise ErgJaxError(f"extra: {clash[0]!r} is already a metric of summarize; name it otherwise")
+        return {**out, **more}
 
     def take(tree, idx):
         return jax.tree.map(lambda x: x[idx], tree)

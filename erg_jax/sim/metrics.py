@@ -1,7 +1,10 @@
 """Metrics of one rollout: pure reductions over its :class:`~erg_jax.sim.rollout.Record`.
 
-``summarize`` is jnp-only (vmappable, for the batch evaluator);
-``to_json`` turns one rollout's metrics into the flat ``metrics.json`` object.
+``summarize`` is jnp-only (vmappable) and reduces a whole record; :class:`Running` computes
+the same metrics as running reductions, one update at a time, inside the rollout's scan
+(``rollout(..., running=Running(...))``): its state is O(1) per rollout whatever the rollout's
+length, so the batch evaluator's chunk never holds a record. ``to_json`` turns one rollout's
+metrics into the flat ``metrics.json`` object.
 Violations are measured on the *plant's* trajectory at 1 kHz (the record's
 violation columns hold each period's worst excess), against the Panda's
 published limits, in their units; 0 when never exceeded.
@@ -29,6 +32,7 @@ rollout's 1 kHz plant steps, limit − value, made dimensionless by the scales o
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -37,8 +41,8 @@ import numpy as np
 from erg_jax.law.geometry import safe_norm
 from erg_jax.sim.rollout import VIOLATIONS, Record
 
-__all__ = ["summarize", "to_json", "time_to_target", "contact_metrics", "energy_ratio", "METRIC_UNITS",
-           "METRIC_DOCS"]
+__all__ = ["summarize", "to_json", "time_to_target", "time_to_target_statistics", "contact_metrics", "energy_ratio",
+           "Running", "RunningState", "as_running", "METRIC_UNITS", "METRIC_DOCS"]
 
 METRIC_UNITS = {
     "violation_torque": "N·m",
@@ -52,6 +56,8 @@ METRIC_UNITS = {
     "final_reference_gap": "rad",
     "min_dsm": "1 (Δ before clipping)",
     "time_to_target": "s per reference step",
+    "time_to_target_mean": "s (the mean of time_to_target over the reference steps; NaN where one never settled)",
+    "time_to_target_unsettled": "1 (reference steps that never settled: time_to_target NaN)",
     "min_wall_distance": "m",
     "standstill_fraction": "1",
     "tracking_error_integral": "rad·s",
@@ -221,6 +227,226 @@ def summarize(
         out["plant_margin"] = jnp.min(per_class)
         out["plant_margin_class"] = jnp.argmin(per_class).astype(jnp.int32)
     return out
+
+
+def time_to_target_statistics(ttt: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``(mean, unsettled)`` of per-step times to target ``ttt`` (K,) s (:func:`time_to_target`):
+    the mean over the K steps, NaN where any never settled (is NaN), and the count of those
+    (int32). The sum runs in step order, from 0, as :class:`Running` adds the steps (and as
+    numpy's mean does below 8 steps): the same bits from the record and from the running form."""
+    unsettled = jnp.sum(jnp.isnan(ttt), dtype=jnp.int32)
+    total = jax.lax.scan(lambda c, x: (c + x, None), jnp.zeros((), ttt.dtype), ttt)[0]
+    return jnp.where(unsettled > 0, jnp.nan, total / ttt.shape[0]), unsettled
+
+
+def as_running(m: dict) -> dict:
+    """:func:`summarize`'s metrics as :class:`Running` gives them: the per-step ``time_to_target``
+    (K,) replaced by its :func:`time_to_target_statistics`, ``time_to_target_mean`` and
+    ``time_to_target_unsettled`` (what the batch evaluator returns, whichever form it ran)."""
+    out = {k: v for k, v in m.items() if k != "time_to_target"}
+    out["time_to_target_mean"], out["time_to_target_unsettled"] = time_to_target_statistics(m["time_to_target"])
+    return out
+
+
+class RunningState(NamedTuple):
+    """The carry of :class:`Running`: scalars and one (7,) pair per rollout, whatever its length
+    or its number of reference steps. ``dtype`` is the record's (float64 or float32), ``int``
+    JAX's default integer, ``ttt_sum`` of JAX's default float (what an integer count of updates
+    times t_erg gives, as :func:`time_to_target` computes it).
+
+    worst (7,) dtype: the largest ``violation`` row so far (:data:`VIOLATIONS`, ≥ 0).
+    low_scaled (7,) dtype: the smallest ``margin_scaled`` row so far (+inf at the start).
+    min_dsm, min_wall () dtype: the smallest ``delta_raw`` and wall distance so far (+inf).
+    standstill () int32: updates with Δ ≤ 0. error_sum () rad: Σ ‖q_r − q‖.
+    final_error, final_gap () rad: the latest update's ‖q_r − q‖ and ‖q_r − q_v‖.
+    step () int32: the reference step the latest update belongs to (−1: before the first).
+    last_bad () int: the latest update of that step outside the band (−1: none yet).
+    was_bad () bool: whether the latest update was outside the band (a step closed on one never
+      settled). ttt_sum () s: Σ time to target of the steps closed and settled, in step order.
+    unsettled () int32: steps closed without settling (empty steps and steps after the end
+      included at the end).
+    min_distance () m, contact_count () int, first_time () s (+inf: no onset yet),
+    contact_time () s, energy_max () 1, moving_count () int, seen () bool (an onset happened),
+    first_moving () int32, first_margin () m, moving_min () m, speed_max () m/s,
+    force_max () N (−inf at the start), nonfinite () bool: the contact and health reductions of
+    :func:`contact_metrics` and :func:`summarize`.
+    """
+
+    worst: jax.Array
+    low_scaled: jax.Array
+    min_dsm: jax.Array
+    min_wall: jax.Array
+    standstill: jax.Array
+    error_sum: jax.Array
+    final_error: jax.Array
+    final_gap: jax.Array
+    step: jax.Array
+    last_bad: jax.Array
+    was_bad: jax.Array
+    ttt_sum: jax.Array
+    unsettled: jax.Array
+    min_distance: jax.Array
+    contact_count: jax.Array
+    first_time: jax.Array
+    contact_time: jax.Array
+    energy_max: jax.Array
+    moving_count: jax.Array
+    seen: jax.Array
+    first_moving: jax.Array
+    first_margin: jax.Array
+    moving_min: jax.Array
+    speed_max: jax.Array
+    force_max: jax.Array
+    nonfinite: jax.Array
+
+
+class Running:
+    """:func:`summarize`'s metrics as running reductions over a rollout's updates: what the
+    rollout carries through its scan instead of stacking a :class:`~erg_jax.sim.rollout.Record`
+    (``rollout(params, world, key, shape, running=Running(...))`` returns :meth:`result`).
+
+    The arguments are :func:`summarize`'s: ``ref_start`` (K,) update indices (ascending),
+    ``tolerance`` rad, ``t_erg`` s, ``body_mass`` and ``energy_limit`` (Ns + Nc,) kg and J per
+    sphere then capsule (None: inanimate, inf), ``moving_threshold`` m/s. Arrays may be traced
+    (built inside the caller's jit); the object itself is static structure, not a pytree.
+
+    :meth:`init` gives the O(1) :class:`RunningState`, :meth:`update` folds in one update's
+    record row (the Record of one update: every field without its leading T axis) and
+    :meth:`result` gives every metric of :func:`summarize` except the per-step
+    ``time_to_target`` (K,), which is replaced by ``time_to_target_mean`` and
+    ``time_to_target_unsettled`` (:func:`as_running`): a moving reference steps at every
+    update, and K entries per rollout would grow with its length. Each step's settling is
+    decided when the next one starts (the last time its error was outside the band is carried).
+
+    Equal to :func:`as_running` of :func:`summarize` bit for bit where the reduction is a max,
+    a min, a count or the last row; the sums (``tracking_error_integral``, ``contact_time``)
+    add the updates one by one in time order where ``summarize`` lets XLA order its sum, so
+    they may differ in the last bits (tested to 1e-12 relative in float64).
+    """
+
+    def __init__(self, ref_start, tolerance: float, t_erg: float, body_mass=None, energy_limit=None,
+                 moving_threshold: float = 0.02):
+        self.ref_start = jnp.asarray(ref_start)
+        self.tolerance, self.t_erg, self.moving_threshold = tolerance, t_erg, moving_threshold
+        self.body_mass, self.energy_limit = body_mass, energy_limit
+
+    def init(self, dtype) -> RunningState:
+        """The state before the first update, for a record of ``dtype``."""
+        inf = jnp.asarray(jnp.inf, dtype)
+        count = jnp.zeros((), jnp.sum(jnp.zeros((0,), jnp.int32)).dtype)  # what jnp.sum of int32 counts gives
+        zero = jnp.zeros((), dtype)
+        n = len(VIOLATIONS)
+        return RunningState(
+            worst=jnp.zeros((n,), dtype), low_scaled=jnp.full((n,), jnp.inf, dtype), min_dsm=inf, min_wall=inf,
+            standstill=jnp.zeros((), jnp.int32), error_sum=zero, final_error=jnp.asarray(jnp.nan, dtype),
+            final_gap=jnp.asarray(jnp.nan, dtype), step=jnp.asarray(-1, jnp.int32),
+            last_bad=jnp.asarray(-1, jnp.result_type(int)), was_bad=jnp.zeros((), bool),
+            ttt_sum=jnp.zeros((), jnp.result_type(float)), unsettled=jnp.zeros((), jnp.int32),
+            min_distance=inf, contact_count=count, first_time=inf, contact_time=zero, energy_max=zero,
+            moving_count=count, seen=jnp.zeros((), bool), first_moving=jnp.zeros((), jnp.int32), first_margin=inf,
+            moving_min=inf, speed_max=zero, force_max=-inf, nonfinite=jnp.zeros((), bool),
+        )
+
+    def _close(self, st: RunningState) -> tuple[jax.Array, jax.Array]:
+        """(unsettled, ttt_sum) with the step ``st.step`` closed: settled unless its last update
+        was outside the band; its time from its start to one update after its last bad one."""
+        live = st.step >= 0
+        start = self.ref_start[jnp.maximum(st.step, 0)]
+        settled = jnp.maximum(st.last_bad, start - 1) + 1
+        ttt = (settled - start) * self.t_erg
+        return (st.unsettled + (live & st.was_bad).astype(jnp.int32),
+                st.ttt_sum + jnp.where(live & ~st.was_bad, ttt, jnp.zeros((), st.ttt_sum.dtype)))
+
+    def update(self, st: RunningState, k, row) -> RunningState:
+        """The state after update ``k`` (int, from 0), whose record row is ``row``."""
+        dtype = row.q.dtype
+        k = jnp.asarray(k, st.last_bad.dtype)
+        err = safe_norm(row.q_r - row.q)
+        # time to target: the step this update belongs to (the last started at or before it)
+        step = (jnp.searchsorted(self.ref_start, k, side="right") - 1).astype(jnp.int32)
+        new = step != st.step
+        unsettled, ttt_sum = self._close(st)
+        # steps started and superseded before this update own no update: never settled
+        skipped = step - st.step - 1
+        unsettled = jnp.where(new, unsettled + skipped, st.unsettled)
+        ttt_sum = jnp.where(new, ttt_sum, st.ttt_sum)
+        bad = ~(err < self.tolerance) & (step >= 0)  # a non-finite error is outside the band
+        last_bad = jnp.where(bad, k, jnp.where(new, jnp.asarray(-1, k.dtype), st.last_bad))
+        # contacts (contact_metrics, one row at a time)
+        zero = jnp.zeros((), dtype)
+        onsets = row.contact_onsets
+        onset = onsets > 0
+        v = jnp.maximum(row.contact_speed, 0.0)
+        n_k = onsets.shape[-1]
+        inf_k = jnp.full((n_k,), jnp.inf, dtype)
+        body = inf_k if self.body_mass is None else jnp.asarray(self.body_mass, dtype)
+        limit = inf_k if self.energy_limit is None else jnp.asarray(self.energy_limit, dtype)
+        ratio = energy_ratio(v, row.contact_mass, body, limit)
+        time = jnp.where(onset, row.contact_onset_time, jnp.inf)
+        t_row = jnp.min(time, initial=jnp.inf)
+        any_onset = jnp.any(onset)
+        at_first = onset & (time == t_row)  # this row's first onsets: the rollout's first where none came before
+        mm = row.moving_margin
+        first_row = jnp.min(jnp.where(any_onset, jnp.where(at_first, mm, jnp.maximum(mm, 0.0)), mm), initial=jnp.inf)
+        first_moving = jnp.any(at_first & (v > self.moving_threshold)).astype(jnp.int32)
+        return RunningState(
+            worst=jnp.maximum(st.worst, row.violation),
+            low_scaled=jnp.minimum(st.low_scaled, row.margin_scaled),
+            min_dsm=jnp.minimum(st.min_dsm, row.delta_raw),
+            min_wall=jnp.minimum(st.min_wall, jnp.min(row.wall_min, initial=jnp.inf)),
+            standstill=st.standstill + (row.delta <= 0.0).astype(jnp.int32),
+            error_sum=st.error_sum + err,
+            final_error=err,
+            final_gap=safe_norm(row.q_r - row.q_v),
+            step=step, last_bad=last_bad, was_bad=bad, ttt_sum=ttt_sum, unsettled=unsettled,
+            min_distance=jnp.minimum(st.min_distance, jnp.min(row.contact_dist_min, initial=jnp.inf)),
+            contact_count=st.contact_count + jnp.sum(onsets),
+            first_time=jnp.minimum(st.first_time, t_row),
+            contact_time=st.contact_time + row.contact_time,
+            energy_max=jnp.maximum(st.energy_max, jnp.max(jnp.where(onset, ratio, zero), initial=zero)),
+            moving_count=st.moving_count + jnp.sum(jnp.where(v > self.moving_threshold, onsets, 0)),
+            seen=st.seen | any_onset,
+            first_moving=jnp.where(st.seen, st.first_moving, first_moving),
+            first_margin=jnp.where(st.seen, st.first_margin, jnp.minimum(st.first_margin, first_row)),
+            moving_min=jnp.minimum(st.moving_min, jnp.min(mm, initial=jnp.inf)),
+            speed_max=jnp.maximum(st.speed_max, jnp.max(jnp.where(onset, v, zero), initial=zero)),
+            force_max=jnp.maximum(st.force_max, row.contact_force),
+            nonfinite=st.nonfinite | row.nonfinite,
+        )
+
+    def result(self, st: RunningState, n_updates: int) -> dict:
+        """The metrics (see the class docstring) after the last of ``n_updates`` updates."""
+        unsettled, ttt_sum = self._close(st)
+        n_steps = self.ref_start.shape[0]
+        unsettled = unsettled + (n_steps - 1 - st.step)  # steps that start at or after the end
+        out = {name: st.worst[i] for i, name in enumerate(VIOLATIONS)}
+        out["final_error"] = st.final_error
+        out["final_reference_gap"] = st.final_gap
+        out["min_dsm"] = st.min_dsm
+        out["time_to_target_mean"] = jnp.where(unsettled > 0, jnp.nan, ttt_sum / n_steps)
+        out["time_to_target_unsettled"] = unsettled
+        out["min_wall_distance"] = st.min_wall
+        out["standstill_fraction"] = st.standstill.astype(st.error_sum.dtype) / n_updates
+        out["tracking_error_integral"] = st.error_sum * self.t_erg
+        out.update({
+            "min_distance": st.min_distance,
+            "contact_count": st.contact_count,
+            "first_contact_time": st.first_time,
+            "contact_time": st.contact_time,
+            "contact_energy_ratio_max": st.energy_max,
+            "contact_robot_moving": st.moving_count,
+            "first_contact_robot_moving": st.first_moving,
+            "first_contact_moving_margin": st.first_margin,
+            "moving_contact_margin": st.moving_min,
+            "energy_margin": 1.0 - st.energy_max,
+            "contact_speed_max": st.speed_max,
+            "contact_force_max": st.force_max,
+        })
+        out["nonfinite"] = st.nonfinite
+        out["plant_margins"] = st.low_scaled
+        out["plant_margin"] = jnp.min(st.low_scaled)
+        out["plant_margin_class"] = jnp.argmin(st.low_scaled).astype(jnp.int32)
+        return out
 
 
 def _json_value(x):

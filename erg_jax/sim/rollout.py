@@ -397,11 +397,19 @@ def _twist(arm: dynamics.ArmModel, q, qd, kin):
     return dynamics.ee_jacobian(arm, q, kin) @ qd
 
 
-def rollout(params: Params, world: World, key: jax.Array, shape: RolloutShape) -> Record:
+def rollout(params: Params, world: World, key: jax.Array, shape: RolloutShape, running=None):
     """Simulate one closed loop for ``shape.n_updates`` ERG periods.
 
     ``key`` seeds the rollout's randomness (the sensing noise); without
     noise the rollout is deterministic.
+
+    ``running`` (static: which program is built) chooses what comes back. None: the
+    :class:`Record`, T rows (what ``erg-jax run``, replay and the viewer show). A running
+    reduction (:class:`erg_jax.sim.metrics.Running`: ``init(dtype)``, ``update(state, k, row)``,
+    ``result(state, n_updates)``): its result, the metrics, with every update's record row
+    folded into the scan's carry and none stacked, so a rollout holds O(1) state whatever its
+    length (what the batch evaluator runs). The rows are the same in both: the same closed loop,
+    the fields no reduction reads left out by the compiler.
     """
     plant = world.plant
     arm = plant.arm
@@ -418,7 +426,7 @@ def rollout(params: Params, world: World, key: jax.Array, shape: RolloutShape) -
                          f"the element-wise plant step is the JAX plant's; this plant is {type(plant).__name__}")
 
     def period(carry, k):
-        state, q_v, track, tau_prev, inside_prev = carry
+        state, q_v, track, tau_prev, inside_prev, acc = carry
         q_r = reference_at(world, k)
         if shape.moving_obstacles:
             obstacles = jax.tree.map(lambda x: x[k], tracks)  # the truth at t_k
@@ -507,16 +515,19 @@ def rollout(params: Params, world: World, key: jax.Array, shape: RolloutShape) -
             margin_scaled=low_scaled,
             nonfinite=~finite,
         )
-        return (state_next, q_v_new, track, tau_last, inside[-1]), rec
+        if running is not None:  # folded into the carry, not stacked
+            return (state_next, q_v_new, track, tau_last, inside[-1], running.update(acc, k, rec)), None
+        return (state_next, q_v_new, track, tau_last, inside[-1], acc), rec
 
     state0 = plant.init(world.q0)
     track0 = tracking.init(jax.tree.map(lambda x: x[0], tracks)) if shape.moving_obstacles else None
     tau0 = governor.pd_torque(params, world.q0, jnp.zeros_like(world.q0), world.q0)  # holding torque before t = 0
     first_obs = jax.tree.map(lambda x: x[0], tracks) if shape.moving_obstacles else tracks
     n_k = first_obs.sphere_radius.shape[0] + first_obs.capsule_radius.shape[0]
-    carry0 = (state0, world.q0, track0, tau0, jnp.zeros((n_k,), bool))
-    _, record = jax.lax.scan(period, carry0, jnp.arange(shape.n_updates))
-    return record
+    acc0 = None if running is None else running.init(dtype)
+    carry0 = (state0, world.q0, track0, tau0, jnp.zeros((n_k,), bool), acc0)
+    carry, record = jax.lax.scan(period, carry0, jnp.arange(shape.n_updates))
+    return record if running is None else running.result(carry[-1], shape.n_updates)
 
 
 def ref_starts_from_times(times, t_erg: float) -> np.ndarray:
