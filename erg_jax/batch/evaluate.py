@@ -4,30 +4,39 @@
 :class:`~erg_jax.law.params.Params` with a leading axis P on every leaf) against S
 scenarios (obstacle tracks with a leading axis S, one rollout key each) and
 returns every metric of :func:`erg_jax.sim.metrics.summarize` as an array
-[P, S, ...]. The base experiment ``ex`` gives everything else (q0, references,
-plant, static setup).
+[P, S, ...], the per-step ``time_to_target`` reduced to ``time_to_target_mean`` and
+``time_to_target_unsettled`` (:func:`erg_jax.sim.metrics.as_running`). The base experiment
+``ex`` gives everything else (q0, references, plant, static setup).
+
+Metrics as running reductions: each rollout carries its metrics through its scan
+(:class:`erg_jax.sim.metrics.Running`) and never stacks its per-update record, and the
+pairs read their scenario's obstacle tracks in place, one entry per update
+(:class:`erg_jax.sim.rollout.SharedTracks`), so a chunk holds O(chunk) state plus the S
+tracks once, whatever the rollout's length. Only an ``extra`` reduction (below), which reads
+the record, makes the chunk keep each rollout's record (``Plan.form = "record"``).
 
 Chunking: the P·S pairs are evaluated in chunks of a fixed size (one compiled
 shape; the last chunk is padded with repeats of its first pair and trimmed).
 The chunk size is the requested one (default: all pairs), where the pairs are fewer the
 power of two at or above their number and at least ``ERG_JAX_MIN_CHUNK`` (default 1), so
 that runs of a few different sizes on one experiment share one compiled program (the
-chunk's shape is all the rollout program sees, each pair's inputs being gathered before
-it); lowered to what fits the memory budget
+chunk's shape and the tracks' are all the rollout program sees, each pair's other inputs
+being gathered before it); lowered to what fits the memory budget
 (half the device's memory, ``bytes_limit``, on an accelerator; a quarter of the
-machine's RAM on a CPU). First guess: a rollout's per-update record times its
-length, times a safety factor of 3 for XLA's temporaries. Where that guess binds
+machine's RAM on a CPU) beside the tracks. First guess: :func:`rollout_bytes` (the
+pair's inputs and one ERG period's working set; with an ``extra``, the record), times a
+safety factor of 3 for XLA's temporaries. Where that guess binds
 (the chunk is cut to fit) or the chunk would take over a quarter of the budget,
 the chunk function is compiled once at a probe of up to 1,024 pairs per device
 and XLA's buffer assignment (``memory_analysis()``: arguments + outputs +
-temporaries − aliased) divided by the probe's pairs gives the bytes per pair
-(the fixed part counted in: an upper bound), which then sets the chunk
+temporaries − aliased, less the tracks) divided by the probe's pairs gives the bytes per
+pair (the rest of the fixed part counted in: an upper bound), which then sets the chunk
 (``Plan.rule = "measured"``; remembered per experiment and input shapes). If
-even one rollout's record does not fit, :class:`ChunkTooLarge` is raised before
+even one rollout does not fit, :class:`ChunkTooLarge` is raised before
 compiling; if the measured pair does not, after the probe.
 
-Sharding: each chunk's pairs (their gathered parameter sets, tracks, keys, drawn
-values and worlds) are split over all local devices along a 1-D mesh
+Sharding: each chunk's pairs (their gathered parameter sets, scenario rows, keys, drawn
+values and worlds) are split over all local devices along a 1-D mesh, the tracks replicated
 (``jax.sharding.NamedSharding``); the chunk size is a multiple of the device count. On several
 hosts, call ``jax.distributed.initialize()`` first and give each process its
 own ``chunks`` (e.g. ``range(jax.process_index(), n_chunks, jax.process_count())``)
@@ -82,7 +91,7 @@ from erg_jax.sim import rollout as simulate
 from erg_jax.errors import ErgJaxError, InputError
 from erg_jax.memo import Memo
 
-__all__ = ["evaluate", "evaluate_pairs", "make_chunk_fn", "ChunkFn", "world_of", "world_with", "true_robot", "Plan", "plan", "ChunkTooLarge", "record_bytes", "stack_params",
+__all__ = ["evaluate", "evaluate_pairs", "make_chunk_fn", "ChunkFn", "world_of", "world_with", "true_robot", "Plan", "plan", "ChunkTooLarge", "record_bytes", "rollout_bytes", "shared_bytes", "stack_params",
            "set_params", "memory_budget", "measured_pair_bytes", "WORLD_FIELDS", "check_worlds"]
 
 _SAFETY = 3.0
@@ -126,6 +135,33 @@ def _record_bytes(ex, tracks, worlds) -> int:
     return int(sum(math.prod(x.shape) * x.dtype.itemsize for x in jax.tree.leaves(shape)))
 
 
+def _tree_bytes(tree) -> int:
+    return int(sum(math.prod(np.shape(x)) * np.dtype(getattr(x, "dtype", np.float64)).itemsize
+                   for x in jax.tree.leaves(tree)))
+
+
+def rollout_bytes(ex, tracks=None, worlds=None, record: bool = False) -> int:
+    """Bytes one pair of a chunk is guessed to hold (from shapes, not run). ``record`` (an
+    ``extra`` reduction reads each rollout's record): the record (:func:`record_bytes`). Else,
+    with the metrics as running reductions, what a pair holds whatever its rollout's length: its
+    own inputs (parameter set, world fields) and the working set of one ERG period, taken as a
+    record row for each of the period's plant steps and one more (the period stacks its plant
+    steps' torques, distances and contact terms; the prediction's scan only carries its state).
+    On the Exp 6 sweep workload (float64, n_pred = 100, this project's CPU) that is 11 kB, and
+    XLA's temporaries were 21 kB a pair at 0.5 s and at 2 s: inside the guess's safety factor of 3."""
+    if record:
+        return record_bytes(ex, tracks, worlds)
+    row = -(-record_bytes(ex, tracks, worlds) // ex.shape.n_updates)
+    own = _tree_bytes(ex.params) + sum(_tree_bytes(jax.tree.map(lambda x: x[0], v)) for v in (worlds or {}).values())
+    return row * (ex.shape.substeps + 1) + own
+
+
+def shared_bytes(tracks) -> int:
+    """Bytes of the tracks every pair of a chunk reads in place (all S scenarios, held once per
+    device whatever the chunk: :class:`~erg_jax.sim.rollout.SharedTracks`); 0 without tracks."""
+    return 0 if tracks is None else _tree_bytes(tracks)
+
+
 def _setup(ex, tracks):
     return ex.shape if tracks is None else dataclasses.replace(ex.shape, moving_obstacles=True)
 
@@ -150,9 +186,11 @@ def memory_budget(device=None) -> int:
 @dataclasses.dataclass(frozen=True)
 class Plan:
     """How P·S pairs are cut: ``chunk`` pairs per call, ``n_chunks`` calls, over ``devices``.
-    ``bytes_per_rollout``: one rollout's record; ``measured_bytes_per_pair``: XLA's bytes per
-    pair of a compiled probe chunk (None: not measured); ``rule``: what set the chunk ("guess":
-    the record × 3, "measured": the probe)."""
+    ``bytes_per_rollout``: one pair's guessed bytes (:func:`rollout_bytes`); ``measured_bytes_per_pair``:
+    XLA's bytes per pair of a compiled probe chunk (None: not measured); ``rule``: what set the
+    chunk ("guess": the guess × 3, "measured": the probe); ``shared_bytes``: the tracks all pairs
+    read (:func:`shared_bytes`); ``form``: "running" (the metrics as running reductions) or
+    "record" (each rollout's record kept, for an ``extra`` reduction)."""
 
     n_params: int
     n_scenarios: int
@@ -163,6 +201,8 @@ class Plan:
     budget: int
     measured_bytes_per_pair: int | None = None
     rule: str = "guess"
+    shared_bytes: int = 0
+    form: str = "running"
 
     @property
     def n_pairs(self) -> int:
@@ -172,7 +212,8 @@ class Plan:
         """The plan as a results manifest records it."""
         return {"pairs": self.n_pairs, "parameter_sets": self.n_params, "scenarios": self.n_scenarios,
                 "chunk": self.chunk, "chunks": self.n_chunks, "devices": [str(d) for d in self.devices],
-                "record_bytes_per_rollout": self.bytes_per_rollout, "memory_budget_bytes": self.budget,
+                "bytes_per_rollout": self.bytes_per_rollout, "shared_bytes": self.shared_bytes,
+                "metrics_form": self.form, "memory_budget_bytes": self.budget,
                 "measured_bytes_per_pair": self.measured_bytes_per_pair, "chunk_rule": self.rule,
                 "min_chunk": min_chunk()}
 
@@ -192,13 +233,18 @@ def min_chunk() -> int:
 
 
 def plan(ex, n_params: int, n_scenarios: int, tracks=None, chunk: int | None = None, budget: int | None = None,
-         devices=None, worlds=None, measure: bool = True) -> Plan:
+         devices=None, worlds=None, measure: bool = True, record: bool = False) -> Plan:
     """Choose the chunk size (see the module docstring: the guess, then XLA's measured buffers
-    where the guess binds or the chunk is large; ``measure=False``: the guess only)."""
+    where the guess binds or the chunk is large; ``measure=False``: the guess only). ``record``:
+    the chunk keeps each rollout's record (an ``extra`` reduction), else the running metrics."""
     devices = tuple(devices or jax.local_devices())
     n_dev = len(devices)
-    per = record_bytes(ex, tracks, worlds)
+    per = rollout_bytes(ex, tracks, worlds, record)
+    shared = shared_bytes(tracks)
+    form = "record" if record else "running"
+    what = "its record" if record else "its inputs and one ERG period's working set"
     budget = memory_budget(devices[0]) if budget is None else int(budget)
+    room = budget - shared  # per device, beside the tracks every pair reads
     n_pairs = n_params * n_scenarios
     # fewer pairs than a chunk: the power of two at or above them (per device), so that the runs
     # of a few sizes one tool makes (generations, validation, race rounds) share one program;
@@ -207,51 +253,61 @@ def plan(ex, n_params: int, n_scenarios: int, tracks=None, chunk: int | None = N
     want = round_up if chunk is None else int(chunk)
     if want < 1:
         raise ErgJaxError(f"chunk = {chunk!r}: must be a positive number of rollouts")
-    if per > budget:
+    if per > room:
         raise ChunkTooLarge(
-            f"one rollout's record alone needs {per / 2**20:.3g} MiB, more than the memory budget of "
-            f"{budget / 2**20:.3g} MiB per device: shorten scenario.duration or use a device with more memory")
+            f"one rollout alone needs {per / 2**20:.3g} MiB ({what}) beside the tracks' {shared / 2**20:.3g} MiB, "
+            f"more than the memory budget of {budget / 2**20:.3g} MiB per device: shorten scenario.duration or use "
+            "a device with more memory")
     cap = min(want, round_up)  # the most a chunk needs to hold
 
     def sized(fits):
         size = min(cap, fits * n_dev)
         return max(n_dev, (size // n_dev) * n_dev)
 
-    fits = int(budget // (_SAFETY * per))  # per device
+    fits = int(room // (_SAFETY * per))  # per device
     size = sized(fits)
     if not measure or (fits * n_dev >= cap and _SAFETY * per * (size // n_dev) <= budget / 4):
         if fits < 1:
             raise ChunkTooLarge(
-                f"one rollout needs about {_SAFETY * per / 2**20:.0f} MiB ({per / 2**20:.0f} MiB of record x "
-                f"{_SAFETY:g}), more than the memory budget of {budget / 2**20:.0f} MiB per device: shorten "
-                f"scenario.duration or use a device with more memory")
-        return Plan(n_params, n_scenarios, size, -(-n_pairs // size), devices, per, budget)
-    pair = measured_pair_bytes(ex, tracks, worlds, devices[0], min(1024, max(1, size // n_dev)))
-    fits = int(budget // pair)
+                f"one rollout needs about {_SAFETY * per / 2**20:.3g} MiB ({per / 2**20:.3g} MiB, {what}, x "
+                f"{_SAFETY:g}) beside the tracks' {shared / 2**20:.3g} MiB, more than the memory budget of "
+                f"{budget / 2**20:.3g} MiB per device: shorten scenario.duration or use a device with more memory")
+        return Plan(n_params, n_scenarios, size, -(-n_pairs // size), devices, per, budget, shared_bytes=shared,
+                    form=form)
+    pair = measured_pair_bytes(ex, tracks, worlds, devices[0], min(1024, max(1, size // n_dev)), record)
+    fits = int(room // pair)
     if fits < 1:
         raise ChunkTooLarge(
-            f"one rollout needs {pair / 2**20:.3g} MiB as compiled (XLA's buffers per pair of a probe chunk), more "
-            f"than the memory budget of {budget / 2**20:.3g} MiB per device: shorten scenario.duration or use a "
-            f"device with more memory")
+            f"one rollout needs {pair / 2**20:.3g} MiB as compiled (XLA's buffers per pair of a probe chunk) beside "
+            f"the tracks' {shared / 2**20:.3g} MiB, more than the memory budget of {budget / 2**20:.3g} MiB per "
+            "device: shorten scenario.duration or use a device with more memory")
     size = sized(fits)
-    return Plan(n_params, n_scenarios, size, -(-n_pairs // size), devices, per, budget, pair, "measured")
+    return Plan(n_params, n_scenarios, size, -(-n_pairs // size), devices, per, budget, pair, "measured", shared, form)
+
+
+def _record_only(rec, world) -> dict:
+    """An ``extra`` reduction of nothing: the chunk function that keeps each rollout's record."""
+    return {}
 
 
 _PAIR_BYTES = Memo(16)  # id(ex), input shapes, device, probe → bytes per pair
 
 
-def measured_pair_bytes(ex, tracks=None, worlds=None, device=None, probe: int = 1024) -> int:
+def measured_pair_bytes(ex, tracks=None, worlds=None, device=None, probe: int = 1024, record: bool = False) -> int:
     """Bytes per pair of the chunk function compiled for ``probe`` pairs on one device:
     XLA's buffer assignment (``memory_analysis()``: arguments + outputs + temporaries −
-    aliased) over ``probe``, rounded up. The fixed part (replicated inputs, code) is spread
-    over the probe's pairs, so this bounds a larger chunk's need per pair from above.
-    Compiles once per experiment, input shapes, device and probe (remembered)."""
+    aliased) less the tracks all pairs read (:func:`shared_bytes`), over ``probe``, rounded up.
+    The rest of the fixed part (replicated inputs, code) is spread over the probe's pairs, so this
+    bounds a larger chunk's need per pair from above. ``record``: the chunk that keeps each
+    rollout's record (for an ``extra`` reduction), else the running metrics. Compiles once per
+    experiment, input shapes, form, device and probe (remembered)."""
     device = device or jax.local_devices()[0]
-    key = (id(ex), _signature(tracks), tuple(sorted(worlds or ())), _signature(worlds), str(device), int(probe))
-    return _PAIR_BYTES.get(key, lambda: _pair_bytes(ex, tracks, worlds, device, probe), ex)
+    key = (id(ex), _signature(tracks), tuple(sorted(worlds or ())), _signature(worlds), str(device), int(probe),
+           bool(record))
+    return _PAIR_BYTES.get(key, lambda: _pair_bytes(ex, tracks, worlds, device, probe, record), ex)
 
 
-def _pair_bytes(ex, tracks, worlds, device, probe: int) -> int:
+def _pair_bytes(ex, tracks, worlds, device, probe: int, record: bool) -> int:
     n_scen = 1
     for tree in (tracks, worlds):
         if tree is not None:
@@ -261,13 +317,13 @@ def _pair_bytes(ex, tracks, worlds, device, probe: int) -> int:
     idx = jnp.zeros(int(probe), jnp.int32)
     worlds = check_worlds(ex, worlds, tracks)
     fn = make_chunk_fn(ex, tracks, (), ex.config.metrics["target_tolerance"], ex.config.metrics["moving_threshold"],
-                        (device,))
+                       (device,), _record_only if record else None)
     with jax.default_device(device):
         stats = fn.lower(params, tracks, keys, {}, worlds, idx, idx).compile().memory_analysis()
     if stats is None:  # a backend without buffer statistics: the guess stands
-        return int(math.ceil(_SAFETY * record_bytes(ex, tracks, worlds)))
+        return int(math.ceil(_SAFETY * rollout_bytes(ex, tracks, worlds, record)))
     used = (stats.argument_size_in_bytes + stats.output_size_in_bytes + stats.temp_size_in_bytes
-            - stats.alias_size_in_bytes)
+            - stats.alias_size_in_bytes - shared_bytes(tracks))
     return int(-(-used // int(probe)))
 
 
@@ -313,17 +369,20 @@ def true_robot(ex):
 class ChunkFn:
     """A compiled chunk: ``fn(params, tracks, keys, values, worlds, p_idx, s_idx)`` → metrics of
     the pairs ``(p_idx[i], s_idx[i])``. Two programs: a gather of each pair's parameter set,
-    track, key, drawn values and world (small, one per input shape), and the rollouts of the
-    gathered pairs, whose shapes are the chunk's alone: P and S do not enter it, so a tuner's
-    generations, its validation and a race's rounds of one experiment run one compiled
-    rollout program (at one chunk size, :func:`plan`)."""
+    key, drawn values and world (small, one per input shape), and the rollouts of the
+    gathered pairs, whose shapes are the chunk's and the tracks' (S people's, one copy: each
+    rollout reads its own row update by update, :class:`~erg_jax.sim.rollout.SharedTracks`),
+    not P: a tuner's generations, its validation and a race's rounds of one experiment run one
+    compiled rollout program (at one chunk size, :func:`plan`)."""
 
     def __init__(self, pairs, take):
         self._pairs, self._take = pairs, take
 
     def gathered(self, params, tracks, keys, values, worlds, p_idx, s_idx) -> tuple:
-        """The chunk's per-pair inputs (leading axis: the chunk)."""
-        return (self._take(params, p_idx),) + self._take((tracks, keys, values, worlds), s_idx)
+        """The rollout program's inputs: the pairs' parameter sets, the tracks whole, the pairs'
+        scenario rows, keys, drawn values and worlds (leading axis: the chunk, but the tracks')."""
+        return ((self._take(params, p_idx), tracks, jnp.asarray(s_idx))
+                + self._take((keys, values, worlds), s_idx))
 
     def __call__(self, *args):
         return self._pairs(*self.gathered(*args))
@@ -346,7 +405,8 @@ def make_chunk_fn(ex, tracks, drawn, tolerance, moving_threshold, devices, extra
     robot_cfg = true_robot(ex) if drawn else None  # static: the payload fields not drawn
     # ex.world is closed over (in world_of): an mjx.Model as a jit argument costs ~1 s per call
 
-    def one(p, track, key, value, own):
+    def one(p, tracks, s, key, value, own):
+        track = None if tracks is None else simulate.SharedTracks(tracks, s)  # read in place, never copied
         sc = world_with(ex, track, value, robot_cfg, own)
         starts = ref_start if not own or "ref_start" not in own else own["ref_start"]
         bm, el = body_mass, energy_limit
@@ -366,13 +426,14 @@ def make_chunk_fn(ex, tracks, drawn, tolerance, moving_threshold, devices, extra
     def take(tree, idx):
         return jax.tree.map(lambda x: x[idx], tree)
 
-    batched = jax.vmap(one)
+    batched = jax.vmap(one, in_axes=(0, None, 0, 0, 0, 0))
     if len(devices) > 1:
         from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
         mesh = Mesh(np.asarray(devices), ("pairs",))
         split = NamedSharding(mesh, PartitionSpec("pairs"))
-        return ChunkFn(jax.jit(batched, in_shardings=split, out_shardings=split),
+        whole = NamedSharding(mesh, PartitionSpec())  # the tracks: on every device
+        return ChunkFn(jax.jit(batched, in_shardings=(split, whole, split, split, split, split), out_shardings=split),
                        jax.jit(take, out_shardings=split))
     return ChunkFn(jax.jit(batched), jax.jit(take))
 
@@ -434,7 +495,7 @@ def evaluate(
         raise ErgJaxError(f"mismatch: {unknown[0]!r} is not a mismatch field; allowed: "
                           f"{[f.name for f in mismatch_lib.FIELDS]}")
     keys = jax.vmap(jax.random.key)(jnp.arange(n_scen)) if keys is None else keys
-    pl = plan(ex, n_params, n_scen, tracks, chunk, budget, devices, worlds)
+    pl = plan(ex, n_params, n_scen, tracks, chunk, budget, devices, worlds, record=extra is not None)
     tol = ex.config.metrics["target_tolerance"] if tolerance is None else tolerance
     thr = ex.shape.moving_threshold if moving_threshold is None else moving_threshold
     if thr != ex.shape.moving_threshold:  # the record's moving_margin is measured against the shape's

@@ -65,12 +65,13 @@ def excess(m: dict, con: Constraints) -> tuple[np.ndarray, dict]:
 
 def per_motion(m: dict, objective: str, values: dict | None = None) -> np.ndarray:
     """(P, S) objective of each candidate on each scenario (minimised): a metric, the mean
-    over the reference steps of ``time_to_target`` (``"time_to_target_mean"``; NaN where a
-    step never settled), or ``"-KNOB"``: the negative of a free knob's value (``values``)."""
+    over the reference steps of ``time_to_target`` (``"time_to_target_mean"``, as the evaluator
+    gives it or from a per-step ``time_to_target``; NaN where a step never settled), or
+    ``"-KNOB"``: the negative of a free knob's value (``values``)."""
     if objective.startswith("-"):
         shape = m["contact_count"].shape
         return -np.broadcast_to(np.asarray(values[objective[1:]], np.float64)[:, None], shape)
-    if objective == "time_to_target_mean":
+    if objective == "time_to_target_mean" and "time_to_target_mean" not in m:
         ttt = m["time_to_target"]
         with np.errstate(all="ignore"):
             return np.where(np.isnan(ttt).any(axis=-1), np.nan, np.nanmean(ttt, axis=-1))

@@ -287,7 +287,7 @@ def run(sw: Sweep, out: pathlib.Path, *, resume: bool = False, force: bool = Fal
 
     def on_chunk(i, res, seconds):
         if moving_target:  # a moving target has no steps: tracking_error_integral measures performance
-            res = {k: v for k, v in res.items() if k != "time_to_target"}
+            res = {k: v for k, v in res.items() if not k.startswith("time_to_target")}
         folder.keep(i, res, seconds)
 
     try:

@@ -57,7 +57,7 @@ from erg_jax.sim.step import elementwise as physics_lib
 from erg_jax.sim.plant import JaxPlant, PlantState
 
 __all__ = [
-    "World", "RolloutShape", "Record", "rollout", "reference_at", "sensed", "perceived", "VIOLATIONS", "plant_violations",
+    "World", "RolloutShape", "Record", "SharedTracks", "track_entry", "track_length", "rollout", "reference_at", "sensed", "perceived", "VIOLATIONS", "plant_violations",
     "plant_excess", "plant_margins", "MARGIN_SCALES",
 ]
 
@@ -97,7 +97,8 @@ class World:
       index from which each is the target (ascending).
     obstacles: :class:`Obstacles`: static over the rollout, or, with
       ``RolloutShape.moving_obstacles``, tracks with a leading axis of one entry per
-      ERG update (T, N, ...), each held over its 10 ms period.
+      ERG update (T, N, ...), each held over its 10 ms period, or the tracks of many
+      scenarios with this rollout's row (:class:`SharedTracks`: what a batch passes).
     plant: a plant pytree (:mod:`erg_jax.sim.plant`).
     sensing_noise: m, standard deviation of the noise on the obstacle positions
       the controller sees (moving obstacles only; see :func:`perceived`). The plant
@@ -244,6 +245,34 @@ def moving_margins(dist, speed, onset, first, threshold: float):
     return jnp.min(g, axis=0)
 
 
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class SharedTracks:
+    """Obstacle tracks of S scenarios, of which this rollout's is row ``row``: ``stack`` an
+    :class:`Obstacles` of (S, T, N, ...) leaves, ``row`` () int (traced). A batch of rollouts
+    passes the one stack and each its own row, so that each reads its scenario's entries as it
+    needs them (N, ...) per update: the batch holds the S tracks once, not a (T, N, ...) copy per
+    rollout (O(batch × T))."""
+
+    stack: Obstacles
+    row: jax.Array
+
+
+def track_entry(tracks, j) -> Obstacles:
+    """Entry ``j`` (an ERG update, traced) of obstacle tracks: an :class:`Obstacles` of (T, ...)
+    leaves, or :class:`SharedTracks`."""
+    if isinstance(tracks, SharedTracks):
+        return jax.tree.map(lambda x: x[tracks.row, j], tracks.stack)
+    return jax.tree.map(lambda x: x[j], tracks)
+
+
+def track_length(tracks) -> int:
+    """T, the number of entries of obstacle tracks (as :func:`track_entry` takes them)."""
+    if isinstance(tracks, SharedTracks):
+        return tracks.stack.sphere_radius.shape[1]
+    return tracks.sphere_radius.shape[0]
+
+
 def reference_at(scenario: World, k: jax.Array) -> jax.Array:
     """q_r at ERG update k: the latest reference whose start is ≤ k, else q0."""
     idx = jnp.sum(scenario.ref_start <= k) - 1
@@ -301,9 +330,10 @@ def plant_margins(q, qd, tau_cmd, twist, wall, dist) -> jax.Array:
 def sensed(tracks: Obstacles, k, delay: int, noise: jax.Array, key: jax.Array) -> Obstacles:
     """Obstacles as the controller sees them at update k: the track ``delay`` updates
     earlier (clamped at the start), with independent Gaussian noise of standard
-    deviation ``noise`` (m) on every position; radii and walls are exact."""
-    j = jnp.clip(k - delay, 0, tracks.sphere_radius.shape[0] - 1)
-    obs = jax.tree.map(lambda x: x[j], tracks)
+    deviation ``noise`` (m) on every position; radii and walls are exact. ``tracks``:
+    (T, ...) leaves, or :class:`SharedTracks`."""
+    j = jnp.clip(k - delay, 0, track_length(tracks) - 1)
+    obs = track_entry(tracks, j)
     kk = jax.random.fold_in(key, jnp.maximum(k, 0))
     names = ("sphere_center", "capsule_start", "capsule_end")
     keys = jax.random.split(kk, len(names))
@@ -332,7 +362,7 @@ def perceived(tracks: Obstacles, key: jax.Array, noise, delay: int, t_erg: float
         track, seen, velocity = perceive(tracks, track, k, key, noise, delay, t_erg)
         return track, (seen, velocity)
 
-    _, (seen, velocities) = jax.lax.scan(step, tracking.init(jax.tree.map(lambda x: x[0], tracks)),
+    _, (seen, velocities) = jax.lax.scan(step, tracking.init(track_entry(tracks, 0)),
                                          jnp.arange(n_updates))
     return seen, velocities
 
@@ -382,10 +412,10 @@ def contact_kinematics(arm: dynamics.ArmModel, link_radii, q, qd, kin, obstacles
 def between(tracks: Obstacles, k, frac) -> Obstacles:
     """The true obstacles at t_k + frac·T_erg (0 ≤ frac < 1): positions interpolated
     linearly between track entries k and k + 1 (held after the last); radii and
-    walls of entry k."""
-    last = tracks.sphere_radius.shape[0] - 1
-    now = jax.tree.map(lambda x: x[k], tracks)
-    nxt = jax.tree.map(lambda x: x[jnp.minimum(k + 1, last)], tracks)
+    walls of entry k. ``tracks``: (T, ...) leaves, or :class:`SharedTracks`."""
+    last = track_length(tracks) - 1
+    now = track_entry(tracks, k)
+    nxt = track_entry(tracks, jnp.minimum(k + 1, last))
     mix = lambda a, b: a + frac * (b - a)  # noqa: E731
     return dataclasses.replace(
         now, sphere_center=mix(now.sphere_center, nxt.sphere_center),
@@ -429,7 +459,7 @@ def rollout(params: Params, world: World, key: jax.Array, shape: RolloutShape, r
         state, q_v, track, tau_prev, inside_prev, acc = carry
         q_r = reference_at(world, k)
         if shape.moving_obstacles:
-            obstacles = jax.tree.map(lambda x: x[k], tracks)  # the truth at t_k
+            obstacles = track_entry(tracks, k)  # the truth at t_k
             # what the controller sees: `sensing_delay` updates old, noisy, velocities tracked
             # (the tracker's few samples ride in the carry: precomputed (T, ...) tracks of what
             # was seen cost 40 % of a batched 10 s rollout on a CPU, measured)
@@ -520,9 +550,9 @@ def rollout(params: Params, world: World, key: jax.Array, shape: RolloutShape, r
         return (state_next, q_v_new, track, tau_last, inside[-1], acc), rec
 
     state0 = plant.init(world.q0)
-    track0 = tracking.init(jax.tree.map(lambda x: x[0], tracks)) if shape.moving_obstacles else None
+    track0 = tracking.init(track_entry(tracks, 0)) if shape.moving_obstacles else None
     tau0 = governor.pd_torque(params, world.q0, jnp.zeros_like(world.q0), world.q0)  # holding torque before t = 0
-    first_obs = jax.tree.map(lambda x: x[0], tracks) if shape.moving_obstacles else tracks
+    first_obs = track_entry(tracks, 0) if shape.moving_obstacles else tracks
     n_k = first_obs.sphere_radius.shape[0] + first_obs.capsule_radius.shape[0]
     acc0 = None if running is None else running.init(dtype)
     carry0 = (state0, world.q0, track0, tau0, jnp.zeros((n_k,), bool), acc0)

@@ -44,8 +44,9 @@ def test_evaluate_equals_a_loop_of_single_rollouts():
             pp = jax.tree.map(lambda x: np.asarray(x)[p], params)
             sc = ex.world.__class__(**{**vars(ex.world), "obstacles": jax.tree.map(lambda x: np.asarray(x)[s], tracks)})
             rec = single(pp, sc, keys[s], ex.shape)
-            want = metrics.summarize(rec, jnp.asarray(ex.ref_start), 0.05, ex.t_erg, ex.body_mass, ex.energy_limit,
-                                     0.02)
+            want = metrics.as_running(metrics.summarize(rec, jnp.asarray(ex.ref_start), 0.05, ex.t_erg, ex.body_mass,
+                                                        ex.energy_limit, 0.02))
+            assert sorted(want) == sorted(got)
             for name, w in want.items():
                 np.testing.assert_allclose(got[name][p, s], np.asarray(w), rtol=1e-9, atol=1e-12, err_msg=name)
     assert got["min_distance"].shape == (2, 3)
@@ -80,7 +81,7 @@ def test_evaluate_equals_a_loop_of_single_rollouts():
 
 def test_plan_refuses_a_rollout_that_cannot_fit():
     ex, params, tracks, keys = _setup()
-    with pytest.raises(evaluate.ChunkTooLarge, match="record alone needs .* more than the memory budget of 0.000954 MiB"):
+    with pytest.raises(evaluate.ChunkTooLarge, match="one rollout alone needs .* more than the memory budget of 0.000954 MiB"):
         evaluate.plan(ex, 2, 3, tracks, budget=1000)
     # fewer pairs than the chunk asked for: the power of two at or above them (one program for
     # runs of 5 to 8 pairs), never above the chunk asked for
@@ -123,21 +124,28 @@ print("ok", evaluate.plan(ex, 2, 3, tracks, chunk=4, devices=jax.devices()).chun
 
 def test_plan_measures_the_compiled_chunk_where_the_guess_binds():
     ex, params, tracks, keys = _setup()
-    per = evaluate.record_bytes(ex, tracks)
+    per, shared = evaluate.rollout_bytes(ex, tracks), evaluate.shared_bytes(tracks)
+    assert shared == sum(np.asarray(x).nbytes for x in jax.tree.leaves(tracks)), "the S tracks, once"
+    assert per < evaluate.record_bytes(ex, tracks) / 2, "running metrics: no record is held"
     assert evaluate.plan(ex, 2, 3, tracks).rule == "guess", "a small run under the default budget compiles nothing"
-    budget = int(7.5 * per)  # the guess (3 x the record) fits 2 of the 6 pairs
+    budget = shared + int(7.5 * per)  # the guess (3 x per pair) fits 2 of the 6 pairs beside the tracks
     guess = evaluate.plan(ex, 2, 3, tracks, budget=budget, measure=False)
     assert (guess.chunk, guess.rule, guess.measured_bytes_per_pair) == (2, "guess", None)
+    assert (guess.shared_bytes, guess.form) == (shared, "running")
     pl = evaluate.plan(ex, 2, 3, tracks, budget=budget)
     assert pl.rule == "measured" and pl.measured_bytes_per_pair > 0
-    assert pl.chunk == min(8, budget // pl.measured_bytes_per_pair) and pl.chunk > guess.chunk
+    assert pl.chunk == min(8, (budget - shared) // pl.measured_bytes_per_pair) and pl.chunk > guess.chunk
     assert pl.n_chunks == -(-6 // pl.chunk)
     # XLA's own account of the chunk chosen (compiled at that size, not the probe's): it fits the budget
     fn = evaluate.make_chunk_fn(ex, tracks, (), 0.05, 0.02, tuple(jax.local_devices()[:1]))
     idx = jnp.zeros(pl.chunk, jnp.int32)
     stats = fn.lower(params, tracks, keys, {}, None, idx, idx).compile().memory_analysis()
     used = stats.argument_size_in_bytes + stats.output_size_in_bytes + stats.temp_size_in_bytes - stats.alias_size_in_bytes
-    assert per * pl.chunk <= used <= budget
+    assert shared + per * pl.chunk <= used <= budget
+    # an extra reduction reads the record: its chunk is planned by the record
+    whole = evaluate.record_bytes(ex, tracks)
+    rec = evaluate.plan(ex, 2, 3, tracks, budget=shared + int(7.5 * whole), measure=False, record=True)
+    assert (rec.bytes_per_rollout, rec.form, rec.chunk) == (whole, "record", 2)
 
 
 @pytest.mark.subprocess
@@ -182,7 +190,8 @@ def test_evaluate_with_mismatch_equals_a_loop_of_single_rollouts_with_applied_wo
 
     def summary(pp, world, key):
         rec = single(pp, world, key, ex.shape)
-        return metrics.summarize(rec, jnp.asarray(ex.ref_start), 0.05, ex.t_erg, ex.body_mass, ex.energy_limit, 0.02)
+        return metrics.as_running(metrics.summarize(rec, jnp.asarray(ex.ref_start), 0.05, ex.t_erg, ex.body_mass,
+                                                    ex.energy_limit, 0.02))
 
     changed = []
     for s in range(3):

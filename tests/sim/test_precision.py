@@ -105,11 +105,12 @@ def test_float32_evaluate_matches_float64_on_sampled_people():
     for name, tol in COUNTED.items():
         np.testing.assert_allclose(np.asarray(lo[name], np.float64), np.asarray(hi[name], np.float64), atol=tol,
                                    rtol=0, err_msg=name)
-    # steps: the same settling time to one update (or unsettled in both); no walls and no
+    # steps: the same mean settling time to one update (or unsettled in both); no walls and no
     # contact solver here: the same infinities and NaNs
-    t32, t64 = np.asarray(lo["time_to_target"], np.float64), np.asarray(hi["time_to_target"], np.float64)
+    t32, t64 = np.asarray(lo["time_to_target_mean"], np.float64), np.asarray(hi["time_to_target_mean"], np.float64)
     np.testing.assert_array_equal(np.isnan(t32), np.isnan(t64))
     np.testing.assert_allclose(t32[~np.isnan(t32)], t64[~np.isnan(t64)], atol=ex64.t_erg + 1e-9)
+    np.testing.assert_array_equal(lo["time_to_target_unsettled"], hi["time_to_target_unsettled"])
     np.testing.assert_array_equal(lo["min_wall_distance"], hi["min_wall_distance"])
     np.testing.assert_array_equal(lo["contact_force_max"], hi["contact_force_max"])
     # the first onset: the same plant step (or none in both)
@@ -130,7 +131,7 @@ def test_float32_evaluate_matches_float64_on_sampled_people():
         np.testing.assert_array_equal(np.isinf(h32), np.isinf(h64))
         assert np.isfinite(h64).any(), f"the people must be seen by the harm score {score}"
         assert np.abs(h32[np.isfinite(h32)] - h64[np.isfinite(h64)]).max() <= bound, score
-    checked = set(SCALES) | set(COUNTED) | {"time_to_target", "min_wall_distance", "contact_force_max",
+    checked = set(SCALES) | set(COUNTED) | {"time_to_target_mean", "time_to_target_unsettled", "min_wall_distance", "contact_force_max",
                                             "first_contact_time", "plant_margins", "plant_margin", "plant_margin_class",
                                             "moving_contact_margin", "first_contact_moving_margin"}
     assert checked == set(hi), f"metrics not compared: {sorted(set(hi) ^ checked)}"

@@ -382,8 +382,7 @@ def _eterm_measure(ctx, cands):
     for k in FAIL_SAFE:
         fs += np.asarray(m[k]) > 0
     fs += np.asarray(m["nonfinite"], bool)
-    ttt = np.asarray(m["time_to_target"], float)
-    per = np.asarray([[np.nan if np.isnan(x).any() else float(np.mean(x)) for x in row] for row in ttt])
+    per = np.asarray(m["time_to_target_mean"], float)  # (P, S): NaN where a step never settled
     return {"e_term": [c["e_term"] for c in cands], "fail_safe_scenarios": (fs > 0).sum(axis=1).astype(int).tolist(),
             "scenarios": [int(fs.shape[1])] * len(cands),
             "time_to_target": [float(np.mean(r)) if np.all(np.isfinite(r)) else None for r in per],

@@ -87,8 +87,7 @@ def validate(ctx: Context, results: dict) -> dict:
             fs = np.asarray(m["nonfinite"], bool).copy()
             for k in FAIL_SAFE:
                 fs |= m[k] > 0
-            ttt = np.asarray(m["time_to_target"], float)
-            per = np.asarray([np.nan if np.isnan(x).any() else float(np.mean(x)) for x in ttt])
+            per = np.asarray(m["time_to_target_mean"], float)  # NaN where a step never settled
             row.update(fail_safe=stats.rate_of(fs), time_to_target=stats.mean(per))
         out["variants"][name] = row
     g = out["variants"]["guide"]

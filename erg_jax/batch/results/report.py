@@ -86,7 +86,8 @@ RANK_RULE = ("a set where every rollout reached its targets ranks ahead of any s
 
 def columns(vals: dict, merged: dict, n_scen: int, human_seed, mismatch: dict | None = None) -> dict:
     """Columns of metrics.parquet: one row per rollout. ``time_to_target_mean`` is NaN for
-    a rollout that never settled on some step, ``time_to_target_unsettled`` counts those steps.
+    a rollout that never settled on some step, ``time_to_target_unsettled`` counts those steps
+    (the last two columns: the evaluator's, or reduced here from a per-step ``time_to_target``).
     ``mismatch``: name → (S,) drawn values: a column ``mismatch.<name>`` each (its scenario's value)."""
     pair = merged["pair"]
     cols = {"param_set": pair // n_scen, "scenario": pair % n_scen}
@@ -95,10 +96,14 @@ def columns(vals: dict, merged: dict, n_scen: int, human_seed, mismatch: dict | 
         cols[name] = np.asarray(v)[pair // n_scen]
     if mismatch:
         cols.update(mismatch_lib.columns({k: np.asarray(v)[pair % n_scen] for k, v in mismatch.items()}))
+    steps = ("time_to_target_mean", "time_to_target_unsettled")
     for k, v in merged.items():
-        if k != "pair" and v.ndim == 1:
+        if k != "pair" and k not in steps and v.ndim == 1:
             cols[k] = v
-    if "time_to_target" in merged:
+    if steps[0] in merged:
+        cols[steps[0]] = np.asarray(merged[steps[0]], np.float64)
+        cols[steps[1]] = np.asarray(merged[steps[1]], np.int64)
+    elif "time_to_target" in merged:
         ttt = merged["time_to_target"]
         with np.errstate(all="ignore"):
             cols["time_to_target_mean"] = np.where(np.isnan(ttt).any(axis=1), np.nan, ttt.mean(axis=1))

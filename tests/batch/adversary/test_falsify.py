@@ -185,7 +185,9 @@ def test_random_mode_equals_a_loop_of_single_rollouts(small):
         world = _world(ex, w, s)
         rec = single(ex.params, world, keys[s], ex.shape)
         ttt = metrics.time_to_target(rec, world.ref_start, cfg.metrics["target_tolerance"], ex.t_erg)
-        np.testing.assert_allclose(got["time_to_target"][0, s], np.asarray(ttt), rtol=1e-12, equal_nan=True)
+        mean, unsettled = metrics.time_to_target_statistics(ttt)
+        np.testing.assert_allclose(got["time_to_target_mean"][0, s], np.asarray(mean), rtol=1e-12, equal_nan=True)
+        assert got["time_to_target_unsettled"][0, s] == int(unsettled)
         assert got["plant_margins"].shape == (1, CHUNK, 7)
     with pytest.raises(ErgJaxError, match=r"worlds: 'plant' is not a World field a scenario may carry"):
         evaluate.evaluate(ex, jax.tree.map(lambda x: x[None], ex.params), worlds={"plant": 1})
