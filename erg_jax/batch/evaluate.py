@@ -91,7 +91,7 @@ from erg_jax.sim import rollout as simulate
 from erg_jax.errors import ErgJaxError, InputError
 from erg_jax.memo import Memo
 
-__all__ = ["evaluate", "evaluate_pairs", "make_chunk_fn", "ChunkFn", "world_of", "world_with", "true_robot", "Plan", "plan", "ChunkTooLarge", "record_bytes", "rollout_bytes", "shared_bytes", "stack_params",
+__all__ = ["evaluate", "evaluate_pairs", "make_chunk_fn", "ChunkFn", "world_of", "world_with", "true_robot", "Plan", "plan", "ChunkTooLarge", "record_bytes", "rollout_bytes", "shared_bytes", "chunk_program_bytes", "keep_record", "stack_params",
            "set_params", "memory_budget", "measured_pair_bytes", "WORLD_FIELDS", "check_worlds"]
 
 _SAFETY = 3.0
@@ -285,8 +285,10 @@ def plan(ex, n_params: int, n_scenarios: int, tracks=None, chunk: int | None = N
     return Plan(n_params, n_scenarios, size, -(-n_pairs // size), devices, per, budget, pair, "measured", shared, form)
 
 
-def _record_only(rec, world) -> dict:
-    """An ``extra`` reduction of nothing: the chunk function that keeps each rollout's record."""
+def keep_record(rec, world) -> dict:
+    """An ``extra`` reduction of nothing: passed as ``extra``, the chunk keeps each rollout's
+    record and summarizes it (the form a benchmark compares the running metrics against; the
+    same metrics)."""
     return {}
 
 
@@ -317,7 +319,7 @@ def _pair_bytes(ex, tracks, worlds, device, probe: int, record: bool) -> int:
     idx = jnp.zeros(int(probe), jnp.int32)
     worlds = check_worlds(ex, worlds, tracks)
     fn = make_chunk_fn(ex, tracks, (), ex.config.metrics["target_tolerance"], ex.config.metrics["moving_threshold"],
-                       (device,), _record_only if record else None)
+                       (device,), keep_record if record else None)
     with jax.default_device(device):
         stats = fn.lower(params, tracks, keys, {}, worlds, idx, idx).compile().memory_analysis()
     if stats is None:  # a backend without buffer statistics: the guess stands
@@ -325,6 +327,22 @@ def _pair_bytes(ex, tracks, worlds, device, probe: int, record: bool) -> int:
     used = (stats.argument_size_in_bytes + stats.output_size_in_bytes + stats.temp_size_in_bytes
             - stats.alias_size_in_bytes - shared_bytes(tracks))
     return int(-(-used // int(probe)))
+
+
+def chunk_program_bytes(ex, params, tracks, keys, pl: Plan, extra: Callable | None = None) -> int | None:
+    """XLA's buffer assignment (arguments + outputs + temporaries − aliased) of the chunk program
+    :func:`evaluate` runs for ``pl`` on these inputs (no model error, no own worlds; ``extra`` as
+    given to it; the experiment's tolerance and threshold): after an ``evaluate`` call, its
+    compiled executable from JAX's in-memory cache, so nothing is compiled again. None where the
+    backend gives no buffer statistics."""
+    fn = _chunk_fn(ex, tracks, (), ex.config.metrics["target_tolerance"], ex.shape.moving_threshold, pl.devices,
+                   extra=extra)
+    idx = jnp.zeros(pl.chunk, jnp.int32)
+    stats = fn.lower(params, tracks, keys, {}, None, idx, idx).compile().memory_analysis()
+    if stats is None:
+        return None
+    return int(stats.argument_size_in_bytes + stats.output_size_in_bytes + stats.temp_size_in_bytes
+               - stats.alias_size_in_bytes)
 
 
 _FNS = Memo(8)  # id(ex), ... → jitted chunk function: compiled once per experiment

@@ -414,6 +414,18 @@ class Running:
             nonfinite=st.nonfinite | row.nonfinite,
         )
 
+    def of_record(self, record: Record) -> dict:
+        """The metrics of a stacked record, folded in one row at a time as the rollout's scan
+        does (:meth:`init`, :meth:`update` per row, :meth:`result`): the running form's answer
+        for a record made by hand or by ``rollout(...)`` without ``running``."""
+        def step(st, k_row):
+            k, row = k_row
+            return self.update(st, k, row), None
+
+        n = record.q.shape[0]
+        st, _ = jax.lax.scan(step, self.init(record.q.dtype), (jnp.arange(n), record))
+        return self.result(st, n)
+
     def result(self, st: RunningState, n_updates: int) -> dict:
         """The metrics (see the class docstring) after the last of ``n_updates`` updates."""
         unsettled, ttt_sum = self._close(st)

@@ -86,15 +86,19 @@ def _cmd_bench(args) -> int:
     backends = bench.plant_backends(args.backends)  # a named error before anything compiles
     if args.batch is not None and any(b < 1 for b in args.batch):
         raise InputError("--batch", ",".join(map(str, args.batch)), "must be positive batch sizes, comma-separated")
+    if args.duration is not None and len(args.duration) > 1 and args.workload != "sweep":
+        raise InputError("--duration", ",".join(f"{d:g}" for d in args.duration),
+                         f"--workload {args.workload} takes one rollout length (several: --workload sweep only)")
+    one = None if args.duration is None else args.duration[0]
     if args.workload == "compile":
-        bench_compile.main(out_dir=pathlib.Path(args.out), rounds=2 if args.quick else 3, duration=args.duration or 0.3)
+        bench_compile.main(out_dir=pathlib.Path(args.out), rounds=2 if args.quick else 3, duration=one or 0.3)
         return 0
     if args.workload == "certification":
         bench_controller.certification_main(out_dir=pathlib.Path(args.out), repeats=200 if args.quick else 1000)
         return 0
     if args.workload == "layout":
         bench_layout.main(out_dir=pathlib.Path(args.out), batches=args.batch, repeats=200 if args.quick else 1000,
-                          duration=args.duration or 1.0, names=args.layouts.split(",") if args.layouts else None)
+                          duration=one or 1.0, names=args.layouts.split(",") if args.layouts else None)
         return 0
     if args.workload == "prediction":
         bench_prediction.main(out_dir=pathlib.Path(args.out), batches=args.batch, repeats=3 if args.quick else 5)
@@ -107,7 +111,8 @@ def _cmd_bench(args) -> int:
         return 0
     if args.workload == "sweep":
         bench_sweep.main(out_dir=pathlib.Path(args.out), batches=args.batch, backends=backends,
-                         duration=args.duration or 10.0, forms=tuple(args.forms.split(",")))
+                         duration=args.duration or [10.0], forms=tuple(args.forms.split(",")),
+                         metrics_forms=tuple(args.metrics.split(",")))
         return 0
     bench_erg.main(
         out_dir=pathlib.Path(args.out),
@@ -566,8 +571,13 @@ def main(argv=None) -> int:
                    help="sweep: comma-separated plant.prediction_form values measured one after the other "
                         "(array, elementwise, kernel; default array), each optionally with '/' and a "
                         "plant.physics_form (array, elementwise, kernel), e.g. kernel/kernel")
-    b.add_argument("--duration", type=float, default=None,
-                   help="rollout length (s) for --workload sweep (default 10), layout (default 1) and compile (default 0.3)")
+    b.add_argument("--duration", type=lambda s: [float(x) for x in s.split(",")], default=None,
+                   help="rollout length (s) for --workload sweep (default 10; comma-separated lengths are measured "
+                        "one after the other into one file), layout (default 1) and compile (default 0.3)")
+    b.add_argument("--metrics", default="running",
+                   help="sweep: comma-separated forms of the evaluator's metrics measured side by side: running "
+                        "(reductions in the rollout's scan, what evaluate runs; default) and record (each rollout's "
+                        "record stacked, then summarized)")
     b.set_defaults(fn=_cmd_bench)
     st = sub.add_parser("study", help="obstacle-motion: the static and velocity obstacle models of the DSM on seeded "
                                       "intrusions; exp2-mismatch: Exp 2's wall on a realistically mismatched robot")
