@@ -22,7 +22,8 @@ The public API, importable from the top (lazily: importing erg_jax starts no JAX
 no process state):
 
   ``load_config(path, overrides=())`` → Config;   ``build(cfg)`` → Experiment
-  ``rollout(params, world, key, shape)`` → Record; ``summarize(record, ...)`` → metrics
+  ``rollout(params, world, key, shape)`` → Record; ``summarize(record, ...)`` → metrics;
+  ``rollout(params, world, key, shape, running=Running(...))`` → the metrics, no record kept
   ``evaluate(ex, params, tracks, keys)`` → metrics [P, S];  ``with_people(ex, keys)``
   ``Controller`` (``Controller.from_file("tuned.toml")``); ``export_tuned(settings, path)``,
   ``load_tuned(path)``; ``ErgJaxError``, ``ConfigError``.
@@ -39,6 +40,7 @@ _PUBLIC = {
     "with_people": ("erg_jax.config", "with_people"),
     "rollout": ("erg_jax.sim.rollout", "rollout"),
     "summarize": ("erg_jax.sim.metrics", "summarize"),
+    "Running": ("erg_jax.sim.metrics", "Running"),
     "evaluate": ("erg_jax.batch.evaluate", "evaluate"),
     "Controller": ("erg_jax.deploy.controller", "Controller"),
     "export_tuned": ("erg_jax.deploy.export", "export"),

@@ -111,7 +111,9 @@ def time_to_target(record: Record, ref_start: jax.Array, tolerance: float, t_erg
     n = err.shape[0]
     k = ref_start.shape[0]
     idx = jnp.arange(n)
-    ends = jnp.concatenate([ref_start[1:], jnp.array([n], ref_start.dtype)])
+    # a step ends where the next starts, or with the record: one still outside the band on the
+    # record's last update never settled, whenever the next step was due
+    ends = jnp.minimum(jnp.concatenate([ref_start[1:], jnp.array([n], ref_start.dtype)]), n)
     # O(T + K), not (K, T): a moving reference steps at every update (K = T: 4 MB a rollout of 10 s).
     # Row i belongs to the last step started at or before it (the starts ascend; a step that
     # a later one starts at the same row owns no row); each step's last row outside the band:
@@ -135,7 +137,9 @@ def energy_ratio(v, robot_mass, body_mass, energy_limit):
     broadcastable at equal rank), numpy or jnp: the result is of the same kind.
     """
     mu = 1.0 / (1.0 / body_mass + 1.0 / robot_mass)
-    return 0.5 * mu * v * v / energy_limit
+    # times 1/E_max, not over E_max: what XLA makes of a division by a limit broadcast over the
+    # updates, written out, so that one update's ratios (metrics.Running) have the same bits
+    return 0.5 * mu * v * v * (1.0 / energy_limit)
 
 
 def contact_metrics(record: Record, body_mass, energy_limit, moving_threshold: float) -> dict:
@@ -229,14 +233,20 @@ def summarize(
     return out
 
 
+def _divide(x: jax.Array, n: int) -> jax.Array:
+    """x / n rounded once, as numpy divides: XLA would multiply by a rounded 1/n (an ulp off)."""
+    return x / jax.lax.optimization_barrier(jnp.asarray(n, x.dtype))
+
+
 def time_to_target_statistics(ttt: jax.Array) -> tuple[jax.Array, jax.Array]:
     """``(mean, unsettled)`` of per-step times to target ``ttt`` (K,) s (:func:`time_to_target`):
     the mean over the K steps, NaN where any never settled (is NaN), and the count of those
-    (int32). The sum runs in step order, from 0, as :class:`Running` adds the steps (and as
-    numpy's mean does below 8 steps): the same bits from the record and from the running form."""
+    (int32). The sum runs in step order, from 0, as :class:`Running` adds the steps, and is
+    divided as numpy divides: the same bits from the record and from the running form, and as
+    numpy's mean of the K times below 8 steps (numpy adds fewer than 8 numbers in order)."""
     unsettled = jnp.sum(jnp.isnan(ttt), dtype=jnp.int32)
     total = jax.lax.scan(lambda c, x: (c + x, None), jnp.zeros((), ttt.dtype), ttt)[0]
-    return jnp.where(unsettled > 0, jnp.nan, total / ttt.shape[0]), unsettled
+    return jnp.where(unsettled > 0, jnp.nan, _divide(total, ttt.shape[0])), unsettled
 
 
 def as_running(m: dict) -> dict:
@@ -435,7 +445,7 @@ class Running:
         out["final_error"] = st.final_error
         out["final_reference_gap"] = st.final_gap
         out["min_dsm"] = st.min_dsm
-        out["time_to_target_mean"] = jnp.where(unsettled > 0, jnp.nan, ttt_sum / n_steps)
+        out["time_to_target_mean"] = jnp.where(unsettled > 0, jnp.nan, _divide(ttt_sum, n_steps))
         out["time_to_target_unsettled"] = unsettled
         out["min_wall_distance"] = st.min_wall
         out["standstill_fraction"] = st.standstill.astype(st.error_sum.dtype) / n_updates

@@ -4,7 +4,8 @@
 set and one scenario; a batch of parameter sets is ``jax.vmap`` over
 ``params`` (``in_axes`` a pytree that is ``None`` except for swept fields
 works too). Nothing raises inside: non-finite values and constraint
-violations are reported in the returned :class:`Record`.
+violations are reported in the returned :class:`Record` (or, with
+``running=``, in the metrics its rows are folded into as the scan goes).
 
 Timing (errata 16–17): at t_k = k·T_erg the ERG reads the plant state and
 q_r(t_k) and computes q_v(t_k); PD+g then runs every plant step with that

@@ -69,7 +69,9 @@ def test_time_to_target_is_from_the_step_to_the_last_entry_into_the_band():
 
 def test_time_to_target_equals_a_brute_force_over_random_steps():
     """Per step, scan its rows by hand: random errors, ascending starts with repeats, a start at
-    row 0 and starts past the end (the evaluator's moving references step at every update)."""
+    row 0 and starts past the end (the evaluator's moving references step at every update). A
+    step still outside the band on the record's last row never settled, also where the next step
+    was due after the end (the bug this caught: such a step settled "at the end")."""
     rng = np.random.default_rng(3)
     n, k = 40, 8  # one shape for every trial: one compilation
     for trial in range(40):
@@ -82,7 +84,7 @@ def test_time_to_target_equals_a_brute_force_over_random_steps():
             end = starts[j + 1] if j + 1 < len(starts) else n
             rows = [i for i in range(start, min(end, n)) if err[i] >= TOL]
             settled = (rows[-1] + 1) if rows else start
-            want.append((settled - start) * T_ERG if settled < end and start < n else np.nan)
+            want.append((settled - start) * T_ERG if settled < min(end, n) and start < n else np.nan)
         np.testing.assert_allclose(_ttt(err, starts), want, rtol=1e-12, atol=1e-15, err_msg=f"{trial}: {starts}")
 
 

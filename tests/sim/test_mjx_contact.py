@@ -161,3 +161,9 @@ def test_mjx_rollout_records_contact_forces():
     for name in ("first_contact_time", "first_contact_robot_moving"):
         assert mets["mjx"][name] == mets["jax"][name], (name, mets["mjx"][name], mets["jax"][name])
     assert (mets["mjx"]["first_contact_moving_margin"] < 0) == (mets["jax"]["first_contact_moving_margin"] < 0)
+    # the metrics as running reductions (what the batch evaluator computes) equal summarize on both
+    # plants' records, the MJX plant's contact forces included (tests/running_reference.py)
+    from running_reference import check_record
+
+    for backend, rec in recs.items():
+        check_record(rec, ex.ref_start, ex.body_mass, ex.energy_limit, 0.05, ex.t_erg, 0.02, where=backend)

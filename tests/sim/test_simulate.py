@@ -15,6 +15,7 @@ from erg_jax.law import dynamics
 from erg_jax.sim import metrics, rollout as simulate
 from problems import long_jit
 from paths import REPO
+from running_reference import check_record
 
 CONFIGS = REPO / "configs"
 
@@ -36,6 +37,14 @@ def _run(name: str, overrides: tuple = PAPER_GEOMETRY):
 VIOLATION_KEYS = [k for k in simulate.VIOLATIONS]
 
 
+def _running_equals_summarize(name: str) -> None:
+    """The metrics as running reductions (what the batch evaluator computes) equal summarize of
+    this experiment's record (tests/running_reference.py)."""
+    ex, rec, _ = _run(name)
+    check_record(rec, ex.ref_start, tolerance=ex.config.metrics["target_tolerance"], t_erg=ex.t_erg,
+                 threshold=ex.shape.moving_threshold, where=name)
+
+
 @pytest.mark.paper
 def test_exp1_reaches_every_reference_safely():
     _, rec, m = _run("exp1")
@@ -45,6 +54,7 @@ def test_exp1_reaches_every_reference_safely():
     for k in VIOLATION_KEYS:
         assert m[k] <= 1e-6, (k, m[k])
     assert not m["nonfinite"]
+    _running_equals_summarize("exp1")  # three steps, each settled
 
 
 @pytest.mark.paper
@@ -71,6 +81,7 @@ def test_exp3_with_wall_dsm_never_crosses_and_settles_short_of_the_reference():
     assert m["time_to_target"][0] is not None and m["time_to_target"][1] is None
     for k in ("violation_torque", "violation_joint", "violation_joint_speed"):
         assert m[k] <= 1e-6, (k, m[k])
+    _running_equals_summarize("exp3")  # a wall; a step that never settles
 
 
 def test_the_true_geometry_judges_and_does_not_act():
@@ -283,3 +294,4 @@ def test_exp6_follows_the_plate_around_the_person():
     near = human_dist < 0.40
     assert near.any() and (~near).any()
     assert err[near].max() > 0.2 and np.median(err[~near]) < 0.1, (err[near].max(), np.median(err[~near]))
+    _running_equals_summarize("exp6")  # the plate: a step at every update; a person moving

@@ -10,7 +10,7 @@ rollouts check that the rows the rollout folds in its scan are its record's rows
 ``running`` against the same rollout without, on a world with a wall, sampled people who touch the
 arm, a moving plate reference, drawn model error and sensing delay). The paper's experiments and
 the MJX plant's records are checked where their tests build them (test_simulate, test_mjx_contact,
-through :func:`assert_running_equals_summarize`).
+through tests/running_reference.py).
 """
 
 import dataclasses
@@ -19,51 +19,12 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from erg_jax import config
 from erg_jax.sim import metrics, rollout as simulate
-from erg_jax.sim.rollout import MOVING_SCALE, VIOLATIONS, Record
+from erg_jax.sim.rollout import MOVING_SCALE, Record
 from paths import REPO
-
-#: the sums over updates: Running adds in time order, summarize in XLA's (float64 rounding, ~1e-16 a term)
-SUMS = ("tracking_error_integral", "contact_time")
-SUM_RTOL = 1e-12
-T_ERG, TOL, THR = 0.01, 0.05, 0.02
-
-
-def assert_running_equals_summarize(got: dict, want: dict, where: str = "") -> None:
-    """``got`` (Running's metrics) equal to ``want`` (as_running of summarize): the same names,
-    dtypes and shapes, every value bit for bit (NaN where NaN) but the sums, within SUM_RTOL."""
-    assert sorted(got) == sorted(want), f"{where}: {sorted(set(got) ^ set(want))}"
-    for name in want:
-        g, w = np.asarray(got[name]), np.asarray(want[name])
-        assert (g.dtype, g.shape) == (w.dtype, w.shape), f"{where} {name}: {g.dtype}{g.shape} vs {w.dtype}{w.shape}"
-        if name in SUMS:
-            np.testing.assert_allclose(g, w, rtol=SUM_RTOL, atol=0, err_msg=f"{where} {name}")
-        else:
-            np.testing.assert_array_equal(g, w, err_msg=f"{where} {name}")
-
-
-@functools.partial(jax.jit, static_argnames=("tolerance", "t_erg", "threshold"))
-def both(rec, starts, body_mass, energy_limit, tolerance=TOL, t_erg=T_ERG, threshold=THR):
-    """(Running folded over ``rec``, as_running(summarize(rec))): one program per record shape."""
-    running = metrics.Running(starts, tolerance, t_erg, body_mass, energy_limit, threshold)
-    want = metrics.as_running(metrics.summarize(rec, starts, tolerance, t_erg, body_mass, energy_limit, threshold))
-    return running.of_record(rec), want
-
-
-def check_record(rec, starts, body_mass=None, energy_limit=None, tolerance=TOL, t_erg=T_ERG, threshold=THR,
-                 where=""):
-    """Running against summarize on one record (what the tests that build records call)."""
-    k = rec.contact_speed.shape[-1]
-    inf = np.full(k, np.inf)
-    got, want = both(rec, jnp.asarray(starts), jnp.asarray(inf if body_mass is None else body_mass, rec.q.dtype),
-                     jnp.asarray(inf if energy_limit is None else energy_limit, rec.q.dtype), tolerance, t_erg,
-                     threshold)
-    assert_running_equals_summarize(got, want, where)
-    return got
-
+from running_reference import THR, T_ERG, assert_running_equals_summarize, check_record
 
 def _random_record(rng, n: int, k: int, n_walls: int) -> Record:
     """A record of n rows whose every field summarize reads is drawn: errors either side of the
@@ -84,7 +45,7 @@ def _random_record(rng, n: int, k: int, n_walls: int) -> Record:
     margin_scaled = rng.normal(0.3, 0.3, (n, 7))
     margin_scaled[:, rng.integers(0, 7)] = np.inf
     violation[nan_rows] = np.nan
-    onsets = (rng.uniform(size=(n, k)) < 0.15).astype(np.int32) * rng.integers(1, 3, (n, k))
+    onsets = ((rng.uniform(size=(n, k)) < 0.15) * rng.integers(1, 3, (n, k))).astype(np.int32)  # as the rollout's
     times = (np.arange(n)[:, None] + rng.integers(0, 3, (n, k)) / 3.0) * T_ERG
     times = np.where(onsets > 0, times, np.nan)
     speed = rng.choice([-0.1, 0.0, 0.019, 0.021, 0.3], (n, k)) + 1e-4 * rng.standard_normal((n, k))
@@ -111,7 +72,7 @@ def test_running_equals_summarize_on_random_records():
     (``settled = last_bad``); the first onset's moving margin taken over the rows after it too."""
     rng = np.random.default_rng(7)
     n, k, n_walls = 40, 3, 2
-    seen = {"settled": 0, "unsettled": 0, "contact": 0, "first_moving": 0, "nonfinite": 0}
+    seen = {"settled": 0, "unsettled": 0, "contact": 0, "clear": 0, "first_moving": 0, "nonfinite": 0}
     for trial in range(40):
         rec = _random_record(rng, n, k, n_walls)
         starts = np.sort(rng.integers(0, n + 3 if trial % 2 else n // 3, size=8)).astype(np.int32)
@@ -120,10 +81,15 @@ def test_running_equals_summarize_on_random_records():
         if trial % 5 == 0:  # a rollout whose every step settles, bar none: a finite mean
             rec = dataclasses.replace(rec, q_r=rec.q + 0.001, nonfinite=jnp.zeros(n, bool))
             starts = np.sort(rng.choice(n, 8, replace=False)).astype(np.int32)
+        if trial % 3 == 1:  # clear of every person and wall: positive distances, no onset
+            rec = dataclasses.replace(rec, contact_dist_min=jnp.abs(rec.contact_dist_min) + 0.01,
+                                      wall_min=jnp.abs(rec.wall_min) + 0.01,
+                                      contact_onsets=jnp.zeros_like(rec.contact_onsets))
         got = check_record(rec, starts, rng.uniform(1.0, 40.0, k), rng.uniform(0.1, 2.0, k), where=f"trial {trial}")
         seen["settled"] += bool(np.isfinite(got["time_to_target_mean"]))
         seen["unsettled"] += int(got["time_to_target_unsettled"]) > 0
         seen["contact"] += int(got["contact_count"]) > 0
+        seen["clear"] += float(got["min_distance"]) > 0
         seen["first_moving"] += int(got["first_contact_robot_moving"])
         seen["nonfinite"] += bool(got["nonfinite"])
     assert min(seen.values()) >= 3, f"the records must reach every case: {seen}"
@@ -151,55 +117,54 @@ def test_time_to_target_statistics_are_the_per_step_times_reduced():
 
 
 @functools.lru_cache(maxsize=None)
-def _people_world():
-    """Exp 6 shortened (0.6 s, the tiny prediction of tests/problems.py), the plate moving, a
-    wall behind the base, and people who reach the arm (intrusions, fast, from the start)."""
-    from erg_jax.law import dynamics
-    from erg_jax.sim import human
-
-    overrides = ["scenario.duration=0.6", "erg.n_pred=25", "erg.dt_pred=0.008", "human.start=0.0",
-                 "human.peak_speed=2.0", "scenario.walls=[{normal=[-1.0, 0.0, 0.0], offset=0.4}]"]
-    ex = config.build(config.load(REPO / "configs" / "exp6.toml", overrides), backend="jax")
-    keys = jax.random.split(jax.random.key(3), 4)
-    hp = human.default_human(np.asarray(dynamics.points(ex.params.model, ex.world.q0)), ex.dtype)
-    hp = dataclasses.replace(hp, weights=jnp.asarray([0.0, 1.0, 0.0, 0.0]))  # intrusions: they reach the arm
-    return config.with_people(ex, keys, hp) + (keys,)
+def _intrusion():
+    """Exp 6 shortened (0.8 s, the tiny prediction of tests/problems.py), the plate moving, a
+    wall behind the base, and the person of test_mjx_contact's intrusion, fast from the start:
+    the forearm reaches the arm at 0.34 s."""
+    overrides = ["scenario.duration=0.8", "erg.n_pred=25", "erg.dt_pred=0.008", "human.start=0.0",
+                 "human.peak_speed=2.0", "human.target=[0.0, 0.0, 0.40]", "human.shoulder=[0.60, 0.0, 0.55]",
+                 "scenario.walls=[{normal=[-1.0, 0.0, 0.0], offset=0.4}]"]
+    return config.build(config.load(REPO / "configs" / "exp6.toml", overrides), backend="jax")
 
 
 def test_a_rollout_folds_its_own_record_rows():
     """``rollout(..., running=...)`` against the same rollout's record under summarize, one
-    program each, vmapped over 4 scenarios: sampled people (intrusions: contacts), a wall, the
-    plate (a reference step at every update), and per scenario drawn model error (payload,
-    friction) with sensing delay, sensing noise and a control-loop latency. Planted bug this
-    caught (undone): the running rollout's carry handed each update the previous update's row."""
+    program each, vmapped over 4 draws of model error (payload, friction) with sensing delay,
+    sensing noise and a control-loop latency, on a world with a wall, a moving person who touches
+    the arm and the plate (a reference step at every update, each settled where its one update is
+    inside a band of 0.55 rad: some are, some are not). Planted bug this caught (undone): the
+    running rollout handing its reduction the update index one late (``k + 1``)."""
     from erg_jax.batch import evaluate
     from erg_jax.sim import mismatch
 
-    ex, tracks, keys = _people_world()
-    shape = dataclasses.replace(ex.shape, moving_obstacles=True)
+    ex = _intrusion()
     values = {"payload_mass": jnp.asarray([0.0, 3.0, 1.0, 5.0]), "friction_scale": jnp.asarray([1.0, 1.5, 0.7, 1.2]),
               "sensing_delay": jnp.asarray([0.0, 0.02, 0.01, 0.03]), "sensing_noise": jnp.asarray([0.0, 0.005, 0.0, 0.01]),
               "control_latency": jnp.asarray([0.0, 1.0, 1.0, 0.0])}
+    keys = jax.random.split(jax.random.key(3), 4)
     robot_cfg = evaluate.true_robot(ex)
     starts = jnp.asarray(ex.ref_start)
     bm, el = jnp.asarray(ex.body_mass, ex.dtype), jnp.asarray(ex.energy_limit, ex.dtype)
     moving = ex.shape.moving_threshold
+    band = 0.55  # rad: the arm starts 0.47-0.61 rad from the plate: its steps settle on some updates, not others
 
-    def world(track, value):
-        return mismatch.apply(dataclasses.replace(ex.world, obstacles=track), value, robot_cfg, t_erg=ex.t_erg)
+    def world(value):
+        return mismatch.apply(ex.world, value, robot_cfg, t_erg=ex.t_erg)
 
-    def record_form(track, value, key):
-        rec = simulate.rollout(ex.params, world(track, value), key, shape)
-        return metrics.as_running(metrics.summarize(rec, starts, TOL, ex.t_erg, bm, el, moving))
+    def record_form(value, key):
+        rec = simulate.rollout(ex.params, world(value), key, ex.shape)
+        return metrics.as_running(metrics.summarize(rec, starts, band, ex.t_erg, bm, el, moving))
 
-    def running_form(track, value, key):
-        return simulate.rollout(ex.params, world(track, value), key, shape,
-                                metrics.Running(starts, TOL, ex.t_erg, bm, el, moving))
+    def running_form(value, key):
+        return simulate.rollout(ex.params, world(value), key, ex.shape,
+                                metrics.Running(starts, band, ex.t_erg, bm, el, moving))
 
-    want = jax.jit(jax.vmap(record_form))(tracks, values, keys)
-    got = jax.jit(jax.vmap(running_form))(tracks, values, keys)
-    assert_running_equals_summarize(got, want, "exp6 people")
-    assert int(np.asarray(got["contact_count"]).sum()) > 0, "the people must touch the arm"
+    want = jax.jit(jax.vmap(record_form))(values, keys)
+    got = jax.jit(jax.vmap(running_form))(values, keys)
+    assert_running_equals_summarize(got, want, "exp6 intrusion")
+    assert ex.shape.moving_obstacles and len(ex.ref_start) == ex.shape.n_updates, "a person moving, the plate"
+    assert (np.asarray(got["contact_count"]) > 0).all(), "the person must touch the arm"
     assert np.isfinite(np.asarray(got["min_wall_distance"])).all(), "the wall is measured"
-    assert int(np.asarray(got["time_to_target_unsettled"]).min()) > 0, "a moving plate: steps left unsettled"
-    assert len(ex.ref_start) == ex.shape.n_updates, "the plate steps at every update"
+    unsettled = np.asarray(got["time_to_target_unsettled"])
+    assert ((unsettled > 0) & (unsettled < ex.shape.n_updates)).all(), f"some steps settle, some not: {unsettled}"
+    assert np.ptp(np.asarray(got["tracking_error_integral"])) > 1e-6, "the draws must change the rollouts"
