@@ -10,8 +10,9 @@ Each evaluator row says: ``compile_plus_first_run_s`` (the first call: plan, com
 ``compile_s`` (XLA's backend compiles within it), ``median_s`` of two more calls (every chunk),
 ``rollouts_per_s``, ``predicted_steps_per_s``, the plan (``chunk``, ``chunks``, its form), the
 chunk program's own memory by XLA's buffer assignment (``chunk_program_bytes``: arguments +
-outputs + temporaries − aliased, and per rollout: what the chunk holds, independent of the
-rollout's length with the metrics as running reductions) and the device's peak so far
+outputs + temporaries − aliased; ``tracks_bytes`` of it the S people's tracks, read in place; and
+per rollout, the rest over the chunk: independent of the rollout's length with the metrics as
+running reductions) and the device's peak so far
 (``device_peak_bytes``: the process's peak since it started, so within a form's rows, run from
 the smallest batch up, the largest row's own; on a CPU the process's largest resident set). The
 evaluator's rows hold O(batch) state, whatever the rollout's length; the loop's row holds one
@@ -97,8 +98,8 @@ def sweep_workload(dtype: str, backend: str, batches, loop_n: int, duration: flo
             "compile_plus_first_run_s": first,
             "compile_s": float(sum(compiles)), "median_s": med, "rollouts_per_s": p * s / med,
             "predicted_steps_per_s": p * s * n_upd * n_pred / med, "chunk": pl.chunk, "chunks": pl.n_chunks,
-            "metrics_form": pl.form, "chunk_program_bytes": program,
-            "chunk_program_bytes_per_rollout": None if program is None else program / pl.chunk,
+            "metrics_form": pl.form, "chunk_program_bytes": program, "tracks_bytes": pl.shared_bytes,
+            "chunk_program_bytes_per_rollout": None if program is None else (program - pl.shared_bytes) / pl.chunk,
             "all_finite": not bool(np.asarray(out["nonfinite"]).any()), **bench.peak_bytes(),
         })
         print(json.dumps(rows[-1]), flush=True)
