@@ -1,4 +1,4 @@
-"""``erg-jax bench --workload sweep``: the evaluator's throughput on the sweep workload (issue 4).
+"""``erg-jax bench --workload sweep``: the evaluator's throughput on the sweep workload.
 
 Rollouts/s and predicted steps/s of :func:`erg_jax.batch.evaluate.evaluate` (metrics
 included) against batch size on :func:`erg_jax.app.bench.workloads.sweep_experiment`, beside a
@@ -223,5 +223,5 @@ def _best(rows, duration: float) -> dict | None:
         "predicted_steps_per_s": best["predicted_steps_per_s"],
         "speedup_over_loop": best["rollouts_per_s"] / loop[0]["rollouts_per_s"] if loop else None,
         "estimated_s_for_262144_rollouts": 262144 / best["rollouts_per_s"] * (10.0 / duration),
-        "target_predicted_steps_per_s": 1e9, "target_s_for_262144_rollouts": 120,  # issue 15
+        "target_predicted_steps_per_s": 1e9, "target_s_for_262144_rollouts": 120,  # the targets of the sweep at scale
     }
