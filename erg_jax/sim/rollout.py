@@ -4,7 +4,8 @@
 set and one scenario; a batch of parameter sets is ``jax.vmap`` over
 ``params`` (``in_axes`` a pytree that is ``None`` except for swept fields
 works too). Nothing raises inside: non-finite values and constraint
-violations are reported in the returned :class:`Record`.
+violations are reported in the returned :class:`Record` (or, with
+``running=``, in the metrics its rows are folded into as the scan goes).
 
 Timing (errata 16–17): at t_k = k·T_erg the ERG reads the plant state and
 q_r(t_k) and computes q_v(t_k); PD+g then runs every plant step with that
@@ -57,7 +58,7 @@ from erg_jax.sim.step import elementwise as physics_lib
 from erg_jax.sim.plant import JaxPlant, PlantState
 
 __all__ = [
-    "World", "RolloutShape", "Record", "rollout", "reference_at", "sensed", "perceived", "VIOLATIONS", "plant_violations",
+    "World", "RolloutShape", "Record", "SharedTracks", "track_entry", "track_length", "rollout", "reference_at", "sensed", "perceived", "VIOLATIONS", "plant_violations",
     "plant_excess", "plant_margins", "MARGIN_SCALES",
 ]
 
@@ -97,7 +98,8 @@ class World:
       index from which each is the target (ascending).
     obstacles: :class:`Obstacles`: static over the rollout, or, with
       ``RolloutShape.moving_obstacles``, tracks with a leading axis of one entry per
-      ERG update (T, N, ...), each held over its 10 ms period.
+      ERG update (T, N, ...), each held over its 10 ms period, or the tracks of many
+      scenarios with this rollout's row (:class:`SharedTracks`: what a batch passes).
     plant: a plant pytree (:mod:`erg_jax.sim.plant`).
     sensing_noise: m, standard deviation of the noise on the obstacle positions
       the controller sees (moving obstacles only; see :func:`perceived`). The plant
@@ -244,6 +246,34 @@ def moving_margins(dist, speed, onset, first, threshold: float):
     return jnp.min(g, axis=0)
 
 
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class SharedTracks:
+    """Obstacle tracks of S scenarios, of which this rollout's is row ``row``: ``stack`` an
+    :class:`Obstacles` of (S, T, N, ...) leaves, ``row`` () int (traced). A batch of rollouts
+    passes the one stack and each its own row, so that each reads its scenario's entries as it
+    needs them (N, ...) per update: the batch holds the S tracks once, not a (T, N, ...) copy per
+    rollout (O(batch × T))."""
+
+    stack: Obstacles
+    row: jax.Array
+
+
+def track_entry(tracks, j) -> Obstacles:
+    """Entry ``j`` (an ERG update, traced) of obstacle tracks: an :class:`Obstacles` of (T, ...)
+    leaves, or :class:`SharedTracks`."""
+    if isinstance(tracks, SharedTracks):
+        return jax.tree.map(lambda x: x[tracks.row, j], tracks.stack)
+    return jax.tree.map(lambda x: x[j], tracks)
+
+
+def track_length(tracks) -> int:
+    """T, the number of entries of obstacle tracks (as :func:`track_entry` takes them)."""
+    if isinstance(tracks, SharedTracks):
+        return tracks.stack.sphere_radius.shape[1]
+    return tracks.sphere_radius.shape[0]
+
+
 def reference_at(scenario: World, k: jax.Array) -> jax.Array:
     """q_r at ERG update k: the latest reference whose start is ≤ k, else q0."""
     idx = jnp.sum(scenario.ref_start <= k) - 1
@@ -301,9 +331,10 @@ def plant_margins(q, qd, tau_cmd, twist, wall, dist) -> jax.Array:
 def sensed(tracks: Obstacles, k, delay: int, noise: jax.Array, key: jax.Array) -> Obstacles:
     """Obstacles as the controller sees them at update k: the track ``delay`` updates
     earlier (clamped at the start), with independent Gaussian noise of standard
-    deviation ``noise`` (m) on every position; radii and walls are exact."""
-    j = jnp.clip(k - delay, 0, tracks.sphere_radius.shape[0] - 1)
-    obs = jax.tree.map(lambda x: x[j], tracks)
+    deviation ``noise`` (m) on every position; radii and walls are exact. ``tracks``:
+    (T, ...) leaves, or :class:`SharedTracks`."""
+    j = jnp.clip(k - delay, 0, track_length(tracks) - 1)
+    obs = track_entry(tracks, j)
     kk = jax.random.fold_in(key, jnp.maximum(k, 0))
     names = ("sphere_center", "capsule_start", "capsule_end")
     keys = jax.random.split(kk, len(names))
@@ -332,7 +363,7 @@ def perceived(tracks: Obstacles, key: jax.Array, noise, delay: int, t_erg: float
         track, seen, velocity = perceive(tracks, track, k, key, noise, delay, t_erg)
         return track, (seen, velocity)
 
-    _, (seen, velocities) = jax.lax.scan(step, tracking.init(jax.tree.map(lambda x: x[0], tracks)),
+    _, (seen, velocities) = jax.lax.scan(step, tracking.init(track_entry(tracks, 0)),
                                          jnp.arange(n_updates))
     return seen, velocities
 
@@ -382,10 +413,10 @@ def contact_kinematics(arm: dynamics.ArmModel, link_radii, q, qd, kin, obstacles
 def between(tracks: Obstacles, k, frac) -> Obstacles:
     """The true obstacles at t_k + frac·T_erg (0 ≤ frac < 1): positions interpolated
     linearly between track entries k and k + 1 (held after the last); radii and
-    walls of entry k."""
-    last = tracks.sphere_radius.shape[0] - 1
-    now = jax.tree.map(lambda x: x[k], tracks)
-    nxt = jax.tree.map(lambda x: x[jnp.minimum(k + 1, last)], tracks)
+    walls of entry k. ``tracks``: (T, ...) leaves, or :class:`SharedTracks`."""
+    last = track_length(tracks) - 1
+    now = track_entry(tracks, k)
+    nxt = track_entry(tracks, jnp.minimum(k + 1, last))
     mix = lambda a, b: a + frac * (b - a)  # noqa: E731
     return dataclasses.replace(
         now, sphere_center=mix(now.sphere_center, nxt.sphere_center),
@@ -397,11 +428,19 @@ def _twist(arm: dynamics.ArmModel, q, qd, kin):
     return dynamics.ee_jacobian(arm, q, kin) @ qd
 
 
-def rollout(params: Params, world: World, key: jax.Array, shape: RolloutShape) -> Record:
+def rollout(params: Params, world: World, key: jax.Array, shape: RolloutShape, running=None):
     """Simulate one closed loop for ``shape.n_updates`` ERG periods.
 
     ``key`` seeds the rollout's randomness (the sensing noise); without
     noise the rollout is deterministic.
+
+    ``running`` (static: which program is built) chooses what comes back. None: the
+    :class:`Record`, T rows (what ``erg-jax run``, replay and the viewer show). A running
+    reduction (:class:`erg_jax.sim.metrics.Running`: ``init(dtype)``, ``update(state, k, row)``,
+    ``result(state, n_updates)``): its result, the metrics, with every update's record row
+    folded into the scan's carry and none stacked, so a rollout holds O(1) state whatever its
+    length (what the batch evaluator runs). The rows are the same in both: the same closed loop,
+    the fields no reduction reads left out by the compiler.
     """
     plant = world.plant
     arm = plant.arm
@@ -418,10 +457,10 @@ def rollout(params: Params, world: World, key: jax.Array, shape: RolloutShape) -
                          f"the element-wise plant step is the JAX plant's; this plant is {type(plant).__name__}")
 
     def period(carry, k):
-        state, q_v, track, tau_prev, inside_prev = carry
+        state, q_v, track, tau_prev, inside_prev, acc = carry
         q_r = reference_at(world, k)
         if shape.moving_obstacles:
-            obstacles = jax.tree.map(lambda x: x[k], tracks)  # the truth at t_k
+            obstacles = track_entry(tracks, k)  # the truth at t_k
             # what the controller sees: `sensing_delay` updates old, noisy, velocities tracked
             # (the tracker's few samples ride in the carry: precomputed (T, ...) tracks of what
             # was seen cost 40 % of a batched 10 s rollout on a CPU, measured)
@@ -507,16 +546,19 @@ def rollout(params: Params, world: World, key: jax.Array, shape: RolloutShape) -
             margin_scaled=low_scaled,
             nonfinite=~finite,
         )
-        return (state_next, q_v_new, track, tau_last, inside[-1]), rec
+        if running is not None:  # folded into the carry, not stacked
+            return (state_next, q_v_new, track, tau_last, inside[-1], running.update(acc, k, rec)), None
+        return (state_next, q_v_new, track, tau_last, inside[-1], acc), rec
 
     state0 = plant.init(world.q0)
-    track0 = tracking.init(jax.tree.map(lambda x: x[0], tracks)) if shape.moving_obstacles else None
+    track0 = tracking.init(track_entry(tracks, 0)) if shape.moving_obstacles else None
     tau0 = governor.pd_torque(params, world.q0, jnp.zeros_like(world.q0), world.q0)  # holding torque before t = 0
-    first_obs = jax.tree.map(lambda x: x[0], tracks) if shape.moving_obstacles else tracks
+    first_obs = track_entry(tracks, 0) if shape.moving_obstacles else tracks
     n_k = first_obs.sphere_radius.shape[0] + first_obs.capsule_radius.shape[0]
-    carry0 = (state0, world.q0, track0, tau0, jnp.zeros((n_k,), bool))
-    _, record = jax.lax.scan(period, carry0, jnp.arange(shape.n_updates))
-    return record
+    acc0 = None if running is None else running.init(dtype)
+    carry0 = (state0, world.q0, track0, tau0, jnp.zeros((n_k,), bool), acc0)
+    carry, record = jax.lax.scan(period, carry0, jnp.arange(shape.n_updates))
+    return record if running is None else running.result(carry[-1], shape.n_updates)
 
 
 def ref_starts_from_times(times, t_erg: float) -> np.ndarray:
