@@ -82,6 +82,7 @@ import numpy as np
 
 from erg_jax.errors import ConfigError
 from erg_jax.law import dynamics, geometry
+from erg_jax.memo import Memo
 from erg_jax.law import robot as robot_lib
 
 __all__ = ["Certificate", "LEVELS", "CLASSES", "SAFETY", "SAMPLES", "reach", "constants", "unknown", "tilt_constants",
@@ -168,7 +169,10 @@ def _sampler():
     return jax.jit(sup)
 
 
-_CACHE: dict = {}
+#: (dtype, model, joint box) → the constants' arrays; (model, box, gains, tilt) → (θ, c_inv): the
+#: most recent kept (small values, seconds each to make)
+_CONSTANTS = Memo(256)
+_TILTS = Memo(256)
 _BLOCK = 128  # configurations per call of the sampler
 
 
@@ -180,8 +184,8 @@ def constants(model: dynamics.ArmModel, q_lo, q_hi, dtype) -> Certificate:
     leaves = [np.asarray(x, np.float64) for x in jax.tree.leaves(model)]
     key = (str(np.dtype(dtype)), tuple(x.tobytes() for x in leaves),
            np.asarray(q_lo, np.float64).tobytes(), np.asarray(q_hi, np.float64).tobytes())
-    hit = _CACHE.get(key)
-    if hit is None:
+
+    def make():
         rng = np.random.default_rng(0)
         qs = rng.uniform(np.asarray(q_lo, np.float64), np.asarray(q_hi, np.float64), size=(SAMPLES, 7))
         fn, m = _sampler(), jax.tree.map(lambda x: jnp.asarray(x, dtype), model)
@@ -191,9 +195,9 @@ def constants(model: dynamics.ArmModel, q_lo, q_hi, dtype) -> Certificate:
                  for i in range(0, SAMPLES, _BLOCK)]
         sups = [np.max(np.stack(xs), axis=0) for xs in zip(*parts)]
         r = reach(np.asarray(model.joint_pos), np.asarray(model.flange_pos))
-        hit = (r, *(SAFETY * np.asarray(x, np.float64) for x in sups))
-        _CACHE[key] = hit
-    r, minv, dgrav, ee = (jnp.asarray(x, dtype) for x in hit)
+        return (r, *(SAFETY * np.asarray(x, np.float64) for x in sups))
+
+    r, minv, dgrav, ee = (jnp.asarray(x, dtype) for x in _CONSTANTS.get(key, make))
     nan = jnp.asarray(jnp.nan, dtype)
     return Certificate(reach=r, minv=minv, dgrav=dgrav, ee_gain=ee, theta=nan, inv_level=nan)
 
@@ -206,9 +210,6 @@ def _mass_sampler():
         return mass, jnp.moveaxis(dmass, -1, 0)
 
     return jax.jit(jax.vmap(one, in_axes=(None, 0)))
-
-
-_TILT_CACHE: dict = {}
 
 
 def _lam_max(a: np.ndarray) -> float:
@@ -228,8 +229,11 @@ def tilt_constants(model: dynamics.ArmModel, q_lo, q_hi, kp, kd, tilt) -> tuple[
     leaves = [np.asarray(x, np.float64) for x in jax.tree.leaves(model)]
     key = (tuple(x.tobytes() for x in leaves), np.asarray(q_lo, np.float64).tobytes(),
            np.asarray(q_hi, np.float64).tobytes(), kp.tobytes(), kd.tobytes(), eps.tobytes())
-    if key in _TILT_CACHE:
-        return _TILT_CACHE[key]
+    return _TILTS.get(key, lambda: _tilt_constants(model, q_lo, q_hi, kp, kd, eps))
+
+
+def _tilt_constants(model, q_lo, q_hi, kp, kd, eps) -> tuple[float, float]:
+    """:func:`tilt_constants`, computed (float64 gains and tilt)."""
     listed = [round(float(x), 6) for x in eps]
     cap = 4.0 * kp / kd
     if (eps >= cap).any():
@@ -272,7 +276,6 @@ def tilt_constants(model: dynamics.ArmModel, q_lo, q_hi, kp, kd, tilt) -> tuple[
             mid = 0.5 * (lo + hi)
             lo, hi = (mid, hi) if ok(mid) else (lo, mid)
         out = (theta, lo * lo)
-    _TILT_CACHE[key] = out
     return out
 
 
