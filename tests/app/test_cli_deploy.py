@@ -214,26 +214,25 @@ def test_a_changing_number_of_obstacles_compiles_each_count_once(monkeypatch):
     assert traced[(0, 2, 0)] == 2, "the fresh controller compiles for itself; the first one did not again"
 
 
-def test_the_compile_benchmarks_summary_is_each_variants_median_and_compares_bits_at_one_level():
-    """``bench --workload compile``'s summary of hand-made rows: medians by numpy, errors left out,
-    and the jitted rows' bits checked against the inlined rows of the same level only."""
+def test_the_compile_benchmarks_summary_is_each_variants_median():
+    """``bench --workload compile``'s summary of hand-made rows: each variant's medians by numpy,
+    its failed rounds left out, and None for a variant whose every round failed (a summary that
+    took the first round, or counted an error row, fails)."""
     from erg_jax.app.bench import compile as bench_compile
 
     names = list(bench_compile.VARIANTS)
+    assert len(names) >= 2
     rows = []
     for r, t in enumerate([1.0, 3.0, 2.0]):
-        for i, name in enumerate(names):
+        for i, name in enumerate(names[:-1]):
             rows.append({"variant": name, "round": r, "trace_s": t + i, "lower_s": 0.5 * t, "compile_s": 10 * t,
-                         "run_s": t, "first_call_s": 12 * t, "q_end": 0.25 if name.startswith("default") else 0.5})
+                         "run_s": t, "first_call_s": 12 * t, "q_end": 0.25})
+        rows.append({"variant": names[-1], "round": r, "error": "killed"})
     rows.append({"variant": names[0], "round": 3, "error": "killed"})
     got = bench_compile.summarize(rows)
-    for i, name in enumerate(names):
+    for i, name in enumerate(names[:-1]):
         assert got[name]["trace_s"] == 2.0 + i and got[name]["first_call_s"] == 24.0 and got[name]["rounds"] == 3
-    jitted = [n for n in names if "jitted" in n]
-    assert jitted and all(got[n]["same_bits_as_inlined"] for n in jitted)
-    assert all("same_bits_as_inlined" not in got[n] for n in names if n not in jitted)
-    rows[0]["q_end"] = 0.5  # the default level's jitted rollout differs from the default level's inlined one
-    assert not bench_compile.summarize(rows)[names[0]]["same_bits_as_inlined"]
+    assert got[names[-1]] is None
 
 
 def test_the_compile_benchmark_names_a_bad_duration_before_it_starts_a_process(capsys, monkeypatch):

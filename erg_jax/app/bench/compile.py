@@ -4,9 +4,8 @@ The sweep workload's rollout (:func:`erg_jax.app.bench.workloads.sweep_experimen
 the JAX plant) vmapped over two sampled people, traced, lowered, compiled and run once, each
 stage timed, in a fresh process per row so that nothing is cached in memory (the persistent
 compilation cache is off). Side by side, in interleaved rounds: XLA's default optimisation
-level and level 0 (what the test suite compiles with), each with the law's helpers jitted (the
-default, :mod:`erg_jax.law.jitted`) and inlined (``ERG_JAX_INLINE_HELPERS=1``, the layout
-before). Writes ``<date>-<device>-compile.json`` after every row.
+level and level 0 (what the test suite compiles with). Writes ``<date>-<device>-compile.json``
+after every row.
 """
 
 from __future__ import annotations
@@ -24,12 +23,10 @@ from erg_jax.app.bench import harness as bench
 
 __all__ = ["VARIANTS", "main", "child", "summarize"]
 
-#: name → (XLA_FLAGS added, environment): the rows measured side by side
+#: name → the XLA_FLAGS added: the rows measured side by side
 VARIANTS = {
-    "default, helpers jitted": ("", {}),
-    "default, helpers inlined": ("", {"ERG_JAX_INLINE_HELPERS": "1"}),
-    "level 0, helpers jitted": ("--xla_backend_optimization_level=0", {}),
-    "level 0, helpers inlined": ("--xla_backend_optimization_level=0", {"ERG_JAX_INLINE_HELPERS": "1"}),
+    "default": "",
+    "level 0": "--xla_backend_optimization_level=0",
 }
 
 
@@ -80,12 +77,12 @@ def main(out_dir: pathlib.Path = pathlib.Path("results/bench"), rounds: int = 3,
               "workload": f"the sweep workload's rollout ({duration:g} s, float64, JAX plant, 8 DSM terms, a wall, the "
                           f"head sphere, two arm capsules, link capsules) vmapped over 2 sampled people: its first "
                           f"call's stages, a fresh process per row, the persistent compilation cache off",
-              "variants": {k: {"XLA_FLAGS": f, **e} for k, (f, e) in VARIANTS.items()}, "rounds": rounds, "rows": []}
+              "variants": {k: {"XLA_FLAGS": f} for k, f in VARIANTS.items()}, "rounds": rounds, "rows": []}
     path = bench.result_path(out_dir, result, "-compile")
     for r in range(rounds):
-        for name, (flags, extra) in VARIANTS.items():
-            env = {k: v for k, v in os.environ.items() if k not in ("ERG_JAX_INLINE_HELPERS", "JAX_COMPILATION_CACHE_DIR")}
-            env.update(extra, XLA_FLAGS=" ".join(x for x in (env.get("XLA_FLAGS", "").replace(
+        for name, flags in VARIANTS.items():
+            env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+            env.update(XLA_FLAGS=" ".join(x for x in (env.get("XLA_FLAGS", "").replace(
                 "--xla_backend_optimization_level=0", ""), flags) if x.strip()), JAX_ENABLE_COMPILATION_CACHE="false")
             done = subprocess.run([sys.executable, "-m", "erg_jax.app.bench.compile", "--child", str(duration)],
                                   env=env, capture_output=True, text=True, timeout=1800)
@@ -107,19 +104,15 @@ def main(out_dir: pathlib.Path = pathlib.Path("results/bench"), rounds: int = 3,
 
 
 def summarize(rows) -> dict:
-    """Per variant: the median of each stage over its rounds, and whether its rollouts have the
-    same bits as its counterpart's with the helpers inlined (the same optimisation level)."""
+    """Per variant: the median of each stage over its rounds (None where every round failed)."""
     out = {}
     for name in VARIANTS:
         ok = [x for x in rows if x["variant"] == name and "error" not in x]
         if not ok:
             out[name] = None
             continue
-        twin = [x["q_end"] for x in rows if x["variant"] == name.replace("jitted", "inlined") and "error" not in x]
         out[name] = {**{k: float(np.median([x[k] for x in ok])) for k in ("trace_s", "lower_s", "compile_s", "run_s",
                                                                            "first_call_s")}, "rounds": len(ok)}
-        if "jitted" in name:
-            out[name]["same_bits_as_inlined"] = bool(twin) and all(x["q_end"] in twin for x in ok)
     return out
 
 
