@@ -13,7 +13,7 @@ import sys
 # the Exp 5 evaluator's chunk compiles in 4.9 s instead of 10.6 s and runs about 4x slower.
 # IEEE arithmetic at either level (no fast-math); results may differ in the last bits where LLVM
 # contracts a multiply-add, which is what exposed two derivatives that were NaN by rounding
-# (dsm._margin, fused.min_of) and are now fixed at both levels.
+# (dsm._margin, scalar.min_of) and are now fixed at both levels.
 if os.environ.get("ERG_JAX_TEST_XLA_OPT", "0") != "default" and "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
 
@@ -46,10 +46,10 @@ if _CACHE != "off":
 #: for the end, one worker running them while the other idled. Longest first, the two finish
 #: together (pyproject: --no-loadscope-reorder keeps this order). The other files follow in
 #: their usual order.
-SLOWEST_FIRST = ("test_physics.py", "test_studies.py", "test_tune.py", "test_kernel.py", "test_evaluate.py",
+SLOWEST_FIRST = ("test_physics.py", "test_studies.py", "test_tune.py", "test_forms.py", "test_evaluate.py",
                  "test_people.py", "test_sweep.py", "test_precision.py", "test_mjx_contact.py", "test_human.py",
                  "test_simulate.py", "test_falsify.py", "test_plant.py", "test_mjx_batch.py", "test_certificate.py",
-                 "test_controller.py", "test_viz.py", "test_fused.py", "test_mujoco_prediction.py")
+                 "test_controller.py", "test_viz.py", "test_kernel.py", "test_mujoco_prediction.py")
 
 
 def pytest_collection_modifyitems(config, items):

@@ -165,8 +165,7 @@ def build(cfg: Config, backend: str | None = None):
         control_latency=jnp.asarray(cfg.plant["latency"], jnp.int32),
     )
     shape = simulate.RolloutShape(
-        structure=dataclasses.replace(structure, elementwise=cfg.plant["prediction_form"] == "elementwise",
-                                      kernel=cfg.plant["prediction_form"] == "kernel"),
+        structure=dataclasses.replace(structure, prediction_form=cfg.plant["prediction_form"]),
         n_updates=n_updates,
         substeps=int(round(erg["t_erg"] / cfg.plant["dt"])),
         moving_obstacles=moving,

@@ -29,6 +29,8 @@ from erg_jax.fields import (
 )
 from erg_jax.law import robot as robot_lib
 from erg_jax.law import settings
+from erg_jax.law.params import BATCH_PREDICTION, PREDICTION_FORMS
+from erg_jax.sim.step import FORMS as PHYSICS_FORMS
 
 __all__ = ["Config", "SCENARIO", "PLANT", "METRICS", "SENSING", "POSE_REFERENCE", "HUMAN", "TOP", "validate",
            "apply_overrides", "raw", "loads", "load", "describe", "units"]
@@ -100,18 +102,20 @@ PLANT = Section("plant", "the simulated robot", [
     integer("erg_delay", 0, "ERG periods", "periods between the state an ERG update reads and the q_v it applies: "
             "0 applies it at once; 1 from the next update on, as an ERG beside the 1 kHz loop (erg-jax drive, "
             "erg-jax franka) does", ge=0, le=1),
-    choice("prediction_form", "array", ("array", "elementwise", "kernel"),
-           "how the evaluator computes each predicted step of the ERG (the same values): array (small matrix "
-           "operations), elementwise (every quantity a scalar, one arm per lane, for accelerators; on a CPU "
-           "measured no faster and twice as long to compile: README \"Speed\") or kernel (the element-wise "
-           "prediction scan as one Pallas kernel: Triton on a GPU, Pallas' slow interpret mode elsewhere; no "
-           "derivatives through it). The exported controller is unaffected"),
-    choice("physics_form", "array", ("array", "elementwise", "kernel"),
-           "how the evaluator computes each 1 kHz plant step and what it judges there (the same values): array "
-           "(small matrix operations), elementwise (every quantity a scalar, one arm per lane, for "
-           "accelerators: erg_jax.sim.step.elementwise) or kernel (the element-wise step as one Pallas kernel: Triton on "
-           "a GPU, Pallas' slow interpret mode elsewhere; no derivatives through it); elementwise and kernel "
-           "need the JAX plant (plant.backend = 'jax', or 'auto' where it picks the JAX plant)"),
+    choice("prediction_form", BATCH_PREDICTION, PREDICTION_FORMS,
+           "how the evaluator computes each prediction of the ERG (the same values; erg_jax.law.params."
+           "PREDICTION_FORMS): array (small matrix operations, each sample's margins in the scan), window (the same, "
+           "the margins of all samples after the scan: faster for one arm, slower for batches), elementwise (every "
+           "quantity a scalar, one arm per lane, for accelerators; on a CPU measured no faster and twice as long to "
+           "compile: README \"Speed\") or kernel (the element-wise prediction scan as one Pallas kernel: Triton on a "
+           "GPU, Pallas' slow interpret mode elsewhere; no derivatives through it). The exported controller is "
+           "unaffected"),
+    choice("physics_form", "array", PHYSICS_FORMS,
+           "how the evaluator computes each 1 kHz plant step and what it judges there (the same values; "
+           "erg_jax.sim.step.FORMS): array (small matrix operations), elementwise (every quantity a scalar, one arm "
+           "per lane, for accelerators) or kernel (the element-wise step as one Pallas kernel: Triton on a GPU, "
+           "Pallas' slow interpret mode elsewhere; no derivatives through it); elementwise and kernel need the JAX "
+           "plant (plant.backend = 'jax', or 'auto' where it picks the JAX plant)"),
     section(PLANT_ROBOT),
 ])
 

@@ -56,13 +56,17 @@ class Controller:
     settings: the controller's validated ``robot``, ``pd`` and ``erg`` sections
       (:class:`~erg_jax.law.settings.ControllerSettings`; a config's ``.controller``).
     dtype: "float64" or "float32", of the ERG update (the torque is float64).
-    margins_in_scan: see :class:`~erg_jax.law.params.LawStructure` (same values).
+    prediction_form: how the law's prediction is computed, one of
+      :data:`erg_jax.law.params.PREDICTION_FORMS` (the same values); None:
+      :data:`erg_jax.law.params.ONE_ARM_PREDICTION`, the faster for one arm.
     prediction: one of :data:`PREDICTIONS`: "mujoco" computes the same update (to
       ~1e-9, tested) ~1.4x faster on a 2-core CPU (README "Speed"); float64 only.
+    solver: the 7×7 solve of the prediction, one of :data:`erg_jax.law.dynamics.SOLVERS`
+      (``LawStructure.solver``).
     """
 
-    def __init__(self, settings: ControllerSettings, dtype: str = "float64", margins_in_scan: bool = False,
-                 prediction: str = "jax"):
+    def __init__(self, settings: ControllerSettings, dtype: str = "float64", prediction_form: str | None = None,
+                 prediction: str = "jax", solver: str = "auto"):
         if not isinstance(settings, ControllerSettings):
             raise InputError("Controller(settings)", type(settings).__name__,
                              "must be an erg_jax.law.settings.ControllerSettings (a validated config's .controller)")
@@ -79,6 +83,14 @@ class Controller:
 
         from erg_jax.law import governor, ik, robot, tracking
         from erg_jax.law import settings as settings_lib
+        from erg_jax.law.dynamics import SOLVERS
+        from erg_jax.law.params import ONE_ARM_PREDICTION, PREDICTION_FORMS
+
+        form = ONE_ARM_PREDICTION if prediction_form is None else prediction_form
+        if form not in PREDICTION_FORMS:
+            raise InputError("Controller(prediction_form)", form, f"allowed: {', '.join(PREDICTION_FORMS)}")
+        if solver not in SOLVERS:
+            raise InputError("Controller(solver)", solver, f"allowed: {', '.join(SOLVERS)}")
 
         if dtype == "float64" and not jax.config.jax_enable_x64:
             jax.config.update("jax_enable_x64", True)
@@ -87,9 +99,7 @@ class Controller:
         self.np_dtype = np.float64 if dtype == "float64" else np.float32
         self.settings = settings
         self.params, structure = settings_lib.law(settings, self.dtype)
-        # one arm: the margins of all predicted samples in one vectorised pass after the
-        # prediction scan are ~1.5x faster than inside it (same values; LawStructure docs)
-        self.structure = dataclasses.replace(structure, margins_in_scan=margins_in_scan)
+        self.structure = dataclasses.replace(structure, prediction_form=form, solver=solver)
         self.t_erg = settings.erg["t_erg"]
         p, s = self.params, self.structure
 

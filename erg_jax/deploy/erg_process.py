@@ -49,7 +49,7 @@ class ErgProcess:
     when built.
 
     ctl: the parent's :class:`~erg_jax.deploy.controller.Controller` (the child builds
-      its own from ``ctl.settings``, its dtype, ``margins_in_scan`` and ``prediction``).
+      its own from ``ctl.settings``, its dtype, prediction form, solver and ``prediction``).
     references, obstacles, substeps: as :class:`~erg_jax.deploy.realtime.TwoRate` takes them.
     erg_priority: the child's scheduling (:func:`erg_jax.deploy.scheduling.set_policy`).
     q0, qd0: (7,) rad, rad/s, the state before the first tick.
@@ -75,7 +75,8 @@ class ErgProcess:
         ctx = mp.get_context("spawn")  # not fork: JAX's threads do not survive a fork
         self._conn, child = ctx.Pipe()
         self._p = ctx.Process(target=_erg_child, name="erg-jax ERG", daemon=True, args=(
-            self._shm.name, ctl.settings, dtype, ctl.structure.margins_in_scan, getattr(ctl, "prediction", "jax"),
+            self._shm.name, ctl.settings, dtype, ctl.structure.prediction_form, ctl.structure.solver,
+            getattr(ctl, "prediction", "jax"),
             list(references), list(obstacles), substeps, erg_priority, poll_s, child))
         self._p.start()
         self.skipped = 0  # periods the child had no time for (known after stop)
@@ -119,8 +120,8 @@ class ErgProcess:
         return log, error
 
 
-def _erg_child(shm_name, settings, dtype, margins_in_scan, prediction, references, obstacles, substeps, erg_priority,
-               poll_s, conn):
+def _erg_child(shm_name, settings, dtype, prediction_form, solver, prediction, references, obstacles, substeps,
+               erg_priority, poll_s, conn):
     """The ERG process: compile, then update k on the state of tick k·substeps (or the
     freshest after it), publish, until the parent clears the running flag."""
     import traceback
@@ -135,7 +136,7 @@ def _erg_child(shm_name, settings, dtype, margins_in_scan, prediction, reference
         scheduling.set_policy(erg_priority)
         from erg_jax.deploy.controller import Controller
 
-        ctl = Controller(settings, dtype, margins_in_scan=margins_in_scan, prediction=prediction)
+        ctl = Controller(settings, dtype, prediction_form=prediction_form, prediction=prediction, solver=solver)
         ref_at = lambda k: references[min(k, len(references) - 1)]  # noqa: E731
         obs_at = lambda k: obstacles[min(k, len(obstacles) - 1)]  # noqa: E731
         s = _read(buf, _S, 16)

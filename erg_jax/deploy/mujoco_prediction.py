@@ -80,11 +80,11 @@ class MujocoPrediction:
 
     def window(self, q, qd, states, sensors):
         """The samples k = 0..n of one prediction from :meth:`rollout`'s (states (n, 14),
-        sensors (n+1, 37)) of one row, as a :class:`~erg_jax.law.dsm.Window` (numpy or
+        sensors (n+1, 37)) of one row, as a :class:`~erg_jax.law.predict.margins.Window` (numpy or
         jax.numpy: traceable). q̂̈_k = (q̂̇_{k+1} − q̂̇_k) / dt, the Euler step's own increment."""
         import jax.numpy as jnp
 
-        from erg_jax.law.dsm import Window
+        from erg_jax.law.predict.margins import Window
 
         nq, n = q.shape[0], self.n_pred
         qs = jnp.concatenate([q[None], states[:, :nq]], axis=0)

@@ -15,7 +15,6 @@ products are written as broadcast-multiply-sum for the same reason.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 
 import jax
@@ -42,8 +41,7 @@ __all__ = [
     "cholesky_factor_entries",
     "cholesky_forward",
     "SOLVERS",
-    "use_solver",
-    "solver",
+    "resolved_solver",
 ]
 
 
@@ -255,53 +253,41 @@ def dynamics_terms(model: ArmModel, q: jax.Array, qd: jax.Array, kin: Kinematics
     return mass, cq, _gravity(model, jv), kin
 
 
-#: how :func:`spd_solve` solves: "cholesky" (unrolled, element-wise), "lu" (``jnp.linalg.solve``,
-#: the layout before) or "auto" (the default): "lu" where the computation is traced for a CPU,
-#: "cholesky" elsewhere. On a CPU LAPACK's call is cheap and the unrolled solve brought no
+#: how :func:`spd_solve` solves (``LawStructure.solver``): "cholesky" (unrolled, element-wise),
+#: "lu" (``jnp.linalg.solve``) or "auto" (the default): "lu" where the computation is traced for
+#: a CPU, "cholesky" elsewhere. On a CPU LAPACK's call is cheap and the unrolled solve brought no
 #: measured speed but more compile time (README "Speed": a gradient through a rollout 55 against
-#: 41 s; results/bench/2026-12-18-cpu-layout.json); on a GPU each library call is a kernel launch per
-#: predicted step that cannot fuse (issue 15).
+#: 41 s; results/bench/2026-12-18-cpu-layout.json); on a GPU each library call is a kernel launch
+#: per predicted step that cannot fuse.
 SOLVERS = ("auto", "cholesky", "lu")
-_SOLVER = ["auto"]
 
 
-def solver() -> str:
-    """The solver :func:`spd_solve` traces with now: "cholesky" or "lu" ("auto" resolved)."""
-    if _SOLVER[0] != "auto":
-        return _SOLVER[0]
+def resolved_solver(solver: str = "auto") -> str:
+    """The solve :func:`spd_solve` traces with ``solver`` (one of :data:`SOLVERS`): "cholesky"
+    or "lu", "auto" resolved by the backend JAX computes on. Another name raises an
+    :class:`~erg_jax.errors.InputError` (when traced: before anything compiles)."""
+    if solver not in SOLVERS:
+        from erg_jax.errors import InputError
+
+        raise InputError("solver", solver, f"must be one of {list(SOLVERS)}")
+    if solver != "auto":
+        return solver
     return "lu" if jax.default_backend() == "cpu" else "cholesky"
 
 
-@contextlib.contextmanager
-def use_solver(name: str):
-    """Trace with solver ``name`` (one of :data:`SOLVERS`) inside the block.
-
-    Read when a function is traced: a compiled function keeps the solver it was
-    traced with, so build a new experiment (or jit a new closure) per solver."""
-    if name not in SOLVERS:
-        from erg_jax.errors import InputError
-
-        raise InputError("solver", name, f"must be one of {list(SOLVERS)}")
-    before, _SOLVER[0] = _SOLVER[0], name
-    try:
-        yield
-    finally:
-        _SOLVER[0] = before
-
-
-def spd_solve(a: jax.Array, b: jax.Array) -> jax.Array:
+def spd_solve(a: jax.Array, b: jax.Array, solver: str = "auto") -> jax.Array:
     """x with a x = b, for a symmetric positive definite (n, n) ``a`` and (n,) ``b``.
 
-    With :func:`solver` "cholesky": an unrolled Cholesky factorisation and two triangular substitutions in
-    element-wise operations (n = 7: 7 square roots, ~200 multiply-adds), which XLA
-    fuses with the code around it. ``jnp.linalg.solve`` lowers to an LU
-    factorisation with pivoting and two triangular solves: library calls
-    (cuSOLVER/cuBLAS on a GPU, LAPACK on a CPU) that cannot fuse, one launch each
-    per predicted step (used with solver "lu"). The Cholesky solve reads only the
-    lower triangle of ``a``, and a matrix that is not positive definite gives NaN
+    ``solver``: one of :data:`SOLVERS` (:func:`resolved_solver`). "cholesky": an unrolled
+    Cholesky factorisation and two triangular substitutions in element-wise operations
+    (n = 7: 7 square roots, ~200 multiply-adds), which XLA fuses with the code around it.
+    "lu": ``jnp.linalg.solve``, an LU factorisation with pivoting and two triangular solves:
+    library calls (cuSOLVER/cuBLAS on a GPU, LAPACK on a CPU) that cannot fuse, one launch
+    each per predicted step. The Cholesky solve reads only the lower triangle of ``a``, and
+    a matrix that is not positive definite gives NaN
     (nothing raises inside jit).
     """
-    if solver() == "lu":
+    if resolved_solver(solver) == "lu":
         return jnp.linalg.solve(a, b)
     n = a.shape[-1]
     return jnp.stack(cholesky_solve_entries(lambda i, j: a[i, j], [b[i] for i in range(n)]))

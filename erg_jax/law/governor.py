@@ -61,7 +61,7 @@ def update(
     obstacles: Obstacles,
     velocities: Obstacles | None = None,
 ) -> ErgStep:
-    """One trajectory-based ERG step for one arm (``velocities``: see :func:`dsm.predict`)."""
+    """One trajectory-based ERG step for one arm (``velocities``: see :func:`erg_jax.law.predict.predict`)."""
     nf = navigation.field(params, structure, q_v, q_r, obstacles)
     m = dsm.margin(params, structure, q, qd, q_v, obstacles, velocities)
     step = finite_step(params.update_dt * nf.rho * m.delta)

@@ -14,16 +14,33 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
+from erg_jax.errors import InputError
 from erg_jax.law import certificate as certificate_lib
 from erg_jax.law import dynamics
 
-__all__ = ["Params", "Obstacles", "LawStructure", "DSM_TERMS", "NF_TERMS", "no_obstacles",
-           "with_moving"]
+__all__ = ["Params", "Obstacles", "LawStructure", "DSM_TERMS", "NF_TERMS", "PREDICTION_FORMS", "BATCH_PREDICTION",
+           "ONE_ARM_PREDICTION", "no_obstacles", "with_moving"]
 
 #: Order of the DSM components everywhere they are stacked (records, plots).
 DSM_TERMS = ("torque", "joint", "joint_speed", "ee_speed", "wall", "sphere", "cylinder", "energy")
 #: Repulsion terms of the navigation field that can be switched.
 NF_TERMS = ("joint", "wall", "sphere", "cylinder")
+#: The computational forms of the DSM's prediction (:attr:`LawStructure.prediction_form`; the
+#: config's ``plant.prediction_form``), one module each in :mod:`erg_jax.law.predict`. They compute
+#: the same values (float64: ~1e-15 between the array forms, ~1e-12 element-wise); speed differs:
+#:   "array"        small matrix operations, each predicted sample's margins inside the scan;
+#:   "window"       the same closed loop, the margins of all samples in one vectorised pass
+#:                  after the scan, leaving only the integration sequential;
+#:   "elementwise"  every quantity a scalar, one arm per lane under vmap (for accelerators; on a
+#:                  CPU measured no faster for batches, slower for one arm, twice as long to compile);
+#:   "kernel"       the element-wise scan as one Pallas kernel, a block of arms per program
+#:                  (Triton on a GPU, Pallas' slow interpret mode elsewhere; no derivatives through it).
+PREDICTION_FORMS = ("array", "window", "elementwise", "kernel")
+#: The default form of a batch (LawStructure's: the evaluator's vmapped rollouts) and of one arm
+#: (the single-instance controller's). Measured on a 2-core CPU (README "Speed"): the margins in
+#: the scan are faster for vmapped batches, after it ~1.5x faster for one arm.
+BATCH_PREDICTION = "array"
+ONE_ARM_PREDICTION = "window"
 
 
 @jax.tree_util.register_dataclass
@@ -143,13 +160,6 @@ class LawStructure:
     unroll: unroll factor of the prediction scan (speed only; results are identical).
     obstacle_motion: "static" (the paper: obstacles held still over the horizon)
       or "velocity" (each obstacle extrapolated at its tracked velocity).
-    margins_in_scan: where the constraint margins of the predicted samples are
-      computed (speed only; the values agree to ~1e-15): True (default) inside
-      the prediction scan, one sample per step; False after it, all samples in
-      one vectorised pass, leaving only the closed-loop integration sequential.
-      Measured on a 2-core CPU (README "Speed"): False is ~1.5x faster for one
-      arm (the single-instance controller uses it), True faster for vmapped
-      batches (the evaluator).
     terminal: "paper" (Δ_V = κ_E (E_term − V(t + T)), eq. 41), "certified" or
       "certified_all" (Δ_V = κ_E E_term (1 − V(t + T)/Γ(q_v)), :mod:`erg_jax.law.certificate`).
     tilted: the certified terminal function is W = V − eᵀ diag(tilt) M q̇ (``erg.tilt`` ≠ 0)
@@ -157,17 +167,15 @@ class LawStructure:
     step_check: accept an update only where Δ at the new q_v stays ≥ 0, else
       try half the step, else hold q_v (:func:`erg_jax.law.governor.update`).
     sample_margin: tighten every sampled constraint margin of the prediction by
-      its first-order change over half a prediction step (:func:`erg_jax.law.dsm.predict`).
-    elementwise: compute each predicted step's closed loop in element-wise scalar form
-      (:mod:`erg_jax.law.predict.elementwise`; speed only, the values agree to ~1e-12 in float64):
-      one arm per lane under vmap, meant for accelerators; on a CPU measured no faster
-      for batches, slower for one arm, twice as long to compile (README "Speed").
-      Set by the config's ``plant.prediction_form``.
-    kernel: run each prediction scan as one Pallas kernel (:mod:`erg_jax.law.predict.kernel`: the
-      element-wise step, a block of arms per program, the state in registers; compiled
-      with Triton on a GPU, Pallas' interpret mode elsewhere; forward only, no
-      derivatives). Either margin layout: its margins are always in the scan. Set by
-      ``plant.prediction_form = "kernel"``.
+      its first-order change over half a prediction step (:func:`erg_jax.law.predict.margins.sample_slack`).
+    prediction_form: how the prediction is computed, one of :data:`PREDICTION_FORMS` (the same
+      values; speed only). Default :data:`BATCH_PREDICTION`; the config's ``plant.prediction_form``
+      sets the evaluator's, the single-instance controller uses :data:`ONE_ARM_PREDICTION`.
+    solver: how the 7×7 solves M x = b of the prediction (array forms) and of the JAX plant's
+      step are computed, one of :data:`erg_jax.law.dynamics.SOLVERS` (``dynamics.spd_solve``;
+      the element-wise forms always use their unrolled Cholesky solve).
+    kernel_block: the most arms per program of the Pallas kernels (the "kernel" prediction and
+      plant step; a power of two: 128 = four warps of one arm per thread on a GPU).
     """
 
     dsm: tuple[str, ...] = DSM_TERMS
@@ -176,13 +184,22 @@ class LawStructure:
     t_erg: float = 0.01
     unroll: int = 1
     obstacle_motion: str = "static"
-    margins_in_scan: bool = True
     terminal: str = "paper"
     tilted: bool = False
     step_check: bool = False
     sample_margin: bool = False
-    elementwise: bool = False
-    kernel: bool = False
+    prediction_form: str = BATCH_PREDICTION
+    solver: str = "auto"
+    kernel_block: int = 128
+
+    def __post_init__(self):
+        if self.prediction_form not in PREDICTION_FORMS:
+            raise InputError("LawStructure.prediction_form", self.prediction_form, f"allowed: {list(PREDICTION_FORMS)}")
+        if self.solver not in dynamics.SOLVERS:
+            raise InputError("LawStructure.solver", self.solver, f"allowed: {list(dynamics.SOLVERS)}")
+        block = self.kernel_block
+        if isinstance(block, bool) or not isinstance(block, int) or block < 1 or block & (block - 1):
+            raise InputError("LawStructure.kernel_block", block, "must be a power of two (arms per kernel program)")
 
     def has(self, term: str) -> bool:
         return term in self.dsm

@@ -89,15 +89,17 @@ class JaxPlant:
     def init(self, q0: jax.Array, qd0: jax.Array | None = None) -> PlantState:
         return PlantState(q=q0, qd=jnp.zeros_like(q0) if qd0 is None else qd0)
 
-    def step(self, state: PlantState, tau_cmd: jax.Array, obstacles=None) -> tuple[PlantState, jax.Array, dynamics.Kinematics]:
+    def step(self, state: PlantState, tau_cmd: jax.Array, obstacles=None,
+             solver: str = "auto") -> tuple[PlantState, jax.Array, dynamics.Kinematics]:
         """One physics step. Returns (next state, applied τ, kinematics at the start).
         ``obstacles`` are ignored: this plant has no contact (it is measured
-        geometrically by the rollout)."""
+        geometrically by the rollout). ``solver``: how M q̈ = f is solved
+        (:data:`erg_jax.law.dynamics.SOLVERS`, ``LawStructure.solver``)."""
         q, qd = state.q, state.qd
         mass, coriolis, grav, kin = dynamics.dynamics_terms(self.model, q, qd)
         tau = jnp.clip(tau_cmd, -self.tau_max, self.tau_max)
         force = tau + gaz_friction(qd, self.friction_phi, self.friction_scale) - coriolis - grav - self.damping * qd
-        qdd = dynamics.spd_solve(mass + jnp.diag(self.dt * self.damping), force)
+        qdd = dynamics.spd_solve(mass + jnp.diag(self.dt * self.damping), force, solver)
         qd_n = qd + self.dt * qdd
         return PlantState(q=q + self.dt * qd_n, qd=qd_n), tau, kin
 
@@ -178,8 +180,9 @@ class MjxPlant:
             quat.append(jax.vmap(geometry.quat_z_to)(b - a))  # MuJoCo's (w, x, y, z)
         return data.replace(mocap_pos=jnp.concatenate(pos).astype(dt), mocap_quat=jnp.concatenate(quat).astype(dt))
 
-    def step(self, state: PlantState, tau_cmd: jax.Array, obstacles=None):
-        """One ``mjx.step``; ``obstacles``: the true obstacles now (people moved there first)."""
+    def step(self, state: PlantState, tau_cmd: jax.Array, obstacles=None, solver: str = "auto"):
+        """One ``mjx.step``; ``obstacles``: the true obstacles now (people moved there first);
+        ``solver`` unread (MJX solves with its own)."""
         from mujoco import mjx
 
         data = self._mocap(state.data, obstacles)

@@ -50,11 +50,9 @@ import numpy as np
 
 from erg_jax.errors import InputError
 from erg_jax.law import dynamics, geometry, governor, robot, tracking
-from erg_jax.law.dsm import obstacle_distances
-from erg_jax.law.navigation import link_point_jacobian
 from erg_jax.law.params import Obstacles, Params, LawStructure
-from erg_jax.sim.step import elementwise as physics_lib
-from erg_jax.sim.plant import JaxPlant, PlantState
+from erg_jax.sim import step as plant_step
+from erg_jax.sim.plant import JaxPlant
 
 __all__ = [
     "World", "RolloutShape", "Record", "rollout", "reference_at", "sensed", "perceived", "VIOLATIONS", "plant_violations",
@@ -126,8 +124,9 @@ class RolloutShape:
       computes being applied. 0: at once (the update runs inside the control loop);
       1: from the next update instant on (the ERG runs in its own thread beside a
       1 kHz loop, :mod:`erg_jax.deploy.realtime`), the previous q_v held meanwhile.
-    physics_form: how each 1 kHz plant step is computed (the same values): "array",
-      "elementwise" or "kernel" (:mod:`erg_jax.sim.step.elementwise`; the JAX plant only).
+    physics_form: how each 1 kHz plant step is computed (the same values), one of
+      :data:`erg_jax.sim.step.FORMS`: "array" (any plant), "elementwise" or "kernel" (the
+      JAX plant only).
     moving_threshold: m/s, a contact onset with the robot moving towards the person faster
       than this is a robot-moving contact (``metrics.moving_threshold``): the record's
       ``moving_margin`` is measured against it.
@@ -145,8 +144,8 @@ class RolloutShape:
         if self.erg_delay not in (0, 1) or isinstance(self.erg_delay, bool):
             raise InputError("RolloutShape.erg_delay", self.erg_delay,
                              "allowed: 0 (q_v applied at once) or 1 (from the next ERG update on)")
-        if self.physics_form not in physics_lib.FORMS:
-            raise InputError("RolloutShape.physics_form", self.physics_form, f"allowed: {list(physics_lib.FORMS)}")
+        if self.physics_form not in plant_step.FORMS:
+            raise InputError("RolloutShape.physics_form", self.physics_form, f"allowed: {list(plant_step.FORMS)}")
 
 
 @jax.tree_util.register_dataclass
@@ -345,40 +344,6 @@ def perceive(tracks: Obstacles, track: tracking.TrackState, k, key, noise, delay
     return track, seen, tracking.velocity(track, t_erg)
 
 
-def contact_kinematics(arm: dynamics.ArmModel, link_radii, q, qd, kin, obstacles: Obstacles):
-    """Per sphere then capsule (K,): the signed surface distance (m, link capsules of
-    ``link_radii``), the robot's speed towards it (m/s, > 0 approaching) at its
-    closest robot point, and the robot's effective mass there (kg)."""
-    pts = kin.points
-    jacs = dynamics.point_jacobians(arm, q, kin)
-    mass = dynamics.mass_matrix(arm, q)
-
-    def at(link_lam_p_t):
-        i, lam, p, t = link_lam_p_t
-        jac = link_point_jacobian(jacs, i, lam)
-        u = t - p
-        u = u / jnp.maximum(geometry.safe_norm(u), 1e-9)
-        w = jac.T @ u
-        m_r = 1.0 / jnp.maximum(w @ dynamics.spd_solve(mass, w), 1e-12)
-        return u @ (jac @ qd), m_r
-
-    def sphere(center, radius):
-        lam, p = jax.vmap(lambda a, b: geometry.closest_on_segment(center, a, b))(pts[:-1], pts[1:])
-        d = geometry.safe_norm(p - center[None]) - link_radii
-        i = jnp.argmin(d)
-        return (d[i] - radius,) + at((i, lam[i], p[i], center))
-
-    def capsule(start, end, radius):
-        lam, _, p, t = jax.vmap(lambda a, b: geometry.closest_segment_segment(a, b, start, end))(pts[:-1], pts[1:])
-        d = geometry.safe_norm(p - t) - link_radii
-        i = jnp.argmin(d)
-        return (d[i] - radius,) + at((i, lam[i], p[i], t[i]))
-
-    ds, vs, ms = jax.vmap(sphere)(obstacles.sphere_center, obstacles.sphere_radius)
-    dc, vc, mc = jax.vmap(capsule)(obstacles.capsule_start, obstacles.capsule_end, obstacles.capsule_radius)
-    return jnp.concatenate([ds, dc]), jnp.concatenate([vs, vc]), jnp.concatenate([ms, mc])
-
-
 def between(tracks: Obstacles, k, frac) -> Obstacles:
     """The true obstacles at t_k + frac·T_erg (0 ≤ frac < 1): positions interpolated
     linearly between track entries k and k + 1 (held after the last); radii and
@@ -405,15 +370,13 @@ def rollout(params: Params, world: World, key: jax.Array, shape: RolloutShape) -
     """
     plant = world.plant
     arm = plant.arm
-    radii = plant.link_radii  # the true robot's capsules judge (the controller's are params.link_radii)
     tracks = world.obstacles
     structure = shape.structure
     dtype = world.q0.dtype
     t_erg = structure.t_erg
     dt = t_erg / shape.substeps
     lagged = jnp.asarray(world.control_latency) > 0
-    elementwise = shape.physics_form != "array"
-    if elementwise and not isinstance(plant, JaxPlant):
+    if shape.physics_form != "array" and not isinstance(plant, JaxPlant):
         raise InputError("RolloutShape.physics_form", shape.physics_form,
                          f"the element-wise plant step is the JAX plant's; this plant is {type(plant).__name__}")
 
@@ -438,18 +401,9 @@ def rollout(params: Params, world: World, key: jax.Array, shape: RolloutShape) -
         def physics(c, j):
             st, worst, low, low_scaled, prev = c
             truth = between(tracks, k, j.astype(dtype) / shape.substeps) if shape.moving_obstacles else obstacles
-            if elementwise:
-                step = physics_lib.step_kernel if shape.physics_form == "kernel" else physics_lib.step
-                q_n, qd_n, tau_cmd, tau_in, tau_app, twist, wall, dist, speed, mass = step(
-                    plant, params, st.q, st.qd, q_v_applied, prev, lagged, truth)
-                st_next = PlantState(q=q_n, qd=qd_n)
-            else:
-                tau_cmd = governor.pd_torque(params, st.q, st.qd, q_v_applied)
-                tau_in = jnp.where(lagged, prev, tau_cmd)  # what reaches the joints this step
-                st_next, tau_app, kin = plant.step(st, tau_in, truth)
-                wall = obstacle_distances(radii, kin.points, truth)[0]
-                dist, speed, mass = contact_kinematics(arm, radii, st.q, st.qd, kin, truth)
-                twist = _twist(arm, st.q, st.qd, kin)
+            # the true robot judges: plant.link_radii and its model (the controller's: params)
+            st_next, tau_cmd, tau_in, tau_app, twist, wall, dist, speed, mass = plant_step.step(
+                shape.physics_form, plant, params, structure, st, q_v_applied, prev, lagged, truth)
             excess = plant_excess(st.q, st.qd, tau_in, twist, wall, dist)
             viol = jnp.maximum(excess, 0.0)  # = plant_violations
             scaled = plant_margins(st.q, st.qd, tau_in, twist, wall, dist)

@@ -17,7 +17,8 @@ import pytest
 from rerun.chunk import RrdReader
 
 from erg_jax.app import cli, viz
-from erg_jax.law import dsm, dynamics, robot, settings
+from erg_jax.law import dynamics, robot, settings
+from erg_jax.law.predict import margins
 from erg_jax.batch import replay, sweep
 from erg_jax.batch.results import report
 from erg_jax.errors import ErgJaxError
@@ -252,7 +253,7 @@ def test_wall_lines_end_at_the_arms_nearest_capsule_surface():
     adjacent = [[i - 1, i] if 0 < i < 7 else ([0] if i == 0 else [6]) for i in range(8)]  # capsules at point i
     best = np.asarray([min(abs(length[t] - radii[c] - brute[t]) for c in adjacent[idx[t]]) for t in range(n)])
     assert best.max() < 1e-12, f"{np.sum(best > 1e-12)} of {n} lines do not end on the nearest capsule surface"
-    law = jax.vmap(lambda p, c, o: dsm.obstacle_distances(jnp.asarray(radii), p, _wall(c, o))[0][0])(
+    law = jax.vmap(lambda p, c, o: margins.obstacle_distances(jnp.asarray(radii), p, _wall(c, o))[0][0])(
         jnp.asarray(pts), jnp.asarray(normal), jnp.asarray(offset))
     np.testing.assert_allclose(brute, law, atol=1e-12, err_msg="brute force vs the DSM's wall distance")
 

@@ -127,6 +127,11 @@ def test_every_bad_input_is_a_named_error():
                                                   "erg_jax.law.settings.ControllerSettings (a validated config's "
                                                   ".controller)") + "$"):
         Controller(config.load(CONFIGS / "exp1.toml"))
+    with pytest.raises(InputError, match="^" + ex("Controller(prediction_form) = 'fused': allowed: array, window, "
+                                                  "elementwise, kernel") + "$"):
+        Controller(config.load(CONFIGS / "exp1.toml").controller, prediction_form="fused")
+    with pytest.raises(InputError, match="^" + ex("Controller(solver) = 'qr': allowed: auto, cholesky, lu") + "$"):
+        Controller(config.load(CONFIGS / "exp1.toml").controller, solver="qr")
     # still the builtin kinds a caller may already catch
     assert issubclass(InputError, ValueError) and issubclass(NotReadyError, RuntimeError)
     assert issubclass(InputError, ErgJaxError) and issubclass(NotReadyError, ErgJaxError)

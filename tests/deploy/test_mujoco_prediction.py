@@ -14,6 +14,7 @@ from erg_jax.deploy.controller import Controller
 from erg_jax.deploy.mujoco_prediction import MujocoPrediction
 from erg_jax.errors import InputError
 from erg_jax.law import dsm, dynamics, robot
+from erg_jax.law.predict.array import closed_loop
 from erg_jax.law import settings as settings_lib
 from erg_jax.sim import rollout as simulate
 from paths import REPO as ROOT
@@ -23,11 +24,11 @@ Q0 = np.asarray([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
 
 def _jax_window(params, n, q, qd, q_v):
     """The law's own samples: its integrator (dsm.predicted_trajectory), kinematics and
-    closed-loop acceleration (dsm.closed_loop), evaluated sample by sample."""
+    closed-loop acceleration (the array form's closed_loop), evaluated sample by sample."""
     qs, qds, taus = dsm.predicted_trajectory(params, n, jnp.asarray(q), jnp.asarray(qd), jnp.asarray(q_v))
     kin = jax.vmap(lambda x: dynamics.kinematics(params.model, x))(qs)
     twist = jax.vmap(lambda x, v, k: dynamics.ee_jacobian(params.model, x, k) @ v)(qs, qds, kin)
-    qdd = jax.vmap(lambda x, v: dsm.closed_loop(params, x, v, jnp.asarray(q_v))[1])(qs, qds)
+    qdd = jax.vmap(lambda x, v: closed_loop(params, x, v, jnp.asarray(q_v))[1])(qs, qds)
     return dict(q=qs, qd=qds, tau=taus, qdd=qdd.at[-1].set(0.0), points=kin.points, twist=twist)
 
 

@@ -14,6 +14,7 @@ from erg_jax import config
 from erg_jax.errors import ErgJaxWarning
 from erg_jax.law import certificate, dsm, dynamics, governor, robot
 from erg_jax.law.params import Obstacles
+from erg_jax.law.predict import predict
 from paths import REPO
 
 CONFIGS = REPO / "configs"
@@ -252,7 +253,7 @@ def test_sample_margin_covers_what_happens_between_prediction_samples(law):
     coarse = dataclasses.replace(st, sample_margin=True)
     fine_p = dataclasses.replace(params, dt_pred=params.dt_pred / 10)
     fine = dataclasses.replace(st, n_pred=500)
-    run = jax.jit(lambda p, s, qd, qv: dsm.predict(p, s, q, qd, qv, obs)[0], static_argnums=1)
+    run = jax.jit(lambda p, s, qd, qv: predict(p, s, q, qd, qv, obs)[0], static_argnums=1)
     bigger = 0
     for _ in range(4):
         qd = jnp.asarray(rng.normal(size=7) * 0.8)

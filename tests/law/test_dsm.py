@@ -62,9 +62,10 @@ def test_prediction_matches_mujoco_euler():
     assert np.abs(ref_q[-1] - ref_q[0]).max() > 0.01, "the prediction must move"
 
 
-@pytest.mark.parametrize("in_scan", [True, False], ids=["margins-in-scan", "margins-after-scan"])
-def test_margins_match_brute_force_over_the_window(in_scan):
-    """Both layouts of the margin computation (LawStructure.margins_in_scan) against brute force."""
+@pytest.mark.parametrize("form", ["array", "window"])
+def test_margins_match_brute_force_over_the_window(form):
+    """Both array forms of the prediction (margins in the scan, after it) against brute force; the
+    other forms are compared with the array form in tests/law/predict/test_forms.py."""
     q, qd, q_v = _state()
     ref_q, ref_qd, ref_tau, twist, pts = _mujoco_prediction(q, qd, q_v)
     flange = pts[0, -1]
@@ -83,7 +84,7 @@ def test_margins_match_brute_force_over_the_window(in_scan):
         capsule_end=jnp.asarray([cap[1]]),
         capsule_radius=jnp.asarray([0.05]),
     )
-    m = dsm.margin(params, LawStructure(n_pred=N_PRED, margins_in_scan=in_scan), jnp.asarray(q), jnp.asarray(qd),
+    m = dsm.margin(params, LawStructure(n_pred=N_PRED, prediction_form=form), jnp.asarray(q), jnp.asarray(qd),
                    jnp.asarray(q_v), obs)
 
     # brute force on MuJoCo's trajectory; obstacle distances by dense sampling of each link
@@ -141,8 +142,8 @@ def test_switched_off_terms_are_inf_and_delta_is_clipped():
     assert float(far.raw) < 0.0 and float(far.delta) == 0.0
 
 
-@pytest.mark.parametrize("in_scan", [True, False], ids=["margins-in-scan", "margins-after-scan"])
-def test_velocity_variant_meets_moving_obstacles_where_they_will_be(in_scan):
+@pytest.mark.parametrize("form", ["array", "window"])
+def test_velocity_variant_meets_moving_obstacles_where_they_will_be(form):
     """obstacle_motion = "velocity": the sphere margin is the brute-force minimum over
     the window of the distance to the sphere *moved* at its velocity; "static"
     (the paper) holds it still."""
@@ -168,7 +169,7 @@ def test_velocity_variant_meets_moving_obstacles_where_they_will_be(in_scan):
 
     idx = DSM_TERMS.index("sphere")
     for motion, moving in (("velocity", True), ("static", False)):
-        st = LawStructure(dsm=("sphere",), n_pred=N_PRED, obstacle_motion=motion, margins_in_scan=in_scan)
+        st = LawStructure(dsm=("sphere",), n_pred=N_PRED, obstacle_motion=motion, prediction_form=form)
         m = dsm.margin(P, st, jnp.asarray(q), jnp.asarray(qd), jnp.asarray(q_v), obs, vels)
         np.testing.assert_allclose(float(m.terms[idx]) / float(P.kappa_s), brute(moving), atol=2e-3, err_msg=motion)
     assert brute(True) < brute(False) - 0.2, "the moving sphere comes much nearer within the horizon"

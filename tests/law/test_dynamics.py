@@ -1,11 +1,14 @@
 """The controller's internal model against MuJoCo C and finite differences."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
 
+from erg_jax.errors import InputError
 from erg_jax.law import dynamics, robot
 
 from mj_reference import full_mass, separate_payload_model
@@ -151,27 +154,26 @@ def test_spd_solve_matches_lapack_on_mass_matrices_and_random_spd():
         mats.append(u @ np.diag(np.geomspace(1.0, 1.0 / c, 7)) @ u.T)
     a = np.stack(mats)
     b = rng.normal(size=(len(a), 7)) * 10.0
-    with dynamics.use_solver("cholesky"):
-        assert dynamics.solver() == "cholesky"
-        x = np.asarray(jax.jit(jax.vmap(dynamics.spd_solve))(jnp.asarray(a), jnp.asarray(b)))
-        bad = np.diag([1.0, 1.0, -1.0, 1.0, 1.0, 1.0, 1.0])
-        assert np.isnan(np.asarray(dynamics.spd_solve(jnp.asarray(bad), jnp.ones(7)))).any()
+    cholesky = functools.partial(dynamics.spd_solve, solver="cholesky")
+    x = np.asarray(jax.jit(jax.vmap(cholesky))(jnp.asarray(a), jnp.asarray(b)))
+    bad = np.diag([1.0, 1.0, -1.0, 1.0, 1.0, 1.0, 1.0])
+    assert np.isnan(np.asarray(cholesky(jnp.asarray(bad), jnp.ones(7)))).any()
     ref = np.linalg.solve(a, b[..., None])[..., 0]
     cond = np.linalg.cond(a)
     err = np.linalg.norm(x - ref, axis=1) / np.linalg.norm(ref, axis=1)
     assert np.all(err <= 1e-13 * cond + 1e-14), (err / cond).max()
-    with dynamics.use_solver("lu"):
-        x_lu = np.asarray(jax.jit(jax.vmap(dynamics.spd_solve))(jnp.asarray(a), jnp.asarray(b)))
+    lu = functools.partial(dynamics.spd_solve, solver="lu")
+    x_lu = np.asarray(jax.jit(jax.vmap(lu))(jnp.asarray(a), jnp.asarray(b)))
     np.testing.assert_allclose(x_lu, ref, rtol=1e-6)
-    assert dynamics.solver() == ("lu" if jax.default_backend() == "cpu" else "cholesky")  # "auto"
-    with pytest.raises(Exception, match="solver"):
-        with dynamics.use_solver("qr"):
-            pass
+    assert dynamics.resolved_solver("cholesky") == "cholesky" and dynamics.resolved_solver("lu") == "lu"
+    assert dynamics.resolved_solver() == ("lu" if jax.default_backend() == "cpu" else "cholesky")  # "auto"
+    with pytest.raises(InputError, match=r"^solver = 'qr': must be one of \['auto', 'cholesky', 'lu'\]$"):
+        dynamics.spd_solve(jnp.eye(7), jnp.ones(7), "qr")
 
 
 def test_the_solvers_give_the_same_prediction_and_plant_steps_in_float64():
-    """The layouts side by side (issue 15: equal to 1e-9 in float64): a 100-step prediction
-    of the PD+g loop (dsm) and 200 steps of the JAX plant, traced with each solver."""
+    """The solvers side by side (equal to 1e-9 in float64): a 100-step prediction of the PD+g
+    loop (dsm) and 200 steps of the JAX plant, each solver a static argument."""
     from erg_jax.law import dsm, settings
     from erg_jax.sim import plant as plant_lib
 
@@ -180,16 +182,15 @@ def test_the_solvers_give_the_same_prediction_and_plant_steps_in_float64():
     q_v = q0 + jnp.asarray([0.3, 0.2, -0.2, 0.3, 0.2, -0.2, 0.3])
     pl = plant_lib.jax_plant(dtype=jnp.float64)
 
-    def plant_run(q):
+    def plant_run(q, solver):
         def body(st, _):
             tau = params.kp * (q_v - st.q) - params.kd * st.qd + dynamics.gravity(params.model, st.q)
-            return pl.step(st, tau)[0], st.q
+            return pl.step(st, tau, None, solver)[0], st.q
         return jax.lax.scan(body, pl.init(q), None, length=200)[1]
 
     out = {}
     for name in ("lu", "cholesky"):
-        with dynamics.use_solver(name):
-            pred = jax.jit(lambda q, qd: dsm.predicted_trajectory(params, 100, q, qd, q_v))(q0, 0.1 * q0)
-            out[name] = (*pred, jax.jit(plant_run)(q0))
+        pred = jax.jit(lambda q, qd: dsm.predicted_trajectory(params, 100, q, qd, q_v, name))(q0, 0.1 * q0)
+        out[name] = (*pred, jax.jit(plant_run, static_argnums=1)(q0, name))
     for a, b in zip(out["lu"], out["cholesky"]):
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=0, atol=1e-9)

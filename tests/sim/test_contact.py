@@ -13,6 +13,7 @@ from erg_jax import config
 from erg_jax.law import dynamics, geometry, robot
 from erg_jax.sim import metrics, rollout as simulate
 from erg_jax.law.params import Obstacles
+from erg_jax.sim.step.array import contact_kinematics
 
 from mj_reference import full_mass
 from paths import REPO
@@ -33,7 +34,7 @@ def test_speed_towards_and_effective_mass_match_references():
     rng = np.random.default_rng(4)
     radii = jnp.zeros(7)
     # jitted, each: eagerly every operation is a small program to compile
-    kinematics, kinematics_of = jax.jit(dynamics.kinematics), jax.jit(simulate.contact_kinematics)
+    kinematics, kinematics_of = jax.jit(dynamics.kinematics), jax.jit(contact_kinematics)
     points = jax.jit(dynamics.points)
     segment = jax.jit(jax.vmap(geometry.point_segment_distance, in_axes=(None, 0, 0)))
     on_segment = jax.jit(jax.vmap(geometry.closest_on_segment, in_axes=(None, 0, 0)))

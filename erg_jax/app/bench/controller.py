@@ -23,11 +23,12 @@ from erg_jax.app.bench.hlo import hlo_loops
 __all__ = ["controller_latency", "mujoco_reference", "prediction_kernels", "main", "certification_main"]
 
 
-def controller_latency(repeats: int = 2000, dtype: str = "float64", margins_in_scan: bool = False,
-                       overrides: tuple[str, ...] = (), prediction: str = "jax") -> dict:
+def controller_latency(repeats: int = 2000, dtype: str = "float64", prediction_form: str | None = None,
+                       overrides: tuple[str, ...] = (), prediction: str = "jax", solver: str = "auto") -> dict:
     """``Controller.update`` with the Exp 6 constraint set (head sphere, two arm capsules;
     torque, joint, joint-speed, Cartesian-speed and energy terms; 100-step prediction)
-    and ``Controller.torque``, called as a robot loop calls them: numpy in, numpy out."""
+    and ``Controller.torque``, called as a robot loop calls them: numpy in, numpy out.
+    ``prediction_form``, ``prediction`` and ``solver``: the Controller's (None: its default)."""
     import warnings
 
     from erg_jax import config as config_lib
@@ -37,7 +38,7 @@ def controller_latency(repeats: int = 2000, dtype: str = "float64", margins_in_s
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ErgJaxWarning)  # measured as given (the warning is for users, not timings)
         settings = config_lib.load(workloads.EXP6_CONFIG, list(overrides)).controller
-    ctl = Controller(settings, dtype=dtype, margins_in_scan=margins_in_scan, prediction=prediction)
+    ctl = Controller(settings, dtype=dtype, prediction_form=prediction_form, prediction=prediction, solver=solver)
     q0 = np.asarray(workloads.START_Q)
     q_r = q0 + np.asarray([0.3, 0.2, -0.1, 0.2, 0.0, -0.1, 0.1])
     obstacles = {"spheres": [workloads.HEAD], "capsules": list(workloads.ARMS)}
@@ -66,7 +67,8 @@ def controller_latency(repeats: int = 2000, dtype: str = "float64", margins_in_s
     return {
         "what": "Controller.update (Exp 6 constraint set, 100-step prediction) and Controller.torque (ten per "
                 "update, as at 1 kHz), numpy in/out",
-        "dtype": dtype, "margins_in_scan": margins_in_scan, "prediction": prediction, "overrides": list(overrides),
+        "dtype": dtype, "prediction_form": ctl.structure.prediction_form, "solver": solver, "prediction": prediction,
+        "overrides": list(overrides),
         "repeats": repeats,
         "compile_s": compile_s,
         "update_median_ms": float(np.median(upd) * 1e3), "update_p99_ms": float(np.percentile(upd, 99) * 1e3),
@@ -129,13 +131,14 @@ def mujoco_reference(repeats: int = 2000, n_steps: int = 100) -> dict:
             "max_abs_difference_of_the_last_states": same, "max_joint_motion_rad": moved}
 
 
-def prediction_kernels(dtype: str = "float64", margins_in_scan: bool = False) -> dict:
-    """What XLA launches per predicted step in ``Controller.update`` (Exp 6 set) on this
-    backend: the n_pred-trip loop of its optimized HLO (:func:`erg_jax.app.bench.hlo.hlo_loops`)."""
+def prediction_kernels(dtype: str = "float64", prediction_form: str | None = None) -> dict:
+    """What XLA launches per predicted step in ``Controller.update`` (Exp 6 set; ``prediction_form``:
+    the Controller's, None its default) on this backend: the n_pred-trip loop of its optimized HLO
+    (:func:`erg_jax.app.bench.hlo.hlo_loops`)."""
     from erg_jax import config as config_lib
     from erg_jax.deploy.controller import Controller
 
-    ctl = Controller(config_lib.load(workloads.EXP6_CONFIG, []).controller, dtype, margins_in_scan=margins_in_scan)
+    ctl = Controller(config_lib.load(workloads.EXP6_CONFIG, []).controller, dtype, prediction_form=prediction_form)
     q0 = np.asarray(workloads.START_Q, ctl.np_dtype)
     obs = ctl.checked_obstacles({"spheres": [workloads.HEAD]})
     text = ctl.static_update.lower(q0, q0 * 0, q0, q0, obs).compile().as_text()
@@ -144,16 +147,16 @@ def prediction_kernels(dtype: str = "float64", margins_in_scan: bool = False) ->
 
 
 def main(out_dir: pathlib.Path = pathlib.Path("results/bench"), repeats: int = 2000) -> dict:
-    """The controller's latency in each margin layout and prediction (interleaved, each beside
-    MuJoCo C's 100 steps) and its prediction loop's kernels, per dtype; writes
-    ``<date>-<device>-controller.json`` at the end."""
+    """The controller's latency in each array form of the prediction and through MuJoCo C
+    (interleaved, each beside MuJoCo C's 100 steps) and its prediction loop's kernels, per dtype;
+    writes ``<date>-<device>-controller.json`` at the end."""
     result = {**bench.header(), "rows": [], "mujoco_reference": [], "prediction_loop": {}}
-    # the two layouts of the margin computation side by side (LawStructure.margins_in_scan) and the
-    # prediction through MuJoCo C (Controller(prediction="mujoco"), float64 only), interleaved, each
-    # followed by MuJoCo C's 100 steps of the same arm (the issue's yardstick, the same minute)
+    # the two array forms side by side (margins after the scan, in it) and the prediction through
+    # MuJoCo C (Controller(prediction="mujoco"), float64 only), interleaved, each followed by MuJoCo
+    # C's 100 steps of the same arm (the yardstick, the same minute)
     for dt in ("float64", "float32"):
-        for in_scan, prediction in ((False, "jax"), (True, "jax")) + (((False, "mujoco"),) if dt == "float64" else ()):
-            row = controller_latency(repeats, dt, in_scan, (), prediction)
+        for form, prediction in (("window", "jax"), ("array", "jax")) + ((("window", "mujoco"),) if dt == "float64" else ()):
+            row = controller_latency(repeats, dt, form, (), prediction)
             ref = mujoco_reference(max(200, repeats // 4))
             row["update_median_over_mujoco_rollout"] = row["update_median_ms"] / ref["rollout_median_ms"]
             result["rows"].append(row)
@@ -179,7 +182,7 @@ def certification_main(out_dir: pathlib.Path = pathlib.Path("results/bench"), re
     result = {**bench.header(), "rounds": rounds, "rows": []}
     for r in range(rounds):
         for name, over in CERTIFICATION_VARIANTS.items():
-            row = controller_latency(repeats, "float64", False, tuple(over))
+            row = controller_latency(repeats, "float64", overrides=tuple(over))
             row.update(variant=name, round=r)
             result["rows"].append(row)
             print(json.dumps({k: row[k] for k in ("variant", "round", "update_median_ms", "update_p99_ms")}), flush=True)

@@ -1,4 +1,4 @@
-"""``erg-jax bench --workload layout``: the compiled layouts of :data:`erg_jax.app.bench.workloads.LAYOUTS` side by side (issue 15).
+"""``erg-jax bench --workload layout``: the compiled layouts of :data:`erg_jax.app.bench.workloads.LAYOUTS` side by side.
 
 In one run: their float64 rollouts' differences from the first layout's,
 ``Controller.update`` latency of the layouts that change it, and the evaluator's
@@ -41,7 +41,7 @@ def chosen_layouts(names, on_accel: bool) -> tuple[dict, list]:
 
 
 def _rollout_difference(layouts: dict, duration: float) -> dict:
-    """One Exp 6-like float64 rollout (one sampled person) traced under each layout: the largest
+    """One Exp 6-like float64 rollout (one sampled person) in each layout: the largest
     differences of q, q_v, τ, Δ and the contact's effective mass from the first layout's."""
     import dataclasses
 
@@ -53,13 +53,12 @@ def _rollout_difference(layouts: dict, duration: float) -> dict:
     recs, out = {}, {}
     for name, layout in layouts.items():
         try:
-            with layout.tracing():
-                base = workloads.sweep_experiment("float64", "jax", duration, layout.overrides)
-                keys = jax.random.split(jax.random.key(7), 1)
-                ex, tracks = config.with_people(base, keys)
-                world = dataclasses.replace(ex.world, obstacles=jax.tree.map(lambda x: x[0], tracks))
-                rec = jax.jit(lambda p, w, k, ex=ex: simulate.rollout(p, w, k, ex.shape))(ex.params, world, keys[0])
-                recs[name] = {f: np.asarray(getattr(rec, f)) for f in ("q", "q_v", "tau_cmd", "delta", "contact_mass")}
+            base = workloads.sweep_experiment("float64", "jax", duration, layout.overrides, layout.solver)
+            keys = jax.random.split(jax.random.key(7), 1)
+            ex, tracks = config.with_people(base, keys)
+            world = dataclasses.replace(ex.world, obstacles=jax.tree.map(lambda x: x[0], tracks))
+            rec = jax.jit(lambda p, w, k, ex=ex: simulate.rollout(p, w, k, ex.shape))(ex.params, world, keys[0])
+            recs[name] = {f: np.asarray(getattr(rec, f)) for f in ("q", "q_v", "tau_cmd", "delta", "contact_mass")}
         except Exception as e:  # noqa: BLE001  (a layout that cannot be built here is named, the others still run)
             out[name] = {"error": f"{type(e).__name__}: {str(e)[:2000]}"}
             print(f"layout {name}: {out[name]['error'][:300]}", flush=True)
@@ -92,14 +91,13 @@ def main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=None, re
     result["equality"] = _rollout_difference(layouts, duration)
     print(json.dumps(result["equality"]), flush=True)
     files.write_json(path, result)
-    if on_accel:  # the single-instance controller's latency is a CPU figure (issue 15 item 6)
+    if on_accel:  # the single-instance controller's latency is a CPU figure
         rounds, result["controller"] = 0, "not measured on an accelerator"
     for r in range(rounds):
         for name, layout in layouts.items():
             if name not in _CONTROLLER_LAYOUTS:
                 continue
-            with layout.tracing():
-                row = bench_controller.controller_latency(repeats, "float64", False)
+            row = bench_controller.controller_latency(repeats, "float64", solver=layout.solver)
             row.update(layout=name, round=r)
             result["controller"].append(row)
             print(json.dumps({k: row[k] for k in ("layout", "round", "compile_s", "update_median_ms",
@@ -115,8 +113,8 @@ def main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=None, re
         if "error" in result["equality"]["layouts"].get(name, {}):
             continue  # it could not be built: its error is in "equality"
         try:
-            with layout.tracing():
-                save(bench_sweep.sweep_workload(dtype, "jax", batches, 1, duration, on_row=save, overrides=layout.overrides))
+            save(bench_sweep.sweep_workload(dtype, "jax", batches, 1, duration, on_row=save, overrides=layout.overrides,
+                                            solver=layout.solver))
         except Exception as e:  # noqa: BLE001  (e.g. out of memory at the largest batch: the rows so far are kept)
             result["sweep"].append({"layout": name, "error": f"{type(e).__name__}: {str(e)[:2000]}"})
             print(f"layout {name}: {type(e).__name__}: {str(e)[:300]}", flush=True)

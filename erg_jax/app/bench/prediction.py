@@ -1,8 +1,9 @@
-"""``erg-jax bench --workload prediction``: the DSM's prediction alone, in each prediction form (issue 15).
+"""``erg-jax bench --workload prediction``: the DSM's prediction alone, in each prediction form.
 
 ``dsm.margin`` vmapped over random arms (the 100-step scan and the last sample, the sweep
-workload's constraint set) in each ``plant.prediction_form`` side by side: what the kernel
-changes, without the plant and the metrics around it. Writes ``<date>-<device>-prediction.json``.
+workload's constraint set) in each form of :data:`erg_jax.law.params.PREDICTION_FORMS` side by
+side: what the kernel changes, without the plant and the metrics around it. Writes
+``<date>-<device>-prediction.json``.
 """
 
 from __future__ import annotations
@@ -17,9 +18,6 @@ from erg_jax import files
 from erg_jax.app.bench import harness as bench, workloads
 
 __all__ = ["main"]
-
-#: plant.prediction_form → the LawStructure fields that select it
-_FORMS = {"array": {}, "elementwise": {"elementwise": True}, "kernel": {"kernel": True}}
 
 
 def main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=None, repeats: int = 5,
@@ -36,7 +34,7 @@ def main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=None, re
     from erg_jax import config as config_lib
     from erg_jax.law import dsm
     from erg_jax.law import settings as settings_lib
-    from erg_jax.law.params import Obstacles
+    from erg_jax.law.params import PREDICTION_FORMS, Obstacles
 
     jax.config.update("jax_enable_x64", True)  # the equality rows are float64
     on_accel = jax.default_backend() != "cpu"
@@ -46,7 +44,7 @@ def main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=None, re
                                                  if o.startswith(("scenario.walls", "erg."))])
     result = {**bench.header(),
               "workload": "dsm.margin vmapped over random arms (q ~ q0 + N(0, 0.2), q̇ ~ N(0, 0.5), q_v ~ q0 + N(0, 0.3)): "
-                          "the 100-step prediction with every margin in the scan and the last sample; Exp 6's constraint "
+                          "the 100-step prediction and the last sample, in each prediction form; Exp 6's constraint "
                           "set with one wall, the head sphere, two arm capsules, link capsules",
               "equality": [], "rows": []}
     path = bench.result_path(out_dir, result, "-prediction")
@@ -64,8 +62,8 @@ def main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=None, re
                   f(q0 + 0.3 * rng.standard_normal((b, 7)))]
         return params, structure, obs, states
 
-    def compiled(params, structure, obs, kw):
-        s = dataclasses.replace(structure, **kw)
+    def compiled(params, structure, obs, form):
+        s = dataclasses.replace(structure, prediction_form=form)
         return jax.jit(jax.vmap(lambda q, qd, qv: dsm.margin(params, s, q, qd, qv, obs).terms))
 
     def record(key, row):
@@ -75,10 +73,10 @@ def main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=None, re
 
     params, structure, obs, states = setup(jnp.float64, equality_batch)
     terms = {}
-    for name, kw in _FORMS.items():
+    for name in PREDICTION_FORMS:
         try:
             t0 = time.perf_counter()
-            terms[name] = np.asarray(compiled(params, structure, obs, kw)(*states))
+            terms[name] = np.asarray(compiled(params, structure, obs, name)(*states))
             row = {"form": name, "batch": equality_batch, "dtype": terms[name].dtype.name,
                    "compile_plus_run_s": time.perf_counter() - t0,
                    "max_abs_diff_from_array": float(np.max(np.abs(terms[name] - terms["array"]))),
@@ -89,10 +87,10 @@ def main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=None, re
     if on_accel and "array" in terms:  # each form in float32 (what the accelerator runs) against the float64 law
         params32, structure32, obs32, states32 = setup(jnp.float32, equality_batch)
         scale = np.maximum(np.abs(terms["array"]), 1.0)
-        for name, kw in _FORMS.items():
+        for name in PREDICTION_FORMS:
             try:
                 t0 = time.perf_counter()
-                t32 = np.asarray(compiled(params32, structure32, obs32, kw)(*states32), np.float64)
+                t32 = np.asarray(compiled(params32, structure32, obs32, name)(*states32), np.float64)
                 rel = np.abs(t32 - terms["array"]) / scale
                 row = {"form": name, "batch": equality_batch, "dtype": "float32", "against": "array, float64",
                        "compile_plus_run_s": time.perf_counter() - t0, "max_rel_diff": float(np.max(rel)),
@@ -102,9 +100,9 @@ def main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=None, re
             record("equality", row)
     for b in batches:
         params, structure, obs, states = setup(dtype, b)
-        for name, kw in _FORMS.items():
+        for name in PREDICTION_FORMS:
             try:
-                fn = compiled(params, structure, obs, kw)
+                fn = compiled(params, structure, obs, name)
                 t0 = time.perf_counter()
                 jax.block_until_ready(fn(*states))
                 first = time.perf_counter() - t0

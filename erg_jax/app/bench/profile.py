@@ -60,13 +60,15 @@ def _top_kernels(trace_dir: pathlib.Path, top: int = 15) -> dict:
 
 
 def main(argv=None) -> dict:
+    from erg_jax.law.params import PREDICTION_FORMS
+
     ap = argparse.ArgumentParser(prog="python -m erg_jax.app.bench.profile", description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default="results/bench")
     ap.add_argument("--batches", default="1024,16384,65536")
     ap.add_argument("--trace-batch", type=int, default=16384)
     ap.add_argument("--duration", type=float, default=1.0, help="rollout length (s) of the throughput rows")
     ap.add_argument("--dtype", default=None, help="float32 (default on an accelerator) or float64")
-    ap.add_argument("--form", default="array", choices=["array", "elementwise", "kernel"],
+    ap.add_argument("--form", default="array", choices=list(PREDICTION_FORMS),
                     help="plant.prediction_form of the trace and the throughput rows (the loops list every layout)")
     args = ap.parse_args(argv)
 
@@ -79,8 +81,9 @@ def main(argv=None) -> dict:
     from erg_jax.app.bench import harness as bench, workloads
     from erg_jax.app.bench.hlo import hlo_loops
     from erg_jax.batch import evaluate
-    from erg_jax.law import dsm
     from erg_jax.law.predict import elementwise
+    from erg_jax.law.predict.array import closed_loop
+    from erg_jax.law.predict.margins import constraint_margins
 
     dtype = args.dtype or ("float64" if jax.default_backend() == "cpu" else "float32")
     result = {"command": "python -m erg_jax.app.bench.profile", **bench.header(), "dtype": dtype,
@@ -102,13 +105,12 @@ def main(argv=None) -> dict:
     idx = jnp.zeros(64, jnp.int32)
     result["hlo"] = {}
     for name, layout in workloads.LAYOUTS.items():
-        with layout.tracing():
-            ex, tracks = config.with_people(workloads.sweep_experiment(dtype, "jax", args.duration, layout.overrides),
-                                            keys)
-            params = evaluate.stack_params(ex.params, {"kappa_s": np.linspace(100.0, 200.0, 4)})
-            fn = evaluate.make_chunk_fn(ex, tracks, None, 0.05, 0.02, tuple(jax.local_devices()[:1]))
-            t0 = time.perf_counter()
-            compiled = fn.lower(params, tracks, keys, {}, None, idx, idx).compile()  # no model error, no own worlds
+        ex, tracks = config.with_people(
+            workloads.sweep_experiment(dtype, "jax", args.duration, layout.overrides, layout.solver), keys)
+        params = evaluate.stack_params(ex.params, {"kappa_s": np.linspace(100.0, 200.0, 4)})
+        fn = evaluate.make_chunk_fn(ex, tracks, None, 0.05, 0.02, tuple(jax.local_devices()[:1]))
+        t0 = time.perf_counter()
+        compiled = fn.lower(params, tracks, keys, {}, None, idx, idx).compile()  # no model error, no own worlds
         result["hlo"][name] = {"compile_s_batch64": time.perf_counter() - t0, "loops": hlo_loops(compiled.as_text())}
         save()
     ex, tracks = config.with_people(base, keys)
@@ -120,8 +122,8 @@ def main(argv=None) -> dict:
     structure = ex.shape.structure
 
     def step(q, qd, q_v):
-        tau, qdd, _, kin = dsm.closed_loop(p0, q, qd, q_v)
-        return dsm.constraint_margins(p0, structure, q, qd, tau, obs0, kin), qdd
+        tau, qdd, _, kin = closed_loop(p0, q, qd, q_v, structure.solver)
+        return constraint_margins(p0, structure, q, qd, tau, obs0, kin), qdd
 
     def step_elementwise(q, qd, q_v):  # the same step in erg_jax.law.predict.elementwise's scalar form
         _, qdd, m = elementwise.closed_loop_margins(p0, structure, q, qd, q_v, obs0)

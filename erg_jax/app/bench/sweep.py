@@ -1,4 +1,4 @@
-"""``erg-jax bench --workload sweep``: the evaluator's throughput on the sweep workload (issue 4).
+"""``erg-jax bench --workload sweep``: the evaluator's throughput on the sweep workload.
 
 Rollouts/s and predicted steps/s of :func:`erg_jax.batch.evaluate.evaluate` (metrics
 included) against batch size on :func:`erg_jax.app.bench.workloads.sweep_experiment`, beside a
@@ -20,16 +20,14 @@ from erg_jax.errors import InputError
 
 __all__ = ["sweep_workload", "main"]
 
-#: the plant.prediction_form values a row set may name
-_PREDICTION_FORMS = ("array", "elementwise", "kernel")
-
 
 def sweep_workload(dtype: str, backend: str, batches, loop_n: int, duration: float = 10.0, on_row=None,
-                   overrides=()) -> list[dict]:
+                   overrides=(), solver: str = "auto") -> list[dict]:
     """Rollouts/s and predicted steps/s of ``evaluate`` (metrics included) against batch
     size, and the same rollouts as a Python loop of single jitted rollouts, on the sweep
-    workload with config ``overrides`` too. ``on_row(rows)`` after each figure (the caller
-    saves them: a run cut short keeps what it measured)."""
+    workload with config ``overrides`` too and ``solver`` (``LawStructure.solver``).
+    ``on_row(rows)`` after each figure (the caller saves them: a run cut short keeps what it
+    measured)."""
     on_row = on_row or (lambda rows: None)
     import jax
     import jax.numpy as jnp
@@ -38,7 +36,7 @@ def sweep_workload(dtype: str, backend: str, batches, loop_n: int, duration: flo
     from erg_jax.batch import evaluate
     from erg_jax.sim import metrics, rollout as simulate
 
-    base = workloads.sweep_experiment(dtype, backend, duration, overrides)
+    base = workloads.sweep_experiment(dtype, backend, duration, overrides, solver)
     rows = []
     n_upd, n_pred = base.shape.n_updates, base.shape.structure.n_pred
     for b in batches:
@@ -111,14 +109,15 @@ def main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=None, ba
     every figure."""
     import jax
 
-    from erg_jax.sim.step import elementwise as physics_lib
+    from erg_jax.law.params import PREDICTION_FORMS
+    from erg_jax.sim.step import FORMS as PHYSICS_FORMS
 
     backends = bench.plant_backends(backends)
-    bad = [f for f in forms if f.partition("/")[0] not in _PREDICTION_FORMS
-           or f.partition("/")[2] not in ("",) + physics_lib.FORMS]
+    bad = [f for f in forms if f.partition("/")[0] not in PREDICTION_FORMS
+           or f.partition("/")[2] not in ("",) + PHYSICS_FORMS]
     if bad or not forms:
-        raise InputError("--forms", ",".join(forms), f"must be among {list(_PREDICTION_FORMS)} (plant.prediction_form), "
-                         f"each optionally with '/' and one of {list(physics_lib.FORMS)} (plant.physics_form, default "
+        raise InputError("--forms", ",".join(forms), f"must be among {list(PREDICTION_FORMS)} (plant.prediction_form), "
+                         f"each optionally with '/' and one of {list(PHYSICS_FORMS)} (plant.physics_form, default "
                          "array), comma-separated")
     on_accel = jax.default_backend() != "cpu"
     batches = batches or ([256, 1024, 4096, 16384] if on_accel else [16, 64])
@@ -162,7 +161,7 @@ def main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=None, ba
         "predicted_steps_per_s": best["predicted_steps_per_s"],
         "speedup_over_loop": best["rollouts_per_s"] / loop["rollouts_per_s"],
         "estimated_s_for_262144_rollouts": 262144 / best["rollouts_per_s"] * (10.0 / duration),
-        "target_predicted_steps_per_s": 1e9, "target_s_for_262144_rollouts": 120,  # issue 15
+        "target_predicted_steps_per_s": 1e9, "target_s_for_262144_rollouts": 120,
     }
     files.write_json(path, result)
     print(json.dumps(result["best"], indent=2))

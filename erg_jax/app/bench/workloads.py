@@ -7,7 +7,6 @@ nothing here compiles or times anything (JAX is imported only when an experiment
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import pathlib
 
@@ -38,14 +37,19 @@ SWEEP_OVERRIDES = [
 ]
 
 
-def sweep_experiment(dtype: str, backend: str, duration: float = 10.0, overrides=()):
+def sweep_experiment(dtype: str, backend: str, duration: float = 10.0, overrides=(), solver: str = "auto"):
     """The evaluator's benchmark workload as an Experiment: Exp 6 (moving pose reference),
     ``duration`` s, head sphere + two arm capsules (sampled people) + one wall, 7 link
     capsules, 100-step prediction; ``overrides`` (config ``key=value``) after
-    :data:`SWEEP_OVERRIDES`, e.g. a :class:`Layout`'s."""
+    :data:`SWEEP_OVERRIDES`, e.g. a :class:`Layout`'s; ``solver``: ``LawStructure.solver``
+    (the 7×7 solves of the prediction, the JAX plant and the contact's effective mass)."""
     from erg_jax import config as config_lib
 
-    return config_lib.build(sweep_config(dtype, duration, overrides), backend=backend)
+    ex = config_lib.build(sweep_config(dtype, duration, overrides), backend=backend)
+    if solver == ex.shape.structure.solver:
+        return ex
+    structure = dataclasses.replace(ex.shape.structure, solver=solver)
+    return dataclasses.replace(ex, shape=dataclasses.replace(ex.shape, structure=structure))
 
 
 def sweep_config(dtype: str, duration: float = 10.0, overrides=()):
@@ -62,25 +66,16 @@ def sweep_config(dtype: str, duration: float = 10.0, overrides=()):
 class Layout:
     """One compiled layout of the prediction (and plant), measured against the others.
 
-    ``what`` says what it is; ``solver`` is the 7×7 solve it traces with
-    (:func:`erg_jax.law.dynamics.use_solver`; None: the default), ``overrides`` the config
-    overrides that select it in the sweep workload (:func:`sweep_experiment`)."""
+    ``what`` says what it is; ``solver`` the 7×7 solve it computes with (``LawStructure.solver``,
+    :data:`erg_jax.law.dynamics.SOLVERS`), ``overrides`` the config overrides that select it in
+    the sweep workload (:func:`sweep_experiment`)."""
 
     what: str
-    solver: str | None = None
+    solver: str = "auto"
     overrides: tuple[str, ...] = ()
-
-    def tracing(self):
-        """A context manager: trace with this layout's solver inside the block."""
-        if self.solver is None:
-            return contextlib.nullcontext()
-        from erg_jax.law import dynamics
-
-        return dynamics.use_solver(self.solver)
 
 
 #: the compiled layouts side by side (``bench --workload layout``, the profile's loops): name → Layout.
-#: "lu" is the layout before the fused solve; add a row per change.
 LAYOUTS = {
     "lu": Layout("jnp.linalg.solve (LU with pivoting: library calls) for the 7x7 solves of the prediction, the "
                  "JAX plant and the contact's effective mass", solver="lu"),

@@ -218,7 +218,7 @@ def _cmd_study(args) -> int:
             for name, over in variants.items():
                 if "update" in table["variants"][name]:
                     continue  # kept from the interrupted run
-                row = bench_controller.controller_latency(args.update_repeats, "float64", False, tuple(over))
+                row = bench_controller.controller_latency(args.update_repeats, "float64", overrides=tuple(over))
                 table["variants"][name]["update"] = {k: row[k] for k in ("update_median_ms", "update_p99_ms")}
                 save(table)
             table["update_timing"] = {"repeats": args.update_repeats, "what": "Controller.update, Exp 6 constraint "
@@ -556,16 +556,19 @@ def main(argv=None) -> int:
                         "compiled layouts of the prediction side by side (equality, update latency, throughput); peers: the "
                         "internal model's dynamics (M, C qd, g, solve) beside mjx.forward and frax (if installed); prediction: "
                         "the DSM's prediction alone in each prediction form (equality, predicted steps/s); compile: "
-                        "a first call's trace, lowering, compile and run, at XLA's default level and level 0, the "
-                        "law's helpers jitted and inlined, a fresh process per row")
+                        "a first call's trace, lowering, compile and run, at XLA's default level and level 0, "
+                        "a fresh process per row")
     b.add_argument("--layouts", default=None,
                    help="layout: comma-separated names among lu, cholesky, elementwise, kernel, physics, "
                         "kernel/elementwise, kernel/kernel (default: all; on a CPU all but the Pallas kernels' three, which "
                         "run in interpret mode there)")
+    from erg_jax.law.params import PREDICTION_FORMS
+    from erg_jax.sim.step import FORMS as PHYSICS_FORMS
+
     b.add_argument("--forms", default="array",
                    help="sweep: comma-separated plant.prediction_form values measured one after the other "
-                        "(array, elementwise, kernel; default array), each optionally with '/' and a "
-                        "plant.physics_form (array, elementwise, kernel), e.g. kernel/kernel")
+                        f"({', '.join(PREDICTION_FORMS)}; default array), each optionally with '/' and a "
+                        f"plant.physics_form ({', '.join(PHYSICS_FORMS)}), e.g. kernel/kernel")
     b.add_argument("--duration", type=float, default=None,
                    help="rollout length (s) for --workload sweep (default 10), layout (default 1) and compile (default 0.3)")
     b.set_defaults(fn=_cmd_bench)

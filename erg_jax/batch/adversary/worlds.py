@@ -275,7 +275,7 @@ def make_generator(ex, ranges: dict, layout: Layout):
     import jax.numpy as jnp
 
     from erg_jax.law import dynamics, geometry, governor
-    from erg_jax.law.dsm import obstacle_distances
+    from erg_jax.law.predict.margins import obstacle_distances
     from erg_jax.law.params import Obstacles
     from erg_jax.sim import rollout as simulate
 

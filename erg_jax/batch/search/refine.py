@@ -61,9 +61,8 @@ def differentiable(ex):
     """The experiment with its Pallas kernels (no derivatives pass through them) replaced by
     the element-wise forms they run: the same law and plant step, the same values."""
     shape = ex.shape
-    if shape.structure.kernel:
-        shape = dataclasses.replace(shape, structure=dataclasses.replace(shape.structure, kernel=False,
-                                                                         elementwise=True))
+    if shape.structure.prediction_form == "kernel":
+        shape = dataclasses.replace(shape, structure=dataclasses.replace(shape.structure, prediction_form="elementwise"))
     if shape.physics_form == "kernel":
         shape = dataclasses.replace(shape, physics_form="elementwise")
     return dataclasses.replace(ex, shape=shape)

@@ -1,14 +1,14 @@
-"""The prediction's closed-loop step in element-wise form: one arm per lane.
+"""The prediction in element-wise form (``prediction_form = "elementwise"``): one arm per lane.
 
-:func:`closed_loop` computes what :mod:`erg_jax.law.dsm`'s prediction needs of one
-sample (τ̂, q̂̈, the joint points and the flange twist) with every quantity a
-scalar: 3-vectors are tuples of three, matrices tuples of rows, and the only
-operations are element-wise (+, ×, ÷, √, sin, cos). Under the evaluator's
-``vmap`` each scalar becomes a (batch,) array, so a predicted step is a graph of
-element-wise operations over the batch that XLA fuses into a few loops, with no
-small matrix products, reductions, library calls (the 7×7 solve) or (7, 3)
-intermediates between them: the "one arm per thread, state in registers" layout
-of issue 15, written in plain JAX.
+:func:`step_lists` computes what the prediction needs of one sample (τ̂, q̂̈, the joint
+points and the flange twist) with every quantity a scalar (:mod:`erg_jax.law.predict.scalar`:
+3-vectors are tuples of three, matrices tuples of rows), and the only operations are
+element-wise (+, ×, ÷, √, sin, cos). Under the evaluator's ``vmap`` each scalar becomes a
+(batch,) array, so a predicted step is a graph of element-wise operations over the batch
+that XLA fuses into a few loops, with no small matrix products, reductions, library calls
+(the 7×7 solve) or (7, 3) intermediates between them: the "one arm per thread, state in
+registers" layout, written in plain JAX. :func:`predict` is the form's prediction, the
+margins in the scan (:func:`closed_loop_margins`).
 
 The dynamics are Featherstone's in world coordinates (spatial vectors about the
 base origin, motion (ω, v), force (n, f)): forward kinematics; the composite
@@ -16,141 +16,43 @@ rigid-body algorithm for M (M_ij = S_jᵀ I^c_i S_i, j ≤ i); the recursive
 Newton–Euler algorithm at q̈ = 0 without gravity for C q̇; g(q) from the composite
 masses and first moments; a Cholesky solve of M q̈ = K_P e − K_D q̇ − C q̇ (g cancels
 in the PD+g loop). Tested equal to :mod:`erg_jax.law.dynamics` (float64, ~1e-13)
-and to the array-form prediction through whole rollouts
-(``tests/law/predict/test_fused.py``).
+and, as a prediction, to the array form (``tests/law/predict/test_forms.py``).
 
 Measured on a 2-core CPU (``bench --workload layout``, README "Speed"): no faster
 than the array form for vmapped batches of 16–64 (XLA's CPU backend recomputes
 shared scalars in each output's fusion; the form pays only where the parameters
 are compile-time constants, which the evaluator's are not), slower for one arm,
 and twice as long to compile. It is meant for accelerators, where the question is
-the number of kernels per step; not measured there yet. So it is a
-:class:`~erg_jax.law.params.LawStructure` choice (``elementwise``), off by default and
-never used by the single-instance controller.
+the number of kernels per step; not measured there yet. So it is a choice of
+:attr:`~erg_jax.law.params.LawStructure.prediction_form`, never the default.
 """
 
 from __future__ import annotations
-
-import functools
 
 import jax
 import jax.numpy as jnp
 
 from erg_jax.law import dynamics
 from erg_jax.law import robot as robot_lib
+from erg_jax.law.params import LawStructure, Obstacles, Params
+from erg_jax.law.predict.margins import last_sample, moved, sample_slack
+from erg_jax.law.predict.scalar import (
+    add, clip01, cross, dot, mat, matmul, matvec, max_list, maximum, min_list, minimum, safe_div, safe_norm,
+    scale, sub, sym_matvec, vec,
+)
 
-__all__ = ["minimum", "maximum", "min_of", "max_of", "clip", "closed_loop", "step_lists", "closed_loop_margins", "terms", "terms_and_axes", "frames", "gravity", "state_margins",
-           "state_margin_list", "sample_slack_list", "closest_on_segment", "closest_segment_segment",
+__all__ = ["predict", "step_lists", "closed_loop_margins", "terms", "terms_and_axes", "frames", "gravity",
+           "state_margins", "state_margin_list", "sample_slack_list", "closest_on_segment", "closest_segment_segment",
            "point_segment_distance", "segment_segment_distance"]
 
 _N = robot_lib.N_JOINTS
-
-
-def minimum(a, b):
-    """min(a, b), element-wise, with its derivative chosen by a comparison.
-
-    ``jnp.minimum``'s derivative tests each operand for equality with the result; under
-    ``jit`` XLA may recompute an operand of a large element-wise graph with other rounding
-    (fused multiply-adds contracted in one copy and not in the other), so that neither
-    equals the result and the derivative is 0 (found on a CPU: the gradient of a clipped
-    torque through the element-wise plant step was wrong by 30 % under jit, right without).
-    A select on a <= b cannot lose it. Values are jnp.minimum's, NaN propagated."""
-    return jnp.where((a <= b) | (a != a), a, b)
-
-
-def maximum(a, b):
-    """max(a, b) as :func:`minimum` (a derivative that cannot be lost under jit)."""
-    return jnp.where((a >= b) | (a != a), a, b)
-
-
-@functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
-def min_of(x, axis: int = -1):
-    """``jnp.min(x, axis)`` (the same program without derivatives) whose derivative is the
-    tangent of the (first) smallest element, chosen by argmin.
-
-    ``jnp.min``'s derivative divides by the number of elements equal to the result. Under
-    ``jit`` an element may be recomputed with other rounding (as in :func:`minimum`), so that
-    none equals the result and the derivative is 0/0 = NaN (found on a CPU: the tuner's
-    refinement gradient through the DSM's torque margin, compiled without LLVM's optimisation).
-    Ties: the first element takes it all (jnp.min shares it). ``x`` must not be empty."""
-    return jnp.min(x, axis=axis)
-
-
-def _tangent_at(choose, x, t, axis):
-    """The tangent ``t`` at the element of ``x`` that ``choose`` (argmin, argmax) picks."""
-    return jnp.squeeze(jnp.take_along_axis(t, choose(x, axis=axis, keepdims=True), axis=axis), axis)
-
-
-@min_of.defjvp
-def _min_of_jvp(axis, primals, tangents):
-    (x,), (t,) = primals, tangents
-    return jnp.min(x, axis=axis), _tangent_at(jnp.argmin, x, t, axis)
-
-
-@functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
-def max_of(x, axis: int = -1):
-    """``jnp.max(x, axis)`` as :func:`min_of` (a derivative that cannot be 0/0)."""
-    return jnp.max(x, axis=axis)
-
-
-@max_of.defjvp
-def _max_of_jvp(axis, primals, tangents):
-    (x,), (t,) = primals, tangents
-    return jnp.max(x, axis=axis), _tangent_at(jnp.argmax, x, t, axis)
-
-
-def clip(x, lo, hi):
-    """jnp.clip(x, lo, hi) from :func:`minimum` and :func:`maximum`."""
-    return minimum(maximum(x, lo), hi)
-
-
-def _add(a, b):
-    return (a[0] + b[0], a[1] + b[1], a[2] + b[2])
-
-
-def _sub(a, b):
-    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
-
-
-def _scale(s, a):
-    return (s * a[0], s * a[1], s * a[2])
-
-
-def _dot(a, b):
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-
-
-def _cross(a, b):
-    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
-
-
-def _matvec(r, v):
-    return tuple(r[i][0] * v[0] + r[i][1] * v[1] + r[i][2] * v[2] for i in range(3))
-
-
-def _matmul(a, b):
-    return tuple(tuple(a[i][0] * b[0][j] + a[i][1] * b[1][j] + a[i][2] * b[2][j] for j in range(3)) for i in range(3))
-
-
-def _sym_matvec(s, v):
-    """(xx, yy, zz, xy, xz, yz) times v."""
-    xx, yy, zz, xy, xz, yz = s
-    return (xx * v[0] + xy * v[1] + xz * v[2], xy * v[0] + yy * v[1] + yz * v[2], xz * v[0] + yz * v[1] + zz * v[2])
-
-
-def _vec(a):
-    return tuple(a[k] for k in range(3))
-
-
-def _mat(a):
-    return tuple(tuple(a[r, c] for c in range(3)) for r in range(3))
 
 
 def _inertia_times(m, h, j, w, v):
     """A body's spatial inertia about the origin (mass m, first moment h = m c, rotational
     inertia j about the origin as (xx, yy, zz, xy, xz, yz)) times the motion (ω, v):
     the momentum (L, p) = (J ω + h × v, m v − h × ω)."""
-    return _add(_sym_matvec(j, w), _cross(h, v)), _sub(_scale(m, v), _cross(h, w))
+    return add(sym_matvec(j, w), cross(h, v)), sub(scale(m, v), cross(h, w))
 
 
 def frames(model, q):
@@ -163,16 +65,16 @@ def frames(model, q):
     rot, pos = None, None
     for i in range(_N):
         c, s = jnp.cos(q[i]), jnp.sin(q[i])
-        a = _mat(model.joint_rot[i])
+        a = mat(model.joint_rot[i])
         local = tuple((a[r][0] * c + a[r][1] * s, a[r][1] * c - a[r][0] * s, a[r][2]) for r in range(3))
-        offset = _vec(model.joint_pos[i])
-        pos = offset if rot is None else _add(pos, _matvec(rot, offset))
-        rot = local if rot is None else _matmul(rot, local)
+        offset = vec(model.joint_pos[i])
+        pos = offset if rot is None else add(pos, matvec(rot, offset))
+        rot = local if rot is None else matmul(rot, local)
         rots.append(rot)
         origins.append(pos)
-    flange = _add(pos, _matvec(rot, _vec(model.flange_pos)))
+    flange = add(pos, matvec(rot, vec(model.flange_pos)))
     axes = [tuple(r[k][2] for k in range(3)) for r in rots]
-    motion = [(axes[i], _cross(origins[i], axes[i])) for i in range(_N)]  # joint i's spatial axis S_i
+    motion = [(axes[i], cross(origins[i], axes[i])) for i in range(_N)]  # joint i's spatial axis S_i
     return rots, origins, flange, axes, motion
 
 
@@ -182,28 +84,28 @@ def _bodies(model, rots, origins):
     bodies = []
     for i in range(_N):
         m, r = model.mass[i], rots[i]
-        com = _add(origins[i], _matvec(r, _vec(model.com[i])))
-        ri = _matmul(r, _mat(model.inertia[i]))
+        com = add(origins[i], matvec(r, vec(model.com[i])))
+        ri = matmul(r, mat(model.inertia[i]))
         iw = [[ri[a][0] * r[b][0] + ri[a][1] * r[b][1] + ri[a][2] * r[b][2] for b in range(3)] for a in range(3)]
-        cc = _dot(com, com)
+        cc = dot(com, com)
         j = (iw[0][0] + m * (cc - com[0] * com[0]), iw[1][1] + m * (cc - com[1] * com[1]),
              iw[2][2] + m * (cc - com[2] * com[2]), iw[0][1] - m * com[0] * com[1], iw[0][2] - m * com[0] * com[2],
              iw[1][2] - m * com[1] * com[2])
-        bodies.append((m, _scale(m, com), j))
+        bodies.append((m, scale(m, com), j))
     # composite inertias of the subtrees i..7 (a serial chain: suffix sums)
     composite = [None] * _N
     acc = None
     for i in reversed(range(_N)):
         b = bodies[i]
-        acc = b if acc is None else (acc[0] + b[0], _add(acc[1], b[1]), tuple(x + y for x, y in zip(acc[2], b[2])))
+        acc = b if acc is None else (acc[0] + b[0], add(acc[1], b[1]), tuple(x + y for x, y in zip(acc[2], b[2])))
         composite[i] = acc
     return bodies, composite
 
 
 def _gravity_torque(model, motion, composite, i):
     m_c, h_c, _ = composite[i]  # g_i = S_i · (I^c_i (0, −g))
-    g_down = _scale(-1.0, _vec(model.gravity))
-    return _dot(motion[i][0], _cross(h_c, g_down)) + _dot(motion[i][1], _scale(m_c, g_down))
+    g_down = scale(-1.0, vec(model.gravity))
+    return dot(motion[i][0], cross(h_c, g_down)) + dot(motion[i][1], scale(m_c, g_down))
 
 
 def gravity(model, q):
@@ -234,7 +136,7 @@ def terms_and_axes(model, q, qd):
     for i in range(_N):
         lin, mom = _inertia_times(*composite[i], *motion[i])
         for j in range(i + 1):
-            mass[i][j] = _dot(motion[j][0], lin) + _dot(motion[j][1], mom)
+            mass[i][j] = dot(motion[j][0], lin) + dot(motion[j][1], mom)
         mass[i][i] = mass[i][i] + model.armature[i]
         grav.append(_gravity_torque(model, motion, composite, i))
     # C q̇: RNEA at q̈ = 0, no gravity. v_i = v_{i−1} + S_i q̇_i, a_i = a_{i−1} + (v_i × S_i) q̇_i,
@@ -244,32 +146,20 @@ def terms_and_axes(model, q, qd):
     forces = []
     for i in range(_N):
         sw, sv = motion[i]
-        vw, vv = _add(vw, _scale(qd[i], sw)), _add(vv, _scale(qd[i], sv))
-        aw = _add(aw, _scale(qd[i], _cross(vw, sw)))
-        av = _add(av, _scale(qd[i], _add(_cross(vw, sv), _cross(vv, sw))))
+        vw, vv = add(vw, scale(qd[i], sw)), add(vv, scale(qd[i], sv))
+        aw = add(aw, scale(qd[i], cross(vw, sw)))
+        av = add(av, scale(qd[i], add(cross(vw, sv), cross(vv, sw))))
         ia_n, ia_f = _inertia_times(*bodies[i], aw, av)
         iv_n, iv_f = _inertia_times(*bodies[i], vw, vv)
-        forces.append((_add(ia_n, _add(_cross(vw, iv_n), _cross(vv, iv_f))), _add(ia_f, _cross(vw, iv_f))))
+        forces.append((add(ia_n, add(cross(vw, iv_n), cross(vv, iv_f))), add(ia_f, cross(vw, iv_f))))
     coriolis = [None] * _N
     fn = ff = None
     for i in reversed(range(_N)):
-        fn = forces[i][0] if fn is None else _add(fn, forces[i][0])
-        ff = forces[i][1] if ff is None else _add(ff, forces[i][1])
-        coriolis[i] = _dot(motion[i][0], fn) + _dot(motion[i][1], ff)
-    twist = (_add(vv, _cross(vw, flange)), vw)  # the flange point's velocity, ω of link 7
+        fn = forces[i][0] if fn is None else add(fn, forces[i][0])
+        ff = forces[i][1] if ff is None else add(ff, forces[i][1])
+        coriolis[i] = dot(motion[i][0], fn) + dot(motion[i][1], ff)
+    twist = (add(vv, cross(vw, flange)), vw)  # the flange point's velocity, ω of link 7
     return mass, coriolis, grav, origins + [flange], twist, axes
-
-
-def closed_loop(params, q: jax.Array, qd: jax.Array, q_v: jax.Array):
-    """One sample of the PD+g closed loop on the internal model, element-wise.
-
-    Returns (τ̂ (7,) = K_P (q_v − q) − K_D q̇ + g(q), q̈ (7,), points (8, 3), twist (6,) =
-    (ṗ_flange, ω)), as ``dsm``'s array form computes them (``dsm.closed_loop``,
-    ``Kinematics.points``, ``dynamics.ee_jacobian(...) @ q̇``).
-    """
-    tau, qdd, points, twist = step_lists(params, q, qd, q_v)
-    stack = jnp.stack
-    return (stack(tau), stack(qdd), stack([stack(p) for p in points]), stack(list(twist[0]) + list(twist[1])))
 
 
 def step_lists(params, q, qd, q_v):
@@ -285,75 +175,46 @@ def step_lists(params, q, qd, q_v):
 # ---------------------------------------------------------------- constraint margins, element-wise
 
 
-def _safe_div(num, den, tiny):
-    ok = den > tiny
-    return jnp.where(ok, num / jnp.where(ok, den, 1.0), 0.0)
-
-
-def _safe_norm(v):
-    n2 = _dot(v, v)
-    pos = n2 > 0.0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, n2, 1.0)), 0.0)
-
-
-def _clip01(x):
-    return clip(x, 0.0, 1.0)
-
-
 def closest_on_segment(p, a, b, tiny):
     """:func:`erg_jax.law.geometry.closest_on_segment` on 3-tuples: (λ, the point)."""
-    ab = _sub(b, a)
-    lam = _clip01(_safe_div(_dot(_sub(p, a), ab), _dot(ab, ab), tiny))
-    return lam, _add(a, _scale(lam, ab))
+    ab = sub(b, a)
+    lam = clip01(safe_div(dot(sub(p, a), ab), dot(ab, ab), tiny))
+    return lam, add(a, scale(lam, ab))
 
 
 def point_segment_distance(p, a, b, tiny):
     """:func:`erg_jax.law.geometry.point_segment_distance`'s distance, on 3-tuples."""
-    return _safe_norm(_sub(p, closest_on_segment(p, a, b, tiny)[1]))
+    return safe_norm(sub(p, closest_on_segment(p, a, b, tiny)[1]))
 
 
 def closest_segment_segment(p0, p1, q0, q1, tiny, eps):
     """:func:`erg_jax.law.geometry.closest_segment_segment` on 3-tuples (the same clamped
     minimiser: skew formula, the parallel case at the overlap's middle): (λ, μ, the point on
     [p0, p1], the point on [q0, q1])."""
-    a, b, r = _sub(p1, p0), _sub(q1, q0), _sub(p0, q0)
-    aa, bb, ab = _dot(a, a), _dot(b, b), _dot(a, b)
-    ar, br = _dot(a, r), _dot(b, r)
+    a, b, r = sub(p1, p0), sub(q1, q0), sub(p0, q0)
+    aa, bb, ab = dot(a, a), dot(b, b), dot(a, b)
+    ar, br = dot(a, r), dot(b, r)
     denom = aa * bb - ab * ab
     skew = denom > 16.0 * eps * aa * bb + tiny
-    lam_skew = _clip01(_safe_div(ab * br - bb * ar, denom, 0.0))
-    lam_par = _clip01(_safe_div(-(ar - 0.5 * ab), aa, tiny))
-    l0, l1 = _safe_div(-ar, aa, tiny), _safe_div(ab - ar, aa, tiny)
-    middle = 0.5 * (_clip01(minimum(l0, l1)) + _clip01(maximum(l0, l1)))
+    lam_skew = clip01(safe_div(ab * br - bb * ar, denom, 0.0))
+    lam_par = clip01(safe_div(-(ar - 0.5 * ab), aa, tiny))
+    l0, l1 = safe_div(-ar, aa, tiny), safe_div(ab - ar, aa, tiny)
+    middle = 0.5 * (clip01(minimum(l0, l1)) + clip01(maximum(l0, l1)))
     lam_par = jnp.where(bb > tiny, middle, lam_par)
     lam = jnp.where(skew, lam_skew, lam_par)
-    mu = _clip01(_safe_div(ab * lam + br, bb, tiny))
-    lam = _clip01(_safe_div(ab * mu - ar, aa, tiny))
-    return lam, mu, _add(p0, _scale(lam, a)), _add(q0, _scale(mu, b))
+    mu = clip01(safe_div(ab * lam + br, bb, tiny))
+    lam = clip01(safe_div(ab * mu - ar, aa, tiny))
+    return lam, mu, add(p0, scale(lam, a)), add(q0, scale(mu, b))
 
 
 def segment_segment_distance(p0, p1, q0, q1, tiny, eps):
     """:func:`erg_jax.law.geometry.segment_segment_distance`'s distance, on 3-tuples."""
     _, _, pc, qc = closest_segment_segment(p0, p1, q0, q1, tiny, eps)
-    return _safe_norm(_sub(pc, qc))
-
-
-def _min(values):
-    out = values[0]
-    for v in values[1:]:
-        out = minimum(out, v)
-    return out
-
-
-def _max(values):
-    out = values[0]
-    for v in values[1:]:
-        out = maximum(out, v)
-    return out
+    return safe_norm(sub(pc, qc))
 
 
 def state_margins(params, structure, q, qd, tau, points, twist, obstacles):
-    """:func:`erg_jax.law.dsm.state_margins` element-wise: points as 8 3-tuples, twist as
+    """:func:`erg_jax.law.predict.margins.state_margins` element-wise: points as 8 3-tuples, twist as
     (ṗ, ω) 3-tuples, q, qd, tau as (7,) (indexed). Returns the (7,) margins (+inf off/empty)."""
     dtype = q.dtype
     out = state_margin_list(params, structure, q, qd, tau, points, twist, obstacles, dtype)
@@ -367,32 +228,32 @@ def state_margin_list(params, structure, q, qd, tau, points, twist, obstacles, d
     out = [inf] * 7
     n = range(_N)
     if structure.has("torque"):
-        out[0] = _min([params.tau_max[i] - jnp.abs(tau[i]) for i in n])
+        out[0] = min_list([params.tau_max[i] - jnp.abs(tau[i]) for i in n])
     if structure.has("joint"):
-        out[1] = _min([minimum(q[i] - params.q_min[i], params.q_max[i] - q[i]) for i in n])
+        out[1] = min_list([minimum(q[i] - params.q_min[i], params.q_max[i] - q[i]) for i in n])
     if structure.has("joint_speed"):
-        out[2] = _min([params.qd_max[i] - jnp.abs(qd[i]) for i in n])
+        out[2] = min_list([params.qd_max[i] - jnp.abs(qd[i]) for i in n])
     if structure.has("ee_speed"):
-        out[3] = minimum(params.v_max - _safe_norm(twist[0]), params.w_max - _safe_norm(twist[1]))
+        out[3] = minimum(params.v_max - safe_norm(twist[0]), params.w_max - safe_norm(twist[1]))
     n_wall, n_sphere, n_capsule = obstacles.counts
     r = [params.link_radii[i] for i in n]
     tiny, eps = float(jnp.finfo(dtype).eps) ** 2, float(jnp.finfo(dtype).eps)
     if structure.has("wall") and n_wall:
         radii = [r[0]] + [maximum(r[i - 1], r[i]) for i in range(1, _N)] + [r[-1]]  # geometry.point_radii
-        out[4] = _min([obstacles.wall_offset[w] - _dot(_vec(obstacles.wall_normal[w]), p) - radius
-                       for w in range(n_wall) for p, radius in zip(points, radii)])
+        out[4] = min_list([obstacles.wall_offset[w] - dot(vec(obstacles.wall_normal[w]), p) - radius
+                           for w in range(n_wall) for p, radius in zip(points, radii)])
     if structure.has("sphere") and n_sphere:
-        out[5] = _min([point_segment_distance(_vec(obstacles.sphere_center[j]), points[i], points[i + 1], tiny) - r[i]
-                       - obstacles.sphere_radius[j] for j in range(n_sphere) for i in n])
+        out[5] = min_list([point_segment_distance(vec(obstacles.sphere_center[j]), points[i], points[i + 1], tiny)
+                           - r[i] - obstacles.sphere_radius[j] for j in range(n_sphere) for i in n])
     if structure.has("cylinder") and n_capsule:
-        out[6] = _min([segment_segment_distance(points[i], points[i + 1], _vec(obstacles.capsule_start[j]),
-                                                _vec(obstacles.capsule_end[j]), tiny, eps) - r[i]
-                       - obstacles.capsule_radius[j] for j in range(n_capsule) for i in n])
+        out[6] = min_list([segment_segment_distance(points[i], points[i + 1], vec(obstacles.capsule_start[j]),
+                                                    vec(obstacles.capsule_end[j]), tiny, eps) - r[i]
+                           - obstacles.capsule_radius[j] for j in range(n_capsule) for i in n])
     return out
 
 
 def sample_slack_list(params, qd, qdd):
-    """:func:`erg_jax.law.dsm.sample_slack` element-wise (qd, qdd: 7 scalars each; the
+    """:func:`erg_jax.law.predict.margins.sample_slack` element-wise (qd, qdd: 7 scalars each; the
     certificate's ``reach`` (7, 8) and ``dgrav`` (7, 7) indexed): a list of 7 scalars."""
     cert = params.certificate
     aqd, aqdd = [jnp.abs(x) for x in qd], [jnp.abs(x) for x in qdd]
@@ -401,12 +262,12 @@ def sample_slack_list(params, qd, qdd):
     def reach(v, k):  # (v @ reach)[k]
         return sum(v[j] * cert.reach[j, k] for j in n)
 
-    point_speed = _max([reach(aqd, k) for k in range(_N + 1)])
+    point_speed = max_list([reach(aqd, k) for k in range(_N + 1)])
     rates = [
-        _max([jnp.abs(params.kp[i] * qd[i] + params.kd[i] * qdd[i]) + sum(cert.dgrav[i, j] * aqd[j] for j in n)
-              for i in n]),
-        _max(aqd),
-        _max(aqdd),
+        max_list([jnp.abs(params.kp[i] * qd[i] + params.kd[i] * qdd[i]) + sum(cert.dgrav[i, j] * aqd[j] for j in n)
+                  for i in n]),
+        max_list(aqd),
+        max_list(aqdd),
         maximum(reach(aqdd, _N), sum(aqdd)),
         point_speed, point_speed, point_speed,
     ]
@@ -416,7 +277,29 @@ def sample_slack_list(params, qd, qdd):
 
 def closed_loop_margins(params, structure, q, qd, q_v, obstacles):
     """One predicted sample element-wise: (τ̂ (7,), q̈ (7,), its margins (7,) as
-    :func:`state_margins`): the in-scan layout's step without array intermediates."""
+    :func:`state_margins`): the step of :func:`predict`, without array intermediates."""
     tau, qdd, points, twist = step_lists(params, q, qd, q_v)
     m = state_margins(params, structure, q, qd, tau, points, twist, obstacles)
     return jnp.stack(tau), jnp.stack(qdd), m
+
+
+def predict(params: Params, structure: LawStructure, q, qd, q_v, obstacles: Obstacles, velocities=None):
+    """:func:`erg_jax.law.predict.predict` in this form: each predicted sample's closed loop and
+    margins element-wise, in the scan (:func:`closed_loop_margins`); the last sample as the array
+    form's (:func:`erg_jax.law.predict.margins.last_sample`, once per update)."""
+    dt = params.dt_pred
+
+    def body(carry, j):
+        q_h, qd_h, worst = carry
+        obs_j = moved(obstacles, velocities, j * dt)
+        tau, qdd, m = closed_loop_margins(params, structure, q_h, qd_h, q_v, obs_j)
+        if structure.sample_margin:
+            m = m - sample_slack(params, structure, qd_h, qdd)
+        worst = jnp.minimum(worst, m)
+        qd_n = qd_h + dt * qdd
+        return (q_h + dt * qd_n, qd_n, worst), None
+
+    worst0 = jnp.full((7,), jnp.inf, q.dtype)
+    steps = jnp.arange(structure.n_pred, dtype=q.dtype)
+    (q_e, qd_e, worst), _ = jax.lax.scan(body, (q, qd, worst0), steps, unroll=structure.unroll)
+    return last_sample(params, structure, q_v, q_e, qd_e, worst, obstacles, velocities)

@@ -1,20 +1,21 @@
-"""The DSM's prediction scan as one Pallas kernel: a block of arms per program, one arm per lane.
+"""The prediction as one Pallas kernel (``prediction_form = "kernel"``): a block of arms per
+program, one arm per lane.
 
-Issue 15's last resort for a prediction that keeps its state in registers: the whole
-``n_pred``-step scan of :func:`erg_jax.law.dsm.predict` (margins in the scan) is one
-``pallas_call``. Each program takes ``BLOCK`` arms; every quantity of
-:mod:`erg_jax.law.predict.elementwise` (the element-wise step and margins) is then a ``(BLOCK,)``
-vector, the carried state (q̂, q̂̇, the running minimum of the seven margins) stays in
-registers across the ``fori_loop``, and the only memory traffic per predicted step is
-the per-arm parameters, reloaded from the (cached) input each step instead of held live.
-What the kernel returns is what the scan returns: the running minimum (7,), q̂ and q̂̇
-at t + T; the last sample's margins and the terminal energy stay in
-:func:`~erg_jax.law.dsm.predict` (once per update).
+For a prediction that keeps its state in registers: the whole ``n_pred``-step scan (margins in
+the scan) is one ``pallas_call``. Each program takes ``LawStructure.kernel_block`` arms; every
+quantity of :mod:`erg_jax.law.predict.elementwise` (the element-wise step and margins) is then a
+``(block,)`` vector, the carried state (q̂, q̂̇, the running minimum of the seven margins) stays
+in registers across the ``fori_loop``, and the only memory traffic per predicted step is
+the per-arm parameters, read again from the (cached) input each step instead of held live
+(~300 values live across the loop, which the GPU compiler spills). What the kernel returns is
+what the scan returns: the running minimum (7,), q̂ and q̂̇ at t + T; the last sample's margins
+and the terminal energy are computed around it (:func:`erg_jax.law.predict.margins.last_sample`,
+once per update).
 
 The step is :mod:`erg_jax.law.predict.elementwise`'s code itself, called on the kernel's vectors: the
-parameters are unpacked into numpy object arrays of ``(BLOCK,)`` vectors, which the
-fused code indexes as it indexes arrays. So the kernel cannot drift from the JAX law;
-``tests/law/predict/test_kernel.py`` checks it against the array form (float64, 1e-9) and a loop of
+parameters are unpacked into numpy object arrays of ``(block,)`` vectors, which the
+element-wise code indexes as it indexes arrays. So the kernel cannot drift from the JAX law;
+``tests/law/predict/test_forms.py`` checks it against the array form (float64, 1e-9) and a loop of
 single calls in Pallas' interpret mode, which is how it runs wherever the backend is not
 a GPU.
 
@@ -24,12 +25,12 @@ carries a :func:`jax.custom_batching.custom_vmap` rule that folds every vmapped 
 ``vmap`` becomes one kernel launch per predicted horizon instead of a grid of one-arm
 programs. Forward only: no derivatives through it (``plant.prediction_form = "kernel"``
 is for throughput; ``erg-jax tune``'s gradient refinement differentiates the same law in
-the element-wise form instead).
+the element-wise form instead). :func:`lanes` is the kernel machinery itself, which the
+plant step's kernel form (:mod:`erg_jax.sim.step.kernel`) shares.
 """
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import math
 import types
@@ -38,30 +39,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from erg_jax.errors import InputError
-from erg_jax.law.predict import elementwise
+from erg_jax.law.params import LawStructure, Obstacles, Params
+from erg_jax.law.predict.elementwise import sample_slack_list, state_margin_list, step_lists
+from erg_jax.law.predict.margins import last_sample
 
-__all__ = ["predict_scan", "lanes", "BLOCK", "use_block"]
-
-#: arms per program (one per lane: 128 = four warps of one arm per thread on a GPU)
-BLOCK = 128
-
-#: read the parameters again at every predicted step (True), or once before the loop
-#: (False: ~300 values live across it, which the GPU compiler spills)
-RELOAD = True
-
-
-@contextlib.contextmanager
-def use_block(block: int):
-    """Trace kernels with ``block`` arms per program inside the block (a power of two)."""
-    global BLOCK
-    if block < 1 or block & (block - 1):
-        raise InputError("block", block, "must be a power of two")
-    before, BLOCK = BLOCK, block
-    try:
-        yield
-    finally:
-        BLOCK = before
+__all__ = ["predict", "predict_scan", "lanes"]
 
 
 def _inputs(params, structure, q, qd, q_v, obstacles, velocities):
@@ -83,7 +65,7 @@ def _as_params(p):
 
 
 def _objmap(fn, *trees):
-    """``fn`` on every (BLOCK,) vector of trees of object arrays (and bare vectors)."""
+    """``fn`` on every (block,) vector of trees of object arrays (and bare vectors)."""
     def one(*xs):
         if isinstance(xs[0], np.ndarray) and xs[0].dtype == object:
             out = np.empty(xs[0].shape, object)
@@ -115,10 +97,10 @@ def _stack_columns(vs):
 
 def _reader(treedef, shapes, offsets, x_ref):
     """A function that reads one input group of the program's block of arms as a tree of
-    (BLOCK,) vectors: numpy object arrays of them where a leaf has a shape. Each call is
+    (block,) vectors: numpy object arrays of them where a leaf has a shape. Each call is
     one load of the block (block, K), split into its columns in registers: Triton's
     coalescing pass costs each memory operation a walk of the whole kernel, so 300 row
-    loads took it minutes (issue 31) where one load per group takes seconds."""
+    loads took it minutes where one load per group takes seconds."""
 
     def tree():
         cols = _columns(x_ref[...])
@@ -144,16 +126,16 @@ def _prediction_body(structure, read, block, dtype):
 
     def body(j, carry):
         q_h, qd_h, worst = carry
-        a = {**read[0](), **read[1]()} if RELOAD else first  # cached reads instead of ~300 live registers
+        a = {**read[0](), **read[1]()}  # cached reads every step instead of ~300 live registers
         params, q_v, obstacles = _as_params(a["params"]), a["q_v"], a["obstacles"]
         dt = params.dt_pred
         if a["velocities"] is not None:
             t = j.astype(dtype) * dt
             obstacles = _objmap(lambda x, v: x + t * v, obstacles, a["velocities"])
-        tau, qdd, points, twist = elementwise.step_lists(params, q_h, qd_h, q_v)
-        m = elementwise.state_margin_list(params, structure, q_h, qd_h, tau, points, twist, obstacles, dtype)
+        tau, qdd, points, twist = step_lists(params, q_h, qd_h, q_v)
+        m = state_margin_list(params, structure, q_h, qd_h, tau, points, twist, obstacles, dtype)
         if structure.sample_margin:
-            m = [x - s for x, s in zip(m, elementwise.sample_slack_list(params, qd_h, qdd))]
+            m = [x - s for x, s in zip(m, sample_slack_list(params, qd_h, qdd))]
         worst = [jnp.minimum(w, x) for w, x in zip(worst, m)]
         qd_n = [qd_h[i] + dt * qdd[i] for i in range(7)]
         q_n = [q_h[i] + dt * qd_n[i] for i in range(7)]
@@ -186,12 +168,12 @@ def _pack(leaves, n, n_pad, dtype):
 _SHARED_BYTES = 128 * 1024
 
 
-def _block(n: int, widths, itemsize: int, on_gpu: bool) -> int:
-    """Arms per program: ``BLOCK``, no more than the batch needs; on a GPU at least one warp
-    (32: Triton's smaller blocks crashed the compiler, issue 31) and at most what keeps the
+def _block(n: int, widths, itemsize: int, on_gpu: bool, most: int) -> int:
+    """Arms per program: ``most``, no more than the batch needs; on a GPU at least one warp
+    (32: Triton's smaller blocks crashed the compiler) and at most what keeps the
     widest input block (``widths`` values per arm) within :data:`_SHARED_BYTES` (a float64
     block of 128 arms asked for 256 KiB)."""
-    block = min(BLOCK, _pallas().next_power_of_2(n))  # a small batch is not padded to a full block
+    block = min(most, _pallas().next_power_of_2(n))  # a small batch is not padded to a full block
     if on_gpu:
         widest = _pallas().next_power_of_2(max(max(widths), 1))
         cap = 1 << max(int(_SHARED_BYTES // (widest * itemsize)).bit_length() - 1, 0)
@@ -200,13 +182,15 @@ def _block(n: int, widths, itemsize: int, on_gpu: bool) -> int:
 
 
 def _call(key, treedefs, groups):
-    """The kernel ``key`` = (body, static, number of outputs, name) over the two input groups
-    (each a list of leaves with a leading batch axis N): its outputs as (N, number of outputs)."""
-    body, static, n_out, name = key
+    """The kernel ``key`` = (body, static, number of outputs, name, most arms per program) over
+    the two input groups (each a list of leaves with a leading batch axis N): its outputs as
+    (N, number of outputs)."""
+    body, static, n_out, name, most = key
     n = groups[1][0].shape[0]
     dtype = groups[1][0].dtype
     on_gpu = jax.default_backend() == "gpu"
-    block = _block(n, [sum(math.prod(x.shape[1:]) for x in g) for g in groups], jnp.dtype(dtype).itemsize, on_gpu)
+    block = _block(n, [sum(math.prod(x.shape[1:]) for x in g) for g in groups], jnp.dtype(dtype).itemsize, on_gpu,
+                   most)
     n_pad = -(-n // block) * block
     packed = [_pack(g, n, n_pad, dtype) for g in groups]
     out_rows = _pallas().next_power_of_2(n_out)
@@ -266,9 +250,10 @@ def _functions(key, treedefs):
     return one
 
 
-def lanes(body, static, n_out: int, name: str, invariant, varying, dtype):
+def lanes(body, static, n_out: int, name: str, invariant, varying, dtype, block: int):
     """One arm's element-wise computation as a Pallas kernel over whatever batch the caller
-    vmaps it over (one arm per lane, ``BLOCK`` arms per program).
+    vmaps it over (one arm per lane, ``block`` arms per program at most: a power of two,
+    ``LawStructure.kernel_block``).
 
     ``body(static, (read_invariant, read_varying), block, dtype)`` runs inside the kernel:
     each ``read`` returns its input tree as (block,) vectors (numpy object arrays of them
@@ -283,13 +268,21 @@ def lanes(body, static, n_out: int, name: str, invariant, varying, dtype):
         lv, td = jax.tree.flatten(tree)
         leaves.append([jnp.asarray(x, dtype) for x in lv])
         treedefs.append(td)
-    return _functions((body, static, n_out, name), tuple(treedefs))(tuple(leaves))
+    return _functions((body, static, n_out, name, block), tuple(treedefs))(tuple(leaves))
 
 
 def predict_scan(params, structure, q, qd, q_v, obstacles, velocities=None):
-    """The prediction scan of one arm (:func:`erg_jax.law.dsm.predict`, margins in the scan):
-    (running-minimum margins (7,) over samples 0..n−1, q̂ (7,) and q̂̇ (7,) at t + T)."""
+    """The prediction scan of one arm (margins in the scan): (running-minimum margins (7,) over
+    samples 0..n−1, q̂ (7,) and q̂̇ (7,) at t + T)."""
     inputs = _inputs(params, structure, q, qd, q_v, obstacles, velocities)
     invariant = {"params": inputs.pop("params")}
-    out = lanes(_prediction_body, structure, 21, "erg_prediction", invariant, inputs, jnp.result_type(q))
+    out = lanes(_prediction_body, structure, 21, "erg_prediction", invariant, inputs, jnp.result_type(q),
+                structure.kernel_block)
     return out[:7], out[7:14], out[14:21]
+
+
+def predict(params: Params, structure: LawStructure, q, qd, q_v, obstacles: Obstacles, velocities=None):
+    """:func:`erg_jax.law.predict.predict` in this form: the scan as one kernel
+    (:func:`predict_scan`), the last sample around it."""
+    worst, q_e, qd_e = predict_scan(params, structure, q, qd, q_v, obstacles, velocities)
+    return last_sample(params, structure, q_v, q_e, qd_e, worst, obstacles, velocities)

@@ -28,7 +28,7 @@ def test_implementations_equal_mujoco_c():
         mujoco.mj_mulM(model, data, m_qacc, ref[i])
         np.testing.assert_allclose(m_qacc + data.qfrc_bias, tau[i], rtol=0, atol=1e-9)
     assert np.max(np.abs(ref)) > 1.0
-    # the element-wise form's terms are tested against the array form in tests/law/predict/test_fused.py (and every
+    # the element-wise form's terms are tested against the array form in tests/law/predict/test_forms.py (and every
     # bench run records its agreement with MuJoCo C): left out here for the suite's compile time
     impls = peers.implementations("float64", ("erg_jax", "erg_jax_constant", "mjx"))
     for name, (fn, model, _) in impls.items():

@@ -185,7 +185,7 @@ def test_gradient_refinement_follows_a_finite_difference_checked_gradient(tmp_pa
     through the whole closed loop is finite (zero vectors, q_v = q_r and an arm at rest, must not
     make it NaN: geometry.safe_norm; nor a switched-off DSM term's +inf, nor a torque margin
     recomputed with other rounding: both made it NaN with the suite's unoptimised backend, see
-    conftest, until dsm._margin's inner where and fused.min_of) and agrees with central
+    conftest, until dsm._margin's inner where and scalar.min_of) and agrees with central
     differences of the same program's values; the gradient path runs the same scenarios, people and draws as the batch (its value
     at the start is the search's best training objective); a step is kept only if it helps."""
     path = tmp_path / "p.toml"

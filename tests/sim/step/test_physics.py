@@ -1,10 +1,11 @@
-"""The rollout's plant step in element-wise form (erg_jax.sim.step.elementwise), as a Pallas kernel
-(interpret mode on this CPU) of the same element-wise lists, against the array form (float64):
-one 1 kHz step of a mismatched, frictional plant with a wall, a sphere and a capsule (the PD+g
-command, the step, the twist, every distance, approach speed and effective mass), over random
-states whose closest links differ; whole rollouts of the sweep workload with sampled people and
-a lagged torque in this form and in the Pallas prediction kernel, each against one array-form
-reference; bad forms named."""
+"""Every form of the rollout's plant step (erg_jax.sim.step.FORMS, dispatched by
+erg_jax.sim.step.step) against the array form (float64; the Pallas kernel in interpret mode on
+this CPU): one 1 kHz step of a mismatched, frictional plant with a wall, a sphere and a capsule
+(the PD+g command, the step, the twist, every distance, approach speed and effective mass), over
+random states whose closest links differ, every form in one program (the parametrisation is the
+tuple itself: a form added to it is run here); whole rollouts of the sweep workload with sampled
+people and a lagged torque in the element-wise plant step and in the Pallas prediction kernel,
+each against one array-form reference; bad forms named."""
 
 import dataclasses
 import pathlib
@@ -16,13 +17,12 @@ import pytest
 
 from erg_jax import config
 from erg_jax.errors import ConfigError, InputError
-from erg_jax.law import dynamics, geometry, governor, robot
+from erg_jax.law import dynamics, geometry, robot
 from erg_jax.law import settings as settings_lib
-from erg_jax.law.dsm import obstacle_distances
 from erg_jax.law.params import Obstacles
-from erg_jax.sim.step import elementwise as physics
 from erg_jax.sim import plant as plant_lib
 from erg_jax.sim import rollout as simulate
+from erg_jax.sim import step as plant_step
 from paths import REPO as ROOT
 
 Q0 = np.asarray([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
@@ -31,7 +31,7 @@ Q0 = np.asarray([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
 def _world():
     jax.config.update("jax_enable_x64", True)
     cfg = config.load(ROOT / "configs" / "exp6.toml", [])
-    params, _ = settings_lib.law(cfg.controller, jnp.float64)
+    params, structure = settings_lib.law(cfg.controller, jnp.float64)
     # the true robot differs from the controller's model: heavier payload, friction, damping, armature
     true = robot.RobotConfig(payload_mass=3.1, payload_com=(0.01, 0.0, 0.04), armature=(0.1,) * 7,
                              damping=(0.5,) * 7, friction_scale=1.0)
@@ -44,25 +44,23 @@ def _world():
                           sphere_center=f([[0.55, 0.25, 0.80]]), sphere_radius=f([0.10]),
                           capsule_start=f([[0.80, 0.20, 0.55]]), capsule_end=f([[0.60, 0.15, 0.40]]),
                           capsule_radius=f([0.05]))
-    return params, plant, obstacles
-
-
-def _array_step(plant, params, q, qd, q_v, prev, lagged, truth):
-    """The array form's step as the rollout composes it (governor, JaxPlant, dsm, rollout)."""
-    tau_cmd = governor.pd_torque(params, q, qd, q_v)
-    tau_in = jnp.where(lagged, prev, tau_cmd)
-    st, tau_app, kin = plant.step(plant_lib.PlantState(q=q, qd=qd), tau_in, truth)
-    wall = obstacle_distances(plant.link_radii, kin.points, truth)[0]
-    dist, speed, mass = simulate.contact_kinematics(plant.arm, plant.link_radii, q, qd, kin, truth)
-    twist = dynamics.ee_jacobian(plant.arm, q, kin) @ qd
-    return st.q, st.qd, tau_cmd, tau_in, tau_app, twist, wall, dist, speed, mass
+    return params, structure, plant, obstacles
 
 
 NAMES = ("q_next", "qd_next", "tau_cmd", "tau_in", "tau_applied", "twist", "wall", "dist", "speed", "mass")
 
 
-def _one_step():
-    params, plant, obstacles = _world()
+def _flat(out):
+    """A step's returns as the arrays of :data:`NAMES` (the next PlantState's q and q̇ first)."""
+    return (out[0].q, out[0].qd, *out[1:])
+
+
+@pytest.fixture(scope="module")
+def small_step():
+    """32 random states of a mismatched plant with a wall, a sphere and a capsule (``_world``),
+    and every form's step of them, in one program (one compile for all of them): form → the
+    arrays of :data:`NAMES`."""
+    params, structure, plant, obstacles = _world()
     rng = np.random.default_rng(7)
     n = 32
     q = jnp.asarray(Q0 + 0.6 * rng.standard_normal((n, 7)))
@@ -71,39 +69,39 @@ def _one_step():
     prev = jnp.asarray(20.0 * rng.standard_normal((n, 7)))  # some beyond τ_max (joints 5-7): saturated
     lagged = jnp.asarray(np.arange(n) % 2 == 0)
 
-    def run(fn):
-        return jax.jit(jax.vmap(lambda *a: fn(plant, params, *a, obstacles)))(q, qd, q_v, prev, lagged)
+    def every_form(*a):
+        q, qd, q_v, prev, lagged = a
+        state = plant_lib.PlantState(q=q, qd=qd)
+        return {form: _flat(plant_step.step(form, plant, params, structure, state, q_v, prev, lagged, obstacles))
+                for form in plant_step.FORMS}
 
-    return run, run(_array_step), (params, plant, obstacles, q)
-
-
-@pytest.fixture(scope="module")
-def small_step():
-    """32 random states of a mismatched plant with a wall, a sphere and a capsule (``_world``),
-    and the array form's step of them."""
-    return _one_step()
-
-
-def test_one_step_equals_the_array_form(small_step):
-    """The plant step as a Pallas kernel (interpret mode here) on 32 random states: the kernel
-    runs ``step_lists``, the element-wise step itself, so this compares that too, every output to
-    1e-10; ``physics.step`` (``step_lists`` stacked, the form the rollout and the gradient use) is
-    compared in the rollout, every Record field (one program less to compile: 17 s here)."""
-    run, want, (params, plant, obstacles, q) = small_step
-    fn = physics.step_kernel
-    jaxpr = str(jax.make_jaxpr(lambda *a: fn(plant, params, *a, obstacles))(q[0], q[0], q[0], q[0], True))
+    jaxpr = str(jax.make_jaxpr(lambda *a: plant_step.step("kernel", plant, params, structure,
+                                                           plant_lib.PlantState(q=a[0], qd=a[1]), *a[2:], obstacles))(
+        q[0], q[0], q[0], q[0], True))
     assert "pallas_call" in jaxpr, "the kernel must be what runs"
-    ours = run(fn)
-    for name, a, b in zip(NAMES, ours, want):
+    out = jax.jit(jax.vmap(every_form))(q, qd, q_v, prev, lagged)
+    return out, (params, structure, plant, obstacles, q)
+
+
+@pytest.mark.parametrize("form", plant_step.FORMS)
+def test_one_step_equals_the_array_form(small_step, form):
+    """Each form's plant step on 32 random states, every output against the array form's to
+    1e-10 (the array form against itself, its speeds of both signs and its masses checked). The
+    kernel runs ``step_lists``, the element-wise step itself; ``elementwise.step`` stacks the same
+    lists. Fails where a form saturates, lags or damps otherwise, or judges the contact otherwise
+    (planted: ``step_lists``'s direction u = p − t instead of t − p, for both forms: speed)."""
+    out, _ = small_step
+    want = out["array"]
+    for name, a, b in zip(NAMES, out[form], want):
         a, b = np.asarray(a), np.asarray(b)
         assert a.shape == b.shape and np.isfinite(b).all(), name
-        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-10, err_msg=name)
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-10, err_msg=f"{form}: {name}")
     assert np.asarray(want[8]).std() > 0.1 and np.asarray(want[9]).min() > 0.0  # speeds of both signs, masses
 
 
 def test_the_states_cover_most_closest_links(small_step):
     """The step tests reach most links as the closest one (the Jacobian's masked columns)."""
-    _, _, (params, plant, obstacles, q) = small_step
+    _, (params, structure, plant, obstacles, q) = small_step
     points = jax.vmap(lambda x: dynamics.kinematics(plant.arm, x).points)(q)
     closest = set()
     r = plant.link_radii
@@ -131,8 +129,8 @@ FORMS = {
     "prediction-kernel": ("plant.prediction_form='kernel'", {"q": 1e-10, "q_v": 1e-10, "delta": 1e-8, "tau_cmd": 1e-8}),
 }
 # The element-wise prediction (plant.prediction_form='elementwise') is not rolled out here: the Pallas
-# kernel above runs its code (fused.state_margin_list, over the workload's two walls, spheres and capsules),
-# and dsm.margin in that form is compared with the array form, both layouts, in test_fused (14 s less)
+# kernel above runs its code (elementwise.state_margin_list, over the workload's two walls, spheres and
+# capsules), and dsm.margin in every form is compared with the array form in test_forms (14 s less)
 
 
 def _workload_rollouts(extra: list[str]):
@@ -160,8 +158,7 @@ def test_rollout_equals_the_array_form(array_rollouts, form):
     override, fields = FORMS[form]
     base, ours = _workload_rollouts([override])
     selected = {"physics-elementwise": base.shape.physics_form == "elementwise",
-                "prediction-kernel": base.shape.structure.kernel,
-                "elementwise prediction": base.shape.structure.elementwise}
+                "prediction-kernel": base.shape.structure.prediction_form == "kernel"}
     assert selected[form] and sum(selected.values()) == 1, selected
     want = array_rollouts
     assert np.abs(want.q_v[:, -1] - want.q_v[:, 0]).max() > 1e-4, "q_v must move"
@@ -196,22 +193,23 @@ def test_gradient_refinement_differentiates_the_element_wise_forms(small_step):
     cfg = config.load(ROOT / "configs" / "exp1.toml", ["plant.prediction_form='kernel'", "plant.physics_form='kernel'"])
     ex = config.build(cfg, backend="jax")
     shape = refine.differentiable(ex).shape
-    assert (shape.structure.kernel, shape.structure.elementwise, shape.physics_form) == (False, True, "elementwise")
-    _, _, (params, plant, obstacles, q) = small_step
+    assert (shape.structure.prediction_form, shape.physics_form) == ("elementwise", "elementwise")
+    _, (params, structure, plant, obstacles, q) = small_step
 
-    def loss(fn):
+    def loss(form):
         def f(x):
-            out = fn(plant, params, x, 0.5 * x, x + 0.2, x, False, obstacles)
-            return sum(jnp.sum(jnp.sin(o)) for o in out)
+            out = plant_step.step(form, plant, params, structure, plant_lib.PlantState(q=x, qd=0.5 * x), x + 0.2, x,
+                                  False, obstacles)
+            return sum(jnp.sum(jnp.sin(o)) for o in jax.tree.leaves(out))
         return f
 
     with pytest.raises(Exception, match="[Ll]inearization|differentiat|JVP|jvp"):
-        jax.grad(loss(physics.step_kernel))(q[0])
-    # jit matters: jnp.minimum's derivative (an equality test) was lost here under jit (fused.minimum)
-    ours = np.asarray(jax.jit(jax.grad(loss(physics.step)))(q[0]))
+        jax.grad(loss("kernel"))(q[0])
+    # jit matters: jnp.minimum's derivative (an equality test) was lost here under jit (scalar.minimum)
+    ours = np.asarray(jax.jit(jax.grad(loss("elementwise")))(q[0]))
     eps = 1e-6  # central differences of the array form, the 14 evaluations in one vmapped call
     xs = q[0][None] + eps * jnp.concatenate([jnp.eye(7), -jnp.eye(7)])
-    values = np.asarray(jax.jit(jax.vmap(loss(_array_step)))(xs))
+    values = np.asarray(jax.jit(jax.vmap(loss("array")))(xs))
     want = (values[:7] - values[7:]) / (2 * eps)
     assert np.abs(want).max() > 1.0
     np.testing.assert_allclose(ours, want, rtol=1e-6, atol=1e-6)
