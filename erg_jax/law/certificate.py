@@ -173,7 +173,7 @@ def _sampler():
 #: most recent kept (small values, seconds each to make)
 _CONSTANTS = Memo(256)
 _TILTS = Memo(256)
-_BLOCK = 128  # configurations per call of the sampler
+_PER_CALL = 128  # configurations per call of the sampler
 
 
 def constants(model: dynamics.ArmModel, q_lo, q_hi, dtype) -> Certificate:
@@ -191,8 +191,8 @@ def constants(model: dynamics.ArmModel, q_lo, q_hi, dtype) -> Certificate:
         fn, m = _sampler(), jax.tree.map(lambda x: jnp.asarray(x, dtype), model)
         # in blocks, each fetched before the next: 2,000 configurations' batched 7x7 inverses in one call
         # wait forever on jaxlib 0.10.2's CPU runtime (measured on this project's machine; 512 do not)
-        parts = [[np.asarray(x) for x in fn(m, jnp.asarray(qs[i:i + _BLOCK], dtype))]
-                 for i in range(0, SAMPLES, _BLOCK)]
+        parts = [[np.asarray(x) for x in fn(m, jnp.asarray(qs[i:i + _PER_CALL], dtype))]
+                 for i in range(0, SAMPLES, _PER_CALL)]
         sups = [np.max(np.stack(xs), axis=0) for xs in zip(*parts)]
         r = reach(np.asarray(model.joint_pos), np.asarray(model.flange_pos))
         return (r, *(SAFETY * np.asarray(x, np.float64) for x in sups))
@@ -243,8 +243,8 @@ def _tilt_constants(model, q_lo, q_hi, kp, kd, eps) -> tuple[float, float]:
     rng = np.random.default_rng(0)  # the configurations of constants()
     qs = rng.uniform(np.asarray(q_lo, np.float64), np.asarray(q_hi, np.float64), size=(SAMPLES, 7))
     fn, dt = _mass_sampler(), jax.tree.leaves(model)[0].dtype
-    parts = [[np.asarray(x, np.float64) for x in fn(model, jnp.asarray(qs[i:i + _BLOCK], dt))]
-             for i in range(0, SAMPLES, _BLOCK)]
+    parts = [[np.asarray(x, np.float64) for x in fn(model, jnp.asarray(qs[i:i + _PER_CALL], dt))]
+             for i in range(0, SAMPLES, _PER_CALL)]
     mass, dmass = (np.concatenate(xs) for xs in zip(*parts))  # (S, 7, 7), (S, 7 [j], 7, 7)
     sc = eps / np.sqrt(kp)
     theta = SAFETY * _lam_max(sc[None, :, None] * mass * sc[None, None, :])
