@@ -82,6 +82,7 @@ import numpy as np
 
 from erg_jax.errors import ConfigError
 from erg_jax.law import dynamics, geometry
+from erg_jax.memo import Memo
 from erg_jax.law import robot as robot_lib
 
 __all__ = ["Certificate", "LEVELS", "CLASSES", "SAFETY", "SAMPLES", "reach", "constants", "unknown", "tilt_constants",
@@ -168,8 +169,11 @@ def _sampler():
     return jax.jit(sup)
 
 
-_CACHE: dict = {}
-_BLOCK = 128  # configurations per call of the sampler
+#: (dtype, model, joint box) → the constants' arrays; (model, box, gains, tilt) → (θ, c_inv): the
+#: most recent kept (small values, seconds each to make)
+_CONSTANTS = Memo(256)
+_TILTS = Memo(256)
+_PER_CALL = 128  # configurations per call of the sampler
 
 
 def constants(model: dynamics.ArmModel, q_lo, q_hi, dtype) -> Certificate:
@@ -180,20 +184,20 @@ def constants(model: dynamics.ArmModel, q_lo, q_hi, dtype) -> Certificate:
     leaves = [np.asarray(x, np.float64) for x in jax.tree.leaves(model)]
     key = (str(np.dtype(dtype)), tuple(x.tobytes() for x in leaves),
            np.asarray(q_lo, np.float64).tobytes(), np.asarray(q_hi, np.float64).tobytes())
-    hit = _CACHE.get(key)
-    if hit is None:
+
+    def make():
         rng = np.random.default_rng(0)
         qs = rng.uniform(np.asarray(q_lo, np.float64), np.asarray(q_hi, np.float64), size=(SAMPLES, 7))
         fn, m = _sampler(), jax.tree.map(lambda x: jnp.asarray(x, dtype), model)
         # in blocks, each fetched before the next: 2,000 configurations' batched 7x7 inverses in one call
         # wait forever on jaxlib 0.10.2's CPU runtime (measured on this project's machine; 512 do not)
-        parts = [[np.asarray(x) for x in fn(m, jnp.asarray(qs[i:i + _BLOCK], dtype))]
-                 for i in range(0, SAMPLES, _BLOCK)]
+        parts = [[np.asarray(x) for x in fn(m, jnp.asarray(qs[i:i + _PER_CALL], dtype))]
+                 for i in range(0, SAMPLES, _PER_CALL)]
         sups = [np.max(np.stack(xs), axis=0) for xs in zip(*parts)]
         r = reach(np.asarray(model.joint_pos), np.asarray(model.flange_pos))
-        hit = (r, *(SAFETY * np.asarray(x, np.float64) for x in sups))
-        _CACHE[key] = hit
-    r, minv, dgrav, ee = (jnp.asarray(x, dtype) for x in hit)
+        return (r, *(SAFETY * np.asarray(x, np.float64) for x in sups))
+
+    r, minv, dgrav, ee = (jnp.asarray(x, dtype) for x in _CONSTANTS.get(key, make))
     nan = jnp.asarray(jnp.nan, dtype)
     return Certificate(reach=r, minv=minv, dgrav=dgrav, ee_gain=ee, theta=nan, inv_level=nan)
 
@@ -206,9 +210,6 @@ def _mass_sampler():
         return mass, jnp.moveaxis(dmass, -1, 0)
 
     return jax.jit(jax.vmap(one, in_axes=(None, 0)))
-
-
-_TILT_CACHE: dict = {}
 
 
 def _lam_max(a: np.ndarray) -> float:
@@ -228,8 +229,11 @@ def tilt_constants(model: dynamics.ArmModel, q_lo, q_hi, kp, kd, tilt) -> tuple[
     leaves = [np.asarray(x, np.float64) for x in jax.tree.leaves(model)]
     key = (tuple(x.tobytes() for x in leaves), np.asarray(q_lo, np.float64).tobytes(),
            np.asarray(q_hi, np.float64).tobytes(), kp.tobytes(), kd.tobytes(), eps.tobytes())
-    if key in _TILT_CACHE:
-        return _TILT_CACHE[key]
+    return _TILTS.get(key, lambda: _tilt_constants(model, q_lo, q_hi, kp, kd, eps))
+
+
+def _tilt_constants(model, q_lo, q_hi, kp, kd, eps) -> tuple[float, float]:
+    """:func:`tilt_constants`, computed (float64 gains and tilt)."""
     listed = [round(float(x), 6) for x in eps]
     cap = 4.0 * kp / kd
     if (eps >= cap).any():
@@ -239,8 +243,8 @@ def tilt_constants(model: dynamics.ArmModel, q_lo, q_hi, kp, kd, tilt) -> tuple[
     rng = np.random.default_rng(0)  # the configurations of constants()
     qs = rng.uniform(np.asarray(q_lo, np.float64), np.asarray(q_hi, np.float64), size=(SAMPLES, 7))
     fn, dt = _mass_sampler(), jax.tree.leaves(model)[0].dtype
-    parts = [[np.asarray(x, np.float64) for x in fn(model, jnp.asarray(qs[i:i + _BLOCK], dt))]
-             for i in range(0, SAMPLES, _BLOCK)]
+    parts = [[np.asarray(x, np.float64) for x in fn(model, jnp.asarray(qs[i:i + _PER_CALL], dt))]
+             for i in range(0, SAMPLES, _PER_CALL)]
     mass, dmass = (np.concatenate(xs) for xs in zip(*parts))  # (S, 7, 7), (S, 7 [j], 7, 7)
     sc = eps / np.sqrt(kp)
     theta = SAFETY * _lam_max(sc[None, :, None] * mass * sc[None, None, :])
@@ -272,7 +276,6 @@ def tilt_constants(model: dynamics.ArmModel, q_lo, q_hi, kp, kd, tilt) -> tuple[
             mid = 0.5 * (lo + hi)
             lo, hi = (mid, hi) if ok(mid) else (lo, mid)
         out = (theta, lo * lo)
-    _TILT_CACHE[key] = out
     return out
 
 

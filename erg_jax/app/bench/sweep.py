@@ -33,8 +33,6 @@ from erg_jax.errors import InputError
 
 __all__ = ["sweep_workload", "main"]
 
-#: the plant.prediction_form values a row set may name
-_PREDICTION_FORMS = ("array", "elementwise", "kernel")
 #: how the evaluator's chunk computes the metrics: "running" (reductions in the rollout's scan
 #: carry, what evaluate runs) or "record" (each rollout's record stacked, then summarized: what
 #: an extra reduction needs, and how every chunk ran before the running form)
@@ -42,11 +40,11 @@ METRICS_FORMS = ("running", "record")
 
 
 def sweep_workload(dtype: str, backend: str, batches, loop_n: int, duration: float = 10.0, on_row=None,
-                   overrides=(), metrics_forms=("running",)) -> list[dict]:
+                   overrides=(), metrics_forms=("running",), solver: str = "auto") -> list[dict]:
     """Rollouts/s and predicted steps/s of ``evaluate`` (metrics included) against batch
     size, each batch in each of ``metrics_forms`` (:data:`METRICS_FORMS`), and the same rollouts
     as a Python loop of single jitted rollouts, on the sweep workload with config ``overrides``
-    too. ``on_row(rows)`` after each figure (the caller saves them: a run cut short keeps what it
+    too and ``solver`` (``LawStructure.solver``). ``on_row(rows)`` after each figure (the caller saves them: a run cut short keeps what it
     measured)."""
     on_row = on_row or (lambda rows: None)
     import jax
@@ -56,7 +54,7 @@ def sweep_workload(dtype: str, backend: str, batches, loop_n: int, duration: flo
     from erg_jax.batch import evaluate
     from erg_jax.sim import metrics, rollout as simulate
 
-    base = workloads.sweep_experiment(dtype, backend, duration, overrides)
+    base = workloads.sweep_experiment(dtype, backend, duration, overrides, solver)
     rows = []
     n_upd, n_pred = base.shape.n_updates, base.shape.structure.n_pred
     for b, form in [(b, f) for b in batches for f in metrics_forms]:
@@ -148,14 +146,15 @@ def main(out_dir: pathlib.Path = pathlib.Path("results/bench"), batches=None, ba
     are named before anything compiles."""
     import jax
 
-    from erg_jax.sim.step import elementwise as physics_lib
+    from erg_jax.law.params import PREDICTION_FORMS
+    from erg_jax.sim.step import FORMS as PHYSICS_FORMS
 
     backends = bench.plant_backends(backends)
-    bad = [f for f in forms if f.partition("/")[0] not in _PREDICTION_FORMS
-           or f.partition("/")[2] not in ("",) + physics_lib.FORMS]
+    bad = [f for f in forms if f.partition("/")[0] not in PREDICTION_FORMS
+           or f.partition("/")[2] not in ("",) + PHYSICS_FORMS]
     if bad or not forms:
-        raise InputError("--forms", ",".join(forms), f"must be among {list(_PREDICTION_FORMS)} (plant.prediction_form), "
-                         f"each optionally with '/' and one of {list(physics_lib.FORMS)} (plant.physics_form, default "
+        raise InputError("--forms", ",".join(forms), f"must be among {list(PREDICTION_FORMS)} (plant.prediction_form), "
+                         f"each optionally with '/' and one of {list(PHYSICS_FORMS)} (plant.physics_form, default "
                          "array), comma-separated")
     if not metrics_forms or any(m not in METRICS_FORMS for m in metrics_forms):
         raise InputError("--metrics", ",".join(metrics_forms), f"must be among {list(METRICS_FORMS)}, comma-separated")

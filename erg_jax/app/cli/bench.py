@@ -29,16 +29,19 @@ def add_parser(sub) -> None:
                         "compiled layouts of the prediction side by side (equality, update latency, throughput); peers: the "
                         "internal model's dynamics (M, C qd, g, solve) beside mjx.forward and frax (if installed); prediction: "
                         "the DSM's prediction alone in each prediction form (equality, predicted steps/s); compile: "
-                        "a first call's trace, lowering, compile and run, at XLA's default level and level 0, the "
-                        "law's helpers jitted and inlined, a fresh process per row")
+                        "a first call's trace, lowering, compile and run, at XLA's default level and level 0, "
+                        "a fresh process per row")
     b.add_argument("--layouts", default=None,
                    help="layout: comma-separated names among lu, cholesky, elementwise, kernel, physics, "
                         "kernel/elementwise, kernel/kernel (default: all; on a CPU all but the Pallas kernels' three, which "
                         "run in interpret mode there)")
+    from erg_jax.law.params import PREDICTION_FORMS
+    from erg_jax.sim.step import FORMS as PHYSICS_FORMS
+
     b.add_argument("--forms", default="array",
                    help="sweep: comma-separated plant.prediction_form values measured one after the other "
-                        "(array, elementwise, kernel; default array), each optionally with '/' and a "
-                        "plant.physics_form (array, elementwise, kernel), e.g. kernel/kernel")
+                        f"({', '.join(PREDICTION_FORMS)}; default array), each optionally with '/' and a "
+                        f"plant.physics_form ({', '.join(PHYSICS_FORMS)}), e.g. kernel/kernel")
     b.add_argument("--duration", type=lambda s: [float(x) for x in s.split(",")], default=None,
                    help="rollout length (s) for --workload sweep (default 10; comma-separated lengths are measured "
                         "one after the other into one file), layout (default 1) and compile (default 0.3)")

@@ -146,7 +146,7 @@ def cmd_study(args) -> int:
             for name, over in variants.items():
                 if "update" in table["variants"][name]:
                     continue  # kept from the interrupted run
-                row = bench_controller.controller_latency(args.update_repeats, "float64", False, tuple(over))
+                row = bench_controller.controller_latency(args.update_repeats, "float64", overrides=tuple(over))
                 table["variants"][name]["update"] = {k: row[k] for k in ("update_median_ms", "update_p99_ms")}
                 save(table)
             table["update_timing"] = {"repeats": args.update_repeats, "what": "Controller.update, Exp 6 constraint "
