@@ -431,10 +431,10 @@ def _cmd_tune(args) -> int:
         pb = tune.load(args.problem)
         out = pathlib.Path(args.out) if args.out else pathlib.Path("results") / "tune" / pb.name
         res = tune.run(pb, out, force=args.force, resume=args.resume, backend=args.backend)
-    if res.get("exported", "tuned.toml") is None:
-        print(f"erg-jax tune: no feasible candidate among {res['evaluated']}: nothing exported "
-              f"(every candidate is in {out / 'candidates.parquet'})", file=sys.stderr)
-        return 1
+    refused = res.get("exported", "tuned.toml") is None
+    if refused:  # said first: no setting is handed over
+        print(f"{res.get('refused', 'erg-jax tune: nothing exported')} (every candidate is in "
+              f"{out / 'candidates.parquet'}, the validation in {out / 'best.json'})")
     val = res.get("validation")
     if val:
         where = "training motions (validation = 'train')" if pb.validation == tune.TRAIN else "validation motions"
@@ -455,7 +455,9 @@ def _cmd_tune(args) -> int:
                   f"{'feasible' if b['feasible'] else 'infeasible'} here)")
         elif val["improvement"] is not None:
             print(f"improvement of the objective over the base setting: {100 * val['improvement']:.1f} %")
-        print(f"wrote {out / 'tuned.toml'}")
+    if refused:
+        return 1
+    print(f"wrote {out / 'tuned.toml'}")
     return 0
 
 
@@ -646,8 +648,9 @@ def main(argv=None) -> int:
     fz.add_argument("config", help="scenario TOML file, e.g. configs/exp3.toml (its controller and plant are judged)")
     fz.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config value, e.g. erg.e_term=3.0")
     fz.add_argument("--n", type=int, default=256, help="rollouts (worlds) in all (default 256)")
-    fz.add_argument("--method", choices=["random", "cmaes"], default="random",
-                    help="random: world i from (seed, i); cmaes: an adversary minimising the guarded plant margin")
+    fz.add_argument("--method", choices=["random", "cmaes", "ce"], default="random",
+                    help="random: world i from (seed, i); cmaes: an adversary minimising the guarded plant margin "
+                         "(with --people: the harm's score); ce: the cross-entropy method, with --people only")
     fz.add_argument("--seed", type=int, default=0)
     fz.add_argument("--ranges", metavar="FILE", help="TOML file narrowing the ranges worlds are drawn in "
                                                     "(erg_jax.batch.adversary.falsify.RANGES; e.g. configs/falsify/ranges.toml)")
@@ -662,8 +665,9 @@ def main(argv=None) -> int:
     fz.add_argument("--people", action="store_true",
                     help="search people and model error (the person's 13 coordinates and the [mismatch] draws) "
                          "instead of static worlds, on the config's own scene, for --event")
-    fz.add_argument("--event", choices=list(_EVENTS), default="robot_moving_contact",
-                    help="with --people: the harm searched for (its score is minimised; default robot_moving_contact)")
+    fz.add_argument("--event", choices=list(_EVENTS), default="robot_moving_first_contact",
+                    help="with --people: the harm searched for (its score is minimised; default "
+                         "robot_moving_first_contact, the safety case's count)")
     fz.add_argument("--mismatch", choices=["realistic", "none"], default=None,
                     help="the model error drawn with each person or world (the REALISTIC preset, or none; default: "
                          "realistic with --people, none for static worlds, where it needs --robot true)")
@@ -679,8 +683,9 @@ def main(argv=None) -> int:
                                    "person replaced by sampled people)")
     es.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config value")
     es.add_argument("--tuned", metavar="FILE", help="control with this tuned.toml's setting (before any --set)")
-    es.add_argument("--event", required=True, choices=list(_EVENTS),
-                    help="the harm whose probability is estimated")
+    es.add_argument("--event", default="robot_moving_first_contact", choices=list(_EVENTS),
+                    help="the harm whose probability is estimated (default robot_moving_first_contact, the safety "
+                         "case's count; a plain run reports every harm beside it)")
     es.add_argument("--method", choices=["ce", "mc"], default="ce",
                     help="ce: adaptive importance sampling by the cross-entropy method (unbiased, with its effective "
                          "sample size); mc: plain Monte Carlo (exact Clopper-Pearson interval)")
@@ -704,8 +709,8 @@ def main(argv=None) -> int:
     tu.add_argument("--out", help="results folder (default: results/tune/<name>)")
     tu.add_argument("--force", action="store_true", help="replace the results folder (and start an interrupted run again)")
     tu.add_argument("--resume", action="store_true",
-                    help="complete an interrupted run from its checkpoint (<out>.partial/): the finished generations "
-                         "are not evaluated again")
+                    help="complete an interrupted run from its results folder: the finished generations and "
+                         "adversaries (its chunks/) are not evaluated again")
     tu.add_argument("--backend", choices=["auto", "jax", "mjx"], default=None)
     tu.set_defaults(fn=_cmd_tune)
     from erg_jax.app.cli import franka as franka_cli

@@ -1,10 +1,11 @@
 """``erg-jax estimate``: how often a setting harms someone, estimated on the people × model-error cube.
 
-    erg-jax estimate CONFIG [--set key=value ...] [--tuned FILE] --event robot_moving_contact|energy|static
+    erg-jax estimate CONFIG [--set key=value ...] [--tuned FILE] [--event EVENT]
                      [--method ce|mc] [--n N] [--stages K] [--seed S] [--mismatch realistic|none]
                      [--mismatch-seed S] [--chunk C] [--out DIR] [--resume] [--force]
 
-The probability of the harm (:data:`erg_jax.batch.adversary.people.EVENTS`) for a person and a model
+The probability of the harm (:data:`erg_jax.batch.adversary.people.EVENTS`; by default
+``robot_moving_first_contact``, the safety case's count: README "Evidence") for a person and a model
 error drawn as the sweeps and the tuner draw them (uniform on :mod:`erg_jax.batch.adversary.people`'s
 cube), for the config's setting (with ``--tuned``, a tuned file's; with ``--set``, any):
 
@@ -65,7 +66,7 @@ def _check(n, stages, method, seed, chunk) -> None:
         raise InputError("--chunk", chunk, "must be a positive number of rollouts")
 
 
-def run(config_path, overrides=(), *, event: str, method: str = "ce", n: int = DEFAULT_N,
+def run(config_path, overrides=(), *, event: str = "robot_moving_first_contact", method: str = "ce", n: int = DEFAULT_N,
         stages: int = DEFAULT_STAGES, seed: int = 0, mismatch: str | dict | None = "realistic", mismatch_seed: int = 0,
         weights=None, chunk: int | None = None, out=None, resume: bool = False, force: bool = False,
         quiet: bool = False, backend: str | None = None) -> dict:

@@ -55,34 +55,34 @@ import time
 
 import numpy as np
 
-from erg_jax.batch import cmaes, cube, limits, ranking, stats
+from erg_jax.batch import cmaes, cube, limits, stats
 from erg_jax.batch.results import report, store
-from erg_jax.batch.adversary import worlds
+from erg_jax.batch.adversary import searchers, worlds
+from erg_jax.batch.adversary.searchers import NONFINITE_RANK, SIGMA0
 from erg_jax.errors import ErgJaxError, InputError
 from erg_jax.sim.rollout import VIOLATIONS
 
 __all__ = ["METHODS", "CLEARED", "ROBOTS", "DEFAULT_N", "run", "summary_lines", "nominal_overrides", "default_out",
-           "evaluate_worlds", "search", "run_people", "SIGMA0", "NONFINITE_RANK"]
+           "evaluate_worlds", "search", "run_people", "SIGMA0", "NONFINITE_RANK", "PEOPLE_METHODS"]
 
 METHODS = ("random", "cmaes")
+#: what ``--people`` may search with (:mod:`erg_jax.batch.adversary.searchers`)
+PEOPLE_METHODS = searchers.METHODS
 #: Overrides applied before the user's: the drawn worlds replace these.
 CLEARED = ("scenario.references=[]", "scenario.walls=[]", "scenario.spheres=[]", "scenario.capsules=[]")
 DEFAULT_N = 256
 #: rollouts per chunk on a CPU unless --chunk (elsewhere: as many as fit). Measured on this project's 2-core CPU,
 #: exp3's 6.5 s worlds: 0.39 s per rollout in chunks of 8, 0.35 at 16, 0.36 at 32, 0.57 at 64
 DEFAULT_CPU_CHUNK = 16
-SIGMA0 = 0.3  # CMA-ES initial step size (unit cube), from its centre
-NONFINITE_RANK = -1e9  # a non-finite rollout's margin for CMA-ES ranking: the most violating
-
 
 
 # --------------------------------------------------------------------------- running
 
-def _check_inputs(n, method, seed, chunk, population) -> None:
+def _check_inputs(n, method, seed, chunk, population, methods=METHODS) -> None:
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise InputError("--n", n, "must be a positive number of rollouts")
-    if method not in METHODS:
-        raise InputError("--method", method, f"must be one of {list(METHODS)}")
+    if method not in methods:
+        raise InputError("--method", method, f"must be one of {list(methods)}")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise InputError("--seed", seed, "must be an integer >= 0")
     if chunk is not None and (isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1):
@@ -285,25 +285,29 @@ def run(config_path, overrides=(), *, n: int = DEFAULT_N, method: str = "random"
 
 
 def run_people(config_path, overrides=(), *, n: int = DEFAULT_N, method: str = "random", seed: int = 0,
-               event: str = "robot_moving_contact", mismatch: str | dict | None = "realistic", mismatch_seed: int = 0,
-               weights=None, chunk: int | None = None, out=None, resume: bool = False, force: bool = False,
-               quiet: bool = False, population: int | None = None, backend: str | None = None) -> dict:
+               event: str = "robot_moving_first_contact", mismatch: str | dict | None = "realistic",
+               mismatch_seed: int = 0, weights=None, chunk: int | None = None, out=None, resume: bool = False,
+               force: bool = False, quiet: bool = False, population: int | None = None, backend: str | None = None,
+               sigma0: float = SIGMA0, restarts: int = 0, rho: float = 0.1) -> dict:
     """Search the people and the model error (:mod:`erg_jax.batch.adversary.people`'s cube) for ``event``
     on the config ``config_path`` as it is (its references, static obstacles and controller;
     ``overrides`` as --set; its scripted ``[human]`` replaced by the searched person), judged on
     its true robot (``[plant.robot]``) with the model error drawn from ``mismatch``
     ("realistic": the REALISTIC preset, its fixed fields included, draws seeded by
     ``mismatch_seed``; "none"; or a spec). ``random`` draws point i from (seed, i); ``cmaes``
-    minimises the event's harm score; both with N rollouts. The folder is a falsifier's (one
-    parameter set, the config's own), so report, replay and viz read it. Returns the summary's
-    ``falsify`` part with ``out``."""
+    (``sigma0``, ``restarts``) and ``ce`` (``rho``) minimise the event's harm score
+    (:mod:`erg_jax.batch.adversary.searchers`, ``population`` a generation); each with N rollouts.
+    The default event is the first contact's (README "Evidence": the count of the safety case).
+    The folder is a falsifier's (one parameter set, the config's own), so report, replay and viz
+    read it. Returns the summary's ``falsify`` part with ``out``."""
     import jax
 
     from erg_jax import config
     from erg_jax.batch import evaluate
     from erg_jax.batch.adversary import people
 
-    _check_inputs(n, method, seed, chunk, population)
+    _check_inputs(n, method, seed, chunk, population, PEOPLE_METHODS)
+    adversary = None if method == "random" else searchers.Adversary(method, population, sigma0, restarts, rho)
     if event not in people.EVENTS:
         raise InputError("--event", event, f"must be one of {list(people.EVENTS)}")
     overrides = list(overrides)
@@ -314,18 +318,18 @@ def run_people(config_path, overrides=(), *, n: int = DEFAULT_N, method: str = "
            else pathlib.Path(out))
     folder = store.ChunkedRun(out, store.FALSIFY, resume=resume, force=force)
     ex, d = space.ex, space.dim
-    lam = population or cmaes.default_population(d)
+    lam = adversary.lam(d) if adversary is not None else population or cmaes.default_population(d)
     t_start = time.perf_counter()
     params = jax.tree.map(lambda x: x[None], ex.params)
-    rows = lam if method == "cmaes" else min(DEFAULT_CPU_CHUNK, n) if jax.default_backend() == "cpu" else n
+    rows = lam if adversary is not None else min(DEFAULT_CPU_CHUNK, n) if jax.default_backend() == "cpu" else n
     rows = chunk if (chunk and method == "random") else rows
     n_chunks = -(-n // rows)
     probe = space.tracks(np.full((1, d), 0.5))
     pl = evaluate.plan(ex, 1, rows, jax.tree.map(lambda x: np.repeat(np.asarray(x), rows, axis=0), probe),
                        chunk=chunk or rows)
     inner = pl.chunk
-    first = cube.streams(seed, range(min(rows, n)), d) if method == "random" else \
-        cmaes.Search(d, np.full(d, 0.5), SIGMA0, lam, seed).ask()
+    first = cube.streams(seed, range(min(rows, n)), d) if adversary is None else \
+        adversary.search(d, n_chunks, seed).ask()
     draws = _digest(first, np.asarray(jax.tree.leaves(space.tracks(first[:1]))[0]))
     dtype = str(np.dtype(ex.dtype))
     from erg_jax import provenance
@@ -333,8 +337,10 @@ def run_people(config_path, overrides=(), *, n: int = DEFAULT_N, method: str = "
     device = provenance.device_info()
     spec = {"people": True, "event": event, "method": method, "seed": seed, "n": n, "mismatch": space.mismatch,
             "weights": list(space.weights), "coordinates": space.coordinates,
-            "population": lam if method == "cmaes" else None, "sigma0": SIGMA0 if method == "cmaes" else None,
-            **({"search": cmaes.ENGINE} if method == "cmaes" else {})}
+            "population": lam if method == "cmaes" else None, "sigma0": sigma0 if method == "cmaes" else None,
+            **({"search": cmaes.ENGINE} if method == "cmaes" else {}),
+            **({"restarts": restarts} if method == "cmaes" and restarts else {}),
+            **({"adversary": adversary.record(d)} if method == "ce" else {})}
     store_plan = evaluate.Plan(1, n, rows, n_chunks, pl.devices, pl.bytes_per_rollout, pl.budget)
     fp = store.fingerprint(json.dumps(spec, sort_keys=True, default=str), cfg, store_plan, ex.backend, dtype,
                            device["device_kind"], source="falsify spec", extra={"first points": draws})
@@ -351,8 +357,8 @@ def run_people(config_path, overrides=(), *, n: int = DEFAULT_N, method: str = "
         "people": {"event": event, "rule": people.EVENTS[event][1], "score": people.EVENTS[event][0],
                    "weights": list(space.weights), "mismatch": space.mismatch, "mismatch_seed": mismatch_seed,
                    "dimension": d, "coordinates": space.coordinates},
-        "search": {"population": lam, "generations": n_chunks, "sigma0": SIGMA0, "mean0": 0.5, "engine": cmaes.ENGINE,
-                   "last_generation_kept": n - (n_chunks - 1) * lam} if method == "cmaes" else None,
+        "search": {**adversary.record(d), "generations": n_chunks, "last_generation_kept": n - (n_chunks - 1) * lam}
+                  if adversary is not None else None,
         "guarded": guarded,
         "parameters": {},
         "human": None,
@@ -373,7 +379,7 @@ def run_people(config_path, overrides=(), *, n: int = DEFAULT_N, method: str = "
                  "violation": people.harmed(m, event, guarded), **space.columns(u)}
         return m, extra
 
-    search(folder, method, n, rows, lam, d, seed, evaluate_at, score, say)
+    search(folder, method, n, rows, lam, d, seed, evaluate_at, score, say, adversary)
     merged = folder.merged()
     cols = report.write_table(out, {}, merged, n, None)
     margin = np.asarray(merged[score], np.float64)
@@ -406,16 +412,17 @@ def _after_chunk(i: int) -> None:
     """Hook called after each chunk is on disk (tests interrupt a run here)."""
 
 
-def search(folder, method: str, n: int, rows: int, lam: int, d: int, seed: int, evaluate_at, score: str, say) -> None:
+def search(folder, method: str, n: int, rows: int, lam: int, d: int, seed: int, evaluate_at, score: str, say,
+           adversary: "searchers.Adversary | None" = None) -> None:
     """The falsifiers' search on the unit cube [0, 1]^d, into the started ``folder``
     (:class:`erg_jax.batch.results.store.ChunkedRun`): ``random``, chunk i the points of rows i·rows ..
     from the per-index streams (seed, i) (:func:`erg_jax.batch.cube.streams`; a short last
-    chunk padded with its first point, kept short); ``cmaes``, chunk g generation g of λ = ``lam``
-    candidates (:class:`erg_jax.batch.cmaes.Search` from the centre, σ = :data:`SIGMA0`), ranked by
-    the chunk column ``score`` (minimised; non-finite: :data:`NONFINITE_RANK`). A resumed CMA-ES
-    replays its stored generations (refused if CMA-ES would draw other candidates).
-    ``evaluate_at(u, idx)`` → (metrics, extra columns) of points u with global indices idx,
-    one batched evaluation."""
+    chunk padded with its first point, kept short); ``cmaes`` or ``ce``, chunk g generation g of
+    λ = ``lam`` candidates of ``adversary`` (:mod:`erg_jax.batch.adversary.searchers`; by default
+    CMA-ES from the centre, σ = :data:`SIGMA0`), told the chunk column ``score`` (minimised;
+    non-finite: the worst). A resumed search replays its stored generations (refused if it would
+    draw other candidates). ``evaluate_at(u, idx)`` → (metrics, extra columns) of points u with
+    global indices idx, one batched evaluation."""
 
     def keep(i, m, extra, rows_i, seconds, more=None):
         folder.keep(i, {**{k: v[:rows_i] for k, v in m.items()}, **{k: v[:rows_i] for k, v in extra.items()},
@@ -431,7 +438,8 @@ def search(folder, method: str, n: int, rows: int, lam: int, d: int, seed: int, 
                 keep(i, m, extra, idx.size, time.perf_counter() - t0)
             return
         n_chunks = -(-n // lam)
-        cma = cmaes.Search(d, np.full(d, 0.5), SIGMA0, lam, seed)
+        adversary = adversary or searchers.Adversary(method, lam)
+        cma = adversary.search(d, n_chunks, seed)
         for g in range(n_chunks):
             x = cma.ask()
             kept = min(lam, n - g * lam)
@@ -448,8 +456,7 @@ def search(folder, method: str, n: int, rows: int, lam: int, d: int, seed: int, 
             if g < n_chunks - 1:  # the last generation's ranking would feed no one
                 if margin.size < lam:  # a resumed last-but-one generation is whole: never short
                     raise ErgJaxError(f"{folder.out}: generation {g} holds {margin.size} of {lam} candidates")
-                objective = np.where(np.isnan(margin) | (margin == -np.inf), NONFINITE_RANK, margin)  # +inf: never near
-                cma.tell(x, ranking.rank(objective, np.zeros(lam)))
+                cma.tell(x, margin)
     except KeyboardInterrupt:
         folder.interrupted("the same command with --resume", say)
         raise

@@ -191,11 +191,12 @@ class ChunkedRun:
         self.done: dict[int, dict] = {}
 
     def start(self, fp: dict, man: dict, n_chunks: int, rows: int, total: int, *, quiet: bool = False,
-              after_chunk=None) -> None:
+              after_chunk=None, sizes: list[int] | None = None) -> None:
         """Check or clear the folder, load the finished chunks and write the manifest ``man``
         (with ``fingerprint``, ``chunk_seconds`` and ``resumed_with`` added): chunk i holds
-        rows i·rows .. min(total, (i + 1)·rows) − 1. ``after_chunk(i)`` is called after each
-        :meth:`keep` (tests interrupt a run there)."""
+        rows i·rows .. min(total, (i + 1)·rows) − 1, or, with ``sizes`` (one row count per
+        chunk, chunks of different kinds), sizes[i] rows after those of the chunks before it.
+        ``after_chunk(i)`` is called after each :meth:`keep` (tests interrupt a run there)."""
         out, old, process = self.out, self.old, self.process
         if old is not None:
             if process is None:
@@ -206,6 +207,10 @@ class ChunkedRun:
         elif out.exists() and self.force:
             shutil.rmtree(out)
         self.n_chunks, self.rows, self.total = int(n_chunks), int(rows), int(total)
+        self.sizes = None if sizes is None else [int(k) for k in sizes]
+        if self.sizes is not None and (len(self.sizes) != self.n_chunks or sum(self.sizes) != self.total):
+            raise ErgJaxError(f"{out}: {len(self.sizes)} chunk sizes summing to {sum(self.sizes)} for {self.n_chunks} "
+                              f"chunks of {self.total} rows")
         for i in range(self.n_chunks):
             path = chunk_path(out, i)
             if path.exists():
@@ -233,7 +238,13 @@ class ChunkedRun:
 
     def rows_of(self, i: int) -> int:
         """Rows of chunk ``i`` (the last may be short)."""
+        if self.sizes is not None:
+            return self.sizes[i]
         return min(self.rows, self.total - i * self.rows)
+
+    def first_row(self, i: int) -> int:
+        """The row index of chunk ``i``'s first row."""
+        return sum(self.sizes[:i]) if self.sizes is not None else i * self.rows
 
     @property
     def todo(self) -> list[int]:
@@ -243,7 +254,7 @@ class ChunkedRun:
     def keep(self, i: int, data: dict, seconds: float) -> None:
         """Chunk ``i``'s arrays (each with :meth:`rows_of` rows; ``pair`` added: their row
         indices), written atomically, and its seconds recorded."""
-        start = i * self.rows
+        start = self.first_row(i)
         data = {"pair": np.arange(start, start + self.rows_of(i)), **data}
         write_chunk(self.out, i, data)
         self.done[i] = data

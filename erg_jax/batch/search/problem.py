@@ -56,6 +56,11 @@ def _check_search(o: dict, c: Checker, prefix: str) -> None:
     if o["adversary"] and not o["racing"]:
         c.fail(f"{prefix}.adversary", o["adversary"], "needs racing = true (the adversary's people are the race's "
                "hard scenarios)")
+    if o["rounds"] > 1 and not o["adversary"]:
+        c.fail(f"{prefix}.rounds", o["rounds"], "needs adversary > 0 (a round's harmful people are what the next "
+               "round trains on)")
+    if o["adversary"] and o["adversary"] < 4:
+        c.fail(f"{prefix}.adversary", o["adversary"], "must be 0 (none) or at least 4 rollouts (one CMA-ES generation)")
 
 
 def _check_estimate(o: dict, c: Checker, prefix: str) -> None:
@@ -73,10 +78,11 @@ OBJECTIVE = Section("objective", "what the search minimises (a mean over the tra
 CONSTRAINTS = Section("constraints", "what makes a candidate feasible (Deb's rules: feasible first)", [
     text("static", "guarded", "guarded: the limits the DSM guards; fail_safe: the robot's reflex limits; all"),
     number("max_robot_moving_rate", 0.0, "1", "largest allowed rate of contacts with the robot moving", ge=0.0, le=1.0),
-    choice("robot_moving", "every_onset", tuple(ranking.ROBOT_MOVING),
-           "what counts as a robot-moving contact: every_onset (contact_robot_moving: any onset, re-contacts after "
-           "the person pushed the arm on the MJX plant included) or first_contact (first_contact_robot_moving: the "
-           "first onset only, the same on both plants; README \"Which plant a rate is measured on\")"),
+    choice("robot_moving", "first_contact", tuple(ranking.ROBOT_MOVING),
+           "what counts as a robot-moving contact: first_contact (the default: first_contact_robot_moving, the "
+           "first onset only, which a real Panda's collision reflex ends, the same on both plants) or every_onset "
+           "(contact_robot_moving: any onset, re-contacts after the person pushed the arm on the MJX plant "
+           "included); README \"Evidence\""),
     number("max_energy_over_limit_rate", 0.0, "1", "largest allowed rate of contacts over the ISO/TS 15066 energy",
            ge=0.0, le=1.0),
     number("max_static_rate", 0.0, "1", "with racing: largest allowed rate of scenarios with a static violation",
@@ -96,15 +102,18 @@ SEARCH = Section("search", "how the free parameters are searched", [
     flag("racing", False, "race each generation over the training people (erg_jax.batch.search.racing): the constraints' "
          "rates bounded by their exact upper 95 % bounds, evidence added only to candidates still in contention"),
     integer("race_start", 8, "scenarios", "racing: the training scenarios of the first round (then doubled)", ge=2),
-    integer("adversary", 0, "rollouts", "racing: a people adversary's budget per generation against the best so "
-            "far (CMA-ES on the people x model-error cube); 0: none", ge=0),
-    integer("adversary_keep", 2, "people", "racing: the adversary's worst people that join the race's hard "
-            "scenarios (never to be harmed) each generation", ge=1),
-    text("adversary_event", "robot_moving_contact", "racing: the harm the adversary searches for"),
+    integer("rounds", 1, "rounds", "racing: the round limit; a round is a search of `generations` on the "
+            "training people and the harmful people found so far, then the adversary against its best, whose "
+            "harmful people join the next round; the rounds end when the adversary finds none", ge=1),
+    integer("adversary", 0, "rollouts", "racing: a people adversary's budget after each round against its best "
+            "(erg_jax.batch.adversary.searchers.PEOPLE on the people x model-error cube); 0: none", ge=0),
+    integer("adversary_keep", 0, "people", "racing: at most this many of a round's harmful people, the lowest "
+            "scores first, join the hard scenarios (never to be harmed); 0: every one", ge=0),
+    text("adversary_event", "robot_moving_first_contact", "racing: the harm the adversary searches for"),
 ], check=_check_search)
 
 ESTIMATE = Section("estimate", "the chosen setting's harm rate estimated (erg-jax estimate's importance sampling)", [
-    text("event", "robot_moving_contact", "the harm"),
+    text("event", "robot_moving_first_contact", "the harm"),
     integer("n", 256, "rollouts", "points per stage", ge=20),
     integer("stages", 4, "stages", "adaptation stages at most", ge=0),
     integer("seed", 0, "", "seed of the estimate's points", ge=0),
@@ -163,11 +172,12 @@ class Problem:
     max_static_rate: float = 0.0  # with racing: the largest allowed rate of scenarios with a static violation
     racing: bool = False  # [search] racing (erg_jax.batch.search.racing)
     race_start: int = 8
-    adversary: int = 0  # [search] adversary: rollouts per generation of a people adversary (racing)
-    adversary_keep: int = 2
-    adversary_event: str = "robot_moving_contact"
+    adversary: int = 0  # [search] adversary: rollouts of a people adversary after each round (racing)
+    adversary_keep: int = 0  # at most this many harmful people join per round (0: every one)
+    adversary_event: str = "robot_moving_first_contact"
     max_seconds: float = 0.0  # [search] max_seconds: each call's search time limit (0: none)
-    robot_moving: str = "every_onset"  # [constraints] robot_moving: which onsets the robot-moving rate counts
+    robot_moving: str = "first_contact"  # [constraints] robot_moving: which onsets the robot-moving rate counts
+    rounds: int = 1  # [search] rounds: the round limit of search → adversary → harmful people added
     estimate: dict | None = None  # [estimate]: the chosen setting's harm rate by importance sampling, or None
 
     @property
@@ -249,7 +259,7 @@ def loads(text_: str, source: str = "<problem>") -> Problem:
         mismatch=v["mismatch"], chunk=v["run"]["chunk"], max_static_rate=con["max_static_rate"],
         racing=search["racing"], race_start=search["race_start"], adversary=search["adversary"],
         adversary_keep=search["adversary_keep"], adversary_event=search["adversary_event"], estimate=v["estimate"],
-        max_seconds=search["max_seconds"], robot_moving=con["robot_moving"],
+        max_seconds=search["max_seconds"], robot_moving=con["robot_moving"], rounds=search["rounds"],
     )
 
 

@@ -9,8 +9,9 @@ Birattari et al. 2002), so the rollouts go where a decision is made. After each 
   constrained rate (static violation, robot-moving contact, energy over the limit:
   :func:`erg_jax.batch.stats.one_sided`);
 - it is **out, infeasible** where some rate's lower bound already exceeds its allowed
-  maximum, or where it harms a scenario that must never be harmed (``hard``: the worst
-  people an adversary found, which a robust search adds);
+  maximum, or where it harms a scenario that must never be harmed (``hard``: the harmful
+  people an adversary found, which a robust search adds; a harm whose maximum is 1, left
+  free, does not count there);
 - it is **out, worse** where its mean objective's lower 95 % bound (Student t) is above the
   upper bound of another candidate still in the race whose harms are no more frequent (every
   rate's point estimate at most its own) and who has harmed no hard scenario: a candidate is
@@ -27,7 +28,7 @@ better.)
 A candidate is **certified feasible** once every rate's upper 95 % bound is within its
 maximum and it has harmed no hard scenario; a maximum of 0 allows no harm at all (the
 candidate is out at its first, and certified by a clean record, whose bound is reported). The winner is the certified-feasible candidate
-of smallest mean objective among those that saw every scenario; where none is certified,
+of smallest mean objective (over the scenarios that are not hard: those only constrain) among those that saw every scenario; where none is certified,
 there is no winner, and the survivors say how far they are (the bounds are reported).
 
 A rate bounded at 0.5 % needs ≈ 600 clean scenarios (0 of n: upper bound 1 − 0.05^(1/n)):
@@ -97,9 +98,9 @@ def race(n_candidates: int, scenarios: int, evaluate, objective: str, rates: Rat
 
     ``evaluate(candidates, lo, hi)`` → metrics [len(candidates), hi − lo] of those candidates
     on scenarios lo..hi−1 (one batched call). The first ``hard`` scenarios must never be
-    harmed (they are evaluated in the first round). ``objective``: the minimised metric
-    (:func:`erg_jax.batch.ranking.per_motion`; ``values`` for a maximised knob). Returns a
-    :class:`Race`."""
+    harmed (they are evaluated in the first round) and only constrain: ``objective``, the
+    minimised metric (:func:`erg_jax.batch.ranking.per_motion`; ``values`` for a maximised knob),
+    is the mean over the other scenarios. Returns a :class:`Race`."""
     if isinstance(start, bool) or not isinstance(start, int) or start < 2:
         raise InputError("race_start", start, "must be an integer >= 2 (scenarios of the first round)")
     if not 0 <= hard < scenarios:
@@ -186,12 +187,13 @@ def _judge(m: dict, objective: str, rates: Rates, maxima: dict, hard: int, value
             certified &= upper <= maxima[k]
         excess += max(0.0, c / max(n_random, 1) - maxima[k])
         point[k] = c / max(n_random, 1)
-    hard_hits = int(sum(harms[k][:hard].sum() for k in RATES)) if hard else 0
+    # a hard scenario counts the harms that are constrained (a maximum of 1 leaves a harm free)
+    hard_hits = int(sum(harms[k][:hard].sum() for k in RATES if maxima[k] < 1.0)) if hard else 0
     bounds["hard"] = {"scenarios": hard, "harmed": hard_hits}
     infeasible |= hard_hits > 0
     certified &= hard_hits == 0
     vals = None if values is None else {k: np.asarray(v)[index:index + 1] for k, v in values.items()}
-    per = ranking.per_motion(m1, objective, vals)[0]
+    per = ranking.per_motion(m1, objective, vals)[0][hard:]  # the objective is the training people's: hard ones constrain
     obj = float(np.mean(per)) if np.all(np.isfinite(per)) else float("nan")
     ci = stats.mean(per)["ci95"] if np.all(np.isfinite(per)) and per.size > 1 else [obj, obj]
     return {"bounds": bounds, "infeasible": bool(infeasible), "certified": bool(certified), "objective": obj,
