@@ -9,13 +9,13 @@ source sweeps/gpu/common.sh
 export ERG_JAX_MIN_CHUNK=512
 python3 -c "import jax; print(jax.__version__, jax.devices())" 2>&1 | tee -a $OUT/log.txt
 S=$(date +%s)
-# Cumulative over calls: a checkpoint brought back by an earlier call of the same PROBLEM (unpacked to
-# results/tune/race-gpu.partial/,
-# committed or carried) is resumed; this call's checkpoint is packed every 20 s, so a machine taken back mid-run
-# loses at most the generation in progress.
+# Cumulative over calls: a results folder brought back by an earlier call of the same PROBLEM (unpacked to
+# results/tune/race-gpu/, committed or carried) is resumed from its chunks (one per generation and per round's
+# adversary); this call's folder is packed every 20 s, so a machine taken back mid-run loses at most the
+# generation in progress.
 R=""
-if [ -f results/tune/race-gpu.partial/state.json ]; then cp -r results/tune/race-gpu.partial /tmp/race.partial; R=--resume; fi
-( while sleep 20; do [ -d /tmp/race.partial ] && tar czf $OUT/race-partial.tgz.tmp -C /tmp race.partial && mv $OUT/race-partial.tgz.tmp $OUT/race-partial.tgz; done ) &
+if [ -f results/tune/race-gpu/manifest.json ]; then cp -r results/tune/race-gpu /tmp/race; R=--resume; fi
+( while sleep 20; do [ -d /tmp/race ] && tar czf $OUT/race-partial.tgz.tmp -C /tmp race && mv $OUT/race-partial.tgz.tmp $OUT/race-partial.tgz; done ) &
 PACKER=$!
 python3 -m erg_jax tune $PROBLEM --out /tmp/race $R 2>&1 | tee -a $OUT/log.txt
 kill $PACKER

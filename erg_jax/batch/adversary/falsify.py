@@ -288,15 +288,16 @@ def run_people(config_path, overrides=(), *, n: int = DEFAULT_N, method: str = "
                event: str = "robot_moving_first_contact", mismatch: str | dict | None = "realistic",
                mismatch_seed: int = 0, weights=None, chunk: int | None = None, out=None, resume: bool = False,
                force: bool = False, quiet: bool = False, population: int | None = None, backend: str | None = None,
-               sigma0: float = SIGMA0, restarts: int = 0, rho: float = 0.1) -> dict:
+               sigma0: float | None = None, restarts: int | None = None, rho: float = 0.1) -> dict:
     """Search the people and the model error (:mod:`erg_jax.batch.adversary.people`'s cube) for ``event``
     on the config ``config_path`` as it is (its references, static obstacles and controller;
     ``overrides`` as --set; its scripted ``[human]`` replaced by the searched person), judged on
     its true robot (``[plant.robot]``) with the model error drawn from ``mismatch``
     ("realistic": the REALISTIC preset, its fixed fields included, draws seeded by
     ``mismatch_seed``; "none"; or a spec). ``random`` draws point i from (seed, i); ``cmaes``
-    (``sigma0``, ``restarts``) and ``ce`` (``rho``) minimise the event's harm score
-    (:mod:`erg_jax.batch.adversary.searchers`, ``population`` a generation); each with N rollouts.
+    (``sigma0``, ``restarts``: by default the tuner's people adversary's,
+    :data:`erg_jax.batch.adversary.searchers.PEOPLE`) and ``ce`` (``rho``) minimise the event's harm
+    score (:mod:`erg_jax.batch.adversary.searchers`, ``population`` a generation); each with N rollouts.
     The default event is the first contact's (README "Evidence": the count of the safety case).
     The folder is a falsifier's (one parameter set, the config's own), so report, replay and viz
     read it. Returns the summary's ``falsify`` part with ``out``."""
@@ -307,6 +308,8 @@ def run_people(config_path, overrides=(), *, n: int = DEFAULT_N, method: str = "
     from erg_jax.batch.adversary import people
 
     _check_inputs(n, method, seed, chunk, population, PEOPLE_METHODS)
+    sigma0 = searchers.PEOPLE.sigma0 if sigma0 is None else sigma0
+    restarts = searchers.PEOPLE.restarts if restarts is None else restarts
     adversary = None if method == "random" else searchers.Adversary(method, population, sigma0, restarts, rho)
     if event not in people.EVENTS:
         raise InputError("--event", event, f"must be one of {list(people.EVENTS)}")

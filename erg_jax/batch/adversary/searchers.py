@@ -106,8 +106,10 @@ class Adversary:
         return "random"
 
 
-#: the people adversary of ``erg-jax falsify --people --method cmaes`` and of the tuner's rounds
-PEOPLE = Adversary("cmaes")
+#: the people adversary of the tuner's rounds: CMA-ES with Hansen's population, a wide first step and one
+#: restart, the most reliable of the searches measured on the planted cases (README "Evidence": 40 of 40
+#: seeds found the harm within 512 rollouts, median 77 and 144, where random points' median is 231)
+PEOPLE = Adversary("cmaes", sigma0=0.5, restarts=1)
 
 
 class _Search:

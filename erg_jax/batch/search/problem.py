@@ -97,6 +97,9 @@ SEARCH = Section("search", "how the free parameters are searched", [
            "call's search (0: no limit); best.json says where it stopped, and the checkpoint stays so that --resume "
            "searches on", ge=0.0),
     integer("seed", 0, "", "seed of the search", ge=0),
+    number("sigma0", 0.25, "unit-cube units", "CMA-ES: the initial step of each round's search", gt=0.0, le=1.0),
+    table("start", None, "CMA-ES: the first round's mean, free knob → value inside its range (absent: the base "
+          "config's values; a knob not named keeps its base value)"),
     integer("refine_steps", 0, "steps", "Adam steps on the gradient from the best feasible candidate", ge=0),
     number("refine_lr", 0.02, "unit-cube units", "Adam step size", gt=0.0, le=1.0),
     flag("racing", False, "race each generation over the training people (erg_jax.batch.search.racing): the constraints' "
@@ -179,6 +182,8 @@ class Problem:
     robot_moving: str = "first_contact"  # [constraints] robot_moving: which onsets the robot-moving rate counts
     rounds: int = 1  # [search] rounds: the round limit of search → adversary → harmful people added
     estimate: dict | None = None  # [estimate]: the chosen setting's harm rate by importance sampling, or None
+    start: dict | None = None  # [search] start: the first round's CMA-ES mean (knob → value), or None (the base's)
+    sigma0: float = 0.25  # [search] sigma0: CMA-ES's initial step (unit cube)
 
     @property
     def validation_people(self) -> dict | None:
@@ -241,6 +246,14 @@ def loads(text_: str, source: str = "<problem>") -> Problem:
         people["validation"] = v["validation"]
     sections.check_mismatch(v["mismatch"], people, cfg, c)
     con, search = v["constraints"], v["search"]
+    start = dict(search["start"] or {})
+    for name, value in start.items():
+        key = f"search.start.{name!r}"
+        if name not in checked:
+            c.fail(key, value, f"must name one of the free parameters {sorted(checked)}")
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not \
+                checked[name]["min"] <= value <= checked[name]["max"]:
+            c.fail(key, value, f"must be a number in its range [{checked[name]['min']}, {checked[name]['max']}]")
     if search["racing"] and v["train"] is None:
         c.fail("search.racing", True, "needs [train] people: racing adds training scenarios to the candidates still "
                "in contention")
@@ -260,6 +273,7 @@ def loads(text_: str, source: str = "<problem>") -> Problem:
         racing=search["racing"], race_start=search["race_start"], adversary=search["adversary"],
         adversary_keep=search["adversary_keep"], adversary_event=search["adversary_event"], estimate=v["estimate"],
         max_seconds=search["max_seconds"], robot_moving=con["robot_moving"], rounds=search["rounds"],
+        start={k: float(x) for k, x in start.items()} or None, sigma0=search["sigma0"],
     )
 
 

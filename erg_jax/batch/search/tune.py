@@ -33,6 +33,7 @@ A tuning problem (TOML)::
     generations = 8                            # per round
     max_seconds = 0                            # stop after the generation that passes it (0: no limit)
     seed = 0
+    start = { "erg.kappa_s" = 200.0 }          # CMA-ES's first mean (absent: the base config's values)
     refine_steps = 0                           # Adam steps (optax) on the gradient afterwards
     refine_lr = 0.02                           # in unit-cube units
     racing = false                             # race each generation (erg_jax.batch.search.racing)
@@ -270,13 +271,13 @@ def run(pb: Problem, out, *, force: bool = False, resume: bool = False, quiet: b
     stopped, chosen_round, best, searched = None, None, None, 0
     try:
         for rnd in range(pb.rounds):
-            start_row = best if rnd else {n: base_vals[n] for n in names}
+            start_row = best if rnd else {**base_vals, **(pb.start or {})}
             start = knobs.to_unit(pb.free, {n: np.asarray([start_row[n]]) for n in names})[0]
             seed = pb.seed + 1000 * rnd
             if pb.method == "sobol":
                 u_all = cube.points("sobol", P * G, dim, seed)
             else:
-                search = cmaes.Search(dim, np.clip(start, 0.05, 0.95), 0.25, P, seed)
+                search = cmaes.Search(dim, np.clip(start, 0.05, 0.95), pb.sigma0, P, seed)
             rnd_rows = []
             for g in range(G):
                 chunk, gen = rnd * per_round + g, rnd * G + g

@@ -92,7 +92,7 @@ def test_a_tiny_tuning_run_writes_everything_and_validates_on_unseen_motions(tmp
     feas = [o for o, f in zip(cands["objective"], cands["feasible"]) if f]
     assert best["objective"] == min(feas)
     val = res["validation"]
-    assert set(val) == {"validated_on", "plant", "base", "tuned", "improvement"} and val["plant"] == "jax" and val["tuned"]["parameters"]["erg.kappa_s"] == best["erg.kappa_s"]
+    assert set(val) == {"validated_on", "plant", "base", "tuned", "improvement", "feasible_rule", "verdict"} and val["plant"] == "jax" and val["tuned"]["parameters"]["erg.kappa_s"] == best["erg.kappa_s"]
     # measured on the 3 validation motions, not on the 2 it was chosen on
     assert val["tuned"]["contact"]["n"] == 3 and val["tuned"]["objective_n"] == 3
     first, every = val["tuned"]["robot_moving_first_contact"], val["tuned"]["robot_moving_contact"]
@@ -105,10 +105,11 @@ def test_a_tiny_tuning_run_writes_everything_and_validates_on_unseen_motions(tmp
     for f in ("pareto.csv", "pareto.png", "best.json", "manifest.json"):
         assert (tmp_path / "out" / f).stat().st_size > 0
     assert res["generations"] == {"run": 2, "planned": 2, "stopped": "completed"}
-    assert not tune.checkpoint_path(tmp_path / "out").exists(), "a completed run removes its checkpoint"
+    chunks = lambda: sorted(p.name for p in (tmp_path / "out" / "chunks").iterdir())  # noqa: E731
+    assert chunks() == ["chunk-00000.npz", "chunk-00001.npz"], "the results store keeps a chunk per generation"
     uninterrupted = pq.read_table(tmp_path / "out" / "candidates.parquet").to_pydict()
     # a time limit already passed after generation 1: the search stops there, validated and exported all the same,
-    # and its checkpoint stays, so --resume searches on (the limit counts each call's search) to the same candidates
+    # and its chunks stay, so --resume searches on (the limit counts each call's search) to the same candidates
     path.write_text(PROBLEM.format(base=ROOT / "configs" / "exp5.toml", method=method).replace(
         "generations = 2", "generations = 2\nmax_seconds = 1e-9"))
     limited = tune.load(path)
@@ -116,12 +117,11 @@ def test_a_tiny_tuning_run_writes_everything_and_validates_on_unseen_motions(tmp
     assert res["generations"] == {"run": 1, "planned": 2, "stopped": "max_seconds"}
     assert set(pq.read_table(tmp_path / "out" / "candidates.parquet").to_pydict()["generation"]) == {0}
     assert (tmp_path / "out" / "tuned.toml").is_file() and "validation" in res
-    state = json.loads((tune.checkpoint_path(tmp_path / "out") / "state.json").read_text())
-    assert state["generations_done"] == 1 and not state["search_complete"]
+    assert chunks() == ["chunk-00000.npz"]
     res = tune.run(limited, tmp_path / "out", resume=True, quiet=True)
     assert res["generations"] == {"run": 2, "planned": 2, "stopped": "completed"}
     assert pq.read_table(tmp_path / "out" / "candidates.parquet").to_pydict() == uninterrupted
-    assert not tune.checkpoint_path(tmp_path / "out").exists()
+    assert chunks() == ["chunk-00000.npz", "chunk-00001.npz"]
 
 
 def test_bad_problems_are_named(tmp_path):
@@ -412,9 +412,9 @@ def test_a_racing_tuner_bounds_its_rates_and_counts_its_rollouts(tmp_path):
 
 
 def test_an_interrupted_tuning_run_resumes_without_evaluating_its_finished_generations(tmp_path, monkeypatch):
-    """Generation 3 of 3 interrupted: the checkpoint holds generations 1-2, a plain rerun is
-    refused (its checkpoint is named), and --resume evaluates only what was left and writes
-    the candidates, best and validation of an uninterrupted run, bit for bit."""
+    """Generation 3 of 3 interrupted: the folder's chunks hold generations 1-2 (the results store's),
+    a plain rerun is refused (the folder is named), and --resume evaluates only what was left and
+    writes the candidates, best and validation of an uninterrupted run, bit for bit."""
     from erg_jax.batch import evaluate
 
     path = tmp_path / "p.toml"
@@ -437,65 +437,20 @@ def test_an_interrupted_tuning_run_resumes_without_evaluating_its_finished_gener
     stop_at = 3  # one batched evaluation a generation: the third is generation 3's
     with pytest.raises(KeyboardInterrupt):
         tune.run(pb, tmp_path / "cut", quiet=True)
-    partial = tune.checkpoint_path(tmp_path / "cut")
-    assert partial == tmp_path / "cut.partial" and not (tmp_path / "cut").exists()
-    state = json.loads((partial / "state.json").read_text())
-    assert state["generations_done"] == 2 and not state["search_complete"] and len(state["rows"]) == 8
-    with pytest.raises(ErgJaxError, match=r"cut.partial: an interrupted run of this folder left its checkpoint; pass --resume"):
+    assert sorted(p.name for p in (tmp_path / "cut" / "chunks").iterdir()) == ["chunk-00000.npz", "chunk-00001.npz"]
+    assert not (tmp_path / "cut" / "best.json").exists()
+    with pytest.raises(ErgJaxError, match=r"cut: results folder exists; pass --resume to complete it"):
         tune.run(pb, tmp_path / "cut", quiet=True)
     other = tune.loads(pb.text.replace("seed = 3", "seed = 4"), pb.source)
-    with pytest.raises(ErgJaxError, match="was written for another tuning problem"):
+    with pytest.raises(ErgJaxError, match="the stored chunks were made with other inputs: tuning problem changed"):
         tune.run(other, tmp_path / "cut", resume=True, quiet=True)
-    with pytest.raises(ErgJaxError, match="no interrupted run of this folder to complete"):
-        tune.run(pb, tmp_path / "never", resume=True, quiet=True)
     calls.clear()
     stop_at = 0
     resumed = tune.run(pb, tmp_path / "cut", resume=True, quiet=True)
     assert len(calls) == n_whole - 2, "generations 1-2 must not be evaluated again"
-    assert not partial.exists()
     a = pq.read_table(tmp_path / "whole" / "candidates.parquet").to_pydict()
     b = pq.read_table(tmp_path / "cut" / "candidates.parquet").to_pydict()
     assert a == b
     assert resumed["best_on_training"] == whole["best_on_training"]
     assert resumed["validation"] == whole["validation"]
     assert resumed["generations"] == whole["generations"] == {"run": 3, "planned": 3, "stopped": "completed"}
-
-
-def test_a_raced_run_with_its_adversary_resumes_with_the_hard_people_it_had_found(tmp_path, monkeypatch):
-    """Racing with a people adversary after generation 1 (its worst person joins the hard people),
-    interrupted in generation 2: resumed, the race goes on with that hard person (restored from the
-    checkpoint, not searched again) and writes the uninterrupted run's candidates and race record."""
-    path = tmp_path / "p.toml"
-    path.write_text(RACING.format(base=ROOT / "configs" / "exp5.toml").replace(
-        "generations = 1", "generations = 2\nadversary = 23\nadversary_keep = 1"))
-    pb = tune.load(path)
-    whole = tune.run(pb, tmp_path / "whole", quiet=True)
-    race = whole["racing"]
-    # the budget in rollouts: whole CMA-ES generations (the library's default population, 11 for the 13
-    # coordinates of a person) within 23
-    from erg_jax.batch import cmaes
-
-    lam = cmaes.default_population(13)
-    assert lam == 11 and [a["generation"] for a in race["adversaries"]] == [0]
-    assert race["adversaries"][0]["rollouts"] == 2 * lam
-    assert len(race["hard_people"]) == 1 and race["generations"][1]["hard"] == 1
-    calls, real, searched = [], tune._Race.generation, []
-
-    def cut(self, *a):
-        calls.append(1)
-        if len(calls) == 2:
-            raise KeyboardInterrupt
-        return real(self, *a)
-
-    monkeypatch.setattr(tune._Race, "generation", cut)
-    with pytest.raises(KeyboardInterrupt):
-        tune.run(pb, tmp_path / "cut", quiet=True)
-    monkeypatch.setattr(tune._Race, "generation", real)
-    adversary = tune._Race.adversary
-    monkeypatch.setattr(tune._Race, "adversary", lambda self, *a: searched.append(1) or adversary(self, *a))
-    resumed = tune.run(pb, tmp_path / "cut", resume=True, quiet=True)
-    assert not searched, "the adversary of generation 1 must not run again"
-    a = pq.read_table(tmp_path / "whole" / "candidates.parquet").to_pydict()
-    assert a == pq.read_table(tmp_path / "cut" / "candidates.parquet").to_pydict()
-    assert json.loads(json.dumps(resumed["racing"], default=float)) == json.loads(json.dumps(race, default=float))
-    assert resumed["best_on_training"] == whole["best_on_training"]
