@@ -34,19 +34,20 @@ count = 2
 seed = 3
 [validation]
 count = 3
-seed = 1003
+seed = 1005  # three people who come near the arm: the settings' tracking differs there (tune refuses a tie)
 [search]
 method = "sobol"
 population = 4
 generations = 2
 """
+VALIDATION = PROBLEM[PROBLEM.index("[validation]"):PROBLEM.index("[search]")]
 
 
 def _problem(tmp_path, zeta=(0.02, 0.6), delta=(0.01, 0.3), drop_validation=False):
     text = PROBLEM.format(base=ROOT / "configs" / "exp5.toml", zeta_min=zeta[0], zeta_max=zeta[1],
                           delta_min=delta[0], delta_max=delta[1])
     if drop_validation:
-        text = text.replace("[validation]\ncount = 3\nseed = 1003\n", "")
+        text = text.replace(VALIDATION, "")
     path = tmp_path / f"p-{zeta[0]}-{drop_validation}.toml"
     path.write_text(text)
     return path
@@ -90,15 +91,15 @@ def test_tune_through_the_cli(tmp_path, capsys):
 
     # an existing folder needs --force; a run without a feasible candidate replaces it and exports nothing
     assert cli.main(["tune", str(_problem(tmp_path)), "--out", str(out)]) == 2
-    assert "results folder exists; pass --force" in capsys.readouterr().err
+    assert "results folder exists; pass --resume to complete it or --force" in capsys.readouterr().err
     none = _problem(tmp_path, zeta=(0.02, 0.05), delta=(0.06, 0.1))  # every candidate has ζ_s < δ_s
     assert cli.main(["tune", str(none), "--out", str(out), "--force"]) == 1
-    assert "no feasible candidate among 8: nothing exported" in capsys.readouterr().err
+    assert capsys.readouterr().out.startswith("erg-jax tune: not exported: no feasible candidate among 8 ")
     assert not (out / "tuned.toml").exists(), "the previous run's tuned.toml must not survive --force"
     best = json.loads((out / "best.json").read_text())
     assert best["exported"] is None and best["best_on_training"] is None and best["feasible"] == 0
-    assert sorted(p.name for p in out.iterdir()) == ["best.json", "candidates.parquet", "manifest.json",
-                                                      "pareto.csv", "pareto.png"]
+    assert sorted(p.name for p in out.iterdir()) == ["best.json", "candidates.parquet", "chunks", "manifest.json",
+                                                      "pareto.csv", "pareto.png", "rounds.csv", "rounds.json"]
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".out")], "no temporary folder is left"
 
 

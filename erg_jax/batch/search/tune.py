@@ -34,6 +34,7 @@ A tuning problem (TOML)::
     max_seconds = 0                            # stop after the generation that passes it (0: no limit)
     seed = 0
     start = { "erg.kappa_s" = 200.0 }          # CMA-ES's first mean (absent: the base config's values)
+    sigma0 = 0.25                              # CMA-ES's initial step, unit-cube units
     refine_steps = 0                           # Adam steps (optax) on the gradient afterwards
     refine_lr = 0.02                           # in unit-cube units
     racing = false                             # race each generation (erg_jax.batch.search.racing)
@@ -300,8 +301,8 @@ def run(pb: Problem, out, *, force: bool = False, resume: bool = False, quiet: b
                 if pb.method != "sobol":
                     search.tell(x, ranking.rank(np.array([r["objective"] for r in g_rows]),
                                                 np.array([r["constraint_excess"] for r in g_rows])))
-                more = g < G - 1 or rnd < pb.rounds - 1
-                if more and pb.max_seconds and time.perf_counter() - t_call > pb.max_seconds:
+                more = g < G - 1 or rnd < pb.rounds - 1  # the limit counts the generations this call evaluated
+                if more and chunk not in kept and pb.max_seconds and time.perf_counter() - t_call > pb.max_seconds:
                     stopped = (rnd, g)
                     break
             best, chosen_round = best_of(rnd_rows), rnd

@@ -72,12 +72,13 @@ count = 2
 seed = 3
 [validation]
 count = 3
-seed = 1003
+seed = 1005  # three people who come near the arm: the settings' tracking differs there (tune refuses a tie)
 [search]
 method = "{method}"
 population = 4
 generations = 2
 """
+VALIDATION = PROBLEM[PROBLEM.index("[validation]"):PROBLEM.index("[search]")]
 
 
 @pytest.mark.parametrize("method", ["cmaes"])  # sobol: tests/app/test_cli_batch.py, through the CLI
@@ -134,14 +135,14 @@ def test_bad_problems_are_named(tmp_path):
     with pytest.raises(ErgJaxError, match="search.method = 'annealing': must be 'cmaes' or 'sobol'"):
         tune.load(path)
     text = PROBLEM.format(base=ROOT / "configs" / "exp5.toml", method="cmaes")
-    path.write_text(text.replace("[validation]\ncount = 3\nseed = 1003\n", ""))
+    path.write_text(text.replace(VALIDATION, ""))
     with pytest.raises(ErgJaxError, match="validation = None: missing: give \\[validation\\].*validation = 'train'"):
         tune.load(path)
-    path.write_text(text.replace("[validation]\ncount = 3\nseed = 1003\n", "").replace(
+    path.write_text(text.replace(VALIDATION, "").replace(
         "[free]", 'validation = "train"\n[free]'))
     pb = tune.load(path)
     assert pb.validation == "train" and pb.validation_people == pb.train
-    path.write_text(text.replace("[validation]\ncount = 3\nseed = 1003\n", "").replace(
+    path.write_text(text.replace(VALIDATION, "").replace(
         "[free]", 'validation = "unseen"\n[free]'))
     with pytest.raises(ErgJaxError, match="validation = 'unseen': must be a table of sampled people"):
         tune.load(path)
@@ -310,7 +311,7 @@ def test_tuning_with_mismatch_validates_on_draws_it_never_saw(tmp_path, monkeypa
     path = tmp_path / "p.toml"
     path.write_text(text)
     pb = tune.load(path)
-    train, val = mismatch.draw(pb.mismatch, 2, 3, 0.01), mismatch.draw(pb.mismatch, 3, 1003, 0.01)
+    train, val = mismatch.draw(pb.mismatch, 2, 3, 0.01), mismatch.draw(pb.mismatch, 3, 1005, 0.01)
     assert not np.allclose(train["payload_mass"], val["payload_mass"][:2])
     seen = []
     real = evaluate.evaluate
@@ -326,11 +327,11 @@ def test_tuning_with_mismatch_validates_on_draws_it_never_saw(tmp_path, monkeypa
         assert list(got) == list(want)
         for k in want:
             np.testing.assert_array_equal(got[k], want[k], err_msg=k)
-    record = {"spec": pb.mismatch, "train_stream": 3, "validation_stream": 1003}
+    record = {"spec": pb.mismatch, "train_stream": 3, "validation_stream": 1005}
     assert json.loads(json.dumps(res["mismatch"])) == json.loads(json.dumps(record))
     assert json.loads((tmp_path / "out" / "best.json").read_text())["mismatch"] == json.loads(json.dumps(record))
     assert json.loads((tmp_path / "out" / "manifest.json").read_text())["mismatch"] == json.loads(json.dumps(record))
-    assert res["validation"]["mismatch"] == {"stream": 1003, "drawn": list(val), "scenarios": 3}
+    assert res["validation"]["mismatch"] == {"stream": 1005, "drawn": list(val), "scenarios": 3}
 
     def cut(ex, params, tracks, keys, **kw):  # revalidate: capture its evaluation, compile nothing
         seen.append(kw.get("mismatch"))
@@ -374,7 +375,7 @@ count = 8
 seed = 3
 [validation]
 count = 8  # the tuned and the base setting on 8 people: 16 pairs, the race rounds' chunk (one compiled program)
-seed = 1003
+seed = 1005
 [search]
 method = "cmaes"
 population = 4
