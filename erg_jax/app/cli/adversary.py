@@ -24,9 +24,9 @@ def add_parser(sub) -> None:
     options.add_set(fz)
     fz.add_argument("--tuned", metavar="FILE", help="control with this tuned.toml's setting (before any --set)")
     fz.add_argument("--n", type=int, default=256, help="rollouts (worlds or people) in all (default 256)")
-    fz.add_argument("--method", choices=["random", "cmaes"], default="random",
+    fz.add_argument("--method", choices=["random", "cmaes", "ce"], default="random",
                     help="random: world i from (seed, i); cmaes: an adversary minimising the guarded plant margin "
-                         "(or the harm's score)")
+                         "(with --people: the harm's score); ce: the cross-entropy method, with --people only")
     fz.add_argument("--seed", type=int, default=0, help="seed of the drawn worlds or of the search (default 0)")
     fz.add_argument("--ranges", metavar="FILE", help="TOML file narrowing the ranges worlds are drawn in "
                                                     "(erg_jax.batch.adversary.worlds.RANGES; e.g. "
@@ -42,9 +42,9 @@ def add_parser(sub) -> None:
     fz.add_argument("--people", action="store_true",
                     help="search people and model error (the person's 13 coordinates and the [mismatch] draws) "
                          "instead of static worlds, on the config's own scene, for --event")
-    fz.add_argument("--event", choices=list(EVENTS), default="robot_moving_contact",
+    fz.add_argument("--event", choices=list(EVENTS), default="robot_moving_first_contact",
                     help=f"with --people: the harm searched for (its score is minimised): {_EVENT_HELP}; default "
-                         "robot_moving_contact")
+                         "robot_moving_first_contact, the safety case's count")
     fz.add_argument("--mismatch", choices=["realistic", "none"], default=None,
                     help="the model error drawn with each person or world (the REALISTIC preset, or none; default: "
                          "realistic with --people, none for static worlds, where it needs --robot true)")
@@ -62,8 +62,10 @@ def add_parser(sub) -> None:
                                    "scripted person replaced by sampled people)")
     options.add_set(es)
     es.add_argument("--tuned", metavar="FILE", help="control with this tuned.toml's setting (before any --set)")
-    es.add_argument("--event", required=True, choices=list(EVENTS),
-                    help=f"the harm whose probability is estimated: {_EVENT_HELP}")
+    es.add_argument("--event", default="robot_moving_first_contact", choices=list(EVENTS),
+                    help=f"the harm whose probability is estimated: {_EVENT_HELP}; default "
+                         "robot_moving_first_contact, the safety case's count (a plain run reports every harm "
+                         "beside it)")
     es.add_argument("--method", choices=["ce", "mc"], default="ce",
                     help="ce: adaptive importance sampling by the cross-entropy method (unbiased, with its effective "
                          "sample size); mc: plain Monte Carlo (exact Clopper-Pearson interval)")

@@ -27,8 +27,8 @@ def add_parser(sub) -> None:
     options.add_out(tu, "results/tune/<name>")
     group = tu.add_mutually_exclusive_group()
     group.add_argument("--resume", action="store_true",
-                       help="complete an interrupted run from its checkpoint (<out>.partial/): the finished "
-                            "generations are not evaluated again")
+                       help="complete an interrupted run from its results folder: the finished generations "
+                            "and adversaries (its chunks/) are not evaluated again")
     group.add_argument("--force", action="store_true",
                        help="start again: replace the results folder (and an interrupted run's checkpoint)")
     tu.add_argument("--backend", choices=["auto", "jax", "mjx"], default=None,
@@ -76,10 +76,10 @@ def cmd_tune(args) -> int:
             res = tune.run(pb, out, force=args.force, resume=args.resume, backend=args.backend)
         except KeyboardInterrupt:
             return 130
-    if res.get("exported", "tuned.toml") is None:
-        print(f"erg-jax tune: no feasible candidate among {res['evaluated']}: nothing exported "
-              f"(every candidate is in {out / 'candidates.parquet'})", file=sys.stderr)
-        return 1
+    refused = res.get("exported", "tuned.toml") is None
+    if refused:  # said first: no setting is handed over
+        print(f"{res.get('refused', 'erg-jax tune: nothing exported')} (every candidate is in "
+              f"{out / 'candidates.parquet'}, the validation in {out / 'best.json'})", file=sys.stderr)
     val = res.get("validation")
     if val:
         where = "training motions (validation = 'train')" if pb.validation == tune.TRAIN else "validation motions"
@@ -100,7 +100,9 @@ def cmd_tune(args) -> int:
                   f"{'feasible' if b['feasible'] else 'infeasible'} here)")
         elif val["improvement"] is not None:
             print(f"improvement of the objective over the base setting: {100 * val['improvement']:.1f} %")
-        print(f"wrote {out / 'tuned.toml'}")
+    if refused:
+        return 1
+    print(f"wrote {out / 'tuned.toml'}")
     return 0
 
 
