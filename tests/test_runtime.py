@@ -6,6 +6,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 from erg_jax import runtime
 
 from paths import REPO as ROOT
@@ -25,6 +27,7 @@ def test_the_cache_folder_is_chosen_in_one_order():
     assert runtime.cache_folder({"ERG_JAX_CACHE": "/e"}, no_cache=True) is None
 
 
+@pytest.mark.subprocess
 def test_the_command_line_turns_it_on_in_the_users_folder_and_off_with_no_cache(tmp_path):
     """In a fresh process as `erg-jax` starts it: the cache in $XDG_CACHE_HOME/erg_jax/jax, for
     JAX (already imported, as by a program that calls cli.main) and for child processes (the
