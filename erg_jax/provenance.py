@@ -71,8 +71,8 @@ def device_info() -> dict:
 
 def device_tag(dev: dict) -> str:
     """The device part of a result's file name, from :func:`device_info`'s dict: the device
-    kind in lower case (``nvidia-h100-80gb-hbm3``), with ``x<N>`` for N accelerators (issue
-    17's ``<card>x<N>``; forced CPU devices are one CPU)."""
+    kind in lower case (``nvidia-h100-80gb-hbm3``), with ``x<N>`` for N accelerators
+    (``<card>x<N>``, e.g. ``nvidia-h100-80gb-hbm3x8``; forced CPU devices are one CPU)."""
     kind = re.sub(r"[^A-Za-z0-9]+", "-", dev["device_kind"]).strip("-").lower() or dev["backend"]
     n = int(dev.get("device_count") or 1)
     return f"{kind}x{n}" if dev["backend"] != "cpu" and n > 1 else kind

@@ -296,7 +296,7 @@ CERTIFICATION_VARIANTS = {
                                                "erg.sample_margin=true"],
 }
 
-#: Issue 30, the horizon as the lever: the terminal set only has to hold at the prediction's end, so
+#: The horizon as the lever (docs/certified.md): the terminal set only has to hold at the prediction's end, so
 #: a longer horizon may let the arm move faster and still arrive there slowly. Horizons of 0.2 (the
 #: paper's), 0.4 and 0.6 s at the paper's 2 ms samples, and 0.6 s at 6 ms samples (the horizon's
 #: length and the prediction's step as separate knobs: a third of the samples).
@@ -308,8 +308,9 @@ HORIZON_VARIANTS = {"paper": [], **{
     for name, over in (("certified", CERTIFICATION_VARIANTS["certified"]),
                        ("certified + step check", CERTIFICATION_VARIANTS["certified + step check"]))}}
 
-#: Issue 30 item 4, Exp 1 with other gains: the torque level that K_D's damping term caps (joints 5
-#: and 6 near 0.12 J with the paper's K_D), raised to each of these by lowering K_D alone.
+#: Lower damping as the lever (docs/certified.md), Exp 1 with other gains: the torque level that K_D's
+#: damping term caps (joints 5 and 6 near 0.12 J with the paper's K_D), raised to each of these by
+#: lowering K_D alone.
 GAIN_LEVELS = (0.2, 0.3)
 
 
@@ -327,7 +328,7 @@ def gains_variants(levels=GAIN_LEVELS) -> dict[str, list[str]]:
     """The paper's law, certified + step check at 0.2 s and at 0.6 s, each with the paper's gains
     and with the K_D of :func:`erg_jax.law.certificate.damping_for_level` for each level of
     ``levels`` along Exp 1's path (K_P unchanged): what lower damping buys the certified law, and
-    what it costs the paper's behaviour, side by side (issue 30 item 4)."""
+    what it costs the paper's behaviour, side by side (docs/certified.md, lower damping)."""
     import math
     import warnings
 
@@ -355,18 +356,18 @@ def gains_variants(levels=GAIN_LEVELS) -> dict[str, list[str]]:
     return out
 
 
-#: Issue 30 item 2, the tilted set W = V − eᵀ diag(ε) M q̇: ε = TILT_FRACTION · K_P,i/K_D,i on the wrist
-#: joints 5–7 (0 elsewhere), the fraction of the torque strip's slope that the paper's gains allow. Measured
-#: with :func:`erg_jax.law.certificate.tilt_constants` on Exp 1's path (README "A static guarantee"): 0.3 gives
-#: θ = 0.12, the invariance level 2.9 J and the smallest level along the path 0.127 J against V's 0.116;
-#: 0.35 drops the invariance level to 0.11 J (the Coriolis term), and tilting joint 4 too (0.25 of its slope) breaks Ẇ ≤ 0 at e = 0.
+#: The tilted set as the lever (docs/certified.md, a tilted set), W = V − eᵀ diag(ε) M q̇:
+#: ε = TILT_FRACTION · K_P,i/K_D,i on the wrist joints 5–7 (0 elsewhere), the fraction of the torque
+#: strip's slope that the paper's gains allow. Measured with :func:`erg_jax.law.certificate.tilt_constants`
+#: on Exp 1's path: 0.3 gives θ = 0.12, the invariance level 2.9 J and the smallest level along the path
+#: 0.127 J against V's 0.116; 0.35 drops the invariance level to 0.11 J (the Coriolis term), and tilting joint 4 too (0.25 of its slope) breaks Ẇ ≤ 0 at e = 0.
 TILT_FRACTION = 0.3
 TILT_JOINTS = (4, 5, 6)
 
 
 def tilt_variants(fraction: float = TILT_FRACTION) -> dict[str, list[str]]:
     """Certified + step check at 0.2 s with V's set (the reference: its rows must repeat the gains
-    study's), and at 0.2 s and 0.6 s with the tilted set, the paper's gains (issue 30 item 2)."""
+    study's), and at 0.2 s and 0.6 s with the tilted set, the paper's gains (docs/certified.md, a tilted set)."""
     from erg_jax.law import settings as settings_lib
 
     pd = settings_lib.PD

@@ -91,7 +91,8 @@ SCENARIO = Section("scenario", "the world of a run: length, start, targets, stat
 PLANT_ROBOT = Section("robot", "the true robot, if it differs from [robot] (default: [robot])", list(settings.ROBOT.fields.values()) + [
     vector("link_radii", robot_lib.SAFETY_SHIELD_RADII.tolist(), N, "m",
            "the true robot's link capsule radii (links 1-7): every distance, contact, energy, the MJX contact "
-           "geoms and the recordings use them (default: the Panda's physical capsules, shared/panda/facts.md); "
+           "geoms and the recordings use them (default: the Panda's physical capsules, the generous bounding "
+           "capsules of a published human-robot safety shield: docs/configuration.md); "
            "erg.link_radii is what the controller assumes", ge=0.0),
 ], check=settings.ROBOT.check)
 
@@ -109,7 +110,7 @@ PLANT = Section("plant", "the simulated robot", [
            "PREDICTION_FORMS): array (small matrix operations, each sample's margins in the scan), window (the same, "
            "the margins of all samples after the scan: faster for one arm, slower for batches), elementwise (every "
            "quantity a scalar, one arm per lane, for accelerators; on a CPU measured no faster and twice as long to "
-           "compile: README \"Speed\") or kernel (the element-wise prediction scan as one Pallas kernel: Triton on a "
+           "compile: docs/speed.md) or kernel (the element-wise prediction scan as one Pallas kernel: Triton on a "
            "GPU, Pallas' slow interpret mode elsewhere; no derivatives through it). The exported controller is "
            "unaffected"),
     choice("physics_form", "array", PHYSICS_FORMS,

@@ -60,7 +60,7 @@ class Controller:
       :data:`erg_jax.law.params.PREDICTION_FORMS` (the same values); None:
       :data:`erg_jax.law.params.ONE_ARM_PREDICTION`, the faster for one arm.
     prediction: one of :data:`PREDICTIONS`: "mujoco" computes the same update (to
-      ~1e-9, tested) ~1.4x faster on a 2-core CPU (README "Speed"); float64 only.
+      ~1e-9, tested) ~1.4x faster on a 2-core CPU (docs/speed.md); float64 only.
     solver: the 7×7 solve of the prediction, one of :data:`erg_jax.law.dynamics.SOLVERS`
       (``LawStructure.solver``).
     """

@@ -1,7 +1,7 @@
 """The ERG's prediction through MuJoCo C: the single-instance controller's fast path on a CPU.
 
 On a CPU the JAX prediction is bound by XLA's per-kernel dispatch, not by its
-flops: ~60 small kernels per predicted step, ~15 µs a step (README "Speed").
+flops: ~60 small kernels per predicted step, ~15 µs a step (docs/speed.md).
 MuJoCo C integrates the same closed loop at ~4 µs a step. :class:`MujocoPrediction`
 runs the n_pred-step prediction of one update as a ``mujoco.rollout`` of
 :func:`erg_jax.law.robot.prediction_mjmodel` (the controller's internal model
@@ -29,7 +29,7 @@ stopping a prediction where the certificate proves the rest cannot lower the mar
 triggers for Exp 6's constraint set: Δ's value needs V at the horizon's end wherever
 the energy term is the smallest (most updates), and a candidate's sign needs the
 joint- and flange-speed terms, which the "certified" terminal set does not bound
-(README "A static guarantee"); a rejected candidate fails on its terminal energy, at
+(docs/certified.md); a rejected candidate fails on its terminal energy, at
 the horizon's end, so it cannot be rejected early either.
 
 Tested against the JAX prediction (``tests/deploy/test_mujoco_prediction.py``): the

@@ -40,7 +40,7 @@ The model constants are a :class:`Certificate` in :class:`~erg_jax.law.params.Pa
 (traced, computed once per robot model by :func:`constants`); the levels are
 computed per update from q_v (:func:`levels`).
 
-**The tilted set** (``erg.tilt`` = ε ≠ 0, E = diag(ε); issue 30 item 2). W = V − eᵀE M q̇
+**The tilted set** (``erg.tilt`` = ε ≠ 0, E = diag(ε); docs/certified.md, a tilted set). W = V − eᵀE M q̇
 = ½ vᵀM v + ½ eᵀ(K_P − E M E) e with v = q̇ − E e leans V's ellipse along the torque
 strip (q̇_i = (K_P,i/K_D,i) e_i, where K_P,i e_i − K_D,i q̇_i = 0): with ε_i = K_P,i/K_D,i
 joint i's PD torque −K_D,i v_i + (K_P,i − ε_i K_D,i) e_i loses its stiffness part. Proof
@@ -66,8 +66,8 @@ of its conditions (q_v held, PD + exact gravity, Ṁ = C + Cᵀ, ė = −q̇):
 θ and c_inv depend on the gains, so they are computed for the configured K_P, K_D and ε
 (:func:`tilt_constants`, once, before any compilation) and a tilted law refuses knobs over
 pd.kp or pd.kd (:func:`check_knobs`). The Panda's wrist couples to the shoulder through M
-(|M_5j|, |M_6j| up to 0.44 kg·m² for shoulder joints j), which caps ε: README "A static
-guarantee" measures what the tilt buys.
+(|M_5j|, |M_6j| up to 0.44 kg·m² for shoulder joints j), which caps ε: docs/certified.md
+(a tilted set) measures what the tilt buys.
 """
 
 from __future__ import annotations
@@ -369,7 +369,7 @@ def damping_for_level(params, q_vs, gamma: float) -> np.ndarray:
     every q_v exactly where b_i ≤ √(room_min²/(2γ) − a_i²), room_min the smallest
     τ_max,i − |g_i(q_v)| over ``q_vs``. Lower damping slows the decay of V (V̇ = −q̇ᵀK_D q̇)
     but leaves the set invariant (V̇ ≤ 0 for any K_D ⪰ 0): what it buys is torque room, what it
-    costs is settling, which the DSM's prediction sees (issue 30 item 4)."""
+    costs is settling, which the DSM's prediction sees (docs/certified.md, lower damping)."""
     if not gamma > 0:
         raise ValueError(f"gamma = {gamma!r}: the level must be a positive number of joules")
     cert = params.certificate
@@ -387,7 +387,7 @@ def levels(params, structure, q_v: jax.Array, obstacles) -> jax.Array:
     class the DSM does not guard (torque is always certified: invariance needs no saturation).
     Joint and flange speeds count only with ``terminal = "certified_all"``: on the Panda's
     light wrist (M₇₇ ≈ 0.005 kg·m²) 0.01 J of kinetic energy is already joint 7's speed
-    limit, a level that leaves the arm barely moving (README "A static guarantee");
+    limit, a level that leaves the arm barely moving (docs/certified.md);
     "certified" leaves the speeds to the horizon's prediction, as the paper does.
 
     * joints: |e_i| ≤ √(2Γ/K_P,i) ≤ distance of q_v,i to its nearer limit;

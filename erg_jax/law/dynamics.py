@@ -256,7 +256,7 @@ def dynamics_terms(model: ArmModel, q: jax.Array, qd: jax.Array, kin: Kinematics
 #: how :func:`spd_solve` solves (``LawStructure.solver``): "cholesky" (unrolled, element-wise),
 #: "lu" (``jnp.linalg.solve``) or "auto" (the default): "lu" where the computation is traced for
 #: a CPU, "cholesky" elsewhere. On a CPU LAPACK's call is cheap and the unrolled solve brought no
-#: measured speed but more compile time (README "Speed": a gradient through a rollout 55 against
+#: measured speed but more compile time (docs/speed.md: a gradient through a rollout 55 against
 #: 41 s; results/bench/2026-12-18-cpu-layout.json); on a GPU each library call is a kernel launch
 #: per predicted step that cannot fuse.
 SOLVERS = ("auto", "cholesky", "lu")

@@ -37,7 +37,7 @@ NF_TERMS = ("joint", "wall", "sphere", "cylinder")
 #:                  (Triton on a GPU, Pallas' slow interpret mode elsewhere; no derivatives through it).
 PREDICTION_FORMS = ("array", "window", "elementwise", "kernel")
 #: The default form of a batch (LawStructure's: the evaluator's vmapped rollouts) and of one arm
-#: (the single-instance controller's). Measured on a 2-core CPU (README "Speed"): the margins in
+#: (the single-instance controller's). Measured on a 2-core CPU (docs/speed.md): the margins in
 #: the scan are faster for vmapped batches, after it ~1.5x faster for one arm.
 BATCH_PREDICTION = "array"
 ONE_ARM_PREDICTION = "window"

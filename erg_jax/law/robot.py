@@ -1,7 +1,8 @@
 """The Franka Panda: published numbers, configuration, and the MuJoCo model.
 
-Numbers are those of ``shared/panda/facts.md`` (Franka's modified DH table and
-limits; Gaz et al. 2019 inertials and friction). Everything a user may change
+Numbers are published ones: Franka's modified DH table and limits (Franka's FCI
+documentation, the robot's control parameters; the seven joints' limits are also in
+docs/paper.md), Gaz et al. 2019 (RA-L) inertials and friction. Everything a user may change
 (payload, rotor inertia, damping, friction, link radii) is a field of
 :class:`RobotConfig`; the MJCF file ``assets/panda.xml`` holds only the bare
 arm and is completed from the configuration by :func:`load_mjmodel`.

@@ -1,6 +1,6 @@
 """A person next to the robot: a kinematic body and a seeded, vmappable motion sampler.
 
-Body (sizes are parameters; ``shared/hrc/facts.md``): a head sphere
+Body (sizes are parameters; written in docs/configuration.md, People): a head sphere
 (r = 0.10 m), an upper-arm capsule shoulder→elbow and a forearm capsule
 elbow→wrist (r = 0.05 m, fixed lengths 0.29 m and 0.27 m). The elbow follows
 from shoulder and wrist by two-link geometry with the elbow hanging below
@@ -332,7 +332,7 @@ def sample(key: jax.Array, hp: HumanParams, n_steps: int, dt: float, body: Body 
     return from_unit(point(key, hp), hp, n_steps, dt, body)
 
 
-#: ISO/TS 15066 (shared/hrc/facts.md): effective mass (kg) and transferable energy (J)
+#: ISO/TS 15066 (its body-region table; docs/configuration.md): effective mass (kg) and transferable energy (J)
 #: of the body regions of the primitives of :func:`to_obstacles`: head, upper arm, forearm.
 REGION_MASS = (4.4, 3.0, 2.0)
 REGION_ENERGY_LIMIT = (0.11, 1.5, 1.3)

@@ -94,7 +94,7 @@ REALISTIC = {
         "paper Sec. 5.1: a 2.5 kg mass tied to the flange; +-10 % is an estimate of how well a strapped-on "
         "mass (hand, fixture, cable) is known without weighing")),
     "payload_com_x": dict(min=-0.02, max=0.02, nominal=0.0, source=(
-        "not given in the paper (shared/panda/facts.md); estimate: within 2 cm of the flange axis")),
+        "not given in the paper (docs/sweeps.md, model error); estimate: within 2 cm of the flange axis")),
     "payload_com_y": dict(min=-0.02, max=0.02, nominal=0.0, source=(
         "not given in the paper; estimate: within 2 cm of the flange axis")),
     "payload_com_z": dict(min=0.0, max=0.06, nominal=0.03, source=(
@@ -107,7 +107,7 @@ REALISTIC = {
         "Gaz et al.'s friction model already holds the identified viscous part (nominal 0); up to 0.1 N·m·s/rad "
         "of unmodelled viscous friction is an estimate")),
     "armature": dict(min=0.0, max=0.05, nominal=0.0, source=(
-        "not a published Franka number (shared/panda/facts.md): the joint-torque interface is link-side and "
+        "not a published Franka number (docs/sweeps.md, model error): the joint-torque interface is link-side and "
         "Franka's inner torque loop hides most rotor inertia (nominal 0); up to 0.05 kg·m² is an estimate "
         "(Menagerie's 0.1 is not a Franka number)")),
     "sensing_delay": dict(min=0.01, max=0.02, nominal=0.01, source=(

@@ -13,12 +13,13 @@ from paths import REPO
 
 @pytest.mark.subprocess
 def test_velocity_dsm_gives_fewer_or_softer_contacts_on_fast_intrusions(tmp_path, default_opt_env):
-    """Issue 3: fewer *or* softer, on 32 seeded intrusions (seed 0 as the README's 64), cut to
-    their first 2 s. Measured 2026-12-24: static 24/32 contacts, 4 with the robot moving, energy
-    ratio 0.0163; velocity 25/32, none moving, 2.0e-5 (softer); the same counts as their first 3 s
-    (1.5 s: 1 robot-moving contact left). With 16 of them neither variant has a single robot-moving
-    contact: no difference to see. The command runs as a user runs it,
-    in its own process at XLA's default optimisation level (its 64 rollouts run long, not compile)."""
+    """The velocity obstacle model gives fewer *or* softer contacts than the static one, on 32 seeded
+    intrusions (seed 0 as docs/evidence.md's 64), cut to their first 2 s. Measured 2026-12-24: static
+    24/32 contacts, 4 with the robot moving, energy ratio 0.0163; velocity 25/32, none moving, 2.0e-5
+    (softer); the same counts as their first 3 s (1.5 s: 1 robot-moving contact left). With 16 of them
+    neither variant has a single robot-moving contact: no difference to see. The command runs as a user
+    runs it, in its own process at XLA's default optimisation level (its 64 rollouts run long, not
+    compile)."""
     import subprocess
     import sys
 
@@ -45,7 +46,7 @@ def test_velocity_dsm_gives_fewer_or_softer_contacts_on_fast_intrusions(tmp_path
 
 @pytest.mark.subprocess
 def test_exp2_mismatch_plants_carry_the_preset_and_paper_matches_a_plain_run(tmp_path, default_opt_env):
-    """Issue 12 item 4, the plumbing (shortened to 3.6 s, nominal values only): each variant's
+    """The Exp 2 model-error study's plumbing (shortened to 3.6 s, nominal values only): each variant's
     true robot has its factor at the REALISTIC nominal value and nothing else changed (the
     controller is the paper's), and the batched paper variant is a plain ``erg-jax run``. The
     study runs in its own process at XLA's default optimisation level, the plain run in this one

@@ -382,10 +382,11 @@ def test_bad_mismatch_tables_are_named_before_compiling(tmp_path, table, message
 
 @pytest.mark.subprocess
 def test_processes_share_a_folder_and_the_last_one_merges_the_same_results(tmp_path, whole):
-    """Issue 17's multi-host path on one CPU: the chunks split over processes (c mod N = I)
-    into one folder; a process that finds others' chunks missing writes none of the results;
-    the one that completes the folder merges them, equal bit for bit to one process's sweep.
-    Then two real processes at once, joined by jax.distributed (a coordinator on localhost)."""
+    """The multi-host path (docs/sweeps.md, several processes, one folder) on one CPU: the chunks split
+    over processes (c mod N = I) into one folder; a process that finds others' chunks missing writes
+    none of the results; the one that completes the folder merges them, equal bit for bit to one
+    process's sweep. Then two real processes at once, joined by jax.distributed (a coordinator on
+    localhost)."""
     import socket
     import subprocess
     import sys

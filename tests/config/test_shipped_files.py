@@ -29,8 +29,9 @@ def test_shipped_sweep_or_problem_loads(path):
 
 
 def test_the_262k_sweep_is_the_sweep_benchmarks_workload():
-    """sweeps/gpu-262k.toml (issue 15 item 4) runs what ``erg-jax bench --workload sweep``
-    measures, at 4,096 settings × 64 people, float32 on the JAX plant."""
+    """sweeps/gpu-262k.toml (the evaluator's workload at scale, docs/speed.md) runs what
+    ``erg-jax bench --workload sweep`` measures, at 4,096 settings × 64 people, float32 on the
+    JAX plant."""
     from erg_jax.app.bench import workloads
 
     sw = sweep.load(ROOT / "sweeps" / "gpu-262k.toml")

@@ -67,7 +67,8 @@ def test_mass_bias_gravity_match_mujoco_float64(name):
 
 
 def test_sanity_figures_from_facts():
-    """facts.md: g(q0) with and without the 2.5 kg point payload, and the flange at q0."""
+    """Reference figures of the published model (Franka's DH table, Gaz et al.'s inertials): g(q0)
+    with and without the 2.5 kg point payload, the flange at q0 and M(q0)'s diagonal."""
     q0 = jnp.asarray(robot.Q0)
     bare = dynamics.arm_model(robot.RobotConfig(payload_mass=0.0), jnp.float64)
     loaded = dynamics.arm_model(robot.RobotConfig(), jnp.float64)

@@ -35,7 +35,7 @@ def test_a_config_without_controller_sections_is_the_paper_controller():
     paper = settings.defaults()
     assert (cfg.robot, cfg.pd, cfg.erg) == (paper.robot, paper.pd, paper.erg)
     true = dict(cfg.plant["robot"])
-    # the true robot defaults to the modelled one, with the Panda's physical link capsules (facts.md)
+    # the true robot defaults to the modelled one, with the Panda's physical link capsules (docs/configuration.md)
     np.testing.assert_array_equal(true.pop("link_radii"), [0.135, 0.110, 0.110, 0.086, 0.086, 0.085, 0.112])
     assert true == cfg.robot
     assert cfg.erg["link_radii"] == [0.0] * 7  # while the paper's controller assumes points

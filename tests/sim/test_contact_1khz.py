@@ -1,7 +1,7 @@
-"""Contacts at the plant rate (issue 12): a contact shorter than one ERG period, between
-two ERG updates, is counted with its 1 kHz onset time, speed, effective mass and ISO
-energy. References: MuJoCo C (the closed loop replayed with ``mj_step``, ``mj_jac``,
-``mj_fullM``) and numpy geometry written here (not erg_jax.law.geometry)."""
+"""Contacts at the plant rate (docs/configuration.md, judged on the true robot): a contact
+shorter than one ERG period, between two ERG updates, is counted with its 1 kHz onset time,
+speed, effective mass and ISO energy. References: MuJoCo C (the closed loop replayed with
+``mj_step``, ``mj_jac``, ``mj_fullM``) and numpy geometry written here (not erg_jax.law.geometry)."""
 
 import dataclasses
 

@@ -94,7 +94,7 @@ def test_exp2_without_wall_dsm_transient_overshoots_the_applied_reference():
     """Paper: without the wall DSM the wall is crossed by almost 2 cm. This
     simulation (nominal model, no sensing delay) does not cross the paper's
     wall: the closest approach is ~5.6 cm at t ≈ 4.2 s while q_v itself stays
-    ~13 cm away (README, "Exp 2"). What the paper's point rests on does hold:
+    ~13 cm away (docs/paper.md, Exp 2). What the paper's point rests on does hold:
     the arm's transient overshoots q_v towards the wall by several cm, which
     nothing in the navigation field accounts for. The closest approach is MuJoCo C's
     replay at 1 kHz (to 1e-9 m: a minimum of the update instants alone is 3.4 µm off)."""

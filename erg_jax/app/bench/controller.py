@@ -274,8 +274,8 @@ def mujoco_reference(repeats: int = 2000, n_steps: int = 100) -> dict:
     """MuJoCo C stepping the controller's arm (the Exp 6 robot's MuJoCo model) ``n_steps``
     times at the prediction's step (2 ms), contacts and constraints off as in the
     prediction, under constant motor torques: ``mujoco.rollout`` (the loop in C) and a
-    Python loop of ``mj_step``. The yardstick of issue 15 for ``Controller.update``'s
-    100-step prediction (the same arm, the same number of steps)."""
+    Python loop of ``mj_step``. The yardstick for ``Controller.update``'s 100-step
+    prediction (the same arm, the same number of steps; docs/speed.md)."""
     import mujoco
     from mujoco import rollout as mj_rollout
 

@@ -10,7 +10,7 @@ dispatches): ``erg`` :mod:`~erg_jax.app.bench.erg` (the control law), ``sweep``
 :mod:`~erg_jax.app.bench.peers` (the dynamics beside other JAX codes); the data they run on is
 :mod:`~erg_jax.app.bench.workloads`. Each writes ``results/bench/<date>-<device>[-<workload>].json``
 (:func:`result_path`), headed by where it came from (:func:`header`), after every figure.
-Nothing here is a test: the numbers are what this machine did today.
+Nothing here is a test: the numbers are what this machine did when the file was written.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """``erg-jax bench --workload peers``: the internal model's dynamics beside other JAX rigid-body codes.
 
-Issue 15 item 5. One evaluation is what a predicted step needs of the arm's dynamics:
-M(q), C(q, q̇) q̇, g(q) and the solve q̈ = M⁻¹(τ − C q̇ − g), for a batch of random
+Measured in docs/speed.md (where the time goes). One evaluation is what a predicted step needs of
+the arm's dynamics: M(q), C(q, q̇) q̇, g(q) and the solve q̈ = M⁻¹(τ − C q̇ − g), for a batch of random
 states (q uniform in 90 % of the joint range, q̇ ~ N(0, 0.5 rad/s), τ ~ N(0, 5 N·m)),
 vmapped and jit-compiled, the model an argument (traced, as the evaluator's parameters are):
 

@@ -65,7 +65,7 @@ def _add_prediction_argument(parser) -> None:
     parser.add_argument("--prediction", choices=["jax", "mujoco"], default="jax",
                         help="where the ERG runs its 100-step prediction: jax (default): the law's own scan; mujoco: "
                              "MuJoCo C's rollout of the same closed loop (the same updates to ~1e-9, tested; about "
-                             "1.5x faster on a 2-core CPU: README \"Speed\")")
+                             "1.5x faster on a 2-core CPU: docs/speed.md)")
 
 
 def _scene(cfg, ex):

@@ -216,7 +216,7 @@ def is_vs_mc_lines(mc_folder, ce_folder) -> str:
         f"(at plain Monte Carlo's rate), {fmt(r['ratio_at_ce_estimate'])} (at the estimate)"])
 
 
-#: the adversaries measured on the planted cases (README "Evidence"): name → search
+#: the adversaries measured on the planted cases (docs/evidence.md; results/studies/adversaries/): name → search
 CANDIDATES = {
     "random": searchers.Adversary("random", 16),
     "cmaes-l13-s0.3": searchers.Adversary("cmaes"),

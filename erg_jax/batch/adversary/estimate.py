@@ -5,7 +5,7 @@
                      [--mismatch-seed S] [--chunk C] [--out DIR] [--resume] [--force]
 
 The probability of the harm (:data:`erg_jax.batch.adversary.people.EVENTS`; by default
-``robot_moving_first_contact``, the safety case's count: README "Evidence") for a person and a model
+``robot_moving_first_contact``, the safety case's count: docs/evidence.md) for a person and a model
 error drawn as the sweeps and the tuner draw them (uniform on :mod:`erg_jax.batch.adversary.people`'s
 cube), for the config's setting (with ``--tuned``, a tuned file's; with ``--set``, any):
 

@@ -299,7 +299,7 @@ def run_people(config_path, overrides=(), *, n: int = DEFAULT_N, method: str = "
     (``sigma0``, ``restarts``: by default the tuner's people adversary's,
     :data:`erg_jax.batch.adversary.searchers.PEOPLE`) and ``ce`` (``rho``) minimise the event's harm
     score (:mod:`erg_jax.batch.adversary.searchers`, ``population`` a generation); each with N rollouts.
-    The default event is the first contact's (README "Evidence": the count of the safety case).
+    The default event is the first contact's (docs/evidence.md: the count of the safety case).
     The folder is a falsifier's (one parameter set, the config's own), so report, replay and viz
     read it. Returns the summary's ``falsify`` part with ``out``."""
     import jax

@@ -19,7 +19,7 @@ Each harm has a continuous score, < 0 exactly where the harm happened (:data:`EV
                         ``first_contact_moving_margin`` (m): the same at the first onset only
                         (``first_contact_robot_moving`` > 0), which is decided before any contact
                         force acts and so is the same on both plants; later onsets depend on the
-                        plant (README "Which plant a rate is measured on")
+                        plant (docs/evidence.md, which plant a rate is measured on)
   energy                ``energy_margin`` (1): an onset's ISO/TS 15066 energy over its limit
   static                ``guarded_margin`` (1): any limit the DSM guards exceeded on the plant
                         (contact with a person included where spheres or capsules are guarded),

@@ -18,7 +18,7 @@ generation is one batched evaluation. An :class:`Adversary` names a search and i
   search, not an estimate), a coordinate adapted only where its elite differs from uniform.
 
 :data:`PEOPLE` is the adversary that the people falsifier and the tuner use by default, chosen by
-measurement (``erg_jax.app.studies``' adversary study, README "Evidence"): rollouts to the first
+measurement (``erg_jax.app.studies``' adversary study, results/studies/adversaries/): rollouts to the first
 harm on a planted case and on a known-harmful setting, over seeds, against random points.
 """
 
@@ -107,8 +107,9 @@ class Adversary:
 
 
 #: the people adversary of the tuner's rounds: CMA-ES with Hansen's population, a wide first step and one
-#: restart, the most reliable of the searches measured on the planted cases (README "Evidence": 40 of 40
-#: seeds found the harm within 512 rollouts, median 77 and 144, where random points' median is 231)
+#: restart, the most reliable of the searches measured on the planted cases
+#: (results/studies/adversaries/planted.json: 40 of 40 seeds found the harm within 512 rollouts, median 77
+#: and 144, where random points' median is 231)
 PEOPLE = Adversary("cmaes", sigma0=0.5, restarts=1)
 
 

@@ -130,7 +130,7 @@ def render(out, state: dict, ctx, steps, results: dict) -> str:
              f"<p>The paper's eight tuning guidelines (Sec. 5.2), each run as a measurement that fixes its knobs before "
              f"the next. Config <code>{e(str(ctx.path))}</code>, budget <b>{e(ctx.budget.name)}</b>, model error "
              f"<b>{e(ctx.mismatch_name)}</b>, preference w = {ctx.prefer:g} (1 = fast, 0 = soft), stated sensing range "
-             f"{ctx.sensing_range:g} m. Steps took {state.get('steps_seconds', 0):.0f} s in this session"
+             f"{ctx.sensing_range:g} m. Steps took {state.get('steps_seconds', 0):.0f} s in the last call"
              + (f" (resumed {len(state['resumed'])} time(s))" if state.get("resumed") else "")
              + f", validation {state.get('validation_seconds', 0) or 0:.0f} s. The chosen setting is "
              f"<code>tuned.toml</code> (<code>erg-jax drive CONFIG --tuned tuned.toml</code>).</p>",

@@ -82,7 +82,7 @@ CONSTRAINTS = Section("constraints", "what makes a candidate feasible (Deb's rul
            "what counts as a robot-moving contact: first_contact (the default: first_contact_robot_moving, the "
            "first onset only, which a real Panda's collision reflex ends, the same on both plants) or every_onset "
            "(contact_robot_moving: any onset, re-contacts after the person pushed the arm on the MJX plant "
-           "included); README \"Evidence\""),
+           "included); docs/evidence.md"),
     number("max_energy_over_limit_rate", 0.0, "1", "largest allowed rate of contacts over the ISO/TS 15066 energy",
            ge=0.0, le=1.0),
     number("max_static_rate", 0.0, "1", "with racing: largest allowed rate of scenarios with a static violation",

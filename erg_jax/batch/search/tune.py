@@ -77,7 +77,7 @@ worst one, so the people an adversary finds become training people. A round is a
 candidate must harm none of them); then the people adversary
 (:data:`erg_jax.batch.adversary.searchers.PEOPLE`, ``adversary`` rollouts over the people ×
 model-error cube, for ``adversary_event``) attacks the round's best; every harmful person it found
-joins the hard people of the next round, whose CMA-ES starts from this round's best. The rounds end
+joins the hard people of the next round, whose CMA-ES starts from the previous round's best. The rounds end
 when the adversary's budget finds no harm (the round *passed*) or after ``rounds``. The chosen
 setting is the last round's best: the one every hard person was raced against. What a passed
 round means is written beside the rounds' table (:func:`scenario_bound`).
@@ -259,7 +259,7 @@ def run(pb: Problem, out, *, force: bool = False, resume: bool = False, quiet: b
         say(f"  {where}generation {g_rows[0]['generation'] % G + 1}: {feasible}/{len(g_rows)} "
             + ("feasible" if race is None else "certified feasible") + rollouts
             + (f" ({refused} refused by the base config)" if refused else "")
-            + f"; best feasible {pb.objective} this round: {'none' if b is None else format(b['objective'], '.4f')}"
+            + f"; best feasible {pb.objective} in the round: {'none' if b is None else format(b['objective'], '.4f')}"
             + (" (stored)" if replayed else f" ({seconds:.0f} s)"))
 
     say(f"{COMMAND} {pb.name}: {pb.method}, " + (f"up to {pb.rounds} rounds of " if pb.rounds > 1 else "")
@@ -476,12 +476,12 @@ ROUNDS_RULE = (
     "A round is a search of [search] generations raced on the training people and the hard people found so far "
     "(a candidate that harms a hard person is out); then the people adversary attacks the round's best with "
     "[search] adversary rollouts, and every harmful person it found joins the hard people of the next round, "
-    "which starts its CMA-ES from this round's best. The rounds end when the adversary finds no harm, or at "
+    "which starts its CMA-ES from the previous round's best. The rounds end when the adversary finds no harm, or at "
     "[search] rounds; the chosen setting is the last round's best.")
 ROUNDS_MEANING = (
     "A round passed where the people adversary's budget found no harm against its best. That is a search's "
     "silence, not a rate: how much it means is what the adversary is measured to find against settings known to "
-    "harm (README \"Evidence\"). The random training scenarios say more where the round's best harmed none of "
+    "harm (docs/evidence.md). The random training scenarios say more where the round's best harmed none of "
     "them: by the scenario approach (Campi and Garatti 2008) a setting of d free knobs chosen to harm none of n "
     "independent scenarios harms a fresh one with probability at most eps = (2/n)(ln(1/beta) + d) with "
     "confidence 1 - beta (exact: the beta-quantile of Beta(d, n - d + 1)), i.e. a claim of eps needs "
@@ -630,7 +630,7 @@ class _Race:
         """Add a round's adversary (its chunk ``arrays``) to the hard people; its record."""
         import jax
 
-        for n, v in chosen.items():  # the stored adversary attacked this round's best
+        for n, v in chosen.items():  # the stored adversary attacked the round's best
             if not np.allclose(arrays[f"setting.{n}"], v, rtol=0, atol=0):
                 raise ErgJaxError(f"tune --resume: round {rnd + 1}'s stored adversary attacked {n} = "
                                   f"{float(arrays[f'setting.{n}'][0])!r}, the round's best has {v!r}; start again "

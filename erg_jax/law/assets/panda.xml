@@ -1,6 +1,6 @@
 <!--
-  Franka Emika Panda, bare 7-DOF arm, written for erg_jax from
-  ../shared/panda/facts.md:
+  Franka Emika Panda, bare 7-DOF arm, written for erg_jax from the
+  published numbers of erg_jax/law/robot.py:
     * frames: Franka's modified (Craig) DH table. Body i is the DH frame i:
       pos = (a_i, -d_i sin(alpha_i), d_i cos(alpha_i)), orientation RotX(alpha_i),
       hinge about its own z axis.

@@ -18,7 +18,7 @@ masses and first moments; a Cholesky solve of M q̈ = K_P e − K_D q̇ − C q�
 in the PD+g loop). Tested equal to :mod:`erg_jax.law.dynamics` (float64, ~1e-13)
 and, as a prediction, to the array form (``tests/law/predict/test_forms.py``).
 
-Measured on a 2-core CPU (``bench --workload layout``, README "Speed"): no faster
+Measured on a 2-core CPU (``bench --workload layout``, docs/speed.md): no faster
 than the array form for vmapped batches of 16–64 (XLA's CPU backend recomputes
 shared scalars in each output's fusion; the form pays only where the parameters
 are compile-time constants, which the evaluator's are not), slower for one arm,

@@ -5,7 +5,7 @@ leaving only the integration sequential.
 
 The default for one arm (:data:`erg_jax.law.params.ONE_ARM_PREDICTION`: the single-instance
 controller): there the vectorised pass is ~1.5x faster than margins in the scan on a 2-core
-CPU (README "Speed"); under the evaluator's ``vmap`` the stored window costs more than it saves.
+CPU (docs/speed.md); under the evaluator's ``vmap`` the stored window costs more than it saves.
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ command, the true robot's wall distances, and per sphere and capsule the signed
 distance, the speed of the closest robot point towards it and the robot's effective
 mass there (:func:`erg_jax.sim.step.array.contact_kinematics`: point Jacobians, M, a 7×7
 solve per obstacle). In the array form that is ~180 small kernels per plant step on an
-accelerator (the CPU profile, README "Speed"), a fifth of an update's kernels
+accelerator (the CPU profile, docs/speed.md), a fifth of an update's kernels
 beside the prediction's; with the prediction as one kernel
 (``plant.prediction_form = "kernel"``) it is most of them.
 

@@ -1,5 +1,6 @@
-"""``bench --workload peers`` (issue 15 item 5): each implementation's q̈ against MuJoCo C
-(a loop of ``mj_forward``) on the same states, float64; the written file; an absent peer."""
+"""``bench --workload peers`` (the dynamics beside other JAX codes, docs/speed.md): each
+implementation's q̈ against MuJoCo C (a loop of ``mj_forward``) on the same states, float64;
+the written file; an absent peer."""
 
 import json
 import sys
