@@ -1,8 +1,9 @@
 """A person next to the robot: a kinematic body and a seeded, vmappable motion sampler.
 
 Body (sizes are parameters; written in docs/configuration.md, People): a head sphere
-(r = 0.10 m), an upper-arm capsule shoulder→elbow and a forearm capsule
-elbow→wrist (r = 0.05 m, fixed lengths 0.29 m and 0.27 m). The elbow follows
+(r = 0.10 m, the paper's Exp 5–6), an upper-arm capsule shoulder→elbow and a forearm capsule
+elbow→wrist (r = 0.05 m as in the paper; fixed lengths 0.29 m and 0.27 m, inside the usual
+adult ranges of 0.28–0.30 m and 0.25–0.28 m). The elbow follows
 from shoulder and wrist by two-link geometry with the elbow hanging below
 the arm's line, so segment lengths never change.
 
