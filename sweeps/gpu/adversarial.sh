@@ -12,7 +12,7 @@
 # Exp 6, 8 s, the true robot, the controller told the physical link radii, the realistic model error (seed 7).
 # Each step packs $OUT/adversarial.tgz (every folder without its chunks) as it ends; a step the deadline cannot
 # hold is skipped and said so in $OUT/log.txt. Run from the repository root on the GPU machine, carrying .whl (the
-# wheels of README "GPU"): bash sweeps/gpu/adversarial.sh. On a CPU, a tiny check of every command:
+# wheels docs/speed.md lists): bash sweeps/gpu/adversarial.sh. On a CPU, a tiny check of every command:
 #   SMALL=1 bash sweeps/gpu/adversarial.sh   (OUT=/tmp/adv-out, no wheels installed)
 TUNED=${TUNED:-results/studies/exp6-tune-rounds/tuned.toml}
 N=${N:-2048}; NMC=${NMC:-16384}; NCE=${NCE:-2048}; STAGES=${STAGES:-3}; BUDGET=${BUDGET:-512}; SEED=${SEED:-7301}

@@ -91,7 +91,7 @@ def test_tune_through_the_cli(tmp_path, capsys):
 
     # an existing folder needs --force; a run without a feasible candidate replaces it and exports nothing
     assert cli.main(["tune", str(_problem(tmp_path)), "--out", str(out)]) == 2
-    assert "results folder exists; pass --resume to complete it or --force" in capsys.readouterr().err
+    assert "results folder exists and holds a complete run" in capsys.readouterr().err
     none = _problem(tmp_path, zeta=(0.02, 0.05), delta=(0.06, 0.1))  # every candidate has ζ_s < δ_s
     assert cli.main(["tune", str(none), "--out", str(out), "--force"]) == 1
     assert capsys.readouterr().out.startswith("erg-jax tune: not exported: no feasible candidate among 8 ")

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import pathlib
-import sys
 
 import erg_jax.app.cli.options as options
 from erg_jax.errors import ErgJaxError, InputError
@@ -79,7 +78,7 @@ def cmd_tune(args) -> int:
     refused = res.get("exported", "tuned.toml") is None
     if refused:  # said first: no setting is handed over
         print(f"{res.get('refused', 'erg-jax tune: nothing exported')} (every candidate is in "
-              f"{out / 'candidates.parquet'}, the validation in {out / 'best.json'})", file=sys.stderr)
+              f"{out / 'candidates.parquet'}, the validation in {out / 'best.json'})")
     val = res.get("validation")
     if val:
         where = "training motions (validation = 'train')" if pb.validation == tune.TRAIN else "validation motions"

@@ -405,6 +405,8 @@ def run(pb: Problem, out, *, force: bool = False, resume: bool = False, quiet: b
     _write_progress(out, rows, rounds, pb, columns)
     _pareto(out, rows, pb.objective)
     files.write_json(out / "best.json", result, default=float)
+    if result["generations"]["stopped"] == "completed":
+        folder.finish()  # a search a time limit stopped stays resumable
     say(f"  wrote {out}/ (candidates.parquet, rounds.json, pareto.csv/png, best.json, "
         + ("tuned.toml, " if result["exported"] else "") + "manifest.json, chunks/)")
     return result

@@ -247,7 +247,7 @@ def test_an_interrupted_run_resumes_from_its_chunks_round_and_adversary_included
     with pytest.raises(KeyboardInterrupt):
         tune.run(pb, tmp_path / "cut", quiet=True)
     monkeypatch.setattr(tune, "_after_chunk", lambda i: None)
-    with pytest.raises(ErgJaxError, match=r"cut: results folder exists; pass --resume to complete it or --force"):
+    with pytest.raises(ErgJaxError, match=r"cut: results folder exists and holds an interrupted run .*; pass --resume to continue it or --force"):
         tune.run(pb, tmp_path / "cut", quiet=True)
     other = tune.loads(pb.text.replace("seed = 3", "seed = 4"), pb.source)
     with pytest.raises(ErgJaxError, match="cannot --resume: the stored chunks were made with other inputs: tuning "

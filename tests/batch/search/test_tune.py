@@ -104,9 +104,11 @@ def test_a_tiny_tuning_run_writes_everything_and_validates_on_unseen_motions(tmp
     from erg_jax.batch.limits import guarded
 
     static = guarded(config.load(ROOT / "configs" / "exp5.toml", EXP5_TINY).erg["dsm"])
-    planted = {"contact_robot_moving": [[1, 0, 0], [1, 1, 0]], "first_contact_robot_moving": [[0, 0, 0], [1, 0, 0]],
+    # the constrained harms (first contacts, static violations, energy over the limit) only on the base's row, so
+    # that the tuned setting stays feasible and is exported; its row carries the unconstrained ones (every onset)
+    planted = {"contact_robot_moving": [[1, 0, 0], [1, 1, 0]], "first_contact_robot_moving": [[1, 0, 0], [0, 0, 0]],
                "contact_energy_ratio_max": [[0.0, 0.0, 2.0], [0.0, 1.0, 0.0]], "contact_count": [[1, 0, 1], [1, 1, 1]],
-               static[0]: [[0.0, 0.1, 0.0], [0.0, 0.0, 0.0]], static[-1]: [[0.0, 0.0, 0.0], [0.3, 0.0, 0.2]]}
+               static[0]: [[0.0, 0.1, 0.0], [0.0, 0.0, 0.0]], static[-1]: [[0.3, 0.0, 0.2], [0.0, 0.0, 0.0]]}
     path = tmp_path / "p.toml"
     path.write_text(PROBLEM.format(base=ROOT / "configs" / "exp5.toml", method=method))
     calls, real = [], evaluate.evaluate
@@ -419,6 +421,7 @@ overrides = """ + EXP5_TINY_TOML + """
 metric = "tracking_error_integral"
 [constraints]
 max_robot_moving_rate = 0.5
+robot_moving = "every_onset"  # what the planted harms below are counted as
 max_static_rate = 0.5
 [train]
 count = 8
@@ -533,7 +536,7 @@ def test_an_interrupted_tuning_run_resumes_without_evaluating_its_finished_gener
         tune.run(pb, tmp_path / "cut", quiet=True)
     assert sorted(p.name for p in (tmp_path / "cut" / "chunks").iterdir()) == ["chunk-00000.npz", "chunk-00001.npz"]
     assert not (tmp_path / "cut" / "best.json").exists()
-    with pytest.raises(ErgJaxError, match=r"cut: results folder exists; pass --resume to complete it"):
+    with pytest.raises(ErgJaxError, match=r"cut: results folder exists and holds an interrupted run .*; pass --resume"):
         tune.run(pb, tmp_path / "cut", quiet=True)
     other = tune.loads(pb.text.replace("seed = 3", "seed = 4"), pb.source)
     with pytest.raises(ErgJaxError, match="the stored chunks were made with other inputs: tuning problem changed"):
