@@ -254,8 +254,7 @@ def summary_lines(r: dict) -> list[str]:
                 else f"  importance sampling's ceiling: not measured ({c.get('why', 'no harm')})")
         others = [f"  {e}: {v['count']}/{v['n']}, exact one-sided upper 95 % {v['upper95_one_sided']:.4f}"
                   for e, v in r.get("events", {}).items()]
-        perf = [f"  {k}: {v['mean']:.4g} [{v['ci95'][0]:.4g}, {v['ci95'][1]:.4g}] (n = {v['n']}, t 95 %)"
-                for k, v in r.get("performance", {}).items() if v.get("ci95")]
+        perf = [f"  {k}: {stats.format_mean(v, 4)}, Student t 95 %" for k, v in r.get("performance", {}).items()]
         return [f"erg-jax estimate: P({r['event']}) = {stats.format_rate(rate, 4)} ({rate['method']}; plain Monte "
                 f"Carlo, {r['rollouts']} rollouts{plant})", *others, *perf, gain, f"  wrote {r['out']}/"]
     lo, hi = r["ci95"]

@@ -140,6 +140,11 @@ def test_plain_monte_carlo_estimate_is_the_falsifiers_random_rate(random_run, tm
     assert r["plant"] == "jax"
     x = np.asarray(a["tracking_error_integral"])
     assert r["performance"]["tracking_error_integral"]["mean"] == pytest.approx(x.mean(), rel=1e-12)
+    # what the command prints, also where a metric has no finite value (a mean of None is a dash, not a crash)
+    r["performance"]["time_to_target_mean"] = {"mean": None, "ci95": [None, None], "n": N, "excluded": N}
+    lines = estimate.summary_lines(dict(r, out=tmp_path / "mc"))
+    assert any(line.startswith("  time_to_target_mean: — (n = 8, 8 not finite)") for line in lines), lines
+    assert any(line.startswith(f"  tracking_error_integral: {x.mean():.4f} [") for line in lines), lines
     # the importance-sampling ceiling of the run, in its summary and read back from its folder alike
     c = estimate.ceiling_of(tmp_path / "mc")
     assert c["ratio_cross_validated"] == r["ceiling"]["ratio_cross_validated"]
