@@ -15,6 +15,7 @@ dropped silently.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -26,16 +27,32 @@ RATE_METHOD = "Clopper–Pearson exact 95 %"
 MEAN_METHOD = "Student-t 95 %"
 
 
+@functools.lru_cache(maxsize=65536)
+def _clopper_pearson(k: int, n: int) -> tuple[float, float]:
+    """scipy's exact interval of k in n, once per (k, n): a sweep's thousands of parameter sets over
+    the same people ask for the same few pairs, and each costs a root search."""
+    from scipy import stats
+
+    ci = stats.binomtest(k, n).proportion_ci(LEVEL, method="exact")
+    return float(ci.low), float(ci.high)
+
+
+@functools.lru_cache(maxsize=65536)
+def _t_quantiles(df: int) -> tuple[float, float]:
+    """The standard Student-t quantiles of the two-sided LEVEL interval with ``df`` degrees of
+    freedom, as ``scipy.stats.t.interval`` computes them (its interval is loc + scale · these)."""
+    from scipy import stats
+
+    return float(stats.t.ppf((1.0 - LEVEL) / 2, df)), float(stats.t.ppf((1.0 + LEVEL) / 2, df))
+
+
 def rate(k: int, n: int) -> dict:
     """``{count, n, rate, ci95: [lo, hi], method}`` of ``k`` events in ``n`` trials; for
     k = 0 also ``upper95_one_sided``."""
-    from scipy import stats
-
     k, n = int(k), int(n)
     if n < 1 or not 0 <= k <= n:
         raise ValueError(f"rate: need 0 <= k <= n and n >= 1, got k = {k}, n = {n}")
-    ci = stats.binomtest(k, n).proportion_ci(LEVEL, method="exact")
-    out = {"count": k, "n": n, "rate": k / n, "ci95": [float(ci.low), float(ci.high)], "method": RATE_METHOD}
+    out = {"count": k, "n": n, "rate": k / n, "ci95": list(_clopper_pearson(k, n)), "method": RATE_METHOD}
     if k == 0:
         out["upper95_one_sided"] = 1.0 - (1.0 - LEVEL) ** (1.0 / n)
     return out
@@ -64,8 +81,6 @@ def rate_of(events) -> dict:
 def mean(x) -> dict:
     """``{mean, ci95: [lo, hi], n, excluded, method}`` over the finite values of ``x``;
     ``excluded`` counts the non-finite ones; the interval is None below n = 2."""
-    from scipy import stats
-
     x = np.asarray(x, np.float64).ravel()
     fin = x[np.isfinite(x)]
     out = {"mean": None, "ci95": [None, None], "n": int(fin.size), "excluded": int(x.size - fin.size),
@@ -77,7 +92,11 @@ def mean(x) -> dict:
     if fin.size >= 2:
         sem = float(fin.std(ddof=1)) / math.sqrt(fin.size)
         # every value equal: a zero-width interval (scipy returns NaN for scale 0)
-        lo, hi = (m, m) if sem == 0.0 else stats.t.interval(LEVEL, fin.size - 1, loc=m, scale=sem)
+        if sem == 0.0:
+            lo, hi = m, m
+        else:
+            q_lo, q_hi = _t_quantiles(fin.size - 1)
+            lo, hi = q_lo * sem + m, q_hi * sem + m
         out["ci95"] = [float(lo), float(hi)]
     return out
 

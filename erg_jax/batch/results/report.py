@@ -115,27 +115,37 @@ def summarize(cols: dict, vals: dict) -> list[dict]:
     """Per parameter set: rates (:func:`erg_jax.batch.stats.rate`) of static violation,
     contact, robot-moving contact, energy over limit, non-finite and (where there are
     steps) never settled; means (:func:`erg_jax.batch.stats.mean`) of :data:`PERFORMANCE`."""
+    n_sets = len(next(iter(vals.values()))) if vals else 1  # no swept knob: the config's own set
+    # each set's rows as one slice of the columns sorted by set (stable: a set's rows keep their order), so
+    # that the summary costs O(rollouts), not O(sets x rollouts)
+    param_set = np.asarray(cols["param_set"])
+    order = np.argsort(param_set, kind="stable")
+    bounds = np.searchsorted(param_set[order], np.arange(n_sets + 1))
+    static_keys = [k for k in STATIC if k in cols]
+    wanted = {*static_keys, "contact_count", "contact_robot_moving", "contact_energy_ratio_max", "nonfinite",
+              *(k for k in PERFORMANCE if k in cols), *(("time_to_target_unsettled",) if "time_to_target_unsettled" in cols else ())}
+    by_set = {k: np.asarray(cols[k])[order] for k in wanted}
+    perf = {k: np.asarray(by_set[k], np.float64) for k in PERFORMANCE if k in cols}
     out = []
-    for p in range(len(next(iter(vals.values()))) if vals else 1):  # no swept knob: the config's own set
-        sel = np.asarray(cols["param_set"]) == p
-        n = int(sel.sum())
+    for p in range(n_sets):
+        sel = slice(int(bounds[p]), int(bounds[p + 1]))
+        n = sel.stop - sel.start
         static = np.zeros(n, bool)
-        for k in STATIC:
-            if k in cols:
-                static |= np.asarray(cols[k])[sel] > 0
+        for k in static_keys:
+            static |= by_set[k][sel] > 0
         events = {
             "static_violation": static,
-            "contact": np.asarray(cols["contact_count"])[sel] > 0,
-            "robot_moving_contact": np.asarray(cols["contact_robot_moving"])[sel] > 0,
-            "energy_over_limit": np.asarray(cols["contact_energy_ratio_max"])[sel] > 1.0,
-            "nonfinite": np.asarray(cols["nonfinite"])[sel].astype(bool),
+            "contact": by_set["contact_count"][sel] > 0,
+            "robot_moving_contact": by_set["contact_robot_moving"][sel] > 0,
+            "energy_over_limit": by_set["contact_energy_ratio_max"][sel] > 1.0,
+            "nonfinite": by_set["nonfinite"][sel].astype(bool),
         }
         if "time_to_target_unsettled" in cols:
-            events["never_settled"] = np.asarray(cols["time_to_target_unsettled"])[sel] > 0
+            events["never_settled"] = by_set["time_to_target_unsettled"][sel] > 0
         row = {"param_set": p, "parameters": {k: float(v[p]) for k, v in vals.items()}, "rollouts": n}
         row["rates"] = {k: stats.rate_of(e) for k, e in events.items()}
-        row["violations_by_kind"] = {k: int((np.asarray(cols[k])[sel] > 0).sum()) for k in STATIC if k in cols}
-        row["means"] = {k: stats.mean(np.asarray(cols[k], np.float64)[sel]) for k in PERFORMANCE if k in cols}
+        row["violations_by_kind"] = {k: int((by_set[k][sel] > 0).sum()) for k in static_keys}
+        row["means"] = {k: stats.mean(v[sel]) for k, v in perf.items()}
         out.append(row)
     return out
 
