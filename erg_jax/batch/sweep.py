@@ -245,10 +245,13 @@ def run(sw: Sweep, out: pathlib.Path, *, resume: bool = False, force: bool = Fal
     """Evaluate the sweep into ``out`` (see the module docstring). Returns the summary
     (:func:`erg_jax.batch.results.report.summarize`), or None for a process of several whose
     folder still misses other processes' chunks."""
+    import time
+
     from erg_jax import provenance
     from erg_jax.batch import evaluate
     from erg_jax.batch.results import report
 
+    started = time.perf_counter()
     out = pathlib.Path(out)
     if process is not None:
         process = parse_process(f"{process[0]}/{process[1]}")
@@ -307,6 +310,7 @@ def run(sw: Sweep, out: pathlib.Path, *, resume: bool = False, force: bool = Fal
 
     again = (f"erg-jax sweep {sw.source} --out {out}" + "".join(f" --set '{x}'" for x in sw.given.get("overrides", ()))
              + (f" --people {sw.given['people']}" if "people" in sw.given else "") + " --resume")
+    before_chunks = time.perf_counter()
     try:
         if folder.todo:
             evaluate.evaluate(ex, params, tracks, keys, mismatch=drawn, chunk=pl.chunk, chunks=folder.todo,
@@ -314,6 +318,7 @@ def run(sw: Sweep, out: pathlib.Path, *, resume: bool = False, force: bool = Fal
     except KeyboardInterrupt:
         folder.interrupted(f"`{again}`", say)
         raise
+    after_chunks = time.perf_counter()
     manifest = folder.manifest
     if process is not None:  # the other processes' chunks, as far as they are on disk
         missing = folder.load_others()
@@ -333,8 +338,13 @@ def run(sw: Sweep, out: pathlib.Path, *, resume: bool = False, force: bool = Fal
     merged = folder.merged()
     summary = report.write_results(out, sw.name, vals, merged, n_scen, None if sw.human is None else sw.human["seed"],
                                    mismatch=drawn)
-    folder.finish(manifest)
-    say(f"  wrote {out}/ (manifest.json, metrics.parquet, summary.json, plots)")
+    # this call's wall-clock seconds by phase (a resumed run's own): building the experiment, drawing the
+    # people and planning; the chunks (compiles included); the table, the statistics and the plots
+    phases = {"setup": before_chunks - started, "chunks": after_chunks - before_chunks,
+              "results": time.perf_counter() - after_chunks}
+    folder.finish({**manifest, "phase_seconds": phases})
+    say(f"  wrote {out}/ (manifest.json, metrics.parquet, summary.json, plots); "
+        + ", ".join(f"{k} {v:.1f} s" for k, v in phases.items()))
     return summary
 
 
