@@ -19,7 +19,7 @@ from erg_jax.law import certificate as certificate_lib
 from erg_jax.law import dynamics
 
 __all__ = ["Params", "Obstacles", "LawStructure", "DSM_TERMS", "NF_TERMS", "PREDICTION_FORMS", "BATCH_PREDICTION",
-           "ONE_ARM_PREDICTION", "no_obstacles", "with_moving"]
+           "ONE_ARM_PREDICTION", "with_moving"]
 
 #: Order of the DSM components everywhere they are stacked (records, plots).
 DSM_TERMS = ("torque", "joint", "joint_speed", "ee_speed", "wall", "sphere", "cylinder", "energy")
@@ -141,12 +141,6 @@ def with_moving(static: Obstacles, moving: Obstacles) -> Obstacles:
         capsule_end=cat(static.capsule_end, moving.capsule_end),
         capsule_radius=cat(static.capsule_radius, moving.capsule_radius),
     )
-
-
-def no_obstacles(dtype=jnp.float32) -> Obstacles:
-    z3 = jnp.zeros((0, 3), dtype)
-    z = jnp.zeros((0,), dtype)
-    return Obstacles(z3, z, z3, z, z3, z3, z)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -63,7 +63,7 @@ import numpy as np
 from erg_jax.batch import stats
 from erg_jax.errors import InputError
 
-__all__ = ["Proposal", "Stage", "adapt", "estimate", "summary", "efficiency", "ceiling", "check_inputs", "weighted_quantile", "ALPHA", "RHO", "SMOOTHING", "BINS", "PRIOR", "FLOOR", "KEEP"]
+__all__ = ["Proposal", "Stage", "adapt", "estimate", "summary", "efficiency", "ceiling", "check_inputs", "ALPHA", "RHO", "SMOOTHING", "BINS", "PRIOR", "FLOOR", "KEEP"]
 
 #: the uniform share of the defensive mixture: every weight is at most 1 / ALPHA
 ALPHA = 0.1
@@ -159,13 +159,6 @@ def check_inputs(n: int, stages: int, rho: float, dim: int) -> None:
     if math.ceil(rho * n) < 2:
         raise InputError("--n", n, f"too few points per stage for rho = {rho}: the elite set needs at least 2 (n >= "
                                    f"{math.ceil(2 / rho)})")
-
-
-def weighted_quantile(x: np.ndarray, w: np.ndarray, q: float) -> float:
-    """The q-quantile of values ``x`` under weights ``w`` (the smallest x with weighted share ≥ q)."""
-    order = np.argsort(x, kind="stable")
-    c = np.cumsum(w[order])
-    return float(x[order][min(int(np.searchsorted(c, q * c[-1])), x.size - 1)])
 
 
 def adapt(prev: Proposal, u: np.ndarray, score: np.ndarray, weight: np.ndarray, last: np.ndarray,

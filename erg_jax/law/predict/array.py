@@ -7,12 +7,9 @@ rollouts): under ``vmap`` the scan's carry holds only the state and the running 
 
 from __future__ import annotations
 
-import jax
-import jax.numpy as jnp
-
 from erg_jax.law import dynamics
 from erg_jax.law.params import LawStructure, Obstacles, Params
-from erg_jax.law.predict.margins import constraint_margins, last_sample, moved, sample_slack
+from erg_jax.law.predict.margins import constraint_margins, scan_margins
 
 __all__ = ["closed_loop", "predict"]
 
@@ -28,20 +25,9 @@ def closed_loop(params, q, qd, q_v, solver: str = "auto"):
 
 def predict(params: Params, structure: LawStructure, q, qd, q_v, obstacles: Obstacles, velocities=None):
     """:func:`erg_jax.law.predict.predict` in this form."""
-    dt = params.dt_pred
 
-    def body(carry, j):
-        q_h, qd_h, worst = carry
-        obs_j = moved(obstacles, velocities, j * dt)
+    def step(q_h, qd_h, obs_j):
         tau, qdd, _, kin = closed_loop(params, q_h, qd_h, q_v, structure.solver)
-        m = constraint_margins(params, structure, q_h, qd_h, tau, obs_j, kin)
-        if structure.sample_margin:
-            m = m - sample_slack(params, structure, qd_h, qdd)
-        worst = jnp.minimum(worst, m)
-        qd_n = qd_h + dt * qdd
-        return (q_h + dt * qd_n, qd_n, worst), None
+        return tau, qdd, constraint_margins(params, structure, q_h, qd_h, tau, obs_j, kin)
 
-    worst0 = jnp.full((7,), jnp.inf, q.dtype)
-    steps = jnp.arange(structure.n_pred, dtype=q.dtype)
-    (q_e, qd_e, worst), _ = jax.lax.scan(body, (q, qd, worst0), steps, unroll=structure.unroll)
-    return last_sample(params, structure, q_v, q_e, qd_e, worst, obstacles, velocities)
+    return scan_margins(params, structure, q, qd, q_v, obstacles, velocities, step)

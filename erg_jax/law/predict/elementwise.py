@@ -29,13 +29,12 @@ the number of kernels per step; not measured there yet. So it is a choice of
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
 from erg_jax.law import dynamics
 from erg_jax.law import robot as robot_lib
 from erg_jax.law.params import LawStructure, Obstacles, Params
-from erg_jax.law.predict.margins import last_sample, moved, sample_slack
+from erg_jax.law.predict.margins import scan_margins
 from erg_jax.law.predict.scalar import (
     add, clip01, cross, dot, mat, matmul, matvec, max_list, maximum, min_list, minimum, safe_div, safe_norm,
     scale, sub, sym_matvec, vec,
@@ -287,19 +286,5 @@ def predict(params: Params, structure: LawStructure, q, qd, q_v, obstacles: Obst
     """:func:`erg_jax.law.predict.predict` in this form: each predicted sample's closed loop and
     margins element-wise, in the scan (:func:`closed_loop_margins`); the last sample as the array
     form's (:func:`erg_jax.law.predict.margins.last_sample`, once per update)."""
-    dt = params.dt_pred
-
-    def body(carry, j):
-        q_h, qd_h, worst = carry
-        obs_j = moved(obstacles, velocities, j * dt)
-        tau, qdd, m = closed_loop_margins(params, structure, q_h, qd_h, q_v, obs_j)
-        if structure.sample_margin:
-            m = m - sample_slack(params, structure, qd_h, qdd)
-        worst = jnp.minimum(worst, m)
-        qd_n = qd_h + dt * qdd
-        return (q_h + dt * qd_n, qd_n, worst), None
-
-    worst0 = jnp.full((7,), jnp.inf, q.dtype)
-    steps = jnp.arange(structure.n_pred, dtype=q.dtype)
-    (q_e, qd_e, worst), _ = jax.lax.scan(body, (q, qd, worst0), steps, unroll=structure.unroll)
-    return last_sample(params, structure, q_v, q_e, qd_e, worst, obstacles, velocities)
+    return scan_margins(params, structure, q, qd, q_v, obstacles, velocities,
+                        lambda q_h, qd_h, obs_j: closed_loop_margins(params, structure, q_h, qd_h, q_v, obs_j))

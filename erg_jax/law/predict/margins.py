@@ -21,7 +21,7 @@ from erg_jax.law.params import LawStructure, Obstacles, Params
 from erg_jax.law.predict.scalar import min_of, minimum
 
 __all__ = ["obstacle_distances", "constraint_margins", "state_margins", "Window", "window_margins", "sample_slack",
-           "moved", "terminal_energy", "last_sample"]
+           "moved", "terminal_energy", "last_sample", "scan_margins"]
 
 
 @jitted.once
@@ -180,6 +180,28 @@ def terminal_energy(params: Params, q_v, q_e, qd_e, mass, tilted: bool = False) 
         return certificate.terminal_function(params, q_v, q_e, qd_e, mass, True)
     err = q_v - q_e
     return 0.5 * qd_e @ (mass @ qd_e) + 0.5 * jnp.sum(params.kp * err * err)
+
+
+def scan_margins(params: Params, structure: LawStructure, q, qd, q_v, obstacles: Obstacles, velocities, step):
+    """The prediction's scan, shared by the forms that compute each sample's margins in it: ``step(q, q̇,
+    obstacles at that sample)`` → (τ̂, q̈, margins (7,)) of one predicted sample (the form's own closed loop and
+    margins); the sample slack, the running minimum and the semi-implicit Euler step here; the last sample
+    by :func:`last_sample`."""
+    dt = params.dt_pred
+
+    def body(carry, j):
+        q_h, qd_h, worst = carry
+        tau, qdd, m = step(q_h, qd_h, moved(obstacles, velocities, j * dt))
+        if structure.sample_margin:
+            m = m - sample_slack(params, structure, qd_h, qdd)
+        worst = jnp.minimum(worst, m)
+        qd_n = qd_h + dt * qdd
+        return (q_h + dt * qd_n, qd_n, worst), None
+
+    worst0 = jnp.full((7,), jnp.inf, q.dtype)
+    steps = jnp.arange(structure.n_pred, dtype=q.dtype)
+    (q_e, qd_e, worst), _ = jax.lax.scan(body, (q, qd, worst0), steps, unroll=structure.unroll)
+    return last_sample(params, structure, q_v, q_e, qd_e, worst, obstacles, velocities)
 
 
 def last_sample(params: Params, structure: LawStructure, q_v, q_e, qd_e, worst, obstacles: Obstacles, velocities):
