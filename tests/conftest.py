@@ -42,17 +42,19 @@ if _CACHE != "off":
 # in the commands the tests start: the suite's folder, or off with it; never the user's
 os.environ["ERG_JAX_CACHE"] = os.path.abspath(_CACHE) if _CACHE != "off" else "off"
 
-#: The files that take longest from an empty compilation cache, longest first (measured: the
-#: compile log, ERG_JAX_COMPILE_LOG, and --durations of a whole run). xdist's loadfile hands a
+#: The files that take longest from an empty compilation cache, longest first (measured: a whole
+#: run's ERG_JAX_TIMELINE from an empty ERG_JAX_TEST_CACHE, each file's tests summed). xdist's loadfile hands a
 #: worker its next file when its current one is nearly done; by default it takes the files with
 #: the most tests first, which left the long ones with few tests (test_studies, test_mjx_contact)
 #: for the end, one worker running them while the other idled. Longest first, the two finish
 #: together (pyproject: --no-loadscope-reorder keeps this order). The other files follow in
 #: their usual order.
-SLOWEST_FIRST = ("test_physics.py", "test_studies.py", "test_tune.py", "test_forms.py", "test_evaluate.py",
-                 "test_people.py", "test_sweep.py", "test_precision.py", "test_mjx_contact.py", "test_human.py",
-                 "test_simulate.py", "test_falsify.py", "test_plant.py", "test_mjx_batch.py", "test_certificate.py",
-                 "test_controller.py", "test_viz.py", "test_kernel.py", "test_mujoco_prediction.py")
+SLOWEST_FIRST = ("test_physics.py", "test_tune.py", "test_simulate.py", "test_studies.py", "test_rounds.py",
+                 "test_readme.py", "test_sweep.py", "test_falsify.py", "test_evaluate.py", "test_people.py",
+                 "test_forms.py", "test_human.py", "test_mjx_contact.py", "test_certificate.py", "test_kernel.py",
+                 "test_guide.py", "test_controller.py", "test_precision.py", "test_viz.py", "test_cli_batch.py",
+                 "test_mjx_batch.py", "test_plant.py", "test_mujoco_update.py", "test_mujoco_prediction.py",
+                 "test_cli_deploy.py", "test_mismatch.py", "test_contact.py", "test_ik.py", "test_streaming.py")
 
 
 def pytest_collection_modifyitems(config, items):
