@@ -29,7 +29,7 @@ def add_parser(sub) -> None:
                        help="complete an interrupted run from its results folder: the finished generations "
                             "and adversaries (its chunks/) are not evaluated again")
     group.add_argument("--force", action="store_true",
-                       help="start again: replace the results folder (and an interrupted run's checkpoint)")
+                       help="start again: replace the results folder (a complete or an interrupted run)")
     tu.add_argument("--backend", choices=["auto", "jax", "mjx"], default=None,
                     help="the plant's backend instead of the base config's plant.backend")
     tu.set_defaults(fn=cmd_tune)
