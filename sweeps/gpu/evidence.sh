@@ -25,4 +25,4 @@ mc race-g1c3 $G1C3
 mc race-gpu-g0c3 $GPU3
 mc tune-true $TRUE
 step pf-paper-cmaes 60 evidence python3 -m erg_jax falsify configs/exp6.toml --people --method cmaes --population 64 \
-  $E $R --n 512 --mismatch-seed 7 --seed 1 --out /tmp/evidence/pf-paper-phys-cmaes-512
+  $E $R --event robot_moving_contact --n 512 --mismatch-seed 7 --seed 1 --out /tmp/evidence/pf-paper-phys-cmaes-512

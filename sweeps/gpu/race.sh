@@ -26,7 +26,7 @@ if [ -f $T ]; then
   for m in cmaes random; do
     S=$(date +%s)
     timeout 100 python3 -m erg_jax falsify configs/exp6.toml --people --method $m $([ $m = cmaes ] && echo --population 64) --tuned $T --set scenario.duration=8.0 \
-      --set human.start=0.0 --n 512 --mismatch-seed 7 --seed 1 --out /tmp/pf/pf-race-gpu-$m 2>&1 | tail -5 | tee -a $OUT/log.txt
+      --set human.start=0.0 --event robot_moving_contact --n 512 --mismatch-seed 7 --seed 1 --out /tmp/pf/pf-race-gpu-$m 2>&1 | tail -5 | tee -a $OUT/log.txt
     echo "falsify $m: $(( $(date +%s) - S )) s" | tee -a $OUT/log.txt
     tar czf $OUT/pf.tgz -C /tmp pf
   done
